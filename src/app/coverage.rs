@@ -1,0 +1,1 @@
+//! `roomba coverage` (placeholder until it lands).

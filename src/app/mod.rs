@@ -1,0 +1,5 @@
+//! One function per subcommand: parse the validated inputs, run, print. `main.rs` only dispatches here.
+
+pub mod check_config;
+pub mod coverage;
+pub mod plan;

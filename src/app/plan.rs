@@ -1,0 +1,1 @@
+//! `roomba plan` (placeholder until it lands).

@@ -1,0 +1,5 @@
+//! PID and the waypoint follower (pure library).
+
+mod config;
+
+pub use config::{RawControl, ControlParams};

@@ -1,0 +1,5 @@
+//! Mecanum kinematics, the MegaPi protocol and the motor calibration model (pure library).
+
+mod config;
+
+pub use config::{RawDrive, DriveParams};

@@ -1,0 +1,1 @@
+//! Real devices: the OpenCV camera and the MegaPi on a serial port.

@@ -1,0 +1,40 @@
+//! The `roomba` binary: parse the command line, set up tracing, dispatch to `app`,
+//! turn the outcome into an exit code. Nothing else lives here.
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// A mecanum-wheeled robot vacuum: plan, run, simulate, calibrate, report.
+#[derive(Parser, Debug)]
+#[command(name = "roomba", version, about)]
+struct Cli {
+    /// Log filter (tracing EnvFilter syntax), e.g. `info` or `roomba=debug`.
+    #[arg(long, global = true, default_value = "warn", env = "ROOMBA_LOG")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Validate a config file and print the world it describes.
+    CheckConfig(roomba::app::check_config::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new(&cli.log))
+        .with_writer(std::io::stderr)
+        .init();
+    let result: anyhow::Result<ExitCode> = match cli.command {
+        Command::CheckConfig(a) => roomba::app::check_config::run(&a),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("roomba: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

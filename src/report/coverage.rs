@@ -1,0 +1,1 @@
+//! The coverage evaluator (placeholder until it lands).

@@ -1,0 +1,5 @@
+//! The simulator: world, robot physics, rendered camera, virtual MegaPi, simulated clock.
+
+mod config;
+
+pub use config::{RawSim, SimParams};
