@@ -319,11 +319,12 @@ impl Config {
             line: e.span().map(|s| line_of(text, s.start)).unwrap_or(0),
             message: first_line(e.message()),
         })?;
-        raw.validate(path.to_path_buf()).map_err(|error| ConfigError::Invalid {
-            path: path.to_path_buf(),
-            line: locate(text, &error.key).unwrap_or(0),
-            error,
-        })
+        raw.validate(path.to_path_buf())
+            .map_err(|error| ConfigError::Invalid {
+                path: path.to_path_buf(),
+                line: locate(text, &error.key).unwrap_or(0),
+                error,
+            })
     }
 }
 
@@ -363,7 +364,11 @@ fn first_line(s: &str) -> String {
 /// 1-based line of byte `offset` in `text`.
 pub fn line_of(text: &str, offset: usize) -> usize {
     let end = offset.min(text.len());
-    text.as_bytes()[..end].iter().filter(|&&b| b == b'\n').count() + 1
+    text.as_bytes()[..end]
+        .iter()
+        .filter(|&&b| b == b'\n')
+        .count()
+        + 1
 }
 
 /// One step of a key path: a table key or an array index.
@@ -486,7 +491,9 @@ mod tests {
 
     #[test]
     fn field_error_prefix() {
-        let e = FieldError::new("size", "bad").within("obstacles[0]").within("world");
+        let e = FieldError::new("size", "bad")
+            .within("obstacles[0]")
+            .within("world");
         assert_eq!(e.key, "world.obstacles[0].size");
         let e = FieldError::new("[2]", "bad").within("obstacles");
         assert_eq!(e.key, "obstacles[2]");

@@ -72,11 +72,7 @@ impl Pose2 {
     /// The inverse transform.
     pub fn inverse(&self) -> Pose2 {
         let (s, c) = self.yaw.sin_cos();
-        Pose2::new(
-            -c * self.x - s * self.y,
-            s * self.x - c * self.y,
-            -self.yaw,
-        )
+        Pose2::new(-c * self.x - s * self.y, s * self.x - c * self.y, -self.yaw)
     }
 
     /// `self⁻¹ ⊕ other`: `other` expressed in `self`'s frame.
@@ -185,12 +181,7 @@ impl Rect {
     pub fn intersects(&self, other: &Rect) -> bool {
         let a = self.corners();
         let b = other.corners();
-        let axes = [
-            a[1] - a[0],
-            a[3] - a[0],
-            b[1] - b[0],
-            b[3] - b[0],
-        ];
+        let axes = [a[1] - a[0], a[3] - a[0], b[1] - b[0], b[3] - b[0]];
         for axis in axes {
             let n = axis.norm();
             if n == 0.0 {

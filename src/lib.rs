@@ -12,6 +12,7 @@ pub mod drive;
 pub mod estimation;
 pub mod geometry;
 pub mod hw;
+pub mod msg;
 pub mod pipeline;
 pub mod planning;
 pub mod report;

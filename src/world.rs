@@ -109,8 +109,10 @@ impl RawWorld {
         let mut obstacles = Vec::with_capacity(self.obstacles.len());
         for (i, o) in self.obstacles.iter().enumerate() {
             let at = |e: FieldError| e.within(&format!("obstacles[{i}]"));
-            let [cx, cy] = check::array::<2>("center", &o.center, "two numbers [x, y] (m)").map_err(at)?;
-            let [sx, sy] = check::array::<2>("size", &o.size, "two positive numbers (m)").map_err(at)?;
+            let [cx, cy] =
+                check::array::<2>("center", &o.center, "two numbers [x, y] (m)").map_err(at)?;
+            let [sx, sy] =
+                check::array::<2>("size", &o.size, "two positive numbers (m)").map_err(at)?;
             if sx <= 0.0 || sy <= 0.0 {
                 return Err(at(FieldError::new(
                     "size",
@@ -121,7 +123,10 @@ impl RawWorld {
             if !(0.0..=width).contains(&cx) || !(0.0..=height).contains(&cy) {
                 return Err(at(FieldError::new(
                     "center",
-                    format!("must lie inside the room [0, {width}] x [0, {height}] (m), got {:?}", o.center),
+                    format!(
+                        "must lie inside the room [0, {width}] x [0, {height}] (m), got {:?}",
+                        o.center
+                    ),
                 )));
             }
             obstacles.push(Rect::new(Vector2::new(cx, cy), Vector2::new(sx, sy), yaw));
@@ -132,7 +137,11 @@ impl RawWorld {
             if t.id >= TAG36H11_CODES {
                 return Err(at(FieldError::new(
                     "id",
-                    format!("must be a tag36h11 id in 0..={}, got {}", TAG36H11_CODES - 1, t.id),
+                    format!(
+                        "must be a tag36h11 id in 0..={}, got {}",
+                        TAG36H11_CODES - 1,
+                        t.id
+                    ),
                 )));
             }
             if let Some(prev) = tags.iter().position(|p| p.id == t.id) {
@@ -142,7 +151,8 @@ impl RawWorld {
                 )));
             }
             let [x, y, yaw] =
-                check::array::<3>("pose", &t.pose, "three numbers [x, y, yaw] (m, m, rad)").map_err(at)?;
+                check::array::<3>("pose", &t.pose, "three numbers [x, y, yaw] (m, m, rad)")
+                    .map_err(at)?;
             let tol = TAG_WALL_TOLERANCE;
             if x < -tol || x > width + tol || y < -tol || y > height + tol {
                 return Err(at(FieldError::new(

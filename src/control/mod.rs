@@ -2,4 +2,4 @@
 
 mod config;
 
-pub use config::{RawControl, ControlParams};
+pub use config::{ControlParams, RawControl};

@@ -2,4 +2,4 @@
 
 mod config;
 
-pub use config::{RawDrive, DriveParams};
+pub use config::{DriveParams, RawDrive};
