@@ -17,6 +17,10 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Plan the coverage path of the configured world (writes plan.csv and plan.png).
+    Plan(roomba::app::plan::Args),
+    /// Evaluate the coverage of a plan CSV as if followed exactly.
+    Coverage(roomba::app::coverage::Args),
     /// Validate a config file and print the world it describes.
     CheckConfig(roomba::app::check_config::Args),
 }
@@ -28,6 +32,8 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result: anyhow::Result<ExitCode> = match cli.command {
+        Command::Plan(a) => roomba::app::plan::run(&a),
+        Command::Coverage(a) => roomba::app::coverage::run(&a),
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
     };
     match result {

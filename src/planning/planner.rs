@@ -1,0 +1,611 @@
+//! The coverage planner: perimeter loops and boustrophedon sweep cells over the safe
+//! set, joined by straight moves or A* + RDP, with headings chosen per leg.
+
+use super::astar::AStar;
+use super::contour::trace_boundaries;
+use super::grid::{Cell, Grid};
+use super::plan_file::Waypoint;
+use super::simplify::rdp;
+use super::{HeadingMode, PlannerParams, SecondPass};
+use crate::config::Robot;
+use crate::geometry::wrap_angle;
+use crate::world::World;
+use nalgebra::Vector2;
+use std::collections::VecDeque;
+use std::f64::consts::FRAC_PI_2;
+
+/// Headings closer than this are the same heading (no rotation emitted), rad.
+const SAME_HEADING: f64 = 1e-3;
+/// A change of travel direction larger than this counts as a turn, rad (10 deg).
+const TURN_ANGLE: f64 = 10.0 * std::f64::consts::PI / 180.0;
+/// Segment safety is checked at samples this fraction of a cell apart.
+const SAMPLE_FRACTION: f64 = 0.25;
+
+/// Errors of the planner.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanningError {
+    /// Nowhere in the room is far enough from walls and obstacles.
+    #[error("no point of the room has the safe clearance {safe_dist:.3} m (robot radius + margin); the room is too small or too cluttered")]
+    NoSafeSpace {
+        /// Required clearance, m.
+        safe_dist: f64,
+    },
+    /// The start position cannot be used.
+    #[error("planner.start = [{x}, {y}] must be a finite point inside the room")]
+    BadStart {
+        /// x, m.
+        x: f64,
+        /// y, m.
+        y: f64,
+    },
+}
+
+/// What a leg of the path is for; it decides the heading along it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LegKind {
+    /// Along the boundary of the safe set (walls, obstacle outlines).
+    Perimeter,
+    /// A sweep row.
+    Row,
+    /// A transfer between two other legs.
+    Link,
+}
+
+/// A polyline with a purpose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Leg {
+    /// Purpose.
+    pub kind: LegKind,
+    /// Points in travel order, m.
+    pub points: Vec<Vector2<f64>>,
+}
+
+/// Figures about a plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanStats {
+    /// Number of waypoints.
+    pub waypoints: usize,
+    /// Length of the path, m.
+    pub path_length_m: f64,
+    /// Changes of travel direction larger than 10 degrees.
+    pub turns: usize,
+    /// Rotations in place (consecutive waypoints at one position, different theta).
+    pub rotations: usize,
+    /// Sweep rows.
+    pub rows: usize,
+    /// Boustrophedon cells.
+    pub cells: usize,
+    /// Perimeter loops.
+    pub loops: usize,
+}
+
+/// A coverage plan.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// The waypoints to follow (x, y, theta).
+    pub waypoints: Vec<Waypoint>,
+    /// The legs they came from, for pictures.
+    pub legs: Vec<Leg>,
+    /// Figures.
+    pub stats: PlanStats,
+    /// Required clearance, m (robot radius + margin).
+    pub safe_dist: f64,
+}
+
+/// The planner's view of the room: grid, clearance, safe set.
+pub struct Planner<'a> {
+    world: &'a World,
+    robot: &'a Robot,
+    params: &'a PlannerParams,
+    /// The occupancy grid with clearance.
+    pub grid: Grid,
+    /// Safe cells of the start's connected component.
+    pub safe: Vec<bool>,
+    /// Required clearance, m.
+    pub safe_dist: f64,
+}
+
+impl<'a> Planner<'a> {
+    /// Build the grid and safe set.
+    pub fn new(
+        world: &'a World,
+        robot: &'a Robot,
+        params: &'a PlannerParams,
+    ) -> Result<Planner<'a>, PlanningError> {
+        let grid = Grid::new(world, params.resolution);
+        let safe_dist = robot.radius + params.margin;
+        let safe = grid.safe_mask(safe_dist);
+        if !safe.iter().any(|&s| s) {
+            return Err(PlanningError::NoSafeSpace { safe_dist });
+        }
+        Ok(Planner {
+            world,
+            robot,
+            params,
+            grid,
+            safe,
+            safe_dist,
+        })
+    }
+
+    /// The requested start, snapped to the nearest safe cell.
+    fn start_cell(&self) -> Result<Cell, PlanningError> {
+        let [x, y] = self.params.start.unwrap_or([0.0, 0.0]);
+        if !x.is_finite()
+            || !y.is_finite()
+            || x < 0.0
+            || y < 0.0
+            || x > self.world.width
+            || y > self.world.height
+        {
+            return Err(PlanningError::BadStart { x, y });
+        }
+        let p = Vector2::new(x, y);
+        let mut best: Option<(f64, usize)> = None;
+        for (k, &s) in self.safe.iter().enumerate() {
+            if s {
+                let d = (self.grid.center(self.grid.cell_of_index(k)) - p).norm_squared();
+                if best.is_none_or(|(bd, _)| d < bd) {
+                    best = Some((d, k));
+                }
+            }
+        }
+        best.map(|(_, k)| self.grid.cell_of_index(k))
+            .ok_or(PlanningError::NoSafeSpace {
+                safe_dist: self.safe_dist,
+            })
+    }
+
+    /// Keep only the safe cells 4-connected to `start` (A* without corner cutting has
+    /// exactly this connectivity): the robot cannot reach the others.
+    fn restrict_to_component(&mut self, start: Cell) {
+        let (nx, ny) = (self.grid.nx, self.grid.ny);
+        let mut keep = vec![false; nx * ny];
+        let mut q = VecDeque::new();
+        let s = self.grid.index(start);
+        keep[s] = true;
+        q.push_back(start);
+        while let Some((i, j)) = q.pop_front() {
+            let mut visit = |a: usize, b: usize| {
+                let k = b * nx + a;
+                if self.safe[k] && !keep[k] {
+                    keep[k] = true;
+                    q.push_back((a, b));
+                }
+            };
+            if i > 0 {
+                visit(i - 1, j);
+            }
+            if i + 1 < nx {
+                visit(i + 1, j);
+            }
+            if j > 0 {
+                visit(i, j - 1);
+            }
+            if j + 1 < ny {
+                visit(i, j + 1);
+            }
+        }
+        self.safe = keep;
+    }
+
+    /// True when `p` lies in a safe cell.
+    pub fn is_safe(&self, p: Vector2<f64>) -> bool {
+        self.grid
+            .cell_at(p)
+            .map(|c| self.safe[self.grid.index(c)])
+            .unwrap_or(false)
+    }
+
+    /// True when every sample of segment a-b lies in a safe cell.
+    pub fn segment_safe(&self, a: Vector2<f64>, b: Vector2<f64>) -> bool {
+        let len = (b - a).norm();
+        let n = ((len / (self.grid.res * SAMPLE_FRACTION)).ceil() as usize).max(1);
+        (0..=n).all(|k| self.is_safe(a + (b - a) * (k as f64 / n as f64)))
+    }
+
+    /// A safe polyline from `a` to `b` (both cell centres of safe cells): the straight
+    /// segment when it is safe, otherwise A* simplified by RDP.
+    fn connect(
+        &self,
+        astar: &mut AStar<'_>,
+        a: Vector2<f64>,
+        b: Vector2<f64>,
+    ) -> Vec<Vector2<f64>> {
+        if self.segment_safe(a, b) {
+            return vec![a, b];
+        }
+        let (Some(ca), Some(cb)) = (self.grid.cell_at(a), self.grid.cell_at(b)) else {
+            return vec![a, b];
+        };
+        match astar.find(ca, cb) {
+            Some((cells, _)) => {
+                let pts: Vec<_> = cells.iter().map(|&c| self.grid.center(c)).collect();
+                rdp(&pts, self.params.simplify_tolerance, &mut |p, q| {
+                    self.segment_safe(p, q)
+                })
+            }
+            // Same component by construction, so this does not happen; keep the
+            // straight segment rather than lose the leg.
+            None => vec![a, b],
+        }
+    }
+
+    /// Perimeter loops: each boundary of the safe set, simplified, as closed polylines.
+    fn perimeter_loops(&self) -> Vec<Vec<Vector2<f64>>> {
+        let loops = trace_boundaries(self.grid.nx, self.grid.ny, &self.safe);
+        let mut out = Vec::new();
+        for lp in loops {
+            let pts: Vec<_> = lp.iter().map(|&c| self.grid.center(c)).collect();
+            if pts.len() < 2 {
+                out.push(pts);
+                continue;
+            }
+            // Split the closed loop at its start and the point farthest from it.
+            let far = (0..pts.len())
+                .max_by(|&a, &b| {
+                    (pts[a] - pts[0])
+                        .norm_squared()
+                        .total_cmp(&(pts[b] - pts[0]).norm_squared())
+                })
+                .unwrap_or(0);
+            let mut first: Vec<_> = pts[..=far].to_vec();
+            let mut second: Vec<_> = pts[far..].to_vec();
+            second.push(pts[0]);
+            let tol = self.params.simplify_tolerance;
+            first = rdp(&first, tol, &mut |p, q| self.segment_safe(p, q));
+            second = rdp(&second, tol, &mut |p, q| self.segment_safe(p, q));
+            first.pop();
+            first.extend(second);
+            first.pop(); // the closing point; loops are closed implicitly
+            out.push(first);
+        }
+        out
+    }
+
+    /// Sweep rows: evenly spread lines across the shorter side, each split into the
+    /// intervals of safe cells. Returns (rows along x?, rows of (v, u0, u1) intervals).
+    fn rows(&self) -> (bool, Vec<(usize, Vec<(usize, usize)>)>) {
+        let along_x = self.world.width >= self.world.height;
+        let (nu, nv) = if along_x {
+            (self.grid.nx, self.grid.ny)
+        } else {
+            (self.grid.ny, self.grid.nx)
+        };
+        let safe_uv = |u: usize, v: usize| {
+            let (i, j) = if along_x { (u, v) } else { (v, u) };
+            self.safe[j * self.grid.nx + i]
+        };
+        let has = |v: usize| (0..nu).any(|u| safe_uv(u, v));
+        let Some(v0) = (0..nv).find(|&v| has(v)) else {
+            return (along_x, Vec::new());
+        };
+        let v1 = (0..nv).rev().find(|&v| has(v)).unwrap_or(v0);
+        let span = (v1 - v0) as f64 * self.grid.res;
+        let n = if v1 == v0 {
+            1
+        } else {
+            (span / self.params.row_spacing - 1e-9).ceil() as usize + 1
+        };
+        let mut rows = Vec::new();
+        let mut last = usize::MAX;
+        for k in 0..n {
+            let v = if n == 1 {
+                v0
+            } else {
+                v0 + ((k as f64) * (v1 - v0) as f64 / (n - 1) as f64).round() as usize
+            };
+            if v == last {
+                continue;
+            }
+            last = v;
+            let mut ivs = Vec::new();
+            let mut u = 0;
+            while u < nu {
+                if safe_uv(u, v) {
+                    let s = u;
+                    while u + 1 < nu && safe_uv(u + 1, v) {
+                        u += 1;
+                    }
+                    ivs.push((s, u));
+                }
+                u += 1;
+            }
+            if !ivs.is_empty() {
+                rows.push((v, ivs));
+            }
+        }
+        (along_x, rows)
+    }
+
+    /// Boustrophedon decomposition: a cell is a run of consecutive rows whose intervals
+    /// overlap one-to-one. Each cell is a list of (v, u0, u1).
+    fn cells(rows: &[(usize, Vec<(usize, usize)>)]) -> Vec<Vec<(usize, usize, usize)>> {
+        let mut cells: Vec<Vec<(usize, usize, usize)>> = Vec::new();
+        // Open cells: (cell index, last interval).
+        let mut open: Vec<(usize, (usize, usize))> = Vec::new();
+        let overlaps = |a: (usize, usize), b: (usize, usize)| a.0 <= b.1 && b.0 <= a.1;
+        for (v, ivs) in rows {
+            let mut next_open = Vec::new();
+            for &iv in ivs {
+                let touching: Vec<usize> = (0..open.len())
+                    .filter(|&o| overlaps(open[o].1, iv))
+                    .collect();
+                let one_to_one = touching.len() == 1 && {
+                    let o = open[touching[0]].1;
+                    ivs.iter().filter(|&&other| overlaps(o, other)).count() == 1
+                };
+                if one_to_one {
+                    let c = open[touching[0]].0;
+                    cells[c].push((*v, iv.0, iv.1));
+                    next_open.push((c, iv));
+                } else {
+                    cells.push(vec![(*v, iv.0, iv.1)]);
+                    next_open.push((cells.len() - 1, iv));
+                }
+            }
+            open = next_open;
+        }
+        cells
+    }
+
+    /// Plan the coverage path.
+    pub fn plan(mut self) -> Result<Plan, PlanningError> {
+        let start = self.start_cell()?;
+        self.restrict_to_component(start);
+        let mut cur = self.grid.center(start);
+        let mut legs: Vec<Leg> = Vec::new();
+
+        // Perimeter loops, nearest first, each entered at its nearest vertex.
+        let mut loops = if self.params.perimeter {
+            self.perimeter_loops()
+        } else {
+            Vec::new()
+        };
+        let n_loops = loops.len();
+        while !loops.is_empty() {
+            let (li, vi, _) = loops
+                .iter()
+                .enumerate()
+                .flat_map(|(li, l)| l.iter().enumerate().map(move |(vi, p)| (li, vi, p)))
+                .map(|(li, vi, p)| (li, vi, (p - cur).norm_squared()))
+                .min_by(|a, b| a.2.total_cmp(&b.2))
+                .unwrap_or((0, 0, 0.0));
+            let lp = loops.remove(li);
+            let mut pts: Vec<_> = lp[vi..].iter().chain(lp[..vi].iter()).copied().collect();
+            if pts.len() > 1 {
+                pts.push(pts[0]);
+            }
+            cur = *pts.last().unwrap_or(&cur);
+            legs.push(Leg {
+                kind: LegKind::Perimeter,
+                points: pts,
+            });
+        }
+
+        // Sweep cells, greedy nearest entry.
+        let (along_x, rows) = self.rows();
+        let n_rows = rows.len();
+        let mut cells = Self::cells(&rows);
+        let n_cells = cells.len();
+        let uv = |u: usize, v: usize| -> Vector2<f64> {
+            if along_x {
+                self.grid.center((u, v))
+            } else {
+                self.grid.center((v, u))
+            }
+        };
+        while !cells.is_empty() {
+            // Entry options: (cell, from the first row?, starting at low u?).
+            let mut best: Option<(f64, usize, bool, bool)> = None;
+            for (ci, c) in cells.iter().enumerate() {
+                for first_row in [true, false] {
+                    let r = if first_row { c[0] } else { c[c.len() - 1] };
+                    for low in [true, false] {
+                        let p = uv(if low { r.1 } else { r.2 }, r.0);
+                        let d = (p - cur).norm_squared();
+                        if best.is_none_or(|b| d < b.0 - 1e-12) {
+                            best = Some((d, ci, first_row, low));
+                        }
+                    }
+                }
+            }
+            let Some((_, ci, first_row, mut low)) = best else {
+                break;
+            };
+            let mut c = cells.remove(ci);
+            if !first_row {
+                c.reverse();
+            }
+            for (v, u0, u1) in c {
+                let (a, b) = if low { (u0, u1) } else { (u1, u0) };
+                let pts = if a == b {
+                    vec![uv(a, v)]
+                } else {
+                    vec![uv(a, v), uv(b, v)]
+                };
+                cur = *pts.last().unwrap_or(&cur);
+                legs.push(Leg {
+                    kind: LegKind::Row,
+                    points: pts,
+                });
+                low = !low;
+            }
+        }
+
+        // Join consecutive legs.
+        let mut astar = AStar::new(self.grid.nx, self.grid.ny, &self.safe);
+        let mut joined: Vec<Leg> = Vec::with_capacity(legs.len() * 2);
+        for leg in legs {
+            if let (Some(prev), Some(&first)) = (
+                joined.last().and_then(|l: &Leg| l.points.last().copied()),
+                leg.points.first(),
+            ) {
+                if (prev - first).norm() > 1e-9 {
+                    joined.push(Leg {
+                        kind: LegKind::Link,
+                        points: self.connect(&mut astar, prev, first),
+                    });
+                }
+            }
+            joined.push(leg);
+        }
+        if joined.is_empty() {
+            joined.push(Leg {
+                kind: LegKind::Row,
+                points: vec![cur],
+            });
+        }
+        let mut heading = self.first_heading(&joined);
+        let mut waypoints = vec![Waypoint {
+            x: joined[0].points[0].x,
+            y: joined[0].points[0].y,
+            theta: Some(heading),
+        }];
+        self.emit(&joined, &mut heading, &mut waypoints);
+        if self.params.second_pass == SecondPass::Mirrored {
+            let mirrored: Vec<Leg> = joined
+                .iter()
+                .rev()
+                .map(|l| Leg {
+                    kind: l.kind,
+                    points: l.points.iter().rev().copied().collect(),
+                })
+                .collect();
+            self.emit(&mirrored, &mut heading, &mut waypoints);
+            joined.extend(mirrored);
+        }
+        let stats = stats(&waypoints, n_rows, n_cells, n_loops);
+        Ok(Plan {
+            waypoints,
+            legs: joined,
+            stats,
+            safe_dist: self.safe_dist,
+        })
+    }
+
+    /// The heading the robot should have at the start.
+    fn first_heading(&self, legs: &[Leg]) -> f64 {
+        for l in legs {
+            for h in self.segment_headings(l).into_iter().flatten() {
+                return h;
+            }
+        }
+        match self.params.heading {
+            HeadingMode::Fixed => wrap_angle(self.params.fixed_heading),
+            HeadingMode::Travel => 0.0,
+        }
+    }
+
+    /// Heading for each segment of a leg; `None` holds the current heading.
+    fn segment_headings(&self, leg: &Leg) -> Vec<Option<f64>> {
+        let segs = leg.points.windows(2);
+        if self.params.heading == HeadingMode::Fixed {
+            return segs
+                .map(|_| Some(wrap_angle(self.params.fixed_heading)))
+                .collect();
+        }
+        // The footprint corner's angle in the body frame: driving with that corner
+        // pointing at the wall sweeps the widest band (half the diagonal).
+        let corner = (0.5 * self.robot.width).atan2(0.5 * self.robot.length);
+        segs.map(|w| {
+            let d = w[1] - w[0];
+            if d.norm() < 1e-12 {
+                return None;
+            }
+            let travel = d.y.atan2(d.x);
+            match leg.kind {
+                LegKind::Row => Some(travel),
+                LegKind::Link => None,
+                LegKind::Perimeter => {
+                    // Which side is the wall? The side with less clearance.
+                    let n_left = Vector2::new(-d.y, d.x) / d.norm();
+                    let mid = (w[0] + w[1]) * 0.5;
+                    let probe = 2.0 * self.grid.res;
+                    let left = self.grid.clearance_at(mid + n_left * probe);
+                    let right = self.grid.clearance_at(mid - n_left * probe);
+                    // Wall on the right: turn the nose left (camera faces the room).
+                    let s = if right <= left { 1.0 } else { -1.0 };
+                    Some(wrap_angle(travel + s * (FRAC_PI_2 - corner)))
+                }
+            }
+        })
+        .collect()
+    }
+
+    /// Append the waypoints of `legs`, rotating in place where the heading changes.
+    fn emit(&self, legs: &[Leg], heading: &mut f64, out: &mut Vec<Waypoint>) {
+        let push = |out: &mut Vec<Waypoint>, p: Vector2<f64>, h: f64| {
+            if let Some(last) = out.last() {
+                let same_pos = (last.pos() - p).norm() < 1e-9;
+                let same_h = last
+                    .theta
+                    .is_some_and(|t| wrap_angle(t - h).abs() < SAME_HEADING);
+                if same_pos && same_h {
+                    return;
+                }
+            }
+            out.push(Waypoint {
+                x: p.x,
+                y: p.y,
+                theta: Some(h),
+            });
+        };
+        for leg in legs {
+            let hs = self.segment_headings(leg);
+            if leg.points.len() == 1 {
+                push(out, leg.points[0], *heading);
+            }
+            for (w, h) in leg.points.windows(2).zip(hs) {
+                let h = h.unwrap_or(*heading);
+                if wrap_angle(h - *heading).abs() > SAME_HEADING {
+                    push(out, w[0], h);
+                    *heading = h;
+                }
+                push(out, w[1], *heading);
+            }
+        }
+    }
+}
+
+/// Figures of a waypoint list.
+pub fn stats(w: &[Waypoint], rows: usize, cells: usize, loops: usize) -> PlanStats {
+    let mut length = 0.0;
+    let mut turns = 0;
+    let mut rotations = 0;
+    let mut last_dir: Option<Vector2<f64>> = None;
+    for pair in w.windows(2) {
+        let d = pair[1].pos() - pair[0].pos();
+        let n = d.norm();
+        if n < 1e-9 {
+            if let (Some(a), Some(b)) = (pair[0].theta, pair[1].theta) {
+                if wrap_angle(a - b).abs() > SAME_HEADING {
+                    rotations += 1;
+                }
+            }
+            continue;
+        }
+        length += n;
+        let dir = d / n;
+        if let Some(ld) = last_dir {
+            if ld.dot(&dir).clamp(-1.0, 1.0).acos() > TURN_ANGLE {
+                turns += 1;
+            }
+        }
+        last_dir = Some(dir);
+    }
+    PlanStats {
+        waypoints: w.len(),
+        path_length_m: length,
+        turns,
+        rotations,
+        rows,
+        cells,
+        loops,
+    }
+}
+
+/// Plan `world` for `robot` with `params`.
+pub fn plan(world: &World, robot: &Robot, params: &PlannerParams) -> Result<Plan, PlanningError> {
+    Planner::new(world, robot, params)?.plan()
+}
