@@ -29,6 +29,8 @@ impl Grid {
         let nx = ((world.width / res).ceil() as usize).max(1);
         let ny = ((world.height / res).ceil() as usize).max(1);
         let mut occupied = vec![false; nx * ny];
+        // Which obstacle each occupied cell lies in (`NO_OBSTACLE` for walls).
+        let mut label = vec![NO_OBSTACLE; nx * ny];
         for j in 0..ny {
             for i in 0..nx {
                 let c = Vector2::new((i as f64 + 0.5) * res, (j as f64 + 0.5) * res);
@@ -37,7 +39,7 @@ impl Grid {
                 }
             }
         }
-        for o in &world.obstacles {
+        for (n, o) in world.obstacles.iter().enumerate() {
             let (lo, hi) = o.aabb();
             let i0 = ((lo.x / res).floor().max(0.0)) as usize;
             let j0 = ((lo.y / res).floor().max(0.0)) as usize;
@@ -48,11 +50,14 @@ impl Grid {
                     let c = Vector2::new((i as f64 + 0.5) * res, (j as f64 + 0.5) * res);
                     if o.contains(c) {
                         occupied[j * nx + i] = true;
+                        if label[j * nx + i] == NO_OBSTACLE {
+                            label[j * nx + i] = n as u32;
+                        }
                     }
                 }
             }
         }
-        let clearance = clearance_field(nx, ny, res, &occupied);
+        let clearance = exact_clearance(world, nx, ny, res, &occupied, &label);
         Grid {
             nx,
             ny,
@@ -100,17 +105,26 @@ impl Grid {
     }
 }
 
+/// Label of occupied cells that are outside the room rather than in an obstacle.
+const NO_OBSTACLE: u32 = u32::MAX;
+
 /// A value larger than any squared cell distance, standing for "no source".
 const FAR: f64 = 1e20;
 
 /// Exact squared Euclidean distance transform (Felzenszwalb & Huttenlocher 2012) in
 /// cell units: `out[k]` is the squared distance from cell k to the nearest cell with
-/// `source[k]`, or `FAR`-ish when there is none. Linear in the number of cells.
+/// `source[k]`, or a huge value when there is none. Linear in the number of cells.
 pub fn squared_edt(nx: usize, ny: usize, source: &[bool]) -> Vec<f64> {
+    feature_transform(nx, ny, source).0
+}
+
+/// The squared EDT and, per cell, the flat index of its nearest source cell.
+pub fn feature_transform(nx: usize, ny: usize, source: &[bool]) -> (Vec<f64>, Vec<usize>) {
     let mut f: Vec<f64> = source.iter().map(|&s| if s { 0.0 } else { FAR }).collect();
     let n = nx.max(ny);
     let mut buf = Edt1d::new(n);
-    // Columns (along y), then rows (along x).
+    // Columns (along y): nearest source row within each column.
+    let mut near_j = vec![0usize; nx * ny];
     let mut col = vec![0.0; ny];
     for i in 0..nx {
         for j in 0..ny {
@@ -119,20 +133,30 @@ pub fn squared_edt(nx: usize, ny: usize, source: &[bool]) -> Vec<f64> {
         buf.transform(&col);
         for j in 0..ny {
             f[j * nx + i] = buf.d[j];
+            near_j[j * nx + i] = buf.arg[j];
         }
     }
+    // Rows (along x): the nearest column; its nearest row gives the source cell.
+    let mut nearest = vec![0usize; nx * ny];
     let mut row = vec![0.0; nx];
     for j in 0..ny {
         row.copy_from_slice(&f[j * nx..(j + 1) * nx]);
         buf.transform(&row);
-        f[j * nx..(j + 1) * nx].copy_from_slice(&buf.d[..nx]);
+        for i in 0..nx {
+            let p = buf.arg[i];
+            f[j * nx + i] = buf.d[i];
+            nearest[j * nx + i] = near_j[j * nx + p] * nx + p;
+        }
     }
-    f
+    (f, nearest)
 }
 
 /// Scratch space for the 1-D lower-envelope-of-parabolas transform.
 struct Edt1d {
+    /// Output: squared distance.
     d: Vec<f64>,
+    /// Output: index of the nearest source.
+    arg: Vec<usize>,
     v: Vec<usize>,
     z: Vec<f64>,
 }
@@ -141,6 +165,7 @@ impl Edt1d {
     fn new(n: usize) -> Self {
         Self {
             d: vec![0.0; n],
+            arg: vec![0; n],
             v: vec![0; n],
             z: vec![0.0; n + 1],
         }
@@ -186,8 +211,46 @@ impl Edt1d {
             let p = self.v[k];
             let dq = q as f64 - p as f64;
             self.d[q] = dq * dq + f[p];
+            self.arg[q] = p;
         }
     }
+}
+
+/// Clearance of every free cell centre to the walls and obstacles of `world`, m.
+///
+/// The feature transform finds, for each free cell, the nearest occupied cell; the
+/// clearance is the exact distance from the centre to the walls and to the obstacle
+/// that cell lies in. Exact with one obstacle; where two obstacles are about equally
+/// near, the nearest cell may lie in the farther one, which overestimates the
+/// clearance by less than one cell diagonal there (and only there). Linear time.
+fn exact_clearance(
+    world: &World,
+    nx: usize,
+    ny: usize,
+    res: f64,
+    occupied: &[bool],
+    label: &[u32],
+) -> Vec<f64> {
+    let (_, nearest) = feature_transform(nx, ny, occupied);
+    let any = occupied.iter().any(|&o| o);
+    let mut out = vec![0.0; nx * ny];
+    for j in 0..ny {
+        for i in 0..nx {
+            let k = j * nx + i;
+            if occupied[k] {
+                continue;
+            }
+            let p = Vector2::new((i as f64 + 0.5) * res, (j as f64 + 0.5) * res);
+            let mut c = p.x.min(p.y).min(world.width - p.x).min(world.height - p.y);
+            if any {
+                if let Some(o) = world.obstacles.get(label[nearest[k]] as usize) {
+                    c = c.min(o.distance(p));
+                }
+            }
+            out[k] = c.max(0.0);
+        }
+    }
+    out
 }
 
 /// Clearance of every cell centre to the nearest occupied cell or wall, m.
@@ -276,7 +339,7 @@ mod tests {
     }
 
     #[test]
-    fn obstacle_clearance_within_half_cell() {
+    fn obstacle_clearance_is_exact() {
         let w = World {
             width: 2.0,
             height: 2.0,
@@ -295,7 +358,7 @@ mod tests {
             let p = g.center(g.cell_of_index(k));
             let exact = w.clearance(p);
             assert!(
-                (g.clearance[k] - exact).abs() <= 0.5 * g.res + 1e-9,
+                (g.clearance[k] - exact).abs() <= 1e-9,
                 "at {p:?}: grid {} exact {exact}",
                 g.clearance[k]
             );

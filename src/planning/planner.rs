@@ -18,8 +18,9 @@ use std::f64::consts::FRAC_PI_2;
 const SAME_HEADING: f64 = 1e-3;
 /// A change of travel direction larger than this counts as a turn, rad (10 deg).
 const TURN_ANGLE: f64 = 10.0 * std::f64::consts::PI / 180.0;
-/// Segment safety is checked at samples this fraction of a cell apart.
-const SAMPLE_FRACTION: f64 = 0.25;
+/// Two cell-boundary crossings closer than this (in units of the segment) are one
+/// crossing through a cell corner.
+const CORNER_EPS: f64 = 1e-9;
 
 /// Errors of the planner.
 #[derive(Debug, thiserror::Error)]
@@ -197,11 +198,72 @@ impl<'a> Planner<'a> {
             .unwrap_or(false)
     }
 
-    /// True when every sample of segment a-b lies in a safe cell.
+    /// True when every cell the segment a-b touches is safe (exact grid traversal;
+    /// where the segment passes exactly through a cell corner, both side cells count).
     pub fn segment_safe(&self, a: Vector2<f64>, b: Vector2<f64>) -> bool {
-        let len = (b - a).norm();
-        let n = ((len / (self.grid.res * SAMPLE_FRACTION)).ceil() as usize).max(1);
-        (0..=n).all(|k| self.is_safe(a + (b - a) * (k as f64 / n as f64)))
+        let ok = |i: i64, j: i64| {
+            i >= 0
+                && j >= 0
+                && (i as usize) < self.grid.nx
+                && (j as usize) < self.grid.ny
+                && self.safe[j as usize * self.grid.nx + i as usize]
+        };
+        let res = self.grid.res;
+        let (x0, y0, x1, y1) = (a.x / res, a.y / res, b.x / res, b.y / res);
+        if !(x0.is_finite() && y0.is_finite() && x1.is_finite() && y1.is_finite()) {
+            return false;
+        }
+        let (mut i, mut j) = (x0.floor() as i64, y0.floor() as i64);
+        let (ie, je) = (x1.floor() as i64, y1.floor() as i64);
+        let (dx, dy) = (x1 - x0, y1 - y0);
+        let sx: i64 = if dx > 0.0 { 1 } else { -1 };
+        let sy: i64 = if dy > 0.0 { 1 } else { -1 };
+        let next = |p: f64, d: f64, c: i64| {
+            if d > 0.0 {
+                ((c + 1) as f64 - p) / d
+            } else if d < 0.0 {
+                (p - c as f64) / -d
+            } else {
+                f64::INFINITY
+            }
+        };
+        let mut tx = next(x0, dx, i);
+        let mut ty = next(y0, dy, j);
+        let ddx = if dx != 0.0 {
+            1.0 / dx.abs()
+        } else {
+            f64::INFINITY
+        };
+        let ddy = if dy != 0.0 {
+            1.0 / dy.abs()
+        } else {
+            f64::INFINITY
+        };
+        let max_steps = (ie - i).abs() + (je - j).abs() + 2;
+        for _ in 0..=max_steps {
+            if !ok(i, j) {
+                return false;
+            }
+            if (i, j) == (ie, je) || tx.min(ty) > 1.0 {
+                return true;
+            }
+            if (tx - ty).abs() < CORNER_EPS {
+                if !ok(i + sx, j) || !ok(i, j + sy) {
+                    return false;
+                }
+                i += sx;
+                j += sy;
+                tx += ddx;
+                ty += ddy;
+            } else if tx < ty {
+                i += sx;
+                tx += ddx;
+            } else {
+                j += sy;
+                ty += ddy;
+            }
+        }
+        ok(i, j)
     }
 
     /// A safe polyline from `a` to `b` (both cell centres of safe cells): the straight
@@ -231,34 +293,82 @@ impl<'a> Planner<'a> {
         }
     }
 
-    /// Perimeter loops: each boundary of the safe set, simplified, as closed polylines.
-    fn perimeter_loops(&self) -> Vec<Vec<Vector2<f64>>> {
-        let loops = trace_boundaries(self.grid.nx, self.grid.ny, &self.safe);
+    /// Perimeter legs: each boundary of the safe set, simplified. A boundary is a
+    /// closed loop, unless it pinches through a single cell corner, where it is cut
+    /// into open pieces (the robot cannot pass a corner between two unsafe cells).
+    fn perimeter_loops(&self) -> Vec<(Vec<Vector2<f64>>, bool)> {
+        let nx = self.grid.nx;
+        let safe = |c: Cell| self.safe[c.1 * nx + c.0];
         let mut out = Vec::new();
-        for lp in loops {
-            let pts: Vec<_> = lp.iter().map(|&c| self.grid.center(c)).collect();
-            if pts.len() < 2 {
-                out.push(pts);
+        for lp in trace_boundaries(self.grid.nx, self.grid.ny, &self.safe) {
+            // Replace diagonal steps by two orthogonal ones where a side cell is safe,
+            // so no step cuts a corner; remember where neither is (a pinch).
+            let mut cells: Vec<Cell> = Vec::with_capacity(lp.len() * 2);
+            let mut breaks: Vec<usize> = Vec::new();
+            let n = lp.len();
+            for k in 0..n {
+                let a = lp[k];
+                cells.push(a);
+                if n < 2 {
+                    break;
+                }
+                let b = lp[(k + 1) % n];
+                if a.0 != b.0 && a.1 != b.1 {
+                    if safe((b.0, a.1)) {
+                        cells.push((b.0, a.1));
+                    } else if safe((a.0, b.1)) {
+                        cells.push((a.0, b.1));
+                    } else {
+                        breaks.push(cells.len()); // cut between cells[len-1] and the next
+                    }
+                }
+            }
+            let pts: Vec<_> = cells.iter().map(|&c| self.grid.center(c)).collect();
+            let tol = self.params.simplify_tolerance;
+            let simplify = |p: &[Vector2<f64>]| rdp(p, tol, &mut |a, b| self.segment_safe(a, b));
+            if pts.len() < 3 {
+                out.push((pts, false));
                 continue;
             }
-            // Split the closed loop at its start and the point farthest from it.
-            let far = (0..pts.len())
-                .max_by(|&a, &b| {
-                    (pts[a] - pts[0])
-                        .norm_squared()
-                        .total_cmp(&(pts[b] - pts[0]).norm_squared())
-                })
-                .unwrap_or(0);
-            let mut first: Vec<_> = pts[..=far].to_vec();
-            let mut second: Vec<_> = pts[far..].to_vec();
-            second.push(pts[0]);
-            let tol = self.params.simplify_tolerance;
-            first = rdp(&first, tol, &mut |p, q| self.segment_safe(p, q));
-            second = rdp(&second, tol, &mut |p, q| self.segment_safe(p, q));
-            first.pop();
-            first.extend(second);
-            first.pop(); // the closing point; loops are closed implicitly
-            out.push(first);
+            if breaks.is_empty() {
+                // Split the closed loop at its start and the point farthest from it.
+                let far = (0..pts.len())
+                    .max_by(|&a, &b| {
+                        (pts[a] - pts[0])
+                            .norm_squared()
+                            .total_cmp(&(pts[b] - pts[0]).norm_squared())
+                    })
+                    .unwrap_or(0);
+                let mut first = simplify(&pts[..=far]);
+                let mut second: Vec<_> = pts[far..].to_vec();
+                second.push(pts[0]);
+                second = simplify(&second);
+                first.pop();
+                first.extend(second);
+                first.pop(); // the closing point; closed loops repeat no point
+                out.push((first, true));
+            } else {
+                // Rotate so the sequence starts just after the first pinch, then cut.
+                let start = breaks[0] % pts.len();
+                let rotated: Vec<_> = pts[start..]
+                    .iter()
+                    .chain(pts[..start].iter())
+                    .copied()
+                    .collect();
+                let cuts: Vec<usize> = breaks
+                    .iter()
+                    .map(|&b| (b + pts.len() - start) % pts.len())
+                    .filter(|&c| c != 0)
+                    .chain(std::iter::once(pts.len()))
+                    .collect();
+                let mut from = 0;
+                for c in cuts {
+                    if c > from {
+                        out.push((simplify(&rotated[from..c]), false));
+                    }
+                    from = c;
+                }
+            }
         }
         out
     }
@@ -367,15 +477,22 @@ impl<'a> Planner<'a> {
             let (li, vi, _) = loops
                 .iter()
                 .enumerate()
-                .flat_map(|(li, l)| l.iter().enumerate().map(move |(vi, p)| (li, vi, p)))
+                .flat_map(|(li, (l, _))| l.iter().enumerate().map(move |(vi, p)| (li, vi, p)))
                 .map(|(li, vi, p)| (li, vi, (p - cur).norm_squared()))
                 .min_by(|a, b| a.2.total_cmp(&b.2))
                 .unwrap_or((0, 0, 0.0));
-            let lp = loops.remove(li);
-            let mut pts: Vec<_> = lp[vi..].iter().chain(lp[..vi].iter()).copied().collect();
-            if pts.len() > 1 {
-                pts.push(pts[0]);
-            }
+            let (lp, closed) = loops.remove(li);
+            let pts: Vec<_> = if closed {
+                // Enter at the nearest vertex and go all the way round.
+                let mut p: Vec<_> = lp[vi..].iter().chain(lp[..vi].iter()).copied().collect();
+                p.push(p[0]);
+                p
+            } else if vi * 2 >= lp.len() {
+                // An open piece: drive it from the nearer end.
+                lp.iter().rev().copied().collect()
+            } else {
+                lp
+            };
             cur = *pts.last().unwrap_or(&cur);
             legs.push(Leg {
                 kind: LegKind::Perimeter,

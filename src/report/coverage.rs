@@ -348,7 +348,8 @@ mod tests {
         m.add_trajectory(&[Pose2::new(0.8, 0.5, 0.0), Pose2::new(0.2, 0.5, 0.0)]);
         let s = m.summary();
         assert!(s.overlap_cells > 0);
-        assert!(s.overlap > 0.9);
+        // The footprint at the turn-around point is one continuous visit.
+        assert!(s.overlap > 0.6 && s.overlap < 0.9, "{}", s.overlap);
     }
 
     #[test]

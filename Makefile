@@ -1,0 +1,38 @@
+# roomba: the two commands (make demo, make test) and the developer targets.
+SHELL := /bin/bash
+CARGO ?= cargo
+OUT ?= out
+export APRILTAG_SYS_METHOD := pkg-config
+
+.PHONY: setup build demo test check fmt clippy bench clean
+
+setup:
+	@scripts/setup
+
+build: setup
+	$(CARGO) build --release
+
+# Plan the default world, write the pictures, print the figures.
+demo: build
+	@mkdir -p $(OUT)
+	./target/release/roomba plan --config config.toml -o $(OUT)/plan.csv --png $(OUT)/plan.png --svg $(OUT)/plan.svg
+	./target/release/roomba coverage $(OUT)/plan.csv --config config.toml --png $(OUT)/plan_coverage.png
+	@echo "pictures: $(OUT)/plan.png $(OUT)/plan.svg $(OUT)/plan_coverage.png"
+
+test: setup
+	$(CARGO) test --all-targets
+
+fmt:
+	$(CARGO) fmt --all -- --check
+
+clippy: setup
+	$(CARGO) clippy --all-targets -- -D warnings
+
+check: setup fmt clippy test
+
+bench: setup
+	$(CARGO) bench
+
+clean:
+	$(CARGO) clean
+	rm -rf $(OUT)

@@ -1,0 +1,209 @@
+//! Property tests of the coverage planner over random rooms with random obstacles, and
+//! the default world's acceptance figures.
+
+use nalgebra::Vector2;
+use proptest::prelude::*;
+use roomba::config::{Config, Robot};
+use roomba::geometry::{point_segment_distance, Rect};
+use roomba::planning::{plan, HeadingMode, Planner, PlannerParams, SecondPass};
+use roomba::report::coverage::{poses_from_waypoints, CoverageMap};
+use roomba::world::World;
+use std::path::Path;
+
+fn robot() -> Robot {
+    Robot {
+        radius: 0.125,
+        length: 0.19,
+        width: 0.16,
+    }
+}
+
+/// Exact distance from `p` to the nearest wall or obstacle.
+fn exact_clearance(w: &World, p: Vector2<f64>) -> f64 {
+    let walls = p.x.min(p.y).min(w.width - p.x).min(w.height - p.y);
+    w.obstacles
+        .iter()
+        .map(|o| o.distance(p))
+        .fold(walls, f64::min)
+}
+
+/// Smallest exact clearance along the plan's segments, sampled every 2 mm.
+fn min_segment_clearance(w: &World, pts: &[Vector2<f64>]) -> f64 {
+    let mut m = f64::INFINITY;
+    for s in pts.windows(2) {
+        let n = (((s[1] - s[0]).norm() / 0.002).ceil() as usize).max(1);
+        for k in 0..=n {
+            let p = s[0] + (s[1] - s[0]) * (k as f64 / n as f64);
+            m = m.min(exact_clearance(w, p));
+        }
+    }
+    m
+}
+
+fn random_world() -> impl Strategy<Value = World> {
+    (
+        1.2..3.5f64,
+        1.2..3.5f64,
+        proptest::collection::vec(
+            (
+                0.0..1.0f64,
+                0.0..1.0f64,
+                0.08..0.6f64,
+                0.08..0.6f64,
+                -1.6..1.6f64,
+            ),
+            0..4,
+        ),
+    )
+        .prop_map(|(w, h, obs)| World {
+            width: w,
+            height: h,
+            obstacles: obs
+                .into_iter()
+                .map(|(u, v, sx, sy, yaw)| {
+                    Rect::new(Vector2::new(u * w, v * h), Vector2::new(sx, sy), yaw)
+                })
+                .collect(),
+            tags: vec![],
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+
+    #[test]
+    fn plans_stay_safe_and_cover_the_reachable_floor(world in random_world(), fixed in any::<bool>(), mirrored in any::<bool>()) {
+        let params = PlannerParams {
+            resolution: 0.02,
+            heading: if fixed { HeadingMode::Fixed } else { HeadingMode::Travel },
+            second_pass: if mirrored { SecondPass::Mirrored } else { SecondPass::None },
+            ..PlannerParams::default()
+        };
+        let r = robot();
+        let planner = match Planner::new(&world, &r, &params) {
+            Ok(p) => p,
+            Err(_) => return Ok(()), // no safe space at all: nothing to plan
+        };
+        let grid = planner.grid.clone();
+        let safe_dist = planner.safe_dist;
+        let p = planner.plan().unwrap();
+        prop_assert!(!p.waypoints.is_empty());
+        // Every waypoint and every sampled segment point is in the safe set.
+        let safe_mask = grid.safe_mask(safe_dist);
+        let in_safe = |q: Vector2<f64>| grid.cell_at(q).map(|c| safe_mask[grid.index(c)]).unwrap_or(false);
+        let pts: Vec<_> = p.waypoints.iter().map(|w| w.pos()).collect();
+        for (k, q) in pts.iter().enumerate() {
+            prop_assert!(in_safe(*q), "waypoint {k} {q:?} outside the safe set");
+        }
+        for s in pts.windows(2) {
+            let n = (((s[1] - s[0]).norm() / 0.005).ceil() as usize).max(1);
+            for k in 0..=n {
+                let q = s[0] + (s[1] - s[0]) * (k as f64 / n as f64);
+                prop_assert!(in_safe(q), "segment {:?}->{:?} leaves the safe set at {q:?}", s[0], s[1]);
+            }
+        }
+        // Exact geometry: never closer than radius + margin - resolution.
+        let m = min_segment_clearance(&world, &pts);
+        prop_assert!(m >= safe_dist - params.resolution, "clearance {m} < {}", safe_dist - params.resolution);
+        // Every reachable cell is covered (cells on the 2 cm planning grid are coarse,
+        // so a sliver along curved outlines may be missed: allow 1 %).
+        let mut cov = CoverageMap::new(&world, &r, safe_dist, 0.02, pts.first().copied());
+        cov.add_trajectory(&poses_from_waypoints(&p.waypoints));
+        let s = cov.summary();
+        if s.reachable_cells > 0 && !fixed {
+            prop_assert!(s.coverage_reachable >= 0.99, "reachable coverage {}", s.coverage_reachable);
+        }
+        // (With a fixed heading the footprint's corner cannot be turned towards the walls,
+        // so part of the reachable band is out of its reach by design: only safety is
+        // asserted for it above.)
+    }
+}
+
+#[test]
+fn default_world_meets_the_acceptance_figures() {
+    let cfg = Config::load(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config.toml")
+            .as_path(),
+    )
+    .unwrap();
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let pts: Vec<_> = p.waypoints.iter().map(|w| w.pos()).collect();
+    let m = min_segment_clearance(&cfg.world, &pts);
+    let bound = cfg.robot.radius + cfg.planner.margin - cfg.planner.resolution;
+    assert!(m >= bound, "closest approach {m} m < {bound} m");
+    let mut cov = CoverageMap::new(
+        &cfg.world,
+        &cfg.robot,
+        p.safe_dist,
+        cfg.coverage.cell,
+        pts.first().copied(),
+    );
+    cov.add_trajectory(&poses_from_waypoints(&p.waypoints));
+    let s = cov.summary();
+    assert!(
+        s.coverage_reachable >= 0.995,
+        "planned reachable coverage {}",
+        s.coverage_reachable
+    );
+    assert!(
+        s.coverage_free >= 0.85,
+        "planned free coverage {}",
+        s.coverage_free
+    );
+    // Every waypoint carries a heading, and heading changes happen in place.
+    assert!(p.waypoints.iter().all(|w| w.theta.is_some()));
+}
+
+#[test]
+fn mirrored_second_pass_reverses_the_first() {
+    let cfg = Config::load(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config.toml")
+            .as_path(),
+    )
+    .unwrap();
+    let one = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let params = PlannerParams {
+        second_pass: SecondPass::Mirrored,
+        ..cfg.planner.clone()
+    };
+    let two = plan(&cfg.world, &cfg.robot, &params).unwrap();
+    assert!((two.stats.path_length_m - 2.0 * one.stats.path_length_m).abs() < 1e-6);
+    let last = two.waypoints.last().unwrap();
+    assert!(
+        (last.pos() - one.waypoints[0].pos()).norm() < 1e-9,
+        "the mirrored pass ends where the first began"
+    );
+}
+
+#[test]
+fn rows_cut_by_an_obstacle_are_swept_on_both_sides() {
+    let world = World {
+        width: 2.0,
+        height: 1.5,
+        obstacles: vec![Rect::new(
+            Vector2::new(1.0, 0.75),
+            Vector2::new(0.3, 0.3),
+            0.0,
+        )],
+        tags: vec![],
+    };
+    let params = PlannerParams {
+        perimeter: false,
+        ..PlannerParams::default()
+    };
+    let p = plan(&world, &robot(), &params).unwrap();
+    // Some row waypoint lies left of the obstacle and some right of it at the same y.
+    let y = 0.75;
+    let near: Vec<_> = p
+        .waypoints
+        .iter()
+        .filter(|w| (w.y - y).abs() < 0.06)
+        .collect();
+    assert!(near.iter().any(|w| w.x < 0.8) && near.iter().any(|w| w.x > 1.2));
+    for w in &p.waypoints {
+        let d = point_segment_distance(w.pos(), Vector2::new(0.85, 0.75), Vector2::new(1.15, 0.75));
+        assert!(d > 0.15);
+    }
+}
