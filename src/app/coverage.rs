@@ -1,7 +1,6 @@
 //! `roomba coverage`: evaluate a plan CSV as if followed exactly.
 
 use crate::config::Config;
-use crate::planning::grid::Grid;
 use crate::planning::PlanFile;
 use crate::report::coverage::{poses_from_waypoints, CoverageMap};
 use crate::report::draw;
@@ -28,10 +27,9 @@ pub struct Args {
 /// with the safe clearance. Used by `coverage`, `sim` and `run`.
 pub fn load_checked_plan(cfg: &Config, path: &std::path::Path) -> anyhow::Result<PlanFile> {
     let plan = PlanFile::load(path)?;
-    let grid = Grid::new(&cfg.world, cfg.planner.resolution);
     let required = cfg.robot.radius + cfg.planner.margin;
     plan.check(path, cfg.world.width, cfg.world.height, required, &|p| {
-        grid.clearance_at(p)
+        cfg.world.clearance(p)
     })?;
     Ok(plan)
 }
