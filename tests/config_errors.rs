@@ -25,7 +25,9 @@ row_spacing = 0.1
 "#;
 
 fn err(text: &str) -> String {
-    Config::parse(text, Path::new("config.toml")).unwrap_err().to_string()
+    Config::parse(text, Path::new("config.toml"))
+        .unwrap_err()
+        .to_string()
 }
 
 #[test]
@@ -111,6 +113,11 @@ fn bad_configs_name_file_line_key_and_expectation() {
 
 #[test]
 fn unreadable_file_is_named() {
-    let e = Config::load(Path::new("/nonexistent/roomba.toml")).unwrap_err().to_string();
-    assert!(e.starts_with("/nonexistent/roomba.toml: cannot read config"), "{e}");
+    let e = Config::load(Path::new("/nonexistent/roomba.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("/nonexistent/roomba.toml: cannot read config"),
+        "{e}"
+    );
 }

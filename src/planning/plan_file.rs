@@ -262,7 +262,7 @@ mod tests {
             Waypoint {
                 x: 0.1234,
                 y: 1.0,
-                theta: Some(-3.1416),
+                theta: Some(-2.5),
             },
             Waypoint {
                 x: 2.0,

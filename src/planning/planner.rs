@@ -41,6 +41,10 @@ pub enum PlanningError {
     },
 }
 
+/// A sweep row: its cross coordinate `v` (cell index) and its safe intervals
+/// `(u0, u1)` along the row (cell indices, inclusive).
+type Row = (usize, Vec<(usize, usize)>);
+
 /// What a leg of the path is for; it decides the heading along it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LegKind {
@@ -375,7 +379,7 @@ impl<'a> Planner<'a> {
 
     /// Sweep rows: evenly spread lines across the shorter side, each split into the
     /// intervals of safe cells. Returns (rows along x?, rows of (v, u0, u1) intervals).
-    fn rows(&self) -> (bool, Vec<(usize, Vec<(usize, usize)>)>) {
+    fn rows(&self) -> (bool, Vec<Row>) {
         let along_x = self.world.width >= self.world.height;
         let (nu, nv) = if along_x {
             (self.grid.nx, self.grid.ny)
@@ -430,7 +434,7 @@ impl<'a> Planner<'a> {
 
     /// Boustrophedon decomposition: a cell is a run of consecutive rows whose intervals
     /// overlap one-to-one. Each cell is a list of (v, u0, u1).
-    fn cells(rows: &[(usize, Vec<(usize, usize)>)]) -> Vec<Vec<(usize, usize, usize)>> {
+    fn cells(rows: &[Row]) -> Vec<Vec<(usize, usize, usize)>> {
         let mut cells: Vec<Vec<(usize, usize, usize)>> = Vec::new();
         // Open cells: (cell index, last interval).
         let mut open: Vec<(usize, (usize, usize))> = Vec::new();
@@ -603,10 +607,11 @@ impl<'a> Planner<'a> {
 
     /// The heading the robot should have at the start.
     fn first_heading(&self, legs: &[Leg]) -> f64 {
-        for l in legs {
-            for h in self.segment_headings(l).into_iter().flatten() {
-                return h;
-            }
+        if let Some(h) = legs
+            .iter()
+            .find_map(|l| self.segment_headings(l).into_iter().flatten().next())
+        {
+            return h;
         }
         match self.params.heading {
             HeadingMode::Fixed => wrap_angle(self.params.fixed_heading),

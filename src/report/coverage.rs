@@ -114,6 +114,10 @@ impl CoverageMap {
     }
 
     /// Mark the cells under the footprint at `pose`.
+    ///
+    /// Row by row: for a cell row at height y the footprint's x-range is the
+    /// intersection of its two slabs (|(q-p).u| <= half length, |(q-p).v| <= half
+    /// width), a few multiplications per row, then a tight loop over the cells.
     pub fn add_pose(&mut self, pose: &Pose2) {
         if !pose.is_finite() {
             return;
@@ -122,58 +126,44 @@ impl CoverageMap {
         self.pose_index = self.pose_index.saturating_add(1);
         let (s, c) = pose.yaw.sin_cos();
         let (hl, hw) = (self.half_len, self.half_wid);
-        let corners = [(-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw)]
-            .map(|(x, y)| Vector2::new(pose.x + c * x - s * y, pose.y + s * x + c * y));
-        let ymin = corners.iter().map(|p| p.y).fold(f64::INFINITY, f64::min);
-        let ymax = corners
-            .iter()
-            .map(|p| p.y)
-            .fold(f64::NEG_INFINITY, f64::max);
+        // Extent in y: |s|*hl + |c|*hw.
+        let ey = s.abs() * hl + c.abs() * hw;
         let cell = self.cell;
-        let j0 = ((ymin / cell - 0.5).ceil().max(0.0)) as usize;
-        let j1 = (ymax / cell - 0.5).floor();
-        if j1 < 0.0 {
+        let inv = 1.0 / cell;
+        let j0 = ((pose.y - ey) * inv - 0.5).ceil().max(0.0);
+        let j1 = ((pose.y + ey) * inv - 0.5)
+            .floor()
+            .min(self.ny as f64 - 1.0);
+        if j1 < j0 {
             return;
         }
-        let j1 = (j1 as usize).min(self.ny.saturating_sub(1));
-        for j in j0..=j1 {
-            let y = (j as f64 + 0.5) * cell;
-            // Intersect the horizontal line with the convex quadrilateral.
-            let mut xl = f64::INFINITY;
-            let mut xr = f64::NEG_INFINITY;
-            for e in 0..4 {
-                let a = corners[e];
-                let b = corners[(e + 1) % 4];
-                if (a.y <= y && b.y >= y) || (b.y <= y && a.y >= y) {
-                    if (b.y - a.y).abs() < 1e-15 {
-                        xl = xl.min(a.x.min(b.x));
-                        xr = xr.max(a.x.max(b.x));
-                    } else {
-                        let x = a.x + (y - a.y) * (b.x - a.x) / (b.y - a.y);
-                        xl = xl.min(x);
-                        xr = xr.max(x);
-                    }
-                }
-            }
-            if xl > xr {
+        let nx_max = self.nx as f64 - 1.0;
+        for j in j0 as usize..=j1 as usize {
+            let dy = (j as f64 + 0.5) * cell - pose.y;
+            // Slab along u = (c, s): -hl <= dx*c + dy*s <= hl.
+            let (mut lo, mut hi) = slab(c, dy * s, hl);
+            // Slab along v = (-s, c): -hw <= -dx*s + dy*c <= hw.
+            let (lo2, hi2) = slab(-s, dy * c, hw);
+            lo = lo.max(lo2);
+            hi = hi.min(hi2);
+            if lo > hi {
                 continue;
             }
-            let i0 = ((xl / cell - 0.5).ceil().max(0.0)) as usize;
-            let i1 = (xr / cell - 0.5).floor();
-            if i1 < 0.0 {
+            let i0 = ((pose.x + lo) * inv - 0.5).ceil().max(0.0);
+            let i1 = ((pose.x + hi) * inv - 0.5).floor().min(nx_max);
+            if i1 < i0 {
                 continue;
             }
-            let i1 = (i1 as usize).min(self.nx.saturating_sub(1));
             let row = j * self.nx;
-            if i0 > i1 {
-                continue;
-            }
-            for k in row + i0..=row + i1 {
-                let l = self.last[k];
-                if l == u32::MAX || l.saturating_add(1) < idx {
-                    self.visits[k] = self.visits[k].saturating_add(1);
+            let (a, b) = (row + i0 as usize, row + i1 as usize);
+            for (l, v) in self.last[a..=b]
+                .iter_mut()
+                .zip(self.visits[a..=b].iter_mut())
+            {
+                if *l == u32::MAX || l.saturating_add(1) < idx {
+                    *v = v.saturating_add(1);
                 }
-                self.last[k] = idx;
+                *l = idx;
             }
         }
     }
@@ -243,6 +233,26 @@ impl CoverageMap {
             coverage_reachable: frac(covered_r, reachable),
             overlap: frac(overlap, covered),
             cell: self.cell,
+        }
+    }
+}
+
+/// The dx-range where `-h <= dx * k + off <= h` (all of it when k is ~0 and the
+/// offset fits, none when it does not).
+fn slab(k: f64, off: f64, h: f64) -> (f64, f64) {
+    if k.abs() < 1e-12 {
+        if off.abs() <= h {
+            (f64::NEG_INFINITY, f64::INFINITY)
+        } else {
+            (f64::INFINITY, f64::NEG_INFINITY)
+        }
+    } else {
+        let a = (-h - off) / k;
+        let b = (h - off) / k;
+        if a < b {
+            (a, b)
+        } else {
+            (b, a)
         }
     }
 }
@@ -363,6 +373,28 @@ mod tests {
             .unwrap();
         let x = (first as f64 + 0.5) * 0.01;
         assert!((x - 0.055).abs() <= 0.011, "{x}");
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn scanline_matches_point_in_rectangle(x in 0.0..1.0f64, y in 0.0..1.0f64, yaw in -4.0..4.0f64) {
+            let (w, r) = room();
+            let mut m = CoverageMap::new(&w, &r, 0.175, 0.01, None);
+            let p = Pose2::new(x, y, yaw);
+            m.add_pose(&p);
+            let rect = crate::geometry::Rect::new(p.translation(), Vector2::new(r.length, r.width), p.yaw);
+            for j in 0..m.ny {
+                for i in 0..m.nx {
+                    let c = Vector2::new((i as f64 + 0.5) * 0.01, (j as f64 + 0.5) * 0.01);
+                    // Centres within 1e-9 of the outline may go either way.
+                    let q = rect.pose().inverse_transform_point(c);
+                    let edge = ((q.x.abs() - r.length / 2.0).abs() < 1e-9) || ((q.y.abs() - r.width / 2.0).abs() < 1e-9);
+                    if !edge {
+                        proptest::prop_assert_eq!(m.visits[j * m.nx + i] > 0, rect.contains(c), "cell ({}, {})", i, j);
+                    }
+                }
+            }
+        }
     }
 
     #[test]
