@@ -1,20 +1,277 @@
-//! `[ekf]` config section: the serde form and its validated parameters.
+//! `[ekf]` config section: the serde form and its validated parameters (noise model,
+//! gate, landmark mode, delay compensation mode and history window).
 
-use crate::config::{FieldError, Section};
+use crate::config::{check, FieldError, Section};
 use serde::Deserialize;
 
-/// `[ekf]` as written (every key optional; defaults documented in README).
-#[derive(Debug, Clone, Default, Deserialize)]
+/// How a measurement that arrives late (capture-to-arrival delay) is used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DelayMode {
+    /// Exact: roll back to the capture time, update there, replay controls and later
+    /// measurements up to now (robot_localization's `smooth_lagged_data`).
+    Replay,
+    /// The seed's compromise: the filter runs `lag` seconds behind, takes each
+    /// measurement on arrival as if captured `lag` ago, and its output is
+    /// forward-predicted to now with the last commanded velocity.
+    LaggedForward,
+    /// No compensation: a measurement is applied on arrival as if it were current.
+    None,
+}
+
+/// Where the landmarks come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LandmarkMode {
+    /// SLAM: every tag is initialised at first sight from the measurement.
+    Slam,
+    /// Localization: the tags of `[[world.tags]]` are the map; unknown tags are rejected.
+    Localization,
+}
+
+/// How the world's tags enter the filter in localization mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LandmarkPrior {
+    /// In the state with a diagonal prior covariance (`landmark_sigma`); refined online.
+    Covariance,
+    /// Held fixed outside the state (treated as exact); the state is the robot only.
+    Fixed,
+}
+
+/// `[ekf]` as written (every key optional; defaults documented in docs/ekf.md).
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct RawEkf {}
+pub struct RawEkf {
+    /// "replay" | "lagged_forward" | "none".
+    pub delay_mode: DelayMode,
+    /// Fixed lag of `lagged_forward`, s (the seed's 0.9 s).
+    pub lag: f64,
+    /// Length of the state history kept for rollback, s.
+    pub history: f64,
+    /// How far past the newest filter time a measurement stamp may lie, s.
+    pub max_future: f64,
+    /// Mahalanobis gate: chi-square threshold on 3 degrees of freedom.
+    pub gate_chi2: f64,
+    /// "slam" | "localization".
+    pub landmarks: LandmarkMode,
+    /// "covariance" | "fixed" (localization only).
+    pub landmark_prior: LandmarkPrior,
+    /// Prior 1-sigma of a world tag [x, y, yaw], m, m, rad.
+    pub landmark_sigma: Vec<f64>,
+    /// 1-sigma of the start pose [x, y, yaw], m, m, rad.
+    pub initial_sigma: Vec<f64>,
+    /// Position variance per metre driven, m²/m, along each body axis.
+    pub q_lin_per_m: f64,
+    /// Position variance per radian turned, m²/rad.
+    pub q_lin_per_rad: f64,
+    /// Yaw variance per metre driven, rad²/m.
+    pub q_yaw_per_m: f64,
+    /// Yaw variance per radian turned, rad²/rad.
+    pub q_yaw_per_rad: f64,
+    /// Variance growth at standstill [x, y, yaw], m²/s, m²/s, rad²/s.
+    pub q_floor: Vec<f64>,
+}
+
+/// Default prior 1-sigma of a world tag: hand-taped tags, 2 cm and 3 degrees.
+const DEFAULT_LANDMARK_SIGMA: [f64; 3] = [0.02, 0.02, 0.05];
+/// Default start pose 1-sigma: the robot is placed by hand at the plan's start.
+const DEFAULT_INITIAL_SIGMA: [f64; 3] = [0.01, 0.01, 0.01];
+/// Default standstill variance rate: about 0.3 mm and 0.02 degrees per sqrt(s).
+const DEFAULT_Q_FLOOR: [f64; 3] = [1e-7, 1e-7, 1e-7];
+
+impl Default for RawEkf {
+    fn default() -> Self {
+        Self {
+            delay_mode: DelayMode::Replay,
+            lag: 0.9,
+            history: 1.5,
+            max_future: 0.25,
+            // chi-square, 3 dof, 99.9 %: one good measurement in a thousand is gated.
+            gate_chi2: 16.27,
+            landmarks: LandmarkMode::Slam,
+            landmark_prior: LandmarkPrior::Covariance,
+            landmark_sigma: DEFAULT_LANDMARK_SIGMA.to_vec(),
+            initial_sigma: DEFAULT_INITIAL_SIGMA.to_vec(),
+            q_lin_per_m: 0.0025,
+            q_lin_per_rad: 0.0001,
+            q_yaw_per_m: 0.001,
+            q_yaw_per_rad: 0.01,
+            q_floor: DEFAULT_Q_FLOOR.to_vec(),
+        }
+    }
+}
+
+/// The process noise model: variance grows with the commanded motion (distance driven
+/// and angle turned over the step) plus a small floor per second.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProcessNoise {
+    /// Position variance per metre driven, m²/m (each body axis).
+    pub lin_per_m: f64,
+    /// Position variance per radian turned, m²/rad.
+    pub lin_per_rad: f64,
+    /// Yaw variance per metre driven, rad²/m.
+    pub yaw_per_m: f64,
+    /// Yaw variance per radian turned, rad²/rad.
+    pub yaw_per_rad: f64,
+    /// Variance rate at standstill [x, y, yaw], per second.
+    pub floor: [f64; 3],
+}
 
 /// Validated `[ekf]` parameters.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct EkfParams {}
+#[derive(Debug, Clone, PartialEq)]
+pub struct EkfParams {
+    /// Delay compensation mode.
+    pub delay_mode: DelayMode,
+    /// Lag of `lagged_forward`, s.
+    pub lag: f64,
+    /// History window, s.
+    pub history: f64,
+    /// Tolerance for stamps past the newest filter time, s.
+    pub max_future: f64,
+    /// Chi-square gate (3 dof).
+    pub gate_chi2: f64,
+    /// SLAM or localization.
+    pub landmarks: LandmarkMode,
+    /// Prior policy in localization mode.
+    pub landmark_prior: LandmarkPrior,
+    /// Prior 1-sigma of world tags [x, y, yaw].
+    pub landmark_sigma: [f64; 3],
+    /// Start pose 1-sigma [x, y, yaw].
+    pub initial_sigma: [f64; 3],
+    /// Process noise coefficients.
+    pub noise: ProcessNoise,
+}
+
+impl Default for EkfParams {
+    fn default() -> Self {
+        let raw = RawEkf::default();
+        // The defaults are valid by construction (checked by a unit test).
+        EkfParams {
+            delay_mode: raw.delay_mode,
+            lag: raw.lag,
+            history: raw.history,
+            max_future: raw.max_future,
+            gate_chi2: raw.gate_chi2,
+            landmarks: raw.landmarks,
+            landmark_prior: raw.landmark_prior,
+            landmark_sigma: DEFAULT_LANDMARK_SIGMA,
+            initial_sigma: DEFAULT_INITIAL_SIGMA,
+            noise: ProcessNoise {
+                lin_per_m: raw.q_lin_per_m,
+                lin_per_rad: raw.q_lin_per_rad,
+                yaw_per_m: raw.q_yaw_per_m,
+                yaw_per_rad: raw.q_yaw_per_rad,
+                floor: DEFAULT_Q_FLOOR,
+            },
+        }
+    }
+}
+
+/// Longest history the filter keeps, s: beyond a minute the snapshots cost memory
+/// for measurements no camera pipeline delivers that late.
+const MAX_HISTORY: f64 = 60.0;
+
+/// Three non-negative finite numbers.
+fn sigmas(key: &str, v: &[f64], what: &str) -> Result<[f64; 3], FieldError> {
+    let a = check::array::<3>(key, v, what)?;
+    if a.iter().any(|s| *s < 0.0) {
+        return Err(FieldError::new(key, format!("must be {what}, got {v:?}")));
+    }
+    Ok(a)
+}
 
 impl Section for RawEkf {
     type Params = EkfParams;
     fn validate(&self) -> Result<EkfParams, FieldError> {
-        Ok(EkfParams {})
+        let history = check::in_range("history", self.history, 0.01, MAX_HISTORY, "s")?;
+        let lag = check::in_range("lag", self.lag, 0.0, MAX_HISTORY, "s")?;
+        let max_future = check::in_range("max_future", self.max_future, 0.0, MAX_HISTORY, "s")?;
+        let gate_chi2 =
+            check::in_range("gate_chi2", self.gate_chi2, 0.1, 1e12, "chi-square, 3 dof")?;
+        let landmark_sigma = sigmas(
+            "landmark_sigma",
+            &self.landmark_sigma,
+            "three non-negative numbers [x, y, yaw] (m, m, rad)",
+        )?;
+        if landmark_sigma.iter().any(|s| *s == 0.0)
+            && self.landmarks == LandmarkMode::Localization
+            && self.landmark_prior == LandmarkPrior::Covariance
+        {
+            return Err(FieldError::new(
+                "landmark_sigma",
+                format!(
+                    "must be three positive numbers with landmark_prior = \"covariance\" (use \"fixed\" for exact tags), got {:?}",
+                    self.landmark_sigma
+                ),
+            ));
+        }
+        let initial_sigma = sigmas(
+            "initial_sigma",
+            &self.initial_sigma,
+            "three non-negative numbers [x, y, yaw] (m, m, rad)",
+        )?;
+        let floor = sigmas(
+            "q_floor",
+            &self.q_floor,
+            "three non-negative variance rates [x, y, yaw] (m²/s, m²/s, rad²/s)",
+        )?;
+        let noise = ProcessNoise {
+            lin_per_m: check::non_negative("q_lin_per_m", self.q_lin_per_m, "m²/m")?,
+            lin_per_rad: check::non_negative("q_lin_per_rad", self.q_lin_per_rad, "m²/rad")?,
+            yaw_per_m: check::non_negative("q_yaw_per_m", self.q_yaw_per_m, "rad²/m")?,
+            yaw_per_rad: check::non_negative("q_yaw_per_rad", self.q_yaw_per_rad, "rad²/rad")?,
+            floor,
+        };
+        Ok(EkfParams {
+            delay_mode: self.delay_mode,
+            lag,
+            history,
+            max_future,
+            gate_chi2,
+            landmarks: self.landmarks,
+            landmark_prior: self.landmark_prior,
+            landmark_sigma,
+            initial_sigma,
+            noise,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_to_default_params() {
+        assert_eq!(RawEkf::default().validate().unwrap(), EkfParams::default());
+    }
+
+    #[test]
+    fn parses_modes_and_names_bad_keys() {
+        let raw: RawEkf = toml::from_str(
+            "delay_mode = \"lagged_forward\"\nlag = 0.5\nlandmarks = \"localization\"\nlandmark_prior = \"fixed\"",
+        )
+        .unwrap();
+        let p = raw.validate().unwrap();
+        assert_eq!(p.delay_mode, DelayMode::LaggedForward);
+        assert_eq!(p.lag, 0.5);
+        assert_eq!(p.landmark_prior, LandmarkPrior::Fixed);
+
+        let raw: RawEkf = toml::from_str("history = -1.0").unwrap();
+        let e = raw.validate().unwrap_err();
+        assert_eq!(e.key, "history");
+        assert!(e.message.contains("-1"), "{e}");
+
+        let raw: RawEkf = toml::from_str("q_floor = [1e-6, -1.0, 0.0]").unwrap();
+        assert_eq!(raw.validate().unwrap_err().key, "q_floor");
+
+        let raw: RawEkf =
+            toml::from_str("landmarks = \"localization\"\nlandmark_sigma = [0.0, 0.1, 0.1]")
+                .unwrap();
+        assert_eq!(raw.validate().unwrap_err().key, "landmark_sigma");
+
+        assert!(toml::from_str::<RawEkf>("delay_mode = \"later\"").is_err());
+        assert!(toml::from_str::<RawEkf>("gate = 3.0").is_err());
     }
 }

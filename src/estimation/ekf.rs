@@ -1,0 +1,771 @@
+//! The EKF SLAM core: robot pose plus tag landmarks, O(n) predict, O(n²) update that
+//! touches only H's two non-zero blocks, landmark initialisation with the full
+//! cross-covariances, gating and rejection of bad measurements.
+//!
+//! Layout: `x = [robot x, y, yaw, tag₀ x, y, yaw, tag₁ …]`, `P` dense symmetric and
+//! column-major (nalgebra), so a 3-column block of P is one contiguous slice.
+
+use super::config::{EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise};
+use super::measurement::{self, Invalid};
+use super::{motion, Error};
+use crate::geometry::{wrap_angle, Pose2};
+use crate::msg::{PoseEstimate, TagMeasurement, Twist};
+use crate::world::World;
+use nalgebra::{DMatrix, Matrix3, Vector3};
+use std::sync::Arc;
+
+/// Largest measurement variance accepted, m² and rad² (a 100 m / 100 rad sigma, a
+/// measurement that carries no information in a room): larger values would only
+/// make P ill-conditioned beyond what f64 resolves when a tag is placed with them.
+pub const MAX_MEASUREMENT_VARIANCE: f64 = 1e4;
+
+/// Number of state entries per pose (x, y, yaw).
+const POSE_DIM: usize = 3;
+
+/// Why a measurement was not used.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RejectReason {
+    /// NaN or infinity in the pose, the covariance or the stamp.
+    NonFinite,
+    /// The covariance (or the innovation covariance) is not symmetric positive definite.
+    NotPositiveDefinite,
+    /// A variance above [`MAX_MEASUREMENT_VARIANCE`].
+    CovarianceTooLarge,
+    /// Applying it would make a variance non-positive (numerically degenerate).
+    WouldLosePositiveDefiniteness,
+    /// Localization mode and the tag is not in the world.
+    UnknownTag {
+        /// The tag id.
+        id: u32,
+    },
+    /// Captured before the history window.
+    TooOld {
+        /// The capture time, s.
+        stamp: f64,
+        /// The oldest time still in the history, s.
+        oldest: f64,
+    },
+    /// Captured further past the newest filter time than `max_future`.
+    TooNew {
+        /// The capture time, s.
+        stamp: f64,
+        /// The newest filter time, s.
+        newest: f64,
+    },
+}
+
+/// What one measurement did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum UpdateOutcome {
+    /// Fused; `nis` is the normalised innovation squared (chi-square, 3 dof).
+    Applied {
+        /// yᵀ S⁻¹ y.
+        nis: f64,
+    },
+    /// A new tag, placed from this measurement.
+    Initialized,
+    /// Outside the Mahalanobis gate; the state is untouched.
+    Gated {
+        /// The squared Mahalanobis distance that exceeded the gate.
+        d2: f64,
+    },
+    /// Unusable; the state is untouched.
+    Rejected {
+        /// Why.
+        reason: RejectReason,
+    },
+}
+
+impl UpdateOutcome {
+    /// True when the state (x or P) changed.
+    pub fn changed_state(&self) -> bool {
+        matches!(
+            self,
+            UpdateOutcome::Applied { .. } | UpdateOutcome::Initialized
+        )
+    }
+}
+
+/// A landmark as the map reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Landmark {
+    /// Tag id.
+    pub id: u32,
+    /// Estimated pose in `map`.
+    pub pose: Pose2,
+    /// Marginal covariance of (x, y, yaw); zero for a fixed tag.
+    pub cov: Matrix3<f64>,
+    /// True for a localization-mode tag held fixed (not estimated).
+    pub fixed: bool,
+}
+
+/// The estimated quantities: mean, covariance, and which tag sits in which slot.
+/// This is what the history snapshots (no scratch space, no parameters).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct State {
+    /// Mean, 3 + 3·N entries.
+    pub(crate) x: Vec<f64>,
+    /// Covariance, (3 + 3·N)², exactly symmetric.
+    pub(crate) p: DMatrix<f64>,
+    /// Tag id of each landmark slot, in order of initialisation.
+    pub(crate) ids: Vec<u32>,
+}
+
+impl State {
+    /// Copy `other` into `self`, reusing the allocations when the sizes match.
+    pub(crate) fn assign_from(&mut self, other: &State) {
+        self.x.clone_from(&other.x);
+        self.ids.clone_from(&other.ids);
+        if self.p.shape() == other.p.shape() {
+            self.p.copy_from(&other.p);
+        } else {
+            self.p = other.p.clone();
+        }
+    }
+
+    /// Overwrite the robot part (mean and the first three rows/columns of P) with a
+    /// snapshot of the same dimension.
+    pub(crate) fn overlay(&mut self, snap: &RobotSnapshot) {
+        let n = self.x.len();
+        if snap.cols.len() != POSE_DIM * n {
+            // A snapshot of another dimension cannot be overlaid (never happens: the
+            // history keeps full states wherever the dimension changes).
+            return;
+        }
+        self.x[..POSE_DIM].copy_from_slice(&snap.x);
+        let data = self.p.as_mut_slice();
+        data[..POSE_DIM * n].copy_from_slice(&snap.cols);
+        for j in POSE_DIM..n {
+            for a in 0..POSE_DIM {
+                data[a * n + j] = data[j * n + a];
+            }
+        }
+    }
+
+    /// The robot pose estimate.
+    pub(crate) fn pose(&self) -> PoseEstimate {
+        PoseEstimate {
+            pose: Pose2 {
+                x: self.x[0],
+                y: self.x[1],
+                yaw: self.x[2],
+            },
+            cov: self.p.fixed_view::<3, 3>(0, 0).into_owned(),
+        }
+    }
+}
+
+/// The robot part of a state: all that a predict step changes.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub(crate) struct RobotSnapshot {
+    /// Robot mean (x, y, yaw).
+    pub(crate) x: [f64; 3],
+    /// The first three columns of P (column-major, 3·n entries).
+    pub(crate) cols: Vec<f64>,
+}
+
+impl RobotSnapshot {
+    /// Capture the robot part of `state`, reusing the allocation.
+    pub(crate) fn capture(&mut self, state: &State) {
+        let n = state.x.len();
+        self.x.copy_from_slice(&state.x[..POSE_DIM]);
+        self.cols.clear();
+        self.cols
+            .extend_from_slice(&state.p.as_slice()[..POSE_DIM * n]);
+    }
+
+    /// The robot pose estimate it holds.
+    pub(crate) fn pose(&self) -> PoseEstimate {
+        let n = self.cols.len() / POSE_DIM;
+        let mut cov = Matrix3::zeros();
+        for b in 0..POSE_DIM {
+            for a in 0..POSE_DIM {
+                cov[(a, b)] = self.cols[b * n + a];
+            }
+        }
+        PoseEstimate {
+            pose: Pose2 {
+                x: self.x[0],
+                y: self.x[1],
+                yaw: self.x[2],
+            },
+            cov,
+        }
+    }
+}
+
+/// Predict a robot-only estimate (pose and its 3x3 covariance) over one constant-twist
+/// step: used to answer pose queries between and past the stored states.
+pub fn predict_pose(est: &PoseEstimate, dt: f64, tw: &Twist, noise: &ProcessNoise) -> PoseEstimate {
+    if dt <= 0.0 {
+        return *est;
+    }
+    let st = motion::step(&est.pose, tw, dt, noise);
+    let cov = st.f * est.cov * st.f.transpose() + st.q;
+    PoseEstimate {
+        pose: st.pose,
+        cov: (cov + cov.transpose()) * 0.5,
+    }
+}
+
+/// The EKF SLAM filter.
+#[derive(Debug, Clone)]
+pub struct Ekf {
+    /// Mean, covariance, landmark slots.
+    state: State,
+    /// Localization with fixed tags: the world's tags, outside the state.
+    fixed: Arc<Vec<(u32, Pose2)>>,
+    /// Localization mode: unknown tags are rejected instead of initialised.
+    localization: bool,
+    /// Chi-square gate on 3 dof.
+    gate_chi2: f64,
+    /// Process noise coefficients.
+    noise: ProcessNoise,
+    /// Scratch: P Hᵀ (n x 3, column-major), reused across updates.
+    pht: Vec<f64>,
+    /// Scratch: P Hᵀ L⁻ᵀ (n x 3) where S = L Lᵀ.
+    b: Vec<f64>,
+}
+
+impl Ekf {
+    /// A filter at `start` with the `[ekf]` initial covariance; in localization mode
+    /// the world's tags are loaded (into the state with their prior, or held fixed).
+    pub fn new(params: &EkfParams, world: &World, start: Pose2) -> Result<Ekf, Error> {
+        if !start.is_finite() {
+            return Err(Error::NonFinitePose {
+                x: start.x,
+                y: start.y,
+                yaw: start.yaw,
+            });
+        }
+        let start = Pose2::new(start.x, start.y, start.yaw);
+        let localization = params.landmarks == LandmarkMode::Localization;
+        let in_state = localization && params.landmark_prior == LandmarkPrior::Covariance;
+        let fixed: Vec<(u32, Pose2)> = if localization && !in_state {
+            world.tags.iter().map(|t| (t.id, t.pose)).collect()
+        } else {
+            Vec::new()
+        };
+        let tags: Vec<_> = if in_state {
+            world.tags.iter().collect()
+        } else {
+            Vec::new()
+        };
+        let n = POSE_DIM * (1 + tags.len());
+        let mut x = Vec::with_capacity(n);
+        x.extend_from_slice(&[start.x, start.y, start.yaw]);
+        let mut p = DMatrix::zeros(n, n);
+        for a in 0..POSE_DIM {
+            p[(a, a)] = params.initial_sigma[a].powi(2);
+        }
+        for (k, t) in tags.iter().enumerate() {
+            let pose = Pose2::new(t.pose.x, t.pose.y, t.pose.yaw);
+            x.extend_from_slice(&[pose.x, pose.y, pose.yaw]);
+            for a in 0..POSE_DIM {
+                let i = POSE_DIM * (k + 1) + a;
+                p[(i, i)] = params.landmark_sigma[a].powi(2);
+            }
+        }
+        Ok(Ekf {
+            state: State {
+                x,
+                p,
+                ids: tags.iter().map(|t| t.id).collect(),
+            },
+            fixed: Arc::new(fixed),
+            localization,
+            gate_chi2: params.gate_chi2,
+            noise: params.noise,
+            pht: Vec::new(),
+            b: Vec::new(),
+        })
+    }
+
+    /// State dimension n = 3 + 3·(landmarks in the state).
+    pub fn dim(&self) -> usize {
+        self.state.x.len()
+    }
+
+    /// The mean `[robot x, y, yaw, tag x, y, yaw, …]`.
+    pub fn mean(&self) -> &[f64] {
+        &self.state.x
+    }
+
+    /// The full covariance (n x n, exactly symmetric).
+    pub fn covariance(&self) -> &DMatrix<f64> {
+        &self.state.p
+    }
+
+    /// Tag ids of the landmark slots, in state order.
+    pub fn landmark_ids(&self) -> &[u32] {
+        &self.state.ids
+    }
+
+    /// The process noise coefficients in use.
+    pub fn noise(&self) -> &ProcessNoise {
+        &self.noise
+    }
+
+    /// The robot pose with its marginal covariance.
+    pub fn pose(&self) -> PoseEstimate {
+        self.state.pose()
+    }
+
+    /// One landmark (estimated or fixed) by tag id.
+    pub fn landmark(&self, id: u32) -> Option<Landmark> {
+        if let Some(slot) = self.slot(id) {
+            return Some(self.landmark_at(slot));
+        }
+        self.fixed_pose(id).map(|pose| Landmark {
+            id,
+            pose,
+            cov: Matrix3::zeros(),
+            fixed: true,
+        })
+    }
+
+    /// Every landmark: the estimated ones in state order, then the fixed ones.
+    pub fn landmarks(&self) -> Vec<Landmark> {
+        let mut out: Vec<Landmark> = (0..self.state.ids.len())
+            .map(|s| self.landmark_at(s))
+            .collect();
+        out.extend(self.fixed.iter().map(|&(id, pose)| Landmark {
+            id,
+            pose,
+            cov: Matrix3::zeros(),
+            fixed: true,
+        }));
+        out
+    }
+
+    fn landmark_at(&self, slot: usize) -> Landmark {
+        let o = POSE_DIM * (slot + 1);
+        Landmark {
+            id: self.state.ids[slot],
+            pose: Pose2 {
+                x: self.state.x[o],
+                y: self.state.x[o + 1],
+                yaw: self.state.x[o + 2],
+            },
+            cov: self.state.p.fixed_view::<3, 3>(o, o).into_owned(),
+            fixed: false,
+        }
+    }
+
+    fn slot(&self, id: u32) -> Option<usize> {
+        self.state.ids.iter().position(|&i| i == id)
+    }
+
+    fn fixed_pose(&self, id: u32) -> Option<Pose2> {
+        self.fixed.iter().find(|(i, _)| *i == id).map(|(_, p)| *p)
+    }
+
+    /// The snapshot-able part (for the history).
+    pub(crate) fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// Replace the estimated part (history rollback).
+    pub(crate) fn state_mut(&mut self) -> &mut State {
+        &mut self.state
+    }
+
+    /// Predict over `dt` seconds of the constant body twist `tw`: exact SE(2)
+    /// exponential for the mean; P_rr ← F P_rr Fᵀ + Q and P_rl ← F P_rl, O(n).
+    pub fn predict(&mut self, dt: f64, tw: &Twist) -> Result<(), Error> {
+        if !dt.is_finite() || dt < 0.0 {
+            return Err(Error::InvalidDt { dt });
+        }
+        if !tw.is_finite() {
+            return Err(Error::NonFiniteTwist {
+                vx: tw.vx,
+                vy: tw.vy,
+                wz: tw.wz,
+            });
+        }
+        if dt == 0.0 {
+            return Ok(());
+        }
+        let pose = Pose2 {
+            x: self.state.x[0],
+            y: self.state.x[1],
+            yaw: self.state.x[2],
+        };
+        let st = motion::step(&pose, tw, dt, &self.noise);
+        let n = self.dim();
+        let (f02, f12) = (st.f[(0, 2)], st.f[(1, 2)]);
+        let data = self.state.p.as_mut_slice();
+        // Robot-landmark block: F has the form [[1, 0, a], [0, 1, b], [0, 0, 1]].
+        for j in POSE_DIM..n {
+            let c = &mut data[j * n..j * n + POSE_DIM];
+            c[0] += f02 * c[2];
+            c[1] += f12 * c[2];
+        }
+        for j in POSE_DIM..n {
+            for a in 0..POSE_DIM {
+                data[a * n + j] = data[j * n + a];
+            }
+        }
+        let mut prr = Matrix3::zeros();
+        for b in 0..POSE_DIM {
+            for a in 0..POSE_DIM {
+                prr[(a, b)] = data[b * n + a];
+            }
+        }
+        let prr = st.f * prr * st.f.transpose() + st.q;
+        for b in 0..POSE_DIM {
+            for a in 0..POSE_DIM {
+                data[b * n + a] = 0.5 * (prr[(a, b)] + prr[(b, a)]);
+            }
+        }
+        self.state.x[0] = st.pose.x;
+        self.state.x[1] = st.pose.y;
+        self.state.x[2] = st.pose.yaw;
+        Ok(())
+    }
+
+    /// Fuse one tag measurement (pose of the tag in `base_link`). A tag seen for the
+    /// first time is initialised (SLAM); a rejected or gated measurement leaves the
+    /// state untouched.
+    pub fn update(&mut self, m: &TagMeasurement) -> UpdateOutcome {
+        let r = match measurement::effective_covariance(&m.rel, &m.cov) {
+            Ok(r) => r,
+            Err(Invalid::NonFinite) => return rejected(RejectReason::NonFinite),
+            Err(Invalid::NotPositiveDefinite) => {
+                return rejected(RejectReason::NotPositiveDefinite)
+            }
+        };
+        if r.diagonal().amax() > MAX_MEASUREMENT_VARIANCE {
+            return rejected(RejectReason::CovarianceTooLarge);
+        }
+        let rel = Pose2::new(m.rel.x, m.rel.y, m.rel.yaw);
+        if let Some(slot) = self.slot(m.id) {
+            let o = POSE_DIM * (slot + 1);
+            let tag = Pose2 {
+                x: self.state.x[o],
+                y: self.state.x[o + 1],
+                yaw: self.state.x[o + 2],
+            };
+            self.correct(&rel, &r, &tag, Some(o))
+        } else if let Some(tag) = self.fixed_pose(m.id) {
+            self.correct(&rel, &r, &tag, None)
+        } else if self.localization {
+            rejected(RejectReason::UnknownTag { id: m.id })
+        } else {
+            self.initialize(m.id, &rel, &r)
+        }
+    }
+
+    /// The EKF correction with H = [H_r at 0, H_l at `lm` (absent for a fixed tag)].
+    fn correct(
+        &mut self,
+        z: &Pose2,
+        r: &Matrix3<f64>,
+        tag: &Pose2,
+        lm: Option<usize>,
+    ) -> UpdateOutcome {
+        let n = self.dim();
+        let robot = Pose2 {
+            x: self.state.x[0],
+            y: self.state.x[1],
+            yaw: self.state.x[2],
+        };
+        let pred = measurement::predict(&robot, tag);
+        let y = measurement::innovation(z, &pred.h);
+        let mut blocks = [(0usize, pred.h_robot), (0usize, pred.h_tag)];
+        let blocks: &[(usize, Matrix3<f64>)] = match lm {
+            Some(o) => {
+                blocks[1].0 = o;
+                &blocks[..]
+            }
+            None => &blocks[..1],
+        };
+        let p = self.state.p.as_slice();
+        // P Hᵀ, column a = Σ_blocks Σ_b H[a, b] P[:, off + b]: O(n).
+        self.pht.clear();
+        self.pht.resize(POSE_DIM * n, 0.0);
+        for a in 0..POSE_DIM {
+            let out = &mut self.pht[a * n..(a + 1) * n];
+            for (off, h) in blocks {
+                for b in 0..POSE_DIM {
+                    let coef = h[(a, b)];
+                    if coef != 0.0 {
+                        let col = &p[(off + b) * n..(off + b + 1) * n];
+                        for (o, v) in out.iter_mut().zip(col) {
+                            *o += coef * v;
+                        }
+                    }
+                }
+            }
+        }
+        // S = H (P Hᵀ) + R, from the rows of P Hᵀ at the two blocks only.
+        let mut s = *r;
+        for a in 0..POSE_DIM {
+            for c in 0..POSE_DIM {
+                let mut acc = 0.0;
+                for (off, h) in blocks {
+                    for b in 0..POSE_DIM {
+                        acc += h[(c, b)] * self.pht[a * n + off + b];
+                    }
+                }
+                s[(c, a)] += acc;
+            }
+        }
+        let s = (s + s.transpose()) * 0.5;
+        let l = match s.cholesky() {
+            Some(ch) => ch.l(),
+            None => return rejected(RejectReason::NotPositiveDefinite),
+        };
+        if l.iter().any(|v| !v.is_finite()) {
+            return rejected(RejectReason::NonFinite);
+        }
+        // u = L⁻¹ y, so yᵀ S⁻¹ y = |u|².
+        let u0 = y[0] / l[(0, 0)];
+        let u1 = (y[1] - l[(1, 0)] * u0) / l[(1, 1)];
+        let u2 = (y[2] - l[(2, 0)] * u0 - l[(2, 1)] * u1) / l[(2, 2)];
+        let d2 = u0 * u0 + u1 * u1 + u2 * u2;
+        if !d2.is_finite() {
+            return rejected(RejectReason::NonFinite);
+        }
+        if d2 > self.gate_chi2 {
+            return UpdateOutcome::Gated { d2 };
+        }
+        // B = P Hᵀ L⁻ᵀ (row-wise forward substitution, done column by column), so
+        // K S Kᵀ = B Bᵀ and K y = B u.
+        self.b.clear();
+        self.b.resize(POSE_DIM * n, 0.0);
+        let (i00, i11, i22) = (1.0 / l[(0, 0)], 1.0 / l[(1, 1)], 1.0 / l[(2, 2)]);
+        let (l10, l20, l21) = (l[(1, 0)], l[(2, 0)], l[(2, 1)]);
+        {
+            let (b0, rest) = self.b.split_at_mut(n);
+            let (b1, b2) = rest.split_at_mut(n);
+            let (p0, rest) = self.pht.split_at(n);
+            let (p1, p2) = rest.split_at(n);
+            for i in 0..n {
+                let v0 = p0[i] * i00;
+                let v1 = (p1[i] - l10 * v0) * i11;
+                b0[i] = v0;
+                b1[i] = v1;
+                b2[i] = (p2[i] - l20 * v0 - l21 * v1) * i22;
+            }
+        }
+        let (b0, rest) = self.b.split_at(n);
+        let (b1, b2) = rest.split_at(n);
+        // Check the new diagonal before touching anything: the state stays untouched
+        // if the update would be numerically degenerate.
+        for i in 0..n {
+            let shrink = b0[i] * b0[i] + b1[i] * b1[i] + b2[i] * b2[i];
+            let new = p[i * n + i] - shrink;
+            if !shrink.is_finite() || new.is_nan() || new <= 0.0 {
+                return rejected(RejectReason::WouldLosePositiveDefiniteness);
+            }
+        }
+        // P ← P − B Bᵀ, every entry computed by the same expression, so P stays
+        // exactly symmetric. O(n²).
+        let data = self.state.p.as_mut_slice();
+        for j in 0..n {
+            let (c0, c1, c2) = (b0[j], b1[j], b2[j]);
+            let col = &mut data[j * n..(j + 1) * n];
+            for (i, v) in col.iter_mut().enumerate() {
+                *v -= b0[i] * c0 + b1[i] * c1 + b2[i] * c2;
+            }
+        }
+        for (i, x) in self.state.x.iter_mut().enumerate() {
+            *x += b0[i] * u0 + b1[i] * u1 + b2[i] * u2;
+            if i % POSE_DIM == 2 {
+                *x = wrap_angle(*x);
+            }
+        }
+        UpdateOutcome::Applied { nis: d2 }
+    }
+
+    /// Add a tag at robot ⊕ rel with P_ll = G_r P_rr G_rᵀ + G_z R G_zᵀ and the
+    /// cross-covariances P_l· = G_r P_r· (with the robot and every other tag).
+    fn initialize(&mut self, id: u32, rel: &Pose2, r: &Matrix3<f64>) -> UpdateOutcome {
+        let robot = Pose2 {
+            x: self.state.x[0],
+            y: self.state.x[1],
+            yaw: self.state.x[2],
+        };
+        let placed = measurement::place(&robot, rel);
+        let n = self.dim();
+        let m = n + POSE_DIM;
+        let gr = placed.g_robot;
+        let prr = self.state.p.fixed_view::<3, 3>(0, 0).into_owned();
+        let pll = gr * prr * gr.transpose() + placed.g_meas * r * placed.g_meas.transpose();
+        let pll = (pll + pll.transpose()) * 0.5;
+        if pll.iter().any(|v| !v.is_finite()) {
+            return rejected(RejectReason::NonFinite);
+        }
+        self.state.p.resize_mut(m, m, 0.0);
+        let data = self.state.p.as_mut_slice();
+        for j in 0..n {
+            let c = Vector3::new(data[j * m], data[j * m + 1], data[j * m + 2]);
+            let v = gr * c;
+            for a in 0..POSE_DIM {
+                data[j * m + n + a] = v[a];
+                data[(n + a) * m + j] = v[a];
+            }
+        }
+        for b in 0..POSE_DIM {
+            for a in 0..POSE_DIM {
+                data[(n + b) * m + n + a] = pll[(a, b)];
+            }
+        }
+        self.state
+            .x
+            .extend_from_slice(&[placed.tag.x, placed.tag.y, placed.tag.yaw]);
+        self.state.ids.push(id);
+        UpdateOutcome::Initialized
+    }
+}
+
+fn rejected(reason: RejectReason) -> UpdateOutcome {
+    UpdateOutcome::Rejected { reason }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::TagPlacement;
+
+    fn meas(id: u32, x: f64, y: f64, yaw: f64, var: f64) -> TagMeasurement {
+        TagMeasurement {
+            id,
+            rel: Pose2::new(x, y, yaw),
+            cov: Matrix3::from_diagonal_element(var),
+        }
+    }
+
+    fn world() -> World {
+        World {
+            width: 3.0,
+            height: 3.0,
+            obstacles: vec![],
+            tags: vec![
+                TagPlacement {
+                    id: 4,
+                    pose: Pose2::new(2.0, 0.0, 3.0),
+                    size: 0.16,
+                    height: 0.1,
+                },
+                TagPlacement {
+                    id: 9,
+                    pose: Pose2::new(0.0, 2.0, 0.0),
+                    size: 0.16,
+                    height: 0.1,
+                },
+            ],
+        }
+    }
+
+    fn is_spd(p: &DMatrix<f64>) -> bool {
+        p == &p.transpose() && p.clone().cholesky().is_some()
+    }
+
+    #[test]
+    fn slam_initializes_then_updates_and_shrinks_covariance() {
+        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        assert_eq!(
+            ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4)),
+            UpdateOutcome::Initialized
+        );
+        assert_eq!(ekf.dim(), 6);
+        let lm = ekf.landmark(3).unwrap();
+        assert!((lm.pose.x - 1.0).abs() < 1e-12 && (lm.pose.y - 0.5).abs() < 1e-12);
+        // The tag inherits the robot's uncertainty: its covariance exceeds R and is
+        // correlated with the robot.
+        assert!(lm.cov[(0, 0)] > 1e-4);
+        assert!(ekf.covariance()[(0, 3)] > 0.0);
+        ekf.predict(0.5, &Twist::new(0.2, 0.0, 0.1)).unwrap();
+        let before = ekf.pose().cov.trace();
+        match ekf.update(&meas(3, 0.9, 0.45, 2.95, 1e-4)) {
+            UpdateOutcome::Applied { nis } => assert!(nis >= 0.0),
+            o => panic!("{o:?}"),
+        }
+        assert!(ekf.pose().cov.trace() < before);
+        assert!(is_spd(ekf.covariance()));
+    }
+
+    #[test]
+    fn bad_measurements_never_touch_the_state() {
+        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4));
+        let before = (ekf.mean().to_vec(), ekf.covariance().clone());
+        let nan = meas(3, f64::NAN, 0.5, 3.0, 1e-4);
+        let inf = meas(3, 1.0, 0.5, 3.0, f64::INFINITY);
+        let neg = meas(3, 1.0, 0.5, 3.0, -1e-4);
+        let huge = meas(3, 1.0, 0.5, 3.0, 1e9);
+        let far = meas(3, 5.0, 0.5, 3.0, 1e-6);
+        let nf = RejectReason::NonFinite;
+        assert_eq!(ekf.update(&nan), rejected(nf));
+        assert_eq!(ekf.update(&inf), rejected(nf));
+        assert_eq!(
+            ekf.update(&neg),
+            rejected(RejectReason::NotPositiveDefinite)
+        );
+        assert_eq!(
+            ekf.update(&huge),
+            rejected(RejectReason::CovarianceTooLarge)
+        );
+        assert!(matches!(ekf.update(&far), UpdateOutcome::Gated { d2 } if d2 > 16.0));
+        assert_eq!((ekf.mean().to_vec(), ekf.covariance().clone()), before);
+        assert!(ekf.predict(-0.1, &Twist::default()).is_err());
+        assert!(ekf.predict(0.1, &Twist::new(f64::NAN, 0.0, 0.0)).is_err());
+        assert_eq!((ekf.mean().to_vec(), ekf.covariance().clone()), before);
+    }
+
+    #[test]
+    fn localization_prior_and_fixed() {
+        let mut params = EkfParams {
+            landmarks: LandmarkMode::Localization,
+            ..EkfParams::default()
+        };
+        let start = Pose2::new(1.0, 1.0, 0.0);
+        let mut ekf = Ekf::new(&params, &world(), start).unwrap();
+        assert_eq!(ekf.dim(), 9);
+        assert_eq!(ekf.landmark_ids(), &[4, 9]);
+        assert_eq!(
+            ekf.update(&meas(7, 1.0, 0.0, 0.0, 1e-4)),
+            rejected(RejectReason::UnknownTag { id: 7 })
+        );
+        // Tag 4 at (2, 0) seen from (1, 1, 0): rel (1, -1, 3).
+        assert!(matches!(
+            ekf.update(&meas(4, 1.0, -1.0, 3.0, 1e-4)),
+            UpdateOutcome::Applied { .. }
+        ));
+
+        params.landmark_prior = LandmarkPrior::Fixed;
+        let mut ekf = Ekf::new(&params, &world(), start).unwrap();
+        assert_eq!(ekf.dim(), 3);
+        assert!(ekf.landmark(9).unwrap().fixed);
+        ekf.predict(1.0, &Twist::new(0.0, 0.0, 0.0)).unwrap();
+        let before = ekf.pose().cov;
+        // Seen 2 cm off in x: the robot moves back towards the consistent pose.
+        assert!(matches!(
+            ekf.update(&meas(4, 0.98, -1.0, 3.0, 1e-4)),
+            UpdateOutcome::Applied { .. }
+        ));
+        assert!(ekf.pose().pose.x > 1.0 && ekf.pose().cov[(0, 0)] < before[(0, 0)]);
+        assert_eq!(ekf.landmark(4).unwrap().pose, Pose2::new(2.0, 0.0, 3.0));
+    }
+
+    #[test]
+    fn predict_is_exact_and_grows_covariance() {
+        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        ekf.update(&meas(1, 1.0, 0.0, 0.0, 1e-4));
+        let c0 = ekf.covariance().clone();
+        // A quarter turn on a circle of radius 0.5 m: ends at (0.5, 0.5, pi/2).
+        let w = std::f64::consts::FRAC_PI_2;
+        ekf.predict(1.0, &Twist::new(0.5 * w, 0.0, w)).unwrap();
+        let p = ekf.pose().pose;
+        assert!((p.x - 0.5).abs() < 1e-12 && (p.y - 0.5).abs() < 1e-12);
+        assert!(ekf.covariance()[(0, 0)] > c0[(0, 0)]);
+        // The landmark block itself is untouched by a predict.
+        assert_eq!(
+            ekf.covariance().fixed_view::<3, 3>(3, 3),
+            c0.fixed_view::<3, 3>(3, 3)
+        );
+        assert!(is_spd(ekf.covariance()));
+    }
+}

@@ -1,0 +1,674 @@
+//! Delay compensation over a state history: the `Estimator` keeps (time, state,
+//! covariance) after every event over a window, the piecewise-constant controls, and
+//! applies a late measurement at its capture time, then replays to the newest time.
+//! Also the seed's lagged-and-forward-predicted mode and the no-compensation mode.
+//!
+//! History layout: every record holds the robot part of the state (mean and the first
+//! three columns of P, O(n)); records whose event changed the landmark part (an
+//! applied or initialising measurement) and the oldest record also hold the full
+//! state. A predict changes only the robot part, so any record's full state is the
+//! nearest earlier full state with that record's robot part overlaid.
+
+use super::config::{DelayMode, EkfParams, ProcessNoise};
+use super::ekf::{predict_pose, Ekf, Landmark, RejectReason, RobotSnapshot, State, UpdateOutcome};
+use super::Error;
+use crate::geometry::Pose2;
+use crate::msg::{PoseEstimate, TagDetections, TagMeasurement, Twist};
+use crate::time::{Stamped, Time};
+use crate::world::World;
+use std::collections::VecDeque;
+
+/// What happened at a record's time (replayed verbatim after a rollback).
+#[derive(Debug, Clone, PartialEq)]
+enum Event {
+    /// The initial state.
+    Start,
+    /// The filter was advanced to this time (a rollback point for late data).
+    Advance,
+    /// A tag measurement captured at this time.
+    Measurement(TagMeasurement),
+}
+
+/// The state after one event.
+#[derive(Debug, Clone)]
+struct Record {
+    /// Filter time of the event, s.
+    t: Time,
+    /// The event, to replay it.
+    event: Event,
+    /// Robot mean and P's first three columns after the event.
+    robot: RobotSnapshot,
+    /// The full state after the event, when its landmark part differs from the
+    /// previous record's (and always for the oldest record).
+    full: Option<State>,
+    /// The outcome of a measurement event (what the counters hold for it).
+    outcome: Option<UpdateOutcome>,
+}
+
+/// What the estimator has done, for the run log and the health report. Each
+/// measurement counts once, under the outcome it has in the current timeline: when a
+/// rollback changes a later measurement's outcome (a gated one now passes, say), its
+/// count moves, so late and on-time delivery of the same data give the same counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Counters {
+    /// Measurements fused into a known tag.
+    pub applied: u64,
+    /// Tags initialised from their first measurement.
+    pub initialized: u64,
+    /// Measurements outside the Mahalanobis gate.
+    pub gated: u64,
+    /// Measurements with NaN or infinity (pose, covariance or stamp).
+    pub rejected_nan: u64,
+    /// Measurements with a covariance that is not SPD, too large, or would make P
+    /// degenerate.
+    pub rejected_invalid: u64,
+    /// Localization mode: tags not in the world.
+    pub unknown_tag: u64,
+    /// Measurements captured before the history window.
+    pub too_old: u64,
+    /// Measurements stamped too far past the newest filter time.
+    pub too_new: u64,
+    /// Rollbacks performed (late measurements or late controls).
+    pub rollbacks: u64,
+    /// Measurement updates recomputed while replaying after a rollback.
+    pub replayed_updates: u64,
+}
+
+impl Counters {
+    /// The counter an outcome belongs to.
+    fn slot(&mut self, o: &UpdateOutcome) -> &mut u64 {
+        match o {
+            UpdateOutcome::Applied { .. } => &mut self.applied,
+            UpdateOutcome::Initialized => &mut self.initialized,
+            UpdateOutcome::Gated { .. } => &mut self.gated,
+            UpdateOutcome::Rejected { reason } => match reason {
+                RejectReason::NonFinite => &mut self.rejected_nan,
+                RejectReason::NotPositiveDefinite
+                | RejectReason::CovarianceTooLarge
+                | RejectReason::WouldLosePositiveDefiniteness => &mut self.rejected_invalid,
+                RejectReason::UnknownTag { .. } => &mut self.unknown_tag,
+                RejectReason::TooOld { .. } => &mut self.too_old,
+                RejectReason::TooNew { .. } => &mut self.too_new,
+            },
+        }
+    }
+
+    fn count(&mut self, o: &UpdateOutcome) {
+        *self.slot(o) += 1;
+    }
+
+    fn uncount(&mut self, o: &UpdateOutcome) {
+        let c = self.slot(o);
+        *c = c.saturating_sub(1);
+    }
+}
+
+/// The delay-compensating estimator: an [`Ekf`] over a history window. Pure: time
+/// is passed in; the same calls give bit-identical results.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    /// Delay compensation mode.
+    mode: DelayMode,
+    /// Lag of `lagged_forward`, s.
+    lag: f64,
+    /// History window, s.
+    window: f64,
+    /// Tolerance for stamps past the newest filter time, s.
+    max_future: f64,
+    /// Process noise (for pose queries between records).
+    noise: ProcessNoise,
+    /// The filter at the newest record's time.
+    ekf: Ekf,
+    /// Records in time order (stable for equal times); never empty, the first
+    /// always holds a full state.
+    records: VecDeque<Record>,
+    /// Commanded twists, each in force from its stamp until the next, time order;
+    /// the first is in force at the oldest record.
+    controls: VecDeque<(Time, Twist)>,
+    /// The newest time the caller has reported (`advance_to`, or a measurement
+    /// stamp carried past it in `replay`).
+    now: Time,
+    /// The last commanded twist received (the seed's forward prediction uses it).
+    last_twist: Twist,
+    /// Outcome counters.
+    counters: Counters,
+}
+
+impl Estimator {
+    /// An estimator at time `t0` with the robot at `start`.
+    pub fn new(params: &EkfParams, world: &World, t0: Time, start: Pose2) -> Result<Self, Error> {
+        if !t0.is_finite() {
+            return Err(Error::NonFiniteTime { t: t0 });
+        }
+        let ekf = Ekf::new(params, world, start)?;
+        let mut robot = RobotSnapshot::default();
+        robot.capture(ekf.state());
+        let first = Record {
+            t: t0,
+            event: Event::Start,
+            robot,
+            full: Some(ekf.state().clone()),
+            outcome: None,
+        };
+        Ok(Estimator {
+            mode: params.delay_mode,
+            lag: params.lag,
+            window: params.history,
+            max_future: params.max_future,
+            noise: params.noise,
+            ekf,
+            records: VecDeque::from([first]),
+            controls: VecDeque::new(),
+            now: t0,
+            last_twist: Twist::default(),
+            counters: Counters::default(),
+        })
+    }
+
+    /// The delay mode in use.
+    pub fn mode(&self) -> DelayMode {
+        self.mode
+    }
+
+    /// The newest time reported by the caller, s.
+    pub fn now(&self) -> Time {
+        self.now
+    }
+
+    /// The filter's own newest time, s (`now - lag` in `lagged_forward`).
+    pub fn filter_time(&self) -> Time {
+        self.head().t
+    }
+
+    /// The oldest time a query or a late measurement can reach, s.
+    pub fn oldest(&self) -> Time {
+        self.records[0].t.max(self.head().t - self.window)
+    }
+
+    /// The outcome counters.
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// The filter at its newest time (full state, for maps and tests).
+    pub fn ekf(&self) -> &Ekf {
+        &self.ekf
+    }
+
+    /// The landmark map with marginal covariances (newest filter time).
+    pub fn landmarks(&self) -> Vec<Landmark> {
+        self.ekf.landmarks()
+    }
+
+    /// The commanded twist `tw` is in force from `t` on. In `replay`, a control
+    /// stamped before the newest filter time rolls the filter back and replays;
+    /// otherwise it takes effect at the newest filter time.
+    pub fn set_control(&mut self, t: Time, tw: Twist) -> Result<(), Error> {
+        if !t.is_finite() {
+            return Err(Error::NonFiniteTime { t });
+        }
+        if !tw.is_finite() {
+            return Err(Error::NonFiniteTwist {
+                vx: tw.vx,
+                vy: tw.vy,
+                wz: tw.wz,
+            });
+        }
+        if self.controls.back().is_none_or(|c| t >= c.0) {
+            self.last_twist = tw;
+        }
+        let head = self.head().t;
+        let replay = self.mode == DelayMode::Replay && t < head && t >= self.records[0].t;
+        let at = if replay { t } else { t.max(head) };
+        let i = self.controls.partition_point(|c| c.0 <= at);
+        self.controls.insert(i, (at, tw));
+        if replay {
+            let k = self.records.partition_point(|r| r.t <= at);
+            self.counters.rollbacks += 1;
+            self.restore(k - 1);
+            self.replay_from(k)?;
+        }
+        Ok(())
+    }
+
+    /// Advance to time `t` (predicting with the controls in force). A `t` at or
+    /// before the newest time is a no-op.
+    pub fn advance_to(&mut self, t: Time) -> Result<(), Error> {
+        if !t.is_finite() {
+            return Err(Error::NonFiniteTime { t });
+        }
+        self.now = self.now.max(t);
+        let target = match self.mode {
+            DelayMode::LaggedForward => t - self.lag,
+            DelayMode::Replay | DelayMode::None => t,
+        };
+        if target > self.head().t {
+            self.append(target, Event::Advance)?;
+        }
+        Ok(())
+    }
+
+    /// Add one measurement stamped with its capture time.
+    pub fn add_measurement(&mut self, m: Stamped<TagMeasurement>) -> Result<UpdateOutcome, Error> {
+        let mut out = self.add_batch(m.stamp, std::slice::from_ref(&m.value))?;
+        // add_batch returns one outcome per measurement: exactly one here.
+        Ok(out.pop().unwrap_or(UpdateOutcome::Rejected {
+            reason: RejectReason::NonFinite,
+        }))
+    }
+
+    /// Add every tag of one frame (one rollback for the whole frame).
+    pub fn add_detections(
+        &mut self,
+        d: &Stamped<TagDetections>,
+    ) -> Result<Vec<UpdateOutcome>, Error> {
+        self.add_batch(d.stamp, &d.value.tags)
+    }
+
+    fn add_batch(
+        &mut self,
+        stamp: Time,
+        ms: &[TagMeasurement],
+    ) -> Result<Vec<UpdateOutcome>, Error> {
+        let head = self.head().t;
+        let t = match self.mode {
+            DelayMode::Replay => stamp,
+            DelayMode::LaggedForward | DelayMode::None => head,
+        };
+        let refuse = if !stamp.is_finite() {
+            Some(RejectReason::NonFinite)
+        } else if t > self.now.max(head) + self.max_future {
+            Some(RejectReason::TooNew {
+                stamp,
+                newest: self.now.max(head),
+            })
+        } else if t < self.oldest() {
+            Some(RejectReason::TooOld {
+                stamp,
+                oldest: self.oldest(),
+            })
+        } else {
+            None
+        };
+        if let Some(reason) = refuse {
+            let o = UpdateOutcome::Rejected { reason };
+            for _ in ms {
+                self.counters.count(&o);
+            }
+            return Ok(vec![o; ms.len()]);
+        }
+        let mut out = Vec::with_capacity(ms.len());
+        if t >= head {
+            for m in ms {
+                let o = self.append(t, Event::Measurement(*m))?;
+                out.push(o.unwrap_or(UpdateOutcome::Rejected {
+                    reason: RejectReason::NonFinite,
+                }));
+            }
+            self.now = self.now.max(t);
+        } else {
+            let k = self.records.partition_point(|r| r.t <= t);
+            self.counters.rollbacks += 1;
+            self.restore(k - 1);
+            self.predict_span(self.records[k - 1].t, t)?;
+            for (i, m) in ms.iter().enumerate() {
+                let o = self.ekf.update(m);
+                let mut rec = Record {
+                    t,
+                    event: Event::Measurement(*m),
+                    robot: RobotSnapshot::default(),
+                    full: None,
+                    outcome: Some(o),
+                };
+                snapshot(&self.ekf, &mut rec, o.changed_state());
+                self.records.insert(k + i, rec);
+                out.push(o);
+            }
+            self.replay_from(k + ms.len())?;
+        }
+        for o in &out {
+            self.counters.count(o);
+        }
+        Ok(out)
+    }
+
+    /// The robot pose at `t`: from the history inside the window, extrapolated with
+    /// the motion model past the newest time (`lagged_forward`: with the last
+    /// commanded twist, as the seed did). `None` before the window or for a
+    /// non-finite `t`.
+    pub fn pose_at(&self, t: Time) -> Option<PoseEstimate> {
+        if !t.is_finite() || t < self.oldest() {
+            return None;
+        }
+        let head = self.head();
+        if t >= head.t && self.mode == DelayMode::LaggedForward {
+            let est = head.robot.pose();
+            return Some(predict_pose(
+                &est,
+                t - head.t,
+                &self.last_twist,
+                &self.noise,
+            ));
+        }
+        let k = self.records.partition_point(|r| r.t <= t) - 1;
+        let rec = &self.records[k];
+        let mut est = rec.robot.pose();
+        for_each_segment(&self.controls, rec.t, t, |dt, tw| {
+            est = predict_pose(&est, dt, tw, &self.noise);
+        });
+        Some(est)
+    }
+
+    /// The estimate at the newest reported time.
+    pub fn latest(&self) -> PoseEstimate {
+        self.pose_at(self.now)
+            .unwrap_or_else(|| self.head().robot.pose())
+    }
+
+    fn head(&self) -> &Record {
+        // Never empty: the constructor pushes the start record and pruning keeps one.
+        &self.records[self.records.len() - 1]
+    }
+
+    /// Predict the live filter from `ta` to `tb` through the control changes.
+    fn predict_span(&mut self, ta: Time, tb: Time) -> Result<(), Error> {
+        let mut res = Ok(());
+        let ekf = &mut self.ekf;
+        for_each_segment(&self.controls, ta, tb, |dt, tw| {
+            if res.is_ok() {
+                res = ekf.predict(dt, tw);
+            }
+        });
+        res
+    }
+
+    /// Predict to `t` (>= newest), apply `event`, record it, prune the window.
+    fn append(&mut self, t: Time, event: Event) -> Result<Option<UpdateOutcome>, Error> {
+        let head = self.head().t;
+        self.predict_span(head, t)?;
+        let o = self.apply(&event);
+        let mut rec = Record {
+            t,
+            event,
+            robot: RobotSnapshot::default(),
+            full: None,
+            outcome: o,
+        };
+        snapshot(&self.ekf, &mut rec, o.is_some_and(|o| o.changed_state()));
+        self.records.push_back(rec);
+        self.prune();
+        Ok(o)
+    }
+
+    /// Apply a record's event to the live filter; `None` for events that only mark
+    /// a time (the state is the prediction).
+    fn apply(&mut self, event: &Event) -> Option<UpdateOutcome> {
+        match event {
+            Event::Measurement(m) => Some(self.ekf.update(m)),
+            Event::Start | Event::Advance => None,
+        }
+    }
+
+    /// Put the live filter in the state after record `k`.
+    fn restore(&mut self, k: usize) {
+        let Some(j) = (0..=k).rev().find(|&j| self.records[j].full.is_some()) else {
+            return;
+        };
+        if let Some(full) = &self.records[j].full {
+            self.ekf.state_mut().assign_from(full);
+        }
+        if j < k {
+            self.ekf.state_mut().overlay(&self.records[k].robot);
+        }
+    }
+
+    /// Re-run records `k..` on the live filter (in the state after record `k - 1`).
+    fn replay_from(&mut self, k: usize) -> Result<(), Error> {
+        for i in k..self.records.len() {
+            let (ta, tb) = (self.records[i - 1].t, self.records[i].t);
+            self.predict_span(ta, tb)?;
+            let event = self.records[i].event.clone();
+            let o = self.apply(&event);
+            if let Some(o) = &o {
+                self.counters.replayed_updates += 1;
+                if let Some(old) = &self.records[i].outcome {
+                    self.counters.uncount(old);
+                }
+                self.counters.count(o);
+            }
+            snapshot(
+                &self.ekf,
+                &mut self.records[i],
+                o.is_some_and(|o| o.changed_state()),
+            );
+            self.records[i].outcome = o;
+        }
+        Ok(())
+    }
+
+    /// Drop records older than the window, keeping one at or before its start; the
+    /// new oldest record gets a full state.
+    fn prune(&mut self) {
+        let cutoff = self.head().t - self.window;
+        while self.records.len() >= 2 && self.records[1].t <= cutoff {
+            let Some(old) = self.records.pop_front() else {
+                break;
+            };
+            let front = &mut self.records[0];
+            if front.full.is_none() {
+                if let Some(mut s) = old.full {
+                    s.overlay(&front.robot);
+                    front.full = Some(s);
+                }
+            }
+        }
+        let t0 = self.records[0].t;
+        while self.controls.len() >= 2 && self.controls[1].0 <= t0 {
+            self.controls.pop_front();
+        }
+    }
+}
+
+/// Record the live filter's state into `rec` (full state only if it changed).
+fn snapshot(ekf: &Ekf, rec: &mut Record, changed: bool) {
+    rec.robot.capture(ekf.state());
+    if changed {
+        match &mut rec.full {
+            Some(s) => s.assign_from(ekf.state()),
+            None => rec.full = Some(ekf.state().clone()),
+        }
+    } else {
+        rec.full = None;
+    }
+}
+
+/// Call `f(dt, twist)` for each constant-control piece of `[ta, tb]`.
+fn for_each_segment(
+    controls: &VecDeque<(Time, Twist)>,
+    ta: Time,
+    tb: Time,
+    mut f: impl FnMut(f64, &Twist),
+) {
+    let start = controls.partition_point(|c| c.0 <= ta);
+    let mut tw = if start > 0 {
+        controls[start - 1].1
+    } else {
+        Twist::default()
+    };
+    let mut cur = ta;
+    for c in controls.range(start..) {
+        if c.0 >= tb {
+            break;
+        }
+        f(c.0 - cur, &tw);
+        cur = c.0;
+        tw = c.1;
+    }
+    f(tb - cur, &tw);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix3;
+
+    fn world() -> World {
+        World {
+            width: 3.0,
+            height: 3.0,
+            obstacles: vec![],
+            tags: vec![],
+        }
+    }
+
+    fn meas(id: u32, x: f64, y: f64) -> TagMeasurement {
+        TagMeasurement {
+            id,
+            rel: Pose2::new(x, y, 0.0),
+            cov: Matrix3::from_diagonal_element(1e-4),
+        }
+    }
+
+    fn est(mode: DelayMode) -> Estimator {
+        let params = EkfParams {
+            delay_mode: mode,
+            ..EkfParams::default()
+        };
+        Estimator::new(&params, &world(), 0.0, Pose2::identity()).unwrap()
+    }
+
+    #[test]
+    fn advance_integrates_piecewise_controls() {
+        let mut e = est(DelayMode::Replay);
+        e.set_control(0.0, Twist::new(0.2, 0.0, 0.0)).unwrap();
+        e.set_control(1.0, Twist::new(0.0, 0.1, 0.0)).unwrap();
+        e.advance_to(2.0).unwrap();
+        let p = e.latest().pose;
+        assert!((p.x - 0.2).abs() < 1e-12 && (p.y - 0.1).abs() < 1e-12);
+        // Mid-way query and extrapolation.
+        let mid = e.pose_at(1.0).unwrap().pose;
+        assert!((mid.x - 0.2).abs() < 1e-12 && mid.y.abs() < 1e-12);
+        let ahead = e.pose_at(3.0).unwrap().pose;
+        assert!((ahead.y - 0.2).abs() < 1e-12);
+        // Advancing backwards is a no-op; non-finite time is an error.
+        e.advance_to(1.0).unwrap();
+        assert_eq!(e.now(), 2.0);
+        assert!(e.advance_to(f64::NAN).is_err());
+        assert!(e
+            .set_control(2.0, Twist::new(f64::INFINITY, 0.0, 0.0))
+            .is_err());
+    }
+
+    #[test]
+    fn window_rejects_too_old_and_too_new() {
+        let mut e = est(DelayMode::Replay);
+        for k in 1..=100 {
+            e.advance_to(k as f64 * 0.02).unwrap();
+        }
+        let old = e
+            .add_measurement(Stamped::new(0.2, meas(1, 1.0, 0.0)))
+            .unwrap();
+        assert!(matches!(
+            old,
+            UpdateOutcome::Rejected {
+                reason: RejectReason::TooOld { .. }
+            }
+        ));
+        let new = e
+            .add_measurement(Stamped::new(3.0, meas(1, 1.0, 0.0)))
+            .unwrap();
+        assert!(matches!(
+            new,
+            UpdateOutcome::Rejected {
+                reason: RejectReason::TooNew { .. }
+            }
+        ));
+        let nan = e
+            .add_measurement(Stamped::new(f64::NAN, meas(1, 1.0, 0.0)))
+            .unwrap();
+        assert!(matches!(
+            nan,
+            UpdateOutcome::Rejected {
+                reason: RejectReason::NonFinite
+            }
+        ));
+        let c = *e.counters();
+        assert_eq!((c.too_old, c.too_new, c.rejected_nan), (1, 1, 1));
+        assert!(e.pose_at(0.1).is_none());
+        assert!(e.pose_at(0.6).is_some());
+        // The window is bounded: about 1.5 s at 50 Hz.
+        assert!(e.records.len() <= 77, "{}", e.records.len());
+        assert!(e.records[0].full.is_some());
+    }
+
+    #[test]
+    fn late_measurement_matches_on_time_bitwise() {
+        let run = |late: bool| {
+            let mut e = est(DelayMode::Replay);
+            e.set_control(0.0, Twist::new(0.2, 0.05, 0.3)).unwrap();
+            let mut pending = Vec::new();
+            for k in 1..=60 {
+                let t = k as f64 * 0.02;
+                if k % 5 == 0 {
+                    let m = Stamped::new(t - 0.01, meas(1 + k % 2, 1.0, 0.2));
+                    if late {
+                        pending.push(m);
+                    } else {
+                        e.add_measurement(m).unwrap();
+                    }
+                }
+                e.advance_to(t).unwrap();
+                if k == 40 {
+                    e.set_control(t, Twist::new(-0.1, 0.0, -0.5)).unwrap();
+                }
+            }
+            for m in pending.into_iter().rev() {
+                e.add_measurement(m).unwrap();
+            }
+            (
+                e.ekf().mean().to_vec(),
+                e.ekf().covariance().clone(),
+                e.counters().applied,
+            )
+        };
+        let (a, b) = (run(false), run(true));
+        assert_eq!(a.0, b.0);
+        assert_eq!(a.1, b.1);
+        assert_eq!(a.2, b.2);
+    }
+
+    #[test]
+    fn lagged_forward_runs_behind_and_extrapolates_with_last_twist() {
+        let mut e = est(DelayMode::LaggedForward);
+        e.set_control(0.0, Twist::new(0.1, 0.0, 0.0)).unwrap();
+        e.advance_to(2.0).unwrap();
+        assert!((e.filter_time() - 1.1).abs() < 1e-12);
+        // Filter at 1.1 s has x = 0.11; forward-predicted 0.9 s at 0.1 m/s.
+        assert!((e.latest().pose.x - 0.2).abs() < 1e-12);
+        let o = e
+            .add_measurement(Stamped::new(1.5, meas(1, 1.0, 0.0)))
+            .unwrap();
+        assert_eq!(o, UpdateOutcome::Initialized);
+        assert!((e.ekf().landmark(1).unwrap().pose.x - 1.11).abs() < 1e-12);
+    }
+
+    #[test]
+    fn none_mode_applies_on_arrival() {
+        let mut e = est(DelayMode::None);
+        e.set_control(0.0, Twist::new(0.1, 0.0, 0.0)).unwrap();
+        e.advance_to(2.0).unwrap();
+        e.add_measurement(Stamped::new(1.0, meas(1, 1.0, 0.0)))
+            .unwrap();
+        assert!((e.ekf().landmark(1).unwrap().pose.x - 1.2).abs() < 1e-12);
+        assert_eq!(e.counters().rollbacks, 0);
+    }
+
+    #[test]
+    fn late_control_rolls_back_in_replay() {
+        let mut e = est(DelayMode::Replay);
+        e.advance_to(1.0).unwrap();
+        e.set_control(0.5, Twist::new(0.2, 0.0, 0.0)).unwrap();
+        assert!((e.latest().pose.x - 0.1).abs() < 1e-12);
+        assert_eq!(e.counters().rollbacks, 1);
+    }
+}

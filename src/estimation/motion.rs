@@ -1,0 +1,168 @@
+//! Motion model of the mecanum base: the exact SE(2) exponential of a constant body
+//! twist over dt, its Jacobian, and the process noise that grows with the motion.
+
+use super::config::ProcessNoise;
+use crate::geometry::Pose2;
+use crate::msg::Twist;
+use nalgebra::Matrix3;
+
+/// Below this |wz * dt| (rad) the exponential uses its Taylor series: the closed form
+/// divides by the angle, and the series' first dropped term (angle⁴ / 120) is below
+/// 1e-26 here, far under f64 resolution.
+const SMALL_ANGLE: f64 = 1e-6;
+
+/// The body-frame displacement (dx, dy, dyaw) after driving the constant twist `tw`
+/// for `dt` seconds: the SE(2) exponential of `tw * dt` (exact for a constant twist,
+/// unlike the Euler step `v * dt`, which cuts corners when turning).
+pub fn displacement(tw: &Twist, dt: f64) -> Pose2 {
+    let th = tw.wz * dt;
+    let (a, b) = if th.abs() < SMALL_ANGLE {
+        // sin(th)/th and (1 - cos(th))/th.
+        (1.0 - th * th / 6.0, th / 2.0 - th * th * th / 24.0)
+    } else {
+        (th.sin() / th, (1.0 - th.cos()) / th)
+    };
+    let ux = tw.vx * dt;
+    let uy = tw.vy * dt;
+    Pose2 {
+        x: a * ux - b * uy,
+        y: b * ux + a * uy,
+        // Not wrapped: the caller composes it and wraps the result.
+        yaw: th,
+    }
+}
+
+/// Result of one motion step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MotionStep {
+    /// The new robot pose in `map` (yaw wrapped).
+    pub pose: Pose2,
+    /// Jacobian of the new pose with respect to the old one.
+    pub f: Matrix3<f64>,
+    /// Process noise covariance added over the step, in `map`.
+    pub q: Matrix3<f64>,
+}
+
+/// One exact motion step from `pose` under the constant twist `tw` for `dt` seconds.
+/// The noise is white in the body-frame displacement: its variance grows with the
+/// distance driven and the angle turned in the step (so splitting a step in two adds
+/// the same noise), plus the standstill floor.
+pub fn step(pose: &Pose2, tw: &Twist, dt: f64, noise: &ProcessNoise) -> MotionStep {
+    let d = displacement(tw, dt);
+    let (s, c) = pose.yaw.sin_cos();
+    let new = Pose2::new(
+        pose.x + c * d.x - s * d.y,
+        pose.y + s * d.x + c * d.y,
+        pose.yaw + d.yaw,
+    );
+    let f = Matrix3::new(
+        1.0,
+        0.0,
+        -s * d.x - c * d.y,
+        0.0,
+        1.0,
+        c * d.x - s * d.y,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let q = process_noise(pose.yaw, tw, dt, noise);
+    MotionStep { pose: new, f, q }
+}
+
+/// The process noise of one step in `map`: the body-frame displacement variances
+/// rotated by the heading at the start of the step.
+pub fn process_noise(yaw: f64, tw: &Twist, dt: f64, noise: &ProcessNoise) -> Matrix3<f64> {
+    let dist = tw.vx.hypot(tw.vy) * dt;
+    let turn = (tw.wz * dt).abs();
+    let lin = noise.lin_per_m * dist + noise.lin_per_rad * turn;
+    let qx = lin + noise.floor[0] * dt;
+    let qy = lin + noise.floor[1] * dt;
+    let qyaw = noise.yaw_per_m * dist + noise.yaw_per_rad * turn + noise.floor[2] * dt;
+    let (s, c) = yaw.sin_cos();
+    // R diag(qx, qy) R^T for the position block; yaw is uncorrelated in the body frame.
+    let xx = c * c * qx + s * s * qy;
+    let yy = s * s * qx + c * c * qy;
+    let xy = c * s * (qx - qy);
+    Matrix3::new(xx, xy, 0.0, xy, yy, 0.0, 0.0, 0.0, qyaw)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimation::EkfParams;
+
+    /// Fine Euler integration error bound for the comparison, m.
+    const EULER_TOL: f64 = 1e-6;
+
+    #[test]
+    fn exponential_matches_fine_integration() {
+        for tw in [
+            Twist::new(0.3, 0.0, 0.0),
+            Twist::new(0.2, -0.1, 0.8),
+            Twist::new(0.0, 0.25, -1.5),
+            Twist::new(0.1, 0.1, 1e-9),
+        ] {
+            let dt = 0.7;
+            let d = displacement(&tw, dt);
+            let steps = 200_000;
+            let h = dt / steps as f64;
+            let mut p = Pose2::identity();
+            for _ in 0..steps {
+                // Midpoint rule: second order.
+                let th = p.yaw + 0.5 * tw.wz * h;
+                let (s, c) = th.sin_cos();
+                p = Pose2 {
+                    x: p.x + (c * tw.vx - s * tw.vy) * h,
+                    y: p.y + (s * tw.vx + c * tw.vy) * h,
+                    yaw: p.yaw + tw.wz * h,
+                };
+            }
+            assert!((p.x - d.x).abs() < EULER_TOL, "{tw:?}: {p:?} vs {d:?}");
+            assert!((p.y - d.y).abs() < EULER_TOL, "{tw:?}: {p:?} vs {d:?}");
+            assert!((p.yaw - d.yaw).abs() < EULER_TOL);
+        }
+    }
+
+    #[test]
+    fn series_and_closed_form_agree_at_the_switch() {
+        let tw = Twist::new(0.4, -0.2, 1.0);
+        let a = displacement(&tw, SMALL_ANGLE * 0.999);
+        let b = displacement(&tw, SMALL_ANGLE * 1.001);
+        assert!((a.x / (SMALL_ANGLE * 0.999) - b.x / (SMALL_ANGLE * 1.001)).abs() < 1e-9);
+        assert!((a.y / (SMALL_ANGLE * 0.999) - b.y / (SMALL_ANGLE * 1.001)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences() {
+        let noise = EkfParams::default().noise;
+        let pose = Pose2::new(0.4, -1.2, 2.0);
+        let tw = Twist::new(0.3, 0.1, -0.9);
+        let st = step(&pose, &tw, 0.3, &noise);
+        let eps = 1e-6;
+        for k in 0..3 {
+            let mut v = pose.to_vector();
+            v[k] += eps;
+            let hi = step(&Pose2::from_vector(&v), &tw, 0.3, &noise).pose;
+            v[k] -= 2.0 * eps;
+            let lo = step(&Pose2::from_vector(&v), &tw, 0.3, &noise).pose;
+            let col = (hi.to_vector() - lo.to_vector()) / (2.0 * eps);
+            for r in 0..3 {
+                assert!((col[r] - st.f[(r, k)]).abs() < 1e-6, "F[{r},{k}]");
+            }
+        }
+    }
+
+    #[test]
+    fn noise_grows_with_motion_and_splits_additively() {
+        let noise = EkfParams::default().noise;
+        let still = process_noise(0.3, &Twist::default(), 0.1, &noise);
+        let moving = process_noise(0.3, &Twist::new(0.3, 0.0, 0.0), 0.1, &noise);
+        let turning = process_noise(0.3, &Twist::new(0.0, 0.0, 1.0), 0.1, &noise);
+        assert!(moving[(0, 0)] > still[(0, 0)] && turning[(2, 2)] > still[(2, 2)]);
+        let whole = process_noise(0.3, &Twist::new(0.3, 0.1, 0.5), 0.2, &noise);
+        let half = process_noise(0.3, &Twist::new(0.3, 0.1, 0.5), 0.1, &noise);
+        assert!((whole - half * 2.0).norm() < 1e-15);
+        assert!(whole.symmetric_eigenvalues().iter().all(|e| *e > 0.0));
+    }
+}
