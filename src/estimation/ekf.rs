@@ -135,9 +135,10 @@ impl State {
         self.x[..POSE_DIM].copy_from_slice(&snap.x);
         let data = self.p.as_mut_slice();
         data[..POSE_DIM * n].copy_from_slice(&snap.cols);
+        // The snapshot holds P[:, 0..3]; mirror it into P[0..3, :].
         for j in POSE_DIM..n {
             for a in 0..POSE_DIM {
-                data[a * n + j] = data[j * n + a];
+                data[j * n + a] = data[a * n + j];
             }
         }
     }

@@ -298,6 +298,10 @@ impl Estimator {
             return Ok(vec![o; ms.len()]);
         }
         let mut out = Vec::with_capacity(ms.len());
+        if ms.is_empty() {
+            // An empty frame carries no information: nothing to insert or replay.
+            return Ok(out);
+        }
         if t >= head {
             for m in ms {
                 let o = self.append(t, Event::Measurement(*m))?;
