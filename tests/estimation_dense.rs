@@ -1,0 +1,179 @@
+//! The sparse EKF against the dense reference (full matrices, textbook equations) on
+//! random sequences of predicts, initialisations, updates and gated measurements:
+//! identical means and covariances to 1e-9.
+
+mod estimation_support;
+
+use estimation_support::{gauss, uniform, DenseEkf, DenseOutcome};
+use nalgebra::{Matrix3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use roomba::estimation::{Ekf, EkfParams, LandmarkMode, UpdateOutcome};
+use roomba::geometry::{wrap_angle, Pose2};
+use roomba::msg::{TagMeasurement, Twist};
+use roomba::world::{TagPlacement, World};
+
+/// Agreement required between the two implementations: they compute the same
+/// equations in a different order, so they differ by accumulated rounding only.
+const TOL: f64 = 1e-9;
+
+fn empty_world() -> World {
+    World {
+        width: 5.0,
+        height: 5.0,
+        obstacles: vec![],
+        tags: vec![],
+    }
+}
+
+fn assert_same(ekf: &Ekf, dense: &DenseEkf, step: usize) {
+    assert_eq!(ekf.landmark_ids(), dense.ids.as_slice(), "step {step}");
+    let n = ekf.dim();
+    assert_eq!(n, dense.x.len());
+    for i in 0..n {
+        let d = ekf.mean()[i] - dense.x[i];
+        let d = if i % 3 == 2 { wrap_angle(d) } else { d };
+        assert!(d.abs() < TOL, "step {step}: x[{i}] {} vs {}", ekf.mean()[i], dense.x[i]);
+    }
+    let p = ekf.covariance();
+    for j in 0..n {
+        for i in 0..n {
+            let d = (p[(i, j)] - dense.p[(i, j)]).abs();
+            assert!(d < TOL, "step {step}: P[{i},{j}] {} vs {}", p[(i, j)], dense.p[(i, j)]);
+        }
+    }
+}
+
+/// A measurement of slot `id` consistent with the current estimate (plus noise), or a
+/// wild one that the gate must refuse, or a first sighting.
+fn random_measurement(rng: &mut ChaCha8Rng, dense: &DenseEkf, id: u32) -> TagMeasurement {
+    let sd = uniform(rng, 0.005, 0.05);
+    let var = sd * sd;
+    let mut cov = Matrix3::from_diagonal(&Vector3::new(
+        var,
+        var * uniform(rng, 0.5, 2.0),
+        var * uniform(rng, 1.0, 10.0),
+    ));
+    let off = 0.3 * var;
+    cov[(0, 1)] = off;
+    cov[(1, 0)] = off;
+    let rel = match dense.ids.iter().position(|&i| i == id) {
+        Some(slot) => {
+            let o = 3 * (slot + 1);
+            let robot = Pose2::new(dense.x[0], dense.x[1], dense.x[2]);
+            let tag = Pose2::new(dense.x[o], dense.x[o + 1], dense.x[o + 2]);
+            let r = robot.between(&tag);
+            let wild = rng.gen_bool(0.1);
+            let k = if wild { 30.0 } else { 1.0 };
+            Pose2::new(
+                r.x + k * sd * gauss(rng),
+                r.y + k * sd * gauss(rng),
+                r.yaw + k * sd * gauss(rng),
+            )
+        }
+        None => Pose2::new(
+            uniform(rng, 0.3, 2.5),
+            uniform(rng, -1.5, 1.5),
+            uniform(rng, -3.1, 3.1),
+        ),
+    };
+    TagMeasurement { id, rel, cov }
+}
+
+fn run_sequence(seed: u64, max_tags: u32, steps: usize) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let params = EkfParams::default();
+    let start = Pose2::new(uniform(&mut rng, -1.0, 1.0), uniform(&mut rng, -1.0, 1.0), 2.9);
+    let mut ekf = Ekf::new(&params, &empty_world(), start).unwrap();
+    let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
+    let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    let (mut applied, mut gated) = (0, 0);
+    for step in 0..steps {
+        if rng.gen_bool(0.5) {
+            let tw = Twist::new(
+                uniform(&mut rng, -0.4, 0.4),
+                uniform(&mut rng, -0.4, 0.4),
+                uniform(&mut rng, -2.0, 2.0),
+            );
+            let dt = uniform(&mut rng, 0.0, 0.3);
+            ekf.predict(dt, &tw).unwrap();
+            dense.predict(dt, &tw);
+        } else {
+            let id = rng.gen_range(0..max_tags);
+            let m = random_measurement(&mut rng, &dense, id);
+            let a = ekf.update(&m);
+            let b = dense.update(&m);
+            match (a, b) {
+                (UpdateOutcome::Applied { nis }, DenseOutcome::Applied(d2)) => {
+                    assert!((nis - d2).abs() < 1e-6 * d2.max(1.0), "step {step}");
+                    applied += 1;
+                }
+                (UpdateOutcome::Gated { d2 }, DenseOutcome::Gated(e2)) => {
+                    assert!((d2 - e2).abs() < 1e-6 * e2, "step {step}");
+                    gated += 1;
+                }
+                (UpdateOutcome::Initialized, DenseOutcome::Initialized) => {}
+                (a, b) => panic!("step {step}: sparse {a:?}, dense {b:?}"),
+            }
+        }
+        assert_same(&ekf, &dense, step);
+    }
+    assert!(applied > steps / 10, "too few updates exercised: {applied}");
+    assert!(gated > 0, "the gate was never exercised");
+}
+
+#[test]
+fn sparse_equals_dense_on_random_sequences() {
+    for seed in 0..6 {
+        run_sequence(seed, 12, 400);
+    }
+}
+
+#[test]
+fn sparse_equals_dense_with_many_landmarks() {
+    run_sequence(99, 40, 500);
+}
+
+#[test]
+fn localization_prior_equals_dense() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let params = EkfParams {
+        landmarks: LandmarkMode::Localization,
+        ..EkfParams::default()
+    };
+    let tags: Vec<TagPlacement> = (0..6)
+        .map(|i| TagPlacement {
+            id: 10 + i,
+            pose: Pose2::new(i as f64 * 0.4, 2.0 - i as f64 * 0.3, 0.5 * i as f64),
+            size: 0.16,
+            height: 0.1,
+        })
+        .collect();
+    let world = World {
+        tags: tags.clone(),
+        ..empty_world()
+    };
+    let start = Pose2::new(1.0, 0.5, 0.3);
+    let mut ekf = Ekf::new(&params, &world, start).unwrap();
+    let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
+    let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    let prior = Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
+    for t in &tags {
+        dense.add_prior(t.id, t.pose, prior);
+    }
+    assert_same(&ekf, &dense, 0);
+    for step in 0..300 {
+        if step % 2 == 0 {
+            let tw = Twist::new(0.2, uniform(&mut rng, -0.1, 0.1), uniform(&mut rng, -1.0, 1.0));
+            ekf.predict(0.05, &tw).unwrap();
+            dense.predict(0.05, &tw);
+        } else {
+            let id = 10 + rng.gen_range(0..6);
+            let m = random_measurement(&mut rng, &dense, id);
+            let a = ekf.update(&m);
+            let b = dense.update(&m);
+            assert_eq!(a.changed_state(), matches!(b, DenseOutcome::Applied(_)), "step {step}");
+        }
+        assert_same(&ekf, &dense, step);
+    }
+}

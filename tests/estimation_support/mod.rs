@@ -1,0 +1,466 @@
+//! Shared by the estimation tests and the EKF bench: a dense reference EKF (full
+//! matrices, the textbook equations, O(n³)), and a synthetic world (tags, scripted
+//! trajectories, noisy truth and tag measurements from a seeded RNG).
+#![allow(dead_code)]
+
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use roomba::estimation::{ProcessNoise, MEASUREMENT_VARIANCE_FLOOR};
+use roomba::geometry::{wrap_angle, Pose2};
+use roomba::msg::{TagMeasurement, Twist};
+
+/// What the dense reference did with a measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DenseOutcome {
+    /// Fused, with its NIS.
+    Applied(f64),
+    /// A new landmark.
+    Initialized,
+    /// Outside the gate.
+    Gated(f64),
+}
+
+/// A dense EKF SLAM written from the textbook: full F, full H, Joseph form.
+#[derive(Debug, Clone)]
+pub struct DenseEkf {
+    /// Mean.
+    pub x: DVector<f64>,
+    /// Covariance.
+    pub p: DMatrix<f64>,
+    /// Landmark ids by slot.
+    pub ids: Vec<u32>,
+    /// Process noise.
+    pub noise: ProcessNoise,
+    /// Chi-square gate.
+    pub gate: f64,
+}
+
+fn rot(yaw: f64) -> Matrix3<f64> {
+    let (s, c) = yaw.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+}
+
+impl DenseEkf {
+    /// Robot at `start` with covariance `p0`, no landmarks.
+    pub fn new(start: Pose2, p0: Matrix3<f64>, noise: ProcessNoise, gate: f64) -> Self {
+        let mut p = DMatrix::zeros(3, 3);
+        p.copy_from(&p0);
+        DenseEkf {
+            x: DVector::from_vec(vec![start.x, start.y, start.yaw]),
+            p,
+            ids: Vec::new(),
+            noise,
+            gate,
+        }
+    }
+
+    /// Add a landmark with a prior (localization with covariance).
+    pub fn add_prior(&mut self, id: u32, pose: Pose2, cov: Matrix3<f64>) {
+        let n = self.x.len();
+        self.x = self.x.clone().insert_rows(n, 3, 0.0);
+        self.x[n] = pose.x;
+        self.x[n + 1] = pose.y;
+        self.x[n + 2] = pose.yaw;
+        let mut p = DMatrix::zeros(n + 3, n + 3);
+        p.view_mut((0, 0), (n, n)).copy_from(&self.p);
+        p.view_mut((n, n), (3, 3)).copy_from(&cov);
+        self.p = p;
+        self.ids.push(id);
+    }
+
+    /// Predict with the exponential map, dense F (n x n) and G Q Gᵀ.
+    pub fn predict(&mut self, dt: f64, tw: &Twist) {
+        let n = self.x.len();
+        let yaw = self.x[2];
+        let th = tw.wz * dt;
+        // Exact integration of a constant body twist.
+        let (bx, by) = if th.abs() < 1e-9 {
+            (tw.vx * dt, tw.vy * dt)
+        } else {
+            let (vx, vy, w) = (tw.vx, tw.vy, tw.wz);
+            (
+                (vx * th.sin() - vy * (1.0 - th.cos())) / w,
+                (vx * (1.0 - th.cos()) + vy * th.sin()) / w,
+            )
+        };
+        let r = rot(yaw);
+        let d = r * Vector3::new(bx, by, th);
+        let mut f = DMatrix::<f64>::identity(n, n);
+        f[(0, 2)] = -d[1];
+        f[(1, 2)] = d[0];
+        let dist = (tw.vx * tw.vx + tw.vy * tw.vy).sqrt() * dt;
+        let turn = th.abs();
+        let nz = &self.noise;
+        let lin = nz.lin_per_m * dist + nz.lin_per_rad * turn;
+        let qb = Matrix3::from_diagonal(&Vector3::new(
+            lin + nz.floor[0] * dt,
+            lin + nz.floor[1] * dt,
+            nz.yaw_per_m * dist + nz.yaw_per_rad * turn + nz.floor[2] * dt,
+        ));
+        let q3 = r * qb * r.transpose();
+        let mut g = DMatrix::<f64>::zeros(n, 3);
+        g.view_mut((0, 0), (3, 3)).fill_with_identity();
+        let mut q = DMatrix::zeros(3, 3);
+        q.copy_from(&q3);
+        self.p = &f * &self.p * f.transpose() + &g * q * g.transpose();
+        self.x[0] += d[0];
+        self.x[1] += d[1];
+        self.x[2] = wrap_angle(yaw + th);
+    }
+
+    /// Update (or initialise) with one measurement; R gets the library's floor.
+    pub fn update(&mut self, m: &TagMeasurement) -> DenseOutcome {
+        let rm = (m.cov + m.cov.transpose()) * 0.5
+            + Matrix3::identity() * MEASUREMENT_VARIANCE_FLOOR;
+        let n = self.x.len();
+        let (rx, ry, ryaw) = (self.x[0], self.x[1], self.x[2]);
+        let Some(slot) = self.ids.iter().position(|&i| i == m.id) else {
+            // Initialise: x' = [x; robot ⊕ z], P' = J P Jᵀ + Jz R Jzᵀ.
+            let r = rot(ryaw);
+            let t = r * Vector3::new(m.rel.x, m.rel.y, m.rel.yaw);
+            let mut j = DMatrix::<f64>::zeros(n + 3, n);
+            j.view_mut((0, 0), (n, n)).fill_with_identity();
+            j.view_mut((n, 0), (3, 3)).fill_with_identity();
+            j[(n, 2)] = -t[1];
+            j[(n + 1, 2)] = t[0];
+            let mut jz = DMatrix::<f64>::zeros(n + 3, 3);
+            jz.view_mut((n, 0), (3, 3)).copy_from(&r);
+            let mut rd = DMatrix::zeros(3, 3);
+            rd.copy_from(&rm);
+            self.p = &j * &self.p * j.transpose() + &jz * rd * jz.transpose();
+            self.x = self.x.clone().insert_rows(n, 3, 0.0);
+            self.x[n] = rx + t[0];
+            self.x[n + 1] = ry + t[1];
+            self.x[n + 2] = wrap_angle(ryaw + m.rel.yaw);
+            self.ids.push(m.id);
+            return DenseOutcome::Initialized;
+        };
+        let o = 3 * (slot + 1);
+        let (lx, ly, lyaw) = (self.x[o], self.x[o + 1], self.x[o + 2]);
+        let rt = rot(ryaw).transpose();
+        let e = rt * Vector3::new(lx - rx, ly - ry, 0.0);
+        let h = Vector3::new(e[0], e[1], wrap_angle(lyaw - ryaw));
+        let mut hm = DMatrix::<f64>::zeros(3, n);
+        let (s, c) = ryaw.sin_cos();
+        hm.view_mut((0, 0), (3, 3)).copy_from(&Matrix3::new(
+            -c, -s, e[1], s, -c, -e[0], 0.0, 0.0, -1.0,
+        ));
+        hm.view_mut((0, o), (3, 3)).copy_from(&rt);
+        let y = Vector3::new(
+            m.rel.x - h[0],
+            m.rel.y - h[1],
+            wrap_angle(m.rel.yaw - h[2]),
+        );
+        let mut rd = DMatrix::zeros(3, 3);
+        rd.copy_from(&rm);
+        let s_mat = &hm * &self.p * hm.transpose() + &rd;
+        let s_inv = s_mat.clone().try_inverse().expect("S invertible");
+        let yd = DVector::from_column_slice(y.as_slice());
+        let d2 = (yd.transpose() * &s_inv * &yd)[(0, 0)];
+        if d2 > self.gate {
+            return DenseOutcome::Gated(d2);
+        }
+        let k = &self.p * hm.transpose() * &s_inv;
+        self.x += &k * &yd;
+        for i in (2..self.x.len()).step_by(3) {
+            self.x[i] = wrap_angle(self.x[i]);
+        }
+        let a = DMatrix::<f64>::identity(n, n) - &k * &hm;
+        self.p = &a * &self.p * a.transpose() + &k * rd * k.transpose();
+        DenseOutcome::Applied(d2)
+    }
+}
+
+/// Tags on the walls of a `w` x `h` room (facing in), `per_wall` per wall, ids from 0.
+pub fn wall_tags(w: f64, h: f64, per_wall: usize) -> Vec<(u32, Pose2)> {
+    let mut out = Vec::new();
+    let mut id = 0;
+    for k in 0..per_wall {
+        let f = (k as f64 + 0.5) / per_wall as f64;
+        for pose in [
+            Pose2::new(f * w, 0.0, std::f64::consts::FRAC_PI_2),
+            Pose2::new(w, f * h, std::f64::consts::PI),
+            Pose2::new((1.0 - f) * w, h, -std::f64::consts::FRAC_PI_2),
+            Pose2::new(0.0, (1.0 - f) * h, 0.0),
+        ] {
+            out.push((id, pose));
+            id += 1;
+        }
+    }
+    out
+}
+
+/// Camera half field of view, rad (a typical USB webcam: about 70 degrees total).
+pub const HALF_FOV: f64 = 0.6;
+/// Farthest a tag is detected, m.
+pub const MAX_RANGE: f64 = 2.5;
+/// Largest angle between the tag normal and the line to the camera, rad.
+pub const MAX_VIEW_ANGLE: f64 = 1.2;
+
+/// True when the camera at `robot` (looking along +x) sees `tag`.
+pub fn visible(robot: &Pose2, tag: &Pose2) -> bool {
+    let rel = robot.between(tag);
+    let range = rel.x.hypot(rel.y);
+    let bearing = rel.y.atan2(rel.x);
+    let to_robot = (robot.y - tag.y).atan2(robot.x - tag.x);
+    rel.x > 0.1
+        && range < MAX_RANGE
+        && bearing.abs() < HALF_FOV
+        && wrap_angle(to_robot - tag.yaw).abs() < MAX_VIEW_ANGLE
+}
+
+/// Measurement covariance growing with range: sigma 1 cm + 1 cm/m, yaw 0.03 rad + 0.02 rad/m.
+pub fn meas_cov(range: f64, scale: f64) -> Matrix3<f64> {
+    let sxy = (0.01 + 0.01 * range) * scale;
+    let syaw = (0.03 + 0.02 * range) * scale;
+    Matrix3::from_diagonal(&Vector3::new(sxy * sxy, sxy * sxy, syaw * syaw))
+}
+
+/// A standard normal sample.
+pub fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+/// A measurement of `tag` from the true `robot`, noise drawn from `meas_cov(range, 1)`;
+/// the reported covariance is `meas_cov(range, told_scale)`.
+pub fn measure(
+    rng: &mut ChaCha8Rng,
+    robot: &Pose2,
+    id: u32,
+    tag: &Pose2,
+    told_scale: f64,
+) -> TagMeasurement {
+    let rel = robot.between(tag);
+    let range = rel.x.hypot(rel.y);
+    let c = meas_cov(range, 1.0);
+    let noisy = Pose2::new(
+        rel.x + c[(0, 0)].sqrt() * gauss(rng),
+        rel.y + c[(1, 1)].sqrt() * gauss(rng),
+        rel.yaw + c[(2, 2)].sqrt() * gauss(rng),
+    );
+    TagMeasurement {
+        id,
+        rel: noisy,
+        cov: meas_cov(range, told_scale),
+    }
+}
+
+/// One step of the true robot: the commanded displacement plus body-frame noise
+/// drawn from the process model scaled by `scale` (the filter's own model at 1).
+pub fn truth_step(
+    rng: &mut ChaCha8Rng,
+    pose: &Pose2,
+    tw: &Twist,
+    dt: f64,
+    noise: &ProcessNoise,
+    scale: f64,
+) -> Pose2 {
+    let d = roomba::estimation::motion::displacement(tw, dt);
+    let dist = tw.vx.hypot(tw.vy) * dt;
+    let turn = (tw.wz * dt).abs();
+    let lin = noise.lin_per_m * dist + noise.lin_per_rad * turn;
+    let qx = lin + noise.floor[0] * dt;
+    let qy = lin + noise.floor[1] * dt;
+    let qyaw = noise.yaw_per_m * dist + noise.yaw_per_rad * turn + noise.floor[2] * dt;
+    let w = Pose2 {
+        x: d.x + (qx * scale).sqrt() * gauss(rng),
+        y: d.y + (qy * scale).sqrt() * gauss(rng),
+        yaw: d.yaw + (qyaw * scale).sqrt() * gauss(rng),
+    };
+    pose.compose(&w)
+}
+
+/// A scripted drive in a 2.5 m room from (0.5, 0.5, 0): straights, strafes,
+/// rotations and an arc, as (duration s, twist).
+pub fn script() -> Vec<(f64, Twist)> {
+    let q = std::f64::consts::FRAC_PI_2;
+    vec![
+        (1.0, Twist::new(0.0, 0.0, 0.0)),
+        (7.0, Twist::new(0.2, 0.0, 0.0)),
+        (q / 0.8, Twist::new(0.0, 0.0, 0.8)),
+        (6.0, Twist::new(0.2, 0.0, 0.0)),
+        (5.0, Twist::new(0.0, 0.2, 0.0)),
+        (2.0 * q / 0.8, Twist::new(0.0, 0.0, -0.8)),
+        (3.0, Twist::new(0.0, -0.25, 0.0)),
+        (4.0, Twist::new(0.2, 0.0, 0.0)),
+        (q / 0.8, Twist::new(0.0, 0.0, 0.8)),
+        (4.0, Twist::new(0.15, 0.05, 0.2)),
+        (3.0, Twist::new(0.0, 0.0, -0.6)),
+        (1.0, Twist::new(0.0, 0.0, 0.0)),
+    ]
+}
+
+/// The commanded twist at time `t` of a script (zero after its end).
+pub fn command_at(script: &[(f64, Twist)], t: f64) -> Twist {
+    let mut start = 0.0;
+    for (dur, tw) in script {
+        if t < start + dur {
+            return *tw;
+        }
+        start += dur;
+    }
+    Twist::default()
+}
+
+/// Total duration of a script, s.
+pub fn duration(script: &[(f64, Twist)]) -> f64 {
+    script.iter().map(|(d, _)| d).sum()
+}
+
+/// A uniform sample in [lo, hi).
+pub fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+    rng.gen_range(lo..hi)
+}
+
+/// Control and estimator period of the scenario runs, s (the pipeline's 50 Hz).
+pub const TICK: f64 = 0.02;
+/// Camera frames every this many ticks (10 Hz).
+pub const FRAME_TICKS: usize = 5;
+
+/// One camera frame: the tick it was captured at and what it saw.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    /// Capture tick.
+    pub tick: usize,
+    /// Measurements of the visible tags.
+    pub tags: Vec<TagMeasurement>,
+}
+
+/// A simulated run: the truth at every tick, the commands, the camera frames.
+#[derive(Debug, Clone)]
+pub struct Run {
+    /// True pose at each tick.
+    pub truth: Vec<Pose2>,
+    /// Command in force from each tick to the next.
+    pub commands: Vec<Twist>,
+    /// Frames in capture order.
+    pub frames: Vec<Frame>,
+}
+
+/// Simulate `script` from `start` among `tags`: truth noise from `noise` x
+/// `proc_scale`, measurement noise from `meas_cov(range, 1)`, reported covariance
+/// `meas_cov(range, told_scale)`.
+pub fn simulate(
+    seed: u64,
+    start: Pose2,
+    tags: &[(u32, Pose2)],
+    noise: &ProcessNoise,
+    proc_scale: f64,
+    told_scale: f64,
+) -> Run {
+    use rand::SeedableRng;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let sc = script();
+    let ticks = (duration(&sc) / TICK).round() as usize;
+    let mut truth = Vec::with_capacity(ticks + 1);
+    let mut commands = Vec::with_capacity(ticks + 1);
+    let mut frames = Vec::new();
+    let mut pose = start;
+    for k in 0..=ticks {
+        let t = k as f64 * TICK;
+        truth.push(pose);
+        if k % FRAME_TICKS == 0 {
+            let seen = tags
+                .iter()
+                .filter(|(_, tag)| visible(&pose, tag))
+                .map(|(id, tag)| measure(&mut rng, &pose, *id, tag, told_scale))
+                .collect();
+            frames.push(Frame { tick: k, tags: seen });
+        }
+        let tw = command_at(&sc, t);
+        commands.push(tw);
+        pose = truth_step(&mut rng, &pose, &tw, TICK, noise, proc_scale);
+    }
+    Run {
+        truth,
+        commands,
+        frames,
+    }
+}
+
+/// How frames reach the estimator.
+#[derive(Debug, Clone, Copy)]
+pub enum Delivery {
+    /// Every frame arrives `n` ticks after capture.
+    Fixed(usize),
+    /// Each frame arrives after its own random delay of up to `n` ticks (seeded),
+    /// so arrivals are out of order.
+    Jittered(usize, u64),
+}
+
+/// Drive an estimator through `run`: at each tick advance, deliver the frames that
+/// arrived, set the command; returns the estimate after each tick and the estimator
+/// (with every frame delivered by the end) and the NIS of each applied update.
+pub fn drive(
+    run: &Run,
+    params: &roomba::estimation::EkfParams,
+    delivery: Delivery,
+) -> (
+    Vec<roomba::msg::PoseEstimate>,
+    roomba::estimation::Estimator,
+    Vec<(usize, f64)>,
+) {
+    use rand::SeedableRng;
+    use roomba::estimation::{Estimator, UpdateOutcome};
+    use roomba::msg::TagDetections;
+    use roomba::time::Stamped;
+    let world = roomba::world::World {
+        width: 10.0,
+        height: 10.0,
+        obstacles: vec![],
+        tags: vec![],
+    };
+    let mut est = Estimator::new(params, &world, 0.0, run.truth[0]).expect("estimator");
+    let arrival: Vec<usize> = match delivery {
+        Delivery::Fixed(n) => run.frames.iter().map(|f| f.tick + n).collect(),
+        Delivery::Jittered(n, seed) => {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            run.frames
+                .iter()
+                .map(|f| f.tick + rng.gen_range(0..=n))
+                .collect()
+        }
+    };
+    let last = run.truth.len() - 1;
+    let mut order: Vec<usize> = (0..run.frames.len()).collect();
+    order.sort_by_key(|&i| (arrival[i].min(last), i));
+    let mut next = 0;
+    let mut out = Vec::with_capacity(run.truth.len());
+    let mut nis = Vec::new();
+    for k in 0..=last {
+        let t = k as f64 * TICK;
+        est.advance_to(t).expect("advance");
+        while next < order.len() && arrival[order[next]].min(last) <= k {
+            let f = &run.frames[order[next]];
+            let d = Stamped::new(
+                f.tick as f64 * TICK,
+                TagDetections {
+                    frame_seq: order[next] as u64,
+                    tags: f.tags.clone(),
+                },
+            );
+            for o in est.add_detections(&d).expect("detections") {
+                if let UpdateOutcome::Applied { nis: v } = o {
+                    nis.push((f.tick, v));
+                }
+            }
+            next += 1;
+        }
+        est.set_control(t, run.commands[k]).expect("control");
+        out.push(est.latest());
+    }
+    (out, est, nis)
+}
+
+/// Root-mean-square position and yaw errors of `est` against `truth`.
+pub fn rmse(est: &[roomba::msg::PoseEstimate], truth: &[Pose2]) -> (f64, f64) {
+    let n = est.len() as f64;
+    let (mut p, mut a) = (0.0, 0.0);
+    for (e, t) in est.iter().zip(truth) {
+        p += (e.pose.x - t.x).powi(2) + (e.pose.y - t.y).powi(2);
+        a += wrap_angle(e.pose.yaw - t.yaw).powi(2);
+    }
+    ((p / n).sqrt(), (a / n).sqrt())
+}
