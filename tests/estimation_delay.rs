@@ -48,7 +48,7 @@ fn replay_matches_no_delay_and_beats_lagged_forward() {
     let noise = odometry();
     let mut sum = [(0.0, 0.0); 4];
     for seed in 0..SEEDS {
-        let run = simulate(seed, start(), &tags, &noise, 1.0, 1.0);
+        let run = simulate(seed, start(), [0.0; 3], &tags, &noise, 1.0, 1.0);
         let cases = [
             (DelayMode::Replay, 0),
             (DelayMode::Replay, DELAY_TICKS),
@@ -65,9 +65,18 @@ fn replay_matches_no_delay_and_beats_lagged_forward() {
     }
     let [none_delay, replay, lagged, none] = sum;
     eprintln!("mean position/yaw RMSE: no delay {none_delay:?}, replay {replay:?}, lagged_forward {lagged:?}, none {none:?}");
-    assert!(replay.0 <= 1.1 * none_delay.0, "replay {replay:?} vs no delay {none_delay:?}");
-    assert!(replay.0 <= 0.5 * lagged.0, "replay {replay:?} vs lagged_forward {lagged:?}");
-    assert!(replay.1 <= 0.5 * lagged.1, "yaw: replay {replay:?} vs lagged_forward {lagged:?}");
+    assert!(
+        replay.0 <= 1.1 * none_delay.0,
+        "replay {replay:?} vs no delay {none_delay:?}"
+    );
+    assert!(
+        replay.0 <= 0.5 * lagged.0,
+        "replay {replay:?} vs lagged_forward {lagged:?}"
+    );
+    assert!(
+        replay.1 <= 0.5 * lagged.1,
+        "yaw: replay {replay:?} vs lagged_forward {lagged:?}"
+    );
     assert!(replay.0 < none.0, "replay {replay:?} vs none {none:?}");
 }
 
@@ -88,7 +97,7 @@ fn assert_same_final(a: &roomba::estimation::Estimator, b: &roomba::estimation::
 #[test]
 fn late_delivery_gives_the_on_time_final_state() {
     let tags = wall_tags(2.5, 2.5, 3);
-    let run = simulate(11, start(), &tags, &odometry(), 1.0, 1.0);
+    let run = simulate(11, start(), [0.0; 3], &tags, &odometry(), 1.0, 1.0);
     let p = params(DelayMode::Replay);
     let (_, on_time, _) = drive(&run, &p, Delivery::Fixed(0));
     let (_, late, _) = drive(&run, &p, Delivery::Fixed(DELAY_TICKS));
@@ -102,7 +111,7 @@ fn late_delivery_gives_the_on_time_final_state() {
 #[test]
 fn out_of_order_delivery_gives_the_on_time_final_state() {
     let tags = wall_tags(2.5, 2.5, 3);
-    let run = simulate(12, start(), &tags, &odometry(), 1.0, 1.0);
+    let run = simulate(12, start(), [0.0; 3], &tags, &odometry(), 1.0, 1.0);
     let p = params(DelayMode::Replay);
     let (_, on_time, _) = drive(&run, &p, Delivery::Fixed(0));
     // Up to 1.2 s of random delay per frame: frames overtake each other.
@@ -113,7 +122,7 @@ fn out_of_order_delivery_gives_the_on_time_final_state() {
 #[test]
 fn same_inputs_give_bit_identical_outputs() {
     let tags = wall_tags(2.5, 2.5, 3);
-    let run = simulate(3, start(), &tags, &odometry(), 1.0, 1.0);
+    let run = simulate(3, start(), [0.0; 3], &tags, &odometry(), 1.0, 1.0);
     for mode in [DelayMode::Replay, DelayMode::LaggedForward, DelayMode::None] {
         let (a, ea, _) = drive(&run, &params(mode), Delivery::Fixed(DELAY_TICKS));
         let (b, eb, _) = drive(&run, &params(mode), Delivery::Fixed(DELAY_TICKS));
@@ -126,7 +135,7 @@ fn same_inputs_give_bit_identical_outputs() {
 #[test]
 fn measurements_older_than_the_window_are_counted() {
     let tags = wall_tags(2.5, 2.5, 3);
-    let run = simulate(4, start(), &tags, &odometry(), 1.0, 1.0);
+    let run = simulate(4, start(), [0.0; 3], &tags, &odometry(), 1.0, 1.0);
     // 1.6 s of delay with the default 1.5 s window: every frame that arrives during
     // the run is too old (the harness hands the rest over at the last tick, 0 to
     // 1.6 s late, and those are used).

@@ -33,13 +33,23 @@ fn assert_same(ekf: &Ekf, dense: &DenseEkf, step: usize) {
     for i in 0..n {
         let d = ekf.mean()[i] - dense.x[i];
         let d = if i % 3 == 2 { wrap_angle(d) } else { d };
-        assert!(d.abs() < TOL, "step {step}: x[{i}] {} vs {}", ekf.mean()[i], dense.x[i]);
+        assert!(
+            d.abs() < TOL,
+            "step {step}: x[{i}] {} vs {}",
+            ekf.mean()[i],
+            dense.x[i]
+        );
     }
     let p = ekf.covariance();
     for j in 0..n {
         for i in 0..n {
             let d = (p[(i, j)] - dense.p[(i, j)]).abs();
-            assert!(d < TOL, "step {step}: P[{i},{j}] {} vs {}", p[(i, j)], dense.p[(i, j)]);
+            assert!(
+                d < TOL,
+                "step {step}: P[{i},{j}] {} vs {}",
+                p[(i, j)],
+                dense.p[(i, j)]
+            );
         }
     }
 }
@@ -83,7 +93,11 @@ fn random_measurement(rng: &mut ChaCha8Rng, dense: &DenseEkf, id: u32) -> TagMea
 fn run_sequence(seed: u64, max_tags: u32, steps: usize) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let params = EkfParams::default();
-    let start = Pose2::new(uniform(&mut rng, -1.0, 1.0), uniform(&mut rng, -1.0, 1.0), 2.9);
+    let start = Pose2::new(
+        uniform(&mut rng, -1.0, 1.0),
+        uniform(&mut rng, -1.0, 1.0),
+        2.9,
+    );
     let mut ekf = Ekf::new(&params, &empty_world(), start).unwrap();
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
@@ -164,7 +178,11 @@ fn localization_prior_equals_dense() {
     assert_same(&ekf, &dense, 0);
     for step in 0..300 {
         if step % 2 == 0 {
-            let tw = Twist::new(0.2, uniform(&mut rng, -0.1, 0.1), uniform(&mut rng, -1.0, 1.0));
+            let tw = Twist::new(
+                0.2,
+                uniform(&mut rng, -0.1, 0.1),
+                uniform(&mut rng, -1.0, 1.0),
+            );
             ekf.predict(0.05, &tw).unwrap();
             dense.predict(0.05, &tw);
         } else {
@@ -172,7 +190,11 @@ fn localization_prior_equals_dense() {
             let m = random_measurement(&mut rng, &dense, id);
             let a = ekf.update(&m);
             let b = dense.update(&m);
-            assert_eq!(a.changed_state(), matches!(b, DenseOutcome::Applied(_)), "step {step}");
+            assert_eq!(
+                a.changed_state(),
+                matches!(b, DenseOutcome::Applied(_)),
+                "step {step}"
+            );
         }
         assert_same(&ekf, &dense, step);
     }

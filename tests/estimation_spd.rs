@@ -25,9 +25,22 @@ enum CovKind {
 
 #[derive(Debug, Clone)]
 enum Op {
-    Predict { dt: f64, tw: Twist },
-    BadPredict { dt: f64, tw: Twist },
-    Measure { id: u32, noise: [f64; 3], near: bool, nan_pose: bool, cov: CovKind, sd: f64 },
+    Predict {
+        dt: f64,
+        tw: Twist,
+    },
+    BadPredict {
+        dt: f64,
+        tw: Twist,
+    },
+    Measure {
+        id: u32,
+        noise: [f64; 3],
+        near: bool,
+        nan_pose: bool,
+        cov: CovKind,
+        sd: f64,
+    },
 }
 
 fn cov_kind() -> impl Strategy<Value = CovKind> {
@@ -104,7 +117,11 @@ fn covariance(kind: CovKind, sd: f64) -> Matrix3<f64> {
 fn assert_spd(p: &DMatrix<f64>) -> Result<(), TestCaseError> {
     prop_assert!(p.iter().all(|v| v.is_finite()), "non-finite P");
     prop_assert!(p == &p.transpose(), "P not exactly symmetric");
-    prop_assert!(p.clone().cholesky().is_some(), "P not positive definite: {}", p);
+    prop_assert!(
+        p.clone().cholesky().is_some(),
+        "P not positive definite: {}",
+        p
+    );
     Ok(())
 }
 

@@ -112,8 +112,8 @@ impl DenseEkf {
 
     /// Update (or initialise) with one measurement; R gets the library's floor.
     pub fn update(&mut self, m: &TagMeasurement) -> DenseOutcome {
-        let rm = (m.cov + m.cov.transpose()) * 0.5
-            + Matrix3::identity() * MEASUREMENT_VARIANCE_FLOOR;
+        let rm =
+            (m.cov + m.cov.transpose()) * 0.5 + Matrix3::identity() * MEASUREMENT_VARIANCE_FLOOR;
         let n = self.x.len();
         let (rx, ry, ryaw) = (self.x[0], self.x[1], self.x[2]);
         let Some(slot) = self.ids.iter().position(|&i| i == m.id) else {
@@ -144,15 +144,10 @@ impl DenseEkf {
         let h = Vector3::new(e[0], e[1], wrap_angle(lyaw - ryaw));
         let mut hm = DMatrix::<f64>::zeros(3, n);
         let (s, c) = ryaw.sin_cos();
-        hm.view_mut((0, 0), (3, 3)).copy_from(&Matrix3::new(
-            -c, -s, e[1], s, -c, -e[0], 0.0, 0.0, -1.0,
-        ));
+        hm.view_mut((0, 0), (3, 3))
+            .copy_from(&Matrix3::new(-c, -s, e[1], s, -c, -e[0], 0.0, 0.0, -1.0));
         hm.view_mut((0, o), (3, 3)).copy_from(&rt);
-        let y = Vector3::new(
-            m.rel.x - h[0],
-            m.rel.y - h[1],
-            wrap_angle(m.rel.yaw - h[2]),
-        );
+        let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
         rd.copy_from(&rm);
         let s_mat = &hm * &self.p * hm.transpose() + &rd;
@@ -337,14 +332,19 @@ pub struct Run {
     pub commands: Vec<Twist>,
     /// Frames in capture order.
     pub frames: Vec<Frame>,
+    /// Where the filter believes the robot starts (the truth starts off it by a draw
+    /// from the filter's start prior).
+    pub believed_start: Pose2,
 }
 
-/// Simulate `script` from `start` among `tags`: truth noise from `noise` x
-/// `proc_scale`, measurement noise from `meas_cov(range, 1)`, reported covariance
+/// Simulate `script` from `start` among `tags`: the true start is `start` plus a
+/// draw with the 1-sigma `start_sigma`, truth noise from `noise` x `proc_scale`,
+/// measurement noise from `meas_cov(range, 1)`, reported covariance
 /// `meas_cov(range, told_scale)`.
 pub fn simulate(
     seed: u64,
     start: Pose2,
+    start_sigma: [f64; 3],
     tags: &[(u32, Pose2)],
     noise: &ProcessNoise,
     proc_scale: f64,
@@ -352,6 +352,12 @@ pub fn simulate(
 ) -> Run {
     use rand::SeedableRng;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let believed_start = start;
+    let start = Pose2::new(
+        start.x + start_sigma[0] * gauss(&mut rng),
+        start.y + start_sigma[1] * gauss(&mut rng),
+        start.yaw + start_sigma[2] * gauss(&mut rng),
+    );
     let sc = script();
     let ticks = (duration(&sc) / TICK).round() as usize;
     let mut truth = Vec::with_capacity(ticks + 1);
@@ -367,7 +373,10 @@ pub fn simulate(
                 .filter(|(_, tag)| visible(&pose, tag))
                 .map(|(id, tag)| measure(&mut rng, &pose, *id, tag, told_scale))
                 .collect();
-            frames.push(Frame { tick: k, tags: seen });
+            frames.push(Frame {
+                tick: k,
+                tags: seen,
+            });
         }
         let tw = command_at(&sc, t);
         commands.push(tw);
@@ -377,6 +386,7 @@ pub fn simulate(
         truth,
         commands,
         frames,
+        believed_start,
     }
 }
 
@@ -392,7 +402,7 @@ pub enum Delivery {
 
 /// Drive an estimator through `run`: at each tick advance, deliver the frames that
 /// arrived, set the command; returns the estimate after each tick and the estimator
-/// (with every frame delivered by the end) and the NIS of each applied update.
+/// (with every frame delivered by the end) and the NIS of each update of a known tag.
 pub fn drive(
     run: &Run,
     params: &roomba::estimation::EkfParams,
@@ -412,7 +422,7 @@ pub fn drive(
         obstacles: vec![],
         tags: vec![],
     };
-    let mut est = Estimator::new(params, &world, 0.0, run.truth[0]).expect("estimator");
+    let mut est = Estimator::new(params, &world, 0.0, run.believed_start).expect("estimator");
     let arrival: Vec<usize> = match delivery {
         Delivery::Fixed(n) => run.frames.iter().map(|f| f.tick + n).collect(),
         Delivery::Jittered(n, seed) => {
@@ -442,7 +452,9 @@ pub fn drive(
                 },
             );
             for o in est.add_detections(&d).expect("detections") {
-                if let UpdateOutcome::Applied { nis: v } = o {
+                // A gated measurement's d2 is its NIS too: leaving it out would
+                // truncate the chi-square tail and bias the average low.
+                if let UpdateOutcome::Applied { nis: v } | UpdateOutcome::Gated { d2: v } = o {
                     nis.push((f.tick, v));
                 }
             }
