@@ -1,0 +1,206 @@
+//! The motor model and deadband compensation: a body twist becomes four wheel PWMs
+//! through the per-axis calibration (`PWM = sign × (deadband + |w| / gain)`), with the
+//! minimum-motion policy (small moves are lifted above stiction, near-zero commands
+//! are exact zeros) and direction-preserving desaturation.
+
+use super::calib::{AxisCalib, MotorCalib};
+use super::kinematics::Mecanum;
+use super::DriveParams;
+use crate::msg::{Twist, WheelPwm};
+
+/// Largest PWM the board takes.
+pub const PWM_MAX: f64 = 255.0;
+
+/// A wheel whose share of the fastest wheel's speed is below this is meant to stand
+/// still (e.g. two wheels of a diagonal move): it gets 0, not a deadband kick that
+/// would bend the direction of motion. 2 % is far below any deliberate mix.
+const IDLE_WHEEL_FRACTION: f64 = 0.02;
+
+/// What the compensation decided for one command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MotorCommand {
+    /// The PWMs to send (physical direction; the port map applies mounting signs).
+    pub pwm: WheelPwm,
+    /// The twist the robot is expected to make under the calibration: the request
+    /// after minimum-motion lifting, desaturation and rounding. Zero when at rest. This,
+    /// not the request, is what the motion model should integrate.
+    pub expected: Twist,
+    /// The request was lifted to the minimum motion speed.
+    pub lifted: bool,
+    /// The request was scaled down to fit ±255 PWM.
+    pub saturated: bool,
+}
+
+/// Calibrated inverse motor model of the base.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MotorModel {
+    /// Base geometry.
+    kin: Mecanum,
+    /// Calibration per axis: forward, strafe, rotate.
+    axes: [AxisCalib; 3],
+    /// Fastest-wheel speed under which a command is a stop, rad/s.
+    rest_wheel_speed: f64,
+    /// Fastest-wheel speed a moving command is lifted to, rad/s.
+    min_wheel_speed: f64,
+}
+
+impl MotorModel {
+    /// From `[drive]` and a validated calibration.
+    pub fn new(p: &DriveParams, calib: &MotorCalib) -> Self {
+        Self {
+            kin: Mecanum::new(p),
+            axes: [calib.forward, calib.strafe, calib.rotate],
+            rest_wheel_speed: p.rest_wheel_speed,
+            min_wheel_speed: p.min_wheel_speed,
+        }
+    }
+
+    /// The kinematics this model uses.
+    pub fn kinematics(&self) -> &Mecanum {
+        &self.kin
+    }
+
+    /// Compensate `twist` into wheel PWMs. A non-finite twist is treated as a stop.
+    pub fn command(&self, twist: &Twist) -> MotorCommand {
+        let stop = MotorCommand {
+            pwm: WheelPwm::STOP,
+            expected: Twist::default(),
+            lifted: false,
+            saturated: false,
+        };
+        if !twist.is_finite() {
+            return stop;
+        }
+        let cols = self.kin.axis_columns();
+        let u = [twist.vx, twist.vy, twist.wz];
+        // Contribution of each axis to each wheel's speed, rad/s.
+        let mut c = [[0.0; 4]; 3];
+        for a in 0..3 {
+            for i in 0..4 {
+                c[a][i] = cols[a][i] * u[a];
+            }
+        }
+        let speeds = wheel_sums(&c);
+        let wmax = speeds.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+        if wmax < self.rest_wheel_speed || wmax == 0.0 {
+            return stop;
+        }
+        let mut scale = 1.0;
+        let lifted = wmax < self.min_wheel_speed;
+        if lifted {
+            scale = self.min_wheel_speed / wmax;
+        }
+        // Linear PWM part and blended deadband per wheel.
+        let mut lin = [0.0; 4];
+        let mut db = [0.0; 4];
+        for i in 0..4 {
+            let mut weight = 0.0;
+            for (a, axis) in self.axes.iter().enumerate() {
+                let p = c[a][i] * scale / axis.gain;
+                lin[i] += p;
+                weight += p.abs();
+                db[i] += p.abs() * axis.deadband;
+            }
+            db[i] = if weight > 0.0 { db[i] / weight } else { 0.0 };
+        }
+        let active: [bool; 4] =
+            std::array::from_fn(|i| speeds[i].abs() >= IDLE_WHEEL_FRACTION * wmax);
+        // Desaturate: shrink the linear part so the largest PWM is exactly 255.
+        let mut shrink: f64 = 1.0;
+        for i in 0..4 {
+            if active[i] && lin[i] != 0.0 {
+                let room = (PWM_MAX - db[i]).max(0.0);
+                shrink = shrink.min(room / lin[i].abs());
+            }
+        }
+        let saturated = shrink < 1.0;
+        let mut pwm = [0i16; 4];
+        for i in 0..4 {
+            if active[i] && lin[i] != 0.0 {
+                let mag = (db[i] + lin[i].abs() * shrink).min(PWM_MAX);
+                // Lossless: mag is in [0, 255].
+                pwm[i] = (lin[i].signum() * mag).round() as i16;
+            }
+        }
+        let k = scale * shrink;
+        MotorCommand {
+            pwm: WheelPwm(pwm),
+            expected: Twist::new(twist.vx * k, twist.vy * k, twist.wz * k),
+            lifted,
+            saturated,
+        }
+    }
+
+    /// Wheel speeds (rad/s) the calibration predicts for a PWM on an axis: the forward
+    /// model `w = gain × (|pwm| - deadband)` with the sign of `pwm`, 0 inside the deadband.
+    pub fn axis_speed(axis: &AxisCalib, pwm: f64) -> f64 {
+        let over = pwm.abs() - axis.deadband;
+        if over <= 0.0 {
+            0.0
+        } else {
+            pwm.signum() * axis.gain * over
+        }
+    }
+}
+
+/// Sum the per-axis contributions into one speed per wheel.
+fn wheel_sums(c: &[[f64; 4]; 3]) -> [f64; 4] {
+    std::array::from_fn(|i| c[0][i] + c[1][i] + c[2][i])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model() -> MotorModel {
+        MotorModel::new(&DriveParams::default(), &MotorCalib::default())
+    }
+
+    #[test]
+    fn rest_is_exact_zero() {
+        let m = model();
+        let c = m.command(&Twist::new(0.001, 0.0, 0.0));
+        assert_eq!(c.pwm, WheelPwm::STOP);
+        assert_eq!(c.expected, Twist::default());
+        let c = m.command(&Twist::new(f64::NAN, 0.0, 0.0));
+        assert_eq!(c.pwm, WheelPwm::STOP);
+    }
+
+    #[test]
+    fn forward_pwm_is_deadband_plus_linear() {
+        let m = model();
+        let cal = MotorCalib::default().forward;
+        let v = 0.2; // m/s: wheel 6.67 rad/s, above the lift
+        let c = m.command(&Twist::new(v, 0.0, 0.0));
+        let want = cal.deadband + v / 0.03 / cal.gain;
+        for p in c.pwm.0 {
+            assert!((f64::from(p) - want).abs() <= 0.5, "{p} vs {want}");
+        }
+        assert!(!c.lifted && !c.saturated);
+    }
+
+    #[test]
+    fn small_moves_are_lifted_keeping_direction() {
+        let m = model();
+        let c = m.command(&Twist::new(0.01, 0.01, 0.0));
+        assert!(c.lifted);
+        // Diagonal: FL and BR stand still, FR and BL turn.
+        assert_eq!(c.pwm.0[0], 0);
+        assert_eq!(c.pwm.0[3], 0);
+        assert!(c.pwm.0[1] > 0 && c.pwm.0[1] == c.pwm.0[2]);
+        assert!((c.expected.vx - c.expected.vy).abs() < 1e-12);
+        let w = m.kinematics().inverse(&c.expected);
+        let fastest = w.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+        assert!((fastest - DriveParams::default().min_wheel_speed).abs() < 1e-9);
+    }
+
+    #[test]
+    fn saturation_keeps_direction() {
+        let m = model();
+        let c = m.command(&Twist::new(5.0, 0.0, 5.0));
+        assert!(c.saturated);
+        assert!(c.pwm.0.iter().all(|p| p.abs() <= 255));
+        assert!(c.pwm.0.iter().any(|p| p.abs() == 255));
+        assert!((c.expected.vx / c.expected.wz - 1.0).abs() < 1e-12);
+    }
+}
