@@ -1,20 +1,145 @@
-//! `[control]` config section: the serde form and its validated parameters.
+//! `[control]` config section: the waypoint follower's PID gains, limits, look-ahead,
+//! arrival tolerances and the localization-uncertainty bound.
 
-use crate::config::{FieldError, Section};
+use super::PidGains;
+use crate::config::{check, FieldError, Section};
 use serde::Deserialize;
 
 /// `[control]` as written (every key optional; defaults documented in README).
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct RawControl {}
+pub struct RawControl {
+    /// Position loop gains: body speed (m/s) per metre of error. `calib/motors.toml`'s
+    /// `[pid]` overrides these once `roomba calibrate` has tuned them.
+    pub position: PidGains,
+    /// Heading loop gains: yaw rate (rad/s) per radian of error.
+    pub heading: PidGains,
+    /// Largest translational speed, m/s.
+    pub max_speed: f64,
+    /// Largest translational acceleration, m/s².
+    pub max_accel: f64,
+    /// Largest yaw rate, rad/s.
+    pub max_yaw_rate: f64,
+    /// Largest yaw acceleration, rad/s².
+    pub max_yaw_accel: f64,
+    /// Distance ahead of the robot's projection on the segment that it steers to, m.
+    pub lookahead: f64,
+    /// A waypoint is reached within this distance, m.
+    pub arrival_tolerance: f64,
+    /// A waypoint's heading is reached within this, rad.
+    pub heading_tolerance: f64,
+    /// Stop (and say why) when the 1-sigma position uncertainty exceeds this, m.
+    pub max_position_sigma: f64,
+}
+
+impl Default for RawControl {
+    fn default() -> Self {
+        Self {
+            position: PidGains::new(1.5, 0.0, 0.0),
+            heading: PidGains::new(2.0, 0.0, 0.0),
+            max_speed: 0.25,
+            max_accel: 0.5,
+            max_yaw_rate: 1.5,
+            max_yaw_accel: 4.0,
+            lookahead: 0.15,
+            arrival_tolerance: 0.01,
+            heading_tolerance: 0.05,
+            max_position_sigma: 0.15,
+        }
+    }
+}
 
 /// Validated `[control]` parameters.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct ControlParams {}
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlParams {
+    /// Position loop gains.
+    pub position: PidGains,
+    /// Heading loop gains.
+    pub heading: PidGains,
+    /// m/s.
+    pub max_speed: f64,
+    /// m/s².
+    pub max_accel: f64,
+    /// rad/s.
+    pub max_yaw_rate: f64,
+    /// rad/s².
+    pub max_yaw_accel: f64,
+    /// m.
+    pub lookahead: f64,
+    /// m.
+    pub arrival_tolerance: f64,
+    /// rad.
+    pub heading_tolerance: f64,
+    /// m.
+    pub max_position_sigma: f64,
+}
+
+impl Default for ControlParams {
+    fn default() -> Self {
+        RawControl::default().params()
+    }
+}
+
+impl RawControl {
+    /// The values as written; only used after the checks (or for the defaults).
+    fn params(&self) -> ControlParams {
+        ControlParams {
+            position: self.position,
+            heading: self.heading,
+            max_speed: self.max_speed,
+            max_accel: self.max_accel,
+            max_yaw_rate: self.max_yaw_rate,
+            max_yaw_accel: self.max_yaw_accel,
+            lookahead: self.lookahead,
+            arrival_tolerance: self.arrival_tolerance,
+            heading_tolerance: self.heading_tolerance,
+            max_position_sigma: self.max_position_sigma,
+        }
+    }
+}
 
 impl Section for RawControl {
     type Params = ControlParams;
     fn validate(&self) -> Result<ControlParams, FieldError> {
-        Ok(ControlParams {})
+        for (key, g) in [("position", &self.position), ("heading", &self.heading)] {
+            check::in_range(&format!("{key}.kp"), g.kp, 0.0, 100.0, "1/s")?;
+            check::in_range(&format!("{key}.ki"), g.ki, 0.0, 100.0, "1/s²")?;
+            check::in_range(&format!("{key}.kd"), g.kd, 0.0, 100.0, "dimensionless")?;
+        }
+        check::in_range("max_speed", self.max_speed, 0.01, 2.0, "m/s")?;
+        check::in_range("max_accel", self.max_accel, 0.01, 10.0, "m/s²")?;
+        check::in_range("max_yaw_rate", self.max_yaw_rate, 0.05, 10.0, "rad/s")?;
+        check::in_range("max_yaw_accel", self.max_yaw_accel, 0.05, 50.0, "rad/s²")?;
+        check::in_range("lookahead", self.lookahead, 0.0, 2.0, "m")?;
+        check::in_range("arrival_tolerance", self.arrival_tolerance, 0.001, 0.5, "m")?;
+        check::in_range(
+            "heading_tolerance",
+            self.heading_tolerance,
+            0.001,
+            1.0,
+            "rad",
+        )?;
+        check::positive("max_position_sigma", self.max_position_sigma, "m")?;
+        Ok(self.params())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_errors_name_keys() {
+        assert_eq!(
+            RawControl::default().validate().unwrap(),
+            ControlParams::default()
+        );
+        let r: RawControl = toml::from_str("position = { kp = -1.0 }").unwrap();
+        let e = r.validate().unwrap_err();
+        assert_eq!(e.key, "position.kp");
+        assert!(e.message.contains("-1"), "{e}");
+        let r: RawControl = toml::from_str("lookahead = 5.0").unwrap();
+        assert_eq!(r.validate().unwrap_err().key, "lookahead");
+        assert!(toml::from_str::<RawControl>("speed = 1").is_err());
     }
 }

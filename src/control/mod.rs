@@ -1,7 +1,31 @@
-//! PID and the waypoint follower (pure library).
+//! PID, the waypoint follower and the base model it is tuned and tested on (pure library).
 
 mod config;
+pub mod follower;
 pub mod pid;
+pub mod plant;
 
 pub use config::{ControlParams, RawControl};
+pub use follower::{FollowStatus, Follower, FollowerOutput, Progress, StopReason};
 pub use pid::{Pid, PidGains};
+pub use plant::{BasePlant, MotorParams};
+
+/// Errors of the control library.
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    /// A plan with no waypoints.
+    #[error("the plan has no waypoints")]
+    EmptyPlan,
+    /// A waypoint with a NaN or infinite coordinate.
+    #[error("waypoint {index} is not finite: x = {x}, y = {y}, theta = {theta:?}")]
+    BadWaypoint {
+        /// 0-based index in the plan.
+        index: usize,
+        /// x, m.
+        x: f64,
+        /// y, m.
+        y: f64,
+        /// theta, rad.
+        theta: Option<f64>,
+    },
+}
