@@ -6,6 +6,7 @@
 //! channels or clocks; `pipeline` alone owns threads; `app` holds the subcommands.
 
 pub mod app;
+pub mod calibrate;
 pub mod config;
 pub mod control;
 pub mod drive;

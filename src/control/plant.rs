@@ -107,8 +107,10 @@ impl BasePlant {
     }
 }
 
-/// Follower → motor model → plant, stepped at the control rate, with the follower
-/// seeing the pose `delay` seconds late (an uncompensated localization delay).
+/// Follower → motor model → plant, stepped at the control rate. The follower sees
+/// the true pose `delay` seconds late, forward-predicted to now with the twists the
+/// motor model expected (what a delay-compensating estimator does with its motion
+/// model): the error left is what the plant did differently from the calibration.
 #[derive(Debug, Clone)]
 pub struct ClosedLoop {
     /// The controller under test.
@@ -127,8 +129,8 @@ pub struct ClosedLoop {
     pub sigma: f64,
     /// Simulated time, s.
     pub t: Time,
-    /// Past true poses, for the delayed estimate.
-    history: VecDeque<(Time, Pose2)>,
+    /// (time, true pose at that time, expected twist commanded from then on).
+    history: VecDeque<(Time, Pose2, Twist)>,
     /// The PWM being applied.
     pub pwm: WheelPwm,
 }
@@ -142,7 +144,6 @@ impl ClosedLoop {
         delay: f64,
         period: f64,
     ) -> Self {
-        let start = plant.pose();
         Self {
             follower,
             motors,
@@ -152,38 +153,50 @@ impl ClosedLoop {
             substeps: 10,
             sigma: 0.01,
             t: 0.0,
-            history: VecDeque::from([(0.0, start)]),
+            history: VecDeque::new(),
             pwm: WheelPwm::STOP,
         }
     }
 
-    /// The pose the follower sees now (the newest one at least `delay` old).
+    /// The pose the follower sees now: the newest true pose at least `delay` old,
+    /// dead-reckoned forward with the expected twists commanded since.
     fn seen(&self) -> Pose2 {
-        let cutoff = self.t - self.delay;
-        self.history
-            .iter()
-            .rev()
-            .find(|(t, _)| *t <= cutoff + 1e-12)
-            .or_else(|| self.history.front())
-            .map(|(_, p)| *p)
-            .unwrap_or_else(|| self.plant.pose())
+        let cutoff = self.t - self.delay + 1e-9;
+        let Some(k) = self.history.iter().rposition(|(t, _, _)| *t <= cutoff) else {
+            return self.history.front().map_or(self.plant.pose(), |h| h.1);
+        };
+        let mut pose = self.history[k].1;
+        for (_, _, tw) in self.history.iter().skip(k) {
+            let d = Pose2::new(
+                tw.vx * self.period,
+                tw.vy * self.period,
+                tw.wz * self.period,
+            );
+            pose = pose.compose(&d);
+        }
+        pose
     }
 
-    /// One control period: read the (delayed) pose, command, integrate the plant.
+    /// One control period: read the (delayed, predicted) pose, command, integrate the plant.
     pub fn step(&mut self) -> FollowerOutput {
+        self.history
+            .push_back((self.t, self.plant.pose(), Twist::default()));
         let est = PoseEstimate {
             pose: self.seen(),
             cov: Matrix3::from_diagonal_element(self.sigma * self.sigma),
         };
         let out = self.follower.process(self.t, &est);
-        self.pwm = self.motors.command(&out.twist).pwm;
+        let cmd = self.motors.command(&out.twist);
+        self.pwm = cmd.pwm;
+        if let Some(last) = self.history.back_mut() {
+            last.2 = cmd.expected;
+        }
         let h = self.period / f64::from(self.substeps.max(1));
         for _ in 0..self.substeps.max(1) {
             self.plant.step(&self.pwm, h);
         }
         self.t += self.period;
-        self.history.push_back((self.t, self.plant.pose()));
-        while self.history.len() > 2 && self.history[1].0 <= self.t - self.delay - self.period {
+        while self.history.len() > 1 && self.history[1].0 <= self.t - self.delay - self.period {
             self.history.pop_front();
         }
         out

@@ -1,0 +1,681 @@
+//! Motor calibration and PID tuning (the library behind `roomba calibrate`): a PWM
+//! ladder per motion axis measured from a tag in view, a least-squares fit of gain and
+//! deadband with its residual, PID gains from the identified first-order-plus-delay
+//! model (SIMC start, refined by a search on the simulated closed loop), a step test
+//! reporting overshoot and settling, and the atomic write of `calib/motors.toml`.
+//!
+//! The procedure is written against [`Rig`]: "observe the robot's pose from a tag" and
+//! "apply this PWM for T seconds, then stop and settle". The simulator (virtual MegaPi
+//! plus rendered camera) and the real robot both implement it in the app layer.
+
+use crate::control::plant::ClosedLoop;
+use crate::control::{BasePlant, ControlParams, FollowStatus, Follower, MotorParams, PidGains};
+use crate::drive::{AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib};
+use crate::geometry::{wrap_angle, Pose2};
+use crate::msg::WheelPwm;
+use crate::planning::Waypoint;
+use std::fmt;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Errors of the calibration procedure, with the values involved.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibError {
+    /// No tag in view when a measurement was needed.
+    #[error("no AprilTag in view {when}: place the robot facing a tag 0.4-1.0 m away and retry")]
+    NoTag {
+        /// Which measurement.
+        when: String,
+    },
+    /// The rig failed (serial, camera, simulator).
+    #[error("calibration rig failed {when}: {message}")]
+    Rig {
+        /// Which step.
+        when: String,
+        /// The rig's message.
+        message: String,
+    },
+    /// Too few ladder steps produced motion to fit a line.
+    #[error("{axis}: only {moving} of {total} ladder steps moved the robot; need at least {MIN_MOVING_STEPS} (raise the ladder's PWM)")]
+    TooFewMoving {
+        /// Axis name.
+        axis: &'static str,
+        /// Steps that moved.
+        moving: usize,
+        /// Steps tried.
+        total: usize,
+    },
+    /// The fit is not physical (negative gain, deadband outside the PWM range).
+    #[error("{axis}: fit is not physical: gain {gain} rad/s per PWM, deadband {deadband} PWM")]
+    BadFit {
+        /// Axis name.
+        axis: &'static str,
+        /// Fitted gain.
+        gain: f64,
+        /// Fitted deadband.
+        deadband: f64,
+    },
+    /// The robot moved against the commanded direction.
+    #[error("{axis}: PWM {pwm} moved the robot the wrong way ({speed:.3} wheel rad/s): check [drive] signs and ports")]
+    WrongDirection {
+        /// Axis name.
+        axis: &'static str,
+        /// The PWM.
+        pwm: f64,
+        /// Measured wheel speed.
+        speed: f64,
+    },
+    /// A bad plan or model parameter.
+    #[error("invalid calibration setting {key}: {message}")]
+    Invalid {
+        /// Setting.
+        key: &'static str,
+        /// What was expected and found.
+        message: String,
+    },
+    /// Writing the calibration file failed; the old file is untouched.
+    #[error("{path}: cannot write calibration ({step}): {source}; the previous file is unchanged")]
+    Write {
+        /// Target file.
+        path: PathBuf,
+        /// Which step failed.
+        step: &'static str,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Serialization of the file failed.
+    #[error("{0}")]
+    Drive(#[from] crate::drive::DriveError),
+}
+
+/// What the procedure needs from the robot or the simulator.
+pub trait Rig {
+    /// The robot's pose (`base_link`) in a fixed frame, from the tag in view (e.g.
+    /// `rel.inverse()` of a `TagMeasurement`), with the robot at rest; `None` if no tag
+    /// is visible. No SLAM is involved.
+    fn observe(&mut self) -> Result<Option<Pose2>, CalibError>;
+    /// Apply `pwm` (physical direction, FL FR BL BR) for `duration` seconds, then stop
+    /// and wait until the robot is at rest again.
+    fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<(), CalibError>;
+}
+
+/// A motion axis of the base.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Axis {
+    /// Along body x.
+    Forward,
+    /// Along body y (left positive).
+    Strafe,
+    /// Yaw, counter-clockwise positive.
+    Rotate,
+}
+
+impl Axis {
+    /// All three, in file order.
+    pub const ALL: [Axis; 3] = [Axis::Forward, Axis::Strafe, Axis::Rotate];
+
+    /// Name as in `motors.toml`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Axis::Forward => "forward",
+            Axis::Strafe => "strafe",
+            Axis::Rotate => "rotate",
+        }
+    }
+
+    /// Wheel PWM pattern for a positive motion on this axis (the signs of the inverse
+    /// kinematics' column).
+    pub fn pattern(self) -> [i16; 4] {
+        match self {
+            Axis::Forward => [1, 1, 1, 1],
+            Axis::Strafe => [-1, 1, 1, -1],
+            Axis::Rotate => [-1, 1, -1, 1],
+        }
+    }
+
+    /// Wheel speed (rad/s) that explains a measured motion `delta` (in the start body
+    /// frame) over `duration` on this axis.
+    pub fn wheel_speed(self, kin: &Mecanum, delta: &Pose2, duration: f64) -> f64 {
+        let r = kin.wheel_radius;
+        match self {
+            Axis::Forward => delta.x / duration / r,
+            Axis::Strafe => delta.y / duration / r,
+            Axis::Rotate => wrap_angle(delta.yaw) / duration * kin.lever / r,
+        }
+    }
+}
+
+/// Ladder for one axis: PWM magnitudes (each driven forward then back, so the robot
+/// stays near the tag) and the hold time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisPlan {
+    /// PWM magnitudes, ascending.
+    pub pwm: Vec<f64>,
+    /// Hold per step, s.
+    pub hold: f64,
+}
+
+/// The whole ladder plus the model facts the tuning needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibPlan {
+    /// Forward, strafe, rotate ladders.
+    pub axes: [AxisPlan; 3],
+    /// Wheel speed time constant assumed by the tuning, s. A first-order lag does not
+    /// change a rest-to-rest displacement (the distance lost while speeding up is made
+    /// up while coasting down), so at-rest tag observations cannot see it; it comes
+    /// from the motor datasheet or a logged step.
+    pub tau: f64,
+    /// Measured localization delay (capture to estimate), s.
+    pub delay: f64,
+    /// Largest step-test overshoot the tuning accepts, as a fraction of the step.
+    pub max_overshoot: f64,
+}
+
+impl Default for CalibPlan {
+    fn default() -> Self {
+        // Forward/strafe: ≤ 0.45 m/s × 0.6 s ≈ 0.27 m per step. Rotate: shorter holds so
+        // the tag stays in view (≤ ~25° per step).
+        let lin = AxisPlan {
+            pwm: vec![50.0, 65.0, 80.0, 100.0, 125.0, 150.0, 180.0],
+            hold: 0.6,
+        };
+        Self {
+            axes: [
+                lin.clone(),
+                lin,
+                AxisPlan {
+                    pwm: vec![50.0, 60.0, 70.0, 85.0, 100.0, 120.0],
+                    hold: 0.25,
+                },
+            ],
+            tau: 0.1,
+            delay: 0.1,
+            max_overshoot: 0.05,
+        }
+    }
+}
+
+/// Steps whose wheel speed is below this are taken as "did not move" (tag-pose noise
+/// of a few mm over a sub-second hold is ~0.2 rad/s of wheel speed).
+const MOVING_WHEEL_SPEED: f64 = 0.5;
+
+/// A line needs two points; three give a residual with one degree of freedom.
+pub const MIN_MOVING_STEPS: usize = 3;
+
+/// One ladder measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Signed PWM applied.
+    pub pwm: f64,
+    /// Measured wheel speed, rad/s (signed).
+    pub speed: f64,
+}
+
+/// The fit of one axis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisFit {
+    /// Which axis.
+    pub axis: Axis,
+    /// Gain, deadband and RMS residual.
+    pub calib: AxisCalib,
+    /// Every measurement.
+    pub samples: Vec<Sample>,
+}
+
+/// Run the ladder of `axis` on the rig. Refuses if no tag is visible.
+pub fn measure_axis(
+    rig: &mut dyn Rig,
+    kin: &Mecanum,
+    axis: Axis,
+    plan: &AxisPlan,
+) -> Result<Vec<Sample>, CalibError> {
+    if !(plan.hold.is_finite() && plan.hold > 0.0) {
+        return Err(CalibError::Invalid {
+            key: "hold",
+            message: format!("must be a positive duration (s), got {}", plan.hold),
+        });
+    }
+    let mut samples = Vec::with_capacity(plan.pwm.len() * 2);
+    for (k, &mag) in plan.pwm.iter().enumerate() {
+        if !(mag.is_finite() && mag > 0.0 && mag <= 255.0) {
+            return Err(CalibError::Invalid {
+                key: "pwm",
+                message: format!("ladder PWM must be in (0, 255], got {mag}"),
+            });
+        }
+        for sign in [1.0, -1.0] {
+            let pwm = sign * mag;
+            let when = format!("before {} step {} (PWM {pwm})", axis.name(), k + 1);
+            let before = rig
+                .observe()?
+                .ok_or_else(|| CalibError::NoTag { when: when.clone() })?;
+            // Lossless: |pwm| ≤ 255.
+            let p = pwm.round() as i16;
+            let pat = axis.pattern();
+            rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), plan.hold)?;
+            let after = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+                when: format!("after {} step {} (PWM {pwm})", axis.name(), k + 1),
+            })?;
+            let delta = before.between(&after);
+            samples.push(Sample {
+                pwm,
+                speed: axis.wheel_speed(kin, &delta, plan.hold),
+            });
+        }
+    }
+    Ok(samples)
+}
+
+/// Least-squares fit of `|speed| = gain × (|pwm| - deadband)` over the steps that
+/// moved; the residual is the RMS misfit in wheel rad/s.
+pub fn fit_axis(axis: Axis, samples: &[Sample]) -> Result<AxisCalib, CalibError> {
+    let mut pts = Vec::new();
+    for s in samples {
+        if s.speed.abs() < MOVING_WHEEL_SPEED {
+            continue;
+        }
+        if s.speed.signum() != s.pwm.signum() {
+            return Err(CalibError::WrongDirection {
+                axis: axis.name(),
+                pwm: s.pwm,
+                speed: s.speed,
+            });
+        }
+        pts.push((s.pwm.abs(), s.speed.abs()));
+    }
+    if pts.len() < MIN_MOVING_STEPS {
+        return Err(CalibError::TooFewMoving {
+            axis: axis.name(),
+            moving: pts.len(),
+            total: samples.len(),
+        });
+    }
+    let n = pts.len() as f64;
+    let mx = pts.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    if sxx <= 0.0 {
+        return Err(CalibError::TooFewMoving {
+            axis: axis.name(),
+            moving: 1,
+            total: samples.len(),
+        });
+    }
+    let gain = sxy / sxx;
+    let intercept = my - gain * mx;
+    let deadband = -intercept / gain;
+    if !(gain.is_finite() && gain > 0.0 && deadband.is_finite() && (0.0..255.0).contains(&deadband))
+    {
+        return Err(CalibError::BadFit {
+            axis: axis.name(),
+            gain,
+            deadband,
+        });
+    }
+    let residual = (pts
+        .iter()
+        .map(|p| (p.1 - (gain * p.0 + intercept)).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    Ok(AxisCalib {
+        gain,
+        deadband,
+        residual,
+    })
+}
+
+/// Ladder and fit for every axis.
+pub fn identify(
+    rig: &mut dyn Rig,
+    drive: &DriveParams,
+    plan: &CalibPlan,
+) -> Result<[AxisFit; 3], CalibError> {
+    let kin = Mecanum::new(drive);
+    let mut fits = Vec::with_capacity(3);
+    for (axis, ap) in Axis::ALL.into_iter().zip(plan.axes.iter()) {
+        let samples = measure_axis(rig, &kin, axis, ap)?;
+        let calib = fit_axis(axis, &samples)?;
+        fits.push(AxisFit {
+            axis,
+            calib,
+            samples,
+        });
+    }
+    let mut it = fits.into_iter();
+    match (it.next(), it.next(), it.next()) {
+        (Some(a), Some(b), Some(c)) => Ok([a, b, c]),
+        _ => Err(CalibError::Invalid {
+            key: "axes",
+            message: "expected three axes".into(),
+        }),
+    }
+}
+
+/// Result of a simulated step of the follower.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepResult {
+    /// Step size (m for position, rad for heading).
+    pub step: f64,
+    /// Largest excursion past the goal, as a fraction of the step.
+    pub overshoot: f64,
+    /// Time after which the error stays within 2 % of the step (or the arrival
+    /// tolerance, if larger), s; infinite if it never settles.
+    pub settling: f64,
+    /// The follower reported the waypoint reached.
+    pub arrived: bool,
+}
+
+/// Step sizes of the tuning step test: a typical coverage leg and a quarter turn.
+const STEP_DISTANCE: f64 = 0.3;
+/// See [`STEP_DISTANCE`].
+const STEP_ANGLE: f64 = std::f64::consts::FRAC_PI_2;
+/// Simulated duration of a step test, s.
+const STEP_TEST_TIME: f64 = 12.0;
+/// Control period of the simulated loop (the pipeline's 20 Hz), s.
+const TUNE_PERIOD: f64 = 0.05;
+/// Settling band as a fraction of the step (the usual 2 % criterion).
+const SETTLE_FRACTION: f64 = 0.02;
+
+/// The identified base as a plant (mean gain and deadband of the three axes per wheel;
+/// the follower's motor model uses the per-axis values).
+fn model_plant(drive: &DriveParams, calib: &MotorCalib, tau: f64) -> BasePlant {
+    let axes = [calib.forward, calib.strafe, calib.rotate];
+    let m = MotorParams {
+        gain: axes.iter().map(|a| a.gain).sum::<f64>() / 3.0,
+        deadband: axes.iter().map(|a| a.deadband).sum::<f64>() / 3.0,
+        tau,
+    };
+    BasePlant::new(Mecanum::new(drive), [m; 4], Pose2::identity())
+}
+
+/// Simulate a step of the follower with `position`/`heading` gains on the identified
+/// model with `delay`: a straight step (`rotate = false`) or a turn in place.
+pub fn step_test(
+    drive: &DriveParams,
+    control: &ControlParams,
+    calib: &MotorCalib,
+    plan: &CalibPlan,
+    rotate: bool,
+) -> StepResult {
+    let (goal, step) = if rotate {
+        (
+            Waypoint {
+                x: 0.0,
+                y: 0.0,
+                theta: Some(STEP_ANGLE),
+            },
+            STEP_ANGLE,
+        )
+    } else {
+        (
+            Waypoint {
+                x: STEP_DISTANCE,
+                y: 0.0,
+                theta: Some(0.0),
+            },
+            STEP_DISTANCE,
+        )
+    };
+    let follower = match Follower::new(control, &[goal]) {
+        Ok(f) => f,
+        Err(_) => {
+            return StepResult {
+                step,
+                overshoot: f64::INFINITY,
+                settling: f64::INFINITY,
+                arrived: false,
+            }
+        }
+    };
+    let mut l = ClosedLoop::new(
+        follower,
+        MotorModel::new(drive, calib),
+        model_plant(drive, calib, plan.tau),
+        plan.delay,
+        TUNE_PERIOD,
+    );
+    let band = if rotate {
+        (SETTLE_FRACTION * step).max(control.heading_tolerance)
+    } else {
+        (SETTLE_FRACTION * step).max(control.arrival_tolerance)
+    };
+    let mut over: f64 = 0.0;
+    let mut settled_at = 0.0;
+    let mut arrived = false;
+    while l.t < STEP_TEST_TIME {
+        let out = l.step();
+        arrived |= out.status == FollowStatus::Done;
+        let pose = l.plant.pose();
+        let progress = if rotate { pose.yaw } else { pose.x };
+        over = over.max(progress - step);
+        if (progress - step).abs() > band {
+            settled_at = l.t;
+        }
+    }
+    StepResult {
+        step,
+        overshoot: over.max(0.0) / step,
+        settling: if settled_at >= STEP_TEST_TIME - TUNE_PERIOD {
+            f64::INFINITY
+        } else {
+            settled_at
+        },
+        arrived,
+    }
+}
+
+/// Tuned gains with their step tests.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tuning {
+    /// Position and heading gains.
+    pub pid: PidCalib,
+    /// SIMC's starting proportional gains (position, heading).
+    pub simc: (f64, f64),
+    /// Step test of the chosen position gains.
+    pub position_step: StepResult,
+    /// Step test of the chosen heading gains.
+    pub heading_step: StepResult,
+}
+
+/// Multipliers of the SIMC gain tried by the closed-loop search.
+const SEARCH_FACTORS: [f64; 9] = [0.5, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0, 2.5, 3.0];
+
+/// PID gains from the identified model. The loop from commanded velocity to position
+/// is an integrator behind the wheel lag `tau` and the localization delay: SIMC for an
+/// integrating process, `Kc = 1 / (τc + θ)` with `θ = delay + tau` and `τc = θ`, gives
+/// the start; the search then takes the fastest-settling gain on the simulated closed
+/// loop whose overshoot stays within `max_overshoot`.
+pub fn tune(
+    drive: &DriveParams,
+    control: &ControlParams,
+    calib: &MotorCalib,
+    plan: &CalibPlan,
+) -> Result<Tuning, CalibError> {
+    if !(plan.tau.is_finite() && plan.tau >= 0.0) {
+        return Err(CalibError::Invalid {
+            key: "tau",
+            message: format!("must be a non-negative time constant (s), got {}", plan.tau),
+        });
+    }
+    if !(plan.delay.is_finite() && plan.delay >= 0.0) {
+        return Err(CalibError::Invalid {
+            key: "delay",
+            message: format!("must be a non-negative delay (s), got {}", plan.delay),
+        });
+    }
+    let theta = plan.delay + plan.tau + 0.5 * TUNE_PERIOD;
+    let simc = 1.0 / (2.0 * theta);
+    let search = |rotate: bool| -> (f64, StepResult) {
+        let mut best: Option<(f64, StepResult)> = None;
+        for f in SEARCH_FACTORS {
+            let kp = simc * f;
+            let mut c = control.clone();
+            if rotate {
+                c.heading = PidGains::new(kp, 0.0, 0.0);
+            } else {
+                c.position = PidGains::new(kp, 0.0, 0.0);
+            }
+            let r = step_test(drive, &c, calib, plan, rotate);
+            let ok = r.arrived && r.overshoot <= plan.max_overshoot && r.settling.is_finite();
+            let better = match &best {
+                None => true,
+                Some((_, b)) => ok && r.settling < b.settling,
+            };
+            if ok && better {
+                best = Some((kp, r));
+            }
+        }
+        best.unwrap_or_else(|| {
+            let mut c = control.clone();
+            if rotate {
+                c.heading = PidGains::new(simc, 0.0, 0.0);
+            } else {
+                c.position = PidGains::new(simc, 0.0, 0.0);
+            }
+            (simc, step_test(drive, &c, calib, plan, rotate))
+        })
+    };
+    let (kp_pos, position_step) = search(false);
+    let (kp_yaw, heading_step) = search(true);
+    Ok(Tuning {
+        pid: PidCalib {
+            position: PidGains::new(kp_pos, 0.0, 0.0),
+            heading: PidGains::new(kp_yaw, 0.0, 0.0),
+            delay: plan.delay,
+        },
+        simc: (simc, simc),
+        position_step,
+        heading_step,
+    })
+}
+
+/// Everything a calibration run found, printable for the user.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibReport {
+    /// Per-axis fits with their samples.
+    pub fits: [AxisFit; 3],
+    /// PID tuning and step tests.
+    pub tuning: Tuning,
+    /// The file contents to write.
+    pub calib: MotorCalib,
+}
+
+impl fmt::Display for CalibReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for fit in &self.fits {
+            let c = &fit.calib;
+            writeln!(
+                f,
+                "{:<8} gain {:.5} rad/s per PWM  deadband {:.1} PWM  residual {:.3} rad/s ({} steps)",
+                fit.axis.name(),
+                c.gain,
+                c.deadband,
+                c.residual,
+                fit.samples.len()
+            )?;
+        }
+        let t = &self.tuning;
+        writeln!(
+            f,
+            "position kp {:.3} (SIMC {:.3}): step {:.2} m overshoot {:.1} % settling {:.2} s",
+            t.pid.position.kp,
+            t.simc.0,
+            t.position_step.step,
+            100.0 * t.position_step.overshoot,
+            t.position_step.settling
+        )?;
+        write!(
+            f,
+            "heading  kp {:.3} (SIMC {:.3}): step {:.2} rad overshoot {:.1} % settling {:.2} s",
+            t.pid.heading.kp,
+            t.simc.1,
+            t.heading_step.step,
+            100.0 * t.heading_step.overshoot,
+            t.heading_step.settling
+        )
+    }
+}
+
+/// The whole procedure: ladders, fits, tuning. Nothing is written.
+pub fn calibrate(
+    rig: &mut dyn Rig,
+    drive: &DriveParams,
+    control: &ControlParams,
+    plan: &CalibPlan,
+) -> Result<CalibReport, CalibError> {
+    let fits = identify(rig, drive, plan)?;
+    let mut calib = MotorCalib {
+        forward: fits[0].calib,
+        strafe: fits[1].calib,
+        rotate: fits[2].calib,
+        pid: None,
+    };
+    let tuning = tune(drive, control, &calib, plan)?;
+    calib.pid = Some(tuning.pid);
+    Ok(CalibReport {
+        fits,
+        tuning,
+        calib,
+    })
+}
+
+/// Write `report`'s calibration to `path` atomically (unless `dry_run`) and return the
+/// file's text, which the CLI prints either way.
+pub fn save(report: &CalibReport, path: &Path, dry_run: bool) -> Result<String, CalibError> {
+    let text = report
+        .calib
+        .to_toml("calib/motors.toml: written by `roomba calibrate`")?;
+    if !dry_run {
+        write_atomic(path, text.as_bytes())?;
+    }
+    Ok(text)
+}
+
+/// The temporary file `write_atomic` uses beside `path`.
+pub fn temp_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "calib".into());
+    path.with_file_name(format!(".{name}.tmp"))
+}
+
+/// Replace `path` with `bytes` so that a crash or error at any point leaves either the
+/// old file or the new one, never a torn one: write a temp file in the same directory,
+/// fsync it, rename it over `path`, fsync the directory.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CalibError> {
+    let err = |step: &'static str| {
+        let path = path.to_path_buf();
+        move |source| CalibError::Write { path, step, source }
+    };
+    let tmp = temp_path(path);
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(&tmp)
+        .map_err(err("create temp file"))?;
+    let written = file
+        .write_all(bytes)
+        .and_then(|_| file.sync_all())
+        .map_err(err("write temp file"));
+    drop(file);
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    if let Err(e) = std::fs::rename(&tmp, path).map_err(err("rename")) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::File::open(&dir)
+        .and_then(|d| d.sync_all())
+        .map_err(err("sync directory"))?;
+    Ok(())
+}

@@ -1,0 +1,257 @@
+//! The calibration procedure on a simulated base observed through a noisy tag pose:
+//! it recovers the true gain and deadband within 5 %, tunes PID gains whose step test
+//! has bounded overshoot, refuses without a tag, and writes motors.toml atomically.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use roomba::calibrate::{
+    calibrate, fit_axis, save, temp_path, write_atomic, Axis, CalibError, CalibPlan, Rig, Sample,
+};
+use roomba::control::{BasePlant, ControlParams, MotorParams};
+use roomba::drive::{DriveParams, Mecanum, MotorCalib};
+use roomba::geometry::Pose2;
+use roomba::msg::WheelPwm;
+use std::path::Path;
+
+/// Plant sub-step, s.
+const H: f64 = 0.005;
+/// Time the rig waits after stopping for the wheels to spin down, s (≫ tau).
+const SETTLE: f64 = 1.0;
+
+/// The true motor, deliberately not the default calibration.
+fn truth() -> MotorParams {
+    MotorParams {
+        gain: 0.083,
+        deadband: 37.0,
+        tau: 0.08,
+    }
+}
+
+/// A simulated robot in front of a tag: poses from the tag are the true pose plus
+/// noise, and the tag is out of view beyond `fov` rad of yaw or `range` m of travel.
+struct PlantRig {
+    plant: BasePlant,
+    rng: ChaCha8Rng,
+    pos_noise: Normal<f64>,
+    yaw_noise: Normal<f64>,
+    fov: f64,
+    range: f64,
+    /// Flip the measured motion (a robot with its wheel signs wrong).
+    mirrored: bool,
+    /// Observations left before the tag is lost (None: never).
+    tag_budget: Option<usize>,
+}
+
+impl PlantRig {
+    fn new(seed: u64) -> Self {
+        Self {
+            plant: BasePlant::new(
+                Mecanum::new(&DriveParams::default()),
+                [truth(); 4],
+                Pose2::identity(),
+            ),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            pos_noise: Normal::new(0.0, 0.002).unwrap(),
+            yaw_noise: Normal::new(0.0, 0.004).unwrap(),
+            fov: 0.6,
+            range: 1.0,
+            mirrored: false,
+            tag_budget: None,
+        }
+    }
+}
+
+impl Rig for PlantRig {
+    fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
+        if let Some(b) = &mut self.tag_budget {
+            if *b == 0 {
+                return Ok(None);
+            }
+            *b -= 1;
+        }
+        let p = self.plant.pose();
+        if p.yaw.abs() > self.fov || p.translation().norm() > self.range {
+            return Ok(None);
+        }
+        let s = if self.mirrored { -1.0 } else { 1.0 };
+        Ok(Some(Pose2::new(
+            s * p.x + self.pos_noise.sample(&mut self.rng),
+            s * p.y + self.pos_noise.sample(&mut self.rng),
+            s * p.yaw + self.yaw_noise.sample(&mut self.rng),
+        )))
+    }
+
+    fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<(), CalibError> {
+        let n = (duration / H).round() as usize;
+        for _ in 0..n {
+            self.plant.step(&pwm, H);
+        }
+        for _ in 0..(SETTLE / H) as usize {
+            self.plant.step(&WheelPwm::STOP, H);
+        }
+        Ok(())
+    }
+}
+
+fn within(got: f64, want: f64, frac: f64) -> bool {
+    ((got - want) / want).abs() <= frac
+}
+
+#[test]
+fn recovers_true_gain_and_deadband_within_5_percent() {
+    for seed in [1, 2, 3] {
+        let mut rig = PlantRig::new(seed);
+        let report = calibrate(
+            &mut rig,
+            &DriveParams::default(),
+            &ControlParams::default(),
+            &CalibPlan::default(),
+        )
+        .unwrap();
+        let t = truth();
+        for fit in &report.fits {
+            let c = fit.calib;
+            assert!(
+                within(c.gain, t.gain, 0.05) && within(c.deadband, t.deadband, 0.05),
+                "seed {seed} {}: gain {} deadband {}",
+                fit.axis.name(),
+                c.gain,
+                c.deadband
+            );
+            assert!(c.residual < 0.5, "residual {}", c.residual);
+        }
+        let tun = &report.tuning;
+        assert!(tun.position_step.arrived && tun.heading_step.arrived);
+        assert!(tun.position_step.overshoot <= 0.05, "{tun:?}");
+        assert!(tun.heading_step.overshoot <= 0.05, "{tun:?}");
+        assert!(
+            tun.position_step.settling < 5.0 && tun.heading_step.settling < 5.0,
+            "{tun:?}"
+        );
+        let text = report.to_string();
+        assert!(
+            text.contains("residual") && text.contains("overshoot") && text.contains("settling")
+        );
+        // The robot stayed near its tag throughout (ladders go forth and back).
+        assert!(rig.plant.pose().translation().norm() < 0.3);
+    }
+}
+
+#[test]
+fn tuning_slows_down_for_the_seeds_delay() {
+    let mut fast = CalibPlan::default();
+    fast.delay = 0.05;
+    let mut slow = CalibPlan::default();
+    slow.delay = 0.9; // the seed's capture-to-detection delay, uncompensated
+    let d = DriveParams::default();
+    let c = ControlParams::default();
+    let cal = MotorCalib::default();
+    let a = roomba::calibrate::tune(&d, &c, &cal, &fast).unwrap();
+    let b = roomba::calibrate::tune(&d, &c, &cal, &slow).unwrap();
+    assert!(b.pid.position.kp < a.pid.position.kp, "{a:?} {b:?}");
+    assert!(
+        b.position_step.overshoot <= 0.05 && b.position_step.arrived,
+        "{b:?}"
+    );
+}
+
+#[test]
+fn refuses_without_a_tag() {
+    let mut rig = PlantRig::new(0);
+    rig.tag_budget = Some(0);
+    let e = calibrate(
+        &mut rig,
+        &DriveParams::default(),
+        &ControlParams::default(),
+        &CalibPlan::default(),
+    )
+    .unwrap_err();
+    assert!(matches!(e, CalibError::NoTag { .. }));
+    assert!(
+        e.to_string()
+            .contains("no AprilTag in view before forward step 1"),
+        "{e}"
+    );
+    // Lost mid-ladder: says where.
+    let mut rig = PlantRig::new(0);
+    rig.tag_budget = Some(5);
+    let e = calibrate(
+        &mut rig,
+        &DriveParams::default(),
+        &ControlParams::default(),
+        &CalibPlan::default(),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("forward step 2"), "{e}");
+}
+
+#[test]
+fn wrong_wheel_signs_are_reported() {
+    let mut rig = PlantRig::new(0);
+    rig.mirrored = true;
+    let e = calibrate(
+        &mut rig,
+        &DriveParams::default(),
+        &ControlParams::default(),
+        &CalibPlan::default(),
+    )
+    .unwrap_err();
+    assert!(matches!(e, CalibError::WrongDirection { .. }), "{e}");
+    assert!(e.to_string().contains("signs"), "{e}");
+}
+
+#[test]
+fn fit_is_exact_on_exact_data_and_rejects_stalls() {
+    let samples: Vec<Sample> = [50.0, 80.0, 120.0, -50.0, -80.0, 20.0]
+        .into_iter()
+        .map(|p: f64| Sample {
+            pwm: p,
+            speed: p.signum() * (0.05 * (p.abs() - 30.0)).max(0.0),
+        })
+        .collect();
+    let c = fit_axis(Axis::Forward, &samples).unwrap();
+    assert!((c.gain - 0.05).abs() < 1e-12 && (c.deadband - 30.0).abs() < 1e-9);
+    assert!(c.residual < 1e-12);
+    let stalled: Vec<Sample> = [20.0, 30.0, 40.0]
+        .into_iter()
+        .map(|p| Sample { pwm: p, speed: 0.0 })
+        .collect();
+    let e = fit_axis(Axis::Strafe, &stalled).unwrap_err();
+    assert!(e.to_string().contains("0 of 3"), "{e}");
+}
+
+#[test]
+fn atomic_write_replaces_or_keeps_the_old_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("motors.toml");
+    std::fs::write(&path, "old").unwrap();
+    let mut rig = PlantRig::new(4);
+    let report = calibrate(
+        &mut rig,
+        &DriveParams::default(),
+        &ControlParams::default(),
+        &CalibPlan::default(),
+    )
+    .unwrap();
+    // Dry run: text returned, file untouched.
+    let text = save(&report, &path, true).unwrap();
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), "old");
+    // A failure before the rename (temp path blocked) leaves the old file.
+    std::fs::create_dir(temp_path(&path)).unwrap();
+    let e = save(&report, &path, false).unwrap_err();
+    assert!(e.to_string().contains("previous file is unchanged"), "{e}");
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), "old");
+    std::fs::remove_dir(temp_path(&path)).unwrap();
+    // Success: the new file parses back to the same calibration; no temp file left.
+    assert_eq!(save(&report, &path, false).unwrap(), text);
+    let back = MotorCalib::load(&path).unwrap();
+    assert_eq!(back, report.calib);
+    assert!(!temp_path(&path).exists());
+    // A directory that does not exist is an error naming the file.
+    let e = write_atomic(Path::new("/nonexistent/dir/motors.toml"), b"x").unwrap_err();
+    assert!(
+        e.to_string().contains("/nonexistent/dir/motors.toml"),
+        "{e}"
+    );
+}
