@@ -169,6 +169,9 @@ pub struct CalibPlan {
     pub delay: f64,
     /// Largest step-test overshoot the tuning accepts, as a fraction of the step.
     pub max_overshoot: f64,
+    /// Relative model error the gains must tolerate: the step test runs on a plant with
+    /// gain × (1 ∓ mismatch) and deadband × (1 ± mismatch) and takes the worse.
+    pub mismatch: f64,
 }
 
 impl Default for CalibPlan {
@@ -191,6 +194,7 @@ impl Default for CalibPlan {
             tau: 0.1,
             delay: 0.1,
             max_overshoot: 0.05,
+            mismatch: 0.1,
         }
     }
 }
@@ -380,24 +384,44 @@ const SETTLE_FRACTION: f64 = 0.02;
 
 /// The identified base as a plant (mean gain and deadband of the three axes per wheel;
 /// the follower's motor model uses the per-axis values).
-fn model_plant(drive: &DriveParams, calib: &MotorCalib, tau: f64) -> BasePlant {
+fn model_plant(drive: &DriveParams, calib: &MotorCalib, tau: f64, error: f64) -> BasePlant {
     let axes = [calib.forward, calib.strafe, calib.rotate];
     let m = MotorParams {
-        gain: axes.iter().map(|a| a.gain).sum::<f64>() / 3.0,
-        deadband: axes.iter().map(|a| a.deadband).sum::<f64>() / 3.0,
+        gain: (1.0 - error) * axes.iter().map(|a| a.gain).sum::<f64>() / 3.0,
+        deadband: (1.0 + error) * axes.iter().map(|a| a.deadband).sum::<f64>() / 3.0,
         tau,
     };
     BasePlant::new(Mecanum::new(drive), [m; 4], Pose2::identity())
 }
 
-/// Simulate a step of the follower with `position`/`heading` gains on the identified
-/// model with `delay`: a straight step (`rotate = false`) or a turn in place.
+/// Simulate a step of the follower with `control`'s gains on the identified model with
+/// `plan.delay`, on the two mismatched plants of `plan.mismatch`, and return the worse:
+/// a straight step (`rotate = false`) or a turn in place.
 pub fn step_test(
     drive: &DriveParams,
     control: &ControlParams,
     calib: &MotorCalib,
     plan: &CalibPlan,
     rotate: bool,
+) -> StepResult {
+    let a = step_once(drive, control, calib, plan, rotate, plan.mismatch);
+    let b = step_once(drive, control, calib, plan, rotate, -plan.mismatch);
+    StepResult {
+        step: a.step,
+        overshoot: a.overshoot.max(b.overshoot),
+        settling: a.settling.max(b.settling),
+        arrived: a.arrived && b.arrived,
+    }
+}
+
+/// One simulated step on the model with relative gain error `error`.
+fn step_once(
+    drive: &DriveParams,
+    control: &ControlParams,
+    calib: &MotorCalib,
+    plan: &CalibPlan,
+    rotate: bool,
+    error: f64,
 ) -> StepResult {
     let (goal, step) = if rotate {
         (
@@ -418,6 +442,10 @@ pub fn step_test(
             STEP_DISTANCE,
         )
     };
+    // Settle long enough for the delayed estimate to show where the robot really is.
+    let mut control = control.clone();
+    control.settle_time = control.settle_time.max(plan.delay + 3.0 * plan.tau);
+    let control = &control;
     let follower = match Follower::new(control, &[goal]) {
         Ok(f) => f,
         Err(_) => {
@@ -432,7 +460,7 @@ pub fn step_test(
     let mut l = ClosedLoop::new(
         follower,
         MotorModel::new(drive, calib),
-        model_plant(drive, calib, plan.tau),
+        model_plant(drive, calib, plan.tau, error),
         plan.delay,
         TUNE_PERIOD,
     );
@@ -477,6 +505,10 @@ pub struct Tuning {
     pub position_step: StepResult,
     /// Step test of the chosen heading gains.
     pub heading_step: StepResult,
+    /// A position gain met the overshoot spec (else SIMC's gain is kept, and said so).
+    pub position_ok: bool,
+    /// A heading gain met the overshoot spec.
+    pub heading_ok: bool,
 }
 
 /// Multipliers of the SIMC gain tried by the closed-loop search.
@@ -499,6 +531,12 @@ pub fn tune(
             message: format!("must be a non-negative time constant (s), got {}", plan.tau),
         });
     }
+    if !(plan.mismatch.is_finite() && (0.0..0.5).contains(&plan.mismatch)) {
+        return Err(CalibError::Invalid {
+            key: "mismatch",
+            message: format!("must be a fraction in [0, 0.5), got {}", plan.mismatch),
+        });
+    }
     if !(plan.delay.is_finite() && plan.delay >= 0.0) {
         return Err(CalibError::Invalid {
             key: "delay",
@@ -507,7 +545,7 @@ pub fn tune(
     }
     let theta = plan.delay + plan.tau + 0.5 * TUNE_PERIOD;
     let simc = 1.0 / (2.0 * theta);
-    let search = |rotate: bool| -> (f64, StepResult) {
+    let search = |rotate: bool| -> (f64, StepResult, bool) {
         let mut best: Option<(f64, StepResult)> = None;
         for f in SEARCH_FACTORS {
             let kp = simc * f;
@@ -527,18 +565,21 @@ pub fn tune(
                 best = Some((kp, r));
             }
         }
-        best.unwrap_or_else(|| {
-            let mut c = control.clone();
-            if rotate {
-                c.heading = PidGains::new(simc, 0.0, 0.0);
-            } else {
-                c.position = PidGains::new(simc, 0.0, 0.0);
+        match best {
+            Some((kp, r)) => (kp, r, true),
+            None => {
+                let mut c = control.clone();
+                if rotate {
+                    c.heading = PidGains::new(simc, 0.0, 0.0);
+                } else {
+                    c.position = PidGains::new(simc, 0.0, 0.0);
+                }
+                (simc, step_test(drive, &c, calib, plan, rotate), false)
             }
-            (simc, step_test(drive, &c, calib, plan, rotate))
-        })
+        }
     };
-    let (kp_pos, position_step) = search(false);
-    let (kp_yaw, heading_step) = search(true);
+    let (kp_pos, position_step, position_ok) = search(false);
+    let (kp_yaw, heading_step, heading_ok) = search(true);
     Ok(Tuning {
         pid: PidCalib {
             position: PidGains::new(kp_pos, 0.0, 0.0),
@@ -548,6 +589,8 @@ pub fn tune(
         simc: (simc, simc),
         position_step,
         heading_step,
+        position_ok,
+        heading_ok,
     })
 }
 
@@ -577,23 +620,32 @@ impl fmt::Display for CalibReport {
             )?;
         }
         let t = &self.tuning;
+        let spec = |ok: bool| {
+            if ok {
+                ""
+            } else {
+                "  (no gain met the overshoot spec: SIMC kept)"
+            }
+        };
         writeln!(
             f,
-            "position kp {:.3} (SIMC {:.3}): step {:.2} m overshoot {:.1} % settling {:.2} s",
+            "position kp {:.3} (SIMC {:.3}): step {:.2} m overshoot {:.1} % settling {:.2} s{}",
             t.pid.position.kp,
             t.simc.0,
             t.position_step.step,
             100.0 * t.position_step.overshoot,
-            t.position_step.settling
+            t.position_step.settling,
+            spec(t.position_ok)
         )?;
         write!(
             f,
-            "heading  kp {:.3} (SIMC {:.3}): step {:.2} rad overshoot {:.1} % settling {:.2} s",
+            "heading  kp {:.3} (SIMC {:.3}): step {:.2} rad overshoot {:.1} % settling {:.2} s{}",
             t.pid.heading.kp,
             t.simc.1,
             t.heading_step.step,
             100.0 * t.heading_step.overshoot,
-            t.heading_step.settling
+            t.heading_step.settling,
+            spec(t.heading_ok)
         )
     }
 }

@@ -123,6 +123,7 @@ fn recovers_true_gain_and_deadband_within_5_percent() {
         }
         let tun = &report.tuning;
         assert!(tun.position_step.arrived && tun.heading_step.arrived);
+        assert!(tun.position_ok && tun.heading_ok, "{tun:?}");
         assert!(tun.position_step.overshoot <= 0.05, "{tun:?}");
         assert!(tun.heading_step.overshoot <= 0.05, "{tun:?}");
         assert!(

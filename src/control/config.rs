@@ -30,6 +30,9 @@ pub struct RawControl {
     pub heading_tolerance: f64,
     /// Stop (and say why) when the 1-sigma position uncertainty exceeds this, m.
     pub max_position_sigma: f64,
+    /// At the last waypoint, hold still this long and re-check the (possibly delayed)
+    /// estimate before declaring the plan done, s; a late correction is then acted on.
+    pub settle_time: f64,
 }
 
 impl Default for RawControl {
@@ -45,6 +48,7 @@ impl Default for RawControl {
             arrival_tolerance: 0.01,
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
+            settle_time: 0.3,
         }
     }
 }
@@ -72,6 +76,8 @@ pub struct ControlParams {
     pub heading_tolerance: f64,
     /// m.
     pub max_position_sigma: f64,
+    /// s.
+    pub settle_time: f64,
 }
 
 impl Default for ControlParams {
@@ -94,6 +100,7 @@ impl RawControl {
             arrival_tolerance: self.arrival_tolerance,
             heading_tolerance: self.heading_tolerance,
             max_position_sigma: self.max_position_sigma,
+            settle_time: self.settle_time,
         }
     }
 }
@@ -120,6 +127,7 @@ impl Section for RawControl {
             "rad",
         )?;
         check::positive("max_position_sigma", self.max_position_sigma, "m")?;
+        check::in_range("settle_time", self.settle_time, 0.0, 10.0, "s")?;
         Ok(self.params())
     }
 }

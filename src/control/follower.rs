@@ -54,6 +54,8 @@ impl std::fmt::Display for StopReason {
 pub enum FollowStatus {
     /// Driving toward waypoint `Progress::index`.
     Following,
+    /// At the last waypoint, holding still for `settle_time` to confirm the arrival.
+    Settling,
     /// Holding still until the reason clears.
     Stopped(StopReason),
     /// Every waypoint reached.
@@ -117,6 +119,8 @@ pub struct Follower {
     last_now: Option<Time>,
     /// Holding for uncertainty.
     stopped: Option<StopReason>,
+    /// When the robot entered the last waypoint's tolerance (settling since).
+    settling_since: Option<Time>,
 }
 
 impl Follower {
@@ -169,6 +173,7 @@ impl Follower {
             last: Twist::default(),
             last_now: None,
             stopped: None,
+            settling_since: None,
         })
     }
 
@@ -211,8 +216,29 @@ impl Follower {
 
         let mut reached = None;
         if self.index < self.waypoints.len() && self.arrived(p, pose.yaw) {
-            reached = Some(self.index);
-            self.advance();
+            if self.index + 1 < self.waypoints.len() {
+                reached = Some(self.index);
+                self.advance();
+            } else {
+                let since = *self.settling_since.get_or_insert(now);
+                if now - since >= self.params.settle_time {
+                    reached = Some(self.index);
+                    self.advance();
+                } else {
+                    self.last = Twist::default();
+                    self.pid_x.reset();
+                    self.pid_y.reset();
+                    self.pid_yaw.reset();
+                    return FollowerOutput {
+                        twist: Twist::default(),
+                        status: FollowStatus::Settling,
+                        progress: self.progress(p, pose.yaw),
+                        reached: None,
+                    };
+                }
+            }
+        } else if self.index < self.waypoints.len() {
+            self.settling_since = None;
         }
         if self.index >= self.waypoints.len() {
             self.last = Twist::default();

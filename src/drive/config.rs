@@ -94,7 +94,7 @@ impl Default for RawDrive {
             reconnect_backoff_max: 5.0,
             fault_after: 5,
             calib_file: PathBuf::from("calib/motors.toml"),
-            rest_wheel_speed: 0.2,
+            rest_wheel_speed: 0.05,
             min_wheel_speed: 1.5,
         }
     }
