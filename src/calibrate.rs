@@ -620,33 +620,39 @@ impl fmt::Display for CalibReport {
             )?;
         }
         let t = &self.tuning;
-        let spec = |ok: bool| {
-            if ok {
+        let loops = [
+            (
+                "position",
+                t.pid.position.kp,
+                t.simc.0,
+                &t.position_step,
+                "m",
+                t.position_ok,
+            ),
+            (
+                "heading",
+                t.pid.heading.kp,
+                t.simc.1,
+                &t.heading_step,
+                "rad",
+                t.heading_ok,
+            ),
+        ];
+        for (name, kp, simc, step, unit, ok) in loops {
+            let spec = if ok {
                 ""
             } else {
                 "  (no gain met the overshoot spec: SIMC kept)"
-            }
-        };
-        writeln!(
-            f,
-            "position kp {:.3} (SIMC {:.3}): step {:.2} m overshoot {:.1} % settling {:.2} s{}",
-            t.pid.position.kp,
-            t.simc.0,
-            t.position_step.step,
-            100.0 * t.position_step.overshoot,
-            t.position_step.settling,
-            spec(t.position_ok)
-        )?;
-        write!(
-            f,
-            "heading  kp {:.3} (SIMC {:.3}): step {:.2} rad overshoot {:.1} % settling {:.2} s{}",
-            t.pid.heading.kp,
-            t.simc.1,
-            t.heading_step.step,
-            100.0 * t.heading_step.overshoot,
-            t.heading_step.settling,
-            spec(t.heading_ok)
-        )
+            };
+            writeln!(
+                f,
+                "{name:<8} kp {kp:.3} (SIMC {simc:.3}): step {:.2} {unit} overshoot {:.1} % settling {:.2} s{spec}",
+                step.step,
+                100.0 * step.overshoot,
+                step.settling,
+            )?;
+        }
+        Ok(())
     }
 }
 

@@ -94,6 +94,16 @@ impl Rig for PlantRig {
     }
 }
 
+/// The whole procedure with the default settings.
+fn run(rig: &mut PlantRig) -> Result<roomba::calibrate::CalibReport, CalibError> {
+    calibrate(
+        rig,
+        &DriveParams::default(),
+        &ControlParams::default(),
+        &CalibPlan::default(),
+    )
+}
+
 fn within(got: f64, want: f64, frac: f64) -> bool {
     ((got - want) / want).abs() <= frac
 }
@@ -102,13 +112,7 @@ fn within(got: f64, want: f64, frac: f64) -> bool {
 fn recovers_true_gain_and_deadband_within_5_percent() {
     for seed in [1, 2, 3] {
         let mut rig = PlantRig::new(seed);
-        let report = calibrate(
-            &mut rig,
-            &DriveParams::default(),
-            &ControlParams::default(),
-            &CalibPlan::default(),
-        )
-        .unwrap();
+        let report = run(&mut rig).unwrap();
         let t = truth();
         for fit in &report.fits {
             let c = fit.calib;
@@ -141,10 +145,14 @@ fn recovers_true_gain_and_deadband_within_5_percent() {
 
 #[test]
 fn tuning_slows_down_for_the_seeds_delay() {
-    let mut fast = CalibPlan::default();
-    fast.delay = 0.05;
-    let mut slow = CalibPlan::default();
-    slow.delay = 0.9; // the seed's capture-to-detection delay, uncompensated
+    let fast = CalibPlan {
+        delay: 0.05,
+        ..CalibPlan::default()
+    };
+    let slow = CalibPlan {
+        delay: 0.9, // the seed's capture-to-detection delay
+        ..CalibPlan::default()
+    };
     let d = DriveParams::default();
     let c = ControlParams::default();
     let cal = MotorCalib::default();
@@ -161,13 +169,7 @@ fn tuning_slows_down_for_the_seeds_delay() {
 fn refuses_without_a_tag() {
     let mut rig = PlantRig::new(0);
     rig.tag_budget = Some(0);
-    let e = calibrate(
-        &mut rig,
-        &DriveParams::default(),
-        &ControlParams::default(),
-        &CalibPlan::default(),
-    )
-    .unwrap_err();
+    let e = run(&mut rig).unwrap_err();
     assert!(matches!(e, CalibError::NoTag { .. }));
     assert!(
         e.to_string()
@@ -177,13 +179,7 @@ fn refuses_without_a_tag() {
     // Lost mid-ladder: says where.
     let mut rig = PlantRig::new(0);
     rig.tag_budget = Some(5);
-    let e = calibrate(
-        &mut rig,
-        &DriveParams::default(),
-        &ControlParams::default(),
-        &CalibPlan::default(),
-    )
-    .unwrap_err();
+    let e = run(&mut rig).unwrap_err();
     assert!(e.to_string().contains("forward step 2"), "{e}");
 }
 
@@ -191,13 +187,7 @@ fn refuses_without_a_tag() {
 fn wrong_wheel_signs_are_reported() {
     let mut rig = PlantRig::new(0);
     rig.mirrored = true;
-    let e = calibrate(
-        &mut rig,
-        &DriveParams::default(),
-        &ControlParams::default(),
-        &CalibPlan::default(),
-    )
-    .unwrap_err();
+    let e = run(&mut rig).unwrap_err();
     assert!(matches!(e, CalibError::WrongDirection { .. }), "{e}");
     assert!(e.to_string().contains("signs"), "{e}");
 }
@@ -228,13 +218,7 @@ fn atomic_write_replaces_or_keeps_the_old_file() {
     let path = dir.path().join("motors.toml");
     std::fs::write(&path, "old").unwrap();
     let mut rig = PlantRig::new(4);
-    let report = calibrate(
-        &mut rig,
-        &DriveParams::default(),
-        &ControlParams::default(),
-        &CalibPlan::default(),
-    )
-    .unwrap();
+    let report = run(&mut rig).unwrap();
     // Dry run: text returned, file untouched.
     let text = save(&report, &path, true).unwrap();
     assert_eq!(std::fs::read_to_string(&path).unwrap(), "old");

@@ -177,12 +177,14 @@ mod tests {
 
     #[test]
     fn round_trip_through_toml() {
-        let mut c = MotorCalib::default();
-        c.pid = Some(PidCalib {
-            position: PidGains::new(1.5, 0.1, 0.0),
-            heading: PidGains::new(2.0, 0.0, 0.1),
-            delay: 0.9,
-        });
+        let c = MotorCalib {
+            pid: Some(PidCalib {
+                position: PidGains::new(1.5, 0.1, 0.0),
+                heading: PidGains::new(2.0, 0.0, 0.1),
+                delay: 0.9,
+            }),
+            ..MotorCalib::default()
+        };
         let text = c.to_toml("test").unwrap();
         assert_eq!(MotorCalib::parse(&text, Path::new("m.toml")).unwrap(), c);
     }

@@ -281,8 +281,10 @@ mod tests {
         let e = r.validate().unwrap_err();
         assert_eq!(e.key, "ports.br");
         assert!(e.message.contains("[11, 2, 3, 2]"), "{e}");
-        let mut r = RawDrive::default();
-        r.cmd_timeout = 0.01;
+        let r = RawDrive {
+            cmd_timeout: 0.01,
+            ..RawDrive::default()
+        };
         assert_eq!(r.validate().unwrap_err().key, "cmd_timeout");
         let r: RawDrive = toml::from_str("rate = -3.0").unwrap();
         let e = r.validate().unwrap_err();

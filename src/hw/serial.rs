@@ -171,6 +171,14 @@ impl Connector for SerialConnector {
     }
 }
 
+/// Send `bytes` on `link`, naming the byte count on failure.
+fn send_on<L: Link>(link: &mut L, bytes: &[u8]) -> Result<(), SerialError> {
+    link.send(bytes).map_err(|source| SerialError::Write {
+        bytes: bytes.len(),
+        source,
+    })
+}
+
 /// The bytes that stop every motor: a zero run for each wheel's port, then a reset.
 pub fn stop_bytes(map: &PortMap) -> Vec<u8> {
     let mut out = motor_bytes(map, &WheelPwm::STOP);
@@ -469,7 +477,7 @@ impl<C: Connector> MotorDriver<C> {
                     // Reset, then zeros: the first frames after (re)connect never move.
                     let mut bytes = encode_reset().to_vec();
                     bytes.extend(motor_bytes(&self.map, &WheelPwm::STOP));
-                    match link.send(&bytes) {
+                    match send_on(&mut link, &bytes) {
                         Ok(()) => {
                             self.stats.cycles += 1;
                             self.next_send = now + self.period;
@@ -478,16 +486,7 @@ impl<C: Connector> MotorDriver<C> {
                                 TickOutcome::Sent(WheelPwm::STOP),
                             )
                         }
-                        Err(source) => (
-                            self.lost(
-                                now,
-                                SerialError::Write {
-                                    bytes: bytes.len(),
-                                    source,
-                                },
-                            ),
-                            TickOutcome::Disconnected,
-                        ),
+                        Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
                     }
                 }
                 Ok(_) => {
@@ -518,7 +517,7 @@ impl<C: Connector> MotorDriver<C> {
                             }
                         };
                         let bytes = motor_bytes(&self.map, &pwm);
-                        match link.send(&bytes) {
+                        match send_on(&mut link, &bytes) {
                             Ok(()) => {
                                 self.stats.cycles += 1;
                                 // Fixed rate without bursts after a late tick.
@@ -528,16 +527,7 @@ impl<C: Connector> MotorDriver<C> {
                                 }
                                 (State::Running { link, since }, TickOutcome::Sent(pwm))
                             }
-                            Err(source) => (
-                                self.lost(
-                                    now,
-                                    SerialError::Write {
-                                        bytes: bytes.len(),
-                                        source,
-                                    },
-                                ),
-                                TickOutcome::Disconnected,
-                            ),
+                            Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
                         }
                     }
                 }
@@ -565,10 +555,7 @@ impl<C: Connector> MotorDriver<C> {
                 };
             }
         };
-        link.send(&bytes).map_err(|source| SerialError::Write {
-            bytes: bytes.len(),
-            source,
-        })
+        send_on(link, &bytes)
     }
 
     /// Drain available replies; true if a banner was among them.
