@@ -250,6 +250,12 @@ pub const MAX_HAMMING_LIMIT: u32 = 2;
 /// the C library's tiling (4 px tiles after decimation) degenerates.
 pub const MIN_IMAGE_SIDE: u32 = 32;
 
+/// What the C library's pixel coordinates exceed OpenCV's, px: it puts the image's
+/// top-left corner at (0, 0), so pixel centres sit at half-integers, while OpenCV (and
+/// [`super::camera::CameraModel`]) put the first pixel's centre at (0, 0). Measured on
+/// rendered frames at decimate 1, 2 and 3: mean offset 0.50 px in x and y.
+pub const APRILTAG_PIXEL_OFFSET: f64 = 0.5;
+
 /// A borrowed 8-bit gray image: `height` rows of `stride` bytes, the first `width` of
 /// each row being pixels.
 #[derive(Debug, Clone, Copy)]
@@ -307,7 +313,8 @@ impl<'a> GrayImage<'a> {
 }
 
 /// One detected tag, in pixels of the image it was found in (distorted pixels; x right,
-/// y down, pixel centres at integers).
+/// y down, pixel centres at integers as in OpenCV: the C library's half-pixel shift,
+/// [`APRILTAG_PIXEL_OFFSET`], is removed).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detection {
     /// Tag id within the family.
@@ -453,7 +460,8 @@ impl Detector {
             if !(d.decision_margin >= self.params.min_decision_margin) {
                 continue;
             }
-            let corners = d.p.map(|p| Vector2::new(p[0], p[1]));
+            let corners =
+                d.p.map(|p| Vector2::new(p[0], p[1]) - Vector2::repeat(APRILTAG_PIXEL_OFFSET));
             let Some(homography) = homography_from_corners(&corners) else {
                 continue;
             };
@@ -462,7 +470,7 @@ impl Detector {
                 hamming: d.hamming as u32,
                 decision_margin: d.decision_margin,
                 corners,
-                center: Vector2::new(d.c[0], d.c[1]),
+                center: Vector2::new(d.c[0], d.c[1]) - Vector2::repeat(APRILTAG_PIXEL_OFFSET),
                 homography,
             });
         }
@@ -494,22 +502,13 @@ impl Drop for DetectionsGuard {
 /// corners (the correspondence the C library uses to place them), normalized so that
 /// `H[2][2] = 1`. `None` for a degenerate quad.
 pub fn homography_from_corners(p: &[Vector2<f64>; 4]) -> Option<Matrix3<f64>> {
-    const TAG: [(f64, f64); 4] = [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)];
-    let mut a = nalgebra::SMatrix::<f64, 8, 8>::zeros();
-    let mut b = nalgebra::SVector::<f64, 8>::zeros();
-    for (i, (&(x, y), q)) in TAG.iter().zip(p.iter()).enumerate() {
-        let (u, v) = (q.x, q.y);
-        let r = 2 * i;
-        a.row_mut(r)
-            .copy_from_slice(&[x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y]);
-        a.row_mut(r + 1)
-            .copy_from_slice(&[0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y]);
-        b[r] = u;
-        b[r + 1] = v;
-    }
-    let h = a.lu().solve(&b)?;
-    let m = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0);
-    m.iter().all(|v| v.is_finite()).then_some(m)
+    let tag = [
+        Vector2::new(-1.0, 1.0),
+        Vector2::new(1.0, 1.0),
+        Vector2::new(1.0, -1.0),
+        Vector2::new(-1.0, -1.0),
+    ];
+    super::tag::homography_4pt(&tag, p)
 }
 
 /// A 3x3 `matd_t` in libapriltag 3.3's layout (dimensions, then the data inline).

@@ -1,20 +1,196 @@
-//! `[vision]` config section: the serde form and its validated parameters.
+//! `[vision]` config section: detector settings, pose acceptance and the measurement
+//! covariance model; the serde form and its validated parameters.
 
-use crate::config::{FieldError, Section};
+use super::apriltag::{DetectorParams, TagFamily, MAX_HAMMING_LIMIT};
+use crate::config::{check, FieldError, Section};
 use serde::Deserialize;
 
-/// `[vision]` as written (every key optional; defaults documented in README).
-#[derive(Debug, Clone, Default, Deserialize)]
+/// `[vision]` as written (every key optional).
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct RawVision {}
+pub struct RawVision {
+    /// "tag36h11" (default), "tag25h9" or "tagStandard41h12".
+    pub family: String,
+    /// Quad detection on the image decimated by this factor (1 = full resolution).
+    pub quad_decimate: f64,
+    /// Blur (>0) or sharpen (<0) sigma before quad detection, px; 0 = off.
+    pub quad_sigma: f64,
+    /// Worker threads inside the C detector.
+    pub nthreads: u32,
+    /// Snap quad edges to image gradients at full resolution.
+    pub refine_edges: bool,
+    /// Sharpening of the sampled code bits.
+    pub decode_sharpening: f64,
+    /// Largest number of corrected bit errors accepted (0..=2).
+    pub max_hamming: u32,
+    /// Smallest decision margin accepted.
+    pub min_decision_margin: f64,
+    /// Largest accepted IPPE ambiguity ratio (best / second reprojection error, with
+    /// `pixel_noise` added to both); 1 = accept everything.
+    pub max_ambiguity: f64,
+    /// Corner noise, px (1 sigma), the base of the covariance model.
+    pub pixel_noise: f64,
+    /// Multiplier on the first-order covariance (unmodelled errors: blur, rolling
+    /// shutter, calibration).
+    pub cov_scale: f64,
+    /// Floor on the position sigma, m (extrinsic calibration error).
+    pub min_sigma_xy: f64,
+    /// Floor on the yaw sigma, rad.
+    pub min_sigma_yaw: f64,
+    /// Tags farther than this from the camera are dropped, m.
+    pub max_distance: f64,
+    /// Tags whose normal is more than this away from the line of sight are dropped, rad.
+    pub max_view_angle: f64,
+    /// Size of tags seen but not listed in `[world]` (SLAM), m.
+    pub default_tag_size: f64,
+}
+
+impl Default for RawVision {
+    fn default() -> Self {
+        Self {
+            family: "tag36h11".into(),
+            quad_decimate: 2.0,
+            quad_sigma: 0.0,
+            nthreads: 1,
+            refine_edges: true,
+            decode_sharpening: 0.25,
+            max_hamming: 1,
+            min_decision_margin: 30.0,
+            max_ambiguity: 0.6,
+            pixel_noise: 0.5,
+            cov_scale: 2.0,
+            min_sigma_xy: 0.01,
+            min_sigma_yaw: 0.02,
+            max_distance: 4.0,
+            max_view_angle: 1.40,
+            default_tag_size: crate::world::DEFAULT_TAG_SIZE,
+        }
+    }
+}
+
+/// How a measurement's covariance is built (see `pose::measurement_covariance`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CovarianceModel {
+    /// Corner noise, px (1 sigma).
+    pub pixel_noise: f64,
+    /// Multiplier on the first-order covariance.
+    pub cov_scale: f64,
+    /// Floor on the x and y sigma, m.
+    pub min_sigma_xy: f64,
+    /// Floor on the yaw sigma, rad.
+    pub min_sigma_yaw: f64,
+}
 
 /// Validated `[vision]` parameters.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct VisionParams {}
+#[derive(Debug, Clone, PartialEq)]
+pub struct VisionParams {
+    /// The C detector's settings.
+    pub detector: DetectorParams,
+    /// Largest accepted ambiguity ratio.
+    pub max_ambiguity: f64,
+    /// Covariance model.
+    pub covariance: CovarianceModel,
+    /// Distance cut, m.
+    pub max_distance: f64,
+    /// Viewing angle cut, rad.
+    pub max_view_angle: f64,
+    /// Size of unlisted tags, m.
+    pub default_tag_size: f64,
+}
 
 impl Section for RawVision {
     type Params = VisionParams;
     fn validate(&self) -> Result<VisionParams, FieldError> {
-        Ok(VisionParams {})
+        let family =
+            TagFamily::parse(&self.family).map_err(|e| FieldError::new("family", e.to_string()))?;
+        let quad_decimate = check::in_range("quad_decimate", self.quad_decimate, 1.0, 8.0, "")?;
+        let quad_sigma = check::in_range("quad_sigma", self.quad_sigma, -5.0, 5.0, "px")?;
+        if !(1..=64).contains(&self.nthreads) {
+            return Err(FieldError::new(
+                "nthreads",
+                format!("must be an integer in [1, 64], got {}", self.nthreads),
+            ));
+        }
+        let decode_sharpening =
+            check::in_range("decode_sharpening", self.decode_sharpening, 0.0, 10.0, "")?;
+        if self.max_hamming > MAX_HAMMING_LIMIT {
+            return Err(FieldError::new(
+                "max_hamming",
+                format!(
+                    "must be an integer in [0, {MAX_HAMMING_LIMIT}] (3 needs a decode table of hundreds of MB), got {}",
+                    self.max_hamming
+                ),
+            ));
+        }
+        let min_decision_margin = check::in_range(
+            "min_decision_margin",
+            self.min_decision_margin,
+            0.0,
+            255.0,
+            "",
+        )?;
+        let max_ambiguity = check::in_range("max_ambiguity", self.max_ambiguity, 0.0, 1.0, "")?;
+        let pixel_noise = check::in_range("pixel_noise", self.pixel_noise, 0.01, 10.0, "px")?;
+        let cov_scale = check::in_range("cov_scale", self.cov_scale, 0.1, 100.0, "")?;
+        let min_sigma_xy = check::in_range("min_sigma_xy", self.min_sigma_xy, 0.0, 1.0, "m")?;
+        let min_sigma_yaw = check::in_range("min_sigma_yaw", self.min_sigma_yaw, 0.0, 1.0, "rad")?;
+        let max_distance = check::in_range("max_distance", self.max_distance, 0.05, 50.0, "m")?;
+        let max_view_angle = check::in_range(
+            "max_view_angle",
+            self.max_view_angle,
+            0.0,
+            std::f64::consts::FRAC_PI_2,
+            "rad",
+        )?;
+        let default_tag_size =
+            check::in_range("default_tag_size", self.default_tag_size, 0.005, 2.0, "m")?;
+        Ok(VisionParams {
+            detector: DetectorParams {
+                family,
+                quad_decimate: quad_decimate as f32,
+                quad_sigma: quad_sigma as f32,
+                nthreads: self.nthreads,
+                refine_edges: self.refine_edges,
+                decode_sharpening,
+                max_hamming: self.max_hamming,
+                min_decision_margin: min_decision_margin as f32,
+            },
+            max_ambiguity,
+            covariance: CovarianceModel {
+                pixel_noise,
+                cov_scale,
+                min_sigma_xy,
+                min_sigma_yaw,
+            },
+            max_distance,
+            max_view_angle,
+            default_tag_size,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate() {
+        let p = RawVision::default().validate().unwrap();
+        assert_eq!(p.detector.family, TagFamily::Tag36h11);
+        assert_eq!(p.detector, DetectorParams::default());
+    }
+
+    #[test]
+    fn errors_name_key_and_value() {
+        let raw: RawVision = toml::from_str("family = \"tag99\"").unwrap();
+        let e = raw.validate().unwrap_err();
+        assert_eq!(e.key, "family");
+        assert!(e.message.contains("tag99"), "{}", e.message);
+        let raw: RawVision = toml::from_str("max_hamming = 3").unwrap();
+        let e = raw.validate().unwrap_err();
+        assert!(e.key == "max_hamming" && e.message.contains('3'));
+        let raw: RawVision = toml::from_str("quad_decimate = 0.5").unwrap();
+        assert_eq!(raw.validate().unwrap_err().key, "quad_decimate");
+        assert!(toml::from_str::<RawVision>("bogus = 1").is_err());
     }
 }

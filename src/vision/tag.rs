@@ -57,6 +57,26 @@ pub fn floor_from_tag_frame(t: &Isometry3<f64>) -> (Pose2, f64, f64) {
     (Pose2::new(p.x, p.y, yaw), p.z, tilt)
 }
 
+/// The homography mapping the four points `src` onto `dst` (`dst ~ H src`),
+/// normalized so that `H[2][2] = 1`; `None` for a degenerate configuration.
+pub fn homography_4pt(src: &[Vector2<f64>; 4], dst: &[Vector2<f64>; 4]) -> Option<Matrix3<f64>> {
+    let mut a = nalgebra::SMatrix::<f64, 8, 8>::zeros();
+    let mut b = nalgebra::SVector::<f64, 8>::zeros();
+    for (i, (s, d)) in src.iter().zip(dst.iter()).enumerate() {
+        let (x, y, u, v) = (s.x, s.y, d.x, d.y);
+        let r = 2 * i;
+        a.row_mut(r)
+            .copy_from_slice(&[x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y]);
+        a.row_mut(r + 1)
+            .copy_from_slice(&[0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y]);
+        b[r] = u;
+        b[r + 1] = v;
+    }
+    let h = a.lu().solve(&b)?;
+    let m = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0);
+    m.iter().all(|v| v.is_finite()).then_some(m)
+}
+
 /// A tag bitmap ready to be warped into a frame.
 #[derive(Debug, Clone)]
 pub struct TagBitmap {
