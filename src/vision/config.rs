@@ -30,6 +30,8 @@ pub struct RawVision {
     pub max_ambiguity: f64,
     /// Corner noise, px (1 sigma), the base of the covariance model.
     pub pixel_noise: f64,
+    /// Growth of corner noise with the view angle theta: noise * (1 + gain (1/cos theta - 1)).
+    pub view_angle_gain: f64,
     /// Multiplier on the first-order covariance (unmodelled errors: blur, rolling
     /// shutter, calibration).
     pub cov_scale: f64,
@@ -58,6 +60,7 @@ impl Default for RawVision {
             min_decision_margin: 30.0,
             max_ambiguity: 0.6,
             pixel_noise: 0.5,
+            view_angle_gain: 0.3,
             cov_scale: 2.0,
             min_sigma_xy: 0.01,
             min_sigma_yaw: 0.02,
@@ -73,6 +76,8 @@ impl Default for RawVision {
 pub struct CovarianceModel {
     /// Corner noise, px (1 sigma).
     pub pixel_noise: f64,
+    /// Growth of corner noise with the view angle.
+    pub view_angle_gain: f64,
     /// Multiplier on the first-order covariance.
     pub cov_scale: f64,
     /// Floor on the x and y sigma, m.
@@ -131,6 +136,8 @@ impl Section for RawVision {
         )?;
         let max_ambiguity = check::in_range("max_ambiguity", self.max_ambiguity, 0.0, 1.0, "")?;
         let pixel_noise = check::in_range("pixel_noise", self.pixel_noise, 0.01, 10.0, "px")?;
+        let view_angle_gain =
+            check::in_range("view_angle_gain", self.view_angle_gain, 0.0, 10.0, "")?;
         let cov_scale = check::in_range("cov_scale", self.cov_scale, 0.1, 100.0, "")?;
         let min_sigma_xy = check::in_range("min_sigma_xy", self.min_sigma_xy, 0.0, 1.0, "m")?;
         let min_sigma_yaw = check::in_range("min_sigma_yaw", self.min_sigma_yaw, 0.0, 1.0, "rad")?;
@@ -158,6 +165,7 @@ impl Section for RawVision {
             max_ambiguity,
             covariance: CovarianceModel {
                 pixel_noise,
+                view_angle_gain,
                 cov_scale,
                 min_sigma_xy,
                 min_sigma_yaw,

@@ -4,12 +4,16 @@ pub mod apriltag;
 pub mod camera;
 mod config;
 pub mod error;
+pub mod pose;
 pub mod render;
+pub mod stage;
 pub mod tag;
 
 pub use apriltag::{Detection, Detector, DetectorParams, GrayImage, TagFamily};
 pub use camera::{CameraModel, Mount, RawCamera};
-pub use config::{RawVision, VisionParams};
+pub use config::{CovarianceModel, RawVision, VisionParams};
 pub use error::VisionError;
+pub use pose::{PoseEstimator, TagPose};
 pub use render::{Renderer, SceneTag};
+pub use stage::{Observation, Rejection, TagSizes, VisionStage};
 pub use tag::{tag_corners, tag_frame_from_floor, TagBitmap};

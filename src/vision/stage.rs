@@ -1,0 +1,267 @@
+//! `VisionStage`: the whole vision step for one frame — gray conversion, AprilTag
+//! detection, corner undistortion, IPPE pose, acceptance checks and the floor-plane
+//! measurements the EKF takes. Pure: no threads, no clock (the capture time comes in).
+
+use super::apriltag::{Detection, Detector, GrayImage};
+use super::camera::CameraModel;
+use super::config::VisionParams;
+use super::error::VisionError;
+use super::pose::{PoseEstimator, TagPose};
+use crate::msg::{TagDetections, TagMeasurement};
+use crate::time::{Stamped, Time};
+use crate::world::World;
+use nalgebra::Vector2;
+use opencv::core::{Mat, CV_8UC1, CV_8UC3, CV_8UC4};
+use opencv::imgproc;
+use opencv::prelude::*;
+use std::collections::HashMap;
+
+/// Tag sizes by id: those listed in the world, a default for the rest (SLAM).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TagSizes {
+    /// Size of tags not listed, m.
+    pub default: f64,
+    /// Listed sizes, m.
+    pub by_id: HashMap<u32, f64>,
+}
+
+impl TagSizes {
+    /// Every tag `default` m.
+    pub fn uniform(default: f64) -> TagSizes {
+        TagSizes {
+            default,
+            by_id: HashMap::new(),
+        }
+    }
+
+    /// The sizes of the world's tags, `default` for the others.
+    pub fn from_world(world: &World, default: f64) -> TagSizes {
+        TagSizes {
+            default,
+            by_id: world.tags.iter().map(|t| (t.id, t.size)).collect(),
+        }
+    }
+
+    /// The size of tag `id`, m.
+    pub fn get(&self, id: u32) -> f64 {
+        self.by_id.get(&id).copied().unwrap_or(self.default)
+    }
+}
+
+/// Why a detected tag gave no measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rejection {
+    /// The two IPPE solutions explain the corners about equally well.
+    Ambiguous {
+        /// The ratio found.
+        ratio: f64,
+        /// The configured limit.
+        limit: f64,
+    },
+    /// Farther than `max_distance`.
+    TooFar {
+        /// Distance, m.
+        distance: f64,
+        /// Limit, m.
+        limit: f64,
+    },
+    /// Seen too close to edge-on.
+    Grazing {
+        /// View angle, rad.
+        angle: f64,
+        /// Limit, rad.
+        limit: f64,
+    },
+    /// `solvePnP` found no solution in front of the camera.
+    NoPose,
+    /// The covariance could not be formed (degenerate geometry).
+    Degenerate,
+}
+
+impl std::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Rejection::Ambiguous { ratio, limit } => {
+                write!(f, "ambiguous pose (ratio {ratio:.2} > {limit:.2})")
+            }
+            Rejection::TooFar { distance, limit } => {
+                write!(f, "too far ({distance:.2} m > {limit:.2} m)")
+            }
+            Rejection::Grazing { angle, limit } => write!(
+                f,
+                "seen too obliquely ({:.1} deg > {:.1} deg)",
+                angle.to_degrees(),
+                limit.to_degrees()
+            ),
+            Rejection::NoPose => write!(f, "no pose solution in front of the camera"),
+            Rejection::Degenerate => write!(f, "degenerate geometry (no covariance)"),
+        }
+    }
+}
+
+/// Everything known about one detected tag in one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// What the detector reported (distorted pixels).
+    pub detection: Detection,
+    /// The corners after undistortion (ideal pixels).
+    pub ideal_corners: [Vector2<f64>; 4],
+    /// The tag size used, m.
+    pub size: f64,
+    /// The IPPE pose, if any.
+    pub pose: Option<TagPose>,
+    /// The measurement, or why there is none.
+    pub outcome: Result<TagMeasurement, Rejection>,
+}
+
+/// The vision stage: one detector, one camera.
+pub struct VisionStage {
+    /// The C detector.
+    detector: Detector,
+    /// Undistortion + IPPE + covariance.
+    pose: PoseEstimator,
+    /// Acceptance limits and covariance model.
+    params: VisionParams,
+    /// Tag sizes.
+    sizes: TagSizes,
+    /// Scratch for colour-to-gray conversion and non-contiguous frames (reused).
+    gray: Mat,
+}
+
+impl VisionStage {
+    /// A stage for `camera` with the `[vision]` settings.
+    pub fn new(
+        params: &VisionParams,
+        camera: &CameraModel,
+        sizes: TagSizes,
+    ) -> Result<VisionStage, VisionError> {
+        Ok(VisionStage {
+            detector: Detector::new(&params.detector)?,
+            pose: PoseEstimator::new(camera)?,
+            params: params.clone(),
+            sizes,
+            gray: Mat::default(),
+        })
+    }
+
+    /// A stage from the validated config and the camera calibration.
+    pub fn from_config(
+        cfg: &crate::config::Config,
+        camera: &CameraModel,
+    ) -> Result<VisionStage, VisionError> {
+        let sizes = TagSizes::from_world(&cfg.world, cfg.vision.default_tag_size);
+        Self::new(&cfg.vision, camera, sizes)
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &CameraModel {
+        self.pose.camera()
+    }
+
+    /// The settings.
+    pub fn params(&self) -> &VisionParams {
+        &self.params
+    }
+
+    /// Detect, solve and judge every tag in `image` (8-bit gray, BGR or BGRA, of the
+    /// calibrated size).
+    pub fn observe(&mut self, image: &Mat) -> Result<Vec<Observation>, VisionError> {
+        let cam = self.pose.camera();
+        if image.cols() != cam.width as i32 || image.rows() != cam.height as i32 {
+            return Err(VisionError::BadImage(format!(
+                "frame is {}x{}, the camera calibration is for {}x{}",
+                image.cols(),
+                image.rows(),
+                cam.width,
+                cam.height
+            )));
+        }
+        let gray: &Mat = match image.typ() {
+            t if t == CV_8UC1 && image.is_continuous() => image,
+            t if t == CV_8UC1 => {
+                image.copy_to(&mut self.gray)?;
+                &self.gray
+            }
+            t if t == CV_8UC3 => {
+                imgproc::cvt_color_def(image, &mut self.gray, imgproc::COLOR_BGR2GRAY)?;
+                &self.gray
+            }
+            t if t == CV_8UC4 => {
+                imgproc::cvt_color_def(image, &mut self.gray, imgproc::COLOR_BGRA2GRAY)?;
+                &self.gray
+            }
+            t => {
+                return Err(VisionError::BadImage(format!(
+                    "unsupported pixel type {t} (expected 8-bit gray, BGR or BGRA)"
+                )))
+            }
+        };
+        let view = GrayImage::new(gray.cols() as u32, gray.rows() as u32, gray.data_bytes()?)?;
+        let detections = self.detector.detect(&view)?;
+        let mut out = Vec::with_capacity(detections.len());
+        for det in detections {
+            out.push(self.judge(det)?);
+        }
+        Ok(out)
+    }
+
+    /// Pose, checks and measurement for one detection.
+    fn judge(&self, detection: Detection) -> Result<Observation, VisionError> {
+        let p = &self.params;
+        let size = self.sizes.get(detection.id);
+        let ideal = self.pose.undistort(&detection.corners)?;
+        let pose = self.pose.solve(&ideal, size, p.covariance.pixel_noise)?;
+        let outcome = match &pose {
+            None => Err(Rejection::NoPose),
+            Some(tp) if tp.ambiguity > p.max_ambiguity => Err(Rejection::Ambiguous {
+                ratio: tp.ambiguity,
+                limit: p.max_ambiguity,
+            }),
+            Some(tp) if tp.distance() > p.max_distance => Err(Rejection::TooFar {
+                distance: tp.distance(),
+                limit: p.max_distance,
+            }),
+            Some(tp) if tp.view_angle() > p.max_view_angle => Err(Rejection::Grazing {
+                angle: tp.view_angle(),
+                limit: p.max_view_angle,
+            }),
+            Some(tp) => match self.pose.measurement(tp, size, &p.covariance) {
+                Some((rel, cov)) => Ok(TagMeasurement {
+                    id: detection.id,
+                    rel,
+                    cov,
+                }),
+                None => Err(Rejection::Degenerate),
+            },
+        };
+        Ok(Observation {
+            detection,
+            ideal_corners: ideal,
+            size,
+            pose,
+            outcome,
+        })
+    }
+
+    /// The stage's step: the accepted measurements of frame `seq`, stamped with its
+    /// capture time `stamp`.
+    pub fn process(
+        &mut self,
+        stamp: Time,
+        seq: u64,
+        image: &Mat,
+    ) -> Result<Stamped<TagDetections>, VisionError> {
+        let tags = self
+            .observe(image)?
+            .into_iter()
+            .filter_map(|o| o.outcome.ok())
+            .collect();
+        Ok(Stamped::new(
+            stamp,
+            TagDetections {
+                frame_seq: seq,
+                tags,
+            },
+        ))
+    }
+}
