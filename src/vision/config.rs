@@ -65,7 +65,7 @@ impl Default for RawVision {
             min_sigma_xy: 0.01,
             min_sigma_yaw: 0.02,
             max_distance: 4.0,
-            max_view_angle: 1.40,
+            max_view_angle: 1.309,
             default_tag_size: crate::world::DEFAULT_TAG_SIZE,
         }
     }
