@@ -1,1 +1,3 @@
 //! Real devices: the OpenCV camera and the MegaPi on a serial port.
+
+pub mod camera;

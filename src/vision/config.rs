@@ -3,6 +3,7 @@
 
 use super::apriltag::{DetectorParams, TagFamily, MAX_HAMMING_LIMIT};
 use crate::config::{check, FieldError, Section};
+use crate::hw::camera::{CameraSourceParams, RawCameraSource};
 use serde::Deserialize;
 
 /// `[vision]` as written (every key optional).
@@ -45,6 +46,8 @@ pub struct RawVision {
     pub max_view_angle: f64,
     /// Size of tags seen but not listed in `[world]` (SLAM), m.
     pub default_tag_size: f64,
+    /// `[vision.camera]`: the webcam device and capture settings.
+    pub camera: RawCameraSource,
 }
 
 impl Default for RawVision {
@@ -67,6 +70,7 @@ impl Default for RawVision {
             max_distance: 4.0,
             max_view_angle: 1.309,
             default_tag_size: crate::world::DEFAULT_TAG_SIZE,
+            camera: RawCameraSource::default(),
         }
     }
 }
@@ -101,6 +105,8 @@ pub struct VisionParams {
     pub max_view_angle: f64,
     /// Size of unlisted tags, m.
     pub default_tag_size: f64,
+    /// Webcam settings.
+    pub camera: CameraSourceParams,
 }
 
 impl Section for RawVision {
@@ -151,7 +157,9 @@ impl Section for RawVision {
         )?;
         let default_tag_size =
             check::in_range("default_tag_size", self.default_tag_size, 0.005, 2.0, "m")?;
+        let camera = self.camera.validate().map_err(|e| e.within("camera"))?;
         Ok(VisionParams {
+            camera,
             detector: DetectorParams {
                 family,
                 quad_decimate: quad_decimate as f32,
@@ -200,5 +208,7 @@ mod tests {
         let raw: RawVision = toml::from_str("quad_decimate = 0.5").unwrap();
         assert_eq!(raw.validate().unwrap_err().key, "quad_decimate");
         assert!(toml::from_str::<RawVision>("bogus = 1").is_err());
+        let raw: RawVision = toml::from_str("[camera]\nfps = -1").unwrap();
+        assert_eq!(raw.validate().unwrap_err().key, "camera.fps");
     }
 }
