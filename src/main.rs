@@ -19,6 +19,8 @@ struct Cli {
 enum Command {
     /// Validate a config file and print the world it describes.
     CheckConfig(roomba::app::check_config::Args),
+    /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
+    Detect(roomba::app::detect::Args),
 }
 
 fn main() -> ExitCode {
@@ -29,6 +31,7 @@ fn main() -> ExitCode {
         .init();
     let result: anyhow::Result<ExitCode> = match cli.command {
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
+        Command::Detect(a) => roomba::app::detect::run(&a),
     };
     match result {
         Ok(code) => code,

@@ -73,7 +73,10 @@ fn video_written_by_videowriter_plays_back() {
     let mut n = 0;
     while let Some(f) = src.next_frame().unwrap() {
         assert_eq!(f.value.seq, n);
-        assert!((f.stamp - n as f64 / 15.0).abs() < 1e-9, "stamp from the video's fps");
+        assert!(
+            (f.stamp - n as f64 / 15.0).abs() < 1e-9,
+            "stamp from the video's fps"
+        );
         assert_eq!(f.value.image.typ(), opencv::core::CV_8UC1);
         let obs = s.observe(&f.value.image).unwrap();
         let ids: Vec<u32> = obs.iter().map(|o| o.detection.id).collect();
@@ -135,5 +138,8 @@ fn bad_sources_are_typed_errors() {
     std::fs::create_dir(&folder).unwrap();
     std::fs::write(folder.join("a.png"), b"garbage").unwrap();
     let mut src = FileCamera::open(&folder, None, None).unwrap();
-    assert!(matches!(src.next_frame(), Err(CameraError::BadFrame { .. })));
+    assert!(matches!(
+        src.next_frame(),
+        Err(CameraError::BadFrame { .. })
+    ));
 }

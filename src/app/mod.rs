@@ -1,5 +1,7 @@
 //! One function per subcommand: parse the validated inputs, run, print. `main.rs` only dispatches here.
 
+pub mod calibrate_camera;
 pub mod check_config;
 pub mod coverage;
+pub mod detect;
 pub mod plan;

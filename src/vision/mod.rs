@@ -1,6 +1,7 @@
 //! AprilTag detection, camera model and tag pose measurements (pure library).
 
 pub mod apriltag;
+pub mod calibration;
 pub mod camera;
 mod config;
 pub mod error;

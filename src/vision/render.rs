@@ -126,19 +126,45 @@ impl Renderer {
     /// of its corners is behind the camera, the tag is seen from behind (a printed tag
     /// on a wall shows nothing from its back), or it lies entirely off the canvas.
     pub fn draw_tag(&self, canvas: &mut Mat, tag: &SceneTag<'_>) -> Result<bool, VisionError> {
-        let mut dst = [Vector2::zeros(); 4];
-        for (d, c) in dst.iter_mut().zip(tag.bitmap.outer_corners(tag.size)) {
-            let p = tag.camera_from_tag * Point3::from(c);
-            match self.project_to_canvas(&p.coords) {
-                Some(q) => *d = q,
-                None => return Ok(false),
-            }
-        }
         // Back-face: the tag's z (into the wall) must point away from the camera.
         let centre = tag.camera_from_tag.translation.vector;
         let into = tag.camera_from_tag.rotation * nalgebra::Vector3::z();
         if into.dot(&centre) <= 0.0 {
             return Ok(false);
+        }
+        let n = tag.bitmap.info.total_width * CELL_PX;
+        let mut big = Mat::default();
+        imgproc::resize(
+            &tag.bitmap.image,
+            &mut big,
+            Size::new(n, n),
+            0.0,
+            0.0,
+            imgproc::INTER_NEAREST,
+        )?;
+        let corners = tag
+            .bitmap
+            .outer_corners(tag.size)
+            .map(|c| (tag.camera_from_tag * Point3::from(c)).coords);
+        self.draw_plane(canvas, &big, &corners)
+    }
+
+    /// Warp the whole of `image` (8-bit gray) onto the ideal canvas as a flat picture
+    /// whose corners — the image's top-left, top-right, bottom-right and bottom-left
+    /// pixel edges — lie at `corners` in the optical frame. Returns `false` (nothing
+    /// drawn) if a corner is behind the camera or the picture misses the canvas.
+    pub fn draw_plane(
+        &self,
+        canvas: &mut Mat,
+        image: &Mat,
+        corners: &[nalgebra::Vector3<f64>; 4],
+    ) -> Result<bool, VisionError> {
+        let mut dst = [Vector2::zeros(); 4];
+        for (d, c) in dst.iter_mut().zip(corners) {
+            match self.project_to_canvas(c) {
+                Some(q) => *d = q,
+                None => return Ok(false),
+            }
         }
         let (cw, ch) = (f64::from(canvas.cols()), f64::from(canvas.rows()));
         let lo = dst
@@ -155,31 +181,21 @@ impl Renderer {
             return Ok(false);
         }
         let roi = Rect::new(x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32);
-        let n = tag.bitmap.info.total_width * CELL_PX;
-        let mut big = Mat::default();
-        imgproc::resize(
-            &tag.bitmap.image,
-            &mut big,
-            Size::new(n, n),
-            0.0,
-            0.0,
-            imgproc::INTER_NEAREST,
-        )?;
-        let e = f64::from(n) - 0.5;
+        let (w, h) = (f64::from(image.cols()) - 0.5, f64::from(image.rows()) - 0.5);
         let src = [
             Vector2::new(-0.5, -0.5),
-            Vector2::new(e, -0.5),
-            Vector2::new(e, e),
-            Vector2::new(-0.5, e),
+            Vector2::new(w, -0.5),
+            Vector2::new(w, h),
+            Vector2::new(-0.5, h),
         ];
         let shifted = dst.map(|p| p - Vector2::new(x0, y0));
-        let Some(h) = super::tag::homography_4pt(&src, &shifted) else {
+        let Some(hm) = super::tag::homography_4pt(&src, &shifted) else {
             return Ok(false);
         };
-        let hm = mat3_to_mat(&h)?;
+        let hm = mat3_to_mat(&hm)?;
         let mut sub = Mat::roi_mut(canvas, roi)?;
         imgproc::warp_perspective(
-            &big,
+            image,
             &mut sub,
             &hm,
             Size::new(roi.width, roi.height),
