@@ -408,10 +408,8 @@ impl Detector {
         self.params.quad_sigma != 0.0 && self.params.quad_decimate <= 1.0
     }
 
-    /// Detect tags in `img`. Detections above `max_hamming` or below
-    /// `min_decision_margin` are dropped. The image is read in place (no copy) except in
-    /// the blur-at-full-resolution case explained on `modifies_input`.
-    pub fn detect(&mut self, img: &GrayImage<'_>) -> Result<Vec<Detection>, VisionError> {
+    /// The C detector on `img`; the detections it returns, owned by the guard.
+    fn run_c(&mut self, img: &GrayImage<'_>) -> Result<DetectionsGuard, VisionError> {
         img.check()?;
         let need = (img.height as usize - 1) * img.stride + img.width as usize;
         let buf: *mut u8 = if self.modifies_input() {
@@ -436,7 +434,23 @@ impl Detector {
         // written only in the scratch case. The result is a new zarray we own.
         let za = unsafe { sys::apriltag_detector_detect(self.td.as_ptr(), &mut im) };
         let za = NonNull::new(za).ok_or(VisionError::NullFromC("apriltag_detector_detect"))?;
-        let guard = DetectionsGuard(za);
+        Ok(DetectionsGuard(za))
+    }
+
+    /// The bare C call, for benchmarks: detect, count, free; none of the filtering and
+    /// copying of [`Detector::detect`].
+    pub fn detect_count(&mut self, img: &GrayImage<'_>) -> Result<usize, VisionError> {
+        let guard = self.run_c(img)?;
+        // SAFETY: a valid zarray until `guard` drops.
+        let n = unsafe { guard.0.as_ref().size };
+        Ok(n.max(0) as usize)
+    }
+
+    /// Detect tags in `img`. Detections above `max_hamming` or below
+    /// `min_decision_margin` are dropped. The image is read in place (no copy) except in
+    /// the blur-at-full-resolution case explained on `modifies_input`.
+    pub fn detect(&mut self, img: &GrayImage<'_>) -> Result<Vec<Detection>, VisionError> {
+        let guard = self.run_c(img)?;
         // SAFETY: `za` is a valid zarray of `apriltag_detection_t*` until `guard` drops.
         let (n, el_sz, data) = unsafe {
             let z = guard.0.as_ref();
