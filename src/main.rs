@@ -23,6 +23,8 @@ enum Command {
     Coverage(roomba::app::coverage::Args),
     /// Validate a config file and print the world it describes.
     CheckConfig(roomba::app::check_config::Args),
+    /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
+    Detect(roomba::app::detect::Args),
 }
 
 fn main() -> ExitCode {
@@ -35,6 +37,7 @@ fn main() -> ExitCode {
         Command::Plan(a) => roomba::app::plan::run(&a),
         Command::Coverage(a) => roomba::app::coverage::run(&a),
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
+        Command::Detect(a) => roomba::app::detect::run(&a),
     };
     match result {
         Ok(code) => code,

@@ -1,3 +1,4 @@
 //! Real devices: the OpenCV camera and the MegaPi on a serial port.
 
+pub mod camera;
 pub mod serial;
