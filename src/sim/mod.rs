@@ -1,5 +1,246 @@
 //! The simulator: world, robot physics, rendered camera, virtual MegaPi, simulated clock.
+//!
+//! [`Simulator`] is stepped by its caller (the lock-step runner calls
+//! [`Simulator::advance_to`]; the threaded `roomba sim` paces it against the monotonic
+//! clock with a [`Pacer`]). It owns a [`SimClock`] that every other stage reads, so
+//! time moves only when the simulation does.
 
 mod config;
+mod noise;
+mod physics;
 
-pub use config::{RawSim, SimParams};
+pub use config::{CameraMode, FaultParams, RawFaults, RawSim, SimParams, WheelTruth};
+pub use noise::{NoiseSource, OuNoise};
+pub use physics::{
+    integrate, CollisionEvent, MecanumGeometry, Obstruction, Physics, TruthSample, PWM_LIMIT,
+};
+
+use crate::config::Config;
+use crate::geometry::Pose2;
+use crate::msg::WheelPwm;
+use crate::time::{Clock, SimClock, Time};
+use crate::world::{TagPlacement, World};
+
+/// Errors of the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The robot cannot be placed there.
+    #[error("sim: cannot place the robot at ({:.3}, {:.3}, {:.3}): {reason}", pose.x, pose.y, pose.yaw)]
+    StartPose {
+        /// The pose asked for.
+        pose: Pose2,
+        /// Why not.
+        reason: &'static str,
+    },
+    /// A time that is not finite was asked for.
+    #[error("sim: cannot advance to t = {0} s")]
+    BadTime(f64),
+    /// A port the robot has no wheel on.
+    #[error("sim: no wheel on MegaPi port {0}")]
+    NoSuchPort(u8),
+}
+
+/// The simulated robot in its world, stepped by its caller.
+#[derive(Debug)]
+pub struct Simulator {
+    /// Validated `[sim]`.
+    params: SimParams,
+    /// The world (room, obstacles, true tags).
+    world: World,
+    /// Simulated time; clones handed to the stages all see it.
+    clock: SimClock,
+    /// Physics steps taken (time is `steps * dt`, exact).
+    steps: u64,
+    /// Physics step in nanoseconds (the clock's unit).
+    dt_nanos: u64,
+    /// The robot body.
+    physics: Physics,
+    /// Ground truth at every physics step.
+    truth: Vec<TruthSample>,
+    /// PWM by MegaPi port (index = port), as the board holds it.
+    port_pwm: [i16; 16],
+}
+
+impl Simulator {
+    /// A simulator for `config` with the robot at `[sim] start_pose`.
+    pub fn new(config: &Config) -> Result<Self, SimError> {
+        let params = config.sim.clone();
+        let [x, y, yaw] = params.start_pose;
+        let start = Pose2::new(x, y, yaw);
+        let physics = Physics::new(&params, &config.robot, &config.world, start)?;
+        let dt_nanos = (params.dt() * 1e9).round() as u64;
+        let mut sim = Simulator {
+            params,
+            world: config.world.clone(),
+            clock: SimClock::new(),
+            steps: 0,
+            dt_nanos,
+            physics,
+            truth: Vec::new(),
+            port_pwm: [0; 16],
+        };
+        sim.truth.push(sim.physics.truth(0.0));
+        Ok(sim)
+    }
+
+    /// The simulated clock (clone it for the stages).
+    pub fn clock(&self) -> SimClock {
+        self.clock.clone()
+    }
+
+    /// Simulated time now, s.
+    pub fn now(&self) -> Time {
+        self.clock.now()
+    }
+
+    /// Validated parameters.
+    pub fn params(&self) -> &SimParams {
+        &self.params
+    }
+
+    /// The world.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The physics step, s.
+    pub fn dt(&self) -> f64 {
+        self.dt_nanos as f64 * 1e-9
+    }
+
+    /// Set a MegaPi port's PWM, as a decoded DC-motor-run frame does.
+    pub fn set_port_pwm(&mut self, port: u8, pwm: i16) -> Result<(), SimError> {
+        let i = self
+            .params
+            .wheels
+            .iter()
+            .position(|w| w.port == port)
+            .ok_or(SimError::NoSuchPort(port))?;
+        let pwm = pwm.clamp(-PWM_LIMIT, PWM_LIMIT);
+        self.port_pwm[usize::from(port)] = pwm;
+        let mut wheels = self.physics.wheel_pwm();
+        wheels[i] = pwm;
+        self.physics.set_wheel_pwm(wheels);
+        Ok(())
+    }
+
+    /// Stop every motor (the board's reset).
+    pub fn stop_all(&mut self) {
+        self.port_pwm = [0; 16];
+        self.physics.set_wheel_pwm([0; 4]);
+    }
+
+    /// Set the wheels' PWM directly in the drive's wheel order (FL, FR, BL, BR), through
+    /// the true wiring; for tests and experiments that bypass the serial link.
+    pub fn set_wheel_pwm(&mut self, pwm: WheelPwm) {
+        for (w, p) in self.params.wheels.iter().zip(pwm.0) {
+            self.port_pwm[usize::from(w.port)] = p.clamp(-PWM_LIMIT, PWM_LIMIT);
+        }
+        self.physics.set_wheel_pwm(pwm.0);
+    }
+
+    /// PWM held on `port`.
+    pub fn port_pwm(&self, port: u8) -> i16 {
+        self.port_pwm.get(usize::from(port)).copied().unwrap_or(0)
+    }
+
+    /// One physics step.
+    pub fn step(&mut self) {
+        self.steps += 1;
+        let t = (self.steps * self.dt_nanos) as f64 * 1e-9;
+        self.physics.step(self.dt(), t);
+        self.clock.set(t);
+        self.truth.push(self.physics.truth(t));
+    }
+
+    /// Step until simulated time reaches `t` (to the physics step at or before it).
+    pub fn advance_to(&mut self, t: Time) -> Result<(), SimError> {
+        if !t.is_finite() {
+            return Err(SimError::BadTime(t));
+        }
+        let target = (t.max(0.0) * 1e9).round() as u64;
+        while (self.steps + 1) * self.dt_nanos <= target {
+            self.step();
+        }
+        Ok(())
+    }
+
+    /// Step for `dt` seconds.
+    pub fn advance(&mut self, dt: f64) -> Result<(), SimError> {
+        let now = (self.steps * self.dt_nanos) as f64 * 1e-9;
+        self.advance_to(now + dt)
+    }
+
+    /// True pose now.
+    pub fn true_pose(&self) -> Pose2 {
+        self.physics.pose()
+    }
+
+    /// Place the robot (resets contact state; ground truth continues).
+    pub fn set_true_pose(&mut self, pose: Pose2) -> Result<(), SimError> {
+        self.physics.set_pose(pose)
+    }
+
+    /// Ground truth at every physics step since the start.
+    pub fn truth(&self) -> &[TruthSample] {
+        &self.truth
+    }
+
+    /// The true tags.
+    pub fn true_tags(&self) -> &[TagPlacement] {
+        &self.world.tags
+    }
+
+    /// Collisions so far, with time and pose.
+    pub fn collisions(&self) -> &[CollisionEvent] {
+        self.physics.collisions()
+    }
+
+    /// The physics (wheel speeds, footprint checks).
+    pub fn physics(&self) -> &Physics {
+        &self.physics
+    }
+}
+
+/// Maps wall-clock time onto simulated time at a speed factor, for running the
+/// simulator against the monotonic clock: the sim thread calls
+/// `sim.advance_to(pacer.target(wall.now()))` then sleeps until its next period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pacer {
+    /// Simulated seconds per wall second (1 = real time).
+    speed: f64,
+    /// Wall time at the start, s.
+    wall_origin: Time,
+    /// Simulated time at the start, s.
+    sim_origin: Time,
+}
+
+impl Pacer {
+    /// A pacer starting now: `wall_origin` on the wall clock is `sim_origin` in the sim.
+    pub fn new(speed: f64, wall_origin: Time, sim_origin: Time) -> Result<Self, SimError> {
+        if !(speed.is_finite() && speed > 0.0) {
+            return Err(SimError::BadTime(speed));
+        }
+        Ok(Self {
+            speed,
+            wall_origin,
+            sim_origin,
+        })
+    }
+
+    /// A pacer starting at the current time of `wall` and of `sim`.
+    pub fn start(speed: f64, wall: &dyn Clock, sim: &SimClock) -> Result<Self, SimError> {
+        Self::new(speed, wall.now(), sim.now())
+    }
+
+    /// The simulated time that wall time `wall_now` corresponds to.
+    pub fn target(&self, wall_now: Time) -> Time {
+        self.sim_origin + (wall_now - self.wall_origin).max(0.0) * self.speed
+    }
+
+    /// Wall seconds until simulated time `sim_t` is due (0 when already due).
+    pub fn wall_until(&self, sim_t: Time, wall_now: Time) -> f64 {
+        let due = self.wall_origin + (sim_t - self.sim_origin) / self.speed;
+        (due - wall_now).max(0.0)
+    }
+}

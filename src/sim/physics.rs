@@ -1,0 +1,443 @@
+//! Robot physics: port PWM -> wheel speed (per-wheel gain, deadband, first-order lag,
+//! correlated noise) -> mecanum forward kinematics -> slip -> pose, integrated at a
+//! fixed rate, with footprint-rectangle collisions against walls and obstacles that
+//! are detected, counted, logged and never passed through.
+
+use super::config::{SimParams, WheelTruth};
+use super::noise::{self, NoiseSource, OuNoise};
+use crate::config::Robot;
+use crate::geometry::{Pose2, Rect};
+use crate::msg::Twist;
+use crate::time::Time;
+use crate::world::World;
+use nalgebra::Vector2;
+
+/// Largest PWM magnitude the MegaPi accepts.
+pub const PWM_LIMIT: i16 = 255;
+/// Bisection steps used to find how far the robot gets before touching: 2^-12 of a
+/// physics step (well under a micrometre at robot speeds).
+const CONTACT_BISECTIONS: u32 = 12;
+
+/// What the robot hit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Obstruction {
+    /// A room wall.
+    Wall,
+    /// Obstacle `i` of the world.
+    Obstacle(usize),
+}
+
+/// One collision: the moment the footprint first touched something.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CollisionEvent {
+    /// Simulated time, s.
+    pub time: Time,
+    /// True pose at contact.
+    pub pose: Pose2,
+    /// What was hit.
+    pub with: Obstruction,
+}
+
+/// The true state at one physics step, for evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthSample {
+    /// Simulated time, s.
+    pub time: Time,
+    /// True pose in `map`.
+    pub pose: Pose2,
+    /// True body velocity over the step just taken (zero while pushing on a wall).
+    pub twist: Twist,
+}
+
+impl TruthSample {
+    /// The sample as little-endian bytes (time, x, y, yaw, vx, vy, wz): byte-exact
+    /// comparisons of trajectories for determinism checks.
+    pub fn to_le_bytes(&self) -> [u8; 56] {
+        let v = [
+            self.time,
+            self.pose.x,
+            self.pose.y,
+            self.pose.yaw,
+            self.twist.vx,
+            self.twist.vy,
+            self.twist.wz,
+        ];
+        let mut out = [0u8; 56];
+        for (chunk, x) in out.chunks_exact_mut(8).zip(v) {
+            chunk.copy_from_slice(&x.to_le_bytes());
+        }
+        out
+    }
+}
+
+/// Mecanum forward kinematics (X roller layout, wheel order FL, FR, BL, BR): forward
+/// wheel speeds (rad/s, positive drives the robot forward) to the body twist.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MecanumGeometry {
+    /// Wheel radius, m.
+    pub wheel_radius: f64,
+    /// Half wheelbase plus half track, m: the lever arm of each wheel for yaw.
+    pub lever: f64,
+}
+
+impl MecanumGeometry {
+    /// Body twist from forward wheel speeds.
+    pub fn forward(&self, w: [f64; 4]) -> Twist {
+        let r4 = self.wheel_radius / 4.0;
+        Twist::new(
+            r4 * (w[0] + w[1] + w[2] + w[3]),
+            r4 * (-w[0] + w[1] + w[2] - w[3]),
+            r4 / self.lever * (-w[0] + w[1] - w[2] + w[3]),
+        )
+    }
+
+    /// Forward wheel speeds for a body twist (the exact inverse of [`forward`]).
+    ///
+    /// [`forward`]: MecanumGeometry::forward
+    pub fn inverse(&self, t: Twist) -> [f64; 4] {
+        let r = self.wheel_radius;
+        let l = self.lever * t.wz;
+        [
+            (t.vx - t.vy - l) / r,
+            (t.vx + t.vy + l) / r,
+            (t.vx + t.vy - l) / r,
+            (t.vx - t.vy + l) / r,
+        ]
+    }
+}
+
+/// One wheel's motor and its state.
+#[derive(Debug, Clone)]
+struct Wheel {
+    /// True parameters.
+    truth: WheelTruth,
+    /// Forward wheel speed, rad/s.
+    speed: f64,
+    /// Correlated speed noise (unit variance).
+    noise: OuNoise,
+}
+
+impl Wheel {
+    /// Steady-state forward speed for a port PWM: zero in the deadband, then linear.
+    fn steady_speed(&self, pwm: i16) -> f64 {
+        let p = f64::from(pwm.clamp(-PWM_LIMIT, PWM_LIMIT));
+        let excess = p.abs() - self.truth.deadband;
+        if excess <= 0.0 {
+            0.0
+        } else {
+            self.truth.sign * p.signum() * self.truth.gain * excess
+        }
+    }
+
+    fn step(&mut self, pwm: i16, dt: f64, noise_frac: f64) -> f64 {
+        let n = self.noise.step(dt);
+        let target = self.steady_speed(pwm) * (1.0 + noise_frac * n);
+        let alpha = if self.truth.time_constant > 0.0 {
+            1.0 - (-dt / self.truth.time_constant).exp()
+        } else {
+            1.0
+        };
+        self.speed += (target - self.speed) * alpha;
+        self.speed
+    }
+}
+
+/// The robot's body in the world and its integration.
+#[derive(Debug, Clone)]
+pub struct Physics {
+    /// The room and its obstacles.
+    world: World,
+    /// Footprint length (body x) and width (body y), m.
+    footprint: Vector2<f64>,
+    /// True kinematics.
+    geometry: MecanumGeometry,
+    /// The four wheels, FL, FR, BL, BR.
+    wheels: [Wheel; 4],
+    /// PWM currently applied to each wheel (the ports mapped onto wheels).
+    pwm: [i16; 4],
+    /// Fractional body velocity loss (forward, strafe, yaw).
+    slip: [f64; 3],
+    /// Random slip, one correlated noise per body axis.
+    slip_noise: [OuNoise; 3],
+    /// Random slip magnitude (fraction).
+    slip_sigma: f64,
+    /// Wheel speed noise (fraction).
+    speed_noise: f64,
+    /// True pose.
+    pose: Pose2,
+    /// True body velocity over the last step.
+    twist: Twist,
+    /// Whether the footprint is touching something (a collision is counted when this
+    /// turns true, not at every step spent pushing).
+    in_contact: bool,
+    /// Every collision so far.
+    collisions: Vec<CollisionEvent>,
+}
+
+impl Physics {
+    /// The robot at `start` in `world`. Fails when the footprint there is not free.
+    pub fn new(
+        params: &SimParams,
+        robot: &Robot,
+        world: &World,
+        start: Pose2,
+    ) -> Result<Self, super::SimError> {
+        let wheels = std::array::from_fn(|i| Wheel {
+            truth: params.wheels[i],
+            speed: 0.0,
+            noise: OuNoise::new(
+                params.noise_correlation,
+                noise::rng(params.seed, NoiseSource::Wheel(i as u8)),
+            ),
+        });
+        let mut slip_rng = noise::rng(params.seed, NoiseSource::Slip);
+        let slip_noise = std::array::from_fn(|_| {
+            let seed: u64 = rand::Rng::gen(&mut slip_rng);
+            OuNoise::new(
+                params.noise_correlation,
+                rand::SeedableRng::seed_from_u64(seed),
+            )
+        });
+        let p = Physics {
+            world: world.clone(),
+            footprint: Vector2::new(robot.length, robot.width),
+            geometry: MecanumGeometry {
+                wheel_radius: params.wheel_radius,
+                lever: params.half_length + params.half_width,
+            },
+            wheels,
+            pwm: [0; 4],
+            slip: params.slip,
+            slip_noise,
+            slip_sigma: params.slip_noise,
+            speed_noise: params.speed_noise,
+            pose: start,
+            twist: Twist::default(),
+            in_contact: false,
+            collisions: Vec::new(),
+        };
+        if !start.is_finite() {
+            return Err(super::SimError::StartPose {
+                pose: start,
+                reason: "not finite",
+            });
+        }
+        if p.obstruction(&start).is_some() {
+            return Err(super::SimError::StartPose {
+                pose: start,
+                reason: "the footprint there overlaps a wall or an obstacle",
+            });
+        }
+        Ok(p)
+    }
+
+    /// Apply PWM to the wheels (FL, FR, BL, BR), clamped to +-255.
+    pub fn set_wheel_pwm(&mut self, pwm: [i16; 4]) {
+        self.pwm = pwm.map(|p| p.clamp(-PWM_LIMIT, PWM_LIMIT));
+    }
+
+    /// The PWM the wheels are getting.
+    pub fn wheel_pwm(&self) -> [i16; 4] {
+        self.pwm
+    }
+
+    /// Forward wheel speeds, rad/s.
+    pub fn wheel_speeds(&self) -> [f64; 4] {
+        self.wheels.each_ref().map(|w| w.speed)
+    }
+
+    /// The true pose.
+    pub fn pose(&self) -> Pose2 {
+        self.pose
+    }
+
+    /// The true body velocity over the last step.
+    pub fn twist(&self) -> Twist {
+        self.twist
+    }
+
+    /// Place the robot (ground truth reset, e.g. at the start of an experiment).
+    pub fn set_pose(&mut self, pose: Pose2) -> Result<(), super::SimError> {
+        if !pose.is_finite() || self.obstruction(&pose).is_some() {
+            return Err(super::SimError::StartPose {
+                pose,
+                reason: "not a free pose for the footprint",
+            });
+        }
+        self.pose = pose;
+        self.in_contact = false;
+        Ok(())
+    }
+
+    /// Every collision so far.
+    pub fn collisions(&self) -> &[CollisionEvent] {
+        &self.collisions
+    }
+
+    /// The true kinematics.
+    pub fn geometry(&self) -> MecanumGeometry {
+        self.geometry
+    }
+
+    /// The footprint at `pose`.
+    pub fn footprint_at(&self, pose: &Pose2) -> Rect {
+        Rect::new(pose.translation(), self.footprint, pose.yaw)
+    }
+
+    /// What the footprint at `pose` overlaps, if anything.
+    pub fn obstruction(&self, pose: &Pose2) -> Option<Obstruction> {
+        let fp = self.footprint_at(pose);
+        let (lo, hi) = fp.aabb();
+        if lo.x < 0.0 || lo.y < 0.0 || hi.x > self.world.width || hi.y > self.world.height {
+            return Some(Obstruction::Wall);
+        }
+        self.world
+            .obstacles
+            .iter()
+            .position(|o| o.intersects(&fp))
+            .map(Obstruction::Obstacle)
+    }
+
+    /// Advance by one step of `dt` seconds ending at `t_end`.
+    pub fn step(&mut self, dt: f64, t_end: Time) {
+        let mut w = [0.0; 4];
+        for (i, wheel) in self.wheels.iter_mut().enumerate() {
+            w[i] = wheel.step(self.pwm[i], dt, self.speed_noise);
+        }
+        let k = self.geometry.forward(w);
+        let s: [f64; 3] = std::array::from_fn(|i| {
+            let n = self.slip_noise[i].step(dt);
+            (1.0 - self.slip[i] + self.slip_sigma * n).clamp(0.0, 1.0)
+        });
+        let body = Twist::new(k.vx * s[0], k.vy * s[1], k.wz * s[2]);
+        let next = integrate(&self.pose, &body, dt);
+        match self.obstruction(&next) {
+            None => {
+                self.pose = next;
+                self.twist = body;
+                self.in_contact = false;
+            }
+            Some(with) => {
+                // Move as far as the footprint is free, then stop there.
+                let (mut lo, mut hi) = (0.0, 1.0);
+                for _ in 0..CONTACT_BISECTIONS {
+                    let mid = 0.5 * (lo + hi);
+                    if self
+                        .obstruction(&integrate(&self.pose, &body, dt * mid))
+                        .is_some()
+                    {
+                        hi = mid;
+                    } else {
+                        lo = mid;
+                    }
+                }
+                let reached = integrate(&self.pose, &body, dt * lo);
+                self.twist = Twist::new(body.vx * lo, body.vy * lo, body.wz * lo);
+                self.pose = reached;
+                if !self.in_contact {
+                    self.in_contact = true;
+                    let ev = CollisionEvent {
+                        time: t_end,
+                        pose: reached,
+                        with,
+                    };
+                    tracing::warn!(
+                        time = ev.time,
+                        x = ev.pose.x,
+                        y = ev.pose.y,
+                        yaw = ev.pose.yaw,
+                        with = ?ev.with,
+                        "sim: collision"
+                    );
+                    self.collisions.push(ev);
+                }
+            }
+        }
+    }
+
+    /// Truth at the end of the last step.
+    pub fn truth(&self, time: Time) -> TruthSample {
+        TruthSample {
+            time,
+            pose: self.pose,
+            twist: self.twist,
+        }
+    }
+}
+
+/// Exact SE(2) integration of a constant body twist over `dt`.
+pub fn integrate(pose: &Pose2, t: &Twist, dt: f64) -> Pose2 {
+    let th = t.wz * dt;
+    let (dx, dy) = (t.vx * dt, t.vy * dt);
+    // V(th) = [sin th / th, -(1 - cos th)/th; (1 - cos th)/th, sin th / th]
+    let (a, b) = if th.abs() < 1e-9 {
+        (1.0 - th * th / 6.0, th / 2.0)
+    } else {
+        (th.sin() / th, (1.0 - th.cos()) / th)
+    };
+    pose.compose(&Pose2::new(a * dx - b * dy, b * dx + a * dy, th))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Section;
+    use crate::sim::RawSim;
+
+    fn world() -> World {
+        crate::world::RawWorld {
+            width: 2.0,
+            height: 2.0,
+            tag_size: 0.16,
+            tag_height: 0.12,
+            obstacles: vec![],
+            tags: vec![],
+        }
+        .validate()
+        .unwrap()
+    }
+
+    #[test]
+    fn kinematics_round_trip() {
+        let g = MecanumGeometry {
+            wheel_radius: 0.03,
+            lever: 0.122,
+        };
+        let t = Twist::new(0.2, -0.1, 0.7);
+        let back = g.forward(g.inverse(t));
+        assert!((back.vx - t.vx).abs() < 1e-12);
+        assert!((back.vy - t.vy).abs() < 1e-12);
+        assert!((back.wz - t.wz).abs() < 1e-12);
+    }
+
+    #[test]
+    fn integrate_arc_matches_circle() {
+        let p = integrate(
+            &Pose2::identity(),
+            &Twist::new(1.0, 0.0, 1.0),
+            std::f64::consts::PI,
+        );
+        assert!((p.x).abs() < 1e-9 && (p.y - 2.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn deadband_then_linear() {
+        let params = RawSim::default().validate().unwrap();
+        let robot = crate::config::RawRobot::default().validate().unwrap();
+        let ph = Physics::new(&params, &robot, &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
+        let w = &ph.wheels[1];
+        assert_eq!(w.steady_speed(38), 0.0);
+        assert_eq!(w.steady_speed(-30), 0.0);
+        let g = params.wheels[1].gain;
+        assert!((w.steady_speed(138) - 100.0 * g).abs() < 1e-12);
+        assert!((w.steady_speed(1000) - (255.0 - 38.0) * g).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rejects_blocked_start() {
+        let params = RawSim::default().validate().unwrap();
+        let robot = crate::config::RawRobot::default().validate().unwrap();
+        assert!(Physics::new(&params, &robot, &world(), Pose2::new(0.01, 1.0, 0.0)).is_err());
+        assert!(Physics::new(&params, &robot, &world(), Pose2::new(f64::NAN, 1.0, 0.0)).is_err());
+    }
+}
