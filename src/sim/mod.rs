@@ -11,9 +11,7 @@ mod physics;
 
 pub use config::{CameraMode, FaultParams, RawFaults, RawSim, SimParams, WheelTruth};
 pub use noise::{NoiseSource, OuNoise};
-pub use physics::{
-    integrate, CollisionEvent, MecanumGeometry, Obstruction, Physics, TruthSample, PWM_LIMIT,
-};
+pub use physics::{integrate, CollisionEvent, Obstruction, Physics, TruthSample, PWM_LIMIT};
 
 use crate::config::Config;
 use crate::geometry::Pose2;
@@ -130,13 +128,17 @@ impl Simulator {
         self.physics.set_wheel_pwm([0; 4]);
     }
 
-    /// Set the wheels' PWM directly in the drive's wheel order (FL, FR, BL, BR), through
-    /// the true wiring; for tests and experiments that bypass the serial link.
+    /// Set the wheels' physical PWM (positive rolls the wheel forward, the drive's
+    /// `WheelPwm` convention) in the order FL, FR, BL, BR, through the true wiring and
+    /// mounting signs; for tests and experiments that bypass the serial link.
     pub fn set_wheel_pwm(&mut self, pwm: WheelPwm) {
-        for (w, p) in self.params.wheels.iter().zip(pwm.0) {
-            self.port_pwm[usize::from(w.port)] = p.clamp(-PWM_LIMIT, PWM_LIMIT);
+        let mut wire = [0i16; 4];
+        for (i, (w, p)) in self.params.wheels.iter().zip(pwm.0).enumerate() {
+            let p = p.clamp(-PWM_LIMIT, PWM_LIMIT);
+            wire[i] = if w.sign < 0.0 { -p } else { p };
+            self.port_pwm[usize::from(w.port)] = wire[i];
         }
-        self.physics.set_wheel_pwm(pwm.0);
+        self.physics.set_wheel_pwm(wire);
     }
 
     /// PWM held on `port`.

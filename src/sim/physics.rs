@@ -1,11 +1,12 @@
 //! Robot physics: port PWM -> wheel speed (per-wheel gain, deadband, first-order lag,
-//! correlated noise) -> mecanum forward kinematics -> slip -> pose, integrated at a
+//! correlated noise) -> mecanum forward kinematics (the drive's `Mecanum` with the true geometry) -> slip -> pose, integrated at a
 //! fixed rate, with footprint-rectangle collisions against walls and obstacles that
 //! are detected, counted, logged and never passed through.
 
 use super::config::{SimParams, WheelTruth};
 use super::noise::{self, NoiseSource, OuNoise};
 use crate::config::Robot;
+use crate::drive::Mecanum;
 use crate::geometry::{Pose2, Rect};
 use crate::msg::Twist;
 use crate::time::Time;
@@ -70,42 +71,6 @@ impl TruthSample {
     }
 }
 
-/// Mecanum forward kinematics (X roller layout, wheel order FL, FR, BL, BR): forward
-/// wheel speeds (rad/s, positive drives the robot forward) to the body twist.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MecanumGeometry {
-    /// Wheel radius, m.
-    pub wheel_radius: f64,
-    /// Half wheelbase plus half track, m: the lever arm of each wheel for yaw.
-    pub lever: f64,
-}
-
-impl MecanumGeometry {
-    /// Body twist from forward wheel speeds.
-    pub fn forward(&self, w: [f64; 4]) -> Twist {
-        let r4 = self.wheel_radius / 4.0;
-        Twist::new(
-            r4 * (w[0] + w[1] + w[2] + w[3]),
-            r4 * (-w[0] + w[1] + w[2] - w[3]),
-            r4 / self.lever * (-w[0] + w[1] - w[2] + w[3]),
-        )
-    }
-
-    /// Forward wheel speeds for a body twist (the exact inverse of [`forward`]).
-    ///
-    /// [`forward`]: MecanumGeometry::forward
-    pub fn inverse(&self, t: Twist) -> [f64; 4] {
-        let r = self.wheel_radius;
-        let l = self.lever * t.wz;
-        [
-            (t.vx - t.vy - l) / r,
-            (t.vx + t.vy + l) / r,
-            (t.vx + t.vy - l) / r,
-            (t.vx - t.vy + l) / r,
-        ]
-    }
-}
-
 /// One wheel's motor and its state.
 #[derive(Debug, Clone)]
 struct Wheel {
@@ -150,7 +115,7 @@ pub struct Physics {
     /// Footprint length (body x) and width (body y), m.
     footprint: Vector2<f64>,
     /// True kinematics.
-    geometry: MecanumGeometry,
+    geometry: Mecanum,
     /// The four wheels, FL, FR, BL, BR.
     wheels: [Wheel; 4],
     /// PWM currently applied to each wheel (the ports mapped onto wheels).
@@ -201,7 +166,7 @@ impl Physics {
         let p = Physics {
             world: world.clone(),
             footprint: Vector2::new(robot.length, robot.width),
-            geometry: MecanumGeometry {
+            geometry: Mecanum {
                 wheel_radius: params.wheel_radius,
                 lever: params.half_length + params.half_width,
             },
@@ -231,12 +196,13 @@ impl Physics {
         Ok(p)
     }
 
-    /// Apply PWM to the wheels (FL, FR, BL, BR), clamped to +-255.
+    /// Apply on-wire PWM (what each wheel's port receives; the mounting sign turns it
+    /// into forward or backward rotation) to the wheels FL, FR, BL, BR, clamped to +-255.
     pub fn set_wheel_pwm(&mut self, pwm: [i16; 4]) {
         self.pwm = pwm.map(|p| p.clamp(-PWM_LIMIT, PWM_LIMIT));
     }
 
-    /// The PWM the wheels are getting.
+    /// The on-wire PWM the wheels are getting.
     pub fn wheel_pwm(&self) -> [i16; 4] {
         self.pwm
     }
@@ -275,7 +241,7 @@ impl Physics {
     }
 
     /// The true kinematics.
-    pub fn geometry(&self) -> MecanumGeometry {
+    pub fn geometry(&self) -> Mecanum {
         self.geometry
     }
 
@@ -304,7 +270,7 @@ impl Physics {
         for (i, wheel) in self.wheels.iter_mut().enumerate() {
             w[i] = wheel.step(self.pwm[i], dt, self.speed_noise);
         }
-        let k = self.geometry.forward(w);
+        let k = self.geometry.forward(&w);
         let s: [f64; 3] = std::array::from_fn(|i| {
             let n = self.slip_noise[i].step(dt);
             (1.0 - self.slip[i] + self.slip_sigma * n).clamp(0.0, 1.0)
@@ -395,19 +361,6 @@ mod tests {
         }
         .validate()
         .unwrap()
-    }
-
-    #[test]
-    fn kinematics_round_trip() {
-        let g = MecanumGeometry {
-            wheel_radius: 0.03,
-            lever: 0.122,
-        };
-        let t = Twist::new(0.2, -0.1, 0.7);
-        let back = g.forward(g.inverse(t));
-        assert!((back.vx - t.vx).abs() < 1e-12);
-        assert!((back.vy - t.vy).abs() < 1e-12);
-        assert!((back.wz - t.wz).abs() < 1e-12);
     }
 
     #[test]
