@@ -6,6 +6,7 @@
 //! time moves only when the simulation does.
 
 mod config;
+pub mod megapi;
 mod noise;
 mod physics;
 
@@ -14,10 +15,13 @@ pub use noise::{NoiseSource, OuNoise};
 pub use physics::{integrate, CollisionEvent, Obstruction, Physics, TruthSample, PWM_LIMIT};
 
 use crate::config::Config;
+use crate::drive::megapi::Frame;
 use crate::geometry::Pose2;
 use crate::msg::WheelPwm;
 use crate::time::{Clock, SimClock, Time};
 use crate::world::{TagPlacement, World};
+use megapi::{BoardEvent, VirtualMegaPi};
+use std::path::{Path, PathBuf};
 
 /// Errors of the simulator.
 #[derive(Debug, thiserror::Error)]
@@ -36,6 +40,17 @@ pub enum SimError {
     /// A port the robot has no wheel on.
     #[error("sim: no wheel on MegaPi port {0}")]
     NoSuchPort(u8),
+    /// The pseudo-terminal could not be created or configured.
+    #[error("sim: virtual MegaPi pty: {0}")]
+    Pty(String),
+    /// The stable link to the pty could not be made.
+    #[error("sim: virtual MegaPi link {}: {source}", path.display())]
+    Link {
+        /// The link path.
+        path: std::path::PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
 }
 
 /// The simulated robot in its world, stepped by its caller.
@@ -57,6 +72,10 @@ pub struct Simulator {
     truth: Vec<TruthSample>,
     /// PWM by MegaPi port (index = port), as the board holds it.
     port_pwm: [i16; 16],
+    /// The virtual MegaPi on its pty, when attached.
+    board: Option<VirtualMegaPi>,
+    /// Frames for ports no wheel is wired to (a wiring mismatch worth reporting).
+    unknown_port_frames: u64,
 }
 
 impl Simulator {
@@ -76,6 +95,8 @@ impl Simulator {
             physics,
             truth: Vec::new(),
             port_pwm: [0; 16],
+            board: None,
+            unknown_port_frames: 0,
         };
         sim.truth.push(sim.physics.truth(0.0));
         Ok(sim)
@@ -146,8 +167,50 @@ impl Simulator {
         self.port_pwm.get(usize::from(port)).copied().unwrap_or(0)
     }
 
+    /// Attach a virtual MegaPi on a pseudo-terminal; returns the path the serial
+    /// driver opens (`link`, or a fresh temp path). Polled at every physics step.
+    pub fn attach_megapi(&mut self, link: Option<&Path>) -> Result<PathBuf, SimError> {
+        let board = VirtualMegaPi::new(&self.params.faults, self.params.seed, link)?;
+        let path = board.path().to_path_buf();
+        self.board = Some(board);
+        Ok(path)
+    }
+
+    /// The virtual MegaPi, when attached (fault injection: `unplug`/`plug`; stats).
+    pub fn megapi(&mut self) -> Option<&mut VirtualMegaPi> {
+        self.board.as_mut()
+    }
+
+    /// Frames the board got for ports no wheel is wired to.
+    pub fn unknown_port_frames(&self) -> u64 {
+        self.unknown_port_frames
+    }
+
+    /// Poll the board now and apply what it decoded (also done at every step).
+    pub fn poll_megapi(&mut self) {
+        let now = self.now();
+        let Some(board) = self.board.as_mut() else {
+            return;
+        };
+        for ev in board.poll(now) {
+            match ev {
+                BoardEvent::Booted | BoardEvent::Frame(Frame::Reset) => self.stop_all(),
+                BoardEvent::Frame(Frame::MotorRun { port, speed }) => {
+                    if self.set_port_pwm(port, speed).is_err() {
+                        self.unknown_port_frames += 1;
+                        tracing::warn!(port, speed, "sim: MegaPi motor run for an unwired port");
+                    }
+                }
+                BoardEvent::Frame(other) => {
+                    tracing::debug!(?other, "sim: MegaPi frame ignored (no such device)");
+                }
+            }
+        }
+    }
+
     /// One physics step.
     pub fn step(&mut self) {
+        self.poll_megapi();
         self.steps += 1;
         let t = (self.steps * self.dt_nanos) as f64 * 1e-9;
         self.physics.step(self.dt(), t);

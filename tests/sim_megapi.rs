@@ -1,0 +1,204 @@
+//! The virtual MegaPi over a real pseudo-terminal: bytes the host writes reach the
+//! board intact, garbage between frames does not desynchronise it, RUN is acked, the
+//! banner is printed on open, there is no watchdog, and injected faults behave.
+
+use roomba::config::Config;
+use roomba::drive::megapi::{self, Frame, Reply, ReplyDecoder};
+use roomba::msg::WheelPwm;
+use roomba::sim::Simulator;
+use serialport::TTYPort;
+use std::io::{Read, Write};
+use std::path::Path;
+use std::time::Duration;
+
+fn config(extra: &str) -> Config {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    Config::parse(&format!("{text}\n{extra}"), &path).unwrap()
+}
+
+fn open_host(path: &Path) -> TTYPort {
+    serialport::new(path.to_string_lossy(), 115_200)
+        .timeout(Duration::ZERO)
+        .open_native()
+        .unwrap()
+}
+
+/// Everything the board has written so far, decoded.
+fn replies(host: &mut TTYPort, dec: &mut ReplyDecoder) -> Vec<Reply> {
+    let mut out = Vec::new();
+    let mut buf = [0u8; 256];
+    while let Ok(n) = host.read(&mut buf) {
+        if n == 0 {
+            break;
+        }
+        out.extend(dec.push(&buf[..n]));
+    }
+    out
+}
+
+fn sim_with_board(extra: &str) -> (Simulator, TTYPort) {
+    let mut sim = Simulator::new(&config(extra)).unwrap();
+    let path = sim.attach_megapi(None).unwrap();
+    let host = open_host(&path);
+    sim.step();
+    (sim, host)
+}
+
+#[test]
+fn banner_on_open_then_frames_arrive_intact_and_acked() {
+    let (mut sim, mut host) = sim_with_board("");
+    let mut dec = ReplyDecoder::new();
+    let r = replies(&mut host, &mut dec);
+    assert!(
+        r.iter()
+            .any(|r| matches!(r, Reply::Banner(v) if v.contains("sim"))),
+        "banner printed when the host opens the port: {r:?}"
+    );
+
+    // All four ports, with garbage (including a false header) between the frames.
+    let mut bytes = Vec::new();
+    let sent = [(11u8, -120i16), (2, 130), (3, -300), (10, 255)];
+    for (i, (port, speed)) in sent.iter().enumerate() {
+        bytes.extend_from_slice(&[0x00, 0xFF, 0x13, 0x55, 0xFF, 0x55, 0xEE][..i + 3]);
+        // Written by hand: the encoder would clamp -300, the board must clamp too.
+        let [lo, hi] = speed.to_le_bytes();
+        bytes.extend_from_slice(&[0xFF, 0x55, 0x06, i as u8, 0x02, 0x0A, *port, lo, hi]);
+    }
+    host.write_all(&bytes).unwrap();
+    sim.step();
+    let log: Vec<Frame> = sim
+        .megapi()
+        .unwrap()
+        .frame_log()
+        .map(|(_, f)| f.clone())
+        .collect();
+    let runs: Vec<Frame> = log
+        .into_iter()
+        .filter(|f| matches!(f, Frame::MotorRun { .. }))
+        .collect();
+    assert_eq!(
+        runs,
+        sent.iter()
+            .map(|&(port, speed)| Frame::MotorRun { port, speed })
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(sim.port_pwm(11), -120);
+    assert_eq!(sim.port_pwm(2), 130);
+    assert_eq!(sim.port_pwm(3), -255, "clamped like the firmware");
+    assert_eq!(sim.port_pwm(10), 255);
+    let acks = replies(&mut host, &mut dec)
+        .into_iter()
+        .filter(|r| *r == Reply::Ack)
+        .count();
+    assert_eq!(acks, 4, "every RUN acknowledged with FF 55 0D 0A");
+
+    // Reset stops everything.
+    host.write_all(&megapi::encode_reset()).unwrap();
+    sim.step();
+    for port in [11, 2, 3, 10] {
+        assert_eq!(sim.port_pwm(port), 0);
+    }
+}
+
+#[test]
+fn no_watchdog_wheels_keep_turning_when_host_goes_quiet_or_cable_is_pulled() {
+    let (mut sim, mut host) = sim_with_board("");
+    sim.set_true_pose(roomba::geometry::Pose2::new(0.4, 0.6, 0.0))
+        .unwrap();
+    for (port, speed) in [(11u8, -150i16), (2, 150), (3, -150), (10, 150)] {
+        host.write_all(&megapi::encode_motor_run(0, port, speed))
+            .unwrap();
+    }
+    sim.advance(0.5).unwrap();
+    let x0 = sim.true_pose().x;
+    // The host says nothing for a second: the robot keeps going.
+    sim.advance(1.0).unwrap();
+    let x1 = sim.true_pose().x;
+    assert!(x1 - x0 > 0.1, "still driving: {x0} -> {x1}");
+    // Pull the cable: still driving; the host's port now fails.
+    sim.megapi().unwrap().unplug();
+    sim.advance(0.5).unwrap();
+    assert!(sim.true_pose().x - x1 > 0.05);
+    let mut buf = [0u8; 16];
+    let w = host.write(&[0u8; 4]);
+    let r = host.read(&mut buf);
+    assert!(
+        w.is_err() || r.is_err(),
+        "host sees the lost port ({w:?}, {r:?})"
+    );
+    assert!(!sim.megapi().unwrap().path().exists(), "link gone");
+    drop(host);
+    // Plug back in: the link reappears, the host reopens, the board reboots and stops.
+    sim.megapi().unwrap().plug().unwrap();
+    let path = sim.megapi().unwrap().path().to_path_buf();
+    assert!(path.exists());
+    let mut host = open_host(&path);
+    sim.step();
+    let mut dec = ReplyDecoder::new();
+    assert!(replies(&mut host, &mut dec)
+        .iter()
+        .any(|r| matches!(r, Reply::Banner(_))));
+    assert_eq!(sim.port_pwm(2), 0, "reboot stops the motors");
+    let stats = sim.megapi().unwrap().stats();
+    assert_eq!(stats.boots, 2);
+    assert_eq!(stats.disconnects, 1);
+}
+
+#[test]
+fn injected_latency_delays_commands() {
+    let (mut sim, mut host) = sim_with_board("[sim.faults]\nlatency = 0.2\n");
+    host.write_all(&megapi::encode_motor_run(0, 2, 100))
+        .unwrap();
+    let t0 = sim.now();
+    sim.advance(0.15).unwrap();
+    assert_eq!(sim.port_pwm(2), 0, "not yet");
+    sim.advance(0.1).unwrap();
+    assert_eq!(sim.port_pwm(2), 100);
+    let (t, _) = sim.megapi().unwrap().frame_log().last().unwrap().clone();
+    assert!(
+        t - t0 >= 0.2 - 1e-9 && t - t0 < 0.2 + 2.0 * sim.dt(),
+        "applied at {t}"
+    );
+}
+
+#[test]
+fn dropped_bytes_are_counted_and_the_parser_recovers() {
+    let (mut sim, mut host) = sim_with_board("[sim.faults]\ndrop_bytes = 0.05\n[sim]\nseed = 9\n");
+    let frames = 400;
+    for i in 0..frames {
+        host.write_all(&megapi::encode_motor_run(0, 2, 60 + (i % 100) as i16))
+            .unwrap();
+        sim.step();
+    }
+    let s = sim.megapi().unwrap().stats();
+    assert_eq!(s.bytes_received, frames as u64 * 9);
+    assert!(s.bytes_dropped > 50 && s.bytes_dropped < 300, "{s:?}");
+    // With 5 % byte loss a 9-byte frame survives ~63 % of the time; some frames are
+    // torn, the rest decoded with the right values.
+    let good = sim
+        .megapi()
+        .unwrap()
+        .frame_log()
+        .filter(
+            |(_, f)| matches!(f, Frame::MotorRun { port: 2, speed } if (60..160).contains(speed)),
+        )
+        .count();
+    assert!(
+        good > frames / 3,
+        "{good} of {frames} frames survive, {s:?}"
+    );
+}
+
+#[test]
+fn scheduled_disconnect_and_reconnect() {
+    let (mut sim, host) =
+        sim_with_board("[sim.faults]\ndisconnect_at = 1.0\nreconnect_after = 0.5\n");
+    sim.set_wheel_pwm(WheelPwm([0; 4]));
+    sim.advance_to(1.2).unwrap();
+    assert!(!sim.megapi().unwrap().is_plugged());
+    drop(host);
+    sim.advance_to(1.6).unwrap();
+    assert!(sim.megapi().unwrap().is_plugged());
+    assert!(sim.megapi().unwrap().path().exists());
+}
