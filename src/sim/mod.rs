@@ -5,6 +5,7 @@
 //! clock with a [`Pacer`]). It owns a [`SimClock`] that every other stage reads, so
 //! time moves only when the simulation does.
 
+pub mod camera;
 mod config;
 pub mod megapi;
 mod noise;
@@ -16,6 +17,10 @@ pub use physics::{integrate, CollisionEvent, Obstruction, Physics, TruthSample, 
 
 use crate::config::Config;
 use crate::drive::megapi::Frame;
+use crate::msg::TagDetections;
+use crate::time::Stamped;
+use crate::vision::CameraModel;
+use camera::{SimCamera, SimFrame};
 use crate::geometry::Pose2;
 use crate::msg::WheelPwm;
 use crate::time::{Clock, SimClock, Time};
@@ -43,6 +48,9 @@ pub enum SimError {
     /// The pseudo-terminal could not be created or configured.
     #[error("sim: virtual MegaPi pty: {0}")]
     Pty(String),
+    /// Rendering or synthesising camera output failed (OpenCV, tag bitmaps).
+    #[error("sim: camera: {0}")]
+    Render(String),
     /// The stable link to the pty could not be made.
     #[error("sim: virtual MegaPi link {}: {source}", path.display())]
     Link {
@@ -76,6 +84,8 @@ pub struct Simulator {
     board: Option<VirtualMegaPi>,
     /// Frames for ports no wheel is wired to (a wiring mismatch worth reporting).
     unknown_port_frames: u64,
+    /// The camera, when attached.
+    camera: Option<SimCamera>,
 }
 
 impl Simulator {
@@ -97,6 +107,7 @@ impl Simulator {
             port_pwm: [0; 16],
             board: None,
             unknown_port_frames: 0,
+            camera: None,
         };
         sim.truth.push(sim.physics.truth(0.0));
         Ok(sim)
@@ -208,14 +219,50 @@ impl Simulator {
         }
     }
 
-    /// One physics step.
-    pub fn step(&mut self) {
+    /// Attach the camera `camera` (intrinsics, distortion, mount: `calib/camera.toml`)
+    /// in the `[sim] camera` mode; it captures from the first step on.
+    pub fn attach_camera(&mut self, camera: &CameraModel) -> Result<(), SimError> {
+        self.camera = Some(SimCamera::new(&self.params, camera, &self.world)?);
+        Ok(())
+    }
+
+    /// The camera, when attached.
+    pub fn camera(&mut self) -> Option<&mut SimCamera> {
+        self.camera.as_mut()
+    }
+
+    /// Frames (rendered mode) delivered by now: capture time in the stamp, delivered
+    /// `[sim] delay` after it. Empty without a camera or in fast mode.
+    pub fn take_frames(&mut self) -> Vec<Stamped<SimFrame>> {
+        let now = self.now();
+        self.camera
+            .as_mut()
+            .map(|c| c.take_frames(now))
+            .unwrap_or_default()
+    }
+
+    /// Detections (fast mode) delivered by now, stamped with their capture time.
+    pub fn take_detections(&mut self) -> Vec<Stamped<TagDetections>> {
+        let now = self.now();
+        self.camera
+            .as_mut()
+            .map(|c| c.take_detections(now))
+            .unwrap_or_default()
+    }
+
+    /// One physics step: poll the MegaPi, integrate, capture if a frame is due.
+    pub fn step(&mut self) -> Result<(), SimError> {
         self.poll_megapi();
         self.steps += 1;
-        let t = (self.steps * self.dt_nanos) as f64 * 1e-9;
+        let nanos = self.steps * self.dt_nanos;
+        let t = nanos as f64 * 1e-9;
         self.physics.step(self.dt(), t);
         self.clock.set(t);
         self.truth.push(self.physics.truth(t));
+        if let Some(cam) = self.camera.as_mut() {
+            cam.tick(nanos, &self.physics.pose())?;
+        }
+        Ok(())
     }
 
     /// Step until simulated time reaches `t` (to the physics step at or before it).
@@ -225,7 +272,7 @@ impl Simulator {
         }
         let target = (t.max(0.0) * 1e9).round() as u64;
         while (self.steps + 1) * self.dt_nanos <= target {
-            self.step();
+            self.step()?;
         }
         Ok(())
     }

@@ -1,0 +1,895 @@
+//! The simulated camera: what the robot's camera sees from a true pose. Rendered mode
+//! draws 640x480 gray frames (textured floor, walls and obstacles by ray casting; tags
+//! from `apriltag_to_image` warped into place with OpenCV `warpPerspective`; the lens
+//! distortion applied with one `remap`; optional blur and noise). Fast mode synthesises
+//! the detections from geometry instead (projected corners plus noise, then the same
+//! corners-to-pose path as a detection). Both use one visibility rule: a tag is seen
+//! only when all its corners are in front of the camera, it faces the camera, and no
+//! obstacle blocks the line of sight to any corner.
+
+use super::noise::{self, NoiseSource};
+use super::SimError;
+use crate::geometry::{Pose2, Rect};
+use crate::msg::TagMeasurement;
+use crate::vision::tag::floor_from_tag_frame;
+use crate::vision::{tag_corners, tag_frame_from_floor, CameraModel, TagBitmap, TagFamily};
+use crate::world::{TagPlacement, World};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
+use opencv::core::{self as cv, Mat, Point2f, Point3d, Point2d, Scalar, Size, Vector, CV_32FC1, CV_8UC1};
+use opencv::prelude::*;
+use opencv::{calib3d, imgproc};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// Gray level of the floor texture's mean.
+const FLOOR_GRAY: f32 = 95.0;
+/// Gray level of the walls' mean.
+const WALL_GRAY: f32 = 170.0;
+/// Gray level of the obstacles' sides.
+const OBSTACLE_GRAY: f32 = 135.0;
+/// Gray level of the obstacles' tops.
+const OBSTACLE_TOP_GRAY: f32 = 190.0;
+/// Gray level above the walls (the rest of the room).
+const BEYOND_GRAY: u8 = 215;
+/// Texture contrast: gray levels per unit of normalised texture noise. Low enough that
+/// the texture never forms tag-like quads, high enough that frames are not flat.
+const TEXTURE_CONTRAST: f32 = 40.0;
+/// Texture side, texels (power of two for cheap wrapping).
+const TEXTURE_SIDE: usize = 256;
+/// Texels per metre of the floor and wall textures.
+const TEXELS_PER_M: f32 = 100.0;
+/// Per-wall brightness offsets (walls y=0, x=W, y=H, x=0): lighting differs per wall.
+const WALL_SHADE: [f32; 4] = [0.0, -12.0, 8.0, -6.0];
+/// Largest canvas margin beyond the image, px, for strong distortion: what lies beyond
+/// it is drawn as border.
+const MAX_CANVAS_MARGIN: i32 = 400;
+/// Mip levels of the tag bitmaps: pixels per cell.
+const MIP_SCALES: [i32; 6] = [1, 2, 4, 8, 16, 32];
+/// Line-of-sight checks stop this short of the tag (m), so a tag on an obstacle face is
+/// not occluded by its own obstacle.
+const OCCLUSION_EPS: f64 = 0.01;
+/// Length of the pre-drawn pixel noise table (a prime, so offsets do not repeat rows).
+const NOISE_TABLE_LEN: usize = 1_000_003;
+/// Fast mode: a tag seen more obliquely than this is not detected (the real detector
+/// loses tags beyond ~75 degrees).
+pub const FAST_MAX_VIEW_ANGLE: f64 = 75.0 * std::f64::consts::PI / 180.0;
+/// Fast mode: a tag whose shortest projected edge is below this many pixels is not
+/// detected (tag36h11 needs ~2 px per cell over its 8 cells).
+pub const FAST_MIN_EDGE_PX: f64 = 16.0;
+/// Finite-difference step for the measurement Jacobian, px.
+const JACOBIAN_STEP_PX: f64 = 0.05;
+/// Variance floor of a measurement (m^2, m^2, rad^2): keeps a noiseless simulation's
+/// covariance invertible.
+const MIN_VARIANCE: [f64; 3] = [1e-8, 1e-8, 1e-8];
+
+/// The static 3D scene the camera looks at.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    /// The room, obstacles and tags.
+    pub world: World,
+    /// Wall height, m.
+    pub wall_height: f64,
+    /// Obstacle height, m.
+    pub obstacle_height: f64,
+}
+
+/// A tag the camera can see, with its geometry in the optical frame.
+#[derive(Debug, Clone, Copy)]
+pub struct VisibleTag {
+    /// Index into `world.tags`.
+    pub index: usize,
+    /// The tag frame in the optical frame.
+    pub cam_from_tag: Isometry3<f64>,
+    /// Distance from the camera to the tag centre, m.
+    pub range: f64,
+    /// Angle between the tag's outward normal and the direction to the camera, rad.
+    pub view_angle: f64,
+}
+
+impl Scene {
+    /// The scene of `world` with these heights.
+    pub fn new(world: &World, wall_height: f64, obstacle_height: f64) -> Self {
+        Self {
+            world: world.clone(),
+            wall_height,
+            obstacle_height,
+        }
+    }
+
+    /// True when the segment `a`-`b` (map, 3D) passes through an obstacle box.
+    pub fn occluded(&self, a: &Vector3<f64>, b: &Vector3<f64>) -> bool {
+        let d = b - a;
+        let len = d.norm();
+        if len <= OCCLUSION_EPS {
+            return false;
+        }
+        let t_max = 1.0 - OCCLUSION_EPS / len;
+        self.world
+            .obstacles
+            .iter()
+            .any(|o| ray_box(o, self.obstacle_height, a, &d).is_some_and(|(t0, t1)| t0 < t_max && t1 > 0.0))
+    }
+
+    /// The tags visible from a camera at `map_from_cam` (optical frame in `map`),
+    /// farthest first. `corners_of` gives the tag-frame corners that must all be in
+    /// front of the camera and in plain sight.
+    pub fn visible_tags(
+        &self,
+        map_from_cam: &Isometry3<f64>,
+        corners_of: impl Fn(usize, &TagPlacement) -> [Vector3<f64>; 4],
+    ) -> Vec<VisibleTag> {
+        let cam_from_map = map_from_cam.inverse();
+        let eye = map_from_cam.translation.vector;
+        let mut out = Vec::new();
+        for (index, tag) in self.world.tags.iter().enumerate() {
+            let map_from_tag = tag_frame_from_floor(&tag.pose, tag.height);
+            let centre = map_from_tag.translation.vector;
+            let to_eye = eye - centre;
+            let range = to_eye.norm();
+            let normal = Vector3::new(tag.pose.yaw.cos(), tag.pose.yaw.sin(), 0.0);
+            let cos = normal.dot(&to_eye) / range.max(f64::MIN_POSITIVE);
+            if !(cos > 0.0) {
+                continue; // facing away (or the camera is on the tag)
+            }
+            let corners = corners_of(index, tag).map(|c| (map_from_tag * Point3::from(c)).coords);
+            let in_front = corners
+                .iter()
+                .all(|c| (cam_from_map * Point3::from(*c)).z >= crate::vision::camera::MIN_DEPTH);
+            if !in_front {
+                continue;
+            }
+            if corners.iter().any(|c| self.occluded(&eye, c)) {
+                continue;
+            }
+            out.push(VisibleTag {
+                index,
+                cam_from_tag: cam_from_map * map_from_tag,
+                range,
+                view_angle: cos.clamp(-1.0, 1.0).acos(),
+            });
+        }
+        out.sort_by(|a, b| b.range.total_cmp(&a.range));
+        out
+    }
+}
+
+/// Entry and exit ray parameters of the obstacle box `o` (height `h`) for the ray
+/// `a + t d`, if the line meets it.
+fn ray_box(o: &Rect, h: f64, a: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, f64)> {
+    let p = o.pose();
+    let la = p.inverse_transform_point(Vector2::new(a.x, a.y));
+    let (s, c) = p.yaw.sin_cos();
+    let ld = Vector2::new(c * d.x + s * d.y, -s * d.x + c * d.y);
+    let half = o.half();
+    let mut t0 = f64::NEG_INFINITY;
+    let mut t1 = f64::INFINITY;
+    for (orig, dir, lo, hi) in [
+        (la.x, ld.x, -half.x, half.x),
+        (la.y, ld.y, -half.y, half.y),
+        (a.z, d.z, 0.0, h),
+    ] {
+        if dir.abs() < 1e-12 {
+            if orig < lo || orig > hi {
+                return None;
+            }
+        } else {
+            let (ta, tb) = ((lo - orig) / dir, (hi - orig) / dir);
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
+/// A wrapping, smoothed random texture with zero mean and unit-ish spread.
+fn texture(rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let n = TEXTURE_SIDE;
+    let mut t: Vec<f32> = (0..n * n).map(|_| rng.gen::<f32>() - 0.5).collect();
+    // Three passes of a wrapping 5-tap box blur in each direction: a soft mottle.
+    for _ in 0..3 {
+        let mut u = vec![0.0f32; n * n];
+        for y in 0..n {
+            for x in 0..n {
+                let mut s = 0.0;
+                for k in 0..5 {
+                    s += t[y * n + (x + n + k - 2) % n];
+                }
+                u[y * n + x] = s / 5.0;
+            }
+        }
+        for y in 0..n {
+            for x in 0..n {
+                let mut s = 0.0;
+                for k in 0..5 {
+                    s += u[((y + n + k - 2) % n) * n + x];
+                }
+                t[y * n + x] = s / 5.0;
+            }
+        }
+    }
+    let sd = (t.iter().map(|v| v * v).sum::<f32>() / (n * n) as f32).sqrt().max(1e-6);
+    t.iter().map(|v| v / sd * 0.5).collect()
+}
+
+fn texel(tex: &[f32], u: f32, v: f32) -> f32 {
+    let m = TEXTURE_SIDE as i64 - 1;
+    let x = ((u * TEXELS_PER_M) as i64) & m;
+    let y = ((v * TEXELS_PER_M) as i64) & m;
+    tex[(y as usize) * TEXTURE_SIDE + x as usize]
+}
+
+/// One tag's bitmap at several resolutions, for alias-free warping at any distance.
+#[derive(Debug)]
+struct TagMips {
+    /// Cells across the whole bitmap (white border included).
+    total_width: i32,
+    /// Cells across the detection square.
+    width_at_border: i32,
+    /// Bitmaps of `total_width * MIP_SCALES[i]` pixels.
+    levels: Vec<Mat>,
+}
+
+fn cv_err(e: opencv::Error) -> SimError {
+    SimError::Render(e.to_string())
+}
+
+/// Rendered-mode camera: draws frames from true poses.
+#[derive(Debug)]
+pub struct Renderer {
+    /// The true camera.
+    camera: CameraModel,
+    /// What it looks at.
+    scene: Scene,
+    /// Canvas (ideal pinhole image with a margin) size.
+    canvas_size: Size,
+    /// Ideal-image coordinates of canvas pixel (0, 0) are (-ox, -oy).
+    offset: Vector2<f64>,
+    /// Optical-frame ray of each canvas pixel (x/z, y/z, 1), row-major.
+    rays: Vec<[f32; 2]>,
+    /// Distortion: for each output pixel, the canvas coordinate it shows.
+    map_x: Mat,
+    /// As `map_x`, rows.
+    map_y: Mat,
+    /// Floor texture.
+    floor_tex: Vec<f32>,
+    /// Wall texture.
+    wall_tex: Vec<f32>,
+    /// Tag bitmaps by index into `world.tags`.
+    tags: Vec<TagMips>,
+    /// The ideal canvas being drawn.
+    canvas: Mat,
+    /// Gaussian blur sigma, px (0 = none).
+    blur: f64,
+    /// Pre-drawn pixel noise, gray levels (empty when noise is off).
+    noise_table: Vec<i8>,
+    /// Picks where in the table each frame's noise starts.
+    pixel_rng: ChaCha8Rng,
+}
+
+impl Renderer {
+    /// A renderer for `camera` looking at `scene`.
+    pub fn new(
+        camera: &CameraModel,
+        scene: &Scene,
+        family: TagFamily,
+        blur: f64,
+        pixel_noise: f64,
+        seed: u64,
+    ) -> Result<Self, SimError> {
+        let (w, h) = (camera.width as i32, camera.height as i32);
+        // Where the distorted image's pixels come from in the ideal image.
+        let mut ideal = Vec::with_capacity((w * h) as usize);
+        let (mut lo, mut hi) = (Vector2::new(0.0, 0.0), Vector2::new(f64::from(w - 1), f64::from(h - 1)));
+        for v in 0..h {
+            for u in 0..w {
+                let p = camera.undistort_pixel(Vector2::new(f64::from(u), f64::from(v)));
+                if p.x.is_finite() && p.y.is_finite() {
+                    lo = lo.inf(&p);
+                    hi = hi.sup(&p);
+                }
+                ideal.push(p);
+            }
+        }
+        let m = f64::from(MAX_CANVAS_MARGIN);
+        let ox = (-lo.x).clamp(0.0, m).ceil() + 1.0;
+        let oy = (-lo.y).clamp(0.0, m).ceil() + 1.0;
+        let cw = (hi.x.min(f64::from(w) + m) + ox).ceil() as i32 + 2;
+        let ch = (hi.y.min(f64::from(h) + m) + oy).ceil() as i32 + 2;
+        let mut map_x = Mat::new_rows_cols_with_default(h, w, CV_32FC1, Scalar::all(0.0)).map_err(cv_err)?;
+        let mut map_y = Mat::new_rows_cols_with_default(h, w, CV_32FC1, Scalar::all(0.0)).map_err(cv_err)?;
+        {
+            let mx = map_x.data_typed_mut::<f32>().map_err(cv_err)?;
+            for (dst, p) in mx.iter_mut().zip(&ideal) {
+                *dst = (p.x + ox) as f32;
+            }
+        }
+        {
+            let my = map_y.data_typed_mut::<f32>().map_err(cv_err)?;
+            for (dst, p) in my.iter_mut().zip(&ideal) {
+                *dst = (p.y + oy) as f32;
+            }
+        }
+        let mut rays = Vec::with_capacity((cw * ch) as usize);
+        for v in 0..ch {
+            for u in 0..cw {
+                let n = camera.pixel_to_normalized(Vector2::new(f64::from(u) - ox, f64::from(v) - oy));
+                rays.push([n.x as f32, n.y as f32]);
+            }
+        }
+        let mut tex_rng = noise::rng(seed, NoiseSource::Texture);
+        let floor_tex = texture(&mut tex_rng);
+        let wall_tex = texture(&mut tex_rng);
+        let mut tags = Vec::with_capacity(scene.world.tags.len());
+        for t in &scene.world.tags {
+            let bm = TagBitmap::new(family, t.id).map_err(|e| SimError::Render(e.to_string()))?;
+            let mut levels = Vec::with_capacity(MIP_SCALES.len());
+            for s in MIP_SCALES {
+                let side = bm.info.total_width * s;
+                let mut big = Mat::default();
+                imgproc::resize(&bm.image, &mut big, Size::new(side, side), 0.0, 0.0, imgproc::INTER_NEAREST)
+                    .map_err(cv_err)?;
+                levels.push(big);
+            }
+            tags.push(TagMips {
+                total_width: bm.info.total_width,
+                width_at_border: bm.info.width_at_border,
+                levels,
+            });
+        }
+        let noise_table = if pixel_noise > 0.0 {
+            let mut r = noise::rng(seed, NoiseSource::Pixels);
+            (0..NOISE_TABLE_LEN)
+                .map(|_| (noise::normal(&mut r) * pixel_noise).round().clamp(-127.0, 127.0) as i8)
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let mut pixel_rng = noise::rng(seed, NoiseSource::Pixels);
+        pixel_rng.set_word_pos(1 << 40); // past the table's draws
+        Ok(Renderer {
+            camera: camera.clone(),
+            scene: scene.clone(),
+            canvas_size: Size::new(cw, ch),
+            offset: Vector2::new(ox, oy),
+            rays,
+            map_x,
+            map_y,
+            floor_tex,
+            wall_tex,
+            tags,
+            canvas: Mat::new_rows_cols_with_default(ch, cw, CV_8UC1, Scalar::all(0.0)).map_err(cv_err)?,
+            blur,
+            noise_table,
+            pixel_rng,
+        })
+    }
+
+    /// The camera drawn with.
+    pub fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    /// Render the frame seen from robot pose `robot`: `width * height` gray bytes.
+    pub fn render(&mut self, robot: &Pose2) -> Result<Vec<u8>, SimError> {
+        let map_from_cam = self.camera.camera_in_map(robot);
+        self.draw_background(&map_from_cam)?;
+        let visible = self
+            .scene
+            .visible_tags(&map_from_cam, |i, t| outer_corners(t.size, &self.tags[i]));
+        for v in &visible {
+            self.draw_tag(v)?;
+        }
+        let mut out = Mat::default();
+        imgproc::remap(
+            &self.canvas,
+            &mut out,
+            &self.map_x,
+            &self.map_y,
+            imgproc::INTER_LINEAR,
+            cv::BORDER_CONSTANT,
+            Scalar::all(f64::from(BEYOND_GRAY)),
+        )
+        .map_err(cv_err)?;
+        if self.blur > 0.0 {
+            let mut b = Mat::default();
+            imgproc::gaussian_blur(&out, &mut b, Size::new(0, 0), self.blur, self.blur, cv::BORDER_REPLICATE)
+                .map_err(cv_err)?;
+            out = b;
+        }
+        let mut px = out.data_bytes().map_err(cv_err)?.to_vec();
+        if !self.noise_table.is_empty() {
+            let start = self.pixel_rng.gen_range(0..self.noise_table.len());
+            let n = self.noise_table.len();
+            for (i, p) in px.iter_mut().enumerate() {
+                let d = self.noise_table[(start + i) % n];
+                *p = (i16::from(*p) + i16::from(d)).clamp(0, 255) as u8;
+            }
+        }
+        Ok(px)
+    }
+
+    /// Ray-cast floor, walls and obstacles into the ideal canvas.
+    fn draw_background(&mut self, map_from_cam: &Isometry3<f64>) -> Result<(), SimError> {
+        let r = map_from_cam.rotation.to_rotation_matrix();
+        let r = r.matrix().map(|v| v as f32);
+        let o = map_from_cam.translation.vector.map(|v| v as f32);
+        let (wx, wy) = (self.scene.world.width as f32, self.scene.world.height as f32);
+        let wall_h = self.scene.wall_height as f32;
+        let obs_h = self.scene.obstacle_height as f32;
+        let obstacles: Vec<([f32; 2], [f32; 2], [f32; 2])> = self
+            .scene
+            .world
+            .obstacles
+            .iter()
+            .map(|ob| {
+                let (s, c) = ob.yaw.sin_cos();
+                ([ob.center.x as f32, ob.center.y as f32], [c as f32, s as f32], [ob.half().x as f32, ob.half().y as f32])
+            })
+            .collect();
+        let data = self.canvas.data_bytes_mut().map_err(cv_err)?;
+        for (px, ray) in data.iter_mut().zip(&self.rays) {
+            let d = r * nalgebra::Vector3::new(ray[0], ray[1], 1.0);
+            // Room: the ray leaves through exactly one wall plane (the camera is inside).
+            let (tx, wall_x) = if d.x > 1e-6 {
+                ((wx - o.x) / d.x, 1usize)
+            } else if d.x < -1e-6 {
+                (-o.x / d.x, 3)
+            } else {
+                (f32::INFINITY, 1)
+            };
+            let (ty, wall_y) = if d.y > 1e-6 {
+                ((wy - o.y) / d.y, 2usize)
+            } else if d.y < -1e-6 {
+                (-o.y / d.y, 0)
+            } else {
+                (f32::INFINITY, 0)
+            };
+            let (mut t, wall) = if tx < ty { (tx, wall_x) } else { (ty, wall_y) };
+            let mut shade = {
+                let z = o.z + t * d.z;
+                let along = if wall == 1 || wall == 3 { o.y + t * d.y } else { o.x + t * d.x };
+                if z < 0.0 {
+                    t = -o.z / d.z;
+                    let (fx, fy) = (o.x + t * d.x, o.y + t * d.y);
+                    FLOOR_GRAY + TEXTURE_CONTRAST * texel(&self.floor_tex, fx, fy)
+                } else if z > wall_h {
+                    f32::from(BEYOND_GRAY)
+                } else {
+                    WALL_GRAY
+                        + WALL_SHADE[wall]
+                        + TEXTURE_CONTRAST * texel(&self.wall_tex, along + 3.7 * wall as f32, z)
+                }
+            };
+            for (oc, cs, half) in &obstacles {
+                // The ray in the obstacle's frame.
+                let (ax, ay) = (o.x - oc[0], o.y - oc[1]);
+                let la = [cs[0] * ax + cs[1] * ay, -cs[1] * ax + cs[0] * ay];
+                let ld = [cs[0] * d.x + cs[1] * d.y, -cs[1] * d.x + cs[0] * d.y];
+                let mut t0 = f32::NEG_INFINITY;
+                let mut t1 = f32::INFINITY;
+                let mut face = 0usize;
+                let mut hit = true;
+                for (k, (orig, dir, lo, hi)) in [
+                    (la[0], ld[0], -half[0], half[0]),
+                    (la[1], ld[1], -half[1], half[1]),
+                    (o.z, d.z, 0.0, obs_h),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    if dir.abs() < 1e-9 {
+                        if orig < lo || orig > hi {
+                            hit = false;
+                        }
+                    } else {
+                        let (ta, tb) = ((lo - orig) / dir, (hi - orig) / dir);
+                        let enter = ta.min(tb);
+                        if enter > t0 {
+                            t0 = enter;
+                            face = k;
+                        }
+                        t1 = t1.min(ta.max(tb));
+                    }
+                }
+                if hit && t0 <= t1 && t0 > 0.0 && t0 < t {
+                    t = t0;
+                    let (hx, hy, hz) = (la[0] + t * ld[0], la[1] + t * ld[1], o.z + t * d.z);
+                    shade = match face {
+                        2 => OBSTACLE_TOP_GRAY + 0.5 * TEXTURE_CONTRAST * texel(&self.floor_tex, hx, hy),
+                        0 => OBSTACLE_GRAY + TEXTURE_CONTRAST * texel(&self.wall_tex, hy + 11.0, hz),
+                        _ => OBSTACLE_GRAY - 10.0 + TEXTURE_CONTRAST * texel(&self.wall_tex, hx + 17.0, hz),
+                    };
+                }
+            }
+            *px = shade.clamp(0.0, 255.0) as u8;
+        }
+        Ok(())
+    }
+
+    /// Warp one tag's bitmap into the canvas over the region it covers.
+    fn draw_tag(&mut self, v: &VisibleTag) -> Result<(), SimError> {
+        let tag = &self.scene.world.tags[v.index];
+        let mips = &self.tags[v.index];
+        let corners = outer_corners(tag.size, mips);
+        let mut dst = [Vector2::zeros(); 4];
+        for (d, c) in dst.iter_mut().zip(corners) {
+            let p = v.cam_from_tag * Point3::from(c);
+            *d = self
+                .camera
+                .project_ideal(&p.coords)
+                .ok_or(SimError::Render("tag corner behind the camera".into()))?
+                + self.offset;
+        }
+        let edge = (0..4).map(|i| (dst[i] - dst[(i + 1) % 4]).norm()).fold(0.0, f64::max);
+        let level = MIP_SCALES
+            .iter()
+            .position(|&s| f64::from(mips.total_width * s) >= edge)
+            .unwrap_or(MIP_SCALES.len() - 1);
+        let src_img = &mips.levels[level];
+        let side = f64::from(mips.total_width * MIP_SCALES[level]);
+        let (lo, hi) = dst.iter().fold(
+            (Vector2::repeat(f64::INFINITY), Vector2::repeat(f64::NEG_INFINITY)),
+            |(lo, hi), p| (lo.inf(p), hi.sup(p)),
+        );
+        let x0 = (lo.x.floor() as i32 - 1).max(0);
+        let y0 = (lo.y.floor() as i32 - 1).max(0);
+        let x1 = (hi.x.ceil() as i32 + 2).min(self.canvas_size.width);
+        let y1 = (hi.y.ceil() as i32 + 2).min(self.canvas_size.height);
+        if x1 <= x0 || y1 <= y0 {
+            return Ok(());
+        }
+        // Pixel-edge corners of the bitmap (pixel centres at integers), in drawing order.
+        let e = side - 0.5;
+        let src_pts: Vector<Point2f> = [(-0.5, -0.5), (e, -0.5), (e, e), (-0.5, e)]
+            .iter()
+            .map(|&(x, y)| Point2f::new(x as f32, y as f32))
+            .collect();
+        let dst_pts: Vector<Point2f> = dst
+            .iter()
+            .map(|p| Point2f::new((p.x - f64::from(x0)) as f32, (p.y - f64::from(y0)) as f32))
+            .collect();
+        let h = imgproc::get_perspective_transform(&src_pts, &dst_pts, cv::DECOMP_LU).map_err(cv_err)?;
+        let roi = cv::Rect::new(x0, y0, x1 - x0, y1 - y0);
+        let mut sub = Mat::roi_mut(&mut self.canvas, roi).map_err(cv_err)?;
+        let size = sub.size().map_err(cv_err)?;
+        imgproc::warp_perspective(
+            src_img,
+            &mut sub,
+            &h,
+            size,
+            imgproc::INTER_LINEAR,
+            cv::BORDER_TRANSPARENT,
+            Scalar::all(0.0),
+        )
+        .map_err(cv_err)?;
+        Ok(())
+    }
+}
+
+/// The bitmap's outer corners in the tag frame (top-left, top-right, bottom-right,
+/// bottom-left as drawn) for a detection square of edge `size`: the white border
+/// extends the square by `(total_width - width_at_border) / 2` cells each side.
+fn outer_corners(size: f64, m: &TagMips) -> [Vector3<f64>; 4] {
+    let h = size / 2.0 * f64::from(m.total_width) / f64::from(m.width_at_border);
+    [
+        Vector3::new(-h, -h, 0.0),
+        Vector3::new(h, -h, 0.0),
+        Vector3::new(h, h, 0.0),
+        Vector3::new(-h, h, 0.0),
+    ]
+}
+
+/// The floor-plane measurement of a tag from its four detection-square corners
+/// (distorted pixels, detector order), by OpenCV `solvePnP` with `SOLVEPNP_IPPE_SQUARE`
+/// through the camera's intrinsics, distortion and mount: the tag centre and outward
+/// normal in `base_link`. `None` when PnP fails or the result is not finite.
+pub fn floor_pose_from_corners(
+    camera: &CameraModel,
+    corners: &[Vector2<f64>; 4],
+    size: f64,
+) -> Result<Option<Pose2>, SimError> {
+    let obj: Vector<Point3d> = tag_corners(size)
+        .iter()
+        .map(|c| Point3d::new(c.x, c.y, c.z))
+        .collect();
+    let img: Vector<Point2d> = corners.iter().map(|c| Point2d::new(c.x, c.y)).collect();
+    let k = camera.camera_matrix_mat().map_err(|e| SimError::Render(e.to_string()))?;
+    let dist = camera.dist_coeffs_mat().map_err(|e| SimError::Render(e.to_string()))?;
+    let mut rvec = Mat::default();
+    let mut tvec = Mat::default();
+    let ok = calib3d::solve_pnp(&obj, &img, &k, &dist, &mut rvec, &mut tvec, false, calib3d::SOLVEPNP_IPPE_SQUARE)
+        .map_err(cv_err)?;
+    if !ok {
+        return Ok(None);
+    }
+    let r: Vec<f64> = (0..3).map(|i| rvec.at::<f64>(i).copied()).collect::<Result<_, _>>().map_err(cv_err)?;
+    let t: Vec<f64> = (0..3).map(|i| tvec.at::<f64>(i).copied()).collect::<Result<_, _>>().map_err(cv_err)?;
+    let cam_from_tag = Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_scaled_axis(Vector3::new(r[0], r[1], r[2]))),
+    );
+    let (pose, _, _) = floor_from_tag_frame(&(camera.base_from_camera() * cam_from_tag));
+    Ok(pose.is_finite().then_some(pose))
+}
+
+/// Fast-mode camera: detections synthesised from geometry.
+#[derive(Debug)]
+pub struct Synthesizer {
+    /// The true camera.
+    camera: CameraModel,
+    /// What it looks at.
+    scene: Scene,
+    /// Corner noise, px (1 sigma).
+    sigma: f64,
+    /// Corner noise stream.
+    rng: ChaCha8Rng,
+}
+
+impl Synthesizer {
+    /// A synthesiser for `camera` in `scene` with corner noise `sigma` px.
+    pub fn new(camera: &CameraModel, scene: &Scene, sigma: f64, seed: u64) -> Self {
+        Self {
+            camera: camera.clone(),
+            scene: scene.clone(),
+            sigma,
+            rng: noise::rng(seed, NoiseSource::Corners),
+        }
+    }
+
+    /// The noiseless detection-square corners (distorted pixels) of every tag the
+    /// detector would find from robot pose `robot`, with the tag's index.
+    pub fn corners(&self, robot: &Pose2) -> Vec<(usize, [Vector2<f64>; 4])> {
+        let map_from_cam = self.camera.camera_in_map(robot);
+        let mut out = Vec::new();
+        for v in self.scene.visible_tags(&map_from_cam, |_, t| tag_corners(t.size)) {
+            if v.view_angle > FAST_MAX_VIEW_ANGLE {
+                continue;
+            }
+            let tag = &self.scene.world.tags[v.index];
+            let mut px = [Vector2::zeros(); 4];
+            let mut ok = true;
+            for (p, c) in px.iter_mut().zip(tag_corners(tag.size)) {
+                match self.camera.project(&(v.cam_from_tag * Point3::from(c)).coords) {
+                    Some(q) if self.camera.in_image(&q) => *p = q,
+                    _ => ok = false,
+                }
+            }
+            let min_edge = (0..4).map(|i| (px[i] - px[(i + 1) % 4]).norm()).fold(f64::INFINITY, f64::min);
+            if ok && min_edge >= FAST_MIN_EDGE_PX {
+                out.push((v.index, px));
+            }
+        }
+        out
+    }
+
+    /// The measurements a detection from robot pose `robot` would give: noisy corners
+    /// through PnP, with the covariance propagated from the corner noise (first order,
+    /// numeric Jacobian of the pose with respect to the eight corner coordinates).
+    pub fn detect(&mut self, robot: &Pose2) -> Result<Vec<TagMeasurement>, SimError> {
+        let mut out = Vec::new();
+        for (index, clean) in self.corners(robot) {
+            let tag = &self.scene.world.tags[index];
+            let mut noisy = clean;
+            for c in noisy.iter_mut() {
+                c.x += self.sigma * noise::normal(&mut self.rng);
+                c.y += self.sigma * noise::normal(&mut self.rng);
+            }
+            let Some(rel) = floor_pose_from_corners(&self.camera, &noisy, tag.size)? else {
+                continue;
+            };
+            let cov = self.covariance(&clean, tag.size)?;
+            out.push(TagMeasurement { id: tag.id, rel, cov });
+        }
+        Ok(out)
+    }
+
+    fn covariance(&self, corners: &[Vector2<f64>; 4], size: f64) -> Result<Matrix3<f64>, SimError> {
+        let Some(base) = floor_pose_from_corners(&self.camera, corners, size)? else {
+            return Ok(Matrix3::from_diagonal(&Vector3::from(MIN_VARIANCE)));
+        };
+        let mut cov = Matrix3::from_diagonal(&Vector3::from(MIN_VARIANCE));
+        let var = self.sigma * self.sigma;
+        for k in 0..8 {
+            let mut c = *corners;
+            c[k / 2][k % 2] += JACOBIAN_STEP_PX;
+            let Some(p) = floor_pose_from_corners(&self.camera, &c, size)? else {
+                continue;
+            };
+            let j = Vector3::new(
+                (p.x - base.x) / JACOBIAN_STEP_PX,
+                (p.y - base.y) / JACOBIAN_STEP_PX,
+                crate::geometry::wrap_angle(p.yaw - base.yaw) / JACOBIAN_STEP_PX,
+            );
+            cov += j * j.transpose() * var;
+        }
+        Ok(cov)
+    }
+}
+
+/// Frames and detections kept for the consumer at most: a sensor edge keeps the
+/// newest, and a run that never reads the camera must not grow without bound.
+pub const MAX_UNREAD_OUTPUTS: usize = 32;
+
+/// One rendered gray frame.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SimFrame {
+    /// Capture sequence number (gaps are dropped frames).
+    pub seq: u64,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Row-major gray bytes, `width * height`.
+    pub data: Vec<u8>,
+}
+
+impl SimFrame {
+    /// The frame as the detector takes it (borrowed, no copy).
+    pub fn gray(&self) -> Result<crate::vision::GrayImage<'_>, crate::vision::VisionError> {
+        crate::vision::GrayImage::new(self.width, self.height, &self.data)
+    }
+}
+
+/// The camera device of the simulator: captures at the configured rate from the true
+/// pose and delivers each output `delay` seconds after its capture time, which it keeps.
+#[derive(Debug)]
+pub struct SimCamera {
+    /// Render frames or synthesise detections.
+    mode: super::CameraMode,
+    /// Capture period, ns.
+    period_nanos: u64,
+    /// Next capture time, ns.
+    next_capture: u64,
+    /// Next sequence number.
+    seq: u64,
+    /// Capture-to-delivery delay, s.
+    delay: f64,
+    /// Frames waiting for delivery or to be read (in capture order).
+    frames: std::collections::VecDeque<crate::time::Stamped<SimFrame>>,
+    /// Detections waiting for delivery or to be read.
+    detections: std::collections::VecDeque<crate::time::Stamped<crate::msg::TagDetections>>,
+    /// Rendered mode.
+    renderer: Option<Renderer>,
+    /// Fast mode (also the geometry oracle in rendered mode).
+    synth: Synthesizer,
+    /// Frame-drop fault probability.
+    drop_p: f64,
+    /// Frame-drop decisions.
+    drop_rng: ChaCha8Rng,
+    /// Captures lost to the fault.
+    dropped: u64,
+    /// Outputs discarded because nobody read them in time.
+    overflowed: u64,
+}
+
+impl SimCamera {
+    /// The camera `camera` in `world` with the `[sim]` settings.
+    pub fn new(params: &super::SimParams, camera: &CameraModel, world: &World) -> Result<Self, SimError> {
+        let scene = Scene::new(world, params.wall_height, params.obstacle_height);
+        let renderer = match params.camera {
+            super::CameraMode::Render => Some(Renderer::new(
+                camera,
+                &scene,
+                TagFamily::Tag36h11,
+                params.blur,
+                params.pixel_noise,
+                params.seed,
+            )?),
+            super::CameraMode::Fast => None,
+        };
+        Ok(Self {
+            mode: params.camera,
+            period_nanos: (1e9 / params.fps).round() as u64,
+            next_capture: 0,
+            seq: 0,
+            delay: params.delay,
+            frames: Default::default(),
+            detections: Default::default(),
+            renderer,
+            synth: Synthesizer::new(camera, &scene, params.corner_noise, params.seed),
+            drop_p: params.faults.drop_frames,
+            drop_rng: noise::rng(params.seed, NoiseSource::FrameDrops),
+            dropped: 0,
+            overflowed: 0,
+        })
+    }
+
+    /// Render or fast.
+    pub fn mode(&self) -> super::CameraMode {
+        self.mode
+    }
+
+    /// The renderer (rendered mode), e.g. to draw a frame from any pose.
+    pub fn renderer(&mut self) -> Option<&mut Renderer> {
+        self.renderer.as_mut()
+    }
+
+    /// The detection synthesiser (geometry oracle in both modes).
+    pub fn synthesizer(&mut self) -> &mut Synthesizer {
+        &mut self.synth
+    }
+
+    /// Capture if one is due at `t_nanos`, from the true pose `robot`.
+    pub fn tick(&mut self, t_nanos: u64, robot: &Pose2) -> Result<(), SimError> {
+        if t_nanos < self.next_capture {
+            return Ok(());
+        }
+        while self.next_capture <= t_nanos {
+            self.next_capture += self.period_nanos;
+        }
+        let t = t_nanos as f64 * 1e-9;
+        let seq = self.seq;
+        self.seq += 1;
+        if self.drop_p > 0.0 && self.drop_rng.gen::<f64>() < self.drop_p {
+            self.dropped += 1;
+            return Ok(());
+        }
+        match self.renderer.as_mut() {
+            Some(r) => {
+                let data = r.render(robot)?;
+                let cam = r.camera();
+                self.frames.push_back(crate::time::Stamped::new(
+                    t,
+                    SimFrame {
+                        seq,
+                        width: cam.width,
+                        height: cam.height,
+                        data,
+                    },
+                ));
+                if self.frames.len() > MAX_UNREAD_OUTPUTS {
+                    self.frames.pop_front();
+                    self.overflowed += 1;
+                }
+            }
+            None => {
+                let tags = self.synth.detect(robot)?;
+                self.detections.push_back(crate::time::Stamped::new(
+                    t,
+                    crate::msg::TagDetections { frame_seq: seq, tags },
+                ));
+                if self.detections.len() > MAX_UNREAD_OUTPUTS {
+                    self.detections.pop_front();
+                    self.overflowed += 1;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Frames whose delivery time (capture + delay) has come by `now`, oldest first.
+    pub fn take_frames(&mut self, now: crate::time::Time) -> Vec<crate::time::Stamped<SimFrame>> {
+        let n = self
+            .frames
+            .iter()
+            .take_while(|f| f.stamp + self.delay <= now + DELIVERY_SLACK)
+            .count();
+        self.frames.drain(..n).collect()
+    }
+
+    /// Detections (fast mode) whose delivery time has come by `now`, oldest first.
+    pub fn take_detections(
+        &mut self,
+        now: crate::time::Time,
+    ) -> Vec<crate::time::Stamped<crate::msg::TagDetections>> {
+        let n = self
+            .detections
+            .iter()
+            .take_while(|f| f.stamp + self.delay <= now + DELIVERY_SLACK)
+            .count();
+        self.detections.drain(..n).collect()
+    }
+
+    /// Captures lost to the frame-drop fault.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+
+    /// Outputs discarded because they were not read.
+    pub fn overflowed(&self) -> u64 {
+        self.overflowed
+    }
+}
+
+/// Rounding slack when comparing delivery times, s (the clock is integer ns).
+const DELIVERY_SLACK: f64 = 1e-9;

@@ -1,0 +1,198 @@
+//! The simulated camera: a rendered frame of a tag at a known pose is found by the real
+//! detector and its pose recovered within 1 cm / 1 deg at 1 m; tags behind the camera,
+//! facing away or occluded are not drawn; frames keep their capture time and arrive
+//! after the configured delay; fast mode synthesises the same tags with honest noise.
+
+use roomba::config::Config;
+use roomba::geometry::{wrap_angle, Pose2};
+use roomba::sim::camera::{floor_pose_from_corners, Renderer, Scene, Synthesizer};
+use roomba::sim::Simulator;
+use roomba::vision::{CameraModel, Detector, DetectorParams, GrayImage, TagFamily};
+use std::path::Path;
+
+/// The bound on the recovered tag position at 1 m, m.
+const POS_TOL: f64 = 0.01;
+/// The bound on the recovered tag yaw at 1 m, rad.
+const YAW_TOL: f64 = 1.0 * std::f64::consts::PI / 180.0;
+
+fn config(extra: &str) -> Config {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    Config::parse(&format!("{text}\n{extra}"), &path).unwrap()
+}
+
+fn camera() -> CameraModel {
+    CameraModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/camera.toml")).unwrap()
+}
+
+fn renderer(cfg: &Config) -> Renderer {
+    let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
+    Renderer::new(
+        &camera(),
+        &scene,
+        TagFamily::Tag36h11,
+        cfg.sim.blur,
+        cfg.sim.pixel_noise,
+        cfg.sim.seed,
+    )
+    .unwrap()
+}
+
+fn detect(px: &[u8]) -> Vec<roomba::vision::Detection> {
+    let mut det = Detector::new(&DetectorParams::default()).unwrap();
+    det.detect(&GrayImage::new(640, 480, px).unwrap()).unwrap()
+}
+
+/// The robot at `robot` looks at tag `id`; the detector finds it and PnP gives the
+/// tag's floor pose in base_link within the bounds.
+fn check_recovered(cfg: &Config, r: &mut Renderer, robot: Pose2, id: u32) -> f64 {
+    let px = r.render(&robot).unwrap();
+    let dets = detect(&px);
+    let d = dets
+        .iter()
+        .find(|d| d.id == id)
+        .unwrap_or_else(|| panic!("tag {id} detected from {robot:?}; got {:?}", dets.iter().map(|d| d.id).collect::<Vec<_>>()));
+    let tag = cfg.world.tag(id).unwrap();
+    let got = floor_pose_from_corners(&camera(), &d.corners, tag.size)
+        .unwrap()
+        .unwrap();
+    let want = robot.between(&tag.pose);
+    let pos_err = (got.translation() - want.translation()).norm();
+    let yaw_err = wrap_angle(got.yaw - want.yaw).abs();
+    assert!(pos_err < POS_TOL, "tag {id} from {robot:?}: position error {pos_err:.4} m ({got:?} vs {want:?})");
+    assert!(yaw_err < YAW_TOL, "tag {id} from {robot:?}: yaw error {:.3} deg", yaw_err.to_degrees());
+    want.translation().norm()
+}
+
+#[test]
+fn rendered_tag_detected_and_pose_recovered_at_one_metre() {
+    let cfg = config("");
+    let mut r = renderer(&cfg);
+    // Tag 10 is on the left wall at (0, 1.25) facing +x. The camera is 0.09 m ahead of
+    // the base, so a base at x = 1.09 puts the tag 1 m from the camera.
+    let d = check_recovered(&cfg, &mut r, Pose2::new(1.09, 1.25, std::f64::consts::PI), 10);
+    assert!((d - 1.09).abs() < 1e-9);
+    // Off-axis and at an angle, still 1 m-ish.
+    check_recovered(&cfg, &mut r, Pose2::new(0.95, 0.9, 2.9), 10);
+}
+
+#[test]
+fn hidden_tags_are_not_drawn() {
+    let cfg = config("");
+    let mut r = renderer(&cfg);
+    // Facing +x from near the left wall: tag 10 is behind the camera.
+    let px = r.render(&Pose2::new(0.5, 1.25, 0.0)).unwrap();
+    let ids: Vec<u32> = detect(&px).iter().map(|d| d.id).collect();
+    assert!(!ids.contains(&10) && !ids.contains(&9) && !ids.contains(&11), "{ids:?}");
+    // The obstacle (1.05..1.45) hides tag 4 on the right wall; its own face tag 14 shows.
+    assert!(ids.contains(&14), "{ids:?}");
+    assert!(!ids.contains(&4), "occluded by the obstacle: {ids:?}");
+    // Looking at the obstacle's -x face from behind the obstacle is impossible; looking
+    // at the back of tag 14 (from +x, facing -x) sees tag 12's face instead.
+    let px = r.render(&Pose2::new(2.1, 1.25, std::f64::consts::PI)).unwrap();
+    let ids: Vec<u32> = detect(&px).iter().map(|d| d.id).collect();
+    assert!(ids.contains(&12) && !ids.contains(&14), "{ids:?}");
+    // The geometry rule agrees with the renderer.
+    let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
+    let cam = camera();
+    let vis: Vec<u32> = scene
+        .visible_tags(&cam.camera_in_map(&Pose2::new(0.5, 1.25, 0.0)), |_, t| {
+            roomba::vision::tag_corners(t.size)
+        })
+        .iter()
+        .map(|v| cfg.world.tags[v.index].id)
+        .collect();
+    assert!(vis.contains(&14) && !vis.contains(&4) && !vis.contains(&10), "{vis:?}");
+}
+
+#[test]
+fn frames_keep_capture_time_and_arrive_after_the_delay() {
+    let cfg = config("[sim]\nfps = 10\ndelay = 0.9\n");
+    let mut sim = Simulator::new(&cfg).unwrap();
+    sim.attach_camera(&camera()).unwrap();
+    sim.advance_to(0.85).unwrap();
+    assert!(sim.take_frames().is_empty(), "nothing before the delay");
+    sim.advance_to(1.2).unwrap();
+    let f = sim.take_frames();
+    assert!(!f.is_empty());
+    for fr in &f {
+        assert!(fr.stamp + 0.9 <= sim.now() + 1e-9);
+        assert_eq!(fr.value.data.len(), 640 * 480);
+    }
+    // Captures at 10 Hz from the first step: 0.0025, 0.1025, 0.2025, 0.3025 delivered.
+    let stamps: Vec<f64> = f.iter().map(|s| s.stamp).collect();
+    assert_eq!(stamps.len(), 4, "{stamps:?}");
+    for w in stamps.windows(2) {
+        assert!((w[1] - w[0] - 0.1).abs() < 1e-9);
+    }
+    assert_eq!(f[0].value.seq, 0);
+}
+
+#[test]
+fn same_seed_same_frames() {
+    let cfg = config("");
+    let pose = Pose2::new(1.2, 0.6, 1.0);
+    let a = renderer(&cfg).render(&pose).unwrap();
+    let b = renderer(&cfg).render(&pose).unwrap();
+    assert!(a == b);
+    let c = renderer(&config("[sim]\nseed = 5\n")).render(&pose).unwrap();
+    assert!(a != c);
+}
+
+#[test]
+fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
+    let cfg = config("[sim]\ncamera = \"fast\"\ncorner_noise = 0.5\n");
+    let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
+    let cam = camera();
+    let mut synth = Synthesizer::new(&cam, &scene, cfg.sim.corner_noise, 3);
+    let mut r = renderer(&config(""));
+    let poses = [
+        Pose2::new(0.5, 1.25, 0.0),
+        Pose2::new(1.09, 1.25, std::f64::consts::PI),
+        Pose2::new(2.0, 0.4, -1.2),
+        Pose2::new(1.8, 2.0, 0.7),
+    ];
+    for pose in poses {
+        let fast: std::collections::BTreeSet<u32> = synth
+            .corners(&pose)
+            .iter()
+            .map(|(i, _)| cfg.world.tags[*i].id)
+            .collect();
+        let rendered: std::collections::BTreeSet<u32> =
+            detect(&r.render(&pose).unwrap()).iter().map(|d| d.id).collect();
+        assert!(
+            fast.is_subset(&rendered),
+            "fast mode never sees what the detector cannot: {fast:?} vs {rendered:?} from {pose:?}"
+        );
+    }
+    // Normalised errors: the covariance propagated from the corner noise explains the
+    // errors (mean NEES of 3 dof near 3).
+    let pose = Pose2::new(1.09, 1.25, std::f64::consts::PI);
+    let want = pose.between(&cfg.world.tag(10).unwrap().pose);
+    let mut nees = 0.0;
+    let n = 300;
+    for _ in 0..n {
+        let m = synth.detect(&pose).unwrap();
+        let m = m.iter().find(|m| m.id == 10).unwrap();
+        let e = nalgebra::Vector3::new(
+            m.rel.x - want.x,
+            m.rel.y - want.y,
+            wrap_angle(m.rel.yaw - want.yaw),
+        );
+        nees += (e.transpose() * m.cov.try_inverse().unwrap() * e)[0];
+    }
+    let mean = nees / f64::from(n);
+    assert!(mean > 2.0 && mean < 4.5, "mean NEES {mean}");
+}
+
+#[test]
+fn fast_mode_simulator_delivers_delayed_detections() {
+    let cfg = config("[sim]\ncamera = \"fast\"\nstart_pose = [1.09, 1.25, 3.14159]\n");
+    let mut sim = Simulator::new(&cfg).unwrap();
+    sim.attach_camera(&camera()).unwrap();
+    sim.advance_to(1.0).unwrap();
+    let d = sim.take_detections();
+    assert_eq!(d.len(), 1, "one capture delivered by t = 1.0");
+    assert!(d[0].value.tags.iter().any(|m| m.id == 10));
+    assert!(sim.take_frames().is_empty());
+}
