@@ -14,6 +14,10 @@ use std::path::Path;
 const POS_TOL: f64 = 0.01;
 /// The bound on the recovered tag yaw at 1 m, rad.
 const YAW_TOL: f64 = 1.0 * std::f64::consts::PI / 180.0;
+/// Yaw bound for a tag seen head-on: there a 16 cm tag's yaw at 1 m moves its corners by
+/// only ~0.05 px per degree (the IPPE frontal ambiguity), so detector corner noise of
+/// ~0.1 px alone gives 1-3 degrees. The oblique views below are the 1-degree test.
+const FRONTAL_YAW_TOL: f64 = 4.0 * std::f64::consts::PI / 180.0;
 
 fn config(extra: &str) -> Config {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml");
@@ -45,13 +49,15 @@ fn detect(px: &[u8]) -> Vec<roomba::vision::Detection> {
 
 /// The robot at `robot` looks at tag `id`; the detector finds it and PnP gives the
 /// tag's floor pose in base_link within the bounds.
-fn check_recovered(cfg: &Config, r: &mut Renderer, robot: Pose2, id: u32) -> f64 {
+fn check_recovered(cfg: &Config, r: &mut Renderer, robot: Pose2, id: u32, yaw_tol: f64) -> f64 {
     let px = r.render(&robot).unwrap();
     let dets = detect(&px);
-    let d = dets
-        .iter()
-        .find(|d| d.id == id)
-        .unwrap_or_else(|| panic!("tag {id} detected from {robot:?}; got {:?}", dets.iter().map(|d| d.id).collect::<Vec<_>>()));
+    let d = dets.iter().find(|d| d.id == id).unwrap_or_else(|| {
+        panic!(
+            "tag {id} detected from {robot:?}; got {:?}",
+            dets.iter().map(|d| d.id).collect::<Vec<_>>()
+        )
+    });
     let tag = cfg.world.tag(id).unwrap();
     let got = floor_pose_from_corners(&camera(), &d.corners, tag.size)
         .unwrap()
@@ -59,8 +65,15 @@ fn check_recovered(cfg: &Config, r: &mut Renderer, robot: Pose2, id: u32) -> f64
     let want = robot.between(&tag.pose);
     let pos_err = (got.translation() - want.translation()).norm();
     let yaw_err = wrap_angle(got.yaw - want.yaw).abs();
-    assert!(pos_err < POS_TOL, "tag {id} from {robot:?}: position error {pos_err:.4} m ({got:?} vs {want:?})");
-    assert!(yaw_err < YAW_TOL, "tag {id} from {robot:?}: yaw error {:.3} deg", yaw_err.to_degrees());
+    assert!(
+        pos_err < POS_TOL,
+        "tag {id} from {robot:?}: position error {pos_err:.4} m ({got:?} vs {want:?})"
+    );
+    assert!(
+        yaw_err < yaw_tol,
+        "tag {id} from {robot:?}: yaw error {:.3} deg",
+        yaw_err.to_degrees()
+    );
     want.translation().norm()
 }
 
@@ -68,12 +81,27 @@ fn check_recovered(cfg: &Config, r: &mut Renderer, robot: Pose2, id: u32) -> f64
 fn rendered_tag_detected_and_pose_recovered_at_one_metre() {
     let cfg = config("");
     let mut r = renderer(&cfg);
-    // Tag 10 is on the left wall at (0, 1.25) facing +x. The camera is 0.09 m ahead of
+    // Tag 11 is on the left wall at (0, 0.6) facing +x. The camera is 0.09 m ahead of
     // the base, so a base at x = 1.09 puts the tag 1 m from the camera.
-    let d = check_recovered(&cfg, &mut r, Pose2::new(1.09, 1.25, std::f64::consts::PI), 10);
+    let d = check_recovered(
+        &cfg,
+        &mut r,
+        Pose2::new(1.09, 0.6, std::f64::consts::PI),
+        11,
+        FRONTAL_YAW_TOL,
+    );
     assert!((d - 1.09).abs() < 1e-9);
-    // Off-axis and at an angle, still 1 m-ish.
-    check_recovered(&cfg, &mut r, Pose2::new(0.95, 0.9, 2.9), 10);
+    // Seen 40 degrees off its normal from 1 m, facing it: the camera at
+    // (cos 40, 0.6 + sin 40), the base 0.09 m behind it.
+    let a = 40f64.to_radians();
+    let yaw = (-a.sin()).atan2(-a.cos());
+    let cam = nalgebra::Vector2::new(a.cos(), 0.6 + a.sin());
+    let base = cam - 0.09 * nalgebra::Vector2::new(yaw.cos(), yaw.sin());
+    let d = check_recovered(&cfg, &mut r, Pose2::new(base.x, base.y, yaw), 11, YAW_TOL);
+    assert!((d - 1.09).abs() < 1e-6, "{d}");
+    // Off-axis in the image and at an angle, about 1 m.
+    check_recovered(&cfg, &mut r, Pose2::new(0.8, 0.3, 2.6), 11, YAW_TOL);
+    check_recovered(&cfg, &mut r, Pose2::new(0.8, 0.3, 2.6), 10, YAW_TOL);
 }
 
 #[test]
@@ -83,13 +111,18 @@ fn hidden_tags_are_not_drawn() {
     // Facing +x from near the left wall: tag 10 is behind the camera.
     let px = r.render(&Pose2::new(0.5, 1.25, 0.0)).unwrap();
     let ids: Vec<u32> = detect(&px).iter().map(|d| d.id).collect();
-    assert!(!ids.contains(&10) && !ids.contains(&9) && !ids.contains(&11), "{ids:?}");
+    assert!(
+        !ids.contains(&10) && !ids.contains(&9) && !ids.contains(&11),
+        "{ids:?}"
+    );
     // The obstacle (1.05..1.45) hides tag 4 on the right wall; its own face tag 14 shows.
     assert!(ids.contains(&14), "{ids:?}");
     assert!(!ids.contains(&4), "occluded by the obstacle: {ids:?}");
     // Looking at the obstacle's -x face from behind the obstacle is impossible; looking
     // at the back of tag 14 (from +x, facing -x) sees tag 12's face instead.
-    let px = r.render(&Pose2::new(2.1, 1.25, std::f64::consts::PI)).unwrap();
+    let px = r
+        .render(&Pose2::new(2.1, 1.25, std::f64::consts::PI))
+        .unwrap();
     let ids: Vec<u32> = detect(&px).iter().map(|d| d.id).collect();
     assert!(ids.contains(&12) && !ids.contains(&14), "{ids:?}");
     // The geometry rule agrees with the renderer.
@@ -102,7 +135,10 @@ fn hidden_tags_are_not_drawn() {
         .iter()
         .map(|v| cfg.world.tags[v.index].id)
         .collect();
-    assert!(vis.contains(&14) && !vis.contains(&4) && !vis.contains(&10), "{vis:?}");
+    assert!(
+        vis.contains(&14) && !vis.contains(&4) && !vis.contains(&10),
+        "{vis:?}"
+    );
 }
 
 #[test]
@@ -119,7 +155,7 @@ fn frames_keep_capture_time_and_arrive_after_the_delay() {
         assert!(fr.stamp + 0.9 <= sim.now() + 1e-9);
         assert_eq!(fr.value.data.len(), 640 * 480);
     }
-    // Captures at 10 Hz from the first step: 0.0025, 0.1025, 0.2025, 0.3025 delivered.
+    // Captures at 10 Hz from t = 0: 0.0, 0.1, 0.2 and 0.3 are delivered by 1.2.
     let stamps: Vec<f64> = f.iter().map(|s| s.stamp).collect();
     assert_eq!(stamps.len(), 4, "{stamps:?}");
     for w in stamps.windows(2) {
@@ -135,7 +171,9 @@ fn same_seed_same_frames() {
     let a = renderer(&cfg).render(&pose).unwrap();
     let b = renderer(&cfg).render(&pose).unwrap();
     assert!(a == b);
-    let c = renderer(&config("[sim]\nseed = 5\n")).render(&pose).unwrap();
+    let c = renderer(&config("[sim]\nseed = 5\n"))
+        .render(&pose)
+        .unwrap();
     assert!(a != c);
 }
 
@@ -148,7 +186,7 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
     let mut r = renderer(&config(""));
     let poses = [
         Pose2::new(0.5, 1.25, 0.0),
-        Pose2::new(1.09, 1.25, std::f64::consts::PI),
+        Pose2::new(1.09, 0.6, std::f64::consts::PI),
         Pose2::new(2.0, 0.4, -1.2),
         Pose2::new(1.8, 2.0, 0.7),
     ];
@@ -158,8 +196,10 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
             .iter()
             .map(|(i, _)| cfg.world.tags[*i].id)
             .collect();
-        let rendered: std::collections::BTreeSet<u32> =
-            detect(&r.render(&pose).unwrap()).iter().map(|d| d.id).collect();
+        let rendered: std::collections::BTreeSet<u32> = detect(&r.render(&pose).unwrap())
+            .iter()
+            .map(|d| d.id)
+            .collect();
         assert!(
             fast.is_subset(&rendered),
             "fast mode never sees what the detector cannot: {fast:?} vs {rendered:?} from {pose:?}"
@@ -167,13 +207,13 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
     }
     // Normalised errors: the covariance propagated from the corner noise explains the
     // errors (mean NEES of 3 dof near 3).
-    let pose = Pose2::new(1.09, 1.25, std::f64::consts::PI);
-    let want = pose.between(&cfg.world.tag(10).unwrap().pose);
+    let pose = Pose2::new(1.09, 0.6, std::f64::consts::PI);
+    let want = pose.between(&cfg.world.tag(11).unwrap().pose);
     let mut nees = 0.0;
     let n = 300;
     for _ in 0..n {
         let m = synth.detect(&pose).unwrap();
-        let m = m.iter().find(|m| m.id == 10).unwrap();
+        let m = m.iter().find(|m| m.id == 11).unwrap();
         let e = nalgebra::Vector3::new(
             m.rel.x - want.x,
             m.rel.y - want.y,
@@ -187,12 +227,12 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
 
 #[test]
 fn fast_mode_simulator_delivers_delayed_detections() {
-    let cfg = config("[sim]\ncamera = \"fast\"\nstart_pose = [1.09, 1.25, 3.14159]\n");
+    let cfg = config("[sim]\ncamera = \"fast\"\nstart_pose = [1.09, 0.6, 3.14159]\n");
     let mut sim = Simulator::new(&cfg).unwrap();
     sim.attach_camera(&camera()).unwrap();
     sim.advance_to(1.0).unwrap();
     let d = sim.take_detections();
-    assert_eq!(d.len(), 1, "one capture delivered by t = 1.0");
-    assert!(d[0].value.tags.iter().any(|m| m.id == 10));
+    assert_eq!(d.len(), 2, "captures at 0.0 and 0.1 delivered by t = 1.0");
+    assert!(d[0].value.tags.iter().any(|m| m.id == 11));
     assert!(sim.take_frames().is_empty());
 }

@@ -41,7 +41,7 @@ fn sim_with_board(extra: &str) -> (Simulator, TTYPort) {
     let mut sim = Simulator::new(&config(extra)).unwrap();
     let path = sim.attach_megapi(None).unwrap();
     let host = open_host(&path);
-    sim.step();
+    sim.step().unwrap();
     (sim, host)
 }
 
@@ -66,7 +66,7 @@ fn banner_on_open_then_frames_arrive_intact_and_acked() {
         bytes.extend_from_slice(&[0xFF, 0x55, 0x06, i as u8, 0x02, 0x0A, *port, lo, hi]);
     }
     host.write_all(&bytes).unwrap();
-    sim.step();
+    sim.step().unwrap();
     let log: Vec<Frame> = sim
         .megapi()
         .unwrap()
@@ -95,7 +95,7 @@ fn banner_on_open_then_frames_arrive_intact_and_acked() {
 
     // Reset stops everything.
     host.write_all(&megapi::encode_reset()).unwrap();
-    sim.step();
+    sim.step().unwrap();
     for port in [11, 2, 3, 10] {
         assert_eq!(sim.port_pwm(port), 0);
     }
@@ -134,7 +134,7 @@ fn no_watchdog_wheels_keep_turning_when_host_goes_quiet_or_cable_is_pulled() {
     let path = sim.megapi().unwrap().path().to_path_buf();
     assert!(path.exists());
     let mut host = open_host(&path);
-    sim.step();
+    sim.step().unwrap();
     let mut dec = ReplyDecoder::new();
     assert!(replies(&mut host, &mut dec)
         .iter()
@@ -169,7 +169,7 @@ fn dropped_bytes_are_counted_and_the_parser_recovers() {
     for i in 0..frames {
         host.write_all(&megapi::encode_motor_run(0, 2, 60 + (i % 100) as i16))
             .unwrap();
-        sim.step();
+        sim.step().unwrap();
     }
     let s = sim.megapi().unwrap().stats();
     assert_eq!(s.bytes_received, frames as u64 * 9);

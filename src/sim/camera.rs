@@ -11,11 +11,14 @@ use super::noise::{self, NoiseSource};
 use super::SimError;
 use crate::geometry::{Pose2, Rect};
 use crate::msg::TagMeasurement;
+use crate::vision::render::{Renderer as VisionRenderer, SceneTag};
 use crate::vision::tag::floor_from_tag_frame;
 use crate::vision::{tag_corners, tag_frame_from_floor, CameraModel, TagBitmap, TagFamily};
 use crate::world::{TagPlacement, World};
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
-use opencv::core::{self as cv, Mat, Point2f, Point3d, Point2d, Scalar, Size, Vector, CV_32FC1, CV_8UC1};
+use nalgebra::{
+    Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3,
+};
+use opencv::core::{self as cv, Mat, Point2d, Point3d, Size, Vector};
 use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
 use rand::Rng;
@@ -40,11 +43,6 @@ const TEXTURE_SIDE: usize = 256;
 const TEXELS_PER_M: f32 = 100.0;
 /// Per-wall brightness offsets (walls y=0, x=W, y=H, x=0): lighting differs per wall.
 const WALL_SHADE: [f32; 4] = [0.0, -12.0, 8.0, -6.0];
-/// Largest canvas margin beyond the image, px, for strong distortion: what lies beyond
-/// it is drawn as border.
-const MAX_CANVAS_MARGIN: i32 = 400;
-/// Mip levels of the tag bitmaps: pixels per cell.
-const MIP_SCALES: [i32; 6] = [1, 2, 4, 8, 16, 32];
 /// Line-of-sight checks stop this short of the tag (m), so a tag on an obstacle face is
 /// not occluded by its own obstacle.
 const OCCLUSION_EPS: f64 = 0.01;
@@ -104,10 +102,9 @@ impl Scene {
             return false;
         }
         let t_max = 1.0 - OCCLUSION_EPS / len;
-        self.world
-            .obstacles
-            .iter()
-            .any(|o| ray_box(o, self.obstacle_height, a, &d).is_some_and(|(t0, t1)| t0 < t_max && t1 > 0.0))
+        self.world.obstacles.iter().any(|o| {
+            ray_box(o, self.obstacle_height, a, &d).is_some_and(|(t0, t1)| t0 < t_max && t1 > 0.0)
+        })
     }
 
     /// The tags visible from a camera at `map_from_cam` (optical frame in `map`),
@@ -207,7 +204,9 @@ fn texture(rng: &mut ChaCha8Rng) -> Vec<f32> {
             }
         }
     }
-    let sd = (t.iter().map(|v| v * v).sum::<f32>() / (n * n) as f32).sqrt().max(1e-6);
+    let sd = (t.iter().map(|v| v * v).sum::<f32>() / (n * n) as f32)
+        .sqrt()
+        .max(1e-6);
     t.iter().map(|v| v / sd * 0.5).collect()
 }
 
@@ -218,44 +217,26 @@ fn texel(tex: &[f32], u: f32, v: f32) -> f32 {
     tex[(y as usize) * TEXTURE_SIDE + x as usize]
 }
 
-/// One tag's bitmap at several resolutions, for alias-free warping at any distance.
-#[derive(Debug)]
-struct TagMips {
-    /// Cells across the whole bitmap (white border included).
-    total_width: i32,
-    /// Cells across the detection square.
-    width_at_border: i32,
-    /// Bitmaps of `total_width * MIP_SCALES[i]` pixels.
-    levels: Vec<Mat>,
-}
-
 fn cv_err(e: opencv::Error) -> SimError {
     SimError::Render(e.to_string())
 }
 
-/// Rendered-mode camera: draws frames from true poses.
-#[derive(Debug)]
+/// Rendered-mode camera: draws frames from true poses. The tags, the ideal canvas and
+/// the distortion resampling are the vision library's renderer; this adds the room
+/// (ray-cast floor, walls and obstacles), the visibility rules, blur and noise.
 pub struct Renderer {
-    /// The true camera.
-    camera: CameraModel,
+    /// Tag warping and distortion (shared with the vision tests and benches).
+    tags_renderer: VisionRenderer,
     /// What it looks at.
     scene: Scene,
-    /// Canvas (ideal pinhole image with a margin) size.
-    canvas_size: Size,
-    /// Ideal-image coordinates of canvas pixel (0, 0) are (-ox, -oy).
-    offset: Vector2<f64>,
-    /// Optical-frame ray of each canvas pixel (x/z, y/z, 1), row-major.
+    /// Optical-frame ray (x/z, y/z) of each canvas pixel, row-major.
     rays: Vec<[f32; 2]>,
-    /// Distortion: for each output pixel, the canvas coordinate it shows.
-    map_x: Mat,
-    /// As `map_x`, rows.
-    map_y: Mat,
     /// Floor texture.
     floor_tex: Vec<f32>,
     /// Wall texture.
     wall_tex: Vec<f32>,
     /// Tag bitmaps by index into `world.tags`.
-    tags: Vec<TagMips>,
+    bitmaps: Vec<TagBitmap>,
     /// The ideal canvas being drawn.
     canvas: Mat,
     /// Gaussian blur sigma, px (0 = none).
@@ -264,6 +245,19 @@ pub struct Renderer {
     noise_table: Vec<i8>,
     /// Picks where in the table each frame's noise starts.
     pixel_rng: ChaCha8Rng,
+}
+
+impl std::fmt::Debug for Renderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("tags", &self.bitmaps.len())
+            .field("blur", &self.blur)
+            .finish_non_exhaustive()
+    }
+}
+
+fn vision_err(e: crate::vision::VisionError) -> SimError {
+    SimError::Render(e.to_string())
 }
 
 impl Renderer {
@@ -276,70 +270,40 @@ impl Renderer {
         pixel_noise: f64,
         seed: u64,
     ) -> Result<Self, SimError> {
-        let (w, h) = (camera.width as i32, camera.height as i32);
-        // Where the distorted image's pixels come from in the ideal image.
-        let mut ideal = Vec::with_capacity((w * h) as usize);
-        let (mut lo, mut hi) = (Vector2::new(0.0, 0.0), Vector2::new(f64::from(w - 1), f64::from(h - 1)));
-        for v in 0..h {
-            for u in 0..w {
-                let p = camera.undistort_pixel(Vector2::new(f64::from(u), f64::from(v)));
-                if p.x.is_finite() && p.y.is_finite() {
-                    lo = lo.inf(&p);
-                    hi = hi.sup(&p);
-                }
-                ideal.push(p);
-            }
-        }
-        let m = f64::from(MAX_CANVAS_MARGIN);
-        let ox = (-lo.x).clamp(0.0, m).ceil() + 1.0;
-        let oy = (-lo.y).clamp(0.0, m).ceil() + 1.0;
-        let cw = (hi.x.min(f64::from(w) + m) + ox).ceil() as i32 + 2;
-        let ch = (hi.y.min(f64::from(h) + m) + oy).ceil() as i32 + 2;
-        let mut map_x = Mat::new_rows_cols_with_default(h, w, CV_32FC1, Scalar::all(0.0)).map_err(cv_err)?;
-        let mut map_y = Mat::new_rows_cols_with_default(h, w, CV_32FC1, Scalar::all(0.0)).map_err(cv_err)?;
-        {
-            let mx = map_x.data_typed_mut::<f32>().map_err(cv_err)?;
-            for (dst, p) in mx.iter_mut().zip(&ideal) {
-                *dst = (p.x + ox) as f32;
-            }
-        }
-        {
-            let my = map_y.data_typed_mut::<f32>().map_err(cv_err)?;
-            for (dst, p) in my.iter_mut().zip(&ideal) {
-                *dst = (p.y + oy) as f32;
-            }
-        }
-        let mut rays = Vec::with_capacity((cw * ch) as usize);
+        let tags_renderer = VisionRenderer::new(camera).map_err(vision_err)?;
+        let canvas = tags_renderer.blank_canvas(0).map_err(vision_err)?;
+        let (cw, ch) = (canvas.cols(), canvas.rows());
+        // The canvas's top-left pixel in ideal-image pixels: where the optical axis
+        // lands on the canvas versus in the ideal image.
+        let axis = tags_renderer
+            .project_to_canvas(&Vector3::new(0.0, 0.0, 1.0))
+            .ok_or_else(|| SimError::Render("optical axis does not project".into()))?;
+        let origin = Vector2::new(camera.cx, camera.cy) - axis;
+        let mut rays = Vec::with_capacity((cw * ch).max(0) as usize);
         for v in 0..ch {
             for u in 0..cw {
-                let n = camera.pixel_to_normalized(Vector2::new(f64::from(u) - ox, f64::from(v) - oy));
+                let n =
+                    camera.pixel_to_normalized(Vector2::new(f64::from(u), f64::from(v)) + origin);
                 rays.push([n.x as f32, n.y as f32]);
             }
         }
         let mut tex_rng = noise::rng(seed, NoiseSource::Texture);
         let floor_tex = texture(&mut tex_rng);
         let wall_tex = texture(&mut tex_rng);
-        let mut tags = Vec::with_capacity(scene.world.tags.len());
-        for t in &scene.world.tags {
-            let bm = TagBitmap::new(family, t.id).map_err(|e| SimError::Render(e.to_string()))?;
-            let mut levels = Vec::with_capacity(MIP_SCALES.len());
-            for s in MIP_SCALES {
-                let side = bm.info.total_width * s;
-                let mut big = Mat::default();
-                imgproc::resize(&bm.image, &mut big, Size::new(side, side), 0.0, 0.0, imgproc::INTER_NEAREST)
-                    .map_err(cv_err)?;
-                levels.push(big);
-            }
-            tags.push(TagMips {
-                total_width: bm.info.total_width,
-                width_at_border: bm.info.width_at_border,
-                levels,
-            });
-        }
+        let bitmaps = scene
+            .world
+            .tags
+            .iter()
+            .map(|t| TagBitmap::new(family, t.id).map_err(vision_err))
+            .collect::<Result<Vec<_>, _>>()?;
         let noise_table = if pixel_noise > 0.0 {
             let mut r = noise::rng(seed, NoiseSource::Pixels);
             (0..NOISE_TABLE_LEN)
-                .map(|_| (noise::normal(&mut r) * pixel_noise).round().clamp(-127.0, 127.0) as i8)
+                .map(|_| {
+                    (noise::normal(&mut r) * pixel_noise)
+                        .round()
+                        .clamp(-127.0, 127.0) as i8
+                })
                 .collect()
         } else {
             Vec::new()
@@ -347,17 +311,13 @@ impl Renderer {
         let mut pixel_rng = noise::rng(seed, NoiseSource::Pixels);
         pixel_rng.set_word_pos(1 << 40); // past the table's draws
         Ok(Renderer {
-            camera: camera.clone(),
+            tags_renderer,
             scene: scene.clone(),
-            canvas_size: Size::new(cw, ch),
-            offset: Vector2::new(ox, oy),
             rays,
-            map_x,
-            map_y,
             floor_tex,
             wall_tex,
-            tags,
-            canvas: Mat::new_rows_cols_with_default(ch, cw, CV_8UC1, Scalar::all(0.0)).map_err(cv_err)?,
+            bitmaps,
+            canvas,
             blur,
             noise_table,
             pixel_rng,
@@ -366,34 +326,41 @@ impl Renderer {
 
     /// The camera drawn with.
     pub fn camera(&self) -> &CameraModel {
-        &self.camera
+        self.tags_renderer.camera()
     }
 
     /// Render the frame seen from robot pose `robot`: `width * height` gray bytes.
     pub fn render(&mut self, robot: &Pose2) -> Result<Vec<u8>, SimError> {
-        let map_from_cam = self.camera.camera_in_map(robot);
+        let map_from_cam = self.camera().camera_in_map(robot);
         self.draw_background(&map_from_cam)?;
         let visible = self
             .scene
-            .visible_tags(&map_from_cam, |i, t| outer_corners(t.size, &self.tags[i]));
+            .visible_tags(&map_from_cam, |i, t| self.bitmaps[i].outer_corners(t.size));
         for v in &visible {
-            self.draw_tag(v)?;
+            let tag = SceneTag {
+                bitmap: &self.bitmaps[v.index],
+                size: self.scene.world.tags[v.index].size,
+                camera_from_tag: v.cam_from_tag,
+            };
+            self.tags_renderer
+                .draw_tag(&mut self.canvas, &tag)
+                .map_err(vision_err)?;
         }
-        let mut out = Mat::default();
-        imgproc::remap(
-            &self.canvas,
-            &mut out,
-            &self.map_x,
-            &self.map_y,
-            imgproc::INTER_LINEAR,
-            cv::BORDER_CONSTANT,
-            Scalar::all(f64::from(BEYOND_GRAY)),
-        )
-        .map_err(cv_err)?;
+        let mut out = self
+            .tags_renderer
+            .finish(&self.canvas)
+            .map_err(vision_err)?;
         if self.blur > 0.0 {
             let mut b = Mat::default();
-            imgproc::gaussian_blur(&out, &mut b, Size::new(0, 0), self.blur, self.blur, cv::BORDER_REPLICATE)
-                .map_err(cv_err)?;
+            imgproc::gaussian_blur(
+                &out,
+                &mut b,
+                Size::new(0, 0),
+                self.blur,
+                self.blur,
+                cv::BORDER_REPLICATE,
+            )
+            .map_err(cv_err)?;
             out = b;
         }
         let mut px = out.data_bytes().map_err(cv_err)?.to_vec();
@@ -413,7 +380,10 @@ impl Renderer {
         let r = map_from_cam.rotation.to_rotation_matrix();
         let r = r.matrix().map(|v| v as f32);
         let o = map_from_cam.translation.vector.map(|v| v as f32);
-        let (wx, wy) = (self.scene.world.width as f32, self.scene.world.height as f32);
+        let (wx, wy) = (
+            self.scene.world.width as f32,
+            self.scene.world.height as f32,
+        );
         let wall_h = self.scene.wall_height as f32;
         let obs_h = self.scene.obstacle_height as f32;
         let obstacles: Vec<([f32; 2], [f32; 2], [f32; 2])> = self
@@ -423,7 +393,11 @@ impl Renderer {
             .iter()
             .map(|ob| {
                 let (s, c) = ob.yaw.sin_cos();
-                ([ob.center.x as f32, ob.center.y as f32], [c as f32, s as f32], [ob.half().x as f32, ob.half().y as f32])
+                (
+                    [ob.center.x as f32, ob.center.y as f32],
+                    [c as f32, s as f32],
+                    [ob.half().x as f32, ob.half().y as f32],
+                )
             })
             .collect();
         let data = self.canvas.data_bytes_mut().map_err(cv_err)?;
@@ -447,7 +421,11 @@ impl Renderer {
             let (mut t, wall) = if tx < ty { (tx, wall_x) } else { (ty, wall_y) };
             let mut shade = {
                 let z = o.z + t * d.z;
-                let along = if wall == 1 || wall == 3 { o.y + t * d.y } else { o.x + t * d.x };
+                let along = if wall == 1 || wall == 3 {
+                    o.y + t * d.y
+                } else {
+                    o.x + t * d.x
+                };
                 if z < 0.0 {
                     t = -o.z / d.z;
                     let (fx, fy) = (o.x + t * d.x, o.y + t * d.y);
@@ -495,9 +473,17 @@ impl Renderer {
                     t = t0;
                     let (hx, hy, hz) = (la[0] + t * ld[0], la[1] + t * ld[1], o.z + t * d.z);
                     shade = match face {
-                        2 => OBSTACLE_TOP_GRAY + 0.5 * TEXTURE_CONTRAST * texel(&self.floor_tex, hx, hy),
-                        0 => OBSTACLE_GRAY + TEXTURE_CONTRAST * texel(&self.wall_tex, hy + 11.0, hz),
-                        _ => OBSTACLE_GRAY - 10.0 + TEXTURE_CONTRAST * texel(&self.wall_tex, hx + 17.0, hz),
+                        2 => {
+                            OBSTACLE_TOP_GRAY
+                                + 0.5 * TEXTURE_CONTRAST * texel(&self.floor_tex, hx, hy)
+                        }
+                        0 => {
+                            OBSTACLE_GRAY + TEXTURE_CONTRAST * texel(&self.wall_tex, hy + 11.0, hz)
+                        }
+                        _ => {
+                            OBSTACLE_GRAY - 10.0
+                                + TEXTURE_CONTRAST * texel(&self.wall_tex, hx + 17.0, hz)
+                        }
                     };
                 }
             }
@@ -505,78 +491,6 @@ impl Renderer {
         }
         Ok(())
     }
-
-    /// Warp one tag's bitmap into the canvas over the region it covers.
-    fn draw_tag(&mut self, v: &VisibleTag) -> Result<(), SimError> {
-        let tag = &self.scene.world.tags[v.index];
-        let mips = &self.tags[v.index];
-        let corners = outer_corners(tag.size, mips);
-        let mut dst = [Vector2::zeros(); 4];
-        for (d, c) in dst.iter_mut().zip(corners) {
-            let p = v.cam_from_tag * Point3::from(c);
-            *d = self
-                .camera
-                .project_ideal(&p.coords)
-                .ok_or(SimError::Render("tag corner behind the camera".into()))?
-                + self.offset;
-        }
-        let edge = (0..4).map(|i| (dst[i] - dst[(i + 1) % 4]).norm()).fold(0.0, f64::max);
-        let level = MIP_SCALES
-            .iter()
-            .position(|&s| f64::from(mips.total_width * s) >= edge)
-            .unwrap_or(MIP_SCALES.len() - 1);
-        let src_img = &mips.levels[level];
-        let side = f64::from(mips.total_width * MIP_SCALES[level]);
-        let (lo, hi) = dst.iter().fold(
-            (Vector2::repeat(f64::INFINITY), Vector2::repeat(f64::NEG_INFINITY)),
-            |(lo, hi), p| (lo.inf(p), hi.sup(p)),
-        );
-        let x0 = (lo.x.floor() as i32 - 1).max(0);
-        let y0 = (lo.y.floor() as i32 - 1).max(0);
-        let x1 = (hi.x.ceil() as i32 + 2).min(self.canvas_size.width);
-        let y1 = (hi.y.ceil() as i32 + 2).min(self.canvas_size.height);
-        if x1 <= x0 || y1 <= y0 {
-            return Ok(());
-        }
-        // Pixel-edge corners of the bitmap (pixel centres at integers), in drawing order.
-        let e = side - 0.5;
-        let src_pts: Vector<Point2f> = [(-0.5, -0.5), (e, -0.5), (e, e), (-0.5, e)]
-            .iter()
-            .map(|&(x, y)| Point2f::new(x as f32, y as f32))
-            .collect();
-        let dst_pts: Vector<Point2f> = dst
-            .iter()
-            .map(|p| Point2f::new((p.x - f64::from(x0)) as f32, (p.y - f64::from(y0)) as f32))
-            .collect();
-        let h = imgproc::get_perspective_transform(&src_pts, &dst_pts, cv::DECOMP_LU).map_err(cv_err)?;
-        let roi = cv::Rect::new(x0, y0, x1 - x0, y1 - y0);
-        let mut sub = Mat::roi_mut(&mut self.canvas, roi).map_err(cv_err)?;
-        let size = sub.size().map_err(cv_err)?;
-        imgproc::warp_perspective(
-            src_img,
-            &mut sub,
-            &h,
-            size,
-            imgproc::INTER_LINEAR,
-            cv::BORDER_TRANSPARENT,
-            Scalar::all(0.0),
-        )
-        .map_err(cv_err)?;
-        Ok(())
-    }
-}
-
-/// The bitmap's outer corners in the tag frame (top-left, top-right, bottom-right,
-/// bottom-left as drawn) for a detection square of edge `size`: the white border
-/// extends the square by `(total_width - width_at_border) / 2` cells each side.
-fn outer_corners(size: f64, m: &TagMips) -> [Vector3<f64>; 4] {
-    let h = size / 2.0 * f64::from(m.total_width) / f64::from(m.width_at_border);
-    [
-        Vector3::new(-h, -h, 0.0),
-        Vector3::new(h, -h, 0.0),
-        Vector3::new(h, h, 0.0),
-        Vector3::new(-h, h, 0.0),
-    ]
 }
 
 /// The floor-plane measurement of a tag from its four detection-square corners
@@ -593,20 +507,41 @@ pub fn floor_pose_from_corners(
         .map(|c| Point3d::new(c.x, c.y, c.z))
         .collect();
     let img: Vector<Point2d> = corners.iter().map(|c| Point2d::new(c.x, c.y)).collect();
-    let k = camera.camera_matrix_mat().map_err(|e| SimError::Render(e.to_string()))?;
-    let dist = camera.dist_coeffs_mat().map_err(|e| SimError::Render(e.to_string()))?;
+    let k = camera
+        .camera_matrix_mat()
+        .map_err(|e| SimError::Render(e.to_string()))?;
+    let dist = camera
+        .dist_coeffs_mat()
+        .map_err(|e| SimError::Render(e.to_string()))?;
     let mut rvec = Mat::default();
     let mut tvec = Mat::default();
-    let ok = calib3d::solve_pnp(&obj, &img, &k, &dist, &mut rvec, &mut tvec, false, calib3d::SOLVEPNP_IPPE_SQUARE)
-        .map_err(cv_err)?;
+    let ok = calib3d::solve_pnp(
+        &obj,
+        &img,
+        &k,
+        &dist,
+        &mut rvec,
+        &mut tvec,
+        false,
+        calib3d::SOLVEPNP_IPPE_SQUARE,
+    )
+    .map_err(cv_err)?;
     if !ok {
         return Ok(None);
     }
-    let r: Vec<f64> = (0..3).map(|i| rvec.at::<f64>(i).copied()).collect::<Result<_, _>>().map_err(cv_err)?;
-    let t: Vec<f64> = (0..3).map(|i| tvec.at::<f64>(i).copied()).collect::<Result<_, _>>().map_err(cv_err)?;
+    let r: Vec<f64> = (0..3)
+        .map(|i| rvec.at::<f64>(i).copied())
+        .collect::<Result<_, _>>()
+        .map_err(cv_err)?;
+    let t: Vec<f64> = (0..3)
+        .map(|i| tvec.at::<f64>(i).copied())
+        .collect::<Result<_, _>>()
+        .map_err(cv_err)?;
     let cam_from_tag = Isometry3::from_parts(
         Translation3::new(t[0], t[1], t[2]),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_scaled_axis(Vector3::new(r[0], r[1], r[2]))),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_scaled_axis(Vector3::new(
+            r[0], r[1], r[2],
+        ))),
     );
     let (pose, _, _) = floor_from_tag_frame(&(camera.base_from_camera() * cam_from_tag));
     Ok(pose.is_finite().then_some(pose))
@@ -641,7 +576,10 @@ impl Synthesizer {
     pub fn corners(&self, robot: &Pose2) -> Vec<(usize, [Vector2<f64>; 4])> {
         let map_from_cam = self.camera.camera_in_map(robot);
         let mut out = Vec::new();
-        for v in self.scene.visible_tags(&map_from_cam, |_, t| tag_corners(t.size)) {
+        for v in self
+            .scene
+            .visible_tags(&map_from_cam, |_, t| tag_corners(t.size))
+        {
             if v.view_angle > FAST_MAX_VIEW_ANGLE {
                 continue;
             }
@@ -649,12 +587,17 @@ impl Synthesizer {
             let mut px = [Vector2::zeros(); 4];
             let mut ok = true;
             for (p, c) in px.iter_mut().zip(tag_corners(tag.size)) {
-                match self.camera.project(&(v.cam_from_tag * Point3::from(c)).coords) {
+                match self
+                    .camera
+                    .project(&(v.cam_from_tag * Point3::from(c)).coords)
+                {
                     Some(q) if self.camera.in_image(&q) => *p = q,
                     _ => ok = false,
                 }
             }
-            let min_edge = (0..4).map(|i| (px[i] - px[(i + 1) % 4]).norm()).fold(f64::INFINITY, f64::min);
+            let min_edge = (0..4)
+                .map(|i| (px[i] - px[(i + 1) % 4]).norm())
+                .fold(f64::INFINITY, f64::min);
             if ok && min_edge >= FAST_MIN_EDGE_PX {
                 out.push((v.index, px));
             }
@@ -678,7 +621,11 @@ impl Synthesizer {
                 continue;
             };
             let cov = self.covariance(&clean, tag.size)?;
-            out.push(TagMeasurement { id: tag.id, rel, cov });
+            out.push(TagMeasurement {
+                id: tag.id,
+                rel,
+                cov,
+            });
         }
         Ok(out)
     }
@@ -764,7 +711,11 @@ pub struct SimCamera {
 
 impl SimCamera {
     /// The camera `camera` in `world` with the `[sim]` settings.
-    pub fn new(params: &super::SimParams, camera: &CameraModel, world: &World) -> Result<Self, SimError> {
+    pub fn new(
+        params: &super::SimParams,
+        camera: &CameraModel,
+        world: &World,
+    ) -> Result<Self, SimError> {
         let scene = Scene::new(world, params.wall_height, params.obstacle_height);
         let renderer = match params.camera {
             super::CameraMode::Render => Some(Renderer::new(
@@ -846,7 +797,10 @@ impl SimCamera {
                 let tags = self.synth.detect(robot)?;
                 self.detections.push_back(crate::time::Stamped::new(
                     t,
-                    crate::msg::TagDetections { frame_seq: seq, tags },
+                    crate::msg::TagDetections {
+                        frame_seq: seq,
+                        tags,
+                    },
                 ));
                 if self.detections.len() > MAX_UNREAD_OUTPUTS {
                     self.detections.pop_front();

@@ -17,14 +17,14 @@ pub use physics::{integrate, CollisionEvent, Obstruction, Physics, TruthSample, 
 
 use crate::config::Config;
 use crate::drive::megapi::Frame;
-use crate::msg::TagDetections;
-use crate::time::Stamped;
-use crate::vision::CameraModel;
-use camera::{SimCamera, SimFrame};
 use crate::geometry::Pose2;
+use crate::msg::TagDetections;
 use crate::msg::WheelPwm;
+use crate::time::Stamped;
 use crate::time::{Clock, SimClock, Time};
+use crate::vision::CameraModel;
 use crate::world::{TagPlacement, World};
+use camera::{SimCamera, SimFrame};
 use megapi::{BoardEvent, VirtualMegaPi};
 use std::path::{Path, PathBuf};
 
@@ -222,7 +222,9 @@ impl Simulator {
     /// Attach the camera `camera` (intrinsics, distortion, mount: `calib/camera.toml`)
     /// in the `[sim] camera` mode; it captures from the first step on.
     pub fn attach_camera(&mut self, camera: &CameraModel) -> Result<(), SimError> {
-        self.camera = Some(SimCamera::new(&self.params, camera, &self.world)?);
+        let mut cam = SimCamera::new(&self.params, camera, &self.world)?;
+        cam.tick(self.steps * self.dt_nanos, &self.physics.pose())?;
+        self.camera = Some(cam);
         Ok(())
     }
 
