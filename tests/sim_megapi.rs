@@ -202,3 +202,96 @@ fn scheduled_disconnect_and_reconnect() {
     assert!(sim.megapi().unwrap().is_plugged());
     assert!(sim.megapi().unwrap().path().exists());
 }
+
+/// The real serial driver (hw::serial) over the pty, in lock-step with the simulator.
+mod real_driver {
+    use super::*;
+    use roomba::drive::PortMap;
+    use roomba::hw::serial::{motor_bytes, MotorDriver, SerialConnector};
+
+    /// Lock-step slice, s: finer than the driver's 20 Hz period.
+    const SLICE: f64 = 0.005;
+
+    fn run(
+        sim: &mut Simulator,
+        d: &mut MotorDriver<SerialConnector>,
+        until: f64,
+        pwm: Option<WheelPwm>,
+    ) {
+        while sim.now() < until - 1e-9 {
+            let now = sim.now();
+            if let Some(p) = pwm {
+                d.command(now, p);
+            }
+            d.tick(now);
+            sim.advance(SLICE).unwrap();
+        }
+    }
+
+    #[test]
+    fn driver_bytes_reach_the_board_intact_and_drive_the_robot() {
+        let cfg = config("");
+        let mut sim = Simulator::new(&cfg).unwrap();
+        sim.set_true_pose(roomba::geometry::Pose2::new(0.4, 0.6, 0.0))
+            .unwrap();
+        let path = sim.attach_megapi(None).unwrap();
+        let mut d = MotorDriver::new(&cfg.drive, SerialConnector::new(&path, cfg.drive.baud));
+        let pwm = WheelPwm([140, 140, 140, 140]);
+        run(&mut sim, &mut d, 2.0, Some(pwm));
+        assert!(d.is_running(), "driver saw the banner and runs");
+        assert_eq!(
+            d.stats().version.as_deref(),
+            Some(roomba::sim::megapi::VERSION)
+        );
+        assert!(d.stats().acks > 0, "acks read back: {:?}", d.stats());
+
+        // Every frame the board decoded is one the driver encodes, byte for byte.
+        let map = PortMap::new(&cfg.drive);
+        let expected_cycle = motor_bytes(&map, &pwm);
+        let board = sim.megapi().unwrap();
+        let stats = board.stats();
+        assert_eq!(
+            stats.bytes_skipped, 0,
+            "no garbage, nothing torn: {stats:?}"
+        );
+        let log: Vec<Vec<u8>> = board.frame_log().map(|(_, f)| f.encode()).collect();
+        let tail: Vec<u8> = log[log.len() - 4..].concat();
+        assert_eq!(tail, expected_cycle, "the last cycle, byte for byte");
+
+        // The wheels the driver meant are the ones that turn: forward motion.
+        let p = sim.true_pose();
+        assert!(p.x > 0.6, "drove forward: {p:?}");
+        assert!(p.y.abs() - 0.6 < 0.1);
+        assert!(sim.unknown_port_frames() == 0);
+
+        // Stop on drop: the driver's Drop sends stop frames.
+        drop(d);
+        sim.step().unwrap();
+        for port in map.ports {
+            assert_eq!(sim.port_pwm(port), 0);
+        }
+    }
+
+    #[test]
+    fn driver_reconnects_after_unplug_and_replug() {
+        let cfg = config("[sim.faults]\ndisconnect_at = 1.0\nreconnect_after = 0.7\n");
+        let mut sim = Simulator::new(&cfg).unwrap();
+        sim.set_true_pose(roomba::geometry::Pose2::new(0.4, 0.6, 0.0))
+            .unwrap();
+        let path = sim.attach_megapi(None).unwrap();
+        let mut d = MotorDriver::new(&cfg.drive, SerialConnector::new(&path, cfg.drive.baud));
+        let pwm = WheelPwm([120, 120, 120, 120]);
+        run(&mut sim, &mut d, 1.5, Some(pwm));
+        assert!(!sim.megapi().unwrap().is_plugged());
+        run(&mut sim, &mut d, 6.0, Some(pwm));
+        assert!(d.is_running(), "reconnected: {:?}", d.stats());
+        assert!(
+            d.stats().connects >= 2 && d.stats().losses >= 1,
+            "{:?}",
+            d.stats()
+        );
+        let s = sim.megapi().unwrap().stats();
+        assert_eq!(s.boots, 2, "the board rebooted on the new open: {s:?}");
+        assert_eq!(sim.port_pwm(2), 120, "commands flow again");
+    }
+}

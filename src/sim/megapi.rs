@@ -14,11 +14,13 @@ use super::noise::{self, NoiseSource};
 use super::SimError;
 use crate::drive::megapi::{self, Decoder, Frame};
 use crate::time::Time;
+use nix::poll::{poll, PollFd, PollFlags};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serialport::{SerialPort, TTYPort};
 use std::collections::VecDeque;
-use std::io::{ErrorKind, Read, Write};
+use std::io::Write;
+use std::os::unix::io::{AsRawFd, RawFd};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
@@ -70,6 +72,39 @@ struct Pty {
     master: TTYPort,
     /// The host side's device, `/dev/pts/N`.
     device: PathBuf,
+}
+
+/// What the pty master has for us.
+enum Readable {
+    /// This many bytes were read.
+    Bytes(usize),
+    /// A host has the port open; nothing to read.
+    Quiet,
+    /// No host has the port open and nothing is left to read.
+    HungUp,
+}
+
+/// Read without blocking: data first (a host that wrote and closed is still heard),
+/// then the hang-up.
+fn read_ready(fd: RawFd, buf: &mut [u8]) -> nix::Result<Readable> {
+    let mut p = [PollFd::new(fd, PollFlags::POLLIN)];
+    if poll(&mut p, 0)? == 0 {
+        return Ok(Readable::Quiet);
+    }
+    let ev = p[0].revents().unwrap_or(PollFlags::empty());
+    if ev.contains(PollFlags::POLLIN) {
+        match nix::unistd::read(fd, buf) {
+            Ok(0) => Ok(Readable::HungUp),
+            Ok(n) => Ok(Readable::Bytes(n)),
+            // EIO: the last host fd closed between poll and read.
+            Err(nix::errno::Errno::EIO) => Ok(Readable::HungUp),
+            Err(e) => Err(e),
+        }
+    } else if ev.intersects(PollFlags::POLLHUP | PollFlags::POLLERR | PollFlags::POLLNVAL) {
+        Ok(Readable::HungUp)
+    } else {
+        Ok(Readable::Quiet)
+    }
 }
 
 /// The virtual board.
@@ -217,10 +252,10 @@ impl VirtualMegaPi {
             return events;
         };
         let mut buf = [0u8; READ_CHUNK];
+        let fd = pty.master.as_raw_fd();
         loop {
-            match pty.master.read(&mut buf) {
-                Ok(0) => break,
-                Ok(n) => {
+            match read_ready(fd, &mut buf) {
+                Ok(Readable::Bytes(n)) => {
                     if !self.host_open {
                         self.host_open = true;
                         Self::boot(pty, &mut self.stats, &mut self.decoder, &mut events);
@@ -236,11 +271,8 @@ impl VirtualMegaPi {
                             self.inbox.push_back((due, b));
                         }
                     }
-                    if n < READ_CHUNK {
-                        break;
-                    }
                 }
-                Err(e) if e.kind() == ErrorKind::TimedOut || e.kind() == ErrorKind::WouldBlock => {
+                Ok(Readable::Quiet) => {
                     // The host has the port open and is quiet.
                     if !self.host_open {
                         self.host_open = true;
@@ -248,8 +280,8 @@ impl VirtualMegaPi {
                     }
                     break;
                 }
-                Err(_) => {
-                    // Hang-up: no host has the port open.
+                Ok(Readable::HungUp) | Err(_) => {
+                    // No host has the port open (everything it wrote has been read).
                     if self.host_open {
                         tracing::info!("sim: MegaPi host closed the port");
                     }
