@@ -295,3 +295,40 @@ mod real_driver {
         assert_eq!(sim.port_pwm(2), 120, "commands flow again");
     }
 }
+
+mod garbage {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+        /// Any garbage without a header byte between frames: every frame arrives, in
+        /// order, with its value, and the skipped count equals the garbage length.
+        #[test]
+        fn garbage_between_frames_never_desynchronises(
+            frames in proptest::collection::vec((0usize..4, -255i16..=255), 1..12),
+            junk in proptest::collection::vec(proptest::collection::vec(0u8..0xFF, 0..12), 12),
+        ) {
+            let (mut sim, mut host) = sim_with_board("");
+            let ports = [11u8, 2, 3, 10];
+            let mut bytes = Vec::new();
+            let mut junk_len = 0;
+            for (i, (w, speed)) in frames.iter().enumerate() {
+                bytes.extend_from_slice(&junk[i]);
+                junk_len += junk[i].len();
+                bytes.extend_from_slice(&megapi::encode_motor_run(i as u8, ports[*w], *speed));
+            }
+            host.write_all(&bytes).unwrap();
+            sim.step().unwrap();
+            let got: Vec<Frame> = sim.megapi().unwrap().frame_log().map(|(_, f)| f.clone()).collect();
+            let want: Vec<Frame> = frames
+                .iter()
+                .map(|(w, speed)| Frame::MotorRun { port: ports[*w], speed: *speed })
+                .collect();
+            prop_assert_eq!(got, want);
+            prop_assert_eq!(sim.megapi().unwrap().stats().bytes_skipped, junk_len as u64);
+            let (w, speed) = frames[frames.len() - 1];
+            prop_assert_eq!(sim.port_pwm(ports[w]), speed);
+        }
+    }
+}

@@ -358,3 +358,72 @@ impl Pacer {
         (due - wall_now).max(0.0)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(extra: &str) -> Config {
+        let text = format!(
+            "[world]\nwidth = 2.0\nheight = 2.0\n[sim]\nstart_pose = [1.0, 1.0, 0.0]\n{extra}"
+        );
+        Config::parse(&text, Path::new("test.toml")).unwrap()
+    }
+
+    #[test]
+    fn advance_to_stops_at_the_step_at_or_before_the_target() {
+        let mut s = Simulator::new(&config("")).unwrap();
+        s.advance_to(0.0101).unwrap();
+        assert_eq!(s.truth().len(), 5, "t = 0 plus 4 steps of 2.5 ms");
+        assert!((s.now() - 0.01).abs() < 1e-12);
+        s.advance_to(0.005).unwrap();
+        assert!((s.now() - 0.01).abs() < 1e-12, "never backwards");
+        assert!(s.advance_to(f64::NAN).is_err());
+    }
+
+    #[test]
+    fn ports_map_onto_wheels_through_the_true_wiring() {
+        let mut s = Simulator::new(&config("")).unwrap();
+        // FL is on port 11 with sign -1: physical +100 is -100 on the wire.
+        s.set_wheel_pwm(WheelPwm([100, 0, 0, 0]));
+        assert_eq!(s.port_pwm(11), -100);
+        assert_eq!(s.physics().wheel_pwm(), [-100, 0, 0, 0]);
+        s.set_port_pwm(2, 300).unwrap();
+        assert_eq!(s.port_pwm(2), 255);
+        assert!(matches!(
+            s.set_port_pwm(1, 10),
+            Err(SimError::NoSuchPort(1))
+        ));
+        s.stop_all();
+        assert_eq!(s.physics().wheel_pwm(), [0; 4]);
+    }
+
+    #[test]
+    fn pacer_maps_wall_time_to_sim_time() {
+        let p = Pacer::new(4.0, 10.0, 2.0).unwrap();
+        assert_eq!(p.target(10.0), 2.0);
+        assert_eq!(p.target(9.0), 2.0, "before the start: the start");
+        assert!((p.target(10.5) - 4.0).abs() < 1e-12);
+        assert!((p.wall_until(6.0, 10.5) - 0.5).abs() < 1e-12);
+        assert_eq!(p.wall_until(3.0, 10.5), 0.0);
+        assert!(Pacer::new(0.0, 0.0, 0.0).is_err());
+        assert!(Pacer::new(f64::INFINITY, 0.0, 0.0).is_err());
+        // Driven by a (simulated) wall clock, the simulator follows at the speed factor.
+        let wall = SimClock::new();
+        let mut s = Simulator::new(&config("")).unwrap();
+        let p = Pacer::start(2.0, &wall, &s.clock()).unwrap();
+        wall.advance(0.25);
+        s.advance_to(p.target(wall.now())).unwrap();
+        assert!((s.now() - 0.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bad_start_pose_is_an_error_not_a_panic() {
+        let e = Simulator::new(&config("")).map(|_| ());
+        assert!(e.is_ok());
+        let text = "[world]\nwidth = 2.0\nheight = 2.0\n[sim]\nstart_pose = [0.0, 0.0, 0.0]\n";
+        let cfg = Config::parse(text, Path::new("t.toml")).unwrap();
+        let e = Simulator::new(&cfg).unwrap_err();
+        assert!(e.to_string().contains("cannot place"), "{e}");
+    }
+}
