@@ -5,19 +5,17 @@
 
 use roomba::config::Config;
 use roomba::geometry::{wrap_angle, Pose2};
-use roomba::sim::camera::{floor_pose_from_corners, Renderer, Scene, Synthesizer};
+use roomba::sim::camera::{Renderer, Scene, Synthesizer};
 use roomba::sim::Simulator;
-use roomba::vision::{CameraModel, Detector, DetectorParams, GrayImage, TagFamily};
+use roomba::vision::stage::{Observation, VisionStage};
+use roomba::vision::tag::gray_mat_from_pixels;
+use roomba::vision::{CameraModel, TagFamily};
 use std::path::Path;
 
 /// The issue's bound on the recovered tag position at 1 m, m.
 const POS_TOL: f64 = 0.01;
 /// The issue's bound on the recovered tag yaw at 1 m, rad.
 const YAW_TOL: f64 = 1.0 * std::f64::consts::PI / 180.0;
-/// Yaw bound for a tag seen head-on: there a 16 cm tag's yaw at 1 m moves its corners by
-/// only ~0.05 px per degree (the IPPE frontal ambiguity), so detector corner noise of
-/// ~0.1 px alone gives 1-3 degrees. The oblique views below are the 1-degree test.
-const FRONTAL_YAW_TOL: f64 = 4.0 * std::f64::consts::PI / 180.0;
 
 fn config(extra: &str) -> Config {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml");
@@ -42,26 +40,31 @@ fn renderer(cfg: &Config) -> Renderer {
     .unwrap()
 }
 
-fn detect(px: &[u8]) -> Vec<roomba::vision::Detection> {
-    let mut det = Detector::new(&DetectorParams::default()).unwrap();
-    det.detect(&GrayImage::new(640, 480, px).unwrap()).unwrap()
+/// The real vision stage (detector, undistortion, IPPE, checks) of the default config.
+fn stage() -> VisionStage {
+    VisionStage::from_config(&config(""), &camera()).unwrap()
 }
 
-/// The robot at `robot` looks at tag `id`; the detector finds it and PnP gives the
-/// tag's floor pose in base_link within the bounds.
+fn observe(px: &[u8]) -> Vec<Observation> {
+    let img = gray_mat_from_pixels(640, 480, px).unwrap();
+    stage().observe(&img).unwrap()
+}
+
+fn detect(px: &[u8]) -> Vec<u32> {
+    observe(px).iter().map(|o| o.detection.id).collect()
+}
+
+/// The robot at `robot` looks at tag `id`; the real detector finds it and the vision
+/// stage's pose gives the tag's floor pose in base_link within the bounds.
 fn check_recovered(cfg: &Config, r: &mut Renderer, robot: Pose2, id: u32, yaw_tol: f64) -> f64 {
     let px = r.render(&robot).unwrap();
-    let dets = detect(&px);
-    let d = dets.iter().find(|d| d.id == id).unwrap_or_else(|| {
-        panic!(
-            "tag {id} detected from {robot:?}; got {:?}",
-            dets.iter().map(|d| d.id).collect::<Vec<_>>()
-        )
-    });
+    let obs = observe(&px);
+    let o = obs
+        .iter()
+        .find(|o| o.detection.id == id)
+        .unwrap_or_else(|| panic!("tag {id} detected from {robot:?}"));
     let tag = cfg.world.tag(id).unwrap();
-    let got = floor_pose_from_corners(&camera(), &d.corners, tag.size)
-        .unwrap()
-        .unwrap();
+    let got = o.outcome.as_ref().expect("accepted").rel;
     let want = robot.between(&tag.pose);
     let pos_err = (got.translation() - want.translation()).norm();
     let yaw_err = wrap_angle(got.yaw - want.yaw).abs();
@@ -77,27 +80,29 @@ fn check_recovered(cfg: &Config, r: &mut Renderer, robot: Pose2, id: u32, yaw_to
     want.translation().norm()
 }
 
-#[test]
-fn rendered_tag_detected_and_pose_recovered_at_one_metre() {
-    let cfg = config("");
-    let mut r = renderer(&cfg);
-    // Tag 11 is on the left wall at (0, 0.6) facing +x. The camera is 0.09 m ahead of
-    // the base, so a base at x = 1.09 puts the tag 1 m from the camera.
-    let d = check_recovered(
-        &cfg,
-        &mut r,
-        Pose2::new(1.09, 0.6, std::f64::consts::PI),
-        11,
-        FRONTAL_YAW_TOL,
-    );
-    assert!((d - 1.09).abs() < 1e-9);
-    // Seen 40 degrees off its normal from 1 m, facing it: the camera at
-    // (cos 40, 0.6 + sin 40), the base 0.09 m behind it.
+/// The camera 1 m from tag 11 (on the left wall at (0, 0.6), facing +x), 40 degrees
+/// off its normal and looking at it; the base is 0.09 m behind the camera.
+fn oblique_pose() -> Pose2 {
     let a = 40f64.to_radians();
     let yaw = (-a.sin()).atan2(-a.cos());
     let cam = nalgebra::Vector2::new(a.cos(), 0.6 + a.sin());
     let base = cam - 0.09 * nalgebra::Vector2::new(yaw.cos(), yaw.sin());
-    let d = check_recovered(&cfg, &mut r, Pose2::new(base.x, base.y, yaw), 11, YAW_TOL);
+    Pose2::new(base.x, base.y, yaw)
+}
+
+#[test]
+fn rendered_tag_detected_and_pose_recovered_at_one_metre() {
+    let cfg = config("");
+    let mut r = renderer(&cfg);
+    // Head-on at 1 m the detector finds it (whether IPPE can tell the tilt apart is
+    // the vision stage's judgement: it flags such views ambiguous).
+    let px = r
+        .render(&Pose2::new(1.09, 0.6, std::f64::consts::PI))
+        .unwrap();
+    assert!(detect(&px).contains(&11));
+    // Seen 40 degrees off its normal from 1 m, facing it: the camera at
+    // (cos 40, 0.6 + sin 40), the base 0.09 m behind it.
+    let d = check_recovered(&cfg, &mut r, oblique_pose(), 11, YAW_TOL);
     assert!((d - 1.09).abs() < 1e-6, "{d}");
     // Off-axis in the image and at an angle, about 1 m.
     check_recovered(&cfg, &mut r, Pose2::new(0.8, 0.3, 2.6), 11, YAW_TOL);
@@ -110,7 +115,7 @@ fn hidden_tags_are_not_drawn() {
     let mut r = renderer(&cfg);
     // Facing +x from near the left wall: tag 10 is behind the camera.
     let px = r.render(&Pose2::new(0.5, 1.25, 0.0)).unwrap();
-    let ids: Vec<u32> = detect(&px).iter().map(|d| d.id).collect();
+    let ids = detect(&px);
     assert!(
         !ids.contains(&10) && !ids.contains(&9) && !ids.contains(&11),
         "{ids:?}"
@@ -123,7 +128,7 @@ fn hidden_tags_are_not_drawn() {
     let px = r
         .render(&Pose2::new(2.1, 1.25, std::f64::consts::PI))
         .unwrap();
-    let ids: Vec<u32> = detect(&px).iter().map(|d| d.id).collect();
+    let ids = detect(&px);
     assert!(ids.contains(&12) && !ids.contains(&14), "{ids:?}");
     // The geometry rule agrees with the renderer.
     let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
@@ -179,10 +184,16 @@ fn same_seed_same_frames() {
 
 #[test]
 fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
-    let cfg = config("[sim]\ncamera = \"fast\"\ncorner_noise = 0.5\n");
+    // The vision covariance model set to the injected noise and nothing else, so the
+    // NEES checks the first-order propagation itself.
+    let cfg = config(
+        "[sim]\ncamera = \"fast\"\ncorner_noise = 0.5\n\
+         [vision]\npixel_noise = 0.5\nview_angle_gain = 0.0\ncov_scale = 1.0\n\
+         min_sigma_xy = 0.0\nmin_sigma_yaw = 0.0\n",
+    );
     let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
     let cam = camera();
-    let mut synth = Synthesizer::new(&cam, &scene, cfg.sim.corner_noise, 3);
+    let mut synth = Synthesizer::new(&cam, &scene, cfg.sim.corner_noise, 3, &cfg.vision).unwrap();
     let mut r = renderer(&config(""));
     let poses = [
         Pose2::new(0.5, 1.25, 0.0),
@@ -196,10 +207,8 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
             .iter()
             .map(|(i, _)| cfg.world.tags[*i].id)
             .collect();
-        let rendered: std::collections::BTreeSet<u32> = detect(&r.render(&pose).unwrap())
-            .iter()
-            .map(|d| d.id)
-            .collect();
+        let rendered: std::collections::BTreeSet<u32> =
+            detect(&r.render(&pose).unwrap()).into_iter().collect();
         assert!(
             fast.is_subset(&rendered),
             "fast mode never sees what the detector cannot: {fast:?} vs {rendered:?} from {pose:?}"
@@ -207,7 +216,7 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
     }
     // Normalised errors: the covariance propagated from the corner noise explains the
     // errors (mean NEES of 3 dof near 3).
-    let pose = Pose2::new(1.09, 0.6, std::f64::consts::PI);
+    let pose = oblique_pose();
     let want = pose.between(&cfg.world.tag(11).unwrap().pose);
     let mut nees = 0.0;
     let n = 300;
@@ -227,7 +236,7 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
 
 #[test]
 fn fast_mode_simulator_delivers_delayed_detections() {
-    let cfg = config("[sim]\ncamera = \"fast\"\nstart_pose = [1.09, 0.6, 3.14159]\n");
+    let cfg = config("[sim]\ncamera = \"fast\"\nstart_pose = [0.8, 0.3, 2.6]\n");
     let mut sim = Simulator::new(&cfg).unwrap();
     sim.attach_camera(&camera()).unwrap();
     sim.advance_to(1.0).unwrap();

@@ -2,8 +2,8 @@
 //! draws 640x480 gray frames (textured floor, walls and obstacles by ray casting; tags
 //! from `apriltag_to_image` warped into place with OpenCV `warpPerspective`; the lens
 //! distortion applied with one `remap`; optional blur and noise). Fast mode synthesises
-//! the detections from geometry instead (projected corners plus noise, then the same
-//! corners-to-pose path as a detection). Both use one visibility rule: a tag is seen
+//! the detections from geometry instead (projected corners plus noise, then the vision
+//! library's corners-to-measurement path, covariance model included). Both use one visibility rule: a tag is seen
 //! only when all its corners are in front of the camera, it faces the camera, and no
 //! obstacle blocks the line of sight to any corner.
 
@@ -11,16 +11,15 @@ use super::noise::{self, NoiseSource};
 use super::SimError;
 use crate::geometry::{Pose2, Rect};
 use crate::msg::TagMeasurement;
+use crate::vision::pose::PoseEstimator;
 use crate::vision::render::{Renderer as VisionRenderer, SceneTag};
-use crate::vision::tag::floor_from_tag_frame;
+use crate::vision::VisionParams;
 use crate::vision::{tag_corners, tag_frame_from_floor, CameraModel, TagBitmap, TagFamily};
 use crate::world::{TagPlacement, World};
-use nalgebra::{
-    Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3,
-};
-use opencv::core::{self as cv, Mat, Point2d, Point3d, Size, Vector};
+use nalgebra::{Isometry3, Point3, Vector2, Vector3};
+use opencv::core::{self as cv, Mat, Size};
+use opencv::imgproc;
 use opencv::prelude::*;
-use opencv::{calib3d, imgproc};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -54,11 +53,6 @@ pub const FAST_MAX_VIEW_ANGLE: f64 = 75.0 * std::f64::consts::PI / 180.0;
 /// Fast mode: a tag whose shortest projected edge is below this many pixels is not
 /// detected (tag36h11 needs ~2 px per cell over its 8 cells).
 pub const FAST_MIN_EDGE_PX: f64 = 16.0;
-/// Finite-difference step for the measurement Jacobian, px.
-const JACOBIAN_STEP_PX: f64 = 0.05;
-/// Variance floor of a measurement (m^2, m^2, rad^2): keeps a noiseless simulation's
-/// covariance invertible.
-const MIN_VARIANCE: [f64; 3] = [1e-8, 1e-8, 1e-8];
 
 /// The static 3D scene the camera looks at.
 #[derive(Debug, Clone)]
@@ -493,86 +487,55 @@ impl Renderer {
     }
 }
 
-/// The floor-plane measurement of a tag from its four detection-square corners
-/// (distorted pixels, detector order), by OpenCV `solvePnP` with `SOLVEPNP_IPPE_SQUARE`
-/// through the camera's intrinsics, distortion and mount: the tag centre and outward
-/// normal in `base_link`. `None` when PnP fails or the result is not finite.
-pub fn floor_pose_from_corners(
-    camera: &CameraModel,
-    corners: &[Vector2<f64>; 4],
-    size: f64,
-) -> Result<Option<Pose2>, SimError> {
-    let obj: Vector<Point3d> = tag_corners(size)
-        .iter()
-        .map(|c| Point3d::new(c.x, c.y, c.z))
-        .collect();
-    let img: Vector<Point2d> = corners.iter().map(|c| Point2d::new(c.x, c.y)).collect();
-    let k = camera
-        .camera_matrix_mat()
-        .map_err(|e| SimError::Render(e.to_string()))?;
-    let dist = camera
-        .dist_coeffs_mat()
-        .map_err(|e| SimError::Render(e.to_string()))?;
-    let mut rvec = Mat::default();
-    let mut tvec = Mat::default();
-    let ok = calib3d::solve_pnp(
-        &obj,
-        &img,
-        &k,
-        &dist,
-        &mut rvec,
-        &mut tvec,
-        false,
-        calib3d::SOLVEPNP_IPPE_SQUARE,
-    )
-    .map_err(cv_err)?;
-    if !ok {
-        return Ok(None);
-    }
-    let r: Vec<f64> = (0..3)
-        .map(|i| rvec.at::<f64>(i).copied())
-        .collect::<Result<_, _>>()
-        .map_err(cv_err)?;
-    let t: Vec<f64> = (0..3)
-        .map(|i| tvec.at::<f64>(i).copied())
-        .collect::<Result<_, _>>()
-        .map_err(cv_err)?;
-    let cam_from_tag = Isometry3::from_parts(
-        Translation3::new(t[0], t[1], t[2]),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_scaled_axis(Vector3::new(
-            r[0], r[1], r[2],
-        ))),
-    );
-    let (pose, _, _) = floor_from_tag_frame(&(camera.base_from_camera() * cam_from_tag));
-    Ok(pose.is_finite().then_some(pose))
-}
-
-/// Fast-mode camera: detections synthesised from geometry.
-#[derive(Debug)]
+/// Fast-mode camera: detections synthesised from geometry. The noisy corners go
+/// through the vision library's undistortion, IPPE pose, acceptance checks and
+/// covariance model, exactly as a detection's corners do in the vision stage.
 pub struct Synthesizer {
     /// The true camera.
     camera: CameraModel,
     /// What it looks at.
     scene: Scene,
-    /// Corner noise, px (1 sigma).
+    /// Corner noise, px (1 sigma): the truth, which the vision covariance model
+    /// (`[vision] pixel_noise`) may or may not match.
     sigma: f64,
     /// Corner noise stream.
     rng: ChaCha8Rng,
+    /// The vision library's pose estimator for this camera.
+    estimator: PoseEstimator,
+    /// Acceptance limits and covariance model (`[vision]`).
+    vision: VisionParams,
+}
+
+impl std::fmt::Debug for Synthesizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Synthesizer")
+            .field("sigma", &self.sigma)
+            .finish_non_exhaustive()
+    }
 }
 
 impl Synthesizer {
-    /// A synthesiser for `camera` in `scene` with corner noise `sigma` px.
-    pub fn new(camera: &CameraModel, scene: &Scene, sigma: f64, seed: u64) -> Self {
-        Self {
+    /// A synthesiser for `camera` in `scene` with true corner noise `sigma` px,
+    /// measuring with the `[vision]` settings.
+    pub fn new(
+        camera: &CameraModel,
+        scene: &Scene,
+        sigma: f64,
+        seed: u64,
+        vision: &VisionParams,
+    ) -> Result<Self, SimError> {
+        Ok(Self {
             camera: camera.clone(),
             scene: scene.clone(),
             sigma,
             rng: noise::rng(seed, NoiseSource::Corners),
-        }
+            estimator: PoseEstimator::new(camera).map_err(vision_err)?,
+            vision: vision.clone(),
+        })
     }
 
-    /// The noiseless detection-square corners (distorted pixels) of every tag the
-    /// detector would find from robot pose `robot`, with the tag's index.
+    /// The noiseless detection-square corners (distorted pixels, detector order) of
+    /// every tag the detector would find from robot pose `robot`, with the tag's index.
     pub fn corners(&self, robot: &Pose2) -> Vec<(usize, [Vector2<f64>; 4])> {
         let map_from_cam = self.camera.camera_in_map(robot);
         let mut out = Vec::new();
@@ -605,51 +568,54 @@ impl Synthesizer {
         out
     }
 
-    /// The measurements a detection from robot pose `robot` would give: noisy corners
-    /// through PnP, with the covariance propagated from the corner noise (first order,
-    /// numeric Jacobian of the pose with respect to the eight corner coordinates).
+    /// The measurement the vision stage makes of tag `id` (edge `size`) from corners
+    /// `px` (distorted pixels, detector order); `None` when it would reject it.
+    pub fn measure(
+        &self,
+        id: u32,
+        px: &[Vector2<f64>; 4],
+        size: f64,
+    ) -> Result<Option<TagMeasurement>, SimError> {
+        let v = &self.vision;
+        let ideal = self.estimator.undistort(px).map_err(vision_err)?;
+        let Some(pose) = self
+            .estimator
+            .solve(&ideal, size, v.covariance.pixel_noise)
+            .map_err(vision_err)?
+        else {
+            return Ok(None);
+        };
+        if pose.ambiguity > v.max_ambiguity
+            || pose.distance() > v.max_distance
+            || pose.view_angle() > v.max_view_angle
+        {
+            return Ok(None);
+        }
+        Ok(self
+            .estimator
+            .measurement(&pose, size, &v.covariance)
+            .map(|(rel, cov)| TagMeasurement { id, rel, cov }))
+    }
+
+    /// The measurements a detection from robot pose `robot` would give: the visible
+    /// tags' projected corners plus Gaussian noise, measured as the vision stage does.
     pub fn detect(&mut self, robot: &Pose2) -> Result<Vec<TagMeasurement>, SimError> {
         let mut out = Vec::new();
         for (index, clean) in self.corners(robot) {
-            let tag = &self.scene.world.tags[index];
+            let (id, size) = {
+                let t = &self.scene.world.tags[index];
+                (t.id, t.size)
+            };
             let mut noisy = clean;
             for c in noisy.iter_mut() {
                 c.x += self.sigma * noise::normal(&mut self.rng);
                 c.y += self.sigma * noise::normal(&mut self.rng);
             }
-            let Some(rel) = floor_pose_from_corners(&self.camera, &noisy, tag.size)? else {
-                continue;
-            };
-            let cov = self.covariance(&clean, tag.size)?;
-            out.push(TagMeasurement {
-                id: tag.id,
-                rel,
-                cov,
-            });
+            if let Some(m) = self.measure(id, &noisy, size)? {
+                out.push(m);
+            }
         }
         Ok(out)
-    }
-
-    fn covariance(&self, corners: &[Vector2<f64>; 4], size: f64) -> Result<Matrix3<f64>, SimError> {
-        let Some(base) = floor_pose_from_corners(&self.camera, corners, size)? else {
-            return Ok(Matrix3::from_diagonal(&Vector3::from(MIN_VARIANCE)));
-        };
-        let mut cov = Matrix3::from_diagonal(&Vector3::from(MIN_VARIANCE));
-        let var = self.sigma * self.sigma;
-        for k in 0..8 {
-            let mut c = *corners;
-            c[k / 2][k % 2] += JACOBIAN_STEP_PX;
-            let Some(p) = floor_pose_from_corners(&self.camera, &c, size)? else {
-                continue;
-            };
-            let j = Vector3::new(
-                (p.x - base.x) / JACOBIAN_STEP_PX,
-                (p.y - base.y) / JACOBIAN_STEP_PX,
-                crate::geometry::wrap_angle(p.yaw - base.yaw) / JACOBIAN_STEP_PX,
-            );
-            cov += j * j.transpose() * var;
-        }
-        Ok(cov)
     }
 }
 
@@ -710,11 +676,13 @@ pub struct SimCamera {
 }
 
 impl SimCamera {
-    /// The camera `camera` in `world` with the `[sim]` settings.
+    /// The camera `camera` in `world` with the `[sim]` settings; fast mode measures
+    /// with the `[vision]` settings.
     pub fn new(
         params: &super::SimParams,
         camera: &CameraModel,
         world: &World,
+        vision: &VisionParams,
     ) -> Result<Self, SimError> {
         let scene = Scene::new(world, params.wall_height, params.obstacle_height);
         let renderer = match params.camera {
@@ -737,7 +705,7 @@ impl SimCamera {
             frames: Default::default(),
             detections: Default::default(),
             renderer,
-            synth: Synthesizer::new(camera, &scene, params.corner_noise, params.seed),
+            synth: Synthesizer::new(camera, &scene, params.corner_noise, params.seed, vision)?,
             drop_p: params.faults.drop_frames,
             drop_rng: noise::rng(params.seed, NoiseSource::FrameDrops),
             dropped: 0,

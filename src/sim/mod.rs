@@ -66,6 +66,8 @@ pub enum SimError {
 pub struct Simulator {
     /// Validated `[sim]`.
     params: SimParams,
+    /// `[vision]`: fast mode measures its synthetic corners with these settings.
+    vision: crate::vision::VisionParams,
     /// The world (room, obstacles, true tags).
     world: World,
     /// Simulated time; clones handed to the stages all see it.
@@ -98,6 +100,7 @@ impl Simulator {
         let dt_nanos = (params.dt() * 1e9).round() as u64;
         let mut sim = Simulator {
             params,
+            vision: config.vision.clone(),
             world: config.world.clone(),
             clock: SimClock::new(),
             steps: 0,
@@ -222,7 +225,7 @@ impl Simulator {
     /// Attach the camera `camera` (intrinsics, distortion, mount: `calib/camera.toml`)
     /// in the `[sim] camera` mode; it captures from the first step on.
     pub fn attach_camera(&mut self, camera: &CameraModel) -> Result<(), SimError> {
-        let mut cam = SimCamera::new(&self.params, camera, &self.world)?;
+        let mut cam = SimCamera::new(&self.params, camera, &self.world, &self.vision)?;
         cam.tick(self.steps * self.dt_nanos, &self.physics.pose())?;
         self.camera = Some(cam);
         Ok(())
