@@ -1,5 +1,432 @@
 //! The simulator: world, robot physics, rendered camera, virtual MegaPi, simulated clock.
+//!
+//! [`Simulator`] is stepped by its caller (the lock-step runner calls
+//! [`Simulator::advance_to`]; the threaded `roomba sim` paces it against the monotonic
+//! clock with a [`Pacer`]). It owns a [`SimClock`] that every other stage reads, so
+//! time moves only when the simulation does.
 
+pub mod camera;
 mod config;
+pub mod megapi;
+mod noise;
+mod physics;
 
-pub use config::{RawSim, SimParams};
+pub use config::{CameraMode, FaultParams, RawFaults, RawSim, SimParams, WheelTruth};
+pub use noise::{NoiseSource, OuNoise};
+pub use physics::{integrate, CollisionEvent, Obstruction, Physics, TruthSample, PWM_LIMIT};
+
+use crate::config::Config;
+use crate::drive::megapi::Frame;
+use crate::geometry::Pose2;
+use crate::msg::TagDetections;
+use crate::msg::WheelPwm;
+use crate::time::Stamped;
+use crate::time::{Clock, SimClock, Time};
+use crate::vision::CameraModel;
+use crate::world::{TagPlacement, World};
+use camera::{SimCamera, SimFrame};
+use megapi::{BoardEvent, VirtualMegaPi};
+use std::path::{Path, PathBuf};
+
+/// Errors of the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The robot cannot be placed there.
+    #[error("sim: cannot place the robot at ({:.3}, {:.3}, {:.3}): {reason}", pose.x, pose.y, pose.yaw)]
+    StartPose {
+        /// The pose asked for.
+        pose: Pose2,
+        /// Why not.
+        reason: &'static str,
+    },
+    /// A time that is not finite was asked for.
+    #[error("sim: cannot advance to t = {0} s")]
+    BadTime(f64),
+    /// A port the robot has no wheel on.
+    #[error("sim: no wheel on MegaPi port {0}")]
+    NoSuchPort(u8),
+    /// The pseudo-terminal could not be created or configured.
+    #[error("sim: virtual MegaPi pty: {0}")]
+    Pty(String),
+    /// Rendering or synthesising camera output failed (OpenCV, tag bitmaps).
+    #[error("sim: camera: {0}")]
+    Render(String),
+    /// The stable link to the pty could not be made.
+    #[error("sim: virtual MegaPi link {}: {source}", path.display())]
+    Link {
+        /// The link path.
+        path: std::path::PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+/// The simulated robot in its world, stepped by its caller.
+#[derive(Debug)]
+pub struct Simulator {
+    /// Validated `[sim]`.
+    params: SimParams,
+    /// `[vision]`: fast mode measures its synthetic corners with these settings.
+    vision: crate::vision::VisionParams,
+    /// The world (room, obstacles, true tags).
+    world: World,
+    /// Simulated time; clones handed to the stages all see it.
+    clock: SimClock,
+    /// Physics steps taken (time is `steps * dt`, exact).
+    steps: u64,
+    /// Physics step in nanoseconds (the clock's unit).
+    dt_nanos: u64,
+    /// The robot body.
+    physics: Physics,
+    /// Ground truth at every physics step.
+    truth: Vec<TruthSample>,
+    /// PWM by MegaPi port (index = port), as the board holds it.
+    port_pwm: [i16; 16],
+    /// The virtual MegaPi on its pty, when attached.
+    board: Option<VirtualMegaPi>,
+    /// Frames for ports no wheel is wired to (a wiring mismatch worth reporting).
+    unknown_port_frames: u64,
+    /// The camera, when attached.
+    camera: Option<SimCamera>,
+}
+
+impl Simulator {
+    /// A simulator for `config` with the robot at `[sim] start_pose`.
+    pub fn new(config: &Config) -> Result<Self, SimError> {
+        let params = config.sim.clone();
+        let [x, y, yaw] = params.start_pose;
+        let start = Pose2::new(x, y, yaw);
+        let physics = Physics::new(&params, &config.robot, &config.world, start)?;
+        let dt_nanos = (params.dt() * 1e9).round() as u64;
+        let mut sim = Simulator {
+            params,
+            vision: config.vision.clone(),
+            world: config.world.clone(),
+            clock: SimClock::new(),
+            steps: 0,
+            dt_nanos,
+            physics,
+            truth: Vec::new(),
+            port_pwm: [0; 16],
+            board: None,
+            unknown_port_frames: 0,
+            camera: None,
+        };
+        sim.truth.push(sim.physics.truth(0.0));
+        Ok(sim)
+    }
+
+    /// The simulated clock (clone it for the stages).
+    pub fn clock(&self) -> SimClock {
+        self.clock.clone()
+    }
+
+    /// Simulated time now, s.
+    pub fn now(&self) -> Time {
+        self.clock.now()
+    }
+
+    /// Validated parameters.
+    pub fn params(&self) -> &SimParams {
+        &self.params
+    }
+
+    /// The world.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The physics step, s.
+    pub fn dt(&self) -> f64 {
+        self.dt_nanos as f64 * 1e-9
+    }
+
+    /// Set a MegaPi port's PWM, as a decoded DC-motor-run frame does.
+    pub fn set_port_pwm(&mut self, port: u8, pwm: i16) -> Result<(), SimError> {
+        let i = self
+            .params
+            .wheels
+            .iter()
+            .position(|w| w.port == port)
+            .ok_or(SimError::NoSuchPort(port))?;
+        let pwm = pwm.clamp(-PWM_LIMIT, PWM_LIMIT);
+        self.port_pwm[usize::from(port)] = pwm;
+        let mut wheels = self.physics.wheel_pwm();
+        wheels[i] = pwm;
+        self.physics.set_wheel_pwm(wheels);
+        Ok(())
+    }
+
+    /// Stop every motor (the board's reset).
+    pub fn stop_all(&mut self) {
+        self.port_pwm = [0; 16];
+        self.physics.set_wheel_pwm([0; 4]);
+    }
+
+    /// Set the wheels' physical PWM (positive rolls the wheel forward, the drive's
+    /// `WheelPwm` convention) in the order FL, FR, BL, BR, through the true wiring and
+    /// mounting signs; for tests and experiments that bypass the serial link.
+    pub fn set_wheel_pwm(&mut self, pwm: WheelPwm) {
+        let mut wire = [0i16; 4];
+        for (i, (w, p)) in self.params.wheels.iter().zip(pwm.0).enumerate() {
+            let p = p.clamp(-PWM_LIMIT, PWM_LIMIT);
+            wire[i] = if w.sign < 0.0 { -p } else { p };
+            self.port_pwm[usize::from(w.port)] = wire[i];
+        }
+        self.physics.set_wheel_pwm(wire);
+    }
+
+    /// PWM held on `port`.
+    pub fn port_pwm(&self, port: u8) -> i16 {
+        self.port_pwm.get(usize::from(port)).copied().unwrap_or(0)
+    }
+
+    /// Attach a virtual MegaPi on a pseudo-terminal; returns the path the serial
+    /// driver opens (`link`, or a fresh temp path). Polled at every physics step.
+    pub fn attach_megapi(&mut self, link: Option<&Path>) -> Result<PathBuf, SimError> {
+        let board = VirtualMegaPi::new(&self.params.faults, self.params.seed, link)?;
+        let path = board.path().to_path_buf();
+        self.board = Some(board);
+        Ok(path)
+    }
+
+    /// The virtual MegaPi, when attached (fault injection: `unplug`/`plug`; stats).
+    pub fn megapi(&mut self) -> Option<&mut VirtualMegaPi> {
+        self.board.as_mut()
+    }
+
+    /// Frames the board got for ports no wheel is wired to.
+    pub fn unknown_port_frames(&self) -> u64 {
+        self.unknown_port_frames
+    }
+
+    /// Poll the board now and apply what it decoded (also done at every step).
+    pub fn poll_megapi(&mut self) {
+        let now = self.now();
+        let Some(board) = self.board.as_mut() else {
+            return;
+        };
+        for ev in board.poll(now) {
+            match ev {
+                BoardEvent::Booted | BoardEvent::Frame(Frame::Reset) => self.stop_all(),
+                BoardEvent::Frame(Frame::MotorRun { port, speed }) => {
+                    if self.set_port_pwm(port, speed).is_err() {
+                        self.unknown_port_frames += 1;
+                        tracing::warn!(port, speed, "sim: MegaPi motor run for an unwired port");
+                    }
+                }
+                BoardEvent::Frame(other) => {
+                    tracing::debug!(?other, "sim: MegaPi frame ignored (no such device)");
+                }
+            }
+        }
+    }
+
+    /// Attach the camera `camera` (intrinsics, distortion, mount: `calib/camera.toml`)
+    /// in the `[sim] camera` mode; it captures from the first step on.
+    pub fn attach_camera(&mut self, camera: &CameraModel) -> Result<(), SimError> {
+        let mut cam = SimCamera::new(&self.params, camera, &self.world, &self.vision)?;
+        cam.tick(self.steps * self.dt_nanos, &self.physics.pose())?;
+        self.camera = Some(cam);
+        Ok(())
+    }
+
+    /// The camera, when attached.
+    pub fn camera(&mut self) -> Option<&mut SimCamera> {
+        self.camera.as_mut()
+    }
+
+    /// Frames (rendered mode) delivered by now: capture time in the stamp, delivered
+    /// `[sim] delay` after it. Empty without a camera or in fast mode.
+    pub fn take_frames(&mut self) -> Vec<Stamped<SimFrame>> {
+        let now = self.now();
+        self.camera
+            .as_mut()
+            .map(|c| c.take_frames(now))
+            .unwrap_or_default()
+    }
+
+    /// Detections (fast mode) delivered by now, stamped with their capture time.
+    pub fn take_detections(&mut self) -> Vec<Stamped<TagDetections>> {
+        let now = self.now();
+        self.camera
+            .as_mut()
+            .map(|c| c.take_detections(now))
+            .unwrap_or_default()
+    }
+
+    /// One physics step: poll the MegaPi, integrate, capture if a frame is due.
+    pub fn step(&mut self) -> Result<(), SimError> {
+        self.poll_megapi();
+        self.steps += 1;
+        let nanos = self.steps * self.dt_nanos;
+        let t = nanos as f64 * 1e-9;
+        self.physics.step(self.dt(), t);
+        self.clock.set(t);
+        self.truth.push(self.physics.truth(t));
+        if let Some(cam) = self.camera.as_mut() {
+            cam.tick(nanos, &self.physics.pose())?;
+        }
+        Ok(())
+    }
+
+    /// Step until simulated time reaches `t` (to the physics step at or before it).
+    pub fn advance_to(&mut self, t: Time) -> Result<(), SimError> {
+        if !t.is_finite() {
+            return Err(SimError::BadTime(t));
+        }
+        let target = (t.max(0.0) * 1e9).round() as u64;
+        while (self.steps + 1) * self.dt_nanos <= target {
+            self.step()?;
+        }
+        Ok(())
+    }
+
+    /// Step for `dt` seconds.
+    pub fn advance(&mut self, dt: f64) -> Result<(), SimError> {
+        let now = (self.steps * self.dt_nanos) as f64 * 1e-9;
+        self.advance_to(now + dt)
+    }
+
+    /// True pose now.
+    pub fn true_pose(&self) -> Pose2 {
+        self.physics.pose()
+    }
+
+    /// Place the robot (resets contact state; ground truth continues).
+    pub fn set_true_pose(&mut self, pose: Pose2) -> Result<(), SimError> {
+        self.physics.set_pose(pose)
+    }
+
+    /// Ground truth at every physics step since the start.
+    pub fn truth(&self) -> &[TruthSample] {
+        &self.truth
+    }
+
+    /// The true tags.
+    pub fn true_tags(&self) -> &[TagPlacement] {
+        &self.world.tags
+    }
+
+    /// Collisions so far, with time and pose.
+    pub fn collisions(&self) -> &[CollisionEvent] {
+        self.physics.collisions()
+    }
+
+    /// The physics (wheel speeds, footprint checks).
+    pub fn physics(&self) -> &Physics {
+        &self.physics
+    }
+}
+
+/// Maps wall-clock time onto simulated time at a speed factor, for running the
+/// simulator against the monotonic clock: the sim thread calls
+/// `sim.advance_to(pacer.target(wall.now()))` then sleeps until its next period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pacer {
+    /// Simulated seconds per wall second (1 = real time).
+    speed: f64,
+    /// Wall time at the start, s.
+    wall_origin: Time,
+    /// Simulated time at the start, s.
+    sim_origin: Time,
+}
+
+impl Pacer {
+    /// A pacer starting now: `wall_origin` on the wall clock is `sim_origin` in the sim.
+    pub fn new(speed: f64, wall_origin: Time, sim_origin: Time) -> Result<Self, SimError> {
+        if !(speed.is_finite() && speed > 0.0) {
+            return Err(SimError::BadTime(speed));
+        }
+        Ok(Self {
+            speed,
+            wall_origin,
+            sim_origin,
+        })
+    }
+
+    /// A pacer starting at the current time of `wall` and of `sim`.
+    pub fn start(speed: f64, wall: &dyn Clock, sim: &SimClock) -> Result<Self, SimError> {
+        Self::new(speed, wall.now(), sim.now())
+    }
+
+    /// The simulated time that wall time `wall_now` corresponds to.
+    pub fn target(&self, wall_now: Time) -> Time {
+        self.sim_origin + (wall_now - self.wall_origin).max(0.0) * self.speed
+    }
+
+    /// Wall seconds until simulated time `sim_t` is due (0 when already due).
+    pub fn wall_until(&self, sim_t: Time, wall_now: Time) -> f64 {
+        let due = self.wall_origin + (sim_t - self.sim_origin) / self.speed;
+        (due - wall_now).max(0.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(extra: &str) -> Config {
+        let text = format!(
+            "[world]\nwidth = 2.0\nheight = 2.0\n[sim]\nstart_pose = [1.0, 1.0, 0.0]\n{extra}"
+        );
+        Config::parse(&text, Path::new("test.toml")).unwrap()
+    }
+
+    #[test]
+    fn advance_to_stops_at_the_step_at_or_before_the_target() {
+        let mut s = Simulator::new(&config("")).unwrap();
+        s.advance_to(0.0101).unwrap();
+        assert_eq!(s.truth().len(), 5, "t = 0 plus 4 steps of 2.5 ms");
+        assert!((s.now() - 0.01).abs() < 1e-12);
+        s.advance_to(0.005).unwrap();
+        assert!((s.now() - 0.01).abs() < 1e-12, "never backwards");
+        assert!(s.advance_to(f64::NAN).is_err());
+    }
+
+    #[test]
+    fn ports_map_onto_wheels_through_the_true_wiring() {
+        let mut s = Simulator::new(&config("")).unwrap();
+        // FL is on port 11 with sign -1: physical +100 is -100 on the wire.
+        s.set_wheel_pwm(WheelPwm([100, 0, 0, 0]));
+        assert_eq!(s.port_pwm(11), -100);
+        assert_eq!(s.physics().wheel_pwm(), [-100, 0, 0, 0]);
+        s.set_port_pwm(2, 300).unwrap();
+        assert_eq!(s.port_pwm(2), 255);
+        assert!(matches!(
+            s.set_port_pwm(1, 10),
+            Err(SimError::NoSuchPort(1))
+        ));
+        s.stop_all();
+        assert_eq!(s.physics().wheel_pwm(), [0; 4]);
+    }
+
+    #[test]
+    fn pacer_maps_wall_time_to_sim_time() {
+        let p = Pacer::new(4.0, 10.0, 2.0).unwrap();
+        assert_eq!(p.target(10.0), 2.0);
+        assert_eq!(p.target(9.0), 2.0, "before the start: the start");
+        assert!((p.target(10.5) - 4.0).abs() < 1e-12);
+        assert!((p.wall_until(6.0, 10.5) - 0.5).abs() < 1e-12);
+        assert_eq!(p.wall_until(3.0, 10.5), 0.0);
+        assert!(Pacer::new(0.0, 0.0, 0.0).is_err());
+        assert!(Pacer::new(f64::INFINITY, 0.0, 0.0).is_err());
+        // Driven by a (simulated) wall clock, the simulator follows at the speed factor.
+        let wall = SimClock::new();
+        let mut s = Simulator::new(&config("")).unwrap();
+        let p = Pacer::start(2.0, &wall, &s.clock()).unwrap();
+        wall.advance(0.25);
+        s.advance_to(p.target(wall.now())).unwrap();
+        assert!((s.now() - 0.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bad_start_pose_is_an_error_not_a_panic() {
+        let e = Simulator::new(&config("")).map(|_| ());
+        assert!(e.is_ok());
+        let text = "[world]\nwidth = 2.0\nheight = 2.0\n[sim]\nstart_pose = [0.0, 0.0, 0.0]\n";
+        let cfg = Config::parse(text, Path::new("t.toml")).unwrap();
+        let e = Simulator::new(&cfg).unwrap_err();
+        assert!(e.to_string().contains("cannot place"), "{e}");
+    }
+}

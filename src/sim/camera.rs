@@ -1,0 +1,817 @@
+//! The simulated camera: what the robot's camera sees from a true pose. Rendered mode
+//! draws 640x480 gray frames (textured floor, walls and obstacles by ray casting; tags
+//! from `apriltag_to_image` warped into place with OpenCV `warpPerspective`; the lens
+//! distortion applied with one `remap`; optional blur and noise). Fast mode synthesises
+//! the detections from geometry instead (projected corners plus noise, then the vision
+//! library's corners-to-measurement path, covariance model included). Both use one visibility rule: a tag is seen
+//! only when all its corners are in front of the camera, it faces the camera, and no
+//! obstacle blocks the line of sight to any corner.
+
+use super::noise::{self, NoiseSource};
+use super::SimError;
+use crate::geometry::{Pose2, Rect};
+use crate::msg::TagMeasurement;
+use crate::vision::pose::PoseEstimator;
+use crate::vision::render::{Renderer as VisionRenderer, SceneTag};
+use crate::vision::VisionParams;
+use crate::vision::{tag_corners, tag_frame_from_floor, CameraModel, TagBitmap, TagFamily};
+use crate::world::{TagPlacement, World};
+use nalgebra::{Isometry3, Point3, Vector2, Vector3};
+use opencv::core::{self as cv, Mat, Size};
+use opencv::imgproc;
+use opencv::prelude::*;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// Gray level of the floor texture's mean.
+const FLOOR_GRAY: f32 = 95.0;
+/// Gray level of the walls' mean.
+const WALL_GRAY: f32 = 170.0;
+/// Gray level of the obstacles' sides.
+const OBSTACLE_GRAY: f32 = 135.0;
+/// Gray level of the obstacles' tops.
+const OBSTACLE_TOP_GRAY: f32 = 190.0;
+/// Gray level above the walls (the rest of the room).
+const BEYOND_GRAY: u8 = 215;
+/// Texture contrast: gray levels per unit of normalised texture noise. Low enough that
+/// the texture never forms tag-like quads, high enough that frames are not flat.
+const TEXTURE_CONTRAST: f32 = 40.0;
+/// Texture side, texels (power of two for cheap wrapping).
+const TEXTURE_SIDE: usize = 256;
+/// Texels per metre of the floor and wall textures.
+const TEXELS_PER_M: f32 = 100.0;
+/// Per-wall brightness offsets (walls y=0, x=W, y=H, x=0): lighting differs per wall.
+const WALL_SHADE: [f32; 4] = [0.0, -12.0, 8.0, -6.0];
+/// Line-of-sight checks stop this short of the tag (m), so a tag on an obstacle face is
+/// not occluded by its own obstacle.
+const OCCLUSION_EPS: f64 = 0.01;
+/// Length of the pre-drawn pixel noise table (a prime, so offsets do not repeat rows).
+const NOISE_TABLE_LEN: usize = 1_000_003;
+/// Fast mode: a tag seen more obliquely than this is not detected (the real detector
+/// loses tags beyond ~75 degrees).
+pub const FAST_MAX_VIEW_ANGLE: f64 = 75.0 * std::f64::consts::PI / 180.0;
+/// Fast mode: a tag whose shortest projected edge is below this many pixels is not
+/// detected (tag36h11 needs ~2 px per cell over its 8 cells).
+pub const FAST_MIN_EDGE_PX: f64 = 16.0;
+
+/// The static 3D scene the camera looks at.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    /// The room, obstacles and tags.
+    pub world: World,
+    /// Wall height, m.
+    pub wall_height: f64,
+    /// Obstacle height, m.
+    pub obstacle_height: f64,
+}
+
+/// A tag the camera can see, with its geometry in the optical frame.
+#[derive(Debug, Clone, Copy)]
+pub struct VisibleTag {
+    /// Index into `world.tags`.
+    pub index: usize,
+    /// The tag frame in the optical frame.
+    pub cam_from_tag: Isometry3<f64>,
+    /// Distance from the camera to the tag centre, m.
+    pub range: f64,
+    /// Angle between the tag's outward normal and the direction to the camera, rad.
+    pub view_angle: f64,
+}
+
+impl Scene {
+    /// The scene of `world` with these heights.
+    pub fn new(world: &World, wall_height: f64, obstacle_height: f64) -> Self {
+        Self {
+            world: world.clone(),
+            wall_height,
+            obstacle_height,
+        }
+    }
+
+    /// True when the segment `a`-`b` (map, 3D) passes through an obstacle box.
+    pub fn occluded(&self, a: &Vector3<f64>, b: &Vector3<f64>) -> bool {
+        let d = b - a;
+        let len = d.norm();
+        if len <= OCCLUSION_EPS {
+            return false;
+        }
+        let t_max = 1.0 - OCCLUSION_EPS / len;
+        self.world.obstacles.iter().any(|o| {
+            ray_box(o, self.obstacle_height, a, &d).is_some_and(|(t0, t1)| t0 < t_max && t1 > 0.0)
+        })
+    }
+
+    /// The tags visible from a camera at `map_from_cam` (optical frame in `map`),
+    /// farthest first. `corners_of` gives the tag-frame corners that must all be in
+    /// front of the camera and in plain sight.
+    pub fn visible_tags(
+        &self,
+        map_from_cam: &Isometry3<f64>,
+        corners_of: impl Fn(usize, &TagPlacement) -> [Vector3<f64>; 4],
+    ) -> Vec<VisibleTag> {
+        let cam_from_map = map_from_cam.inverse();
+        let eye = map_from_cam.translation.vector;
+        let mut out = Vec::new();
+        for (index, tag) in self.world.tags.iter().enumerate() {
+            let map_from_tag = tag_frame_from_floor(&tag.pose, tag.height);
+            let centre = map_from_tag.translation.vector;
+            let to_eye = eye - centre;
+            let range = to_eye.norm();
+            let normal = Vector3::new(tag.pose.yaw.cos(), tag.pose.yaw.sin(), 0.0);
+            let cos = normal.dot(&to_eye) / range.max(f64::MIN_POSITIVE);
+            if !(cos > 0.0) {
+                continue; // facing away (or the camera is on the tag)
+            }
+            let corners = corners_of(index, tag).map(|c| (map_from_tag * Point3::from(c)).coords);
+            let in_front = corners
+                .iter()
+                .all(|c| (cam_from_map * Point3::from(*c)).z >= crate::vision::camera::MIN_DEPTH);
+            if !in_front {
+                continue;
+            }
+            if corners.iter().any(|c| self.occluded(&eye, c)) {
+                continue;
+            }
+            out.push(VisibleTag {
+                index,
+                cam_from_tag: cam_from_map * map_from_tag,
+                range,
+                view_angle: cos.clamp(-1.0, 1.0).acos(),
+            });
+        }
+        out.sort_by(|a, b| b.range.total_cmp(&a.range));
+        out
+    }
+}
+
+/// Entry and exit ray parameters of the obstacle box `o` (height `h`) for the ray
+/// `a + t d`, if the line meets it.
+fn ray_box(o: &Rect, h: f64, a: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, f64)> {
+    let p = o.pose();
+    let la = p.inverse_transform_point(Vector2::new(a.x, a.y));
+    let (s, c) = p.yaw.sin_cos();
+    let ld = Vector2::new(c * d.x + s * d.y, -s * d.x + c * d.y);
+    let half = o.half();
+    let mut t0 = f64::NEG_INFINITY;
+    let mut t1 = f64::INFINITY;
+    for (orig, dir, lo, hi) in [
+        (la.x, ld.x, -half.x, half.x),
+        (la.y, ld.y, -half.y, half.y),
+        (a.z, d.z, 0.0, h),
+    ] {
+        if dir.abs() < 1e-12 {
+            if orig < lo || orig > hi {
+                return None;
+            }
+        } else {
+            let (ta, tb) = ((lo - orig) / dir, (hi - orig) / dir);
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
+/// A wrapping, smoothed random texture with zero mean and unit-ish spread.
+fn texture(rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let n = TEXTURE_SIDE;
+    let mut t: Vec<f32> = (0..n * n).map(|_| rng.gen::<f32>() - 0.5).collect();
+    // Three passes of a wrapping 5-tap box blur in each direction: a soft mottle.
+    for _ in 0..3 {
+        let mut u = vec![0.0f32; n * n];
+        for y in 0..n {
+            for x in 0..n {
+                let mut s = 0.0;
+                for k in 0..5 {
+                    s += t[y * n + (x + n + k - 2) % n];
+                }
+                u[y * n + x] = s / 5.0;
+            }
+        }
+        for y in 0..n {
+            for x in 0..n {
+                let mut s = 0.0;
+                for k in 0..5 {
+                    s += u[((y + n + k - 2) % n) * n + x];
+                }
+                t[y * n + x] = s / 5.0;
+            }
+        }
+    }
+    let sd = (t.iter().map(|v| v * v).sum::<f32>() / (n * n) as f32)
+        .sqrt()
+        .max(1e-6);
+    t.iter().map(|v| v / sd * 0.5).collect()
+}
+
+fn texel(tex: &[f32], u: f32, v: f32) -> f32 {
+    let m = TEXTURE_SIDE as i64 - 1;
+    let x = ((u * TEXELS_PER_M) as i64) & m;
+    let y = ((v * TEXELS_PER_M) as i64) & m;
+    tex[(y as usize) * TEXTURE_SIDE + x as usize]
+}
+
+fn cv_err(e: opencv::Error) -> SimError {
+    SimError::Render(e.to_string())
+}
+
+/// Rendered-mode camera: draws frames from true poses. The tags, the ideal canvas and
+/// the distortion resampling are the vision library's renderer; this adds the room
+/// (ray-cast floor, walls and obstacles), the visibility rules, blur and noise.
+pub struct Renderer {
+    /// Tag warping and distortion (shared with the vision tests and benches).
+    tags_renderer: VisionRenderer,
+    /// What it looks at.
+    scene: Scene,
+    /// Optical-frame ray (x/z, y/z) of each canvas pixel, row-major.
+    rays: Vec<[f32; 2]>,
+    /// Floor texture.
+    floor_tex: Vec<f32>,
+    /// Wall texture.
+    wall_tex: Vec<f32>,
+    /// Tag bitmaps by index into `world.tags`.
+    bitmaps: Vec<TagBitmap>,
+    /// The ideal canvas being drawn.
+    canvas: Mat,
+    /// Gaussian blur sigma, px (0 = none).
+    blur: f64,
+    /// Pre-drawn pixel noise, gray levels (empty when noise is off).
+    noise_table: Vec<i8>,
+    /// Picks where in the table each frame's noise starts.
+    pixel_rng: ChaCha8Rng,
+}
+
+impl std::fmt::Debug for Renderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("tags", &self.bitmaps.len())
+            .field("blur", &self.blur)
+            .finish_non_exhaustive()
+    }
+}
+
+fn vision_err(e: crate::vision::VisionError) -> SimError {
+    SimError::Render(e.to_string())
+}
+
+impl Renderer {
+    /// A renderer for `camera` looking at `scene`.
+    pub fn new(
+        camera: &CameraModel,
+        scene: &Scene,
+        family: TagFamily,
+        blur: f64,
+        pixel_noise: f64,
+        seed: u64,
+    ) -> Result<Self, SimError> {
+        let tags_renderer = VisionRenderer::new(camera).map_err(vision_err)?;
+        let canvas = tags_renderer.blank_canvas(0).map_err(vision_err)?;
+        let (cw, ch) = (canvas.cols(), canvas.rows());
+        // The canvas's top-left pixel in ideal-image pixels: where the optical axis
+        // lands on the canvas versus in the ideal image.
+        let axis = tags_renderer
+            .project_to_canvas(&Vector3::new(0.0, 0.0, 1.0))
+            .ok_or_else(|| SimError::Render("optical axis does not project".into()))?;
+        let origin = Vector2::new(camera.cx, camera.cy) - axis;
+        let mut rays = Vec::with_capacity((cw * ch).max(0) as usize);
+        for v in 0..ch {
+            for u in 0..cw {
+                let n =
+                    camera.pixel_to_normalized(Vector2::new(f64::from(u), f64::from(v)) + origin);
+                rays.push([n.x as f32, n.y as f32]);
+            }
+        }
+        let mut tex_rng = noise::rng(seed, NoiseSource::Texture);
+        let floor_tex = texture(&mut tex_rng);
+        let wall_tex = texture(&mut tex_rng);
+        let bitmaps = scene
+            .world
+            .tags
+            .iter()
+            .map(|t| TagBitmap::new(family, t.id).map_err(vision_err))
+            .collect::<Result<Vec<_>, _>>()?;
+        let noise_table = if pixel_noise > 0.0 {
+            let mut r = noise::rng(seed, NoiseSource::Pixels);
+            (0..NOISE_TABLE_LEN)
+                .map(|_| {
+                    (noise::normal(&mut r) * pixel_noise)
+                        .round()
+                        .clamp(-127.0, 127.0) as i8
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let mut pixel_rng = noise::rng(seed, NoiseSource::Pixels);
+        pixel_rng.set_word_pos(1 << 40); // past the table's draws
+        Ok(Renderer {
+            tags_renderer,
+            scene: scene.clone(),
+            rays,
+            floor_tex,
+            wall_tex,
+            bitmaps,
+            canvas,
+            blur,
+            noise_table,
+            pixel_rng,
+        })
+    }
+
+    /// The camera drawn with.
+    pub fn camera(&self) -> &CameraModel {
+        self.tags_renderer.camera()
+    }
+
+    /// Render the frame seen from robot pose `robot`: `width * height` gray bytes.
+    pub fn render(&mut self, robot: &Pose2) -> Result<Vec<u8>, SimError> {
+        let map_from_cam = self.camera().camera_in_map(robot);
+        self.draw_background(&map_from_cam)?;
+        let visible = self
+            .scene
+            .visible_tags(&map_from_cam, |i, t| self.bitmaps[i].outer_corners(t.size));
+        for v in &visible {
+            let tag = SceneTag {
+                bitmap: &self.bitmaps[v.index],
+                size: self.scene.world.tags[v.index].size,
+                camera_from_tag: v.cam_from_tag,
+            };
+            self.tags_renderer
+                .draw_tag(&mut self.canvas, &tag)
+                .map_err(vision_err)?;
+        }
+        let mut out = self
+            .tags_renderer
+            .finish(&self.canvas)
+            .map_err(vision_err)?;
+        if self.blur > 0.0 {
+            let mut b = Mat::default();
+            imgproc::gaussian_blur(
+                &out,
+                &mut b,
+                Size::new(0, 0),
+                self.blur,
+                self.blur,
+                cv::BORDER_REPLICATE,
+            )
+            .map_err(cv_err)?;
+            out = b;
+        }
+        let mut px = out.data_bytes().map_err(cv_err)?.to_vec();
+        if !self.noise_table.is_empty() {
+            let start = self.pixel_rng.gen_range(0..self.noise_table.len());
+            let n = self.noise_table.len();
+            for (i, p) in px.iter_mut().enumerate() {
+                let d = self.noise_table[(start + i) % n];
+                *p = (i16::from(*p) + i16::from(d)).clamp(0, 255) as u8;
+            }
+        }
+        Ok(px)
+    }
+
+    /// Ray-cast floor, walls and obstacles into the ideal canvas.
+    fn draw_background(&mut self, map_from_cam: &Isometry3<f64>) -> Result<(), SimError> {
+        let r = map_from_cam.rotation.to_rotation_matrix();
+        let r = r.matrix().map(|v| v as f32);
+        let o = map_from_cam.translation.vector.map(|v| v as f32);
+        let (wx, wy) = (
+            self.scene.world.width as f32,
+            self.scene.world.height as f32,
+        );
+        let wall_h = self.scene.wall_height as f32;
+        let obs_h = self.scene.obstacle_height as f32;
+        let obstacles: Vec<([f32; 2], [f32; 2], [f32; 2])> = self
+            .scene
+            .world
+            .obstacles
+            .iter()
+            .map(|ob| {
+                let (s, c) = ob.yaw.sin_cos();
+                (
+                    [ob.center.x as f32, ob.center.y as f32],
+                    [c as f32, s as f32],
+                    [ob.half().x as f32, ob.half().y as f32],
+                )
+            })
+            .collect();
+        let data = self.canvas.data_bytes_mut().map_err(cv_err)?;
+        for (px, ray) in data.iter_mut().zip(&self.rays) {
+            let d = r * nalgebra::Vector3::new(ray[0], ray[1], 1.0);
+            // Room: the ray leaves through exactly one wall plane (the camera is inside).
+            let (tx, wall_x) = if d.x > 1e-6 {
+                ((wx - o.x) / d.x, 1usize)
+            } else if d.x < -1e-6 {
+                (-o.x / d.x, 3)
+            } else {
+                (f32::INFINITY, 1)
+            };
+            let (ty, wall_y) = if d.y > 1e-6 {
+                ((wy - o.y) / d.y, 2usize)
+            } else if d.y < -1e-6 {
+                (-o.y / d.y, 0)
+            } else {
+                (f32::INFINITY, 0)
+            };
+            let (mut t, wall) = if tx < ty { (tx, wall_x) } else { (ty, wall_y) };
+            let mut shade = {
+                let z = o.z + t * d.z;
+                let along = if wall == 1 || wall == 3 {
+                    o.y + t * d.y
+                } else {
+                    o.x + t * d.x
+                };
+                if z < 0.0 {
+                    t = -o.z / d.z;
+                    let (fx, fy) = (o.x + t * d.x, o.y + t * d.y);
+                    FLOOR_GRAY + TEXTURE_CONTRAST * texel(&self.floor_tex, fx, fy)
+                } else if z > wall_h {
+                    f32::from(BEYOND_GRAY)
+                } else {
+                    WALL_GRAY
+                        + WALL_SHADE[wall]
+                        + TEXTURE_CONTRAST * texel(&self.wall_tex, along + 3.7 * wall as f32, z)
+                }
+            };
+            for (oc, cs, half) in &obstacles {
+                // The ray in the obstacle's frame.
+                let (ax, ay) = (o.x - oc[0], o.y - oc[1]);
+                let la = [cs[0] * ax + cs[1] * ay, -cs[1] * ax + cs[0] * ay];
+                let ld = [cs[0] * d.x + cs[1] * d.y, -cs[1] * d.x + cs[0] * d.y];
+                let mut t0 = f32::NEG_INFINITY;
+                let mut t1 = f32::INFINITY;
+                let mut face = 0usize;
+                let mut hit = true;
+                for (k, (orig, dir, lo, hi)) in [
+                    (la[0], ld[0], -half[0], half[0]),
+                    (la[1], ld[1], -half[1], half[1]),
+                    (o.z, d.z, 0.0, obs_h),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    if dir.abs() < 1e-9 {
+                        if orig < lo || orig > hi {
+                            hit = false;
+                        }
+                    } else {
+                        let (ta, tb) = ((lo - orig) / dir, (hi - orig) / dir);
+                        let enter = ta.min(tb);
+                        if enter > t0 {
+                            t0 = enter;
+                            face = k;
+                        }
+                        t1 = t1.min(ta.max(tb));
+                    }
+                }
+                if hit && t0 <= t1 && t0 > 0.0 && t0 < t {
+                    t = t0;
+                    let (hx, hy, hz) = (la[0] + t * ld[0], la[1] + t * ld[1], o.z + t * d.z);
+                    shade = match face {
+                        2 => {
+                            OBSTACLE_TOP_GRAY
+                                + 0.5 * TEXTURE_CONTRAST * texel(&self.floor_tex, hx, hy)
+                        }
+                        0 => {
+                            OBSTACLE_GRAY + TEXTURE_CONTRAST * texel(&self.wall_tex, hy + 11.0, hz)
+                        }
+                        _ => {
+                            OBSTACLE_GRAY - 10.0
+                                + TEXTURE_CONTRAST * texel(&self.wall_tex, hx + 17.0, hz)
+                        }
+                    };
+                }
+            }
+            *px = shade.clamp(0.0, 255.0) as u8;
+        }
+        Ok(())
+    }
+}
+
+/// Fast-mode camera: detections synthesised from geometry. The noisy corners go
+/// through the vision library's undistortion, IPPE pose, acceptance checks and
+/// covariance model, exactly as a detection's corners do in the vision stage.
+pub struct Synthesizer {
+    /// The true camera.
+    camera: CameraModel,
+    /// What it looks at.
+    scene: Scene,
+    /// Corner noise, px (1 sigma): the truth, which the vision covariance model
+    /// (`[vision] pixel_noise`) may or may not match.
+    sigma: f64,
+    /// Corner noise stream.
+    rng: ChaCha8Rng,
+    /// The vision library's pose estimator for this camera.
+    estimator: PoseEstimator,
+    /// Acceptance limits and covariance model (`[vision]`).
+    vision: VisionParams,
+}
+
+impl std::fmt::Debug for Synthesizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Synthesizer")
+            .field("sigma", &self.sigma)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Synthesizer {
+    /// A synthesiser for `camera` in `scene` with true corner noise `sigma` px,
+    /// measuring with the `[vision]` settings.
+    pub fn new(
+        camera: &CameraModel,
+        scene: &Scene,
+        sigma: f64,
+        seed: u64,
+        vision: &VisionParams,
+    ) -> Result<Self, SimError> {
+        Ok(Self {
+            camera: camera.clone(),
+            scene: scene.clone(),
+            sigma,
+            rng: noise::rng(seed, NoiseSource::Corners),
+            estimator: PoseEstimator::new(camera).map_err(vision_err)?,
+            vision: vision.clone(),
+        })
+    }
+
+    /// The noiseless detection-square corners (distorted pixels, detector order) of
+    /// every tag the detector would find from robot pose `robot`, with the tag's index.
+    pub fn corners(&self, robot: &Pose2) -> Vec<(usize, [Vector2<f64>; 4])> {
+        let map_from_cam = self.camera.camera_in_map(robot);
+        let mut out = Vec::new();
+        for v in self
+            .scene
+            .visible_tags(&map_from_cam, |_, t| tag_corners(t.size))
+        {
+            if v.view_angle > FAST_MAX_VIEW_ANGLE {
+                continue;
+            }
+            let tag = &self.scene.world.tags[v.index];
+            let mut px = [Vector2::zeros(); 4];
+            let mut ok = true;
+            for (p, c) in px.iter_mut().zip(tag_corners(tag.size)) {
+                match self
+                    .camera
+                    .project(&(v.cam_from_tag * Point3::from(c)).coords)
+                {
+                    Some(q) if self.camera.in_image(&q) => *p = q,
+                    _ => ok = false,
+                }
+            }
+            let min_edge = (0..4)
+                .map(|i| (px[i] - px[(i + 1) % 4]).norm())
+                .fold(f64::INFINITY, f64::min);
+            if ok && min_edge >= FAST_MIN_EDGE_PX {
+                out.push((v.index, px));
+            }
+        }
+        out
+    }
+
+    /// The measurement the vision stage makes of tag `id` (edge `size`) from corners
+    /// `px` (distorted pixels, detector order); `None` when it would reject it.
+    pub fn measure(
+        &self,
+        id: u32,
+        px: &[Vector2<f64>; 4],
+        size: f64,
+    ) -> Result<Option<TagMeasurement>, SimError> {
+        let v = &self.vision;
+        let ideal = self.estimator.undistort(px).map_err(vision_err)?;
+        let Some(pose) = self
+            .estimator
+            .solve(&ideal, size, v.covariance.pixel_noise)
+            .map_err(vision_err)?
+        else {
+            return Ok(None);
+        };
+        if pose.ambiguity > v.max_ambiguity
+            || pose.distance() > v.max_distance
+            || pose.view_angle() > v.max_view_angle
+        {
+            return Ok(None);
+        }
+        Ok(self
+            .estimator
+            .measurement(&pose, size, &v.covariance)
+            .map(|(rel, cov)| TagMeasurement { id, rel, cov }))
+    }
+
+    /// The measurements a detection from robot pose `robot` would give: the visible
+    /// tags' projected corners plus Gaussian noise, measured as the vision stage does.
+    pub fn detect(&mut self, robot: &Pose2) -> Result<Vec<TagMeasurement>, SimError> {
+        let mut out = Vec::new();
+        for (index, clean) in self.corners(robot) {
+            let (id, size) = {
+                let t = &self.scene.world.tags[index];
+                (t.id, t.size)
+            };
+            let mut noisy = clean;
+            for c in noisy.iter_mut() {
+                c.x += self.sigma * noise::normal(&mut self.rng);
+                c.y += self.sigma * noise::normal(&mut self.rng);
+            }
+            if let Some(m) = self.measure(id, &noisy, size)? {
+                out.push(m);
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Frames and detections kept for the consumer at most: a sensor edge keeps the
+/// newest, and a run that never reads the camera must not grow without bound.
+pub const MAX_UNREAD_OUTPUTS: usize = 32;
+
+/// One rendered gray frame.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SimFrame {
+    /// Capture sequence number (gaps are dropped frames).
+    pub seq: u64,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Row-major gray bytes, `width * height`.
+    pub data: Vec<u8>,
+}
+
+impl SimFrame {
+    /// The frame as the detector takes it (borrowed, no copy).
+    pub fn gray(&self) -> Result<crate::vision::GrayImage<'_>, crate::vision::VisionError> {
+        crate::vision::GrayImage::new(self.width, self.height, &self.data)
+    }
+}
+
+/// The camera device of the simulator: captures at the configured rate from the true
+/// pose and delivers each output `delay` seconds after its capture time, which it keeps.
+#[derive(Debug)]
+pub struct SimCamera {
+    /// Render frames or synthesise detections.
+    mode: super::CameraMode,
+    /// Capture period, ns.
+    period_nanos: u64,
+    /// Next capture time, ns.
+    next_capture: u64,
+    /// Next sequence number.
+    seq: u64,
+    /// Capture-to-delivery delay, s.
+    delay: f64,
+    /// Frames waiting for delivery or to be read (in capture order).
+    frames: std::collections::VecDeque<crate::time::Stamped<SimFrame>>,
+    /// Detections waiting for delivery or to be read.
+    detections: std::collections::VecDeque<crate::time::Stamped<crate::msg::TagDetections>>,
+    /// Rendered mode.
+    renderer: Option<Renderer>,
+    /// Fast mode (also the geometry oracle in rendered mode).
+    synth: Synthesizer,
+    /// Frame-drop fault probability.
+    drop_p: f64,
+    /// Frame-drop decisions.
+    drop_rng: ChaCha8Rng,
+    /// Captures lost to the fault.
+    dropped: u64,
+    /// Outputs discarded because nobody read them in time.
+    overflowed: u64,
+}
+
+impl SimCamera {
+    /// The camera `camera` in `world` with the `[sim]` settings; fast mode measures
+    /// with the `[vision]` settings.
+    pub fn new(
+        params: &super::SimParams,
+        camera: &CameraModel,
+        world: &World,
+        vision: &VisionParams,
+    ) -> Result<Self, SimError> {
+        let scene = Scene::new(world, params.wall_height, params.obstacle_height);
+        let renderer = match params.camera {
+            super::CameraMode::Render => Some(Renderer::new(
+                camera,
+                &scene,
+                TagFamily::Tag36h11,
+                params.blur,
+                params.pixel_noise,
+                params.seed,
+            )?),
+            super::CameraMode::Fast => None,
+        };
+        Ok(Self {
+            mode: params.camera,
+            period_nanos: (1e9 / params.fps).round() as u64,
+            next_capture: 0,
+            seq: 0,
+            delay: params.delay,
+            frames: Default::default(),
+            detections: Default::default(),
+            renderer,
+            synth: Synthesizer::new(camera, &scene, params.corner_noise, params.seed, vision)?,
+            drop_p: params.faults.drop_frames,
+            drop_rng: noise::rng(params.seed, NoiseSource::FrameDrops),
+            dropped: 0,
+            overflowed: 0,
+        })
+    }
+
+    /// Render or fast.
+    pub fn mode(&self) -> super::CameraMode {
+        self.mode
+    }
+
+    /// The renderer (rendered mode), e.g. to draw a frame from any pose.
+    pub fn renderer(&mut self) -> Option<&mut Renderer> {
+        self.renderer.as_mut()
+    }
+
+    /// The detection synthesiser (geometry oracle in both modes).
+    pub fn synthesizer(&mut self) -> &mut Synthesizer {
+        &mut self.synth
+    }
+
+    /// Capture if one is due at `t_nanos`, from the true pose `robot`.
+    pub fn tick(&mut self, t_nanos: u64, robot: &Pose2) -> Result<(), SimError> {
+        if t_nanos < self.next_capture {
+            return Ok(());
+        }
+        while self.next_capture <= t_nanos {
+            self.next_capture += self.period_nanos;
+        }
+        let t = t_nanos as f64 * 1e-9;
+        let seq = self.seq;
+        self.seq += 1;
+        if self.drop_p > 0.0 && self.drop_rng.gen::<f64>() < self.drop_p {
+            self.dropped += 1;
+            return Ok(());
+        }
+        match self.renderer.as_mut() {
+            Some(r) => {
+                let data = r.render(robot)?;
+                let cam = r.camera();
+                self.frames.push_back(crate::time::Stamped::new(
+                    t,
+                    SimFrame {
+                        seq,
+                        width: cam.width,
+                        height: cam.height,
+                        data,
+                    },
+                ));
+                if self.frames.len() > MAX_UNREAD_OUTPUTS {
+                    self.frames.pop_front();
+                    self.overflowed += 1;
+                }
+            }
+            None => {
+                let tags = self.synth.detect(robot)?;
+                self.detections.push_back(crate::time::Stamped::new(
+                    t,
+                    crate::msg::TagDetections {
+                        frame_seq: seq,
+                        tags,
+                    },
+                ));
+                if self.detections.len() > MAX_UNREAD_OUTPUTS {
+                    self.detections.pop_front();
+                    self.overflowed += 1;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Frames whose delivery time (capture + delay) has come by `now`, oldest first.
+    pub fn take_frames(&mut self, now: crate::time::Time) -> Vec<crate::time::Stamped<SimFrame>> {
+        let n = self
+            .frames
+            .iter()
+            .take_while(|f| f.stamp + self.delay <= now + DELIVERY_SLACK)
+            .count();
+        self.frames.drain(..n).collect()
+    }
+
+    /// Detections (fast mode) whose delivery time has come by `now`, oldest first.
+    pub fn take_detections(
+        &mut self,
+        now: crate::time::Time,
+    ) -> Vec<crate::time::Stamped<crate::msg::TagDetections>> {
+        let n = self
+            .detections
+            .iter()
+            .take_while(|f| f.stamp + self.delay <= now + DELIVERY_SLACK)
+            .count();
+        self.detections.drain(..n).collect()
+    }
+
+    /// Captures lost to the frame-drop fault.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+
+    /// Outputs discarded because they were not read.
+    pub fn overflowed(&self) -> u64 {
+        self.overflowed
+    }
+}
+
+/// Rounding slack when comparing delivery times, s (the clock is integer ns).
+const DELIVERY_SLACK: f64 = 1e-9;
