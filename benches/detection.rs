@@ -75,8 +75,16 @@ fn bench_stage(c: &mut Criterion) {
         for decimate in [1.0, 2.0] {
             let p = params(decimate);
             let mut stage = VisionStage::new(&p, &cam, TagSizes::uniform(SIZE)).expect("stage");
-            let got = stage.process(0.0, 0, &gray).expect("process").value.tags.len();
-            assert_eq!(got, n, "{n} tags at decimate {decimate}: only {got} measured");
+            let got = stage
+                .process(0.0, 0, &gray)
+                .expect("process")
+                .value
+                .tags
+                .len();
+            assert_eq!(
+                got, n,
+                "{n} tags at decimate {decimate}: only {got} measured"
+            );
             let mut bare = Detector::new(&p.detector).expect("detector");
             let view = GrayImage::new(640, 480, gray.data_bytes().expect("bytes")).expect("view");
             let label = format!("{n}tags/dec{decimate}");

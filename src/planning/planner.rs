@@ -18,6 +18,10 @@ use std::f64::consts::FRAC_PI_2;
 const SAME_HEADING: f64 = 1e-3;
 /// A change of travel direction larger than this counts as a turn, rad (10 deg).
 const TURN_ANGLE: f64 = 10.0 * std::f64::consts::PI / 180.0;
+/// A perimeter piece spanning less than this fraction of the robot's width is a
+/// pocket: it gets a turn in place instead of a drive around it.
+const SPIN_EXTENT: f64 = 0.5;
+
 /// Two cell-boundary crossings closer than this (in units of the segment) are one
 /// crossing through a cell corner.
 const CORNER_EPS: f64 = 1e-9;
@@ -54,6 +58,9 @@ pub enum LegKind {
     Row,
     /// A transfer between two other legs.
     Link,
+    /// A full turn in place at one point: where the safe set is a pocket too small to
+    /// drive around, turning the footprint sweeps everything reachable from there.
+    Spin,
 }
 
 /// A polyline with a purpose.
@@ -133,8 +140,15 @@ impl<'a> Planner<'a> {
         })
     }
 
-    /// The requested start, snapped to the nearest safe cell.
+    /// The requested start, snapped to the nearest safe cell; without a requested
+    /// start, the safe cell nearest the origin within the largest connected part of
+    /// the safe set (a pocket behind an obstacle is not a useful place to begin).
     fn start_cell(&self) -> Result<Cell, PlanningError> {
+        if self.params.start.is_none() {
+            if let Some(c) = self.largest_component_cell() {
+                return Ok(c);
+            }
+        }
         let [x, y] = self.params.start.unwrap_or([0.0, 0.0]);
         if !x.is_finite()
             || !y.is_finite()
@@ -159,6 +173,59 @@ impl<'a> Planner<'a> {
             .ok_or(PlanningError::NoSafeSpace {
                 safe_dist: self.safe_dist,
             })
+    }
+
+    /// Label the 4-connected parts of the safe set; the cell nearest the origin in the
+    /// largest part.
+    fn largest_component_cell(&self) -> Option<Cell> {
+        let (nx, ny) = (self.grid.nx, self.grid.ny);
+        let mut comp = vec![u32::MAX; nx * ny];
+        let mut best: Option<(usize, u32)> = None; // (size, label)
+        let mut label = 0u32;
+        let mut stack = Vec::new();
+        for k0 in 0..nx * ny {
+            if !self.safe[k0] || comp[k0] != u32::MAX {
+                continue;
+            }
+            let mut size = 0;
+            comp[k0] = label;
+            stack.push(k0);
+            while let Some(k) = stack.pop() {
+                size += 1;
+                let (i, j) = (k % nx, k / nx);
+                let mut push = |q: usize| {
+                    if self.safe[q] && comp[q] == u32::MAX {
+                        comp[q] = label;
+                        stack.push(q);
+                    }
+                };
+                if i > 0 {
+                    push(k - 1);
+                }
+                if i + 1 < nx {
+                    push(k + 1);
+                }
+                if j > 0 {
+                    push(k - nx);
+                }
+                if j + 1 < ny {
+                    push(k + nx);
+                }
+            }
+            if best.is_none_or(|(s, _)| size > s) {
+                best = Some((size, label));
+            }
+            label += 1;
+        }
+        let (_, l) = best?;
+        (0..nx * ny)
+            .filter(|&k| comp[k] == l)
+            .min_by(|&a, &b| {
+                let pa = self.grid.center(self.grid.cell_of_index(a)).norm_squared();
+                let pb = self.grid.center(self.grid.cell_of_index(b)).norm_squared();
+                pa.total_cmp(&pb)
+            })
+            .map(|k| self.grid.cell_of_index(k))
     }
 
     /// Keep only the safe cells 4-connected to `start` (A* without corner cutting has
@@ -498,10 +565,18 @@ impl<'a> Planner<'a> {
                 lp
             };
             cur = *pts.last().unwrap_or(&cur);
-            legs.push(Leg {
-                kind: LegKind::Perimeter,
-                points: pts,
-            });
+            let extent = pts.iter().map(|p| (p - pts[0]).norm()).fold(0.0, f64::max);
+            if extent < SPIN_EXTENT * self.robot.width {
+                legs.push(Leg {
+                    kind: LegKind::Spin,
+                    points: vec![pts[0]],
+                });
+            } else {
+                legs.push(Leg {
+                    kind: LegKind::Perimeter,
+                    points: pts,
+                });
+            }
         }
 
         // Sweep cells, greedy nearest entry.
@@ -638,7 +713,7 @@ impl<'a> Planner<'a> {
             let travel = d.y.atan2(d.x);
             match leg.kind {
                 LegKind::Row => Some(travel),
-                LegKind::Link => None,
+                LegKind::Link | LegKind::Spin => None,
                 LegKind::Perimeter => {
                     // Which side is the wall? The side with less clearance.
                     let n_left = Vector2::new(-d.y, d.x) / d.norm();
@@ -677,6 +752,13 @@ impl<'a> Planner<'a> {
             let hs = self.segment_headings(leg);
             if leg.points.len() == 1 {
                 push(out, leg.points[0], *heading);
+                if leg.kind == LegKind::Spin && self.params.heading == HeadingMode::Travel {
+                    // Four quarter turns (each unambiguous) bring the heading back.
+                    for _ in 0..4 {
+                        *heading = wrap_angle(*heading + FRAC_PI_2);
+                        push(out, leg.points[0], *heading);
+                    }
+                }
             }
             for (w, h) in leg.points.windows(2).zip(hs) {
                 let h = h.unwrap_or(*heading);

@@ -327,7 +327,7 @@ pub fn plan_png(world: &World, plan: &Plan, caption: &str, path: &Path) -> Resul
         let c = match leg.kind {
             LegKind::Row => colour::PATH,
             LegKind::Perimeter => colour::PERIMETER,
-            LegKind::Link => colour::LINK,
+            LegKind::Link | LegKind::Spin => colour::LINK,
         };
         cv.polyline(&leg.points, c, 2)?;
         for w in leg.points.windows(2) {
@@ -408,7 +408,7 @@ pub fn plan_svg(world: &World, plan: &Plan) -> String {
         let colour = match leg.kind {
             LegKind::Row => "#145ac8",
             LegKind::Perimeter => "#289628",
-            LegKind::Link => "#a0a0a0",
+            LegKind::Link | LegKind::Spin => "#a0a0a0",
         };
         let p: Vec<String> = leg.points.iter().map(|&q| pt(q)).collect();
         let _ = writeln!(
