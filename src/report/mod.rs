@@ -1,4 +1,5 @@
-//! Reports: the coverage evaluator, pictures and run summaries.
+//! Reports: the coverage evaluator, pictures, run logs and run summaries.
 
 pub mod coverage;
 pub mod draw;
+pub mod runlog;
