@@ -853,14 +853,14 @@ mod tests {
         assert_eq!(iso8601_utc(UNIX_EPOCH), "1970-01-01T00:00:00Z");
         let t = UNIX_EPOCH + Duration::from_secs(951_782_400 + 3661); // 2000-02-29
         assert_eq!(iso8601_utc(t), "2000-02-29T01:01:01Z");
-        let t = UNIX_EPOCH + Duration::from_secs(1_796_083_199); // 2026-12-31 23:59:59
+        let t = UNIX_EPOCH + Duration::from_secs(1798761599); // 2026-12-31 23:59:59
         assert_eq!(iso8601_utc(t), "2026-12-31T23:59:59Z");
     }
 
     #[test]
     fn run_dirs_do_not_collide() {
         let d = tempfile::tempdir().unwrap();
-        let t = UNIX_EPOCH + Duration::from_secs(1_796_083_199);
+        let t = UNIX_EPOCH + Duration::from_secs(1798761599);
         let a = new_run_dir(d.path(), t).unwrap();
         let b = new_run_dir(d.path(), t).unwrap();
         assert!(a.ends_with("20261231-235959/run.mcap"), "{a:?}");
