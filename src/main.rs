@@ -25,6 +25,8 @@ enum Command {
     CheckConfig(roomba::app::check_config::Args),
     /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
     Detect(roomba::app::detect::Args),
+    /// Report a run log: coverage.png, slam.png, slam.gif, errors.png, summary.json.
+    Report(roomba::app::report::Args),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +40,7 @@ fn main() -> ExitCode {
         Command::Coverage(a) => roomba::app::coverage::run(&a),
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
         Command::Detect(a) => roomba::app::detect::run(&a),
+        Command::Report(a) => roomba::app::report::run(&a),
     };
     match result {
         Ok(code) => code,

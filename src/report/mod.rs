@@ -3,3 +3,5 @@
 pub mod coverage;
 pub mod draw;
 pub mod runlog;
+pub mod run_report;
+pub mod slam;

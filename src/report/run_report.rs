@@ -1,0 +1,616 @@
+//! `roomba report`'s figures: a run log turned into the run's trajectories, landmark
+//! map and errors (`RunData`), its summary (`RunSummary`: coverage, collisions,
+//! RMSEs, NEES, latency, progress) and the files a report writes.
+//!
+//! Conventions: the coverage trajectory is the true one in simulation (what the floor
+//! saw), else the estimated one. Pose errors compare each estimate with the truth
+//! linearly interpolated at the estimate's time (estimates outside the truth's span are
+//! skipped). Landmark errors compare the last landmark estimates with the true tags
+//! (simulation's `TrueTags`, else the config's surveyed tags) with no alignment: the
+//! `map` frame is anchored by the start pose, so any offset is a real error.
+
+use crate::config::Config;
+use crate::geometry::{wrap_angle, Pose2};
+use crate::msg::PoseEstimate;
+use crate::planning::PlanFile;
+use crate::report::coverage::{CoverageMap, CoverageSummary};
+use crate::report::draw::{self, DrawError};
+use crate::report::runlog::{Level, Record, RunLog, RunLogError};
+use crate::time::Time;
+use nalgebra::{Matrix3, Vector3};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// Errors building a report.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// The log could not be read.
+    #[error(transparent)]
+    Log(#[from] RunLogError),
+    /// The log has no `Meta` record (it cannot rebuild the world).
+    #[error("{path}: the run log has no meta record (a log cut before its first chunk, or not a roomba run)")]
+    NoMeta {
+        /// The log.
+        path: PathBuf,
+    },
+    /// The config or plan stored in the log is invalid.
+    #[error("{path}: the {what} stored in the run log is invalid: {reason}")]
+    Stored {
+        /// The log.
+        path: PathBuf,
+        /// `config` or `plan`.
+        what: &'static str,
+        /// Why.
+        reason: String,
+    },
+    /// A picture could not be drawn or written.
+    #[error(transparent)]
+    Draw(#[from] DrawError),
+    /// A file could not be written.
+    #[error("{path}: {reason}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// A pose with its time.
+pub type Timed<T> = (Time, T);
+
+/// A landmark map snapshot: `(id, pose, covariance)` per tag.
+pub type LandmarkSet = Vec<(u32, Pose2, Matrix3<f64>)>;
+
+/// Where the true tag poses came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TagTruth {
+    /// The simulator's `TrueTags` record.
+    Simulation,
+    /// The config's surveyed tag placements.
+    Config,
+}
+
+/// One estimate compared with the truth at its time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseError {
+    /// Time, s.
+    pub t: Time,
+    /// Estimate minus truth: x, y (m), yaw (rad, wrapped).
+    pub err: Vector3<f64>,
+    /// 1-sigma of x, y (m) and yaw (rad) from the estimate's covariance.
+    pub sigma: Vector3<f64>,
+    /// Normalized estimation error squared (3 degrees of freedom), when the
+    /// covariance is invertible.
+    pub nees: Option<f64>,
+}
+
+/// Everything a report is drawn from, gathered from the records.
+#[derive(Debug, Clone)]
+pub struct RunData {
+    /// The log file.
+    pub path: PathBuf,
+    /// The validated config the run used.
+    pub config: Config,
+    /// The plan the run followed (`None` when the stored plan is empty).
+    pub plan: Option<PlanFile>,
+    /// `run`, `sim`, `lockstep`.
+    pub mode: String,
+    /// Simulator seed.
+    pub seed: Option<u64>,
+    /// Wall-clock start.
+    pub started: String,
+    /// True poses (simulation), time-sorted.
+    pub truth: Vec<Timed<Pose2>>,
+    /// Pose estimates, time-sorted.
+    pub estimates: Vec<Timed<PoseEstimate>>,
+    /// Landmark map snapshots, time-sorted.
+    pub landmarks: Vec<Timed<LandmarkSet>>,
+    /// True tag poses and their source.
+    pub true_tags: Vec<(u32, Pose2)>,
+    /// Where `true_tags` came from.
+    pub tag_truth: TagTruth,
+    /// Collisions: time and pose.
+    pub collisions: Vec<Timed<Pose2>>,
+    /// Detection latency, arrival minus capture, s, per frame.
+    pub detection_latency: Vec<f64>,
+    /// Frames with detections.
+    pub detection_frames: usize,
+    /// The last progress record: (waypoints reached, total).
+    pub progress: Option<(usize, usize)>,
+    /// The last statistics object.
+    pub stats: Option<serde_json::Value>,
+    /// Events: time, level, text.
+    pub events: Vec<(Time, Level, String)>,
+    /// First and last record time, s.
+    pub span: Option<(Time, Time)>,
+    /// Records in the log.
+    pub records: usize,
+    /// Why the log ends early, if it does.
+    pub truncated: Option<String>,
+}
+
+impl RunData {
+    /// Gather a run log's records.
+    pub fn from_log(log: &RunLog) -> Result<RunData, ReportError> {
+        let path = log.path.clone();
+        let Some((config_toml, plan_csv, mode, seed, started)) =
+            log.records.iter().find_map(|r| match r {
+                Record::Meta {
+                    config_toml,
+                    plan_csv,
+                    mode,
+                    seed,
+                    started,
+                    ..
+                } => Some((config_toml, plan_csv, mode, seed, started)),
+                _ => None,
+            })
+        else {
+            return Err(ReportError::NoMeta { path });
+        };
+        let stored = |what, reason: String| ReportError::Stored {
+            path: path.clone(),
+            what,
+            reason,
+        };
+        let config = Config::parse(config_toml, &path.join("meta:config.toml"))
+            .map_err(|e| stored("config", e.to_string()))?;
+        let plan = if plan_csv.trim().is_empty() {
+            None
+        } else {
+            Some(
+                PlanFile::parse(plan_csv, &path.join("meta:plan.csv"))
+                    .map_err(|e| stored("plan", e.to_string()))?,
+            )
+        };
+        let mut d = RunData {
+            path: path.clone(),
+            tag_truth: TagTruth::Config,
+            true_tags: config.world.tags.iter().map(|t| (t.id, t.pose)).collect(),
+            config,
+            plan,
+            mode: mode.clone(),
+            seed: *seed,
+            started: started.clone(),
+            truth: vec![],
+            estimates: vec![],
+            landmarks: vec![],
+            collisions: vec![],
+            detection_latency: vec![],
+            detection_frames: 0,
+            progress: None,
+            stats: None,
+            events: vec![],
+            span: None,
+            records: log.records.len(),
+            truncated: log.truncated.clone(),
+        };
+        for r in &log.records {
+            if let Some(t) = r.time().filter(|t| t.is_finite()) {
+                d.span = Some(match d.span {
+                    None => (t, t),
+                    Some((a, b)) => (a.min(t), b.max(t)),
+                });
+            }
+            match r {
+                Record::Truth { t, pose } => d.truth.push((*t, *pose)),
+                Record::Estimate { t, estimate } => d.estimates.push((*t, *estimate)),
+                Record::Landmarks { t, tags } => d.landmarks.push((*t, tags.clone())),
+                Record::TrueTags { tags, .. } => {
+                    d.true_tags = tags.clone();
+                    d.tag_truth = TagTruth::Simulation;
+                }
+                Record::Collision { t, pose, .. } => d.collisions.push((*t, *pose)),
+                Record::Detections {
+                    t_capture,
+                    t_arrival,
+                    ..
+                } => {
+                    d.detection_frames += 1;
+                    let l = t_arrival - t_capture;
+                    if l.is_finite() {
+                        d.detection_latency.push(l);
+                    }
+                }
+                Record::Progress { index, total, .. } => d.progress = Some((*index, *total)),
+                Record::Stats { json, .. } => {
+                    // Free-form: a malformed object is kept as text rather than lost.
+                    d.stats = Some(
+                        serde_json::from_str(json)
+                            .unwrap_or_else(|_| serde_json::Value::String(json.clone())),
+                    );
+                }
+                Record::Event { t, level, text } => d.events.push((*t, *level, text.clone())),
+                Record::Meta { .. }
+                | Record::Command { .. }
+                | Record::Pwm { .. }
+                | Record::Frame { .. } => {}
+            }
+        }
+        d.truth.sort_by(|a, b| a.0.total_cmp(&b.0));
+        d.estimates.sort_by(|a, b| a.0.total_cmp(&b.0));
+        d.landmarks.sort_by(|a, b| a.0.total_cmp(&b.0));
+        Ok(d)
+    }
+
+    /// True in simulation (the log has ground truth).
+    pub fn has_truth(&self) -> bool {
+        !self.truth.is_empty()
+    }
+
+    /// The trajectory the floor saw: the true one when there is one, else the estimate.
+    pub fn coverage_trajectory(&self) -> Vec<Pose2> {
+        if self.has_truth() {
+            self.truth.iter().map(|p| p.1).collect()
+        } else {
+            self.estimates.iter().map(|e| e.1.pose).collect()
+        }
+    }
+
+    /// The true pose at `t`, linearly interpolated (yaw along the shorter arc);
+    /// `None` outside the truth's time span.
+    pub fn truth_at(&self, t: Time) -> Option<Pose2> {
+        interpolate(&self.truth, t)
+    }
+
+    /// Every estimate inside the truth's span compared with the truth.
+    pub fn pose_errors(&self) -> Vec<PoseError> {
+        self.estimates
+            .iter()
+            .filter_map(|(t, e)| {
+                let truth = self.truth_at(*t)?;
+                let err = Vector3::new(
+                    e.pose.x - truth.x,
+                    e.pose.y - truth.y,
+                    wrap_angle(e.pose.yaw - truth.yaw),
+                );
+                let sigma = Vector3::new(
+                    e.cov[(0, 0)].max(0.0).sqrt(),
+                    e.cov[(1, 1)].max(0.0).sqrt(),
+                    e.cov[(2, 2)].max(0.0).sqrt(),
+                );
+                let nees = e
+                    .cov
+                    .try_inverse()
+                    .map(|inv| (err.transpose() * inv * err)[(0, 0)])
+                    .filter(|n| n.is_finite() && *n >= 0.0);
+                Some(PoseError {
+                    t: *t,
+                    err,
+                    sigma,
+                    nees,
+                })
+            })
+            .collect()
+    }
+
+    /// The latest landmark snapshot at or before `t`.
+    pub fn landmarks_at(&self, t: Time) -> Option<&LandmarkSet> {
+        let k = self.landmarks.partition_point(|l| l.0 <= t);
+        k.checked_sub(1).map(|k| &self.landmarks[k].1)
+    }
+
+    /// The coverage map of the coverage trajectory, evaluated exactly as `roomba
+    /// coverage` evaluates a plan (same grid, safe distance and start component).
+    pub fn coverage_map(&self) -> CoverageMap {
+        let cfg = &self.config;
+        let safe = cfg.robot.radius + cfg.planner.margin;
+        let traj = self.coverage_trajectory();
+        let start = self
+            .plan
+            .as_ref()
+            .and_then(|p| p.waypoints.first().map(|w| w.pos()))
+            .or_else(|| traj.first().map(|p| p.translation()));
+        let mut map = CoverageMap::new(&cfg.world, &cfg.robot, safe, cfg.coverage.cell, start);
+        map.add_trajectory(&traj);
+        map
+    }
+
+    /// The summary figures.
+    pub fn summary(&self, coverage: &CoverageSummary) -> RunSummary {
+        let errs = self.pose_errors();
+        let rms = |v: &mut dyn Iterator<Item = f64>| {
+            let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+            (n > 0).then(|| (s / n as f64).sqrt())
+        };
+        let pose_rmse_m = rms(&mut errs.iter().map(|e| e.err.x.hypot(e.err.y)));
+        let yaw_rmse_deg = rms(&mut errs.iter().map(|e| e.err.z)).map(f64::to_degrees);
+        let nees: Vec<f64> = errs.iter().filter_map(|e| e.nees).collect();
+        let nees_mean = (!nees.is_empty()).then(|| nees.iter().sum::<f64>() / nees.len() as f64);
+        let final_tags = self.landmarks.last().map(|l| &l.1);
+        let tag_errs: Vec<f64> = final_tags
+            .into_iter()
+            .flatten()
+            .filter_map(|(id, p, _)| {
+                let (_, tp) = self.true_tags.iter().find(|(tid, _)| tid == id)?;
+                Some((p.x - tp.x).hypot(p.y - tp.y))
+            })
+            .collect();
+        let landmark_rmse_m = rms(&mut tag_errs.iter().copied());
+        let traj = self.coverage_trajectory();
+        let path_length_m = traj
+            .windows(2)
+            .map(|w| w[0].distance(&w[1]))
+            .filter(|d| d.is_finite())
+            .sum();
+        let (stats_p50, stats_p99) = match &self.stats {
+            Some(v) => (
+                v.get("latency_p50_ms").and_then(|x| x.as_f64()),
+                v.get("latency_p99_ms").and_then(|x| x.as_f64()),
+            ),
+            None => (None, None),
+        };
+        let det_p50 = percentile(&self.detection_latency, 0.50).map(|s| s * 1e3);
+        let det_p99 = percentile(&self.detection_latency, 0.99).map(|s| s * 1e3);
+        let (latency_p50_ms, latency_p99_ms, latency_source) = if stats_p99.is_some() {
+            (stats_p50, stats_p99, "stats")
+        } else if det_p99.is_some() {
+            (det_p50, det_p99, "detections")
+        } else {
+            (None, None, "none")
+        };
+        let (reached, total) = self
+            .progress
+            .unwrap_or((0, self.plan.as_ref().map_or(0, |p| p.waypoints.len())));
+        RunSummary {
+            mode: self.mode.clone(),
+            seed: self.seed,
+            started: self.started.clone(),
+            trajectory: if self.has_truth() { "truth" } else { "estimate" },
+            coverage_free: coverage.coverage_free,
+            coverage_reachable: coverage.coverage_reachable,
+            overlap: coverage.overlap,
+            collisions: self.collisions.len(),
+            duration_s: self.span.map_or(0.0, |(a, b)| b - a),
+            path_length_m,
+            pose_rmse_m,
+            yaw_rmse_deg,
+            landmark_rmse_m,
+            landmarks_mapped: final_tags.map_or(0, |t| t.len()),
+            landmarks_compared: tag_errs.len(),
+            landmark_truth: self.tag_truth,
+            nees_mean,
+            nees_samples: nees.len(),
+            latency_p50_ms,
+            latency_p99_ms,
+            latency_source,
+            detection_latency_p50_ms: det_p50,
+            detection_latency_p99_ms: det_p99,
+            detection_frames: self.detection_frames,
+            estimates: self.estimates.len(),
+            waypoints_reached: reached,
+            waypoints_total: total,
+            plan_complete: total > 0 && reached >= total,
+            warnings: self.events.iter().filter(|e| e.1 == Level::Warn).count(),
+            errors: self.events.iter().filter(|e| e.1 == Level::Error).count(),
+            records: self.records,
+            truncated: self.truncated.is_some(),
+            truncated_reason: self.truncated.clone(),
+            pipeline_stats: self.stats.clone(),
+        }
+    }
+}
+
+/// Nearest-rank percentile `q` in [0, 1] of `v` (`None` when empty).
+pub fn percentile(v: &[f64], q: f64) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let rank = (q * s.len() as f64).ceil().max(1.0) as usize;
+    Some(s[rank.min(s.len()) - 1])
+}
+
+/// `track` (time-sorted) at `t`, linearly interpolated; `None` outside its span.
+pub fn interpolate(track: &[Timed<Pose2>], t: Time) -> Option<Pose2> {
+    let (first, last) = (track.first()?, track.last()?);
+    if !(t >= first.0 && t <= last.0) {
+        return None;
+    }
+    let k = track.partition_point(|p| p.0 < t);
+    if k == 0 {
+        return Some(first.1);
+    }
+    let (a, b) = (&track[k - 1], &track[k]);
+    let dt = b.0 - a.0;
+    let f = if dt > 0.0 { (t - a.0) / dt } else { 1.0 };
+    Some(Pose2::new(
+        a.1.x + (b.1.x - a.1.x) * f,
+        a.1.y + (b.1.y - a.1.y) * f,
+        a.1.yaw + wrap_angle(b.1.yaw - a.1.yaw) * f,
+    ))
+}
+
+/// The figures of one run (`summary.json`, `roomba report --json`). Figures that need
+/// ground truth or data the log lacks are `null`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunSummary {
+    /// `run`, `sim` or `lockstep`.
+    pub mode: String,
+    /// Simulator seed.
+    pub seed: Option<u64>,
+    /// Wall-clock start.
+    pub started: String,
+    /// Which trajectory coverage and path length use: `truth` or `estimate`.
+    pub trajectory: &'static str,
+    /// Covered / free floor cells, 0..1.
+    pub coverage_free: f64,
+    /// Covered / reachable floor cells, 0..1.
+    pub coverage_reachable: f64,
+    /// Cells covered twice or more / covered, 0..1.
+    pub overlap: f64,
+    /// Collision events.
+    pub collisions: usize,
+    /// Last minus first record time, s.
+    pub duration_s: f64,
+    /// Length of the coverage trajectory, m.
+    pub path_length_m: f64,
+    /// Position RMSE of the estimates against interpolated truth, m.
+    pub pose_rmse_m: Option<f64>,
+    /// Yaw RMSE, degrees.
+    pub yaw_rmse_deg: Option<f64>,
+    /// Position RMSE of the final tag estimates against the true tags (no alignment), m.
+    pub landmark_rmse_m: Option<f64>,
+    /// Tags in the final map.
+    pub landmarks_mapped: usize,
+    /// Tags compared (mapped and with a true pose).
+    pub landmarks_compared: usize,
+    /// Where the true tags came from.
+    pub landmark_truth: TagTruth,
+    /// Mean 3-DOF pose NEES (a consistent filter gives about 3).
+    pub nees_mean: Option<f64>,
+    /// Estimates that entered the NEES mean.
+    pub nees_samples: usize,
+    /// Median latency, ms (from `latency_source`).
+    pub latency_p50_ms: Option<f64>,
+    /// 99th-percentile latency, ms (from `latency_source`).
+    pub latency_p99_ms: Option<f64>,
+    /// `stats` (the pipeline's capture-to-EKF figure) or `detections` (arrival minus
+    /// capture of every detection record), or `none`.
+    pub latency_source: &'static str,
+    /// Median detection arrival-minus-capture, ms.
+    pub detection_latency_p50_ms: Option<f64>,
+    /// 99th-percentile detection arrival-minus-capture, ms.
+    pub detection_latency_p99_ms: Option<f64>,
+    /// Detection records (frames).
+    pub detection_frames: usize,
+    /// Estimate records.
+    pub estimates: usize,
+    /// Waypoints reached (last progress record).
+    pub waypoints_reached: usize,
+    /// Waypoints in the plan.
+    pub waypoints_total: usize,
+    /// Every waypoint reached.
+    pub plan_complete: bool,
+    /// Warning events.
+    pub warnings: usize,
+    /// Error events.
+    pub errors: usize,
+    /// Records read.
+    pub records: usize,
+    /// The log was cut short (a killed run): the figures cover what is there.
+    pub truncated: bool,
+    /// Why it ends early.
+    pub truncated_reason: Option<String>,
+    /// The pipeline's last statistics object, as logged.
+    pub pipeline_stats: Option<serde_json::Value>,
+}
+
+impl RunSummary {
+    /// The printed table, one `name  value` line per figure.
+    pub fn table(&self) -> String {
+        let opt = |v: Option<f64>, unit: &str, prec: usize| match v {
+            Some(x) => format!("{x:.prec$} {unit}"),
+            None => "n/a".to_string(),
+        };
+        let mut rows: Vec<(&str, String)> = vec![
+            ("mode", format!("{} (seed {})", self.mode, self.seed.map_or("-".into(), |s| s.to_string()))),
+            ("duration", format!("{:.1} s", self.duration_s)),
+            ("path length", format!("{:.2} m ({})", self.path_length_m, self.trajectory)),
+            ("coverage (free)", format!("{:.2} %", 100.0 * self.coverage_free)),
+            ("coverage (reachable)", format!("{:.2} %", 100.0 * self.coverage_reachable)),
+            ("overlap", format!("{:.1} %", 100.0 * self.overlap)),
+            ("collisions", self.collisions.to_string()),
+            ("waypoints", format!("{}/{}{}", self.waypoints_reached, self.waypoints_total, if self.plan_complete { " (complete)" } else { "" })),
+            ("pose RMSE", opt(self.pose_rmse_m.map(|m| m * 100.0), "cm", 2)),
+            ("yaw RMSE", opt(self.yaw_rmse_deg, "deg", 2)),
+            ("landmark RMSE", format!("{} ({} of {} tags, truth: {})", opt(self.landmark_rmse_m.map(|m| m * 100.0), "cm", 2), self.landmarks_compared, self.landmarks_mapped, match self.landmark_truth { TagTruth::Simulation => "simulation", TagTruth::Config => "config" })),
+            ("NEES mean (3 dof)", opt(self.nees_mean, "", 2)),
+            ("latency p50 / p99", format!("{} / {} ({})", opt(self.latency_p50_ms, "ms", 0), opt(self.latency_p99_ms, "ms", 0), self.latency_source)),
+            ("events", format!("{} warnings, {} errors", self.warnings, self.errors)),
+            ("records", self.records.to_string()),
+        ];
+        if let Some(r) = &self.truncated_reason {
+            rows.push(("TRUNCATED", r.clone()));
+        }
+        let mut out = String::new();
+        for (k, v) in rows {
+            out.push_str(&format!("{k:<22} {v}\n"));
+        }
+        out
+    }
+}
+
+/// The files a report wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportFiles {
+    /// Coverage map.
+    pub coverage_png: PathBuf,
+    /// SLAM map.
+    pub slam_png: PathBuf,
+    /// SLAM map over time.
+    pub slam_gif: PathBuf,
+    /// Pose errors and sigma over time.
+    pub errors_png: PathBuf,
+    /// The summary.
+    pub summary_json: PathBuf,
+}
+
+/// Build the report of `log` into `out`: every picture and `summary.json`.
+pub fn write_report(log: &RunLog, out: &Path) -> Result<(RunSummary, ReportFiles), ReportError> {
+    let data = RunData::from_log(log)?;
+    std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
+        path: out.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    let map = data.coverage_map();
+    let summary = data.summary(&map.summary());
+    let files = ReportFiles {
+        coverage_png: out.join("coverage.png"),
+        slam_png: out.join("slam.png"),
+        slam_gif: out.join("slam.gif"),
+        errors_png: out.join("errors.png"),
+        summary_json: out.join("summary.json"),
+    };
+    let truncated = if summary.truncated { " (TRUNCATED LOG)" } else { "" };
+    let caption = format!(
+        "coverage {:.1} % of free floor, {:.1} % of reachable ({} trajectory){truncated}",
+        100.0 * summary.coverage_free,
+        100.0 * summary.coverage_reachable,
+        summary.trajectory
+    );
+    draw::coverage_png(&data.config.world, &map, &caption, &files.coverage_png)?;
+    crate::report::slam::slam_png(&data, &summary, &files.slam_png)?;
+    crate::report::slam::slam_gif(&data, &files.slam_gif)?;
+    crate::report::slam::errors_png(&data, &files.errors_png)?;
+    let text = serde_json::to_string_pretty(&summary).map_err(|e| ReportError::Write {
+        path: files.summary_json.clone(),
+        reason: e.to_string(),
+    })?;
+    std::fs::write(&files.summary_json, text + "\n").map_err(|e| ReportError::Write {
+        path: files.summary_json.clone(),
+        reason: e.to_string(),
+    })?;
+    Ok((summary, files))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentile_is_nearest_rank() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentile(&v, 0.99), Some(99.0));
+        assert_eq!(percentile(&v, 0.5), Some(50.0));
+        assert_eq!(percentile(&[3.0], 0.99), Some(3.0));
+        assert_eq!(percentile(&[], 0.5), None);
+    }
+
+    #[test]
+    fn interpolation_takes_the_short_arc() {
+        let track = vec![
+            (0.0, Pose2::new(0.0, 0.0, 3.0)),
+            (1.0, Pose2::new(1.0, 2.0, -3.0)),
+        ];
+        let p = interpolate(&track, 0.5).unwrap();
+        assert!((p.x - 0.5).abs() < 1e-12 && (p.y - 1.0).abs() < 1e-12);
+        assert!((p.yaw.abs() - std::f64::consts::PI).abs() < 1e-9, "{}", p.yaw);
+        assert!(interpolate(&track, 1.5).is_none());
+        assert!(interpolate(&track, -0.1).is_none());
+        assert_eq!(interpolate(&track, 1.0).unwrap(), track[1].1);
+    }
+}
