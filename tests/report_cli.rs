@@ -144,7 +144,11 @@ fn synthetic(with_truth: bool) -> Synthetic {
         text: "plan complete".into(),
     });
     // In time order, as a run writes them (Meta has no time and stays first).
-    recs.sort_by(|a, b| a.time().unwrap_or(-1.0).total_cmp(&b.time().unwrap_or(-1.0)));
+    recs.sort_by(|a, b| {
+        a.time()
+            .unwrap_or(-1.0)
+            .total_cmp(&b.time().unwrap_or(-1.0))
+    });
     Synthetic { records: recs, end }
 }
 
@@ -199,14 +203,19 @@ fn assert_pictures(dir: &Path) {
     while dec.read_next_frame().unwrap().is_some() {
         frames += 1;
     }
-    assert!((10..=roomba::report::slam::GIF_FRAMES).contains(&frames), "{frames} frames");
+    assert!(
+        (10..=roomba::report::slam::GIF_FRAMES).contains(&frames),
+        "{frames} frames"
+    );
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     assert!(s["coverage_free"].is_number());
 }
 
 fn close(v: &serde_json::Value, want: f64, tol: f64, key: &str) {
-    let got = v[key].as_f64().unwrap_or_else(|| panic!("{key} = {}", v[key]));
+    let got = v[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{key} = {}", v[key]));
     assert!((got - want).abs() <= tol, "{key}: {got} != {want}");
 }
 
@@ -216,11 +225,20 @@ fn report_figures_equal_the_known_errors() {
     let s = synthetic(true);
     let log = write_log(d.path(), &s.records, 200);
     let (v, _) = report_json(log.parent().unwrap(), None);
+    // ROOMBA_KEEP_REPORT=DIR keeps a copy of the pictures to look at.
+    if let Ok(keep) = std::env::var("ROOMBA_KEEP_REPORT") {
+        let _ = report_json(log.parent().unwrap(), Some(Path::new(&keep)));
+    }
     // Known values, to rounding of the interpolation.
     close(&v, 0.05, 1e-12, "pose_rmse_m");
     close(&v, 0.02f64.to_degrees(), 1e-9, "yaw_rmse_deg");
     close(&v, 3.0, 1e-9, "nees_mean");
-    close(&v, (0.5f64 * (0.01 * 0.01 + 0.02 * 0.02)).sqrt(), 1e-12, "landmark_rmse_m");
+    close(
+        &v,
+        (0.5f64 * (0.01 * 0.01 + 0.02 * 0.02)).sqrt(),
+        1e-12,
+        "landmark_rmse_m",
+    );
     close(&v, 900.0, 1e-9, "latency_p99_ms");
     assert_eq!(v["latency_source"], "detections");
     assert_eq!(v["collisions"], 1);
@@ -293,7 +311,12 @@ fn robot_run_without_truth_reports_the_estimate() {
     assert!(v["nees_mean"].is_null());
     assert_eq!(v["trajectory"], "estimate");
     assert_eq!(v["landmark_truth"], "config");
-    close(&v, (0.5f64 * (0.01 * 0.01 + 0.02 * 0.02)).sqrt(), 1e-12, "landmark_rmse_m");
+    close(
+        &v,
+        (0.5f64 * (0.01 * 0.01 + 0.02 * 0.02)).sqrt(),
+        1e-12,
+        "landmark_rmse_m",
+    );
     assert_pictures(log.parent().unwrap());
 }
 
@@ -317,7 +340,11 @@ fn stats_latency_wins_over_detections() {
 #[test]
 fn bad_inputs_are_errors_not_panics() {
     let d = tempfile::tempdir().unwrap();
-    let missing = roomba().arg("report").arg(d.path().join("nope")).output().unwrap();
+    let missing = roomba()
+        .arg("report")
+        .arg(d.path().join("nope"))
+        .output()
+        .unwrap();
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nope"));
     let junk = d.path().join("junk.mcap");
@@ -328,7 +355,11 @@ fn bad_inputs_are_errors_not_panics() {
     // A log without its meta record cannot rebuild the world.
     let p = d.path().join("nometa.mcap");
     let mut w = RunLogWriter::create(&p, RunLogOptions::default()).unwrap();
-    w.write(&Record::Truth { t: 0.0, pose: Pose2::identity() }).unwrap();
+    w.write(&Record::Truth {
+        t: 0.0,
+        pose: Pose2::identity(),
+    })
+    .unwrap();
     w.finish().unwrap();
     let o = roomba().arg("report").arg(&p).output().unwrap();
     assert!(!o.status.success());

@@ -199,7 +199,10 @@ fn stream(n: usize) -> Vec<Record> {
     let mut v = vec![every_kind(&mut rng, 0.0).remove(0)];
     for k in 0..n {
         let t = k as f64 * 0.01;
-        v.push(Record::Truth { t, pose: pose(&mut rng) });
+        v.push(Record::Truth {
+            t,
+            pose: pose(&mut rng),
+        });
         v.push(Record::Estimate {
             t,
             estimate: PoseEstimate {
@@ -229,7 +232,11 @@ fn truncated_log_reads_up_to_its_last_complete_chunk() {
     for &cut in &offsets {
         let r = RunLogReader::from_bytes(&p, full[..cut].to_vec());
         let log = r.read_all().unwrap_or_else(|e| panic!("cut at {cut}: {e}"));
-        assert!(log.truncated.is_some(), "cut at {cut} of {} not flagged", full.len());
+        assert!(
+            log.truncated.is_some(),
+            "cut at {cut} of {} not flagged",
+            full.len()
+        );
         let n = log.records.len();
         // A prefix of what was written, never a garbled record, never shrinking.
         assert_identical(&recs[..n], &log.records);
@@ -240,7 +247,10 @@ fn truncated_log_reads_up_to_its_last_complete_chunk() {
     // The chunk boundaries are every 25 records: many distinct prefixes appear, and a
     // cut just before the summary loses nothing but the footer.
     assert!(seen_counts.len() > 10, "{seen_counts:?}");
-    assert!(seen_counts.contains(&1), "the Meta record is flushed at once");
+    assert!(
+        seen_counts.contains(&1),
+        "the Meta record is flushed at once"
+    );
     let summary_cut = full.len() - 30;
     let log = RunLogReader::from_bytes(&p, full[..summary_cut].to_vec())
         .read_all()
@@ -289,7 +299,11 @@ fn chunks_close_every_second_of_run_time() {
     // Killed at 4.99 s: the first four seconds were flushed.
     std::mem::forget(w);
     let log = read_run_log(&p).unwrap();
-    let last_t = log.records.iter().filter_map(|r| r.time()).fold(0.0, f64::max);
+    let last_t = log
+        .records
+        .iter()
+        .filter_map(|r| r.time())
+        .fold(0.0, f64::max);
     assert!((3.9..4.99).contains(&last_t), "{last_t}");
 }
 
@@ -298,12 +312,22 @@ fn foxglove_channels_use_well_known_schemas() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("run.mcap");
-    write(&p, &every_kind(&mut rng, 1.0), RunLogOptions::default(), true);
+    write(
+        &p,
+        &every_kind(&mut rng, 1.0),
+        RunLogOptions::default(),
+        true,
+    );
     let bytes = std::fs::read(&p).unwrap();
     let mut topics = std::collections::BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
-        let schema = m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
+        let schema = m
+            .channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.clone())
+            .unwrap_or_default();
         assert_eq!(m.channel.message_encoding, "json");
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
         topics.insert(m.channel.topic.clone(), (schema, v));
@@ -317,7 +341,11 @@ fn foxglove_channels_use_well_known_schemas() {
         ("/log", "foxglove.Log"),
         ("/camera/image", "foxglove.CompressedImage"),
     ] {
-        assert_eq!(topics.get(topic).map(|t| t.0.as_str()), Some(schema), "{topic}");
+        assert_eq!(
+            topics.get(topic).map(|t| t.0.as_str()),
+            Some(schema),
+            "{topic}"
+        );
     }
     let tf = &topics["/tf"].1;
     assert_eq!(tf["parent_frame_id"], "map");

@@ -237,7 +237,12 @@ impl Canvas {
     }
 
     /// A closed outline through world points.
-    pub fn outline(&mut self, pts: &[Vector2<f64>], c: Bgr, thickness: i32) -> Result<(), DrawError> {
+    pub fn outline(
+        &mut self,
+        pts: &[Vector2<f64>],
+        c: Bgr,
+        thickness: i32,
+    ) -> Result<(), DrawError> {
         let mut closed = pts.to_vec();
         if let Some(&first) = pts.first() {
             closed.push(first);
@@ -289,19 +294,23 @@ impl Canvas {
 
     /// Write the picture as PNG.
     pub fn save(&self, path: &Path) -> Result<(), DrawError> {
-        let ok =
-            imgcodecs::imwrite(path, &self.img, &Vector::new()).map_err(|e| DrawError::Write {
-                path: path.to_path_buf(),
-                reason: e.to_string(),
-            })?;
-        if ok {
-            Ok(())
-        } else {
-            Err(DrawError::Write {
-                path: path.to_path_buf(),
-                reason: "OpenCV could not encode or write the file".into(),
-            })
-        }
+        write_png(&self.img, path)
+    }
+}
+
+/// Encode `img` as PNG at `path`.
+fn write_png(img: &Mat, path: &Path) -> Result<(), DrawError> {
+    let ok = imgcodecs::imwrite(path, img, &Vector::new()).map_err(|e| DrawError::Write {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    if ok {
+        Ok(())
+    } else {
+        Err(DrawError::Write {
+            path: path.to_path_buf(),
+            reason: "OpenCV could not encode or write the file".into(),
+        })
     }
 }
 
@@ -531,25 +540,47 @@ const PANEL_TOP: i32 = 24;
 const PANEL_BOTTOM: i32 = 22;
 
 /// Panels stacked vertically over a shared x axis, saved as PNG.
-pub fn panels_png(panels: &[Panel], x_label: &str, caption: &str, path: &Path) -> Result<(), DrawError> {
+pub fn panels_png(
+    panels: &[Panel],
+    x_label: &str,
+    caption: &str,
+    path: &Path,
+) -> Result<(), DrawError> {
     let n = panels.len().max(1) as i32;
     let h = n * PANEL_H + 40;
     let mut img = Mat::new_rows_cols_with_default(h, CHART_W, CV_8UC3, scalar(colour::BACKGROUND))?;
     let finite = |v: &f64| v.is_finite();
     let all_x = panels.iter().flat_map(|p| {
-        p.lines.iter().flat_map(|l| l.xs.iter()).chain(p.bands.iter().flat_map(|b| b.xs.iter()))
+        p.lines
+            .iter()
+            .flat_map(|l| l.xs.iter())
+            .chain(p.bands.iter().flat_map(|b| b.xs.iter()))
     });
-    let (x0, x1) = range(all_x.copied().filter(finite));
+    let (x0, x1) = range(all_x.copied().filter(finite), 0.0);
     let text = |img: &mut Mat, x: i32, y: i32, s: &str| -> Result<(), DrawError> {
-        imgproc::put_text(img, s, Point::new(x, y), imgproc::FONT_HERSHEY_SIMPLEX, 0.4, scalar(colour::TEXT), 1, imgproc::LINE_AA, false)?;
+        imgproc::put_text(
+            img,
+            s,
+            Point::new(x, y),
+            imgproc::FONT_HERSHEY_SIMPLEX,
+            0.4,
+            scalar(colour::TEXT),
+            1,
+            imgproc::LINE_AA,
+            false,
+        )?;
         Ok(())
     };
     for (k, p) in panels.iter().enumerate() {
         let top = k as i32 * PANEL_H + PANEL_TOP;
         let bottom = (k as i32 + 1) * PANEL_H - PANEL_BOTTOM;
         let (left, right) = (CHART_LEFT, CHART_W - CHART_RIGHT);
-        let ys = p.lines.iter().flat_map(|l| l.ys.iter()).chain(p.bands.iter().flat_map(|b| b.lo.iter().chain(b.hi.iter())));
-        let (y0, y1) = range(ys.copied().filter(finite));
+        let ys = p
+            .lines
+            .iter()
+            .flat_map(|l| l.ys.iter())
+            .chain(p.bands.iter().flat_map(|b| b.lo.iter().chain(b.hi.iter())));
+        let (y0, y1) = range(ys.copied().filter(finite), 0.05);
         let px = |x: f64, y: f64| {
             let fx = (x - x0) / (x1 - x0);
             let fy = (y - y0) / (y1 - y0);
@@ -572,58 +603,100 @@ pub fn panels_png(panels: &[Panel], x_label: &str, caption: &str, path: &Path) -
             }
             if poly.len() >= 3 {
                 let polys: Vector<Vector<Point>> = std::iter::once(poly).collect();
-                imgproc::fill_poly(&mut img, &polys, scalar(b.colour), imgproc::LINE_8, 0, Point::new(0, 0))?;
+                imgproc::fill_poly(
+                    &mut img,
+                    &polys,
+                    scalar(b.colour),
+                    imgproc::LINE_8,
+                    0,
+                    Point::new(0, 0),
+                )?;
             }
         }
         if y0 < 0.0 && y1 > 0.0 {
-            imgproc::line(&mut img, px(x0, 0.0), px(x1, 0.0), scalar(colour::LINK), 1, imgproc::LINE_8, 0)?;
+            imgproc::line(
+                &mut img,
+                px(x0, 0.0),
+                px(x1, 0.0),
+                scalar(colour::LINK),
+                1,
+                imgproc::LINE_8,
+                0,
+            )?;
         }
         for l in &p.lines {
-            let pts: Vector<Point> = l.xs.iter().zip(&l.ys).filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(x, y)| px(*x, *y)).collect();
+            let pts: Vector<Point> =
+                l.xs.iter()
+                    .zip(&l.ys)
+                    .filter(|(x, y)| x.is_finite() && y.is_finite())
+                    .map(|(x, y)| px(*x, *y))
+                    .collect();
             let polys: Vector<Vector<Point>> = std::iter::once(pts).collect();
-            imgproc::polylines(&mut img, &polys, false, scalar(l.colour), l.thickness, imgproc::LINE_AA, 0)?;
+            imgproc::polylines(
+                &mut img,
+                &polys,
+                false,
+                scalar(l.colour),
+                l.thickness,
+                imgproc::LINE_AA,
+                0,
+            )?;
         }
-        imgproc::rectangle(&mut img, opencv::core::Rect::new(left, top, right - left, bottom - top), scalar(colour::TEXT), 1, imgproc::LINE_8, 0)?;
+        imgproc::rectangle(
+            &mut img,
+            opencv::core::Rect::new(left, top, right - left, bottom - top),
+            scalar(colour::TEXT),
+            1,
+            imgproc::LINE_8,
+            0,
+        )?;
         for i in 0..=4 {
             let y = y0 + (y1 - y0) * i as f64 / 4.0;
             let q = px(x0, y);
-            imgproc::line(&mut img, Point::new(left - 4, q.y), Point::new(left, q.y), scalar(colour::TEXT), 1, imgproc::LINE_8, 0)?;
+            imgproc::line(
+                &mut img,
+                Point::new(left - 4, q.y),
+                Point::new(left, q.y),
+                scalar(colour::TEXT),
+                1,
+                imgproc::LINE_8,
+                0,
+            )?;
             text(&mut img, 4, q.y + 4, &format!("{y:.3}"))?;
         }
         for i in 0..=6 {
             let x = x0 + (x1 - x0) * i as f64 / 6.0;
             let q = px(x, y0);
-            imgproc::line(&mut img, Point::new(q.x, bottom), Point::new(q.x, bottom + 4), scalar(colour::TEXT), 1, imgproc::LINE_8, 0)?;
+            imgproc::line(
+                &mut img,
+                Point::new(q.x, bottom),
+                Point::new(q.x, bottom + 4),
+                scalar(colour::TEXT),
+                1,
+                imgproc::LINE_8,
+                0,
+            )?;
             text(&mut img, q.x - 10, bottom + 16, &format!("{x:.0}"))?;
         }
         text(&mut img, left + 6, top - 6, &p.title)?;
     }
     text(&mut img, CHART_W / 2 - 20, h - 22, x_label)?;
     text(&mut img, CHART_LEFT, h - 6, caption)?;
-    let ok = imgcodecs::imwrite(path, &img, &Vector::new()).map_err(|e| DrawError::Write {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    if ok {
-        Ok(())
-    } else {
-        Err(DrawError::Write {
-            path: path.to_path_buf(),
-            reason: "OpenCV could not encode or write the file".into(),
-        })
-    }
+    write_png(&img, path)
 }
 
-/// The range of finite values, padded by 5 %; [-1, 1] when empty, +-1 around a
-/// single value.
-fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = v.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+/// The range of finite values, padded by `pad` of its width; [-1, 1] when empty, +-1
+/// around a single value.
+fn range(v: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
+    let (lo, hi) = v.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+        (a.min(x), b.max(x))
+    });
     if !lo.is_finite() || !hi.is_finite() {
         return (-1.0, 1.0);
     }
     if hi - lo < 1e-12 {
         return (lo - 1.0, hi + 1.0);
     }
-    let pad = 0.05 * (hi - lo);
+    let pad = pad * (hi - lo);
     (lo - pad, hi + pad)
 }

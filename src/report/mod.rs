@@ -2,6 +2,6 @@
 
 pub mod coverage;
 pub mod draw;
-pub mod runlog;
 pub mod run_report;
+pub mod runlog;
 pub mod slam;

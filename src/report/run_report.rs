@@ -358,7 +358,11 @@ impl RunData {
             mode: self.mode.clone(),
             seed: self.seed,
             started: self.started.clone(),
-            trajectory: if self.has_truth() { "truth" } else { "estimate" },
+            trajectory: if self.has_truth() {
+                "truth"
+            } else {
+                "estimate"
+            },
             coverage_free: coverage.coverage_free,
             coverage_reachable: coverage.coverage_reachable,
             overlap: coverage.overlap,
@@ -507,20 +511,74 @@ impl RunSummary {
             None => "n/a".to_string(),
         };
         let mut rows: Vec<(&str, String)> = vec![
-            ("mode", format!("{} (seed {})", self.mode, self.seed.map_or("-".into(), |s| s.to_string()))),
+            (
+                "mode",
+                format!(
+                    "{} (seed {})",
+                    self.mode,
+                    self.seed.map_or("-".into(), |s| s.to_string())
+                ),
+            ),
             ("duration", format!("{:.1} s", self.duration_s)),
-            ("path length", format!("{:.2} m ({})", self.path_length_m, self.trajectory)),
-            ("coverage (free)", format!("{:.2} %", 100.0 * self.coverage_free)),
-            ("coverage (reachable)", format!("{:.2} %", 100.0 * self.coverage_reachable)),
+            (
+                "path length",
+                format!("{:.2} m ({})", self.path_length_m, self.trajectory),
+            ),
+            (
+                "coverage (free)",
+                format!("{:.2} %", 100.0 * self.coverage_free),
+            ),
+            (
+                "coverage (reachable)",
+                format!("{:.2} %", 100.0 * self.coverage_reachable),
+            ),
             ("overlap", format!("{:.1} %", 100.0 * self.overlap)),
             ("collisions", self.collisions.to_string()),
-            ("waypoints", format!("{}/{}{}", self.waypoints_reached, self.waypoints_total, if self.plan_complete { " (complete)" } else { "" })),
-            ("pose RMSE", opt(self.pose_rmse_m.map(|m| m * 100.0), "cm", 2)),
+            (
+                "waypoints",
+                format!(
+                    "{}/{}{}",
+                    self.waypoints_reached,
+                    self.waypoints_total,
+                    if self.plan_complete {
+                        " (complete)"
+                    } else {
+                        ""
+                    }
+                ),
+            ),
+            (
+                "pose RMSE",
+                opt(self.pose_rmse_m.map(|m| m * 100.0), "cm", 2),
+            ),
             ("yaw RMSE", opt(self.yaw_rmse_deg, "deg", 2)),
-            ("landmark RMSE", format!("{} ({} of {} tags, truth: {})", opt(self.landmark_rmse_m.map(|m| m * 100.0), "cm", 2), self.landmarks_compared, self.landmarks_mapped, match self.landmark_truth { TagTruth::Simulation => "simulation", TagTruth::Config => "config" })),
+            (
+                "landmark RMSE",
+                format!(
+                    "{} ({} of {} tags, truth: {})",
+                    opt(self.landmark_rmse_m.map(|m| m * 100.0), "cm", 2),
+                    self.landmarks_compared,
+                    self.landmarks_mapped,
+                    match self.landmark_truth {
+                        TagTruth::Simulation => "simulation",
+                        TagTruth::Config => "config",
+                    }
+                ),
+            ),
             ("NEES mean (3 dof)", opt(self.nees_mean, "", 2)),
-            ("latency p50 / p99", format!("{} / {} ({})", opt(self.latency_p50_ms, "ms", 0), opt(self.latency_p99_ms, "ms", 0), self.latency_source)),
-            ("events", format!("{} warnings, {} errors", self.warnings, self.errors)),
+            (
+                "latency p50 / p99",
+                format!(
+                    "{} / {} ({})",
+                    opt(self.latency_p50_ms, "ms", 0),
+                    opt(self.latency_p99_ms, "ms", 0),
+                    self.latency_source
+                ),
+            ),
+            (
+                "events",
+                format!("{} warnings, {} errors", self.warnings, self.errors),
+            ),
             ("records", self.records.to_string()),
         ];
         if let Some(r) = &self.truncated_reason {
@@ -565,7 +623,11 @@ pub fn write_report(log: &RunLog, out: &Path) -> Result<(RunSummary, ReportFiles
         errors_png: out.join("errors.png"),
         summary_json: out.join("summary.json"),
     };
-    let truncated = if summary.truncated { " (TRUNCATED LOG)" } else { "" };
+    let truncated = if summary.truncated {
+        " (TRUNCATED LOG)"
+    } else {
+        ""
+    };
     let caption = format!(
         "coverage {:.1} % of free floor, {:.1} % of reachable ({} trajectory){truncated}",
         100.0 * summary.coverage_free,
@@ -608,7 +670,11 @@ mod tests {
         ];
         let p = interpolate(&track, 0.5).unwrap();
         assert!((p.x - 0.5).abs() < 1e-12 && (p.y - 1.0).abs() < 1e-12);
-        assert!((p.yaw.abs() - std::f64::consts::PI).abs() < 1e-9, "{}", p.yaw);
+        assert!(
+            (p.yaw.abs() - std::f64::consts::PI).abs() < 1e-9,
+            "{}",
+            p.yaw
+        );
         assert!(interpolate(&track, 1.5).is_none());
         assert!(interpolate(&track, -0.1).is_none());
         assert_eq!(interpolate(&track, 1.0).unwrap(), track[1].1);

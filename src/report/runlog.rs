@@ -460,7 +460,14 @@ impl RunLogWriter {
                     kind: rec.kind(),
                     reason: e.to_string(),
                 })?;
-                self.emit(fx.name, "foxglove", fx.schema, log_time, publish_time, &bytes)?;
+                self.emit(
+                    fx.name,
+                    "foxglove",
+                    fx.schema,
+                    log_time,
+                    publish_time,
+                    &bytes,
+                )?;
             }
         }
         self.written += 1;
@@ -506,11 +513,10 @@ impl RunLogWriter {
             return Err(self.closed());
         };
         let path = self.path.clone();
-        w.finish()
-            .map_err(|source| RunLogError::Mcap {
-                path: path.clone(),
-                source,
-            })?;
+        w.finish().map_err(|source| RunLogError::Mcap {
+            path: path.clone(),
+            source,
+        })?;
         let mut buf = w.into_inner();
         std::io::Write::flush(&mut buf).map_err(|source| RunLogError::Io { path, source })
     }
@@ -739,11 +745,10 @@ impl RunLogReader {
                 reason: "it does not start with the MCAP magic bytes".into(),
             });
         }
-        let stream =
-            mcap::MessageStream::new(&self.bytes).map_err(|e| RunLogError::NotMcap {
-                path: self.path.clone(),
-                reason: e.to_string(),
-            })?;
+        let stream = mcap::MessageStream::new(&self.bytes).map_err(|e| RunLogError::NotMcap {
+            path: self.path.clone(),
+            reason: e.to_string(),
+        })?;
         let mut records = Vec::new();
         let mut truncated = None;
         for (index, m) in stream.enumerate() {
@@ -760,13 +765,12 @@ impl RunLogReader {
             if !m.channel.topic.starts_with(ROOMBA_TOPIC_PREFIX) {
                 continue;
             }
-            let rec: Record =
-                serde_json::from_slice(&m.data).map_err(|e| RunLogError::Decode {
-                    path: self.path.clone(),
-                    topic: m.channel.topic.clone(),
-                    index,
-                    reason: e.to_string(),
-                })?;
+            let rec: Record = serde_json::from_slice(&m.data).map_err(|e| RunLogError::Decode {
+                path: self.path.clone(),
+                topic: m.channel.topic.clone(),
+                index,
+                reason: e.to_string(),
+            })?;
             records.push(rec);
         }
         Ok(RunLog {

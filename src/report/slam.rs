@@ -68,14 +68,20 @@ fn draw_map(cv: &mut Canvas, d: &RunData, t: Option<Time>) -> Result<(), ReportE
     }
     let until = t.unwrap_or(f64::INFINITY);
     let truth = thin(d.truth.iter().filter(|p| p.0 <= until).map(|p| p.1));
-    let est = thin(d.estimates.iter().filter(|e| e.0 <= until).map(|e| e.1.pose));
-    cv.polyline(&truth, TRUTH, 1)?;
+    let est = thin(
+        d.estimates
+            .iter()
+            .filter(|e| e.0 <= until)
+            .map(|e| e.1.pose),
+    );
+    // The estimate under the truth: where they agree the truth shows.
     cv.polyline(&est, ESTIMATE, 1)?;
+    cv.polyline(&truth, TRUTH, 1)?;
     let tags = match t {
         Some(t) => d.landmarks_at(t),
         None => d.landmarks.last().map(|l| &l.1),
     };
-    for (id, p, cov) in tags.into_iter().flatten() {
+    for (_, p, cov) in tags.into_iter().flatten() {
         if !p.is_finite() {
             continue;
         }
@@ -84,8 +90,6 @@ fn draw_map(cv: &mut Canvas, d: &RunData, t: Option<Time>) -> Result<(), ReportE
         let n = Vector2::new(p.yaw.cos(), p.yaw.sin()) * 0.05;
         cv.polyline(&[p.translation(), p.translation() + n], ESTIMATE, 1)?;
         cv.circle(p.translation(), 2, ESTIMATE, true)?;
-        let q = cv.px(p.translation() - n);
-        cv.text(q.x - 4, q.y - 6, &id.to_string(), ESTIMATE)?;
     }
     for (tc, p) in &d.collisions {
         if *tc <= until {
@@ -158,7 +162,11 @@ pub fn slam_gif(d: &RunData, path: &Path) -> Result<(), ReportError> {
             enc = Some(e);
         }
         let mut frame = gif::Frame::from_rgb_speed(fw, fh, &rgb, GIF_QUANT_SPEED);
-        frame.delay = if k + 1 == n { GIF_DELAY_CS * 20 } else { GIF_DELAY_CS };
+        frame.delay = if k + 1 == n {
+            GIF_DELAY_CS * 20
+        } else {
+            GIF_DELAY_CS
+        };
         if let Some(e) = enc.as_mut() {
             e.write_frame(&frame).map_err(|e| gif_err(e.to_string()))?;
         }
@@ -178,8 +186,12 @@ pub fn errors_png(d: &RunData, path: &Path) -> Result<(), ReportError> {
     let (ts, errors, sigmas): (Vec<f64>, Vec<[f64; 3]>, Vec<[f64; 3]>) = if d.has_truth() {
         (
             errs.iter().map(|e| e.t - t0).collect(),
-            errs.iter().map(|e| [e.err.x, e.err.y, e.err.z.to_degrees()]).collect(),
-            errs.iter().map(|e| [e.sigma.x, e.sigma.y, e.sigma.z.to_degrees()]).collect(),
+            errs.iter()
+                .map(|e| [e.err.x, e.err.y, e.err.z.to_degrees()])
+                .collect(),
+            errs.iter()
+                .map(|e| [e.sigma.x, e.sigma.y, e.sigma.z.to_degrees()])
+                .collect(),
         )
     } else {
         let sig = |e: &crate::msg::PoseEstimate, i: usize| e.cov[(i, i)].max(0.0).sqrt();

@@ -102,7 +102,14 @@ pub fn ellipse_95(cov: &Matrix3<f64>) -> (f64, f64, f64) {
     (f(l1), f(l2), if angle.is_finite() { angle } else { 0.0 })
 }
 
-fn entity(t: f64, id: String, cubes: Vec<Value>, cylinders: Vec<Value>, label: String, at: &Pose2) -> Value {
+fn entity(
+    t: f64,
+    id: String,
+    cubes: Vec<Value>,
+    cylinders: Vec<Value>,
+    label: String,
+    at: &Pose2,
+) -> Value {
     json!({
         "timestamp": stamp(t),
         "frame_id": MAP_FRAME,
@@ -157,7 +164,14 @@ pub fn messages(rec: &Record) -> Vec<(Topic, Value)> {
                         "bottom_scale": 1.0, "top_scale": 1.0,
                         "color": colour(0.2, 0.4, 0.9, 0.35),
                     });
-                    entity(*t, format!("tag-{id}"), vec![tag_cube(p, colour(0.2, 0.4, 0.9, 1.0))], vec![disc], format!("{id}"), p)
+                    entity(
+                        *t,
+                        format!("tag-{id}"),
+                        vec![tag_cube(p, colour(0.2, 0.4, 0.9, 1.0))],
+                        vec![disc],
+                        format!("{id}"),
+                        p,
+                    )
                 })
                 .collect();
             vec![(LANDMARKS, json!({ "deletions": [], "entities": entities }))]
@@ -166,7 +180,14 @@ pub fn messages(rec: &Record) -> Vec<(Topic, Value)> {
             let entities: Vec<Value> = tags
                 .iter()
                 .map(|(id, p)| {
-                    entity(*t, format!("true-tag-{id}"), vec![tag_cube(p, colour(0.6, 0.15, 0.6, 1.0))], vec![], format!("{id} (true)"), p)
+                    entity(
+                        *t,
+                        format!("true-tag-{id}"),
+                        vec![tag_cube(p, colour(0.6, 0.15, 0.6, 1.0))],
+                        vec![],
+                        format!("{id} (true)"),
+                        p,
+                    )
                 })
                 .collect();
             vec![(TRUE_TAGS, json!({ "deletions": [], "entities": entities }))]
@@ -177,7 +198,10 @@ pub fn messages(rec: &Record) -> Vec<(Topic, Value)> {
             log(
                 *t,
                 super::Level::Warn.foxglove(),
-                &format!("collision with {with} at ({:.3}, {:.3}, {:.3} rad)", pose.x, pose.y, pose.yaw),
+                &format!(
+                    "collision with {with} at ({:.3}, {:.3}, {:.3} rad)",
+                    pose.x, pose.y, pose.yaw
+                ),
             ),
         )],
         Record::Frame { t, png, .. } => vec![(
@@ -243,7 +267,10 @@ fn string() -> Value {
 fn time() -> Value {
     obj(&[
         ("sec", json!({ "type": "integer", "minimum": 0 })),
-        ("nsec", json!({ "type": "integer", "minimum": 0, "maximum": 999_999_999 })),
+        (
+            "nsec",
+            json!({ "type": "integer", "minimum": 0, "maximum": 999_999_999 }),
+        ),
     ])
 }
 
@@ -252,7 +279,12 @@ fn xyz() -> Value {
 }
 
 fn quat() -> Value {
-    obj(&[("x", number()), ("y", number()), ("z", number()), ("w", number())])
+    obj(&[
+        ("x", number()),
+        ("y", number()),
+        ("z", number()),
+        ("w", number()),
+    ])
 }
 
 fn pose_schema() -> Value {
@@ -260,7 +292,12 @@ fn pose_schema() -> Value {
 }
 
 fn color_schema() -> Value {
-    obj(&[("r", number()), ("g", number()), ("b", number()), ("a", number())])
+    obj(&[
+        ("r", number()),
+        ("g", number()),
+        ("b", number()),
+        ("a", number()),
+    ])
 }
 
 fn array(items: Value) -> Value {
@@ -274,9 +311,19 @@ fn scene_entity() -> Value {
         ("id", string()),
         ("lifetime", time()),
         ("frame_locked", json!({ "type": "boolean" })),
-        ("metadata", array(obj(&[("key", string()), ("value", string())]))),
+        (
+            "metadata",
+            array(obj(&[("key", string()), ("value", string())])),
+        ),
         ("arrows", array(json!({ "type": "object" }))),
-        ("cubes", array(obj(&[("pose", pose_schema()), ("size", xyz()), ("color", color_schema())]))),
+        (
+            "cubes",
+            array(obj(&[
+                ("pose", pose_schema()),
+                ("size", xyz()),
+                ("color", color_schema()),
+            ])),
+        ),
         ("spheres", array(json!({ "type": "object" }))),
         (
             "cylinders",
@@ -308,7 +355,11 @@ fn scene_entity() -> Value {
 /// The JSON Schema text of a Foxglove schema used here.
 pub fn schema_text(schema: &str) -> String {
     let mut v = match schema {
-        "foxglove.PoseInFrame" => obj(&[("timestamp", time()), ("frame_id", string()), ("pose", pose_schema())]),
+        "foxglove.PoseInFrame" => obj(&[
+            ("timestamp", time()),
+            ("frame_id", string()),
+            ("pose", pose_schema()),
+        ]),
         "foxglove.FrameTransform" => obj(&[
             ("timestamp", time()),
             ("parent_frame_id", string()),
@@ -322,7 +373,10 @@ pub fn schema_text(schema: &str) -> String {
         ]),
         "foxglove.Log" => obj(&[
             ("timestamp", time()),
-            ("level", json!({ "type": "integer", "minimum": 0, "maximum": 5 })),
+            (
+                "level",
+                json!({ "type": "integer", "minimum": 0, "maximum": 5 }),
+            ),
             ("message", string()),
             ("name", string()),
             ("file", string()),
@@ -331,7 +385,10 @@ pub fn schema_text(schema: &str) -> String {
         "foxglove.CompressedImage" => obj(&[
             ("timestamp", time()),
             ("frame_id", string()),
-            ("data", json!({ "type": "string", "contentEncoding": "base64" })),
+            (
+                "data",
+                json!({ "type": "string", "contentEncoding": "base64" }),
+            ),
             ("format", string()),
         ]),
         _ => json!({ "type": "object" }),

@@ -105,7 +105,9 @@ pub struct WMat([[F; 3]; 3]);
 
 impl From<&Matrix3<f64>> for WMat {
     fn from(m: &Matrix3<f64>) -> Self {
-        WMat(std::array::from_fn(|r| std::array::from_fn(|c| F(m[(r, c)]))))
+        WMat(std::array::from_fn(|r| {
+            std::array::from_fn(|c| F(m[(r, c)]))
+        }))
     }
 }
 
