@@ -663,6 +663,46 @@ mod tests {
     }
 
     #[test]
+    fn yaw_error_wraps() {
+        let recs = vec![
+            Record::Meta {
+                config_toml: "[world]\nwidth = 1.0\nheight = 1.0\n".into(),
+                plan_csv: String::new(),
+                camera_toml: String::new(),
+                mode: "sim".into(),
+                seed: None,
+                started: String::new(),
+            },
+            Record::Truth {
+                t: 0.0,
+                pose: Pose2::new(0.5, 0.5, -3.13),
+            },
+            Record::Truth {
+                t: 1.0,
+                pose: Pose2::new(0.5, 0.5, -3.13),
+            },
+            Record::Estimate {
+                t: 0.5,
+                estimate: PoseEstimate {
+                    pose: Pose2::new(0.5, 0.5, 3.13),
+                    cov: Matrix3::identity(),
+                },
+            },
+        ];
+        let log = RunLog {
+            path: PathBuf::from("x"),
+            records: recs,
+            truncated: None,
+        };
+        let d = RunData::from_log(&log).unwrap();
+        let e = d.pose_errors();
+        assert_eq!(e.len(), 1);
+        let want = 2.0 * std::f64::consts::PI - 6.26;
+        assert!((e[0].err.z + want).abs() < 1e-9, "{}", e[0].err.z);
+        assert!(d.plan.is_none());
+    }
+
+    #[test]
     fn interpolation_takes_the_short_arc() {
         let track = vec![
             (0.0, Pose2::new(0.0, 0.0, 3.0)),

@@ -242,6 +242,38 @@ impl Record {
     }
 }
 
+impl Record {
+    /// The `Meta` record of a run from the files it uses: the config, the plan and the
+    /// camera calibration (`None` or a missing file: empty text), read as they are now.
+    pub fn meta_from_files(
+        config: &Path,
+        plan: &Path,
+        camera: Option<&Path>,
+        mode: &str,
+        seed: Option<u64>,
+        started: SystemTime,
+    ) -> Result<Record, RunLogError> {
+        let read = |p: &Path| {
+            std::fs::read_to_string(p).map_err(|source| RunLogError::Io {
+                path: p.to_path_buf(),
+                source,
+            })
+        };
+        let camera_toml = match camera {
+            Some(c) if c.exists() => read(c)?,
+            _ => String::new(),
+        };
+        Ok(Record::Meta {
+            config_toml: read(config)?,
+            plan_csv: read(plan)?,
+            camera_toml,
+            mode: mode.to_string(),
+            seed,
+            started: iso8601_utc(started),
+        })
+    }
+}
+
 /// Nanoseconds of `t` seconds for MCAP's log time (negative or non-finite: 0).
 pub fn nanos(t: Time) -> u64 {
     if t.is_finite() && t > 0.0 {
@@ -902,6 +934,42 @@ mod tests {
         });
         assert!(matches!(e, Err(RunLogError::Closed { .. })), "{e:?}");
         assert!(matches!(w.flush(), Err(RunLogError::Closed { .. })));
+    }
+
+    #[test]
+    fn writer_can_move_to_a_recorder_thread() {
+        fn send<T: Send>() {}
+        send::<RunLogWriter>();
+    }
+
+    #[test]
+    fn meta_from_files_reads_the_texts() {
+        let d = tempfile::tempdir().unwrap();
+        let (c, p) = (d.path().join("c.toml"), d.path().join("p.csv"));
+        std::fs::write(&c, "[world]\n").unwrap();
+        std::fs::write(&p, "x,y,theta\n").unwrap();
+        let m = Record::meta_from_files(
+            &c,
+            &p,
+            Some(&d.path().join("none")),
+            "sim",
+            Some(3),
+            UNIX_EPOCH,
+        )
+        .unwrap();
+        assert_eq!(
+            m,
+            Record::Meta {
+                config_toml: "[world]\n".into(),
+                plan_csv: "x,y,theta\n".into(),
+                camera_toml: String::new(),
+                mode: "sim".into(),
+                seed: Some(3),
+                started: "1970-01-01T00:00:00Z".into(),
+            }
+        );
+        let e = Record::meta_from_files(&p.with_extension("x"), &p, None, "sim", None, UNIX_EPOCH);
+        assert!(matches!(e, Err(RunLogError::Io { .. })));
     }
 
     #[test]
