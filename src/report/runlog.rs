@@ -274,6 +274,55 @@ impl Record {
     }
 }
 
+/// A `Frame` record of a camera image taken at `t`: downsampled (area averaging) so
+/// it is at most `max_width` px wide, PNG-encoded.
+pub fn frame_record(
+    t: Time,
+    img: &opencv::core::Mat,
+    max_width: i32,
+) -> Result<Record, RunLogError> {
+    use opencv::prelude::*;
+    let bad = |e: opencv::Error| RunLogError::Image {
+        reason: e.to_string(),
+    };
+    let (w, h) = (img.cols(), img.rows());
+    if w <= 0 || h <= 0 || max_width <= 0 {
+        return Err(RunLogError::Image {
+            reason: format!("cannot log a {w}x{h} frame at most {max_width} px wide"),
+        });
+    }
+    let mut small = opencv::core::Mat::default();
+    let src = if w > max_width {
+        let nh = ((h as f64 * max_width as f64 / w as f64).round() as i32).max(1);
+        opencv::imgproc::resize(
+            img,
+            &mut small,
+            opencv::core::Size::new(max_width, nh),
+            0.0,
+            0.0,
+            opencv::imgproc::INTER_AREA,
+        )
+        .map_err(bad)?;
+        &small
+    } else {
+        img
+    };
+    let mut buf = opencv::core::Vector::<u8>::new();
+    let ok = opencv::imgcodecs::imencode(".png", src, &mut buf, &opencv::core::Vector::new())
+        .map_err(bad)?;
+    if !ok {
+        return Err(RunLogError::Image {
+            reason: "OpenCV could not encode the frame as PNG".into(),
+        });
+    }
+    Ok(Record::Frame {
+        t,
+        width: src.cols() as u32,
+        height: src.rows() as u32,
+        png: buf.to_vec(),
+    })
+}
+
 /// Nanoseconds of `t` seconds for MCAP's log time (negative or non-finite: 0).
 pub fn nanos(t: Time) -> u64 {
     if t.is_finite() && t > 0.0 {
@@ -336,6 +385,12 @@ pub enum RunLogError {
         topic: String,
         /// 0-based index of the message in the file.
         index: usize,
+        /// Why.
+        reason: String,
+    },
+    /// A camera frame could not be downsampled or encoded.
+    #[error("cannot log a camera frame: {reason}")]
+    Image {
         /// Why.
         reason: String,
     },
@@ -970,6 +1025,34 @@ mod tests {
         );
         let e = Record::meta_from_files(&p.with_extension("x"), &p, None, "sim", None, UNIX_EPOCH);
         assert!(matches!(e, Err(RunLogError::Io { .. })));
+    }
+
+    #[test]
+    fn frames_are_downsampled_png() {
+        let img = opencv::core::Mat::new_rows_cols_with_default(
+            480,
+            640,
+            opencv::core::CV_8UC3,
+            opencv::core::Scalar::all(128.0),
+        )
+        .unwrap();
+        match frame_record(2.0, &img, 320).unwrap() {
+            Record::Frame {
+                t,
+                width,
+                height,
+                png,
+            } => {
+                assert_eq!((t, width, height), (2.0, 320, 240));
+                assert!(png.starts_with(b"\x89PNG"));
+            }
+            other => panic!("{other:?}"),
+        }
+        let empty = opencv::core::Mat::default();
+        assert!(matches!(
+            frame_record(0.0, &empty, 320),
+            Err(RunLogError::Image { .. })
+        ));
     }
 
     #[test]
