@@ -21,6 +21,8 @@ enum Command {
     Plan(roomba::app::plan::Args),
     /// Evaluate the coverage of a plan CSV as if followed exactly.
     Coverage(roomba::app::coverage::Args),
+    /// Follow a plan in the simulator (rendered camera, virtual MegaPi on a pty).
+    Sim(roomba::app::sim::Args),
     /// Validate a config file and print the world it describes.
     CheckConfig(roomba::app::check_config::Args),
     /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
@@ -36,6 +38,7 @@ fn main() -> ExitCode {
     let result: anyhow::Result<ExitCode> = match cli.command {
         Command::Plan(a) => roomba::app::plan::run(&a),
         Command::Coverage(a) => roomba::app::coverage::run(&a),
+        Command::Sim(a) => roomba::app::sim::run(&a),
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
         Command::Detect(a) => roomba::app::detect::run(&a),
     };

@@ -5,3 +5,4 @@ pub mod check_config;
 pub mod coverage;
 pub mod detect;
 pub mod plan;
+pub mod sim;

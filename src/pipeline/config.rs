@@ -1,20 +1,116 @@
-//! `[pipeline]` config section: the serde form and its validated parameters.
+//! `[pipeline]` config section: rates, channel capacities and the run's limits.
 
-use crate::config::{FieldError, Section};
+use crate::config::{check, FieldError, Section};
 use serde::Deserialize;
 
-/// `[pipeline]` as written (every key optional; defaults documented in README).
-#[derive(Debug, Clone, Default, Deserialize)]
+/// `[pipeline]` as written (every key optional).
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct RawPipeline {}
+pub struct RawPipeline {
+    /// Follower and EKF output rate, Hz.
+    pub control_rate: f64,
+    /// Give up after this long (simulated seconds in `sim`, wall seconds in `run`).
+    pub timeout: f64,
+    /// Abort when the follower has been stopped (lost localization) this long, s.
+    pub stopped_abort: f64,
+    /// Frames queue between camera and detector (sensor edge: newest kept).
+    pub frame_queue: usize,
+    /// Detections queue between detector and EKF (sensor edge: newest kept).
+    pub detection_queue: usize,
+    /// Commands queue between follower and motor driver (backpressure).
+    pub command_queue: usize,
+    /// How long the shared state buffer keeps estimates, s.
+    pub state_window: f64,
+    /// After the plan is done, keep simulating this long so the robot settles, s.
+    pub settle: f64,
+    /// Wait this long for the first localization fix before moving; 0 = forever, s.
+    pub first_fix_timeout: f64,
+}
+
+impl Default for RawPipeline {
+    fn default() -> Self {
+        Self {
+            control_rate: 20.0,
+            timeout: 1800.0,
+            stopped_abort: 60.0,
+            frame_queue: 1,
+            detection_queue: 4,
+            command_queue: 8,
+            state_window: 2.0,
+            settle: 0.5,
+            first_fix_timeout: 30.0,
+        }
+    }
+}
 
 /// Validated `[pipeline]` parameters.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct PipelineParams {}
+#[derive(Debug, Clone, PartialEq)]
+pub struct PipelineParams {
+    /// Follower and EKF output rate, Hz.
+    pub control_rate: f64,
+    /// Run time limit, s.
+    pub timeout: f64,
+    /// Abort after the follower has been stopped this long, s.
+    pub stopped_abort: f64,
+    /// Frame queue capacity.
+    pub frame_queue: usize,
+    /// Detection queue capacity.
+    pub detection_queue: usize,
+    /// Command queue capacity.
+    pub command_queue: usize,
+    /// State buffer window, s.
+    pub state_window: f64,
+    /// Settling time after the plan, s.
+    pub settle: f64,
+    /// First-fix wait, s (0 = forever).
+    pub first_fix_timeout: f64,
+}
+
+impl Default for PipelineParams {
+    fn default() -> Self {
+        // The defaults are valid by construction.
+        let r = RawPipeline::default();
+        PipelineParams {
+            control_rate: r.control_rate,
+            timeout: r.timeout,
+            stopped_abort: r.stopped_abort,
+            frame_queue: r.frame_queue,
+            detection_queue: r.detection_queue,
+            command_queue: r.command_queue,
+            state_window: r.state_window,
+            settle: r.settle,
+            first_fix_timeout: r.first_fix_timeout,
+        }
+    }
+}
+
+impl PipelineParams {
+    /// Control period, s.
+    pub fn period(&self) -> f64 {
+        1.0 / self.control_rate
+    }
+}
 
 impl Section for RawPipeline {
     type Params = PipelineParams;
     fn validate(&self) -> Result<PipelineParams, FieldError> {
-        Ok(PipelineParams {})
+        let cap = |key: &str, v: usize| {
+            if (1..=1024).contains(&v) {
+                Ok(v)
+            } else {
+                Err(FieldError::new(key, format!("must be a queue capacity in 1..=1024, got {v}")))
+            }
+        };
+        Ok(PipelineParams {
+            control_rate: check::in_range("control_rate", self.control_rate, 1.0, 200.0, "Hz")?,
+            timeout: check::positive("timeout", self.timeout, "s")?,
+            stopped_abort: check::positive("stopped_abort", self.stopped_abort, "s")?,
+            frame_queue: cap("frame_queue", self.frame_queue)?,
+            detection_queue: cap("detection_queue", self.detection_queue)?,
+            command_queue: cap("command_queue", self.command_queue)?,
+            state_window: check::in_range("state_window", self.state_window, 0.1, 60.0, "s")?,
+            settle: check::non_negative("settle", self.settle, "s")?,
+            first_fix_timeout: check::non_negative("first_fix_timeout", self.first_fix_timeout, "s")?,
+        })
     }
 }
