@@ -82,7 +82,7 @@ impl Rig for PlantRig {
         )))
     }
 
-    fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<(), CalibError> {
+    fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<f64, CalibError> {
         let n = (duration / H).round() as usize;
         for _ in 0..n {
             self.plant.step(&pwm, H);
@@ -90,7 +90,7 @@ impl Rig for PlantRig {
         for _ in 0..(SETTLE / H) as usize {
             self.plant.step(&WheelPwm::STOP, H);
         }
-        Ok(())
+        Ok(n as f64 * H)
     }
 }
 
