@@ -1,5 +1,6 @@
 //! The motor model and deadband compensation: a body twist becomes four wheel PWMs
-//! through the per-axis calibration (`PWM = sign × (deadband + |w| / gain)`), with the
+//! through the per-axis calibration (`PWM = sign(w) × (deadband + |w| / gain)`, gain and
+//! deadband blended over the axes a wheel serves), with the
 //! minimum-motion policy (small moves are lifted above stiction, near-zero commands
 //! are exact zeros) and direction-preserving desaturation.
 
@@ -90,18 +91,22 @@ impl MotorModel {
         if lifted {
             scale = self.min_wheel_speed / wmax;
         }
-        // Linear PWM part and blended deadband per wheel.
+        // Per wheel, the gain and deadband of the axes it serves, weighted by how much
+        // of its speed each axis asks for (a pure-axis motion uses that axis' values).
         let mut lin = [0.0; 4];
         let mut db = [0.0; 4];
         for i in 0..4 {
-            let mut weight = 0.0;
-            for (a, axis) in self.axes.iter().enumerate() {
-                let p = c[a][i] * scale / axis.gain;
-                lin[i] += p;
-                weight += p.abs();
-                db[i] += p.abs() * axis.deadband;
+            let weight: f64 = (0..3).map(|a| c[a][i].abs()).sum();
+            if weight <= 0.0 {
+                continue;
             }
-            db[i] = if weight > 0.0 { db[i] / weight } else { 0.0 };
+            let mut gain = 0.0;
+            for (a, axis) in self.axes.iter().enumerate() {
+                let share = c[a][i].abs() / weight;
+                gain += share * axis.gain;
+                db[i] += share * axis.deadband;
+            }
+            lin[i] = speeds[i] * scale / gain;
         }
         let active: [bool; 4] =
             std::array::from_fn(|i| speeds[i].abs() >= IDLE_WHEEL_FRACTION * wmax);
