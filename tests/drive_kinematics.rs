@@ -39,10 +39,10 @@ proptest! {
             let w = model.kinematics().inverse(&c.expected);
             let fastest = w.iter().fold(0.0f64, |a, b| a.max(b.abs()));
             prop_assert!(fastest >= p.min_wheel_speed - 1e-9);
-            for i in 0..4 {
-                if c.pwm.0[i] != 0 {
-                    prop_assert_eq!(f64::from(c.pwm.0[i]).signum(), w[i].signum());
-                    prop_assert!(f64::from(c.pwm.0[i].abs()) >= 39.5);
+            for (pwm, wi) in c.pwm.0.iter().zip(w) {
+                if *pwm != 0 {
+                    prop_assert_eq!(f64::from(*pwm).signum(), wi.signum());
+                    prop_assert!(f64::from(pwm.abs()) >= 39.5);
                 }
             }
         }
