@@ -259,3 +259,40 @@ fn progress_and_bad_plans() {
     let e = Follower::new(&p, &[wp(f64::NAN, 0.0, None)]).unwrap_err();
     assert!(e.to_string().contains("waypoint 0"), "{e}");
 }
+
+#[test]
+fn square_completes_with_the_seeds_delay_and_a_miscalibrated_gain() {
+    use std::f64::consts::FRAC_PI_2;
+    let plan = [
+        wp(0.5, 0.0, None),
+        wp(0.5, 0.0, Some(FRAC_PI_2)),
+        wp(0.5, 0.5, None),
+        wp(0.0, 0.5, Some(0.0)),
+        wp(0.0, 0.0, None),
+    ];
+    // The estimate is 0.9 s old, dead-reckoned to now with the expected twists; the
+    // true gain is 10 % off the calibration either way. Settling at the end outlasts
+    // the delay, so the last correction is seen.
+    let params = ControlParams {
+        settle_time: 1.0,
+        ..ControlParams::default()
+    };
+    for gain_error in [0.9, 1.1] {
+        let drive = DriveParams::default();
+        let follower = Follower::new(&params, &plan).unwrap();
+        let truth = MotorParams {
+            gain: 0.07 * gain_error,
+            ..motor(SEED_DEADBAND)
+        };
+        let plant = BasePlant::new(Mecanum::new(&drive), [truth; 4], Pose2::identity());
+        let motors = MotorModel::new(&drive, &calib(SEED_DEADBAND));
+        let mut l = ClosedLoop::new(follower, motors, plant, 0.9, PERIOD);
+        let (done, _) = run(&mut l, 60.0);
+        assert!(done, "gain error {gain_error}: not done by {} s", l.t);
+        let end = l.plant.pose().translation().norm();
+        assert!(
+            end < params.arrival_tolerance + 0.003,
+            "gain error {gain_error}: ended {end} m from the goal"
+        );
+    }
+}

@@ -32,6 +32,7 @@ pub struct RawControl {
     pub max_position_sigma: f64,
     /// At the last waypoint, hold still this long and re-check the (possibly delayed)
     /// estimate before declaring the plan done, s; a late correction is then acted on.
+    /// Make it longer than the uncompensated part of the localization delay.
     pub settle_time: f64,
 }
 
