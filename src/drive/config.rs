@@ -57,6 +57,10 @@ pub struct RawDrive {
     pub reconnect_backoff_max: f64,
     /// Consecutive failures (open, write, lost port) after which the driver latches a fault.
     pub fault_after: u32,
+    /// Treat the link as lost when the board has acknowledged nothing for this long, s
+    /// (the firmware acks every RUN; a hung board keeps its last PWM). 0 disables the
+    /// check, for boards or simulators that do not ack.
+    pub ack_timeout: f64,
     /// Motor calibration file (gain, deadband, PID), relative to the working directory.
     pub calib_file: PathBuf,
     /// Commands whose fastest wheel is below this are treated as "stop", rad/s: keeps
@@ -93,6 +97,7 @@ impl Default for RawDrive {
             reconnect_backoff: 0.5,
             reconnect_backoff_max: 5.0,
             fault_after: 5,
+            ack_timeout: 0.0,
             calib_file: PathBuf::from("calib/motors.toml"),
             rest_wheel_speed: 0.05,
             min_wheel_speed: 1.5,
@@ -129,6 +134,8 @@ pub struct DriveParams {
     pub reconnect_backoff_max: f64,
     /// Failures before the fault latches.
     pub fault_after: u32,
+    /// Silence after which the link counts as lost, s (0 = never).
+    pub ack_timeout: f64,
     /// Motor calibration file.
     pub calib_file: PathBuf,
     /// Rest threshold on the fastest wheel, rad/s.
@@ -169,6 +176,7 @@ impl RawDrive {
             reconnect_backoff: self.reconnect_backoff,
             reconnect_backoff_max: self.reconnect_backoff_max,
             fault_after: self.fault_after,
+            ack_timeout: self.ack_timeout,
             calib_file: self.calib_file.clone(),
             rest_wheel_speed: self.rest_wheel_speed,
             min_wheel_speed: self.min_wheel_speed,
@@ -243,6 +251,16 @@ impl Section for RawDrive {
             return Err(FieldError::new(
                 "fault_after",
                 format!("must be at least 1 failure, got {}", self.fault_after),
+            ));
+        }
+        let ack_timeout = check::in_range("ack_timeout", self.ack_timeout, 0.0, 60.0, "s")?;
+        if ack_timeout > 0.0 && ack_timeout < 2.0 / rate {
+            return Err(FieldError::new(
+                "ack_timeout",
+                format!(
+                    "must be 0 (off) or at least two send periods ({} s), got {ack_timeout}",
+                    2.0 / rate
+                ),
             ));
         }
         let rest_wheel_speed =

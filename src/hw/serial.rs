@@ -48,6 +48,14 @@ pub enum SerialError {
         /// The last failure's message.
         last: String,
     },
+    /// The board stopped acknowledging (hung firmware, lost power behind the adapter).
+    #[error("the MegaPi acknowledged nothing for {silent:.2} s (ack_timeout {timeout} s)")]
+    NoAck {
+        /// How long it has been silent, s.
+        silent: f64,
+        /// The configured limit, s.
+        timeout: f64,
+    },
     /// There is no open link to send on.
     #[error("no open link to the MegaPi (state: {state})")]
     NotConnected {
@@ -332,6 +340,10 @@ pub struct MotorDriver<C: Connector> {
     backoff_max: f64,
     /// Failures that latch the fault.
     fault_after: u32,
+    /// Silence that counts as a lost link, s (0 = off).
+    ack_timeout: f64,
+    /// When the board last acknowledged (or the link came up).
+    last_ack: Time,
     /// Current link state.
     state: State<C::Link>,
     /// Latest command and when it was given.
@@ -367,6 +379,8 @@ impl<C: Connector> MotorDriver<C> {
             backoff_min: p.reconnect_backoff,
             backoff_max: p.reconnect_backoff_max,
             fault_after: p.fault_after,
+            ack_timeout: p.ack_timeout,
+            last_ack: 0.0,
             state: State::Disconnected {
                 retry_at: f64::NEG_INFINITY,
             },
@@ -481,6 +495,7 @@ impl<C: Connector> MotorDriver<C> {
                         Ok(()) => {
                             self.stats.cycles += 1;
                             self.next_send = now + self.period;
+                            self.last_ack = now;
                             (
                                 State::Running { link, since: now },
                                 TickOutcome::Sent(WheelPwm::STOP),
@@ -503,7 +518,22 @@ impl<C: Connector> MotorDriver<C> {
                     self.failures = 0;
                     self.backoff = self.backoff_min;
                 }
-                match self.read(&mut link, true) {
+                let acks = self.stats.acks;
+                let read = self.read(&mut link, true);
+                if self.stats.acks > acks {
+                    self.last_ack = now;
+                }
+                let silent = now - self.last_ack;
+                let read = match read {
+                    Ok(_) if self.ack_timeout > 0.0 && silent > self.ack_timeout => {
+                        Err(SerialError::NoAck {
+                            silent,
+                            timeout: self.ack_timeout,
+                        })
+                    }
+                    other => other,
+                };
+                match read {
                     Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
                     Ok(_) if now < self.next_send => {
                         (State::Running { link, since }, TickOutcome::Idle)
@@ -854,6 +884,35 @@ mod tests {
         assert_eq!(f.len(), 5);
         assert_eq!(last_cycle(&f[..4]), [0; 4]);
         assert_eq!(f[4], Frame::Reset);
+    }
+
+    #[test]
+    fn silent_board_counts_as_lost_when_acks_are_checked() {
+        let wire = Shared::default();
+        let p = DriveParams {
+            ack_timeout: 0.2,
+            ..DriveParams::default()
+        };
+        let mut d = MotorDriver::new(&p, MemConnector(wire.clone()));
+        d.tick(0.0);
+        d.tick(p.banner_timeout);
+        // An acking board keeps the link.
+        let mut t = p.banner_timeout;
+        for _ in 0..20 {
+            wire.lock().unwrap().to_read.extend_from_slice(&crate::drive::megapi::ACK);
+            t = d.next_deadline();
+            assert!(matches!(d.tick(t), TickOutcome::Sent(_)));
+        }
+        // Silence: lost within ack_timeout + one period.
+        let silent_from = t;
+        let lost_at = loop {
+            t = d.next_deadline();
+            if d.tick(t) == TickOutcome::Disconnected {
+                break t;
+            }
+        };
+        assert!(lost_at - silent_from <= p.ack_timeout + p.period() + 1e-9);
+        assert_eq!(d.stats().losses, 1);
     }
 
     #[test]
