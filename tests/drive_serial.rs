@@ -185,3 +185,20 @@ fn missing_port_is_an_open_error_not_a_panic() {
     assert!(fault.to_string().contains("/nonexistent/megapi"), "{fault}");
     assert!(d.stop().is_err());
 }
+
+#[test]
+fn port_can_be_reopened_after_the_driver_is_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("megapi");
+    let (_master, _slave) = board(&link);
+    let p = params();
+    let mut d = MotorDriver::new(&p, SerialConnector::new(&link, p.baud));
+    assert_eq!(d.tick(0.0), TickOutcome::AwaitingBanner);
+    // The panic hook keeps the stop handle alive after the driver is gone.
+    roomba::hw::serial::install_panic_stop(d.stop_handle());
+    drop(d);
+    // The port is opened exclusively: a leaked second handle would make this fail.
+    let mut d = MotorDriver::new(&p, SerialConnector::new(&link, p.baud));
+    assert_eq!(d.tick(0.0), TickOutcome::AwaitingBanner);
+    assert_eq!(d.failures(), 0);
+}

@@ -655,6 +655,8 @@ impl<C: Connector> Drop for MotorDriver<C> {
         if let Err(e) = self.stop() {
             tracing::warn!("stop on drop: {e}");
         }
+        // Release the panic hook's second handle so the port can be opened again.
+        self.stop_handle.replace(None);
     }
 }
 
@@ -899,7 +901,10 @@ mod tests {
         // An acking board keeps the link.
         let mut t = p.banner_timeout;
         for _ in 0..20 {
-            wire.lock().unwrap().to_read.extend_from_slice(&crate::drive::megapi::ACK);
+            wire.lock()
+                .unwrap()
+                .to_read
+                .extend_from_slice(&crate::drive::megapi::ACK);
             t = d.next_deadline();
             assert!(matches!(d.tick(t), TickOutcome::Sent(_)));
         }
