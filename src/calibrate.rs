@@ -13,7 +13,7 @@ use crate::control::{BasePlant, ControlParams, FollowStatus, Follower, MotorPara
 use crate::drive::{AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib};
 use crate::geometry::{wrap_angle, Pose2};
 use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
-use crate::msg::WheelPwm;
+use crate::msg::{TagDetections, WheelPwm};
 use crate::planning::Waypoint;
 use crate::time::Time;
 use std::fmt;
@@ -100,6 +100,22 @@ pub trait Rig {
     /// stop and wait until the robot is at rest again. Returns the time the PWM was
     /// actually applied (a driver sending at a fixed rate rounds to its period).
     fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<f64, CalibError>;
+}
+
+/// The robot's pose in the frame of one tag, from a frame's detections: the tag `id`
+/// if given (keep the same tag for a whole ladder), else the nearest one. For
+/// [`Rig::observe`]: the tag is fixed, so this pose moves exactly as the robot does.
+pub fn pose_from_tags(dets: &TagDetections, id: Option<u32>) -> Option<(u32, Pose2)> {
+    dets.tags
+        .iter()
+        .filter(|m| id.is_none_or(|want| m.id == want) && m.rel.is_finite())
+        .min_by(|a, b| {
+            a.rel
+                .translation()
+                .norm()
+                .total_cmp(&b.rel.translation().norm())
+        })
+        .map(|m| (m.id, m.rel.inverse()))
 }
 
 /// Time, waiting and the tag pose for a [`DriverRig`]: on the robot `wait_until`
@@ -887,4 +903,31 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CalibError> {
         .and_then(|d| d.sync_all())
         .map_err(err("sync directory"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msg::TagMeasurement;
+    use nalgebra::Matrix3;
+
+    #[test]
+    fn pose_from_tags_picks_the_asked_or_nearest_tag() {
+        let tag = |id, x: f64| TagMeasurement {
+            id,
+            rel: Pose2::new(x, 0.0, std::f64::consts::PI),
+            cov: Matrix3::identity(),
+        };
+        let dets = TagDetections {
+            frame_seq: 1,
+            tags: vec![tag(4, 1.0), tag(7, 0.5)],
+        };
+        let (id, p) = pose_from_tags(&dets, None).unwrap();
+        assert_eq!(id, 7);
+        // Tag 0.5 m ahead facing the robot: the robot is 0.5 m in front of the tag.
+        assert!((p.x - 0.5).abs() < 1e-12 && p.y.abs() < 1e-12);
+        assert_eq!(pose_from_tags(&dets, Some(4)).unwrap().0, 4);
+        assert!(pose_from_tags(&dets, Some(9)).is_none());
+        assert!(pose_from_tags(&TagDetections::default(), None).is_none());
+    }
 }
