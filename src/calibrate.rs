@@ -294,6 +294,15 @@ impl Axis {
         }
     }
 
+    /// Motion along this axis in `delta` (m, or rad for rotate).
+    pub fn displacement(self, delta: &Pose2) -> f64 {
+        match self {
+            Axis::Forward => delta.x,
+            Axis::Strafe => delta.y,
+            Axis::Rotate => wrap_angle(delta.yaw),
+        }
+    }
+
     /// Wheel speed (rad/s) that explains a measured motion `delta` (in the start body
     /// frame) over `duration` on this axis.
     pub fn wheel_speed(self, kin: &Mecanum, delta: &Pose2, duration: f64) -> f64 {
@@ -312,8 +321,14 @@ impl Axis {
 pub struct AxisPlan {
     /// PWM magnitudes, ascending.
     pub pwm: Vec<f64>,
-    /// Hold per step, s.
+    /// First hold per step, s.
     pub hold: f64,
+    /// A step that moved less than this (m, or rad for rotate) is driven again, held
+    /// longer in proportion, so slow steps near the deadband are not lost in the tag
+    /// pose noise (they decide the deadband estimate).
+    pub target: f64,
+    /// Longest hold, s (keeps the robot near its tag).
+    pub max_hold: f64,
 }
 
 /// The whole ladder plus the model facts the tuning needs.
@@ -342,6 +357,8 @@ impl Default for CalibPlan {
         let lin = AxisPlan {
             pwm: vec![50.0, 65.0, 80.0, 100.0, 125.0, 150.0, 180.0],
             hold: 0.6,
+            target: 0.12,
+            max_hold: 3.0,
         };
         Self {
             axes: [
@@ -350,6 +367,8 @@ impl Default for CalibPlan {
                 AxisPlan {
                     pwm: vec![50.0, 60.0, 70.0, 85.0, 100.0, 120.0],
                     hold: 0.25,
+                    target: 0.3,
+                    max_hold: 2.0,
                 },
             ],
             tau: 0.1,
@@ -363,6 +382,10 @@ impl Default for CalibPlan {
 /// Steps whose wheel speed is below this are taken as "did not move" (tag-pose noise
 /// of a few mm over a sub-second hold is ~0.2 rad/s of wheel speed).
 const MOVING_WHEEL_SPEED: f64 = 0.5;
+
+/// A re-driven slow step aims this much past the target, so noise on the first
+/// measurement does not leave it just short.
+const RETRY_MARGIN: f64 = 1.1;
 
 /// A line needs two points; three give a residual with one degree of freedom.
 pub const MIN_MOVING_STEPS: usize = 3;
@@ -394,10 +417,19 @@ pub fn measure_axis(
     axis: Axis,
     plan: &AxisPlan,
 ) -> Result<Vec<Sample>, CalibError> {
-    if !(plan.hold.is_finite() && plan.hold > 0.0) {
+    if !(plan.hold.is_finite() && plan.hold > 0.0 && plan.max_hold >= plan.hold) {
         return Err(CalibError::Invalid {
             key: "hold",
-            message: format!("must be a positive duration (s), got {}", plan.hold),
+            message: format!(
+                "must be a positive duration (s) no longer than max_hold, got hold {} max_hold {}",
+                plan.hold, plan.max_hold
+            ),
+        });
+    }
+    if !(plan.target.is_finite() && plan.target >= 0.0) {
+        return Err(CalibError::Invalid {
+            key: "target",
+            message: format!("must be a non-negative distance, got {}", plan.target),
         });
     }
     let mut samples = Vec::with_capacity(plan.pwm.len() * 2);
@@ -408,33 +440,66 @@ pub fn measure_axis(
                 message: format!("ladder PWM must be in (0, 255], got {mag}"),
             });
         }
-        for sign in [1.0, -1.0] {
-            let pwm = sign * mag;
-            let when = format!("before {} step {} (PWM {pwm})", axis.name(), k + 1);
-            let before = rig
-                .observe()?
-                .ok_or_else(|| CalibError::NoTag { when: when.clone() })?;
-            // Lossless: |pwm| ≤ 255.
-            let p = pwm.round() as i16;
-            let pat = axis.pattern();
-            let on = rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), plan.hold)?;
-            if !(on.is_finite() && on > 0.0) {
-                return Err(CalibError::Rig {
-                    when: format!("during {} step {} (PWM {pwm})", axis.name(), k + 1),
-                    message: format!("reported an on-time of {on} s"),
-                });
+        // Forth then back, so the robot ends each pair where it started.
+        let mut pair = [(0.0, 0.0); 2];
+        for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
+            *slot = measure_step(rig, kin, axis, sign * mag, plan.hold, k)?;
+        }
+        let short = pair
+            .iter()
+            .filter(|(speed, moved)| speed.abs() >= MOVING_WHEEL_SPEED && *moved > 0.0)
+            .map(|(_, moved)| *moved)
+            .fold(f64::INFINITY, f64::min);
+        if short < plan.target && plan.hold < plan.max_hold {
+            // Once, long enough to clear the target (rest-to-rest motion is proportional
+            // to the on-time); again forth then back, so the robot never wanders off.
+            let hold = (plan.hold * RETRY_MARGIN * plan.target / short).min(plan.max_hold);
+            for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
+                *slot = measure_step(rig, kin, axis, sign * mag, hold, k)?;
             }
-            let after = rig.observe()?.ok_or_else(|| CalibError::NoTag {
-                when: format!("after {} step {} (PWM {pwm})", axis.name(), k + 1),
-            })?;
-            let delta = before.between(&after);
+        }
+        for ((speed, _), sign) in pair.into_iter().zip([1.0, -1.0]) {
             samples.push(Sample {
-                pwm,
-                speed: axis.wheel_speed(kin, &delta, on),
+                pwm: sign * mag,
+                speed,
             });
         }
     }
     Ok(samples)
+}
+
+/// One ladder step: observe, drive `pwm` for `hold`, observe; the wheel speed that
+/// explains the motion and the distance (or angle) moved along the axis.
+fn measure_step(
+    rig: &mut dyn Rig,
+    kin: &Mecanum,
+    axis: Axis,
+    pwm: f64,
+    hold: f64,
+    k: usize,
+) -> Result<(f64, f64), CalibError> {
+    let step = |what: &str| format!("{what} {} step {} (PWM {pwm})", axis.name(), k + 1);
+    let before = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+        when: step("before"),
+    })?;
+    // Lossless: |pwm| ≤ 255 (checked by the caller).
+    let p = pwm.round() as i16;
+    let pat = axis.pattern();
+    let on = rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), hold)?;
+    if !(on.is_finite() && on > 0.0) {
+        return Err(CalibError::Rig {
+            when: step("during"),
+            message: format!("reported an on-time of {on} s"),
+        });
+    }
+    let after = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+        when: step("after"),
+    })?;
+    let delta = before.between(&after);
+    Ok((
+        axis.wheel_speed(kin, &delta, on),
+        axis.displacement(&delta).abs(),
+    ))
 }
 
 /// Least-squares fit of `|speed| = gain × (|pwm| - deadband)` over the steps that

@@ -110,7 +110,7 @@ fn within(got: f64, want: f64, frac: f64) -> bool {
 
 #[test]
 fn recovers_true_gain_and_deadband_within_5_percent() {
-    for seed in [1, 2, 3] {
+    for seed in 0..10 {
         let mut rig = PlantRig::new(seed);
         let report = run(&mut rig).unwrap();
         let t = truth();
@@ -141,6 +141,28 @@ fn recovers_true_gain_and_deadband_within_5_percent() {
         // The robot stayed near its tag throughout (ladders go forth and back).
         assert!(rig.plant.pose().translation().norm() < 0.3);
     }
+}
+
+#[test]
+fn per_axis_fit_sees_roller_slip() {
+    // Rollers that deliver 85 % of the sideways and 92 % of the yaw motion: the strafe
+    // and rotate gains come out lower by those factors, the deadbands unchanged.
+    let mut rig = PlantRig::new(11);
+    rig.plant = rig.plant.clone().with_slip(0.85, 0.92);
+    let report = run(&mut rig).unwrap();
+    let t = truth();
+    for (fit, eff) in report.fits.iter().zip([1.0, 0.85, 0.92]) {
+        let c = fit.calib;
+        assert!(
+            within(c.gain, t.gain * eff, 0.05) && within(c.deadband, t.deadband, 0.05),
+            "{}: gain {} (want {}) deadband {}",
+            fit.axis.name(),
+            c.gain,
+            t.gain * eff,
+            c.deadband
+        );
+    }
+    assert!(report.fits[1].calib.gain < report.fits[0].calib.gain);
 }
 
 #[test]
@@ -178,9 +200,9 @@ fn refuses_without_a_tag() {
     );
     // Lost mid-ladder: says where.
     let mut rig = PlantRig::new(0);
-    rig.tag_budget = Some(5);
+    rig.tag_budget = Some(9);
     let e = run(&mut rig).unwrap_err();
-    assert!(e.to_string().contains("forward step 2"), "{e}");
+    assert!(e.to_string().contains("after forward step 2"), "{e}");
 }
 
 #[test]

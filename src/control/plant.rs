@@ -46,17 +46,34 @@ pub struct BasePlant {
     wheels: [f64; 4],
     /// Current pose in `map`.
     pose: Pose2,
+    /// Fraction of the kinematic (strafe, yaw) motion the rollers deliver: mecanum
+    /// rollers slip sideways, which is why the calibration is per axis.
+    efficiency: (f64, f64),
 }
 
 impl BasePlant {
-    /// A plant at rest at `pose`.
+    /// A plant at rest at `pose`, without roller slip.
     pub fn new(kin: Mecanum, motors: [MotorParams; 4], pose: Pose2) -> Self {
         Self {
             kin,
             motors,
             wheels: [0.0; 4],
             pose,
+            efficiency: (1.0, 1.0),
         }
+    }
+
+    /// The same plant whose rollers deliver only `strafe` of the kinematic sideways
+    /// speed and `rotate` of the yaw rate (both in (0, 1]).
+    pub fn with_slip(mut self, strafe: f64, rotate: f64) -> Self {
+        self.efficiency = (strafe, rotate);
+        self
+    }
+
+    /// Body twist from the current wheel speeds, slip included.
+    fn body_twist(&self) -> Twist {
+        let t = self.kin.forward(&self.wheels);
+        Twist::new(t.vx, t.vy * self.efficiency.0, t.wz * self.efficiency.1)
     }
 
     /// Apply `pwm` (physical direction) for `dt` seconds.
@@ -64,7 +81,7 @@ impl BasePlant {
         if !(dt.is_finite() && dt > 0.0) {
             return;
         }
-        let before = self.kin.forward(&self.wheels);
+        let before = self.body_twist();
         for i in 0..4 {
             let m = &self.motors[i];
             let target = m.steady_speed(f64::from(pwm.0[i]));
@@ -75,7 +92,7 @@ impl BasePlant {
             };
             self.wheels[i] += (target - self.wheels[i]) * alpha;
         }
-        let after = self.kin.forward(&self.wheels);
+        let after = self.body_twist();
         // Trapezoidal twist over the step, integrated at the mid-step heading.
         let t = Twist::new(
             0.5 * (before.vx + after.vx),
@@ -98,7 +115,7 @@ impl BasePlant {
 
     /// Current body twist.
     pub fn twist(&self) -> Twist {
-        self.kin.forward(&self.wheels)
+        self.body_twist()
     }
 
     /// Current wheel speeds, rad/s.
