@@ -12,8 +12,10 @@ use crate::control::plant::ClosedLoop;
 use crate::control::{BasePlant, ControlParams, FollowStatus, Follower, MotorParams, PidGains};
 use crate::drive::{AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib};
 use crate::geometry::{wrap_angle, Pose2};
-use crate::msg::WheelPwm;
+use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
+use crate::msg::{TagDetections, WheelPwm};
 use crate::planning::Waypoint;
+use crate::time::Time;
 use std::fmt;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -94,9 +96,168 @@ pub trait Rig {
     /// `rel.inverse()` of a `TagMeasurement`), with the robot at rest; `None` if no tag
     /// is visible. No SLAM is involved.
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError>;
-    /// Apply `pwm` (physical direction, FL FR BL BR) for `duration` seconds, then stop
-    /// and wait until the robot is at rest again.
-    fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<(), CalibError>;
+    /// Apply `pwm` (physical direction, FL FR BL BR) for about `duration` seconds, then
+    /// stop and wait until the robot is at rest again. Returns the time the PWM was
+    /// actually applied (a driver sending at a fixed rate rounds to its period).
+    fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<f64, CalibError>;
+}
+
+/// The robot's pose in the frame of one tag, from a frame's detections: the tag `id`
+/// if given (keep the same tag for a whole ladder), else the nearest one. For
+/// [`Rig::observe`]: the tag is fixed, so this pose moves exactly as the robot does.
+pub fn pose_from_tags(dets: &TagDetections, id: Option<u32>) -> Option<(u32, Pose2)> {
+    dets.tags
+        .iter()
+        .filter(|m| id.is_none_or(|want| m.id == want) && m.rel.is_finite())
+        .min_by(|a, b| {
+            a.rel
+                .translation()
+                .norm()
+                .total_cmp(&b.rel.translation().norm())
+        })
+        .map(|m| (m.id, m.rel.inverse()))
+}
+
+/// Time, waiting and the tag pose for a [`DriverRig`]: on the robot `wait_until`
+/// sleeps and `observe` asks the camera; in the simulator `wait_until` steps the
+/// physics (and the virtual MegaPi) and `observe` renders and detects.
+pub trait RigEnv {
+    /// Current time on the pipeline's clock, s.
+    fn now(&self) -> Time;
+    /// Let time pass until `t`; returns at once if `t` is not in the future.
+    fn wait_until(&mut self, t: Time) -> Result<(), CalibError>;
+    /// The robot's pose from the tag in view, at rest (see [`Rig::observe`]).
+    fn observe(&mut self) -> Result<Option<Pose2>, CalibError>;
+    /// Called after every driver tick with what it did, so a simulated board can take
+    /// the frames just sent before time moves on (lock-step). Default: nothing.
+    fn on_tick(&mut self, outcome: TickOutcome) -> Result<(), CalibError> {
+        let _ = outcome;
+        Ok(())
+    }
+}
+
+/// A [`Rig`] that drives through the real MegaPi driver (watchdog, fixed-rate resend):
+/// the same code path on the robot and on the simulator's virtual board.
+pub struct DriverRig<'a, C: Connector, E: RigEnv> {
+    /// The motor driver (connected on first use).
+    pub driver: &'a mut MotorDriver<C>,
+    /// Clock, waiting and tag poses.
+    pub env: E,
+    /// Time to wait after stopping for the wheels to spin down, s.
+    pub settle: f64,
+    /// Longest wait for the driver to connect, s.
+    pub connect_timeout: f64,
+}
+
+/// Slack when comparing times that are sums of periods, s.
+const TIME_EPS: f64 = 1e-9;
+
+impl<C: Connector, E: RigEnv> DriverRig<'_, C, E> {
+    /// Tick the driver until it is running (banner or banner timeout passed).
+    fn connect(&mut self) -> Result<(), CalibError> {
+        let give_up = self.env.now() + self.connect_timeout;
+        while !self.driver.is_running() {
+            let now = self.env.now();
+            let outcome = self.driver.tick(now);
+            self.env.on_tick(outcome)?;
+            if let Some(f) = self.driver.fault() {
+                return Err(rig_error("while connecting to the MegaPi", f));
+            }
+            if self.driver.is_running() {
+                break;
+            }
+            if now > give_up {
+                return Err(CalibError::Rig {
+                    when: "while connecting to the MegaPi".into(),
+                    message: format!("not running after {} s", self.connect_timeout),
+                });
+            }
+            self.advance(now)?;
+        }
+        Ok(())
+    }
+
+    /// Wait for the driver's next deadline; an environment whose clock does not move
+    /// past a due deadline would make the rig spin, so that is an error.
+    fn advance(&mut self, now: Time) -> Result<(), CalibError> {
+        let due = self.driver.next_deadline();
+        self.env.wait_until(due)?;
+        if due > now && self.env.now() < due {
+            return Err(CalibError::Rig {
+                when: "waiting for the motor driver".into(),
+                message: format!(
+                    "the clock stayed at {} s, before the deadline {due} s",
+                    self.env.now()
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+fn rig_error(when: &str, e: impl fmt::Display) -> CalibError {
+    CalibError::Rig {
+        when: when.into(),
+        message: e.to_string(),
+    }
+}
+
+impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
+    fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
+        self.env.observe()
+    }
+
+    fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<f64, CalibError> {
+        if pwm == WheelPwm::STOP {
+            return Err(CalibError::Invalid {
+                key: "pwm",
+                message: "a ladder step must not be all zeros".into(),
+            });
+        }
+        self.connect()?;
+        // Start on a send boundary, so the on-time is a whole number of periods.
+        self.env.wait_until(self.driver.next_deadline())?;
+        let end = self.env.now() + duration;
+        let give_up = end + self.settle + self.connect_timeout;
+        let (mut on, mut off) = (None, None);
+        loop {
+            let now = self.env.now();
+            let want = if on.is_none() || now < end - TIME_EPS {
+                pwm
+            } else {
+                WheelPwm::STOP
+            };
+            self.driver.command(now, want);
+            let outcome = self.driver.tick(now);
+            self.env.on_tick(outcome)?;
+            match outcome {
+                TickOutcome::Sent(p) if p == pwm && on.is_none() => on = Some(now),
+                TickOutcome::Sent(p) if p == WheelPwm::STOP && on.is_some() && off.is_none() => {
+                    off = Some(now)
+                }
+                TickOutcome::Disconnected | TickOutcome::AwaitingBanner => {
+                    return Err(rig_error(
+                        "during a ladder step",
+                        self.driver
+                            .fault()
+                            .map_or("the MegaPi link was lost".to_string(), |f| f.to_string()),
+                    ));
+                }
+                _ => {}
+            }
+            match (on, off) {
+                (Some(a), Some(b)) if now >= b + self.settle - TIME_EPS => return Ok(b - a),
+                _ if now > give_up => {
+                    return Err(CalibError::Rig {
+                        when: "during a ladder step".into(),
+                        message: format!("the step did not finish by t = {give_up:.2} s"),
+                    })
+                }
+                _ => {}
+            }
+            self.advance(now)?;
+        }
+    }
 }
 
 /// A motion axis of the base.
@@ -133,6 +294,15 @@ impl Axis {
         }
     }
 
+    /// Motion along this axis in `delta` (m, or rad for rotate).
+    pub fn displacement(self, delta: &Pose2) -> f64 {
+        match self {
+            Axis::Forward => delta.x,
+            Axis::Strafe => delta.y,
+            Axis::Rotate => wrap_angle(delta.yaw),
+        }
+    }
+
     /// Wheel speed (rad/s) that explains a measured motion `delta` (in the start body
     /// frame) over `duration` on this axis.
     pub fn wheel_speed(self, kin: &Mecanum, delta: &Pose2, duration: f64) -> f64 {
@@ -151,8 +321,14 @@ impl Axis {
 pub struct AxisPlan {
     /// PWM magnitudes, ascending.
     pub pwm: Vec<f64>,
-    /// Hold per step, s.
+    /// First hold per step, s.
     pub hold: f64,
+    /// A step that moved less than this (m, or rad for rotate) is driven again, held
+    /// longer in proportion, so slow steps near the deadband are not lost in the tag
+    /// pose noise (they decide the deadband estimate).
+    pub target: f64,
+    /// Longest hold, s (keeps the robot near its tag).
+    pub max_hold: f64,
 }
 
 /// The whole ladder plus the model facts the tuning needs.
@@ -181,6 +357,8 @@ impl Default for CalibPlan {
         let lin = AxisPlan {
             pwm: vec![50.0, 65.0, 80.0, 100.0, 125.0, 150.0, 180.0],
             hold: 0.6,
+            target: 0.12,
+            max_hold: 3.0,
         };
         Self {
             axes: [
@@ -189,6 +367,8 @@ impl Default for CalibPlan {
                 AxisPlan {
                     pwm: vec![50.0, 60.0, 70.0, 85.0, 100.0, 120.0],
                     hold: 0.25,
+                    target: 0.3,
+                    max_hold: 2.0,
                 },
             ],
             tau: 0.1,
@@ -202,6 +382,10 @@ impl Default for CalibPlan {
 /// Steps whose wheel speed is below this are taken as "did not move" (tag-pose noise
 /// of a few mm over a sub-second hold is ~0.2 rad/s of wheel speed).
 const MOVING_WHEEL_SPEED: f64 = 0.5;
+
+/// A re-driven slow step aims this much past the target, so noise on the first
+/// measurement does not leave it just short.
+const RETRY_MARGIN: f64 = 1.1;
 
 /// A line needs two points; three give a residual with one degree of freedom.
 pub const MIN_MOVING_STEPS: usize = 3;
@@ -233,10 +417,19 @@ pub fn measure_axis(
     axis: Axis,
     plan: &AxisPlan,
 ) -> Result<Vec<Sample>, CalibError> {
-    if !(plan.hold.is_finite() && plan.hold > 0.0) {
+    if !(plan.hold.is_finite() && plan.hold > 0.0 && plan.max_hold >= plan.hold) {
         return Err(CalibError::Invalid {
             key: "hold",
-            message: format!("must be a positive duration (s), got {}", plan.hold),
+            message: format!(
+                "must be a positive duration (s) no longer than max_hold, got hold {} max_hold {}",
+                plan.hold, plan.max_hold
+            ),
+        });
+    }
+    if !(plan.target.is_finite() && plan.target >= 0.0) {
+        return Err(CalibError::Invalid {
+            key: "target",
+            message: format!("must be a non-negative distance, got {}", plan.target),
         });
     }
     let mut samples = Vec::with_capacity(plan.pwm.len() * 2);
@@ -247,27 +440,66 @@ pub fn measure_axis(
                 message: format!("ladder PWM must be in (0, 255], got {mag}"),
             });
         }
-        for sign in [1.0, -1.0] {
-            let pwm = sign * mag;
-            let when = format!("before {} step {} (PWM {pwm})", axis.name(), k + 1);
-            let before = rig
-                .observe()?
-                .ok_or_else(|| CalibError::NoTag { when: when.clone() })?;
-            // Lossless: |pwm| ≤ 255.
-            let p = pwm.round() as i16;
-            let pat = axis.pattern();
-            rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), plan.hold)?;
-            let after = rig.observe()?.ok_or_else(|| CalibError::NoTag {
-                when: format!("after {} step {} (PWM {pwm})", axis.name(), k + 1),
-            })?;
-            let delta = before.between(&after);
+        // Forth then back, so the robot ends each pair where it started.
+        let mut pair = [(0.0, 0.0); 2];
+        for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
+            *slot = measure_step(rig, kin, axis, sign * mag, plan.hold, k)?;
+        }
+        let short = pair
+            .iter()
+            .filter(|(speed, moved)| speed.abs() >= MOVING_WHEEL_SPEED && *moved > 0.0)
+            .map(|(_, moved)| *moved)
+            .fold(f64::INFINITY, f64::min);
+        if short < plan.target && plan.hold < plan.max_hold {
+            // Once, long enough to clear the target (rest-to-rest motion is proportional
+            // to the on-time); again forth then back, so the robot never wanders off.
+            let hold = (plan.hold * RETRY_MARGIN * plan.target / short).min(plan.max_hold);
+            for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
+                *slot = measure_step(rig, kin, axis, sign * mag, hold, k)?;
+            }
+        }
+        for ((speed, _), sign) in pair.into_iter().zip([1.0, -1.0]) {
             samples.push(Sample {
-                pwm,
-                speed: axis.wheel_speed(kin, &delta, plan.hold),
+                pwm: sign * mag,
+                speed,
             });
         }
     }
     Ok(samples)
+}
+
+/// One ladder step: observe, drive `pwm` for `hold`, observe; the wheel speed that
+/// explains the motion and the distance (or angle) moved along the axis.
+fn measure_step(
+    rig: &mut dyn Rig,
+    kin: &Mecanum,
+    axis: Axis,
+    pwm: f64,
+    hold: f64,
+    k: usize,
+) -> Result<(f64, f64), CalibError> {
+    let step = |what: &str| format!("{what} {} step {} (PWM {pwm})", axis.name(), k + 1);
+    let before = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+        when: step("before"),
+    })?;
+    // Lossless: |pwm| ≤ 255 (checked by the caller).
+    let p = pwm.round() as i16;
+    let pat = axis.pattern();
+    let on = rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), hold)?;
+    if !(on.is_finite() && on > 0.0) {
+        return Err(CalibError::Rig {
+            when: step("during"),
+            message: format!("reported an on-time of {on} s"),
+        });
+    }
+    let after = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+        when: step("after"),
+    })?;
+    let delta = before.between(&after);
+    Ok((
+        axis.wheel_speed(kin, &delta, on),
+        axis.displacement(&delta).abs(),
+    ))
 }
 
 /// Least-squares fit of `|speed| = gain × (|pwm| - deadband)` over the steps that
@@ -736,4 +968,31 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CalibError> {
         .and_then(|d| d.sync_all())
         .map_err(err("sync directory"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msg::TagMeasurement;
+    use nalgebra::Matrix3;
+
+    #[test]
+    fn pose_from_tags_picks_the_asked_or_nearest_tag() {
+        let tag = |id, x: f64| TagMeasurement {
+            id,
+            rel: Pose2::new(x, 0.0, std::f64::consts::PI),
+            cov: Matrix3::identity(),
+        };
+        let dets = TagDetections {
+            frame_seq: 1,
+            tags: vec![tag(4, 1.0), tag(7, 0.5)],
+        };
+        let (id, p) = pose_from_tags(&dets, None).unwrap();
+        assert_eq!(id, 7);
+        // Tag 0.5 m ahead facing the robot: the robot is 0.5 m in front of the tag.
+        assert!((p.x - 0.5).abs() < 1e-12 && p.y.abs() < 1e-12);
+        assert_eq!(pose_from_tags(&dets, Some(4)).unwrap().0, 4);
+        assert!(pose_from_tags(&dets, Some(9)).is_none());
+        assert!(pose_from_tags(&TagDetections::default(), None).is_none());
+    }
 }
