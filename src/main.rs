@@ -23,6 +23,9 @@ enum Command {
     Coverage(roomba::app::coverage::Args),
     /// Follow a plan in the simulator (rendered camera, virtual MegaPi on a pty).
     Sim(roomba::app::sim::Args),
+    /// Identify the motors and tune the PID gains (`--sim` in the simulator), or
+    /// `calibrate camera` for the intrinsics; writes calib/*.toml atomically.
+    Calibrate(roomba::app::calibrate::Args),
     /// Validate a config file and print the world it describes.
     CheckConfig(roomba::app::check_config::Args),
     /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
@@ -39,6 +42,7 @@ fn main() -> ExitCode {
         Command::Plan(a) => roomba::app::plan::run(&a),
         Command::Coverage(a) => roomba::app::coverage::run(&a),
         Command::Sim(a) => roomba::app::sim::run(&a),
+        Command::Calibrate(a) => roomba::app::calibrate::run(&a),
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
         Command::Detect(a) => roomba::app::detect::run(&a),
     };

@@ -1,5 +1,6 @@
 //! One function per subcommand: parse the validated inputs, run, print. `main.rs` only dispatches here.
 
+pub mod calibrate;
 pub mod calibrate_camera;
 pub mod check_config;
 pub mod coverage;

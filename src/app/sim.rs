@@ -94,8 +94,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             DelayArg::None => DelayMode::None,
         };
     }
-    let out = args.out.clone().unwrap_or_else(|| timestamp_dir(Path::new("runs")));
-    std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create the run folder", out.display()))?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| timestamp_dir(Path::new("runs")));
+    std::fs::create_dir_all(&out)
+        .with_context(|| format!("{}: cannot create the run folder", out.display()))?;
     let setup = SimSetup {
         config: &cfg,
         camera,
@@ -136,14 +140,40 @@ pub fn write_outputs(trace: &RunTrace, s: &RunSummary, out: &Path) -> anyhow::Re
 /// The printed table.
 pub fn print_summary(s: &RunSummary, out: &Path) {
     println!("outcome            {}", s.outcome);
-    println!("duration           {:.1} s, {:.1} m driven", s.duration_s, s.path_length_m);
-    println!("waypoints          {}/{}", s.waypoints_reached, s.waypoints_total);
-    println!("coverage           {:.2} % of free floor, {:.2} % of reachable (overlap {:.1} %)", 100.0 * s.coverage_free, 100.0 * s.coverage_reachable, 100.0 * s.overlap);
+    println!(
+        "duration           {:.1} s, {:.1} m driven",
+        s.duration_s, s.path_length_m
+    );
+    println!(
+        "waypoints          {}/{}",
+        s.waypoints_reached, s.waypoints_total
+    );
+    println!(
+        "coverage           {:.2} % of free floor, {:.2} % of reachable (overlap {:.1} %)",
+        100.0 * s.coverage_free,
+        100.0 * s.coverage_reachable,
+        100.0 * s.overlap
+    );
     println!("collisions         {}", s.collisions);
-    println!("pose error         {:.4} m RMSE, {:.2} deg yaw RMSE, NEES {:.2}", s.pose_rmse_m, s.yaw_rmse_deg, s.nees_mean);
-    println!("landmarks          {:.4} m RMSE ({} initialised)", s.landmark_rmse_m, s.landmarks_initialized);
-    println!("measurements       {} applied, {} gated, {} rejected", s.measurements_applied, s.measurements_gated, s.measurements_rejected);
-    println!("latency            p50 {:.0} ms, p99 {:.0} ms (capture to EKF)", s.latency_p50_ms, s.latency_p99_ms);
-    println!("driver             {} cycles, {} stale", s.driver_cycles, s.driver_stale_cycles);
+    println!(
+        "pose error         {:.4} m RMSE, {:.2} deg yaw RMSE, NEES {:.2}",
+        s.pose_rmse_m, s.yaw_rmse_deg, s.nees_mean
+    );
+    println!(
+        "landmarks          {:.4} m RMSE ({} initialised)",
+        s.landmark_rmse_m, s.landmarks_initialized
+    );
+    println!(
+        "measurements       {} applied, {} gated, {} rejected",
+        s.measurements_applied, s.measurements_gated, s.measurements_rejected
+    );
+    println!(
+        "latency            p50 {:.0} ms, p99 {:.0} ms (capture to EKF)",
+        s.latency_p50_ms, s.latency_p99_ms
+    );
+    println!(
+        "driver             {} cycles, {} stale",
+        s.driver_cycles, s.driver_stale_cycles
+    );
     println!("run folder         {}", out.display());
 }

@@ -98,7 +98,10 @@ impl Section for RawPipeline {
             if (1..=1024).contains(&v) {
                 Ok(v)
             } else {
-                Err(FieldError::new(key, format!("must be a queue capacity in 1..=1024, got {v}")))
+                Err(FieldError::new(
+                    key,
+                    format!("must be a queue capacity in 1..=1024, got {v}"),
+                ))
             }
         };
         Ok(PipelineParams {
@@ -110,7 +113,11 @@ impl Section for RawPipeline {
             command_queue: cap("command_queue", self.command_queue)?,
             state_window: check::in_range("state_window", self.state_window, 0.1, 60.0, "s")?,
             settle: check::non_negative("settle", self.settle, "s")?,
-            first_fix_timeout: check::non_negative("first_fix_timeout", self.first_fix_timeout, "s")?,
+            first_fix_timeout: check::non_negative(
+                "first_fix_timeout",
+                self.first_fix_timeout,
+                "s",
+            )?,
         })
     }
 }

@@ -46,12 +46,14 @@ pub struct SimSetup<'a> {
 
 /// A serial connector that counts the bytes its links send, so the lock-step runner
 /// can wait until the virtual board has read them (the pty is a real kernel device).
-struct CountingConnector {
-    inner: SerialConnector,
-    sent: Arc<AtomicU64>,
+pub(crate) struct CountingConnector {
+    /// The real connector.
+    pub(crate) inner: SerialConnector,
+    /// Bytes sent by every link it made.
+    pub(crate) sent: Arc<AtomicU64>,
 }
 
-struct CountingLink<L: Link> {
+pub(crate) struct CountingLink<L: Link> {
     inner: L,
     sent: Arc<AtomicU64>,
 }
@@ -150,7 +152,10 @@ pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
             (Twist::default(), FollowStatus::Done)
         } else if !fixed {
             if p.first_fix_timeout > 0.0 && t > p.first_fix_timeout {
-                break RunOutcome::Aborted(format!("no localization fix within {} s: no tag seen", p.first_fix_timeout));
+                break RunOutcome::Aborted(format!(
+                    "no localization fix within {} s: no tag seen",
+                    p.first_fix_timeout
+                ));
             }
             (Twist::default(), FollowStatus::Settling)
         } else {
@@ -158,11 +163,15 @@ pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
             if let Some(k) = out.reached {
                 trace.reached = trace.reached.max(k + 1);
             }
-            trace.progress.push((t, out.progress.index, out.progress.distance_remaining));
+            trace
+                .progress
+                .push((t, out.progress.index, out.progress.distance_remaining));
             // Lost: turn in place (always safe: the footprint stays inside the
             // robot's circle) until the camera finds a tag and the follower resumes.
             let twist = match out.status {
-                FollowStatus::Stopped(StopReason::Uncertain { .. }) => Twist::new(0.0, 0.0, RECOVERY_YAW_RATE),
+                FollowStatus::Stopped(StopReason::Uncertain { .. }) => {
+                    Twist::new(0.0, 0.0, RECOVERY_YAW_RATE)
+                }
                 _ => out.twist,
             };
             (twist, out.status)
@@ -194,7 +203,10 @@ pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
                     t
                 });
                 if t - since > p.stopped_abort {
-                    break RunOutcome::Aborted(format!("follower stopped for {:.0} s: {reason}", t - since));
+                    break RunOutcome::Aborted(format!(
+                        "follower stopped for {:.0} s: {reason}",
+                        t - since
+                    ));
                 }
             }
             _ => {
@@ -235,13 +247,15 @@ fn apply_detections(
     arrival: Time,
 ) -> Result<(), PipelineError> {
     let outcomes = est.add_detections(&det)?;
-    trace.detections.push((det.stamp, arrival, det.value, outcomes));
+    trace
+        .detections
+        .push((det.stamp, arrival, det.value, outcomes));
     Ok(())
 }
 
 /// Wait until the virtual board has read every byte the driver wrote (the pty is a
 /// kernel device; this makes lock-step runs independent of scheduling).
-fn sync_board(sim: &mut Simulator, sent: u64) -> Result<(), PipelineError> {
+pub(crate) fn sync_board(sim: &mut Simulator, sent: u64) -> Result<(), PipelineError> {
     let t0 = Instant::now();
     loop {
         sim.poll_megapi();

@@ -1,6 +1,8 @@
 //! Threads, bounded channels, the state buffer and shutdown; the only module that owns
 //! threads. The lock-step runner drives the same stages in simulated time.
 
+pub mod calib_robot;
+pub mod calib_sim;
 mod config;
 pub mod lockstep;
 pub mod trace;

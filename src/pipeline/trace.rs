@@ -162,12 +162,18 @@ impl RunTrace {
     }
 
     /// Copy the end state out of the simulator and the estimator.
-    pub fn finish(&mut self, sim: &Simulator, est: &Estimator, outcome: RunOutcome, driver: DriverStats) {
+    pub fn finish(
+        &mut self,
+        sim: &Simulator,
+        est: &Estimator,
+        outcome: RunOutcome,
+        driver: DriverStats,
+    ) {
         self.truth = sim.truth().to_vec();
         self.collisions = sim.collisions().to_vec();
         self.true_tags = sim.true_tags().to_vec();
         self.landmarks = est.landmarks();
-        self.counters = est.counters().clone();
+        self.counters = *est.counters();
         self.driver = driver;
         self.outcome = outcome;
     }
@@ -178,13 +184,9 @@ impl RunTrace {
             return None;
         }
         let k = self.truth.partition_point(|s| s.time < t);
-        let k = if k == self.truth.len() {
-            k - 1
-        } else if k > 0 && (t - self.truth[k - 1].time) < (self.truth[k].time - t) {
-            k - 1
-        } else {
-            k
-        };
+        let nearer_before = k == self.truth.len()
+            || (k > 0 && (t - self.truth[k - 1].time) < (self.truth[k].time - t));
+        let k = if nearer_before { k - 1 } else { k };
         Some(self.truth[k].pose)
     }
 
@@ -196,7 +198,13 @@ impl RunTrace {
             self.truth.iter().map(|s| s.pose).collect()
         };
         let start = Some(self.start.translation());
-        let mut map = CoverageMap::new(&self.world, &self.robot, self.safe_dist, self.coverage_cell, start);
+        let mut map = CoverageMap::new(
+            &self.world,
+            &self.robot,
+            self.safe_dist,
+            self.coverage_cell,
+            start,
+        );
         map.add_trajectory(&poses);
         let s = map.summary();
         (map, s)
@@ -207,8 +215,14 @@ impl RunTrace {
         let (_, cov) = self.coverage();
         let (mut se, mut se_yaw, mut n, mut nees, mut n_nees) = (0.0, 0.0, 0usize, 0.0, 0usize);
         for (t, e) in &self.estimates {
-            let Some(truth) = self.truth_at(*t) else { break };
-            let err = nalgebra::Vector3::new(e.pose.x - truth.x, e.pose.y - truth.y, wrap_angle(e.pose.yaw - truth.yaw));
+            let Some(truth) = self.truth_at(*t) else {
+                break;
+            };
+            let err = nalgebra::Vector3::new(
+                e.pose.x - truth.x,
+                e.pose.y - truth.y,
+                wrap_angle(e.pose.yaw - truth.yaw),
+            );
             se += err.x * err.x + err.y * err.y;
             se_yaw += err.z * err.z;
             n += 1;
@@ -220,7 +234,13 @@ impl RunTrace {
                 }
             }
         }
-        let rms = |s: f64, n: usize| if n == 0 { f64::NAN } else { (s / n as f64).sqrt() };
+        let rms = |s: f64, n: usize| {
+            if n == 0 {
+                f64::NAN
+            } else {
+                (s / n as f64).sqrt()
+            }
+        };
         let (mut lse, mut ln) = (0.0, 0usize);
         for l in &self.landmarks {
             if let Some(t) = self.true_tags.iter().find(|t| t.id == l.id) {
@@ -228,7 +248,11 @@ impl RunTrace {
                 ln += 1;
             }
         }
-        let mut lat: Vec<f64> = self.detections.iter().map(|(c, a, _, _)| (a - c) * 1e3).collect();
+        let mut lat: Vec<f64> = self
+            .detections
+            .iter()
+            .map(|(c, a, _, _)| (a - c) * 1e3)
+            .collect();
         lat.sort_by(f64::total_cmp);
         let pct = |q: f64| {
             if lat.is_empty() {
@@ -238,9 +262,15 @@ impl RunTrace {
             }
         };
         let path: f64 = if self.truth.is_empty() {
-            self.estimates.windows(2).map(|w| w[0].1.pose.distance(&w[1].1.pose)).sum()
+            self.estimates
+                .windows(2)
+                .map(|w| w[0].1.pose.distance(&w[1].1.pose))
+                .sum()
         } else {
-            self.truth.windows(2).map(|w| w[0].pose.distance(&w[1].pose)).sum()
+            self.truth
+                .windows(2)
+                .map(|w| w[0].pose.distance(&w[1].pose))
+                .sum()
         };
         let duration = self
             .truth
@@ -260,7 +290,11 @@ impl RunTrace {
             pose_rmse_m: rms(se, n),
             yaw_rmse_deg: rms(se_yaw, n).to_degrees(),
             landmark_rmse_m: rms(lse, ln),
-            nees_mean: if n_nees == 0 { f64::NAN } else { nees / n_nees as f64 },
+            nees_mean: if n_nees == 0 {
+                f64::NAN
+            } else {
+                nees / n_nees as f64
+            },
             latency_p50_ms: pct(0.5),
             latency_p99_ms: pct(0.99),
             waypoints_reached: self.reached,
@@ -269,7 +303,11 @@ impl RunTrace {
             measurements_applied: c.applied,
             landmarks_initialized: c.initialized,
             measurements_gated: c.gated,
-            measurements_rejected: c.rejected_nan + c.rejected_invalid + c.unknown_tag + c.too_old + c.too_new,
+            measurements_rejected: c.rejected_nan
+                + c.rejected_invalid
+                + c.unknown_tag
+                + c.too_old
+                + c.too_new,
             driver_cycles: self.driver.cycles,
             driver_stale_cycles: self.driver.stale_cycles,
         }

@@ -1,0 +1,108 @@
+//! `roomba calibrate`: identify the motors (gain and deadband per motion axis) and tune
+//! the follower's PID gains, on the robot or in the simulator, and write
+//! `calib/motors.toml` atomically; `roomba calibrate camera` for the intrinsics.
+
+use crate::app::calibrate_camera::{run_camera, CameraArgs};
+use crate::calibrate::{save, CalibPlan};
+use crate::config::Config;
+use crate::geometry::Pose2;
+use crate::pipeline::calib_robot::calibrate_on_robot;
+use crate::pipeline::calib_sim::calibrate_in_sim;
+use crate::sim::CameraMode;
+use crate::vision::CameraModel;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Longest hold of one ladder step, s.
+const MAX_HOLD: f64 = 1.2;
+
+/// What to calibrate besides the motors.
+#[derive(clap::Subcommand, Debug)]
+pub enum Target {
+    /// Camera intrinsics from chessboard images.
+    Camera(CameraArgs),
+}
+
+/// Arguments of `roomba calibrate`.
+#[derive(clap::Args, Debug)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct Args {
+    /// Calibrate something else than the motors.
+    #[command(subcommand)]
+    pub target: Option<Target>,
+    /// The config file.
+    #[arg(long, short, default_value = "config.toml")]
+    pub config: PathBuf,
+    /// Camera calibration (intrinsics and mount).
+    #[arg(long, default_value = "calib/camera.toml")]
+    pub camera: PathBuf,
+    /// Calibrate the simulated robot (virtual MegaPi, rendered camera) instead.
+    #[arg(long)]
+    pub sim: bool,
+    /// In the simulator, synthesize detections instead of rendering frames.
+    #[arg(long, requires = "sim")]
+    pub fast: bool,
+    /// In the simulator, where the robot stands (x,y,yaw; it must face a tag);
+    /// default `[sim] start_pose`.
+    #[arg(
+        long,
+        requires = "sim",
+        value_delimiter = ',',
+        allow_negative_numbers = true
+    )]
+    pub pose: Option<Vec<f64>>,
+    /// Where to write the calibration (default `[drive] calib_file`).
+    #[arg(long, short)]
+    pub output: Option<PathBuf>,
+    /// Print the result without writing it.
+    #[arg(long)]
+    pub dry_run: bool,
+}
+
+/// Run `roomba calibrate`.
+pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
+    if let Some(Target::Camera(c)) = &args.target {
+        return run_camera(c);
+    }
+    let mut cfg = Config::load(&args.config)?;
+    let camera = CameraModel::load(&args.camera)?;
+    let mut plan = CalibPlan {
+        delay: cfg.sim.delay,
+        ..CalibPlan::default()
+    };
+    // Short holds keep the tag in view when the wheels are mismatched (a slow
+    // left side turns the robot while it creeps forward).
+    for axis in plan.axes.iter_mut() {
+        axis.max_hold = axis.max_hold.min(MAX_HOLD);
+    }
+    let report = if args.sim {
+        if args.fast {
+            cfg.sim.camera = CameraMode::Fast;
+        }
+        let start = match &args.pose {
+            Some(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => {
+                Pose2::new(v[0], v[1], v[2])
+            }
+            Some(v) => anyhow::bail!("--pose: expected three finite numbers x,y,yaw, got {v:?}"),
+            None => {
+                let [x, y, yaw] = cfg.sim.start_pose;
+                Pose2::new(x, y, yaw)
+            }
+        };
+        calibrate_in_sim(&cfg, &camera, start, &plan)?
+    } else {
+        calibrate_on_robot(&cfg, &camera, &plan)?
+    };
+    print!("{report}");
+    let out = args
+        .output
+        .clone()
+        .unwrap_or_else(|| cfg.drive.calib_file.clone());
+    let text = save(&report, &out, args.dry_run)?;
+    if args.dry_run {
+        println!("--- {} (dry run, not written) ---\n{text}", out.display());
+    } else {
+        println!("wrote {}", out.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,152 @@
+//! `roomba calibrate` against the simulator: the calibration procedure drives the real
+//! serial driver into the virtual MegaPi, time advances by stepping the physics, and
+//! the robot's pose comes from the camera (rendered frame and the real detector, or
+//! synthesized detections in fast mode) looking at a fixed tag. No SLAM, no truth.
+
+use super::lockstep::CountingConnector;
+use super::PipelineError;
+use crate::calibrate::{
+    calibrate, pose_from_tags, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
+};
+use crate::config::Config;
+use crate::geometry::Pose2;
+use crate::hw::serial::{MotorDriver, SerialConnector, TickOutcome};
+use crate::msg::TagDetections;
+use crate::sim::{CameraMode, Simulator};
+use crate::time::Time;
+use crate::vision::{CameraModel, VisionStage};
+use opencv::core::Mat;
+use opencv::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// Time to let the wheels spin down after each ladder step, s (several time constants).
+const SETTLE: f64 = 0.6;
+/// Longest wait for the driver to connect to the virtual board, s.
+const CONNECT_TIMEOUT: f64 = 3.0;
+
+/// The simulator as a calibration rig environment.
+struct SimRigEnv<'a> {
+    sim: &'a mut Simulator,
+    vision: Option<VisionStage>,
+    sent: Arc<AtomicU64>,
+    /// The tag the whole calibration measures against (the first one seen).
+    tag: Option<u32>,
+    seq: u64,
+}
+
+fn rig_err(when: &str, e: impl std::fmt::Display) -> CalibError {
+    CalibError::Rig {
+        when: when.to_string(),
+        message: e.to_string(),
+    }
+}
+
+impl RigEnv for SimRigEnv<'_> {
+    fn now(&self) -> Time {
+        self.sim.now()
+    }
+
+    fn wait_until(&mut self, t: Time) -> Result<(), CalibError> {
+        // The first physics step at or after `t` (steps are discrete).
+        let dt = self.sim.dt();
+        let mut k = (t / dt).ceil();
+        while k * dt < t {
+            k += 1.0;
+        }
+        while self.sim.now() < t {
+            self.sim
+                .advance_to(k * dt)
+                .map_err(|e| rig_err("stepping the simulator", e))?;
+            k += 1.0;
+        }
+        Ok(())
+    }
+
+    fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
+        let pose = self.sim.true_pose();
+        let tags = match self.vision.as_mut() {
+            Some(vision) => {
+                let cam = self.sim.camera().and_then(|c| c.renderer());
+                let Some(r) = cam else {
+                    return Err(rig_err("observing", "no rendered camera attached"));
+                };
+                let (w, h) = (r.camera().width as i32, r.camera().height as i32);
+                let bytes = r.render(&pose).map_err(|e| rig_err("rendering", e))?;
+                let mat: Mat = Mat::new_rows_cols_with_data(h, w, &bytes)
+                    .and_then(|m| m.try_clone())
+                    .map_err(|e| rig_err("rendering", e))?;
+                self.seq += 1;
+                let t = self.sim.now();
+                vision
+                    .process(t, self.seq, &mat)
+                    .map_err(|e| rig_err("detecting", e))?
+                    .value
+                    .tags
+            }
+            None => {
+                let Some(cam) = self.sim.camera() else {
+                    return Err(rig_err("observing", "no camera attached"));
+                };
+                cam.synthesizer()
+                    .detect(&pose)
+                    .map_err(|e| rig_err("synthesizing", e))?
+            }
+        };
+        let dets = TagDetections {
+            frame_seq: self.seq,
+            tags,
+        };
+        Ok(pose_from_tags(&dets, self.tag).map(|(id, p)| {
+            self.tag.get_or_insert(id);
+            p
+        }))
+    }
+
+    fn on_tick(&mut self, _outcome: TickOutcome) -> Result<(), CalibError> {
+        super::lockstep::sync_board(self.sim, self.sent.load(Ordering::SeqCst))
+            .map_err(|e| rig_err("syncing the virtual MegaPi", e))
+    }
+}
+
+/// Calibrate the simulated robot from `start` (which must face a tag) with the
+/// camera `camera`; returns the report (nothing is written here).
+pub fn calibrate_in_sim(
+    cfg: &Config,
+    camera: &CameraModel,
+    start: Pose2,
+    plan: &CalibPlan,
+) -> Result<CalibReport, PipelineError> {
+    let mut sim = Simulator::new(cfg)?;
+    sim.set_true_pose(start)?;
+    let port = sim.attach_megapi(None)?;
+    sim.attach_camera(camera)?;
+    let vision = match cfg.sim.camera {
+        CameraMode::Render => Some(VisionStage::from_config(cfg, camera)?),
+        CameraMode::Fast => None,
+    };
+    let sent = Arc::new(AtomicU64::new(0));
+    let connector = CountingConnector {
+        inner: SerialConnector::new(&port, cfg.drive.baud),
+        sent: sent.clone(),
+    };
+    let mut driver = MotorDriver::new(&cfg.drive, connector);
+    let env = SimRigEnv {
+        sim: &mut sim,
+        vision,
+        sent,
+        tag: None,
+        seq: 0,
+    };
+    let mut rig = DriverRig {
+        driver: &mut driver,
+        env,
+        settle: SETTLE,
+        connect_timeout: CONNECT_TIMEOUT,
+    };
+    let report = calibrate(&mut rig, &cfg.drive, &cfg.control, plan)
+        .map_err(|e| PipelineError::Stage(e.to_string()))?;
+    // Every exit path leaves the wheels stopped.
+    let _ = driver.stop();
+    Ok(report)
+}
