@@ -542,12 +542,13 @@ impl Ekf {
             let (b1, b2) = rest.split_at_mut(n);
             let (p0, rest) = self.pht.split_at(n);
             let (p1, p2) = rest.split_at(n);
-            for i in 0..n {
-                let v0 = p0[i] * i00;
-                let v1 = (p1[i] - l10 * v0) * i11;
-                b0[i] = v0;
-                b1[i] = v1;
-                b2[i] = (p2[i] - l20 * v0 - l21 * v1) * i22;
+            let rows = b0.iter_mut().zip(b1.iter_mut()).zip(b2.iter_mut());
+            for (((o0, o1), o2), ((x0, x1), x2)) in rows.zip(p0.iter().zip(p1).zip(p2)) {
+                let v0 = x0 * i00;
+                let v1 = (x1 - l10 * v0) * i11;
+                *o0 = v0;
+                *o1 = v1;
+                *o2 = (x2 - l20 * v0 - l21 * v1) * i22;
             }
         }
         let (b0, rest) = self.b.split_at(n);
@@ -564,18 +565,25 @@ impl Ekf {
         // P ← P − B Bᵀ, every entry computed by the same expression, so P stays
         // exactly symmetric. O(n²).
         let data = self.state.p.as_mut_slice();
-        for j in 0..n {
+        for (j, col) in data.chunks_exact_mut(n).enumerate() {
             let (c0, c1, c2) = (b0[j], b1[j], b2[j]);
-            let col = &mut data[j * n..(j + 1) * n];
-            for (i, v) in col.iter_mut().enumerate() {
-                *v -= b0[i] * c0 + b1[i] * c1 + b2[i] * c2;
+            // Zipped slices: no bounds checks, so the loop vectorises.
+            for (((v, x0), x1), x2) in col.iter_mut().zip(b0).zip(b1).zip(b2) {
+                *v -= x0 * c0 + x1 * c1 + x2 * c2;
             }
         }
-        for (i, x) in self.state.x.iter_mut().enumerate() {
-            *x += b0[i] * u0 + b1[i] * u1 + b2[i] * u2;
-            if i % POSE_DIM == 2 {
-                *x = wrap_angle(*x);
+        let rows = b0.chunks_exact(POSE_DIM).zip(b1.chunks_exact(POSE_DIM));
+        for ((x, (r0, r1)), r2) in self
+            .state
+            .x
+            .chunks_exact_mut(POSE_DIM)
+            .zip(rows)
+            .zip(b2.chunks_exact(POSE_DIM))
+        {
+            for a in 0..POSE_DIM {
+                x[a] += r0[a] * u0 + r1[a] * u1 + r2[a] * u2;
             }
+            x[2] = wrap_fast(x[2]);
         }
         UpdateOutcome::Applied { nis: d2 }
     }
@@ -618,6 +626,16 @@ impl Ekf {
             .extend_from_slice(&[placed.tag.x, placed.tag.y, placed.tag.yaw]);
         self.state.ids.push(id);
         UpdateOutcome::Initialized
+    }
+}
+
+/// `wrap_angle` for values that are usually already in range: the check is much
+/// cheaper than the floating-point remainder, and an in-range angle stays bit-exact.
+fn wrap_fast(a: f64) -> f64 {
+    if a > -std::f64::consts::PI && a <= std::f64::consts::PI {
+        a
+    } else {
+        wrap_angle(a)
     }
 }
 
