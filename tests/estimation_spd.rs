@@ -167,7 +167,7 @@ proptest! {
                     }
                 }
             }
-            assert_spd(ekf.covariance())?;
+            assert_spd(&ekf.covariance())?;
             prop_assert!(ekf.mean().iter().all(|v| v.is_finite()));
         }
     }

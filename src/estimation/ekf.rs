@@ -2,8 +2,11 @@
 //! touches only H's two non-zero blocks, landmark initialisation with the full
 //! cross-covariances, gating and rejection of bad measurements.
 //!
-//! Layout: `x = [robot x, y, yaw, tag₀ x, y, yaw, tag₁ …]`, `P` dense symmetric and
-//! column-major (nalgebra), so a 3-column block of P is one contiguous slice.
+//! Layout: `x = [robot x, y, yaw, tag₀ x, y, yaw, tag₁ …]`; `P` is stored dense and
+//! column-major (nalgebra) but only its lower triangle (row >= column) is
+//! authoritative: the symmetric update then costs half the products, the robot's
+//! cross-covariances `P[j, 0..3]` are three contiguous column slices, and
+//! [`Ekf::covariance`] hands out the full symmetric matrix.
 
 use super::config::{EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise};
 use super::measurement::{self, Invalid};
@@ -105,7 +108,7 @@ pub struct Landmark {
 pub(crate) struct State {
     /// Mean, 3 + 3·N entries.
     pub(crate) x: Vec<f64>,
-    /// Covariance, (3 + 3·N)², exactly symmetric.
+    /// Covariance, (3 + 3·N)²; only the lower triangle is maintained.
     pub(crate) p: DMatrix<f64>,
     /// Tag id of each landmark slot, in order of initialisation.
     pub(crate) ids: Vec<u32>,
@@ -133,14 +136,9 @@ impl State {
             return;
         }
         self.x[..POSE_DIM].copy_from_slice(&snap.x);
-        let data = self.p.as_mut_slice();
-        data[..POSE_DIM * n].copy_from_slice(&snap.cols);
-        // The snapshot holds P[:, 0..3]; mirror it into P[0..3, :].
-        for j in POSE_DIM..n {
-            for a in 0..POSE_DIM {
-                data[j * n + a] = data[a * n + j];
-            }
-        }
+        // The lower triangle of the first three columns is all of the robot's rows
+        // and columns.
+        self.p.as_mut_slice()[..POSE_DIM * n].copy_from_slice(&snap.cols);
     }
 
     /// The robot pose estimate.
@@ -151,9 +149,31 @@ impl State {
                 y: self.x[1],
                 yaw: self.x[2],
             },
-            cov: self.p.fixed_view::<3, 3>(0, 0).into_owned(),
+            cov: block(self.p.as_slice(), self.x.len(), 0),
         }
     }
+}
+
+/// The symmetric 3x3 diagonal block of P at offset `o`, from its lower triangle.
+fn block(data: &[f64], n: usize, o: usize) -> Matrix3<f64> {
+    let mut m = Matrix3::zeros();
+    for b in 0..POSE_DIM {
+        for a in b..POSE_DIM {
+            let v = data[(o + b) * n + o + a];
+            m[(a, b)] = v;
+            m[(b, a)] = v;
+        }
+    }
+    m
+}
+
+/// Column `c` of the symmetric P (n entries) from its lower triangle: the rows
+/// above the diagonal are read along row `c`.
+fn full_column(data: &[f64], n: usize, c: usize, out: &mut [f64]) {
+    for (i, o) in out[..c].iter_mut().enumerate() {
+        *o = data[i * n + c];
+    }
+    out[c..n].copy_from_slice(&data[c * n + c..(c + 1) * n]);
 }
 
 /// The robot part of a state: all that a predict step changes.
@@ -178,12 +198,7 @@ impl RobotSnapshot {
     /// The robot pose estimate it holds.
     pub(crate) fn pose(&self) -> PoseEstimate {
         let n = self.cols.len() / POSE_DIM;
-        let mut cov = Matrix3::zeros();
-        for b in 0..POSE_DIM {
-            for a in 0..POSE_DIM {
-                cov[(a, b)] = self.cols[b * n + a];
-            }
-        }
+        let cov = block(&self.cols, n, 0);
         PoseEstimate {
             pose: Pose2 {
                 x: self.x[0],
@@ -226,6 +241,8 @@ pub struct Ekf {
     pht: Vec<f64>,
     /// Scratch: P Hᵀ L⁻ᵀ (n x 3) where S = L Lᵀ.
     b: Vec<f64>,
+    /// Scratch: the full columns of P at H's blocks (n x 6).
+    cols: Vec<f64>,
 }
 
 impl Ekf {
@@ -279,6 +296,7 @@ impl Ekf {
             noise: params.noise,
             pht: Vec::new(),
             b: Vec::new(),
+            cols: Vec::new(),
         })
     }
 
@@ -292,9 +310,17 @@ impl Ekf {
         &self.state.x
     }
 
-    /// The full covariance (n x n, exactly symmetric).
-    pub fn covariance(&self) -> &DMatrix<f64> {
-        &self.state.p
+    /// The full covariance (n x n, exactly symmetric): a copy, O(n²).
+    pub fn covariance(&self) -> DMatrix<f64> {
+        let mut p = self.state.p.clone();
+        let n = p.nrows();
+        let data = p.as_mut_slice();
+        for j in 0..n {
+            for i in 0..j {
+                data[j * n + i] = data[i * n + j];
+            }
+        }
+        p
     }
 
     /// Tag ids of the landmark slots, in state order.
@@ -348,7 +374,7 @@ impl Ekf {
                 y: self.state.x[o + 1],
                 yaw: self.state.x[o + 2],
             },
-            cov: self.state.p.fixed_view::<3, 3>(o, o).into_owned(),
+            cov: block(self.state.p.as_slice(), self.dim(), o),
             fixed: false,
         }
     }
@@ -395,27 +421,20 @@ impl Ekf {
         let st = motion::step(&pose, tw, dt, &self.noise);
         let n = self.dim();
         let (f02, f12) = (st.f[(0, 2)], st.f[(1, 2)]);
+        let prr = block(self.state.p.as_slice(), n, 0);
         let data = self.state.p.as_mut_slice();
-        // Robot-landmark block: F has the form [[1, 0, a], [0, 1, b], [0, 0, 1]].
-        for j in POSE_DIM..n {
-            let c = &mut data[j * n..j * n + POSE_DIM];
-            c[0] += f02 * c[2];
-            c[1] += f12 * c[2];
-        }
-        for j in POSE_DIM..n {
-            for a in 0..POSE_DIM {
-                data[a * n + j] = data[j * n + a];
-            }
-        }
-        let mut prr = Matrix3::zeros();
-        for b in 0..POSE_DIM {
-            for a in 0..POSE_DIM {
-                prr[(a, b)] = data[b * n + a];
-            }
+        // Robot-landmark block P[j, 0..3] ← P[j, 0..3] Fᵀ: rows 3.. of the first three
+        // columns; F has the form [[1, 0, a], [0, 1, b], [0, 0, 1]].
+        let (c01, c2) = data.split_at_mut(2 * n);
+        let (c0, c1) = c01.split_at_mut(n);
+        let rows = c0[POSE_DIM..n].iter_mut().zip(&mut c1[POSE_DIM..n]);
+        for ((p0, p1), p2) in rows.zip(&c2[POSE_DIM..n]) {
+            *p0 += f02 * p2;
+            *p1 += f12 * p2;
         }
         let prr = st.f * prr * st.f.transpose() + st.q;
         for b in 0..POSE_DIM {
-            for a in 0..POSE_DIM {
+            for a in b..POSE_DIM {
                 data[b * n + a] = 0.5 * (prr[(a, b)] + prr[(b, a)]);
             }
         }
@@ -482,17 +501,26 @@ impl Ekf {
             None => &blocks[..1],
         };
         let p = self.state.p.as_slice();
-        // P Hᵀ, column a = Σ_blocks Σ_b H[a, b] P[:, off + b]: O(n).
+        // The full columns of P at the blocks, then P Hᵀ, column a =
+        // Σ_blocks Σ_b H[a, b] P[:, off + b]: O(n).
+        self.cols.clear();
+        self.cols.resize(2 * POSE_DIM * n, 0.0);
+        for (k, (off, _)) in blocks.iter().enumerate() {
+            for b in 0..POSE_DIM {
+                let c = (k * POSE_DIM + b) * n;
+                full_column(p, n, off + b, &mut self.cols[c..c + n]);
+            }
+        }
         self.pht.clear();
         self.pht.resize(POSE_DIM * n, 0.0);
         for a in 0..POSE_DIM {
             let out = &mut self.pht[a * n..(a + 1) * n];
-            for (off, h) in blocks {
+            for (k, (_, h)) in blocks.iter().enumerate() {
                 for b in 0..POSE_DIM {
                     let coef = h[(a, b)];
                     if coef != 0.0 {
-                        let col = &p[(off + b) * n..(off + b + 1) * n];
-                        for (o, v) in out.iter_mut().zip(col) {
+                        let c = (k * POSE_DIM + b) * n;
+                        for (o, v) in out.iter_mut().zip(&self.cols[c..c + n]) {
                             *o += coef * v;
                         }
                     }
@@ -562,13 +590,13 @@ impl Ekf {
                 return rejected(RejectReason::WouldLosePositiveDefiniteness);
             }
         }
-        // P ← P − B Bᵀ, every entry computed by the same expression, so P stays
-        // exactly symmetric. O(n²).
+        // P ← P − B Bᵀ on the lower triangle: O(n²/2) products.
         let data = self.state.p.as_mut_slice();
         for (j, col) in data.chunks_exact_mut(n).enumerate() {
             let (c0, c1, c2) = (b0[j], b1[j], b2[j]);
             // Zipped slices: no bounds checks, so the loop vectorises.
-            for (((v, x0), x1), x2) in col.iter_mut().zip(b0).zip(b1).zip(b2) {
+            let rows = b0[j..].iter().zip(&b1[j..]).zip(&b2[j..]);
+            for (v, ((x0, x1), x2)) in col[j..].iter_mut().zip(rows) {
                 *v -= x0 * c0 + x1 * c1 + x2 * c2;
             }
         }
@@ -600,7 +628,7 @@ impl Ekf {
         let n = self.dim();
         let m = n + POSE_DIM;
         let gr = placed.g_robot;
-        let prr = self.state.p.fixed_view::<3, 3>(0, 0).into_owned();
+        let prr = block(self.state.p.as_slice(), n, 0);
         let pll = gr * prr * gr.transpose() + placed.g_meas * r * placed.g_meas.transpose();
         let pll = (pll + pll.transpose()) * 0.5;
         if pll.iter().any(|v| !v.is_finite()) {
@@ -608,12 +636,17 @@ impl Ekf {
         }
         self.state.p.resize_mut(m, m, 0.0);
         let data = self.state.p.as_mut_slice();
+        // New rows P[n + a, j] = (G_r P[0..3, j])_a for every old column j; P[0..3, j]
+        // read from the lower triangle (row j of the robot columns, or the robot block).
         for j in 0..n {
-            let c = Vector3::new(data[j * m], data[j * m + 1], data[j * m + 2]);
+            let c = if j < POSE_DIM {
+                block_column(&prr, j)
+            } else {
+                Vector3::new(data[j], data[m + j], data[2 * m + j])
+            };
             let v = gr * c;
             for a in 0..POSE_DIM {
                 data[j * m + n + a] = v[a];
-                data[(n + a) * m + j] = v[a];
             }
         }
         for b in 0..POSE_DIM {
@@ -627,6 +660,11 @@ impl Ekf {
         self.state.ids.push(id);
         UpdateOutcome::Initialized
     }
+}
+
+/// Column `j` of a 3x3 matrix.
+fn block_column(m: &Matrix3<f64>, j: usize) -> Vector3<f64> {
+    Vector3::new(m[(0, j)], m[(1, j)], m[(2, j)])
 }
 
 /// `wrap_angle` for values that are usually already in range: the check is much
@@ -703,14 +741,14 @@ mod tests {
             o => panic!("{o:?}"),
         }
         assert!(ekf.pose().cov.trace() < before);
-        assert!(is_spd(ekf.covariance()));
+        assert!(is_spd(&ekf.covariance()));
     }
 
     #[test]
     fn bad_measurements_never_touch_the_state() {
         let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
         ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4));
-        let before = (ekf.mean().to_vec(), ekf.covariance().clone());
+        let before = (ekf.mean().to_vec(), ekf.covariance());
         let nan = meas(3, f64::NAN, 0.5, 3.0, 1e-4);
         let inf = meas(3, 1.0, 0.5, 3.0, f64::INFINITY);
         let neg = meas(3, 1.0, 0.5, 3.0, -1e-4);
@@ -728,10 +766,10 @@ mod tests {
             rejected(RejectReason::CovarianceTooLarge)
         );
         assert!(matches!(ekf.update(&far), UpdateOutcome::Gated { d2 } if d2 > 16.0));
-        assert_eq!((ekf.mean().to_vec(), ekf.covariance().clone()), before);
+        assert_eq!((ekf.mean().to_vec(), ekf.covariance()), before);
         assert!(ekf.predict(-0.1, &Twist::default()).is_err());
         assert!(ekf.predict(0.1, &Twist::new(f64::NAN, 0.0, 0.0)).is_err());
-        assert_eq!((ekf.mean().to_vec(), ekf.covariance().clone()), before);
+        assert_eq!((ekf.mean().to_vec(), ekf.covariance()), before);
     }
 
     #[test]
@@ -773,7 +811,7 @@ mod tests {
     fn predict_is_exact_and_grows_covariance() {
         let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
         ekf.update(&meas(1, 1.0, 0.0, 0.0, 1e-4));
-        let c0 = ekf.covariance().clone();
+        let c0 = ekf.covariance();
         // A quarter turn on a circle of radius 0.5 m: ends at (0.5, 0.5, pi/2).
         let w = std::f64::consts::FRAC_PI_2;
         ekf.predict(1.0, &Twist::new(0.5 * w, 0.0, w)).unwrap();
@@ -785,6 +823,6 @@ mod tests {
             ekf.covariance().fixed_view::<3, 3>(3, 3),
             c0.fixed_view::<3, 3>(3, 3)
         );
-        assert!(is_spd(ekf.covariance()));
+        assert!(is_spd(&ekf.covariance()));
     }
 }
