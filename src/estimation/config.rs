@@ -194,7 +194,7 @@ impl Section for RawEkf {
             &self.landmark_sigma,
             "three non-negative numbers [x, y, yaw] (m, m, rad)",
         )?;
-        if landmark_sigma.iter().any(|s| *s == 0.0)
+        if landmark_sigma.contains(&0.0)
             && self.landmarks == LandmarkMode::Localization
             && self.landmark_prior == LandmarkPrior::Covariance
         {
