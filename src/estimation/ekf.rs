@@ -403,13 +403,7 @@ impl Ekf {
         if !dt.is_finite() || dt < 0.0 {
             return Err(Error::InvalidDt { dt });
         }
-        if !tw.is_finite() {
-            return Err(Error::NonFiniteTwist {
-                vx: tw.vx,
-                vy: tw.vy,
-                wz: tw.wz,
-            });
-        }
+        super::check_twist(tw)?;
         if dt == 0.0 {
             return Ok(());
         }

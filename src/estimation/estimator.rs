@@ -207,13 +207,7 @@ impl Estimator {
         if !t.is_finite() {
             return Err(Error::NonFiniteTime { t });
         }
-        if !tw.is_finite() {
-            return Err(Error::NonFiniteTwist {
-                vx: tw.vx,
-                vy: tw.vy,
-                wz: tw.wz,
-            });
-        }
+        super::check_twist(&tw)?;
         if self.controls.back().is_none_or(|c| t >= c.0) {
             self.last_twist = tw;
         }

@@ -55,17 +55,7 @@ pub struct Placed {
 pub fn place(robot: &Pose2, rel: &Pose2) -> Placed {
     let (s, c) = robot.yaw.sin_cos();
     let tag = robot.compose(rel);
-    let g_robot = Matrix3::new(
-        1.0,
-        0.0,
-        -s * rel.x - c * rel.y,
-        0.0,
-        1.0,
-        c * rel.x - s * rel.y,
-        0.0,
-        0.0,
-        1.0,
-    );
+    let g_robot = super::motion::compose_jacobian(robot.yaw, rel);
     let g_meas = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
     Placed {
         tag,

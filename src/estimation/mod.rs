@@ -15,6 +15,19 @@ pub use ekf::{predict_pose, Ekf, Landmark, RejectReason, UpdateOutcome, MAX_MEAS
 pub use estimator::{Counters, Estimator};
 pub use measurement::MEASUREMENT_VARIANCE_FLOOR;
 
+/// `Ok` for a finite twist, else the error naming it.
+pub(crate) fn check_twist(tw: &crate::msg::Twist) -> Result<(), Error> {
+    if tw.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::NonFiniteTwist {
+            vx: tw.vx,
+            vy: tw.vy,
+            wz: tw.wz,
+        })
+    }
+}
+
 /// Errors from the estimation API: calls the caller got wrong (bad measurements are
 /// not errors: they are rejected, counted and reported as an [`UpdateOutcome`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -55,7 +55,16 @@ pub fn step(pose: &Pose2, tw: &Twist, dt: f64, noise: &ProcessNoise) -> MotionSt
         pose.y + s * d.x + c * d.y,
         pose.yaw + d.yaw,
     );
-    let f = Matrix3::new(
+    let f = compose_jacobian(pose.yaw, &d);
+    let q = process_noise(pose.yaw, tw, dt, noise);
+    MotionStep { pose: new, f, q }
+}
+
+/// ∂(a ⊕ d)/∂a for a pose `a` with heading `yaw` composed with the relative pose `d`
+/// (the motion model's F, and the Jacobian of a tag placed from a measurement).
+pub fn compose_jacobian(yaw: f64, d: &Pose2) -> Matrix3<f64> {
+    let (s, c) = yaw.sin_cos();
+    Matrix3::new(
         1.0,
         0.0,
         -s * d.x - c * d.y,
@@ -65,9 +74,7 @@ pub fn step(pose: &Pose2, tw: &Twist, dt: f64, noise: &ProcessNoise) -> MotionSt
         0.0,
         0.0,
         1.0,
-    );
-    let q = process_noise(pose.yaw, tw, dt, noise);
-    MotionStep { pose: new, f, q }
+    )
 }
 
 /// The process noise of one step in `map`: the body-frame displacement variances
