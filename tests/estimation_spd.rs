@@ -116,6 +116,7 @@ fn covariance(kind: CovKind, sd: f64) -> Matrix3<f64> {
 
 fn assert_spd(p: &DMatrix<f64>) -> Result<(), TestCaseError> {
     prop_assert!(p.iter().all(|v| v.is_finite()), "non-finite P");
+    // The filter keeps the lower triangle; what it hands out must be symmetric.
     prop_assert!(p == &p.transpose(), "P not exactly symmetric");
     prop_assert!(
         p.clone().cholesky().is_some(),

@@ -103,8 +103,9 @@ pub struct Landmark {
 }
 
 /// The estimated quantities: mean, covariance, and which tag sits in which slot.
-/// This is what the history snapshots (no scratch space, no parameters).
-#[derive(Debug, Clone, PartialEq)]
+/// This is what the history snapshots (no scratch space, no parameters). No
+/// `PartialEq`: the stale upper triangle of `p` would make equality meaningless.
+#[derive(Debug, Clone)]
 pub(crate) struct State {
     /// Mean, 3 + 3·N entries.
     pub(crate) x: Vec<f64>,
@@ -177,7 +178,7 @@ fn full_column(data: &[f64], n: usize, c: usize, out: &mut [f64]) {
 }
 
 /// The robot part of a state: all that a predict step changes.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, Default)]
 pub(crate) struct RobotSnapshot {
     /// Robot mean (x, y, yaw).
     pub(crate) x: [f64; 3],

@@ -460,6 +460,10 @@ impl Estimator {
                 }
             }
         }
+        debug_assert!(
+            self.records[0].full.is_some(),
+            "oldest record lacks a full state"
+        );
         let t0 = self.records[0].t;
         while self.controls.len() >= 2 && self.controls[1].0 <= t0 {
             self.controls.pop_front();
