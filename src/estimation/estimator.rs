@@ -244,11 +244,9 @@ impl Estimator {
 
     /// Add one measurement stamped with its capture time.
     pub fn add_measurement(&mut self, m: Stamped<TagMeasurement>) -> Result<UpdateOutcome, Error> {
-        let mut out = self.add_batch(m.stamp, std::slice::from_ref(&m.value))?;
-        // add_batch returns one outcome per measurement: exactly one here.
-        Ok(out.pop().unwrap_or(UpdateOutcome::Rejected {
-            reason: RejectReason::NonFinite,
-        }))
+        let out = self.add_batch(m.stamp, std::slice::from_ref(&m.value))?;
+        // add_batch returns exactly one outcome per measurement.
+        Ok(out[0])
     }
 
     /// Add every tag of one frame (one rollback for the whole frame).
@@ -298,10 +296,7 @@ impl Estimator {
         }
         if t >= head {
             for m in ms {
-                let o = self.append(t, Event::Measurement(*m))?;
-                out.push(o.unwrap_or(UpdateOutcome::Rejected {
-                    reason: RejectReason::NonFinite,
-                }));
+                out.push(self.append_measurement(t, m)?);
             }
             self.now = self.now.max(t);
         } else {
@@ -385,6 +380,21 @@ impl Estimator {
         let head = self.head().t;
         self.predict_span(head, t)?;
         let o = self.apply(&event);
+        self.push(t, event, o);
+        Ok(o)
+    }
+
+    /// Predict to `t` (>= newest), fuse `m`, record it, prune the window.
+    fn append_measurement(&mut self, t: Time, m: &TagMeasurement) -> Result<UpdateOutcome, Error> {
+        let head = self.head().t;
+        self.predict_span(head, t)?;
+        let o = self.ekf.update(m);
+        self.push(t, Event::Measurement(*m), Some(o));
+        Ok(o)
+    }
+
+    /// Record the live filter's state after `event` at `t`, prune the window.
+    fn push(&mut self, t: Time, event: Event, o: Option<UpdateOutcome>) {
         let mut rec = Record {
             t,
             event,
@@ -395,7 +405,6 @@ impl Estimator {
         snapshot(&self.ekf, &mut rec, o.is_some_and(|o| o.changed_state()));
         self.records.push_back(rec);
         self.prune();
-        Ok(o)
     }
 
     /// Apply a record's event to the live filter; `None` for events that only mark
