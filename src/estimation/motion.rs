@@ -77,15 +77,23 @@ pub fn compose_jacobian(yaw: f64, d: &Pose2) -> Matrix3<f64> {
     )
 }
 
-/// The process noise of one step in `map`: the body-frame displacement variances
-/// rotated by the heading at the start of the step.
-pub fn process_noise(yaw: f64, tw: &Twist, dt: f64, noise: &ProcessNoise) -> Matrix3<f64> {
+/// Variances of the body-frame displacement (x, y, yaw) over one step: linear in
+/// the distance driven, the angle turned and the elapsed time.
+pub fn body_variances(tw: &Twist, dt: f64, noise: &ProcessNoise) -> [f64; 3] {
     let dist = tw.vx.hypot(tw.vy) * dt;
     let turn = (tw.wz * dt).abs();
     let lin = noise.lin_per_m * dist + noise.lin_per_rad * turn;
-    let qx = lin + noise.floor[0] * dt;
-    let qy = lin + noise.floor[1] * dt;
-    let qyaw = noise.yaw_per_m * dist + noise.yaw_per_rad * turn + noise.floor[2] * dt;
+    [
+        lin + noise.floor[0] * dt,
+        lin + noise.floor[1] * dt,
+        noise.yaw_per_m * dist + noise.yaw_per_rad * turn + noise.floor[2] * dt,
+    ]
+}
+
+/// The process noise of one step in `map`: the body-frame displacement variances
+/// rotated by the heading at the start of the step.
+pub fn process_noise(yaw: f64, tw: &Twist, dt: f64, noise: &ProcessNoise) -> Matrix3<f64> {
+    let [qx, qy, qyaw] = body_variances(tw, dt, noise);
     let (s, c) = yaw.sin_cos();
     // R diag(qx, qy) R^T for the position block; yaw is uncorrelated in the body frame.
     let xx = c * c * qx + s * s * qy;

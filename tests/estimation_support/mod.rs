@@ -252,13 +252,9 @@ pub fn truth_step(
     noise: &ProcessNoise,
     scale: f64,
 ) -> Pose2 {
-    let d = roomba::estimation::motion::displacement(tw, dt);
-    let dist = tw.vx.hypot(tw.vy) * dt;
-    let turn = (tw.wz * dt).abs();
-    let lin = noise.lin_per_m * dist + noise.lin_per_rad * turn;
-    let qx = lin + noise.floor[0] * dt;
-    let qy = lin + noise.floor[1] * dt;
-    let qyaw = noise.yaw_per_m * dist + noise.yaw_per_rad * turn + noise.floor[2] * dt;
+    use roomba::estimation::motion;
+    let d = motion::displacement(tw, dt);
+    let [qx, qy, qyaw] = motion::body_variances(tw, dt, noise);
     let w = Pose2 {
         x: d.x + (qx * scale).sqrt() * gauss(rng),
         y: d.y + (qy * scale).sqrt() * gauss(rng),
