@@ -498,7 +498,7 @@ impl Ekf {
         let p = self.state.p.as_slice();
         // The full columns of P at the blocks, then P Hᵀ, column a =
         // Σ_blocks Σ_b H[a, b] P[:, off + b]: O(n).
-        self.cols.clear();
+        // Scratch is fully overwritten below: resize without clearing.
         self.cols.resize(2 * POSE_DIM * n, 0.0);
         for (k, (off, _)) in blocks.iter().enumerate() {
             for b in 0..POSE_DIM {
@@ -506,8 +506,8 @@ impl Ekf {
                 full_column(p, n, off + b, &mut self.cols[c..c + n]);
             }
         }
-        self.pht.clear();
         self.pht.resize(POSE_DIM * n, 0.0);
+        self.pht.fill(0.0);
         for a in 0..POSE_DIM {
             let out = &mut self.pht[a * n..(a + 1) * n];
             for (k, (_, h)) in blocks.iter().enumerate() {
@@ -556,7 +556,6 @@ impl Ekf {
         }
         // B = P Hᵀ L⁻ᵀ (row-wise forward substitution, done column by column), so
         // K S Kᵀ = B Bᵀ and K y = B u.
-        self.b.clear();
         self.b.resize(POSE_DIM * n, 0.0);
         let (i00, i11, i22) = (1.0 / l[(0, 0)], 1.0 / l[(1, 1)], 1.0 / l[(2, 2)]);
         let (l10, l20, l21) = (l[(1, 0)], l[(2, 0)], l[(2, 1)]);
@@ -578,12 +577,16 @@ impl Ekf {
         let (b1, b2) = rest.split_at(n);
         // Check the new diagonal before touching anything: the state stays untouched
         // if the update would be numerically degenerate.
-        for i in 0..n {
-            let shrink = b0[i] * b0[i] + b1[i] * b1[i] + b2[i] * b2[i];
-            let new = p[i * n + i] - shrink;
-            if !shrink.is_finite() || new.is_nan() || new <= 0.0 {
-                return rejected(RejectReason::WouldLosePositiveDefiniteness);
-            }
+        let diag = p.iter().step_by(n + 1);
+        let rows = b0.iter().zip(b1).zip(b2);
+        let mut ok = true;
+        for (d, ((x0, x1), x2)) in diag.zip(rows) {
+            let shrink = x0 * x0 + x1 * x1 + x2 * x2;
+            // Also false for NaN; `shrink` infinite makes `d - shrink` -inf.
+            ok &= d - shrink > 0.0;
+        }
+        if !ok {
+            return rejected(RejectReason::WouldLosePositiveDefiniteness);
         }
         // P ← P − B Bᵀ on the lower triangle: O(n²/2) products.
         let data = self.state.p.as_mut_slice();
