@@ -144,6 +144,7 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         ids: ekf.landmark_ids().to_vec(),
         noise: *ekf.noise(),
         gate: EkfParams::default().gate_chi2,
+        fixed: Vec::new(),
     }
 }
 

@@ -8,7 +8,7 @@ use estimation_support::{gauss, uniform, DenseEkf, DenseOutcome};
 use nalgebra::{Matrix3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use roomba::estimation::{Ekf, EkfParams, LandmarkMode, UpdateOutcome};
+use roomba::estimation::{Ekf, EkfParams, LandmarkMode, LandmarkPrior, UpdateOutcome};
 use roomba::geometry::{wrap_angle, Pose2};
 use roomba::msg::{TagMeasurement, Twist};
 use roomba::world::{TagPlacement, World};
@@ -148,6 +148,84 @@ fn sparse_equals_dense_with_many_landmarks() {
     run_sequence(99, 40, 500);
 }
 
+fn world_tags() -> Vec<TagPlacement> {
+    (0..6)
+        .map(|i| TagPlacement {
+            id: 10 + i,
+            pose: Pose2::new(i as f64 * 0.4, 2.0 - i as f64 * 0.3, 0.5 * i as f64),
+            size: 0.16,
+            height: 0.1,
+        })
+        .collect()
+}
+
+/// A measurement of a fixed tag: noisy relative pose from the current estimate.
+fn fixed_measurement(
+    rng: &mut ChaCha8Rng,
+    dense: &DenseEkf,
+    tag: &Pose2,
+    id: u32,
+) -> TagMeasurement {
+    let robot = Pose2::new(dense.x[0], dense.x[1], dense.x[2]);
+    let r = robot.between(tag);
+    let sd = uniform(rng, 0.005, 0.05);
+    TagMeasurement {
+        id,
+        rel: Pose2::new(
+            r.x + sd * gauss(rng),
+            r.y + sd * gauss(rng),
+            r.yaw + sd * gauss(rng),
+        ),
+        cov: Matrix3::from_diagonal(&Vector3::new(sd * sd, sd * sd, 2.0 * sd * sd)),
+    }
+}
+
+#[test]
+fn localization_fixed_equals_dense() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let params = EkfParams {
+        landmarks: LandmarkMode::Localization,
+        landmark_prior: LandmarkPrior::Fixed,
+        ..EkfParams::default()
+    };
+    let tags = world_tags();
+    let world = World {
+        tags: tags.clone(),
+        ..empty_world()
+    };
+    let start = Pose2::new(1.0, 0.5, 0.3);
+    let mut ekf = Ekf::new(&params, &world, start).unwrap();
+    let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
+    let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    dense.fixed = tags.iter().map(|t| (t.id, t.pose)).collect();
+    let mut applied = 0;
+    for step in 0..300 {
+        if step % 2 == 0 {
+            let tw = Twist::new(
+                0.2,
+                uniform(&mut rng, -0.1, 0.1),
+                uniform(&mut rng, -1.0, 1.0),
+            );
+            ekf.predict(0.05, &tw).unwrap();
+            dense.predict(0.05, &tw);
+        } else {
+            let k = rng.gen_range(0..tags.len());
+            let m = fixed_measurement(&mut rng, &dense, &tags[k].pose, tags[k].id);
+            let a = ekf.update(&m);
+            let b = dense.update(&m);
+            assert_eq!(
+                a.changed_state(),
+                matches!(b, DenseOutcome::Applied(_)),
+                "step {step}"
+            );
+            applied += usize::from(a.changed_state());
+        }
+        assert_eq!(ekf.dim(), 3);
+        assert_same(&ekf, &dense, step);
+    }
+    assert!(applied > 100, "{applied}");
+}
+
 #[test]
 fn localization_prior_equals_dense() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -155,14 +233,7 @@ fn localization_prior_equals_dense() {
         landmarks: LandmarkMode::Localization,
         ..EkfParams::default()
     };
-    let tags: Vec<TagPlacement> = (0..6)
-        .map(|i| TagPlacement {
-            id: 10 + i,
-            pose: Pose2::new(i as f64 * 0.4, 2.0 - i as f64 * 0.3, 0.5 * i as f64),
-            size: 0.16,
-            height: 0.1,
-        })
-        .collect();
+    let tags = world_tags();
     let world = World {
         tags: tags.clone(),
         ..empty_world()

@@ -35,6 +35,8 @@ pub struct DenseEkf {
     pub noise: ProcessNoise,
     /// Chi-square gate.
     pub gate: f64,
+    /// Tags held fixed (localization with exact tags): not in the state.
+    pub fixed: Vec<(u32, Pose2)>,
 }
 
 fn rot(yaw: f64) -> Matrix3<f64> {
@@ -53,6 +55,7 @@ impl DenseEkf {
             ids: Vec::new(),
             noise,
             gate,
+            fixed: Vec::new(),
         }
     }
 
@@ -116,7 +119,9 @@ impl DenseEkf {
             (m.cov + m.cov.transpose()) * 0.5 + Matrix3::identity() * MEASUREMENT_VARIANCE_FLOOR;
         let n = self.x.len();
         let (rx, ry, ryaw) = (self.x[0], self.x[1], self.x[2]);
-        let Some(slot) = self.ids.iter().position(|&i| i == m.id) else {
+        let fixed = self.fixed.iter().find(|(i, _)| *i == m.id).map(|(_, p)| *p);
+        let slot = self.ids.iter().position(|&i| i == m.id);
+        if slot.is_none() && fixed.is_none() {
             // Initialise: x' = [x; robot ⊕ z], P' = J P Jᵀ + Jz R Jzᵀ.
             let r = rot(ryaw);
             let t = r * Vector3::new(m.rel.x, m.rel.y, m.rel.yaw);
@@ -136,9 +141,15 @@ impl DenseEkf {
             self.x[n + 2] = wrap_angle(ryaw + m.rel.yaw);
             self.ids.push(m.id);
             return DenseOutcome::Initialized;
+        }
+        let (lx, ly, lyaw) = match (slot, fixed) {
+            (Some(slot), _) => {
+                let o = 3 * (slot + 1);
+                (self.x[o], self.x[o + 1], self.x[o + 2])
+            }
+            (None, Some(f)) => (f.x, f.y, f.yaw),
+            (None, None) => unreachable!("handled above"),
         };
-        let o = 3 * (slot + 1);
-        let (lx, ly, lyaw) = (self.x[o], self.x[o + 1], self.x[o + 2]);
         let rt = rot(ryaw).transpose();
         let e = rt * Vector3::new(lx - rx, ly - ry, 0.0);
         let h = Vector3::new(e[0], e[1], wrap_angle(lyaw - ryaw));
@@ -146,7 +157,9 @@ impl DenseEkf {
         let (s, c) = ryaw.sin_cos();
         hm.view_mut((0, 0), (3, 3))
             .copy_from(&Matrix3::new(-c, -s, e[1], s, -c, -e[0], 0.0, 0.0, -1.0));
-        hm.view_mut((0, o), (3, 3)).copy_from(&rt);
+        if let Some(slot) = slot {
+            hm.view_mut((0, 3 * (slot + 1)), (3, 3)).copy_from(&rt);
+        }
         let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
         rd.copy_from(&rm);
