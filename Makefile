@@ -12,12 +12,16 @@ setup:
 build: setup
 	$(CARGO) build --release
 
-# Plan the default world, write the pictures, print the figures.
+# Plan the default world, calibrate the simulated robot, run the plan in the
+# simulator (rendered camera, real detector, 0.9 s delay, virtual MegaPi on a pty),
+# print the figures and write the pictures.
 demo: build
 	@mkdir -p $(OUT)
 	./target/release/roomba plan --config config.toml -o $(OUT)/plan.csv --png $(OUT)/plan.png --svg $(OUT)/plan.svg
 	./target/release/roomba coverage $(OUT)/plan.csv --config config.toml --png $(OUT)/plan_coverage.png
-	@echo "pictures: $(OUT)/plan.png $(OUT)/plan.svg $(OUT)/plan_coverage.png"
+	./target/release/roomba calibrate --sim --config config.toml -o $(OUT)/motors.toml
+	-./target/release/roomba sim --plan $(OUT)/plan.csv --config config.toml --motors $(OUT)/motors.toml --render --out $(OUT)/run
+	@echo "pictures: $(OUT)/plan.png $(OUT)/plan.svg $(OUT)/plan_coverage.png $(OUT)/run/coverage.png"
 
 test: setup
 	$(CARGO) test --all-targets

@@ -3,9 +3,7 @@
 //! the detector looking at a fixed tag.
 
 use super::PipelineError;
-use crate::calibrate::{
-    calibrate, pose_from_tags, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
-};
+use crate::calibrate::{calibrate, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv};
 use crate::config::Config;
 use crate::geometry::Pose2;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
@@ -27,6 +25,7 @@ struct RobotRigEnv {
     clock: MonotonicClock,
     camera: OpenCvCamera,
     vision: VisionStage,
+    world: crate::world::World,
     tag: Option<u32>,
 }
 
@@ -51,6 +50,19 @@ impl RigEnv for RobotRigEnv {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
+        let mut poses = Vec::with_capacity(super::calib_sim::OBSERVATIONS);
+        for _ in 0..super::calib_sim::OBSERVATIONS {
+            if let Some(p) = self.observe_once()? {
+                poses.push(p);
+            }
+        }
+        Ok(super::calib_sim::median_pose(&poses))
+    }
+}
+
+impl RobotRigEnv {
+    /// One fresh camera frame's pose, if a tag is in it.
+    fn observe_once(&mut self) -> Result<Option<Pose2>, CalibError> {
         let mut last = None;
         for _ in 0..=STALE_FRAMES {
             last = self
@@ -68,10 +80,11 @@ impl RigEnv for RobotRigEnv {
             .vision
             .process(frame.stamp, frame.value.seq, &frame.value.image)
             .map_err(|e| rig_err("detecting", e))?;
-        Ok(pose_from_tags(&dets.value, self.tag).map(|(id, p)| {
-            self.tag.get_or_insert(id);
-            p
-        }))
+        Ok(super::calib_sim::observe_pose(
+            &self.world,
+            &dets.value,
+            &mut self.tag,
+        ))
     }
 }
 
@@ -95,6 +108,7 @@ pub fn calibrate_on_robot(
         clock,
         camera: cam,
         vision,
+        world: cfg.world.clone(),
         tag: None,
     };
     let mut rig = DriverRig {

@@ -20,6 +20,10 @@ use opencv::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
+/// Frames taken per observation at rest; their median pose is used, so one frame with
+/// a missed or poorly placed tag does not end or skew the calibration.
+pub const OBSERVATIONS: usize = 5;
+
 /// Time to let the wheels spin down after each ladder step, s (several time constants).
 const SETTLE: f64 = 0.6;
 /// Longest wait for the driver to connect to the virtual board, s.
@@ -64,6 +68,24 @@ impl RigEnv for SimRigEnv<'_> {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
+        let mut poses = Vec::with_capacity(OBSERVATIONS);
+        for _ in 0..OBSERVATIONS {
+            if let Some(p) = self.observe_once()? {
+                poses.push(p);
+            }
+        }
+        Ok(median_pose(&poses))
+    }
+
+    fn on_tick(&mut self, _outcome: TickOutcome) -> Result<(), CalibError> {
+        super::lockstep::sync_board(self.sim, self.sent.load(Ordering::SeqCst))
+            .map_err(|e| rig_err("syncing the virtual MegaPi", e))
+    }
+}
+
+impl SimRigEnv<'_> {
+    /// One camera frame's pose, if a tag is in it.
+    fn observe_once(&mut self) -> Result<Option<Pose2>, CalibError> {
         let pose = self.sim.true_pose();
         let tags = match self.vision.as_mut() {
             Some(vision) => {
@@ -97,16 +119,55 @@ impl RigEnv for SimRigEnv<'_> {
             frame_seq: self.seq,
             tags,
         };
-        Ok(pose_from_tags(&dets, self.tag).map(|(id, p)| {
-            self.tag.get_or_insert(id);
-            p
-        }))
+        Ok(observe_pose(self.sim.world(), &dets, &mut self.tag))
     }
+}
 
-    fn on_tick(&mut self, _outcome: TickOutcome) -> Result<(), CalibError> {
-        super::lockstep::sync_board(self.sim, self.sent.load(Ordering::SeqCst))
-            .map_err(|e| rig_err("syncing the virtual MegaPi", e))
+/// The robot's pose in a fixed frame from one frame's detections. With tags placed in
+/// the world, the `map` frame: the nearest tag with a known placement gives
+/// `tag ⊕ rel⁻¹`, so the ladder may pass from one tag to the next as the robot turns.
+/// Without placements, the frame of the first tag seen (which must then stay in view).
+pub fn observe_pose(
+    world: &crate::world::World,
+    dets: &TagDetections,
+    tag: &mut Option<u32>,
+) -> Option<Pose2> {
+    let placed = dets
+        .tags
+        .iter()
+        .filter(|m| m.rel.is_finite())
+        .filter_map(|m| world.tag(m.id).map(|t| (m, t)))
+        .min_by(|a, b| {
+            a.0.rel
+                .translation()
+                .norm()
+                .total_cmp(&b.0.rel.translation().norm())
+        });
+    if let Some((m, t)) = placed {
+        return Some(t.pose.compose(&m.rel.inverse()));
     }
+    pose_from_tags(dets, *tag).map(|(id, p)| {
+        tag.get_or_insert(id);
+        p
+    })
+}
+
+/// Component-wise median of poses (yaw unwrapped around the first), `None` if empty.
+pub fn median_pose(poses: &[Pose2]) -> Option<Pose2> {
+    let first = poses.first()?;
+    let med = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let yaw0 = first.yaw;
+    Some(Pose2::new(
+        med(poses.iter().map(|p| p.x).collect()),
+        med(poses.iter().map(|p| p.y).collect()),
+        yaw0 + med(poses
+            .iter()
+            .map(|p| crate::geometry::wrap_angle(p.yaw - yaw0))
+            .collect()),
+    ))
 }
 
 /// Calibrate the simulated robot from `start` (which must face a tag) with the

@@ -1,0 +1,76 @@
+//! `roomba calibrate` in the simulator: the calibration procedure drives the real
+//! serial driver into the virtual MegaPi on a pty and measures the motion with the
+//! camera; it must recover the simulator's true gain and deadband per axis within 5 %.
+
+use roomba::calibrate::CalibPlan;
+use roomba::config::Config;
+use roomba::geometry::Pose2;
+use roomba::pipeline::calib_sim::calibrate_in_sim;
+use roomba::sim::CameraMode;
+use roomba::vision::CameraModel;
+use std::path::Path;
+
+fn root(p: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+#[test]
+fn recovers_the_true_gain_and_deadband_within_5_percent() {
+    let mut cfg = Config::load(&root("config.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let camera = CameraModel::load(&root("calib/camera.toml")).unwrap();
+    let mut plan = CalibPlan {
+        delay: cfg.sim.delay,
+        ..CalibPlan::default()
+    };
+    for a in plan.axes.iter_mut() {
+        a.max_hold = a.max_hold.min(1.2);
+    }
+    // Facing the obstacle's tag 0.45 m ahead, clear of every wall.
+    let report = calibrate_in_sim(&cfg, &camera, Pose2::new(0.6, 1.25, 0.0), &plan).unwrap();
+    // The truth per axis: the wheels' mean gain less that axis's slip, mean deadband.
+    let w = &cfg.sim.wheels;
+    let gain = w.iter().map(|w| w.gain).sum::<f64>() / 4.0;
+    let deadband = w.iter().map(|w| w.deadband).sum::<f64>() / 4.0;
+    let axes = [
+        report.calib.forward,
+        report.calib.strafe,
+        report.calib.rotate,
+    ];
+    for (k, (axis, name)) in axes.iter().zip(["forward", "strafe", "rotate"]).enumerate() {
+        let want_gain = gain * (1.0 - cfg.sim.slip[k]);
+        let eg = (axis.gain - want_gain).abs() / want_gain;
+        let ed = (axis.deadband - deadband).abs() / deadband;
+        assert!(
+            eg <= 0.05,
+            "{name}: gain {} vs true {want_gain} ({:.1} %)",
+            axis.gain,
+            100.0 * eg
+        );
+        assert!(
+            ed <= 0.05,
+            "{name}: deadband {} vs true {deadband} ({:.1} %)",
+            axis.deadband,
+            100.0 * ed
+        );
+    }
+    // The nominal file was deliberately wrong: calibration had something to find.
+    let nominal = roomba::drive::MotorCalib::load(&root("calib/motors.toml")).unwrap();
+    assert!((nominal.forward.gain - axes[0].gain).abs() / axes[0].gain > 0.05);
+}
+
+#[test]
+fn refuses_when_no_tag_is_in_view() {
+    let mut cfg = Config::load(&root("config.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let camera = CameraModel::load(&root("calib/camera.toml")).unwrap();
+    // In the corner facing into it: no tag in the field of view.
+    let err = calibrate_in_sim(
+        &cfg,
+        &camera,
+        Pose2::new(0.2, 0.2, -2.356),
+        &CalibPlan::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("no AprilTag in view"), "{err}");
+}

@@ -1,0 +1,135 @@
+//! End to end in lock-step: plan a small room, calibrate the simulated robot, follow
+//! the plan with the production stages (fast camera, delay-compensated EKF, follower,
+//! real serial driver into the virtual MegaPi), and check what it achieved; the same
+//! seed gives the same run bit for bit.
+
+use roomba::calibrate::CalibPlan;
+use roomba::config::Config;
+use roomba::geometry::Pose2;
+use roomba::pipeline::calib_sim::calibrate_in_sim;
+use roomba::pipeline::{run_lockstep, RunOutcome, SimSetup};
+use roomba::planning::plan;
+use roomba::sim::CameraMode;
+use roomba::vision::CameraModel;
+use std::path::Path;
+
+const SMALL_ROOM: &str = r#"
+[world]
+width = 1.5
+height = 1.5
+[[world.tags]]
+id = 0
+pose = [0.5, 0.0, 1.5708]
+[[world.tags]]
+id = 1
+pose = [1.0, 0.0, 1.5708]
+[[world.tags]]
+id = 2
+pose = [1.5, 0.5, 3.1416]
+[[world.tags]]
+id = 3
+pose = [1.5, 1.0, 3.1416]
+[[world.tags]]
+id = 4
+pose = [1.0, 1.5, -1.5708]
+[[world.tags]]
+id = 5
+pose = [0.5, 1.5, -1.5708]
+[[world.tags]]
+id = 6
+pose = [0.0, 1.0, 0.0]
+[[world.tags]]
+id = 7
+pose = [0.0, 0.5, 0.0]
+"#;
+
+fn setup() -> (Config, CameraModel) {
+    let mut cfg = Config::parse(SMALL_ROOM, Path::new("small.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let camera =
+        CameraModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/camera.toml"))
+            .unwrap();
+    (cfg, camera)
+}
+
+#[test]
+fn a_calibrated_robot_covers_the_small_room() {
+    let (cfg, camera) = setup();
+    let mut cp = CalibPlan {
+        delay: cfg.sim.delay,
+        ..CalibPlan::default()
+    };
+    for a in cp.axes.iter_mut() {
+        a.max_hold = a.max_hold.min(1.2);
+    }
+    let calib = calibrate_in_sim(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0), &cp)
+        .unwrap()
+        .calib;
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let setup = SimSetup {
+        config: &cfg,
+        camera,
+        calib,
+        plan: p.waypoints.clone(),
+    };
+    let trace = run_lockstep(&setup).unwrap();
+    let s = trace.summary();
+    eprintln!("{}", serde_json::to_string_pretty(&s).unwrap());
+    assert_eq!(trace.outcome, RunOutcome::Done, "{}", s.outcome);
+    assert_eq!(s.waypoints_reached, s.waypoints_total);
+    assert!(
+        s.coverage_reachable >= 0.95,
+        "coverage of reachable floor {}",
+        s.coverage_reachable
+    );
+    assert!(s.collisions <= 2, "{} collisions", s.collisions);
+    assert!(s.pose_rmse_m <= 0.06, "pose RMSE {}", s.pose_rmse_m);
+    assert!(
+        s.landmark_rmse_m <= 0.02,
+        "landmark RMSE {}",
+        s.landmark_rmse_m
+    );
+    assert!(
+        (850.0..=1000.0).contains(&s.latency_p50_ms),
+        "latency {}",
+        s.latency_p50_ms
+    );
+    // The wheels were stopped at the end: the last PWM the driver wrote is zero.
+    assert_eq!(
+        trace.sent_pwm.last().map(|x| x.1),
+        Some(roomba::msg::WheelPwm::STOP)
+    );
+}
+
+#[test]
+fn same_seed_same_run() {
+    let (cfg, camera) = setup();
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    // A short piece of the plan is enough to compare.
+    let waypoints: Vec<_> = p.waypoints.iter().take(8).copied().collect();
+    let run = || {
+        let setup = SimSetup {
+            config: &cfg,
+            camera: camera.clone(),
+            calib: roomba::drive::MotorCalib::default(),
+            plan: waypoints.clone(),
+        };
+        run_lockstep(&setup).unwrap()
+    };
+    let (a, b) = (run(), run());
+    assert_eq!(a.truth.len(), b.truth.len());
+    let bytes = |t: &roomba::pipeline::RunTrace| -> Vec<u8> {
+        t.truth.iter().flat_map(|s| s.to_le_bytes()).collect()
+    };
+    assert!(
+        bytes(&a) == bytes(&b),
+        "ground truth differs between two runs with one seed"
+    );
+    assert_eq!(a.estimates.len(), b.estimates.len());
+    for ((ta, ea), (tb, eb)) in a.estimates.iter().zip(&b.estimates) {
+        assert_eq!(ta.to_bits(), tb.to_bits());
+        assert_eq!(ea.pose.x.to_bits(), eb.pose.x.to_bits());
+        assert_eq!(ea.pose.y.to_bits(), eb.pose.y.to_bits());
+        assert_eq!(ea.pose.yaw.to_bits(), eb.pose.yaw.to_bits());
+    }
+}
