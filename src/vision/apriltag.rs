@@ -356,7 +356,7 @@ impl Detector {
     /// Build a detector for `params`.
     pub fn new(params: &DetectorParams) -> Result<Detector, VisionError> {
         if params.max_hamming > MAX_HAMMING_LIMIT {
-            return Err(VisionError::BadImage(format!(
+            return Err(VisionError::InvalidSetting(format!(
                 "max_hamming {} exceeds {MAX_HAMMING_LIMIT}",
                 params.max_hamming
             )));

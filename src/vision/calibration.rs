@@ -36,7 +36,7 @@ impl Board {
     /// Parse `COLSxROWS` (e.g. `9x6`) with square edge `square` m.
     pub fn parse(spec: &str, square: f64) -> Result<Board, VisionError> {
         let bad = || {
-            VisionError::BadImage(format!(
+            VisionError::InvalidSetting(format!(
                 "board must be COLSxROWS inner corners, both >= 3, e.g. 9x6; got {spec:?}"
             ))
         };
@@ -47,7 +47,7 @@ impl Board {
             return Err(bad());
         }
         if !(square.is_finite() && square > 0.0 && square < 1.0) {
-            return Err(VisionError::BadImage(format!(
+            return Err(VisionError::InvalidSetting(format!(
                 "square must be a size in (0, 1) m, got {square}"
             )));
         }
@@ -133,7 +133,7 @@ pub fn calibrate(
     min_views: usize,
 ) -> Result<Calibration, VisionError> {
     if views.len() < min_views.max(1) {
-        return Err(VisionError::BadImage(format!(
+        return Err(VisionError::Calibration(format!(
             "only {} usable view(s) of the {}x{} board, need at least {min_views}: take more pictures with the whole board visible, at varied angles and distances",
             views.len(),
             board.cols,
@@ -169,8 +169,8 @@ pub fn calibrate(
         .chain(cal.distortion.iter())
         .any(|v| !v.is_finite())
     {
-        return Err(VisionError::BadImage(format!(
-            "calibration diverged (non-finite result {cal:?})"
+        return Err(VisionError::Calibration(format!(
+            "diverged (non-finite result {cal:?})"
         )));
     }
     Ok(cal)

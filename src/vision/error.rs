@@ -52,6 +52,12 @@ pub enum VisionError {
     /// The C library returned a null pointer where an object was expected.
     #[error("apriltag: {0} returned null (out of memory?)")]
     NullFromC(&'static str),
+    /// A parameter outside what the library supports.
+    #[error("invalid setting: {0}")]
+    InvalidSetting(String),
+    /// Camera calibration could not be done with the given views.
+    #[error("calibration: {0}")]
+    Calibration(String),
     /// The image handed to the detector is not usable.
     #[error("bad image: {0}")]
     BadImage(String),

@@ -217,22 +217,7 @@ impl VisionStage {
                 ratio: tp.ambiguity,
                 limit: p.max_ambiguity,
             }),
-            Some(tp) if tp.distance() > p.max_distance => Err(Rejection::TooFar {
-                distance: tp.distance(),
-                limit: p.max_distance,
-            }),
-            Some(tp) if tp.view_angle() > p.max_view_angle => Err(Rejection::Grazing {
-                angle: tp.view_angle(),
-                limit: p.max_view_angle,
-            }),
-            Some(tp) => match self.pose.measurement(tp, size, &p.covariance) {
-                Some((rel, cov)) => Ok(TagMeasurement {
-                    id: detection.id,
-                    rel,
-                    cov,
-                }),
-                None => Err(Rejection::Degenerate),
-            },
+            Some(tp) => self.accept(detection.id, tp, size),
         };
         Ok(Observation {
             detection,
@@ -241,6 +226,60 @@ impl VisionStage {
             pose,
             outcome,
         })
+    }
+
+    /// The measurement the stage would make of tag `id` whose true pose in the optical
+    /// frame is `camera_from_tag`, without rendering or detecting: `None` when the tag
+    /// would not be seen (a corner behind the camera or outside the image, or its back
+    /// turned), else the measurement at the true pose with the stage's covariance and
+    /// its distance/view-angle checks (ambiguity cannot be judged without corner noise).
+    /// For the simulator's fast mode, so synthetic and detected measurements agree.
+    pub fn measure_geometry(
+        &self,
+        id: u32,
+        camera_from_tag: &nalgebra::Isometry3<f64>,
+    ) -> Option<Result<TagMeasurement, Rejection>> {
+        let cam = self.pose.camera();
+        let size = self.sizes.get(id);
+        for c in super::tag::tag_corners(size) {
+            let p = camera_from_tag * nalgebra::Point3::from(c);
+            if !cam.project(&p.coords).is_some_and(|px| cam.in_image(&px)) {
+                return None;
+            }
+        }
+        let into = camera_from_tag.rotation * nalgebra::Vector3::z();
+        if into.dot(&camera_from_tag.translation.vector) <= 0.0 {
+            return None;
+        }
+        let tp = TagPose {
+            camera_from_tag: *camera_from_tag,
+            alternative: None,
+            error: 0.0,
+            alternative_error: f64::INFINITY,
+            ambiguity: 0.0,
+        };
+        Some(self.accept(id, &tp, size))
+    }
+
+    /// Distance and view-angle checks, then the measurement.
+    fn accept(&self, id: u32, tp: &TagPose, size: f64) -> Result<TagMeasurement, Rejection> {
+        let p = &self.params;
+        if tp.distance() > p.max_distance {
+            return Err(Rejection::TooFar {
+                distance: tp.distance(),
+                limit: p.max_distance,
+            });
+        }
+        if tp.view_angle() > p.max_view_angle {
+            return Err(Rejection::Grazing {
+                angle: tp.view_angle(),
+                limit: p.max_view_angle,
+            });
+        }
+        match self.pose.measurement(tp, size, &p.covariance) {
+            Some((rel, cov)) => Ok(TagMeasurement { id, rel, cov }),
+            None => Err(Rejection::Degenerate),
+        }
     }
 
     /// The stage's step: the accepted measurements of frame `seq`, stamped with its
@@ -263,5 +302,53 @@ impl VisionStage {
                 tags,
             },
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Section;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+    fn assert_send<T: Send>() {}
+
+    #[test]
+    fn stage_can_move_to_a_pipeline_thread() {
+        assert_send::<VisionStage>();
+    }
+
+    #[test]
+    fn geometry_measurement_checks_visibility() {
+        let cam = CameraModel::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/calib/camera.toml"
+        )))
+        .unwrap();
+        let p = super::super::RawVision::default().validate().unwrap();
+        let s = VisionStage::new(&p, &cam, TagSizes::uniform(0.162)).unwrap();
+        let ahead = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 1.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.3, 0.0),
+        );
+        let m = s.measure_geometry(4, &ahead).unwrap().unwrap();
+        assert!((m.rel.x - 1.09).abs() < 1e-9 && m.id == 4);
+        let behind = Isometry3::translation(0.0, 0.0, -1.0);
+        assert!(s.measure_geometry(4, &behind).is_none());
+        let back_turned = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 1.0),
+            UnitQuaternion::from_euler_angles(0.0, std::f64::consts::PI, 0.0),
+        );
+        assert!(s.measure_geometry(4, &back_turned).is_none());
+        let off_image = Isometry3::translation(3.0, 0.0, 1.0);
+        assert!(s.measure_geometry(4, &off_image).is_none());
+        let grazing = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 1.0),
+            UnitQuaternion::from_euler_angles(0.0, 1.45, 0.0),
+        );
+        assert!(matches!(
+            s.measure_geometry(4, &grazing),
+            Some(Err(Rejection::Grazing { .. }))
+        ));
     }
 }
