@@ -14,8 +14,9 @@
 //! Corner noise itself grows as the tag turns away ([`effective_pixel_noise`]):
 //! `Sigma = cov_scale * G Sigma6 G^T + diag(min_sigma_xy^2, min_sigma_xy^2, min_sigma_yaw^2)`.
 //! `cov_scale` covers what the corner model misses (blur, rolling shutter, intrinsics),
-//! the floors cover the extrinsic calibration. Both Jacobians are central differences
-//! on the closed-form projection (a handful of microseconds per tag).
+//! the floors cover the extrinsic calibration. `J` is closed-form (it also drives the
+//! Gauss-Newton refinement); `G` is a central difference on the closed-form floor
+//! measurement.
 
 use super::camera::CameraModel;
 use super::config::CovarianceModel;
@@ -29,8 +30,8 @@ use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, Vector};
 use opencv::prelude::*;
 
-/// Step of the central differences, m and rad: small against a tag (cm) and a
-/// degree, large against f64 rounding of pixel coordinates (1e-13 relative).
+/// Step of the central differences of `G`, m and rad: small against a tag (cm) and a
+/// degree, large against f64 rounding (1e-13 relative).
 const JACOBIAN_STEP: f64 = 1e-6;
 
 /// A tag pose from IPPE with the evidence about its reliability.
@@ -268,10 +269,11 @@ fn project_corners(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<[
 const MERGED_ANGLE: f64 = 1e-3;
 
 /// Gauss-Newton iterations of the pose refinement (converges in 2-4 from IPPE).
-const REFINE_ITERATIONS: usize = 8;
+const REFINE_ITERATIONS: usize = 6;
 
-/// Refinement stops once the update is this small (m / rad).
-const REFINE_TOLERANCE: f64 = 1e-10;
+/// Refinement stops once the update is this small (m / rad): a micrometre / microradian
+/// is far below anything the corners can resolve.
+const REFINE_TOLERANCE: f64 = 1e-6;
 
 /// RMS distance between projected and observed ideal corners, px (infinite if any
 /// corner falls behind the camera).
@@ -339,18 +341,29 @@ fn refine(
     (best, err)
 }
 
-/// Jacobian (8x6) of the four ideal corner pixels with respect to the pose perturbation.
+/// Jacobian (8x6) of the four ideal corner pixels with respect to the pose
+/// perturbation of [`perturb`], in closed form: with `a = R X` the rotated corner and
+/// `P = a + t`, `dP/d(dt) = I` and `dP/d(dtheta) = -[a]x`, chained with the pinhole
+/// derivative `d(u, v)/dP`. `None` if a corner is behind the camera.
 fn corner_jacobian(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<SMatrix<f64, 8, 6>> {
     let mut j = SMatrix::<f64, 8, 6>::zeros();
-    for k in 0..6 {
-        let mut d = Vector6::zeros();
-        d[k] = JACOBIAN_STEP;
-        let plus = project_corners(cam, &perturb(t, &d), size)?;
-        let minus = project_corners(cam, &perturb(t, &(-d)), size)?;
-        for i in 0..4 {
-            let diff = (plus[i] - minus[i]) / (2.0 * JACOBIAN_STEP);
-            j[(2 * i, k)] = diff.x;
-            j[(2 * i + 1, k)] = diff.y;
+    for (i, c) in tag_corners(size).iter().enumerate() {
+        let a = t.rotation * c;
+        let p = a + t.translation.vector;
+        if !(p.z >= super::camera::MIN_DEPTH) {
+            return None;
+        }
+        let iz = 1.0 / p.z;
+        let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * p.x * iz * iz);
+        let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * p.y * iz * iz);
+        // Row d(u)/d(dtheta) = du^T (-[a]x) = (a x du)^T.
+        let ru = a.cross(&du);
+        let rv = a.cross(&dv);
+        for k in 0..3 {
+            j[(2 * i, k)] = du[k];
+            j[(2 * i + 1, k)] = dv[k];
+            j[(2 * i, 3 + k)] = ru[k];
+            j[(2 * i + 1, 3 + k)] = rv[k];
         }
     }
     Some(j)
@@ -388,4 +401,49 @@ fn floor_jacobian(base: &Isometry3<f64>, t: &Isometry3<f64>) -> SMatrix<f64, 3, 
 /// Rotation angle between two poses' orientations, rad (for tests and diagnostics).
 pub fn rotation_difference(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
     a.rotation.angle_to(&b.rotation)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn closed_form_jacobian_matches_central_differences() {
+        let raw = crate::vision::camera::RawCamera {
+            width: 640,
+            height: 480,
+            fx: 500.0,
+            fy: 510.0,
+            cx: 320.0,
+            cy: 240.0,
+            distortion: vec![0.0; 5],
+            rms: None,
+            mount: crate::vision::camera::Mount {
+                x: 0.0,
+                y: 0.0,
+                z: 0.1,
+                roll: 0.0,
+                pitch: 0.0,
+                yaw: 0.0,
+            },
+        };
+        let cam = CameraModel::new(&raw).unwrap();
+        let t = Isometry3::from_parts(
+            Translation3::new(0.1, -0.05, 1.2),
+            UnitQuaternion::from_euler_angles(0.2, 0.5, -0.3),
+        );
+        let j = corner_jacobian(&cam, &t, 0.162).unwrap();
+        let h = 1e-6;
+        for k in 0..6 {
+            let mut d = Vector6::zeros();
+            d[k] = h;
+            let p = project_corners(&cam, &perturb(&t, &d), 0.162).unwrap();
+            let m = project_corners(&cam, &perturb(&t, &(-d)), 0.162).unwrap();
+            for i in 0..4 {
+                let num = (p[i] - m[i]) / (2.0 * h);
+                assert!((num.x - j[(2 * i, k)]).abs() < 1e-4, "u{i} d{k}");
+                assert!((num.y - j[(2 * i + 1, k)]).abs() < 1e-4, "v{i} d{k}");
+            }
+        }
+    }
 }
