@@ -7,7 +7,8 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-use opencv::core::Mat;
+use opencv::calib3d;
+use opencv::core::{no_array, Mat, Point2d, Point3d, Vector};
 use opencv::imgproc;
 use opencv::prelude::*;
 use roomba::config::Section;
@@ -75,8 +76,16 @@ fn bench_stage(c: &mut Criterion) {
         for decimate in [1.0, 2.0] {
             let p = params(decimate);
             let mut stage = VisionStage::new(&p, &cam, TagSizes::uniform(SIZE)).expect("stage");
-            let got = stage.process(0.0, 0, &gray).expect("process").value.tags.len();
-            assert_eq!(got, n, "{n} tags at decimate {decimate}: only {got} measured");
+            let got = stage
+                .process(0.0, 0, &gray)
+                .expect("process")
+                .value
+                .tags
+                .len();
+            assert_eq!(
+                got, n,
+                "{n} tags at decimate {decimate}: only {got} measured"
+            );
             let mut bare = Detector::new(&p.detector).expect("detector");
             let view = GrayImage::new(640, 480, gray.data_bytes().expect("bytes")).expect("view");
             let label = format!("{n}tags/dec{decimate}");
@@ -116,6 +125,65 @@ fn bench_pose(c: &mut Criterion) {
                 let tp = est.solve(&ideal, SIZE, model.pixel_noise).expect("solve");
                 let tp = tp.expect("pose");
                 black_box(est.measurement(&tp, SIZE, &model));
+            }
+        })
+    });
+    // The parts, to see where the time goes.
+    let ideals: Vec<_> = obs.iter().map(|o| o.ideal_corners).collect();
+    g.bench_function("part_undistort", |b| {
+        b.iter(|| {
+            for o in &obs {
+                black_box(est.undistort(&o.detection.corners).expect("undistort"));
+            }
+        })
+    });
+    g.bench_function("part_ippe_refine", |b| {
+        b.iter(|| {
+            for i in &ideals {
+                black_box(est.solve(i, SIZE, model.pixel_noise).expect("solve"));
+            }
+        })
+    });
+    // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no refinement.
+    let k = cam.camera_matrix_mat().expect("K");
+    let no_dist = Mat::default();
+    let obj: Vector<Point3d> = tag_corners(SIZE)
+        .iter()
+        .map(|c| Point3d::new(c.x, c.y, c.z))
+        .collect();
+    let imgs: Vec<Vector<Point2d>> = ideals
+        .iter()
+        .map(|i| i.iter().map(|p| Point2d::new(p.x, p.y)).collect())
+        .collect();
+    g.bench_function("part_opencv_solvepnp_generic", |b| {
+        b.iter(|| {
+            for img in &imgs {
+                let mut rv: Vector<Mat> = Vector::new();
+                let mut tv: Vector<Mat> = Vector::new();
+                black_box(
+                    calib3d::solve_pnp_generic(
+                        &obj,
+                        img,
+                        &k,
+                        &no_dist,
+                        &mut rv,
+                        &mut tv,
+                        false,
+                        calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
+                        &no_array(),
+                        &no_array(),
+                        &mut no_array(),
+                    )
+                    .expect("solvePnPGeneric"),
+                );
+            }
+        })
+    });
+    let poses: Vec<TagPose> = obs.iter().map(|o| o.pose.expect("pose")).collect();
+    g.bench_function("part_measurement", |b| {
+        b.iter(|| {
+            for tp in &poses {
+                black_box(est.measurement(tp, SIZE, &model));
             }
         })
     });

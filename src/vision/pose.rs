@@ -135,7 +135,8 @@ impl PoseEstimator {
         let img: Vector<Point2d> = ideal.iter().map(|p| Point2d::new(p.x, p.y)).collect();
         let mut rvecs: Vector<Mat> = Vector::new();
         let mut tvecs: Vector<Mat> = Vector::new();
-        let mut errs = Mat::default();
+        // Reprojection errors are computed here (`rms_error`, on our own projection),
+        // so OpenCV is not asked for them: that saves it two projectPoints calls.
         let n = calib3d::solve_pnp_generic(
             &obj,
             &img,
@@ -147,18 +148,18 @@ impl PoseEstimator {
             calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
             &opencv::core::no_array(),
             &opencv::core::no_array(),
-            &mut errs,
+            &mut opencv::core::no_array(),
         )?;
         let mut sols: Vec<(Isometry3<f64>, f64)> = Vec::with_capacity(2);
         for i in 0..(n.max(0) as usize).min(rvecs.len()).min(tvecs.len()) {
             let r = vec3_of(&rvecs.get(i)?)?;
             let t = vec3_of(&tvecs.get(i)?)?;
-            let e = errs.at::<f64>(i as i32).copied().unwrap_or(f64::INFINITY);
             if let (Some(r), Some(t)) = (r, t) {
                 let iso = Isometry3::from_parts(
                     Translation3::from(t),
                     UnitQuaternion::from_scaled_axis(r),
                 );
+                let e = rms_error(&self.camera, &iso, ideal, size);
                 if iso.translation.vector.z > 0.0 && e.is_finite() {
                     sols.push((iso, e));
                 }
