@@ -3,7 +3,8 @@
 //! with covariance) against the bare C detector call on the same frames; and per-tag
 //! pose: OpenCV IPPE path vs apriltag's `estimate_tag_pose`.
 //!
-//! Run: `cargo bench --bench detection`. Compare medians within one run.
+//! Run: `cargo bench --bench detection`. Compare medians within one run; on a loaded
+//! machine prefer `overhead_interleaved` (stage minus bare C, measured back to back).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -16,7 +17,7 @@ use roomba::vision::apriltag::{estimate_tag_pose_c, homography_from_corners};
 use roomba::vision::*;
 use std::hint::black_box;
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 const SIZE: f64 = 0.162;
 
@@ -97,6 +98,23 @@ fn bench_stage(c: &mut Criterion) {
             });
             g.bench_function(BenchmarkId::new("stage_bgr", &label), |b| {
                 b.iter(|| black_box(stage.process(0.0, 0, &bgr).expect("process")))
+            });
+            // The stage's extra time over the bare call, measured back to back in every
+            // iteration so load from other processes hits both alike: per iteration,
+            // (stage on gray) - (bare C), summed; compare its median with `bare_c`.
+            g.bench_function(BenchmarkId::new("overhead_interleaved", &label), |b| {
+                b.iter_custom(|iters| {
+                    let mut extra: i128 = 0;
+                    for _ in 0..iters {
+                        let t0 = Instant::now();
+                        black_box(bare.detect_count(&view).expect("detect"));
+                        let t1 = Instant::now();
+                        black_box(stage.process(0.0, 0, &gray).expect("process"));
+                        let t2 = Instant::now();
+                        extra += (t2 - t1).as_nanos() as i128 - (t1 - t0).as_nanos() as i128;
+                    }
+                    Duration::from_nanos(extra.max(0) as u64)
+                })
             });
         }
     }

@@ -471,7 +471,7 @@ impl Detector {
             if d.id < 0 || d.hamming < 0 || d.hamming as u32 > self.params.max_hamming {
                 continue;
             }
-            if !(d.decision_margin >= self.params.min_decision_margin) {
+            if d.decision_margin.is_nan() || d.decision_margin < self.params.min_decision_margin {
                 continue;
             }
             let corners =

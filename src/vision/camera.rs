@@ -320,7 +320,7 @@ impl CameraModel {
     /// Project a point in the optical frame to its ideal (undistorted) pixel; `None`
     /// behind the camera.
     pub fn project_ideal(&self, p_cam: &Vector3<f64>) -> Option<Vector2<f64>> {
-        if !(p_cam.z >= MIN_DEPTH) {
+        if p_cam.z.is_nan() || p_cam.z < MIN_DEPTH {
             return None;
         }
         Some(self.normalized_to_pixel(Vector2::new(p_cam.x / p_cam.z, p_cam.y / p_cam.z)))
@@ -331,7 +331,7 @@ impl CameraModel {
     /// axis that the distortion polynomial is not trustworthy ([`MAX_NORMALIZED_R2`]).
     /// The pixel may lie outside the image; see [`CameraModel::in_image`].
     pub fn project(&self, p_cam: &Vector3<f64>) -> Option<Vector2<f64>> {
-        if !(p_cam.z >= MIN_DEPTH) {
+        if p_cam.z.is_nan() || p_cam.z < MIN_DEPTH {
             return None;
         }
         let n = Vector2::new(p_cam.x / p_cam.z, p_cam.y / p_cam.z);

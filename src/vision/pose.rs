@@ -1,6 +1,7 @@
 //! Tag pose from its four corners: OpenCV `undistortPoints`, `solvePnPGeneric` with
-//! `SOLVEPNP_IPPE_SQUARE` (both IPPE solutions and their reprojection errors), the
-//! ambiguity ratio, and the floor-plane measurement in `base_link` with its covariance.
+//! `SOLVEPNP_IPPE_SQUARE` (both IPPE solutions, each polished by a few Gauss-Newton
+//! steps, with their reprojection errors), the ambiguity ratio, and the floor-plane
+//! measurement in `base_link` with its covariance.
 //!
 //! # Covariance model
 //! Corner pixels carry independent Gaussian noise of `pixel_noise` px. To first order
@@ -9,9 +10,10 @@
 //! (translation, rotation vector) at the solution. This carries the geometry exactly:
 //! `J` shrinks as 1/distance (position sigma grows ~ d, depth ~ d^2) and loses rank
 //! as the tag turns edge-on or becomes too small for perspective to resolve its tilt
-//! (yaw sigma grows). The 6-D covariance goes through the Jacobian `G` (3x6) of the
-//! floor measurement (x, y of the centre and yaw of the outward normal in `base_link`).
-//! Corner noise itself grows as the tag turns away ([`effective_pixel_noise`]):
+//! (yaw sigma grows). Corner noise itself grows as the tag turns away, so `sigma` is
+//! [`effective_pixel_noise`] at the view angle. The 6-D covariance goes through the
+//! Jacobian `G` (3x6) of the floor measurement (x, y of the centre and yaw of the
+//! outward normal in `base_link`):
 //! `Sigma = cov_scale * G Sigma6 G^T + diag(min_sigma_xy^2, min_sigma_xy^2, min_sigma_yaw^2)`.
 //! `cov_scale` covers what the corner model misses (blur, rolling shutter, intrinsics),
 //! the floors cover the extrinsic calibration. `J` is closed-form (it also drives the
@@ -330,7 +332,7 @@ fn refine(
         };
         let next = perturb(&best, &step);
         let e = rms_error(cam, &next, ideal, size);
-        if !(e <= err) {
+        if e.is_nan() || e > err {
             break;
         }
         best = next;
@@ -351,7 +353,7 @@ fn corner_jacobian(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<S
     for (i, c) in tag_corners(size).iter().enumerate() {
         let a = t.rotation * c;
         let p = a + t.translation.vector;
-        if !(p.z >= super::camera::MIN_DEPTH) {
+        if p.z.is_nan() || p.z < super::camera::MIN_DEPTH {
             return None;
         }
         let iz = 1.0 / p.z;
