@@ -113,7 +113,9 @@ fn bench_stage(c: &mut Criterion) {
                         let t2 = Instant::now();
                         extra += (t2 - t1).as_nanos() as i128 - (t1 - t0).as_nanos() as i128;
                     }
-                    Duration::from_nanos(extra.max(0) as u64)
+                    // Noise can make a sample's sum negative; it is floored at 1 ns per
+                    // iteration (criterion rejects zero), which can only overstate.
+                    Duration::from_nanos(extra.max(iters as i128) as u64)
                 })
             });
         }
