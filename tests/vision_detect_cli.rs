@@ -51,17 +51,30 @@ fn detect_prints_tags_and_reports_unreadable_files() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "unreadable files make the exit code non-zero");
+    assert!(
+        !out.status.success(),
+        "unreadable files make the exit code non-zero"
+    );
     assert!(stdout.contains("good.png: 1 tag(s)"), "{stdout}");
-    assert!(stdout.contains("tag 17") && stdout.contains("base_link"), "{stdout}");
-    assert!(stderr.contains("missing.png") && stderr.contains("junk.png"), "{stderr}");
+    assert!(
+        stdout.contains("tag 17") && stdout.contains("base_link"),
+        "{stdout}"
+    );
+    assert!(
+        stderr.contains("missing.png") && stderr.contains("junk.png"),
+        "{stderr}"
+    );
 
     let out = roomba()
         .args(["detect", "--json", "--decimate", "1"])
         .arg(&good)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let tag = &v[0]["tags"][0];
     assert_eq!(tag["id"], 17);
