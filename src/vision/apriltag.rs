@@ -356,7 +356,7 @@ impl Detector {
     /// Build a detector for `params`.
     pub fn new(params: &DetectorParams) -> Result<Detector, VisionError> {
         if params.max_hamming > MAX_HAMMING_LIMIT {
-            return Err(VisionError::BadImage(format!(
+            return Err(VisionError::InvalidSetting(format!(
                 "max_hamming {} exceeds {MAX_HAMMING_LIMIT}",
                 params.max_hamming
             )));
@@ -471,7 +471,7 @@ impl Detector {
             if d.id < 0 || d.hamming < 0 || d.hamming as u32 > self.params.max_hamming {
                 continue;
             }
-            if !(d.decision_margin >= self.params.min_decision_margin) {
+            if d.decision_margin.is_nan() || d.decision_margin < self.params.min_decision_margin {
                 continue;
             }
             let corners =
