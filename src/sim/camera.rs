@@ -119,7 +119,7 @@ impl Scene {
             let range = to_eye.norm();
             let normal = Vector3::new(tag.pose.yaw.cos(), tag.pose.yaw.sin(), 0.0);
             let cos = normal.dot(&to_eye) / range.max(f64::MIN_POSITIVE);
-            if !(cos > 0.0) {
+            if cos.is_nan() || cos <= 0.0 {
                 continue; // facing away (or the camera is on the tag)
             }
             let corners = corners_of(index, tag).map(|c| (map_from_tag * Point3::from(c)).coords);
