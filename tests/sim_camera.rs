@@ -245,3 +245,65 @@ fn fast_mode_simulator_delivers_delayed_detections() {
     assert!(d[0].value.tags.iter().any(|m| m.id == 11));
     assert!(sim.take_frames().is_empty());
 }
+
+/// The true pose at time `t` (the physics step at or before it).
+fn truth_at(sim: &Simulator, t: f64) -> Pose2 {
+    let s = sim.truth();
+    let i = s.partition_point(|x| x.time <= t + 1e-9);
+    s[i.saturating_sub(1)].pose
+}
+
+#[test]
+fn lockstep_frames_measure_the_pose_at_their_capture_time() {
+    let cfg = config("[sim]\nstart_pose = [0.8, 0.3, 2.6]\n");
+    let mut sim = Simulator::new(&cfg).unwrap();
+    sim.attach_camera(&camera()).unwrap();
+    let mut stage = VisionStage::from_config(&cfg, &camera()).unwrap();
+    // Turn slowly on the spot: the view changes between capture and delivery.
+    sim.set_wheel_pwm(roomba::msg::WheelPwm([-60, 60, -60, 60]));
+    let mut checked = 0;
+    while sim.now() < 2.5 {
+        sim.advance(0.05).unwrap();
+        for f in sim.take_frames() {
+            assert!(
+                sim.now() - f.stamp >= cfg.sim.delay - 1e-9,
+                "delivered late enough"
+            );
+            let d = stage
+                .process(f.stamp, f.value.seq, &f.value.to_mat().unwrap())
+                .unwrap();
+            let at = truth_at(&sim, d.stamp);
+            for m in &d.value.tags {
+                let want = at.between(&cfg.world.tag(m.id).unwrap().pose);
+                let err = (m.rel.translation() - want.translation()).norm();
+                assert!(
+                    err < 0.03,
+                    "tag {} at capture {:.3}: {err:.3} m",
+                    m.id,
+                    d.stamp
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 10, "{checked} measurements checked");
+}
+
+#[test]
+fn fast_mode_same_seed_same_detections() {
+    let run = |seed: u64| {
+        let cfg = config(&format!(
+            "[sim]\ncamera = \"fast\"\nseed = {seed}\nstart_pose = [0.8, 0.3, 2.6]\n"
+        ));
+        let mut sim = Simulator::new(&cfg).unwrap();
+        sim.attach_camera(&camera()).unwrap();
+        sim.set_wheel_pwm(roomba::msg::WheelPwm([-70, 80, -70, 80]));
+        sim.advance_to(3.0).unwrap();
+        let d = sim.take_detections();
+        format!("{d:?}")
+    };
+    let a = run(11);
+    assert!(a.contains("TagMeasurement"));
+    assert_eq!(a, run(11));
+    assert_ne!(a, run(12));
+}

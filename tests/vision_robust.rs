@@ -67,9 +67,13 @@ fn uniform_noise_and_garbage_frames_give_nothing() {
                 let p = Point::new(rng.gen_range(0..640), rng.gen_range(0..480));
                 let q = Point::new(rng.gen_range(0..640), rng.gen_range(0..480));
                 match rng.gen_range(0..3) {
-                    0 => imgproc::rectangle_points(&mut m, p, q, c, -1, imgproc::LINE_8, 0).unwrap(),
-                    1 => imgproc::circle(&mut m, p, rng.gen_range(2..60), c, -1, imgproc::LINE_8, 0)
-                        .unwrap(),
+                    0 => {
+                        imgproc::rectangle_points(&mut m, p, q, c, -1, imgproc::LINE_8, 0).unwrap()
+                    }
+                    1 => {
+                        imgproc::circle(&mut m, p, rng.gen_range(2..60), c, -1, imgproc::LINE_8, 0)
+                            .unwrap()
+                    }
                     _ => imgproc::line(&mut m, p, q, c, rng.gen_range(1..12), imgproc::LINE_8, 0)
                         .unwrap(),
                 }
@@ -90,10 +94,21 @@ fn blurred_and_clipped_tags_never_give_a_wrong_id() {
         let x = -0.9 + 1.8 * (i as f64) / 29.0;
         let t = Isometry3::from_parts(
             Translation3::new(x, rng.gen_range(-0.3..0.3), rng.gen_range(0.6..2.5)),
-            UnitQuaternion::from_euler_angles(0.0, rng.gen_range(-0.8..0.8), rng.gen_range(-0.5..0.5)),
+            UnitQuaternion::from_euler_angles(
+                0.0,
+                rng.gen_range(-0.8..0.8),
+                rng.gen_range(-0.5..0.5),
+            ),
         );
         let frame = r
-            .render(170, &[SceneTag { bitmap: &bm, size: 0.162, camera_from_tag: t }])
+            .render(
+                170,
+                &[SceneTag {
+                    bitmap: &bm,
+                    size: 0.162,
+                    camera_from_tag: t,
+                }],
+            )
             .unwrap();
         let sigma = rng.gen_range(0.5..6.0);
         let mut blurred = Mat::default();
@@ -116,7 +131,14 @@ fn colour_frames_are_converted() {
     );
     let g = Renderer::new(&cam)
         .unwrap()
-        .render(170, &[SceneTag { bitmap: &bm, size: 0.162, camera_from_tag: t }])
+        .render(
+            170,
+            &[SceneTag {
+                bitmap: &bm,
+                size: 0.162,
+                camera_from_tag: t,
+            }],
+        )
         .unwrap();
     let mut bgr = Mat::default();
     imgproc::cvt_color_def(&g, &mut bgr, imgproc::COLOR_GRAY2BGR).unwrap();

@@ -641,6 +641,13 @@ impl SimFrame {
     pub fn gray(&self) -> Result<crate::vision::GrayImage<'_>, crate::vision::VisionError> {
         crate::vision::GrayImage::new(self.width, self.height, &self.data)
     }
+
+    /// The frame as an OpenCV gray `Mat` (a copy, ~30 us), for the vision stage's
+    /// `process`.
+    pub fn to_mat(&self) -> Result<Mat, SimError> {
+        crate::vision::tag::gray_mat_from_pixels(self.width as i32, self.height as i32, &self.data)
+            .map_err(vision_err)
+    }
 }
 
 /// The camera device of the simulator: captures at the configured rate from the true

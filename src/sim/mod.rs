@@ -282,6 +282,15 @@ impl Simulator {
         Ok(())
     }
 
+    /// Paced stepping for a real-time run: advance to the simulated time `pacer` maps
+    /// `wall_now` to, and return how many wall seconds the caller may sleep before the
+    /// next physics step is due.
+    pub fn advance_paced(&mut self, pacer: &Pacer, wall_now: Time) -> Result<f64, SimError> {
+        self.advance_to(pacer.target(wall_now))?;
+        let next = ((self.steps + 1) * self.dt_nanos) as f64 * 1e-9;
+        Ok(pacer.wall_until(next, wall_now))
+    }
+
     /// Step for `dt` seconds.
     pub fn advance(&mut self, dt: f64) -> Result<(), SimError> {
         let now = (self.steps * self.dt_nanos) as f64 * 1e-9;
@@ -416,8 +425,12 @@ mod tests {
         let mut s = Simulator::new(&config("")).unwrap();
         let p = Pacer::start(2.0, &wall, &s.clock()).unwrap();
         wall.advance(0.25);
-        s.advance_to(p.target(wall.now())).unwrap();
+        let sleep = s.advance_paced(&p, wall.now()).unwrap();
         assert!((s.now() - 0.5).abs() < 1e-9);
+        assert!(
+            (sleep - s.dt() / 2.0).abs() < 1e-9,
+            "half a step of wall time: {sleep}"
+        );
     }
 
     #[test]
