@@ -307,3 +307,30 @@ fn fast_mode_same_seed_same_detections() {
     assert_eq!(a, run(11));
     assert_ne!(a, run(12));
 }
+
+#[test]
+fn dropped_frames_leave_sequence_gaps() {
+    let cfg = config("[sim]\ncamera = \"fast\"\n[sim.faults]\ndrop_frames = 0.3\n");
+    let mut sim = Simulator::new(&cfg).unwrap();
+    sim.attach_camera(&camera()).unwrap();
+    let mut d = Vec::new();
+    for k in 1..=21 {
+        sim.advance_to(f64::from(k) - 0.1).unwrap();
+        d.extend(sim.take_detections());
+    }
+    assert_eq!(sim.camera().unwrap().overflowed(), 0);
+    let dropped = sim.camera().unwrap().dropped();
+    // Captures 0..=200 are due by 20.9 s; 201..=209 are still in flight, dropped or not.
+    let missing = 201 - d.len() as u64;
+    assert!(
+        missing <= dropped && dropped <= missing + 9,
+        "every capture delivered or dropped: {missing} missing, {dropped} dropped"
+    );
+    assert!(dropped > 30 && dropped < 100, "{dropped} of 201");
+    let seqs: Vec<u64> = d.iter().map(|x| x.value.frame_seq).collect();
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]));
+    assert!(
+        seqs.windows(2).any(|w| w[1] > w[0] + 1),
+        "gaps show the drops"
+    );
+}

@@ -228,14 +228,21 @@ mod real_driver {
         }
     }
 
-    #[test]
-    fn driver_bytes_reach_the_board_intact_and_drive_the_robot() {
-        let cfg = config("");
+    /// A simulator with a board, the robot with room ahead, and the real driver on
+    /// the board's link.
+    fn setup(extra: &str) -> (Config, Simulator, MotorDriver<SerialConnector>) {
+        let cfg = config(extra);
         let mut sim = Simulator::new(&cfg).unwrap();
         sim.set_true_pose(roomba::geometry::Pose2::new(0.4, 0.6, 0.0))
             .unwrap();
         let path = sim.attach_megapi(None).unwrap();
-        let mut d = MotorDriver::new(&cfg.drive, SerialConnector::new(&path, cfg.drive.baud));
+        let d = MotorDriver::new(&cfg.drive, SerialConnector::new(&path, cfg.drive.baud));
+        (cfg, sim, d)
+    }
+
+    #[test]
+    fn driver_bytes_reach_the_board_intact_and_drive_the_robot() {
+        let (cfg, mut sim, mut d) = setup("");
         let pwm = WheelPwm([140, 140, 140, 140]);
         run(&mut sim, &mut d, 2.0, Some(pwm));
         assert!(d.is_running(), "driver saw the banner and runs");
@@ -274,12 +281,8 @@ mod real_driver {
 
     #[test]
     fn driver_reconnects_after_unplug_and_replug() {
-        let cfg = config("[sim.faults]\ndisconnect_at = 1.0\nreconnect_after = 0.7\n");
-        let mut sim = Simulator::new(&cfg).unwrap();
-        sim.set_true_pose(roomba::geometry::Pose2::new(0.4, 0.6, 0.0))
-            .unwrap();
-        let path = sim.attach_megapi(None).unwrap();
-        let mut d = MotorDriver::new(&cfg.drive, SerialConnector::new(&path, cfg.drive.baud));
+        let (_, mut sim, mut d) =
+            setup("[sim.faults]\ndisconnect_at = 1.0\nreconnect_after = 0.7\n");
         let pwm = WheelPwm([120, 120, 120, 120]);
         run(&mut sim, &mut d, 1.5, Some(pwm));
         assert!(!sim.megapi().unwrap().is_plugged());
