@@ -94,7 +94,7 @@ impl Default for RawDrive {
             reconnect_backoff_max: 5.0,
             fault_after: 5,
             calib_file: PathBuf::from("calib/motors.toml"),
-            rest_wheel_speed: 0.2,
+            rest_wheel_speed: 0.05,
             min_wheel_speed: 1.5,
         }
     }
@@ -281,8 +281,10 @@ mod tests {
         let e = r.validate().unwrap_err();
         assert_eq!(e.key, "ports.br");
         assert!(e.message.contains("[11, 2, 3, 2]"), "{e}");
-        let mut r = RawDrive::default();
-        r.cmd_timeout = 0.01;
+        let r = RawDrive {
+            cmd_timeout: 0.01,
+            ..RawDrive::default()
+        };
         assert_eq!(r.validate().unwrap_err().key, "cmd_timeout");
         let r: RawDrive = toml::from_str("rate = -3.0").unwrap();
         let e = r.validate().unwrap_err();
