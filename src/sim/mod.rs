@@ -4,6 +4,12 @@
 //! [`Simulator::advance_to`]; the threaded `roomba sim` paces it against the monotonic
 //! clock with a [`Pacer`]). It owns a [`SimClock`] that every other stage reads, so
 //! time moves only when the simulation does.
+//!
+//! Lock-step use: `Simulator::new(&config)`, `attach_megapi(None)` (hand the returned
+//! path to the real serial driver), `attach_camera(&camera_model)`; then per cycle
+//! `advance_to(t)`, `take_frames()` (rendered mode, for the vision stage) or
+//! `take_detections()` (fast mode), and the driver's `tick(sim.now())`. Ground truth:
+//! `truth()`, `true_tags()`, `collisions()`.
 
 pub mod camera;
 mod config;
@@ -431,6 +437,12 @@ mod tests {
             (sleep - s.dt() / 2.0).abs() < 1e-9,
             "half a step of wall time: {sleep}"
         );
+    }
+
+    #[test]
+    fn simulator_can_move_to_its_own_thread() {
+        fn assert_send<T: Send>() {}
+        assert_send::<Simulator>();
     }
 
     #[test]
