@@ -17,7 +17,7 @@ use crate::vision::VisionParams;
 use crate::vision::{tag_corners, tag_frame_from_floor, CameraModel, TagBitmap, TagFamily};
 use crate::world::{TagPlacement, World};
 use nalgebra::{Isometry3, Point3, Vector2, Vector3};
-use opencv::core::{self as cv, Mat, Size};
+use opencv::core::{self as cv, Mat, Scalar, Size, CV_8UC1};
 use opencv::imgproc;
 use opencv::prelude::*;
 use rand::Rng;
@@ -45,6 +45,10 @@ const WALL_SHADE: [f32; 4] = [0.0, -12.0, 8.0, -6.0];
 /// Line-of-sight checks stop this short of the tag (m), so a tag on an obstacle face is
 /// not occluded by its own obstacle.
 const OCCLUSION_EPS: f64 = 0.01;
+/// Canvas pixels per background pixel along each axis: the textured room is ray-cast at
+/// this coarser resolution and upscaled (tags are warped at full resolution after), which
+/// makes rendering 4x cheaper and only softens the background's texture.
+const BACKGROUND_SCALE: i32 = 2;
 /// Length of the pre-drawn pixel noise table (a prime, so offsets do not repeat rows).
 const NOISE_TABLE_LEN: usize = 1_000_003;
 /// Fast mode: a tag seen more obliquely than this is not detected (the real detector
@@ -225,6 +229,8 @@ pub struct Renderer {
     scene: Scene,
     /// Optical-frame ray (x/z, y/z) of each canvas pixel, row-major.
     rays: Vec<[f32; 2]>,
+    /// The background at 1 / BACKGROUND_SCALE resolution, before upscaling.
+    background: Mat,
     /// Floor texture.
     floor_tex: Vec<f32>,
     /// Wall texture.
@@ -273,14 +279,21 @@ impl Renderer {
             .project_to_canvas(&Vector3::new(0.0, 0.0, 1.0))
             .ok_or_else(|| SimError::Render("optical axis does not project".into()))?;
         let origin = Vector2::new(camera.cx, camera.cy) - axis;
-        let mut rays = Vec::with_capacity((cw * ch).max(0) as usize);
-        for v in 0..ch {
-            for u in 0..cw {
-                let n =
-                    camera.pixel_to_normalized(Vector2::new(f64::from(u), f64::from(v)) + origin);
+        // Background pixels: BACKGROUND_SCALE x BACKGROUND_SCALE canvas pixels each, the
+        // ray through the block's centre.
+        let k = BACKGROUND_SCALE;
+        let (bw, bh) = ((cw + k - 1) / k, (ch + k - 1) / k);
+        let mut rays = Vec::with_capacity((bw * bh).max(0) as usize);
+        let half = 0.5 * f64::from(k - 1);
+        for v in 0..bh {
+            for u in 0..bw {
+                let c = Vector2::new(f64::from(u * k) + half, f64::from(v * k) + half);
+                let n = camera.pixel_to_normalized(c + origin);
                 rays.push([n.x as f32, n.y as f32]);
             }
         }
+        let background =
+            Mat::new_rows_cols_with_default(bh, bw, CV_8UC1, Scalar::all(0.0)).map_err(cv_err)?;
         let mut tex_rng = noise::rng(seed, NoiseSource::Texture);
         let floor_tex = texture(&mut tex_rng);
         let wall_tex = texture(&mut tex_rng);
@@ -308,6 +321,7 @@ impl Renderer {
             tags_renderer,
             scene: scene.clone(),
             rays,
+            background,
             floor_tex,
             wall_tex,
             bitmaps,
@@ -359,11 +373,11 @@ impl Renderer {
         }
         let mut px = out.data_bytes().map_err(cv_err)?.to_vec();
         if !self.noise_table.is_empty() {
+            // The table is longer than a frame: a random start, wrapping once at most.
             let start = self.pixel_rng.gen_range(0..self.noise_table.len());
-            let n = self.noise_table.len();
-            for (i, p) in px.iter_mut().enumerate() {
-                let d = self.noise_table[(start + i) % n];
-                *p = (i16::from(*p) + i16::from(d)).clamp(0, 255) as u8;
+            let table = self.noise_table[start..].iter().chain(&self.noise_table);
+            for (p, d) in px.iter_mut().zip(table) {
+                *p = (i16::from(*p) + i16::from(*d)).clamp(0, 255) as u8;
             }
         }
         Ok(px)
@@ -394,7 +408,7 @@ impl Renderer {
                 )
             })
             .collect();
-        let data = self.canvas.data_bytes_mut().map_err(cv_err)?;
+        let data = self.background.data_bytes_mut().map_err(cv_err)?;
         for (px, ray) in data.iter_mut().zip(&self.rays) {
             let d = r * nalgebra::Vector3::new(ray[0], ray[1], 1.0);
             // Room: the ray leaves through exactly one wall plane (the camera is inside).
@@ -483,6 +497,16 @@ impl Renderer {
             }
             *px = shade.clamp(0.0, 255.0) as u8;
         }
+        let size = self.canvas.size().map_err(cv_err)?;
+        imgproc::resize(
+            &self.background,
+            &mut self.canvas,
+            size,
+            0.0,
+            0.0,
+            imgproc::INTER_LINEAR,
+        )
+        .map_err(cv_err)?;
         Ok(())
     }
 }
