@@ -131,6 +131,8 @@ fn wall_collision_detected_and_robot_stops_at_wall() {
     assert_eq!(c.len(), 1, "one contact, counted once: {c:?}");
     assert_eq!(c[0].with, Obstruction::Wall);
     assert!(c[0].time > 0.5 && c[0].time < 4.0, "{:?}", c[0]);
+    let (lo, _) = sim.physics().footprint_at(&c[0].pose).aabb();
+    assert!(lo.x.abs() < 1e-3, "logged where it touched: {:?}", c[0]);
     let half = cfg.robot.length / 2.0;
     let p = sim.true_pose();
     // Rotation from uneven wheels can tilt the footprint; its AABB touches the wall.
