@@ -24,17 +24,32 @@ fn open_host(path: &Path) -> TTYPort {
         .unwrap()
 }
 
-/// Everything the board has written so far, decoded.
-fn replies(host: &mut TTYPort, dec: &mut ReplyDecoder) -> Vec<Reply> {
+/// Wall time allowed for the kernel to hand pty bytes over (normally microseconds).
+const PTY_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// What the board has written, decoded: read until `enough` says so or the timeout.
+fn replies_until(
+    host: &mut TTYPort,
+    dec: &mut ReplyDecoder,
+    enough: impl Fn(&[Reply]) -> bool,
+) -> Vec<Reply> {
     let mut out = Vec::new();
     let mut buf = [0u8; 256];
-    while let Ok(n) = host.read(&mut buf) {
-        if n == 0 {
-            break;
+    let start = std::time::Instant::now();
+    while !enough(&out) && start.elapsed() < PTY_TIMEOUT {
+        match host.read(&mut buf) {
+            Ok(n) if n > 0 => out.extend(dec.push(&buf[..n])),
+            _ => std::thread::yield_now(),
         }
-        out.extend(dec.push(&buf[..n]));
     }
     out
+}
+
+/// Write `bytes` from the host and let the board read all of them now.
+fn send(sim: &mut Simulator, host: &mut TTYPort, bytes: &[u8]) {
+    let before = sim.megapi().unwrap().stats().bytes_received;
+    host.write_all(bytes).unwrap();
+    assert!(sim.sync_megapi(before + bytes.len() as u64, PTY_TIMEOUT));
 }
 
 fn sim_with_board(extra: &str) -> (Simulator, TTYPort) {
@@ -49,7 +64,9 @@ fn sim_with_board(extra: &str) -> (Simulator, TTYPort) {
 fn banner_on_open_then_frames_arrive_intact_and_acked() {
     let (mut sim, mut host) = sim_with_board("");
     let mut dec = ReplyDecoder::new();
-    let r = replies(&mut host, &mut dec);
+    let r = replies_until(&mut host, &mut dec, |r| {
+        r.iter().any(|r| matches!(r, Reply::Banner(_)))
+    });
     assert!(
         r.iter()
             .any(|r| matches!(r, Reply::Banner(v) if v.contains("sim"))),
@@ -65,8 +82,7 @@ fn banner_on_open_then_frames_arrive_intact_and_acked() {
         let [lo, hi] = speed.to_le_bytes();
         bytes.extend_from_slice(&[0xFF, 0x55, 0x06, i as u8, 0x02, 0x0A, *port, lo, hi]);
     }
-    host.write_all(&bytes).unwrap();
-    sim.step().unwrap();
+    send(&mut sim, &mut host, &bytes);
     let log: Vec<Frame> = sim
         .megapi()
         .unwrap()
@@ -87,15 +103,14 @@ fn banner_on_open_then_frames_arrive_intact_and_acked() {
     assert_eq!(sim.port_pwm(2), 130);
     assert_eq!(sim.port_pwm(3), -255, "clamped like the firmware");
     assert_eq!(sim.port_pwm(10), 255);
-    let acks = replies(&mut host, &mut dec)
+    let acks = replies_until(&mut host, &mut dec, |r| r.len() >= 4)
         .into_iter()
         .filter(|r| *r == Reply::Ack)
         .count();
     assert_eq!(acks, 4, "every RUN acknowledged with FF 55 0D 0A");
 
     // Reset stops everything.
-    host.write_all(&megapi::encode_reset()).unwrap();
-    sim.step().unwrap();
+    send(&mut sim, &mut host, &megapi::encode_reset());
     for port in [11, 2, 3, 10] {
         assert_eq!(sim.port_pwm(port), 0);
     }
@@ -107,8 +122,11 @@ fn no_watchdog_wheels_keep_turning_when_host_goes_quiet_or_cable_is_pulled() {
     sim.set_true_pose(roomba::geometry::Pose2::new(0.4, 0.6, 0.0))
         .unwrap();
     for (port, speed) in [(11u8, -150i16), (2, 150), (3, -150), (10, 150)] {
-        host.write_all(&megapi::encode_motor_run(0, port, speed))
-            .unwrap();
+        send(
+            &mut sim,
+            &mut host,
+            &megapi::encode_motor_run(0, port, speed),
+        );
     }
     sim.advance(0.5).unwrap();
     let x0 = sim.true_pose().x;
@@ -136,9 +154,8 @@ fn no_watchdog_wheels_keep_turning_when_host_goes_quiet_or_cable_is_pulled() {
     let mut host = open_host(&path);
     sim.step().unwrap();
     let mut dec = ReplyDecoder::new();
-    assert!(replies(&mut host, &mut dec)
-        .iter()
-        .any(|r| matches!(r, Reply::Banner(_))));
+    let banner = |r: &[Reply]| r.iter().any(|r| matches!(r, Reply::Banner(_)));
+    assert!(banner(&replies_until(&mut host, &mut dec, banner)));
     assert_eq!(sim.port_pwm(2), 0, "reboot stops the motors");
     let stats = sim.megapi().unwrap().stats();
     assert_eq!(stats.boots, 2);
@@ -148,8 +165,7 @@ fn no_watchdog_wheels_keep_turning_when_host_goes_quiet_or_cable_is_pulled() {
 #[test]
 fn injected_latency_delays_commands() {
     let (mut sim, mut host) = sim_with_board("[sim.faults]\nlatency = 0.2\n");
-    host.write_all(&megapi::encode_motor_run(0, 2, 100))
-        .unwrap();
+    send(&mut sim, &mut host, &megapi::encode_motor_run(0, 2, 100));
     let t0 = sim.now();
     sim.advance(0.15).unwrap();
     assert_eq!(sim.port_pwm(2), 0, "not yet");
@@ -167,8 +183,11 @@ fn dropped_bytes_are_counted_and_the_parser_recovers() {
     let (mut sim, mut host) = sim_with_board("[sim.faults]\ndrop_bytes = 0.05\n[sim]\nseed = 9\n");
     let frames = 400;
     for i in 0..frames {
-        host.write_all(&megapi::encode_motor_run(0, 2, 60 + (i % 100) as i16))
-            .unwrap();
+        send(
+            &mut sim,
+            &mut host,
+            &megapi::encode_motor_run(0, 2, 60 + (i % 100) as i16),
+        );
         sim.step().unwrap();
     }
     let s = sim.megapi().unwrap().stats();
@@ -272,8 +291,13 @@ mod real_driver {
         assert!(sim.unknown_port_frames() == 0);
 
         // Stop on drop: the driver's Drop sends stop frames.
+        let before = sim.megapi().unwrap().stats().bytes_received;
         drop(d);
-        sim.step().unwrap();
+        let n = roomba::hw::serial::stop_bytes(&map).len() as u64;
+        assert!(
+            sim.sync_megapi(before + n, PTY_TIMEOUT),
+            "stop frames arrive"
+        );
         for port in map.ports {
             assert_eq!(sim.port_pwm(port), 0);
         }
@@ -321,8 +345,7 @@ mod garbage {
                 junk_len += junk[i].len();
                 bytes.extend_from_slice(&megapi::encode_motor_run(i as u8, ports[*w], *speed));
             }
-            host.write_all(&bytes).unwrap();
-            sim.step().unwrap();
+            send(&mut sim, &mut host, &bytes);
             let got: Vec<Frame> = sim.megapi().unwrap().frame_log().map(|(_, f)| f.clone()).collect();
             let want: Vec<Frame> = frames
                 .iter()

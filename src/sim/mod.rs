@@ -261,6 +261,28 @@ impl Simulator {
             .unwrap_or_default()
     }
 
+    /// Poll the MegaPi until it has received `total` bytes since it was attached, or
+    /// `timeout` of wall time has passed; returns whether they all arrived. The pty
+    /// hands bytes over asynchronously (the kernel's flip-buffer work), so a lock-step
+    /// runner that knows how much it wrote calls this to act on exactly those bytes at
+    /// this simulated instant, independent of scheduling. Without a board: `true`.
+    pub fn sync_megapi(&mut self, total: u64, timeout: std::time::Duration) -> bool {
+        let start = std::time::Instant::now();
+        loop {
+            self.poll_megapi();
+            let Some(board) = self.board.as_ref() else {
+                return true;
+            };
+            if !board.is_plugged() || board.stats().bytes_received >= total {
+                return board.stats().bytes_received >= total;
+            }
+            if start.elapsed() > timeout {
+                return false;
+            }
+            std::thread::yield_now();
+        }
+    }
+
     /// One physics step: poll the MegaPi, integrate, capture if a frame is due.
     pub fn step(&mut self) -> Result<(), SimError> {
         self.poll_megapi();
