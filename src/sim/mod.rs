@@ -4,6 +4,12 @@
 //! [`Simulator::advance_to`]; the threaded `roomba sim` paces it against the monotonic
 //! clock with a [`Pacer`]). It owns a [`SimClock`] that every other stage reads, so
 //! time moves only when the simulation does.
+//!
+//! Lock-step use: `Simulator::new(&config)`, `attach_megapi(None)` (hand the returned
+//! path to the real serial driver), `attach_camera(&camera_model)`; then per cycle
+//! `advance_to(t)`, `take_frames()` (rendered mode, for the vision stage) or
+//! `take_detections()` (fast mode), and the driver's `tick(sim.now())`. Ground truth:
+//! `truth()`, `true_tags()`, `collisions()`.
 
 pub mod camera;
 mod config;
@@ -255,6 +261,28 @@ impl Simulator {
             .unwrap_or_default()
     }
 
+    /// Poll the MegaPi until it has received `total` bytes since it was attached, or
+    /// `timeout` of wall time has passed; returns whether they all arrived. The pty
+    /// hands bytes over asynchronously (the kernel's flip-buffer work), so a lock-step
+    /// runner that knows how much it wrote calls this to act on exactly those bytes at
+    /// this simulated instant, independent of scheduling. Without a board: `true`.
+    pub fn sync_megapi(&mut self, total: u64, timeout: std::time::Duration) -> bool {
+        let start = std::time::Instant::now();
+        loop {
+            self.poll_megapi();
+            let Some(board) = self.board.as_ref() else {
+                return true;
+            };
+            if !board.is_plugged() || board.stats().bytes_received >= total {
+                return board.stats().bytes_received >= total;
+            }
+            if start.elapsed() > timeout {
+                return false;
+            }
+            std::thread::yield_now();
+        }
+    }
+
     /// One physics step: poll the MegaPi, integrate, capture if a frame is due.
     pub fn step(&mut self) -> Result<(), SimError> {
         self.poll_megapi();
@@ -280,6 +308,15 @@ impl Simulator {
             self.step()?;
         }
         Ok(())
+    }
+
+    /// Paced stepping for a real-time run: advance to the simulated time `pacer` maps
+    /// `wall_now` to, and return how many wall seconds the caller may sleep before the
+    /// next physics step is due.
+    pub fn advance_paced(&mut self, pacer: &Pacer, wall_now: Time) -> Result<f64, SimError> {
+        self.advance_to(pacer.target(wall_now))?;
+        let next = ((self.steps + 1) * self.dt_nanos) as f64 * 1e-9;
+        Ok(pacer.wall_until(next, wall_now))
     }
 
     /// Step for `dt` seconds.
@@ -416,8 +453,18 @@ mod tests {
         let mut s = Simulator::new(&config("")).unwrap();
         let p = Pacer::start(2.0, &wall, &s.clock()).unwrap();
         wall.advance(0.25);
-        s.advance_to(p.target(wall.now())).unwrap();
+        let sleep = s.advance_paced(&p, wall.now()).unwrap();
         assert!((s.now() - 0.5).abs() < 1e-9);
+        assert!(
+            (sleep - s.dt() / 2.0).abs() < 1e-9,
+            "half a step of wall time: {sleep}"
+        );
+    }
+
+    #[test]
+    fn simulator_can_move_to_its_own_thread() {
+        fn assert_send<T: Send>() {}
+        assert_send::<Simulator>();
     }
 
     #[test]
