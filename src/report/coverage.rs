@@ -56,8 +56,8 @@ pub struct CoverageMap {
     pub class: Vec<CellClass>,
     /// Separate visits per cell (a visit is a run of consecutive poses covering it).
     pub visits: Vec<u16>,
-    /// Index of the last pose that covered each cell (`u32::MAX`: never), to tell a
-    /// continuing visit from a new one.
+    /// Index of the last pose that covered each cell (0: never; pose k has index
+    /// k + 2), to tell a continuing visit from a new one without a branch.
     last: Vec<u32>,
     /// Index of the next pose.
     pose_index: u32,
@@ -106,7 +106,7 @@ impl CoverageMap {
             cell,
             class,
             visits: vec![0; nx * ny],
-            last: vec![u32::MAX; nx * ny],
+            last: vec![0; nx * ny],
             pose_index: 0,
             half_len: robot.length * 0.5,
             half_wid: robot.width * 0.5,
@@ -122,7 +122,9 @@ impl CoverageMap {
         if !pose.is_finite() {
             return;
         }
-        let idx = self.pose_index;
+        // Index k + 2: a never-covered cell (0) and the previous pose (idx - 1) are
+        // told apart by one comparison, `last + 1 < idx`.
+        let idx = self.pose_index.saturating_add(2);
         self.pose_index = self.pose_index.saturating_add(1);
         let (s, c) = pose.yaw.sin_cos();
         let (hl, hw) = (self.half_len, self.half_wid);
@@ -156,13 +158,12 @@ impl CoverageMap {
             }
             let row = j * self.nx;
             let (a, b) = (row + i0 as usize, row + i1 as usize);
+            // Branch-free, so the compiler vectorizes it.
             for (l, v) in self.last[a..=b]
                 .iter_mut()
                 .zip(self.visits[a..=b].iter_mut())
             {
-                if *l == u32::MAX || l.saturating_add(1) < idx {
-                    *v = v.saturating_add(1);
-                }
+                *v = v.saturating_add(u16::from(l.saturating_add(1) < idx));
                 *l = idx;
             }
         }
