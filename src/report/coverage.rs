@@ -9,6 +9,9 @@ use crate::world::World;
 use nalgebra::Vector2;
 use serde::Serialize;
 
+/// Below this |cos| or |sin| a footprint axis counts as parallel to a grid axis.
+const SLAB_EPS: f64 = 1e-12;
+
 /// What a cell of the evaluation grid is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CellClass {
@@ -140,14 +143,32 @@ impl CoverageMap {
             return;
         }
         let nx_max = self.nx as f64 - 1.0;
+        // Each slab's dx-range is linear in dy: centre slope*dy, half-width h. With
+        // the axis (nearly) vertical the slab does not bound x; it bounds dy instead.
+        let slab_x = |k: f64, along: f64, h: f64| -> Option<(f64, f64)> {
+            (k.abs() > SLAB_EPS).then(|| (-along / k, h / k.abs()))
+        };
+        let s1 = slab_x(c, s, hl); // -hl <= dx*c + dy*s <= hl
+        let s2 = slab_x(-s, c, hw); // -hw <= -dx*s + dy*c <= hw
         for j in j0 as usize..=j1 as usize {
             let dy = (j as f64 + 0.5) * cell - pose.y;
-            // Slab along u = (c, s): -hl <= dx*c + dy*s <= hl.
-            let (mut lo, mut hi) = slab(c, dy * s, hl);
-            // Slab along v = (-s, c): -hw <= -dx*s + dy*c <= hw.
-            let (lo2, hi2) = slab(-s, dy * c, hw);
-            lo = lo.max(lo2);
-            hi = hi.min(hi2);
+            let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+            match s1 {
+                Some((m, h)) => {
+                    lo = lo.max(m * dy - h);
+                    hi = hi.min(m * dy + h);
+                }
+                None if (dy * s).abs() > hl => continue,
+                None => {}
+            }
+            match s2 {
+                Some((m, h)) => {
+                    lo = lo.max(m * dy - h);
+                    hi = hi.min(m * dy + h);
+                }
+                None if (dy * c).abs() > hw => continue,
+                None => {}
+            }
             if lo > hi {
                 continue;
             }
@@ -234,26 +255,6 @@ impl CoverageMap {
             coverage_reachable: frac(covered_r, reachable),
             overlap: frac(overlap, covered),
             cell: self.cell,
-        }
-    }
-}
-
-/// The dx-range where `-h <= dx * k + off <= h` (all of it when k is ~0 and the
-/// offset fits, none when it does not).
-fn slab(k: f64, off: f64, h: f64) -> (f64, f64) {
-    if k.abs() < 1e-12 {
-        if off.abs() <= h {
-            (f64::NEG_INFINITY, f64::INFINITY)
-        } else {
-            (f64::INFINITY, f64::NEG_INFINITY)
-        }
-    } else {
-        let a = (-h - off) / k;
-        let b = (h - off) / k;
-        if a < b {
-            (a, b)
-        } else {
-            (b, a)
         }
     }
 }
