@@ -3,11 +3,13 @@
 //! with covariance) against the bare C detector call on the same frames; and per-tag
 //! pose: OpenCV IPPE path vs apriltag's `estimate_tag_pose`.
 //!
-//! Run: `cargo bench --bench detection`. Compare medians within one run.
+//! Run: `cargo bench --bench detection`. Compare medians within one run; on a loaded
+//! machine prefer `overhead_interleaved` (stage minus bare C, measured back to back).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-use opencv::core::Mat;
+use opencv::calib3d;
+use opencv::core::{no_array, Mat, Point2d, Point3d, Vector};
 use opencv::imgproc;
 use opencv::prelude::*;
 use roomba::config::Section;
@@ -15,7 +17,7 @@ use roomba::vision::apriltag::{estimate_tag_pose_c, homography_from_corners};
 use roomba::vision::*;
 use std::hint::black_box;
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 const SIZE: f64 = 0.162;
 
@@ -97,6 +99,25 @@ fn bench_stage(c: &mut Criterion) {
             g.bench_function(BenchmarkId::new("stage_bgr", &label), |b| {
                 b.iter(|| black_box(stage.process(0.0, 0, &bgr).expect("process")))
             });
+            // The stage's extra time over the bare call, measured back to back in every
+            // iteration so load from other processes hits both alike: per iteration,
+            // (stage on gray) - (bare C), summed; compare its median with `bare_c`.
+            g.bench_function(BenchmarkId::new("overhead_interleaved", &label), |b| {
+                b.iter_custom(|iters| {
+                    let mut extra: i128 = 0;
+                    for _ in 0..iters {
+                        let t0 = Instant::now();
+                        black_box(bare.detect_count(&view).expect("detect"));
+                        let t1 = Instant::now();
+                        black_box(stage.process(0.0, 0, &gray).expect("process"));
+                        let t2 = Instant::now();
+                        extra += (t2 - t1).as_nanos() as i128 - (t1 - t0).as_nanos() as i128;
+                    }
+                    // Noise can make a sample's sum negative; it is floored at 1 ns per
+                    // iteration (criterion rejects zero), which can only overstate.
+                    Duration::from_nanos(extra.max(iters as i128) as u64)
+                })
+            });
         }
     }
     g.finish();
@@ -124,6 +145,65 @@ fn bench_pose(c: &mut Criterion) {
                 let tp = est.solve(&ideal, SIZE, model.pixel_noise).expect("solve");
                 let tp = tp.expect("pose");
                 black_box(est.measurement(&tp, SIZE, &model));
+            }
+        })
+    });
+    // The parts, to see where the time goes.
+    let ideals: Vec<_> = obs.iter().map(|o| o.ideal_corners).collect();
+    g.bench_function("part_undistort", |b| {
+        b.iter(|| {
+            for o in &obs {
+                black_box(est.undistort(&o.detection.corners).expect("undistort"));
+            }
+        })
+    });
+    g.bench_function("part_ippe_refine", |b| {
+        b.iter(|| {
+            for i in &ideals {
+                black_box(est.solve(i, SIZE, model.pixel_noise).expect("solve"));
+            }
+        })
+    });
+    // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no refinement.
+    let k = cam.camera_matrix_mat().expect("K");
+    let no_dist = Mat::default();
+    let obj: Vector<Point3d> = tag_corners(SIZE)
+        .iter()
+        .map(|c| Point3d::new(c.x, c.y, c.z))
+        .collect();
+    let imgs: Vec<Vector<Point2d>> = ideals
+        .iter()
+        .map(|i| i.iter().map(|p| Point2d::new(p.x, p.y)).collect())
+        .collect();
+    g.bench_function("part_opencv_solvepnp_generic", |b| {
+        b.iter(|| {
+            for img in &imgs {
+                let mut rv: Vector<Mat> = Vector::new();
+                let mut tv: Vector<Mat> = Vector::new();
+                black_box(
+                    calib3d::solve_pnp_generic(
+                        &obj,
+                        img,
+                        &k,
+                        &no_dist,
+                        &mut rv,
+                        &mut tv,
+                        false,
+                        calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
+                        &no_array(),
+                        &no_array(),
+                        &mut no_array(),
+                    )
+                    .expect("solvePnPGeneric"),
+                );
+            }
+        })
+    });
+    let poses: Vec<TagPose> = obs.iter().map(|o| o.pose.expect("pose")).collect();
+    g.bench_function("part_measurement", |b| {
+        b.iter(|| {
+            for tp in &poses {
+                black_box(est.measurement(tp, SIZE, &model));
             }
         })
     });

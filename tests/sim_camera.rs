@@ -245,3 +245,92 @@ fn fast_mode_simulator_delivers_delayed_detections() {
     assert!(d[0].value.tags.iter().any(|m| m.id == 11));
     assert!(sim.take_frames().is_empty());
 }
+
+/// The true pose at time `t` (the physics step at or before it).
+fn truth_at(sim: &Simulator, t: f64) -> Pose2 {
+    let s = sim.truth();
+    let i = s.partition_point(|x| x.time <= t + 1e-9);
+    s[i.saturating_sub(1)].pose
+}
+
+#[test]
+fn lockstep_frames_measure_the_pose_at_their_capture_time() {
+    let cfg = config("[sim]\nstart_pose = [0.8, 0.3, 2.6]\n");
+    let mut sim = Simulator::new(&cfg).unwrap();
+    sim.attach_camera(&camera()).unwrap();
+    let mut stage = VisionStage::from_config(&cfg, &camera()).unwrap();
+    // Turn slowly on the spot: the view changes between capture and delivery.
+    sim.set_wheel_pwm(roomba::msg::WheelPwm([-60, 60, -60, 60]));
+    let mut checked = 0;
+    while sim.now() < 2.5 {
+        sim.advance(0.05).unwrap();
+        for f in sim.take_frames() {
+            assert!(
+                sim.now() - f.stamp >= cfg.sim.delay - 1e-9,
+                "delivered late enough"
+            );
+            let d = stage
+                .process(f.stamp, f.value.seq, &f.value.to_mat().unwrap())
+                .unwrap();
+            let at = truth_at(&sim, d.stamp);
+            for m in &d.value.tags {
+                let want = at.between(&cfg.world.tag(m.id).unwrap().pose);
+                let err = (m.rel.translation() - want.translation()).norm();
+                assert!(
+                    err < 0.03,
+                    "tag {} at capture {:.3}: {err:.3} m",
+                    m.id,
+                    d.stamp
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 10, "{checked} measurements checked");
+}
+
+#[test]
+fn fast_mode_same_seed_same_detections() {
+    let run = |seed: u64| {
+        let cfg = config(&format!(
+            "[sim]\ncamera = \"fast\"\nseed = {seed}\nstart_pose = [0.8, 0.3, 2.6]\n"
+        ));
+        let mut sim = Simulator::new(&cfg).unwrap();
+        sim.attach_camera(&camera()).unwrap();
+        sim.set_wheel_pwm(roomba::msg::WheelPwm([-70, 80, -70, 80]));
+        sim.advance_to(3.0).unwrap();
+        let d = sim.take_detections();
+        format!("{d:?}")
+    };
+    let a = run(11);
+    assert!(a.contains("TagMeasurement"));
+    assert_eq!(a, run(11));
+    assert_ne!(a, run(12));
+}
+
+#[test]
+fn dropped_frames_leave_sequence_gaps() {
+    let cfg = config("[sim]\ncamera = \"fast\"\n[sim.faults]\ndrop_frames = 0.3\n");
+    let mut sim = Simulator::new(&cfg).unwrap();
+    sim.attach_camera(&camera()).unwrap();
+    let mut d = Vec::new();
+    for k in 1..=21 {
+        sim.advance_to(f64::from(k) - 0.1).unwrap();
+        d.extend(sim.take_detections());
+    }
+    assert_eq!(sim.camera().unwrap().overflowed(), 0);
+    let dropped = sim.camera().unwrap().dropped();
+    // Captures 0..=200 are due by 20.9 s; 201..=209 are still in flight, dropped or not.
+    let missing = 201 - d.len() as u64;
+    assert!(
+        missing <= dropped && dropped <= missing + 9,
+        "every capture delivered or dropped: {missing} missing, {dropped} dropped"
+    );
+    assert!(dropped > 30 && dropped < 100, "{dropped} of 201");
+    let seqs: Vec<u64> = d.iter().map(|x| x.value.frame_seq).collect();
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]));
+    assert!(
+        seqs.windows(2).any(|w| w[1] > w[0] + 1),
+        "gaps show the drops"
+    );
+}

@@ -9,6 +9,9 @@ use crate::world::World;
 use nalgebra::Vector2;
 use serde::Serialize;
 
+/// Below this |cos| or |sin| a footprint axis counts as parallel to a grid axis.
+const SLAB_EPS: f64 = 1e-12;
+
 /// What a cell of the evaluation grid is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CellClass {
@@ -56,8 +59,8 @@ pub struct CoverageMap {
     pub class: Vec<CellClass>,
     /// Separate visits per cell (a visit is a run of consecutive poses covering it).
     pub visits: Vec<u16>,
-    /// Index of the last pose that covered each cell (`u32::MAX`: never), to tell a
-    /// continuing visit from a new one.
+    /// Index of the last pose that covered each cell (0: never; pose k has index
+    /// k + 2), to tell a continuing visit from a new one without a branch.
     last: Vec<u32>,
     /// Index of the next pose.
     pose_index: u32,
@@ -106,7 +109,7 @@ impl CoverageMap {
             cell,
             class,
             visits: vec![0; nx * ny],
-            last: vec![u32::MAX; nx * ny],
+            last: vec![0; nx * ny],
             pose_index: 0,
             half_len: robot.length * 0.5,
             half_wid: robot.width * 0.5,
@@ -122,7 +125,9 @@ impl CoverageMap {
         if !pose.is_finite() {
             return;
         }
-        let idx = self.pose_index;
+        // Index k + 2: a never-covered cell (0) and the previous pose (idx - 1) are
+        // told apart by one comparison, `last + 1 < idx`.
+        let idx = self.pose_index.saturating_add(2);
         self.pose_index = self.pose_index.saturating_add(1);
         let (s, c) = pose.yaw.sin_cos();
         let (hl, hw) = (self.half_len, self.half_wid);
@@ -138,14 +143,32 @@ impl CoverageMap {
             return;
         }
         let nx_max = self.nx as f64 - 1.0;
+        // Each slab's dx-range is linear in dy: centre slope*dy, half-width h. With
+        // the axis (nearly) vertical the slab does not bound x; it bounds dy instead.
+        let slab_x = |k: f64, along: f64, h: f64| -> Option<(f64, f64)> {
+            (k.abs() > SLAB_EPS).then(|| (-along / k, h / k.abs()))
+        };
+        let s1 = slab_x(c, s, hl); // -hl <= dx*c + dy*s <= hl
+        let s2 = slab_x(-s, c, hw); // -hw <= -dx*s + dy*c <= hw
         for j in j0 as usize..=j1 as usize {
             let dy = (j as f64 + 0.5) * cell - pose.y;
-            // Slab along u = (c, s): -hl <= dx*c + dy*s <= hl.
-            let (mut lo, mut hi) = slab(c, dy * s, hl);
-            // Slab along v = (-s, c): -hw <= -dx*s + dy*c <= hw.
-            let (lo2, hi2) = slab(-s, dy * c, hw);
-            lo = lo.max(lo2);
-            hi = hi.min(hi2);
+            let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+            match s1 {
+                Some((m, h)) => {
+                    lo = lo.max(m * dy - h);
+                    hi = hi.min(m * dy + h);
+                }
+                None if (dy * s).abs() > hl => continue,
+                None => {}
+            }
+            match s2 {
+                Some((m, h)) => {
+                    lo = lo.max(m * dy - h);
+                    hi = hi.min(m * dy + h);
+                }
+                None if (dy * c).abs() > hw => continue,
+                None => {}
+            }
             if lo > hi {
                 continue;
             }
@@ -156,13 +179,12 @@ impl CoverageMap {
             }
             let row = j * self.nx;
             let (a, b) = (row + i0 as usize, row + i1 as usize);
+            // Branch-free, so the compiler vectorizes it.
             for (l, v) in self.last[a..=b]
                 .iter_mut()
                 .zip(self.visits[a..=b].iter_mut())
             {
-                if *l == u32::MAX || l.saturating_add(1) < idx {
-                    *v = v.saturating_add(1);
-                }
+                *v = v.saturating_add(u16::from(l.saturating_add(1) < idx));
                 *l = idx;
             }
         }
@@ -233,26 +255,6 @@ impl CoverageMap {
             coverage_reachable: frac(covered_r, reachable),
             overlap: frac(overlap, covered),
             cell: self.cell,
-        }
-    }
-}
-
-/// The dx-range where `-h <= dx * k + off <= h` (all of it when k is ~0 and the
-/// offset fits, none when it does not).
-fn slab(k: f64, off: f64, h: f64) -> (f64, f64) {
-    if k.abs() < 1e-12 {
-        if off.abs() <= h {
-            (f64::NEG_INFINITY, f64::INFINITY)
-        } else {
-            (f64::INFINITY, f64::NEG_INFINITY)
-        }
-    } else {
-        let a = (-h - off) / k;
-        let b = (h - off) / k;
-        if a < b {
-            (a, b)
-        } else {
-            (b, a)
         }
     }
 }
