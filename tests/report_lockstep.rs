@@ -1,0 +1,80 @@
+//! A lock-step run of the production stages (fast camera, EKF, follower, serial driver
+//! into the virtual MegaPi), logged through `records_from_trace` and `RunLogWriter`,
+//! reported by `roomba report`: its figures agree with the pipeline's own summary.
+
+use roomba::config::Config;
+use roomba::pipeline::{run_lockstep, SimSetup};
+use roomba::planning::plan;
+use roomba::report::runlog::from_trace::records_from_trace;
+use roomba::report::runlog::{Record, RunLogOptions, RunLogWriter};
+use roomba::sim::CameraMode;
+use roomba::vision::CameraModel;
+use std::path::Path;
+
+#[test]
+fn report_agrees_with_the_pipeline_summary() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(root.join("config.toml")).unwrap();
+    let mut cfg = Config::parse(&text, &root.join("config.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let waypoints: Vec<_> = p.waypoints.iter().take(10).copied().collect();
+    let mut csv = String::from("x,y,theta\n");
+    for w in &waypoints {
+        let th = w.theta.map_or(String::new(), |t| t.to_string());
+        csv.push_str(&format!("{},{},{th}\n", w.x, w.y));
+    }
+    let setup = SimSetup {
+        config: &cfg,
+        camera: CameraModel::load(&root.join("calib/camera.toml")).unwrap(),
+        calib: roomba::drive::MotorCalib::default(),
+        plan: waypoints,
+    };
+    let trace = run_lockstep(&setup).unwrap();
+    let want = trace.summary();
+    let meta = Record::Meta {
+        // The fast camera, as the run had it.
+        config_toml: format!("{text}\n[sim]\ncamera = \"fast\"\n"),
+        plan_csv: csv,
+        camera_toml: String::new(),
+        mode: "lockstep".into(),
+        seed: Some(cfg.sim.seed),
+        started: "2026-12-13T00:00:00Z".into(),
+    };
+    let d = tempfile::tempdir().unwrap();
+    let log = d.path().join("run.mcap");
+    let mut w = RunLogWriter::create(&log, RunLogOptions::default()).unwrap();
+    for r in records_from_trace(&trace, meta) {
+        w.write(&r).unwrap();
+    }
+    w.finish().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_roomba"))
+        .arg("report")
+        .arg(d.path())
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    eprintln!("pipeline {}", serde_json::to_string(&want).unwrap());
+    eprintln!("report   {got}");
+    let f = |k: &str| got[k].as_f64().unwrap_or(f64::NAN);
+    // Same evaluator, trajectory and start: identical coverage.
+    assert_eq!(f("coverage_free"), want.coverage_free);
+    assert_eq!(f("coverage_reachable"), want.coverage_reachable);
+    assert_eq!(got["collisions"], want.collisions);
+    assert_eq!(f("path_length_m"), want.path_length_m);
+    assert_eq!(f("landmark_rmse_m"), want.landmark_rmse_m);
+    assert_eq!(f("latency_p99_ms"), want.latency_p99_ms);
+    assert_eq!(got["waypoints_reached"], want.waypoints_reached);
+    // Truth interpolated here, nearest physics step there: within a few percent.
+    let rel = (f("pose_rmse_m") - want.pose_rmse_m).abs() / want.pose_rmse_m;
+    assert!(
+        rel < 0.05,
+        "pose RMSE {} vs {}",
+        f("pose_rmse_m"),
+        want.pose_rmse_m
+    );
+    assert!((f("duration_s") - want.duration_s).abs() < 0.05);
+    assert_eq!(got["truncated"], false);
+}
