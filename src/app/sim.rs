@@ -6,8 +6,10 @@ use crate::app::coverage::load_checked_plan;
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::estimation::DelayMode;
-use crate::pipeline::{run_lockstep, RunSummary, RunTrace, SimSetup};
-use crate::report::draw;
+use crate::pipeline::{run_lockstep, RunSummary, SimSetup};
+use crate::report::run_report::write_report;
+use crate::report::runlog::from_trace::records_from_trace;
+use crate::report::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
 use anyhow::Context;
@@ -64,15 +66,6 @@ pub struct Args {
     pub json: bool,
 }
 
-/// A folder name from the wall clock, for `runs/<timestamp>`.
-pub fn timestamp_dir(root: &Path) -> PathBuf {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
-    root.join(format!("{secs}"))
-}
-
 /// Run `roomba sim`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let mut cfg = Config::load(&args.config)?;
@@ -94,12 +87,31 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             DelayArg::None => DelayMode::None,
         };
     }
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| timestamp_dir(Path::new("runs")));
-    std::fs::create_dir_all(&out)
-        .with_context(|| format!("{}: cannot create the run folder", out.display()))?;
+    let started = std::time::SystemTime::now();
+    let log_path = match &args.out {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("{}: cannot create the run folder", dir.display()))?;
+            dir.join(crate::report::runlog::RUN_LOG_FILE)
+        }
+        None => crate::report::runlog::new_run_dir(Path::new("runs"), started)?,
+    };
+    let out = log_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let mode = match cfg.sim.camera {
+        CameraMode::Render => "sim-lockstep-render",
+        CameraMode::Fast => "sim-lockstep-fast",
+    };
+    let meta = Record::meta_from_files(
+        &args.config,
+        &args.plan,
+        Some(&args.camera),
+        mode,
+        Some(cfg.sim.seed),
+        started,
+    )?;
     let setup = SimSetup {
         config: &cfg,
         camera,
@@ -108,7 +120,13 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     };
     let trace = run_lockstep(&setup)?;
     let summary = trace.summary();
-    write_outputs(&trace, &summary, &out)?;
+    // The run log, then the report built from it (pictures and summary.json).
+    let mut log = RunLogWriter::create(&log_path, RunLogOptions::default())?;
+    for rec in records_from_trace(&trace, meta) {
+        log.write(&rec)?;
+    }
+    log.finish()?;
+    write_report(&read_run_log(&log_path)?, &out)?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
@@ -119,22 +137,6 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     } else {
         ExitCode::from(2)
     })
-}
-
-/// `summary.json` and `coverage.png` in the run folder.
-pub fn write_outputs(trace: &RunTrace, s: &RunSummary, out: &Path) -> anyhow::Result<()> {
-    let json = serde_json::to_string_pretty(s)?;
-    std::fs::write(out.join("summary.json"), json + "\n")
-        .with_context(|| format!("{}: cannot write summary.json", out.display()))?;
-    let (map, c) = trace.coverage();
-    let caption = format!(
-        "true footprint: {:.1} % of free floor, {:.1} % of reachable, {} collisions",
-        100.0 * c.coverage_free,
-        100.0 * c.coverage_reachable,
-        s.collisions
-    );
-    draw::coverage_png(&trace.world, &map, &caption, &out.join("coverage.png"))?;
-    Ok(())
 }
 
 /// The printed table.
