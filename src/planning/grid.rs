@@ -105,6 +105,49 @@ impl Grid {
     }
 }
 
+/// Label the 4-connected parts of `mask` (nx x ny): each cell's part (`u32::MAX`
+/// outside the mask) and each part's size. 4-connectivity is exactly what 8-connected
+/// A* without corner cutting can traverse.
+pub fn label_components(nx: usize, ny: usize, mask: &[bool]) -> (Vec<u32>, Vec<usize>) {
+    let mut label = vec![u32::MAX; nx * ny];
+    let mut sizes = Vec::new();
+    let mut stack = Vec::new();
+    for k0 in 0..nx * ny {
+        if !mask[k0] || label[k0] != u32::MAX {
+            continue;
+        }
+        let l = sizes.len() as u32;
+        let mut size = 0;
+        label[k0] = l;
+        stack.push(k0);
+        while let Some(k) = stack.pop() {
+            size += 1;
+            let (i, j) = (k % nx, k / nx);
+            let n = [
+                (i > 0).then(|| k - 1),
+                (i + 1 < nx).then(|| k + 1),
+                (j > 0).then(|| k - nx),
+                (j + 1 < ny).then(|| k + nx),
+            ];
+            for q in n.into_iter().flatten() {
+                if mask[q] && label[q] == u32::MAX {
+                    label[q] = l;
+                    stack.push(q);
+                }
+            }
+        }
+        sizes.push(size);
+    }
+    (label, sizes)
+}
+
+/// The cells of `mask` 4-connected to cell `seed` (none if the seed is not in it).
+pub fn component_of(nx: usize, ny: usize, mask: &[bool], seed: usize) -> Vec<bool> {
+    let (label, _) = label_components(nx, ny, mask);
+    let l = label.get(seed).copied().unwrap_or(u32::MAX);
+    label.iter().map(|&x| l != u32::MAX && x == l).collect()
+}
+
 /// Label of occupied cells that are outside the room rather than in an obstacle.
 const NO_OBSTACLE: u32 = u32::MAX;
 
@@ -320,6 +363,19 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn components_are_four_connected() {
+        // ##.
+        // ..#   the diagonal touch does not join the two parts.
+        let mask = [false, false, true, true, true, false];
+        let (label, sizes) = label_components(3, 2, &mask);
+        assert_eq!(sizes, vec![1, 2]);
+        assert_eq!(label[2], 0);
+        assert_eq!(label[3], label[4]);
+        assert_eq!(component_of(3, 2, &mask, 4), vec![false, false, false, true, true, false]);
+        assert_eq!(component_of(3, 2, &mask, 0), vec![false; 6]);
     }
 
     #[test]

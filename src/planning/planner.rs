@@ -3,7 +3,7 @@
 
 use super::astar::AStar;
 use super::contour::trace_boundaries;
-use super::grid::{Cell, Grid};
+use super::grid::{component_of, label_components, Cell, Grid};
 use super::plan_file::Waypoint;
 use super::simplify::rdp;
 use super::{HeadingMode, PlannerParams, SecondPass};
@@ -11,7 +11,6 @@ use crate::config::Robot;
 use crate::geometry::wrap_angle;
 use crate::world::World;
 use nalgebra::Vector2;
-use std::collections::VecDeque;
 use std::f64::consts::FRAC_PI_2;
 
 /// Headings closer than this are the same heading (no rotation emitted), rad.
@@ -175,51 +174,12 @@ impl<'a> Planner<'a> {
             })
     }
 
-    /// Label the 4-connected parts of the safe set; the cell nearest the origin in the
-    /// largest part.
+    /// The cell nearest the origin in the largest 4-connected part of the safe set.
     fn largest_component_cell(&self) -> Option<Cell> {
-        let (nx, ny) = (self.grid.nx, self.grid.ny);
-        let mut comp = vec![u32::MAX; nx * ny];
-        let mut best: Option<(usize, u32)> = None; // (size, label)
-        let mut label = 0u32;
-        let mut stack = Vec::new();
-        for k0 in 0..nx * ny {
-            if !self.safe[k0] || comp[k0] != u32::MAX {
-                continue;
-            }
-            let mut size = 0;
-            comp[k0] = label;
-            stack.push(k0);
-            while let Some(k) = stack.pop() {
-                size += 1;
-                let (i, j) = (k % nx, k / nx);
-                let mut push = |q: usize| {
-                    if self.safe[q] && comp[q] == u32::MAX {
-                        comp[q] = label;
-                        stack.push(q);
-                    }
-                };
-                if i > 0 {
-                    push(k - 1);
-                }
-                if i + 1 < nx {
-                    push(k + 1);
-                }
-                if j > 0 {
-                    push(k - nx);
-                }
-                if j + 1 < ny {
-                    push(k + nx);
-                }
-            }
-            if best.is_none_or(|(s, _)| size > s) {
-                best = Some((size, label));
-            }
-            label += 1;
-        }
-        let (_, l) = best?;
-        (0..nx * ny)
-            .filter(|&k| comp[k] == l)
+        let (label, sizes) = label_components(self.grid.nx, self.grid.ny, &self.safe);
+        let l = (0..sizes.len()).max_by_key(|&l| (sizes[l], std::cmp::Reverse(l)))? as u32;
+        (0..label.len())
+            .filter(|&k| label[k] == l)
             .min_by(|&a, &b| {
                 let pa = self.grid.center(self.grid.cell_of_index(a)).norm_squared();
                 let pb = self.grid.center(self.grid.cell_of_index(b)).norm_squared();
@@ -228,37 +188,14 @@ impl<'a> Planner<'a> {
             .map(|k| self.grid.cell_of_index(k))
     }
 
-    /// Keep only the safe cells 4-connected to `start` (A* without corner cutting has
-    /// exactly this connectivity): the robot cannot reach the others.
+    /// Keep only the safe cells 4-connected to `start`: the robot cannot reach the others.
     fn restrict_to_component(&mut self, start: Cell) {
-        let (nx, ny) = (self.grid.nx, self.grid.ny);
-        let mut keep = vec![false; nx * ny];
-        let mut q = VecDeque::new();
-        let s = self.grid.index(start);
-        keep[s] = true;
-        q.push_back(start);
-        while let Some((i, j)) = q.pop_front() {
-            let mut visit = |a: usize, b: usize| {
-                let k = b * nx + a;
-                if self.safe[k] && !keep[k] {
-                    keep[k] = true;
-                    q.push_back((a, b));
-                }
-            };
-            if i > 0 {
-                visit(i - 1, j);
-            }
-            if i + 1 < nx {
-                visit(i + 1, j);
-            }
-            if j > 0 {
-                visit(i, j - 1);
-            }
-            if j + 1 < ny {
-                visit(i, j + 1);
-            }
-        }
-        self.safe = keep;
+        self.safe = component_of(
+            self.grid.nx,
+            self.grid.ny,
+            &self.safe,
+            self.grid.index(start),
+        );
     }
 
     /// True when `p` lies in a safe cell.

@@ -4,7 +4,7 @@
 
 use crate::config::Robot;
 use crate::geometry::{wrap_angle, Pose2};
-use crate::planning::grid::{squared_edt, Grid};
+use crate::planning::grid::{component_of, squared_edt, Grid};
 use crate::world::World;
 use nalgebra::Vector2;
 use serde::Serialize;
@@ -259,38 +259,13 @@ impl CoverageMap {
     }
 }
 
-/// The cells of `mask` 4-connected to `seed` (all of `mask` when there is no seed or
-/// the seed is not in the mask: then the nearest mask cell is not guessed).
+/// The cells of `mask` 4-connected to `seed`; all of `mask` when there is no seed or
+/// the seed is not in the mask (the nearest mask cell is not guessed).
 fn connected_component(nx: usize, ny: usize, mask: &[bool], seed: Option<usize>) -> Vec<bool> {
-    let Some(s) = seed.filter(|&s| mask[s]) else {
-        return mask.to_vec();
-    };
-    let mut keep = vec![false; nx * ny];
-    let mut stack = vec![s];
-    keep[s] = true;
-    while let Some(k) = stack.pop() {
-        let (i, j) = (k % nx, k / nx);
-        let mut n = Vec::with_capacity(4);
-        if i > 0 {
-            n.push(k - 1);
-        }
-        if i + 1 < nx {
-            n.push(k + 1);
-        }
-        if j > 0 {
-            n.push(k - nx);
-        }
-        if j + 1 < ny {
-            n.push(k + nx);
-        }
-        for q in n {
-            if mask[q] && !keep[q] {
-                keep[q] = true;
-                stack.push(q);
-            }
-        }
+    match seed.filter(|&s| mask[s]) {
+        Some(s) => component_of(nx, ny, mask, s),
+        None => mask.to_vec(),
     }
-    keep
 }
 
 /// Poses along a waypoint list as if followed exactly: position and heading are
