@@ -50,13 +50,7 @@ impl RigEnv for RobotRigEnv {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        let mut poses = Vec::with_capacity(super::calib_sim::OBSERVATIONS);
-        for _ in 0..super::calib_sim::OBSERVATIONS {
-            if let Some(p) = self.observe_once()? {
-                poses.push(p);
-            }
-        }
-        Ok(super::calib_sim::median_pose(&poses))
+        super::calib_sim::median_of_observations(|| self.observe_once())
     }
 }
 

@@ -68,13 +68,7 @@ impl RigEnv for SimRigEnv<'_> {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        let mut poses = Vec::with_capacity(OBSERVATIONS);
-        for _ in 0..OBSERVATIONS {
-            if let Some(p) = self.observe_once()? {
-                poses.push(p);
-            }
-        }
-        Ok(median_pose(&poses))
+        median_of_observations(|| self.observe_once())
     }
 
     fn on_tick(&mut self, _outcome: TickOutcome) -> Result<(), CalibError> {
@@ -150,6 +144,19 @@ pub fn observe_pose(
         tag.get_or_insert(id);
         p
     })
+}
+
+/// Observe `OBSERVATIONS` times with `once` and take the median of the poses found.
+pub fn median_of_observations(
+    mut once: impl FnMut() -> Result<Option<Pose2>, CalibError>,
+) -> Result<Option<Pose2>, CalibError> {
+    let mut poses = Vec::with_capacity(OBSERVATIONS);
+    for _ in 0..OBSERVATIONS {
+        if let Some(p) = once()? {
+            poses.push(p);
+        }
+    }
+    Ok(median_pose(&poses))
 }
 
 /// Component-wise median of poses (yaw unwrapped around the first), `None` if empty.

@@ -374,7 +374,10 @@ mod tests {
         assert_eq!(sizes, vec![1, 2]);
         assert_eq!(label[2], 0);
         assert_eq!(label[3], label[4]);
-        assert_eq!(component_of(3, 2, &mask, 4), vec![false, false, false, true, true, false]);
+        assert_eq!(
+            component_of(3, 2, &mask, 4),
+            vec![false, false, false, true, true, false]
+        );
         assert_eq!(component_of(3, 2, &mask, 0), vec![false; 6]);
     }
 
