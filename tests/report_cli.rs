@@ -69,6 +69,8 @@ fn synthetic(with_truth: bool) -> Synthetic {
         mode: if with_truth { "lockstep" } else { "run" }.into(),
         seed: with_truth.then_some(42),
         started: "2026-12-13T00:00:00Z".into(),
+        motors_toml: String::new(),
+        start: None,
     }];
     if with_truth {
         for (t, p) in &track {

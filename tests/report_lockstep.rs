@@ -40,6 +40,8 @@ fn report_agrees_with_the_pipeline_summary() {
         mode: "lockstep".into(),
         seed: Some(cfg.sim.seed),
         started: "2026-12-13T00:00:00Z".into(),
+        motors_toml: String::new(),
+        start: None,
     };
     let d = tempfile::tempdir().unwrap();
     let log = d.path().join("run.mcap");

@@ -45,6 +45,8 @@ fn every_kind(rng: &mut ChaCha8Rng, t: f64) -> Vec<Record> {
             mode: "lockstep".into(),
             seed: Some(u64::MAX),
             started: "2026-12-13T01:02:03Z".into(),
+            motors_toml: String::new(),
+            start: None,
         },
         Record::Detections {
             t_capture: t - 0.9,

@@ -33,6 +33,8 @@ fn report_of_a_simulated_drive() {
         mode: "lockstep".into(),
         seed: Some(cfg.sim.seed),
         started: "2026-12-13T00:00:00Z".into(),
+        motors_toml: String::new(),
+        start: None,
     })
     .unwrap();
     w.write(&Record::TrueTags {

@@ -6,5 +6,6 @@ pub mod check_config;
 pub mod coverage;
 pub mod detect;
 pub mod plan;
+pub mod progress;
 pub mod report;
 pub mod sim;

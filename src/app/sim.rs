@@ -3,12 +3,15 @@
 //! and save the run's figures and pictures.
 
 use crate::app::coverage::load_checked_plan;
+use crate::app::progress::ProgressDisplay;
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::estimation::DelayMode;
-use crate::pipeline::{run_lockstep, RunSummary, SimSetup};
+use crate::pipeline::record::{LogSink, Sink};
+use crate::pipeline::sim_devices::sim_devices;
+use crate::pipeline::threaded::{run_threaded, EStop, Shutdown, ThreadedSetup};
+use crate::pipeline::{plan_start, run_lockstep_into, SimSetup};
 use crate::report::run_report::write_report;
-use crate::report::runlog::from_trace::records_from_trace;
 use crate::report::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
@@ -42,10 +45,14 @@ pub struct Args {
     /// Nominal motor calibration.
     #[arg(long, default_value = "calib/motors.toml")]
     pub motors: PathBuf,
-    /// Drive every stage in simulated time, one control period at a time (the only
-    /// mode of this build; deterministic).
-    #[arg(long, default_value_t = true)]
+    /// Drive every stage in simulated time, one control period at a time
+    /// (deterministic; the default unless `--speed` is given).
+    #[arg(long, conflicts_with = "speed")]
     pub lockstep: bool,
+    /// Run the threaded pipeline against the simulator paced at X times real time
+    /// (1 = real time), the virtual MegaPi answering on its pty.
+    #[arg(long, value_name = "X")]
+    pub speed: Option<f64>,
     /// Render camera frames and run the real detector (default from `[sim] camera`).
     #[arg(long, conflicts_with = "fast")]
     pub render: bool,
@@ -66,12 +73,21 @@ pub struct Args {
     pub json: bool,
 }
 
+/// Largest `--speed`: beyond it the rendered camera and the detector cannot keep up
+/// on the robot's class of CPU and the run measures the machine, not the robot.
+const MAX_SPEED: f64 = 20.0;
+
 /// Run `roomba sim`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let mut cfg = Config::load(&args.config)?;
     let plan = load_checked_plan(&cfg, &args.plan)?;
     let camera = CameraModel::load(&args.camera)?;
     let calib = MotorCalib::load(&args.motors)?;
+    if let Some(x) = args.speed {
+        if !(x.is_finite() && x > 0.0 && x <= MAX_SPEED) {
+            anyhow::bail!("--speed: expected a factor of real time in (0, {MAX_SPEED}], got {x}");
+        }
+    }
     if args.fast {
         cfg.sim.camera = CameraMode::Fast;
     } else if args.render {
@@ -100,82 +116,77 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         .parent()
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."));
-    let mode = match cfg.sim.camera {
-        CameraMode::Render => "sim-lockstep-render",
-        CameraMode::Fast => "sim-lockstep-fast",
+    let camera_mode = match cfg.sim.camera {
+        CameraMode::Render => "render",
+        CameraMode::Fast => "fast",
     };
+    let mode = match args.speed {
+        None => format!("sim-lockstep-{camera_mode}"),
+        Some(x) => format!("sim-threaded-{camera_mode}-x{x}"),
+    };
+    let start = plan_start(&plan.waypoints);
+    let motors_toml = std::fs::read_to_string(&args.motors).unwrap_or_default();
     let meta = Record::meta_from_files(
         &args.config,
         &args.plan,
         Some(&args.camera),
-        mode,
+        &mode,
         Some(cfg.sim.seed),
         started,
-    )?;
-    let setup = SimSetup {
-        config: &cfg,
-        camera,
-        calib,
-        plan: plan.waypoints,
+    )?
+    .with_run_start(motors_toml, 0.0, start);
+    let mut sink = LogSink::new(RunLogWriter::create(&log_path, RunLogOptions::default())?);
+    sink.put(meta);
+    let stats = match args.speed {
+        None => {
+            let setup = SimSetup {
+                config: &cfg,
+                camera,
+                calib,
+                plan: plan.waypoints,
+            };
+            run_lockstep_into(&setup, &mut sink)?;
+            None
+        }
+        Some(speed) => {
+            let setup = ThreadedSetup {
+                config: &cfg,
+                camera: camera.clone(),
+                calib,
+                plan: plan.waypoints,
+                start,
+            };
+            let devices = sim_devices(&cfg, &camera, start, speed)?;
+            let shutdown = Shutdown::default();
+            shutdown.on_signals()?;
+            let estop = EStop::default();
+            estop.on_signals()?;
+            let mut bar = ProgressDisplay::new(!args.json, &cfg);
+            let run = run_threaded(&setup, devices, &shutdown, &estop, &mut sink, &mut |s| {
+                bar.update(s)
+            })?;
+            bar.finish(&run.outcome);
+            Some(run.stats)
+        }
     };
-    let trace = run_lockstep(&setup)?;
-    let summary = trace.summary();
-    // The run log, then the report built from it (pictures and summary.json).
-    let mut log = RunLogWriter::create(&log_path, RunLogOptions::default())?;
-    for rec in records_from_trace(&trace, meta) {
-        log.write(&rec)?;
+    if let Err((e, lost)) = sink.finish() {
+        anyhow::bail!("{e} ({lost} records after it were not stored)");
     }
-    log.finish()?;
-    write_report(&read_run_log(&log_path)?, &out)?;
+    let (summary, _) = write_report(&read_run_log(&log_path)?, &out)?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
-        print_summary(&summary, &out);
+        print!("{}", summary.table());
+        if let Some(st) = &stats {
+            for line in st.lines() {
+                println!("{line}");
+            }
+        }
+        println!("run folder             {}", out.display());
     }
     Ok(if summary.plan_complete && summary.collisions == 0 {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(2)
     })
-}
-
-/// The printed table.
-pub fn print_summary(s: &RunSummary, out: &Path) {
-    println!("outcome            {}", s.outcome);
-    println!(
-        "duration           {:.1} s, {:.1} m driven",
-        s.duration_s, s.path_length_m
-    );
-    println!(
-        "waypoints          {}/{}",
-        s.waypoints_reached, s.waypoints_total
-    );
-    println!(
-        "coverage           {:.2} % of free floor, {:.2} % of reachable (overlap {:.1} %)",
-        100.0 * s.coverage_free,
-        100.0 * s.coverage_reachable,
-        100.0 * s.overlap
-    );
-    println!("collisions         {}", s.collisions);
-    println!(
-        "pose error         {:.4} m RMSE, {:.2} deg yaw RMSE, NEES {:.2}",
-        s.pose_rmse_m, s.yaw_rmse_deg, s.nees_mean
-    );
-    println!(
-        "landmarks          {:.4} m RMSE ({} initialised)",
-        s.landmark_rmse_m, s.landmarks_initialized
-    );
-    println!(
-        "measurements       {} applied, {} gated, {} rejected",
-        s.measurements_applied, s.measurements_gated, s.measurements_rejected
-    );
-    println!(
-        "latency            p50 {:.0} ms, p99 {:.0} ms (capture to EKF)",
-        s.latency_p50_ms, s.latency_p99_ms
-    );
-    println!(
-        "driver             {} cycles, {} stale",
-        s.driver_cycles, s.driver_stale_cycles
-    );
-    println!("run folder         {}", out.display());
 }

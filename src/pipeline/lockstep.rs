@@ -3,16 +3,19 @@
 //! at a time. Deterministic for a seed; used by `roomba sim --lockstep`, `make demo`
 //! and the end-to-end tests.
 
+use super::record::{Discard, Sink};
+use super::stages::{ControlStage, ControlStep, EstimatorStage, RunLimits};
 use super::trace::{RunOutcome, RunTrace};
 use super::PipelineError;
 use crate::config::Config;
-use crate::control::{FollowStatus, Follower, StopReason};
-use crate::drive::{MotorCalib, MotorModel};
+use crate::drive::MotorCalib;
 use crate::estimation::Estimator;
 use crate::geometry::Pose2;
 use crate::hw::serial::{Connector, Link, MotorDriver, SerialConnector, SerialError, TickOutcome};
-use crate::msg::{PoseEstimate, TagDetections, Twist, WheelPwm};
+use crate::msg::{PoseEstimate, TagDetections, WheelPwm};
 use crate::planning::Waypoint;
+use crate::report::runlog::from_trace::obstruction_name;
+use crate::report::runlog::{Level, Record};
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
@@ -27,10 +30,6 @@ use std::time::{Duration, Instant};
 /// virtual board through the kernel's pty before declaring the link stuck. The
 /// transfer is a kernel copy; this bound only turns a wedged pty into an error.
 const PTY_SYNC_TIMEOUT: Duration = Duration::from_secs(2);
-
-/// Yaw rate of the search turn when localization is lost, rad/s: slow enough for the
-/// camera to detect tags sweeping past (a tag stays in view for ~1 s at 0.5 rad/s).
-pub const RECOVERY_YAW_RATE: f64 = 0.5;
 
 /// Everything a simulated run is built from.
 pub struct SimSetup<'a> {
@@ -95,6 +94,23 @@ pub fn plan_start(plan: &[Waypoint]) -> Pose2 {
 
 /// Run the plan in the simulator in lock-step; returns the full trace.
 pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
+    run_lockstep_into(setup, &mut Discard)
+}
+
+/// How often (simulated time) the lock-step run logs the landmark map, s: often enough
+/// for the report's map-over-time animation, rare enough to keep the log small.
+const LANDMARK_LOG_PERIOD: f64 = 1.0;
+
+/// How often the run logs progress when no waypoint is reached, s.
+const PROGRESS_LOG_PERIOD: f64 = 1.0;
+
+/// Run the plan in the simulator in lock-step, streaming every record into `sink` in
+/// the order the stages applied it (the caller writes the `Meta` record first);
+/// returns the full trace.
+pub fn run_lockstep_into(
+    setup: &SimSetup<'_>,
+    sink: &mut dyn Sink,
+) -> Result<RunTrace, PipelineError> {
     let cfg = setup.config;
     let p = &cfg.pipeline;
     let start = plan_start(&setup.plan);
@@ -110,23 +126,23 @@ pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
     };
     let mut driver = MotorDriver::new(&cfg.drive, connector);
     let mut vision = VisionStage::from_config(cfg, &setup.camera)?;
-    let mut est = Estimator::new(&cfg.ekf, &cfg.world, 0.0, start)?;
-    let mut follower = Follower::new(&cfg.control, &setup.plan)?;
-    if let Some(pid) = setup.calib.pid {
-        follower.set_gains(pid.position, pid.heading);
-    }
-    let motor = MotorModel::new(&cfg.drive, &setup.calib);
+    let mut ekf = EstimatorStage::new(cfg, 0.0, start)?;
+    let mut control =
+        ControlStage::new(cfg, &setup.calib, &setup.plan, RunLimits::from_config(cfg))?;
 
     let mut trace = RunTrace::new(cfg, &setup.plan, start);
+    let mut log = StreamState::default();
+    sink.put(Record::TrueTags {
+        t: 0.0,
+        tags: sim.true_tags().iter().map(|t| (t.id, t.pose)).collect(),
+    });
     let period_nanos = (p.period() * 1e9).round() as u64;
     let mut tick: u64 = 0;
-    let mut fixed = false;
-    let mut stopped_since: Option<Time> = None;
-    let mut done_at: Option<Time> = None;
     let outcome = loop {
         tick += 1;
         let t = (tick * period_nanos) as f64 * 1e-9;
         sim.advance_to(t)?;
+        log.sim(&sim, sink);
 
         // Sensor data delivered by now, each stamped with its capture time.
         for frame in sim.take_frames() {
@@ -136,92 +152,52 @@ pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
                 .and_then(|m| m.try_clone())
                 .map_err(|e| PipelineError::Stage(format!("frame {}: {e}", f.seq)))?;
             let det = vision.process(frame.stamp, f.seq, &mat)?;
-            apply_detections(&mut est, &mut trace, det, t)?;
+            apply_detections(&mut ekf, &mut trace, sink, det, t)?;
         }
         for det in sim.take_detections() {
-            apply_detections(&mut est, &mut trace, det, t)?;
+            apply_detections(&mut ekf, &mut trace, sink, det, t)?;
         }
-        est.advance_to(t)?;
-        let c = est.counters();
-        fixed |= c.applied + c.initialized > 0;
-        let estimate = est.latest();
+        let estimate = ekf.tick(t)?;
         trace.estimates.push((t, estimate));
+        sink.put(Record::Estimate { t, estimate });
 
         // Control: hold still until the first fix, then follow.
-        let (twist, status) = if done_at.is_some() {
-            (Twist::default(), FollowStatus::Done)
-        } else if !fixed {
-            if p.first_fix_timeout > 0.0 && t > p.first_fix_timeout {
-                break RunOutcome::Aborted(format!(
-                    "no localization fix within {} s: no tag seen",
-                    p.first_fix_timeout
-                ));
-            }
-            (Twist::default(), FollowStatus::Settling)
-        } else {
-            let out = follower.process(t, &estimate);
-            if let Some(k) = out.reached {
-                trace.reached = trace.reached.max(k + 1);
-            }
-            trace
-                .progress
-                .push((t, out.progress.index, out.progress.distance_remaining));
-            // Lost: turn in place (always safe: the footprint stays inside the
-            // robot's circle) until the camera finds a tag and the follower resumes.
-            let twist = match out.status {
-                FollowStatus::Stopped(StopReason::Uncertain { .. }) => {
-                    Twist::new(0.0, 0.0, RECOVERY_YAW_RATE)
-                }
-                _ => out.twist,
-            };
-            (twist, out.status)
-        };
-        let cmd = motor.command(&twist);
-        est.set_control(t, cmd.expected)?;
+        let step = control.step(t, &estimate, ekf.fixed());
+        trace.reached = step.reached;
+        if ekf.fixed() {
+            trace.progress.push((t, step.reached, step.remaining));
+        }
+        log.progress(t, &step, sink);
+        let cmd = step.cmd;
+        ekf.control(t, cmd.expected)?;
         trace.commands.push((t, cmd.expected, cmd.pwm));
+        sink.put(Record::Command {
+            t,
+            twist: cmd.expected,
+        });
         driver.command(t, cmd.pwm);
         let before = sent.load(Ordering::SeqCst);
         let tick_out = driver.tick(t);
         if let TickOutcome::Sent(pwm) = tick_out {
             trace.sent_pwm.push((t, pwm));
+            sink.put(Record::Pwm { t, pwm });
         }
         if sent.load(Ordering::SeqCst) > before {
             sync_board(&mut sim, sent.load(Ordering::SeqCst))?;
         }
+        for e in &step.events {
+            trace.event(t, e);
+            sink.put(event(t, e));
+        }
+        if t - log.landmarks_at >= LANDMARK_LOG_PERIOD {
+            log.landmarks_at = t;
+            sink.put(landmarks_record(t, ekf.estimator()));
+        }
         if let Some(fault) = driver.fault() {
             break RunOutcome::Aborted(format!("motor driver: {fault}"));
         }
-
-        match status {
-            FollowStatus::Done if done_at.is_none() => {
-                done_at = Some(t);
-                trace.event(t, "plan complete");
-            }
-            FollowStatus::Stopped(reason) => {
-                let since = *stopped_since.get_or_insert_with(|| {
-                    trace.event(t, &format!("follower stopped: {reason}"));
-                    t
-                });
-                if t - since > p.stopped_abort {
-                    break RunOutcome::Aborted(format!(
-                        "follower stopped for {:.0} s: {reason}",
-                        t - since
-                    ));
-                }
-            }
-            _ => {
-                if stopped_since.take().is_some() {
-                    trace.event(t, "follower resumed");
-                }
-            }
-        }
-        if let Some(d) = done_at {
-            if t - d >= p.settle {
-                break RunOutcome::Done;
-            }
-        }
-        if t >= p.timeout {
-            break RunOutcome::Timeout;
+        if let Some(end) = step.end {
+            break end;
         }
     };
 
@@ -231,22 +207,122 @@ pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
     let stop_result = driver.stop();
     if stop_result.is_ok() {
         sync_board(&mut sim, sent.load(Ordering::SeqCst))?;
+        sink.put(Record::Pwm {
+            t: end,
+            pwm: WheelPwm::STOP,
+        });
     }
     sim.advance(p.settle.max(0.2))?;
-    trace.finish(&sim, &est, outcome, driver.stats().clone());
-    if let Err(e) = stop_result {
+    log.sim(&sim, sink);
+    trace.finish(&sim, ekf.estimator(), outcome, driver.stats().clone());
+    if let Err(e) = &stop_result {
         trace.event(sim.now(), &format!("stop frames not sent: {e}"));
+    }
+    let t_end = sim.now();
+    sink.put(event(t_end, &format!("run ended: {}", trace.outcome)));
+    sink.put(landmarks_record(t_end, ekf.estimator()));
+    sink.put(Record::Progress {
+        t: t_end,
+        index: trace.reached.min(trace.plan.len()),
+        total: trace.plan.len(),
+        remaining_m: trace.progress.last().map_or(0.0, |p| p.2),
+    });
+    if let Ok(json) = serde_json::to_string(&trace.summary()) {
+        sink.put(Record::Stats { t: t_end, json });
     }
     Ok(trace)
 }
 
+/// What the lock-step run has already streamed of the simulator's ground truth.
+#[derive(Debug, Default)]
+pub(crate) struct StreamState {
+    /// Truth samples logged.
+    truth: usize,
+    /// Collisions logged.
+    collisions: usize,
+    /// Time of the last landmark record.
+    landmarks_at: Time,
+    /// Time and count of the last progress record.
+    progress: Option<(Time, usize)>,
+}
+
+impl StreamState {
+    /// Log the truth samples and collisions the simulator produced since last time.
+    pub(crate) fn sim(&mut self, sim: &Simulator, sink: &mut dyn Sink) {
+        for s in &sim.truth()[self.truth.min(sim.truth().len())..] {
+            sink.put(Record::Truth {
+                t: s.time,
+                pose: s.pose,
+            });
+        }
+        self.truth = sim.truth().len();
+        for c in &sim.collisions()[self.collisions.min(sim.collisions().len())..] {
+            sink.put(Record::Collision {
+                t: c.time,
+                pose: c.pose,
+                with: obstruction_name(&c.with),
+            });
+        }
+        self.collisions = sim.collisions().len();
+    }
+
+    /// Log progress when a waypoint is reached, else once per period.
+    fn progress(&mut self, t: Time, step: &ControlStep, sink: &mut dyn Sink) {
+        let due = match self.progress {
+            None => true,
+            Some((at, n)) => n != step.reached || t - at >= PROGRESS_LOG_PERIOD,
+        };
+        if due {
+            self.progress = Some((t, step.reached));
+            sink.put(Record::Progress {
+                t,
+                index: step.reached.min(step.total),
+                total: step.total,
+                remaining_m: if step.remaining.is_finite() {
+                    step.remaining
+                } else {
+                    0.0
+                },
+            });
+        }
+    }
+}
+
+/// An info event record.
+pub(crate) fn event(t: Time, text: &str) -> Record {
+    Record::Event {
+        t,
+        level: Level::Info,
+        text: text.to_string(),
+    }
+}
+
+/// The landmark map as a record.
+pub(crate) fn landmarks_record(t: Time, est: &Estimator) -> Record {
+    Record::Landmarks {
+        t,
+        tags: est
+            .landmarks()
+            .iter()
+            .map(|l| (l.id, l.pose, l.cov))
+            .collect(),
+    }
+}
+
 fn apply_detections(
-    est: &mut Estimator,
+    ekf: &mut EstimatorStage,
     trace: &mut RunTrace,
+    sink: &mut dyn Sink,
     det: Stamped<TagDetections>,
     arrival: Time,
 ) -> Result<(), PipelineError> {
-    let outcomes = est.add_detections(&det)?;
+    let outcomes = ekf.detections(&det)?;
+    sink.put(Record::Detections {
+        t_capture: det.stamp,
+        t_arrival: arrival,
+        frame_seq: det.value.frame_seq,
+        tags: det.value.tags.clone(),
+    });
     trace
         .detections
         .push((det.stamp, arrival, det.value, outcomes));

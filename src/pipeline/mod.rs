@@ -5,10 +5,17 @@ pub mod calib_robot;
 pub mod calib_sim;
 mod config;
 pub mod lockstep;
+pub mod record;
+pub mod sim_devices;
+pub mod stages;
+pub mod state;
+pub mod stats;
+pub mod threaded;
 pub mod trace;
 
 pub use config::{PipelineParams, RawPipeline};
-pub use lockstep::{plan_start, run_lockstep, SimSetup};
+pub use lockstep::{plan_start, run_lockstep, run_lockstep_into, SimSetup};
+pub use stages::RECOVERY_YAW_RATE;
 pub use trace::{RunOutcome, RunSummary, RunTrace};
 
 /// Errors that end a run.

@@ -75,6 +75,14 @@ pub enum Record {
         seed: Option<u64>,
         /// Wall-clock start, ISO 8601 UTC (for people; not used in arithmetic).
         started: String,
+        /// The motor calibration's text (empty when none): `roomba replay` rebuilds
+        /// the follower's tuned gains and the motor model from it.
+        #[serde(default)]
+        motors_toml: String,
+        /// Where and when the estimator started: `[t0, x, y, yaw]` (pipeline-clock s,
+        /// m, rad). `None` in logs written before replay existed.
+        #[serde(default)]
+        start: Option<[f64; 4]>,
     },
     /// The tags detected in one frame.
     Detections {
@@ -271,7 +279,35 @@ impl Record {
             mode: mode.to_string(),
             seed,
             started: iso8601_utc(started),
+            motors_toml: String::new(),
+            start: None,
         })
+    }
+
+    /// This `Meta` record with the motor calibration's text and the estimator's start
+    /// (what `roomba replay` needs); other records are returned unchanged.
+    pub fn with_run_start(self, motors_toml: String, t0: Time, pose: Pose2) -> Record {
+        match self {
+            Record::Meta {
+                config_toml,
+                plan_csv,
+                camera_toml,
+                mode,
+                seed,
+                started,
+                ..
+            } => Record::Meta {
+                config_toml,
+                plan_csv,
+                camera_toml,
+                mode,
+                seed,
+                started,
+                motors_toml,
+                start: Some([t0, pose.x, pose.y, pose.yaw]),
+            },
+            other => other,
+        }
     }
 }
 
@@ -1022,6 +1058,8 @@ mod tests {
                 mode: "sim".into(),
                 seed: Some(3),
                 started: "1970-01-01T00:00:00Z".into(),
+                motors_toml: String::new(),
+                start: None,
             }
         );
         let e = Record::meta_from_files(&p.with_extension("x"), &p, None, "sim", None, UNIX_EPOCH);

@@ -1,0 +1,332 @@
+//! The run's stages as plain structs shared by the lock-step and the threaded runners:
+//! the estimator stage (EKF with the run's first-fix bookkeeping) and the control
+//! stage (follower, lost-localization search turn, motor model, the run's end rules).
+//! No threads, channels or clock reads: every call is given its time.
+
+use super::trace::RunOutcome;
+use super::PipelineError;
+use crate::config::Config;
+use crate::control::{FollowStatus, Follower, StopReason};
+use crate::drive::{MotorCalib, MotorCommand, MotorModel};
+use crate::estimation::{Estimator, UpdateOutcome};
+use crate::geometry::Pose2;
+use crate::msg::{PoseEstimate, TagDetections, Twist};
+use crate::planning::Waypoint;
+use crate::time::{Stamped, Time};
+
+/// Yaw rate of the search turn when localization is lost, rad/s: slow enough for the
+/// camera to detect tags sweeping past (a tag stays in view for ~1 s at 0.5 rad/s).
+pub const RECOVERY_YAW_RATE: f64 = 0.5;
+
+/// The delay-compensated EKF as a pipeline stage. Its inputs, in the order they are
+/// applied, fully determine its outputs: that order is what the run log records and
+/// what `roomba replay` re-applies.
+pub struct EstimatorStage {
+    /// The estimator (history buffer, delay handling, EKF).
+    est: Estimator,
+    /// A tag has been fused or mapped: the robot may move.
+    fixed: bool,
+}
+
+impl EstimatorStage {
+    /// The estimator for a run starting at `start` at time `t0`.
+    pub fn new(cfg: &Config, t0: Time, start: Pose2) -> Result<Self, PipelineError> {
+        Ok(Self {
+            est: Estimator::new(&cfg.ekf, &cfg.world, t0, start)?,
+            fixed: false,
+        })
+    }
+
+    /// The twist in force from `t` on (what the motor model expects the base to do).
+    pub fn control(&mut self, t: Time, twist: Twist) -> Result<(), PipelineError> {
+        Ok(self.est.set_control(t, twist)?)
+    }
+
+    /// Fuse one frame's detections (stamped with the capture time).
+    pub fn detections(
+        &mut self,
+        det: &Stamped<TagDetections>,
+    ) -> Result<Vec<UpdateOutcome>, PipelineError> {
+        Ok(self.est.add_detections(det)?)
+    }
+
+    /// Bring the filter up to `t` and return the estimate the follower steers by.
+    pub fn tick(&mut self, t: Time) -> Result<PoseEstimate, PipelineError> {
+        self.est.advance_to(t)?;
+        let c = self.est.counters();
+        self.fixed |= c.applied + c.initialized > 0;
+        Ok(self.est.latest())
+    }
+
+    /// True once a tag has localized the robot.
+    pub fn fixed(&self) -> bool {
+        self.fixed
+    }
+
+    /// The estimator (landmarks, counters, pose queries).
+    pub fn estimator(&self) -> &Estimator {
+        &self.est
+    }
+}
+
+/// The run-level limits the control stage enforces.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunLimits {
+    /// Abort when no tag was seen within this time; 0 waits forever, s.
+    pub first_fix_timeout: f64,
+    /// Abort when the follower has been stopped this long, s.
+    pub stopped_abort: f64,
+    /// After the plan is complete, hold still this long before ending, s.
+    pub settle: f64,
+    /// End with `Timeout` at this time, s.
+    pub timeout: f64,
+}
+
+impl RunLimits {
+    /// From `[pipeline]`.
+    pub fn from_config(cfg: &Config) -> Self {
+        let p = &cfg.pipeline;
+        Self {
+            first_fix_timeout: p.first_fix_timeout,
+            stopped_abort: p.stopped_abort,
+            settle: p.settle,
+            timeout: p.timeout,
+        }
+    }
+}
+
+/// One control step's result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlStep {
+    /// The wheel command and the twist the motor model expects from it.
+    pub cmd: MotorCommand,
+    /// The follower's state.
+    pub status: FollowStatus,
+    /// Waypoints reached so far.
+    pub reached: usize,
+    /// Waypoints in the plan.
+    pub total: usize,
+    /// Path length left, m.
+    pub remaining: f64,
+    /// Estimated time left, s.
+    pub eta: f64,
+    /// Things a person should read, in order.
+    pub events: Vec<String>,
+    /// Set when the run is over.
+    pub end: Option<RunOutcome>,
+}
+
+/// The follower with the run's rules: hold still until the first fix, search-turn when
+/// lost, end when done (after settling), stopped too long, or out of time.
+pub struct ControlStage {
+    /// The waypoint follower.
+    follower: Follower,
+    /// Twist to PWM through the motor calibration.
+    motor: MotorModel,
+    /// The run's limits.
+    limits: RunLimits,
+    /// Waypoints reached so far.
+    reached: usize,
+    /// Waypoints in the plan.
+    total: usize,
+    /// Since when the follower has been stopped (for the abort rule).
+    stopped_since: Option<Time>,
+    /// When the plan was completed.
+    done_at: Option<Time>,
+    /// Last progress, for steps where the follower does not run.
+    remaining: f64,
+    /// Last time-left estimate, s.
+    eta: f64,
+}
+
+impl ControlStage {
+    /// The stage for `plan`, with the calibration's tuned gains when it has them.
+    pub fn new(
+        cfg: &Config,
+        calib: &MotorCalib,
+        plan: &[Waypoint],
+        limits: RunLimits,
+    ) -> Result<Self, PipelineError> {
+        let mut follower = Follower::new(&cfg.control, plan)?;
+        if let Some(pid) = calib.pid {
+            follower.set_gains(pid.position, pid.heading);
+        }
+        Ok(Self {
+            follower,
+            motor: MotorModel::new(&cfg.drive, calib),
+            limits,
+            reached: 0,
+            total: plan.len(),
+            stopped_since: None,
+            done_at: None,
+            remaining: f64::NAN,
+            eta: f64::NAN,
+        })
+    }
+
+    /// One control period at `t` with the estimate at `t`; `fixed` once localized.
+    pub fn step(&mut self, t: Time, estimate: &PoseEstimate, fixed: bool) -> ControlStep {
+        let mut events = Vec::new();
+        let mut end = None;
+        let (twist, status) = if self.done_at.is_some() {
+            (Twist::default(), FollowStatus::Done)
+        } else if !fixed {
+            if self.limits.first_fix_timeout > 0.0 && t > self.limits.first_fix_timeout {
+                end = Some(RunOutcome::Aborted(format!(
+                    "no localization fix within {} s: no tag seen",
+                    self.limits.first_fix_timeout
+                )));
+            }
+            (Twist::default(), FollowStatus::Settling)
+        } else {
+            let out = self.follower.process(t, estimate);
+            if let Some(k) = out.reached {
+                self.reached = self.reached.max(k + 1);
+            }
+            self.remaining = out.progress.distance_remaining;
+            self.eta = out.progress.eta;
+            // Lost: turn in place (always safe: the footprint stays inside the robot's
+            // circle) until the camera finds a tag and the follower resumes.
+            let twist = match out.status {
+                FollowStatus::Stopped(StopReason::Uncertain { .. }) => {
+                    Twist::new(0.0, 0.0, RECOVERY_YAW_RATE)
+                }
+                _ => out.twist,
+            };
+            (twist, out.status)
+        };
+        let cmd = self.motor.command(&twist);
+        match status {
+            FollowStatus::Done if self.done_at.is_none() => {
+                self.done_at = Some(t);
+                events.push("plan complete".to_string());
+            }
+            FollowStatus::Stopped(reason) => {
+                let since = match self.stopped_since {
+                    Some(s) => s,
+                    None => {
+                        events.push(format!("follower stopped: {reason}"));
+                        self.stopped_since = Some(t);
+                        t
+                    }
+                };
+                if t - since > self.limits.stopped_abort && end.is_none() {
+                    end = Some(RunOutcome::Aborted(format!(
+                        "follower stopped for {:.0} s: {reason}",
+                        t - since
+                    )));
+                }
+            }
+            _ => {
+                if self.stopped_since.take().is_some() {
+                    events.push("follower resumed".to_string());
+                }
+            }
+        }
+        if end.is_none() {
+            if let Some(d) = self.done_at {
+                if t - d >= self.limits.settle {
+                    end = Some(RunOutcome::Done);
+                }
+            }
+        }
+        if end.is_none() && t >= self.limits.timeout {
+            end = Some(RunOutcome::Timeout);
+        }
+        ControlStep {
+            cmd,
+            status,
+            reached: self.reached,
+            total: self.total,
+            remaining: self.remaining,
+            eta: self.eta,
+            events,
+            end,
+        }
+    }
+
+    /// Waypoints reached so far.
+    pub fn reached(&self) -> usize {
+        self.reached
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix3;
+    use std::path::Path;
+
+    fn cfg() -> Config {
+        Config::parse(
+            "[world]\nwidth = 2.0\nheight = 2.0\n[pipeline]\nfirst_fix_timeout = 5.0\nsettle = 0.5\n",
+            Path::new("t.toml"),
+        )
+        .unwrap()
+    }
+
+    fn plan() -> Vec<Waypoint> {
+        vec![
+            Waypoint {
+                x: 1.0,
+                y: 1.0,
+                theta: Some(0.0),
+            },
+            Waypoint {
+                x: 1.2,
+                y: 1.0,
+                theta: Some(0.0),
+            },
+        ]
+    }
+
+    fn est(x: f64) -> PoseEstimate {
+        PoseEstimate {
+            pose: Pose2::new(x, 1.0, 0.0),
+            cov: Matrix3::identity() * 1e-6,
+        }
+    }
+
+    #[test]
+    fn holds_still_until_fixed_then_aborts_at_the_first_fix_timeout() {
+        let c = cfg();
+        let mut s = ControlStage::new(
+            &c,
+            &MotorCalib::default(),
+            &plan(),
+            RunLimits::from_config(&c),
+        )
+        .unwrap();
+        let step = s.step(1.0, &est(1.0), false);
+        assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        assert_eq!(step.end, None);
+        let step = s.step(5.5, &est(1.0), false);
+        assert!(
+            matches!(step.end, Some(RunOutcome::Aborted(ref r)) if r.contains("no localization fix"))
+        );
+    }
+
+    #[test]
+    fn done_ends_after_settling_and_reports_once() {
+        let c = cfg();
+        let mut s = ControlStage::new(
+            &c,
+            &MotorCalib::default(),
+            &plan(),
+            RunLimits::from_config(&c),
+        )
+        .unwrap();
+        let mut t = 0.0;
+        let mut done_events = 0;
+        let mut end = None;
+        while end.is_none() && t < 10.0 {
+            t += 0.05;
+            let step = s.step(t, &est(1.2), true);
+            done_events += step.events.iter().filter(|e| *e == "plan complete").count();
+            end = step.end;
+        }
+        assert_eq!(end, Some(RunOutcome::Done));
+        assert_eq!(done_events, 1);
+        assert_eq!(s.reached(), 2);
+    }
+}

@@ -1,0 +1,911 @@
+//! The threaded runtime: one thread per stage (camera capture, tag detection, EKF,
+//! follower, motor driver; in simulation also the simulator as the devices), bounded
+//! channels between them, the shared state buffer, one shutdown path for every way a
+//! run ends, and the run's latency, loop-period and drop statistics.
+//!
+//! Data flow (capacities from `[pipeline]`):
+//! camera -frames(newest kept)-> detector -detections(newest kept)-> EKF
+//! EKF -estimates(newest kept)-> follower -wheel commands(backpressure)-> driver
+//! follower -controls(backpressure)-> EKF; every stage -records-> recorder.
+//! The EKF is the only writer of `Command`, `Detections` and `Estimate` records, in
+//! the order it applied them: that order is what `roomba replay` re-applies.
+
+use super::lockstep::{event, landmarks_record};
+use super::record::{ChannelSink, Sink};
+use super::stages::{ControlStage, EstimatorStage, RunLimits};
+use super::state::StateBuffer;
+use super::stats::{LoopStats, PipelineStats, Series};
+use super::trace::RunOutcome;
+use super::PipelineError;
+use crate::config::Config;
+use crate::drive::MotorCalib;
+use crate::geometry::Pose2;
+use crate::hw::camera::{CameraError, Frame, FrameSource};
+use crate::hw::serial::{MotorDriver, SerialConnector, TickOutcome};
+use crate::msg::{PoseEstimate, TagDetections, Twist, WheelPwm};
+use crate::planning::Waypoint;
+use crate::report::runlog::{Level, Record};
+use crate::time::{Stamped, Time};
+use crate::vision::{CameraModel, VisionStage};
+use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError, SendTimeoutError, Sender};
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Longest a stage blocks on a channel before it looks at the shutdown flag again
+/// (wall time): bounds how long shutdown takes without busy-waiting.
+const POLL: Duration = Duration::from_millis(20);
+
+/// First and largest pause before reopening a camera that failed, s (pipeline clock).
+const CAMERA_BACKOFF: (f64, f64) = (0.2, 3.0);
+
+/// How often the EKF logs the landmark map, s.
+const LANDMARK_LOG_PERIOD: f64 = 1.0;
+
+/// How often the supervisor updates the live status (progress bar), wall s.
+const STATUS_PERIOD: Duration = Duration::from_millis(100);
+
+/// The clock the stages run on and how they wait for it.
+pub trait Timebase: Send + Sync {
+    /// Now, s.
+    fn now(&self) -> Time;
+    /// Wall time until `t` is due (zero when it is).
+    fn wall_until(&self, t: Time) -> Duration;
+    /// Sleep until `t` is due.
+    fn sleep_until(&self, t: Time) {
+        let d = self.wall_until(t);
+        if !d.is_zero() {
+            std::thread::sleep(d);
+        }
+    }
+}
+
+/// The robot's clock: CLOCK_MONOTONIC since the start of the process.
+#[derive(Debug, Clone, Default)]
+pub struct WallTime {
+    /// The clock.
+    clock: crate::time::MonotonicClock,
+}
+
+impl Timebase for WallTime {
+    fn now(&self) -> Time {
+        crate::time::Clock::now(&self.clock)
+    }
+    fn wall_until(&self, t: Time) -> Duration {
+        Duration::from_secs_f64((t - self.now()).clamp(0.0, 3600.0))
+    }
+}
+
+/// Why and whether the run is ending; shared by every stage, the signal handlers and
+/// the supervisor. The first reason given wins.
+#[derive(Debug, Clone, Default)]
+pub struct Shutdown {
+    /// Set by any stage (done, fatal fault) through [`Shutdown::request`].
+    flag: Arc<AtomicBool>,
+    /// Set asynchronously by SIGINT / SIGTERM (signal-hook writes only this flag).
+    interrupted: Arc<AtomicBool>,
+    /// The reason of the first request.
+    outcome: Arc<Mutex<Option<RunOutcome>>>,
+}
+
+impl Shutdown {
+    /// End the run for `why` (ignored when a reason is already set).
+    pub fn request(&self, why: RunOutcome) {
+        let mut g = match self.outcome.lock() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
+        };
+        if g.is_none() {
+            *g = Some(why);
+        }
+        self.flag.store(true, Ordering::SeqCst);
+    }
+
+    /// True once the run is ending.
+    pub fn requested(&self) -> bool {
+        self.flag.load(Ordering::SeqCst) || self.interrupted.load(Ordering::SeqCst)
+    }
+
+    /// The flag a signal handler sets (Ctrl-C): async-signal-safe, a plain store.
+    pub fn interrupt_flag(&self) -> Arc<AtomicBool> {
+        self.interrupted.clone()
+    }
+
+    /// Why the run ended (a signal when nothing else was given).
+    pub fn outcome(&self) -> RunOutcome {
+        let g = match self.outcome.lock() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
+        };
+        match (&*g, self.interrupted.load(Ordering::SeqCst)) {
+            (Some(o), _) => o.clone(),
+            (None, true) => RunOutcome::Aborted("interrupted (SIGINT/SIGTERM)".into()),
+            (None, false) => RunOutcome::Aborted("shutdown without a reason".into()),
+        }
+    }
+
+    /// Register SIGINT and SIGTERM to end the run.
+    pub fn on_signals(&self) -> Result<(), PipelineError> {
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(sig, self.interrupt_flag())
+                .map_err(|e| PipelineError::Stage(format!("cannot install signal {sig}: {e}")))?;
+        }
+        Ok(())
+    }
+}
+
+/// The e-stop latch: while set, the driver sends zeros and ignores commands; only an
+/// explicit reset clears it. SIGUSR1 sets it, SIGUSR2 resets it (see
+/// [`EStop::on_signals`]).
+#[derive(Debug, Clone, Default)]
+pub struct EStop {
+    /// Latched request.
+    latched: Arc<AtomicBool>,
+    /// Reset request (consumed by the driver stage).
+    reset: Arc<AtomicBool>,
+}
+
+impl EStop {
+    /// Latch the e-stop.
+    pub fn trigger(&self) {
+        self.latched.store(true, Ordering::SeqCst);
+    }
+    /// Ask for the latch to be cleared.
+    pub fn reset(&self) {
+        self.reset.store(true, Ordering::SeqCst);
+    }
+    /// True while latched.
+    pub fn is_latched(&self) -> bool {
+        self.latched.load(Ordering::SeqCst)
+    }
+    /// Apply a pending reset; true when one was applied.
+    fn take_reset(&self) -> bool {
+        if self.reset.swap(false, Ordering::SeqCst) {
+            self.latched.store(false, Ordering::SeqCst);
+            true
+        } else {
+            false
+        }
+    }
+    /// SIGUSR1 latches, SIGUSR2 resets.
+    pub fn on_signals(&self) -> Result<(), PipelineError> {
+        let reg = |sig, flag: &Arc<AtomicBool>| {
+            signal_hook::flag::register(sig, flag.clone())
+                .map(|_| ())
+                .map_err(|e| PipelineError::Stage(format!("cannot install signal {sig}: {e}")))
+        };
+        reg(signal_hook::consts::SIGUSR1, &self.latched)?;
+        reg(signal_hook::consts::SIGUSR2, &self.reset)
+    }
+}
+
+/// A bounded sensor queue that keeps the newest items: a push into a full queue drops
+/// the oldest item and counts it.
+pub struct Newest<T> {
+    /// Producer side.
+    tx: Sender<T>,
+    /// Held so the producer can evict the oldest item.
+    rx: Receiver<T>,
+    /// Items dropped.
+    dropped: Arc<AtomicU64>,
+}
+
+impl<T> Clone for Newest<T> {
+    fn clone(&self) -> Self {
+        Self {
+            tx: self.tx.clone(),
+            rx: self.rx.clone(),
+            dropped: self.dropped.clone(),
+        }
+    }
+}
+
+impl<T> Newest<T> {
+    /// A queue of `capacity` (>= 1).
+    pub fn new(capacity: usize) -> (Self, Receiver<T>) {
+        let (tx, rx) = bounded(capacity.max(1));
+        (
+            Self {
+                tx,
+                rx: rx.clone(),
+                dropped: Arc::new(AtomicU64::new(0)),
+            },
+            rx,
+        )
+    }
+
+    /// Push, evicting the oldest when full.
+    pub fn push(&self, v: T) {
+        let mut v = v;
+        loop {
+            match self.tx.try_send(v) {
+                Ok(()) => return,
+                Err(crossbeam_channel::TrySendError::Full(back)) => {
+                    if self.rx.try_recv().is_ok() {
+                        self.dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                    v = back;
+                }
+                Err(crossbeam_channel::TrySendError::Disconnected(_)) => return,
+            }
+        }
+    }
+
+    /// Items dropped so far.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+}
+
+/// Send on a backpressure edge: block while the queue is full, but give up when the
+/// run is ending. Returns false when the item was not delivered.
+fn send_blocking<T>(tx: &Sender<T>, v: T, shutdown: &Shutdown) -> bool {
+    let mut v = v;
+    loop {
+        match tx.send_timeout(v, POLL) {
+            Ok(()) => return true,
+            Err(SendTimeoutError::Timeout(back)) => {
+                if shutdown.requested() {
+                    return false;
+                }
+                v = back;
+            }
+            Err(SendTimeoutError::Disconnected(_)) => return false,
+        }
+    }
+}
+
+/// Where the camera frames come from.
+pub enum CameraFeed {
+    /// A frame source, (re)opened by this factory (with backoff after failures).
+    Source(Box<dyn FnMut() -> Result<Box<dyn FrameSource>, CameraError> + Send>),
+    /// The simulator synthesizes the detections (fast mode): no camera or detector
+    /// thread; the devices push into the detection queue themselves.
+    Synthesized,
+}
+
+/// The devices a threaded run drives: the real robot's or the simulator's.
+pub struct Devices {
+    /// The clock every stage stamps and waits with.
+    pub timebase: Arc<dyn Timebase>,
+    /// The camera.
+    pub camera: CameraFeed,
+    /// The motor board's serial port.
+    pub serial: SerialConnector,
+    /// The simulator thread when simulating: it is given the detection queue (fast
+    /// mode) and a record sink, and runs until told to stop.
+    pub sim: Option<Box<dyn SimDevice>>,
+}
+
+/// The simulator as the devices of a threaded run (see `pipeline::sim_devices`).
+pub trait SimDevice: Send {
+    /// Run until `stop` is set, pacing the simulation against the wall clock, feeding
+    /// frames to the camera feed and synthesized detections to `detections`,
+    /// streaming ground truth and collisions into `sink`. Returns the collisions seen.
+    fn run(
+        &mut self,
+        stop: &AtomicBool,
+        detections: Newest<Stamped<TagDetections>>,
+        sink: &mut dyn Sink,
+    ) -> Result<usize, PipelineError>;
+}
+
+/// What a threaded run is given.
+pub struct ThreadedSetup<'a> {
+    /// Validated configuration.
+    pub config: &'a Config,
+    /// Camera model (the detector's intrinsics).
+    pub camera: CameraModel,
+    /// Motor calibration (motor model, tuned gains).
+    pub calib: MotorCalib,
+    /// The plan.
+    pub plan: Vec<Waypoint>,
+    /// Where the robot starts (the EKF's prior).
+    pub start: Pose2,
+}
+
+/// The live figures the supervisor hands to a progress display.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LiveStatus {
+    /// Pipeline time, s.
+    pub t: Time,
+    /// Waypoints reached.
+    pub reached: usize,
+    /// Waypoints in the plan.
+    pub total: usize,
+    /// Estimated time left, s.
+    pub eta: f64,
+    /// Path left, m.
+    pub remaining: f64,
+    /// 1-sigma position uncertainty, m.
+    pub sigma: f64,
+    /// Latest pose estimate.
+    pub pose: Pose2,
+    /// A tag has localized the robot.
+    pub localized: bool,
+}
+
+/// How a threaded run ended.
+#[derive(Debug)]
+pub struct ThreadedRun {
+    /// Why it ended.
+    pub outcome: RunOutcome,
+    /// Latency, loop and drop statistics.
+    pub stats: PipelineStats,
+}
+
+/// Per-stage results returned through the join handles.
+#[derive(Debug, Default)]
+struct StageReport {
+    /// Loop statistics of a periodic stage.
+    loops: Option<LoopStats>,
+    /// Named counters.
+    counters: BTreeMap<&'static str, u64>,
+    /// Capture-to-applied latency samples (EKF), s.
+    latency: Option<Series>,
+}
+
+/// Sets the shutdown flag when the stage ends for any reason other than a clean
+/// return (an error or a panic unwinding through it).
+struct StageGuard<'a> {
+    /// The stage's name, for the reason.
+    name: &'static str,
+    /// The run's shutdown.
+    shutdown: &'a Shutdown,
+    /// Cleared when the stage returns normally.
+    armed: bool,
+}
+
+impl Drop for StageGuard<'_> {
+    fn drop(&mut self) {
+        if self.armed {
+            self.shutdown
+                .request(RunOutcome::Aborted(format!("{} stage panicked", self.name)));
+        }
+    }
+}
+
+/// Run one stage body; its error ends the run with the stage's name in the reason.
+fn stage<F>(name: &'static str, shutdown: &Shutdown, body: F) -> StageReport
+where
+    F: FnOnce() -> Result<StageReport, PipelineError>,
+{
+    let mut guard = StageGuard {
+        name,
+        shutdown,
+        armed: true,
+    };
+    let _span = tracing::info_span!("stage", name).entered();
+    let r = body();
+    guard.armed = false;
+    match r {
+        Ok(rep) => rep,
+        Err(e) => {
+            tracing::error!("{name}: {e}");
+            shutdown.request(RunOutcome::Aborted(format!("{name}: {e}")));
+            StageReport::default()
+        }
+    }
+}
+
+/// Run the plan on `devices` with one thread per stage until it completes, fails, is
+/// interrupted or times out. Every record goes to `recorder` (on its own thread) in the
+/// order each stage produced it; the wheels are stopped on every exit path.
+pub fn run_threaded<S: Sink + Send>(
+    setup: &ThreadedSetup<'_>,
+    devices: Devices,
+    shutdown: &Shutdown,
+    estop: &EStop,
+    recorder: &mut S,
+    status: &mut dyn FnMut(&LiveStatus),
+) -> Result<ThreadedRun, PipelineError> {
+    let cfg = setup.config;
+    let p = &cfg.pipeline;
+    let Devices {
+        timebase,
+        camera,
+        serial,
+        sim,
+    } = devices;
+    let tb: &dyn Timebase = &*timebase;
+    let t0 = tb.now();
+    let limits = RunLimits {
+        timeout: t0 + p.timeout,
+        first_fix_timeout: if p.first_fix_timeout > 0.0 {
+            t0 + p.first_fix_timeout
+        } else {
+            0.0
+        },
+        ..RunLimits::from_config(cfg)
+    };
+    // Validate everything that can fail before a thread starts or a wheel turns.
+    let mut ekf = EstimatorStage::new(cfg, t0, setup.start)?;
+    let mut control = ControlStage::new(cfg, &setup.calib, &setup.plan, limits)?;
+    let state = StateBuffer::new(p.state_window);
+    let live = Arc::new(Mutex::new(LiveStatus {
+        total: setup.plan.len(),
+        pose: setup.start,
+        ..LiveStatus::default()
+    }));
+
+    let (rec_tx, rec_rx) = unbounded::<Record>();
+    let (frames, frame_rx) = Newest::<Stamped<Frame>>::new(p.frame_queue);
+    let (dets, det_rx) = Newest::<Stamped<TagDetections>>::new(p.detection_queue);
+    let (ests, est_rx) = Newest::<(Time, PoseEstimate, bool)>::new(1);
+    let (cmd_tx, cmd_rx) = bounded::<Stamped<WheelPwm>>(p.command_queue);
+    let (ctl_tx, ctl_rx) = bounded::<Stamped<Twist>>(p.command_queue);
+    let sim_stop = AtomicBool::new(false);
+    let period = p.period();
+
+    let outcome_stats = std::thread::scope(|s| -> Result<ThreadedRun, PipelineError> {
+        // Recorder: the only writer of the log.
+        let recorder_h = s.spawn(move || {
+            for rec in rec_rx.iter() {
+                recorder.put(rec);
+            }
+        });
+
+        // Simulator devices (simulation only).
+        let sim_h = sim.map(|mut dev| {
+            let dets = dets.clone();
+            let mut sink = ChannelSink::new(rec_tx.clone());
+            let sim_stop = &sim_stop;
+            s.spawn(move || {
+                stage("sim", shutdown, || {
+                    let collisions = dev.run(sim_stop, dets, &mut sink)?;
+                    let mut rep = StageReport::default();
+                    rep.counters.insert("collisions", collisions as u64);
+                    Ok(rep)
+                })
+            })
+        });
+
+        // Camera capture and tag detection (not in fast simulation).
+        let (camera_h, detector_h) = match camera {
+            CameraFeed::Source(open) => {
+                let frames = frames.clone();
+                let mut sink = ChannelSink::new(rec_tx.clone());
+                let cam = s.spawn(move || {
+                    stage("camera", shutdown, || {
+                        camera_loop(open, tb, &frames, shutdown, &mut sink)
+                    })
+                });
+                let dets = dets.clone();
+                let camera_model = &setup.camera;
+                let det = s.spawn(move || {
+                    stage("detector", shutdown, || {
+                        let mut vision = VisionStage::from_config(cfg, camera_model)?;
+                        let mut rep = StageReport::default();
+                        loop {
+                            match frame_rx.recv_timeout(POLL) {
+                                Ok(f) => match vision.process(f.stamp, f.value.seq, &f.value.image)
+                                {
+                                    Ok(d) => dets.push(d),
+                                    Err(e) => {
+                                        *rep.counters.entry("detector_errors").or_default() += 1;
+                                        tracing::warn!("detector: frame {}: {e}", f.value.seq);
+                                    }
+                                },
+                                Err(RecvTimeoutError::Timeout) => {}
+                                Err(RecvTimeoutError::Disconnected) => break,
+                            }
+                            if shutdown.requested() {
+                                break;
+                            }
+                        }
+                        Ok(rep)
+                    })
+                });
+                (Some(cam), Some(det))
+            }
+            CameraFeed::Synthesized => (None, None),
+        };
+
+        // EKF: fixed rate; applies controls, then detections, then predicts to now.
+        let ekf_h = {
+            let mut sink = ChannelSink::new(rec_tx.clone());
+            let state = state.clone();
+            let ests = ests.clone();
+            let ekf = &mut ekf;
+            s.spawn(move || {
+                stage("ekf", shutdown, || {
+                    let mut loops = LoopStats::new("ekf", period);
+                    let mut latency = Series::default();
+                    let mut next = t0;
+                    let mut landmarks_at = t0;
+                    let mut last_t = t0;
+                    while !shutdown.requested() {
+                        next += period;
+                        tb.sleep_until(next);
+                        let t = tb.now();
+                        // A simulator running behind its pacer has not moved time on.
+                        if t <= last_t {
+                            continue;
+                        }
+                        last_t = t;
+                        loops.tick(t, next);
+                        for c in ctl_rx.try_iter() {
+                            ekf.control(c.stamp, c.value)?;
+                            sink.put(Record::Command {
+                                t: c.stamp,
+                                twist: c.value,
+                            });
+                        }
+                        for d in det_rx.try_iter() {
+                            latency.push(t - d.stamp);
+                            ekf.detections(&d)?;
+                            sink.put(Record::Detections {
+                                t_capture: d.stamp,
+                                t_arrival: t,
+                                frame_seq: d.value.frame_seq,
+                                tags: d.value.tags.clone(),
+                            });
+                        }
+                        let estimate = ekf.tick(t)?;
+                        state.push(t, estimate);
+                        sink.put(Record::Estimate { t, estimate });
+                        ests.push((t, estimate, ekf.fixed()));
+                        if t - landmarks_at >= LANDMARK_LOG_PERIOD {
+                            landmarks_at = t;
+                            sink.put(landmarks_record(t, ekf.estimator()));
+                        }
+                    }
+                    let t = tb.now();
+                    sink.put(landmarks_record(t, ekf.estimator()));
+                    let c = *ekf.estimator().counters();
+                    let mut rep = StageReport {
+                        loops: Some(loops),
+                        latency: Some(latency),
+                        ..StageReport::default()
+                    };
+                    rep.counters.insert("measurements_applied", c.applied);
+                    rep.counters.insert("landmarks_initialized", c.initialized);
+                    rep.counters.insert("measurements_gated", c.gated);
+                    rep.counters.insert(
+                        "measurements_rejected",
+                        c.rejected_nan + c.rejected_invalid + c.unknown_tag + c.too_old + c.too_new,
+                    );
+                    Ok(rep)
+                })
+            })
+        };
+
+        // Follower: one step per estimate; commands to the driver and back to the EKF.
+        let follower_h = {
+            let mut sink = ChannelSink::new(rec_tx.clone());
+            let live = live.clone();
+            let control = &mut control;
+            s.spawn(move || {
+                stage("follower", shutdown, || {
+                    let mut loops = LoopStats::new("follower", period);
+                    let mut last_reached = usize::MAX;
+                    while !shutdown.requested() {
+                        let (t, estimate, fixed) = match est_rx.recv_timeout(POLL) {
+                            Ok(e) => e,
+                            Err(RecvTimeoutError::Timeout) => continue,
+                            Err(RecvTimeoutError::Disconnected) => break,
+                        };
+                        loops.tick(tb.now(), t);
+                        let step = control.step(t, &estimate, fixed);
+                        for e in &step.events {
+                            sink.put(event(t, e));
+                        }
+                        if step.reached != last_reached {
+                            last_reached = step.reached;
+                            sink.put(Record::Progress {
+                                t,
+                                index: step.reached.min(step.total),
+                                total: step.total,
+                                remaining_m: if step.remaining.is_finite() {
+                                    step.remaining
+                                } else {
+                                    0.0
+                                },
+                            });
+                        }
+                        if let Ok(mut g) = live.lock() {
+                            *g = LiveStatus {
+                                t,
+                                reached: step.reached,
+                                total: step.total,
+                                eta: step.eta,
+                                remaining: step.remaining,
+                                sigma: (estimate.cov[(0, 0)] + estimate.cov[(1, 1)])
+                                    .max(0.0)
+                                    .sqrt(),
+                                pose: estimate.pose,
+                                localized: fixed,
+                            };
+                        }
+                        if let Some(end) = step.end {
+                            shutdown.request(end);
+                            break;
+                        }
+                        if !send_blocking(&cmd_tx, Stamped::new(t, step.cmd.pwm), shutdown)
+                            || !send_blocking(&ctl_tx, Stamped::new(t, step.cmd.expected), shutdown)
+                        {
+                            break;
+                        }
+                    }
+                    Ok(StageReport {
+                        loops: Some(loops),
+                        ..StageReport::default()
+                    })
+                })
+            })
+        };
+
+        // Motor driver: fixed rate, deadman, e-stop, stop frames on the way out.
+        let driver_h = {
+            let mut sink = ChannelSink::new(rec_tx.clone());
+            s.spawn(move || {
+                stage("driver", shutdown, || {
+                    driver_loop(cfg, serial, tb, &cmd_rx, shutdown, estop, &mut sink)
+                })
+            })
+        };
+
+        // Supervisor: live status, unexpected stage ends.
+        let handles_alive = || {
+            let mut dead = Vec::new();
+            for (name, done) in [
+                ("ekf", ekf_h.is_finished()),
+                ("follower", follower_h.is_finished()),
+                ("driver", driver_h.is_finished()),
+            ] {
+                if done {
+                    dead.push(name);
+                }
+            }
+            if let Some(h) = &camera_h {
+                if h.is_finished() {
+                    dead.push("camera");
+                }
+            }
+            if let Some(h) = &detector_h {
+                if h.is_finished() {
+                    dead.push("detector");
+                }
+            }
+            if let Some(h) = &sim_h {
+                if h.is_finished() {
+                    dead.push("sim");
+                }
+            }
+            dead
+        };
+        while !shutdown.requested() {
+            std::thread::sleep(STATUS_PERIOD);
+            let dead = handles_alive();
+            if let Some(name) = dead.first() {
+                shutdown.request(RunOutcome::Aborted(format!(
+                    "{name} stage ended unexpectedly"
+                )));
+            }
+            let st = match live.lock() {
+                Ok(g) => *g,
+                Err(p) => *p.into_inner(),
+            };
+            status(&st);
+        }
+        let outcome = shutdown.outcome();
+        tracing::info!(%outcome, "shutting down");
+
+        // Join in data-flow order; the driver sends its stop frames as it leaves.
+        let mut reports = BTreeMap::new();
+        let mut panics = Vec::new();
+        let mut join = |name: &'static str, h: std::thread::ScopedJoinHandle<'_, StageReport>| {
+            match h.join() {
+                Ok(r) => {
+                    reports.insert(name, r);
+                }
+                Err(_) => panics.push(name),
+            }
+        };
+        if let Some(h) = camera_h {
+            join("camera", h);
+        }
+        if let Some(h) = detector_h {
+            join("detector", h);
+        }
+        join("ekf", ekf_h);
+        join("follower", follower_h);
+        join("driver", driver_h);
+        // Let the simulated robot come to rest after the stop frames, then stop it.
+        if sim_h.is_some() {
+            let settle = p.settle.max(0.2);
+            let t_end = tb.now() + settle;
+            tb.sleep_until(t_end);
+        }
+        sim_stop.store(true, Ordering::SeqCst);
+        if let Some(h) = sim_h {
+            join("sim", h);
+        }
+        let mut stats = PipelineStats::default();
+        for (name, r) in &reports {
+            if let Some(l) = &r.loops {
+                stats.loops.push(l.summary());
+            }
+            if let Some(lat) = &r.latency {
+                stats.set_latency(lat);
+            }
+            for (k, v) in &r.counters {
+                stats.counters.insert(format!("{name}.{k}"), *v);
+            }
+        }
+        stats.drops.insert("frames".into(), frames.dropped());
+        stats.drops.insert("detections".into(), dets.dropped());
+        stats.drops.insert("estimates".into(), ests.dropped());
+        let outcome = match panics.first() {
+            Some(name) if !matches!(outcome, RunOutcome::Aborted(_)) => {
+                RunOutcome::Aborted(format!("{name} stage panicked"))
+            }
+            _ => outcome,
+        };
+        let t_end = tb.now();
+        let mut sink = ChannelSink::new(rec_tx.clone());
+        sink.put(Record::Event {
+            t: t_end,
+            level: if outcome == RunOutcome::Done {
+                Level::Info
+            } else {
+                Level::Warn
+            },
+            text: format!("run ended: {outcome}"),
+        });
+        if let Ok(json) = serde_json::to_string(&stats) {
+            sink.put(Record::Stats { t: t_end, json });
+        }
+        drop(sink);
+        drop(rec_tx);
+        if recorder_h.join().is_err() {
+            return Err(PipelineError::Stage("the recorder thread panicked".into()));
+        }
+        Ok(ThreadedRun { outcome, stats })
+    })?;
+    Ok(outcome_stats)
+}
+
+/// The camera stage: read frames, reject duplicate or backward stamps, reopen a failed
+/// source with exponential backoff.
+fn camera_loop(
+    mut open: Box<dyn FnMut() -> Result<Box<dyn FrameSource>, CameraError> + Send>,
+    tb: &dyn Timebase,
+    frames: &Newest<Stamped<Frame>>,
+    shutdown: &Shutdown,
+    sink: &mut dyn Sink,
+) -> Result<StageReport, PipelineError> {
+    let mut rep = StageReport::default();
+    let mut source: Option<Box<dyn FrameSource>> = None;
+    let mut backoff = CAMERA_BACKOFF.0;
+    let mut last_stamp = f64::NEG_INFINITY;
+    let count = |rep: &mut StageReport, k: &'static str| {
+        *rep.counters.entry(k).or_default() += 1;
+    };
+    while !shutdown.requested() {
+        let src = match source.as_mut() {
+            Some(s) => s,
+            None => match open() {
+                Ok(s) => {
+                    backoff = CAMERA_BACKOFF.0;
+                    source.insert(s)
+                }
+                Err(e) => {
+                    count(&mut rep, "camera_open_failures");
+                    sink.put(warn(tb.now(), &format!("{e}; retrying in {backoff:.1} s")));
+                    let until = tb.now() + backoff;
+                    while !shutdown.requested() && tb.now() < until {
+                        std::thread::sleep(tb.wall_until(until).min(POLL));
+                    }
+                    backoff = (backoff * 2.0).min(CAMERA_BACKOFF.1);
+                    continue;
+                }
+            },
+        };
+        match src.next_frame() {
+            Ok(Some(f)) => {
+                if !(f.stamp > last_stamp) {
+                    count(&mut rep, "frames_bad_stamp");
+                    continue;
+                }
+                last_stamp = f.stamp;
+                count(&mut rep, "frames");
+                frames.push(f);
+            }
+            Ok(None) => {
+                sink.put(event(tb.now(), "camera: end of the frame source"));
+                break;
+            }
+            Err(e @ (CameraError::Timeout { .. } | CameraError::Stalled { .. })) => {
+                count(&mut rep, "camera_stalls");
+                sink.put(warn(tb.now(), &e.to_string()));
+            }
+            Err(e @ CameraError::BadFrame { .. }) => {
+                count(&mut rep, "camera_bad_frames");
+                tracing::warn!("{e}");
+            }
+            Err(e) => {
+                count(&mut rep, "camera_errors");
+                sink.put(warn(tb.now(), &format!("{e}; reopening")));
+                source = None;
+            }
+        }
+    }
+    Ok(rep)
+}
+
+/// A warning event record.
+fn warn(t: Time, text: &str) -> Record {
+    Record::Event {
+        t,
+        level: Level::Warn,
+        text: text.to_string(),
+    }
+}
+
+/// The motor driver stage.
+fn driver_loop(
+    cfg: &Config,
+    serial: SerialConnector,
+    tb: &dyn Timebase,
+    cmd_rx: &Receiver<Stamped<WheelPwm>>,
+    shutdown: &Shutdown,
+    estop: &EStop,
+    sink: &mut dyn Sink,
+) -> Result<StageReport, PipelineError> {
+    let mut driver = MotorDriver::new(&cfg.drive, serial);
+    crate::hw::serial::install_panic_stop(driver.stop_handle());
+    let mut loops = LoopStats::new("driver", cfg.drive.period());
+    let mut rep = StageReport::default();
+    let mut was_latched = false;
+    while !shutdown.requested() {
+        let deadline = driver.next_deadline();
+        let wait = tb.wall_until(deadline).min(POLL);
+        match cmd_rx.recv_timeout(wait) {
+            Ok(c) => {
+                if !estop.is_latched() {
+                    driver.command(tb.now(), c.value);
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if estop.take_reset() {
+            sink.put(warn(tb.now(), "e-stop reset"));
+        }
+        let latched = estop.is_latched();
+        let now = tb.now();
+        if latched {
+            driver.command(now, WheelPwm::STOP);
+            if !was_latched {
+                sink.put(warn(now, "e-stop latched: zeros until reset"));
+            }
+        }
+        was_latched = latched;
+        if now >= driver.next_deadline() {
+            loops.tick(now, deadline);
+            if let TickOutcome::Sent(pwm) = driver.tick(now) {
+                sink.put(Record::Pwm { t: now, pwm });
+            }
+        }
+        if let Some(fault) = driver.fault() {
+            shutdown.request(RunOutcome::Aborted(format!("motor driver: {fault}")));
+            break;
+        }
+    }
+    let now = tb.now();
+    driver.command(now, WheelPwm::STOP);
+    match driver.stop() {
+        Ok(()) => sink.put(Record::Pwm {
+            t: now,
+            pwm: WheelPwm::STOP,
+        }),
+        Err(e) => sink.put(warn(now, &format!("stop frames not sent: {e}"))),
+    }
+    let st = driver.stats();
+    rep.counters.insert("cycles", st.cycles);
+    rep.counters.insert("stale_cycles", st.stale_cycles);
+    rep.loops = Some(loops);
+    Ok(rep)
+}
