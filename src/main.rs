@@ -30,6 +30,10 @@ enum Command {
     CheckConfig(roomba::app::check_config::Args),
     /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
     Detect(roomba::app::detect::Args),
+    /// Follow a plan on the robot: real camera, real MegaPi (Ctrl-C stops the wheels).
+    Run(roomba::app::run::Args),
+    /// Re-run the EKF and follower on a run log; checks the estimates are bit-identical.
+    Replay(roomba::app::replay::Args),
     /// Report a run log: coverage.png, slam.png, slam.gif, errors.png, summary.json.
     Report(roomba::app::report::Args),
 }
@@ -48,6 +52,8 @@ fn main() -> ExitCode {
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
         Command::Detect(a) => roomba::app::detect::run(&a),
         Command::Report(a) => roomba::app::report::run(&a),
+        Command::Run(a) => roomba::app::run::run(&a),
+        Command::Replay(a) => roomba::app::replay::run(&a),
     };
     match result {
         Ok(code) => code,

@@ -7,5 +7,7 @@ pub mod coverage;
 pub mod detect;
 pub mod plan;
 pub mod progress;
+pub mod replay;
 pub mod report;
+pub mod run;
 pub mod sim;

@@ -155,6 +155,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
                 calib,
                 plan: plan.waypoints,
                 start,
+                t0: 0.0,
+                faults: Default::default(),
             };
             let devices = sim_devices(&cfg, &camera, start, speed)?;
             let shutdown = Shutdown::default();

@@ -14,6 +14,7 @@ use crate::geometry::Pose2;
 use crate::hw::serial::{Connector, Link, MotorDriver, SerialConnector, SerialError, TickOutcome};
 use crate::msg::{PoseEstimate, TagDetections, WheelPwm};
 use crate::planning::Waypoint;
+use crate::report::run_report::RUN_ENDED;
 use crate::report::runlog::from_trace::obstruction_name;
 use crate::report::runlog::{Level, Record};
 use crate::sim::Simulator;
@@ -219,7 +220,7 @@ pub fn run_lockstep_into(
         trace.event(sim.now(), &format!("stop frames not sent: {e}"));
     }
     let t_end = sim.now();
-    sink.put(event(t_end, &format!("run ended: {}", trace.outcome)));
+    sink.put(event(t_end, &format!("{RUN_ENDED}{}", trace.outcome)));
     sink.put(landmarks_record(t_end, ekf.estimator()));
     sink.put(Record::Progress {
         t: t_end,

@@ -6,6 +6,7 @@ pub mod calib_sim;
 mod config;
 pub mod lockstep;
 pub mod record;
+pub mod replay;
 pub mod sim_devices;
 pub mod stages;
 pub mod state;

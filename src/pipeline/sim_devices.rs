@@ -5,7 +5,7 @@
 
 use super::lockstep::StreamState;
 use super::record::Sink;
-use super::threaded::{CameraFeed, Devices, Newest, SimDevice, Timebase};
+use super::threaded::{CameraFeed, Devices, Newest, SimDevice, SimEnd, Timebase};
 use super::PipelineError;
 use crate::config::Config;
 use crate::geometry::Pose2;
@@ -80,6 +80,8 @@ struct SimThread {
     wall: MonotonicClock,
     /// Rendered frames to the camera stage.
     frames: Newest<Stamped<Frame>>,
+    /// The motor ports wired to wheels (`[drive] ports`), for the end state.
+    cfg_ports: [u8; 4],
 }
 
 impl SimDevice for SimThread {
@@ -88,7 +90,7 @@ impl SimDevice for SimThread {
         stop: &AtomicBool,
         detections: Newest<Stamped<TagDetections>>,
         sink: &mut dyn Sink,
-    ) -> Result<usize, PipelineError> {
+    ) -> Result<SimEnd, PipelineError> {
         let mut log = StreamState::default();
         sink.put(crate::report::runlog::Record::TrueTags {
             t: self.sim.now(),
@@ -117,7 +119,17 @@ impl SimDevice for SimThread {
             log.sim(&self.sim, sink);
             std::thread::sleep(Duration::from_secs_f64(sleep).min(SIM_POLL));
         }
-        Ok(self.sim.collisions().len())
+        let port_pwm = self
+            .cfg_ports
+            .iter()
+            .map(|&p| (p, self.sim.port_pwm(p)))
+            .collect();
+        let board_frames = self.sim.megapi().map_or(0, |b| b.stats().frames);
+        Ok(SimEnd {
+            collisions: self.sim.collisions().len(),
+            port_pwm,
+            board_frames,
+        })
     }
 }
 
@@ -162,6 +174,7 @@ pub fn sim_devices(
             pacer,
             wall,
             frames,
+            cfg_ports: cfg.drive.ports,
         })),
     })
 }

@@ -24,6 +24,7 @@ use crate::hw::camera::{CameraError, Frame, FrameSource};
 use crate::hw::serial::{MotorDriver, SerialConnector, TickOutcome};
 use crate::msg::{PoseEstimate, TagDetections, Twist, WheelPwm};
 use crate::planning::Waypoint;
+use crate::report::run_report::RUN_ENDED;
 use crate::report::runlog::{Level, Record};
 use crate::time::{Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
@@ -66,6 +67,13 @@ pub trait Timebase: Send + Sync {
 pub struct WallTime {
     /// The clock.
     clock: crate::time::MonotonicClock,
+}
+
+impl WallTime {
+    /// Stages run on `clock` (share it with the camera, which stamps with it).
+    pub fn new(clock: crate::time::MonotonicClock) -> Self {
+        Self { clock }
+    }
 }
 
 impl Timebase for WallTime {
@@ -288,7 +296,42 @@ pub trait SimDevice: Send {
         stop: &AtomicBool,
         detections: Newest<Stamped<TagDetections>>,
         sink: &mut dyn Sink,
-    ) -> Result<usize, PipelineError>;
+    ) -> Result<SimEnd, PipelineError>;
+}
+
+/// The simulator's state when its thread ended.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SimEnd {
+    /// Contacts with walls or obstacles.
+    pub collisions: usize,
+    /// The PWM the virtual board was applying to each wired port at the end, `(port,
+    /// pwm)`: all zero when the run stopped the wheels.
+    pub port_pwm: Vec<(u8, i16)>,
+    /// Frames the virtual board decoded.
+    pub board_frames: u64,
+}
+
+/// Deliberate faults for the shutdown tests: a stage that panics at a time.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StageFaults {
+    /// Panic in this stage (`camera`, `detector`, `ekf`, `follower`, `driver`) once
+    /// the pipeline clock passes the time.
+    pub panic_in: Option<(String, Time)>,
+}
+
+impl StageFaults {
+    /// Panic when the fault for `stage` is due at `t`.
+    fn check(&self, stage: &str, t: Time) {
+        if let Some((name, at)) = &self.panic_in {
+            if name == stage && t >= *at {
+                // A deliberate, configured fault: the shutdown path is what is tested.
+                #[allow(clippy::panic)]
+                {
+                    panic!("injected fault: {stage} panics at t = {t:.3} s");
+                }
+            }
+        }
+    }
 }
 
 /// What a threaded run is given.
@@ -303,6 +346,11 @@ pub struct ThreadedSetup<'a> {
     pub plan: Vec<Waypoint>,
     /// Where the robot starts (the EKF's prior).
     pub start: Pose2,
+    /// Deliberate faults (tests of the shutdown paths); default none.
+    pub faults: StageFaults,
+    /// The estimator's start time on the devices' clock (the run log's meta records
+    /// it, so `roomba replay` starts the same filter).
+    pub t0: Time,
 }
 
 /// The live figures the supervisor hands to a progress display.
@@ -333,6 +381,8 @@ pub struct ThreadedRun {
     pub outcome: RunOutcome,
     /// Latency, loop and drop statistics.
     pub stats: PipelineStats,
+    /// The simulator's end state (simulation only).
+    pub sim: Option<SimEnd>,
 }
 
 /// Per-stage results returned through the join handles.
@@ -344,6 +394,8 @@ struct StageReport {
     counters: BTreeMap<&'static str, u64>,
     /// Capture-to-applied latency samples (EKF), s.
     latency: Option<Series>,
+    /// The simulator's end state.
+    sim: Option<SimEnd>,
 }
 
 /// Sets the shutdown flag when the stage ends for any reason other than a clean
@@ -409,7 +461,7 @@ pub fn run_threaded<S: Sink + Send>(
         sim,
     } = devices;
     let tb: &dyn Timebase = &*timebase;
-    let t0 = tb.now();
+    let t0 = setup.t0;
     let limits = RunLimits {
         timeout: t0 + p.timeout,
         first_fix_timeout: if p.first_fix_timeout > 0.0 {
@@ -437,6 +489,7 @@ pub fn run_threaded<S: Sink + Send>(
     let (ctl_tx, ctl_rx) = bounded::<Stamped<Twist>>(p.command_queue);
     let sim_stop = AtomicBool::new(false);
     let period = p.period();
+    let faults = &setup.faults;
 
     let outcome_stats = std::thread::scope(|s| -> Result<ThreadedRun, PipelineError> {
         // Recorder: the only writer of the log.
@@ -453,9 +506,10 @@ pub fn run_threaded<S: Sink + Send>(
             let sim_stop = &sim_stop;
             s.spawn(move || {
                 stage("sim", shutdown, || {
-                    let collisions = dev.run(sim_stop, dets, &mut sink)?;
+                    let end = dev.run(sim_stop, dets, &mut sink)?;
                     let mut rep = StageReport::default();
-                    rep.counters.insert("collisions", collisions as u64);
+                    rep.counters.insert("collisions", end.collisions as u64);
+                    rep.sim = Some(end);
                     Ok(rep)
                 })
             })
@@ -468,7 +522,7 @@ pub fn run_threaded<S: Sink + Send>(
                 let mut sink = ChannelSink::new(rec_tx.clone());
                 let cam = s.spawn(move || {
                     stage("camera", shutdown, || {
-                        camera_loop(open, tb, &frames, shutdown, &mut sink)
+                        camera_loop(open, tb, &frames, shutdown, faults, &mut sink)
                     })
                 });
                 let dets = dets.clone();
@@ -478,6 +532,7 @@ pub fn run_threaded<S: Sink + Send>(
                         let mut vision = VisionStage::from_config(cfg, camera_model)?;
                         let mut rep = StageReport::default();
                         loop {
+                            faults.check("detector", tb.now());
                             match frame_rx.recv_timeout(POLL) {
                                 Ok(f) => match vision.process(f.stamp, f.value.seq, &f.value.image)
                                 {
@@ -524,6 +579,7 @@ pub fn run_threaded<S: Sink + Send>(
                             continue;
                         }
                         last_t = t;
+                        faults.check("ekf", t);
                         loops.tick(t, next);
                         for c in ctl_rx.try_iter() {
                             ekf.control(c.stamp, c.value)?;
@@ -587,6 +643,7 @@ pub fn run_threaded<S: Sink + Send>(
                             Err(RecvTimeoutError::Disconnected) => break,
                         };
                         loops.tick(tb.now(), t);
+                        faults.check("follower", t);
                         let step = control.step(t, &estimate, fixed);
                         for e in &step.events {
                             sink.put(event(t, e));
@@ -641,7 +698,7 @@ pub fn run_threaded<S: Sink + Send>(
             let mut sink = ChannelSink::new(rec_tx.clone());
             s.spawn(move || {
                 stage("driver", shutdown, || {
-                    driver_loop(cfg, serial, tb, &cmd_rx, shutdown, estop, &mut sink)
+                    driver_loop(cfg, serial, tb, &cmd_rx, shutdown, estop, faults, &mut sink)
                 })
             })
         };
@@ -723,6 +780,7 @@ pub fn run_threaded<S: Sink + Send>(
             join("sim", h);
         }
         let mut stats = PipelineStats::default();
+        let sim_end = reports.get_mut("sim").and_then(|r| r.sim.take());
         for (name, r) in &reports {
             if let Some(l) = &r.loops {
                 stats.loops.push(l.summary());
@@ -752,7 +810,7 @@ pub fn run_threaded<S: Sink + Send>(
             } else {
                 Level::Warn
             },
-            text: format!("run ended: {outcome}"),
+            text: format!("{RUN_ENDED}{outcome}"),
         });
         if let Ok(json) = serde_json::to_string(&stats) {
             sink.put(Record::Stats { t: t_end, json });
@@ -762,7 +820,11 @@ pub fn run_threaded<S: Sink + Send>(
         if recorder_h.join().is_err() {
             return Err(PipelineError::Stage("the recorder thread panicked".into()));
         }
-        Ok(ThreadedRun { outcome, stats })
+        Ok(ThreadedRun {
+            outcome,
+            stats,
+            sim: sim_end,
+        })
     })?;
     Ok(outcome_stats)
 }
@@ -774,6 +836,7 @@ fn camera_loop(
     tb: &dyn Timebase,
     frames: &Newest<Stamped<Frame>>,
     shutdown: &Shutdown,
+    faults: &StageFaults,
     sink: &mut dyn Sink,
 ) -> Result<StageReport, PipelineError> {
     let mut rep = StageReport::default();
@@ -784,6 +847,7 @@ fn camera_loop(
         *rep.counters.entry(k).or_default() += 1;
     };
     while !shutdown.requested() {
+        faults.check("camera", tb.now());
         let src = match source.as_mut() {
             Some(s) => s,
             None => match open() {
@@ -852,6 +916,7 @@ fn driver_loop(
     cmd_rx: &Receiver<Stamped<WheelPwm>>,
     shutdown: &Shutdown,
     estop: &EStop,
+    faults: &StageFaults,
     sink: &mut dyn Sink,
 ) -> Result<StageReport, PipelineError> {
     let mut driver = MotorDriver::new(&cfg.drive, serial);
@@ -876,6 +941,7 @@ fn driver_loop(
         }
         let latched = estop.is_latched();
         let now = tb.now();
+        faults.check("driver", now);
         if latched {
             driver.command(now, WheelPwm::STOP);
             if !was_latched {

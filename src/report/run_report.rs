@@ -354,7 +354,13 @@ impl RunData {
         let (reached, total) = self
             .progress
             .unwrap_or((0, self.plan.as_ref().map_or(0, |p| p.waypoints.len())));
+        let outcome = self
+            .events
+            .iter()
+            .rev()
+            .find_map(|(_, _, text)| text.strip_prefix(RUN_ENDED).map(str::to_string));
         RunSummary {
+            outcome,
             mode: self.mode.clone(),
             seed: self.seed,
             started: self.started.clone(),
@@ -397,6 +403,9 @@ impl RunData {
     }
 }
 
+/// The event text a pipeline logs as its run ends, followed by the outcome.
+pub const RUN_ENDED: &str = "run ended: ";
+
 /// Nearest-rank percentile `q` in [0, 1] of `v` (`None` when empty).
 pub fn percentile(v: &[f64], q: f64) -> Option<f64> {
     if v.is_empty() {
@@ -432,6 +441,9 @@ pub fn interpolate(track: &[Timed<Pose2>], t: Time) -> Option<Pose2> {
 /// ground truth or data the log lacks are `null`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RunSummary {
+    /// How the run ended (`done`, `timeout`, `aborted: ...`), from its last
+    /// `run ended: ...` event; `None` for a log cut before the end.
+    pub outcome: Option<String>,
     /// `run`, `sim` or `lockstep`.
     pub mode: String,
     /// Simulator seed.
@@ -511,6 +523,12 @@ impl RunSummary {
             None => "n/a".to_string(),
         };
         let mut rows: Vec<(&str, String)> = vec![
+            (
+                "outcome",
+                self.outcome
+                    .clone()
+                    .unwrap_or_else(|| "unknown (log cut before the end)".into()),
+            ),
             (
                 "mode",
                 format!(

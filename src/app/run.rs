@@ -1,0 +1,175 @@
+//! `roomba run --plan plan.csv`: the robot. Checks every input (config, plan, motor and
+//! camera calibration, the camera device, the serial port) before any thread starts or
+//! any wheel turns, then runs the threaded pipeline on the real devices, logs the run
+//! to `runs/<timestamp>/run.mcap`, reports it and prints the figures.
+
+use crate::app::coverage::load_checked_plan;
+use crate::app::progress::ProgressDisplay;
+use crate::config::Config;
+use crate::drive::MotorCalib;
+use crate::hw::camera::{FrameSource, OpenCvCamera};
+use crate::hw::serial::{Connector, SerialConnector};
+use crate::pipeline::record::{LogSink, Sink};
+use crate::pipeline::threaded::{
+    run_threaded, CameraFeed, Devices, EStop, Shutdown, ThreadedSetup, Timebase, WallTime,
+};
+use crate::pipeline::{plan_start, RunOutcome};
+use crate::report::run_report::write_report;
+use crate::report::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
+use crate::time::{Clock, MonotonicClock};
+use crate::vision::CameraModel;
+use anyhow::Context;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+
+/// Arguments of `roomba run`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The plan CSV to follow (from `roomba plan`).
+    #[arg(long)]
+    pub plan: PathBuf,
+    /// The config file.
+    #[arg(long, short, default_value = "config.toml")]
+    pub config: PathBuf,
+    /// Camera calibration (intrinsics and mount), from `roomba calibrate camera`.
+    #[arg(long, default_value = "calib/camera.toml")]
+    pub camera: PathBuf,
+    /// Motor calibration, from `roomba calibrate` (default `[drive] calib_file`).
+    #[arg(long)]
+    pub motors: Option<PathBuf>,
+    /// The MegaPi's serial port (default `[drive] serial_path`).
+    #[arg(long)]
+    pub port: Option<PathBuf>,
+    /// Output folder (default `runs/<timestamp>`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print the summary as one JSON object (and no progress bar).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Run `roomba run`.
+pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
+    // Everything that can be wrong is checked here, before a thread or a motor starts.
+    let mut cfg = Config::load(&args.config)?;
+    if let Some(port) = &args.port {
+        cfg.drive.serial_path = port.clone();
+    }
+    let plan = load_checked_plan(&cfg, &args.plan)?;
+    let motors_path = args
+        .motors
+        .clone()
+        .unwrap_or_else(|| cfg.drive.calib_file.clone());
+    let calib = MotorCalib::load(&motors_path).with_context(|| {
+        format!(
+            "refusing to move without a valid motor calibration (run `roomba calibrate` to make {})",
+            motors_path.display()
+        )
+    })?;
+    let camera = CameraModel::load(&args.camera).with_context(|| {
+        format!(
+            "refusing to move without a valid camera calibration (run `roomba calibrate camera` to make {})",
+            args.camera.display()
+        )
+    })?;
+    let clock = MonotonicClock::new();
+    let shared: Arc<dyn Clock> = Arc::new(clock.clone());
+    let first = OpenCvCamera::open(
+        &cfg.vision.camera,
+        camera.width,
+        camera.height,
+        shared.clone(),
+    )
+    .context("refusing to start: the camera cannot be opened")?;
+    let mut probe = SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud);
+    drop(
+        probe
+            .connect()
+            .context("refusing to start: the motor board's serial port cannot be opened")?,
+    );
+
+    let started = std::time::SystemTime::now();
+    let log_path = match &args.out {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("{}: cannot create the run folder", dir.display()))?;
+            dir.join(crate::report::runlog::RUN_LOG_FILE)
+        }
+        None => crate::report::runlog::new_run_dir(Path::new("runs"), started)?,
+    };
+    let out = log_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let timebase = Arc::new(WallTime::new(clock));
+    let t0 = timebase.now();
+    let start = plan_start(&plan.waypoints);
+    let motors_toml = std::fs::read_to_string(&motors_path).unwrap_or_default();
+    let meta = Record::meta_from_files(
+        &args.config,
+        &args.plan,
+        Some(&args.camera),
+        "run",
+        None,
+        started,
+    )?
+    .with_run_start(motors_toml, t0, start);
+    let mut sink = LogSink::new(RunLogWriter::create(&log_path, RunLogOptions::default())?);
+    sink.put(meta);
+
+    let params = cfg.vision.camera.clone();
+    let (w, h) = (camera.width, camera.height);
+    let mut first = Some(first);
+    let open = move || -> Result<Box<dyn FrameSource>, crate::hw::camera::CameraError> {
+        match first.take() {
+            Some(cam) => Ok(Box::new(cam)),
+            None => Ok(Box::new(OpenCvCamera::open(&params, w, h, shared.clone())?)),
+        }
+    };
+    let devices = Devices {
+        timebase,
+        camera: CameraFeed::Source(Box::new(open)),
+        serial: SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud),
+        sim: None,
+    };
+    let setup = ThreadedSetup {
+        config: &cfg,
+        camera,
+        calib,
+        plan: plan.waypoints,
+        start,
+        t0,
+        faults: Default::default(),
+    };
+    let shutdown = Shutdown::default();
+    shutdown.on_signals()?;
+    let estop = EStop::default();
+    estop.on_signals()?;
+    let mut bar = ProgressDisplay::new(!args.json, &cfg);
+    let result = run_threaded(&setup, devices, &shutdown, &estop, &mut sink, &mut |s| {
+        bar.update(s)
+    });
+    let finished = sink.finish();
+    let run = result?;
+    bar.finish(&run.outcome);
+    if let Err((e, lost)) = finished {
+        anyhow::bail!("{e} ({lost} records after it were not stored)");
+    }
+    let (summary, _) = write_report(&read_run_log(&log_path)?, &out)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print!("{}", summary.table());
+        for line in run.stats.lines() {
+            println!("{line}");
+        }
+        println!("outcome                {}", run.outcome);
+        println!("run folder             {}", out.display());
+    }
+    Ok(if run.outcome == RunOutcome::Done {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(2)
+    })
+}

@@ -1,0 +1,307 @@
+//! The threaded runtime against the simulator's devices (virtual MegaPi on a real pty,
+//! simulator thread paced against the wall clock): a short plan completes with the
+//! lock-step figures, the run replays bit for bit, and every way a run ends (done,
+//! Ctrl-C, a panicking stage, e-stop) leaves the wheels stopped with every thread
+//! joined (`run_threaded` returning is the join).
+
+use roomba::config::Config;
+use roomba::drive::MotorCalib;
+use roomba::msg::WheelPwm;
+use roomba::pipeline::replay::replay;
+use roomba::pipeline::sim_devices::sim_devices;
+use roomba::pipeline::threaded::{
+    run_threaded, EStop, LiveStatus, Shutdown, StageFaults, ThreadedRun, ThreadedSetup,
+};
+use roomba::pipeline::{plan_start, run_lockstep, RunOutcome, SimSetup};
+use roomba::planning::Waypoint;
+use roomba::report::runlog::{Record, RunLog};
+use roomba::sim::CameraMode;
+use roomba::vision::CameraModel;
+use std::path::{Path, PathBuf};
+
+const ROOM: &str = r#"
+[world]
+width = 1.5
+height = 1.5
+[[world.tags]]
+id = 0
+pose = [0.5, 0.0, 1.5708]
+[[world.tags]]
+id = 1
+pose = [1.0, 0.0, 1.5708]
+[[world.tags]]
+id = 2
+pose = [1.5, 0.5, 3.1416]
+[[world.tags]]
+id = 3
+pose = [1.5, 1.0, 3.1416]
+[[world.tags]]
+id = 4
+pose = [1.0, 1.5, -1.5708]
+[[world.tags]]
+id = 5
+pose = [0.5, 1.5, -1.5708]
+[[world.tags]]
+id = 6
+pose = [0.0, 1.0, 0.0]
+[[world.tags]]
+id = 7
+pose = [0.0, 0.5, 0.0]
+[pipeline]
+timeout = 120.0
+"#;
+
+/// Simulated seconds per wall second of these runs: fast enough for the suite, slow
+/// enough that two loaded cores keep every stage on time.
+const SPEED: f64 = 3.0;
+
+fn config(mode: CameraMode) -> Config {
+    let mut cfg = Config::parse(ROOM, Path::new("room.toml")).unwrap();
+    cfg.sim.camera = mode;
+    cfg
+}
+
+fn camera() -> CameraModel {
+    CameraModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/camera.toml")).unwrap()
+}
+
+fn wp(x: f64, y: f64, theta: f64) -> Waypoint {
+    Waypoint {
+        x,
+        y,
+        theta: Some(theta),
+    }
+}
+
+/// A short loop facing the tags: ~20 s of driving.
+fn plan() -> Vec<Waypoint> {
+    vec![
+        wp(0.45, 0.45, 0.0),
+        wp(1.05, 0.45, 0.0),
+        wp(1.05, 1.05, 0.0),
+        wp(0.45, 1.05, 0.0),
+        wp(0.45, 0.6, 0.0),
+    ]
+}
+
+fn meta(cfg_text: &str, plan: &[Waypoint]) -> Record {
+    let mut csv = String::from("x,y,theta\n");
+    for w in plan {
+        csv.push_str(&format!("{},{},{}\n", w.x, w.y, w.theta.unwrap_or(0.0)));
+    }
+    Record::Meta {
+        config_toml: cfg_text.to_string(),
+        plan_csv: csv,
+        camera_toml: String::new(),
+        mode: "test".into(),
+        seed: Some(1),
+        started: "2026-12-13T00:00:00Z".into(),
+        motors_toml: String::new(),
+        start: None,
+    }
+    .with_run_start(String::new(), 0.0, plan_start(plan))
+}
+
+/// Run the plan threaded; `on_status` may end or e-stop the run.
+fn run(
+    cfg: &Config,
+    faults: StageFaults,
+    mut on_status: impl FnMut(&LiveStatus, &Shutdown, &EStop),
+) -> (ThreadedRun, Vec<Record>) {
+    let cam = camera();
+    let plan = plan();
+    let start = plan_start(&plan);
+    let setup = ThreadedSetup {
+        config: cfg,
+        camera: cam.clone(),
+        calib: MotorCalib::default(),
+        plan: plan.clone(),
+        start,
+        t0: 0.0,
+        faults,
+    };
+    let devices = sim_devices(cfg, &cam, start, SPEED).unwrap();
+    let shutdown = Shutdown::default();
+    let estop = EStop::default();
+    let mut records = vec![meta(ROOM, &plan)];
+    let run = run_threaded(&setup, devices, &shutdown, &estop, &mut records, &mut |s| {
+        on_status(s, &shutdown, &estop)
+    })
+    .unwrap();
+    (run, records)
+}
+
+fn log(records: Vec<Record>) -> RunLog {
+    RunLog {
+        path: PathBuf::from("test.mcap"),
+        records,
+        truncated: None,
+    }
+}
+
+fn pwms(records: &[Record]) -> Vec<(f64, WheelPwm)> {
+    records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Pwm { t, pwm } => Some((*t, *pwm)),
+            _ => None,
+        })
+        .collect()
+}
+
+fn assert_wheels_stopped(run: &ThreadedRun, records: &[Record]) {
+    let sim = run.sim.as_ref().expect("simulation end state");
+    assert!(
+        sim.port_pwm.iter().all(|(_, p)| *p == 0),
+        "the virtual board still drives {:?}",
+        sim.port_pwm
+    );
+    assert!(sim.board_frames > 0, "the board never heard the driver");
+    if let Some((_, last)) = pwms(records).last() {
+        assert_eq!(*last, WheelPwm::STOP, "the last frame sent was not a stop");
+    }
+}
+
+#[test]
+fn threaded_run_completes_like_lockstep_and_replays_bit_for_bit() {
+    let cfg = config(CameraMode::Fast);
+    let (run, records) = run(&cfg, StageFaults::default(), |_, _, _| {});
+    eprintln!("{:?}\n{}", run.outcome, run.stats.lines().join("\n"));
+    assert_eq!(run.outcome, RunOutcome::Done);
+    assert_wheels_stopped(&run, &records);
+    assert_eq!(run.sim.as_ref().unwrap().collisions, 0);
+
+    // The same plan in lock-step: the figures agree within 20 %.
+    let lock = run_lockstep(&SimSetup {
+        config: &cfg,
+        camera: camera(),
+        calib: MotorCalib::default(),
+        plan: plan(),
+    })
+    .unwrap();
+    assert_eq!(lock.outcome, RunOutcome::Done);
+    let ls = lock.summary();
+    let data = roomba::report::run_report::RunData::from_log(&log(records.clone())).unwrap();
+    let ts = data.summary(&data.coverage_map().summary());
+    eprintln!(
+        "lockstep: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:.4}\nthreaded: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:?}",
+        ls.duration_s, ls.path_length_m, ls.coverage_free, ls.pose_rmse_m,
+        ts.duration_s, ts.path_length_m, ts.coverage_free, ts.pose_rmse_m
+    );
+    let within = |a: f64, b: f64| (a - b).abs() <= 0.2 * b.abs();
+    assert!(within(ts.path_length_m, ls.path_length_m));
+    assert!(within(ts.coverage_free, ls.coverage_free));
+    assert!(within(ts.duration_s, ls.duration_s));
+    let rmse = ts.pose_rmse_m.unwrap();
+    assert!(
+        within(rmse, ls.pose_rmse_m),
+        "pose RMSE {rmse} vs {}",
+        ls.pose_rmse_m
+    );
+    let lat = run.stats.latency_p50_ms.unwrap();
+    assert!((850.0..1100.0).contains(&lat), "latency p50 {lat} ms");
+
+    // Replay: every estimate and command bit-identical.
+    let rep = replay(&log(records)).unwrap();
+    assert!(rep.estimates > 100 && rep.commands > 100, "{rep:?}");
+    assert!(rep.identical(), "{rep:?}");
+}
+
+#[test]
+fn ctrl_c_stops_the_wheels_and_joins_every_thread() {
+    let cfg = config(CameraMode::Fast);
+    let (run, records) = run(&cfg, StageFaults::default(), |s, shutdown, _| {
+        if s.reached >= 2 {
+            // What the SIGINT handler does: a plain store into the flag.
+            shutdown
+                .interrupt_flag()
+                .store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+    });
+    assert!(
+        matches!(&run.outcome, RunOutcome::Aborted(r) if r.contains("interrupted")),
+        "{:?}",
+        run.outcome
+    );
+    assert_wheels_stopped(&run, &records);
+}
+
+#[test]
+fn a_panicking_stage_ends_the_run_with_the_wheels_stopped() {
+    for stage in ["ekf", "follower", "driver"] {
+        let cfg = config(CameraMode::Fast);
+        let faults = StageFaults {
+            panic_in: Some((stage.to_string(), 4.0)),
+        };
+        let (run, records) = run(&cfg, faults, |_, _, _| {});
+        assert!(
+            matches!(&run.outcome, RunOutcome::Aborted(r) if r.contains(stage) && r.contains("panicked")),
+            "{stage}: {:?}",
+            run.outcome
+        );
+        let sim = run.sim.as_ref().unwrap();
+        assert!(
+            sim.port_pwm.iter().all(|(_, p)| *p == 0),
+            "{stage}: wheels still driven {:?}",
+            sim.port_pwm
+        );
+        if stage != "driver" {
+            assert_wheels_stopped(&run, &records);
+        }
+    }
+}
+
+#[test]
+fn a_panicking_camera_or_detector_ends_the_run_with_the_wheels_stopped() {
+    for stage in ["camera", "detector"] {
+        let cfg = config(CameraMode::Render);
+        let faults = StageFaults {
+            panic_in: Some((stage.to_string(), 3.0)),
+        };
+        let (run, records) = run(&cfg, faults, |_, _, _| {});
+        assert!(
+            matches!(&run.outcome, RunOutcome::Aborted(r) if r.contains(stage)),
+            "{stage}: {:?}",
+            run.outcome
+        );
+        assert_wheels_stopped(&run, &records);
+    }
+}
+
+#[test]
+fn estop_latches_zeros_until_reset() {
+    let cfg = config(CameraMode::Fast);
+    let mut latched_at = None;
+    let mut reset_at = None;
+    let (run, records) = run(&cfg, StageFaults::default(), |s, _, estop| {
+        if latched_at.is_none() && s.reached >= 1 {
+            estop.trigger();
+            latched_at = Some(s.t);
+        }
+        if let Some(t0) = latched_at {
+            if reset_at.is_none() && s.t > t0 + 3.0 {
+                estop.reset();
+                reset_at = Some(s.t);
+            }
+        }
+    });
+    assert_eq!(
+        run.outcome,
+        RunOutcome::Done,
+        "the run resumes after the reset"
+    );
+    let (t0, t1) = (latched_at.unwrap(), reset_at.unwrap());
+    let period = cfg.drive.period();
+    // From one driver period after the latch until the reset: only zeros went out
+    // (the status time lags the driver by up to one status period, 0.1 s wall).
+    let during: Vec<_> = pwms(&records)
+        .into_iter()
+        .filter(|(t, _)| *t > t0 + period + 0.1 * SPEED && *t < t1)
+        .collect();
+    assert!(during.len() > 10, "{} frames while latched", during.len());
+    assert!(
+        during.iter().all(|(_, p)| *p == WheelPwm::STOP),
+        "{during:?}"
+    );
+    assert_wheels_stopped(&run, &records);
+}
