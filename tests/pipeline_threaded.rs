@@ -6,16 +6,20 @@
 
 use roomba::config::Config;
 use roomba::drive::MotorCalib;
+use roomba::hw::camera::{CameraError, Frame, FrameSource};
 use roomba::msg::WheelPwm;
 use roomba::pipeline::replay::replay;
 use roomba::pipeline::sim_devices::sim_devices;
 use roomba::pipeline::threaded::{
-    run_threaded, EStop, LiveStatus, Shutdown, StageFaults, ThreadedRun, ThreadedSetup,
+    run_threaded, CameraFeed, Devices, EStop, LiveStatus, Shutdown, StageFaults, ThreadedRun,
+    ThreadedSetup,
 };
 use roomba::pipeline::{plan_start, run_lockstep, RunOutcome, SimSetup};
 use roomba::planning::Waypoint;
+use roomba::report::runlog::Level;
 use roomba::report::runlog::{Record, RunLog};
 use roomba::sim::CameraMode;
+use roomba::time::Stamped;
 use roomba::vision::CameraModel;
 use std::path::{Path, PathBuf};
 
@@ -59,6 +63,19 @@ fn config(mode: CameraMode) -> Config {
     let mut cfg = Config::parse(ROOM, Path::new("room.toml")).unwrap();
     cfg.sim.camera = mode;
     cfg
+}
+
+/// The config text a run used (the tests vary only `[control] max_position_sigma`).
+fn config_text(cfg: &Config) -> String {
+    let base = Config::parse(ROOM, Path::new("room.toml")).unwrap();
+    if cfg.control.max_position_sigma == base.control.max_position_sigma {
+        ROOM.to_string()
+    } else {
+        format!(
+            "{ROOM}[control]\nmax_position_sigma = {}\n",
+            cfg.control.max_position_sigma
+        )
+    }
 }
 
 fn camera() -> CameraModel {
@@ -106,6 +123,17 @@ fn meta(cfg_text: &str, plan: &[Waypoint]) -> Record {
 fn run(
     cfg: &Config,
     faults: StageFaults,
+    on_status: impl FnMut(&LiveStatus, &Shutdown, &EStop),
+) -> (ThreadedRun, Vec<Record>) {
+    run_with(cfg, faults, |d| d, on_status)
+}
+
+/// [`run`] with the simulator's devices passed through `devices` first (to wrap the
+/// camera in a fault injector).
+fn run_with(
+    cfg: &Config,
+    faults: StageFaults,
+    devices: impl FnOnce(Devices) -> Devices,
     mut on_status: impl FnMut(&LiveStatus, &Shutdown, &EStop),
 ) -> (ThreadedRun, Vec<Record>) {
     let cam = camera();
@@ -120,10 +148,10 @@ fn run(
         t0: 0.0,
         faults,
     };
-    let devices = sim_devices(cfg, &cam, start, SPEED).unwrap();
+    let devices = devices(sim_devices(cfg, &cam, start, SPEED).unwrap());
     let shutdown = Shutdown::default();
     let estop = EStop::default();
-    let mut records = vec![meta(ROOM, &plan)];
+    let mut records = vec![meta(&config_text(cfg), &plan)];
     let run = run_threaded(&setup, devices, &shutdown, &estop, &mut records, &mut |s| {
         on_status(s, &shutdown, &estop)
     })
@@ -232,6 +260,7 @@ fn a_panicking_stage_ends_the_run_with_the_wheels_stopped() {
         let cfg = config(CameraMode::Fast);
         let faults = StageFaults {
             panic_in: Some((stage.to_string(), 4.0)),
+            ..StageFaults::default()
         };
         let (run, records) = run(&cfg, faults, |_, _, _| {});
         assert!(
@@ -257,6 +286,7 @@ fn a_panicking_camera_or_detector_ends_the_run_with_the_wheels_stopped() {
         let cfg = config(CameraMode::Render);
         let faults = StageFaults {
             panic_in: Some((stage.to_string(), 3.0)),
+            ..StageFaults::default()
         };
         let (run, records) = run(&cfg, faults, |_, _, _| {});
         assert!(
@@ -303,5 +333,165 @@ fn estop_latches_zeros_until_reset() {
         during.iter().all(|(_, p)| *p == WheelPwm::STOP),
         "{during:?}"
     );
+    assert_wheels_stopped(&run, &records);
+}
+
+fn events(records: &[Record]) -> Vec<(f64, Level, String)> {
+    records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Event { t, level, text } => Some((*t, *level, text.clone())),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn camera_stall_is_flagged_the_robot_holds_still_and_resumes() {
+    // A tight bound so the uncertainty passes it within the stall.
+    let text = format!("{ROOM}[control]\nmax_position_sigma = 0.04\n");
+    let mut cfg = Config::parse(&text, Path::new("room.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let (a, b) = (5.0, 20.0);
+    let faults = StageFaults {
+        camera_stall: Some((a, b)),
+        ..StageFaults::default()
+    };
+    let (run, records) = run(&cfg, faults, |_, _, _| {});
+    let ev = events(&records);
+    for e in &ev {
+        eprintln!("{:.2} {:?} {}", e.0, e.1, e.2);
+    }
+    let stalled = ev
+        .iter()
+        .find(|e| e.2.starts_with("camera stalled"))
+        .expect("stall reported");
+    let period = 1.0 / cfg.sim.fps;
+    // The last frame before the stall arrived at most one frame period before `a`;
+    // the watch fires 3 periods after it, at the next EKF tick.
+    assert!(
+        stalled.0 >= a + 2.0 * period - 1e-9
+            && stalled.0 <= a + 3.0 * period + cfg.pipeline.period() + 0.05,
+        "stall flagged at {}",
+        stalled.0
+    );
+    let resumed = ev
+        .iter()
+        .find(|e| e.2 == "camera resumed")
+        .expect("resume reported");
+    assert!(
+        resumed.0 >= b && resumed.0 <= b + 0.5,
+        "resumed at {}",
+        resumed.0
+    );
+    let stop = ev
+        .iter()
+        .find(|e| e.2.starts_with("follower stopped") && e.0 > stalled.0)
+        .expect("the follower stopped on uncertainty during the stall");
+    assert!(stop.0 < b);
+    // Holding still, not search-turning: zeros from one driver period after the stop
+    // (plus the wheels' command latency) until the frames return.
+    let moving: Vec<_> = pwms(&records)
+        .into_iter()
+        .filter(|(t, p)| *t > stop.0 + 0.2 && *t < resumed.0 && *p != WheelPwm::STOP)
+        .collect();
+    assert!(moving.is_empty(), "driving while stalled: {moving:?}");
+    assert!(ev
+        .iter()
+        .any(|e| e.2 == "follower resumed" && e.0 > resumed.0));
+    assert_eq!(run.outcome, RunOutcome::Done);
+    assert_wheels_stopped(&run, &records);
+    let rep = replay(&log(records)).unwrap();
+    assert!(rep.identical(), "{rep:?}");
+}
+
+/// A camera that fails to open twice, then delivers frames from the simulator with a
+/// duplicate and a backward stamp, and dies once after 40 frames (reopened).
+struct Flaky {
+    inner: Box<dyn FrameSource>,
+    delivered: u32,
+    last: Option<Stamped<Frame>>,
+    died: bool,
+}
+
+impl FrameSource for Flaky {
+    fn next_frame(&mut self) -> Result<Option<Stamped<Frame>>, CameraError> {
+        self.delivered += 1;
+        match self.delivered {
+            10 | 11 => {
+                // The previous frame again (duplicate), then one stamped earlier.
+                let mut f = self.last.clone().expect("a frame before");
+                if self.delivered == 11 {
+                    f.stamp -= 0.05;
+                }
+                return Ok(Some(f));
+            }
+            40 if !self.died => {
+                self.died = true;
+                return Err(CameraError::Open {
+                    source_name: "flaky".into(),
+                    reason: "device vanished (injected)".into(),
+                });
+            }
+            _ => {}
+        }
+        let f = self.inner.next_frame()?;
+        self.last = f.clone();
+        Ok(f)
+    }
+}
+
+#[test]
+fn camera_loss_is_reopened_with_backoff_and_bad_stamps_are_rejected() {
+    let cfg = config(CameraMode::Render);
+    let opens = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+    let counter = opens.clone();
+    let wrap = move |mut d: Devices| {
+        let CameraFeed::Source(mut open) =
+            std::mem::replace(&mut d.camera, CameraFeed::Synthesized)
+        else {
+            panic!("rendered mode has a frame source");
+        };
+        let mut died = false;
+        d.camera = CameraFeed::Source(Box::new(move || {
+            let n = counter.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            if n < 2 {
+                return Err(CameraError::Open {
+                    source_name: "flaky".into(),
+                    reason: "not there yet (injected)".into(),
+                });
+            }
+            let inner = open()?;
+            let f = Flaky {
+                inner,
+                delivered: if died { 100 } else { 0 },
+                last: None,
+                died,
+            };
+            died = true;
+            Ok(Box::new(f) as Box<dyn FrameSource>)
+        }));
+        d
+    };
+    let (run, records) = run_with(&cfg, StageFaults::default(), wrap, |_, _, _| {});
+    let ev = events(&records);
+    let fails: Vec<f64> = ev
+        .iter()
+        .filter(|e| e.2.contains("not there yet"))
+        .map(|e| e.0)
+        .collect();
+    assert_eq!(fails.len(), 2, "{ev:?}");
+    // Backoff: the second attempt came at least the first pause after the first.
+    assert!(fails[1] - fails[0] >= 0.2 - 1e-6, "{fails:?}");
+    assert!(ev
+        .iter()
+        .any(|e| e.2.contains("device vanished") && e.2.contains("reopening")));
+    assert_eq!(
+        opens.load(std::sync::atomic::Ordering::SeqCst),
+        4,
+        "2 failures, 1 open, 1 reopen"
+    );
+    assert_eq!(run.stats.counters.get("camera.frames_bad_stamp"), Some(&2));
+    assert_eq!(run.outcome, RunOutcome::Done);
     assert_wheels_stopped(&run, &records);
 }

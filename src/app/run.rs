@@ -131,6 +131,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         timebase,
         camera: CameraFeed::Source(Box::new(open)),
         serial: SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud),
+        frame_period: 1.0 / cfg.vision.camera.fps,
         sim: None,
     };
     let setup = ThreadedSetup {

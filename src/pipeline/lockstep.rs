@@ -4,7 +4,7 @@
 //! and the end-to-end tests.
 
 use super::record::{Discard, Sink};
-use super::stages::{ControlStage, ControlStep, EstimatorStage, RunLimits};
+use super::stages::{CameraWatch, ControlStage, ControlStep, EstimatorStage, RunLimits};
 use super::trace::{RunOutcome, RunTrace};
 use super::PipelineError;
 use crate::config::Config;
@@ -131,6 +131,7 @@ pub fn run_lockstep_into(
     let mut control =
         ControlStage::new(cfg, &setup.calib, &setup.plan, RunLimits::from_config(cfg))?;
 
+    let mut watch = CameraWatch::new(1.0 / cfg.sim.fps);
     let mut trace = RunTrace::new(cfg, &setup.plan, start);
     let mut log = StreamState::default();
     sink.put(Record::TrueTags {
@@ -146,7 +147,12 @@ pub fn run_lockstep_into(
         log.sim(&sim, sink);
 
         // Sensor data delivered by now, each stamped with its capture time.
-        for frame in sim.take_frames() {
+        let frames = sim.take_frames();
+        let synthesized = sim.take_detections();
+        if !frames.is_empty() || !synthesized.is_empty() {
+            watch.frame(t);
+        }
+        for frame in frames {
             let f = &frame.value;
             // The detector borrows the pixels; the vision stage takes an owned Mat.
             let mat: Mat = Mat::new_rows_cols_with_data(f.height as i32, f.width as i32, &f.data)
@@ -155,15 +161,19 @@ pub fn run_lockstep_into(
             let det = vision.process(frame.stamp, f.seq, &mat)?;
             apply_detections(&mut ekf, &mut trace, sink, det, t)?;
         }
-        for det in sim.take_detections() {
+        for det in synthesized {
             apply_detections(&mut ekf, &mut trace, sink, det, t)?;
+        }
+        if let Some(e) = watch.check(t) {
+            trace.event(t, &e);
+            sink.put(event(t, &e));
         }
         let estimate = ekf.tick(t)?;
         trace.estimates.push((t, estimate));
         sink.put(Record::Estimate { t, estimate });
 
         // Control: hold still until the first fix, then follow.
-        let step = control.step(t, &estimate, ekf.fixed());
+        let step = control.step(t, &estimate, ekf.fixed(), watch.ok());
         trace.reached = step.reached;
         if ekf.fixed() {
             trace.progress.push((t, step.reached, step.remaining));

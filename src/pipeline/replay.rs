@@ -2,7 +2,7 @@
 //! detections and the commands, in the order the EKF applied them) and compare every
 //! estimate and every command with the recorded one, bit for bit.
 
-use super::stages::{ControlStage, EstimatorStage, RunLimits};
+use super::stages::{ControlStage, EstimatorStage, RunLimits, CAMERA_RESUMED, CAMERA_STALLED};
 use super::PipelineError;
 use crate::config::Config;
 use crate::drive::MotorCalib;
@@ -110,7 +110,8 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
     };
     let mut ekf = EstimatorStage::new(&cfg, t0, Pose2::new(x, y, yaw))?;
     let mut control = ControlStage::new(&cfg, &calib, &plan.waypoints, limits)?;
-    let mut recent: VecDeque<(Time, PoseEstimate, bool)> = VecDeque::new();
+    let mut recent: VecDeque<(Time, PoseEstimate, bool, bool)> = VecDeque::new();
+    let mut camera_ok = true;
     let mut rep = ReplayReport {
         truncated: log.truncated.is_some(),
         ..ReplayReport::default()
@@ -151,14 +152,14 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
                         ),
                     );
                 }
-                recent.push_back((*t, e, ekf.fixed()));
+                recent.push_back((*t, e, ekf.fixed(), camera_ok));
                 if recent.len() > FOLLOWER_LOOKBACK {
                     recent.pop_front();
                 }
             }
             Record::Command { t, twist } => {
                 // The follower stepped on the estimate of time `t`: re-run that step.
-                let Some(&(_, e, fixed)) = recent.iter().rev().find(|(te, _, _)| te == t) else {
+                let Some(&(_, e, fixed, cam)) = recent.iter().rev().find(|(te, ..)| te == t) else {
                     mismatch(
                         &mut rep,
                         format!("record {index}: command at t = {t} has no estimate at that time"),
@@ -166,7 +167,7 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
                     ekf.control(*t, *twist)?;
                     continue;
                 };
-                let step = control.step(*t, &e, fixed);
+                let step = control.step(*t, &e, fixed, cam);
                 rep.commands += 1;
                 if twist_bits(&step.cmd.expected) == twist_bits(twist) {
                     rep.commands_identical += 1;
@@ -182,6 +183,8 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
                 // The recorded command is what the robot did: the EKF takes that one.
                 ekf.control(*t, *twist)?;
             }
+            Record::Event { text, .. } if text.starts_with(CAMERA_STALLED) => camera_ok = false,
+            Record::Event { text, .. } if text.starts_with(CAMERA_RESUMED) => camera_ok = true,
             _ => {}
         }
     }

@@ -5,7 +5,9 @@
 
 use super::lockstep::StreamState;
 use super::record::Sink;
-use super::threaded::{CameraFeed, Devices, Newest, SimDevice, SimEnd, Timebase};
+use super::threaded::{
+    CameraFeed, Devices, FrameArrival, Newest, SimDevice, SimEnd, StageFaults, Timebase,
+};
 use super::PipelineError;
 use crate::config::Config;
 use crate::geometry::Pose2;
@@ -89,6 +91,8 @@ impl SimDevice for SimThread {
         &mut self,
         stop: &AtomicBool,
         detections: Newest<Stamped<TagDetections>>,
+        arrival: &FrameArrival,
+        faults: &StageFaults,
         sink: &mut dyn Sink,
     ) -> Result<SimEnd, PipelineError> {
         let mut log = StreamState::default();
@@ -103,18 +107,30 @@ impl SimDevice for SimThread {
         });
         while !stop.load(Ordering::SeqCst) {
             let sleep = self.sim.advance_paced(&self.pacer, self.wall.now())?;
-            for f in self.sim.take_frames() {
-                let image = f.value.to_mat()?;
-                self.frames.push(Stamped::new(
-                    f.stamp,
-                    Frame {
-                        seq: f.value.seq,
-                        image,
-                    },
-                ));
-            }
-            for d in self.sim.take_detections() {
-                detections.push(d);
+            let now = self.sim.now();
+            let frames = self.sim.take_frames();
+            let synthesized = self.sim.take_detections();
+            // The stall fault: what the camera would have delivered is lost.
+            let stalled = faults
+                .camera_stall
+                .is_some_and(|(a, b)| now >= a && now < b);
+            if !stalled {
+                if !synthesized.is_empty() {
+                    arrival.set(now);
+                }
+                for f in frames {
+                    let image = f.value.to_mat()?;
+                    self.frames.push(Stamped::new(
+                        f.stamp,
+                        Frame {
+                            seq: f.value.seq,
+                            image,
+                        },
+                    ));
+                }
+                for d in synthesized {
+                    detections.push(d);
+                }
             }
             log.sim(&self.sim, sink);
             std::thread::sleep(Duration::from_secs_f64(sleep).min(SIM_POLL));
@@ -169,6 +185,7 @@ pub fn sim_devices(
         timebase,
         camera: camera_feed,
         serial: SerialConnector::new(&port, cfg.drive.baud),
+        frame_period: 1.0 / cfg.sim.fps,
         sim: Some(Box::new(SimThread {
             sim,
             pacer,

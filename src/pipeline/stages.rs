@@ -69,6 +69,68 @@ impl EstimatorStage {
     }
 }
 
+/// Frames missing for this many frame periods mean the camera has stalled (one lost
+/// frame is noise; three in a row is a device problem).
+pub const STALL_FRAME_PERIODS: f64 = 3.0;
+
+/// Event text when the camera stalls (followed by the age); read back by replay.
+pub const CAMERA_STALLED: &str = "camera stalled";
+
+/// Event text when frames come back after a stall; read back by replay.
+pub const CAMERA_RESUMED: &str = "camera resumed";
+
+/// Watches the age of the newest frame: the EKF then predicts only, and the control
+/// stage holds still instead of search-turning once the uncertainty passes its bound.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraWatch {
+    /// Age beyond which the camera counts as stalled, s.
+    limit: f64,
+    /// Arrival time of the newest frame.
+    last: Option<Time>,
+    /// Currently stalled.
+    stalled: bool,
+}
+
+impl CameraWatch {
+    /// A watch for a camera delivering a frame every `frame_period` s.
+    pub fn new(frame_period: f64) -> Self {
+        Self {
+            limit: STALL_FRAME_PERIODS * frame_period,
+            last: None,
+            stalled: false,
+        }
+    }
+
+    /// A frame arrived at `t`.
+    pub fn frame(&mut self, t: Time) {
+        self.last = Some(self.last.map_or(t, |l| l.max(t)));
+    }
+
+    /// Check at `now`; returns the event text on a change (stalled or resumed).
+    pub fn check(&mut self, now: Time) -> Option<String> {
+        let last = self.last?;
+        let age = now - last;
+        let stalled = age > self.limit;
+        if stalled == self.stalled {
+            return None;
+        }
+        self.stalled = stalled;
+        Some(if stalled {
+            format!(
+                "{CAMERA_STALLED}: no frame for {age:.2} s (limit {:.2} s)",
+                self.limit
+            )
+        } else {
+            CAMERA_RESUMED.to_string()
+        })
+    }
+
+    /// True unless stalled.
+    pub fn ok(&self) -> bool {
+        !self.stalled
+    }
+}
+
 /// The run-level limits the control stage enforces.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RunLimits {
@@ -164,8 +226,16 @@ impl ControlStage {
         })
     }
 
-    /// One control period at `t` with the estimate at `t`; `fixed` once localized.
-    pub fn step(&mut self, t: Time, estimate: &PoseEstimate, fixed: bool) -> ControlStep {
+    /// One control period at `t` with the estimate at `t`; `fixed` once localized;
+    /// `camera_ok` unless the camera has stalled (then an uncertain robot holds still:
+    /// turning to look for tags only helps when frames arrive).
+    pub fn step(
+        &mut self,
+        t: Time,
+        estimate: &PoseEstimate,
+        fixed: bool,
+        camera_ok: bool,
+    ) -> ControlStep {
         let mut events = Vec::new();
         let mut end = None;
         let (twist, status) = if self.done_at.is_some() {
@@ -188,7 +258,7 @@ impl ControlStage {
             // Lost: turn in place (always safe: the footprint stays inside the robot's
             // circle) until the camera finds a tag and the follower resumes.
             let twist = match out.status {
-                FollowStatus::Stopped(StopReason::Uncertain { .. }) => {
+                FollowStatus::Stopped(StopReason::Uncertain { .. }) if camera_ok => {
                     Twist::new(0.0, 0.0, RECOVERY_YAW_RATE)
                 }
                 _ => out.twist,
@@ -288,6 +358,20 @@ mod tests {
     }
 
     #[test]
+    fn camera_watch_flags_three_missing_periods_and_the_return() {
+        let mut w = CameraWatch::new(0.1);
+        assert_eq!(w.check(5.0), None, "no frame yet: nothing to judge");
+        w.frame(1.0);
+        assert_eq!(w.check(1.29), None);
+        assert!(w.check(1.31).unwrap().starts_with(CAMERA_STALLED));
+        assert!(!w.ok());
+        assert_eq!(w.check(1.5), None, "reported once");
+        w.frame(1.6);
+        assert_eq!(w.check(1.6).as_deref(), Some(CAMERA_RESUMED));
+        assert!(w.ok());
+    }
+
+    #[test]
     fn holds_still_until_fixed_then_aborts_at_the_first_fix_timeout() {
         let c = cfg();
         let mut s = ControlStage::new(
@@ -297,10 +381,10 @@ mod tests {
             RunLimits::from_config(&c),
         )
         .unwrap();
-        let step = s.step(1.0, &est(1.0), false);
+        let step = s.step(1.0, &est(1.0), false, true);
         assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
         assert_eq!(step.end, None);
-        let step = s.step(5.5, &est(1.0), false);
+        let step = s.step(5.5, &est(1.0), false, true);
         assert!(
             matches!(step.end, Some(RunOutcome::Aborted(ref r)) if r.contains("no localization fix"))
         );
@@ -321,7 +405,7 @@ mod tests {
         let mut end = None;
         while end.is_none() && t < 10.0 {
             t += 0.05;
-            let step = s.step(t, &est(1.2), true);
+            let step = s.step(t, &est(1.2), true, true);
             done_events += step.events.iter().filter(|e| *e == "plan complete").count();
             end = step.end;
         }

@@ -12,7 +12,7 @@
 
 use super::lockstep::{event, landmarks_record};
 use super::record::{ChannelSink, Sink};
-use super::stages::{ControlStage, EstimatorStage, RunLimits};
+use super::stages::{CameraWatch, ControlStage, EstimatorStage, RunLimits};
 use super::state::StateBuffer;
 use super::stats::{LoopStats, PipelineStats, Series};
 use super::trace::RunOutcome;
@@ -273,6 +273,27 @@ pub enum CameraFeed {
     Synthesized,
 }
 
+/// The arrival time (pipeline clock, ns) of the newest camera frame: written by the
+/// camera stage (or the simulator in fast mode), read by the EKF's stall watch.
+#[derive(Debug, Clone, Default)]
+pub struct FrameArrival(Arc<AtomicU64>);
+
+impl FrameArrival {
+    /// A frame arrived at `t`.
+    pub fn set(&self, t: Time) {
+        if t.is_finite() && t >= 0.0 {
+            self.0.fetch_max((t * 1e9).round() as u64, Ordering::SeqCst);
+        }
+    }
+    /// The newest arrival, `None` before the first frame.
+    pub fn get(&self) -> Option<Time> {
+        match self.0.load(Ordering::SeqCst) {
+            0 => None,
+            n => Some(n as f64 * 1e-9),
+        }
+    }
+}
+
 /// The devices a threaded run drives: the real robot's or the simulator's.
 pub struct Devices {
     /// The clock every stage stamps and waits with.
@@ -281,6 +302,8 @@ pub struct Devices {
     pub camera: CameraFeed,
     /// The motor board's serial port.
     pub serial: SerialConnector,
+    /// The camera's frame period, s (the stall watch's unit).
+    pub frame_period: f64,
     /// The simulator thread when simulating: it is given the detection queue (fast
     /// mode) and a record sink, and runs until told to stop.
     pub sim: Option<Box<dyn SimDevice>>,
@@ -295,6 +318,8 @@ pub trait SimDevice: Send {
         &mut self,
         stop: &AtomicBool,
         detections: Newest<Stamped<TagDetections>>,
+        arrival: &FrameArrival,
+        faults: &StageFaults,
         sink: &mut dyn Sink,
     ) -> Result<SimEnd, PipelineError>;
 }
@@ -317,6 +342,8 @@ pub struct StageFaults {
     /// Panic in this stage (`camera`, `detector`, `ekf`, `follower`, `driver`) once
     /// the pipeline clock passes the time.
     pub panic_in: Option<(String, Time)>,
+    /// Simulation: the camera delivers nothing from the first time to the second.
+    pub camera_stall: Option<(Time, Time)>,
 }
 
 impl StageFaults {
@@ -458,8 +485,10 @@ pub fn run_threaded<S: Sink + Send>(
         timebase,
         camera,
         serial,
+        frame_period,
         sim,
     } = devices;
+    let arrival = FrameArrival::default();
     let tb: &dyn Timebase = &*timebase;
     let t0 = setup.t0;
     let limits = RunLimits {
@@ -484,7 +513,7 @@ pub fn run_threaded<S: Sink + Send>(
     let (rec_tx, rec_rx) = unbounded::<Record>();
     let (frames, frame_rx) = Newest::<Stamped<Frame>>::new(p.frame_queue);
     let (dets, det_rx) = Newest::<Stamped<TagDetections>>::new(p.detection_queue);
-    let (ests, est_rx) = Newest::<(Time, PoseEstimate, bool)>::new(1);
+    let (ests, est_rx) = Newest::<(Time, PoseEstimate, bool, bool)>::new(1);
     let (cmd_tx, cmd_rx) = bounded::<Stamped<WheelPwm>>(p.command_queue);
     let (ctl_tx, ctl_rx) = bounded::<Stamped<Twist>>(p.command_queue);
     let sim_stop = AtomicBool::new(false);
@@ -504,9 +533,10 @@ pub fn run_threaded<S: Sink + Send>(
             let dets = dets.clone();
             let mut sink = ChannelSink::new(rec_tx.clone());
             let sim_stop = &sim_stop;
+            let arrival = &arrival;
             s.spawn(move || {
                 stage("sim", shutdown, || {
-                    let end = dev.run(sim_stop, dets, &mut sink)?;
+                    let end = dev.run(sim_stop, dets, arrival, faults, &mut sink)?;
                     let mut rep = StageReport::default();
                     rep.counters.insert("collisions", end.collisions as u64);
                     rep.sim = Some(end);
@@ -520,9 +550,10 @@ pub fn run_threaded<S: Sink + Send>(
             CameraFeed::Source(open) => {
                 let frames = frames.clone();
                 let mut sink = ChannelSink::new(rec_tx.clone());
+                let arrival = &arrival;
                 let cam = s.spawn(move || {
                     stage("camera", shutdown, || {
-                        camera_loop(open, tb, &frames, shutdown, faults, &mut sink)
+                        camera_loop(open, tb, &frames, arrival, shutdown, faults, &mut sink)
                     })
                 });
                 let dets = dets.clone();
@@ -563,6 +594,7 @@ pub fn run_threaded<S: Sink + Send>(
             let state = state.clone();
             let ests = ests.clone();
             let ekf = &mut ekf;
+            let arrival = &arrival;
             s.spawn(move || {
                 stage("ekf", shutdown, || {
                     let mut loops = LoopStats::new("ekf", period);
@@ -570,6 +602,7 @@ pub fn run_threaded<S: Sink + Send>(
                     let mut next = t0;
                     let mut landmarks_at = t0;
                     let mut last_t = t0;
+                    let mut watch = CameraWatch::new(frame_period);
                     while !shutdown.requested() {
                         next += period;
                         tb.sleep_until(next);
@@ -598,10 +631,17 @@ pub fn run_threaded<S: Sink + Send>(
                                 tags: d.value.tags.clone(),
                             });
                         }
+                        if let Some(a) = arrival.get() {
+                            watch.frame(a);
+                        }
+                        if let Some(e) = watch.check(t) {
+                            tracing::warn!("{e}");
+                            sink.put(warn(t, &e));
+                        }
                         let estimate = ekf.tick(t)?;
                         state.push(t, estimate);
                         sink.put(Record::Estimate { t, estimate });
-                        ests.push((t, estimate, ekf.fixed()));
+                        ests.push((t, estimate, ekf.fixed(), watch.ok()));
                         if t - landmarks_at >= LANDMARK_LOG_PERIOD {
                             landmarks_at = t;
                             sink.put(landmarks_record(t, ekf.estimator()));
@@ -637,14 +677,14 @@ pub fn run_threaded<S: Sink + Send>(
                     let mut loops = LoopStats::new("follower", period);
                     let mut last_reached = usize::MAX;
                     while !shutdown.requested() {
-                        let (t, estimate, fixed) = match est_rx.recv_timeout(POLL) {
+                        let (t, estimate, fixed, camera_ok) = match est_rx.recv_timeout(POLL) {
                             Ok(e) => e,
                             Err(RecvTimeoutError::Timeout) => continue,
                             Err(RecvTimeoutError::Disconnected) => break,
                         };
                         loops.tick(tb.now(), t);
                         faults.check("follower", t);
-                        let step = control.step(t, &estimate, fixed);
+                        let step = control.step(t, &estimate, fixed, camera_ok);
                         for e in &step.events {
                             sink.put(event(t, e));
                         }
@@ -698,7 +738,12 @@ pub fn run_threaded<S: Sink + Send>(
             let mut sink = ChannelSink::new(rec_tx.clone());
             s.spawn(move || {
                 stage("driver", shutdown, || {
-                    driver_loop(cfg, serial, tb, &cmd_rx, shutdown, estop, faults, &mut sink)
+                    let env = StageEnv {
+                        tb,
+                        shutdown,
+                        faults,
+                    };
+                    driver_loop(cfg, serial, env, &cmd_rx, estop, &mut sink)
                 })
             })
         };
@@ -835,6 +880,7 @@ fn camera_loop(
     mut open: Box<dyn FnMut() -> Result<Box<dyn FrameSource>, CameraError> + Send>,
     tb: &dyn Timebase,
     frames: &Newest<Stamped<Frame>>,
+    arrival: &FrameArrival,
     shutdown: &Shutdown,
     faults: &StageFaults,
     sink: &mut dyn Sink,
@@ -869,11 +915,12 @@ fn camera_loop(
         };
         match src.next_frame() {
             Ok(Some(f)) => {
-                if !(f.stamp > last_stamp) {
+                if f.stamp.is_nan() || f.stamp <= last_stamp {
                     count(&mut rep, "frames_bad_stamp");
                     continue;
                 }
                 last_stamp = f.stamp;
+                arrival.set(tb.now());
                 count(&mut rep, "frames");
                 frames.push(f);
             }
@@ -908,17 +955,31 @@ fn warn(t: Time, text: &str) -> Record {
     }
 }
 
+/// What every stage loop shares: the clock, the shutdown and the injected faults.
+#[derive(Clone, Copy)]
+struct StageEnv<'a> {
+    /// The clock.
+    tb: &'a dyn Timebase,
+    /// The run's shutdown.
+    shutdown: &'a Shutdown,
+    /// Deliberate faults.
+    faults: &'a StageFaults,
+}
+
 /// The motor driver stage.
 fn driver_loop(
     cfg: &Config,
     serial: SerialConnector,
-    tb: &dyn Timebase,
+    env: StageEnv<'_>,
     cmd_rx: &Receiver<Stamped<WheelPwm>>,
-    shutdown: &Shutdown,
     estop: &EStop,
-    faults: &StageFaults,
     sink: &mut dyn Sink,
 ) -> Result<StageReport, PipelineError> {
+    let StageEnv {
+        tb,
+        shutdown,
+        faults,
+    } = env;
     let mut driver = MotorDriver::new(&cfg.drive, serial);
     crate::hw::serial::install_panic_stop(driver.stop_handle());
     let mut loops = LoopStats::new("driver", cfg.drive.period());

@@ -690,6 +690,8 @@ mod tests {
                 mode: "sim".into(),
                 seed: None,
                 started: String::new(),
+                motors_toml: String::new(),
+                start: None,
             },
             Record::Truth {
                 t: 0.0,
