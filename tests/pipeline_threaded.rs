@@ -495,3 +495,21 @@ fn camera_loss_is_reopened_with_backoff_and_bad_stamps_are_rejected() {
     assert_eq!(run.outcome, RunOutcome::Done);
     assert_wheels_stopped(&run, &records);
 }
+
+#[test]
+fn a_failing_stage_ends_the_run_with_the_wheels_stopped() {
+    for stage in ["ekf", "follower", "driver"] {
+        let cfg = config(CameraMode::Fast);
+        let faults = StageFaults {
+            error_in: Some((stage.to_string(), 4.0)),
+            ..StageFaults::default()
+        };
+        let (run, records) = run(&cfg, faults, |_, _, _| {});
+        assert!(
+            matches!(&run.outcome, RunOutcome::Aborted(r) if r.starts_with(stage) && r.contains("injected error")),
+            "{stage}: {:?}",
+            run.outcome
+        );
+        assert_wheels_stopped(&run, &records);
+    }
+}

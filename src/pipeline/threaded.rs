@@ -342,13 +342,22 @@ pub struct StageFaults {
     /// Panic in this stage (`camera`, `detector`, `ekf`, `follower`, `driver`) once
     /// the pipeline clock passes the time.
     pub panic_in: Option<(String, Time)>,
+    /// Fail (return an error from) this stage once the pipeline clock passes the time.
+    pub error_in: Option<(String, Time)>,
     /// Simulation: the camera delivers nothing from the first time to the second.
     pub camera_stall: Option<(Time, Time)>,
 }
 
 impl StageFaults {
-    /// Panic when the fault for `stage` is due at `t`.
-    fn check(&self, stage: &str, t: Time) {
+    /// Panic or fail when a fault for `stage` is due at `t`.
+    fn check(&self, stage: &str, t: Time) -> Result<(), PipelineError> {
+        if let Some((name, at)) = &self.error_in {
+            if name == stage && t >= *at {
+                return Err(PipelineError::Stage(format!(
+                    "injected error at t = {t:.3} s"
+                )));
+            }
+        }
         if let Some((name, at)) = &self.panic_in {
             if name == stage && t >= *at {
                 // A deliberate, configured fault: the shutdown path is what is tested.
@@ -358,6 +367,7 @@ impl StageFaults {
                 }
             }
         }
+        Ok(())
     }
 }
 
@@ -563,7 +573,7 @@ pub fn run_threaded<S: Sink + Send>(
                         let mut vision = VisionStage::from_config(cfg, camera_model)?;
                         let mut rep = StageReport::default();
                         loop {
-                            faults.check("detector", tb.now());
+                            faults.check("detector", tb.now())?;
                             match frame_rx.recv_timeout(POLL) {
                                 Ok(f) => match vision.process(f.stamp, f.value.seq, &f.value.image)
                                 {
@@ -612,7 +622,7 @@ pub fn run_threaded<S: Sink + Send>(
                             continue;
                         }
                         last_t = t;
-                        faults.check("ekf", t);
+                        faults.check("ekf", t)?;
                         loops.tick(t, next);
                         for c in ctl_rx.try_iter() {
                             ekf.control(c.stamp, c.value)?;
@@ -683,7 +693,7 @@ pub fn run_threaded<S: Sink + Send>(
                             Err(RecvTimeoutError::Disconnected) => break,
                         };
                         loops.tick(tb.now(), t);
-                        faults.check("follower", t);
+                        faults.check("follower", t)?;
                         let step = control.step(t, &estimate, fixed, camera_ok);
                         for e in &step.events {
                             sink.put(event(t, e));
@@ -893,7 +903,7 @@ fn camera_loop(
         *rep.counters.entry(k).or_default() += 1;
     };
     while !shutdown.requested() {
-        faults.check("camera", tb.now());
+        faults.check("camera", tb.now())?;
         let src = match source.as_mut() {
             Some(s) => s,
             None => match open() {
@@ -1002,7 +1012,11 @@ fn driver_loop(
         }
         let latched = estop.is_latched();
         let now = tb.now();
-        faults.check("driver", now);
+        // The driver never leaves early: an error ends the run through the stop below.
+        if let Err(e) = faults.check("driver", now) {
+            shutdown.request(RunOutcome::Aborted(format!("driver: {e}")));
+            break;
+        }
         if latched {
             driver.command(now, WheelPwm::STOP);
             if !was_latched {
