@@ -25,6 +25,11 @@ pub struct RawPipeline {
     pub settle: f64,
     /// Wait this long for the first localization fix before moving; 0 = forever, s.
     pub first_fix_timeout: f64,
+    /// Bound on the 99th-percentile period of the EKF, follower and driver loops, s:
+    /// the run reports a violation (warning event, `bounds_ok = false` in its stats).
+    pub max_period_p99: f64,
+    /// Bound on the fraction of camera frames the newest-kept queue may drop.
+    pub max_frame_drop_fraction: f64,
 }
 
 impl Default for RawPipeline {
@@ -39,6 +44,8 @@ impl Default for RawPipeline {
             state_window: 2.0,
             settle: 0.5,
             first_fix_timeout: 30.0,
+            max_period_p99: 0.1,
+            max_frame_drop_fraction: 0.5,
         }
     }
 }
@@ -64,6 +71,10 @@ pub struct PipelineParams {
     pub settle: f64,
     /// First-fix wait, s (0 = forever).
     pub first_fix_timeout: f64,
+    /// Loop period p99 bound, s.
+    pub max_period_p99: f64,
+    /// Frame drop fraction bound.
+    pub max_frame_drop_fraction: f64,
 }
 
 impl Default for PipelineParams {
@@ -80,6 +91,8 @@ impl Default for PipelineParams {
             state_window: r.state_window,
             settle: r.settle,
             first_fix_timeout: r.first_fix_timeout,
+            max_period_p99: r.max_period_p99,
+            max_frame_drop_fraction: r.max_frame_drop_fraction,
         }
     }
 }
@@ -117,6 +130,20 @@ impl Section for RawPipeline {
                 "first_fix_timeout",
                 self.first_fix_timeout,
                 "s",
+            )?,
+            max_period_p99: check::in_range(
+                "max_period_p99",
+                self.max_period_p99,
+                0.001,
+                10.0,
+                "s",
+            )?,
+            max_frame_drop_fraction: check::in_range(
+                "max_frame_drop_fraction",
+                self.max_frame_drop_fraction,
+                0.0,
+                1.0,
+                "(a fraction)",
             )?,
         })
     }

@@ -405,7 +405,9 @@ mod tests {
         let mut end = None;
         while end.is_none() && t < 10.0 {
             t += 0.05;
-            let step = s.step(t, &est(1.2), true, true);
+            // The robot sits on the waypoint it is driving to.
+            let x = if s.reached() == 0 { 1.0 } else { 1.2 };
+            let step = s.step(t, &est(x), true, true);
             done_events += step.events.iter().filter(|e| *e == "plan complete").count();
             end = step.end;
         }

@@ -143,6 +143,13 @@ pub struct PipelineStats {
     pub drops: BTreeMap<String, u64>,
     /// Stage counters, `stage.counter`.
     pub counters: BTreeMap<String, u64>,
+    /// Fraction of captured frames the frame queue dropped.
+    pub frame_drop_fraction: Option<f64>,
+    /// Every figure within the configured bounds (`[pipeline] max_period_p99`,
+    /// `max_frame_drop_fraction`).
+    pub bounds_ok: bool,
+    /// What exceeded its bound.
+    pub violations: Vec<String>,
 }
 
 impl PipelineStats {
@@ -151,6 +158,34 @@ impl PipelineStats {
         self.latency_p50_ms = s.quantile(0.5).map(|v| v * 1e3);
         self.latency_p99_ms = s.quantile(0.99).map(|v| v * 1e3);
         self.latency_samples = s.len();
+    }
+
+    /// Judge the figures against the bounds; fills `bounds_ok` and `violations`.
+    pub fn check_bounds(&mut self, max_period_p99: f64, max_frame_drop_fraction: f64) {
+        self.violations.clear();
+        for l in &self.loops {
+            if l.period_p99_ms > max_period_p99 * 1e3 {
+                self.violations.push(format!(
+                    "{} loop period p99 {:.1} ms exceeds the bound {:.1} ms",
+                    l.name,
+                    l.period_p99_ms,
+                    max_period_p99 * 1e3
+                ));
+            }
+        }
+        let frames = self.counters.get("camera.frames").copied().unwrap_or(0);
+        let dropped = self.drops.get("frames").copied().unwrap_or(0);
+        self.frame_drop_fraction = (frames > 0).then(|| dropped as f64 / frames as f64);
+        if let Some(f) = self.frame_drop_fraction {
+            if f > max_frame_drop_fraction {
+                self.violations.push(format!(
+                    "{:.1} % of frames dropped, bound {:.1} %",
+                    100.0 * f,
+                    100.0 * max_frame_drop_fraction
+                ));
+            }
+        }
+        self.bounds_ok = self.violations.is_empty();
     }
 
     /// The printed table.
@@ -176,6 +211,9 @@ impl PipelineStats {
         }
         let drops: Vec<String> = self.drops.iter().map(|(k, v)| format!("{k} {v}")).collect();
         out.push(format!("dropped            {}", drops.join(", ")));
+        for v in &self.violations {
+            out.push(format!("OUT OF BOUNDS      {v}"));
+        }
         out
     }
 }

@@ -850,6 +850,7 @@ pub fn run_threaded<S: Sink + Send>(
         stats.drops.insert("frames".into(), frames.dropped());
         stats.drops.insert("detections".into(), dets.dropped());
         stats.drops.insert("estimates".into(), ests.dropped());
+        stats.check_bounds(p.max_period_p99, p.max_frame_drop_fraction);
         let outcome = match panics.first() {
             Some(name) if !matches!(outcome, RunOutcome::Aborted(_)) => {
                 RunOutcome::Aborted(format!("{name} stage panicked"))
@@ -867,6 +868,9 @@ pub fn run_threaded<S: Sink + Send>(
             },
             text: format!("{RUN_ENDED}{outcome}"),
         });
+        for v in &stats.violations {
+            sink.put(warn(t_end, v));
+        }
         if let Ok(json) = serde_json::to_string(&stats) {
             sink.put(Record::Stats { t: t_end, json });
         }
@@ -1049,4 +1053,32 @@ fn driver_loop(
     rep.counters.insert("stale_cycles", st.stale_cycles);
     rep.loops = Some(loops);
     Ok(rep)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn newest_queue_drops_the_oldest_and_counts() {
+        let (q, rx) = Newest::new(2);
+        for k in 0..5 {
+            q.push(k);
+        }
+        assert_eq!(q.dropped(), 3);
+        assert_eq!(rx.try_iter().collect::<Vec<_>>(), vec![3, 4]);
+    }
+
+    #[test]
+    fn shutdown_keeps_the_first_reason() {
+        let s = Shutdown::default();
+        assert!(!s.requested());
+        s.request(RunOutcome::Done);
+        s.request(RunOutcome::Timeout);
+        assert!(s.requested());
+        assert_eq!(s.outcome(), RunOutcome::Done);
+        let i = Shutdown::default();
+        i.interrupt_flag().store(true, Ordering::SeqCst);
+        assert!(matches!(i.outcome(), RunOutcome::Aborted(r) if r.contains("interrupted")));
+    }
 }

@@ -1,0 +1,164 @@
+//! Under load: with both cores kept busy by a load generator, a threaded rendered run
+//! still completes, drops camera frames oldest-first (the detector only ever sees newer
+//! frames), and reports its control-period p99 and drop counts within the configured
+//! bounds (`[pipeline] max_period_p99`, `max_frame_drop_fraction`).
+
+use roomba::config::Config;
+use roomba::drive::MotorCalib;
+use roomba::pipeline::sim_devices::sim_devices;
+use roomba::pipeline::threaded::{run_threaded, EStop, Shutdown, StageFaults, ThreadedSetup};
+use roomba::pipeline::{plan_start, RunOutcome};
+use roomba::planning::Waypoint;
+use roomba::report::runlog::Record;
+use roomba::vision::CameraModel;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+const ROOM: &str = r#"
+[world]
+width = 1.5
+height = 1.5
+[[world.tags]]
+id = 0
+pose = [0.5, 0.0, 1.5708]
+[[world.tags]]
+id = 1
+pose = [1.0, 0.0, 1.5708]
+[[world.tags]]
+id = 2
+pose = [1.5, 0.5, 3.1416]
+[[world.tags]]
+id = 3
+pose = [1.5, 1.0, 3.1416]
+[[world.tags]]
+id = 4
+pose = [1.0, 1.5, -1.5708]
+[[world.tags]]
+id = 5
+pose = [0.5, 1.5, -1.5708]
+[[world.tags]]
+id = 6
+pose = [0.0, 1.0, 0.0]
+[[world.tags]]
+id = 7
+pose = [0.0, 0.5, 0.0]
+[sim]
+camera = "render"
+fps = 20.0
+[pipeline]
+timeout = 120.0
+# The bounds this test holds the run to. In simulation the periods include the
+# simulator's own lag (it renders each frame on the clock's thread), so they are wider
+# than the robot's default.
+max_period_p99 = 0.3
+max_frame_drop_fraction = 0.6
+"#;
+
+/// Busy threads, one per core, until dropped.
+struct Load {
+    stop: Arc<AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<u64>>,
+}
+
+impl Load {
+    fn start(n: usize) -> Load {
+        let stop = Arc::new(AtomicBool::new(false));
+        let threads = (0..n)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let mut x = 0u64;
+                    while !stop.load(Ordering::Relaxed) {
+                        x = std::hint::black_box(
+                            x.wrapping_mul(6364136223846793005).wrapping_add(1),
+                        );
+                    }
+                    x
+                })
+            })
+            .collect();
+        Load { stop, threads }
+    }
+}
+
+impl Drop for Load {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+#[test]
+fn under_load_frames_drop_oldest_first_and_the_loops_stay_within_bounds() {
+    let cfg = Config::parse(ROOM, Path::new("room.toml")).unwrap();
+    let cam = CameraModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/camera.toml"))
+        .unwrap();
+    let wp = |x: f64, y: f64| Waypoint {
+        x,
+        y,
+        theta: Some(0.0),
+    };
+    let plan = vec![
+        wp(0.45, 0.45),
+        wp(1.05, 0.45),
+        wp(1.05, 1.05),
+        wp(0.45, 1.05),
+    ];
+    let start = plan_start(&plan);
+    let setup = ThreadedSetup {
+        config: &cfg,
+        camera: cam.clone(),
+        calib: MotorCalib::default(),
+        plan,
+        start,
+        t0: 0.0,
+        faults: StageFaults::default(),
+    };
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let load = Load::start(cores);
+    let devices = sim_devices(&cfg, &cam, start, 1.0).unwrap();
+    let mut records: Vec<Record> = Vec::new();
+    let run = run_threaded(
+        &setup,
+        devices,
+        &Shutdown::default(),
+        &EStop::default(),
+        &mut records,
+        &mut |_| {},
+    )
+    .unwrap();
+    drop(load);
+    let st = &run.stats;
+    eprintln!("{}\n{:?}", st.lines().join("\n"), st.counters);
+    assert_eq!(run.outcome, RunOutcome::Done);
+    // Reported: a period p99 for each control loop and a count for each queue.
+    for name in ["ekf", "follower", "driver"] {
+        let l = st.loops.iter().find(|l| l.name == name).unwrap();
+        assert!(l.iterations > 100 && l.period_p99_ms.is_finite(), "{l:?}");
+    }
+    for q in ["frames", "detections", "estimates"] {
+        assert!(st.drops.contains_key(q), "{q} drops not reported");
+    }
+    assert!(st.bounds_ok, "{:?}", st.violations);
+    let dropped = st.drops["frames"];
+    assert!(
+        dropped > 0,
+        "the load dropped no frames: the policy is untested"
+    );
+    // Oldest-first: the detections reaching the EKF come from ever newer frames.
+    let seqs: Vec<u64> = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Detections { frame_seq, .. } => Some(*frame_seq),
+            _ => None,
+        })
+        .collect();
+    assert!(seqs.len() > 50);
+    assert!(
+        seqs.windows(2).all(|w| w[1] > w[0]),
+        "a stale frame was detected after a newer one"
+    );
+}
