@@ -73,6 +73,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             args.camera.display()
         )
     })?;
+    let mut probe = SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud);
+    drop(
+        probe
+            .connect()
+            .context("refusing to start: the motor board's serial port cannot be opened")?,
+    );
     let clock = MonotonicClock::new();
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
     let first = OpenCvCamera::open(
@@ -82,12 +88,6 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         shared.clone(),
     )
     .context("refusing to start: the camera cannot be opened")?;
-    let mut probe = SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud);
-    drop(
-        probe
-            .connect()
-            .context("refusing to start: the motor board's serial port cannot be opened")?,
-    );
 
     let started = std::time::SystemTime::now();
     let log_path = match &args.out {
