@@ -1,6 +1,8 @@
 //! Motor calibration and PID tuning (the library behind `roomba calibrate`): a PWM
 //! ladder per motion axis measured from a tag in view, a least-squares fit of gain and
-//! deadband with its residual, PID gains from the identified first-order-plus-delay
+//! deadband per axis with its residual, a joint fit of every wheel's own gain and
+//! deadband and the rollers' strafe and yaw efficiencies from the same steps (the
+//! forward, strafe and rotate patterns together make every wheel observable), PID gains from the identified first-order-plus-delay
 //! model (SIMC start, refined by a search on the simulated closed loop), a step test
 //! reporting overshoot and settling, and the atomic write of `calib/motors.toml`.
 //!
@@ -10,12 +12,15 @@
 
 use crate::control::plant::ClosedLoop;
 use crate::control::{BasePlant, ControlParams, FollowStatus, Follower, MotorParams, PidGains};
-use crate::drive::{AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib};
+use crate::drive::{
+    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
+};
 use crate::geometry::{wrap_angle, Pose2};
 use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
-use crate::msg::{TagDetections, WheelPwm};
+use crate::msg::{TagDetections, Twist, WheelPwm};
 use crate::planning::Waypoint;
 use crate::time::Time;
+use nalgebra::{DMatrix, DVector};
 use std::fmt;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -397,6 +402,10 @@ pub struct Sample {
     pub pwm: f64,
     /// Measured wheel speed, rad/s (signed).
     pub speed: f64,
+    /// The constant body twist that explains the measured rest-to-rest motion over the
+    /// on-time (SE(2) logarithm of the motion, divided by the on-time), in the body
+    /// frame at the step's start: what the per-wheel fit uses.
+    pub twist: Twist,
 }
 
 /// The fit of one axis.
@@ -441,14 +450,14 @@ pub fn measure_axis(
             });
         }
         // Forth then back, so the robot ends each pair where it started.
-        let mut pair = [(0.0, 0.0); 2];
+        let mut pair = [(0.0, 0.0, Twist::default()); 2];
         for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
             *slot = measure_step(rig, kin, axis, sign * mag, plan.hold, k)?;
         }
         let short = pair
             .iter()
-            .filter(|(speed, moved)| speed.abs() >= MOVING_WHEEL_SPEED && *moved > 0.0)
-            .map(|(_, moved)| *moved)
+            .filter(|(speed, moved, _)| speed.abs() >= MOVING_WHEEL_SPEED && *moved > 0.0)
+            .map(|(_, moved, _)| *moved)
             .fold(f64::INFINITY, f64::min);
         if short < plan.target && plan.hold < plan.max_hold {
             // Once, long enough to clear the target (rest-to-rest motion is proportional
@@ -458,10 +467,11 @@ pub fn measure_axis(
                 *slot = measure_step(rig, kin, axis, sign * mag, hold, k)?;
             }
         }
-        for ((speed, _), sign) in pair.into_iter().zip([1.0, -1.0]) {
+        for ((speed, _, twist), sign) in pair.into_iter().zip([1.0, -1.0]) {
             samples.push(Sample {
                 pwm: sign * mag,
                 speed,
+                twist,
             });
         }
     }
@@ -469,7 +479,8 @@ pub fn measure_axis(
 }
 
 /// One ladder step: observe, drive `pwm` for `hold`, observe; the wheel speed that
-/// explains the motion and the distance (or angle) moved along the axis.
+/// explains the motion, the distance (or angle) moved along the axis and the mean body
+/// twist.
 fn measure_step(
     rig: &mut dyn Rig,
     kin: &Mecanum,
@@ -477,7 +488,7 @@ fn measure_step(
     pwm: f64,
     hold: f64,
     k: usize,
-) -> Result<(f64, f64), CalibError> {
+) -> Result<(f64, f64, Twist), CalibError> {
     let step = |what: &str| format!("{what} {} step {} (PWM {pwm})", axis.name(), k + 1);
     let before = rig.observe()?.ok_or_else(|| CalibError::NoTag {
         when: step("before"),
@@ -499,7 +510,183 @@ fn measure_step(
     Ok((
         axis.wheel_speed(kin, &delta, on),
         axis.displacement(&delta).abs(),
+        twist_of_motion(&delta, on),
     ))
+}
+
+/// The constant body twist that moves the robot by `delta` (start body frame) in
+/// `duration`: the SE(2) logarithm divided by the time. Exact for an arc, which a
+/// rest-to-rest step whose wheels keep their speed ratios is.
+pub fn twist_of_motion(delta: &Pose2, duration: f64) -> Twist {
+    let th = wrap_angle(delta.yaw);
+    // (x, y) = V(th) (vx, vy) T with V = [a -b; b a].
+    let (a, b) = if th.abs() < 1e-9 {
+        (1.0 - th * th / 6.0, th / 2.0)
+    } else {
+        (th.sin() / th, (1.0 - th.cos()) / th)
+    };
+    let det = a * a + b * b;
+    let vx = (a * delta.x + b * delta.y) / det;
+    let vy = (-b * delta.x + a * delta.y) / det;
+    Twist::new(vx / duration, vy / duration, th / duration)
+}
+
+/// Rounds of the alternating per-wheel fit (wheel lines given the efficiencies, then
+/// efficiencies given the lines); it converges to 1e-6 in a handful.
+const WHEEL_FIT_ROUNDS: usize = 30;
+/// The alternating fit stops when no efficiency moved more than this.
+const WHEEL_FIT_TOLERANCE: f64 = 1e-9;
+/// A component's weight is capped at that of a misfit this fraction of the overall one,
+/// so one nearly exact component cannot take the whole fit.
+const MIN_WEIGHT_SIGMA_FRACTION: f64 = 0.05;
+/// A step is used by the per-wheel fit only if its PWM exceeds every wheel's fitted
+/// deadband by this much: below it a wheel stands still and the line does not hold.
+const ABOVE_DEADBAND: f64 = 2.0;
+
+/// Joint least-squares fit of each wheel's line `w_i = gain_i × (|pwm| - deadband_i)`
+/// and the strafe and yaw efficiencies from every ladder step of the three axes.
+///
+/// A step with pattern `P` (the axis' signs) and PWM `p` turns wheel `i` at
+/// `P_i sgn(p) w_i(|p|)`; the body moves at `E J⁺ ω` with `J⁺` the mecanum forward
+/// kinematics and `E = diag(1, strafe, rotate)`. The forward, strafe and rotate
+/// patterns multiplied into the rows of `J⁺` give all four Hadamard vectors, so the
+/// four wheels are separable (the single pattern of one axis sees only three combinations
+/// of them). Rows are in body speed at the wheel (m/s; the yaw row times the lever).
+pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibError> {
+    let lever = kin.lever;
+    // (pattern × sign, |pwm|, measured twist) of every step that moved.
+    let steps: Vec<([f64; 4], f64, [f64; 3])> = fits
+        .iter()
+        .flat_map(|f| {
+            let pat = f.axis.pattern().map(f64::from);
+            f.samples
+                .iter()
+                .filter(|s| s.speed.abs() >= MOVING_WHEEL_SPEED && s.twist.is_finite())
+                .map(move |s| {
+                    let sg = s.pwm.signum();
+                    (
+                        pat.map(|x| x * sg),
+                        s.pwm.abs(),
+                        [s.twist.vx, s.twist.vy, s.twist.wz * lever],
+                    )
+                })
+        })
+        .collect();
+    // Rows of J⁺ per unit wheel speed, in m/s at the wheel.
+    let jp = {
+        let q = kin.wheel_radius / 4.0;
+        [[q, q, q, q], [-q, q, q, -q], [-q, q, -q, q]]
+    };
+    let mut eff = [1.0; 3];
+    let mut sigma = [1.0; 3]; // misfit per component (x, y, yaw × lever), for the weights
+    let mut lines = [(0.0, 0.0); 4]; // (gain, deadband)
+    let mut floor = 0.0; // PWM a step must exceed to be used
+    let bad = |gain: f64, deadband: f64| CalibError::BadFit {
+        axis: "wheels",
+        gain,
+        deadband,
+    };
+    let mut residual = 0.0;
+    for _ in 0..WHEEL_FIT_ROUNDS {
+        let used: Vec<_> = steps.iter().filter(|s| s.1 > floor).collect();
+        if used.len() < 2 * MIN_MOVING_STEPS {
+            return Err(CalibError::TooFewMoving {
+                axis: "wheels",
+                moving: used.len(),
+                total: steps.len(),
+            });
+        }
+        // Lines given the efficiencies: unknowns (a_i, b_i), w_i = a_i |p| + b_i.
+        let n = used.len() * 3;
+        let mut a = DMatrix::<f64>::zeros(n, 8);
+        let mut y = DVector::<f64>::zeros(n);
+        for (k, (pat, p, v)) in used.iter().enumerate() {
+            for c in 0..3 {
+                let r = 3 * k + c;
+                let wt = 1.0 / sigma[c];
+                y[r] = wt * v[c];
+                for i in 0..4 {
+                    let m = wt * eff[c] * jp[c][i] * pat[i];
+                    a[(r, i)] = m * p;
+                    a[(r, 4 + i)] = m;
+                }
+            }
+        }
+        let theta = a
+            .clone()
+            .svd(true, true)
+            .solve(&y, 1e-12)
+            .map_err(|_| bad(f64::NAN, f64::NAN))?;
+        for i in 0..4 {
+            let gain = theta[i];
+            let deadband = -theta[4 + i] / gain;
+            if !(gain.is_finite() && gain > 0.0 && deadband.is_finite()) {
+                return Err(bad(gain, deadband));
+            }
+            lines[i] = (gain, deadband);
+        }
+        // Efficiencies given the lines: per axis, measured = e × kinematic.
+        let mut moved: f64 = 0.0;
+        for c in 1..3 {
+            let (mut num, mut den) = (0.0, 0.0);
+            for (pat, p, v) in &used {
+                let u: f64 = (0..4)
+                    .map(|i| jp[c][i] * pat[i] * lines[i].0 * (p - lines[i].1))
+                    .sum();
+                num += v[c] * u;
+                den += u * u;
+            }
+            if den <= 0.0 {
+                return Err(bad(f64::NAN, f64::NAN));
+            }
+            moved = moved.max((num / den - eff[c]).abs());
+            eff[c] = num / den;
+        }
+        let mut sq_c = [0.0; 3];
+        for (pat, p, v) in &used {
+            for c in 0..3 {
+                let u: f64 = (0..4)
+                    .map(|i| jp[c][i] * pat[i] * lines[i].0 * (p - lines[i].1))
+                    .sum();
+                sq_c[c] += (v[c] - eff[c] * u).powi(2);
+            }
+        }
+        let sq: f64 = sq_c.iter().sum();
+        residual = (sq / n as f64).sqrt() / kin.wheel_radius;
+        // Feasible weighted least squares: each component weighted by its own misfit
+        // (the tag gives yaw far more precisely than position, per metre at the wheel).
+        let rms = (sq / n as f64).sqrt();
+        for c in 0..3 {
+            sigma[c] = (sq_c[c] / used.len() as f64)
+                .sqrt()
+                .max(MIN_WEIGHT_SIGMA_FRACTION * rms)
+                .max(f64::MIN_POSITIVE);
+        }
+        let new_floor = lines.iter().map(|l| l.1).fold(0.0, f64::max) + ABOVE_DEADBAND;
+        let floor_moved = (new_floor - floor).abs() > 0.5;
+        floor = floor.max(new_floor);
+        if moved < WHEEL_FIT_TOLERANCE && !floor_moved {
+            break;
+        }
+    }
+    for &(gain, deadband) in &lines {
+        if !(0.0..255.0).contains(&deadband) {
+            return Err(bad(gain, deadband));
+        }
+    }
+    let wheel = |i: usize| WheelCalib {
+        gain: lines[i].0,
+        deadband: lines[i].1,
+    };
+    Ok(WheelsCalib {
+        fl: wheel(0),
+        fr: wheel(1),
+        bl: wheel(2),
+        br: wheel(3),
+        strafe: eff[1],
+        rotate: eff[2],
+        residual,
+    })
 }
 
 /// Least-squares fit of `|speed| = gain × (|pwm| - deadband)` over the steps that
@@ -614,16 +801,25 @@ const TUNE_PERIOD: f64 = 0.05;
 /// Settling band as a fraction of the step (the usual 2 % criterion).
 const SETTLE_FRACTION: f64 = 0.02;
 
-/// The identified base as a plant (mean gain and deadband of the three axes per wheel;
-/// the follower's motor model uses the per-axis values).
+/// The identified base as a plant: each wheel's own line and the rollers' efficiencies
+/// when the calibration has them, else the mean gain and deadband of the three axes.
 fn model_plant(drive: &DriveParams, calib: &MotorCalib, tau: f64, error: f64) -> BasePlant {
+    let kin = Mecanum::new(drive);
+    if let Some(w) = &calib.wheels {
+        let motors = w.to_array().map(|c| MotorParams {
+            gain: (1.0 - error) * c.gain,
+            deadband: (1.0 + error) * c.deadband,
+            tau,
+        });
+        return BasePlant::new(kin, motors, Pose2::identity()).with_slip(w.strafe, w.rotate);
+    }
     let axes = [calib.forward, calib.strafe, calib.rotate];
     let m = MotorParams {
         gain: (1.0 - error) * axes.iter().map(|a| a.gain).sum::<f64>() / 3.0,
         deadband: (1.0 + error) * axes.iter().map(|a| a.deadband).sum::<f64>() / 3.0,
         tau,
     };
-    BasePlant::new(Mecanum::new(drive), [m; 4], Pose2::identity())
+    BasePlant::new(kin, [m; 4], Pose2::identity())
 }
 
 /// Simulate a step of the follower with `control`'s gains on the identified model with
@@ -831,6 +1027,8 @@ pub fn tune(
 pub struct CalibReport {
     /// Per-axis fits with their samples.
     pub fits: [AxisFit; 3],
+    /// The joint per-wheel fit of the same samples.
+    pub wheels: WheelsCalib,
     /// PID tuning and step tests.
     pub tuning: Tuning,
     /// The file contents to write.
@@ -851,6 +1049,19 @@ impl fmt::Display for CalibReport {
                 fit.samples.len()
             )?;
         }
+        let w = &self.wheels;
+        for (name, c) in ["FL", "FR", "BL", "BR"].iter().zip(w.to_array()) {
+            writeln!(
+                f,
+                "wheel {name} gain {:.5} rad/s per PWM  deadband {:.1} PWM",
+                c.gain, c.deadband
+            )?;
+        }
+        writeln!(
+            f,
+            "rollers  strafe efficiency {:.3}  rotate efficiency {:.3}  residual {:.3} rad/s",
+            w.strafe, w.rotate, w.residual
+        )?;
         let t = &self.tuning;
         let loops = [
             (
@@ -896,16 +1107,19 @@ pub fn calibrate(
     plan: &CalibPlan,
 ) -> Result<CalibReport, CalibError> {
     let fits = identify(rig, drive, plan)?;
+    let wheels = fit_wheels(&Mecanum::new(drive), &fits)?;
     let mut calib = MotorCalib {
         forward: fits[0].calib,
         strafe: fits[1].calib,
         rotate: fits[2].calib,
+        wheels: Some(wheels),
         pid: None,
     };
     let tuning = tune(drive, control, &calib, plan)?;
     calib.pid = Some(tuning.pid);
     Ok(CalibReport {
         fits,
+        wheels,
         tuning,
         calib,
     })

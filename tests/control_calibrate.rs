@@ -11,7 +11,7 @@ use roomba::calibrate::{
 use roomba::control::{BasePlant, ControlParams, MotorParams};
 use roomba::drive::{DriveParams, Mecanum, MotorCalib};
 use roomba::geometry::Pose2;
-use roomba::msg::WheelPwm;
+use roomba::msg::{Twist, WheelPwm};
 use std::path::Path;
 
 /// Plant sub-step, s.
@@ -144,6 +144,43 @@ fn recovers_true_gain_and_deadband_within_5_percent() {
 }
 
 #[test]
+fn per_wheel_fit_recovers_each_wheel_and_the_roller_efficiencies() {
+    // Four different motors (the simulator's default truth) and slipping rollers.
+    let motors =
+        [(0.060, 44.0), (0.068, 38.0), (0.064, 49.0), (0.057, 41.0)].map(|(gain, deadband)| {
+            MotorParams {
+                gain,
+                deadband,
+                tau: 0.1,
+            }
+        });
+    for seed in 0..5 {
+        let mut rig = PlantRig::new(20 + seed);
+        rig.plant = BasePlant::new(
+            Mecanum::new(&DriveParams::default()),
+            motors,
+            Pose2::identity(),
+        )
+        .with_slip(0.9, 0.95);
+        let report = run(&mut rig).unwrap();
+        let w = report.calib.wheels.expect("per-wheel calibration written");
+        for (k, (got, want)) in w.to_array().iter().zip(motors).enumerate() {
+            assert!(
+                within(got.gain, want.gain, 0.05) && within(got.deadband, want.deadband, 0.05),
+                "seed {seed} wheel {k}: gain {} (true {}) deadband {} (true {})",
+                got.gain,
+                want.gain,
+                got.deadband,
+                want.deadband
+            );
+        }
+        assert!(within(w.strafe, 0.9, 0.03), "strafe {}", w.strafe);
+        assert!(within(w.rotate, 0.95, 0.03), "rotate {}", w.rotate);
+        assert!(report.to_string().contains("wheel FL"));
+    }
+}
+
+#[test]
 fn per_axis_fit_sees_roller_slip() {
     // Rollers that deliver 85 % of the sideways and 92 % of the yaw motion: the strafe
     // and rotate gains come out lower by those factors, the deadbands unchanged.
@@ -221,6 +258,7 @@ fn fit_is_exact_on_exact_data_and_rejects_stalls() {
         .map(|p: f64| Sample {
             pwm: p,
             speed: p.signum() * (0.05 * (p.abs() - 30.0)).max(0.0),
+            twist: Twist::default(),
         })
         .collect();
     let c = fit_axis(Axis::Forward, &samples).unwrap();
@@ -228,7 +266,11 @@ fn fit_is_exact_on_exact_data_and_rejects_stalls() {
     assert!(c.residual < 1e-12);
     let stalled: Vec<Sample> = [20.0, 30.0, 40.0]
         .into_iter()
-        .map(|p| Sample { pwm: p, speed: 0.0 })
+        .map(|p| Sample {
+            pwm: p,
+            speed: 0.0,
+            twist: Twist::default(),
+        })
         .collect();
     let e = fit_axis(Axis::Strafe, &stalled).unwrap_err();
     assert!(e.to_string().contains("0 of 3"), "{e}");

@@ -1,6 +1,7 @@
 //! `roomba calibrate` in the simulator: the calibration procedure drives the real
 //! serial driver into the virtual MegaPi on a pty and measures the motion with the
-//! camera; it must recover the simulator's true gain and deadband per axis within 5 %.
+//! camera; it must recover the simulator's true gain and deadband per axis, and each
+//! wheel's own gain and deadband and the rollers' efficiencies, within 5 %.
 
 use roomba::calibrate::CalibPlan;
 use roomba::config::Config;
@@ -52,6 +53,31 @@ fn recovers_the_true_gain_and_deadband_within_5_percent() {
             "{name}: deadband {} vs true {deadband} ({:.1} %)",
             axis.deadband,
             100.0 * ed
+        );
+    }
+    // Per wheel: the forward-equivalent gain (true gain less the forward slip), the
+    // deadband, and the strafe and yaw slip relative to forward.
+    let wheels = report.calib.wheels.expect("per-wheel calibration");
+    for (k, (got, truth)) in wheels.to_array().iter().zip(w.iter()).enumerate() {
+        let want_gain = truth.gain * (1.0 - cfg.sim.slip[0]);
+        let eg = (got.gain - want_gain).abs() / want_gain;
+        let ed = (got.deadband - truth.deadband).abs() / truth.deadband;
+        eprintln!(
+            "wheel {k}: gain {:.5} vs {want_gain:.5} ({:.1} %), deadband {:.2} vs {} ({:.1} %)",
+            got.gain,
+            100.0 * eg,
+            got.deadband,
+            truth.deadband,
+            100.0 * ed
+        );
+        assert!(eg <= 0.05 && ed <= 0.05, "wheel {k}: {got:?} vs {truth:?}");
+    }
+    for (got, k) in [(wheels.strafe, 1), (wheels.rotate, 2)] {
+        let want = (1.0 - cfg.sim.slip[k]) / (1.0 - cfg.sim.slip[0]);
+        eprintln!("efficiency {k}: {got:.4} vs {want:.4}");
+        assert!(
+            (got - want).abs() / want <= 0.05,
+            "efficiency {k}: {got} vs {want}"
         );
     }
     // The nominal file was deliberately wrong: calibration had something to find.

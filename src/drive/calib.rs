@@ -1,5 +1,7 @@
-//! The motor calibration file `calib/motors.toml`: per-axis gain and deadband with the
-//! fit residual, and the follower's PID gains; parsed with located, validated errors.
+//! The motor calibration file `calib/motors.toml`: per-wheel gain and deadband with the
+//! per-axis roller efficiencies (`[wheels]`), the per-axis summary (`[forward]`,
+//! `[strafe]`, `[rotate]`, all a file from before per-wheel calibration has), and the
+//! follower's PID gains; parsed with located, validated errors.
 
 use super::DriveError;
 use crate::control::PidGains;
@@ -18,6 +20,66 @@ pub struct AxisCalib {
     #[serde(default)]
     pub residual: f64,
 }
+
+/// One wheel's motor as the calibration identified it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WheelCalib {
+    /// Forward-equivalent wheel speed per PWM unit above the deadband, rad/s per PWM:
+    /// the wheel speed that explains the body's forward motion (forward roller slip
+    /// included), so `[wheels]` alone inverts a forward command exactly.
+    pub gain: f64,
+    /// PWM magnitude below which this wheel does not turn.
+    pub deadband: f64,
+}
+
+/// Per-wheel calibration: four motors that differ (gain and deadband each), and how
+/// much of the kinematic strafe and yaw the rollers deliver relative to forward. A
+/// per-axis calibration cannot represent a wheel that is faster than its neighbours,
+/// which makes a commanded straight line curve.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WheelsCalib {
+    /// Front left.
+    pub fl: WheelCalib,
+    /// Front right.
+    pub fr: WheelCalib,
+    /// Back left.
+    pub bl: WheelCalib,
+    /// Back right.
+    pub br: WheelCalib,
+    /// Body strafe speed per kinematic strafe speed, relative to forward (mecanum
+    /// rollers slip more sideways).
+    pub strafe: f64,
+    /// Body yaw rate per kinematic yaw rate, relative to forward.
+    pub rotate: f64,
+    /// RMS misfit of the joint fit, body speed at the wheel expressed as wheel rad/s.
+    #[serde(default)]
+    pub residual: f64,
+}
+
+impl WheelsCalib {
+    /// The wheels in the crate's order FL, FR, BL, BR.
+    pub fn to_array(&self) -> [WheelCalib; 4] {
+        [self.fl, self.fr, self.bl, self.br]
+    }
+
+    /// The per-axis summary of these wheels: mean gain times the axis' efficiency,
+    /// mean deadband (what a per-axis model would use).
+    pub fn axes(&self) -> [AxisCalib; 3] {
+        let w = self.to_array();
+        let gain = w.iter().map(|w| w.gain).sum::<f64>() / 4.0;
+        let deadband = w.iter().map(|w| w.deadband).sum::<f64>() / 4.0;
+        [1.0, self.strafe, self.rotate].map(|e| AxisCalib {
+            gain: gain * e,
+            deadband,
+            residual: self.residual,
+        })
+    }
+}
+
+/// Roller efficiencies outside this range are not a slipping wheel but a failed fit.
+const EFFICIENCY_RANGE: std::ops::RangeInclusive<f64> = 0.2..=1.5;
 
 /// The follower's loop gains as tuned by the calibration.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -42,6 +104,11 @@ pub struct MotorCalib {
     pub strafe: AxisCalib,
     /// Turning in place (gain in wheel rad/s per PWM, like the others).
     pub rotate: AxisCalib,
+    /// Per-wheel motors; absent in a file written before per-wheel calibration, in
+    /// which case the motor model blends the per-axis values (and a straight command
+    /// curves as far as the wheels differ).
+    #[serde(default)]
+    pub wheels: Option<WheelsCalib>,
     /// Follower gains; absent until `roomba calibrate` has tuned them.
     #[serde(default)]
     pub pid: Option<PidCalib>,
@@ -67,6 +134,7 @@ impl Default for MotorCalib {
                 deadband: 42.0,
                 residual: 0.0,
             },
+            wheels: None,
             pid: None,
         }
     }
@@ -134,6 +202,44 @@ impl MotorCalib {
                 ));
             }
         }
+        if let Some(w) = &self.wheels {
+            let names = ["fl", "fr", "bl", "br"];
+            for (name, c) in names.iter().zip(w.to_array()) {
+                if !(c.gain.is_finite() && c.gain > 0.0) {
+                    return Err((
+                        format!("wheels.{name}.gain"),
+                        format!("must be a positive number (rad/s per PWM), got {}", c.gain),
+                    ));
+                }
+                if !(c.deadband.is_finite() && (0.0..=MAX_DEADBAND).contains(&c.deadband)) {
+                    return Err((
+                        format!("wheels.{name}.deadband"),
+                        format!(
+                            "must be a number in [0, {MAX_DEADBAND}] (PWM), got {}",
+                            c.deadband
+                        ),
+                    ));
+                }
+            }
+            for (name, e) in [("strafe", w.strafe), ("rotate", w.rotate)] {
+                if !(e.is_finite() && EFFICIENCY_RANGE.contains(&e)) {
+                    return Err((
+                        format!("wheels.{name}"),
+                        format!(
+                            "must be an efficiency in [{}, {}] (relative to forward), got {e}",
+                            EFFICIENCY_RANGE.start(),
+                            EFFICIENCY_RANGE.end()
+                        ),
+                    ));
+                }
+            }
+            if !(w.residual.is_finite() && w.residual >= 0.0) {
+                return Err((
+                    "wheels.residual".into(),
+                    format!("must be a non-negative number (rad/s), got {}", w.residual),
+                ));
+            }
+        }
         if let Some(p) = &self.pid {
             for (name, g) in [("position", &p.position), ("heading", &p.heading)] {
                 if !g.is_valid() {
@@ -165,7 +271,11 @@ impl MotorCalib {
             out.push('\n');
         }
         out.push_str("# gain: wheel rad/s per PWM above the deadband; deadband: PWM;\n");
-        out.push_str("# residual: RMS fit residual, wheel rad/s.\n");
+        out.push_str("# residual: RMS fit residual, wheel rad/s. [wheels]: per wheel (used by\n");
+        out.push_str(
+            "# the motor model when present), strafe/rotate: roller efficiency vs forward;\n",
+        );
+        out.push_str("# [forward] [strafe] [rotate]: the per-axis summary.\n");
         out.push_str(&body);
         Ok(out)
     }
@@ -200,6 +310,37 @@ mod tests {
         );
         let e = MotorCalib::parse("[forward]\ngain = 1\n", Path::new("m.toml")).unwrap_err();
         assert!(e.to_string().contains("m.toml"), "{e}");
+    }
+
+    #[test]
+    fn per_wheel_round_trip_and_errors() {
+        let w = WheelCalib {
+            gain: 0.06,
+            deadband: 44.0,
+        };
+        let c = MotorCalib {
+            wheels: Some(WheelsCalib {
+                fl: w,
+                fr: WheelCalib { gain: 0.0712, ..w },
+                bl: w,
+                br: w,
+                strafe: 0.93,
+                rotate: 0.97,
+                residual: 0.1,
+            }),
+            ..MotorCalib::default()
+        };
+        let text = c.to_toml("test").unwrap();
+        assert_eq!(MotorCalib::parse(&text, Path::new("m.toml")).unwrap(), c);
+        let axes = c.wheels.unwrap().axes();
+        assert!((axes[0].gain - 0.0628).abs() < 1e-12);
+        assert!((axes[1].gain - 0.0628 * 0.93).abs() < 1e-12);
+        let bad = text.replace("strafe = 0.93", "strafe = 3.0");
+        let e = MotorCalib::parse(&bad, Path::new("m.toml")).unwrap_err();
+        assert!(e.to_string().contains("wheels.strafe"), "{e}");
+        let bad = text.replace("gain = 0.0712", "gain = -0.0712");
+        let e = MotorCalib::parse(&bad, Path::new("m.toml")).unwrap_err();
+        assert!(e.to_string().contains("wheels.fr.gain"), "{e}");
     }
 
     #[test]

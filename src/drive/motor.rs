@@ -1,10 +1,12 @@
 //! The motor model and deadband compensation: a body twist becomes four wheel PWMs
-//! through the per-axis calibration (`PWM = sign(w) × (deadband + |w| / gain)`, gain and
-//! deadband blended over the axes a wheel serves), with the
+//! through the per-wheel calibration (`PWM = sign(w) × (deadband + |w| / gain)` with each
+//! wheel's own gain and deadband, the strafe and yaw parts scaled up by the rollers'
+//! efficiencies), or, for a per-axis file, with gain and deadband blended over the axes
+//! a wheel serves; with the
 //! minimum-motion policy (small moves are lifted above stiction, near-zero commands
 //! are exact zeros) and direction-preserving desaturation.
 
-use super::calib::{AxisCalib, MotorCalib};
+use super::calib::{AxisCalib, MotorCalib, WheelCalib};
 use super::kinematics::Mecanum;
 use super::DriveParams;
 use crate::msg::{Twist, WheelPwm};
@@ -37,8 +39,14 @@ pub struct MotorCommand {
 pub struct MotorModel {
     /// Base geometry.
     kin: Mecanum,
-    /// Calibration per axis: forward, strafe, rotate.
+    /// Calibration per axis: forward, strafe, rotate (used when `wheels` is absent).
     axes: [AxisCalib; 3],
+    /// Calibration per wheel, FL, FR, BL, BR, when the file has it.
+    wheels: Option<[WheelCalib; 4]>,
+    /// Body speed per kinematic speed on each axis (forward, strafe, rotate), relative
+    /// to forward: the inverse divides by it so the body moves as asked. All 1 for a
+    /// per-axis file, whose gains already include it.
+    efficiency: [f64; 3],
     /// Fastest-wheel speed under which a command is a stop, rad/s.
     rest_wheel_speed: f64,
     /// Fastest-wheel speed a moving command is lifted to, rad/s.
@@ -51,6 +59,8 @@ impl MotorModel {
         Self {
             kin: Mecanum::new(p),
             axes: [calib.forward, calib.strafe, calib.rotate],
+            wheels: calib.wheels.map(|w| w.to_array()),
+            efficiency: calib.wheels.map_or([1.0; 3], |w| [1.0, w.strafe, w.rotate]),
             rest_wheel_speed: p.rest_wheel_speed,
             min_wheel_speed: p.min_wheel_speed,
         }
@@ -78,7 +88,7 @@ impl MotorModel {
         let mut c = [[0.0; 4]; 3];
         for a in 0..3 {
             for i in 0..4 {
-                c[a][i] = cols[a][i] * u[a];
+                c[a][i] = cols[a][i] * u[a] / self.efficiency[a];
             }
         }
         let speeds = wheel_sums(&c);
@@ -91,8 +101,9 @@ impl MotorModel {
         if lifted {
             scale = self.min_wheel_speed / wmax;
         }
-        // Per wheel, the gain and deadband of the axes it serves, weighted by how much
-        // of its speed each axis asks for (a pure-axis motion uses that axis' values).
+        // Per wheel, its own gain and deadband; for a per-axis file, those of the axes
+        // it serves, weighted by how much of its speed each axis asks for (a pure-axis
+        // motion uses that axis' values).
         let mut lin = [0.0; 4];
         let mut db = [0.0; 4];
         for i in 0..4 {
@@ -100,12 +111,21 @@ impl MotorModel {
             if weight <= 0.0 {
                 continue;
             }
-            let mut gain = 0.0;
-            for (a, axis) in self.axes.iter().enumerate() {
-                let share = c[a][i].abs() / weight;
-                gain += share * axis.gain;
-                db[i] += share * axis.deadband;
-            }
+            let gain = match &self.wheels {
+                Some(w) => {
+                    db[i] = w[i].deadband;
+                    w[i].gain
+                }
+                None => {
+                    let mut gain = 0.0;
+                    for (a, axis) in self.axes.iter().enumerate() {
+                        let share = c[a][i].abs() / weight;
+                        gain += share * axis.gain;
+                        db[i] += share * axis.deadband;
+                    }
+                    gain
+                }
+            };
             lin[i] = speeds[i] * scale / gain;
         }
         let active: [bool; 4] =
@@ -197,6 +217,41 @@ mod tests {
         let w = m.kinematics().inverse(&c.expected);
         let fastest = w.iter().fold(0.0f64, |a, b| a.max(b.abs()));
         assert!((fastest - DriveParams::default().min_wheel_speed).abs() < 1e-9);
+    }
+
+    #[test]
+    fn per_wheel_inverse_uses_each_wheels_line_and_the_efficiencies() {
+        use crate::drive::{WheelCalib, WheelsCalib};
+        let wheel = |gain, deadband| WheelCalib { gain, deadband };
+        let calib = MotorCalib {
+            wheels: Some(WheelsCalib {
+                fl: wheel(0.060, 44.0),
+                fr: wheel(0.068, 38.0),
+                bl: wheel(0.064, 49.0),
+                br: wheel(0.057, 41.0),
+                strafe: 0.9,
+                rotate: 0.95,
+                residual: 0.0,
+            }),
+            ..MotorCalib::default()
+        };
+        let p = DriveParams::default();
+        let m = MotorModel::new(&p, &calib);
+        let w = calib.wheels.unwrap().to_array();
+        // Straight ahead: every wheel at the same speed, each through its own line.
+        let c = m.command(&Twist::new(0.2, 0.0, 0.0));
+        let speed = 0.2 / p.wheel_radius;
+        for (i, wi) in w.iter().enumerate() {
+            let want = wi.deadband + speed / wi.gain;
+            assert!((f64::from(c.pwm.0[i]) - want).abs() <= 0.5, "{i}: {c:?}");
+        }
+        // Strafe: the wheel speeds are raised by 1 / efficiency.
+        let c = m.command(&Twist::new(0.0, 0.1, 0.0));
+        let speed = 0.1 / p.wheel_radius / 0.9;
+        let want = w[1].deadband + speed / w[1].gain;
+        assert!((f64::from(c.pwm.0[1]) - want).abs() <= 0.5, "{c:?}");
+        assert!(c.pwm.0[0] < 0 && c.pwm.0[3] < 0);
+        assert!((c.expected.vy - 0.1).abs() < 1e-12);
     }
 
     #[test]
