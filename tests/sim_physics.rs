@@ -201,3 +201,72 @@ fn physics_runs_at_configured_rate_and_clock_follows() {
     sim.advance(0.5).unwrap();
     assert!((roomba::time::Clock::now(&clock) - 1.5).abs() < 1e-9);
 }
+
+#[test]
+fn a_robot_touching_a_wall_can_turn_slide_and_back_away() {
+    let (_, mut sim) = centred_sim("");
+    // Nose against the right wall at x = 2.5 (footprint half length 0.095).
+    sim.set_true_pose(Pose2::new(2.3, 1.0, 0.0)).unwrap();
+    sim.set_wheel_pwm(WheelPwm([150; 4]));
+    sim.advance(2.0).unwrap();
+    assert_eq!(sim.collisions().len(), 1, "touched once");
+    let at_wall = sim.true_pose();
+    let (_, hi) = sim.physics().footprint_at(&at_wall).aabb();
+    assert!(
+        hi.x > 2.5 - 1e-3 && hi.x <= 2.5,
+        "pressed on the wall: {at_wall:?}"
+    );
+    // Still pushing on the wall, turn in place: the wall takes only the push.
+    sim.set_wheel_pwm(WheelPwm([-150, 150, -150, 150]));
+    sim.advance(1.5).unwrap();
+    let turned = sim.true_pose();
+    assert!(
+        roomba::geometry::wrap_angle(turned.yaw - at_wall.yaw).abs() > 0.3,
+        "turned at the wall: {at_wall:?} -> {turned:?}"
+    );
+    // Diagonal into the wall: the part along the wall remains (slides along +y).
+    sim.set_true_pose(Pose2::new(2.3, 1.0, 0.0)).unwrap();
+    sim.set_wheel_pwm(WheelPwm([150; 4]));
+    sim.advance(2.0).unwrap();
+    let y0 = sim.true_pose().y;
+    sim.set_wheel_pwm(WheelPwm([0, 200, 200, 0]));
+    sim.advance(1.0).unwrap();
+    assert!(sim.true_pose().y > y0 + 0.05, "slid along the wall");
+    // And it can drive away.
+    sim.set_wheel_pwm(WheelPwm([-150; 4]));
+    sim.advance(1.0).unwrap();
+    let away = sim.true_pose();
+    let (_, hi) = sim.physics().footprint_at(&away).aabb();
+    assert!(hi.x < 2.4, "backed away: {away:?}");
+    // Never through the wall, and each contact counted once (two approaches: turning
+    // and sliding while pressed on the wall is the same contact).
+    for t in sim.truth() {
+        let (lo, hi) = sim.physics().footprint_at(&t.pose).aabb();
+        assert!(lo.x >= 0.0 && lo.y >= 0.0 && hi.x <= 2.5 && hi.y <= 2.5);
+    }
+    assert_eq!(sim.collisions().len(), 2, "{:?}", sim.collisions());
+}
+
+#[test]
+fn contacts_name_the_penetrating_points_and_their_exits() {
+    let (_, sim) = centred_sim("");
+    // Footprint 0.19 x 0.16 at x = 2.41 pokes 5 mm through the right wall.
+    let c = sim.physics().contacts(&Pose2::new(2.41, 1.0, 0.0));
+    assert_eq!(c.len(), 2, "{c:?}");
+    for k in &c {
+        assert!(
+            (k.point.x - 2.505).abs() < 1e-9 && k.normal.x == -1.0,
+            "{k:?}"
+        );
+    }
+    // Against the obstacle's -x face (x = 1.05), robot nose in by 5 mm.
+    let c = sim
+        .physics()
+        .contacts(&Pose2::new(1.05 - 0.095 + 0.005, 1.25, 0.0));
+    assert_eq!(c.len(), 2, "{c:?}");
+    assert!(c.iter().all(|k| k.normal.x == -1.0), "{c:?}");
+    assert!(sim
+        .physics()
+        .contacts(&Pose2::new(0.5, 0.5, 0.0))
+        .is_empty());
+}

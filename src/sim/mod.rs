@@ -19,7 +19,9 @@ mod physics;
 
 pub use config::{CameraMode, FaultParams, RawFaults, RawSim, SimParams, WheelTruth};
 pub use noise::{NoiseSource, OuNoise};
-pub use physics::{integrate, CollisionEvent, Obstruction, Physics, TruthSample, PWM_LIMIT};
+pub use physics::{
+    integrate, CollisionEvent, Contact, Obstruction, Physics, TruthSample, PWM_LIMIT,
+};
 
 use crate::config::Config;
 use crate::drive::megapi::Frame;

@@ -1,7 +1,10 @@
 //! Robot physics: port PWM -> wheel speed (per-wheel gain, deadband, first-order lag,
 //! correlated noise) -> mecanum forward kinematics (the drive's `Mecanum` with the true geometry) -> slip -> pose, integrated at a
 //! fixed rate, with footprint-rectangle collisions against walls and obstacles that
-//! are detected, counted, logged and never passed through.
+//! are detected, counted, logged and never passed through. A robot in contact keeps
+//! the part of its motion that does not push into what it touches (frictionless
+//! contact: the twist is projected onto the non-penetrating directions), so it can
+//! slide along, turn and back away from a wall.
 
 use super::config::{SimParams, WheelTruth};
 use super::noise::{self, NoiseSource, OuNoise};
@@ -18,6 +21,9 @@ pub const PWM_LIMIT: i16 = 255;
 /// Bisection steps used to find how far the robot gets before touching: 2^-12 of a
 /// physics step (well under a micrometre at robot speeds).
 const CONTACT_BISECTIONS: u32 = 12;
+/// Gauss-Seidel sweeps over the contacts when projecting the twist: a footprint touches
+/// at most a few points, and each sweep satisfies every constraint once.
+const CONTACT_SWEEPS: usize = 8;
 
 /// What the robot hit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -284,21 +290,21 @@ impl Physics {
                 self.in_contact = false;
             }
             Some(with) => {
-                // Move as far as the footprint is free, then stop there.
-                let (mut lo, mut hi) = (0.0, 1.0);
-                for _ in 0..CONTACT_BISECTIONS {
-                    let mid = 0.5 * (lo + hi);
-                    if self
-                        .obstruction(&integrate(&self.pose, &body, dt * mid))
-                        .is_some()
-                    {
-                        hi = mid;
-                    } else {
-                        lo = mid;
-                    }
-                }
-                let reached = integrate(&self.pose, &body, dt * lo);
-                self.twist = Twist::new(body.vx * lo, body.vy * lo, body.wz * lo);
+                // Move as far as the footprint is free; then, for the rest of the step,
+                // keep only the motion that does not push into what it touches.
+                let (lo, hi) = self.free_fraction(&self.pose, &body, dt);
+                let mut reached = integrate(&self.pose, &body, dt * lo);
+                let touching = integrate(&self.pose, &body, dt * hi);
+                let slide = self.project_on_contacts(&reached, &touching, &body);
+                let rest = dt * (1.0 - lo);
+                let (s_lo, _) = self.free_fraction(&reached, &slide, rest);
+                reached = integrate(&reached, &slide, rest * s_lo);
+                let k = rest * s_lo / dt;
+                self.twist = Twist::new(
+                    body.vx * lo + slide.vx * k,
+                    body.vy * lo + slide.vy * k,
+                    body.wz * lo + slide.wz * k,
+                );
                 self.pose = reached;
                 if !self.in_contact {
                     self.in_contact = true;
@@ -321,6 +327,109 @@ impl Physics {
         }
     }
 
+    /// How far along `body` for `dt` from `from` the footprint stays free: the last
+    /// free and the first obstructed fraction of the step, found by bisection.
+    fn free_fraction(&self, from: &Pose2, body: &Twist, dt: f64) -> (f64, f64) {
+        if self.obstruction(&integrate(from, body, dt)).is_none() {
+            return (1.0, 1.0);
+        }
+        let (mut lo, mut hi) = (0.0, 1.0);
+        for _ in 0..CONTACT_BISECTIONS {
+            let mid = 0.5 * (lo + hi);
+            if self.obstruction(&integrate(from, body, dt * mid)).is_some() {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        (lo, hi)
+    }
+
+    /// Where the footprint at `pose` overlaps walls or obstacles: each penetrating
+    /// point and the unit direction (map) that takes it out.
+    pub fn contacts(&self, pose: &Pose2) -> Vec<Contact> {
+        let fp = self.footprint_at(pose);
+        let mut out = Vec::new();
+        let (w, h) = (self.world.width, self.world.height);
+        for c in fp.corners() {
+            for (inside, n) in [
+                (c.x < 0.0, Vector2::new(1.0, 0.0)),
+                (c.x > w, Vector2::new(-1.0, 0.0)),
+                (c.y < 0.0, Vector2::new(0.0, 1.0)),
+                (c.y > h, Vector2::new(0.0, -1.0)),
+            ] {
+                if inside {
+                    out.push(Contact {
+                        point: c,
+                        normal: n,
+                    });
+                }
+            }
+        }
+        for o in &self.world.obstacles {
+            // Robot corners inside the obstacle leave through its nearest face...
+            for c in fp.corners() {
+                if o.contains(c) {
+                    out.push(Contact {
+                        point: c,
+                        normal: nearest_face_normal(o, c),
+                    });
+                }
+            }
+            // ...and obstacle corners inside the robot leave through the robot's.
+            for c in o.corners() {
+                if fp.contains(c) {
+                    out.push(Contact {
+                        point: c,
+                        normal: -nearest_face_normal(&fp, c),
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    /// `body` (a twist at `at`) less its components that push into the contacts found
+    /// at `touching` (the same motion just past contact): each contact point's
+    /// velocity along its normal is made non-negative, removing the least motion in
+    /// the kinetic-energy metric of a uniform rectangle (a frictionless contact).
+    fn project_on_contacts(&self, at: &Pose2, touching: &Pose2, body: &Twist) -> Twist {
+        let contacts = self.contacts(touching);
+        if contacts.is_empty() {
+            // Overlap without a penetrating corner (edges crossing): just stop.
+            return Twist::default();
+        }
+        let (s, c) = at.yaw.sin_cos();
+        let mut xi = [
+            c * body.vx - s * body.vy,
+            s * body.vx + c * body.vy,
+            body.wz,
+        ];
+        // Inverse metric: 1 for translation, 1 / radius of gyration² for rotation.
+        let gyration2 = (self.footprint.x.powi(2) + self.footprint.y.powi(2)) / 12.0;
+        let inv_m = [1.0, 1.0, 1.0 / gyration2];
+        for _ in 0..CONTACT_SWEEPS {
+            for ct in &contacts {
+                let r = ct.point - at.translation();
+                let g = [
+                    ct.normal.x,
+                    ct.normal.y,
+                    r.x * ct.normal.y - r.y * ct.normal.x,
+                ];
+                let gv: f64 = (0..3).map(|k| g[k] * xi[k]).sum();
+                if gv < 0.0 {
+                    let gmg: f64 = (0..3).map(|k| g[k] * g[k] * inv_m[k]).sum();
+                    if gmg > 0.0 {
+                        for k in 0..3 {
+                            xi[k] -= gv / gmg * inv_m[k] * g[k];
+                        }
+                    }
+                }
+            }
+        }
+        Twist::new(c * xi[0] + s * xi[1], -s * xi[0] + c * xi[1], xi[2])
+    }
+
     /// Truth at the end of the last step.
     pub fn truth(&self, time: Time) -> TruthSample {
         TruthSample {
@@ -329,6 +438,28 @@ impl Physics {
             twist: self.twist,
         }
     }
+}
+
+/// One point where the footprint touches a wall or an obstacle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Contact {
+    /// The penetrating point (a footprint or an obstacle corner), map, m.
+    pub point: Vector2<f64>,
+    /// Unit direction (map) in which the robot moves that point out of contact.
+    pub normal: Vector2<f64>,
+}
+
+/// Outward normal (map) of the face of `r` nearest to the point `p` inside it.
+fn nearest_face_normal(r: &Rect, p: Vector2<f64>) -> Vector2<f64> {
+    let q = r.pose().inverse_transform_point(p);
+    let h = r.half();
+    let local = if h.x - q.x.abs() < h.y - q.y.abs() {
+        Vector2::new(q.x.signum(), 0.0)
+    } else {
+        Vector2::new(0.0, q.y.signum())
+    };
+    let (s, c) = r.yaw.sin_cos();
+    Vector2::new(c * local.x - s * local.y, s * local.x + c * local.y)
 }
 
 /// Exact SE(2) integration of a constant body twist over `dt`.
