@@ -1,7 +1,8 @@
-//! End to end in lock-step: plan a small room, calibrate the simulated robot, follow
-//! the plan with the production stages (fast camera, delay-compensated EKF, follower,
-//! real serial driver into the virtual MegaPi), and check what it achieved; the same
-//! seed gives the same run bit for bit.
+//! End to end in lock-step: plan a small room and the default world, calibrate the
+//! simulated robot (per wheel), follow the plan with the production stages (fast camera,
+//! delay-compensated EKF, follower, real serial driver into the virtual MegaPi), and
+//! check what it achieved against the product's targets; the same seed gives the same
+//! run bit for bit.
 
 use roomba::calibrate::CalibPlan;
 use roomba::config::Config;
@@ -9,6 +10,7 @@ use roomba::geometry::Pose2;
 use roomba::pipeline::calib_sim::calibrate_in_sim;
 use roomba::pipeline::{run_lockstep, RunOutcome, SimSetup};
 use roomba::planning::plan;
+use roomba::report::coverage::{poses_from_waypoints, CoverageMap};
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::Path;
@@ -78,14 +80,14 @@ fn a_calibrated_robot_covers_the_small_room() {
     assert_eq!(trace.outcome, RunOutcome::Done, "{}", s.outcome);
     assert_eq!(s.waypoints_reached, s.waypoints_total);
     assert!(
-        s.coverage_reachable >= 0.95,
+        s.coverage_reachable >= 0.99,
         "coverage of reachable floor {}",
         s.coverage_reachable
     );
-    assert!(s.collisions <= 2, "{} collisions", s.collisions);
-    assert!(s.pose_rmse_m <= 0.06, "pose RMSE {}", s.pose_rmse_m);
+    assert_eq!(s.collisions, 0, "collisions");
+    assert!(s.pose_rmse_m <= 0.02, "pose RMSE {}", s.pose_rmse_m);
     assert!(
-        s.landmark_rmse_m <= 0.02,
+        s.landmark_rmse_m <= 0.01,
         "landmark RMSE {}",
         s.landmark_rmse_m
     );
@@ -98,6 +100,69 @@ fn a_calibrated_robot_covers_the_small_room() {
     assert_eq!(
         trace.sent_pwm.last().map(|x| x.1),
         Some(roomba::msg::WheelPwm::STOP)
+    );
+}
+
+/// Calibrate and run the plan of `cfg`'s world; the trace and the plan's coverage.
+fn calibrate_and_run(
+    cfg: &Config,
+    camera: CameraModel,
+    calib_pose: Pose2,
+) -> (roomba::pipeline::RunTrace, f64) {
+    let mut cp = CalibPlan {
+        delay: cfg.sim.delay,
+        ..CalibPlan::default()
+    };
+    for a in cp.axes.iter_mut() {
+        a.max_hold = a.max_hold.min(1.2);
+    }
+    let calib = calibrate_in_sim(cfg, &camera, calib_pose, &cp)
+        .unwrap()
+        .calib;
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let mut cov = CoverageMap::new(
+        &cfg.world,
+        &cfg.robot,
+        p.safe_dist,
+        cfg.coverage.cell,
+        p.waypoints.first().map(|w| w.pos()),
+    );
+    cov.add_trajectory(&poses_from_waypoints(&p.waypoints));
+    let planned = cov.summary().coverage_free;
+    let setup = SimSetup {
+        config: cfg,
+        camera,
+        calib,
+        plan: p.waypoints.clone(),
+    };
+    (run_lockstep(&setup).unwrap(), planned)
+}
+
+#[test]
+fn the_default_world_meets_the_targets() {
+    // The default world and config (issue 7's "Done when"), with synthesized detections
+    // (the rendered run is `make demo`): 0 collisions, every reachable cell covered,
+    // pose and landmark errors within 2 cm, and the floor covered as planned.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut cfg = Config::load(&root.join("config.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let camera = CameraModel::load(&root.join("calib/camera.toml")).unwrap();
+    let (trace, planned) = calibrate_and_run(&cfg, camera, Pose2::new(0.6, 1.25, 0.0));
+    let s = trace.summary();
+    eprintln!("{}", serde_json::to_string_pretty(&s).unwrap());
+    assert_eq!(trace.outcome, RunOutcome::Done, "{}", s.outcome);
+    assert_eq!(s.collisions, 0, "collisions");
+    assert!(s.coverage_reachable >= 0.99, "{}", s.coverage_reachable);
+    assert!(
+        s.coverage_free >= planned - 0.01,
+        "free coverage {} vs planned {planned}",
+        s.coverage_free
+    );
+    assert!(s.pose_rmse_m <= 0.02, "pose RMSE {}", s.pose_rmse_m);
+    assert!(
+        s.landmark_rmse_m <= 0.02,
+        "landmark RMSE {}",
+        s.landmark_rmse_m
     );
 }
 
