@@ -30,6 +30,10 @@ pub struct RawPipeline {
     pub max_period_p99: f64,
     /// Bound on the fraction of camera frames the newest-kept queue may drop.
     pub max_frame_drop_fraction: f64,
+    /// Log every Nth camera frame (downsampled PNG) in the run log; 0 = none.
+    pub log_frame_every: u32,
+    /// Width of the logged frames, px.
+    pub log_frame_width: u32,
 }
 
 impl Default for RawPipeline {
@@ -46,6 +50,8 @@ impl Default for RawPipeline {
             first_fix_timeout: 30.0,
             max_period_p99: 0.1,
             max_frame_drop_fraction: 0.5,
+            log_frame_every: 10,
+            log_frame_width: 160,
         }
     }
 }
@@ -75,6 +81,10 @@ pub struct PipelineParams {
     pub max_period_p99: f64,
     /// Frame drop fraction bound.
     pub max_frame_drop_fraction: f64,
+    /// Log every Nth frame; 0 = none.
+    pub log_frame_every: u32,
+    /// Logged frame width, px.
+    pub log_frame_width: u32,
 }
 
 impl Default for PipelineParams {
@@ -93,6 +103,8 @@ impl Default for PipelineParams {
             first_fix_timeout: r.first_fix_timeout,
             max_period_p99: r.max_period_p99,
             max_frame_drop_fraction: r.max_frame_drop_fraction,
+            log_frame_every: r.log_frame_every,
+            log_frame_width: r.log_frame_width,
         }
     }
 }
@@ -145,6 +157,18 @@ impl Section for RawPipeline {
                 1.0,
                 "(a fraction)",
             )?,
+            log_frame_every: self.log_frame_every,
+            log_frame_width: if (16..=4096).contains(&self.log_frame_width) {
+                self.log_frame_width
+            } else {
+                return Err(FieldError::new(
+                    "log_frame_width",
+                    format!(
+                        "must be a width in 16..=4096 px, got {}",
+                        self.log_frame_width
+                    ),
+                ));
+            },
         })
     }
 }

@@ -16,7 +16,7 @@ use crate::msg::{PoseEstimate, TagDetections, WheelPwm};
 use crate::planning::Waypoint;
 use crate::report::run_report::RUN_ENDED;
 use crate::report::runlog::from_trace::obstruction_name;
-use crate::report::runlog::{Level, Record};
+use crate::report::runlog::{frame_record, Level, Record};
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
@@ -158,6 +158,7 @@ pub fn run_lockstep_into(
             let mat: Mat = Mat::new_rows_cols_with_data(f.height as i32, f.width as i32, &f.data)
                 .and_then(|m| m.try_clone())
                 .map_err(|e| PipelineError::Stage(format!("frame {}: {e}", f.seq)))?;
+            log_frame(sink, p, f.seq, frame.stamp, &mat);
             let det = vision.process(frame.stamp, f.seq, &mat)?;
             apply_detections(&mut ekf, &mut trace, sink, det, t)?;
         }
@@ -296,6 +297,24 @@ impl StreamState {
                 },
             });
         }
+    }
+}
+
+/// Log frame `seq` (every `[pipeline] log_frame_every`th, downsampled) into `sink`.
+pub(crate) fn log_frame(
+    sink: &mut dyn Sink,
+    p: &super::PipelineParams,
+    seq: u64,
+    stamp: Time,
+    image: &Mat,
+) {
+    let every = u64::from(p.log_frame_every);
+    if every == 0 || seq % every != 0 {
+        return;
+    }
+    match frame_record(stamp, image, p.log_frame_width as i32) {
+        Ok(r) => sink.put(r),
+        Err(e) => tracing::warn!("frame {seq} not logged: {e}"),
     }
 }
 

@@ -10,7 +10,7 @@
 //! The EKF is the only writer of `Command`, `Detections` and `Estimate` records, in
 //! the order it applied them: that order is what `roomba replay` re-applies.
 
-use super::lockstep::{event, landmarks_record};
+use super::lockstep::{event, landmarks_record, log_frame};
 use super::record::{ChannelSink, Sink};
 use super::stages::{CameraWatch, ControlStage, EstimatorStage, RunLimits};
 use super::state::StateBuffer;
@@ -568,6 +568,7 @@ pub fn run_threaded<S: Sink + Send>(
                 });
                 let dets = dets.clone();
                 let camera_model = &setup.camera;
+                let mut frame_sink = ChannelSink::new(rec_tx.clone());
                 let det = s.spawn(move || {
                     stage("detector", shutdown, || {
                         let mut vision = VisionStage::from_config(cfg, camera_model)?;
@@ -575,14 +576,23 @@ pub fn run_threaded<S: Sink + Send>(
                         loop {
                             faults.check("detector", tb.now())?;
                             match frame_rx.recv_timeout(POLL) {
-                                Ok(f) => match vision.process(f.stamp, f.value.seq, &f.value.image)
-                                {
-                                    Ok(d) => dets.push(d),
-                                    Err(e) => {
-                                        *rep.counters.entry("detector_errors").or_default() += 1;
-                                        tracing::warn!("detector: frame {}: {e}", f.value.seq);
+                                Ok(f) => {
+                                    log_frame(
+                                        &mut frame_sink,
+                                        p,
+                                        f.value.seq,
+                                        f.stamp,
+                                        &f.value.image,
+                                    );
+                                    match vision.process(f.stamp, f.value.seq, &f.value.image) {
+                                        Ok(d) => dets.push(d),
+                                        Err(e) => {
+                                            *rep.counters.entry("detector_errors").or_default() +=
+                                                1;
+                                            tracing::warn!("detector: frame {}: {e}", f.value.seq);
+                                        }
                                     }
-                                },
+                                }
                                 Err(RecvTimeoutError::Timeout) => {}
                                 Err(RecvTimeoutError::Disconnected) => break,
                             }
