@@ -102,6 +102,11 @@ pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
 /// for the report's map-over-time animation, rare enough to keep the log small.
 const LANDMARK_LOG_PERIOD: f64 = 1.0;
 
+/// Ground truth is logged every this many seconds (50 Hz): 6 mm apart at the top
+/// speed, below the 1 cm coverage cell the report sweeps between samples, and an
+/// eighth of the 400 Hz physics samples in the log.
+const TRUTH_LOG_PERIOD: f64 = 0.02;
+
 /// How often the run logs progress when no waypoint is reached, s.
 const PROGRESS_LOG_PERIOD: f64 = 1.0;
 
@@ -248,8 +253,10 @@ pub fn run_lockstep_into(
 /// What the lock-step run has already streamed of the simulator's ground truth.
 #[derive(Debug, Default)]
 pub(crate) struct StreamState {
-    /// Truth samples logged.
+    /// Truth samples looked at.
     truth: usize,
+    /// Time of the last truth sample logged.
+    truth_at: Option<Time>,
     /// Collisions logged.
     collisions: usize,
     /// Time of the last landmark record.
@@ -261,13 +268,20 @@ pub(crate) struct StreamState {
 impl StreamState {
     /// Log the truth samples and collisions the simulator produced since last time.
     pub(crate) fn sim(&mut self, sim: &Simulator, sink: &mut dyn Sink) {
-        for s in &sim.truth()[self.truth.min(sim.truth().len())..] {
-            sink.put(Record::Truth {
-                t: s.time,
-                pose: s.pose,
-            });
+        let all = sim.truth();
+        for s in &all[self.truth.min(all.len())..] {
+            if self
+                .truth_at
+                .is_none_or(|at| s.time - at >= TRUTH_LOG_PERIOD - 1e-9)
+            {
+                self.truth_at = Some(s.time);
+                sink.put(Record::Truth {
+                    t: s.time,
+                    pose: s.pose,
+                });
+            }
         }
-        self.truth = sim.truth().len();
+        self.truth = all.len();
         for c in &sim.collisions()[self.collisions.min(sim.collisions().len())..] {
             sink.put(Record::Collision {
                 t: c.time,
