@@ -45,13 +45,12 @@ id = 7
 pose = [0.0, 0.5, 0.0]
 [sim]
 camera = "render"
-fps = 20.0
+fps = 30.0
 [pipeline]
 timeout = 120.0
-# The bounds this test holds the run to. In simulation the periods include the
-# simulator's own lag (it renders each frame on the clock's thread), so they are wider
-# than the robot's default.
-max_period_p99 = 0.3
+# The bounds this test holds the run to: 3 periods (the default is 2), because here
+# the simulator's physics and renderer compete for the same two busy cores.
+max_period_p99 = 0.15
 max_frame_drop_fraction = 0.6
 "#;
 

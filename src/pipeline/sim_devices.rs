@@ -2,6 +2,12 @@
 //! against the wall clock (`--speed X`), answers the real serial driver through the
 //! virtual MegaPi on its pty, and delivers rendered frames to the camera stage (or
 //! synthesized detections to the EKF in fast mode) with the configured delay.
+//!
+//! Rendering runs on its own thread, off the simulated clock: the physics thread
+//! samples the true pose at each capture time and hands it over; the renderer has the
+//! whole capture-to-delivery delay to draw it, and delivers it at capture + delay. (In
+//! lock-step, rendering inside the physics step is free; in real time it would stall
+//! the clock every frame and show up as control-loop jitter.)
 
 use super::lockstep::StreamState;
 use super::record::Sink;
@@ -14,9 +20,11 @@ use crate::geometry::Pose2;
 use crate::hw::camera::{CameraError, Frame, FrameSource};
 use crate::hw::serial::SerialConnector;
 use crate::msg::TagDetections;
+use crate::sim::camera::{Renderer, Scene};
 use crate::sim::{CameraMode, Pacer, Simulator};
 use crate::time::{Clock, MonotonicClock, SimClock, Stamped, Time};
 use crate::vision::CameraModel;
+use crate::vision::TagFamily;
 use crossbeam_channel::{Receiver, RecvTimeoutError};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -72,6 +80,22 @@ impl FrameSource for ChannelFrames {
     }
 }
 
+/// Off-clock rendering (rendered mode): the renderer and the capture schedule.
+struct OffClockCamera {
+    /// Draws a frame from a true pose.
+    renderer: Renderer,
+    /// Capture period, s.
+    period: f64,
+    /// Capture-to-delivery delay, s.
+    delay: f64,
+    /// Next capture time, s.
+    next: Time,
+    /// Next frame sequence number.
+    seq: u64,
+    /// The pacing clock (the renderer waits for delivery times on it).
+    timebase: PacedSimTime,
+}
+
 /// The simulator thread's state.
 struct SimThread {
     /// The simulator.
@@ -82,6 +106,8 @@ struct SimThread {
     wall: MonotonicClock,
     /// Rendered frames to the camera stage.
     frames: Newest<Stamped<Frame>>,
+    /// Rendered mode: the camera rendered off the clock.
+    camera: Option<OffClockCamera>,
     /// The motor ports wired to wheels (`[drive] ports`), for the end state.
     cfg_ports: [u8; 4],
 }
@@ -105,36 +131,56 @@ impl SimDevice for SimThread {
                 .map(|t| (t.id, t.pose))
                 .collect(),
         });
-        while !stop.load(Ordering::SeqCst) {
-            let sleep = self.sim.advance_paced(&self.pacer, self.wall.now())?;
-            let now = self.sim.now();
-            let frames = self.sim.take_frames();
-            let synthesized = self.sim.take_detections();
-            // The stall fault: what the camera would have delivered is lost.
-            let stalled = faults
-                .camera_stall
-                .is_some_and(|(a, b)| now >= a && now < b);
-            if !stalled {
-                if !synthesized.is_empty() {
-                    arrival.set(now);
+        let (cap_tx, cap_rx) = crossbeam_channel::unbounded::<(Time, u64, Pose2)>();
+        let camera = self.camera.take();
+        let mut capture = camera.as_ref().map(|c| (c.next, c.period, c.seq));
+        let frames = self.frames.clone();
+        std::thread::scope(|s| -> Result<(), PipelineError> {
+            let render = camera.map(|mut cam| {
+                let frames = frames.clone();
+                let rx = cap_rx;
+                s.spawn(move || render_loop(&mut cam, &rx, &frames, arrival, faults, stop))
+            });
+            let result = (|| -> Result<(), PipelineError> {
+                while !stop.load(Ordering::SeqCst) {
+                    let sleep = self.sim.advance_paced(&self.pacer, self.wall.now())?;
+                    let now = self.sim.now();
+                    // Captures due by now, from the true pose at their time.
+                    if let Some((next, period, seq)) = capture.as_mut() {
+                        while *next <= now {
+                            let pose = truth_at(&self.sim, *next);
+                            let _ = cap_tx.send((*next, *seq, pose));
+                            *seq += 1;
+                            *next += *period;
+                        }
+                    }
+                    let synthesized = self.sim.take_detections();
+                    // The stall fault: what the camera would have delivered is lost.
+                    let stalled = faults
+                        .camera_stall
+                        .is_some_and(|(a, b)| now >= a && now < b);
+                    if !stalled {
+                        if !synthesized.is_empty() {
+                            arrival.set(now);
+                        }
+                        for d in synthesized {
+                            detections.push(d);
+                        }
+                    }
+                    log.sim(&self.sim, sink);
+                    std::thread::sleep(Duration::from_secs_f64(sleep).min(SIM_POLL));
                 }
-                for f in frames {
-                    let image = f.value.to_mat()?;
-                    self.frames.push(Stamped::new(
-                        f.stamp,
-                        Frame {
-                            seq: f.value.seq,
-                            image,
-                        },
-                    ));
-                }
-                for d in synthesized {
-                    detections.push(d);
+                Ok(())
+            })();
+            drop(cap_tx);
+            if let Some(h) = render {
+                match h.join() {
+                    Ok(r) => r?,
+                    Err(_) => return Err(PipelineError::Stage("the sim renderer panicked".into())),
                 }
             }
-            log.sim(&self.sim, sink);
-            std::thread::sleep(Duration::from_secs_f64(sleep).min(SIM_POLL));
-        }
+            result
+        })?;
         let port_pwm = self
             .cfg_ports
             .iter()
@@ -149,6 +195,70 @@ impl SimDevice for SimThread {
     }
 }
 
+/// The true pose at `t` (the physics sample at or before it).
+fn truth_at(sim: &Simulator, t: Time) -> Pose2 {
+    let all = sim.truth();
+    let k = all.partition_point(|s| s.time <= t);
+    match k {
+        0 => sim.true_pose(),
+        k => all[k - 1].pose,
+    }
+}
+
+/// The renderer thread: draw each capture as it is handed over, deliver it at its
+/// capture time + delay (newest kept), mark its arrival for the stall watch.
+fn render_loop(
+    cam: &mut OffClockCamera,
+    rx: &Receiver<(Time, u64, Pose2)>,
+    frames: &Newest<Stamped<Frame>>,
+    arrival: &FrameArrival,
+    faults: &StageFaults,
+    stop: &AtomicBool,
+) -> Result<(), PipelineError> {
+    let mut pending: std::collections::VecDeque<Stamped<Frame>> = Default::default();
+    loop {
+        // Deliver what is due.
+        let now = cam.timebase.now();
+        while pending.front().is_some_and(|f| f.stamp + cam.delay <= now) {
+            if let Some(f) = pending.pop_front() {
+                let stalled = faults
+                    .camera_stall
+                    .is_some_and(|(a, b)| now >= a && now < b);
+                if !stalled {
+                    arrival.set(now);
+                    frames.push(f);
+                }
+            }
+        }
+        if stop.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        let wait = match pending.front() {
+            Some(f) => cam.timebase.wall_until(f.stamp + cam.delay).min(SIM_POLL),
+            None => SIM_POLL,
+        };
+        match rx.recv_timeout(wait) {
+            Ok((t, seq, pose)) => {
+                let data = cam.renderer.render(&pose)?;
+                let c = cam.renderer.camera();
+                let image = crate::vision::tag::gray_mat_from_pixels(
+                    c.width as i32,
+                    c.height as i32,
+                    &data,
+                )
+                .map_err(|e| PipelineError::Stage(format!("sim frame {seq}: {e}")))?;
+                pending.push_back(Stamped::new(t, Frame { seq, image }));
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => {
+                if pending.is_empty() {
+                    return Ok(());
+                }
+            }
+        }
+    }
+}
+
 /// The simulator's devices for a threaded run at `speed` times real time, the robot
 /// placed at `start`.
 pub fn sim_devices(
@@ -160,7 +270,11 @@ pub fn sim_devices(
     let mut sim = Simulator::new(cfg)?;
     sim.set_true_pose(start)?;
     let port = sim.attach_megapi(None)?;
-    sim.attach_camera(camera)?;
+    // Fast mode: the simulator synthesizes detections in its step. Rendered mode: the
+    // frames are drawn off the clock (see the module note), not inside the step.
+    if cfg.sim.camera == CameraMode::Fast {
+        sim.attach_camera(camera)?;
+    }
     let wall = MonotonicClock::new();
     let pacer = Pacer::start(speed, &wall, &sim.clock())?;
     let timebase = Arc::new(PacedSimTime {
@@ -169,6 +283,28 @@ pub fn sim_devices(
         pacer,
     });
     let (frames, rx) = Newest::new(SIM_FRAME_QUEUE);
+    let off_clock = match cfg.sim.camera {
+        CameraMode::Fast => None,
+        CameraMode::Render => {
+            let p = &cfg.sim;
+            let scene = Scene::new(sim.world(), p.wall_height, p.obstacle_height);
+            Some(OffClockCamera {
+                renderer: Renderer::new(
+                    camera,
+                    &scene,
+                    TagFamily::Tag36h11,
+                    p.blur,
+                    p.pixel_noise,
+                    p.seed,
+                )?,
+                period: 1.0 / p.fps,
+                delay: p.delay,
+                next: 0.0,
+                seq: 0,
+                timebase: (*timebase).clone(),
+            })
+        }
+    };
     let camera_feed = match cfg.sim.camera {
         CameraMode::Fast => CameraFeed::Synthesized,
         CameraMode::Render => {
@@ -191,6 +327,7 @@ pub fn sim_devices(
             pacer,
             wall,
             frames,
+            camera: off_clock,
             cfg_ports: cfg.drive.ports,
         })),
     })
