@@ -2,6 +2,8 @@
 //! turn the outcome into an exit code. Nothing else lives here.
 
 use clap::{Parser, Subcommand};
+use std::any::Any;
+use std::panic::AssertUnwindSafe;
 use std::process::ExitCode;
 
 /// A mecanum-wheeled robot vacuum: plan, run, simulate, calibrate, report.
@@ -35,12 +37,31 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    quiet_broken_pipe_panics();
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::new(&cli.log))
         .with_writer(std::io::stderr)
         .init();
-    let result: anyhow::Result<ExitCode> = match cli.command {
+    // A closed stdout (`roomba plan | head -1`) makes `println!` panic: unwinding runs
+    // every destructor (the motor driver's stop frames among them), then the process
+    // exits cleanly, as `head` expects of a writer it stopped reading.
+    let result = std::panic::catch_unwind(AssertUnwindSafe(|| dispatch(cli.command)));
+    match result {
+        Ok(Ok(code)) => code,
+        Ok(Err(e)) if is_broken_pipe_error(&e) => ExitCode::SUCCESS,
+        Ok(Err(e)) => {
+            eprintln!("roomba: error: {}", error_chain(&e));
+            ExitCode::FAILURE
+        }
+        Err(payload) if is_broken_pipe_panic(payload.as_ref()) => ExitCode::SUCCESS,
+        Err(payload) => std::panic::resume_unwind(payload),
+    }
+}
+
+/// Run one subcommand.
+fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
         Command::Plan(a) => roomba::app::plan::run(&a),
         Command::Coverage(a) => roomba::app::coverage::run(&a),
         Command::Sim(a) => roomba::app::sim::run(&a),
@@ -48,14 +69,41 @@ fn main() -> ExitCode {
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
         Command::Detect(a) => roomba::app::detect::run(&a),
         Command::Report(a) => roomba::app::report::run(&a),
-    };
-    match result {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("roomba: error: {}", error_chain(&e));
-            ExitCode::FAILURE
-        }
     }
+}
+
+/// Keep the default panic message for every panic but the one `println!` raises on a
+/// closed stdout (that one is a normal end, handled in `main`). Installed first, so
+/// hooks chained later (the motor driver's panic stop) still run before it.
+fn quiet_broken_pipe_panics() {
+    let prev = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !is_broken_pipe_panic(info.payload()) {
+            prev(info);
+        }
+    }));
+}
+
+/// The text of a broken-pipe I/O error as std prints it ("Broken pipe (os error 32)").
+fn broken_pipe_text() -> String {
+    std::io::Error::from_raw_os_error(nix::errno::Errno::EPIPE as i32).to_string()
+}
+
+/// Whether a panic payload is std's "failed printing to stdout: Broken pipe ...".
+fn is_broken_pipe_panic(payload: &(dyn Any + Send)) -> bool {
+    let text = payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied());
+    text.is_some_and(|t| t.starts_with("failed printing to stdout") && t.contains(&broken_pipe_text()))
+}
+
+/// Whether an error was caused by writing to a closed pipe.
+fn is_broken_pipe_error(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }
 
 /// The error and its causes on one line, each cause once: many of our errors already

@@ -1,8 +1,9 @@
 //! The MegaPi motor driver over a serial port: open, wait for the `Version:` banner,
 //! reset, re-send all four motors at a fixed rate, zeros when commands go stale, stop
 //! frames on every exit path (explicit stop, Drop, a panic hook), lost-port detection
-//! and reconnect with backoff, and a fault latch. Driven by `tick(now)`: it never
-//! sleeps or reads a clock, so tests step it with a simulated clock.
+//! and reconnect with backoff, a fault latch, and a latched e-stop any thread can
+//! request through the [`StopHandle`]. Driven by `tick(now)`: it never sleeps or reads
+//! a clock, so tests step it with a simulated clock.
 
 use crate::drive::megapi::{encode_motor_run, encode_reset, Reply, ReplyDecoder};
 use crate::drive::{DriveParams, PortMap};
@@ -10,6 +11,7 @@ use crate::msg::WheelPwm;
 use crate::time::{Stamped, Time};
 use std::io::{self, Read, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -61,6 +63,13 @@ pub enum SerialError {
     NotConnected {
         /// The driver's state.
         state: &'static str,
+    },
+    /// An e-stop is latched: commands are refused and zeros are sent until
+    /// [`MotorDriver::reset_estop`] (or [`StopHandle::reset_estop`]).
+    #[error("e-stop latched: wheel command {pwm:?} refused until the e-stop is reset")]
+    EStopped {
+        /// The refused command (FL, FR, BL, BR).
+        pwm: [i16; 4],
     },
 }
 
@@ -204,13 +213,17 @@ pub fn motor_bytes(map: &PortMap, pwm: &WheelPwm) -> Vec<u8> {
 }
 
 /// A handle the panic hook (or any other thread) uses to stop the motors without the
-/// driver: it holds a second writer on the current port and the stop bytes.
+/// driver: it holds a second writer on the current port and the stop bytes, and the
+/// e-stop latch the driver checks on every tick. Cheap to clone, `Send + Sync`.
 #[derive(Clone)]
 pub struct StopHandle {
     /// Writer on the current link, replaced on every reconnect.
     writer: Arc<Mutex<Option<Box<dyn Write + Send>>>>,
     /// Precomputed stop frames.
     bytes: Arc<Vec<u8>>,
+    /// The e-stop latch: set by [`StopHandle::estop`] from any thread (a signal
+    /// handler's thread, a command), cleared only by an explicit reset.
+    estop: Arc<AtomicBool>,
 }
 
 impl StopHandle {
@@ -218,7 +231,26 @@ impl StopHandle {
         Self {
             writer: Arc::new(Mutex::new(None)),
             bytes: Arc::new(bytes),
+            estop: Arc::new(AtomicBool::new(false)),
         }
+    }
+
+    /// Request an e-stop: from the driver's next tick (at most one send period away)
+    /// only zero frames go out and commands are refused, until [`Self::reset_estop`].
+    /// Lock-free, so it is safe from any thread at any time.
+    pub fn estop(&self) {
+        self.estop.store(true, Ordering::SeqCst);
+    }
+
+    /// Clear the e-stop latch (an explicit operator action). The wheels stay stopped
+    /// until a new command arrives: commands refused while latched are not replayed.
+    pub fn reset_estop(&self) {
+        self.estop.store(false, Ordering::SeqCst);
+    }
+
+    /// Whether an e-stop is latched.
+    pub fn is_estopped(&self) -> bool {
+        self.estop.load(Ordering::SeqCst)
     }
 
     fn replace(&self, w: Option<Box<dyn Write + Send>>) {
@@ -305,6 +337,13 @@ pub struct DriverStats {
     pub version: Option<String>,
     /// Bytes of unparseable replies.
     pub garbage_bytes: u64,
+    /// Attempts to open the port (successful or not): with the backoff, a lost port
+    /// costs a bounded number per second, never a busy loop.
+    pub connect_attempts: u64,
+    /// Commands refused because a fault or an e-stop was latched.
+    pub refused_commands: u64,
+    /// Cycles that sent zeros because an e-stop was latched.
+    pub estop_cycles: u64,
 }
 
 /// What a tick did.
@@ -362,8 +401,11 @@ pub struct MotorDriver<C: Connector> {
     replies: ReplyDecoder,
     /// Counters.
     stats: DriverStats,
-    /// Second writer for the panic hook.
+    /// Second writer for the panic hook, and the e-stop latch.
     stop_handle: StopHandle,
+    /// The e-stop latch was seen set by a tick that sent zeros for it: until then the
+    /// next tick sends at once instead of waiting for the cycle.
+    estop_acted: bool,
 }
 
 impl<C: Connector> MotorDriver<C> {
@@ -393,6 +435,7 @@ impl<C: Connector> MotorDriver<C> {
             replies: ReplyDecoder::new(),
             stats: DriverStats::default(),
             stop_handle: StopHandle::new(stop_bytes(&map)),
+            estop_acted: false,
         }
     }
 
@@ -402,9 +445,46 @@ impl<C: Connector> MotorDriver<C> {
     }
 
     /// The newest wheel command, valid from `now`; it is sent until it is older than
-    /// `cmd_timeout`, then zeros are sent.
+    /// `cmd_timeout`, then zeros are sent. Refused (and counted) while a fault or an
+    /// e-stop is latched; [`Self::try_command`] says so.
     pub fn command(&mut self, now: Time, pwm: WheelPwm) {
+        if let Err(e) = self.try_command(now, pwm) {
+            tracing::debug!("{e}");
+        }
+    }
+
+    /// [`Self::command`], returning why a command was refused: a latched fault
+    /// ([`SerialError::Fault`]) or e-stop ([`SerialError::EStopped`]). A refused command
+    /// is dropped, not queued: after a reset the wheels stay still until the next one.
+    pub fn try_command(&mut self, now: Time, pwm: WheelPwm) -> Result<(), SerialError> {
+        if self.stop_handle.is_estopped() {
+            self.cmd = None;
+            self.stats.refused_commands += 1;
+            return Err(SerialError::EStopped { pwm: pwm.0 });
+        }
+        if let Some(fault) = self.fault() {
+            self.cmd = None;
+            self.stats.refused_commands += 1;
+            return Err(fault);
+        }
         self.cmd = Some(Stamped::new(now, pwm));
+        Ok(())
+    }
+
+    /// Latch an e-stop (the same as [`StopHandle::estop`] on this driver's handle).
+    pub fn estop(&mut self) {
+        self.stop_handle.estop();
+    }
+
+    /// Clear the e-stop latch; the wheels stay stopped until the next command.
+    pub fn reset_estop(&mut self) {
+        self.stop_handle.reset_estop();
+        self.estop_acted = false;
+    }
+
+    /// Whether an e-stop is latched.
+    pub fn is_estopped(&self) -> bool {
+        self.stop_handle.is_estopped()
     }
 
     /// Counters.
@@ -443,7 +523,7 @@ impl<C: Connector> MotorDriver<C> {
     /// The PWM the watchdog would send at `now`: the command if fresh, else zeros; zeros
     /// always once a fault has latched.
     pub fn effective(&self, now: Time) -> Option<WheelPwm> {
-        if self.fault.is_some() {
+        if self.fault.is_some() || self.stop_handle.is_estopped() {
             return None;
         }
         self.cmd
@@ -463,7 +543,7 @@ impl<C: Connector> MotorDriver<C> {
             State::Disconnected { retry_at } if now < retry_at => {
                 (State::Disconnected { retry_at }, TickOutcome::Disconnected)
             }
-            State::Disconnected { .. } => match self.connector.connect() {
+            State::Disconnected { .. } => match self.connect() {
                 Ok(link) => {
                     self.stats.connects += 1;
                     self.replies = ReplyDecoder::new();
@@ -533,16 +613,29 @@ impl<C: Connector> MotorDriver<C> {
                     }
                     other => other,
                 };
+                let estopped = self.stop_handle.is_estopped();
+                if !estopped {
+                    self.estop_acted = false;
+                }
+                // A new e-stop is acted on at once, not at the next cycle.
+                let estop_now = estopped && !self.estop_acted;
                 match read {
                     Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
-                    Ok(_) if now < self.next_send => {
+                    Ok(_) if now < self.next_send && !estop_now => {
                         (State::Running { link, since }, TickOutcome::Idle)
                     }
                     Ok(_) => {
+                        if estopped {
+                            self.cmd = None;
+                            self.estop_acted = true;
+                            self.stats.estop_cycles += 1;
+                        }
                         let pwm = match self.effective(now) {
                             Some(p) => p,
                             None => {
-                                self.stats.stale_cycles += 1;
+                                if !estopped {
+                                    self.stats.stale_cycles += 1;
+                                }
                                 WheelPwm::STOP
                             }
                         };
@@ -550,10 +643,14 @@ impl<C: Connector> MotorDriver<C> {
                         match send_on(&mut link, &bytes) {
                             Ok(()) => {
                                 self.stats.cycles += 1;
-                                // Fixed rate without bursts after a late tick.
-                                self.next_send = (self.next_send + self.period).max(now);
-                                if self.next_send <= now {
-                                    self.next_send = now + self.period;
+                                // Fixed rate without bursts after a late tick; an
+                                // off-cycle e-stop send keeps the schedule.
+                                if now >= self.next_send {
+                                    self.next_send =
+                                        (self.next_send + self.period).max(now);
+                                    if self.next_send <= now {
+                                        self.next_send = now + self.period;
+                                    }
                                 }
                                 (State::Running { link, since }, TickOutcome::Sent(pwm))
                             }
@@ -586,6 +683,12 @@ impl<C: Connector> MotorDriver<C> {
             }
         };
         send_on(link, &bytes)
+    }
+
+    /// One counted attempt to open the port.
+    fn connect(&mut self) -> Result<C::Link, SerialError> {
+        self.stats.connect_attempts += 1;
+        self.connector.connect()
     }
 
     /// Drain available replies; true if a banner was among them.
@@ -929,5 +1032,59 @@ mod tests {
         wire.lock().unwrap().to_read = encode_banner("1");
         d.tick(0.2);
         assert_eq!(d.stats().board_reboots, 1);
+    }
+
+    #[test]
+    fn estop_zeros_at_once_refuses_commands_until_reset() {
+        let (mut d, wire) = setup();
+        d.tick(0.0);
+        wire.lock().unwrap().to_read = encode_banner("1");
+        d.tick(0.0);
+        d.command(0.0, WheelPwm([120; 4]));
+        assert_eq!(d.tick(0.05), TickOutcome::Sent(WheelPwm([120; 4])));
+        frames(&wire);
+        // Requested from another thread between cycles: the next tick sends zeros at
+        // once, without waiting for the cycle.
+        let h = d.stop_handle();
+        std::thread::spawn(move || h.estop()).join().unwrap();
+        assert_eq!(d.tick(0.06), TickOutcome::Sent(WheelPwm::STOP));
+        assert_eq!(last_cycle(&frames(&wire)), [0; 4]);
+        assert!(matches!(
+            d.try_command(0.07, WheelPwm([90; 4])),
+            Err(SerialError::EStopped { pwm: [90, 90, 90, 90] })
+        ));
+        for k in 0..40 {
+            let t = d.next_deadline();
+            assert!(t <= 0.06 + 0.05 * f64::from(k + 1) + 1e-9);
+            d.command(t, WheelPwm([90; 4]));
+            assert_eq!(d.tick(t), TickOutcome::Sent(WheelPwm::STOP));
+        }
+        assert!(d.stats().refused_commands >= 41);
+        assert_eq!(d.stats().stale_cycles, 0, "e-stop cycles are not stale cycles");
+        // Reset: still zeros (nothing is replayed) until a new command.
+        d.reset_estop();
+        let t = d.next_deadline();
+        assert_eq!(d.tick(t), TickOutcome::Sent(WheelPwm::STOP));
+        d.command(t, WheelPwm([30; 4]));
+        let t = d.next_deadline();
+        assert_eq!(d.tick(t), TickOutcome::Sent(WheelPwm([30; 4])));
+    }
+
+    #[test]
+    fn fault_refuses_commands_and_counts_attempts() {
+        let wire = Shared::default();
+        wire.lock().unwrap().refuse = true;
+        let p = DriveParams::default();
+        let mut d = MotorDriver::new(&p, MemConnector(wire.clone()));
+        while d.fault().is_none() {
+            let t = d.next_deadline().max(0.0);
+            d.tick(t);
+        }
+        assert_eq!(d.stats().connect_attempts, u64::from(p.fault_after));
+        assert!(matches!(
+            d.try_command(100.0, WheelPwm([10; 4])),
+            Err(SerialError::Fault { .. })
+        ));
+        assert_eq!(d.stats().refused_commands, 1);
     }
 }
