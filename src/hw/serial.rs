@@ -393,8 +393,9 @@ pub struct MotorDriver<C: Connector> {
     backoff: f64,
     /// Consecutive failures.
     failures: u32,
-    /// The latched fault's message; once set only zeros are sent.
-    fault: Option<String>,
+    /// The latched fault: the failure count when it latched and the last failure's
+    /// message; once set only zeros are sent.
+    fault: Option<(u32, String)>,
     /// Last failure message.
     last_error: String,
     /// Board reply parser.
@@ -494,8 +495,8 @@ impl<C: Connector> MotorDriver<C> {
 
     /// The latched fault, if any.
     pub fn fault(&self) -> Option<SerialError> {
-        self.fault.as_ref().map(|last| SerialError::Fault {
-            failures: self.failures,
+        self.fault.as_ref().map(|(failures, last)| SerialError::Fault {
+            failures: *failures,
             last: last.clone(),
         })
     }
@@ -743,7 +744,7 @@ impl<C: Connector> MotorDriver<C> {
                 self.failures,
                 self.last_error
             );
-            self.fault = Some(self.last_error.clone());
+            self.fault = Some((self.failures, self.last_error.clone()));
         }
         let wait = self.backoff;
         self.backoff = (self.backoff * 2.0).min(self.backoff_max);
