@@ -95,7 +95,9 @@ fn is_broken_pipe_panic(payload: &(dyn Any + Send)) -> bool {
         .downcast_ref::<String>()
         .map(String::as_str)
         .or_else(|| payload.downcast_ref::<&str>().copied());
-    text.is_some_and(|t| t.starts_with("failed printing to stdout") && t.contains(&broken_pipe_text()))
+    text.is_some_and(|t| {
+        t.starts_with("failed printing to stdout") && t.contains(&broken_pipe_text())
+    })
 }
 
 /// Whether an error was caused by writing to a closed pipe.

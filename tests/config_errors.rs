@@ -132,18 +132,54 @@ fn bad_stage_settings_name_file_line_key_and_expectation() {
     // Two blank lines, the section header, then the key.
     let line = good.lines().count() + 4;
     let cases = [
-        ("[drive]\ncmd_timeout = -0.5", "drive.cmd_timeout: must be a number in [0.01, 10] (s), got -0.5"),
-        ("[drive]\ncmd_timeout = nan", "drive.cmd_timeout: must be a number in [0.01, 10] (s), got NaN"),
-        ("[drive]\nbanner_timeout = -1.0", "drive.banner_timeout: must be a number in [0, 30] (s), got -1"),
-        ("[drive]\nack_timeout = -0.1", "drive.ack_timeout: must be a number in [0, 60] (s), got -0.1"),
-        ("[drive]\nreconnect_backoff = -1.0", "drive.reconnect_backoff: must be a number in [0.01, 60] (s), got -1"),
-        ("[drive]\nfault_after = -2", "invalid value: integer `-2`, expected u32"),
-        ("[drive]\nrate = \"fast\"", "invalid type: string \"fast\", expected f64"),
-        ("[drive]\nspeed = 1", "unknown field `speed`, expected one of `wheel_radius`"),
-        ("[pipeline]\ntimeout = -3.0", "pipeline.timeout: must be a positive number (s), got -3"),
-        ("[pipeline]\nfirst_fix_timeout = -1.0", "pipeline.first_fix_timeout: must be a non-negative number (s), got -1"),
-        ("[sim.faults]\nreconnect_after = -1.0", "sim.faults.reconnect_after: must be a number in [0, 3600] (s), got -1"),
-        ("[control]\nbogus = 1", "unknown field `bogus`, expected one of `position`"),
+        (
+            "[drive]\ncmd_timeout = -0.5",
+            "drive.cmd_timeout: must be a number in [0.01, 10] (s), got -0.5",
+        ),
+        (
+            "[drive]\ncmd_timeout = nan",
+            "drive.cmd_timeout: must be a number in [0.01, 10] (s), got NaN",
+        ),
+        (
+            "[drive]\nbanner_timeout = -1.0",
+            "drive.banner_timeout: must be a number in [0, 30] (s), got -1",
+        ),
+        (
+            "[drive]\nack_timeout = -0.1",
+            "drive.ack_timeout: must be a number in [0, 60] (s), got -0.1",
+        ),
+        (
+            "[drive]\nreconnect_backoff = -1.0",
+            "drive.reconnect_backoff: must be a number in [0.01, 60] (s), got -1",
+        ),
+        (
+            "[drive]\nfault_after = -2",
+            "invalid value: integer `-2`, expected u32",
+        ),
+        (
+            "[drive]\nrate = \"fast\"",
+            "invalid type: string \"fast\", expected f64",
+        ),
+        (
+            "[drive]\nspeed = 1",
+            "unknown field `speed`, expected one of `wheel_radius`",
+        ),
+        (
+            "[pipeline]\ntimeout = -3.0",
+            "pipeline.timeout: must be a positive number (s), got -3",
+        ),
+        (
+            "[pipeline]\nfirst_fix_timeout = -1.0",
+            "pipeline.first_fix_timeout: must be a non-negative number (s), got -1",
+        ),
+        (
+            "[sim.faults]\nreconnect_after = -1.0",
+            "sim.faults.reconnect_after: must be a number in [0, 3600] (s), got -1",
+        ),
+        (
+            "[control]\nbogus = 1",
+            "unknown field `bogus`, expected one of `position`",
+        ),
     ];
     for (extra, want) in cases {
         let text = format!("{good}\n\n{extra}\n");

@@ -199,7 +199,10 @@ fn broken_camera_calibrations_name_file_line_key_and_expectation() {
     let path = dir.path().join("camera.toml");
     for (text, want) in broken_cameras() {
         std::fs::write(&path, &text).unwrap();
-        let got = CameraModel::load(&path).map(|_| ()).unwrap_err().to_string();
+        let got = CameraModel::load(&path)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
         let file = path.display().to_string();
         let located = if want.starts_with(':') {
             got.starts_with(&format!("{file}{want}"))
@@ -300,10 +303,19 @@ fn roomba_sim_refuses_each_broken_file_before_any_motor_moves() {
     // Broken configs: negative timeouts, NaN, a wrong type, an unknown key.
     let good = read("config.toml");
     let configs = [
-        ("[drive]\ncmd_timeout = -0.5\n", "drive.cmd_timeout: must be a number in [0.01, 10] (s), got -0.5"),
-        ("[pipeline]\ntimeout = -3.0\n", "pipeline.timeout: must be a positive number (s), got -3"),
+        (
+            "[drive]\ncmd_timeout = -0.5\n",
+            "drive.cmd_timeout: must be a number in [0.01, 10] (s), got -0.5",
+        ),
+        (
+            "[pipeline]\ntimeout = -3.0\n",
+            "pipeline.timeout: must be a positive number (s), got -3",
+        ),
         ("[ekf]\nlag = nan\n", "ekf.lag"),
-        ("[drive]\nrate = \"fast\"\n", "invalid type: string \"fast\", expected f64"),
+        (
+            "[drive]\nrate = \"fast\"\n",
+            "invalid type: string \"fast\", expected f64",
+        ),
         ("[drive]\nspeed = 1\n", "unknown field `speed`"),
     ];
     for (i, (extra, want)) in configs.iter().enumerate() {
@@ -340,7 +352,10 @@ fn check_config_and_plan_refuse_broken_configs() {
     let o = roomba(&["check-config", "--config", &bad.display().to_string()]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{stderr}");
-    assert!(stderr.contains(&format!("{}:", bad.display())) && stderr.contains(want), "{stderr}");
+    assert!(
+        stderr.contains(&format!("{}:", bad.display())) && stderr.contains(want),
+        "{stderr}"
+    );
     assert!(o.stdout.is_empty());
     let csv = dir.path().join("plan.csv");
     let o = roomba(&[

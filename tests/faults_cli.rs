@@ -37,7 +37,11 @@ fn assert_clean(o: &Output) {
 
 #[test]
 fn closed_stdout_ends_check_config_cleanly() {
-    assert_clean(&with_closed_stdout(&["check-config", "--config", "/dev/stdin"]));
+    assert_clean(&with_closed_stdout(&[
+        "check-config",
+        "--config",
+        "/dev/stdin",
+    ]));
 }
 
 #[test]

@@ -53,7 +53,7 @@ struct TestLink {
 impl Link for TestLink {
     fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
         if self.fail_writes.load(Ordering::SeqCst) {
-            return Err(io::Error::new(io::ErrorKind::Other, "injected write error"));
+            return Err(io::Error::other("injected write error"));
         }
         self.inner.send(bytes)?;
         self.sent.fetch_add(bytes.len() as u64, Ordering::SeqCst);
@@ -146,7 +146,10 @@ impl Rig {
         let received = self.sim.sync_megapi(rx0 + tx, PTY_TIMEOUT);
         // Bytes in flight when the cable is pulled are lost, as on a real cable.
         let plugged = self.sim.megapi().is_some_and(|b| b.is_plugged());
-        assert!(received || !plugged, "board did not receive the driver's bytes");
+        assert!(
+            received || !plugged,
+            "board did not receive the driver's bytes"
+        );
         outcome
     }
 
@@ -187,8 +190,9 @@ impl Rig {
 
     /// The PWM that drives 0.3 m/s forward through the shipped motor calibration.
     fn forward_pwm(&self) -> WheelPwm {
-        let calib = MotorCalib::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/motors.toml"))
-            .unwrap();
+        let calib =
+            MotorCalib::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/motors.toml"))
+                .unwrap();
         let motor = MotorModel::new(&self.cfg.drive, &calib);
         let pwm = motor.command(&Twist::new(0.3, 0.0, 0.0)).pwm;
         assert!(pwm.0.iter().all(|p| p.abs() > 20), "{pwm:?}");
@@ -283,9 +287,15 @@ fn serial_loss_is_reported_retried_with_backoff_and_restarts_with_zeros() {
     }
     // Reported: the loss is counted, the outcome said so, at the first tick after the cut.
     let lost_at = lost_at.expect("loss reported");
-    assert!(lost_at >= 1.0 && lost_at <= 1.0 + p.period() + TIME_EPS, "{lost_at}");
+    assert!(
+        lost_at >= 1.0 && lost_at <= 1.0 + p.period() + TIME_EPS,
+        "{lost_at}"
+    );
     assert_eq!(rig.driver.stats().losses, 1);
-    assert!(rig.driver.fault().is_none(), "a short loss latches no fault");
+    assert!(
+        rig.driver.fault().is_none(),
+        "a short loss latches no fault"
+    );
     // Not a busy loop: the driver ticked 20 times a second but opened the port at most
     // once per backoff step, with doubling gaps from `reconnect_backoff`.
     let back_at = back_at.expect("reconnected");
@@ -330,7 +340,10 @@ fn a_long_loss_costs_bounded_attempts_and_latches_the_fault() {
     let attempts = rig.driver.stats().connect_attempts;
     // 1 connect + at most one attempt per backoff_max after the first doublings.
     let bound = 1 + 6 + (60.0 / p.reconnect_backoff_max).ceil() as u64;
-    assert!(attempts <= bound, "{attempts} attempts in 60 s (bound {bound})");
+    assert!(
+        attempts <= bound,
+        "{attempts} attempts in 60 s (bound {bound})"
+    );
     let fault = rig.driver.fault().expect("fault latched");
     assert!(fault.to_string().contains("latched"), "{fault}");
 }
@@ -362,8 +375,10 @@ fn write_errors_latch_the_fault_after_the_configured_tries_and_refuse_commands()
     let fault = rig.driver.fault().unwrap();
     let text = fault.to_string();
     assert!(
-        text.contains(&format!("latched after {} consecutive failures", p.fault_after))
-            && text.contains("injected write error"),
+        text.contains(&format!(
+            "latched after {} consecutive failures",
+            p.fault_after
+        )) && text.contains("injected write error"),
         "{text}"
     );
     assert!(matches!(

@@ -73,21 +73,39 @@ fn a_tag_one_metre_off_is_gated_and_the_state_does_not_move() {
     let mut e = Estimator::new(&EkfParams::default(), &empty_world(), 0.0, start).unwrap();
     let tag = Pose2::new(2.0, 1.2, std::f64::consts::PI);
     let rel = start.between(&tag);
-    let d = |t: Time, m: TagMeasurement| Stamped::new(t, TagDetections { frame_seq: 0, tags: vec![m] });
+    let d = |t: Time, m: TagMeasurement| {
+        Stamped::new(
+            t,
+            TagDetections {
+                frame_seq: 0,
+                tags: vec![m],
+            },
+        )
+    };
     e.advance_to(0.1).unwrap();
-    assert_eq!(e.add_detections(&d(0.1, meas(7, rel))).unwrap(), vec![UpdateOutcome::Initialized]);
+    assert_eq!(
+        e.add_detections(&d(0.1, meas(7, rel))).unwrap(),
+        vec![UpdateOutcome::Initialized]
+    );
     e.advance_to(0.2).unwrap();
     assert!(matches!(
         e.add_detections(&d(0.2, meas(7, rel))).unwrap()[0],
         UpdateOutcome::Applied { .. }
     ));
-    for (late, off) in [(0.0, Pose2::new(1.0, 0.0, 0.0)), (0.0, Pose2::new(0.0, -1.0, 0.0)), (0.3, Pose2::new(-0.7, 0.7, 0.0))] {
+    for (late, off) in [
+        (0.0, Pose2::new(1.0, 0.0, 0.0)),
+        (0.0, Pose2::new(0.0, -1.0, 0.0)),
+        (0.3, Pose2::new(-0.7, 0.7, 0.0)),
+    ] {
         e.advance_to(0.5).unwrap();
         let before = snapshot(&e);
         let counters = *e.counters();
         let bad = Pose2::new(rel.x + off.x, rel.y + off.y, rel.yaw);
         let out = e.add_detections(&d(0.5 - late, meas(7, bad))).unwrap();
-        assert!(matches!(out[0], UpdateOutcome::Gated { d2 } if d2 > 100.0), "{out:?}");
+        assert!(
+            matches!(out[0], UpdateOutcome::Gated { d2 } if d2 > 100.0),
+            "{out:?}"
+        );
         assert_eq!(snapshot(&e), before, "state moved (late {late})");
         assert_eq!(e.counters().gated, counters.gated + 1);
     }
@@ -102,7 +120,10 @@ fn stage(raw: RawVision) -> VisionStage {
 /// Tag 42 seen 0.8 m ahead, face on, drawn from `bitmap`.
 fn frame(bitmap: &TagBitmap, background: u8) -> Mat {
     let cam = CameraModel::load(&repo("calib/camera.toml")).unwrap();
-    let t = Isometry3::from_parts(Translation3::new(0.02, -0.01, 0.8), UnitQuaternion::identity());
+    let t = Isometry3::from_parts(
+        Translation3::new(0.02, -0.01, 0.8),
+        UnitQuaternion::identity(),
+    );
     Renderer::new(&cam)
         .unwrap()
         .render(
@@ -125,7 +146,10 @@ fn flipped(cells: &[(usize, usize)]) -> TagBitmap {
     for &(r, c) in cells {
         px[r * cols + c] = 255 - px[r * cols + c];
     }
-    TagBitmap { info: bm.info, image }
+    TagBitmap {
+        info: bm.info,
+        image,
+    }
 }
 
 /// The tag drawn in grey levels `lo`..`hi` instead of black and white.
@@ -135,13 +159,22 @@ fn faint(lo: f64, hi: f64) -> TagBitmap {
     bm.image
         .convert_to(&mut image, -1, (hi - lo) / 255.0, lo)
         .unwrap();
-    TagBitmap { info: bm.info, image }
+    TagBitmap {
+        info: bm.info,
+        image,
+    }
 }
 
 /// Feed one frame through the stage into a fresh SLAM estimator: (measurements made,
 /// whether the state changed bit for bit).
 fn through_estimator(s: &mut VisionStage, img: &Mat) -> (usize, bool) {
-    let mut e = Estimator::new(&EkfParams::default(), &empty_world(), 0.0, Pose2::new(1.0, 1.0, 0.0)).unwrap();
+    let mut e = Estimator::new(
+        &EkfParams::default(),
+        &empty_world(),
+        0.0,
+        Pose2::new(1.0, 1.0, 0.0),
+    )
+    .unwrap();
     e.advance_to(0.1).unwrap();
     let before = snapshot(&e);
     let det = s.process(0.1, 1, img).unwrap();
@@ -155,7 +188,10 @@ fn tags_with_high_hamming_or_low_margin_are_rejected_and_the_state_does_not_move
     let mut strict = stage(RawVision::default());
     // The control: the clean tag is measured and initialises a landmark.
     let clean = TagBitmap::new(TagFamily::Tag36h11, 42).unwrap();
-    assert_eq!(through_estimator(&mut strict, &frame(&clean, 128)), (1, true));
+    assert_eq!(
+        through_estimator(&mut strict, &frame(&clean, 128)),
+        (1, true)
+    );
     // Two data bits wrong: beyond `max_hamming = 1`, dropped; accepted (as 42, two bits
     // corrected) by a stage that tolerates two, so it is the hamming judge that rejects.
     let two_bits = flipped(&[(3, 3), (6, 5)]);
@@ -180,7 +216,10 @@ fn tags_with_high_hamming_or_low_margin_are_rejected_and_the_state_does_not_move
     let seen = any_margin.observe(&img).unwrap();
     assert_eq!(seen.len(), 1, "the faint tag is detectable");
     let margin = f64::from(seen[0].detection.decision_margin);
-    assert!(margin < RawVision::default().min_decision_margin, "margin {margin}");
+    assert!(
+        margin < RawVision::default().min_decision_margin,
+        "margin {margin}"
+    );
 }
 
 /// One step of the random sequence.
@@ -188,7 +227,12 @@ fn tags_with_high_hamming_or_low_margin_are_rejected_and_the_state_does_not_move
 enum Op {
     Control(Twist),
     Advance(f64),
-    Measure { stamp_back: f64, id: u32, rel: [f64; 3], var: f64 },
+    Measure {
+        stamp_back: f64,
+        id: u32,
+        rel: [f64; 3],
+        var: f64,
+    },
 }
 
 /// Values that break naive arithmetic.
@@ -245,8 +289,16 @@ fn assert_spd(p: &DMatrix<f64>) -> Result<(), TestCaseError> {
 fn control_chain() -> (Follower, MotorModel) {
     let cfg = Config::load(&repo("config.toml")).unwrap();
     let plan = [
-        Waypoint { x: 1.0, y: 1.0, theta: None },
-        Waypoint { x: 1.5, y: 1.0, theta: Some(0.5) },
+        Waypoint {
+            x: 1.0,
+            y: 1.0,
+            theta: None,
+        },
+        Waypoint {
+            x: 1.5,
+            y: 1.0,
+            theta: Some(0.5),
+        },
     ];
     let calib = MotorCalib::load(&repo("calib/motors.toml")).unwrap();
     (
@@ -365,7 +417,10 @@ fn mean_nis(runs: u64, gain: f64) -> (f64, usize) {
 fn a_biased_run_fails_the_nis_test_that_an_unbiased_one_passes() {
     let (unbiased, n) = mean_nis(6, 1.0);
     let (lo, hi) = nis_bounds(n);
-    assert!(unbiased >= lo && unbiased <= hi, "unbiased NIS {unbiased} outside [{lo}, {hi}]");
+    assert!(
+        unbiased >= lo && unbiased <= hi,
+        "unbiased NIS {unbiased} outside [{lo}, {hi}]"
+    );
     let (biased, n) = mean_nis(6, 1.25);
     let (_, hi) = nis_bounds(n);
     assert!(biased > hi, "biased NIS {biased} not above {hi}");
@@ -375,7 +430,13 @@ fn a_biased_run_fails_the_nis_test_that_an_unbiased_one_passes() {
 /// 0.1 s, except the frames `skip` (captured, delivered by the caller).
 fn driven(skip: &[usize]) -> (Estimator, Vec<Stamped<TagDetections>>) {
     let tag = Pose2::new(2.5, 1.0, std::f64::consts::PI);
-    let mut e = Estimator::new(&EkfParams::default(), &empty_world(), 0.0, Pose2::new(1.0, 1.0, 0.0)).unwrap();
+    let mut e = Estimator::new(
+        &EkfParams::default(),
+        &empty_world(),
+        0.0,
+        Pose2::new(1.0, 1.0, 0.0),
+    )
+    .unwrap();
     let tw = Twist::new(0.2, 0.0, 0.0);
     let mut held = Vec::new();
     for k in 0..=100 {
@@ -383,7 +444,13 @@ fn driven(skip: &[usize]) -> (Estimator, Vec<Stamped<TagDetections>>) {
         e.advance_to(t).unwrap();
         if k % 5 == 0 {
             let truth = Pose2::new(1.0 + 0.2 * t, 1.0, 0.0);
-            let d = Stamped::new(t, TagDetections { frame_seq: k as u64, tags: vec![meas(3, truth.between(&tag))] });
+            let d = Stamped::new(
+                t,
+                TagDetections {
+                    frame_seq: k as u64,
+                    tags: vec![meas(3, truth.between(&tag))],
+                },
+            );
             if skip.contains(&(k as usize)) {
                 held.push(d);
             } else {
@@ -404,15 +471,31 @@ fn late_inside_the_window_is_replayed_beyond_it_rejected_and_counted() {
     let out = late.add_detections(&held[0]).unwrap();
     assert!(matches!(out[0], UpdateOutcome::Applied { .. }), "{out:?}");
     assert_eq!(late.counters().rollbacks, rollbacks + 1);
-    assert_eq!(snapshot(&late), snapshot(&on_time), "replay gives the on-time state");
+    assert_eq!(
+        snapshot(&late),
+        snapshot(&on_time),
+        "replay gives the on-time state"
+    );
     // Frame at 0.2 s delivered at 2.0 s: 1.8 s late, beyond the window.
     let (mut old, held) = driven(&[10]);
     let before = snapshot(&old);
     let too_old = old.counters().too_old;
     let out = old.add_detections(&held[0]).unwrap();
-    assert!(matches!(out[0], UpdateOutcome::Rejected { reason: RejectReason::TooOld { .. } }), "{out:?}");
+    assert!(
+        matches!(
+            out[0],
+            UpdateOutcome::Rejected {
+                reason: RejectReason::TooOld { .. }
+            }
+        ),
+        "{out:?}"
+    );
     assert_eq!(old.counters().too_old, too_old + 1);
-    assert_eq!(snapshot(&old), before, "a rejected late measurement changes nothing");
+    assert_eq!(
+        snapshot(&old),
+        before,
+        "a rejected late measurement changes nothing"
+    );
 }
 
 #[test]

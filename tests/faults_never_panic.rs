@@ -72,9 +72,13 @@ fn parse_everything(text: &str) {
     let world = Config::load(&repo("config.toml")).unwrap();
     if let Ok(plan) = PlanFile::parse(text, Path::new("fuzz/plan.csv")) {
         let c = cfg.as_ref().unwrap_or(&world);
-        let _ = plan.check(Path::new("fuzz/plan.csv"), c.world.width, c.world.height, 0.175, &|q| {
-            c.world.clearance(q)
-        });
+        let _ = plan.check(
+            Path::new("fuzz/plan.csv"),
+            c.world.width,
+            c.world.height,
+            0.175,
+            &|q| c.world.clearance(q),
+        );
     }
     let _ = MotorCalib::parse(text, Path::new("fuzz/motors.toml"));
     let _ = CameraModel::parse(text, Path::new("fuzz/camera.toml"));

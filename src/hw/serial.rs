@@ -495,10 +495,12 @@ impl<C: Connector> MotorDriver<C> {
 
     /// The latched fault, if any.
     pub fn fault(&self) -> Option<SerialError> {
-        self.fault.as_ref().map(|(failures, last)| SerialError::Fault {
-            failures: *failures,
-            last: last.clone(),
-        })
+        self.fault
+            .as_ref()
+            .map(|(failures, last)| SerialError::Fault {
+                failures: *failures,
+                last: last.clone(),
+            })
     }
 
     /// Consecutive failures so far.
@@ -647,8 +649,7 @@ impl<C: Connector> MotorDriver<C> {
                                 // Fixed rate without bursts after a late tick; an
                                 // off-cycle e-stop send keeps the schedule.
                                 if now >= self.next_send {
-                                    self.next_send =
-                                        (self.next_send + self.period).max(now);
+                                    self.next_send = (self.next_send + self.period).max(now);
                                     if self.next_send <= now {
                                         self.next_send = now + self.period;
                                     }
@@ -1052,7 +1053,9 @@ mod tests {
         assert_eq!(last_cycle(&frames(&wire)), [0; 4]);
         assert!(matches!(
             d.try_command(0.07, WheelPwm([90; 4])),
-            Err(SerialError::EStopped { pwm: [90, 90, 90, 90] })
+            Err(SerialError::EStopped {
+                pwm: [90, 90, 90, 90]
+            })
         ));
         for k in 0..40 {
             let t = d.next_deadline();
@@ -1061,7 +1064,11 @@ mod tests {
             assert_eq!(d.tick(t), TickOutcome::Sent(WheelPwm::STOP));
         }
         assert!(d.stats().refused_commands >= 41);
-        assert_eq!(d.stats().stale_cycles, 0, "e-stop cycles are not stale cycles");
+        assert_eq!(
+            d.stats().stale_cycles,
+            0,
+            "e-stop cycles are not stale cycles"
+        );
         // Reset: still zeros (nothing is replayed) until a new command.
         d.reset_estop();
         let t = d.next_deadline();
