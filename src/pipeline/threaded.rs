@@ -1008,36 +1008,34 @@ fn driver_loop(
     crate::hw::serial::install_panic_stop(driver.stop_handle());
     let mut loops = LoopStats::new("driver", cfg.drive.period());
     let mut rep = StageReport::default();
-    let mut was_latched = false;
     while !shutdown.requested() {
         let deadline = driver.next_deadline();
         let wait = tb.wall_until(deadline).min(POLL);
+        // The e-stop latch lives in the driver (zeros from its next tick, commands
+        // refused); the signal flags only request it and its reset.
+        if estop.take_reset() && driver.is_estopped() {
+            driver.reset_estop();
+            sink.put(warn(tb.now(), "e-stop reset"));
+        }
+        if estop.is_latched() && !driver.is_estopped() {
+            driver.estop();
+            sink.put(warn(tb.now(), "e-stop latched: zeros until reset"));
+        }
         match cmd_rx.recv_timeout(wait) {
             Ok(c) => {
-                if !estop.is_latched() {
-                    driver.command(tb.now(), c.value);
+                if driver.try_command(tb.now(), c.value).is_err() {
+                    *rep.counters.entry("refused_commands").or_default() += 1;
                 }
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
         }
-        if estop.take_reset() {
-            sink.put(warn(tb.now(), "e-stop reset"));
-        }
-        let latched = estop.is_latched();
         let now = tb.now();
         // The driver never leaves early: an error ends the run through the stop below.
         if let Err(e) = faults.check("driver", now) {
             shutdown.request(RunOutcome::Aborted(format!("driver: {e}")));
             break;
         }
-        if latched {
-            driver.command(now, WheelPwm::STOP);
-            if !was_latched {
-                sink.put(warn(now, "e-stop latched: zeros until reset"));
-            }
-        }
-        was_latched = latched;
         if now >= driver.next_deadline() {
             loops.tick(now, deadline);
             if let TickOutcome::Sent(pwm) = driver.tick(now) {
