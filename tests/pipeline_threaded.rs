@@ -518,3 +518,35 @@ fn a_failing_stage_ends_the_run_with_the_wheels_stopped() {
         assert_wheels_stopped(&run, &records);
     }
 }
+
+#[test]
+fn a_latched_driver_fault_ends_the_run_and_the_follower_stops_commanding() {
+    // The serial link is cut at 3 s and never comes back: the driver's reconnects fail
+    // until `fault_after` of them latch the fault.
+    let text = format!("{ROOM}[sim.faults]\ndisconnect_at = 3.0\nreconnect_after = 1000.0\n");
+    let mut cfg = Config::parse(&text, Path::new("room.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let (run, records) = run(&cfg, StageFaults::default(), |_, _, _| {});
+    assert!(
+        matches!(&run.outcome, RunOutcome::Aborted(r) if r.contains("motor driver")),
+        "{:?}",
+        run.outcome
+    );
+    let end = events(&records)
+        .into_iter()
+        .find(|e| e.2.starts_with("run ended"))
+        .unwrap()
+        .0;
+    let last_command = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Command { t, .. } => Some(*t),
+            _ => None,
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        last_command <= end,
+        "commands after the fault ended the run"
+    );
+    assert!(end > 3.0 && end < 3.0 + 30.0, "fault latched at {end}");
+}
