@@ -350,7 +350,13 @@ fn a_long_loss_costs_bounded_attempts_and_latches_the_fault() {
 
 #[test]
 fn write_errors_latch_the_fault_after_the_configured_tries_and_refuse_commands() {
-    let mut rig = Rig::new("");
+    // The default (5 tries) and a configured 2.
+    write_errors_latch_the_fault("");
+    write_errors_latch_the_fault("[drive]\nfault_after = 2\n");
+}
+
+fn write_errors_latch_the_fault(extra: &str) {
+    let mut rig = Rig::new(extra);
     let p = rig.cfg.drive.clone();
     let k0 = rig.connect_and_drive(WheelPwm([70; 4]), 10);
     let broke_at = rig.at(k0);

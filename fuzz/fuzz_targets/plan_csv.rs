@@ -19,7 +19,11 @@ fuzz_target!(|data: &[u8]| {
         let world = World {
             width: 2.5,
             height: 2.5,
-            obstacles: vec![Rect::new(Vector2::new(1.25, 1.25), Vector2::new(0.4, 0.4), 0.0)],
+            obstacles: vec![Rect::new(
+                Vector2::new(1.25, 1.25),
+                Vector2::new(0.4, 0.4),
+                0.0,
+            )],
             tags: vec![],
         };
         let _ = plan.check(path, world.width, world.height, SAFE_DISTANCE, &|p| {
