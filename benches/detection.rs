@@ -1,15 +1,19 @@
 //! Detection benchmarks on rendered 640x480 frames with 1, 4 and 8 tags at decimate 1
-//! and 2: the whole vision stage (detect, undistort, IPPE + refinement, measurement
+//! and 2: the whole vision stage (detect, batched undistort, IPPE, measurement
 //! with covariance) against the bare C detector call on the same frames; and per-tag
-//! pose: OpenCV IPPE path vs apriltag's `estimate_tag_pose`.
+//! pose: the stage's path, its parts and the bare OpenCV call vs apriltag's
+//! `estimate_tag_pose`.
 //!
 //! Run: `cargo bench --bench detection`. Compare medians within one run; on a loaded
-//! machine prefer `overhead_interleaved` (stage minus bare C, measured back to back).
+//! machine prefer `overhead_interleaved` (stage minus bare C, measured back to back)
+//! and `overhead_interleaved_cpu` (the same in thread CPU time, which other processes
+//! on the machine do not inflate; the detector runs on the calling thread at the
+//! default `nthreads = 1`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use opencv::calib3d;
-use opencv::core::{no_array, Mat, Point2d, Point3d, Vector};
+use opencv::core::{no_array, Mat, Point2d, Point3d, Vec3d, Vector};
 use opencv::imgproc;
 use opencv::prelude::*;
 use roomba::config::Section;
@@ -20,6 +24,42 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 const SIZE: f64 = 0.162;
+
+/// CPU time consumed by the calling thread.
+fn thread_cpu_now() -> Duration {
+    match nix::time::clock_gettime(nix::time::ClockId::CLOCK_THREAD_CPUTIME_ID) {
+        Ok(t) => Duration::new(t.tv_sec() as u64, t.tv_nsec() as u32),
+        Err(e) => panic!("CLOCK_THREAD_CPUTIME_ID: {e}"),
+    }
+}
+
+/// Per iteration, `stage` time minus `bare` time on `clock`, summed over `iters`.
+/// Noise can make the sum negative; it is floored at 1 ns per iteration (criterion
+/// rejects zero), which can only overstate the overhead.
+fn interleaved(
+    iters: u64,
+    clock: fn() -> Duration,
+    mut bare: impl FnMut(),
+    mut stage: impl FnMut(),
+) -> Duration {
+    let mut extra: i128 = 0;
+    for _ in 0..iters {
+        let t0 = clock();
+        bare();
+        let t1 = clock();
+        stage();
+        let t2 = clock();
+        extra += (t2 - t1).as_nanos() as i128 - (t1 - t0).as_nanos() as i128;
+    }
+    Duration::from_nanos(extra.max(iters as i128) as u64)
+}
+
+/// Wall-clock time since an arbitrary origin.
+fn wall_now() -> Duration {
+    use std::sync::OnceLock;
+    static ORIGIN: OnceLock<Instant> = OnceLock::new();
+    ORIGIN.get_or_init(Instant::now).elapsed()
+}
 
 /// Eight tags in a 4x2 grid about 1.3 m away, each turned a little differently.
 fn scene(n: usize) -> Vec<(u32, Isometry3<f64>)> {
@@ -99,23 +139,39 @@ fn bench_stage(c: &mut Criterion) {
             g.bench_function(BenchmarkId::new("stage_bgr", &label), |b| {
                 b.iter(|| black_box(stage.process(0.0, 0, &bgr).expect("process")))
             });
+            g.bench_function(BenchmarkId::new("stage_gray_view", &label), |b| {
+                b.iter(|| black_box(stage.process_gray(0.0, 0, &view).expect("process")))
+            });
             // The stage's extra time over the bare call, measured back to back in every
             // iteration so load from other processes hits both alike: per iteration,
-            // (stage on gray) - (bare C), summed; compare its median with `bare_c`.
-            g.bench_function(BenchmarkId::new("overhead_interleaved", &label), |b| {
+            // (stage on the gray Mat) - (bare C), summed; compare its median with
+            // `bare_c`. The `_cpu` variant counts this thread's CPU time only.
+            for (name, clock) in [
+                ("overhead_interleaved", wall_now as fn() -> Duration),
+                ("overhead_interleaved_cpu", thread_cpu_now),
+            ] {
+                g.bench_function(BenchmarkId::new(name, &label), |b| {
+                    b.iter_custom(|iters| {
+                        interleaved(
+                            iters,
+                            clock,
+                            || {
+                                black_box(bare.detect_count(&view).expect("detect"));
+                            },
+                            || {
+                                black_box(stage.process(0.0, 0, &gray).expect("process"));
+                            },
+                        )
+                    })
+                });
+            }
+            g.bench_function(BenchmarkId::new("bare_c_cpu", &label), |b| {
                 b.iter_custom(|iters| {
-                    let mut extra: i128 = 0;
+                    let t0 = thread_cpu_now();
                     for _ in 0..iters {
-                        let t0 = Instant::now();
                         black_box(bare.detect_count(&view).expect("detect"));
-                        let t1 = Instant::now();
-                        black_box(stage.process(0.0, 0, &gray).expect("process"));
-                        let t2 = Instant::now();
-                        extra += (t2 - t1).as_nanos() as i128 - (t1 - t0).as_nanos() as i128;
                     }
-                    // Noise can make a sample's sum negative; it is floored at 1 ns per
-                    // iteration (criterion rejects zero), which can only overstate.
-                    Duration::from_nanos(extra.max(iters as i128) as u64)
+                    thread_cpu_now() - t0
                 })
             });
         }
@@ -137,11 +193,42 @@ fn bench_pose(c: &mut Criterion) {
         .warm_up_time(Duration::from_millis(500))
         .measurement_time(Duration::from_secs(2));
     // Each iteration handles all 8 tags: divide the medians by 8 for per-tag figures.
-    // Per tag: undistort + IPPE (both solutions) + refinement + measurement/covariance.
-    g.bench_function("opencv_ippe_full", |b| {
+    // The stage's path: one batched undistort for the frame, then per tag IPPE (both
+    // solutions) + polish + measurement/covariance, on reused buffers.
+    let corners: Vec<[nalgebra::Vector2<f64>; 4]> =
+        obs.iter().map(|o| o.detection.corners).collect();
+    let mut scratch = PnpScratch::new();
+    g.bench_function("stage_path", |b| {
         b.iter(|| {
-            for o in &obs {
-                let ideal = est.undistort(&o.detection.corners).expect("undistort");
+            let ideal = est
+                .undistort_all(&mut scratch, &corners)
+                .expect("undistort");
+            for i in &ideal {
+                let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
+                let tp = tp.expect("solve").expect("pose");
+                black_box(est.measurement(&tp, SIZE, &model));
+            }
+        })
+    });
+    // The stage's path with the optional polish at the reference's 6 iterations.
+    let polished = PoseEstimator::new(&cam).expect("estimator").with_polish(6);
+    g.bench_function("stage_path_polished", |b| {
+        b.iter(|| {
+            let ideal = polished
+                .undistort_all(&mut scratch, &corners)
+                .expect("undistort");
+            for i in &ideal {
+                let tp = polished.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
+                let tp = tp.expect("solve").expect("pose");
+                black_box(polished.measurement(&tp, SIZE, &model));
+            }
+        })
+    });
+    // The same with fresh buffers and one undistort call per tag (the `&self` API).
+    g.bench_function("allocating_path", |b| {
+        b.iter(|| {
+            for c in &corners {
+                let ideal = est.undistort(c).expect("undistort");
                 let tp = est.solve(&ideal, SIZE, model.pixel_noise).expect("solve");
                 let tp = tp.expect("pose");
                 black_box(est.measurement(&tp, SIZE, &model));
@@ -150,21 +237,31 @@ fn bench_pose(c: &mut Criterion) {
     });
     // The parts, to see where the time goes.
     let ideals: Vec<_> = obs.iter().map(|o| o.ideal_corners).collect();
-    g.bench_function("part_undistort", |b| {
+    g.bench_function("part_undistort_batched", |b| {
         b.iter(|| {
-            for o in &obs {
-                black_box(est.undistort(&o.detection.corners).expect("undistort"));
+            black_box(
+                est.undistort_all(&mut scratch, &corners)
+                    .expect("undistort"),
+            )
+        })
+    });
+    g.bench_function("part_undistort_per_tag", |b| {
+        b.iter(|| {
+            for c in &corners {
+                black_box(est.undistort(c).expect("undistort"));
             }
         })
     });
-    g.bench_function("part_ippe_refine", |b| {
+    g.bench_function("part_ippe_polish", |b| {
         b.iter(|| {
             for i in &ideals {
-                black_box(est.solve(i, SIZE, model.pixel_noise).expect("solve"));
+                let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
+                black_box(tp.expect("solve"));
             }
         })
     });
-    // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no refinement.
+    // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no polish, on
+    // buffers reused across calls: the floor of the OpenCV path.
     let k = cam.camera_matrix_mat().expect("K");
     let no_dist = Mat::default();
     let obj: Vector<Point3d> = tag_corners(SIZE)
@@ -175,11 +272,11 @@ fn bench_pose(c: &mut Criterion) {
         .iter()
         .map(|i| i.iter().map(|p| Point2d::new(p.x, p.y)).collect())
         .collect();
+    let mut rv: Vector<Vec3d> = Vector::new();
+    let mut tv: Vector<Vec3d> = Vector::new();
     g.bench_function("part_opencv_solvepnp_generic", |b| {
         b.iter(|| {
             for img in &imgs {
-                let mut rv: Vector<Mat> = Vector::new();
-                let mut tv: Vector<Mat> = Vector::new();
                 black_box(
                     calib3d::solve_pnp_generic(
                         &obj,

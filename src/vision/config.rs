@@ -29,6 +29,11 @@ pub struct RawVision {
     /// Largest accepted IPPE ambiguity ratio (best / second reprojection error, with
     /// `pixel_noise` added to both); 1 = accept everything.
     pub max_ambiguity: f64,
+    /// Gauss-Newton iterations polishing both IPPE solutions on the corner
+    /// reprojection error (0 = IPPE as it is). 0 by default: IPPE alone meets the
+    /// 1 cm / 1 degree accuracy at 1 m; the polish lowers the rotation RMS under
+    /// 0.3 px corner noise by ~10 % for ~2 % more CPU than the detector at 8 tags.
+    pub polish_iterations: u32,
     /// Corner noise, px (1 sigma), the base of the covariance model.
     pub pixel_noise: f64,
     /// Growth of corner noise with the view angle theta: noise * (1 + gain (1/cos theta - 1)).
@@ -62,6 +67,7 @@ impl Default for RawVision {
             max_hamming: 1,
             min_decision_margin: 30.0,
             max_ambiguity: 0.6,
+            polish_iterations: crate::vision::pose::DEFAULT_POLISH_ITERATIONS,
             pixel_noise: 0.5,
             view_angle_gain: 0.3,
             cov_scale: 2.0,
@@ -97,6 +103,8 @@ pub struct VisionParams {
     pub detector: DetectorParams,
     /// Largest accepted ambiguity ratio.
     pub max_ambiguity: f64,
+    /// Gauss-Newton polish iterations on the IPPE solutions.
+    pub polish_iterations: u32,
     /// Covariance model.
     pub covariance: CovarianceModel,
     /// Distance cut, m.
@@ -141,6 +149,16 @@ impl Section for RawVision {
             "",
         )?;
         let max_ambiguity = check::in_range("max_ambiguity", self.max_ambiguity, 0.0, 1.0, "")?;
+        if self.polish_iterations > crate::vision::pose::MAX_POLISH_ITERATIONS {
+            return Err(FieldError::new(
+                "polish_iterations",
+                format!(
+                    "must be an integer in [0, {}], got {}",
+                    crate::vision::pose::MAX_POLISH_ITERATIONS,
+                    self.polish_iterations
+                ),
+            ));
+        }
         let pixel_noise = check::in_range("pixel_noise", self.pixel_noise, 0.01, 10.0, "px")?;
         let view_angle_gain =
             check::in_range("view_angle_gain", self.view_angle_gain, 0.0, 10.0, "")?;
@@ -171,6 +189,7 @@ impl Section for RawVision {
                 min_decision_margin: min_decision_margin as f32,
             },
             max_ambiguity,
+            polish_iterations: self.polish_iterations,
             covariance: CovarianceModel {
                 pixel_noise,
                 view_angle_gain,
@@ -207,6 +226,12 @@ mod tests {
         assert!(e.key == "max_hamming" && e.message.contains('3'));
         let raw: RawVision = toml::from_str("quad_decimate = 0.5").unwrap();
         assert_eq!(raw.validate().unwrap_err().key, "quad_decimate");
+        let raw: RawVision = toml::from_str("polish_iterations = 99").unwrap();
+        let e = raw.validate().unwrap_err();
+        assert!(
+            e.key == "polish_iterations" && e.message.contains("99"),
+            "{e:?}"
+        );
         assert!(toml::from_str::<RawVision>("bogus = 1").is_err());
         let raw: RawVision = toml::from_str("[camera]\nfps = -1").unwrap();
         assert_eq!(raw.validate().unwrap_err().key, "camera.fps");

@@ -6,12 +6,12 @@ use super::apriltag::{Detection, Detector, GrayImage};
 use super::camera::CameraModel;
 use super::config::VisionParams;
 use super::error::VisionError;
-use super::pose::{PoseEstimator, TagPose};
+use super::pose::{PnpScratch, PoseEstimator, TagPose};
 use crate::msg::{TagDetections, TagMeasurement};
 use crate::time::{Stamped, Time};
 use crate::world::World;
 use nalgebra::Vector2;
-use opencv::core::{Mat, CV_8UC1, CV_8UC3, CV_8UC4};
+use opencv::core::{Mat, ToInputArray, CV_8UC1, CV_8UC3, CV_8UC4};
 use opencv::imgproc;
 use opencv::prelude::*;
 use std::collections::HashMap;
@@ -126,6 +126,8 @@ pub struct VisionStage {
     sizes: TagSizes,
     /// Scratch for colour-to-gray conversion and non-contiguous frames (reused).
     gray: Mat,
+    /// Reused OpenCV buffers of the undistortion and pose calls.
+    scratch: PnpScratch,
 }
 
 impl VisionStage {
@@ -137,10 +139,11 @@ impl VisionStage {
     ) -> Result<VisionStage, VisionError> {
         Ok(VisionStage {
             detector: Detector::new(&params.detector)?,
-            pose: PoseEstimator::new(camera)?,
+            pose: PoseEstimator::new(camera)?.with_polish(params.polish_iterations),
             params: params.clone(),
             sizes,
             gray: Mat::default(),
+            scratch: PnpScratch::new(),
         })
     }
 
@@ -164,53 +167,82 @@ impl VisionStage {
     }
 
     /// Detect, solve and judge every tag in `image` (8-bit gray, BGR or BGRA, of the
-    /// calibrated size).
-    pub fn observe(&mut self, image: &Mat) -> Result<Vec<Observation>, VisionError> {
-        let cam = self.pose.camera();
-        if image.cols() != cam.width as i32 || image.rows() != cam.height as i32 {
-            return Err(VisionError::BadImage(format!(
-                "frame is {}x{}, the camera calibration is for {}x{}",
-                image.cols(),
-                image.rows(),
-                cam.width,
-                cam.height
-            )));
+    /// calibrated size). Takes any borrowed Mat (`&Mat`, or the `BoxedRef<Mat>` of
+    /// `Mat::new_rows_cols_with_data` over someone else's bytes); a continuous gray
+    /// image is read in place, others are converted into a reused buffer.
+    pub fn observe<I>(&mut self, image: &I) -> Result<Vec<Observation>, VisionError>
+    where
+        I: MatTraitConst + ToInputArray,
+    {
+        self.check_size(image.cols(), image.rows())?;
+        let typ = image.typ();
+        if typ == CV_8UC1 && image.is_continuous() {
+            let view = GrayImage::new(
+                image.cols() as u32,
+                image.rows() as u32,
+                image.data_bytes()?,
+            )?;
+            return self.observe_gray(&view);
         }
-        let gray: &Mat = match image.typ() {
-            t if t == CV_8UC1 && image.is_continuous() => image,
-            t if t == CV_8UC1 => {
-                image.copy_to(&mut self.gray)?;
-                &self.gray
-            }
-            t if t == CV_8UC3 => {
-                imgproc::cvt_color_def(image, &mut self.gray, imgproc::COLOR_BGR2GRAY)?;
-                &self.gray
-            }
-            t if t == CV_8UC4 => {
-                imgproc::cvt_color_def(image, &mut self.gray, imgproc::COLOR_BGRA2GRAY)?;
-                &self.gray
-            }
+        let mut gray = std::mem::take(&mut self.gray);
+        let converted = match typ {
+            t if t == CV_8UC1 => image.copy_to(&mut gray),
+            t if t == CV_8UC3 => imgproc::cvt_color_def(image, &mut gray, imgproc::COLOR_BGR2GRAY),
+            t if t == CV_8UC4 => imgproc::cvt_color_def(image, &mut gray, imgproc::COLOR_BGRA2GRAY),
             t => {
+                self.gray = gray;
                 return Err(VisionError::BadImage(format!(
                     "unsupported pixel type {t} (expected 8-bit gray, BGR or BGRA)"
-                )))
+                )));
             }
         };
-        let view = GrayImage::new(gray.cols() as u32, gray.rows() as u32, gray.data_bytes()?)?;
-        let detections = self.detector.detect(&view)?;
+        let out = converted.map_err(VisionError::from).and_then(|()| {
+            let view = GrayImage::new(gray.cols() as u32, gray.rows() as u32, gray.data_bytes()?)?;
+            self.observe_gray(&view)
+        });
+        self.gray = gray;
+        out
+    }
+
+    /// Detect, solve and judge every tag in a borrowed 8-bit gray image of the
+    /// calibrated size (no copy: the detector reads the caller's bytes).
+    pub fn observe_gray(&mut self, image: &GrayImage<'_>) -> Result<Vec<Observation>, VisionError> {
+        self.check_size(image.width as i32, image.height as i32)?;
+        let detections = self.detector.detect(image)?;
+        let ideal = self
+            .pose
+            .undistort_all(&mut self.scratch, detections.iter().map(|d| &d.corners))?;
         let mut out = Vec::with_capacity(detections.len());
-        for det in detections {
-            out.push(self.judge(det)?);
+        for (det, ideal) in detections.into_iter().zip(ideal) {
+            out.push(self.judge(det, ideal)?);
         }
         Ok(out)
     }
 
-    /// Pose, checks and measurement for one detection.
-    fn judge(&self, detection: Detection) -> Result<Observation, VisionError> {
-        let p = &self.params;
+    /// An error unless the frame has the calibrated size.
+    fn check_size(&self, cols: i32, rows: i32) -> Result<(), VisionError> {
+        let cam = self.pose.camera();
+        if cols != cam.width as i32 || rows != cam.height as i32 {
+            return Err(VisionError::BadImage(format!(
+                "frame is {cols}x{rows}, the camera calibration is for {}x{}",
+                cam.width, cam.height
+            )));
+        }
+        Ok(())
+    }
+
+    /// Pose, checks and measurement for one detection with its ideal corners.
+    fn judge(
+        &mut self,
+        detection: Detection,
+        ideal: [Vector2<f64>; 4],
+    ) -> Result<Observation, VisionError> {
         let size = self.sizes.get(detection.id);
-        let ideal = self.pose.undistort(&detection.corners)?;
-        let pose = self.pose.solve(&ideal, size, p.covariance.pixel_noise)?;
+        let noise = self.params.covariance.pixel_noise;
+        let pose = self
+            .pose
+            .solve_with(&mut self.scratch, &ideal, size, noise)?;
+        let p = &self.params;
         let outcome = match &pose {
             None => Err(Rejection::NoPose),
             Some(tp) if tp.ambiguity > p.max_ambiguity => Err(Rejection::Ambiguous {
@@ -283,25 +315,42 @@ impl VisionStage {
     }
 
     /// The stage's step: the accepted measurements of frame `seq`, stamped with its
-    /// capture time `stamp`.
-    pub fn process(
+    /// capture time `stamp`. `image` is borrowed as in [`VisionStage::observe`].
+    pub fn process<I>(
         &mut self,
         stamp: Time,
         seq: u64,
-        image: &Mat,
+        image: &I,
+    ) -> Result<Stamped<TagDetections>, VisionError>
+    where
+        I: MatTraitConst + ToInputArray,
+    {
+        let obs = self.observe(image)?;
+        Ok(Self::detections(stamp, seq, obs))
+    }
+
+    /// [`VisionStage::process`] on a borrowed 8-bit gray image (e.g. a simulator frame's
+    /// bytes through `GrayImage::new(width, height, &bytes)`), with no copy and no Mat.
+    pub fn process_gray(
+        &mut self,
+        stamp: Time,
+        seq: u64,
+        image: &GrayImage<'_>,
     ) -> Result<Stamped<TagDetections>, VisionError> {
-        let tags = self
-            .observe(image)?
-            .into_iter()
-            .filter_map(|o| o.outcome.ok())
-            .collect();
-        Ok(Stamped::new(
+        let obs = self.observe_gray(image)?;
+        Ok(Self::detections(stamp, seq, obs))
+    }
+
+    /// The accepted measurements of a frame's observations.
+    fn detections(stamp: Time, seq: u64, obs: Vec<Observation>) -> Stamped<TagDetections> {
+        let tags = obs.into_iter().filter_map(|o| o.outcome.ok()).collect();
+        Stamped::new(
             stamp,
             TagDetections {
                 frame_seq: seq,
                 tags,
             },
-        ))
+        )
     }
 }
 
