@@ -54,6 +54,18 @@ fn interleaved(
     Duration::from_nanos(extra.max(iters as i128) as u64)
 }
 
+/// `f` timed in this thread's CPU time (the machine is shared: other processes do
+/// not inflate it).
+fn cpu_iter<R>(b: &mut criterion::Bencher, mut f: impl FnMut() -> R) {
+    b.iter_custom(|iters| {
+        let t0 = thread_cpu_now();
+        for _ in 0..iters {
+            black_box(f());
+        }
+        thread_cpu_now() - t0
+    })
+}
+
 /// Wall-clock time since an arbitrary origin.
 fn wall_now() -> Duration {
     use std::sync::OnceLock;
@@ -166,12 +178,24 @@ fn bench_stage(c: &mut Criterion) {
                 });
             }
             g.bench_function(BenchmarkId::new("bare_c_cpu", &label), |b| {
+                cpu_iter(b, || bare.detect_count(&view).expect("detect"))
+            });
+            // Control for the interleaved method: a second bare detector in the stage's
+            // place. Its median is what interleaving alone adds (cache, allocator),
+            // ~0 if the method is sound (floored at 1 ns per iteration like the others).
+            let mut other = Detector::new(&p.detector).expect("detector");
+            g.bench_function(BenchmarkId::new("overhead_null_cpu", &label), |b| {
                 b.iter_custom(|iters| {
-                    let t0 = thread_cpu_now();
-                    for _ in 0..iters {
-                        black_box(bare.detect_count(&view).expect("detect"));
-                    }
-                    thread_cpu_now() - t0
+                    interleaved(
+                        iters,
+                        thread_cpu_now,
+                        || {
+                            black_box(bare.detect_count(&view).expect("detect"));
+                        },
+                        || {
+                            black_box(other.detect_count(&view).expect("detect"));
+                        },
+                    )
                 })
             });
         }
@@ -193,13 +217,14 @@ fn bench_pose(c: &mut Criterion) {
         .warm_up_time(Duration::from_millis(500))
         .measurement_time(Duration::from_secs(2));
     // Each iteration handles all 8 tags: divide the medians by 8 for per-tag figures.
+    // Thread CPU time throughout (`cpu_iter`).
     // The stage's path: one batched undistort for the frame, then per tag IPPE (both
-    // solutions) + polish + measurement/covariance, on reused buffers.
+    // solutions) + measurement/covariance, on reused buffers (no polish by default).
     let corners: Vec<[nalgebra::Vector2<f64>; 4]> =
         obs.iter().map(|o| o.detection.corners).collect();
     let mut scratch = PnpScratch::new();
     g.bench_function("stage_path", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             let ideal = est
                 .undistort_all(&mut scratch, &corners)
                 .expect("undistort");
@@ -213,7 +238,7 @@ fn bench_pose(c: &mut Criterion) {
     // The stage's path with the optional polish at the reference's 6 iterations.
     let polished = PoseEstimator::new(&cam).expect("estimator").with_polish(6);
     g.bench_function("stage_path_polished", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             let ideal = polished
                 .undistort_all(&mut scratch, &corners)
                 .expect("undistort");
@@ -226,7 +251,7 @@ fn bench_pose(c: &mut Criterion) {
     });
     // The same with fresh buffers and one undistort call per tag (the `&self` API).
     g.bench_function("allocating_path", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             for c in &corners {
                 let ideal = est.undistort(c).expect("undistort");
                 let tp = est.solve(&ideal, SIZE, model.pixel_noise).expect("solve");
@@ -238,7 +263,7 @@ fn bench_pose(c: &mut Criterion) {
     // The parts, to see where the time goes.
     let ideals: Vec<_> = obs.iter().map(|o| o.ideal_corners).collect();
     g.bench_function("part_undistort_batched", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             black_box(
                 est.undistort_all(&mut scratch, &corners)
                     .expect("undistort"),
@@ -246,14 +271,14 @@ fn bench_pose(c: &mut Criterion) {
         })
     });
     g.bench_function("part_undistort_per_tag", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             for c in &corners {
                 black_box(est.undistort(c).expect("undistort"));
             }
         })
     });
-    g.bench_function("part_ippe_polish", |b| {
-        b.iter(|| {
+    g.bench_function("part_ippe", |b| {
+        cpu_iter(b, || {
             for i in &ideals {
                 let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
                 black_box(tp.expect("solve"));
@@ -275,7 +300,7 @@ fn bench_pose(c: &mut Criterion) {
     let mut rv: Vector<Vec3d> = Vector::new();
     let mut tv: Vector<Vec3d> = Vector::new();
     g.bench_function("part_opencv_solvepnp_generic", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             for img in &imgs {
                 black_box(
                     calib3d::solve_pnp_generic(
@@ -298,7 +323,7 @@ fn bench_pose(c: &mut Criterion) {
     });
     let poses: Vec<TagPose> = obs.iter().map(|o| o.pose.expect("pose")).collect();
     g.bench_function("part_measurement", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             for tp in &poses {
                 black_box(est.measurement(tp, SIZE, &model));
             }
@@ -315,7 +340,7 @@ fn bench_pose(c: &mut Criterion) {
         })
         .collect();
     g.bench_function("apriltag_estimate_tag_pose", |b| {
-        b.iter(|| {
+        cpu_iter(b, || {
             for d in &undistorted {
                 black_box(
                     estimate_tag_pose_c(d, SIZE, cam.fx, cam.fy, cam.cx, cam.cy).expect("pose"),
