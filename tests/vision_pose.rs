@@ -162,6 +162,44 @@ fn several_tags_in_one_frame() {
 }
 
 #[test]
+fn borrowed_frames_and_batched_undistortion_match_the_per_tag_path() {
+    let cam = shipped_camera();
+    let mut stage = VisionStage::new(&params(2.0), &cam, TagSizes::uniform(SIZE)).unwrap();
+    let tags: Vec<(u32, Isometry3<f64>)> = (0..4)
+        .map(|i| {
+            let x = -0.45 + 0.3 * i as f64;
+            (20 + i, tag_pose(1.2, x, 0.1, 0.5 - 0.3 * i as f64, 0.1))
+        })
+        .collect();
+    let img = render(&cam, &tags);
+    let owned = stage.process(1.5, 7, &img).unwrap();
+    assert_eq!(owned.value.tags.len(), 4);
+    // A Mat header over someone else's bytes (no clone) and a plain byte view.
+    let bytes = img.data_bytes().unwrap().to_vec();
+    let header = Mat::new_rows_cols_with_data(480, 640, &bytes).unwrap();
+    assert_eq!(stage.process(1.5, 7, &header).unwrap(), owned);
+    let view = GrayImage::new(640, 480, &bytes).unwrap();
+    assert_eq!(stage.process_gray(1.5, 7, &view).unwrap(), owned);
+    let wrong = GrayImage::new(320, 480, &bytes).unwrap();
+    assert!(matches!(
+        stage.process_gray(0.0, 0, &wrong),
+        Err(VisionError::BadImage(_))
+    ));
+    // One undistortPoints call for the frame gives each tag's own call's corners.
+    let est = PoseEstimator::new(&cam).unwrap();
+    for o in stage.observe_gray(&view).unwrap() {
+        let single = est.undistort(&o.detection.corners).unwrap();
+        for (a, b) in single.iter().zip(&o.ideal_corners) {
+            assert!((a - b).norm() < 1e-12, "{a} vs {b}");
+        }
+        assert!(
+            (single[0] - o.detection.corners[0]).norm() > 1e-3,
+            "lens did nothing"
+        );
+    }
+}
+
+#[test]
 fn distortion_round_trip_matches_opencv() {
     let cam = shipped_camera();
     let k = cam.camera_matrix_mat().unwrap();

@@ -5,11 +5,13 @@
 //! a reused [`PnpScratch`], so a tag costs one `solvePnPGeneric` call and no allocation
 //! in the binding.
 //!
-//! IPPE's solution is used as it is, without a Gauss-Newton polish: on the rendered
-//! test frames it already meets the 1 cm / 1 degree requirement at 1 m with margin (see
-//! the unit test `ippe_alone_is_as_accurate_as_a_polished_pose`, which keeps the
-//! polished estimator as the reference), and its ambiguity decisions are the polished
-//! estimator's.
+//! By default IPPE's solutions are used as they are (`[vision] polish_iterations = 0`):
+//! on the rendered test frames they meet the 1 cm / 1 degree requirement at 1 m. An
+//! optional Gauss-Newton polish of both solutions (the estimator's former behaviour)
+//! lowers the rotation RMS under 0.3 px corner noise from 1.25 to 1.13 degrees at ~4 us
+//! more per tag; without it, 4 of 500 noisy ambiguity decisions of the unit test
+//! `reused_buffers_give_the_reference_pose_and_ambiguity` differ from the polished
+//! reference (the test also checks the polished path equals the reference to 1e-9).
 //!
 //! # Covariance model
 //! Corner pixels carry independent Gaussian noise of `pixel_noise` px. To first order
