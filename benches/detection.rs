@@ -1,5 +1,5 @@
 //! Detection benchmarks on rendered 640x480 frames with 1, 4 and 8 tags at decimate 1
-//! and 2: the whole vision stage (detect, batched undistort, IPPE, measurement
+//! and 2: the whole vision stage (detect, batched undistort, IPPE + polish, measurement
 //! with covariance) against the bare C detector call on the same frames; and per-tag
 //! pose: the stage's path, its parts and the bare OpenCV call vs apriltag's
 //! `estimate_tag_pose`.
@@ -177,6 +177,30 @@ fn bench_stage(c: &mut Criterion) {
                     })
                 });
             }
+            // The stage without the pose polish (`polish_iterations = 0`).
+            let mut fast = VisionStage::new(
+                &VisionParams {
+                    polish_iterations: 0,
+                    ..p.clone()
+                },
+                &cam,
+                TagSizes::uniform(SIZE),
+            )
+            .expect("stage");
+            g.bench_function(BenchmarkId::new("overhead_unpolished_cpu", &label), |b| {
+                b.iter_custom(|iters| {
+                    interleaved(
+                        iters,
+                        thread_cpu_now,
+                        || {
+                            black_box(bare.detect_count(&view).expect("detect"));
+                        },
+                        || {
+                            black_box(fast.process(0.0, 0, &gray).expect("process"));
+                        },
+                    )
+                })
+            });
             g.bench_function(BenchmarkId::new("bare_c_cpu", &label), |b| {
                 cpu_iter(b, || bare.detect_count(&view).expect("detect"))
             });
@@ -219,7 +243,7 @@ fn bench_pose(c: &mut Criterion) {
     // Each iteration handles all 8 tags: divide the medians by 8 for per-tag figures.
     // Thread CPU time throughout (`cpu_iter`).
     // The stage's path: one batched undistort for the frame, then per tag IPPE (both
-    // solutions) + measurement/covariance, on reused buffers (no polish by default).
+    // solutions) + the default 6-step polish + measurement/covariance, on reused buffers.
     let corners: Vec<[nalgebra::Vector2<f64>; 4]> =
         obs.iter().map(|o| o.detection.corners).collect();
     let mut scratch = PnpScratch::new();
@@ -235,17 +259,17 @@ fn bench_pose(c: &mut Criterion) {
             }
         })
     });
-    // The stage's path with the optional polish at the reference's 6 iterations.
-    let polished = PoseEstimator::new(&cam).expect("estimator").with_polish(6);
-    g.bench_function("stage_path_polished", |b| {
+    // The same without the polish (`polish_iterations = 0`).
+    let unpolished = PoseEstimator::new(&cam).expect("estimator").with_polish(0);
+    g.bench_function("stage_path_unpolished", |b| {
         cpu_iter(b, || {
-            let ideal = polished
+            let ideal = unpolished
                 .undistort_all(&mut scratch, &corners)
                 .expect("undistort");
             for i in &ideal {
-                let tp = polished.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
+                let tp = unpolished.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
                 let tp = tp.expect("solve").expect("pose");
-                black_box(polished.measurement(&tp, SIZE, &model));
+                black_box(unpolished.measurement(&tp, SIZE, &model));
             }
         })
     });
@@ -277,7 +301,7 @@ fn bench_pose(c: &mut Criterion) {
             }
         })
     });
-    g.bench_function("part_ippe", |b| {
+    g.bench_function("part_ippe_polish", |b| {
         cpu_iter(b, || {
             for i in &ideals {
                 let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);

@@ -30,9 +30,9 @@ pub struct RawVision {
     /// `pixel_noise` added to both); 1 = accept everything.
     pub max_ambiguity: f64,
     /// Gauss-Newton iterations polishing both IPPE solutions on the corner
-    /// reprojection error (0 = IPPE as it is). 0 by default: IPPE alone meets the
-    /// 1 cm / 1 degree accuracy at 1 m; the polish lowers the rotation RMS under
-    /// 0.3 px corner noise by ~10 % for ~2 % more CPU than the detector at 8 tags.
+    /// reprojection error (0 = IPPE as it is; default 6). The polish lowers the
+    /// rotation RMS under 0.3 px corner noise by ~10 % and steadies head-on views, for
+    /// ~4 us per tag (~2 % of the detector's CPU at 8 tags, decimate 2).
     pub polish_iterations: u32,
     /// Corner noise, px (1 sigma), the base of the covariance model.
     pub pixel_noise: f64,

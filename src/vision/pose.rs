@@ -5,13 +5,16 @@
 //! a reused [`PnpScratch`], so a tag costs one `solvePnPGeneric` call and no allocation
 //! in the binding.
 //!
-//! By default IPPE's solutions are used as they are (`[vision] polish_iterations = 0`):
-//! on the rendered test frames they meet the 1 cm / 1 degree requirement at 1 m. An
-//! optional Gauss-Newton polish of both solutions (the estimator's former behaviour)
-//! lowers the rotation RMS under 0.3 px corner noise from 1.25 to 1.13 degrees at ~4 us
-//! more per tag; without it, 4 of 500 noisy ambiguity decisions of the unit test
-//! `reused_buffers_give_the_reference_pose_and_ambiguity` differ from the polished
-//! reference (the test also checks the polished path equals the reference to 1e-9).
+//! Both IPPE solutions are then polished by a few Gauss-Newton steps on the corner
+//! reprojection error (`[vision] polish_iterations`, default 6). IPPE alone meets the
+//! 1 cm / 1 degree requirement at 1 m on the rendered test frames, but it is not the
+//! least-squares pose: under 0.3 px corner noise its rotation RMS is 1.25 degrees
+//! against 1.13 polished, and 4 of 500 noisy ambiguity decisions of the unit test
+//! `reused_buffers_give_the_reference_pose_and_ambiguity` change without the polish.
+//! Head-on views, where IPPE is weakest, are what the motor calibration rig uses: with
+//! 0 or 2 iterations `tests/pipeline_calibrate_sim.rs` misses its 5 % bound or loses
+//! the tag as ambiguous. The polish costs ~4 us per tag (`cargo bench --bench
+//! detection`); 0 remains available where CPU matters more.
 //!
 //! # Covariance model
 //! Corner pixels carry independent Gaussian noise of `pixel_noise` px. To first order
@@ -396,15 +399,15 @@ fn perturb(t: &Isometry3<f64>, d: &Vector6<f64>) -> Isometry3<f64> {
 /// Two polished solutions closer than this (rad) are the same minimum.
 const MERGED_ANGLE: f64 = 1e-3;
 
-/// Default Gauss-Newton polish iterations (`[vision] polish_iterations`): none, IPPE
-/// alone meets the accuracy requirement (see the module comment).
-pub const DEFAULT_POLISH_ITERATIONS: u32 = 0;
+/// Default Gauss-Newton polish iterations (`[vision] polish_iterations`): enough to
+/// converge from IPPE (see the module comment for why the polish stays on).
+pub const DEFAULT_POLISH_ITERATIONS: u32 = 6;
 
 /// Most polish iterations accepted: from IPPE it converges in 2-4, more is waste.
 pub const MAX_POLISH_ITERATIONS: u32 = 20;
 
-/// Polish iterations of the estimator this crate had before the polish became
-/// optional (the reference of the unit tests).
+/// Polish iterations of the estimator this crate had before its buffers were reused
+/// (the reference of the unit tests).
 #[cfg(test)]
 const REFERENCE_POLISH_ITERATIONS: u32 = 6;
 
