@@ -785,7 +785,7 @@ mod tests {
     #[test]
     fn reused_buffers_give_the_reference_pose_and_ambiguity() {
         let cam = camera();
-        let raw = PoseEstimator::new(&cam).unwrap();
+        let raw = PoseEstimator::new(&cam).unwrap().with_polish(0);
         let polished = PoseEstimator::new(&cam)
             .unwrap()
             .with_polish(REFERENCE_POLISH_ITERATIONS);
