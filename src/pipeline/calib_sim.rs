@@ -16,7 +16,6 @@ use crate::sim::{CameraMode, Simulator};
 use crate::time::Time;
 use crate::vision::{CameraModel, VisionStage};
 use opencv::core::Mat;
-use opencv::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
@@ -89,8 +88,7 @@ impl SimRigEnv<'_> {
                 };
                 let (w, h) = (r.camera().width as i32, r.camera().height as i32);
                 let bytes = r.render(&pose).map_err(|e| rig_err("rendering", e))?;
-                let mat: Mat = Mat::new_rows_cols_with_data(h, w, &bytes)
-                    .and_then(|m| m.try_clone())
+                let mat = Mat::new_rows_cols_with_data(h, w, &bytes)
                     .map_err(|e| rig_err("rendering", e))?;
                 self.seq += 1;
                 let t = self.sim.now();

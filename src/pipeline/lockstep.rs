@@ -21,7 +21,7 @@ use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
 use opencv::core::Mat;
-use opencv::prelude::*;
+use opencv::prelude::MatTraitConst;
 use std::io;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -159,9 +159,8 @@ pub fn run_lockstep_into(
         }
         for frame in frames {
             let f = &frame.value;
-            // The detector borrows the pixels; the vision stage takes an owned Mat.
-            let mat: Mat = Mat::new_rows_cols_with_data(f.height as i32, f.width as i32, &f.data)
-                .and_then(|m| m.try_clone())
+            // A Mat header over the frame's bytes: the stage borrows them, no copy.
+            let mat = Mat::new_rows_cols_with_data(f.height as i32, f.width as i32, &f.data)
                 .map_err(|e| PipelineError::Stage(format!("frame {}: {e}", f.seq)))?;
             log_frame(sink, p, f.seq, frame.stamp, &mat);
             let det = vision.process(frame.stamp, f.seq, &mat)?;
@@ -314,19 +313,24 @@ impl StreamState {
     }
 }
 
-/// Log frame `seq` (every `[pipeline] log_frame_every`th, downsampled) into `sink`.
+/// Log frame `seq` (every `[pipeline] log_frame_every`th, downsampled) into `sink`;
+/// only a logged frame is copied.
 pub(crate) fn log_frame(
     sink: &mut dyn Sink,
     p: &super::PipelineParams,
     seq: u64,
     stamp: Time,
-    image: &Mat,
+    image: &impl MatTraitConst,
 ) {
     let every = u64::from(p.log_frame_every);
     if every == 0 || seq % every != 0 {
         return;
     }
-    match frame_record(stamp, image, p.log_frame_width as i32) {
+    match image
+        .try_clone()
+        .map_err(|e| e.to_string())
+        .and_then(|m| frame_record(stamp, &m, p.log_frame_width as i32).map_err(|e| e.to_string()))
+    {
         Ok(r) => sink.put(r),
         Err(e) => tracing::warn!("frame {seq} not logged: {e}"),
     }
