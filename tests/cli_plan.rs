@@ -89,7 +89,7 @@ fn bad_plan_files_are_rejected_with_file_and_line() {
         ("x,y,theta\n0.5,0.5\n", ":2: expected 3 fields"),
         (
             "x,y,theta\n0.5,0.5,0\n1.25,1.25,0\n",
-            ":3: waypoint (1.25, 1.25) has clearance 0.000 m, below the safe distance 0.175 m",
+            ":3: waypoint (1.25, 1.25) has clearance 0.000 m, below the safe distance 0.145 m",
         ),
         (
             "x,y,theta\n0.5,0.5,0\n3.0,0.5,\n",

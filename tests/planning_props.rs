@@ -5,7 +5,7 @@ use nalgebra::Vector2;
 use proptest::prelude::*;
 use roomba::config::{Config, Robot};
 use roomba::geometry::{point_segment_distance, Rect};
-use roomba::planning::{plan, HeadingMode, Planner, PlannerParams, SecondPass};
+use roomba::planning::{plan, HeadingMode, LegKind, Planner, PlannerParams, SecondPass};
 use roomba::report::coverage::{poses_from_waypoints, CoverageMap};
 use roomba::world::World;
 use std::path::Path;
@@ -86,10 +86,13 @@ proptest! {
         };
         let grid = planner.grid.clone();
         let safe_dist = planner.safe_dist;
+        // The perimeter pass may go closer than the sweep (its own clearance).
+        let least = planner.perimeter_dist;
+        prop_assert!(least <= safe_dist);
         let p = planner.plan().unwrap();
         prop_assert!(!p.waypoints.is_empty());
         // Every waypoint and every sampled segment point is in the safe set.
-        let safe_mask = grid.safe_mask(safe_dist);
+        let safe_mask = grid.safe_mask(least);
         let in_safe = |q: Vector2<f64>| grid.cell_at(q).map(|c| safe_mask[grid.index(c)]).unwrap_or(false);
         let pts: Vec<_> = p.waypoints.iter().map(|w| w.pos()).collect();
         for (k, q) in pts.iter().enumerate() {
@@ -102,9 +105,15 @@ proptest! {
                 prop_assert!(in_safe(q), "segment {:?}->{:?} leaves the safe set at {q:?}", s[0], s[1]);
             }
         }
-        // Exact geometry: never closer than radius + margin - resolution.
+        // Exact geometry: never closer than radius + perimeter margin - resolution.
         let m = min_segment_clearance(&world, &pts);
-        prop_assert!(m >= safe_dist - params.resolution, "clearance {m} < {}", safe_dist - params.resolution);
+        prop_assert!(m >= least - params.resolution, "clearance {m} < {}", least - params.resolution);
+        // Rows and the links between them keep the sweep clearance: only the perimeter
+        // and the moves in and out of it use the band between the two.
+        for leg in p.legs.iter().filter(|l| l.kind == LegKind::Row) {
+            let m = min_segment_clearance(&world, &leg.points);
+            prop_assert!(m >= safe_dist - params.resolution, "row clearance {m}");
+        }
         // Every reachable cell is covered (cells on the 2 cm planning grid are coarse,
         // so a sliver along curved outlines may be missed: allow 1 %).
         let mut cov = CoverageMap::new(&world, &r, safe_dist, 0.02, pts.first().copied());
@@ -130,8 +139,13 @@ fn default_world_meets_the_acceptance_figures() {
     let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
     let pts: Vec<_> = p.waypoints.iter().map(|w| w.pos()).collect();
     let m = min_segment_clearance(&cfg.world, &pts);
-    let bound = cfg.robot.radius + cfg.planner.margin - cfg.planner.resolution;
+    let bound = cfg.planner.waypoint_clearance(cfg.robot.radius) - cfg.planner.resolution;
     assert!(m >= bound, "closest approach {m} m < {bound} m");
+    for leg in p.legs.iter().filter(|l| l.kind == LegKind::Row) {
+        let m = min_segment_clearance(&cfg.world, &leg.points);
+        let bound = cfg.robot.radius + cfg.planner.margin - cfg.planner.resolution;
+        assert!(m >= bound, "row clearance {m} m < {bound} m");
+    }
     let mut cov = CoverageMap::new(
         &cfg.world,
         &cfg.robot,
@@ -146,8 +160,9 @@ fn default_world_meets_the_acceptance_figures() {
         "planned reachable coverage {}",
         s.coverage_reachable
     );
+    // The perimeter at 2 cm leaves a 2 cm band along the 11.6 m of walls and faces.
     assert!(
-        s.coverage_free >= 0.85,
+        s.coverage_free >= 0.95,
         "planned free coverage {}",
         s.coverage_free
     );

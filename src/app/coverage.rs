@@ -27,7 +27,7 @@ pub struct Args {
 /// with the safe clearance. Used by `coverage`, `sim` and `run`.
 pub fn load_checked_plan(cfg: &Config, path: &std::path::Path) -> anyhow::Result<PlanFile> {
     let plan = PlanFile::load(path)?;
-    let required = cfg.robot.radius + cfg.planner.margin;
+    let required = cfg.planner.waypoint_clearance(cfg.robot.radius);
     plan.check(path, cfg.world.width, cfg.world.height, required, &|p| {
         cfg.world.clearance(p)
     })?;

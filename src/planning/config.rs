@@ -24,6 +24,11 @@ pub enum HeadingMode {
     Fixed,
 }
 
+/// Default perimeter clearance beyond the radius, m. The band the perimeter leaves
+/// along the room's 11.6 m of walls and obstacle faces is this wide: 0.05 m (the seed's
+/// margin) leaves ~10 % of the default room's floor uncovered; 0.02 m leaves ~4 %.
+pub const DEFAULT_PERIMETER_MARGIN: f64 = 0.02;
+
 /// `[planner]` as written.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -44,6 +49,11 @@ pub struct RawPlanner {
     pub fixed_heading: f64,
     /// A pass along the walls and around each obstacle at the safe distance.
     pub perimeter: bool,
+    /// Clearance beyond the robot radius of the perimeter pass, m (at most `margin`).
+    /// The perimeter is driven with a footprint corner towards the wall, which a yaw
+    /// error moves along the wall rather than into it, so it can go closer than the
+    /// sweep: the band of floor it leaves along every wall is this wide.
+    pub perimeter_margin: f64,
     /// Where the robot starts, [x, y] m; the plan begins at the safe point nearest to it.
     pub start: Option<Vec<f64>>,
 }
@@ -59,6 +69,7 @@ impl Default for RawPlanner {
             heading: HeadingMode::Travel,
             fixed_heading: 0.0,
             perimeter: true,
+            perimeter_margin: DEFAULT_PERIMETER_MARGIN,
             start: None,
         }
     }
@@ -83,8 +94,22 @@ pub struct PlannerParams {
     pub fixed_heading: f64,
     /// Perimeter pass on/off.
     pub perimeter: bool,
+    /// Clearance beyond the radius of the perimeter pass, m (<= margin).
+    pub perimeter_margin: f64,
     /// Start position, m.
     pub start: Option<[f64; 2]>,
+}
+
+impl PlannerParams {
+    /// The least clearance any waypoint of a plan has (robot radius plus the smaller
+    /// margin in use): what a plan file is checked against.
+    pub fn waypoint_clearance(&self, radius: f64) -> f64 {
+        if self.perimeter {
+            radius + self.margin.min(self.perimeter_margin)
+        } else {
+            radius + self.margin
+        }
+    }
 }
 
 impl Default for PlannerParams {
@@ -105,6 +130,7 @@ impl RawPlanner {
             heading: self.heading,
             fixed_heading: self.fixed_heading,
             perimeter: self.perimeter,
+            perimeter_margin: self.perimeter_margin,
             start: self.start.as_ref().and_then(|v| {
                 if v.len() == 2 {
                     Some([v[0], v[1]])
@@ -121,6 +147,13 @@ impl Section for RawPlanner {
     fn validate(&self) -> Result<PlannerParams, FieldError> {
         check::in_range("resolution", self.resolution, 0.001, 0.2, "m")?;
         check::non_negative("margin", self.margin, "m")?;
+        check::in_range(
+            "perimeter_margin",
+            self.perimeter_margin,
+            0.0,
+            self.margin,
+            "m (at most `margin`)",
+        )?;
         check::in_range("row_spacing", self.row_spacing, 0.005, 10.0, "m")?;
         check::non_negative("simplify_tolerance", self.simplify_tolerance, "m")?;
         check::finite("fixed_heading", self.fixed_heading, "rad")?;
@@ -137,5 +170,25 @@ impl Section for RawPlanner {
             check::array::<2>("start", s, "two numbers [x, y] (m)")?;
         }
         Ok(self.params_unchecked())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn perimeter_margin_is_checked_against_margin() {
+        let p = RawPlanner::default().validate().unwrap();
+        assert!((p.waypoint_clearance(0.125) - 0.145).abs() < 1e-12);
+        let r: RawPlanner = toml::from_str("margin = 0.05\nperimeter_margin = 0.08").unwrap();
+        let e = r.validate().unwrap_err();
+        assert_eq!(e.key, "perimeter_margin");
+        assert!(
+            e.message.contains("0.08") && e.message.contains("margin"),
+            "{e}"
+        );
+        let r: RawPlanner = toml::from_str("perimeter = false").unwrap();
+        assert!((r.validate().unwrap().waypoint_clearance(0.125) - 0.175).abs() < 1e-12);
     }
 }

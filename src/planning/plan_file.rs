@@ -100,7 +100,7 @@ pub enum PlanError {
         height: f64,
     },
     /// A waypoint closer to a wall or obstacle than the safe distance.
-    #[error("{path}:{line}: waypoint ({x}, {y}) has clearance {clearance:.3} m, below the safe distance {required:.3} m (robot radius + margin)")]
+    #[error("{path}:{line}: waypoint ({x}, {y}) has clearance {clearance:.3} m, below the safe distance {required:.3} m (robot radius + the smaller of margin and perimeter_margin)")]
     Unsafe {
         /// The file.
         path: PathBuf,

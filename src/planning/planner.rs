@@ -1,5 +1,6 @@
-//! The coverage planner: perimeter loops and boustrophedon sweep cells over the safe
-//! set, joined by straight moves or A* + RDP, with headings chosen per leg.
+//! The coverage planner: perimeter loops (at the perimeter clearance) and
+//! boustrophedon sweep cells over the safe set (at the sweep clearance), joined by
+//! straight moves or A* + RDP, with headings chosen per leg.
 
 use super::astar::AStar;
 use super::contour::trace_boundaries;
@@ -20,6 +21,10 @@ const TURN_ANGLE: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// A perimeter piece spanning less than this fraction of the robot's width is a
 /// pocket: it gets a turn in place instead of a drive around it.
 const SPIN_EXTENT: f64 = 0.5;
+
+/// A clearance gradient below this (per unit of probe distance; a distance field's
+/// gradient is 1 next to a wall) is flat: no direction to the wall.
+const MIN_GRADIENT: f64 = 0.25;
 
 /// Two cell-boundary crossings closer than this (in units of the segment) are one
 /// crossing through a cell corner.
@@ -99,8 +104,10 @@ pub struct Plan {
     pub legs: Vec<Leg>,
     /// Figures.
     pub stats: PlanStats,
-    /// Required clearance, m (robot radius + margin).
+    /// Required clearance of the sweep, m (robot radius + margin).
     pub safe_dist: f64,
+    /// Clearance of the perimeter pass, m (robot radius + perimeter margin).
+    pub perimeter_dist: f64,
 }
 
 /// The planner's view of the room: grid, clearance, safe set.
@@ -114,6 +121,11 @@ pub struct Planner<'a> {
     pub safe: Vec<bool>,
     /// Required clearance, m.
     pub safe_dist: f64,
+    /// Cells with the perimeter clearance in the start's component (a superset of
+    /// `safe`): where the perimeter pass and the links to it may go.
+    pub perimeter_safe: Vec<bool>,
+    /// Clearance of the perimeter pass, m.
+    pub perimeter_dist: f64,
 }
 
 impl<'a> Planner<'a> {
@@ -129,6 +141,8 @@ impl<'a> Planner<'a> {
         if !safe.iter().any(|&s| s) {
             return Err(PlanningError::NoSafeSpace { safe_dist });
         }
+        let perimeter_dist = robot.radius + params.margin.min(params.perimeter_margin);
+        let perimeter_safe = grid.safe_mask(perimeter_dist);
         Ok(Planner {
             world,
             robot,
@@ -136,6 +150,8 @@ impl<'a> Planner<'a> {
             grid,
             safe,
             safe_dist,
+            perimeter_safe,
+            perimeter_dist,
         })
     }
 
@@ -196,6 +212,12 @@ impl<'a> Planner<'a> {
             &self.safe,
             self.grid.index(start),
         );
+        self.perimeter_safe = component_of(
+            self.grid.nx,
+            self.grid.ny,
+            &self.perimeter_safe,
+            self.grid.index(start),
+        );
     }
 
     /// True when `p` lies in a safe cell.
@@ -209,12 +231,18 @@ impl<'a> Planner<'a> {
     /// True when every cell the segment a-b touches is safe (exact grid traversal;
     /// where the segment passes exactly through a cell corner, both side cells count).
     pub fn segment_safe(&self, a: Vector2<f64>, b: Vector2<f64>) -> bool {
+        self.segment_in(&self.safe, a, b)
+    }
+
+    /// True when every cell the segment a-b touches is set in `mask` (see
+    /// [`Planner::segment_safe`]).
+    fn segment_in(&self, mask: &[bool], a: Vector2<f64>, b: Vector2<f64>) -> bool {
         let ok = |i: i64, j: i64| {
             i >= 0
                 && j >= 0
                 && (i as usize) < self.grid.nx
                 && (j as usize) < self.grid.ny
-                && self.safe[j as usize * self.grid.nx + i as usize]
+                && mask[j as usize * self.grid.nx + i as usize]
         };
         let res = self.grid.res;
         let (x0, y0, x1, y1) = (a.x / res, a.y / res, b.x / res, b.y / res);
@@ -274,15 +302,17 @@ impl<'a> Planner<'a> {
         ok(i, j)
     }
 
-    /// A safe polyline from `a` to `b` (both cell centres of safe cells): the straight
-    /// segment when it is safe, otherwise A* simplified by RDP.
+    /// A safe polyline from `a` to `b` (both cell centres of cells of `mask`, with
+    /// `astar` searching `mask`): the straight segment when it is safe, otherwise A*
+    /// simplified by RDP.
     fn connect(
         &self,
+        mask: &[bool],
         astar: &mut AStar<'_>,
         a: Vector2<f64>,
         b: Vector2<f64>,
     ) -> Vec<Vector2<f64>> {
-        if self.segment_safe(a, b) {
+        if self.segment_in(mask, a, b) {
             return vec![a, b];
         }
         let (Some(ca), Some(cb)) = (self.grid.cell_at(a), self.grid.cell_at(b)) else {
@@ -292,7 +322,7 @@ impl<'a> Planner<'a> {
             Some((cells, _)) => {
                 let pts: Vec<_> = cells.iter().map(|&c| self.grid.center(c)).collect();
                 rdp(&pts, self.params.simplify_tolerance, &mut |p, q| {
-                    self.segment_safe(p, q)
+                    self.segment_in(mask, p, q)
                 })
             }
             // Same component by construction, so this does not happen; keep the
@@ -306,9 +336,10 @@ impl<'a> Planner<'a> {
     /// into open pieces (the robot cannot pass a corner between two unsafe cells).
     fn perimeter_loops(&self) -> Vec<(Vec<Vector2<f64>>, bool)> {
         let nx = self.grid.nx;
-        let safe = |c: Cell| self.safe[c.1 * nx + c.0];
+        let mask = &self.perimeter_safe;
+        let safe = |c: Cell| mask[c.1 * nx + c.0];
         let mut out = Vec::new();
-        for lp in trace_boundaries(self.grid.nx, self.grid.ny, &self.safe) {
+        for lp in trace_boundaries(self.grid.nx, self.grid.ny, mask) {
             // Replace diagonal steps by two orthogonal ones where a side cell is safe,
             // so no step cuts a corner; remember where neither is (a pinch).
             let mut cells: Vec<Cell> = Vec::with_capacity(lp.len() * 2);
@@ -333,7 +364,8 @@ impl<'a> Planner<'a> {
             }
             let pts: Vec<_> = cells.iter().map(|&c| self.grid.center(c)).collect();
             let tol = self.params.simplify_tolerance;
-            let simplify = |p: &[Vector2<f64>]| rdp(p, tol, &mut |a, b| self.segment_safe(a, b));
+            let simplify =
+                |p: &[Vector2<f64>]| rdp(p, tol, &mut |a, b| self.segment_in(mask, a, b));
             if pts.len() < 3 {
                 out.push((pts, false));
                 continue;
@@ -472,7 +504,12 @@ impl<'a> Planner<'a> {
         let start = self.start_cell()?;
         self.restrict_to_component(start);
         let mut cur = self.grid.center(start);
-        let mut legs: Vec<Leg> = Vec::new();
+        // The plan begins at the start cell (in the sweep's safe set, so the robot is
+        // placed with the full clearance), then moves out to the perimeter band.
+        let mut legs: Vec<Leg> = vec![Leg {
+            kind: LegKind::Link,
+            points: vec![cur],
+        }];
 
         // Perimeter loops, nearest first, each entered at its nearest vertex.
         let mut loops = if self.params.perimeter {
@@ -566,8 +603,10 @@ impl<'a> Planner<'a> {
             }
         }
 
-        // Join consecutive legs.
+        // Join consecutive legs: through the sweep's safe set, or where a leg ends in
+        // the perimeter band, through the perimeter's.
         let mut astar = AStar::new(self.grid.nx, self.grid.ny, &self.safe);
+        let mut astar_perimeter = AStar::new(self.grid.nx, self.grid.ny, &self.perimeter_safe);
         let mut joined: Vec<Leg> = Vec::with_capacity(legs.len() * 2);
         for leg in legs {
             if let (Some(prev), Some(&first)) = (
@@ -575,9 +614,14 @@ impl<'a> Planner<'a> {
                 leg.points.first(),
             ) {
                 if (prev - first).norm() > 1e-9 {
+                    let points = if self.is_safe(prev) && self.is_safe(first) {
+                        self.connect(&self.safe, &mut astar, prev, first)
+                    } else {
+                        self.connect(&self.perimeter_safe, &mut astar_perimeter, prev, first)
+                    };
                     joined.push(Leg {
                         kind: LegKind::Link,
-                        points: self.connect(&mut astar, prev, first),
+                        points,
                     });
                 }
             }
@@ -614,6 +658,7 @@ impl<'a> Planner<'a> {
             legs: joined,
             stats,
             safe_dist: self.safe_dist,
+            perimeter_dist: self.perimeter_dist,
         })
     }
 
@@ -652,13 +697,32 @@ impl<'a> Planner<'a> {
                 LegKind::Row => Some(travel),
                 LegKind::Link | LegKind::Spin => None,
                 LegKind::Perimeter => {
-                    // Which side is the wall? The side with less clearance.
-                    let n_left = Vector2::new(-d.y, d.x) / d.norm();
                     let mid = (w[0] + w[1]) * 0.5;
                     let probe = 2.0 * self.grid.res;
-                    let left = self.grid.clearance_at(mid + n_left * probe);
-                    let right = self.grid.clearance_at(mid - n_left * probe);
-                    // Wall on the right: turn the nose left (camera faces the room).
+                    let clr = |q: Vector2<f64>| self.grid.clearance_at(q);
+                    // Towards the nearest wall: down the clearance gradient. Along a
+                    // slanted outline the traced boundary is a staircase whose steps
+                    // alternate direction; the gradient does not, so neither does the
+                    // heading.
+                    let (ex, ey) = (Vector2::new(probe, 0.0), Vector2::new(0.0, probe));
+                    let grad =
+                        Vector2::new(clr(mid + ex) - clr(mid - ex), clr(mid + ey) - clr(mid - ey));
+                    if grad.norm() > MIN_GRADIENT * probe {
+                        let to_wall = -grad / grad.norm();
+                        // Wall on the right of travel: the rear-right corner points
+                        // at it and the nose (camera) faces the room; else mirrored.
+                        let s = if d.x * to_wall.y - d.y * to_wall.x < 0.0 {
+                            1.0
+                        } else {
+                            -1.0
+                        };
+                        let wall = to_wall.y.atan2(to_wall.x);
+                        return Some(wrap_angle(wall - std::f64::consts::PI - s * corner));
+                    }
+                    // Flat clearance (no wall in reach): the side with less clearance.
+                    let n_left = Vector2::new(-d.y, d.x) / d.norm();
+                    let left = clr(mid + n_left * probe);
+                    let right = clr(mid - n_left * probe);
                     let s = if right <= left { 1.0 } else { -1.0 };
                     Some(wrap_angle(travel + s * (FRAC_PI_2 - corner)))
                 }
