@@ -142,7 +142,7 @@ fn calibrate_and_run(
 fn the_default_world_meets_the_targets() {
     // The default world and config (issue 7's "Done when"), with synthesized detections
     // (the rendered run is `make demo`): 0 collisions, every reachable cell covered,
-    // pose and landmark errors within 2 cm, and the floor covered as planned.
+    // 95 % of the free floor (as planned), pose and landmark errors within 2 cm.
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut cfg = Config::load(&root.join("config.toml")).unwrap();
     cfg.sim.camera = CameraMode::Fast;
@@ -158,6 +158,7 @@ fn the_default_world_meets_the_targets() {
         "free coverage {} vs planned {planned}",
         s.coverage_free
     );
+    assert!(s.coverage_free >= 0.95, "free coverage {}", s.coverage_free);
     assert!(s.pose_rmse_m <= 0.02, "pose RMSE {}", s.pose_rmse_m);
     assert!(
         s.landmark_rmse_m <= 0.02,
