@@ -138,6 +138,33 @@ fn calibrate_and_run(
     (run_lockstep(&setup).unwrap(), planned)
 }
 
+/// Closest the true footprint came to a wall or an obstacle over the run, m (corner to
+/// edge distances, exact for two non-overlapping rectangles).
+fn closest_approach(cfg: &Config, trace: &roomba::pipeline::RunTrace) -> f64 {
+    let w = &cfg.world;
+    let size = nalgebra::Vector2::new(cfg.robot.length, cfg.robot.width);
+    let mut best = f64::INFINITY;
+    for t in &trace.truth {
+        let fp = roomba::geometry::Rect::new(t.pose.translation(), size, t.pose.yaw);
+        for c in fp.corners() {
+            best = best
+                .min(c.x)
+                .min(c.y)
+                .min(w.width - c.x)
+                .min(w.height - c.y);
+            for o in &w.obstacles {
+                best = best.min(o.distance(c));
+            }
+        }
+        for o in &w.obstacles {
+            for c in o.corners() {
+                best = best.min(fp.distance(c));
+            }
+        }
+    }
+    best
+}
+
 #[test]
 fn the_default_world_meets_the_targets() {
     // The default world and config (issue 7's "Done when"), with synthesized detections
@@ -159,6 +186,10 @@ fn the_default_world_meets_the_targets() {
         s.coverage_free
     );
     assert!(s.coverage_free >= 0.95, "free coverage {}", s.coverage_free);
+    // The perimeter passes 2 cm from the walls: the true footprint kept a clearance.
+    let closest = closest_approach(&cfg, &trace);
+    eprintln!("closest approach of the true footprint: {closest:.4} m");
+    assert!(closest >= 0.005, "closest approach {closest} m");
     assert!(s.pose_rmse_m <= 0.02, "pose RMSE {}", s.pose_rmse_m);
     assert!(
         s.landmark_rmse_m <= 0.02,
