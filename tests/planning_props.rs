@@ -222,3 +222,40 @@ fn rows_cut_by_an_obstacle_are_swept_on_both_sides() {
         assert!(d > 0.15);
     }
 }
+
+#[test]
+fn long_links_face_their_travel_direction() {
+    // A transfer held sideways along a wall sees no tag; long links face where they go.
+    let cfg = Config::load(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config.toml")
+            .as_path(),
+    )
+    .unwrap();
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let mut checked = 0;
+    for leg in p.legs.iter().filter(|l| l.kind == LegKind::Link) {
+        for s in leg.points.windows(2) {
+            let d = s[1] - s[0];
+            if d.norm() < 0.3 {
+                continue;
+            }
+            let travel = d.y.atan2(d.x);
+            let end = p
+                .waypoints
+                .iter()
+                .find(|w| (w.pos() - s[1]).norm() < 1e-9)
+                .unwrap();
+            let err = roomba::geometry::wrap_angle(end.theta.unwrap() - travel).abs();
+            assert!(
+                err < 1e-6,
+                "link {:?} -> {:?} heading {:?}",
+                s[0],
+                s[1],
+                end.theta
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked > 0, "the default plan has long links");
+}

@@ -22,6 +22,11 @@ const TURN_ANGLE: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// pocket: it gets a turn in place instead of a drive around it.
 const SPIN_EXTENT: f64 = 0.5;
 
+/// A link segment at least this long is driven facing its travel direction, m: the
+/// default world's 15 s transfer along a wall, held facing the wall, saw no tag and
+/// drifted 8 cm sideways; a row-to-row step (0.1 m) keeps its heading.
+const LINK_FACE_TRAVEL: f64 = 0.3;
+
 /// A clearance gradient below this (per unit of probe distance; a distance field's
 /// gradient is 1 next to a wall) is flat: no direction to the wall.
 const MIN_GRADIENT: f64 = 0.25;
@@ -695,6 +700,10 @@ impl<'a> Planner<'a> {
             let travel = d.y.atan2(d.x);
             match leg.kind {
                 LegKind::Row => Some(travel),
+                // A long transfer faces where it goes, so the camera sees the tags
+                // ahead; held sideways along a wall it would see none (and drift
+                // sideways with any yaw error). A short step keeps the heading.
+                LegKind::Link if d.norm() >= LINK_FACE_TRAVEL => Some(travel),
                 LegKind::Link | LegKind::Spin => None,
                 LegKind::Perimeter => {
                     let mid = (w[0] + w[1]) * 0.5;
