@@ -168,15 +168,6 @@ fn block(data: &[f64], n: usize, o: usize) -> Matrix3<f64> {
     m
 }
 
-/// Column `c` of the symmetric P (n entries) from its lower triangle: the rows
-/// above the diagonal are read along row `c`.
-fn full_column(data: &[f64], n: usize, c: usize, out: &mut [f64]) {
-    for (i, o) in out[..c].iter_mut().enumerate() {
-        *o = data[i * n + c];
-    }
-    out[c..n].copy_from_slice(&data[c * n + c..(c + 1) * n]);
-}
-
 /// The robot part of a state: all that a predict step changes.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct RobotSnapshot {
@@ -238,12 +229,9 @@ pub struct Ekf {
     gate_chi2: f64,
     /// Process noise coefficients.
     noise: ProcessNoise,
-    /// Scratch: P Hᵀ (n x 3, column-major), reused across updates.
-    pht: Vec<f64>,
-    /// Scratch: P Hᵀ L⁻ᵀ (n x 3) where S = L Lᵀ.
+    /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
+    /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
-    /// Scratch: the full columns of P at H's blocks (n x 6).
-    cols: Vec<f64>,
 }
 
 impl Ekf {
@@ -295,9 +283,7 @@ impl Ekf {
             localization,
             gate_chi2: params.gate_chi2,
             noise: params.noise,
-            pht: Vec::new(),
             b: Vec::new(),
-            cols: Vec::new(),
         })
     }
 
@@ -472,6 +458,10 @@ impl Ekf {
     }
 
     /// The EKF correction with H = [H_r at 0, H_l at `lm` (absent for a fixed tag)].
+    ///
+    /// S comes from the six rows of T = P Hᵀ at H's blocks; one O(n) pass then builds
+    /// B = T L⁻ᵀ (S = L Lᵀ) row by row straight from P's lower triangle, and the one
+    /// O(n²) pass is P ← P − B Bᵀ on the lower triangle ([`downdate`]).
     fn correct(
         &mut self,
         z: &Pose2,
@@ -487,53 +477,27 @@ impl Ekf {
         };
         let pred = measurement::predict(&robot, tag);
         let y = measurement::innovation(z, &pred.h);
-        let mut blocks = [(0usize, pred.h_robot), (0usize, pred.h_tag)];
-        let blocks: &[(usize, Matrix3<f64>)] = match lm {
-            Some(o) => {
-                blocks[1].0 = o;
-                &blocks[..]
-            }
-            None => &blocks[..1],
+        let h = Blocks {
+            hr: pred.h_robot,
+            hl: pred.h_tag,
+            lm,
         };
         let p = self.state.p.as_slice();
-        // The full columns of P at the blocks, then P Hᵀ, column a =
-        // Σ_blocks Σ_b H[a, b] P[:, off + b]: O(n).
-        // Scratch is fully overwritten below: resize without clearing.
-        self.cols.resize(2 * POSE_DIM * n, 0.0);
-        for (k, (off, _)) in blocks.iter().enumerate() {
-            for b in 0..POSE_DIM {
-                let c = (k * POSE_DIM + b) * n;
-                full_column(p, n, off + b, &mut self.cols[c..c + n]);
-            }
-        }
-        self.pht.resize(POSE_DIM * n, 0.0);
-        self.pht.fill(0.0);
-        for a in 0..POSE_DIM {
-            let out = &mut self.pht[a * n..(a + 1) * n];
-            for (k, (_, h)) in blocks.iter().enumerate() {
-                for b in 0..POSE_DIM {
-                    let coef = h[(a, b)];
-                    if coef != 0.0 {
-                        let c = (k * POSE_DIM + b) * n;
-                        for (o, v) in out.iter_mut().zip(&self.cols[c..c + n]) {
-                            *o += coef * v;
-                        }
-                    }
-                }
-            }
-        }
-        // S = H (P Hᵀ) + R, from the rows of P Hᵀ at the two blocks only.
+        // S = H T + R, from the rows of T at the two blocks only.
         let mut s = *r;
-        for a in 0..POSE_DIM {
-            for c in 0..POSE_DIM {
-                let mut acc = 0.0;
-                for (off, h) in blocks {
-                    for b in 0..POSE_DIM {
-                        acc += h[(c, b)] * self.pht[a * n + off + b];
+        let mut add_block = |off: usize, hb: &Matrix3<f64>| {
+            for k in 0..POSE_DIM {
+                let t = h.row_at(p, n, off + k);
+                for c in 0..POSE_DIM {
+                    for (a, ta) in t.iter().enumerate() {
+                        s[(c, a)] += hb[(c, k)] * ta;
                     }
                 }
-                s[(c, a)] += acc;
             }
+        };
+        add_block(0, &h.hr);
+        if let Some(o) = lm {
+            add_block(o, &h.hl);
         }
         let s = (s + s.transpose()) * 0.5;
         let l = match s.cholesky() {
@@ -554,25 +518,17 @@ impl Ekf {
         if d2 > self.gate_chi2 {
             return UpdateOutcome::Gated { d2 };
         }
-        // B = P Hᵀ L⁻ᵀ (row-wise forward substitution, done column by column), so
-        // K S Kᵀ = B Bᵀ and K y = B u.
+        // B = T L⁻ᵀ, so K S Kᵀ = B Bᵀ and K y = B u.
+        let solve = LowerSolve {
+            i00: 1.0 / l[(0, 0)],
+            i11: 1.0 / l[(1, 1)],
+            i22: 1.0 / l[(2, 2)],
+            l10: l[(1, 0)],
+            l20: l[(2, 0)],
+            l21: l[(2, 1)],
+        };
         self.b.resize(POSE_DIM * n, 0.0);
-        let (i00, i11, i22) = (1.0 / l[(0, 0)], 1.0 / l[(1, 1)], 1.0 / l[(2, 2)]);
-        let (l10, l20, l21) = (l[(1, 0)], l[(2, 0)], l[(2, 1)]);
-        {
-            let (b0, rest) = self.b.split_at_mut(n);
-            let (b1, b2) = rest.split_at_mut(n);
-            let (p0, rest) = self.pht.split_at(n);
-            let (p1, p2) = rest.split_at(n);
-            let rows = b0.iter_mut().zip(b1.iter_mut()).zip(b2.iter_mut());
-            for (((o0, o1), o2), ((x0, x1), x2)) in rows.zip(p0.iter().zip(p1).zip(p2)) {
-                let v0 = x0 * i00;
-                let v1 = (x1 - l10 * v0) * i11;
-                *o0 = v0;
-                *o1 = v1;
-                *o2 = (x2 - l20 * v0 - l21 * v1) * i22;
-            }
-        }
+        fill_b(p, n, &h, &solve, &mut self.b);
         let (b0, rest) = self.b.split_at(n);
         let (b1, b2) = rest.split_at(n);
         // Check the new diagonal before touching anything: the state stays untouched
@@ -588,16 +544,7 @@ impl Ekf {
         if !ok {
             return rejected(RejectReason::WouldLosePositiveDefiniteness);
         }
-        // P ← P − B Bᵀ on the lower triangle: O(n²/2) products.
-        let data = self.state.p.as_mut_slice();
-        for (j, col) in data.chunks_exact_mut(n).enumerate() {
-            let (c0, c1, c2) = (b0[j], b1[j], b2[j]);
-            // Zipped slices: no bounds checks, so the loop vectorises.
-            let rows = b0[j..].iter().zip(&b1[j..]).zip(&b2[j..]);
-            for (v, ((x0, x1), x2)) in col[j..].iter_mut().zip(rows) {
-                *v -= x0 * c0 + x1 * c1 + x2 * c2;
-            }
-        }
+        downdate(self.state.p.as_mut_slice(), n, b0, b1, b2);
         let rows = b0.chunks_exact(POSE_DIM).zip(b1.chunks_exact(POSE_DIM));
         for ((x, (r0, r1)), r2) in self
             .state
@@ -657,6 +604,177 @@ impl Ekf {
             .extend_from_slice(&[placed.tag.x, placed.tag.y, placed.tag.yaw]);
         self.state.ids.push(id);
         UpdateOutcome::Initialized
+    }
+}
+
+/// H's two non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`.
+struct Blocks {
+    /// ∂h/∂robot (columns 0..3).
+    hr: Matrix3<f64>,
+    /// ∂h/∂tag (columns lm..lm + 3).
+    hl: Matrix3<f64>,
+    /// Offset of the tag's block; `None` for a fixed tag (not in the state).
+    lm: Option<usize>,
+}
+
+impl Blocks {
+    /// Row of T = P Hᵀ from the robot columns `pr` = P[i, 0..3] and the tag columns
+    /// `pl` = P[i, lm..lm + 3] of that row: t_a = Σ_b H_r[a, b] pr_b + H_l[a, b] pl_b.
+    #[inline(always)]
+    fn row(&self, pr: [f64; 3], pl: [f64; 3]) -> [f64; 3] {
+        let (hr, hl) = (&self.hr, &self.hl);
+        let mut t = [0.0; 3];
+        for (a, ta) in t.iter_mut().enumerate() {
+            *ta = hr[(a, 0)] * pr[0]
+                + hr[(a, 1)] * pr[1]
+                + hr[(a, 2)] * pr[2]
+                + hl[(a, 0)] * pl[0]
+                + hl[(a, 1)] * pl[1]
+                + hl[(a, 2)] * pl[2];
+        }
+        t
+    }
+
+    /// Row `i` of T for any `i`, each entry read from P's lower triangle (the slow
+    /// path for the six rows inside H's blocks).
+    fn row_at(&self, p: &[f64], n: usize, i: usize) -> [f64; 3] {
+        let at = |j: usize| if i >= j { p[j * n + i] } else { p[i * n + j] };
+        let pr = [at(0), at(1), at(2)];
+        let pl = match self.lm {
+            Some(o) => [at(o), at(o + 1), at(o + 2)],
+            None => [0.0; 3],
+        };
+        self.row(pr, pl)
+    }
+}
+
+/// Forward substitution with the Cholesky factor L of S: v = L⁻¹ t (a row of
+/// B = T L⁻ᵀ is L⁻¹ applied to the same row of T).
+struct LowerSolve {
+    /// 1 / L[0, 0].
+    i00: f64,
+    /// 1 / L[1, 1].
+    i11: f64,
+    /// 1 / L[2, 2].
+    i22: f64,
+    /// L[1, 0].
+    l10: f64,
+    /// L[2, 0].
+    l20: f64,
+    /// L[2, 1].
+    l21: f64,
+}
+
+impl LowerSolve {
+    #[inline(always)]
+    fn solve(&self, t: [f64; 3]) -> [f64; 3] {
+        let v0 = t[0] * self.i00;
+        let v1 = (t[1] - self.l10 * v0) * self.i11;
+        let v2 = (t[2] - self.l20 * v0 - self.l21 * v1) * self.i22;
+        [v0, v1, v2]
+    }
+}
+
+/// B = P Hᵀ L⁻ᵀ (n x 3, column-major in `b`) in one pass over the rows, reading P's
+/// lower triangle where it lies: P[i, 0..3] down the robot columns, and P[i, lm..]
+/// along row i of column i above the tag's block (three adjacent entries) or down
+/// the tag's columns below it. Only the six rows inside H's blocks take the slow path.
+fn fill_b(p: &[f64], n: usize, h: &Blocks, solve: &LowerSolve, b: &mut [f64]) {
+    let (b0, rest) = b.split_at_mut(n);
+    let (b1, b2) = rest.split_at_mut(n);
+    let (r0, rest) = p.split_at(n);
+    let (r1, rest) = rest.split_at(n);
+    let r2 = &rest[..n];
+    let mut put = |i: usize, t: [f64; 3]| {
+        let v = solve.solve(t);
+        b0[i] = v[0];
+        b1[i] = v[1];
+        b2[i] = v[2];
+    };
+    for i in 0..POSE_DIM {
+        put(i, h.row_at(p, n, i));
+    }
+    let Some(o) = h.lm else {
+        for i in POSE_DIM..n {
+            put(i, h.row([r0[i], r1[i], r2[i]], [0.0; 3]));
+        }
+        return;
+    };
+    for i in POSE_DIM..o {
+        let c = &p[i * n + o..i * n + o + POSE_DIM];
+        put(i, h.row([r0[i], r1[i], r2[i]], [c[0], c[1], c[2]]));
+    }
+    for i in o..o + POSE_DIM {
+        put(i, h.row_at(p, n, i));
+    }
+    let (l0, rest) = p[o * n..].split_at(n);
+    let (l1, rest) = rest.split_at(n);
+    let l2 = &rest[..n];
+    for i in o + POSE_DIM..n {
+        put(i, h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]]));
+    }
+}
+
+/// Columns of P updated together by [`downdate`].
+const DOWNDATE_COLS: usize = 4;
+
+/// P ← P − B Bᵀ on the lower triangle of the column-major n x n `data`, with
+/// B = [b0 b1 b2] (n x 3). Four columns at a time: one pass down B's rows feeds all
+/// four, so each row of B is loaded once per four columns instead of once per
+/// column (the loop is bound by loads and instruction issue on 2-wide SSE2, not by
+/// the arithmetic). Each P entry is read and written once.
+fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
+    let mut blocks = data.chunks_exact_mut(DOWNDATE_COLS * n);
+    let mut j = 0;
+    for block in &mut blocks {
+        let (p0, rest) = block.split_at_mut(n);
+        let (p1, rest) = rest.split_at_mut(n);
+        let (p2, p3) = rest.split_at_mut(n);
+        let c = [j, j + 1, j + 2, j + 3].map(|k| [b0[k], b1[k], b2[k]]);
+        // The triangle inside the block: column j + k from row j + k.
+        for (k, col) in [&mut *p0, &mut *p1, &mut *p2, &mut *p3].into_iter().enumerate() {
+            for i in j + k..j + DOWNDATE_COLS {
+                col[i] -= b0[i] * c[k][0] + b1[i] * c[k][1] + b2[i] * c[k][2];
+            }
+        }
+        let s = j + DOWNDATE_COLS;
+        downdate4(
+            [&mut p0[s..], &mut p1[s..], &mut p2[s..], &mut p3[s..]],
+            [&b0[s..], &b1[s..], &b2[s..]],
+            &c,
+        );
+        j = s;
+    }
+    for col in blocks.into_remainder().chunks_exact_mut(n) {
+        let c = [b0[j], b1[j], b2[j]];
+        let rows = b0[j..].iter().zip(&b1[j..]).zip(&b2[j..]);
+        for (v, ((x0, x1), x2)) in col[j..].iter_mut().zip(rows) {
+            *v -= x0 * c[0] + x1 * c[1] + x2 * c[2];
+        }
+        j += 1;
+    }
+}
+
+/// The body of a [`downdate`] block: `cols[k][i] -= b[·][i] · c[k]` for every row i.
+/// Not inlined, so the four column slices arrive as distinct `&mut` arguments and
+/// the vectorised loop needs no run-time aliasing checks.
+#[inline(never)]
+fn downdate4(cols: [&mut [f64]; 4], b: [&[f64]; 3], c: &[[f64; 3]; 4]) {
+    let [p0, p1, p2, p3] = cols;
+    let len = b[0].len();
+    let (x0s, x1s, x2s) = (b[0], &b[1][..len], &b[2][..len]);
+    let (p0, p1, p2, p3) = (
+        &mut p0[..len],
+        &mut p1[..len],
+        &mut p2[..len],
+        &mut p3[..len],
+    );
+    for i in 0..len {
+        let (x0, x1, x2) = (x0s[i], x1s[i], x2s[i]);
+        p0[i] -= x0 * c[0][0] + x1 * c[0][1] + x2 * c[0][2];
+        p1[i] -= x0 * c[1][0] + x1 * c[1][1] + x2 * c[1][2];
+        p2[i] -= x0 * c[2][0] + x1 * c[2][1] + x2 * c[2][2];
+        p3[i] -= x0 * c[3][0] + x1 * c[3][1] + x2 * c[3][2];
     }
 }
 
