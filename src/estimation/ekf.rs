@@ -485,7 +485,9 @@ impl Ekf {
         let p = self.state.p.as_slice();
         // S = H T + R, from the rows of T at the two blocks only.
         let mut s = *r;
-        let mut add_block = |off: usize, hb: &Matrix3<f64>| {
+        let blocks = [(0, &h.hr), (lm.unwrap_or(0), &h.hl)];
+        let used = if lm.is_some() { 2 } else { 1 };
+        for (off, hb) in &blocks[..used] {
             for k in 0..POSE_DIM {
                 let t = h.row_at(p, n, off + k);
                 for c in 0..POSE_DIM {
@@ -494,10 +496,6 @@ impl Ekf {
                     }
                 }
             }
-        };
-        add_block(0, &h.hr);
-        if let Some(o) = lm {
-            add_block(o, &h.hl);
         }
         let s = (s + s.transpose()) * 0.5;
         let l = match s.cholesky() {
@@ -528,22 +526,12 @@ impl Ekf {
             l21: l[(2, 1)],
         };
         self.b.resize(POSE_DIM * n, 0.0);
-        fill_b(p, n, &h, &solve, &mut self.b);
-        let (b0, rest) = self.b.split_at(n);
-        let (b1, b2) = rest.split_at(n);
-        // Check the new diagonal before touching anything: the state stays untouched
-        // if the update would be numerically degenerate.
-        let diag = p.iter().step_by(n + 1);
-        let rows = b0.iter().zip(b1).zip(b2);
-        let mut ok = true;
-        for (d, ((x0, x1), x2)) in diag.zip(rows) {
-            let shrink = x0 * x0 + x1 * x1 + x2 * x2;
-            // Also false for NaN; `shrink` infinite makes `d - shrink` -inf.
-            ok &= d - shrink > 0.0;
-        }
-        if !ok {
+        // The state stays untouched if the update would make a variance non-positive.
+        if !fill_b(p, n, &h, &solve, &mut self.b) {
             return rejected(RejectReason::WouldLosePositiveDefiniteness);
         }
+        let (b0, rest) = self.b.split_at(n);
+        let (b1, b2) = rest.split_at(n);
         downdate(self.state.p.as_mut_slice(), n, b0, b1, b2);
         let rows = b0.chunks_exact(POSE_DIM).zip(b1.chunks_exact(POSE_DIM));
         for ((x, (r0, r1)), r2) in self
@@ -619,20 +607,20 @@ struct Blocks {
 
 impl Blocks {
     /// Row of T = P Hᵀ from the robot columns `pr` = P[i, 0..3] and the tag columns
-    /// `pl` = P[i, lm..lm + 3] of that row: t_a = Σ_b H_r[a, b] pr_b + H_l[a, b] pl_b.
+    /// `pl` = P[i, lm..lm + 3] of that row (zero for a fixed tag). Uses the structure
+    /// of the tag measurement's Jacobians (tested in `measurement`): H_l = Rᵀ ⊕ 1 and
+    /// H_r = [−Rᵀ ⊕ −1 | (dy, −dx) in column 2], so
+    /// t = (Rᵀ (pl − pr)_xy + pr_yaw (dy, −dx), pl_yaw − pr_yaw): 13 flops, not 33.
     #[inline(always)]
     fn row(&self, pr: [f64; 3], pl: [f64; 3]) -> [f64; 3] {
         let (hr, hl) = (&self.hr, &self.hl);
-        let mut t = [0.0; 3];
-        for (a, ta) in t.iter_mut().enumerate() {
-            *ta = hr[(a, 0)] * pr[0]
-                + hr[(a, 1)] * pr[1]
-                + hr[(a, 2)] * pr[2]
-                + hl[(a, 0)] * pl[0]
-                + hl[(a, 1)] * pl[1]
-                + hl[(a, 2)] * pl[2];
-        }
-        t
+        let e0 = pl[0] - pr[0];
+        let e1 = pl[1] - pr[1];
+        [
+            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2],
+            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2],
+            pl[2] - pr[2],
+        ]
     }
 
     /// Row `i` of T for any `i`, each entry read from P's lower triangle (the slow
@@ -679,39 +667,73 @@ impl LowerSolve {
 /// lower triangle where it lies: P[i, 0..3] down the robot columns, and P[i, lm..]
 /// along row i of column i above the tag's block (three adjacent entries) or down
 /// the tag's columns below it. Only the six rows inside H's blocks take the slow path.
-fn fill_b(p: &[f64], n: usize, h: &Blocks, solve: &LowerSolve, b: &mut [f64]) {
+/// The same pass checks the new diagonal, P[i, i] − |B[i, ·]|² > 0 (in the order the
+/// downdate subtracts it): false if any would not be positive (or is NaN).
+fn fill_b(p: &[f64], n: usize, h: &Blocks, solve: &LowerSolve, b: &mut [f64]) -> bool {
     let (b0, rest) = b.split_at_mut(n);
     let (b1, b2) = rest.split_at_mut(n);
     let (r0, rest) = p.split_at(n);
     let (r1, rest) = rest.split_at(n);
     let r2 = &rest[..n];
-    let mut put = |i: usize, t: [f64; 3]| {
-        let v = solve.solve(t);
-        b0[i] = v[0];
-        b1[i] = v[1];
-        b2[i] = v[2];
+    let mut out = BRows {
+        b: [b0, b1, b2],
+        p,
+        n,
+        solve,
+        ok: true,
     };
     for i in 0..POSE_DIM {
-        put(i, h.row_at(p, n, i));
+        out.put(i, h.row_at(p, n, i));
     }
-    let Some(o) = h.lm else {
-        for i in POSE_DIM..n {
-            put(i, h.row([r0[i], r1[i], r2[i]], [0.0; 3]));
+    match h.lm {
+        None => {
+            for i in POSE_DIM..n {
+                out.put(i, h.row([r0[i], r1[i], r2[i]], [0.0; 3]));
+            }
         }
-        return;
-    };
-    for i in POSE_DIM..o {
-        let c = &p[i * n + o..i * n + o + POSE_DIM];
-        put(i, h.row([r0[i], r1[i], r2[i]], [c[0], c[1], c[2]]));
+        Some(o) => {
+            for i in POSE_DIM..o {
+                let c = &p[i * n + o..i * n + o + POSE_DIM];
+                out.put(i, h.row([r0[i], r1[i], r2[i]], [c[0], c[1], c[2]]));
+            }
+            for i in o..o + POSE_DIM {
+                out.put(i, h.row_at(p, n, i));
+            }
+            let (l0, rest) = p[o * n..].split_at(n);
+            let (l1, rest) = rest.split_at(n);
+            let l2 = &rest[..n];
+            for i in o + POSE_DIM..n {
+                out.put(i, h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]]));
+            }
+        }
     }
-    for i in o..o + POSE_DIM {
-        put(i, h.row_at(p, n, i));
-    }
-    let (l0, rest) = p[o * n..].split_at(n);
-    let (l1, rest) = rest.split_at(n);
-    let l2 = &rest[..n];
-    for i in o + POSE_DIM..n {
-        put(i, h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]]));
+    out.ok
+}
+
+/// Where [`fill_b`] writes: B's three columns, and the diagonal check so far.
+struct BRows<'a> {
+    /// Columns of B (n each).
+    b: [&'a mut [f64]; 3],
+    /// P (column-major, lower triangle), for its diagonal.
+    p: &'a [f64],
+    /// State dimension.
+    n: usize,
+    /// The forward substitution with S's factor.
+    solve: &'a LowerSolve,
+    /// False once a new diagonal entry would not be positive.
+    ok: bool,
+}
+
+impl BRows<'_> {
+    /// Row `i` of B from row `i` of T, and its diagonal check.
+    #[inline(always)]
+    fn put(&mut self, i: usize, t: [f64; 3]) {
+        let [v0, v1, v2] = self.solve.solve(t);
+        self.b[0][i] = v0;
+        self.b[1][i] = v1;
+        self.b[2][i] = v2;
+        // Also false for NaN; an infinite shrink makes the difference -inf.
+        self.ok &= self.p[i * (self.n + 1)] - (v0 * v0 + v1 * v1 + v2 * v2) > 0.0;
     }
 }
 
@@ -722,7 +744,10 @@ const DOWNDATE_COLS: usize = 4;
 /// B = [b0 b1 b2] (n x 3). Four columns at a time: one pass down B's rows feeds all
 /// four, so each row of B is loaded once per four columns instead of once per
 /// column (the loop is bound by loads and instruction issue on 2-wide SSE2, not by
-/// the arithmetic). Each P entry is read and written once.
+/// the arithmetic). Each P entry is read and written once. A block's pass starts at
+/// its first column's diagonal, so it also rewrites the six entries above the
+/// diagonal inside the block's 4 x 4 diagonal square: P's upper triangle is not
+/// maintained, and one uniform loop beats a scalar triangle per block.
 fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
     let mut blocks = data.chunks_exact_mut(DOWNDATE_COLS * n);
     let mut j = 0;
@@ -730,20 +755,18 @@ fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
         let (p0, rest) = block.split_at_mut(n);
         let (p1, rest) = rest.split_at_mut(n);
         let (p2, p3) = rest.split_at_mut(n);
-        let c = [j, j + 1, j + 2, j + 3].map(|k| [b0[k], b1[k], b2[k]]);
-        // The triangle inside the block: column j + k from row j + k.
-        for (k, col) in [&mut *p0, &mut *p1, &mut *p2, &mut *p3].into_iter().enumerate() {
-            for i in j + k..j + DOWNDATE_COLS {
-                col[i] -= b0[i] * c[k][0] + b1[i] * c[k][1] + b2[i] * c[k][2];
-            }
-        }
-        let s = j + DOWNDATE_COLS;
+        let c = [
+            [b0[j], b1[j], b2[j]],
+            [b0[j + 1], b1[j + 1], b2[j + 1]],
+            [b0[j + 2], b1[j + 2], b2[j + 2]],
+            [b0[j + 3], b1[j + 3], b2[j + 3]],
+        ];
         downdate4(
-            [&mut p0[s..], &mut p1[s..], &mut p2[s..], &mut p3[s..]],
-            [&b0[s..], &b1[s..], &b2[s..]],
+            [&mut p0[j..], &mut p1[j..], &mut p2[j..], &mut p3[j..]],
+            [&b0[j..], &b1[j..], &b2[j..]],
             &c,
         );
-        j = s;
+        j += DOWNDATE_COLS;
     }
     for col in blocks.into_remainder().chunks_exact_mut(n) {
         let c = [b0[j], b1[j], b2[j]];

@@ -21,7 +21,10 @@ pub struct Predicted {
     pub h_tag: Matrix3<f64>,
 }
 
-/// Predict the measurement of `tag` from `robot`.
+/// Predict the measurement of `tag` from `robot`. The Jacobians have a fixed
+/// structure that the EKF update relies on (and a test checks): `h_tag` is the
+/// rotation Rᵀ(robot yaw) ⊕ 1, and `h_robot` is −`h_tag` except for its column 2,
+/// (dy, −dx, −1).
 pub fn predict(robot: &Pose2, tag: &Pose2) -> Predicted {
     let (s, c) = robot.yaw.sin_cos();
     let ex = tag.x - robot.x;
@@ -152,6 +155,29 @@ mod tests {
             rel.to_vector(),
             &pl.g_meas,
         );
+    }
+
+    #[test]
+    fn jacobian_structure_the_update_relies_on() {
+        for (robot, tag) in [
+            (Pose2::new(0.3, 1.1, 2.5), Pose2::new(2.0, 0.2, -2.9)),
+            (Pose2::new(-4.0, 0.5, -0.7), Pose2::new(1.0, -3.0, 1.2)),
+        ] {
+            let p = predict(&robot, &tag);
+            for r in 0..3 {
+                for c in 0..3 {
+                    if c < 2 || r == 2 {
+                        assert_eq!(p.h_robot[(r, c)], -p.h_tag[(r, c)], "({r}, {c})");
+                    }
+                }
+            }
+            assert_eq!(p.h_tag[(0, 2)], 0.0);
+            assert_eq!(p.h_tag[(1, 2)], 0.0);
+            assert_eq!(p.h_tag[(2, 0)], 0.0);
+            assert_eq!(p.h_tag[(2, 1)], 0.0);
+            assert_eq!(p.h_tag[(2, 2)], 1.0);
+            assert_eq!((p.h_robot[(0, 2)], p.h_robot[(1, 2)]), (p.h[1], -p.h[0]));
+        }
     }
 
     #[test]
