@@ -232,6 +232,16 @@ pub struct Ekf {
     /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
     /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
+    /// P's diagonal, bit-identical to it while `diag_ok`: the update's positivity
+    /// check reads it contiguously instead of striding through P (n cache lines).
+    diag: Vec<f64>,
+    /// Scratch: the diagonal after the update being checked (swapped in on success).
+    diag_next: Vec<f64>,
+    /// Scratch: P's tag columns above the tag's block, gathered by the update.
+    gather: Vec<f64>,
+    /// False after the state was replaced from outside (history rollback): `diag` is
+    /// then rebuilt from P on the next update.
+    diag_ok: bool,
 }
 
 impl Ekf {
@@ -284,6 +294,10 @@ impl Ekf {
             gate_chi2: params.gate_chi2,
             noise: params.noise,
             b: Vec::new(),
+            diag: Vec::new(),
+            diag_next: Vec::new(),
+            gather: Vec::new(),
+            diag_ok: false,
         })
     }
 
@@ -381,6 +395,7 @@ impl Ekf {
 
     /// Replace the estimated part (history rollback).
     pub(crate) fn state_mut(&mut self) -> &mut State {
+        self.diag_ok = false;
         &mut self.state
     }
 
@@ -417,6 +432,11 @@ impl Ekf {
         for b in 0..POSE_DIM {
             for a in b..POSE_DIM {
                 data[b * n + a] = 0.5 * (prr[(a, b)] + prr[(b, a)]);
+            }
+        }
+        if self.diag_ok {
+            for a in 0..POSE_DIM {
+                self.diag[a] = data[a * n + a];
             }
         }
         self.state.x[0] = st.pose.x;
@@ -525,9 +545,23 @@ impl Ekf {
             l20: l[(2, 0)],
             l21: l[(2, 1)],
         };
+        if !self.diag_ok {
+            self.diag.clear();
+            self.diag.extend(p.iter().step_by(n + 1));
+            self.diag_ok = true;
+        }
         self.b.resize(POSE_DIM * n, 0.0);
+        self.diag_next.resize(n, 0.0);
+        let out = BRows {
+            b: &mut self.b,
+            diag: &self.diag,
+            next: &mut self.diag_next,
+            solve: &solve,
+            gather: &mut self.gather,
+            ok: true,
+        };
         // The state stays untouched if the update would make a variance non-positive.
-        if !fill_b(p, n, &h, &solve, &mut self.b) {
+        if !fill_b(p, n, &h, out) {
             return rejected(RejectReason::WouldLosePositiveDefiniteness);
         }
         let (b0, rest) = self.b.split_at(n);
@@ -546,7 +580,15 @@ impl Ekf {
             }
             x[2] = wrap_fast(x[2]);
         }
+        // The downdate subtracted exactly what `fill_b` did from each diagonal entry.
+        std::mem::swap(&mut self.diag, &mut self.diag_next);
         UpdateOutcome::Applied { nis: d2 }
+    }
+
+    /// The cached diagonal, when valid (tests check it against P).
+    #[cfg(test)]
+    fn cached_diagonal(&self) -> Option<&[f64]> {
+        self.diag_ok.then_some(&self.diag[..])
     }
 
     /// Add a tag at robot ⊕ rel with P_ll = G_r P_rr G_rᵀ + G_z R G_zᵀ and the
@@ -585,6 +627,11 @@ impl Ekf {
         for b in 0..POSE_DIM {
             for a in 0..POSE_DIM {
                 data[(n + b) * m + n + a] = pll[(a, b)];
+            }
+        }
+        if self.diag_ok {
+            for a in 0..POSE_DIM {
+                self.diag.push(data[(n + a) * m + n + a]);
             }
         }
         self.state
@@ -667,21 +714,12 @@ impl LowerSolve {
 /// lower triangle where it lies: P[i, 0..3] down the robot columns, and P[i, lm..]
 /// along row i of column i above the tag's block (three adjacent entries) or down
 /// the tag's columns below it. Only the six rows inside H's blocks take the slow path.
-/// The same pass checks the new diagonal, P[i, i] − |B[i, ·]|² > 0 (in the order the
-/// downdate subtracts it): false if any would not be positive (or is NaN).
-fn fill_b(p: &[f64], n: usize, h: &Blocks, solve: &LowerSolve, b: &mut [f64]) -> bool {
-    let (b0, rest) = b.split_at_mut(n);
-    let (b1, b2) = rest.split_at_mut(n);
+/// The same pass computes the new diagonal P[i, i] − |B[i, ·]|²: false if an entry
+/// would not be positive (or is NaN).
+fn fill_b(p: &[f64], n: usize, h: &Blocks, mut out: BRows) -> bool {
     let (r0, rest) = p.split_at(n);
     let (r1, rest) = rest.split_at(n);
     let r2 = &rest[..n];
-    let mut out = BRows {
-        b: [b0, b1, b2],
-        p,
-        n,
-        solve,
-        ok: true,
-    };
     for i in 0..POSE_DIM {
         out.put(i, h.row_at(p, n, i));
     }
@@ -692,49 +730,115 @@ fn fill_b(p: &[f64], n: usize, h: &Blocks, solve: &LowerSolve, b: &mut [f64]) ->
             }
         }
         Some(o) => {
+            // Above the tag's block P[i, o..o + 3] lies along row i: gather those
+            // triples into contiguous columns, then both runs go through the same
+            // vectorised loop.
+            let mut g = std::mem::take(out.gather);
+            g.clear();
+            g.resize(POSE_DIM * o, 0.0);
+            let (g0, rest) = g.split_at_mut(o);
+            let (g1, g2) = rest.split_at_mut(o);
             for i in POSE_DIM..o {
                 let c = &p[i * n + o..i * n + o + POSE_DIM];
-                out.put(i, h.row([r0[i], r1[i], r2[i]], [c[0], c[1], c[2]]));
+                (g0[i], g1[i], g2[i]) = (c[0], c[1], c[2]);
             }
+            let gl = [&g[..o], &g[o..2 * o], &g[2 * o..3 * o]];
+            out.run(h, POSE_DIM..o, [r0, r1, r2], gl);
+            *out.gather = g;
             for i in o..o + POSE_DIM {
                 out.put(i, h.row_at(p, n, i));
             }
             let (l0, rest) = p[o * n..].split_at(n);
             let (l1, rest) = rest.split_at(n);
-            let l2 = &rest[..n];
-            for i in o + POSE_DIM..n {
-                out.put(i, h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]]));
-            }
+            out.run(h, o + POSE_DIM..n, [r0, r1, r2], [l0, l1, &rest[..n]]);
         }
     }
     out.ok
 }
 
-/// Where [`fill_b`] writes: B's three columns, and the diagonal check so far.
+/// Where [`fill_b`] writes: B, the new diagonal, and the check so far.
 struct BRows<'a> {
-    /// Columns of B (n each).
-    b: [&'a mut [f64]; 3],
-    /// P (column-major, lower triangle), for its diagonal.
-    p: &'a [f64],
-    /// State dimension.
-    n: usize,
+    /// B (n x 3, column-major).
+    b: &'a mut [f64],
+    /// P's diagonal before the update.
+    diag: &'a [f64],
+    /// P's diagonal after it.
+    next: &'a mut [f64],
     /// The forward substitution with S's factor.
     solve: &'a LowerSolve,
+    /// Scratch for the tag columns above the tag's block (3 x lm).
+    gather: &'a mut Vec<f64>,
     /// False once a new diagonal entry would not be positive.
     ok: bool,
 }
 
 impl BRows<'_> {
-    /// Row `i` of B from row `i` of T, and its diagonal check.
+    /// Row `i` of B from row `i` of T, the new diagonal entry
+    /// P[i, i] − |B[i, ·]|² (in the order the downdate subtracts it), and its check.
     #[inline(always)]
     fn put(&mut self, i: usize, t: [f64; 3]) {
         let [v0, v1, v2] = self.solve.solve(t);
-        self.b[0][i] = v0;
-        self.b[1][i] = v1;
-        self.b[2][i] = v2;
-        // Also false for NaN; an infinite shrink makes the difference -inf.
-        self.ok &= self.p[i * (self.n + 1)] - (v0 * v0 + v1 * v1 + v2 * v2) > 0.0;
+        let n = self.next.len();
+        self.b[i] = v0;
+        self.b[n + i] = v1;
+        self.b[2 * n + i] = v2;
+        let d = self.diag[i] - (v0 * v0 + v1 * v1 + v2 * v2);
+        self.next[i] = d;
+        // Also false for NaN; an infinite shrink makes `d` -inf.
+        self.ok &= d > 0.0;
     }
+
+    /// Rows `rows` of B, with `r` and `l` the robot and tag columns of P indexed by
+    /// row (entries outside `rows` are not read).
+    fn run(&mut self, h: &Blocks, rows: std::ops::Range<usize>, r: [&[f64]; 3], l: [&[f64]; 3]) {
+        let n = self.next.len();
+        let rg = rows.clone();
+        let (b0, rest) = self.b.split_at_mut(n);
+        let (b1, b2) = rest.split_at_mut(n);
+        let bad = b_run(
+            r.map(|c| &c[rg.clone()]),
+            l.map(|c| &c[rg.clone()]),
+            [&mut b0[rg.clone()], &mut b1[rg.clone()], &mut b2[rg.clone()]],
+            &self.diag[rg.clone()],
+            &mut self.next[rows],
+            h,
+            self.solve,
+        );
+        self.ok &= bad == 0;
+    }
+}
+
+/// The bulk of [`fill_b`]: B's rows and the new diagonal over a run of rows whose
+/// robot and tag columns are contiguous. Returns how many new diagonal entries are
+/// not positive (or NaN). Not inlined, so the slices arrive as distinct arguments
+/// and the loop vectorises without run-time aliasing checks.
+#[inline(never)]
+fn b_run(
+    r: [&[f64]; 3],
+    l: [&[f64]; 3],
+    b: [&mut [f64]; 3],
+    diag: &[f64],
+    next: &mut [f64],
+    h: &Blocks,
+    solve: &LowerSolve,
+) -> usize {
+    let len = next.len();
+    let [b0, b1, b2] = b;
+    let (b0, b1, b2, diag) = (&mut b0[..len], &mut b1[..len], &mut b2[..len], &diag[..len]);
+    let (r0, r1, r2) = (&r[0][..len], &r[1][..len], &r[2][..len]);
+    let (l0, l1, l2) = (&l[0][..len], &l[1][..len], &l[2][..len]);
+    let mut bad = 0;
+    for i in 0..len {
+        let t = h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]]);
+        let [v0, v1, v2] = solve.solve(t);
+        b0[i] = v0;
+        b1[i] = v1;
+        b2[i] = v2;
+        let d = diag[i] - (v0 * v0 + v1 * v1 + v2 * v2);
+        next[i] = d;
+        bad += usize::from(!(d > 0.0));
+    }
+    bad
 }
 
 /// Columns of P updated together by [`downdate`].
@@ -944,6 +1048,31 @@ mod tests {
         ));
         assert!(ekf.pose().pose.x > 1.0 && ekf.pose().cov[(0, 0)] < before[(0, 0)]);
         assert_eq!(ekf.landmark(4).unwrap().pose, Pose2::new(2.0, 0.0, 3.0));
+    }
+
+    #[test]
+    fn cached_diagonal_is_bit_identical_to_p() {
+        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let check = |ekf: &Ekf| {
+            if let Some(d) = ekf.cached_diagonal() {
+                let p = ekf.covariance();
+                let want: Vec<f64> = (0..ekf.dim()).map(|i| p[(i, i)]).collect();
+                assert_eq!(d, &want[..]);
+            }
+        };
+        for k in 0..60u32 {
+            let a = f64::from(k) * 0.7;
+            ekf.update(&meas(k % 9, 1.0 + 0.1 * a.cos(), 0.3 * a.sin(), a.sin(), 1e-3));
+            check(&ekf);
+            ekf.predict(0.05, &Twist::new(0.2, 0.05, 0.4)).unwrap();
+            check(&ekf);
+            if k % 17 == 0 {
+                let snap = ekf.state().clone();
+                ekf.state_mut().assign_from(&snap);
+                assert!(ekf.cached_diagonal().is_none());
+            }
+        }
+        assert!(ekf.cached_diagonal().is_some());
     }
 
     #[test]
