@@ -71,6 +71,13 @@ pub struct RawEkf {
     pub q_yaw_per_rad: f64,
     /// Variance growth at standstill [x, y, yaw], m²/s, m²/s, rad²/s.
     pub q_floor: Vec<f64>,
+    /// Estimate the body-twist error of the base (docs/ekf.md, "Twist bias").
+    pub estimate_twist_bias: bool,
+    /// Prior 1-sigma of the twist error [scale vx, scale vy, scale wz, yaw per m
+    /// forward, yaw per m leftward] (1, 1, 1, rad/m, rad/m).
+    pub bias_prior_sigma: Vec<f64>,
+    /// Random-walk 1-sigma of the same five per √s.
+    pub bias_walk_sigma: Vec<f64>,
 }
 
 /// Default prior 1-sigma of a world tag: hand-taped tags, 2 cm and 3 degrees.
@@ -79,6 +86,12 @@ const DEFAULT_LANDMARK_SIGMA: [f64; 3] = [0.02, 0.02, 0.05];
 const DEFAULT_INITIAL_SIGMA: [f64; 3] = [0.01, 0.01, 0.01];
 /// Default standstill variance rate: about 0.3 mm and 0.02 degrees per sqrt(s).
 const DEFAULT_Q_FLOOR: [f64; 3] = [1e-7, 1e-7, 1e-7];
+/// Default prior 1-sigma of the twist error: a calibrated base is within about 5 %
+/// on each axis and curves by under 0.1 rad per metre driven.
+const DEFAULT_BIAS_PRIOR_SIGMA: [f64; 5] = [0.05, 0.05, 0.05, 0.1, 0.1];
+/// Default random walk of the twist error per √s: slow (battery sag, carpet), about
+/// 1 % and 0.02 rad/m per minute (0.0013 · √60 ≈ 0.01).
+const DEFAULT_BIAS_WALK_SIGMA: [f64; 5] = [0.0013, 0.0013, 0.0013, 0.0026, 0.0026];
 
 impl Default for RawEkf {
     fn default() -> Self {
@@ -98,6 +111,9 @@ impl Default for RawEkf {
             q_yaw_per_m: 0.001,
             q_yaw_per_rad: 0.01,
             q_floor: DEFAULT_Q_FLOOR.to_vec(),
+            estimate_twist_bias: false,
+            bias_prior_sigma: DEFAULT_BIAS_PRIOR_SIGMA.to_vec(),
+            bias_walk_sigma: DEFAULT_BIAS_WALK_SIGMA.to_vec(),
         }
     }
 }
@@ -116,6 +132,16 @@ pub struct ProcessNoise {
     pub yaw_per_rad: f64,
     /// Variance rate at standstill [x, y, yaw], per second.
     pub floor: [f64; 3],
+}
+
+/// The twist-error state (docs/ekf.md, "Twist bias"): five numbers β with
+/// vx' = (1 + β₀) vx, vy' = (1 + β₁) vy, wz' = (1 + β₂) wz + β₃ vx + β₄ vy.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwistBiasParams {
+    /// Prior 1-sigma of β.
+    pub prior_sigma: [f64; 5],
+    /// Random-walk 1-sigma of β per √s.
+    pub walk_sigma: [f64; 5],
 }
 
 /// Validated `[ekf]` parameters.
@@ -141,6 +167,8 @@ pub struct EkfParams {
     pub initial_sigma: [f64; 3],
     /// Process noise coefficients.
     pub noise: ProcessNoise,
+    /// The twist-error state, when `estimate_twist_bias` is on.
+    pub twist_bias: Option<TwistBiasParams>,
 }
 
 impl Default for EkfParams {
@@ -164,6 +192,10 @@ impl Default for EkfParams {
                 yaw_per_rad: raw.q_yaw_per_rad,
                 floor: DEFAULT_Q_FLOOR,
             },
+            twist_bias: raw.estimate_twist_bias.then_some(TwistBiasParams {
+                prior_sigma: DEFAULT_BIAS_PRIOR_SIGMA,
+                walk_sigma: DEFAULT_BIAS_WALK_SIGMA,
+            }),
         }
     }
 }
@@ -172,9 +204,9 @@ impl Default for EkfParams {
 /// for measurements no camera pipeline delivers that late.
 const MAX_HISTORY: f64 = 60.0;
 
-/// Three non-negative finite numbers.
-fn sigmas(key: &str, v: &[f64], what: &str) -> Result<[f64; 3], FieldError> {
-    let a = check::array::<3>(key, v, what)?;
+/// N non-negative finite numbers.
+fn sigmas<const N: usize>(key: &str, v: &[f64], what: &str) -> Result<[f64; N], FieldError> {
+    let a = check::array::<N>(key, v, what)?;
     if a.iter().any(|s| *s < 0.0) {
         return Err(FieldError::new(key, format!("must be {what}, got {v:?}")));
     }
@@ -223,6 +255,25 @@ impl Section for RawEkf {
             yaw_per_rad: check::non_negative("q_yaw_per_rad", self.q_yaw_per_rad, "rad²/rad")?,
             floor,
         };
+        let prior_sigma = sigmas(
+            "bias_prior_sigma",
+            &self.bias_prior_sigma,
+            "five non-negative numbers [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward]",
+        )?;
+        let walk_sigma = sigmas(
+            "bias_walk_sigma",
+            &self.bias_walk_sigma,
+            "five non-negative numbers per √s [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward]",
+        )?;
+        if self.estimate_twist_bias && prior_sigma.iter().chain(&walk_sigma).all(|s| *s == 0.0) {
+            return Err(FieldError::new(
+                "bias_prior_sigma",
+                format!(
+                    "must not be all zero with bias_walk_sigma all zero too when estimate_twist_bias = true (the bias could never move), got {:?}",
+                    self.bias_prior_sigma
+                ),
+            ));
+        }
         Ok(EkfParams {
             delay_mode: self.delay_mode,
             lag,
@@ -234,6 +285,10 @@ impl Section for RawEkf {
             landmark_sigma,
             initial_sigma,
             noise,
+            twist_bias: self.estimate_twist_bias.then_some(TwistBiasParams {
+                prior_sigma,
+                walk_sigma,
+            }),
         })
     }
 }
@@ -270,6 +325,15 @@ mod tests {
             toml::from_str("landmarks = \"localization\"\nlandmark_sigma = [0.0, 0.1, 0.1]")
                 .unwrap();
         assert_eq!(raw.validate().unwrap_err().key, "landmark_sigma");
+
+        let raw: RawEkf =
+            toml::from_str("estimate_twist_bias = true\nbias_walk_sigma = [0.001, 0.001]").unwrap();
+        let e = raw.validate().unwrap_err();
+        assert_eq!(e.key, "bias_walk_sigma");
+        assert!(e.message.contains("0.001"), "{e}");
+        let raw: RawEkf = toml::from_str("estimate_twist_bias = true").unwrap();
+        let tb = raw.validate().unwrap().twist_bias.unwrap();
+        assert_eq!(tb.prior_sigma, DEFAULT_BIAS_PRIOR_SIGMA);
 
         assert!(toml::from_str::<RawEkf>("delay_mode = \"later\"").is_err());
         assert!(toml::from_str::<RawEkf>("gate = 3.0").is_err());

@@ -8,13 +8,14 @@
 //! cross-covariances `P[j, 0..3]` are three contiguous column slices, and
 //! [`Ekf::covariance`] hands out the full symmetric matrix.
 
-use super::config::{EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise};
+use super::config::{EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise, TwistBiasParams};
+use super::motion::BIAS_DIM;
 use super::measurement::{self, Invalid};
 use super::{motion, Error};
 use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::{PoseEstimate, TagMeasurement, Twist};
 use crate::world::World;
-use nalgebra::{DMatrix, Matrix3, Vector3};
+use nalgebra::{DMatrix, Matrix3, SMatrix, Vector3};
 use std::sync::Arc;
 
 /// Largest measurement variance accepted, m² and rad² (a 100 m / 100 rad sigma, a
@@ -102,17 +103,44 @@ pub struct Landmark {
     pub fixed: bool,
 }
 
+/// The estimated twist error of the base (docs/ekf.md, "Twist bias"): the base drives
+/// vx' = (1 + scale[0]) vx, vy' = (1 + scale[1]) vy and
+/// wz' = (1 + scale[2]) wz + yaw_per_m[0] vx + yaw_per_m[1] vy for the command
+/// (vx, vy, wz).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwistBias {
+    /// Relative speed errors along vx, vy and wz (0.02 = 2 % fast).
+    pub scale: [f64; 3],
+    /// Yaw rate per forward and per leftward speed, rad/m: the curve of a commanded
+    /// straight line or strafe.
+    pub yaw_per_m: [f64; 2],
+    /// Marginal 1-sigma of the five, in the same order (scale, then yaw_per_m).
+    pub sigma: [f64; BIAS_DIM],
+}
+
+impl TwistBias {
+    fn new(b: [f64; BIAS_DIM], sigma: [f64; BIAS_DIM]) -> Self {
+        TwistBias {
+            scale: [b[0], b[1], b[2]],
+            yaw_per_m: [b[3], b[4]],
+            sigma,
+        }
+    }
+}
+
 /// The estimated quantities: mean, covariance, and which tag sits in which slot.
 /// This is what the history snapshots (no scratch space, no parameters). No
 /// `PartialEq`: the stale upper triangle of `p` would make equality meaningless.
 #[derive(Debug, Clone)]
 pub(crate) struct State {
-    /// Mean, 3 + 3·N entries.
+    /// Mean, R + 3·N entries.
     pub(crate) x: Vec<f64>,
-    /// Covariance, (3 + 3·N)²; only the lower triangle is maintained.
+    /// Covariance, (R + 3·N)²; only the lower triangle is maintained.
     pub(crate) p: DMatrix<f64>,
     /// Tag id of each landmark slot, in order of initialisation.
     pub(crate) ids: Vec<u32>,
+    /// R: entries of the robot block (the pose, then the twist error if estimated).
+    pub(crate) rdim: usize,
 }
 
 impl State {
@@ -120,6 +148,7 @@ impl State {
     pub(crate) fn assign_from(&mut self, other: &State) {
         self.x.clone_from(&other.x);
         self.ids.clone_from(&other.ids);
+        self.rdim = other.rdim;
         if self.p.shape() == other.p.shape() {
             self.p.copy_from(&other.p);
         } else {
@@ -127,19 +156,25 @@ impl State {
         }
     }
 
-    /// Overwrite the robot part (mean and the first three rows/columns of P) with a
+    /// Overwrite the robot part (mean and the first R rows/columns of P) with a
     /// snapshot of the same dimension.
     pub(crate) fn overlay(&mut self, snap: &RobotSnapshot) {
         let n = self.x.len();
-        if snap.cols.len() != POSE_DIM * n {
+        let r = self.rdim;
+        if snap.x.len() != r || snap.cols.len() != r * n {
             // A snapshot of another dimension cannot be overlaid (never happens: the
             // history keeps full states wherever the dimension changes).
             return;
         }
-        self.x[..POSE_DIM].copy_from_slice(&snap.x);
-        // The lower triangle of the first three columns is all of the robot's rows
-        // and columns.
-        self.p.as_mut_slice()[..POSE_DIM * n].copy_from_slice(&snap.cols);
+        self.x[..r].copy_from_slice(&snap.x);
+        // The lower triangle of the first R columns is all of the robot's rows and
+        // columns.
+        self.p.as_mut_slice()[..r * n].copy_from_slice(&snap.cols);
+    }
+
+    /// The twist error β, if estimated.
+    pub(crate) fn bias(&self) -> Option<[f64; BIAS_DIM]> {
+        bias_of(&self.x[..self.rdim])
     }
 
     /// The robot pose estimate.
@@ -168,12 +203,20 @@ fn block(data: &[f64], n: usize, o: usize) -> Matrix3<f64> {
     m
 }
 
+/// β from the robot part of a mean (pose, then β when estimated).
+fn bias_of(robot: &[f64]) -> Option<[f64; BIAS_DIM]> {
+    let b = robot.get(POSE_DIM..POSE_DIM + BIAS_DIM)?;
+    let mut out = [0.0; BIAS_DIM];
+    out.copy_from_slice(b);
+    Some(out)
+}
+
 /// The robot part of a state: all that a predict step changes.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct RobotSnapshot {
-    /// Robot mean (x, y, yaw).
-    pub(crate) x: [f64; 3],
-    /// The first three columns of P (column-major, 3·n entries).
+    /// Robot mean (x, y, yaw, then β when estimated): R entries.
+    pub(crate) x: Vec<f64>,
+    /// The first R columns of P (column-major, R·n entries).
     pub(crate) cols: Vec<f64>,
 }
 
@@ -181,15 +224,21 @@ impl RobotSnapshot {
     /// Capture the robot part of `state`, reusing the allocation.
     pub(crate) fn capture(&mut self, state: &State) {
         let n = state.x.len();
-        self.x.copy_from_slice(&state.x[..POSE_DIM]);
+        let r = state.rdim;
+        self.x.clear();
+        self.x.extend_from_slice(&state.x[..r]);
         self.cols.clear();
-        self.cols
-            .extend_from_slice(&state.p.as_slice()[..POSE_DIM * n]);
+        self.cols.extend_from_slice(&state.p.as_slice()[..r * n]);
+    }
+
+    /// The twist error β it holds, if estimated.
+    pub(crate) fn bias(&self) -> Option<[f64; BIAS_DIM]> {
+        bias_of(&self.x)
     }
 
     /// The robot pose estimate it holds.
     pub(crate) fn pose(&self) -> PoseEstimate {
-        let n = self.cols.len() / POSE_DIM;
+        let n = self.cols.len() / self.x.len().max(1);
         let cov = block(&self.cols, n, 0);
         PoseEstimate {
             pose: Pose2 {
@@ -229,6 +278,8 @@ pub struct Ekf {
     gate_chi2: f64,
     /// Process noise coefficients.
     noise: ProcessNoise,
+    /// The twist-error model, when estimated (β sits at x[3..8]).
+    bias: Option<TwistBiasParams>,
     /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
     /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
@@ -268,18 +319,26 @@ impl Ekf {
         } else {
             Vec::new()
         };
-        let n = POSE_DIM * (1 + tags.len());
+        let rdim = POSE_DIM + params.twist_bias.map_or(0, |_| BIAS_DIM);
+        let n = rdim + POSE_DIM * tags.len();
         let mut x = Vec::with_capacity(n);
         x.extend_from_slice(&[start.x, start.y, start.yaw]);
         let mut p = DMatrix::zeros(n, n);
         for a in 0..POSE_DIM {
             p[(a, a)] = params.initial_sigma[a].powi(2);
         }
+        if let Some(tb) = &params.twist_bias {
+            // β starts at zero (the calibration is trusted) with its prior spread.
+            x.extend_from_slice(&[0.0; BIAS_DIM]);
+            for (k, s) in tb.prior_sigma.iter().enumerate() {
+                p[(POSE_DIM + k, POSE_DIM + k)] = s * s;
+            }
+        }
         for (k, t) in tags.iter().enumerate() {
             let pose = Pose2::new(t.pose.x, t.pose.y, t.pose.yaw);
             x.extend_from_slice(&[pose.x, pose.y, pose.yaw]);
             for a in 0..POSE_DIM {
-                let i = POSE_DIM * (k + 1) + a;
+                let i = rdim + POSE_DIM * k + a;
                 p[(i, i)] = params.landmark_sigma[a].powi(2);
             }
         }
@@ -288,11 +347,13 @@ impl Ekf {
                 x,
                 p,
                 ids: tags.iter().map(|t| t.id).collect(),
+                rdim,
             },
             fixed: Arc::new(fixed),
             localization,
             gate_chi2: params.gate_chi2,
             noise: params.noise,
+            bias: params.twist_bias,
             b: Vec::new(),
             diag: Vec::new(),
             diag_next: Vec::new(),
@@ -301,12 +362,30 @@ impl Ekf {
         })
     }
 
-    /// State dimension n = 3 + 3·(landmarks in the state).
+    /// State dimension n = R + 3·(landmarks in the state).
     pub fn dim(&self) -> usize {
         self.state.x.len()
     }
 
-    /// The mean `[robot x, y, yaw, tag x, y, yaw, …]`.
+    /// R, the robot block's size: 3 (x, y, yaw), or 8 with the twist error β.
+    pub fn robot_dim(&self) -> usize {
+        self.state.rdim
+    }
+
+    /// The estimated twist error β with its marginal 1-sigma, if estimated
+    /// (`[ekf] estimate_twist_bias`).
+    pub fn twist_bias(&self) -> Option<TwistBias> {
+        let b = self.state.bias()?;
+        let n = self.dim();
+        let p = self.state.p.as_slice();
+        let sigma = std::array::from_fn(|k| {
+            let i = POSE_DIM + k;
+            p[i * n + i].max(0.0).sqrt()
+        });
+        Some(TwistBias::new(b, sigma))
+    }
+
+    /// The mean `[robot x, y, yaw, (β,) tag x, y, yaw, …]`.
     pub fn mean(&self) -> &[f64] {
         &self.state.x
     }
@@ -366,8 +445,13 @@ impl Ekf {
         out
     }
 
+    /// Offset of landmark slot `slot` in the state.
+    fn offset(&self, slot: usize) -> usize {
+        self.state.rdim + POSE_DIM * slot
+    }
+
     fn landmark_at(&self, slot: usize) -> Landmark {
-        let o = POSE_DIM * (slot + 1);
+        let o = self.offset(slot);
         Landmark {
             id: self.state.ids[slot],
             pose: Pose2 {
@@ -414,6 +498,10 @@ impl Ekf {
             y: self.state.x[1],
             yaw: self.state.x[2],
         };
+        if let (Some(tb), Some(b)) = (self.bias, self.state.bias()) {
+            self.predict_biased(&pose, dt, tw, &b, &tb);
+            return Ok(());
+        }
         let st = motion::step(&pose, tw, dt, &self.noise);
         let n = self.dim();
         let (f02, f12) = (st.f[(0, 2)], st.f[(1, 2)]);
@@ -445,6 +533,79 @@ impl Ekf {
         Ok(())
     }
 
+    /// [`Ekf::predict`] with the twist error β in the state: the pose moves by the
+    /// corrected twist, F = [[F_pose, ∂pose/∂β], [0, I]] over the robot block, β
+    /// walks by `walk_sigma² dt`; still O(n) (the robot columns only).
+    fn predict_biased(
+        &mut self,
+        pose: &Pose2,
+        dt: f64,
+        tw: &Twist,
+        b: &[f64; BIAS_DIM],
+        tb: &TwistBiasParams,
+    ) {
+        const R: usize = POSE_DIM + BIAS_DIM;
+        let st = motion::step(pose, &motion::biased_twist(tw, b), dt, &self.noise);
+        let fb = motion::bias_jacobian(pose.yaw, tw, b, dt);
+        let n = self.dim();
+        let (f02, f12) = (st.f[(0, 2)], st.f[(1, 2)]);
+        let data = self.state.p.as_mut_slice();
+        let mut prr = SMatrix::<f64, R, R>::zeros();
+        for c in 0..R {
+            for r in c..R {
+                let v = data[c * n + r];
+                prr[(r, c)] = v;
+                prr[(c, r)] = v;
+            }
+        }
+        // Robot-landmark rows j >= R of the pose columns:
+        // P[j, pose] ← F_pose P[j, pose] + ∂pose/∂β P[j, β] (β's columns unchanged).
+        let (pose_cols, rest) = data.split_at_mut(POSE_DIM * n);
+        let (c0, c12) = pose_cols.split_at_mut(n);
+        let (c1, c2) = c12.split_at_mut(n);
+        let beta = &rest[..BIAS_DIM * n];
+        for j in R..n {
+            let mut d = [f02 * c2[j], f12 * c2[j], 0.0];
+            for k in 0..BIAS_DIM {
+                let v = beta[k * n + j];
+                for (a, da) in d.iter_mut().enumerate() {
+                    *da += fb[(a, k)] * v;
+                }
+            }
+            c0[j] += d[0];
+            c1[j] += d[1];
+            c2[j] += d[2];
+        }
+        let mut f = SMatrix::<f64, R, R>::identity();
+        let mut q = SMatrix::<f64, R, R>::zeros();
+        for a in 0..POSE_DIM {
+            for c in 0..POSE_DIM {
+                f[(a, c)] = st.f[(a, c)];
+                q[(a, c)] = st.q[(a, c)];
+            }
+            for k in 0..BIAS_DIM {
+                f[(a, POSE_DIM + k)] = fb[(a, k)];
+            }
+        }
+        for (k, s) in tb.walk_sigma.iter().enumerate() {
+            q[(POSE_DIM + k, POSE_DIM + k)] = s * s * dt;
+        }
+        let prr = f * prr * f.transpose() + q;
+        for c in 0..R {
+            for r in c..R {
+                data[c * n + r] = 0.5 * (prr[(r, c)] + prr[(c, r)]);
+            }
+        }
+        if self.diag_ok {
+            for a in 0..R {
+                self.diag[a] = data[a * n + a];
+            }
+        }
+        self.state.x[0] = st.pose.x;
+        self.state.x[1] = st.pose.y;
+        self.state.x[2] = st.pose.yaw;
+    }
+
     /// Fuse one tag measurement (pose of the tag in `base_link`). A tag seen for the
     /// first time is initialised (SLAM); a rejected or gated measurement leaves the
     /// state untouched.
@@ -461,7 +622,7 @@ impl Ekf {
         }
         let rel = Pose2::new(m.rel.x, m.rel.y, m.rel.yaw);
         if let Some(slot) = self.slot(m.id) {
-            let o = POSE_DIM * (slot + 1);
+            let o = self.offset(slot);
             let tag = Pose2 {
                 x: self.state.x[o],
                 y: self.state.x[o + 1],
@@ -567,18 +728,15 @@ impl Ekf {
         let (b0, rest) = self.b.split_at(n);
         let (b1, b2) = rest.split_at(n);
         downdate(self.state.p.as_mut_slice(), n, b0, b1, b2);
-        let rows = b0.chunks_exact(POSE_DIM).zip(b1.chunks_exact(POSE_DIM));
-        for ((x, (r0, r1)), r2) in self
-            .state
-            .x
-            .chunks_exact_mut(POSE_DIM)
-            .zip(rows)
-            .zip(b2.chunks_exact(POSE_DIM))
-        {
-            for a in 0..POSE_DIM {
-                x[a] += r0[a] * u0 + r1[a] * u1 + r2[a] * u2;
-            }
-            x[2] = wrap_fast(x[2]);
+        let rows = b0.iter().zip(b1).zip(b2);
+        for (x, ((r0, r1), r2)) in self.state.x.iter_mut().zip(rows) {
+            *x += r0 * u0 + r1 * u1 + r2 * u2;
+        }
+        // The yaws: the robot's, then every tag's.
+        let rdim = self.state.rdim;
+        self.state.x[2] = wrap_fast(self.state.x[2]);
+        for yaw in self.state.x[rdim..].iter_mut().skip(2).step_by(POSE_DIM) {
+            *yaw = wrap_fast(*yaw);
         }
         // The downdate subtracted exactly what `fill_b` did from each diagonal entry.
         std::mem::swap(&mut self.diag, &mut self.diag_next);

@@ -10,7 +10,9 @@
 //! nearest earlier full state with that record's robot part overlaid.
 
 use super::config::{DelayMode, EkfParams, ProcessNoise};
-use super::ekf::{predict_pose, Ekf, Landmark, RejectReason, RobotSnapshot, State, UpdateOutcome};
+use super::ekf::{
+    predict_pose, Ekf, Landmark, RejectReason, RobotSnapshot, State, TwistBias, UpdateOutcome,
+};
 use super::Error;
 use crate::geometry::Pose2;
 use crate::msg::{PoseEstimate, TagDetections, TagMeasurement, Twist};
@@ -195,6 +197,12 @@ impl Estimator {
         &self.ekf
     }
 
+    /// The estimated twist error of the base at the newest filter time, `None`
+    /// unless `[ekf] estimate_twist_bias` is on.
+    pub fn twist_bias(&self) -> Option<TwistBias> {
+        self.ekf.twist_bias()
+    }
+
     /// The landmark map with marginal covariances (newest filter time).
     pub fn landmarks(&self) -> Vec<Landmark> {
         self.ekf.landmarks()
@@ -336,18 +344,14 @@ impl Estimator {
         let head = self.head();
         if t >= head.t && self.mode == DelayMode::LaggedForward {
             let est = head.robot.pose();
-            return Some(predict_pose(
-                &est,
-                t - head.t,
-                &self.last_twist,
-                &self.noise,
-            ));
+            let tw = corrected(&self.last_twist, &head.robot);
+            return Some(predict_pose(&est, t - head.t, &tw, &self.noise));
         }
         let k = self.records.partition_point(|r| r.t <= t) - 1;
         let rec = &self.records[k];
         let mut est = rec.robot.pose();
         for_each_segment(&self.controls, rec.t, t, |dt, tw| {
-            est = predict_pose(&est, dt, tw, &self.noise);
+            est = predict_pose(&est, dt, &corrected(tw, &rec.robot), &self.noise);
         });
         Some(est)
     }
@@ -477,6 +481,17 @@ impl Estimator {
         while self.controls.len() >= 2 && self.controls[1].0 <= t0 {
             self.controls.pop_front();
         }
+    }
+}
+
+/// The commanded twist `tw` as the base drives it under the twist error held in
+/// `robot` (unchanged when the error is not estimated). Pose queries predict the
+/// pose only, with the 3 x 3 covariance: β's uncertainty is left out of the spread
+/// over the few milliseconds between records and the short extrapolation past them.
+fn corrected(tw: &Twist, robot: &RobotSnapshot) -> Twist {
+    match robot.bias() {
+        Some(b) => super::motion::biased_twist(tw, &b),
+        None => *tw,
     }
 }
 

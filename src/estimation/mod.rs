@@ -10,8 +10,12 @@ mod estimator;
 pub mod measurement;
 pub mod motion;
 
-pub use config::{DelayMode, EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise, RawEkf};
-pub use ekf::{predict_pose, Ekf, Landmark, RejectReason, UpdateOutcome, MAX_MEASUREMENT_VARIANCE};
+pub use config::{
+    DelayMode, EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise, RawEkf, TwistBiasParams,
+};
+pub use ekf::{
+    predict_pose, Ekf, Landmark, RejectReason, TwistBias, UpdateOutcome, MAX_MEASUREMENT_VARIANCE,
+};
 pub use estimator::{Counters, Estimator};
 pub use measurement::MEASUREMENT_VARIANCE_FLOOR;
 

@@ -4,7 +4,7 @@
 use super::config::ProcessNoise;
 use crate::geometry::Pose2;
 use crate::msg::Twist;
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, SMatrix};
 
 /// Below this |wz * dt| (rad) the exponential uses its Taylor series: the closed form
 /// divides by the angle, and the series' first dropped term (angle⁴ / 120) is below
@@ -30,6 +30,71 @@ pub fn displacement(tw: &Twist, dt: f64) -> Pose2 {
         // Not wrapped: the caller composes it and wraps the result.
         yaw: th,
     }
+}
+
+/// Entries of the twist-error state β (docs/ekf.md, "Twist bias").
+pub const BIAS_DIM: usize = 5;
+
+/// The twist the base really drives for the commanded `tw` under the error `b`:
+/// vx' = (1 + b₀) vx, vy' = (1 + b₁) vy, wz' = (1 + b₂) wz + b₃ vx + b₄ vy. Linear in
+/// the command, so a stopped robot stays stopped whatever the error.
+pub fn biased_twist(tw: &Twist, b: &[f64; BIAS_DIM]) -> Twist {
+    Twist::new(
+        (1.0 + b[0]) * tw.vx,
+        (1.0 + b[1]) * tw.vy,
+        (1.0 + b[2]) * tw.wz + b[3] * tw.vx + b[4] * tw.vy,
+    )
+}
+
+/// ∂[`displacement`]/∂(vx, vy, wz) at `tw` over `dt` (body frame).
+pub fn displacement_jacobian(tw: &Twist, dt: f64) -> Matrix3<f64> {
+    let th = tw.wz * dt;
+    let (a, b, da, db) = if th.abs() < SMALL_ANGLE {
+        // Series of sin(th)/th, (1 - cos(th))/th and their derivatives in th.
+        (
+            1.0 - th * th / 6.0,
+            th / 2.0 - th * th * th / 24.0,
+            -th / 3.0,
+            0.5 - th * th / 8.0,
+        )
+    } else {
+        let (s, c) = th.sin_cos();
+        (
+            s / th,
+            (1.0 - c) / th,
+            (th * c - s) / (th * th),
+            (th * s - (1.0 - c)) / (th * th),
+        )
+    };
+    let ux = tw.vx * dt;
+    let uy = tw.vy * dt;
+    Matrix3::new(
+        a * dt,
+        -b * dt,
+        (da * ux - db * uy) * dt,
+        b * dt,
+        a * dt,
+        (db * ux + da * uy) * dt,
+        0.0,
+        0.0,
+        dt,
+    )
+}
+
+/// ∂(new pose)/∂β for one step from heading `yaw` under the command `tw` with the
+/// error `b` (the pose block's cross term in the augmented motion Jacobian).
+pub fn bias_jacobian(yaw: f64, tw: &Twist, b: &[f64; BIAS_DIM], dt: f64) -> SMatrix<f64, 3, BIAS_DIM> {
+    let jd = displacement_jacobian(&biased_twist(tw, b), dt);
+    let (s, c) = yaw.sin_cos();
+    let rot = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
+    // ∂twist'/∂β.
+    let mut jt = SMatrix::<f64, 3, BIAS_DIM>::zeros();
+    jt[(0, 0)] = tw.vx;
+    jt[(1, 1)] = tw.vy;
+    jt[(2, 2)] = tw.wz;
+    jt[(2, 3)] = tw.vx;
+    jt[(2, 4)] = tw.vy;
+    rot * jd * jt
 }
 
 /// Result of one motion step.
@@ -166,6 +231,34 @@ mod tests {
                 assert!((col[r] - st.f[(r, k)]).abs() < 1e-6, "F[{r},{k}]");
             }
         }
+    }
+
+    #[test]
+    fn bias_jacobian_matches_finite_differences() {
+        let noise = EkfParams::default().noise;
+        let pose = Pose2::new(0.4, -1.2, 2.0);
+        let b = [0.03, -0.02, 0.05, 0.08, -0.04];
+        for (tw, dt) in [
+            (Twist::new(0.3, 0.1, -0.9), 0.3),
+            (Twist::new(0.2, -0.1, 1e-9), 0.05),
+            (Twist::new(0.0, 0.0, 0.8), 0.5),
+        ] {
+            let jb = bias_jacobian(pose.yaw, &tw, &b, dt);
+            let eps = 1e-6;
+            for k in 0..BIAS_DIM {
+                let (mut hi, mut lo) = (b, b);
+                hi[k] += eps;
+                lo[k] -= eps;
+                let ph = step(&pose, &biased_twist(&tw, &hi), dt, &noise).pose;
+                let pl = step(&pose, &biased_twist(&tw, &lo), dt, &noise).pose;
+                let col = (ph.to_vector() - pl.to_vector()) / (2.0 * eps);
+                for r in 0..3 {
+                    assert!((col[r] - jb[(r, k)]).abs() < 1e-7, "{tw:?} J[{r},{k}]");
+                }
+            }
+        }
+        // A stopped robot stays stopped whatever the error.
+        assert_eq!(biased_twist(&Twist::default(), &b), Twist::default());
     }
 
     #[test]
