@@ -8,7 +8,9 @@ use estimation_support::{gauss, uniform, DenseEkf, DenseOutcome};
 use nalgebra::{Matrix3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use roomba::estimation::{Ekf, EkfParams, LandmarkMode, LandmarkPrior, UpdateOutcome};
+use roomba::estimation::{
+    Ekf, EkfParams, LandmarkMode, LandmarkPrior, TwistBiasParams, UpdateOutcome,
+};
 use roomba::geometry::{wrap_angle, Pose2};
 use roomba::msg::{TagMeasurement, Twist};
 use roomba::world::{TagPlacement, World};
@@ -32,7 +34,7 @@ fn assert_same(ekf: &Ekf, dense: &DenseEkf, step: usize) {
     assert_eq!(n, dense.x.len());
     for i in 0..n {
         let d = ekf.mean()[i] - dense.x[i];
-        let d = if i % 3 == 2 { wrap_angle(d) } else { d };
+        let d = if dense.is_angle(i) { wrap_angle(d) } else { d };
         assert!(
             d.abs() < TOL,
             "step {step}: x[{i}] {} vs {}",
@@ -69,7 +71,7 @@ fn random_measurement(rng: &mut ChaCha8Rng, dense: &DenseEkf, id: u32) -> TagMea
     cov[(1, 0)] = off;
     let rel = match dense.ids.iter().position(|&i| i == id) {
         Some(slot) => {
-            let o = 3 * (slot + 1);
+            let o = dense.rdim() + 3 * slot;
             let robot = Pose2::new(dense.x[0], dense.x[1], dense.x[2]);
             let tag = Pose2::new(dense.x[o], dense.x[o + 1], dense.x[o + 2]);
             let r = robot.between(&tag);
@@ -90,17 +92,19 @@ fn random_measurement(rng: &mut ChaCha8Rng, dense: &DenseEkf, id: u32) -> TagMea
     TagMeasurement { id, rel, cov }
 }
 
-fn run_sequence(seed: u64, max_tags: u32, steps: usize) {
+fn run_sequence(seed: u64, max_tags: u32, steps: usize, params: &EkfParams) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let params = EkfParams::default();
     let start = Pose2::new(
         uniform(&mut rng, -1.0, 1.0),
         uniform(&mut rng, -1.0, 1.0),
         2.9,
     );
-    let mut ekf = Ekf::new(&params, &empty_world(), start).unwrap();
+    let mut ekf = Ekf::new(params, &empty_world(), start).unwrap();
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    if let Some(tb) = &params.twist_bias {
+        dense.add_twist_bias(tb.prior_sigma, tb.walk_sigma);
+    }
     let (mut applied, mut gated) = (0, 0);
     for step in 0..steps {
         if rng.gen_bool(0.5) {
@@ -139,13 +143,82 @@ fn run_sequence(seed: u64, max_tags: u32, steps: usize) {
 #[test]
 fn sparse_equals_dense_on_random_sequences() {
     for seed in 0..6 {
-        run_sequence(seed, 12, 400);
+        run_sequence(seed, 12, 400, &EkfParams::default());
     }
 }
 
 #[test]
 fn sparse_equals_dense_with_many_landmarks() {
-    run_sequence(99, 40, 500);
+    run_sequence(99, 40, 500, &EkfParams::default());
+}
+
+/// The augmented state: β (twist error) in the robot block, so predict has the
+/// ∂pose/∂β cross term and β's random walk, and the update's blocks sit after it.
+fn bias_params() -> EkfParams {
+    EkfParams {
+        twist_bias: Some(TwistBiasParams {
+            prior_sigma: [0.05, 0.04, 0.06, 0.1, 0.08],
+            walk_sigma: [0.01, 0.01, 0.02, 0.02, 0.03],
+        }),
+        ..EkfParams::default()
+    }
+}
+
+#[test]
+fn sparse_equals_dense_with_twist_bias() {
+    for seed in 0..4 {
+        run_sequence(100 + seed, 12, 400, &bias_params());
+    }
+    run_sequence(199, 30, 400, &bias_params());
+}
+
+#[test]
+fn localization_with_twist_bias_equals_dense() {
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let params = EkfParams {
+        landmarks: LandmarkMode::Localization,
+        ..bias_params()
+    };
+    let tags = world_tags();
+    let world = World {
+        tags: tags.clone(),
+        ..empty_world()
+    };
+    let start = Pose2::new(1.0, 0.5, 0.3);
+    let mut ekf = Ekf::new(&params, &world, start).unwrap();
+    assert_eq!(ekf.robot_dim(), 8);
+    let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
+    let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    let tb = params.twist_bias.unwrap();
+    dense.add_twist_bias(tb.prior_sigma, tb.walk_sigma);
+    let prior = Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
+    for t in &tags {
+        dense.add_prior(t.id, t.pose, prior);
+    }
+    assert_same(&ekf, &dense, 0);
+    for step in 0..300 {
+        if step % 2 == 0 {
+            let tw = Twist::new(
+                uniform(&mut rng, -0.3, 0.3),
+                uniform(&mut rng, -0.2, 0.2),
+                uniform(&mut rng, -1.0, 1.0),
+            );
+            ekf.predict(0.05, &tw).unwrap();
+            dense.predict(0.05, &tw);
+        } else {
+            let id = 10 + rng.gen_range(0..6);
+            let m = random_measurement(&mut rng, &dense, id);
+            let a = ekf.update(&m);
+            let b = dense.update(&m);
+            assert_eq!(
+                a.changed_state(),
+                matches!(b, DenseOutcome::Applied(_)),
+                "step {step}"
+            );
+        }
+        assert_same(&ekf, &dense, step);
+    }
+    assert!(ekf.twist_bias().is_some());
 }
 
 fn world_tags() -> Vec<TagPlacement> {

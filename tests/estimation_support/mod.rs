@@ -37,6 +37,8 @@ pub struct DenseEkf {
     pub gate: f64,
     /// Tags held fixed (localization with exact tags): not in the state.
     pub fixed: Vec<(u32, Pose2)>,
+    /// Random-walk sigmas of the twist error β (x[3..8]) when it is in the state.
+    pub bias_walk: Option<[f64; 5]>,
 }
 
 fn rot(yaw: f64) -> Matrix3<f64> {
@@ -56,7 +58,36 @@ impl DenseEkf {
             noise,
             gate,
             fixed: Vec::new(),
+            bias_walk: None,
         }
+    }
+
+    /// Put the twist error β in the state (before any landmark): zero mean, prior
+    /// sigmas `prior`, random walk `walk` per √s.
+    pub fn add_twist_bias(&mut self, prior: [f64; 5], walk: [f64; 5]) {
+        assert_eq!(self.x.len(), 3, "add β before the landmarks");
+        self.x = self.x.clone().insert_rows(3, 5, 0.0);
+        let mut p = DMatrix::zeros(8, 8);
+        p.view_mut((0, 0), (3, 3)).copy_from(&self.p);
+        for k in 0..5 {
+            p[(3 + k, 3 + k)] = prior[k] * prior[k];
+        }
+        self.p = p;
+        self.bias_walk = Some(walk);
+    }
+
+    /// Entries of the robot block: 3, or 8 with β.
+    pub fn rdim(&self) -> usize {
+        if self.bias_walk.is_some() {
+            8
+        } else {
+            3
+        }
+    }
+
+    /// True for the state entries that are angles (robot yaw, tag yaws).
+    pub fn is_angle(&self, i: usize) -> bool {
+        i == 2 || (i >= self.rdim() && (i - self.rdim()) % 3 == 2)
     }
 
     /// Add a landmark with a prior (localization with covariance).
@@ -73,26 +104,73 @@ impl DenseEkf {
         self.ids.push(id);
     }
 
-    /// Predict with the exponential map, dense F (n x n) and G Q Gᵀ.
-    pub fn predict(&mut self, dt: f64, tw: &Twist) {
+    /// Predict with the exponential map, dense F (n x n) and G Q Gᵀ. With β in the
+    /// state the base drives vx (1 + β₀), vy (1 + β₁), wz (1 + β₂) + β₃ vx + β₄ vy,
+    /// and F gets ∂pose/∂β (derived here from the closed form, independently of the
+    /// library's series and chain rule).
+    pub fn predict(&mut self, dt: f64, cmd: &Twist) {
         let n = self.x.len();
         let yaw = self.x[2];
+        let tw = match self.bias_walk {
+            Some(_) => {
+                let b = [self.x[3], self.x[4], self.x[5], self.x[6], self.x[7]];
+                Twist::new(
+                    cmd.vx * (1.0 + b[0]),
+                    cmd.vy * (1.0 + b[1]),
+                    cmd.wz * (1.0 + b[2]) + b[3] * cmd.vx + b[4] * cmd.vy,
+                )
+            }
+            None => *cmd,
+        };
         let th = tw.wz * dt;
-        // Exact integration of a constant body twist.
-        let (bx, by) = if th.abs() < 1e-9 {
-            (tw.vx * dt, tw.vy * dt)
+        // Exact integration of a constant body twist, and its derivative in the twist.
+        let (vx, vy, w) = (tw.vx, tw.vy, tw.wz);
+        let (bx, by, jd) = if th.abs() < 1e-9 {
+            let jd = Matrix3::new(
+                dt,
+                -th * dt / 2.0,
+                -vy * dt * dt / 2.0,
+                th * dt / 2.0,
+                dt,
+                vx * dt * dt / 2.0,
+                0.0,
+                0.0,
+                dt,
+            );
+            (tw.vx * dt, tw.vy * dt, jd)
         } else {
-            let (vx, vy, w) = (tw.vx, tw.vy, tw.wz);
-            (
-                (vx * th.sin() - vy * (1.0 - th.cos())) / w,
-                (vx * (1.0 - th.cos()) + vy * th.sin()) / w,
-            )
+            let (s, c) = th.sin_cos();
+            let bx = (vx * s - vy * (1.0 - c)) / w;
+            let by = (vx * (1.0 - c) + vy * s) / w;
+            let jd = Matrix3::new(
+                s / w,
+                -(1.0 - c) / w,
+                (vx * dt * c - vy * dt * s) / w - bx / w,
+                (1.0 - c) / w,
+                s / w,
+                (vx * dt * s + vy * dt * c) / w - by / w,
+                0.0,
+                0.0,
+                dt,
+            );
+            (bx, by, jd)
         };
         let r = rot(yaw);
         let d = r * Vector3::new(bx, by, th);
         let mut f = DMatrix::<f64>::identity(n, n);
         f[(0, 2)] = -d[1];
         f[(1, 2)] = d[0];
+        if self.bias_walk.is_some() {
+            // ∂twist/∂β, then ∂pose/∂β = R ∂d/∂twist ∂twist/∂β.
+            let mut jt = nalgebra::SMatrix::<f64, 3, 5>::zeros();
+            jt[(0, 0)] = cmd.vx;
+            jt[(1, 1)] = cmd.vy;
+            jt[(2, 2)] = cmd.wz;
+            jt[(2, 3)] = cmd.vx;
+            jt[(2, 4)] = cmd.vy;
+            let fb = r * jd * jt;
+            f.view_mut((0, 3), (3, 5)).copy_from(&fb);
+        }
         let dist = (tw.vx * tw.vx + tw.vy * tw.vy).sqrt() * dt;
         let turn = th.abs();
         let nz = &self.noise;
@@ -103,11 +181,16 @@ impl DenseEkf {
             nz.yaw_per_m * dist + nz.yaw_per_rad * turn + nz.floor[2] * dt,
         ));
         let q3 = r * qb * r.transpose();
-        let mut g = DMatrix::<f64>::zeros(n, 3);
-        g.view_mut((0, 0), (3, 3)).fill_with_identity();
-        let mut q = DMatrix::zeros(3, 3);
-        q.copy_from(&q3);
-        self.p = &f * &self.p * f.transpose() + &g * q * g.transpose();
+        let rd = self.rdim();
+        let mut q = DMatrix::<f64>::zeros(n, n);
+        q.view_mut((0, 0), (3, 3)).copy_from(&q3);
+        if let Some(walk) = self.bias_walk {
+            for k in 0..5 {
+                q[(3 + k, 3 + k)] = walk[k] * walk[k] * dt;
+            }
+        }
+        debug_assert!(rd <= n);
+        self.p = &f * &self.p * f.transpose() + q;
         self.x[0] += d[0];
         self.x[1] += d[1];
         self.x[2] = wrap_angle(yaw + th);
@@ -144,7 +227,7 @@ impl DenseEkf {
         }
         let (lx, ly, lyaw) = match (slot, fixed) {
             (Some(slot), _) => {
-                let o = 3 * (slot + 1);
+                let o = self.rdim() + 3 * slot;
                 (self.x[o], self.x[o + 1], self.x[o + 2])
             }
             (None, Some(f)) => (f.x, f.y, f.yaw),
@@ -158,7 +241,7 @@ impl DenseEkf {
         hm.view_mut((0, 0), (3, 3))
             .copy_from(&Matrix3::new(-c, -s, e[1], s, -c, -e[0], 0.0, 0.0, -1.0));
         if let Some(slot) = slot {
-            hm.view_mut((0, 3 * (slot + 1)), (3, 3)).copy_from(&rt);
+            hm.view_mut((0, self.rdim() + 3 * slot), (3, 3)).copy_from(&rt);
         }
         let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
@@ -172,8 +255,10 @@ impl DenseEkf {
         }
         let k = &self.p * hm.transpose() * &s_inv;
         self.x += &k * &yd;
-        for i in (2..self.x.len()).step_by(3) {
-            self.x[i] = wrap_angle(self.x[i]);
+        for i in 0..self.x.len() {
+            if self.is_angle(i) {
+                self.x[i] = wrap_angle(self.x[i]);
+            }
         }
         let a = DMatrix::<f64>::identity(n, n) - &k * &hm;
         self.p = &a * &self.p * a.transpose() + &k * rd * k.transpose();
