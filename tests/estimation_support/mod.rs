@@ -444,6 +444,31 @@ pub fn simulate(
     proc_scale: f64,
     told_scale: f64,
 ) -> Run {
+    simulate_driving(
+        seed,
+        start,
+        start_sigma,
+        tags,
+        noise,
+        proc_scale,
+        told_scale,
+        |tw| *tw,
+    )
+}
+
+/// [`simulate`] with a base that drives `drives(command)` instead of the command
+/// (a twist error the filter does not know).
+#[allow(clippy::too_many_arguments)]
+pub fn simulate_driving(
+    seed: u64,
+    start: Pose2,
+    start_sigma: [f64; 3],
+    tags: &[(u32, Pose2)],
+    noise: &ProcessNoise,
+    proc_scale: f64,
+    told_scale: f64,
+    mut drives: impl FnMut(&Twist) -> Twist,
+) -> Run {
     use rand::SeedableRng;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let believed_start = start;
@@ -474,7 +499,7 @@ pub fn simulate(
         }
         let tw = command_at(&sc, t);
         commands.push(tw);
-        pose = truth_step(&mut rng, &pose, &tw, TICK, noise, proc_scale);
+        pose = truth_step(&mut rng, &pose, &drives(&tw), TICK, noise, proc_scale);
     }
     Run {
         truth,

@@ -1,0 +1,176 @@
+//! The twist-error state (`[ekf] estimate_twist_bias`): on a scripted drive whose base
+//! drives a biased twist (scaled axes, curving when commanded straight), with tag
+//! measurements delivered 0.9 s late under `replay`, the estimate with the state is
+//! clearly better than without it (the forward prediction over the last 0.9 s uses
+//! the corrected twist), it recovers the bias, and it stays consistent (NEES).
+
+mod estimation_support;
+
+use estimation_support::{drive, gauss, rmse, simulate_driving, wall_tags, Delivery, Run, TICK};
+use roomba::estimation::{motion, DelayMode, EkfParams, ProcessNoise, TwistBiasParams};
+use roomba::geometry::{wrap_angle, Pose2};
+use roomba::msg::{PoseEstimate, Twist};
+
+/// The seed's capture-to-detection delay, in 20 ms ticks (0.9 s).
+const DELAY_TICKS: usize = 45;
+/// Noise realisations averaged.
+const SEEDS: u64 = 12;
+/// The base's true twist error: vx 4 % fast, vy 3 % slow, turns 6 % short, and it
+/// curves 0.15 rad per metre commanded straight and -0.1 rad per metre strafed.
+const TRUE_BIAS: [f64; 5] = [0.04, -0.03, -0.06, 0.15, -0.1];
+/// With the state, the RMSEs must be at most this share of those without it.
+const MAX_RATIO: f64 = 0.7;
+/// Standard normal quantile of 0.975: two-sided 95 % bounds.
+const Z975: f64 = 1.959_963_985;
+
+/// A calibrated base's random odometry noise (as in `estimation_delay`).
+fn odometry() -> ProcessNoise {
+    ProcessNoise {
+        lin_per_m: 1e-4,
+        lin_per_rad: 1e-5,
+        yaw_per_m: 1e-4,
+        yaw_per_rad: 2.5e-4,
+        floor: [1e-7; 3],
+    }
+}
+
+fn params(bias: bool) -> EkfParams {
+    let defaults = EkfParams {
+        twist_bias: None,
+        ..EkfParams::default()
+    };
+    let tb = roomba::estimation::RawEkf {
+        estimate_twist_bias: true,
+        ..Default::default()
+    };
+    let tb: Option<TwistBiasParams> = {
+        use roomba::config::Section;
+        tb.validate().ok().and_then(|p| p.twist_bias)
+    };
+    EkfParams {
+        delay_mode: DelayMode::Replay,
+        noise: odometry(),
+        twist_bias: if bias { tb } else { None },
+        ..defaults
+    }
+}
+
+/// A drive whose base has the twist error TRUE_BIAS at the start, then random-walking
+/// with the filter's own `bias_walk_sigma` (so the truth follows the filter's model).
+fn run(seed: u64) -> Run {
+    use rand::SeedableRng;
+    let tags = wall_tags(2.5, 2.5, 3);
+    let p = params(true);
+    let walk = p.twist_bias.expect("bias params").walk_sigma;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7000 + seed);
+    let mut b = TRUE_BIAS;
+    simulate_driving(
+        seed,
+        Pose2::new(0.5, 0.5, 0.0),
+        // The true start drawn from the filter's start prior: in SLAM that
+        // uncertainty is never observed (the map is anchored to the start), so a
+        // truth exactly at the believed start would make any filter look conservative.
+        p.initial_sigma,
+        &tags,
+        &odometry(),
+        1.0,
+        1.0,
+        |tw: &Twist| {
+            let out = motion::biased_twist(tw, &b);
+            for (bk, s) in b.iter_mut().zip(&walk) {
+                *bk += s * TICK.sqrt() * gauss(&mut rng);
+            }
+            out
+        },
+    )
+}
+
+/// Pose NEES of each step.
+fn nees(est: &[PoseEstimate], truth: &[Pose2]) -> Vec<f64> {
+    est.iter()
+        .zip(truth)
+        .map(|(e, t)| {
+            let d = nalgebra::Vector3::new(
+                e.pose.x - t.x,
+                e.pose.y - t.y,
+                wrap_angle(e.pose.yaw - t.yaw),
+            );
+            match e.cov.try_inverse() {
+                Some(inv) => (d.transpose() * inv * d)[(0, 0)],
+                None => f64::INFINITY,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn twist_bias_state_removes_the_replay_lag() {
+    let mut sum = [[0.0; 3]; 2];
+    let mut nees_sum: Vec<f64> = Vec::new();
+    let mut bias_sum = [0.0; 5];
+    let mut nees_off = 0.0;
+    for seed in 0..SEEDS {
+        let r = run(seed);
+        for (i, on) in [false, true].into_iter().enumerate() {
+            let (est, e, _) = drive(&r, &params(on), Delivery::Fixed(DELAY_TICKS));
+            let (p, a) = rmse(&est, &r.truth);
+            let last = est.len() - 1;
+            let yaw_end = wrap_angle(est[last].pose.yaw - r.truth[last].yaw).abs();
+            sum[i][0] += p / SEEDS as f64;
+            sum[i][1] += a / SEEDS as f64;
+            sum[i][2] += yaw_end / SEEDS as f64;
+            if on {
+                let tb = e.twist_bias().expect("bias estimated");
+                let b = [
+                    tb.scale[0],
+                    tb.scale[1],
+                    tb.scale[2],
+                    tb.yaw_per_m[0],
+                    tb.yaw_per_m[1],
+                ];
+                eprintln!("seed {seed}: estimated bias {b:.3?} sigma {:.3?}", tb.sigma);
+                for k in 0..5 {
+                    bias_sum[k] += b[k] / SEEDS as f64;
+                }
+                let v = nees(&est, &r.truth);
+                if nees_sum.is_empty() {
+                    nees_sum = vec![0.0; v.len()];
+                }
+                for (s, x) in nees_sum.iter_mut().zip(&v) {
+                    *s += x / SEEDS as f64;
+                }
+            } else {
+                assert!(e.twist_bias().is_none());
+                let v = nees(&est, &r.truth);
+                nees_off += v[(2.0 / TICK) as usize..].iter().sum::<f64>()
+                    / (v.len() - (2.0 / TICK) as usize) as f64
+                    / SEEDS as f64;
+            }
+        }
+    }
+    let [off, on] = sum;
+    eprintln!(
+        "0.9 s late, replay, mean of {SEEDS} seeds (position RMSE m, yaw RMSE rad, final |yaw error| rad): without twist bias {off:.4?}, with {on:.4?}"
+    );
+    eprintln!("mean estimated bias {bias_sum:.3?}, true {TRUE_BIAS:?}");
+    assert!(on[0] <= MAX_RATIO * off[0], "position: {on:?} vs {off:?}");
+    assert!(on[1] <= MAX_RATIO * off[1], "yaw: {on:?} vs {off:?}");
+    assert!(on[2] <= MAX_RATIO * off[2], "final yaw: {on:?} vs {off:?}");
+    // The bias is recovered: the curve and the turn scale the error is made of.
+    assert!((bias_sum[3] - TRUE_BIAS[3]).abs() < 0.05, "{bias_sum:?}");
+    assert!((bias_sum[2] - TRUE_BIAS[2]).abs() < 0.03, "{bias_sum:?}");
+    // Consistency: the time-averaged, seed-averaged NEES inside the 95 % bounds of a
+    // mean of SEEDS chi-square(3) samples (Wilson-Hilferty quantiles), after the first
+    // frames have fixed the start.
+    let skip = (2.0 / TICK) as usize;
+    let tail = &nees_sum[skip..];
+    let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+    let k = 3.0 * SEEDS as f64;
+    let q = |z: f64| {
+        let a = 2.0 / (9.0 * k);
+        k * (1.0 - a + z * a.sqrt()).powi(3) / SEEDS as f64
+    };
+    let (lo, hi) = (q(-Z975), q(Z975));
+    eprintln!("mean NEES with twist bias {mean:.2} (95 % bounds [{lo:.2}, {hi:.2}]), without {nees_off:.2}");
+    assert!(mean >= lo && mean <= hi, "NEES {mean} outside [{lo}, {hi}]");
+}
