@@ -145,6 +145,7 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         noise: *ekf.noise(),
         gate: EkfParams::default().gate_chi2,
         fixed: Vec::new(),
+        bias_walk: EkfParams::default().twist_bias.map(|t| t.walk_sigma),
     }
 }
 

@@ -270,6 +270,9 @@ fn localization_fixed_equals_dense() {
     let mut ekf = Ekf::new(&params, &world, start).unwrap();
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    if let Some(tb) = &params.twist_bias {
+        dense.add_twist_bias(tb.prior_sigma, tb.walk_sigma);
+    }
     dense.fixed = tags.iter().map(|t| (t.id, t.pose)).collect();
     let mut applied = 0;
     for step in 0..300 {
@@ -293,7 +296,7 @@ fn localization_fixed_equals_dense() {
             );
             applied += usize::from(a.changed_state());
         }
-        assert_eq!(ekf.dim(), 3);
+        assert_eq!(ekf.dim(), ekf.robot_dim());
         assert_same(&ekf, &dense, step);
     }
     assert!(applied > 100, "{applied}");
@@ -315,6 +318,9 @@ fn localization_prior_equals_dense() {
     let mut ekf = Ekf::new(&params, &world, start).unwrap();
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    if let Some(tb) = &params.twist_bias {
+        dense.add_twist_bias(tb.prior_sigma, tb.walk_sigma);
+    }
     let prior = Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
     for t in &tags {
         dense.add_prior(t.id, t.pose, prior);

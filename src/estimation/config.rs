@@ -111,7 +111,7 @@ impl Default for RawEkf {
             q_yaw_per_m: 0.001,
             q_yaw_per_rad: 0.01,
             q_floor: DEFAULT_Q_FLOOR.to_vec(),
-            estimate_twist_bias: false,
+            estimate_twist_bias: true,
             bias_prior_sigma: DEFAULT_BIAS_PRIOR_SIGMA.to_vec(),
             bias_walk_sigma: DEFAULT_BIAS_WALK_SIGMA.to_vec(),
         }

@@ -9,8 +9,8 @@
 //! [`Ekf::covariance`] hands out the full symmetric matrix.
 
 use super::config::{EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise, TwistBiasParams};
-use super::motion::BIAS_DIM;
 use super::measurement::{self, Invalid};
+use super::motion::BIAS_DIM;
 use super::{motion, Error};
 use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::{PoseEstimate, TagMeasurement, Twist};
@@ -956,7 +956,11 @@ impl BRows<'_> {
         let bad = b_run(
             r.map(|c| &c[rg.clone()]),
             l.map(|c| &c[rg.clone()]),
-            [&mut b0[rg.clone()], &mut b1[rg.clone()], &mut b2[rg.clone()]],
+            [
+                &mut b0[rg.clone()],
+                &mut b1[rg.clone()],
+                &mut b2[rg.clone()],
+            ],
             &self.diag[rg.clone()],
             &mut self.next[rows],
             h,
@@ -994,7 +998,7 @@ fn b_run(
         b2[i] = v2;
         let d = diag[i] - (v0 * v0 + v1 * v1 + v2 * v2);
         next[i] = d;
-        bad += usize::from(!(d > 0.0));
+        bad += usize::from(d.is_nan() || d <= 0.0);
     }
     bad
 }
@@ -1095,6 +1099,14 @@ mod tests {
         }
     }
 
+    /// The filter without the twist-error state (these tests count state entries).
+    fn base_params() -> EkfParams {
+        EkfParams {
+            twist_bias: None,
+            ..EkfParams::default()
+        }
+    }
+
     fn world() -> World {
         World {
             width: 3.0,
@@ -1123,7 +1135,7 @@ mod tests {
 
     #[test]
     fn slam_initializes_then_updates_and_shrinks_covariance() {
-        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
         assert_eq!(
             ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4)),
             UpdateOutcome::Initialized
@@ -1147,7 +1159,7 @@ mod tests {
 
     #[test]
     fn bad_measurements_never_touch_the_state() {
-        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
         ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4));
         let before = (ekf.mean().to_vec(), ekf.covariance());
         let nan = meas(3, f64::NAN, 0.5, 3.0, 1e-4);
@@ -1177,7 +1189,7 @@ mod tests {
     fn localization_prior_and_fixed() {
         let mut params = EkfParams {
             landmarks: LandmarkMode::Localization,
-            ..EkfParams::default()
+            ..base_params()
         };
         let start = Pose2::new(1.0, 1.0, 0.0);
         let mut ekf = Ekf::new(&params, &world(), start).unwrap();
@@ -1210,7 +1222,7 @@ mod tests {
 
     #[test]
     fn cached_diagonal_is_bit_identical_to_p() {
-        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
         let check = |ekf: &Ekf| {
             if let Some(d) = ekf.cached_diagonal() {
                 let p = ekf.covariance();
@@ -1220,7 +1232,13 @@ mod tests {
         };
         for k in 0..60u32 {
             let a = f64::from(k) * 0.7;
-            ekf.update(&meas(k % 9, 1.0 + 0.1 * a.cos(), 0.3 * a.sin(), a.sin(), 1e-3));
+            ekf.update(&meas(
+                k % 9,
+                1.0 + 0.1 * a.cos(),
+                0.3 * a.sin(),
+                a.sin(),
+                1e-3,
+            ));
             check(&ekf);
             ekf.predict(0.05, &Twist::new(0.2, 0.05, 0.4)).unwrap();
             check(&ekf);
@@ -1235,7 +1253,7 @@ mod tests {
 
     #[test]
     fn predict_is_exact_and_grows_covariance() {
-        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
         ekf.update(&meas(1, 1.0, 0.0, 0.0, 1e-4));
         let c0 = ekf.covariance();
         // A quarter turn on a circle of radius 0.5 m: ends at (0.5, 0.5, pi/2).

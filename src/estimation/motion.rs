@@ -83,7 +83,12 @@ pub fn displacement_jacobian(tw: &Twist, dt: f64) -> Matrix3<f64> {
 
 /// ∂(new pose)/∂β for one step from heading `yaw` under the command `tw` with the
 /// error `b` (the pose block's cross term in the augmented motion Jacobian).
-pub fn bias_jacobian(yaw: f64, tw: &Twist, b: &[f64; BIAS_DIM], dt: f64) -> SMatrix<f64, 3, BIAS_DIM> {
+pub fn bias_jacobian(
+    yaw: f64,
+    tw: &Twist,
+    b: &[f64; BIAS_DIM],
+    dt: f64,
+) -> SMatrix<f64, 3, BIAS_DIM> {
     let jd = displacement_jacobian(&biased_twist(tw, b), dt);
     let (s, c) = yaw.sin_cos();
     let rot = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);

@@ -241,7 +241,8 @@ impl DenseEkf {
         hm.view_mut((0, 0), (3, 3))
             .copy_from(&Matrix3::new(-c, -s, e[1], s, -c, -e[0], 0.0, 0.0, -1.0));
         if let Some(slot) = slot {
-            hm.view_mut((0, self.rdim() + 3 * slot), (3, 3)).copy_from(&rt);
+            hm.view_mut((0, self.rdim() + 3 * slot), (3, 3))
+                .copy_from(&rt);
         }
         let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
