@@ -119,9 +119,21 @@ fn measurement(robot: &Pose2, i: usize, n: usize) -> TagMeasurement {
     }
 }
 
+/// The default parameters without the twist-error state (robot block of 3, not 8).
+fn pose_only() -> EkfParams {
+    EkfParams {
+        twist_bias: None,
+        ..EkfParams::default()
+    }
+}
+
 /// A filter with `n` landmarks, correlated by some motion and re-observations.
 fn filled_ekf(n: usize) -> Ekf {
-    let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).expect("ekf");
+    filled_ekf_with(n, &EkfParams::default())
+}
+
+fn filled_ekf_with(n: usize, params: &EkfParams) -> Ekf {
+    let mut ekf = Ekf::new(params, &world(), Pose2::identity()).expect("ekf");
     for i in 0..n {
         let robot = ekf.pose().pose;
         ekf.update(&measurement(&robot, i, n));
@@ -145,7 +157,8 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         noise: *ekf.noise(),
         gate: EkfParams::default().gate_chi2,
         fixed: Vec::new(),
-        bias_walk: EkfParams::default().twist_bias.map(|t| t.walk_sigma),
+        // Only the update is benchmarked: β's walk matters for predict alone.
+        bias_walk: (ekf.robot_dim() == 8).then_some([0.0; 5]),
     }
 }
 
@@ -172,6 +185,19 @@ fn bench_update(c: &mut Crit) {
             b.iter(|| black_box(dense.update(black_box(&m))))
         });
     }
+    // The same without the twist-error state (`estimate_twist_bias = false`).
+    for &n in &SIZES {
+        let ekf = filled_ekf_with(n, &pose_only());
+        let robot = ekf.pose().pose;
+        let mut m = measurement(&robot, n / 2, n);
+        m.rel.x += 0.01;
+        let mut sparse = ekf.clone();
+        g.bench_with_input(
+            BenchmarkId::new("sparse_without_twist_bias", n),
+            &n,
+            |b, _| b.iter(|| black_box(sparse.update(black_box(&m)))),
+        );
+    }
     g.finish();
 }
 
@@ -179,6 +205,10 @@ fn bench_predict(c: &mut Crit) {
     let mut ekf = filled_ekf(N_DELAYED);
     let tw = Twist::new(0.2, 0.05, 0.4);
     c.bench_function("predict/32", |b| {
+        b.iter(|| ekf.predict(black_box(TICK), black_box(&tw)))
+    });
+    let mut ekf = filled_ekf_with(N_DELAYED, &pose_only());
+    c.bench_function("predict_without_twist_bias/32", |b| {
         b.iter(|| ekf.predict(black_box(TICK), black_box(&tw)))
     });
 }
