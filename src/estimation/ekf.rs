@@ -8,13 +8,14 @@
 //! cross-covariances `P[j, 0..3]` are three contiguous column slices, and
 //! [`Ekf::covariance`] hands out the full symmetric matrix.
 
-use super::config::{EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise};
+use super::config::{EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise, TwistBiasParams};
 use super::measurement::{self, Invalid};
+use super::motion::BIAS_DIM;
 use super::{motion, Error};
 use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::{PoseEstimate, TagMeasurement, Twist};
 use crate::world::World;
-use nalgebra::{DMatrix, Matrix3, Vector3};
+use nalgebra::{DMatrix, Matrix3, SMatrix, Vector3};
 use std::sync::Arc;
 
 /// Largest measurement variance accepted, m² and rad² (a 100 m / 100 rad sigma, a
@@ -102,17 +103,44 @@ pub struct Landmark {
     pub fixed: bool,
 }
 
+/// The estimated twist error of the base (docs/ekf.md, "Twist bias"): the base drives
+/// vx' = (1 + scale[0]) vx, vy' = (1 + scale[1]) vy and
+/// wz' = (1 + scale[2]) wz + yaw_per_m[0] vx + yaw_per_m[1] vy for the command
+/// (vx, vy, wz).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwistBias {
+    /// Relative speed errors along vx, vy and wz (0.02 = 2 % fast).
+    pub scale: [f64; 3],
+    /// Yaw rate per forward and per leftward speed, rad/m: the curve of a commanded
+    /// straight line or strafe.
+    pub yaw_per_m: [f64; 2],
+    /// Marginal 1-sigma of the five, in the same order (scale, then yaw_per_m).
+    pub sigma: [f64; BIAS_DIM],
+}
+
+impl TwistBias {
+    fn new(b: [f64; BIAS_DIM], sigma: [f64; BIAS_DIM]) -> Self {
+        TwistBias {
+            scale: [b[0], b[1], b[2]],
+            yaw_per_m: [b[3], b[4]],
+            sigma,
+        }
+    }
+}
+
 /// The estimated quantities: mean, covariance, and which tag sits in which slot.
 /// This is what the history snapshots (no scratch space, no parameters). No
 /// `PartialEq`: the stale upper triangle of `p` would make equality meaningless.
 #[derive(Debug, Clone)]
 pub(crate) struct State {
-    /// Mean, 3 + 3·N entries.
+    /// Mean, R + 3·N entries.
     pub(crate) x: Vec<f64>,
-    /// Covariance, (3 + 3·N)²; only the lower triangle is maintained.
+    /// Covariance, (R + 3·N)²; only the lower triangle is maintained.
     pub(crate) p: DMatrix<f64>,
     /// Tag id of each landmark slot, in order of initialisation.
     pub(crate) ids: Vec<u32>,
+    /// R: entries of the robot block (the pose, then the twist error if estimated).
+    pub(crate) rdim: usize,
 }
 
 impl State {
@@ -120,6 +148,7 @@ impl State {
     pub(crate) fn assign_from(&mut self, other: &State) {
         self.x.clone_from(&other.x);
         self.ids.clone_from(&other.ids);
+        self.rdim = other.rdim;
         if self.p.shape() == other.p.shape() {
             self.p.copy_from(&other.p);
         } else {
@@ -127,19 +156,25 @@ impl State {
         }
     }
 
-    /// Overwrite the robot part (mean and the first three rows/columns of P) with a
+    /// Overwrite the robot part (mean and the first R rows/columns of P) with a
     /// snapshot of the same dimension.
     pub(crate) fn overlay(&mut self, snap: &RobotSnapshot) {
         let n = self.x.len();
-        if snap.cols.len() != POSE_DIM * n {
+        let r = self.rdim;
+        if snap.x.len() != r || snap.cols.len() != r * n {
             // A snapshot of another dimension cannot be overlaid (never happens: the
             // history keeps full states wherever the dimension changes).
             return;
         }
-        self.x[..POSE_DIM].copy_from_slice(&snap.x);
-        // The lower triangle of the first three columns is all of the robot's rows
-        // and columns.
-        self.p.as_mut_slice()[..POSE_DIM * n].copy_from_slice(&snap.cols);
+        self.x[..r].copy_from_slice(&snap.x);
+        // The lower triangle of the first R columns is all of the robot's rows and
+        // columns.
+        self.p.as_mut_slice()[..r * n].copy_from_slice(&snap.cols);
+    }
+
+    /// The twist error β, if estimated.
+    pub(crate) fn bias(&self) -> Option<[f64; BIAS_DIM]> {
+        bias_of(&self.x[..self.rdim])
     }
 
     /// The robot pose estimate.
@@ -168,21 +203,20 @@ fn block(data: &[f64], n: usize, o: usize) -> Matrix3<f64> {
     m
 }
 
-/// Column `c` of the symmetric P (n entries) from its lower triangle: the rows
-/// above the diagonal are read along row `c`.
-fn full_column(data: &[f64], n: usize, c: usize, out: &mut [f64]) {
-    for (i, o) in out[..c].iter_mut().enumerate() {
-        *o = data[i * n + c];
-    }
-    out[c..n].copy_from_slice(&data[c * n + c..(c + 1) * n]);
+/// β from the robot part of a mean (pose, then β when estimated).
+fn bias_of(robot: &[f64]) -> Option<[f64; BIAS_DIM]> {
+    let b = robot.get(POSE_DIM..POSE_DIM + BIAS_DIM)?;
+    let mut out = [0.0; BIAS_DIM];
+    out.copy_from_slice(b);
+    Some(out)
 }
 
 /// The robot part of a state: all that a predict step changes.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct RobotSnapshot {
-    /// Robot mean (x, y, yaw).
-    pub(crate) x: [f64; 3],
-    /// The first three columns of P (column-major, 3·n entries).
+    /// Robot mean (x, y, yaw, then β when estimated): R entries.
+    pub(crate) x: Vec<f64>,
+    /// The first R columns of P (column-major, R·n entries).
     pub(crate) cols: Vec<f64>,
 }
 
@@ -190,15 +224,21 @@ impl RobotSnapshot {
     /// Capture the robot part of `state`, reusing the allocation.
     pub(crate) fn capture(&mut self, state: &State) {
         let n = state.x.len();
-        self.x.copy_from_slice(&state.x[..POSE_DIM]);
+        let r = state.rdim;
+        self.x.clear();
+        self.x.extend_from_slice(&state.x[..r]);
         self.cols.clear();
-        self.cols
-            .extend_from_slice(&state.p.as_slice()[..POSE_DIM * n]);
+        self.cols.extend_from_slice(&state.p.as_slice()[..r * n]);
+    }
+
+    /// The twist error β it holds, if estimated.
+    pub(crate) fn bias(&self) -> Option<[f64; BIAS_DIM]> {
+        bias_of(&self.x)
     }
 
     /// The robot pose estimate it holds.
     pub(crate) fn pose(&self) -> PoseEstimate {
-        let n = self.cols.len() / POSE_DIM;
+        let n = self.cols.len() / self.x.len().max(1);
         let cov = block(&self.cols, n, 0);
         PoseEstimate {
             pose: Pose2 {
@@ -238,12 +278,21 @@ pub struct Ekf {
     gate_chi2: f64,
     /// Process noise coefficients.
     noise: ProcessNoise,
-    /// Scratch: P Hᵀ (n x 3, column-major), reused across updates.
-    pht: Vec<f64>,
-    /// Scratch: P Hᵀ L⁻ᵀ (n x 3) where S = L Lᵀ.
+    /// The twist-error model, when estimated (β sits at x[3..8]).
+    bias: Option<TwistBiasParams>,
+    /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
+    /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
-    /// Scratch: the full columns of P at H's blocks (n x 6).
-    cols: Vec<f64>,
+    /// P's diagonal, bit-identical to it while `diag_ok`: the update's positivity
+    /// check reads it contiguously instead of striding through P (n cache lines).
+    diag: Vec<f64>,
+    /// Scratch: the diagonal after the update being checked (swapped in on success).
+    diag_next: Vec<f64>,
+    /// Scratch: P's tag columns above the tag's block, gathered by the update.
+    gather: Vec<f64>,
+    /// False after the state was replaced from outside (history rollback): `diag` is
+    /// then rebuilt from P on the next update.
+    diag_ok: bool,
 }
 
 impl Ekf {
@@ -270,18 +319,26 @@ impl Ekf {
         } else {
             Vec::new()
         };
-        let n = POSE_DIM * (1 + tags.len());
+        let rdim = POSE_DIM + params.twist_bias.map_or(0, |_| BIAS_DIM);
+        let n = rdim + POSE_DIM * tags.len();
         let mut x = Vec::with_capacity(n);
         x.extend_from_slice(&[start.x, start.y, start.yaw]);
         let mut p = DMatrix::zeros(n, n);
         for a in 0..POSE_DIM {
             p[(a, a)] = params.initial_sigma[a].powi(2);
         }
+        if let Some(tb) = &params.twist_bias {
+            // β starts at zero (the calibration is trusted) with its prior spread.
+            x.extend_from_slice(&[0.0; BIAS_DIM]);
+            for (k, s) in tb.prior_sigma.iter().enumerate() {
+                p[(POSE_DIM + k, POSE_DIM + k)] = s * s;
+            }
+        }
         for (k, t) in tags.iter().enumerate() {
             let pose = Pose2::new(t.pose.x, t.pose.y, t.pose.yaw);
             x.extend_from_slice(&[pose.x, pose.y, pose.yaw]);
             for a in 0..POSE_DIM {
-                let i = POSE_DIM * (k + 1) + a;
+                let i = rdim + POSE_DIM * k + a;
                 p[(i, i)] = params.landmark_sigma[a].powi(2);
             }
         }
@@ -290,23 +347,45 @@ impl Ekf {
                 x,
                 p,
                 ids: tags.iter().map(|t| t.id).collect(),
+                rdim,
             },
             fixed: Arc::new(fixed),
             localization,
             gate_chi2: params.gate_chi2,
             noise: params.noise,
-            pht: Vec::new(),
+            bias: params.twist_bias,
             b: Vec::new(),
-            cols: Vec::new(),
+            diag: Vec::new(),
+            diag_next: Vec::new(),
+            gather: Vec::new(),
+            diag_ok: false,
         })
     }
 
-    /// State dimension n = 3 + 3·(landmarks in the state).
+    /// State dimension n = R + 3·(landmarks in the state).
     pub fn dim(&self) -> usize {
         self.state.x.len()
     }
 
-    /// The mean `[robot x, y, yaw, tag x, y, yaw, …]`.
+    /// R, the robot block's size: 3 (x, y, yaw), or 8 with the twist error β.
+    pub fn robot_dim(&self) -> usize {
+        self.state.rdim
+    }
+
+    /// The estimated twist error β with its marginal 1-sigma, if estimated
+    /// (`[ekf] estimate_twist_bias`).
+    pub fn twist_bias(&self) -> Option<TwistBias> {
+        let b = self.state.bias()?;
+        let n = self.dim();
+        let p = self.state.p.as_slice();
+        let sigma = std::array::from_fn(|k| {
+            let i = POSE_DIM + k;
+            p[i * n + i].max(0.0).sqrt()
+        });
+        Some(TwistBias::new(b, sigma))
+    }
+
+    /// The mean `[robot x, y, yaw, (β,) tag x, y, yaw, …]`.
     pub fn mean(&self) -> &[f64] {
         &self.state.x
     }
@@ -366,8 +445,13 @@ impl Ekf {
         out
     }
 
+    /// Offset of landmark slot `slot` in the state.
+    fn offset(&self, slot: usize) -> usize {
+        self.state.rdim + POSE_DIM * slot
+    }
+
     fn landmark_at(&self, slot: usize) -> Landmark {
-        let o = POSE_DIM * (slot + 1);
+        let o = self.offset(slot);
         Landmark {
             id: self.state.ids[slot],
             pose: Pose2 {
@@ -395,6 +479,7 @@ impl Ekf {
 
     /// Replace the estimated part (history rollback).
     pub(crate) fn state_mut(&mut self) -> &mut State {
+        self.diag_ok = false;
         &mut self.state
     }
 
@@ -413,6 +498,10 @@ impl Ekf {
             y: self.state.x[1],
             yaw: self.state.x[2],
         };
+        if let (Some(tb), Some(b)) = (self.bias, self.state.bias()) {
+            self.predict_biased(&pose, dt, tw, &b, &tb);
+            return Ok(());
+        }
         let st = motion::step(&pose, tw, dt, &self.noise);
         let n = self.dim();
         let (f02, f12) = (st.f[(0, 2)], st.f[(1, 2)]);
@@ -433,10 +522,88 @@ impl Ekf {
                 data[b * n + a] = 0.5 * (prr[(a, b)] + prr[(b, a)]);
             }
         }
+        if self.diag_ok {
+            for a in 0..POSE_DIM {
+                self.diag[a] = data[a * n + a];
+            }
+        }
         self.state.x[0] = st.pose.x;
         self.state.x[1] = st.pose.y;
         self.state.x[2] = st.pose.yaw;
         Ok(())
+    }
+
+    /// [`Ekf::predict`] with the twist error β in the state: the pose moves by the
+    /// corrected twist, F = [[F_pose, ∂pose/∂β], [0, I]] over the robot block, β
+    /// walks by `walk_sigma² dt`; still O(n) (the robot columns only).
+    fn predict_biased(
+        &mut self,
+        pose: &Pose2,
+        dt: f64,
+        tw: &Twist,
+        b: &[f64; BIAS_DIM],
+        tb: &TwistBiasParams,
+    ) {
+        const R: usize = POSE_DIM + BIAS_DIM;
+        let st = motion::step(pose, &motion::biased_twist(tw, b), dt, &self.noise);
+        let fb = motion::bias_jacobian(pose.yaw, tw, b, dt);
+        let n = self.dim();
+        let (f02, f12) = (st.f[(0, 2)], st.f[(1, 2)]);
+        let data = self.state.p.as_mut_slice();
+        let mut prr = SMatrix::<f64, R, R>::zeros();
+        for c in 0..R {
+            for r in c..R {
+                let v = data[c * n + r];
+                prr[(r, c)] = v;
+                prr[(c, r)] = v;
+            }
+        }
+        // Robot-landmark rows j >= R of the pose columns:
+        // P[j, pose] ← F_pose P[j, pose] + ∂pose/∂β P[j, β] (β's columns unchanged).
+        let (pose_cols, rest) = data.split_at_mut(POSE_DIM * n);
+        let (c0, c12) = pose_cols.split_at_mut(n);
+        let (c1, c2) = c12.split_at_mut(n);
+        let beta = &rest[..BIAS_DIM * n];
+        for j in R..n {
+            let mut d = [f02 * c2[j], f12 * c2[j], 0.0];
+            for k in 0..BIAS_DIM {
+                let v = beta[k * n + j];
+                for (a, da) in d.iter_mut().enumerate() {
+                    *da += fb[(a, k)] * v;
+                }
+            }
+            c0[j] += d[0];
+            c1[j] += d[1];
+            c2[j] += d[2];
+        }
+        let mut f = SMatrix::<f64, R, R>::identity();
+        let mut q = SMatrix::<f64, R, R>::zeros();
+        for a in 0..POSE_DIM {
+            for c in 0..POSE_DIM {
+                f[(a, c)] = st.f[(a, c)];
+                q[(a, c)] = st.q[(a, c)];
+            }
+            for k in 0..BIAS_DIM {
+                f[(a, POSE_DIM + k)] = fb[(a, k)];
+            }
+        }
+        for (k, s) in tb.walk_sigma.iter().enumerate() {
+            q[(POSE_DIM + k, POSE_DIM + k)] = s * s * dt;
+        }
+        let prr = f * prr * f.transpose() + q;
+        for c in 0..R {
+            for r in c..R {
+                data[c * n + r] = 0.5 * (prr[(r, c)] + prr[(c, r)]);
+            }
+        }
+        if self.diag_ok {
+            for a in 0..R {
+                self.diag[a] = data[a * n + a];
+            }
+        }
+        self.state.x[0] = st.pose.x;
+        self.state.x[1] = st.pose.y;
+        self.state.x[2] = st.pose.yaw;
     }
 
     /// Fuse one tag measurement (pose of the tag in `base_link`). A tag seen for the
@@ -455,7 +622,7 @@ impl Ekf {
         }
         let rel = Pose2::new(m.rel.x, m.rel.y, m.rel.yaw);
         if let Some(slot) = self.slot(m.id) {
-            let o = POSE_DIM * (slot + 1);
+            let o = self.offset(slot);
             let tag = Pose2 {
                 x: self.state.x[o],
                 y: self.state.x[o + 1],
@@ -472,6 +639,10 @@ impl Ekf {
     }
 
     /// The EKF correction with H = [H_r at 0, H_l at `lm` (absent for a fixed tag)].
+    ///
+    /// S comes from the six rows of T = P Hᵀ at H's blocks; one O(n) pass then builds
+    /// B = T L⁻ᵀ (S = L Lᵀ) row by row straight from P's lower triangle, and the one
+    /// O(n²) pass is P ← P − B Bᵀ on the lower triangle ([`downdate`]).
     fn correct(
         &mut self,
         z: &Pose2,
@@ -487,52 +658,24 @@ impl Ekf {
         };
         let pred = measurement::predict(&robot, tag);
         let y = measurement::innovation(z, &pred.h);
-        let mut blocks = [(0usize, pred.h_robot), (0usize, pred.h_tag)];
-        let blocks: &[(usize, Matrix3<f64>)] = match lm {
-            Some(o) => {
-                blocks[1].0 = o;
-                &blocks[..]
-            }
-            None => &blocks[..1],
+        let h = Blocks {
+            hr: pred.h_robot,
+            hl: pred.h_tag,
+            lm,
         };
         let p = self.state.p.as_slice();
-        // The full columns of P at the blocks, then P Hᵀ, column a =
-        // Σ_blocks Σ_b H[a, b] P[:, off + b]: O(n).
-        // Scratch is fully overwritten below: resize without clearing.
-        self.cols.resize(2 * POSE_DIM * n, 0.0);
-        for (k, (off, _)) in blocks.iter().enumerate() {
-            for b in 0..POSE_DIM {
-                let c = (k * POSE_DIM + b) * n;
-                full_column(p, n, off + b, &mut self.cols[c..c + n]);
-            }
-        }
-        self.pht.resize(POSE_DIM * n, 0.0);
-        self.pht.fill(0.0);
-        for a in 0..POSE_DIM {
-            let out = &mut self.pht[a * n..(a + 1) * n];
-            for (k, (_, h)) in blocks.iter().enumerate() {
-                for b in 0..POSE_DIM {
-                    let coef = h[(a, b)];
-                    if coef != 0.0 {
-                        let c = (k * POSE_DIM + b) * n;
-                        for (o, v) in out.iter_mut().zip(&self.cols[c..c + n]) {
-                            *o += coef * v;
-                        }
-                    }
-                }
-            }
-        }
-        // S = H (P Hᵀ) + R, from the rows of P Hᵀ at the two blocks only.
+        // S = H T + R, from the rows of T at the two blocks only.
         let mut s = *r;
-        for a in 0..POSE_DIM {
-            for c in 0..POSE_DIM {
-                let mut acc = 0.0;
-                for (off, h) in blocks {
-                    for b in 0..POSE_DIM {
-                        acc += h[(c, b)] * self.pht[a * n + off + b];
+        let blocks = [(0, &h.hr), (lm.unwrap_or(0), &h.hl)];
+        let used = if lm.is_some() { 2 } else { 1 };
+        for (off, hb) in &blocks[..used] {
+            for k in 0..POSE_DIM {
+                let t = h.row_at(p, n, off + k);
+                for c in 0..POSE_DIM {
+                    for (a, ta) in t.iter().enumerate() {
+                        s[(c, a)] += hb[(c, k)] * ta;
                     }
                 }
-                s[(c, a)] += acc;
             }
         }
         let s = (s + s.transpose()) * 0.5;
@@ -554,64 +697,56 @@ impl Ekf {
         if d2 > self.gate_chi2 {
             return UpdateOutcome::Gated { d2 };
         }
-        // B = P Hᵀ L⁻ᵀ (row-wise forward substitution, done column by column), so
-        // K S Kᵀ = B Bᵀ and K y = B u.
+        // B = T L⁻ᵀ, so K S Kᵀ = B Bᵀ and K y = B u.
+        let solve = LowerSolve {
+            i00: 1.0 / l[(0, 0)],
+            i11: 1.0 / l[(1, 1)],
+            i22: 1.0 / l[(2, 2)],
+            l10: l[(1, 0)],
+            l20: l[(2, 0)],
+            l21: l[(2, 1)],
+        };
+        if !self.diag_ok {
+            self.diag.clear();
+            self.diag.extend(p.iter().step_by(n + 1));
+            self.diag_ok = true;
+        }
         self.b.resize(POSE_DIM * n, 0.0);
-        let (i00, i11, i22) = (1.0 / l[(0, 0)], 1.0 / l[(1, 1)], 1.0 / l[(2, 2)]);
-        let (l10, l20, l21) = (l[(1, 0)], l[(2, 0)], l[(2, 1)]);
-        {
-            let (b0, rest) = self.b.split_at_mut(n);
-            let (b1, b2) = rest.split_at_mut(n);
-            let (p0, rest) = self.pht.split_at(n);
-            let (p1, p2) = rest.split_at(n);
-            let rows = b0.iter_mut().zip(b1.iter_mut()).zip(b2.iter_mut());
-            for (((o0, o1), o2), ((x0, x1), x2)) in rows.zip(p0.iter().zip(p1).zip(p2)) {
-                let v0 = x0 * i00;
-                let v1 = (x1 - l10 * v0) * i11;
-                *o0 = v0;
-                *o1 = v1;
-                *o2 = (x2 - l20 * v0 - l21 * v1) * i22;
-            }
+        self.diag_next.resize(n, 0.0);
+        let out = BRows {
+            b: &mut self.b,
+            diag: &self.diag,
+            next: &mut self.diag_next,
+            solve: &solve,
+            gather: &mut self.gather,
+            ok: true,
+        };
+        // The state stays untouched if the update would make a variance non-positive.
+        if !fill_b(p, n, &h, out) {
+            return rejected(RejectReason::WouldLosePositiveDefiniteness);
         }
         let (b0, rest) = self.b.split_at(n);
         let (b1, b2) = rest.split_at(n);
-        // Check the new diagonal before touching anything: the state stays untouched
-        // if the update would be numerically degenerate.
-        let diag = p.iter().step_by(n + 1);
+        downdate(self.state.p.as_mut_slice(), n, b0, b1, b2);
         let rows = b0.iter().zip(b1).zip(b2);
-        let mut ok = true;
-        for (d, ((x0, x1), x2)) in diag.zip(rows) {
-            let shrink = x0 * x0 + x1 * x1 + x2 * x2;
-            // Also false for NaN; `shrink` infinite makes `d - shrink` -inf.
-            ok &= d - shrink > 0.0;
+        for (x, ((r0, r1), r2)) in self.state.x.iter_mut().zip(rows) {
+            *x += r0 * u0 + r1 * u1 + r2 * u2;
         }
-        if !ok {
-            return rejected(RejectReason::WouldLosePositiveDefiniteness);
+        // The yaws: the robot's, then every tag's.
+        let rdim = self.state.rdim;
+        self.state.x[2] = wrap_fast(self.state.x[2]);
+        for yaw in self.state.x[rdim..].iter_mut().skip(2).step_by(POSE_DIM) {
+            *yaw = wrap_fast(*yaw);
         }
-        // P ← P − B Bᵀ on the lower triangle: O(n²/2) products.
-        let data = self.state.p.as_mut_slice();
-        for (j, col) in data.chunks_exact_mut(n).enumerate() {
-            let (c0, c1, c2) = (b0[j], b1[j], b2[j]);
-            // Zipped slices: no bounds checks, so the loop vectorises.
-            let rows = b0[j..].iter().zip(&b1[j..]).zip(&b2[j..]);
-            for (v, ((x0, x1), x2)) in col[j..].iter_mut().zip(rows) {
-                *v -= x0 * c0 + x1 * c1 + x2 * c2;
-            }
-        }
-        let rows = b0.chunks_exact(POSE_DIM).zip(b1.chunks_exact(POSE_DIM));
-        for ((x, (r0, r1)), r2) in self
-            .state
-            .x
-            .chunks_exact_mut(POSE_DIM)
-            .zip(rows)
-            .zip(b2.chunks_exact(POSE_DIM))
-        {
-            for a in 0..POSE_DIM {
-                x[a] += r0[a] * u0 + r1[a] * u1 + r2[a] * u2;
-            }
-            x[2] = wrap_fast(x[2]);
-        }
+        // The downdate subtracted exactly what `fill_b` did from each diagonal entry.
+        std::mem::swap(&mut self.diag, &mut self.diag_next);
         UpdateOutcome::Applied { nis: d2 }
+    }
+
+    /// The cached diagonal, when valid (tests check it against P).
+    #[cfg(test)]
+    fn cached_diagonal(&self) -> Option<&[f64]> {
+        self.diag_ok.then_some(&self.diag[..])
     }
 
     /// Add a tag at robot ⊕ rel with P_ll = G_r P_rr G_rᵀ + G_z R G_zᵀ and the
@@ -652,11 +787,283 @@ impl Ekf {
                 data[(n + b) * m + n + a] = pll[(a, b)];
             }
         }
+        if self.diag_ok {
+            for a in 0..POSE_DIM {
+                self.diag.push(data[(n + a) * m + n + a]);
+            }
+        }
         self.state
             .x
             .extend_from_slice(&[placed.tag.x, placed.tag.y, placed.tag.yaw]);
         self.state.ids.push(id);
         UpdateOutcome::Initialized
+    }
+}
+
+/// H's two non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`.
+struct Blocks {
+    /// ∂h/∂robot (columns 0..3).
+    hr: Matrix3<f64>,
+    /// ∂h/∂tag (columns lm..lm + 3).
+    hl: Matrix3<f64>,
+    /// Offset of the tag's block; `None` for a fixed tag (not in the state).
+    lm: Option<usize>,
+}
+
+impl Blocks {
+    /// Row of T = P Hᵀ from the robot columns `pr` = P[i, 0..3] and the tag columns
+    /// `pl` = P[i, lm..lm + 3] of that row (zero for a fixed tag). Uses the structure
+    /// of the tag measurement's Jacobians (tested in `measurement`): H_l = Rᵀ ⊕ 1 and
+    /// H_r = [−Rᵀ ⊕ −1 | (dy, −dx) in column 2], so
+    /// t = (Rᵀ (pl − pr)_xy + pr_yaw (dy, −dx), pl_yaw − pr_yaw): 13 flops, not 33.
+    #[inline(always)]
+    fn row(&self, pr: [f64; 3], pl: [f64; 3]) -> [f64; 3] {
+        let (hr, hl) = (&self.hr, &self.hl);
+        let e0 = pl[0] - pr[0];
+        let e1 = pl[1] - pr[1];
+        [
+            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2],
+            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2],
+            pl[2] - pr[2],
+        ]
+    }
+
+    /// Row `i` of T for any `i`, each entry read from P's lower triangle (the slow
+    /// path for the six rows inside H's blocks).
+    fn row_at(&self, p: &[f64], n: usize, i: usize) -> [f64; 3] {
+        let at = |j: usize| if i >= j { p[j * n + i] } else { p[i * n + j] };
+        let pr = [at(0), at(1), at(2)];
+        let pl = match self.lm {
+            Some(o) => [at(o), at(o + 1), at(o + 2)],
+            None => [0.0; 3],
+        };
+        self.row(pr, pl)
+    }
+}
+
+/// Forward substitution with the Cholesky factor L of S: v = L⁻¹ t (a row of
+/// B = T L⁻ᵀ is L⁻¹ applied to the same row of T).
+struct LowerSolve {
+    /// 1 / L[0, 0].
+    i00: f64,
+    /// 1 / L[1, 1].
+    i11: f64,
+    /// 1 / L[2, 2].
+    i22: f64,
+    /// L[1, 0].
+    l10: f64,
+    /// L[2, 0].
+    l20: f64,
+    /// L[2, 1].
+    l21: f64,
+}
+
+impl LowerSolve {
+    #[inline(always)]
+    fn solve(&self, t: [f64; 3]) -> [f64; 3] {
+        let v0 = t[0] * self.i00;
+        let v1 = (t[1] - self.l10 * v0) * self.i11;
+        let v2 = (t[2] - self.l20 * v0 - self.l21 * v1) * self.i22;
+        [v0, v1, v2]
+    }
+}
+
+/// B = P Hᵀ L⁻ᵀ (n x 3, column-major in `b`) in one pass over the rows, reading P's
+/// lower triangle where it lies: P[i, 0..3] down the robot columns, and P[i, lm..]
+/// along row i of column i above the tag's block (three adjacent entries) or down
+/// the tag's columns below it. Only the six rows inside H's blocks take the slow path.
+/// The same pass computes the new diagonal P[i, i] − |B[i, ·]|²: false if an entry
+/// would not be positive (or is NaN).
+fn fill_b(p: &[f64], n: usize, h: &Blocks, mut out: BRows) -> bool {
+    let (r0, rest) = p.split_at(n);
+    let (r1, rest) = rest.split_at(n);
+    let r2 = &rest[..n];
+    for i in 0..POSE_DIM {
+        out.put(i, h.row_at(p, n, i));
+    }
+    match h.lm {
+        None => {
+            for i in POSE_DIM..n {
+                out.put(i, h.row([r0[i], r1[i], r2[i]], [0.0; 3]));
+            }
+        }
+        Some(o) => {
+            // Above the tag's block P[i, o..o + 3] lies along row i: gather those
+            // triples into contiguous columns, then both runs go through the same
+            // vectorised loop.
+            let mut g = std::mem::take(out.gather);
+            g.clear();
+            g.resize(POSE_DIM * o, 0.0);
+            let (g0, rest) = g.split_at_mut(o);
+            let (g1, g2) = rest.split_at_mut(o);
+            for i in POSE_DIM..o {
+                let c = &p[i * n + o..i * n + o + POSE_DIM];
+                (g0[i], g1[i], g2[i]) = (c[0], c[1], c[2]);
+            }
+            let gl = [&g[..o], &g[o..2 * o], &g[2 * o..3 * o]];
+            out.run(h, POSE_DIM..o, [r0, r1, r2], gl);
+            *out.gather = g;
+            for i in o..o + POSE_DIM {
+                out.put(i, h.row_at(p, n, i));
+            }
+            let (l0, rest) = p[o * n..].split_at(n);
+            let (l1, rest) = rest.split_at(n);
+            out.run(h, o + POSE_DIM..n, [r0, r1, r2], [l0, l1, &rest[..n]]);
+        }
+    }
+    out.ok
+}
+
+/// Where [`fill_b`] writes: B, the new diagonal, and the check so far.
+struct BRows<'a> {
+    /// B (n x 3, column-major).
+    b: &'a mut [f64],
+    /// P's diagonal before the update.
+    diag: &'a [f64],
+    /// P's diagonal after it.
+    next: &'a mut [f64],
+    /// The forward substitution with S's factor.
+    solve: &'a LowerSolve,
+    /// Scratch for the tag columns above the tag's block (3 x lm).
+    gather: &'a mut Vec<f64>,
+    /// False once a new diagonal entry would not be positive.
+    ok: bool,
+}
+
+impl BRows<'_> {
+    /// Row `i` of B from row `i` of T, the new diagonal entry
+    /// P[i, i] − |B[i, ·]|² (in the order the downdate subtracts it), and its check.
+    #[inline(always)]
+    fn put(&mut self, i: usize, t: [f64; 3]) {
+        let [v0, v1, v2] = self.solve.solve(t);
+        let n = self.next.len();
+        self.b[i] = v0;
+        self.b[n + i] = v1;
+        self.b[2 * n + i] = v2;
+        let d = self.diag[i] - (v0 * v0 + v1 * v1 + v2 * v2);
+        self.next[i] = d;
+        // Also false for NaN; an infinite shrink makes `d` -inf.
+        self.ok &= d > 0.0;
+    }
+
+    /// Rows `rows` of B, with `r` and `l` the robot and tag columns of P indexed by
+    /// row (entries outside `rows` are not read).
+    fn run(&mut self, h: &Blocks, rows: std::ops::Range<usize>, r: [&[f64]; 3], l: [&[f64]; 3]) {
+        let n = self.next.len();
+        let rg = rows.clone();
+        let (b0, rest) = self.b.split_at_mut(n);
+        let (b1, b2) = rest.split_at_mut(n);
+        let bad = b_run(
+            r.map(|c| &c[rg.clone()]),
+            l.map(|c| &c[rg.clone()]),
+            [
+                &mut b0[rg.clone()],
+                &mut b1[rg.clone()],
+                &mut b2[rg.clone()],
+            ],
+            &self.diag[rg.clone()],
+            &mut self.next[rows],
+            h,
+            self.solve,
+        );
+        self.ok &= bad == 0;
+    }
+}
+
+/// The bulk of [`fill_b`]: B's rows and the new diagonal over a run of rows whose
+/// robot and tag columns are contiguous. Returns how many new diagonal entries are
+/// not positive (or NaN). Not inlined, so the slices arrive as distinct arguments
+/// and the loop vectorises without run-time aliasing checks.
+#[inline(never)]
+fn b_run(
+    r: [&[f64]; 3],
+    l: [&[f64]; 3],
+    b: [&mut [f64]; 3],
+    diag: &[f64],
+    next: &mut [f64],
+    h: &Blocks,
+    solve: &LowerSolve,
+) -> usize {
+    let len = next.len();
+    let [b0, b1, b2] = b;
+    let (b0, b1, b2, diag) = (&mut b0[..len], &mut b1[..len], &mut b2[..len], &diag[..len]);
+    let (r0, r1, r2) = (&r[0][..len], &r[1][..len], &r[2][..len]);
+    let (l0, l1, l2) = (&l[0][..len], &l[1][..len], &l[2][..len]);
+    let mut bad = 0;
+    for i in 0..len {
+        let t = h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]]);
+        let [v0, v1, v2] = solve.solve(t);
+        b0[i] = v0;
+        b1[i] = v1;
+        b2[i] = v2;
+        let d = diag[i] - (v0 * v0 + v1 * v1 + v2 * v2);
+        next[i] = d;
+        bad += usize::from(d.is_nan() || d <= 0.0);
+    }
+    bad
+}
+
+/// Columns of P updated together by [`downdate`].
+const DOWNDATE_COLS: usize = 4;
+
+/// P ← P − B Bᵀ on the lower triangle of the column-major n x n `data`, with
+/// B = [b0 b1 b2] (n x 3). Four columns at a time: one pass down B's rows feeds all
+/// four, so each row of B is loaded once per four columns instead of once per
+/// column (the loop is bound by loads and instruction issue on 2-wide SSE2, not by
+/// the arithmetic). Each P entry is read and written once. A block's pass starts at
+/// its first column's diagonal, so it also rewrites the six entries above the
+/// diagonal inside the block's 4 x 4 diagonal square: P's upper triangle is not
+/// maintained, and one uniform loop beats a scalar triangle per block.
+fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
+    let mut blocks = data.chunks_exact_mut(DOWNDATE_COLS * n);
+    let mut j = 0;
+    for block in &mut blocks {
+        let (p0, rest) = block.split_at_mut(n);
+        let (p1, rest) = rest.split_at_mut(n);
+        let (p2, p3) = rest.split_at_mut(n);
+        let c = [
+            [b0[j], b1[j], b2[j]],
+            [b0[j + 1], b1[j + 1], b2[j + 1]],
+            [b0[j + 2], b1[j + 2], b2[j + 2]],
+            [b0[j + 3], b1[j + 3], b2[j + 3]],
+        ];
+        downdate4(
+            [&mut p0[j..], &mut p1[j..], &mut p2[j..], &mut p3[j..]],
+            [&b0[j..], &b1[j..], &b2[j..]],
+            &c,
+        );
+        j += DOWNDATE_COLS;
+    }
+    for col in blocks.into_remainder().chunks_exact_mut(n) {
+        let c = [b0[j], b1[j], b2[j]];
+        let rows = b0[j..].iter().zip(&b1[j..]).zip(&b2[j..]);
+        for (v, ((x0, x1), x2)) in col[j..].iter_mut().zip(rows) {
+            *v -= x0 * c[0] + x1 * c[1] + x2 * c[2];
+        }
+        j += 1;
+    }
+}
+
+/// The body of a [`downdate`] block: `cols[k][i] -= b[·][i] · c[k]` for every row i.
+/// Not inlined, so the four column slices arrive as distinct `&mut` arguments and
+/// the vectorised loop needs no run-time aliasing checks.
+#[inline(never)]
+fn downdate4(cols: [&mut [f64]; 4], b: [&[f64]; 3], c: &[[f64; 3]; 4]) {
+    let [p0, p1, p2, p3] = cols;
+    let len = b[0].len();
+    let (x0s, x1s, x2s) = (b[0], &b[1][..len], &b[2][..len]);
+    let (p0, p1, p2, p3) = (
+        &mut p0[..len],
+        &mut p1[..len],
+        &mut p2[..len],
+        &mut p3[..len],
+    );
+    for i in 0..len {
+        let (x0, x1, x2) = (x0s[i], x1s[i], x2s[i]);
+        p0[i] -= x0 * c[0][0] + x1 * c[0][1] + x2 * c[0][2];
+        p1[i] -= x0 * c[1][0] + x1 * c[1][1] + x2 * c[1][2];
+        p2[i] -= x0 * c[2][0] + x1 * c[2][1] + x2 * c[2][2];
+        p3[i] -= x0 * c[3][0] + x1 * c[3][1] + x2 * c[3][2];
     }
 }
 
@@ -692,6 +1099,14 @@ mod tests {
         }
     }
 
+    /// The filter without the twist-error state (these tests count state entries).
+    fn base_params() -> EkfParams {
+        EkfParams {
+            twist_bias: None,
+            ..EkfParams::default()
+        }
+    }
+
     fn world() -> World {
         World {
             width: 3.0,
@@ -720,7 +1135,7 @@ mod tests {
 
     #[test]
     fn slam_initializes_then_updates_and_shrinks_covariance() {
-        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
         assert_eq!(
             ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4)),
             UpdateOutcome::Initialized
@@ -744,7 +1159,7 @@ mod tests {
 
     #[test]
     fn bad_measurements_never_touch_the_state() {
-        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
         ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4));
         let before = (ekf.mean().to_vec(), ekf.covariance());
         let nan = meas(3, f64::NAN, 0.5, 3.0, 1e-4);
@@ -774,7 +1189,7 @@ mod tests {
     fn localization_prior_and_fixed() {
         let mut params = EkfParams {
             landmarks: LandmarkMode::Localization,
-            ..EkfParams::default()
+            ..base_params()
         };
         let start = Pose2::new(1.0, 1.0, 0.0);
         let mut ekf = Ekf::new(&params, &world(), start).unwrap();
@@ -806,8 +1221,39 @@ mod tests {
     }
 
     #[test]
+    fn cached_diagonal_is_bit_identical_to_p() {
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
+        let check = |ekf: &Ekf| {
+            if let Some(d) = ekf.cached_diagonal() {
+                let p = ekf.covariance();
+                let want: Vec<f64> = (0..ekf.dim()).map(|i| p[(i, i)]).collect();
+                assert_eq!(d, &want[..]);
+            }
+        };
+        for k in 0..60u32 {
+            let a = f64::from(k) * 0.7;
+            ekf.update(&meas(
+                k % 9,
+                1.0 + 0.1 * a.cos(),
+                0.3 * a.sin(),
+                a.sin(),
+                1e-3,
+            ));
+            check(&ekf);
+            ekf.predict(0.05, &Twist::new(0.2, 0.05, 0.4)).unwrap();
+            check(&ekf);
+            if k % 17 == 0 {
+                let snap = ekf.state().clone();
+                ekf.state_mut().assign_from(&snap);
+                assert!(ekf.cached_diagonal().is_none());
+            }
+        }
+        assert!(ekf.cached_diagonal().is_some());
+    }
+
+    #[test]
     fn predict_is_exact_and_grows_covariance() {
-        let mut ekf = Ekf::new(&EkfParams::default(), &world(), Pose2::identity()).unwrap();
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
         ekf.update(&meas(1, 1.0, 0.0, 0.0, 1e-4));
         let c0 = ekf.covariance();
         // A quarter turn on a circle of radius 0.5 m: ends at (0.5, 0.5, pi/2).
