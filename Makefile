@@ -20,7 +20,7 @@ demo: build
 	./target/release/roomba plan --config config.toml -o $(OUT)/plan.csv --png $(OUT)/plan.png --svg $(OUT)/plan.svg
 	./target/release/roomba coverage $(OUT)/plan.csv --config config.toml --png $(OUT)/plan_coverage.png
 	./target/release/roomba calibrate --sim --fast --pose 0.6,1.25,0 --config config.toml -o $(OUT)/motors.toml
-	-./target/release/roomba sim --plan $(OUT)/plan.csv --config config.toml --motors $(OUT)/motors.toml --render --out $(OUT)/run
+	./target/release/roomba sim --plan $(OUT)/plan.csv --config config.toml --motors $(OUT)/motors.toml --render --out $(OUT)/run
 	@echo "pictures: $(OUT)/plan.png $(OUT)/plan.svg $(OUT)/plan_coverage.png $(OUT)/run/coverage.png $(OUT)/run/slam.png $(OUT)/run/slam.gif $(OUT)/run/errors.png"
 
 test: setup
