@@ -564,36 +564,55 @@ impl Ekf {
         let (c0, c12) = pose_cols.split_at_mut(n);
         let (c1, c2) = c12.split_at_mut(n);
         let beta = &rest[..BIAS_DIM * n];
-        for j in R..n {
-            let mut d = [f02 * c2[j], f12 * c2[j], 0.0];
+        let betas: [&[f64]; BIAS_DIM] = std::array::from_fn(|k| &beta[k * n + R..(k + 1) * n]);
+        predict_rows(
+            [&mut c0[R..], &mut c1[R..], &mut c2[R..]],
+            betas,
+            [f02, f12],
+            &fb,
+        );
+        // F = I + E with E non-zero only in the pose rows: E[0, 2] = a, E[1, 2] = b,
+        // E[0..3, 3..R] = ∂pose/∂β. So F P Fᵀ changes only the pose rows and
+        // columns: M = F P (pose rows), then M Fᵀ (pose columns), O(3·R·R).
+        let mut e = [[0.0; R]; POSE_DIM];
+        e[0][2] = f02;
+        e[1][2] = f12;
+        for (a, row) in e.iter_mut().enumerate() {
             for k in 0..BIAS_DIM {
-                let v = beta[k * n + j];
-                for (a, da) in d.iter_mut().enumerate() {
-                    *da += fb[(a, k)] * v;
-                }
+                row[POSE_DIM + k] = fb[(a, k)];
             }
-            c0[j] += d[0];
-            c1[j] += d[1];
-            c2[j] += d[2];
         }
-        let mut f = SMatrix::<f64, R, R>::identity();
-        let mut q = SMatrix::<f64, R, R>::zeros();
+        let mut m = prr;
+        for (a, ea) in e.iter().enumerate() {
+            for c in 0..R {
+                let mut acc = 0.0;
+                for (k, eak) in ea.iter().enumerate().skip(2) {
+                    acc += eak * prr[(k, c)];
+                }
+                m[(a, c)] += acc;
+            }
+        }
+        let mut out = m;
+        for (a, ea) in e.iter().enumerate() {
+            for r in 0..R {
+                let mut acc = 0.0;
+                for (k, eak) in ea.iter().enumerate().skip(2) {
+                    acc += m[(r, k)] * eak;
+                }
+                out[(r, a)] += acc;
+            }
+        }
         for a in 0..POSE_DIM {
             for c in 0..POSE_DIM {
-                f[(a, c)] = st.f[(a, c)];
-                q[(a, c)] = st.q[(a, c)];
-            }
-            for k in 0..BIAS_DIM {
-                f[(a, POSE_DIM + k)] = fb[(a, k)];
+                out[(a, c)] += st.q[(a, c)];
             }
         }
         for (k, s) in tb.walk_sigma.iter().enumerate() {
-            q[(POSE_DIM + k, POSE_DIM + k)] = s * s * dt;
+            out[(POSE_DIM + k, POSE_DIM + k)] += s * s * dt;
         }
-        let prr = f * prr * f.transpose() + q;
         for c in 0..R {
             for r in c..R {
-                data[c * n + r] = 0.5 * (prr[(r, c)] + prr[(c, r)]);
+                data[c * n + r] = 0.5 * (out[(r, c)] + out[(c, r)]);
             }
         }
         if self.diag_ok {
@@ -1001,6 +1020,34 @@ fn b_run(
         bad += usize::from(d.is_nan() || d <= 0.0);
     }
     bad
+}
+
+/// The robot-landmark rows of the pose columns in the augmented predict:
+/// P[j, pose] ← F_pose P[j, pose] + ∂pose/∂β P[j, β], one pass reading each row's
+/// five β entries once. Not inlined, so the slices arrive as distinct arguments and
+/// the loop vectorises.
+#[inline(never)]
+fn predict_rows(
+    pose: [&mut [f64]; 3],
+    beta: [&[f64]; BIAS_DIM],
+    f2: [f64; 2],
+    fb: &SMatrix<f64, 3, BIAS_DIM>,
+) {
+    let [c0, c1, c2] = pose;
+    let len = c0.len();
+    let (c1, c2) = (&mut c1[..len], &mut c2[..len]);
+    let [b0, b1, b2, b3, b4] = beta.map(|s| &s[..len]);
+    let g: [[f64; BIAS_DIM]; 3] = std::array::from_fn(|a| std::array::from_fn(|k| fb[(a, k)]));
+    for i in 0..len {
+        let b = [b0[i], b1[i], b2[i], b3[i], b4[i]];
+        let dot = |r: &[f64; BIAS_DIM]| {
+            r[0] * b[0] + r[1] * b[1] + r[2] * b[2] + r[3] * b[3] + r[4] * b[4]
+        };
+        let yaw = c2[i];
+        c0[i] += f2[0] * yaw + dot(&g[0]);
+        c1[i] += f2[1] * yaw + dot(&g[1]);
+        c2[i] = yaw + dot(&g[2]);
+    }
 }
 
 /// Columns of P updated together by [`downdate`].
