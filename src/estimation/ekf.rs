@@ -1093,7 +1093,11 @@ fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
 
 /// The body of a [`downdate`] block: `cols[k][i] -= b[·][i] · c[k]` for every row i.
 /// Not inlined, so the four column slices arrive as distinct `&mut` arguments and
-/// the vectorised loop needs no run-time aliasing checks.
+/// the vectorised loop needs no run-time aliasing checks. Compiled twice: for the
+/// x86-64 baseline (2-wide SSE2) and for AVX2 (4-wide), chosen once at run time. No
+/// FMA: the AVX2 path does the same multiplies and adds in the same order, so every
+/// machine computes the same bits (replay and the determinism tests rely on it).
+#[multiversion::multiversion(targets("x86_64+avx+avx2"))]
 #[inline(never)]
 fn downdate4(cols: [&mut [f64]; 4], b: [&[f64]; 3], c: &[[f64; 3]; 4]) {
     let [p0, p1, p2, p3] = cols;
