@@ -334,7 +334,16 @@ impl Simulator {
 
     /// Place the robot (resets contact state; ground truth continues).
     pub fn set_true_pose(&mut self, pose: Pose2) -> Result<(), SimError> {
-        self.physics.set_pose(pose)
+        self.physics.set_pose(pose)?;
+        // The sample of this instant is the new pose: a placement is not a motion
+        // (the coverage sweep and the capture poses read the truth).
+        let t = self.now();
+        if let Some(last) = self.truth.last_mut() {
+            if last.time == t {
+                *last = self.physics.truth(t);
+            }
+        }
+        Ok(())
     }
 
     /// Ground truth at every physics step since the start.
@@ -410,6 +419,21 @@ mod tests {
             "[world]\nwidth = 2.0\nheight = 2.0\n[sim]\nstart_pose = [1.0, 1.0, 0.0]\n{extra}"
         );
         Config::parse(&text, Path::new("test.toml")).unwrap()
+    }
+
+    #[test]
+    fn placing_the_robot_rewrites_the_truth_of_that_instant() {
+        let mut sim = Simulator::new(&config("")).unwrap();
+        let p = Pose2::new(0.4, 0.6, 0.7);
+        sim.set_true_pose(p).unwrap();
+        assert_eq!(sim.truth().len(), 1);
+        assert_eq!(sim.truth()[0].pose, p);
+        sim.advance(0.1).unwrap();
+        assert_eq!(
+            sim.truth()[0].pose,
+            p,
+            "placement only rewrites its own instant"
+        );
     }
 
     #[test]
