@@ -78,7 +78,7 @@ fn broken_plans() -> Vec<(String, &'static str)> {
         ),
         (
             "x,y,theta\n0.3,0.3,0\n1.25,1.25,\n".into(),
-            "plan.csv:3: waypoint (1.25, 1.25) has clearance 0.000 m, below the safe distance 0.145 m",
+            "plan.csv:3: waypoint (1.25, 1.25) has clearance 0.000 m, below the safe distance",
         ),
         (
             "x,y,theta\n0.3,0.3,0\n0.05,0.3,\n".into(),

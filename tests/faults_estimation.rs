@@ -389,7 +389,13 @@ fn nis_bounds(n: usize) -> (f64, f64) {
 /// Mean NIS over `runs` Monte Carlo runs in which the filter is told the commanded
 /// linear speed times `gain` (a motor calibration off by `gain`: a biased odometry).
 fn mean_nis(runs: u64, gain: f64) -> (f64, usize) {
-    let params = EkfParams::default();
+    // Without the twist-error state: with it (the default) the filter learns exactly
+    // this scale error and stays consistent (`tests/estimation_bias.rs`); the negative
+    // control is a filter that cannot explain the bias.
+    let params = EkfParams {
+        twist_bias: None,
+        ..EkfParams::default()
+    };
     let tags = wall_tags(2.5, 2.5, 3);
     let (mut sum, mut n) = (0.0, 0usize);
     for seed in 0..runs {

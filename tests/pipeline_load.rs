@@ -46,12 +46,16 @@ pose = [0.0, 0.5, 0.0]
 [sim]
 camera = "render"
 fps = 30.0
+# Full-resolution detection: slower than the camera once the cores are busy, so the
+# frame queue must drop.
+[vision]
+quad_decimate = 1.0
 [pipeline]
 timeout = 120.0
 # The bounds this test holds the run to: 3 periods (the default is 2), because here
 # the simulator's physics and renderer compete for the same two busy cores.
 max_period_p99 = 0.15
-max_frame_drop_fraction = 0.6
+max_frame_drop_fraction = 0.85
 "#;
 
 /// Busy threads, one per core, until dropped.
