@@ -10,4 +10,5 @@ pub mod progress;
 pub mod replay;
 pub mod report;
 pub mod run;
+pub mod run_folder;
 pub mod sim;

@@ -5,21 +5,21 @@
 
 use crate::app::coverage::load_checked_plan;
 use crate::app::progress::ProgressDisplay;
+use crate::app::run_folder::RunFolder;
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
 use crate::hw::serial::{Connector, SerialConnector};
-use crate::pipeline::record::{LogSink, Sink};
+use crate::pipeline::record::Sink;
 use crate::pipeline::threaded::{
     run_threaded, CameraFeed, Devices, EStop, Shutdown, ThreadedSetup, Timebase, WallTime,
 };
 use crate::pipeline::{plan_start, RunOutcome};
-use crate::report::run_report::write_report;
-use crate::report::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
+use crate::report::runlog::Record;
 use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::Context;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
@@ -90,18 +90,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     .context("refusing to start: the camera cannot be opened")?;
 
     let started = std::time::SystemTime::now();
-    let log_path = match &args.out {
-        Some(dir) => {
-            std::fs::create_dir_all(dir)
-                .with_context(|| format!("{}: cannot create the run folder", dir.display()))?;
-            dir.join(crate::report::runlog::RUN_LOG_FILE)
-        }
-        None => crate::report::runlog::new_run_dir(Path::new("runs"), started)?,
-    };
-    let out = log_path
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("."));
+    let folder = RunFolder::create(args.out.as_deref(), started)?;
     let timebase = Arc::new(WallTime::new(clock));
     let t0 = timebase.now();
     let start = plan_start(&plan.waypoints);
@@ -115,7 +104,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         started,
     )?
     .with_run_start(motors_toml, t0, start);
-    let mut sink = LogSink::new(RunLogWriter::create(&log_path, RunLogOptions::default())?);
+    let mut sink = folder.sink()?;
     sink.put(meta);
 
     let params = cfg.vision.camera.clone();
@@ -151,23 +140,21 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let result = run_threaded(&setup, devices, &shutdown, &estop, &mut sink, &mut |s| {
         bar.update(s)
     });
-    let finished = sink.finish();
-    let run = result?;
-    bar.finish(&run.outcome);
-    if let Err((e, lost)) = finished {
-        anyhow::bail!("{e} ({lost} records after it were not stored)");
-    }
-    let (summary, _) = write_report(&read_run_log(&log_path)?, &out)?;
-    if args.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
-        print!("{}", summary.table());
-        for line in run.stats.lines() {
-            println!("{line}");
+    let run = match result {
+        Ok(r) => r,
+        Err(e) => {
+            // Keep what was logged; the run's error is the one to report.
+            let _ = sink.finish();
+            return Err(e.into());
         }
-        println!("outcome                {}", run.outcome);
-        println!("run folder             {}", out.display());
-    }
+    };
+    bar.finish(&run.outcome);
+    folder.finish(
+        sink,
+        args.json,
+        Some(&run.stats),
+        &[format!("outcome                {}", run.outcome)],
+    )?;
     Ok(if run.outcome == RunOutcome::Done {
         ExitCode::SUCCESS
     } else {

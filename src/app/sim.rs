@@ -4,19 +4,18 @@
 
 use crate::app::coverage::load_checked_plan;
 use crate::app::progress::ProgressDisplay;
+use crate::app::run_folder::RunFolder;
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::estimation::DelayMode;
-use crate::pipeline::record::{LogSink, Sink};
+use crate::pipeline::record::Sink;
 use crate::pipeline::sim_devices::sim_devices;
 use crate::pipeline::threaded::{run_threaded, EStop, Shutdown, ThreadedSetup};
 use crate::pipeline::{plan_start, run_lockstep_into, SimSetup};
-use crate::report::run_report::write_report;
-use crate::report::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
+use crate::report::runlog::Record;
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
-use anyhow::Context;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// The EKF's delay handling, as chosen on the command line.
@@ -104,18 +103,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         };
     }
     let started = std::time::SystemTime::now();
-    let log_path = match &args.out {
-        Some(dir) => {
-            std::fs::create_dir_all(dir)
-                .with_context(|| format!("{}: cannot create the run folder", dir.display()))?;
-            dir.join(crate::report::runlog::RUN_LOG_FILE)
-        }
-        None => crate::report::runlog::new_run_dir(Path::new("runs"), started)?,
-    };
-    let out = log_path
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("."));
+    let folder = RunFolder::create(args.out.as_deref(), started)?;
     let camera_mode = match cfg.sim.camera {
         CameraMode::Render => "render",
         CameraMode::Fast => "fast",
@@ -135,7 +123,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         started,
     )?
     .with_run_start(motors_toml, 0.0, start);
-    let mut sink = LogSink::new(RunLogWriter::create(&log_path, RunLogOptions::default())?);
+    let mut sink = folder.sink()?;
     sink.put(meta);
     let stats = match args.speed {
         None => {
@@ -171,21 +159,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             Some(run.stats)
         }
     };
-    if let Err((e, lost)) = sink.finish() {
-        anyhow::bail!("{e} ({lost} records after it were not stored)");
-    }
-    let (summary, _) = write_report(&read_run_log(&log_path)?, &out)?;
-    if args.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
-        print!("{}", summary.table());
-        if let Some(st) = &stats {
-            for line in st.lines() {
-                println!("{line}");
-            }
-        }
-        println!("run folder             {}", out.display());
-    }
+    let summary = folder.finish(sink, args.json, stats.as_ref(), &[])?;
     Ok(if summary.plan_complete && summary.collisions == 0 {
         ExitCode::SUCCESS
     } else {
