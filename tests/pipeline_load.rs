@@ -15,35 +15,9 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-const ROOM: &str = r#"
-[world]
-width = 1.5
-height = 1.5
-[[world.tags]]
-id = 0
-pose = [0.5, 0.0, 1.5708]
-[[world.tags]]
-id = 1
-pose = [1.0, 0.0, 1.5708]
-[[world.tags]]
-id = 2
-pose = [1.5, 0.5, 3.1416]
-[[world.tags]]
-id = 3
-pose = [1.5, 1.0, 3.1416]
-[[world.tags]]
-id = 4
-pose = [1.0, 1.5, -1.5708]
-[[world.tags]]
-id = 5
-pose = [0.5, 1.5, -1.5708]
-[[world.tags]]
-id = 6
-pose = [0.0, 1.0, 0.0]
-[[world.tags]]
-id = 7
-pose = [0.0, 0.5, 0.0]
-[sim]
+const ROOM: &str = concat!(
+    include_str!("data/small_room.toml"),
+    r#"[sim]
 camera = "render"
 fps = 30.0
 # Full-resolution detection: slower than the camera once the cores are busy, so the
@@ -56,7 +30,8 @@ timeout = 120.0
 # the simulator's physics and renderer compete for the same two busy cores.
 max_period_p99 = 0.15
 max_frame_drop_fraction = 0.85
-"#;
+"#
+);
 
 /// Busy threads, one per core, until dropped.
 struct Load {

@@ -15,35 +15,7 @@ use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::Path;
 
-const SMALL_ROOM: &str = r#"
-[world]
-width = 1.5
-height = 1.5
-[[world.tags]]
-id = 0
-pose = [0.5, 0.0, 1.5708]
-[[world.tags]]
-id = 1
-pose = [1.0, 0.0, 1.5708]
-[[world.tags]]
-id = 2
-pose = [1.5, 0.5, 3.1416]
-[[world.tags]]
-id = 3
-pose = [1.5, 1.0, 3.1416]
-[[world.tags]]
-id = 4
-pose = [1.0, 1.5, -1.5708]
-[[world.tags]]
-id = 5
-pose = [0.5, 1.5, -1.5708]
-[[world.tags]]
-id = 6
-pose = [0.0, 1.0, 0.0]
-[[world.tags]]
-id = 7
-pose = [0.0, 0.5, 0.0]
-"#;
+const SMALL_ROOM: &str = include_str!("data/small_room.toml");
 
 fn setup() -> (Config, CameraModel) {
     let mut cfg = Config::parse(SMALL_ROOM, Path::new("small.toml")).unwrap();

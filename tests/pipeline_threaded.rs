@@ -23,37 +23,12 @@ use roomba::time::Stamped;
 use roomba::vision::CameraModel;
 use std::path::{Path, PathBuf};
 
-const ROOM: &str = r#"
-[world]
-width = 1.5
-height = 1.5
-[[world.tags]]
-id = 0
-pose = [0.5, 0.0, 1.5708]
-[[world.tags]]
-id = 1
-pose = [1.0, 0.0, 1.5708]
-[[world.tags]]
-id = 2
-pose = [1.5, 0.5, 3.1416]
-[[world.tags]]
-id = 3
-pose = [1.5, 1.0, 3.1416]
-[[world.tags]]
-id = 4
-pose = [1.0, 1.5, -1.5708]
-[[world.tags]]
-id = 5
-pose = [0.5, 1.5, -1.5708]
-[[world.tags]]
-id = 6
-pose = [0.0, 1.0, 0.0]
-[[world.tags]]
-id = 7
-pose = [0.0, 0.5, 0.0]
-[pipeline]
+const ROOM: &str = concat!(
+    include_str!("data/small_room.toml"),
+    r#"[pipeline]
 timeout = 120.0
-"#;
+"#
+);
 
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
