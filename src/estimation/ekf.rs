@@ -975,11 +975,9 @@ impl BRows<'_> {
         let bad = b_run(
             r.map(|c| &c[rg.clone()]),
             l.map(|c| &c[rg.clone()]),
-            [
-                &mut b0[rg.clone()],
-                &mut b1[rg.clone()],
-                &mut b2[rg.clone()],
-            ],
+            &mut b0[rg.clone()],
+            &mut b1[rg.clone()],
+            &mut b2[rg.clone()],
             &self.diag[rg.clone()],
             &mut self.next[rows],
             h,
@@ -992,19 +990,23 @@ impl BRows<'_> {
 /// The bulk of [`fill_b`]: B's rows and the new diagonal over a run of rows whose
 /// robot and tag columns are contiguous. Returns how many new diagonal entries are
 /// not positive (or NaN). Not inlined, so the slices arrive as distinct arguments
-/// and the loop vectorises without run-time aliasing checks.
-#[inline(never)]
+/// and the loop vectorises without run-time aliasing checks (each `&mut` its own
+/// parameter: inside an array it would carry no `noalias`). Compiled for the
+/// baseline and for AVX2 like [`downdate`], without FMA.
+#[multiversion::multiversion(targets("x86_64+avx+avx2"))]
+#[allow(clippy::too_many_arguments)]
 fn b_run(
     r: [&[f64]; 3],
     l: [&[f64]; 3],
-    b: [&mut [f64]; 3],
+    b0: &mut [f64],
+    b1: &mut [f64],
+    b2: &mut [f64],
     diag: &[f64],
     next: &mut [f64],
     h: &Blocks,
     solve: &LowerSolve,
 ) -> usize {
     let len = next.len();
-    let [b0, b1, b2] = b;
     let (b0, b1, b2, diag) = (&mut b0[..len], &mut b1[..len], &mut b2[..len], &diag[..len]);
     let (r0, r1, r2) = (&r[0][..len], &r[1][..len], &r[2][..len]);
     let (l0, l1, l2) = (&l[0][..len], &l[1][..len], &l[2][..len]);
@@ -1056,11 +1058,18 @@ const DOWNDATE_COLS: usize = 4;
 /// P ← P − B Bᵀ on the lower triangle of the column-major n x n `data`, with
 /// B = [b0 b1 b2] (n x 3). Four columns at a time: one pass down B's rows feeds all
 /// four, so each row of B is loaded once per four columns instead of once per
-/// column (the loop is bound by loads and instruction issue on 2-wide SSE2, not by
-/// the arithmetic). Each P entry is read and written once. A block's pass starts at
-/// its first column's diagonal, so it also rewrites the six entries above the
-/// diagonal inside the block's 4 x 4 diagonal square: P's upper triangle is not
-/// maintained, and one uniform loop beats a scalar triangle per block.
+/// column. Each P entry is read and written once. A block's pass starts at its first
+/// column's diagonal, so it also rewrites the six entries above the diagonal inside
+/// the block's 4 x 4 diagonal square: P's upper triangle is not maintained, and one
+/// uniform loop beats a scalar triangle per block.
+///
+/// Compiled twice, for the x86-64 baseline (2-wide SSE2) and for AVX2 (4-wide), and
+/// chosen once per call at run time; the block loop lives inside, so the dispatch,
+/// the call and the broadcast of each block's constants are not paid 26 times per
+/// update at N = 32 (that overhead was 0.4 µs of 4 µs). No FMA: the AVX2 path does
+/// the same multiplies and adds in the same order, so every machine computes the
+/// same bits (replay and the determinism tests rely on it).
+#[multiversion::multiversion(targets("x86_64+avx+avx2"))]
 fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
     let mut blocks = data.chunks_exact_mut(DOWNDATE_COLS * n);
     let mut j = 0;
@@ -1075,7 +1084,10 @@ fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
             [b0[j + 3], b1[j + 3], b2[j + 3]],
         ];
         downdate4(
-            [&mut p0[j..], &mut p1[j..], &mut p2[j..], &mut p3[j..]],
+            &mut p0[j..],
+            &mut p1[j..],
+            &mut p2[j..],
+            &mut p3[j..],
             [&b0[j..], &b1[j..], &b2[j..]],
             &c,
         );
@@ -1091,16 +1103,20 @@ fn downdate(data: &mut [f64], n: usize, b0: &[f64], b1: &[f64], b2: &[f64]) {
     }
 }
 
-/// The body of a [`downdate`] block: `cols[k][i] -= b[·][i] · c[k]` for every row i.
-/// Not inlined, so the four column slices arrive as distinct `&mut` arguments and
-/// the vectorised loop needs no run-time aliasing checks. Compiled twice: for the
-/// x86-64 baseline (2-wide SSE2) and for AVX2 (4-wide), chosen once at run time. No
-/// FMA: the AVX2 path does the same multiplies and adds in the same order, so every
-/// machine computes the same bits (replay and the determinism tests rely on it).
-#[multiversion::multiversion(targets("x86_64+avx+avx2"))]
-#[inline(never)]
-fn downdate4(cols: [&mut [f64]; 4], b: [&[f64]; 3], c: &[[f64; 3]; 4]) {
-    let [p0, p1, p2, p3] = cols;
+/// The body of a [`downdate`] block: `p_k[i] -= b[·][i] · c[k]` for every row i.
+/// Each column is its own `&mut` parameter, so when this is inlined LLVM keeps their
+/// `noalias` as scope metadata and vectorises without run-time overlap tests (inside
+/// an array argument the references carry no `noalias`, and LLVM then emitted 28
+/// overlap tests per block).
+#[inline(always)]
+fn downdate4(
+    p0: &mut [f64],
+    p1: &mut [f64],
+    p2: &mut [f64],
+    p3: &mut [f64],
+    b: [&[f64]; 3],
+    c: &[[f64; 3]; 4],
+) {
     let len = b[0].len();
     let (x0s, x1s, x2s) = (b[0], &b[1][..len], &b[2][..len]);
     let (p0, p1, p2, p3) = (
