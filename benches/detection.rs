@@ -17,7 +17,7 @@ use opencv::core::{no_array, Mat, Point2d, Point3d, Vec3d, Vector};
 use opencv::imgproc;
 use opencv::prelude::*;
 use roomba::config::Section;
-use roomba::vision::apriltag::{estimate_tag_pose_c, homography_from_corners};
+use roomba::vision::apriltag::estimate_tag_pose_c;
 use roomba::vision::*;
 use std::hint::black_box;
 use std::path::Path;
@@ -359,7 +359,6 @@ fn bench_pose(c: &mut Criterion) {
         .map(|o| {
             let mut d = o.detection;
             d.corners = o.ideal_corners;
-            d.homography = homography_from_corners(&d.corners).expect("homography");
             d
         })
         .collect();

@@ -129,7 +129,7 @@ fn observation_json(o: &Observation) -> Value {
         "size": o.size,
         "corners": d.corners.iter().map(|c| [c.x, c.y]).collect::<Vec<_>>(),
         "center": [d.center.x, d.center.y],
-        "homography": (0..3).map(|i| [d.homography[(i,0)], d.homography[(i,1)], d.homography[(i,2)]]).collect::<Vec<_>>(),
+        "homography": d.homography().map(|h| (0..3).map(|i| [h[(i,0)], h[(i,1)], h[(i,2)]]).collect::<Vec<_>>()),
         "camera_pose": pose,
         "base_link": measurement,
     })

@@ -329,10 +329,17 @@ pub struct Detection {
     pub corners: [Vector2<f64>; 4],
     /// The tag centre (the homography's image of the tag origin).
     pub center: Vector2<f64>,
+}
+
+impl Detection {
     /// Homography from tag coordinates ((-1,-1)..(1,1) across the detection square, x
     /// right, y down) to pixels, `H[2][2] = 1`; `corners[i]` is the image of
-    /// (-1, 1), (1, 1), (1, -1), (-1, -1).
-    pub homography: Matrix3<f64>,
+    /// (-1, 1), (1, 1), (1, -1), (-1, -1). Computed from the corners on demand (the
+    /// pose path does not use it, and a frame of 8 tags saves 4 us); `None` for a
+    /// degenerate quad.
+    pub fn homography(&self) -> Option<Matrix3<f64>> {
+        homography_from_corners(&self.corners)
+    }
 }
 
 /// The AprilTag detector: a C `apriltag_detector_t` with one family attached.
@@ -476,16 +483,12 @@ impl Detector {
             }
             let corners =
                 d.p.map(|p| Vector2::new(p[0], p[1]) - Vector2::repeat(APRILTAG_PIXEL_OFFSET));
-            let Some(homography) = homography_from_corners(&corners) else {
-                continue;
-            };
             out.push(Detection {
                 id: d.id as u32,
                 hamming: d.hamming as u32,
                 decision_margin: d.decision_margin,
                 corners,
                 center: Vector2::new(d.c[0], d.c[1]) - Vector2::repeat(APRILTAG_PIXEL_OFFSET),
-                homography,
             });
         }
         Ok(out)
@@ -582,7 +585,9 @@ pub fn estimate_tag_pose_c(
     cx: f64,
     cy: f64,
 ) -> Result<(Rotation3<f64>, Vector3<f64>, f64), VisionError> {
-    let h = det.homography;
+    let h = det
+        .homography()
+        .ok_or_else(|| VisionError::BadImage(format!("degenerate tag quad {:?}", det.corners)))?;
     let mut hm = Matd3 {
         nrows: 3,
         ncols: 3,

@@ -37,8 +37,8 @@ use super::error::VisionError;
 use super::tag::{floor_from_tag_frame, tag_corners};
 use crate::geometry::Pose2;
 use nalgebra::{
-    Isometry3, Matrix3, Point3, RowVector3, SMatrix, Translation3, UnitQuaternion, Vector2,
-    Vector3, Vector6,
+    Isometry3, Matrix3, Matrix6, Point3, Rotation3, RowVector3, SMatrix, Translation3,
+    UnitQuaternion, Vector2, Vector3, Vector6,
 };
 use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, Vec3d, Vector};
@@ -387,7 +387,9 @@ fn rms_error(cam: &CameraModel, t: &Isometry3<f64>, ideal: &[Vector2<f64>; 4], s
 }
 
 /// `T` perturbed by `d = (dt, dtheta)`: translation `t + dt`, rotation `exp(dtheta) R`
-/// (both in the camera frame).
+/// (both in the camera frame). The tests' reference polish; [`refine`] applies the same
+/// perturbation to a rotation matrix.
+#[cfg(test)]
 fn perturb(t: &Isometry3<f64>, d: &Vector6<f64>) -> Isometry3<f64> {
     let dr = UnitQuaternion::from_scaled_axis(Vector3::new(d[3], d[4], d[5]));
     Isometry3::from_parts(
@@ -411,9 +413,12 @@ pub const MAX_POLISH_ITERATIONS: u32 = 20;
 #[cfg(test)]
 const REFERENCE_POLISH_ITERATIONS: u32 = 6;
 
-/// The polish stops once the update is this small (m / rad): a micrometre / microradian
-/// is far below anything the corners can resolve.
-const REFINE_TOLERANCE: f64 = 1e-6;
+/// The polish stops once the update is this small (m / rad). After such a step what is
+/// left is at most the convergence rate times it: from IPPE's best solution the rate
+/// is ~1e-3 (a tenth of a micrometre left), along the flat valley of a flipped
+/// alternative up to ~0.4 (40 um), both far below what 0.3 px corner noise resolves
+/// (millimetres at 1 m). Each further iteration costs ~0.35 us per tag.
+const REFINE_TOLERANCE: f64 = 1e-4;
 
 /// RMS of the corner residuals `projected - observed`, px.
 fn rms_of(p: &[Vector2<f64>; 4], ideal: &[Vector2<f64>; 4]) -> f64 {
@@ -426,8 +431,10 @@ fn rms_of(p: &[Vector2<f64>; 4], ideal: &[Vector2<f64>; 4]) -> f64 {
 }
 
 /// Gauss-Newton on the corner reprojection error from `t`; returns the polished pose
-/// and its RMS error, or `t` unchanged when a step does not improve the fit. Each
-/// candidate pose is projected once, with its Jacobian in the same pass.
+/// and its RMS error, or `t` unchanged when a step does not improve the fit. The pose
+/// is carried as a rotation matrix and each candidate is evaluated once
+/// ([`normal_equations`]: residuals, JᵀJ and Jᵀr in one pass over the corners), so an
+/// iteration costs one 6x6 Cholesky and no 8x6 products or quaternion rotations.
 fn refine(
     cam: &CameraModel,
     t: &Isometry3<f64>,
@@ -435,34 +442,99 @@ fn refine(
     size: f64,
     iterations: u32,
 ) -> (Isometry3<f64>, f64) {
-    let Some((mut p, mut j)) = corner_model(cam, t, size) else {
+    let half = size / 2.0;
+    let mut rot = *t.rotation.to_rotation_matrix().matrix();
+    let mut trans = t.translation.vector;
+    let Some(mut ne) = normal_equations(cam, &rot, &trans, half, ideal) else {
         return (*t, f64::INFINITY);
     };
-    let (mut best, mut err) = (*t, rms_of(&p, ideal));
+    let mut err = ne.rms();
+    let mut moved = false;
     for _ in 0..iterations {
-        let mut r = SMatrix::<f64, 8, 1>::zeros();
-        for i in 0..4 {
-            r[2 * i] = p[i].x - ideal[i].x;
-            r[2 * i + 1] = p[i].y - ideal[i].y;
-        }
-        let Some(chol) = (j.transpose() * j).cholesky() else {
+        let Some(chol) = ne.jtj.cholesky() else {
             break;
         };
-        let step = -chol.solve(&(j.transpose() * r));
-        let next = perturb(&best, &step);
-        let Some((np, nj)) = corner_model(cam, &next, size) else {
+        let step = -chol.solve(&ne.jtr);
+        let next_rot = Rotation3::new(Vector3::new(step[3], step[4], step[5])).matrix() * rot;
+        let next_trans = trans + Vector3::new(step[0], step[1], step[2]);
+        let Some(next) = normal_equations(cam, &next_rot, &next_trans, half, ideal) else {
             break;
         };
-        let e = rms_of(&np, ideal);
+        let e = next.rms();
         if e.is_nan() || e > err {
             break;
         }
-        (best, err, p, j) = (next, e, np, nj);
+        (rot, trans, ne, err, moved) = (next_rot, next_trans, next, e, true);
         if step.norm() < REFINE_TOLERANCE {
             break;
         }
     }
-    (best, err)
+    if !moved {
+        return (*t, err);
+    }
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rot));
+    (
+        Isometry3::from_parts(Translation3::from(trans), rotation),
+        err,
+    )
+}
+
+/// Signs of the tag corners' (x, y) in units of half the edge, in [`tag_corners`] order.
+const CORNER_SIGNS: [(f64, f64); 4] = [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)];
+
+/// The Gauss-Newton system of the corner fit at one pose.
+struct NormalEquations {
+    /// JᵀJ (6x6) with J the 8x6 corner Jacobian of [`corner_jacobian`].
+    jtj: Matrix6<f64>,
+    /// Jᵀr with r the residuals `projected - observed`, px.
+    jtr: Vector6<f64>,
+    /// |r|², px².
+    sq: f64,
+}
+
+impl NormalEquations {
+    /// RMS corner distance, px.
+    fn rms(&self) -> f64 {
+        (self.sq / 4.0).sqrt()
+    }
+}
+
+/// [`NormalEquations`] at rotation `rot`, translation `trans` for a tag of half-edge
+/// `half`, from the same closed-form rows as [`corner_model`] (`None` if a corner is
+/// behind the camera).
+fn normal_equations(
+    cam: &CameraModel,
+    rot: &Matrix3<f64>,
+    trans: &Vector3<f64>,
+    half: f64,
+    ideal: &[Vector2<f64>; 4],
+) -> Option<NormalEquations> {
+    let (ex, ey) = (rot.column(0) * half, rot.column(1) * half);
+    let mut ne = NormalEquations {
+        jtj: Matrix6::zeros(),
+        jtr: Vector6::zeros(),
+        sq: 0.0,
+    };
+    for (&(sx, sy), obs) in CORNER_SIGNS.iter().zip(ideal) {
+        let a = ex * sx + ey * sy;
+        let p = a + trans;
+        if p.z.is_nan() || p.z < super::camera::MIN_DEPTH {
+            return None;
+        }
+        let iz = 1.0 / p.z;
+        let (xn, yn) = (p.x * iz, p.y * iz);
+        let res = [cam.fx * xn + cam.cx - obs.x, cam.fy * yn + cam.cy - obs.y];
+        let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * xn * iz);
+        let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * yn * iz);
+        for (d, r) in [(du, res[0]), (dv, res[1])] {
+            let c = a.cross(&d);
+            let row = Vector6::new(d.x, d.y, d.z, c.x, c.y, c.z);
+            ne.jtj += row * row.transpose();
+            ne.jtr += row * r;
+            ne.sq += r * r;
+        }
+    }
+    Some(ne)
 }
 
 /// Jacobian (8x6) of the four ideal corner pixels with respect to the pose
