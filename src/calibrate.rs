@@ -22,7 +22,6 @@ use crate::planning::Waypoint;
 use crate::time::Time;
 use nalgebra::{DMatrix, DVector};
 use std::fmt;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Errors of the calibration procedure, with the values involved.
@@ -1137,51 +1136,14 @@ pub fn save(report: &CalibReport, path: &Path, dry_run: bool) -> Result<String, 
     Ok(text)
 }
 
-/// The temporary file `write_atomic` uses beside `path`.
-pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "calib".into());
-    path.with_file_name(format!(".{name}.tmp"))
-}
-
 /// Replace `path` with `bytes` so that a crash or error at any point leaves either the
-/// old file or the new one, never a torn one: write a temp file in the same directory,
-/// fsync it, rename it over `path`, fsync the directory.
+/// old file or the new one, never a torn one ([`crate::files::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CalibError> {
-    let err = |step: &'static str| {
-        let path = path.to_path_buf();
-        move |source| CalibError::Write { path, step, source }
-    };
-    let tmp = temp_path(path);
-    let mut file = std::fs::OpenOptions::new()
-        .write(true)
-        .create(true)
-        .truncate(true)
-        .open(&tmp)
-        .map_err(err("create temp file"))?;
-    let written = file
-        .write_all(bytes)
-        .and_then(|_| file.sync_all())
-        .map_err(err("write temp file"));
-    drop(file);
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    if let Err(e) = std::fs::rename(&tmp, path).map_err(err("rename")) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    std::fs::File::open(&dir)
-        .and_then(|d| d.sync_all())
-        .map_err(err("sync directory"))?;
-    Ok(())
+    crate::files::write_atomic(path, bytes).map_err(|e| CalibError::Write {
+        path: path.to_path_buf(),
+        step: e.step,
+        source: e.source,
+    })
 }
 
 #[cfg(test)]

@@ -11,6 +11,7 @@ pub mod config;
 pub mod control;
 pub mod drive;
 pub mod estimation;
+pub mod files;
 pub mod geometry;
 pub mod hw;
 pub mod msg;

@@ -6,7 +6,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use roomba::calibrate::{
-    calibrate, fit_axis, save, temp_path, write_atomic, Axis, CalibError, CalibPlan, Rig, Sample,
+    calibrate, fit_axis, save, write_atomic, Axis, CalibError, CalibPlan, Rig, Sample,
 };
 use roomba::control::{BasePlant, ControlParams, MotorParams};
 use roomba::drive::{DriveParams, Mecanum, MotorCalib};
@@ -286,17 +286,19 @@ fn atomic_write_replaces_or_keeps_the_old_file() {
     // Dry run: text returned, file untouched.
     let text = save(&report, &path, true).unwrap();
     assert_eq!(std::fs::read_to_string(&path).unwrap(), "old");
-    // A failure before the rename (temp path blocked) leaves the old file.
-    std::fs::create_dir(temp_path(&path)).unwrap();
-    let e = save(&report, &path, false).unwrap_err();
+    // A failure before the rename leaves the old file: a target name so long that the
+    // temporary file's name beside it exceeds NAME_MAX.
+    let long = dir.path().join("m".repeat(250));
+    std::fs::write(&long, "old").unwrap();
+    let e = save(&report, &long, false).unwrap_err();
     assert!(e.to_string().contains("previous file is unchanged"), "{e}");
-    assert_eq!(std::fs::read_to_string(&path).unwrap(), "old");
-    std::fs::remove_dir(temp_path(&path)).unwrap();
+    assert!(e.to_string().contains("create temp file"), "{e}");
+    assert_eq!(std::fs::read_to_string(&long).unwrap(), "old");
     // Success: the new file parses back to the same calibration; no temp file left.
     assert_eq!(save(&report, &path, false).unwrap(), text);
     let back = MotorCalib::load(&path).unwrap();
     assert_eq!(back, report.calib);
-    assert!(!temp_path(&path).exists());
+    assert!(roomba::files::temp_files(&path).is_empty());
     // A directory that does not exist is an error naming the file.
     let e = write_atomic(Path::new("/nonexistent/dir/motors.toml"), b"x").unwrap_err();
     assert!(

@@ -130,7 +130,6 @@ fn killed_calibration_writes_leave_the_old_or_the_new_file() {
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
         let versions = kind.versions();
         kind.write(&path, &versions[0]);
-        let tmp = roomba::calibrate::temp_path(&path);
         for kill in 0..KILLS_PER_KIND {
             let mut child = Command::new(&me)
                 .args([
@@ -155,8 +154,12 @@ fn killed_calibration_writes_leave_the_old_or_the_new_file() {
             std::thread::sleep(Duration::from_micros(u64::from(kill) * 127 % 6000));
             child.kill().unwrap();
             child.wait().unwrap();
-            if tmp.exists() {
-                interrupted += 1;
+            // A temporary file left beside the target: the kill landed inside a write.
+            // Removed, so the next kill is counted on its own.
+            let left = roomba::files::temp_files(&path);
+            interrupted += usize::from(!left.is_empty());
+            for t in left {
+                std::fs::remove_file(t).unwrap();
             }
             kind.check(&path, &versions, kill);
         }

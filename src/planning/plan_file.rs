@@ -2,7 +2,6 @@
 //! writing, and reading with errors that name the file and line.
 
 use nalgebra::Vector2;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// One waypoint of a plan.
@@ -227,7 +226,7 @@ impl PlanFile {
 /// by half of that, which must not turn a safe waypoint into an unsafe one.
 pub const PRINT_SLACK: f64 = 5e-4;
 
-/// Write waypoints as CSV to `path` atomically (temp file, fsync, rename).
+/// Write waypoints as CSV to `path` atomically ([`crate::files::write_atomic`]).
 pub fn write_plan(path: &Path, waypoints: &[Waypoint]) -> Result<(), PlanError> {
     let io = |source| PlanError::Io {
         path: path.to_path_buf(),
@@ -242,12 +241,12 @@ pub fn write_plan(path: &Path, waypoints: &[Waypoint]) -> Result<(), PlanError> 
             None => text.push_str(&format!("{:.4},{:.4},\n", w.x, w.y)),
         }
     }
-    let tmp = path.with_extension("csv.tmp");
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(text.as_bytes()).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(io)
+    crate::files::write_atomic(path, text.as_bytes()).map_err(|e| {
+        io(std::io::Error::new(
+            e.source.kind(),
+            format!("{}: {}", e.step, e.source),
+        ))
+    })
 }
 
 #[cfg(test)]
