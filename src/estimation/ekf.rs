@@ -486,9 +486,7 @@ impl Ekf {
     /// Predict over `dt` seconds of the constant body twist `tw`: exact SE(2)
     /// exponential for the mean; P_rr ← F P_rr Fᵀ + Q and P_rl ← F P_rl, O(n).
     pub fn predict(&mut self, dt: f64, tw: &Twist) -> Result<(), Error> {
-        if !dt.is_finite() || dt < 0.0 {
-            return Err(Error::InvalidDt { dt });
-        }
+        super::check_dt(dt)?;
         super::check_twist(tw)?;
         if dt == 0.0 {
             return Ok(());

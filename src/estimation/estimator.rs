@@ -239,12 +239,18 @@ impl Estimator {
         if !t.is_finite() {
             return Err(Error::NonFiniteTime { t });
         }
-        self.now = self.now.max(t);
         let target = match self.mode {
             DelayMode::LaggedForward => t - self.lag,
             DelayMode::Replay | DelayMode::None => t,
         };
-        if target > self.head().t {
+        let head = self.head().t;
+        if target > head {
+            // Checked before anything moves: a step the filter refuses leaves the
+            // estimator as it was.
+            super::check_dt(target - head)?;
+        }
+        self.now = self.now.max(t);
+        if target > head {
             self.append(target, Event::Advance)?;
         }
         Ok(())
@@ -536,6 +542,7 @@ fn for_each_segment(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::estimation::{MAX_PREDICT_DT, MAX_TWIST_SPEED};
     use nalgebra::Matrix3;
 
     fn world() -> World {
@@ -583,6 +590,44 @@ mod tests {
         assert!(e
             .set_control(2.0, Twist::new(f64::INFINITY, 0.0, 0.0))
             .is_err());
+    }
+
+    #[test]
+    fn huge_steps_and_twists_are_refused_and_leave_the_state_as_it_was() {
+        for mode in [DelayMode::Replay, DelayMode::LaggedForward, DelayMode::None] {
+            let mut e = est(mode);
+            e.set_control(0.0, Twist::new(0.2, 0.0, 0.1)).unwrap();
+            e.advance_to(1.0).unwrap();
+            let before = e.latest();
+            let (now, records) = (e.now(), e.records.len());
+            for t in [1e300, 1.0 + MAX_PREDICT_DT * 2.0] {
+                let err = e.advance_to(t).unwrap_err();
+                assert!(
+                    matches!(err, Error::InvalidDt { .. }),
+                    "{mode:?} {t}: {err}"
+                );
+            }
+            for tw in [
+                Twist::new(1e300, 0.0, 0.0),
+                Twist::new(0.0, -MAX_TWIST_SPEED * 1.01, 0.0),
+                Twist::new(0.0, 0.0, 1e9),
+            ] {
+                let err = e.set_control(1.0, tw).unwrap_err();
+                assert!(
+                    matches!(err, Error::TwistOutOfRange { .. }),
+                    "{mode:?}: {err}"
+                );
+                assert!(err.to_string().contains("rad/s"), "{err}");
+            }
+            assert_eq!((e.now(), e.records.len()), (now, records), "{mode:?}");
+            let after = e.latest();
+            assert_eq!(after.pose, before.pose, "{mode:?}");
+            assert_eq!(after.cov, before.cov, "{mode:?}");
+            // Still usable: a day's idle step is allowed and stays finite.
+            e.advance_to(1.0 + MAX_PREDICT_DT).unwrap();
+            let p = e.latest();
+            assert!(p.cov.iter().all(|v| v.is_finite()), "{mode:?}");
+        }
     }
 
     #[test]

@@ -19,16 +19,44 @@ pub use ekf::{
 pub use estimator::{Counters, Estimator};
 pub use measurement::MEASUREMENT_VARIANCE_FLOOR;
 
-/// `Ok` for a finite twist, else the error naming it.
+/// Largest body speed a twist may ask for, m/s. The robot drives at a fraction of a
+/// metre per second; a twist beyond this is a units or parsing error, and over a long
+/// step it would push the covariance past what f64 holds.
+pub const MAX_TWIST_SPEED: f64 = 100.0;
+
+/// Largest yaw rate a twist may ask for, rad/s (≈ 16 turns per second), for the same
+/// reason as [`MAX_TWIST_SPEED`].
+pub const MAX_TWIST_YAW_RATE: f64 = 100.0;
+
+/// Longest single prediction, s (one day: a robot left idle overnight still advances;
+/// a step of 1e300 s from a corrupt stamp would overflow the covariance).
+pub const MAX_PREDICT_DT: f64 = 86_400.0;
+
+/// `Ok` for a finite twist inside the speed limits, else the error naming it.
 pub(crate) fn check_twist(tw: &crate::msg::Twist) -> Result<(), Error> {
-    if tw.is_finite() {
-        Ok(())
-    } else {
-        Err(Error::NonFiniteTwist {
+    if !tw.is_finite() {
+        return Err(Error::NonFiniteTwist {
             vx: tw.vx,
             vy: tw.vy,
             wz: tw.wz,
-        })
+        });
+    }
+    if tw.vx.hypot(tw.vy) > MAX_TWIST_SPEED || tw.wz.abs() > MAX_TWIST_YAW_RATE {
+        return Err(Error::TwistOutOfRange {
+            vx: tw.vx,
+            vy: tw.vy,
+            wz: tw.wz,
+        });
+    }
+    Ok(())
+}
+
+/// `Ok` for a prediction step in `[0, MAX_PREDICT_DT]`, else the error naming it.
+pub(crate) fn check_dt(dt: f64) -> Result<(), Error> {
+    if dt.is_finite() && (0.0..=MAX_PREDICT_DT).contains(&dt) {
+        Ok(())
+    } else {
+        Err(Error::InvalidDt { dt })
     }
 }
 
@@ -43,7 +71,7 @@ pub enum Error {
         t: f64,
     },
     /// A predict step that is negative or not finite.
-    #[error("time step must be a finite non-negative number of seconds, got {dt}")]
+    #[error("time step must be between 0 and {MAX_PREDICT_DT} s, got {dt}")]
     InvalidDt {
         /// The offending step, s.
         dt: f64,
@@ -51,6 +79,19 @@ pub enum Error {
     /// A twist with NaN or infinity.
     #[error("twist must be finite, got vx = {vx} m/s, vy = {vy} m/s, wz = {wz} rad/s")]
     NonFiniteTwist {
+        /// Forward velocity, m/s.
+        vx: f64,
+        /// Leftward velocity, m/s.
+        vy: f64,
+        /// Yaw rate, rad/s.
+        wz: f64,
+    },
+    /// A finite twist faster than [`MAX_TWIST_SPEED`] or [`MAX_TWIST_YAW_RATE`].
+    #[error(
+        "twist out of range: vx = {vx} m/s, vy = {vy} m/s, wz = {wz} rad/s \
+         (at most {MAX_TWIST_SPEED} m/s and {MAX_TWIST_YAW_RATE} rad/s)"
+    )]
+    TwistOutOfRange {
         /// Forward velocity, m/s.
         vx: f64,
         /// Leftward velocity, m/s.
