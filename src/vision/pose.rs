@@ -6,14 +6,16 @@
 //! in the binding.
 //!
 //! Both IPPE solutions are then polished by a few Gauss-Newton steps on the corner
-//! reprojection error (`[vision] polish_iterations`, default 6). IPPE alone meets the
+//! reprojection error (`[vision] polish_iterations`, at most 6 by default; a solution
+//! stops once a step moves its corners by under 0.02 px, which from IPPE takes 1-2
+//! steps for the best solution and 2-4 for the alternative). IPPE alone meets the
 //! 1 cm / 1 degree requirement at 1 m on the rendered test frames, but it is not the
 //! least-squares pose: under 0.3 px corner noise its rotation RMS is 1.25 degrees
 //! against 1.13 polished, and 4 of 500 noisy ambiguity decisions of the unit test
 //! `reused_buffers_give_the_reference_pose_and_ambiguity` change without the polish.
 //! Head-on views, where IPPE is weakest, are what the motor calibration rig uses: with
 //! 0 or 2 iterations `tests/pipeline_calibrate_sim.rs` misses its 5 % bound or loses
-//! the tag as ambiguous. The polish costs ~4 us per tag (`cargo bench --bench
+//! the tag as ambiguous. The polish costs ~1.4 us per tag (`cargo bench --bench
 //! detection`); 0 remains available where CPU matters more.
 //!
 //! # Covariance model
@@ -37,8 +39,8 @@ use super::error::VisionError;
 use super::tag::{floor_from_tag_frame, tag_corners};
 use crate::geometry::Pose2;
 use nalgebra::{
-    Isometry3, Matrix3, Matrix6, Point3, Rotation3, RowVector3, SMatrix, Translation3,
-    UnitQuaternion, Vector2, Vector3, Vector6,
+    Isometry3, Matrix3, Matrix6, Rotation3, RowVector3, SMatrix, Translation3, UnitQuaternion,
+    Vector2, Vector3, Vector6,
 };
 use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, Vec3d, Vector};
@@ -264,7 +266,10 @@ impl PoseEstimator {
             &mut opencv::core::no_array(),
         )?;
         let (rvecs, tvecs) = (scratch.rvecs.as_slice(), scratch.tvecs.as_slice());
-        let mut sols: [(Isometry3<f64>, f64); 2] = [(Isometry3::identity(), f64::INFINITY); 2];
+        let half = size / 2.0;
+        // Each solution as (rotation matrix, translation, normal equations there): the
+        // normal equations give its reprojection error now and the polish's first step.
+        let mut sols: [Option<Solution>; 2] = [None, None];
         let mut found = 0;
         for (r, t) in rvecs.iter().zip(tvecs).take(n.max(0) as usize) {
             let (r, t) = (
@@ -274,43 +279,42 @@ impl PoseEstimator {
             if !(r.iter().chain(t.iter()).all(|x| x.is_finite()) && t.z > 0.0) {
                 continue;
             }
-            let iso =
-                Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_scaled_axis(r));
-            let e = rms_error(&self.camera, &iso, ideal, size);
-            if e.is_finite() && found < 2 {
-                sols[found] = (iso, e);
+            let rot = *Rotation3::new(r).matrix();
+            let Some(ne) = normal_equations(&self.camera, &rot, &t, half, ideal) else {
+                continue;
+            };
+            if ne.rms().is_finite() && found < 2 {
+                sols[found] = Some(Solution { rot, trans: t, ne });
                 found += 1;
             }
         }
-        if found == 0 {
+        let [Some(mut first), second] = sols else {
             return Ok(None);
+        };
+        let mut second = second;
+        if let Some(s) = &mut second {
+            if s.ne.rms() < first.ne.rms() {
+                std::mem::swap(s, &mut first);
+            }
         }
-        if sols[1].1 < sols[0].1 {
-            sols.swap(0, 1);
-        }
-        let [(ippe_best, ippe_error), (ippe_alt, ippe_alt_error)] = sols;
         // IPPE is closed-form, not the least-squares pose: under 0.3 px corner noise its
         // rotation RMS is ~10 % above the polished one (unit test below). When a polish
         // is configured both solutions get it; if the alternative then slides into the
         // best one's minimum there is no second minimum, and its unpolished IPPE error
         // stands for how badly the flip fits.
         let iters = self.polish_iterations;
-        let (best, error) = if iters == 0 {
-            (ippe_best, ippe_error)
-        } else {
-            refine(&self.camera, &ippe_best, ideal, size, iters)
-        };
-        let (alternative, alternative_error) = if found == 2 && iters == 0 {
-            (Some(ippe_alt), ippe_alt_error)
-        } else if found == 2 {
-            let (alt, e) = refine(&self.camera, &ippe_alt, ideal, size, iters);
-            if rotation_difference(&alt, &best) < MERGED_ANGLE {
-                (None, ippe_alt_error)
-            } else {
-                (Some(alt), e)
+        let (best, error) = refine(&self.camera, &first, ideal, half, iters);
+        let (alternative, alternative_error) = match &second {
+            None => (None, f64::INFINITY),
+            Some(alt) if iters == 0 => (Some(alt.isometry()), alt.ne.rms()),
+            Some(alt) => {
+                let (polished, e) = refine(&self.camera, alt, ideal, half, iters);
+                if rotation_difference(&polished, &best) < MERGED_ANGLE {
+                    (None, alt.ne.rms())
+                } else {
+                    (Some(polished), e)
+                }
             }
-        } else {
-            (None, f64::INFINITY)
         };
         let alternative_error = alternative_error.max(error);
         let ambiguity = ((error + pixel_noise) / (alternative_error + pixel_noise)).clamp(0.0, 1.0);
@@ -339,10 +343,9 @@ impl PoseEstimator {
             return None;
         }
         let sigma = effective_pixel_noise(model, pose.view_angle());
-        let j = corner_jacobian(&self.camera, &pose.camera_from_tag, size)?;
         let g = floor_jacobian(&base, &pose.camera_from_tag)?;
         // G (J^T J)^-1 G^T through a Cholesky solve: no explicit 6x6 inverse.
-        let info = (j.transpose() * j).cholesky()?;
+        let info = information(&self.camera, &pose.camera_from_tag, size)?.cholesky()?;
         let x = info.solve(&g.transpose());
         let mut cov = g * x * (sigma * sigma * model.cov_scale);
         cov = 0.5 * (cov + cov.transpose());
@@ -369,16 +372,18 @@ pub fn effective_pixel_noise(model: &CovarianceModel, angle: f64) -> f64 {
 }
 
 /// The four corners' ideal pixels for pose `t`.
+#[cfg(test)]
 fn project_corners(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<[Vector2<f64>; 4]> {
     let mut out = [Vector2::zeros(); 4];
     for (o, c) in out.iter_mut().zip(tag_corners(size)) {
-        *o = cam.project_ideal(&(t * Point3::from(c)).coords)?;
+        *o = cam.project_ideal(&(t * nalgebra::Point3::from(c)).coords)?;
     }
     Some(out)
 }
 
 /// RMS distance between projected and observed ideal corners, px (infinite if any
 /// corner falls behind the camera).
+#[cfg(test)]
 fn rms_error(cam: &CameraModel, t: &Isometry3<f64>, ideal: &[Vector2<f64>; 4], size: f64) -> f64 {
     match project_corners(cam, t, size) {
         Some(p) => rms_of(&p, ideal),
@@ -401,8 +406,9 @@ fn perturb(t: &Isometry3<f64>, d: &Vector6<f64>) -> Isometry3<f64> {
 /// Two polished solutions closer than this (rad) are the same minimum.
 const MERGED_ANGLE: f64 = 1e-3;
 
-/// Default Gauss-Newton polish iterations (`[vision] polish_iterations`): enough to
-/// converge from IPPE (see the module comment for why the polish stays on).
+/// Default cap on the Gauss-Newton polish iterations (`[vision] polish_iterations`):
+/// the slowest alternative in the benchmark scene needs 4 to reach
+/// [`POLISH_SHIFT_TOLERANCE`] (see the module comment for why the polish stays on).
 pub const DEFAULT_POLISH_ITERATIONS: u32 = 6;
 
 /// Most polish iterations accepted: from IPPE it converges in 2-4, more is waste.
@@ -413,14 +419,19 @@ pub const MAX_POLISH_ITERATIONS: u32 = 20;
 #[cfg(test)]
 const REFERENCE_POLISH_ITERATIONS: u32 = 6;
 
-/// The polish stops once the update is this small (m / rad). After such a step what is
-/// left is at most the convergence rate times it: from IPPE's best solution the rate
-/// is ~1e-3 (a tenth of a micrometre left), along the flat valley of a flipped
-/// alternative up to ~0.4 (40 um), both far below what 0.3 px corner noise resolves
-/// (millimetres at 1 m). Each further iteration costs ~0.35 us per tag.
-const REFINE_TOLERANCE: f64 = 1e-4;
+/// The polish stops after a step that moved the corners by less than this, px RMS.
+/// What is left is at most the convergence rate times it: from IPPE's best solution
+/// the rate is ~1e-3, along the flat valley of a flipped alternative up to ~0.4, so at
+/// most 0.008 px, under 1/30 of the 0.3 px corner noise: the pose left is under 1/30 of
+/// its own standard deviation in every direction (the test is in pixels, so a poorly
+/// constrained direction is judged by how little the corners constrain it), and the
+/// alternative's error, which only feeds the ambiguity ratio, is settled to ~1e-3 px.
+/// In the benchmark scene this takes 1-2 steps for the best solution and 2-4 for the
+/// alternative; each step costs ~0.35 us.
+const POLISH_SHIFT_TOLERANCE: f64 = 0.02;
 
 /// RMS of the corner residuals `projected - observed`, px.
+#[cfg(test)]
 fn rms_of(p: &[Vector2<f64>; 4], ideal: &[Vector2<f64>; 4]) -> f64 {
     let s: f64 = p
         .iter()
@@ -430,61 +441,77 @@ fn rms_of(p: &[Vector2<f64>; 4], ideal: &[Vector2<f64>; 4]) -> f64 {
     (s / 4.0).sqrt()
 }
 
-/// Gauss-Newton on the corner reprojection error from `t`; returns the polished pose
-/// and its RMS error, or `t` unchanged when a step does not improve the fit. The pose
-/// is carried as a rotation matrix and each candidate is evaluated once
-/// ([`normal_equations`]: residuals, JᵀJ and Jᵀr in one pass over the corners), so an
-/// iteration costs one 6x6 Cholesky and no 8x6 products or quaternion rotations.
+/// One pose hypothesis during the polish: the rotation as a matrix (no quaternion
+/// round trips per step), the translation, and the normal equations at that pose.
+#[derive(Clone, Copy)]
+struct Solution {
+    /// Camera-from-tag rotation.
+    rot: Matrix3<f64>,
+    /// Tag centre in the camera frame, m.
+    trans: Vector3<f64>,
+    /// Corner fit at (`rot`, `trans`).
+    ne: NormalEquations,
+}
+
+impl Solution {
+    /// The pose as an isometry.
+    fn isometry(&self) -> Isometry3<f64> {
+        let rotation =
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(self.rot));
+        Isometry3::from_parts(Translation3::from(self.trans), rotation)
+    }
+}
+
+/// Gauss-Newton on the corner reprojection error from `start`, at most `iterations`
+/// steps; returns the polished pose and its RMS error, or `start` when no step improves
+/// the fit. Each candidate is evaluated once ([`normal_equations`]: residuals, JᵀJ and
+/// Jᵀr in one pass over the corners), so a step costs one 6x6 Cholesky, one Rodrigues
+/// and one pass. It stops once a step moves the corners by less than
+/// [`POLISH_SHIFT_TOLERANCE`].
 fn refine(
     cam: &CameraModel,
-    t: &Isometry3<f64>,
+    start: &Solution,
     ideal: &[Vector2<f64>; 4],
-    size: f64,
+    half: f64,
     iterations: u32,
 ) -> (Isometry3<f64>, f64) {
-    let half = size / 2.0;
-    let mut rot = *t.rotation.to_rotation_matrix().matrix();
-    let mut trans = t.translation.vector;
-    let Some(mut ne) = normal_equations(cam, &rot, &trans, half, ideal) else {
-        return (*t, f64::INFINITY);
-    };
-    let mut err = ne.rms();
-    let mut moved = false;
+    let mut cur = *start;
     for _ in 0..iterations {
-        let Some(chol) = ne.jtj.cholesky() else {
+        let Some(chol) = cur.ne.jtj.cholesky() else {
             break;
         };
-        let step = -chol.solve(&ne.jtr);
-        let next_rot = Rotation3::new(Vector3::new(step[3], step[4], step[5])).matrix() * rot;
-        let next_trans = trans + Vector3::new(step[0], step[1], step[2]);
-        let Some(next) = normal_equations(cam, &next_rot, &next_trans, half, ideal) else {
+        let step = -chol.solve(&cur.ne.jtr);
+        let rot = Rotation3::new(Vector3::new(step[3], step[4], step[5])).matrix() * cur.rot;
+        let trans = cur.trans + Vector3::new(step[0], step[1], step[2]);
+        let Some(ne) = normal_equations(cam, &rot, &trans, half, ideal) else {
             break;
         };
-        let e = next.rms();
-        if e.is_nan() || e > err {
+        if ne.rms().is_nan() || ne.rms() > cur.ne.rms() {
             break;
         }
-        (rot, trans, ne, err, moved) = (next_rot, next_trans, next, e, true);
-        if step.norm() < REFINE_TOLERANCE {
+        let shift = corner_shift(&step, &cur.ne);
+        cur = Solution { rot, trans, ne };
+        if shift < POLISH_SHIFT_TOLERANCE {
             break;
         }
     }
-    if !moved {
-        return (*t, err);
-    }
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rot));
-    (
-        Isometry3::from_parts(Translation3::from(trans), rotation),
-        err,
-    )
+    (cur.isometry(), cur.ne.rms())
+}
+
+/// RMS corner displacement, px, that the Gauss-Newton `step` computed from `ne`
+/// predicts: `sqrt(sᵀ JᵀJ s / 4)`, and `JᵀJ s = -Jᵀr` for that step.
+fn corner_shift(step: &Vector6<f64>, ne: &NormalEquations) -> f64 {
+    (-step.dot(&ne.jtr) / 4.0).max(0.0).sqrt()
 }
 
 /// Signs of the tag corners' (x, y) in units of half the edge, in [`tag_corners`] order.
 const CORNER_SIGNS: [(f64, f64); 4] = [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)];
 
 /// The Gauss-Newton system of the corner fit at one pose.
+#[derive(Clone, Copy)]
 struct NormalEquations {
-    /// JᵀJ (6x6) with J the 8x6 corner Jacobian of [`corner_jacobian`].
+    /// JᵀJ (6x6) with J the 8x6 corner Jacobian of [`corner_jacobian`]: the lower
+    /// triangle only (the upper stays zero), which is what nalgebra's Cholesky reads.
     jtj: Matrix6<f64>,
     /// Jᵀr with r the residuals `projected - observed`, px.
     jtr: Vector6<f64>,
@@ -528,13 +555,28 @@ fn normal_equations(
         let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * yn * iz);
         for (d, r) in [(du, res[0]), (dv, res[1])] {
             let c = a.cross(&d);
-            let row = Vector6::new(d.x, d.y, d.z, c.x, c.y, c.z);
-            ne.jtj += row * row.transpose();
-            ne.jtr += row * r;
+            let row = [d.x, d.y, d.z, c.x, c.y, c.z];
+            // The lower triangle only: it is all the Cholesky factorization reads.
+            for i in 0..6 {
+                for k in 0..=i {
+                    ne.jtj[(i, k)] += row[i] * row[k];
+                }
+                ne.jtr[i] += row[i] * r;
+            }
             ne.sq += r * r;
         }
     }
     Some(ne)
+}
+
+/// JᵀJ of the corner fit at pose `t` (lower triangle, as in [`NormalEquations`]): the
+/// information of the pose per unit corner variance. `None` if a corner is behind the
+/// camera.
+fn information(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<Matrix6<f64>> {
+    let rot = t.rotation.to_rotation_matrix().into_inner();
+    // JᵀJ does not depend on the observed corners; any will do for the pass.
+    let origin = [Vector2::zeros(); 4];
+    normal_equations(cam, &rot, &t.translation.vector, size / 2.0, &origin).map(|ne| ne.jtj)
 }
 
 /// Jacobian (8x6) of the four ideal corner pixels with respect to the pose
@@ -787,7 +829,8 @@ mod tests {
                 let Some(inv) = (j.transpose() * j).try_inverse() else {
                     break;
                 };
-                let step = -(inv * (j.transpose() * r));
+                let jtr = j.transpose() * r;
+                let step = -(inv * jtr);
                 let next = perturb(&best, &step);
                 let e = rms_error(cam, &next, ideal, size);
                 if e.is_nan() || e > err {
@@ -795,7 +838,7 @@ mod tests {
                 }
                 best = next;
                 err = e;
-                if step.norm() < REFINE_TOLERANCE {
+                if (-step.dot(&jtr) / 4.0).max(0.0).sqrt() < POLISH_SHIFT_TOLERANCE {
                     break;
                 }
             }
