@@ -345,6 +345,100 @@ fn bench_pose(c: &mut Criterion) {
             }
         })
     });
+    // What the stage's path adds to the OpenCV calls it makes (batched undistort,
+    // polish, measurement, conversions), interleaved in thread CPU time as in
+    // `overhead_interleaved_cpu`: per iteration (stage path) - (solvePnPGeneric alone).
+    g.bench_function("stage_path_over_opencv_ippe_cpu", |b| {
+        b.iter_custom(|iters| {
+            interleaved(
+                iters,
+                thread_cpu_now,
+                || {
+                    for img in &imgs {
+                        black_box(
+                            calib3d::solve_pnp_generic(
+                                &obj,
+                                img,
+                                &k,
+                                &no_dist,
+                                &mut rv,
+                                &mut tv,
+                                false,
+                                calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
+                                &no_array(),
+                                &no_array(),
+                                &mut no_array(),
+                            )
+                            .expect("solvePnPGeneric"),
+                        );
+                    }
+                },
+                || {
+                    let ideal = est
+                        .undistort_all(&mut scratch, &corners)
+                        .expect("undistort");
+                    for i in &ideal {
+                        let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
+                        let tp = tp.expect("solve").expect("pose");
+                        black_box(est.measurement(&tp, SIZE, &model));
+                    }
+                },
+            )
+        })
+    });
+    // The same two paths as the stage runs them: right after a detection (decimate 2,
+    // the tightest budget), which leaves the caches full of the detector's data. Only
+    // the pose path is timed. Compare with `stage_path` and
+    // `part_opencv_solvepnp_generic`, run hot: the difference is the cold-cache cost,
+    // almost all of it in OpenCV.
+    let mut detector = Detector::new(&params(2.0).detector).expect("detector");
+    let view = GrayImage::new(640, 480, gray.data_bytes().expect("bytes")).expect("view");
+    let mut after_detect = |b: &mut criterion::Bencher, f: &mut dyn FnMut()| {
+        b.iter_custom(|iters| {
+            let mut total = Duration::ZERO;
+            for _ in 0..iters {
+                black_box(detector.detect_count(&view).expect("detect"));
+                let t0 = thread_cpu_now();
+                f();
+                total += thread_cpu_now() - t0;
+            }
+            total
+        })
+    };
+    g.bench_function("stage_path_after_detect", |b| {
+        after_detect(b, &mut || {
+            let ideal = est
+                .undistort_all(&mut scratch, &corners)
+                .expect("undistort");
+            for i in &ideal {
+                let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
+                let tp = tp.expect("solve").expect("pose");
+                black_box(est.measurement(&tp, SIZE, &model));
+            }
+        })
+    });
+    g.bench_function("opencv_solvepnp_generic_after_detect", |b| {
+        after_detect(b, &mut || {
+            for img in &imgs {
+                black_box(
+                    calib3d::solve_pnp_generic(
+                        &obj,
+                        img,
+                        &k,
+                        &no_dist,
+                        &mut rv,
+                        &mut tv,
+                        false,
+                        calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
+                        &no_array(),
+                        &no_array(),
+                        &mut no_array(),
+                    )
+                    .expect("solvePnPGeneric"),
+                );
+            }
+        })
+    });
     let poses: Vec<TagPose> = obs.iter().map(|o| o.pose.expect("pose")).collect();
     g.bench_function("part_measurement", |b| {
         cpu_iter(b, || {

@@ -309,7 +309,7 @@ impl PoseEstimator {
             Some(alt) if iters == 0 => (Some(alt.isometry()), alt.ne.rms()),
             Some(alt) => {
                 let (polished, e) = refine(&self.camera, alt, ideal, half, iters);
-                if rotation_difference(&polished, &best) < MERGED_ANGLE {
+                if same_rotation(&polished, &best) {
                     (None, alt.ne.rms())
                 } else {
                     (Some(polished), e)
@@ -345,8 +345,13 @@ impl PoseEstimator {
         let sigma = effective_pixel_noise(model, pose.view_angle());
         let g = floor_jacobian(&base, &pose.camera_from_tag)?;
         // G (J^T J)^-1 G^T through a Cholesky solve: no explicit 6x6 inverse.
-        let info = information(&self.camera, &pose.camera_from_tag, size)?.cholesky()?;
-        let x = info.solve(&g.transpose());
+        let info = Chol6::new(&information(&self.camera, &pose.camera_from_tag, size)?)?;
+        let gt = g.transpose();
+        let x = SMatrix::<f64, 6, 3>::from_columns(&[
+            info.solve(&gt.column(0).into_owned()),
+            info.solve(&gt.column(1).into_owned()),
+            info.solve(&gt.column(2).into_owned()),
+        ]);
         let mut cov = g * x * (sigma * sigma * model.cov_scale);
         cov = 0.5 * (cov + cov.transpose());
         let fxy = model.min_sigma_xy * model.min_sigma_xy;
@@ -405,6 +410,13 @@ fn perturb(t: &Isometry3<f64>, d: &Vector6<f64>) -> Isometry3<f64> {
 
 /// Two polished solutions closer than this (rad) are the same minimum.
 const MERGED_ANGLE: f64 = 1e-3;
+
+/// Whether two poses' rotations differ by less than [`MERGED_ANGLE`], without the
+/// `acos` of [`rotation_difference`]: unit quaternions an angle θ apart have
+/// `|q1 · q2| = cos(θ / 2)`.
+fn same_rotation(a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
+    a.rotation.coords.dot(&b.rotation.coords).abs() > (MERGED_ANGLE / 2.0).cos()
+}
 
 /// Default cap on the Gauss-Newton polish iterations (`[vision] polish_iterations`):
 /// the slowest alternative in the benchmark scene needs 4 to reach
@@ -477,7 +489,7 @@ fn refine(
 ) -> (Isometry3<f64>, f64) {
     let mut cur = *start;
     for _ in 0..iterations {
-        let Some(chol) = cur.ne.jtj.cholesky() else {
+        let Some(chol) = Chol6::new(&cur.ne.jtj) else {
             break;
         };
         let step = -chol.solve(&cur.ne.jtr);
@@ -496,6 +508,62 @@ fn refine(
         }
     }
     (cur.isometry(), cur.ne.rms())
+}
+
+/// The Cholesky factor `L` (`A = L Lᵀ`) of a symmetric positive-definite 6x6 matrix, on
+/// plain arrays: the polish factors one per step, and at this size nalgebra's generic
+/// factorization and triangular solves took ~3 times as long (perf of the
+/// `pose_per_tag/stage_path` bench: 7 % of the stage's pose path, against the ~2 %
+/// left now).
+struct Chol6 {
+    /// `L` row by row (the strict upper part unused).
+    l: [[f64; 6]; 6],
+    /// `1 / L[i][i]`.
+    inv_diag: [f64; 6],
+}
+
+impl Chol6 {
+    /// Factor `a` (its lower triangle is read). `None` unless positive definite
+    /// (a non-positive or NaN pivot).
+    fn new(a: &Matrix6<f64>) -> Option<Chol6> {
+        let mut l = [[0.0f64; 6]; 6];
+        let mut inv_diag = [0.0f64; 6];
+        for j in 0..6 {
+            let d = a[(j, j)] - l[j][..j].iter().map(|v| v * v).sum::<f64>();
+            if d.is_nan() || d <= 0.0 {
+                return None;
+            }
+            let root = d.sqrt();
+            l[j][j] = root;
+            inv_diag[j] = 1.0 / root;
+            for i in j + 1..6 {
+                let dot: f64 = l[i][..j].iter().zip(&l[j][..j]).map(|(p, q)| p * q).sum();
+                l[i][j] = (a[(i, j)] - dot) * inv_diag[j];
+            }
+        }
+        Some(Chol6 { l, inv_diag })
+    }
+
+    /// `A⁻¹ b`: forward substitution with `L`, back substitution with `Lᵀ`.
+    fn solve(&self, b: &Vector6<f64>) -> Vector6<f64> {
+        let l = &self.l;
+        let mut y = [0.0f64; 6];
+        for i in 0..6 {
+            let mut v = b[i];
+            for k in 0..i {
+                v -= l[i][k] * y[k];
+            }
+            y[i] = v * self.inv_diag[i];
+        }
+        for i in (0..6).rev() {
+            let mut v = y[i];
+            for k in i + 1..6 {
+                v -= l[k][i] * y[k];
+            }
+            y[i] = v * self.inv_diag[i];
+        }
+        Vector6::from(y)
+    }
 }
 
 /// RMS corner displacement, px, that the Gauss-Newton `step` computed from `ne`
@@ -896,6 +964,45 @@ mod tests {
 
     /// Same ratio to the reference at 1e-9 (rounding: fused projection, Cholesky).
     const SAME: f64 = 1e-9;
+
+    #[test]
+    fn chol6_matches_nalgebra_and_refuses_what_is_not_positive_definite() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = Normal::new(0.0, 1.0).unwrap();
+        for _ in 0..200 {
+            let m = SMatrix::<f64, 8, 6>::from_fn(|_, _| n.sample(&mut rng));
+            let a = m.transpose() * m;
+            let b = Vector6::from_fn(|_, _| n.sample(&mut rng));
+            let ours = Chol6::new(&a).unwrap().solve(&b);
+            let theirs = a.cholesky().unwrap().solve(&b);
+            assert!((ours - theirs).norm() <= 1e-9 * (1.0 + theirs.norm()));
+            // Only the lower triangle is read.
+            let lower = a.lower_triangle();
+            assert_eq!(Chol6::new(&lower).unwrap().solve(&b), ours);
+        }
+        let mut singular = Matrix6::identity();
+        singular[(3, 3)] = 0.0;
+        assert!(Chol6::new(&singular).is_none());
+        assert!(Chol6::new(&-Matrix6::identity()).is_none());
+        let mut nan = Matrix6::identity();
+        nan[(2, 2)] = f64::NAN;
+        assert!(Chol6::new(&nan).is_none());
+    }
+
+    #[test]
+    fn same_rotation_agrees_with_the_angle() {
+        let base = oblique_pose();
+        for angle in [0.0, 0.5e-3, 0.99e-3, 1.01e-3, 2e-3, 0.1, 3.0] {
+            let turn =
+                UnitQuaternion::from_scaled_axis(Vector3::new(0.3, -0.8, 0.52).normalize() * angle);
+            let other = Isometry3::from_parts(base.translation, turn * base.rotation);
+            assert_eq!(
+                same_rotation(&base, &other),
+                rotation_difference(&base, &other) < MERGED_ANGLE,
+                "{angle}"
+            );
+        }
+    }
 
     #[test]
     fn reused_buffers_give_the_reference_pose_and_ambiguity() {
