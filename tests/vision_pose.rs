@@ -367,13 +367,7 @@ fn covariance_matches_monte_carlo_corner_noise() {
             .iter()
             .map(|x| cam.project_ideal(&(t * Point3::from(*x)).coords).unwrap())
             .collect();
-        let clean = TagPose {
-            camera_from_tag: t,
-            alternative: None,
-            error: 0.0,
-            alternative_error: f64::INFINITY,
-            ambiguity: 0.0,
-        };
+        let clean = TagPose::exact(t);
         let (truth, predicted) = est.measurement(&clean, SIZE, &model).unwrap();
         let mut errs = Vec::new();
         let mut rejected = 0;
@@ -416,13 +410,7 @@ fn covariance_grows_with_distance_and_view_angle() {
     let est = PoseEstimator::new(&cam).unwrap();
     let model = RawVision::default().validate().unwrap().covariance;
     let cov_at = |t: Isometry3<f64>| {
-        let p = TagPose {
-            camera_from_tag: t,
-            alternative: None,
-            error: 0.0,
-            alternative_error: f64::INFINITY,
-            ambiguity: 0.0,
-        };
+        let p = TagPose::exact(t);
         est.measurement(&p, SIZE, &model).unwrap().1
     };
     let near = cov_at(tag_pose(1.0, 0.0, 0.0, 0.5, 0.0));

@@ -61,9 +61,26 @@ pub struct TagPose {
     /// the corners cannot tell the two solutions apart. The noise term keeps two
     /// sub-noise errors (say 0.01 vs 0.05 px on a clean frame) from looking decisive.
     pub ambiguity: f64,
+    /// JᵀJ of the corner fit at `camera_from_tag` (J the 8x6 corner Jacobian): the
+    /// pose's information per unit corner variance, kept from the solver's last pass so
+    /// that [`PoseEstimator::measurement`] need not build it again. `None` for a pose
+    /// from elsewhere (it is then computed).
+    pub information: Option<Matrix6<f64>>,
 }
 
 impl TagPose {
+    /// A pose known exactly (ground truth, a simulator): no alternative, no error.
+    pub fn exact(camera_from_tag: Isometry3<f64>) -> TagPose {
+        TagPose {
+            camera_from_tag,
+            alternative: None,
+            error: 0.0,
+            alternative_error: f64::INFINITY,
+            ambiguity: 0.0,
+            information: None,
+        }
+    }
+
     /// Distance from the camera to the tag centre, m.
     pub fn distance(&self) -> f64 {
         self.camera_from_tag.translation.vector.norm()
@@ -303,16 +320,18 @@ impl PoseEstimator {
         // best one's minimum there is no second minimum, and its unpolished IPPE error
         // stands for how badly the flip fits.
         let iters = self.polish_iterations;
-        let (best, error) = refine(&self.camera, &first, ideal, half, iters);
+        let polished = refine(&self.camera, &first, ideal, half, iters);
+        let (best, error) = (polished.isometry(), polished.ne.rms());
         let (alternative, alternative_error) = match &second {
             None => (None, f64::INFINITY),
             Some(alt) if iters == 0 => (Some(alt.isometry()), alt.ne.rms()),
             Some(alt) => {
-                let (polished, e) = refine(&self.camera, alt, ideal, half, iters);
-                if same_rotation(&polished, &best) {
+                let sol = refine(&self.camera, alt, ideal, half, iters);
+                let iso = sol.isometry();
+                if same_rotation(&iso, &best) {
                     (None, alt.ne.rms())
                 } else {
-                    (Some(polished), e)
+                    (Some(iso), sol.ne.rms())
                 }
             }
         };
@@ -324,6 +343,7 @@ impl PoseEstimator {
             error,
             alternative_error,
             ambiguity,
+            information: Some(polished.ne.jtj),
         }))
     }
 
@@ -345,7 +365,11 @@ impl PoseEstimator {
         let sigma = effective_pixel_noise(model, pose.view_angle());
         let g = floor_jacobian(&base, &pose.camera_from_tag)?;
         // G (J^T J)^-1 G^T through a Cholesky solve: no explicit 6x6 inverse.
-        let info = Chol6::new(&information(&self.camera, &pose.camera_from_tag, size)?)?;
+        let jtj = match pose.information {
+            Some(m) => m,
+            None => information(&self.camera, &pose.camera_from_tag, size)?,
+        };
+        let info = Chol6::new(&jtj)?;
         let gt = g.transpose();
         let x = SMatrix::<f64, 6, 3>::from_columns(&[
             info.solve(&gt.column(0).into_owned()),
@@ -475,8 +499,7 @@ impl Solution {
 }
 
 /// Gauss-Newton on the corner reprojection error from `start`, at most `iterations`
-/// steps; returns the polished pose and its RMS error, or `start` when no step improves
-/// the fit. Each candidate is evaluated once ([`normal_equations`]: residuals, JᵀJ and
+/// steps; returns the polished solution, or `start` when no step improves the fit. Each candidate is evaluated once ([`normal_equations`]: residuals, JᵀJ and
 /// Jᵀr in one pass over the corners), so a step costs one 6x6 Cholesky, one Rodrigues
 /// and one pass. It stops once a step moves the corners by less than
 /// [`POLISH_SHIFT_TOLERANCE`].
@@ -486,7 +509,7 @@ fn refine(
     ideal: &[Vector2<f64>; 4],
     half: f64,
     iterations: u32,
-) -> (Isometry3<f64>, f64) {
+) -> Solution {
     let mut cur = *start;
     for _ in 0..iterations {
         let Some(chol) = Chol6::new(&cur.ne.jtj) else {
@@ -507,7 +530,7 @@ fn refine(
             break;
         }
     }
-    (cur.isometry(), cur.ne.rms())
+    cur
 }
 
 /// The Cholesky factor `L` (`A = L Lᵀ`) of a symmetric positive-definite 6x6 matrix, on
@@ -932,6 +955,7 @@ mod tests {
             error,
             alternative_error,
             ambiguity: ((error + pixel_noise) / (alternative_error + pixel_noise)).min(1.0),
+            information: None,
         })
     }
 
@@ -987,6 +1011,30 @@ mod tests {
         let mut nan = Matrix6::identity();
         nan[(2, 2)] = f64::NAN;
         assert!(Chol6::new(&nan).is_none());
+    }
+
+    #[test]
+    fn measurement_from_the_solver_information_equals_the_recomputed_one() {
+        let cam = camera();
+        let est = PoseEstimator::new(&cam).unwrap();
+        use crate::config::Section;
+        let model = crate::vision::RawVision::default()
+            .validate()
+            .unwrap()
+            .covariance;
+        for t in poses() {
+            let c = project_corners(&cam, &t, 0.162).unwrap();
+            let tp = est.solve(&c, 0.162, model.pixel_noise).unwrap().unwrap();
+            assert!(tp.information.is_some());
+            let fresh = TagPose {
+                information: None,
+                ..tp
+            };
+            let (a, ca) = est.measurement(&tp, 0.162, &model).unwrap();
+            let (b, cb) = est.measurement(&fresh, 0.162, &model).unwrap();
+            assert_eq!(a, b);
+            assert!((ca - cb).norm() <= 1e-9 * cb.norm(), "{ca} vs {cb}");
+        }
     }
 
     #[test]

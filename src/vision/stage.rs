@@ -283,13 +283,7 @@ impl VisionStage {
         if into.dot(&camera_from_tag.translation.vector) <= 0.0 {
             return None;
         }
-        let tp = TagPose {
-            camera_from_tag: *camera_from_tag,
-            alternative: None,
-            error: 0.0,
-            alternative_error: f64::INFINITY,
-            ambiguity: 0.0,
-        };
+        let tp = TagPose::exact(*camera_from_tag);
         Some(self.accept(id, &tp, size))
     }
 
