@@ -8,7 +8,10 @@
 //! machine prefer `overhead_interleaved` (stage minus bare C, measured back to back)
 //! and `overhead_interleaved_cpu` (the same in thread CPU time, which other processes
 //! on the machine do not inflate; the detector runs on the calling thread at the
-//! default `nthreads = 1`).
+//! default `nthreads = 1`). The interleaved benches also print their overhead as the
+//! median per-sample ratio to the bare time of the same iterations
+//! (`overhead_interleaved_cpu/8tags/dec2: overhead +9.4 % ...`): that is the figure to
+//! compare with the 10 % target.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -39,19 +42,48 @@ fn thread_cpu_now() -> Duration {
 fn interleaved(
     iters: u64,
     clock: fn() -> Duration,
+    bare: impl FnMut(),
+    stage: impl FnMut(),
+) -> Duration {
+    interleaved_ratio(iters, clock, bare, stage, &mut Vec::new())
+}
+
+/// [`interleaved`], also recording the sample's `stage / bare - 1` in `ratios`: the
+/// overhead as a fraction of the bare time measured in the same iterations, so a
+/// machine that slows down between benches moves neither side alone.
+fn interleaved_ratio(
+    iters: u64,
+    clock: fn() -> Duration,
     mut bare: impl FnMut(),
     mut stage: impl FnMut(),
+    ratios: &mut Vec<f64>,
 ) -> Duration {
-    let mut extra: i128 = 0;
+    let (mut bare_ns, mut stage_ns): (i128, i128) = (0, 0);
     for _ in 0..iters {
         let t0 = clock();
         bare();
         let t1 = clock();
         stage();
         let t2 = clock();
-        extra += (t2 - t1).as_nanos() as i128 - (t1 - t0).as_nanos() as i128;
+        bare_ns += (t1 - t0).as_nanos() as i128;
+        stage_ns += (t2 - t1).as_nanos() as i128;
     }
-    Duration::from_nanos(extra.max(iters as i128) as u64)
+    if bare_ns > 0 {
+        ratios.push(stage_ns as f64 / bare_ns as f64 - 1.0);
+    }
+    Duration::from_nanos((stage_ns - bare_ns).max(iters as i128) as u64)
+}
+
+/// Print the median of the per-sample overhead ratios of bench `name`.
+fn report_ratio(name: &str, ratios: &mut [f64]) {
+    ratios.sort_by(f64::total_cmp);
+    if let Some(m) = ratios.get(ratios.len() / 2) {
+        println!(
+            "{name}: overhead {:+.1} % of the bare detector (median of {} samples)",
+            100.0 * m,
+            ratios.len()
+        );
+    }
 }
 
 /// `f` timed in this thread's CPU time (the machine is shared: other processes do
@@ -158,13 +190,16 @@ fn bench_stage(c: &mut Criterion) {
             // iteration so load from other processes hits both alike: per iteration,
             // (stage on the gray Mat) - (bare C), summed; compare its median with
             // `bare_c`. The `_cpu` variant counts this thread's CPU time only.
+            // Each also prints the median per-sample ratio to the bare time of the same
+            // iterations (`report_ratio`).
             for (name, clock) in [
                 ("overhead_interleaved", wall_now as fn() -> Duration),
                 ("overhead_interleaved_cpu", thread_cpu_now),
             ] {
+                let mut ratios = Vec::new();
                 g.bench_function(BenchmarkId::new(name, &label), |b| {
                     b.iter_custom(|iters| {
-                        interleaved(
+                        interleaved_ratio(
                             iters,
                             clock,
                             || {
@@ -173,9 +208,11 @@ fn bench_stage(c: &mut Criterion) {
                             || {
                                 black_box(stage.process(0.0, 0, &gray).expect("process"));
                             },
+                            &mut ratios,
                         )
                     })
                 });
+                report_ratio(&format!("{name}/{label}"), &mut ratios);
             }
             // The stage without the pose polish (`polish_iterations = 0`).
             let mut fast = VisionStage::new(
@@ -187,9 +224,10 @@ fn bench_stage(c: &mut Criterion) {
                 TagSizes::uniform(SIZE),
             )
             .expect("stage");
+            let mut ratios = Vec::new();
             g.bench_function(BenchmarkId::new("overhead_unpolished_cpu", &label), |b| {
                 b.iter_custom(|iters| {
-                    interleaved(
+                    interleaved_ratio(
                         iters,
                         thread_cpu_now,
                         || {
@@ -198,9 +236,11 @@ fn bench_stage(c: &mut Criterion) {
                         || {
                             black_box(fast.process(0.0, 0, &gray).expect("process"));
                         },
+                        &mut ratios,
                     )
                 })
             });
+            report_ratio(&format!("overhead_unpolished_cpu/{label}"), &mut ratios);
             g.bench_function(BenchmarkId::new("bare_c_cpu", &label), |b| {
                 cpu_iter(b, || bare.detect_count(&view).expect("detect"))
             });
@@ -208,9 +248,10 @@ fn bench_stage(c: &mut Criterion) {
             // place. Its median is what interleaving alone adds (cache, allocator),
             // ~0 if the method is sound (floored at 1 ns per iteration like the others).
             let mut other = Detector::new(&p.detector).expect("detector");
+            let mut ratios = Vec::new();
             g.bench_function(BenchmarkId::new("overhead_null_cpu", &label), |b| {
                 b.iter_custom(|iters| {
-                    interleaved(
+                    interleaved_ratio(
                         iters,
                         thread_cpu_now,
                         || {
@@ -219,9 +260,11 @@ fn bench_stage(c: &mut Criterion) {
                         || {
                             black_box(other.detect_count(&view).expect("detect"));
                         },
+                        &mut ratios,
                     )
                 })
             });
+            report_ratio(&format!("overhead_null_cpu/{label}"), &mut ratios);
         }
     }
     g.finish();
@@ -243,7 +286,7 @@ fn bench_pose(c: &mut Criterion) {
     // Each iteration handles all 8 tags: divide the medians by 8 for per-tag figures.
     // Thread CPU time throughout (`cpu_iter`).
     // The stage's path: one batched undistort for the frame, then per tag IPPE (both
-    // solutions) + the default 6-step polish + measurement/covariance, on reused buffers.
+    // solutions) + the default polish + measurement/covariance, on reused buffers.
     let corners: Vec<[nalgebra::Vector2<f64>; 4]> =
         obs.iter().map(|o| o.detection.corners).collect();
     let mut scratch = PnpScratch::new();
