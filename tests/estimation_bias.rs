@@ -51,6 +51,8 @@ fn params(bias: bool) -> EkfParams {
         delay_mode: DelayMode::Replay,
         noise: odometry(),
         twist_bias: if bias { tb } else { None },
+        // The synthetic base drives each command at once.
+        wheel_lag: 0.0,
         ..defaults
     }
 }

@@ -61,6 +61,8 @@ impl Stats {
 fn monte_carlo(told_scale: f64, delivery: Delivery) -> Stats {
     let params = EkfParams {
         delay_mode: DelayMode::Replay,
+        // The synthetic base drives each command at once.
+        wheel_lag: 0.0,
         ..EkfParams::default()
     };
     let tags = wall_tags(2.5, 2.5, 3);

@@ -34,6 +34,8 @@ fn params(mode: DelayMode) -> EkfParams {
         delay_mode: mode,
         lag: DELAY_TICKS as f64 * TICK,
         noise: odometry(),
+        // The synthetic base drives each command at once.
+        wheel_lag: 0.0,
         ..EkfParams::default()
     }
 }

@@ -394,6 +394,8 @@ fn mean_nis(runs: u64, gain: f64) -> (f64, usize) {
     // control is a filter that cannot explain the bias.
     let params = EkfParams {
         twist_bias: None,
+        // The synthetic base drives each command at once.
+        wheel_lag: 0.0,
         ..EkfParams::default()
     };
     let tags = wall_tags(2.5, 2.5, 3);

@@ -51,6 +51,9 @@ pub struct RawEkf {
     pub history: f64,
     /// How far past the newest filter time a measurement stamp may lie, s.
     pub max_future: f64,
+    /// Time constant of the base's first-order response to a command, s (0 = the
+    /// commanded twist at once).
+    pub wheel_lag: f64,
     /// Mahalanobis gate: chi-square threshold on 3 degrees of freedom.
     pub gate_chi2: f64,
     /// "slam" | "localization".
@@ -80,6 +83,14 @@ pub struct RawEkf {
     pub bias_walk_sigma: Vec<f64>,
 }
 
+/// Default wheel lag, s: the MegaPi's geared DC motors reach 63 % of a new speed in
+/// about 0.1 s, the time constant the motor calibration tunes for (`CalibPlan::tau`).
+const DEFAULT_WHEEL_LAG: f64 = 0.1;
+
+/// Longest wheel lag accepted, s: a base that takes seconds to answer a command is a
+/// misconfiguration (or a units slip, ms for s).
+const MAX_WHEEL_LAG: f64 = 2.0;
+
 /// Default prior 1-sigma of a world tag: hand-taped tags, 2 cm and 3 degrees.
 const DEFAULT_LANDMARK_SIGMA: [f64; 3] = [0.02, 0.02, 0.05];
 /// Default start pose 1-sigma: the robot is placed by hand at the plan's start.
@@ -100,6 +111,7 @@ impl Default for RawEkf {
             lag: 0.9,
             history: 1.5,
             max_future: 0.25,
+            wheel_lag: DEFAULT_WHEEL_LAG,
             // chi-square, 3 dof, 99.9 %: one good measurement in a thousand is gated.
             gate_chi2: 16.27,
             landmarks: LandmarkMode::Slam,
@@ -155,6 +167,9 @@ pub struct EkfParams {
     pub history: f64,
     /// Tolerance for stamps past the newest filter time, s.
     pub max_future: f64,
+    /// Time constant of the base's response to a command, s (0 = none): the motion
+    /// model drives each command through this first-order lag.
+    pub wheel_lag: f64,
     /// Chi-square gate (3 dof).
     pub gate_chi2: f64,
     /// SLAM or localization.
@@ -180,6 +195,7 @@ impl Default for EkfParams {
             lag: raw.lag,
             history: raw.history,
             max_future: raw.max_future,
+            wheel_lag: raw.wheel_lag,
             gate_chi2: raw.gate_chi2,
             landmarks: raw.landmarks,
             landmark_prior: raw.landmark_prior,
@@ -219,6 +235,7 @@ impl Section for RawEkf {
         let history = check::in_range("history", self.history, 0.01, MAX_HISTORY, "s")?;
         let lag = check::in_range("lag", self.lag, 0.0, MAX_HISTORY, "s")?;
         let max_future = check::in_range("max_future", self.max_future, 0.0, MAX_HISTORY, "s")?;
+        let wheel_lag = check::in_range("wheel_lag", self.wheel_lag, 0.0, MAX_WHEEL_LAG, "s")?;
         let gate_chi2 =
             check::in_range("gate_chi2", self.gate_chi2, 0.1, 1e12, "chi-square, 3 dof")?;
         let landmark_sigma = sigmas(
@@ -279,6 +296,7 @@ impl Section for RawEkf {
             lag,
             history,
             max_future,
+            wheel_lag,
             gate_chi2,
             landmarks: self.landmarks,
             landmark_prior: self.landmark_prior,

@@ -3,6 +3,10 @@
 //! applies a late measurement at its capture time, then replays to the newest time.
 //! Also the seed's lagged-and-forward-predicted mode and the no-compensation mode.
 //!
+//! The motion between events is what the base is expected to drive: each command
+//! reached through the wheels' first-order lag (`[ekf] wheel_lag`), so a turn in place
+//! does not run a tenth of a second ahead of the real robot at every start and stop.
+//!
 //! History layout: every record holds the robot part of the state (mean and the first
 //! three columns of P, O(n)); records whose event changed the landmark part (an
 //! applied or initialising measurement) and the oldest record also hold the full
@@ -126,7 +130,10 @@ pub struct Estimator {
     records: VecDeque<Record>,
     /// Commanded twists, each in force from its stamp until the next, time order;
     /// the first is in force at the oldest record.
-    controls: VecDeque<(Time, Twist)>,
+    controls: VecDeque<Control>,
+    /// Time constant of the base's first-order response to a command, s (0: the
+    /// commanded twist is driven at once).
+    wheel_lag: f64,
     /// The newest time the caller has reported (`advance_to`, or a measurement
     /// stamp carried past it in `replay`).
     now: Time,
@@ -161,6 +168,7 @@ impl Estimator {
             ekf,
             records: VecDeque::from([first]),
             controls: VecDeque::new(),
+            wheel_lag: params.wheel_lag,
             now: t0,
             last_twist: Twist::default(),
             counters: Counters::default(),
@@ -216,14 +224,30 @@ impl Estimator {
             return Err(Error::NonFiniteTime { t });
         }
         super::check_twist(&tw)?;
-        if self.controls.back().is_none_or(|c| t >= c.0) {
+        if self.controls.back().is_none_or(|c| t >= c.t) {
             self.last_twist = tw;
         }
         let head = self.head().t;
         let replay = self.mode == DelayMode::Replay && t < head && t >= self.records[0].t;
         let at = if replay { t } else { t.max(head) };
-        let i = self.controls.partition_point(|c| c.0 <= at);
-        self.controls.insert(i, (at, tw));
+        let i = self.controls.partition_point(|c| c.t <= at);
+        self.controls.insert(
+            i,
+            Control {
+                t: at,
+                cmd: tw,
+                start: Twist::default(),
+            },
+        );
+        // The expected twist where each control from `i` on takes over (the ones
+        // before are unchanged).
+        for k in i..self.controls.len() {
+            let start = match k.checked_sub(1).map(|j| self.controls[j]) {
+                Some(prev) => prev.expected_at(self.controls[k].t, self.wheel_lag),
+                None => Twist::default(),
+            };
+            self.controls[k].start = start;
+        }
         if replay {
             let k = self.records.partition_point(|r| r.t <= at);
             self.counters.rollbacks += 1;
@@ -356,7 +380,7 @@ impl Estimator {
         let k = self.records.partition_point(|r| r.t <= t) - 1;
         let rec = &self.records[k];
         let mut est = rec.robot.pose();
-        for_each_segment(&self.controls, rec.t, t, |dt, tw| {
+        for_each_segment(&self.controls, self.wheel_lag, rec.t, t, |dt, tw| {
             est = predict_pose(&est, dt, &corrected(tw, &rec.robot), &self.noise);
         });
         Some(est)
@@ -377,7 +401,7 @@ impl Estimator {
     fn predict_span(&mut self, ta: Time, tb: Time) -> Result<(), Error> {
         let mut res = Ok(());
         let ekf = &mut self.ekf;
-        for_each_segment(&self.controls, ta, tb, |dt, tw| {
+        for_each_segment(&self.controls, self.wheel_lag, ta, tb, |dt, tw| {
             if res.is_ok() {
                 res = ekf.predict(dt, tw);
             }
@@ -484,7 +508,7 @@ impl Estimator {
             "oldest record lacks a full state"
         );
         let t0 = self.records[0].t;
-        while self.controls.len() >= 2 && self.controls[1].0 <= t0 {
+        while self.controls.len() >= 2 && self.controls[1].t <= t0 {
             self.controls.pop_front();
         }
     }
@@ -514,29 +538,111 @@ fn snapshot(ekf: &Ekf, rec: &mut Record, changed: bool) {
     }
 }
 
-/// Call `f(dt, twist)` for each constant-control piece of `[ta, tb]`.
+/// A commanded twist and where the base's response to it starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Control {
+    /// In force from this time until the next control, s.
+    t: Time,
+    /// The commanded body twist.
+    cmd: Twist,
+    /// The twist the base is expected to drive at `t`: the previous command's
+    /// response so far (zero before the first command: the robot starts at rest).
+    start: Twist,
+}
+
+/// Pieces of a lag transient are at most this many time constants long (20 ms at
+/// the default 0.1 s, the control tick): the pose moves by the exact arc of each
+/// piece's mean twist, and over a fifth of a time constant the twist changes by under
+/// a fifth of the step, so the arc's error is second order: ~10 um over a scripted
+/// 3 s of starts, turns and strafes (unit test below), against millimetres of tag noise.
+const LAG_PIECE: f64 = 0.2;
+
+/// After this many time constants a transient is over (e^-15 ≈ 3e-7 of the step):
+/// the rest of the control's interval is one piece.
+const LAG_SETTLED: f64 = 15.0;
+
+impl Control {
+    /// Weight of the transient at `s`: e^(-(s - t) / lag), 0 without a lag.
+    fn transient(&self, s: Time, lag: f64) -> f64 {
+        if lag > 0.0 {
+            (-(s - self.t).max(0.0) / lag).exp()
+        } else {
+            0.0
+        }
+    }
+
+    /// `cmd + (start - cmd) k`.
+    fn blend(&self, k: f64) -> Twist {
+        let (c, s) = (&self.cmd, &self.start);
+        Twist::new(
+            c.vx + (s.vx - c.vx) * k,
+            c.vy + (s.vy - c.vy) * k,
+            c.wz + (s.wz - c.wz) * k,
+        )
+    }
+
+    /// The twist the base is expected to drive at `s` (>= `t`) under this control.
+    fn expected_at(&self, s: Time, lag: f64) -> Twist {
+        self.blend(self.transient(s, lag))
+    }
+
+    /// The mean expected twist over `[a, b]` (`t <= a <= b`): the transient's exact
+    /// integral, `lag (e^-(a-t)/lag - e^-(b-t)/lag) / (b - a)`.
+    fn mean_over(&self, a: Time, b: Time, lag: f64) -> Twist {
+        let len = b - a;
+        if lag <= 0.0 || len <= lag * 1e-9 {
+            return self.expected_at(a, lag);
+        }
+        self.blend(lag * (self.transient(a, lag) - self.transient(b, lag)) / len)
+    }
+}
+
+/// Call `f(dt, twist)` for the pieces of `[ta, tb]`: the controls' intervals, each
+/// driven with its expected twist ([`Control`], first-order `lag`), and split while a
+/// transient lasts ([`LAG_PIECE`]) at multiples of `LAG_PIECE * lag` from the
+/// control's start, so the split points do not depend on how a span is chunked.
+/// Before the first control the base is at rest.
 fn for_each_segment(
-    controls: &VecDeque<(Time, Twist)>,
+    controls: &VecDeque<Control>,
+    lag: f64,
     ta: Time,
     tb: Time,
     mut f: impl FnMut(f64, &Twist),
 ) {
-    let start = controls.partition_point(|c| c.0 <= ta);
-    let mut tw = if start > 0 {
-        controls[start - 1].1
-    } else {
-        Twist::default()
-    };
+    let first = controls.partition_point(|c| c.t <= ta);
     let mut cur = ta;
-    for c in controls.range(start..) {
-        if c.0 >= tb {
-            break;
+    let mut idx = first.checked_sub(1);
+    while cur < tb {
+        let next = idx.map_or(first, |i| i + 1);
+        let end = controls.get(next).map_or(tb, |c| c.t.min(tb));
+        match idx.map(|i| &controls[i]) {
+            None if end > cur => f(end - cur, &Twist::default()),
+            None => {}
+            Some(c) => {
+                while cur < end {
+                    let settled = lag <= 0.0 || cur - c.t >= LAG_SETTLED * lag;
+                    let mut stop = end;
+                    if !settled {
+                        let piece = LAG_PIECE * lag;
+                        let k = ((cur - c.t) / piece).floor() + 1.0;
+                        stop = (c.t + k * piece).min(end);
+                        if stop <= cur {
+                            // `cur` sat on a boundary that the division rounded down.
+                            stop = (c.t + (k + 1.0) * piece).min(end);
+                        }
+                        if stop <= cur {
+                            // A time so large that a piece is below its resolution.
+                            stop = end;
+                        }
+                    }
+                    f(stop - cur, &c.mean_over(cur, stop, lag));
+                    cur = stop;
+                }
+            }
         }
-        f(c.0 - cur, &tw);
-        cur = c.0;
-        tw = c.1;
+        cur = end;
+        idx = Some(next);
     }
-    f(tb - cur, &tw);
 }
 
 #[cfg(test)]
@@ -565,6 +671,8 @@ mod tests {
     fn est(mode: DelayMode) -> Estimator {
         let params = EkfParams {
             delay_mode: mode,
+            // These tests check the piecewise-constant integration exactly.
+            wheel_lag: 0.0,
             ..EkfParams::default()
         };
         Estimator::new(&params, &world(), 0.0, Pose2::identity()).unwrap()
@@ -590,6 +698,134 @@ mod tests {
         assert!(e
             .set_control(2.0, Twist::new(f64::INFINITY, 0.0, 0.0))
             .is_err());
+    }
+
+    fn lagged(mode: DelayMode, lag: f64) -> Estimator {
+        let params = EkfParams {
+            delay_mode: mode,
+            wheel_lag: lag,
+            twist_bias: None,
+            ..EkfParams::default()
+        };
+        Estimator::new(&params, &world(), 0.0, Pose2::identity()).unwrap()
+    }
+
+    /// Distance covered from rest by a first-order lag `tau` to speed `v` after `t`.
+    fn lag_distance(v: f64, tau: f64, t: f64) -> f64 {
+        v * (t - tau * (1.0 - (-t / tau).exp()))
+    }
+
+    #[test]
+    fn wheel_lag_follows_the_first_order_response_exactly() {
+        let tau = 0.1;
+        // A straight start from rest, then a stop: the exact integral of the lag.
+        let mut e = lagged(DelayMode::Replay, tau);
+        e.set_control(0.0, Twist::new(0.3, 0.0, 0.0)).unwrap();
+        for k in 1..=50 {
+            e.advance_to(k as f64 * 0.02).unwrap();
+        }
+        let x1 = lag_distance(0.3, tau, 1.0);
+        assert!(
+            (e.latest().pose.x - x1).abs() < 1e-12,
+            "{}",
+            e.latest().pose.x
+        );
+        // At the stop the base still moves at v (1 - e^-10) and coasts down: it adds
+        // exactly what it lost speeding up, minus the part of it already lost.
+        let v1 = 0.3 * (1.0 - (-10.0f64).exp());
+        e.set_control(1.0, Twist::default()).unwrap();
+        e.advance_to(3.0).unwrap();
+        let coast = v1 * tau * (1.0 - (-20.0f64).exp());
+        assert!((e.latest().pose.x - (x1 + coast)).abs() < 1e-12);
+        // A turn in place: the yaw lags the same way, and so does a query ahead.
+        let mut r = lagged(DelayMode::Replay, tau);
+        r.set_control(0.0, Twist::new(0.0, 0.0, 1.0)).unwrap();
+        r.advance_to(0.05).unwrap();
+        let ahead = r.pose_at(0.3).unwrap().pose.yaw;
+        assert!(
+            (ahead - lag_distance(1.0, tau, 0.3)).abs() < 1e-12,
+            "{ahead}"
+        );
+        // Without a lag the command is driven at once.
+        let mut z = lagged(DelayMode::Replay, 0.0);
+        z.set_control(0.0, Twist::new(0.0, 0.0, 1.0)).unwrap();
+        z.advance_to(0.3).unwrap();
+        assert!((z.latest().pose.yaw - 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wheel_lag_does_not_depend_on_how_time_is_chunked() {
+        let script = [
+            (0.0, Twist::new(0.25, 0.0, 0.0)),
+            (0.73, Twist::new(0.0, 0.0, 1.2)),
+            (1.31, Twist::new(0.0, -0.2, 0.0)),
+            (1.32, Twist::new(0.1, 0.1, -0.4)),
+            (2.05, Twist::default()),
+        ];
+        let run = |ticks: &[f64]| {
+            let mut e = lagged(DelayMode::Replay, 0.1);
+            for (t, tw) in script {
+                e.set_control(t, tw).unwrap();
+            }
+            for &t in ticks {
+                e.advance_to(t).unwrap();
+            }
+            e.latest()
+        };
+        let one = run(&[3.0]);
+        let many: Vec<f64> = (1..=150).map(|k| k as f64 * 0.02).collect();
+        let fine = run(&many);
+        // Both are the exact response to well within a micrometre (0.1 ms ticks).
+        let finest = run(&(1..=30000).map(|k| k as f64 * 1e-4).collect::<Vec<_>>());
+        for r in [&one, &fine] {
+            let d = (r.pose.translation() - finest.pose.translation()).norm();
+            assert!(d < 2e-5, "{d} m from the exact response");
+        }
+        let d = one.pose.translation() - fine.pose.translation();
+        // The split points are the controls and the lag's own piece grid, plus the
+        // 50 Hz ticks in the second run: the arcs differ at second order only, and
+        // the yaw (a sum of exact integrals) not at all.
+        assert!(d.norm() < 2e-5, "{d}");
+        assert!((one.pose.yaw - fine.pose.yaw).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_late_control_recomputes_the_lag_after_it() {
+        let in_order = {
+            let mut e = lagged(DelayMode::Replay, 0.1);
+            e.set_control(0.0, Twist::new(0.2, 0.0, 0.0)).unwrap();
+            e.set_control(0.4, Twist::new(0.0, 0.0, 0.8)).unwrap();
+            e.set_control(0.8, Twist::new(0.1, 0.0, 0.0)).unwrap();
+            for k in 1..=60 {
+                e.advance_to(k as f64 * 0.02).unwrap();
+            }
+            e.latest()
+        };
+        let late = {
+            let mut e = lagged(DelayMode::Replay, 0.1);
+            e.set_control(0.0, Twist::new(0.2, 0.0, 0.0)).unwrap();
+            e.set_control(0.8, Twist::new(0.1, 0.0, 0.0)).unwrap();
+            for k in 1..=60 {
+                e.advance_to(k as f64 * 0.02).unwrap();
+            }
+            // Arrives after the fact: the twist where 0.8 s takes over changes too.
+            e.set_control(0.4, Twist::new(0.0, 0.0, 0.8)).unwrap();
+            e.latest()
+        };
+        assert!((in_order.pose.translation() - late.pose.translation()).norm() < 1e-12);
+        assert!((in_order.pose.yaw - late.pose.yaw).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wheel_lag_terminates_at_huge_times() {
+        let params = EkfParams {
+            wheel_lag: 0.1,
+            ..EkfParams::default()
+        };
+        let mut e = Estimator::new(&params, &world(), 1e15, Pose2::identity()).unwrap();
+        e.set_control(1e15, Twist::new(0.2, 0.0, 0.3)).unwrap();
+        e.advance_to(1e15 + 10.0).unwrap();
+        assert!(e.latest().pose.x.is_finite());
     }
 
     #[test]
