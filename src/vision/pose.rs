@@ -328,7 +328,12 @@ impl PoseEstimator {
             Some(alt) => {
                 let sol = refine(&self.camera, alt, ideal, half, iters);
                 let iso = sol.isometry();
-                if same_rotation(&iso, &best) {
+                // The same minimum: the same rotation, or poses the corners cannot tell
+                // apart (the flip slid down the flat valley of a near head-on view and
+                // the polish stopped where its steps fell below what it resolves).
+                let merged = same_rotation(&iso, &best)
+                    || linear_shift(&polished, &sol) < POLISH_SHIFT_TOLERANCE;
+                if merged {
                     (None, alt.ne.rms())
                 } else {
                     (Some(iso), sol.ne.rms())
@@ -343,7 +348,7 @@ impl PoseEstimator {
             error,
             alternative_error,
             ambiguity,
-            information: Some(polished.ne.jtj),
+            information: Some(symmetric_from_lower(&polished.ne.jtj)),
         }))
     }
 
@@ -533,6 +538,12 @@ fn refine(
     cur
 }
 
+/// The full symmetric matrix whose lower triangle `m` holds (the polish accumulates
+/// only that half).
+fn symmetric_from_lower(m: &Matrix6<f64>) -> Matrix6<f64> {
+    Matrix6::from_fn(|i, k| if i >= k { m[(i, k)] } else { m[(k, i)] })
+}
+
 /// The Cholesky factor `L` (`A = L Lᵀ`) of a symmetric positive-definite 6x6 matrix, on
 /// plain arrays: the polish factors one per step, and at this size nalgebra's generic
 /// factorization and triangular solves took ~3 times as long (perf of the
@@ -587,6 +598,26 @@ impl Chol6 {
         }
         Vector6::from(y)
     }
+}
+
+/// RMS corner difference, px, between solution `b` and `a` to first order at `a`:
+/// `sqrt(δᵀ JᵀJ δ / 4)` with δ = (translation, rotation vector) from `a` to `b` (the
+/// perturbation of [`corner_jacobian`]; `a.ne.jtj` holds the lower triangle). Below
+/// [`POLISH_SHIFT_TOLERANCE`] the corners cannot tell the two poses apart; a genuine
+/// flip is pixels away to first order even where the true corners nearly agree.
+fn linear_shift(a: &Solution, b: &Solution) -> f64 {
+    let dt = b.trans - a.trans;
+    let dr = Rotation3::from_matrix_unchecked(b.rot * a.rot.transpose()).scaled_axis();
+    let d = Vector6::new(dt.x, dt.y, dt.z, dr.x, dr.y, dr.z);
+    let m = &a.ne.jtj;
+    let mut q = 0.0;
+    for i in 0..6 {
+        q += m[(i, i)] * d[i] * d[i];
+        for k in 0..i {
+            q += 2.0 * m[(i, k)] * d[i] * d[k];
+        }
+    }
+    (q.max(0.0) / 4.0).sqrt()
 }
 
 /// RMS corner displacement, px, that the Gauss-Newton `step` computed from `ne`
@@ -940,7 +971,15 @@ mod tests {
         let (alternative, alternative_error) = match sols.get(1) {
             Some(&(alt, ealt_ippe)) => {
                 let (ralt, ealt) = polish(&alt);
-                if rotation_difference(&ralt, &best) < MERGED_ANGLE {
+                // The linearized corner difference through the dense 8x6 Jacobian.
+                let j = corner_jacobian(cam, &best, size).unwrap();
+                let dr = (ralt.rotation * best.rotation.inverse()).scaled_axis();
+                let dt = ralt.translation.vector - best.translation.vector;
+                let d = Vector6::new(dt.x, dt.y, dt.z, dr.x, dr.y, dr.z);
+                let shift = ((j * d).norm_squared() / 4.0).sqrt();
+                if rotation_difference(&ralt, &best) < MERGED_ANGLE
+                    || shift < POLISH_SHIFT_TOLERANCE
+                {
                     (None, ealt_ippe)
                 } else {
                     (Some(ralt), ealt)
@@ -1025,7 +1064,9 @@ mod tests {
         for t in poses() {
             let c = project_corners(&cam, &t, 0.162).unwrap();
             let tp = est.solve(&c, 0.162, model.pixel_noise).unwrap().unwrap();
-            assert!(tp.information.is_some());
+            let info = tp.information.unwrap();
+            let j = corner_jacobian(&cam, &tp.camera_from_tag, 0.162).unwrap();
+            assert!((info - j.transpose() * j).norm() <= 1e-9 * info.norm());
             let fresh = TagPose {
                 information: None,
                 ..tp
@@ -1035,6 +1076,43 @@ mod tests {
             assert_eq!(a, b);
             assert!((ca - cb).norm() <= 1e-9 * cb.norm(), "{ca} vs {cb}");
         }
+    }
+
+    #[test]
+    fn a_flip_that_slides_into_the_best_valley_is_the_same_minimum() {
+        // Near head-on at 1 m with corner noise, as the robot sees a wall tag from its
+        // start pose: IPPE's flip is ~0.2 rad away, and the polish slides it down the
+        // flat valley toward the best solution until its steps fall below what the
+        // corners resolve, a few milliradians short. That is one minimum, not two.
+        let cam = camera();
+        let est = PoseEstimator::new(&cam).unwrap();
+        let size = 0.162;
+        let t = Isometry3::from_parts(
+            Translation3::new(0.02, 0.05, 0.96),
+            UnitQuaternion::from_euler_angles(0.03, -0.02, 0.0),
+        );
+        let clean = project_corners(&cam, &t, size).unwrap();
+        let noise = Normal::new(0.0, 0.2).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut slid = 0;
+        for _ in 0..100 {
+            let mut c = clean;
+            for p in c.iter_mut() {
+                *p += Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
+            }
+            let tp = est.solve(&c, size, 0.5).unwrap().unwrap();
+            if let Some(alt) = tp.alternative {
+                // A distinct minimum is resolvably away from the best one.
+                let e = (tp.error - tp.alternative_error).abs();
+                assert!(
+                    rotation_difference(&alt, &tp.camera_from_tag) > 0.01 || e > 1e-3,
+                    "an unresolvable second minimum: {tp:?}"
+                );
+            } else {
+                slid += 1;
+            }
+        }
+        assert!(slid > 10, "{slid} of 100 merged");
     }
 
     #[test]
