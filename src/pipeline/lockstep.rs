@@ -3,25 +3,23 @@
 //! at a time. Deterministic for a seed; used by `roomba sim --lockstep`, `make demo`
 //! and the end-to-end tests.
 
-use super::record::{Discard, Sink};
+use super::record::{event, landmarks_record, log_frame, Discard, Sink};
 use super::stages::{CameraWatch, ControlStage, ControlStep, EstimatorStage, RunLimits};
 use super::trace::{RunOutcome, RunTrace};
 use super::PipelineError;
 use crate::config::Config;
 use crate::drive::MotorCalib;
-use crate::estimation::Estimator;
 use crate::geometry::Pose2;
 use crate::hw::serial::{Connector, Link, MotorDriver, SerialConnector, SerialError, TickOutcome};
 use crate::msg::{PoseEstimate, TagDetections, WheelPwm};
 use crate::planning::Waypoint;
 use crate::report::run_report::RUN_ENDED;
 use crate::report::runlog::from_trace::obstruction_name;
-use crate::report::runlog::{frame_record, Level, Record};
+use crate::report::runlog::Record;
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
 use opencv::core::Mat;
-use opencv::prelude::MatTraitConst;
 use std::io;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -310,50 +308,6 @@ impl StreamState {
                 },
             });
         }
-    }
-}
-
-/// Log frame `seq` (every `[pipeline] log_frame_every`th, downsampled) into `sink`;
-/// only a logged frame is copied.
-pub(crate) fn log_frame(
-    sink: &mut dyn Sink,
-    p: &super::PipelineParams,
-    seq: u64,
-    stamp: Time,
-    image: &impl MatTraitConst,
-) {
-    let every = u64::from(p.log_frame_every);
-    if every == 0 || seq % every != 0 {
-        return;
-    }
-    match image
-        .try_clone()
-        .map_err(|e| e.to_string())
-        .and_then(|m| frame_record(stamp, &m, p.log_frame_width as i32).map_err(|e| e.to_string()))
-    {
-        Ok(r) => sink.put(r),
-        Err(e) => tracing::warn!("frame {seq} not logged: {e}"),
-    }
-}
-
-/// An info event record.
-pub(crate) fn event(t: Time, text: &str) -> Record {
-    Record::Event {
-        t,
-        level: Level::Info,
-        text: text.to_string(),
-    }
-}
-
-/// The landmark map as a record.
-pub(crate) fn landmarks_record(t: Time, est: &Estimator) -> Record {
-    Record::Landmarks {
-        t,
-        tags: est
-            .landmarks()
-            .iter()
-            .map(|l| (l.id, l.pose, l.cov))
-            .collect(),
     }
 }
 

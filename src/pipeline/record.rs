@@ -1,9 +1,13 @@
 //! Where a running pipeline puts its run-log records as they happen: a sink trait with
-//! the in-memory, the streaming-file and the channel implementations. Records reach a
+//! the in-memory, the streaming-file and the channel implementations, and the record
+//! builders both runners share (events, landmark maps, logged frames). Records reach a
 //! sink in the order the stages applied them (the order `roomba replay` re-applies).
 
-use crate::report::runlog::{Record, RunLogError, RunLogWriter};
+use crate::estimation::Estimator;
+use crate::report::runlog::{frame_record, Level, Record, RunLogError, RunLogWriter};
+use crate::time::Time;
 use crossbeam_channel::Sender;
+use opencv::prelude::MatTraitConst;
 
 /// Takes records as the run goes. Never fails the run: a sink that cannot store a
 /// record keeps the first error for the end of the run and counts what it lost.
@@ -97,5 +101,49 @@ impl Sink for ChannelSink {
     fn put(&mut self, rec: Record) {
         // The recorder hung up only after shutdown; nothing is left to keep it for.
         let _ = self.tx.send(rec);
+    }
+}
+
+/// Log frame `seq` (every `[pipeline] log_frame_every`th, downsampled) into `sink`;
+/// only a logged frame is copied.
+pub(crate) fn log_frame(
+    sink: &mut dyn Sink,
+    p: &super::PipelineParams,
+    seq: u64,
+    stamp: Time,
+    image: &impl MatTraitConst,
+) {
+    let every = u64::from(p.log_frame_every);
+    if every == 0 || seq % every != 0 {
+        return;
+    }
+    match image
+        .try_clone()
+        .map_err(|e| e.to_string())
+        .and_then(|m| frame_record(stamp, &m, p.log_frame_width as i32).map_err(|e| e.to_string()))
+    {
+        Ok(r) => sink.put(r),
+        Err(e) => tracing::warn!("frame {seq} not logged: {e}"),
+    }
+}
+
+/// An info event record.
+pub(crate) fn event(t: Time, text: &str) -> Record {
+    Record::Event {
+        t,
+        level: Level::Info,
+        text: text.to_string(),
+    }
+}
+
+/// The landmark map as a record.
+pub(crate) fn landmarks_record(t: Time, est: &Estimator) -> Record {
+    Record::Landmarks {
+        t,
+        tags: est
+            .landmarks()
+            .iter()
+            .map(|l| (l.id, l.pose, l.cov))
+            .collect(),
     }
 }

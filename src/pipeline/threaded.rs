@@ -10,8 +10,7 @@
 //! The EKF is the only writer of `Command`, `Detections` and `Estimate` records, in
 //! the order it applied them: that order is what `roomba replay` re-applies.
 
-use super::lockstep::{event, landmarks_record, log_frame};
-use super::record::{ChannelSink, Sink};
+use super::record::{event, landmarks_record, log_frame, ChannelSink, Sink};
 use super::stages::{CameraWatch, ControlStage, EstimatorStage, RunLimits};
 use super::state::StateBuffer;
 use super::stats::{LoopStats, PipelineStats, Series};
