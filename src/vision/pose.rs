@@ -89,10 +89,16 @@ impl TagPose {
     /// Angle between the tag's outward normal and the direction to the camera, rad
     /// (0 = seen head-on, pi/2 = edge-on).
     pub fn view_angle(&self) -> f64 {
+        self.view_cos().acos()
+    }
+
+    /// Cosine of [`TagPose::view_angle`], in [-1, 1] (what the noise model needs,
+    /// without the `acos` and `cos` round trip).
+    pub fn view_cos(&self) -> f64 {
         let t = self.camera_from_tag.translation.vector;
         let n = -(self.camera_from_tag.rotation * Vector3::z());
         let c = n.dot(&(-t)) / t.norm().max(f64::MIN_POSITIVE);
-        c.clamp(-1.0, 1.0).acos()
+        c.clamp(-1.0, 1.0)
     }
 }
 
@@ -367,7 +373,7 @@ impl PoseEstimator {
         if !rel.is_finite() {
             return None;
         }
-        let sigma = effective_pixel_noise(model, pose.view_angle());
+        let sigma = pixel_noise_at_cos(model, pose.view_cos());
         let g = floor_jacobian(&base, &pose.camera_from_tag)?;
         // G (J^T J)^-1 G^T through a Cholesky solve: no explicit 6x6 inverse.
         let jtj = match pose.information {
@@ -401,7 +407,12 @@ const MIN_VIEW_COS: f64 = 0.017;
 /// less well; on rendered frames corner errors at 75-80 degrees were 2-3 times those
 /// at 20-40 degrees, which the default gain 0.3 reproduces (2.4x at 80 degrees).
 pub fn effective_pixel_noise(model: &CovarianceModel, angle: f64) -> f64 {
-    let c = angle.cos().max(MIN_VIEW_COS);
+    pixel_noise_at_cos(model, angle.cos())
+}
+
+/// [`effective_pixel_noise`] from the cosine of the view angle.
+fn pixel_noise_at_cos(model: &CovarianceModel, cos: f64) -> f64 {
+    let c = cos.max(MIN_VIEW_COS);
     model.pixel_noise * (1.0 + model.view_angle_gain * (1.0 / c - 1.0))
 }
 
@@ -675,13 +686,19 @@ fn normal_equations(
         let res = [cam.fx * xn + cam.cx - obs.x, cam.fy * yn + cam.cy - obs.y];
         let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * xn * iz);
         let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * yn * iz);
-        for (d, r) in [(du, res[0]), (dv, res[1])] {
+        // The u row has no dy term and the v row no dx term: each row skips the
+        // products of its zero (the lower triangle only: it is all the Cholesky reads).
+        for (d, r, zero) in [(du, res[0], 1), (dv, res[1], 0)] {
             let c = a.cross(&d);
             let row = [d.x, d.y, d.z, c.x, c.y, c.z];
-            // The lower triangle only: it is all the Cholesky factorization reads.
             for i in 0..6 {
+                if i == zero {
+                    continue;
+                }
                 for k in 0..=i {
-                    ne.jtj[(i, k)] += row[i] * row[k];
+                    if k != zero {
+                        ne.jtj[(i, k)] += row[i] * row[k];
+                    }
                 }
                 ne.jtr[i] += row[i] * r;
             }
