@@ -6,13 +6,13 @@
 
 mod estimation_support;
 
-use estimation_support::{drive, gauss, rmse, simulate_driving, wall_tags, Delivery, Run, TICK};
-use roomba::estimation::{motion, DelayMode, EkfParams, ProcessNoise, TwistBiasParams};
+use estimation_support::{
+    drive, gauss, odometry, rmse, simulate_driving, wall_tags, Delivery, Run, DELAY_TICKS, TICK,
+};
+use roomba::estimation::{motion, DelayMode, EkfParams, TwistBiasParams};
 use roomba::geometry::{wrap_angle, Pose2};
 use roomba::msg::{PoseEstimate, Twist};
 
-/// The seed's capture-to-detection delay, in 20 ms ticks (0.9 s).
-const DELAY_TICKS: usize = 45;
 /// Noise realisations averaged.
 const SEEDS: u64 = 12;
 /// The base's true twist error: vx 4 % fast, vy 3 % slow, turns 6 % short, and it
@@ -22,17 +22,6 @@ const TRUE_BIAS: [f64; 5] = [0.04, -0.03, -0.06, 0.15, -0.1];
 const MAX_RATIO: f64 = 0.7;
 /// Standard normal quantile of 0.975: two-sided 95 % bounds.
 const Z975: f64 = 1.959_963_985;
-
-/// A calibrated base's random odometry noise (as in `estimation_delay`).
-fn odometry() -> ProcessNoise {
-    ProcessNoise {
-        lin_per_m: 1e-4,
-        lin_per_rad: 1e-5,
-        yaw_per_m: 1e-4,
-        yaw_per_rad: 2.5e-4,
-        floor: [1e-7; 3],
-    }
-}
 
 fn params(bias: bool) -> EkfParams {
     let defaults = EkfParams {

@@ -5,29 +5,15 @@
 
 mod estimation_support;
 
-use estimation_support::{drive, rmse, simulate, wall_tags, Delivery, TICK};
-use roomba::estimation::{DelayMode, EkfParams, ProcessNoise};
+use estimation_support::{drive, odometry, rmse, simulate, wall_tags, Delivery, DELAY_TICKS, TICK};
+use roomba::estimation::{DelayMode, EkfParams};
 use roomba::geometry::{wrap_angle, Pose2};
 
-/// The seed's measured capture-to-detection delay, in ticks of 20 ms (0.9 s).
-const DELAY_TICKS: usize = 45;
 /// Final states of late and on-time delivery must agree to this (the bound;
 /// the implementation is in fact bit-identical).
 const SAME_STATE_TOL: f64 = 1e-9;
 /// Seeds the RMSE comparison averages over (one run is one noise realisation).
 const SEEDS: u64 = 8;
-
-/// A calibrated base (what `roomba calibrate` is for): about 1 cm of drift per metre
-/// driven and 1.6 % of each turn. Truth and filter share it, so the filter is consistent.
-fn odometry() -> ProcessNoise {
-    ProcessNoise {
-        lin_per_m: 1e-4,
-        lin_per_rad: 1e-5,
-        yaw_per_m: 1e-4,
-        yaw_per_rad: 2.5e-4,
-        floor: [1e-7; 3],
-    }
-}
 
 fn params(mode: DelayMode) -> EkfParams {
     EkfParams {

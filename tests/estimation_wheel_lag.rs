@@ -8,30 +8,19 @@
 
 mod estimation_support;
 
-use estimation_support::{drive, rmse, simulate_driving, wall_tags, Delivery, TICK};
-use roomba::estimation::{DelayMode, EkfParams, ProcessNoise};
+use estimation_support::{
+    drive, odometry, rmse, simulate_driving, wall_tags, Delivery, DELAY_TICKS, TICK,
+};
+use roomba::estimation::{DelayMode, EkfParams};
 use roomba::geometry::Pose2;
 use roomba::msg::Twist;
 
-/// The seed's capture-to-detection delay, in 20 ms ticks (0.9 s).
-const DELAY_TICKS: usize = 45;
 /// Noise realisations averaged.
 const SEEDS: u64 = 6;
 /// The true base's time constant, s (the default `wheel_lag`).
 const TRUE_LAG: f64 = 0.1;
 /// Modelling the lag must bring both RMSEs to at most this share of those without.
 const MAX_RATIO: f64 = 0.7;
-
-/// A calibrated base's random odometry noise (as in `estimation_delay`).
-fn odometry() -> ProcessNoise {
-    ProcessNoise {
-        lin_per_m: 1e-4,
-        lin_per_rad: 1e-5,
-        yaw_per_m: 1e-4,
-        yaw_per_rad: 2.5e-4,
-        floor: [1e-7; 3],
-    }
-}
 
 fn params(wheel_lag: f64) -> EkfParams {
     EkfParams {

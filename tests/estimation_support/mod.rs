@@ -11,6 +11,22 @@ use roomba::estimation::{ProcessNoise, MEASUREMENT_VARIANCE_FLOOR};
 use roomba::geometry::{wrap_angle, Pose2};
 use roomba::msg::{TagMeasurement, Twist};
 
+/// The seed's measured capture-to-detection delay, in ticks of [`TICK`] (0.9 s).
+pub const DELAY_TICKS: usize = 45;
+
+/// A calibrated base (what `roomba calibrate` is for): about 1 cm of drift per metre
+/// driven and 1.6 % of each turn. The delay, bias and wheel-lag tests give it to both
+/// the synthetic truth and the filter, so the filter is consistent.
+pub fn odometry() -> ProcessNoise {
+    ProcessNoise {
+        lin_per_m: 1e-4,
+        lin_per_rad: 1e-5,
+        yaw_per_m: 1e-4,
+        yaw_per_rad: 2.5e-4,
+        floor: [1e-7; 3],
+    }
+}
+
 /// What the dense reference did with a measurement.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum DenseOutcome {
