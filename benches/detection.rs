@@ -270,6 +270,58 @@ fn bench_stage(c: &mut Criterion) {
     g.finish();
 }
 
+/// The fixed inputs of the bare OpenCV IPPE call: K, no distortion (the corners are
+/// already ideal), the tag's object points.
+struct IppeInputs {
+    k: Mat,
+    no_dist: Mat,
+    object: Vector<Point3d>,
+}
+
+/// OpenCV's `solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)` alone on every tag's ideal
+/// corners, both solutions, no polish, on reused output buffers.
+fn opencv_ippe_all(
+    inp: &IppeInputs,
+    imgs: &[Vector<Point2d>],
+    rv: &mut Vector<Vec3d>,
+    tv: &mut Vector<Vec3d>,
+) {
+    for img in imgs {
+        black_box(
+            calib3d::solve_pnp_generic(
+                &inp.object,
+                img,
+                &inp.k,
+                &inp.no_dist,
+                rv,
+                tv,
+                false,
+                calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
+                &no_array(),
+                &no_array(),
+                &mut no_array(),
+            )
+            .expect("solvePnPGeneric"),
+        );
+    }
+}
+
+/// The stage's pose path for one frame: one batched undistort, then per tag IPPE +
+/// polish + measurement with covariance, on reused buffers.
+fn stage_path(
+    est: &PoseEstimator,
+    scratch: &mut PnpScratch,
+    corners: &[[nalgebra::Vector2<f64>; 4]],
+    model: &CovarianceModel,
+) {
+    let ideal = est.undistort_all(scratch, corners).expect("undistort");
+    for i in &ideal {
+        let tp = est.solve_with(scratch, i, SIZE, model.pixel_noise);
+        let tp = tp.expect("solve").expect("pose");
+        black_box(est.measurement(&tp, SIZE, model));
+    }
+}
+
 fn bench_pose(c: &mut Criterion) {
     let cam = CameraModel::load(Path::new("calib/camera.toml")).expect("calib/camera.toml");
     let gray = frame(&cam, 8);
@@ -292,28 +344,14 @@ fn bench_pose(c: &mut Criterion) {
     let mut scratch = PnpScratch::new();
     g.bench_function("stage_path", |b| {
         cpu_iter(b, || {
-            let ideal = est
-                .undistort_all(&mut scratch, &corners)
-                .expect("undistort");
-            for i in &ideal {
-                let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
-                let tp = tp.expect("solve").expect("pose");
-                black_box(est.measurement(&tp, SIZE, &model));
-            }
+            stage_path(&est, &mut scratch, &corners, &model);
         })
     });
     // The same without the polish (`polish_iterations = 0`).
     let unpolished = PoseEstimator::new(&cam).expect("estimator").with_polish(0);
     g.bench_function("stage_path_unpolished", |b| {
         cpu_iter(b, || {
-            let ideal = unpolished
-                .undistort_all(&mut scratch, &corners)
-                .expect("undistort");
-            for i in &ideal {
-                let tp = unpolished.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
-                let tp = tp.expect("solve").expect("pose");
-                black_box(unpolished.measurement(&tp, SIZE, &model));
-            }
+            stage_path(&unpolished, &mut scratch, &corners, &model);
         })
     });
     // The same with fresh buffers and one undistort call per tag (the `&self` API).
@@ -354,12 +392,14 @@ fn bench_pose(c: &mut Criterion) {
     });
     // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no polish, on
     // buffers reused across calls: the floor of the OpenCV path.
-    let k = cam.camera_matrix_mat().expect("K");
-    let no_dist = Mat::default();
-    let obj: Vector<Point3d> = tag_corners(SIZE)
-        .iter()
-        .map(|c| Point3d::new(c.x, c.y, c.z))
-        .collect();
+    let ippe_in = IppeInputs {
+        k: cam.camera_matrix_mat().expect("K"),
+        no_dist: Mat::default(),
+        object: tag_corners(SIZE)
+            .iter()
+            .map(|c| Point3d::new(c.x, c.y, c.z))
+            .collect(),
+    };
     let imgs: Vec<Vector<Point2d>> = ideals
         .iter()
         .map(|i| i.iter().map(|p| Point2d::new(p.x, p.y)).collect())
@@ -368,24 +408,7 @@ fn bench_pose(c: &mut Criterion) {
     let mut tv: Vector<Vec3d> = Vector::new();
     g.bench_function("part_opencv_solvepnp_generic", |b| {
         cpu_iter(b, || {
-            for img in &imgs {
-                black_box(
-                    calib3d::solve_pnp_generic(
-                        &obj,
-                        img,
-                        &k,
-                        &no_dist,
-                        &mut rv,
-                        &mut tv,
-                        false,
-                        calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
-                        &no_array(),
-                        &no_array(),
-                        &mut no_array(),
-                    )
-                    .expect("solvePnPGeneric"),
-                );
-            }
+            opencv_ippe_all(&ippe_in, &imgs, &mut rv, &mut tv);
         })
     });
     // What the stage's path adds to the OpenCV calls it makes (batched undistort,
@@ -397,34 +420,10 @@ fn bench_pose(c: &mut Criterion) {
                 iters,
                 thread_cpu_now,
                 || {
-                    for img in &imgs {
-                        black_box(
-                            calib3d::solve_pnp_generic(
-                                &obj,
-                                img,
-                                &k,
-                                &no_dist,
-                                &mut rv,
-                                &mut tv,
-                                false,
-                                calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
-                                &no_array(),
-                                &no_array(),
-                                &mut no_array(),
-                            )
-                            .expect("solvePnPGeneric"),
-                        );
-                    }
+                    opencv_ippe_all(&ippe_in, &imgs, &mut rv, &mut tv);
                 },
                 || {
-                    let ideal = est
-                        .undistort_all(&mut scratch, &corners)
-                        .expect("undistort");
-                    for i in &ideal {
-                        let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
-                        let tp = tp.expect("solve").expect("pose");
-                        black_box(est.measurement(&tp, SIZE, &model));
-                    }
+                    stage_path(&est, &mut scratch, &corners, &model);
                 },
             )
         })
@@ -450,36 +449,12 @@ fn bench_pose(c: &mut Criterion) {
     };
     g.bench_function("stage_path_after_detect", |b| {
         after_detect(b, &mut || {
-            let ideal = est
-                .undistort_all(&mut scratch, &corners)
-                .expect("undistort");
-            for i in &ideal {
-                let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
-                let tp = tp.expect("solve").expect("pose");
-                black_box(est.measurement(&tp, SIZE, &model));
-            }
+            stage_path(&est, &mut scratch, &corners, &model);
         })
     });
     g.bench_function("opencv_solvepnp_generic_after_detect", |b| {
         after_detect(b, &mut || {
-            for img in &imgs {
-                black_box(
-                    calib3d::solve_pnp_generic(
-                        &obj,
-                        img,
-                        &k,
-                        &no_dist,
-                        &mut rv,
-                        &mut tv,
-                        false,
-                        calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
-                        &no_array(),
-                        &no_array(),
-                        &mut no_array(),
-                    )
-                    .expect("solvePnPGeneric"),
-                );
-            }
+            opencv_ippe_all(&ippe_in, &imgs, &mut rv, &mut tv);
         })
     });
     let poses: Vec<TagPose> = obs.iter().map(|o| o.pose.expect("pose")).collect();
