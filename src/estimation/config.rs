@@ -336,6 +336,14 @@ mod tests {
         assert_eq!(e.key, "history");
         assert!(e.message.contains("-1"), "{e}");
 
+        for bad in ["wheel_lag = -0.1", "wheel_lag = 100.0", "wheel_lag = nan"] {
+            let raw: RawEkf = toml::from_str(bad).unwrap();
+            let e = raw.validate().unwrap_err();
+            assert_eq!(e.key, "wheel_lag", "{bad}: {e}");
+        }
+        let raw: RawEkf = toml::from_str("wheel_lag = 0.0").unwrap();
+        assert_eq!(raw.validate().unwrap().wheel_lag, 0.0);
+
         let raw: RawEkf = toml::from_str("q_floor = [1e-6, -1.0, 0.0]").unwrap();
         assert_eq!(raw.validate().unwrap_err().key, "q_floor");
 
