@@ -66,15 +66,8 @@ fn report_agrees_with_the_pipeline_summary() {
     assert_eq!(f("coverage_reachable"), want.coverage_reachable);
     assert_eq!(got["collisions"], want.collisions);
     assert_eq!(f("path_length_m"), want.path_length_m);
-    // The same tags and truth; the pipeline sums squared norms, the report squares
-    // hypot distances: equal to the last bits or two.
-    let lm = (f("landmark_rmse_m") - want.landmark_rmse_m).abs();
-    assert!(
-        lm <= 1e-12 * want.landmark_rmse_m,
-        "landmark RMSE {} vs {}",
-        f("landmark_rmse_m"),
-        want.landmark_rmse_m
-    );
+    // The same tags, truth and definition (`run_report::landmark_rmse`): identical.
+    assert_eq!(f("landmark_rmse_m"), want.landmark_rmse_m);
     assert_eq!(f("latency_p99_ms"), want.latency_p99_ms);
     assert_eq!(got["waypoints_reached"], want.waypoints_reached);
     // Truth interpolated here, nearest physics step there: within a few percent.

@@ -8,6 +8,7 @@ use crate::hw::serial::DriverStats;
 use crate::msg::{PoseEstimate, TagDetections, Twist, WheelPwm};
 use crate::planning::Waypoint;
 use crate::report::coverage::{CoverageMap, CoverageSummary};
+use crate::report::run_report::landmark_rmse;
 use crate::sim::{CollisionEvent, Simulator, TruthSample};
 use crate::time::Time;
 use crate::world::{TagPlacement, World};
@@ -241,13 +242,11 @@ impl RunTrace {
                 (s / n as f64).sqrt()
             }
         };
-        let (mut lse, mut ln) = (0.0, 0usize);
-        for l in &self.landmarks {
-            if let Some(t) = self.true_tags.iter().find(|t| t.id == l.id) {
-                lse += (l.pose.translation() - t.pose.translation()).norm_squared();
-                ln += 1;
-            }
-        }
+        let landmark_rmse_m = landmark_rmse(self.landmarks.iter().filter_map(|l| {
+            let t = self.true_tags.iter().find(|t| t.id == l.id)?;
+            Some((l.pose, t.pose))
+        }))
+        .unwrap_or(f64::NAN);
         let mut lat: Vec<f64> = self
             .detections
             .iter()
@@ -289,7 +288,7 @@ impl RunTrace {
             path_length_m: path,
             pose_rmse_m: rms(se, n),
             yaw_rmse_deg: rms(se_yaw, n).to_degrees(),
-            landmark_rmse_m: rms(lse, ln),
+            landmark_rmse_m,
             nees_mean: if n_nees == 0 {
                 f64::NAN
             } else {

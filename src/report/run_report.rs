@@ -320,15 +320,15 @@ impl RunData {
         let nees: Vec<f64> = errs.iter().filter_map(|e| e.nees).collect();
         let nees_mean = (!nees.is_empty()).then(|| nees.iter().sum::<f64>() / nees.len() as f64);
         let final_tags = self.landmarks.last().map(|l| &l.1);
-        let tag_errs: Vec<f64> = final_tags
+        let tag_pairs: Vec<(Pose2, Pose2)> = final_tags
             .into_iter()
             .flatten()
             .filter_map(|(id, p, _)| {
                 let (_, tp) = self.true_tags.iter().find(|(tid, _)| tid == id)?;
-                Some((p.x - tp.x).hypot(p.y - tp.y))
+                Some((*p, *tp))
             })
             .collect();
-        let landmark_rmse_m = rms(&mut tag_errs.iter().copied());
+        let landmark_rmse_m = landmark_rmse(tag_pairs.iter().copied());
         let traj = self.coverage_trajectory();
         let path_length_m = traj
             .windows(2)
@@ -379,7 +379,7 @@ impl RunData {
             yaw_rmse_deg,
             landmark_rmse_m,
             landmarks_mapped: final_tags.map_or(0, |t| t.len()),
-            landmarks_compared: tag_errs.len(),
+            landmarks_compared: tag_pairs.len(),
             landmark_truth: self.tag_truth,
             nees_mean,
             nees_samples: nees.len(),
@@ -405,6 +405,19 @@ impl RunData {
 
 /// The event text a pipeline logs as its run ends, followed by the outcome.
 pub const RUN_ENDED: &str = "run ended: ";
+
+/// RMS horizontal distance between estimated and true tag positions, over the
+/// `(estimate, truth)` pairs (`None` without any): the one definition the pipeline's
+/// summary and the report both use, so the two agree to the bit.
+pub fn landmark_rmse(pairs: impl IntoIterator<Item = (Pose2, Pose2)>) -> Option<f64> {
+    let (s, n) = pairs.into_iter().fold((0.0, 0usize), |(s, n), (e, t)| {
+        (
+            s + (e.translation() - t.translation()).norm_squared(),
+            n + 1,
+        )
+    });
+    (n > 0).then(|| (s / n as f64).sqrt())
+}
 
 /// Nearest-rank percentile `q` in [0, 1] of `v` (`None` when empty).
 pub fn percentile(v: &[f64], q: f64) -> Option<f64> {
