@@ -306,8 +306,8 @@ fn opencv_ippe_all(
     }
 }
 
-/// The stage's pose path for one frame: one batched undistort, then per tag IPPE +
-/// polish + measurement with covariance, on reused buffers.
+/// The stage's pose path for one frame: one batched undistort, IPPE for every tag,
+/// then per tag polish + measurement with covariance, on reused buffers.
 fn stage_path(
     est: &PoseEstimator,
     scratch: &mut PnpScratch,
@@ -315,10 +315,11 @@ fn stage_path(
     model: &CovarianceModel,
 ) {
     let ideal = est.undistort_all(scratch, corners).expect("undistort");
-    for i in &ideal {
-        let tp = est.solve_with(scratch, i, SIZE, model.pixel_noise);
-        let tp = tp.expect("solve").expect("pose");
-        black_box(est.measurement(&tp, SIZE, model));
+    let poses = est
+        .solve_all(scratch, ideal.iter().map(|i| (i, SIZE)), model.pixel_noise)
+        .expect("solve");
+    for tp in poses {
+        black_box(est.measurement(&tp.expect("pose"), SIZE, model));
     }
 }
 
@@ -337,8 +338,9 @@ fn bench_pose(c: &mut Criterion) {
         .measurement_time(Duration::from_secs(2));
     // Each iteration handles all 8 tags: divide the medians by 8 for per-tag figures.
     // Thread CPU time throughout (`cpu_iter`).
-    // The stage's path: one batched undistort for the frame, then per tag IPPE (both
-    // solutions) + the default polish + measurement/covariance, on reused buffers.
+    // The stage's path: one batched undistort for the frame, IPPE (both solutions) for
+    // every tag, then per tag the default polish + measurement/covariance, on reused
+    // buffers.
     let corners: Vec<[nalgebra::Vector2<f64>; 4]> =
         obs.iter().map(|o| o.detection.corners).collect();
     let mut scratch = PnpScratch::new();
@@ -384,10 +386,8 @@ fn bench_pose(c: &mut Criterion) {
     });
     g.bench_function("part_ippe_polish", |b| {
         cpu_iter(b, || {
-            for i in &ideals {
-                let tp = est.solve_with(&mut scratch, i, SIZE, model.pixel_noise);
-                black_box(tp.expect("solve"));
-            }
+            let tags = ideals.iter().map(|i| (i, SIZE));
+            black_box(est.solve_all(&mut scratch, tags, model.pixel_noise).expect("solve"));
         })
     });
     // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no polish, on

@@ -45,6 +45,19 @@ use nalgebra::{
 use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, Vec3d, Vector};
 
+/// OpenCV's IPPE solutions of one tag as it returned them (rotation vector and
+/// translation of each, at most two), before any check: the input of
+/// [`PoseEstimator::finish`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct IppeSolutions {
+    /// How many of the arrays hold a solution.
+    count: usize,
+    /// Rotation vectors (Rodrigues), camera from tag.
+    rvecs: [[f64; 3]; 2],
+    /// Translations of the tag centre in the camera frame, m.
+    tvecs: [[f64; 3]; 2],
+}
+
 /// A tag pose from IPPE with the evidence about its reliability.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TagPose {
@@ -121,6 +134,8 @@ pub struct PnpScratch {
     distorted: Vector<Point2d>,
     /// Their ideal (undistorted) pixels.
     ideal: Vector<Point2d>,
+    /// The IPPE solutions of every tag of a frame ([`PoseEstimator::solve_all`]).
+    solutions: Vec<IppeSolutions>,
 }
 
 impl PnpScratch {
@@ -134,6 +149,7 @@ impl PnpScratch {
             tvecs: Vector::with_capacity(2),
             distorted: Vector::new(),
             ideal: Vector::new(),
+            solutions: Vec::new(),
         }
     }
 
@@ -261,7 +277,7 @@ impl PoseEstimator {
 
     /// IPPE on ideal corners (detector order) of a square of edge `size`, m, with
     /// reused buffers. `Ok(None)` when OpenCV finds no finite solution in front of the
-    /// camera.
+    /// camera. The same as [`PoseEstimator::ippe_with`] then [`PoseEstimator::finish`].
     pub fn solve_with(
         &self,
         scratch: &mut PnpScratch,
@@ -269,6 +285,52 @@ impl PoseEstimator {
         size: f64,
         pixel_noise: f64,
     ) -> Result<Option<TagPose>, VisionError> {
+        let ippe = self.ippe_with(scratch, ideal, size)?;
+        Ok(self.finish(&ippe, ideal, size, pixel_noise))
+    }
+
+    /// The poses of every tag of a frame: `tags` holds each tag's ideal corners
+    /// (detector order) and edge, m; the result is [`PoseEstimator::solve_with`] of
+    /// each, in order. OpenCV's IPPE runs for every tag before any is checked and
+    /// polished, so each side's code and data stay in cache through its own loop
+    /// (interleaved per tag, the polish cost ~4 times as much right after a detection:
+    /// `cargo bench --bench detection -- overhead_interleaved_cpu/8tags/dec2`).
+    pub fn solve_all<'a>(
+        &self,
+        scratch: &mut PnpScratch,
+        tags: impl IntoIterator<Item = (&'a [Vector2<f64>; 4], f64)>,
+        pixel_noise: f64,
+    ) -> Result<Vec<Option<TagPose>>, VisionError> {
+        let tags: Vec<(&[Vector2<f64>; 4], f64)> = tags.into_iter().collect();
+        let mut ippe = std::mem::take(&mut scratch.solutions);
+        ippe.clear();
+        for &(ideal, size) in &tags {
+            match self.ippe_with(scratch, ideal, size) {
+                Ok(s) => ippe.push(s),
+                Err(e) => {
+                    scratch.solutions = ippe;
+                    return Err(e);
+                }
+            }
+        }
+        let out = tags
+            .iter()
+            .zip(&ippe)
+            .map(|(&(ideal, size), sols)| self.finish(sols, ideal, size, pixel_noise))
+            .collect();
+        scratch.solutions = ippe;
+        Ok(out)
+    }
+
+    /// OpenCV `solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)` alone on ideal corners (detector
+    /// order) of a square of edge `size`, m, with reused buffers: its solutions as
+    /// returned, before any check.
+    fn ippe_with(
+        &self,
+        scratch: &mut PnpScratch,
+        ideal: &[Vector2<f64>; 4],
+        size: f64,
+    ) -> Result<IppeSolutions, VisionError> {
         scratch.set_object(size);
         for (o, p) in scratch.image.as_mut_slice().iter_mut().zip(ideal) {
             *o = Point2d::new(p.x, p.y);
@@ -288,17 +350,37 @@ impl PoseEstimator {
             &opencv::core::no_array(),
             &mut opencv::core::no_array(),
         )?;
+        let mut out = IppeSolutions {
+            count: 0,
+            rvecs: [[f64::NAN; 3]; 2],
+            tvecs: [[f64::NAN; 3]; 2],
+        };
         let (rvecs, tvecs) = (scratch.rvecs.as_slice(), scratch.tvecs.as_slice());
+        for (r, t) in rvecs.iter().zip(tvecs).take(n.max(0) as usize).take(2) {
+            out.rvecs[out.count] = [r[0], r[1], r[2]];
+            out.tvecs[out.count] = [t[0], t[1], t[2]];
+            out.count += 1;
+        }
+        Ok(out)
+    }
+
+    /// The pose from IPPE's solutions `ippe` of the ideal corners `ideal`: both
+    /// checked, polished, compared. `None` when no solution is finite and in front of
+    /// the camera.
+    fn finish(
+        &self,
+        ippe: &IppeSolutions,
+        ideal: &[Vector2<f64>; 4],
+        size: f64,
+        pixel_noise: f64,
+    ) -> Option<TagPose> {
         let half = size / 2.0;
         // Each solution as (rotation matrix, translation, normal equations there): the
         // normal equations give its reprojection error now and the polish's first step.
         let mut sols: [Option<Solution>; 2] = [None, None];
         let mut found = 0;
-        for (r, t) in rvecs.iter().zip(tvecs).take(n.max(0) as usize) {
-            let (r, t) = (
-                Vector3::new(r[0], r[1], r[2]),
-                Vector3::new(t[0], t[1], t[2]),
-            );
+        for (r, t) in ippe.rvecs.iter().zip(&ippe.tvecs).take(ippe.count) {
+            let (r, t) = (Vector3::from(*r), Vector3::from(*t));
             if !(r.iter().chain(t.iter()).all(|x| x.is_finite()) && t.z > 0.0) {
                 continue;
             }
@@ -312,7 +394,7 @@ impl PoseEstimator {
             }
         }
         let [Some(mut first), second] = sols else {
-            return Ok(None);
+            return None;
         };
         let mut second = second;
         if let Some(s) = &mut second {
@@ -348,14 +430,14 @@ impl PoseEstimator {
         };
         let alternative_error = alternative_error.max(error);
         let ambiguity = ((error + pixel_noise) / (alternative_error + pixel_noise)).clamp(0.0, 1.0);
-        Ok(Some(TagPose {
+        Some(TagPose {
             camera_from_tag: best,
             alternative,
             error,
             alternative_error,
             ambiguity,
             information: Some(symmetric_from_lower(&polished.ne.jtj)),
-        }))
+        })
     }
 
     /// The floor measurement of a tag pose: centre and outward-normal yaw in
@@ -1130,6 +1212,34 @@ mod tests {
             }
         }
         assert!(slid > 10, "{slid} of 100 merged");
+    }
+
+    #[test]
+    fn a_frame_solved_at_once_equals_its_tags_solved_one_by_one() {
+        let cam = camera();
+        let est = PoseEstimator::new(&cam).unwrap();
+        let mut scratch = PnpScratch::new();
+        // Different sizes and poses in one frame, one of them behind the camera.
+        let mut tags: Vec<([Vector2<f64>; 4], f64)> = poses()
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let size = 0.1 + 0.02 * i as f64;
+                (project_corners(&cam, t, size).unwrap(), size)
+            })
+            .collect();
+        tags.push(([Vector2::new(f64::NAN, 0.0); 4], 0.162));
+        let all = est
+            .solve_all(&mut scratch, tags.iter().map(|(c, s)| (c, *s)), 0.5)
+            .unwrap();
+        assert_eq!(all.len(), tags.len());
+        for ((c, size), got) in tags.iter().zip(&all) {
+            let one = est.solve_with(&mut PnpScratch::new(), c, *size, 0.5).unwrap();
+            assert_eq!(got, &one);
+        }
+        assert!(all[..all.len() - 1].iter().all(Option::is_some));
+        assert_eq!(all.last(), Some(&None));
+        assert!(est.solve_all(&mut scratch, [], 0.5).unwrap().is_empty());
     }
 
     #[test]

@@ -212,11 +212,19 @@ impl VisionStage {
         let ideal = self
             .pose
             .undistort_all(&mut self.scratch, detections.iter().map(|d| &d.corners))?;
-        let mut out = Vec::with_capacity(detections.len());
-        for (det, ideal) in detections.into_iter().zip(ideal) {
-            out.push(self.judge(det, ideal)?);
-        }
-        Ok(out)
+        let sizes: Vec<f64> = detections.iter().map(|d| self.sizes.get(d.id)).collect();
+        let noise = self.params.covariance.pixel_noise;
+        let poses = self.pose.solve_all(
+            &mut self.scratch,
+            ideal.iter().zip(sizes.iter().copied()),
+            noise,
+        )?;
+        Ok(detections
+            .into_iter()
+            .zip(ideal)
+            .zip(sizes.into_iter().zip(poses))
+            .map(|((det, ideal), (size, pose))| self.judge(det, ideal, size, pose))
+            .collect())
     }
 
     /// An error unless the frame has the calibrated size.
@@ -231,17 +239,15 @@ impl VisionStage {
         Ok(())
     }
 
-    /// Pose, checks and measurement for one detection with its ideal corners.
+    /// Checks and measurement for one detection with its ideal corners, tag edge (m)
+    /// and pose.
     fn judge(
-        &mut self,
+        &self,
         detection: Detection,
         ideal: [Vector2<f64>; 4],
-    ) -> Result<Observation, VisionError> {
-        let size = self.sizes.get(detection.id);
-        let noise = self.params.covariance.pixel_noise;
-        let pose = self
-            .pose
-            .solve_with(&mut self.scratch, &ideal, size, noise)?;
+        size: f64,
+        pose: Option<TagPose>,
+    ) -> Observation {
         let p = &self.params;
         let outcome = match &pose {
             None => Err(Rejection::NoPose),
@@ -251,13 +257,13 @@ impl VisionStage {
             }),
             Some(tp) => self.accept(detection.id, tp, size),
         };
-        Ok(Observation {
+        Observation {
             detection,
             ideal_corners: ideal,
             size,
             pose,
             outcome,
-        })
+        }
     }
 
     /// The measurement the stage would make of tag `id` whose true pose in the optical
