@@ -214,6 +214,45 @@ fn bench_stage(c: &mut Criterion) {
                 });
                 report_ratio(&format!("{name}/{label}"), &mut ratios);
             }
+            // The floor of any stage built on OpenCV's IPPE: the detector, the batched
+            // undistort and solvePnPGeneric(IPPE_SQUARE) per tag, nothing else.
+            let floor_est = PoseEstimator::new(&cam).expect("estimator");
+            let ippe_in = IppeInputs {
+                k: cam.camera_matrix_mat().expect("K"),
+                no_dist: Mat::default(),
+                object: tag_corners(SIZE)
+                    .iter()
+                    .map(|c| Point3d::new(c.x, c.y, c.z))
+                    .collect(),
+            };
+            let mut floor_scratch = PnpScratch::new();
+            let (mut rv, mut tv) = (Vector::new(), Vector::new());
+            let mut floor_det = Detector::new(&p.detector).expect("detector");
+            let mut ratios = Vec::new();
+            g.bench_function(BenchmarkId::new("overhead_opencv_floor_cpu", &label), |b| {
+                b.iter_custom(|iters| {
+                    interleaved_ratio(
+                        iters,
+                        thread_cpu_now,
+                        || {
+                            black_box(bare.detect_count(&view).expect("detect"));
+                        },
+                        || {
+                            let dets = floor_det.detect(&view).expect("detect");
+                            let ideal = floor_est
+                                .undistort_all(&mut floor_scratch, dets.iter().map(|d| &d.corners))
+                                .expect("undistort");
+                            let imgs: Vec<Vector<Point2d>> = ideal
+                                .iter()
+                                .map(|i| i.iter().map(|p| Point2d::new(p.x, p.y)).collect())
+                                .collect();
+                            opencv_ippe_all(&ippe_in, &imgs, &mut rv, &mut tv);
+                        },
+                        &mut ratios,
+                    )
+                })
+            });
+            report_ratio(&format!("overhead_opencv_floor_cpu/{label}"), &mut ratios);
             // The stage without the pose polish (`polish_iterations = 0`).
             let mut fast = VisionStage::new(
                 &VisionParams {
@@ -387,7 +426,10 @@ fn bench_pose(c: &mut Criterion) {
     g.bench_function("part_ippe_polish", |b| {
         cpu_iter(b, || {
             let tags = ideals.iter().map(|i| (i, SIZE));
-            black_box(est.solve_all(&mut scratch, tags, model.pixel_noise).expect("solve"));
+            black_box(
+                est.solve_all(&mut scratch, tags, model.pixel_noise)
+                    .expect("solve"),
+            );
         })
     });
     // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no polish, on

@@ -30,8 +30,8 @@ pub struct RawVision {
     /// `pixel_noise` added to both); 1 = accept everything.
     pub max_ambiguity: f64,
     /// Most Gauss-Newton iterations polishing each IPPE solution on the corner
-    /// reprojection error (0 = IPPE as it is; default 6; a solution stops earlier once
-    /// a step moves its corners by under 0.02 px). The polish lowers the rotation RMS
+    /// reprojection error (0 = IPPE as it is; default 6; a solution stops earlier where
+    /// the next step would move its corners by under 0.02 px). The polish lowers the rotation RMS
     /// under 0.3 px corner noise by ~10 % and steadies head-on views, for ~1.4 us per
     /// tag (~1 % of the detector's CPU at 8 tags, decimate 2).
     pub polish_iterations: u32,

@@ -7,8 +7,8 @@
 //!
 //! Both IPPE solutions are then polished by a few Gauss-Newton steps on the corner
 //! reprojection error (`[vision] polish_iterations`, at most 6 by default; a solution
-//! stops once a step moves its corners by under 0.02 px, which from IPPE takes 1-2
-//! steps for the best solution and 2-4 for the alternative). IPPE alone meets the
+//! stops where the next step would move its corners by under 0.02 px, which from IPPE
+//! takes 0-1 steps for the best solution and 1-3 for the alternative). IPPE alone meets the
 //! 1 cm / 1 degree requirement at 1 m on the rendered test frames, but it is not the
 //! least-squares pose: under 0.3 px corner noise its rotation RMS is 1.25 degrees
 //! against 1.13 polished, and 4 of 500 noisy ambiguity decisions of the unit test
@@ -375,68 +375,68 @@ impl PoseEstimator {
         pixel_noise: f64,
     ) -> Option<TagPose> {
         let half = size / 2.0;
-        // Each solution as (rotation matrix, translation, normal equations there): the
-        // normal equations give its reprojection error now and the polish's first step.
-        let mut sols: [Option<Solution>; 2] = [None, None];
+        // Each solution as (rotation matrix, translation, normal equations there), built
+        // in place: the normal equations give its reprojection error now and the
+        // polish's first step.
+        let mut sols = [Solution::UNSET; 2];
         let mut found = 0;
         for (r, t) in ippe.rvecs.iter().zip(&ippe.tvecs).take(ippe.count) {
             let (r, t) = (Vector3::from(*r), Vector3::from(*t));
             if !(r.iter().chain(t.iter()).all(|x| x.is_finite()) && t.z > 0.0) {
                 continue;
             }
-            let rot = *Rotation3::new(r).matrix();
-            let Some(ne) = normal_equations(&self.camera, &rot, &t, half, ideal) else {
-                continue;
-            };
-            if ne.rms().is_finite() && found < 2 {
-                sols[found] = Some(Solution { rot, trans: t, ne });
+            let s = &mut sols[found];
+            s.rot = exp_rotation(&r);
+            s.trans = t;
+            if normal_equations(&self.camera, &s.rot, &s.trans, half, ideal, &mut s.ne)
+                && s.ne.rms().is_finite()
+            {
                 found += 1;
             }
         }
-        let [Some(mut first), second] = sols else {
+        if found == 0 {
             return None;
-        };
-        let mut second = second;
-        if let Some(s) = &mut second {
-            if s.ne.rms() < first.ne.rms() {
-                std::mem::swap(s, &mut first);
-            }
         }
+        let [s0, s1] = &mut sols;
+        let (best, alt) = if found == 2 && s1.ne.rms() < s0.ne.rms() {
+            (s1, s0)
+        } else {
+            (s0, s1)
+        };
         // IPPE is closed-form, not the least-squares pose: under 0.3 px corner noise its
         // rotation RMS is ~10 % above the polished one (unit test below). When a polish
         // is configured both solutions get it; if the alternative then slides into the
         // best one's minimum there is no second minimum, and its unpolished IPPE error
         // stands for how badly the flip fits.
         let iters = self.polish_iterations;
-        let polished = refine(&self.camera, &first, ideal, half, iters);
-        let (best, error) = (polished.isometry(), polished.ne.rms());
-        let (alternative, alternative_error) = match &second {
-            None => (None, f64::INFINITY),
-            Some(alt) if iters == 0 => (Some(alt.isometry()), alt.ne.rms()),
-            Some(alt) => {
-                let sol = refine(&self.camera, alt, ideal, half, iters);
-                let iso = sol.isometry();
-                // The same minimum: the same rotation, or poses the corners cannot tell
-                // apart (the flip slid down the flat valley of a near head-on view and
-                // the polish stopped where its steps fell below what it resolves).
-                let merged = same_rotation(&iso, &best)
-                    || linear_shift(&polished, &sol) < POLISH_SHIFT_TOLERANCE;
-                if merged {
-                    (None, alt.ne.rms())
-                } else {
-                    (Some(iso), sol.ne.rms())
-                }
+        refine(&self.camera, best, ideal, half, iters);
+        let error = best.ne.rms();
+        let (alternative, alternative_error) = if found < 2 {
+            (None, f64::INFINITY)
+        } else if iters == 0 {
+            (Some(alt.isometry()), alt.ne.rms())
+        } else {
+            let ippe_error = alt.ne.rms();
+            refine(&self.camera, alt, ideal, half, iters);
+            // The same minimum: the same rotation, or poses the corners cannot tell
+            // apart (the flip slid down the flat valley of a near head-on view and
+            // the polish stopped where its steps fell below what it resolves).
+            let turn = rotation_between(&best.rot, &alt.rot);
+            if turn.angle < MERGED_ANGLE || linear_shift(best, alt, &turn) < MERGED_SHIFT {
+                (None, ippe_error)
+            } else {
+                (Some(alt.isometry()), alt.ne.rms())
             }
         };
         let alternative_error = alternative_error.max(error);
         let ambiguity = ((error + pixel_noise) / (alternative_error + pixel_noise)).clamp(0.0, 1.0);
         Some(TagPose {
-            camera_from_tag: best,
+            camera_from_tag: best.isometry(),
             alternative,
             error,
             alternative_error,
             ambiguity,
-            information: Some(symmetric_from_lower(&polished.ne.jtj)),
+            information: Some(symmetric_from_lower(&best.ne.jtj)),
         })
     }
 
@@ -458,11 +458,11 @@ impl PoseEstimator {
         let sigma = pixel_noise_at_cos(model, pose.view_cos());
         let g = floor_jacobian(&base, &pose.camera_from_tag)?;
         // G (J^T J)^-1 G^T through a Cholesky solve: no explicit 6x6 inverse.
-        let jtj = match pose.information {
-            Some(m) => m,
+        let jtj = match &pose.information {
+            Some(m) => pack_lower(m),
             None => information(&self.camera, &pose.camera_from_tag, size)?,
         };
-        let info = Chol6::new(&jtj)?;
+        let info = Ldl6::new(&jtj)?;
         let gt = g.transpose();
         let x = SMatrix::<f64, 6, 3>::from_columns(&[
             info.solve(&gt.column(0).into_owned()),
@@ -530,15 +530,86 @@ fn perturb(t: &Isometry3<f64>, d: &Vector6<f64>) -> Isometry3<f64> {
     )
 }
 
+/// Two polished solutions whose corners differ by less than this, px RMS to first
+/// order ([`linear_shift`]), are the same minimum. Each polish stops where its next
+/// step would move the corners by under [`POLISH_SHIFT_TOLERANCE`], which along the
+/// flat valley of a near head-on flip (convergence rate up to ~0.4) leaves it up to
+/// 1.7 times that from the minimum; a genuine second minimum is pixels away.
+const MERGED_SHIFT: f64 = 0.05;
+
 /// Two polished solutions closer than this (rad) are the same minimum.
 const MERGED_ANGLE: f64 = 1e-3;
 
-/// Whether two poses' rotations differ by less than [`MERGED_ANGLE`], without the
-/// `acos` of [`rotation_difference`]: unit quaternions an angle θ apart have
-/// `|q1 · q2| = cos(θ / 2)`.
-fn same_rotation(a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
-    a.rotation.coords.dot(&b.rotation.coords).abs() > (MERGED_ANGLE / 2.0).cos()
+/// The rotation taking `a` to `b` (`b aᵀ`) as a rotation vector and its angle, from
+/// the matrices (no quaternions): the skew part of `b aᵀ` is `sin θ` times the axis and
+/// its trace `1 + 2 cos θ`, so `θ = atan2(|skew|, cos θ)`, accurate at every angle
+/// (an `acos` of the trace loses half the digits near 0, where the merge test looks).
+fn rotation_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> Turn {
+    let m = b * a.transpose();
+    let s = 0.5
+        * Vector3::new(
+            m[(2, 1)] - m[(1, 2)],
+            m[(0, 2)] - m[(2, 0)],
+            m[(1, 0)] - m[(0, 1)],
+        );
+    let c = 0.5 * (m.trace() - 1.0);
+    let sn = s.norm();
+    let angle = sn.atan2(c);
+    // A half turn has no skew part to give the axis; it is no merge candidate either
+    // way (its corner shift is pixels), so any axis of length pi will do.
+    let vector = if sn > f64::MIN_POSITIVE {
+        s * (angle / sn)
+    } else if c >= 0.0 {
+        Vector3::zeros()
+    } else {
+        Vector3::new(angle, 0.0, 0.0)
+    };
+    Turn { vector, angle }
 }
+
+/// A relative rotation ([`rotation_between`]).
+struct Turn {
+    /// Rotation vector (axis times angle), rad.
+    vector: Vector3<f64>,
+    /// Its angle in [0, pi], rad.
+    angle: f64,
+}
+
+/// The rotation `exp([w]x)` of rotation vector `w` (Rodrigues:
+/// `R = cos θ I + (sin θ / θ) [w]x + ((1 - cos θ) / θ²) w wᵀ`). Below
+/// [`SERIES_ANGLE`] the two coefficients come from their Taylor series (exact to
+/// rounding there, with no `sin_cos` and no cancellation in `1 - cos θ`): the polish
+/// steps are almost all that small.
+fn exp_rotation(w: &Vector3<f64>) -> Matrix3<f64> {
+    let t2 = w.norm_squared();
+    let (a, b) = if t2 < SERIES_ANGLE * SERIES_ANGLE {
+        (
+            1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)),
+            0.5 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0))),
+        )
+    } else {
+        let t = t2.sqrt();
+        let (sin, cos) = t.sin_cos();
+        (sin / t, (1.0 - cos) / t2)
+    };
+    let c = 1.0 - b * t2;
+    let (x, y, z) = (w.x, w.y, w.z);
+    Matrix3::new(
+        c + b * x * x,
+        b * x * y - a * z,
+        b * x * z + a * y,
+        b * x * y + a * z,
+        c + b * y * y,
+        b * y * z - a * x,
+        b * x * z - a * y,
+        b * y * z + a * x,
+        c + b * z * z,
+    )
+}
+
+/// Largest angle, rad, whose Rodrigues coefficients [`exp_rotation`] takes from their
+/// series (to the θ⁶ term): the first term left out is under 2e-18 below it.
+const SERIES_ANGLE: f64 = 0.03;
 
 /// Default cap on the Gauss-Newton polish iterations (`[vision] polish_iterations`):
 /// the slowest alternative in the benchmark scene needs 4 to reach
@@ -553,15 +624,15 @@ pub const MAX_POLISH_ITERATIONS: u32 = 20;
 #[cfg(test)]
 const REFERENCE_POLISH_ITERATIONS: u32 = 6;
 
-/// The polish stops after a step that moved the corners by less than this, px RMS.
-/// What is left is at most the convergence rate times it: from IPPE's best solution
-/// the rate is ~1e-3, along the flat valley of a flipped alternative up to ~0.4, so at
-/// most 0.008 px, under 1/30 of the 0.3 px corner noise: the pose left is under 1/30 of
-/// its own standard deviation in every direction (the test is in pixels, so a poorly
-/// constrained direction is judged by how little the corners constrain it), and the
-/// alternative's error, which only feeds the ambiguity ratio, is settled to ~1e-3 px.
-/// In the benchmark scene this takes 1-2 steps for the best solution and 2-4 for the
-/// alternative; each step costs ~0.35 us.
+/// The polish stops where its next Gauss-Newton step would move the corners by less
+/// than this, px RMS (the step is not taken). What is left is at most the step over
+/// one minus the convergence rate: from IPPE's best solution the rate is ~1e-3, so
+/// ~0.02 px, under 1/15 of the 0.3 px corner noise: the pose left is under 1/15 of its
+/// own standard deviation in every direction (the test is in pixels, so a poorly
+/// constrained direction is judged by how little the corners constrain it). Along the
+/// flat valley of a flipped alternative the rate reaches ~0.4, leaving up to ~0.03 px
+/// in its error, which only feeds the ambiguity ratio. In the benchmark scene this
+/// takes 0-1 steps for the best solution and 1-3 for the alternative.
 const POLISH_SHIFT_TOLERANCE: f64 = 0.02;
 
 /// RMS of the corner residuals `projected - observed`, px.
@@ -588,6 +659,27 @@ struct Solution {
 }
 
 impl Solution {
+    /// A slot not yet filled (NaN pose, zero system).
+    const UNSET: Solution = Solution {
+        rot: Matrix3::new(
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+            f64::NAN,
+        ),
+        trans: Vector3::new(f64::NAN, f64::NAN, f64::NAN),
+        ne: NormalEquations {
+            jtj: [0.0; 21],
+            jtr: [0.0; 6],
+            sq: f64::NAN,
+        },
+    };
+
     /// The pose as an isometry.
     fn isometry(&self) -> Isometry3<f64> {
         let rotation =
@@ -596,82 +688,111 @@ impl Solution {
     }
 }
 
-/// Gauss-Newton on the corner reprojection error from `start`, at most `iterations`
-/// steps; returns the polished solution, or `start` when no step improves the fit. Each candidate is evaluated once ([`normal_equations`]: residuals, JᵀJ and
-/// Jᵀr in one pass over the corners), so a step costs one 6x6 Cholesky, one Rodrigues
-/// and one pass. It stops once a step moves the corners by less than
-/// [`POLISH_SHIFT_TOLERANCE`].
+/// Gauss-Newton on the corner reprojection error from `sol`, in place, at most
+/// `iterations` steps; `sol` is left as it was when no step improves the fit. Each
+/// candidate is evaluated once ([`normal_equations`]: residuals, JᵀJ and Jᵀr in one
+/// pass over the corners), so a step costs one 6x6 factorization, one Rodrigues and
+/// one pass. It stops where the next step would move the corners by less than
+/// [`POLISH_SHIFT_TOLERANCE`] (that step is not taken: its pass would only confirm it).
 fn refine(
     cam: &CameraModel,
-    start: &Solution,
+    sol: &mut Solution,
     ideal: &[Vector2<f64>; 4],
     half: f64,
     iterations: u32,
-) -> Solution {
-    let mut cur = *start;
+) {
+    let mut next = sol.ne;
     for _ in 0..iterations {
-        let Some(chol) = Chol6::new(&cur.ne.jtj) else {
+        let Some(ldl) = Ldl6::new(&sol.ne.jtj) else {
             break;
         };
-        let step = -chol.solve(&cur.ne.jtr);
-        let rot = Rotation3::new(Vector3::new(step[3], step[4], step[5])).matrix() * cur.rot;
-        let trans = cur.trans + Vector3::new(step[0], step[1], step[2]);
-        let Some(ne) = normal_equations(cam, &rot, &trans, half, ideal) else {
-            break;
-        };
-        if ne.rms().is_nan() || ne.rms() > cur.ne.rms() {
+        let step = -ldl.solve(&Vector6::from(sol.ne.jtr));
+        if corner_shift(&step, &sol.ne) < POLISH_SHIFT_TOLERANCE {
             break;
         }
-        let shift = corner_shift(&step, &cur.ne);
-        cur = Solution { rot, trans, ne };
-        if shift < POLISH_SHIFT_TOLERANCE {
+        let rot = exp_rotation(&Vector3::new(step[3], step[4], step[5])) * sol.rot;
+        let trans = sol.trans + Vector3::new(step[0], step[1], step[2]);
+        if !normal_equations(cam, &rot, &trans, half, ideal, &mut next) {
             break;
         }
+        if next.rms().is_nan() || next.rms() > sol.ne.rms() {
+            break;
+        }
+        sol.rot = rot;
+        sol.trans = trans;
+        std::mem::swap(&mut sol.ne, &mut next);
     }
-    cur
 }
 
 /// The full symmetric matrix whose lower triangle `m` holds (the polish accumulates
 /// only that half).
-fn symmetric_from_lower(m: &Matrix6<f64>) -> Matrix6<f64> {
-    Matrix6::from_fn(|i, k| if i >= k { m[(i, k)] } else { m[(k, i)] })
+fn symmetric_from_lower(m: &Packed6) -> Matrix6<f64> {
+    Matrix6::from_fn(|i, k| m[tri(i.max(k), i.min(k))])
 }
 
-/// The Cholesky factor `L` (`A = L Lᵀ`) of a symmetric positive-definite 6x6 matrix, on
-/// plain arrays: the polish factors one per step, and at this size nalgebra's generic
-/// factorization and triangular solves took ~3 times as long (perf of the
-/// `pose_per_tag/stage_path` bench: 7 % of the stage's pose path, against the ~2 %
-/// left now).
-struct Chol6 {
-    /// `L` row by row (the strict upper part unused).
+/// The lower triangle of `m`, packed.
+fn pack_lower(m: &Matrix6<f64>) -> Packed6 {
+    let mut p = [0.0; 21];
+    for i in 0..6 {
+        for k in 0..=i {
+            p[tri(i, k)] = m[(i, k)];
+        }
+    }
+    p
+}
+
+/// The lower triangle of a symmetric 6x6 matrix, row by row: entry `(i, k)`, `i >= k`,
+/// at [`tri`]`(i, k)`.
+type Packed6 = [f64; 21];
+
+/// Where entry `(i, k)`, `i >= k`, of a [`Packed6`] lives.
+const fn tri(i: usize, k: usize) -> usize {
+    i * (i + 1) / 2 + k
+}
+
+/// The `L D Lᵀ` factorization (`L` unit lower triangular, `D` diagonal) of a symmetric
+/// positive-definite 6x6 matrix, on plain arrays. The polish factors one per step: at
+/// this size nalgebra's generic Cholesky and triangular solves took ~3 times as long,
+/// and a Cholesky's six square roots sit on the critical path of the elimination,
+/// which `L D Lᵀ` does without (perf of the `pose_per_tag/stage_path` bench).
+struct Ldl6 {
+    /// `L` row by row, strictly below the diagonal (the unit diagonal is implied).
     l: [[f64; 6]; 6],
-    /// `1 / L[i][i]`.
-    inv_diag: [f64; 6],
+    /// `1 / D[i]`.
+    inv_d: [f64; 6],
 }
 
-impl Chol6 {
-    /// Factor `a` (its lower triangle is read). `None` unless positive definite
-    /// (a non-positive or NaN pivot).
-    fn new(a: &Matrix6<f64>) -> Option<Chol6> {
+impl Ldl6 {
+    /// Factor `a`. `None` unless positive definite (a non-positive or NaN pivot).
+    fn new(a: &Packed6) -> Option<Ldl6> {
         let mut l = [[0.0f64; 6]; 6];
-        let mut inv_diag = [0.0f64; 6];
+        // `w[i][k] = L[i][k] D[k]`, so each inner product takes one product per term.
+        let mut w = [[0.0f64; 6]; 6];
+        let mut inv_d = [0.0f64; 6];
         for j in 0..6 {
-            let d = a[(j, j)] - l[j][..j].iter().map(|v| v * v).sum::<f64>();
+            let mut d = a[tri(j, j)];
+            for k in 0..j {
+                d -= l[j][k] * w[j][k];
+            }
             if d.is_nan() || d <= 0.0 {
                 return None;
             }
-            let root = d.sqrt();
-            l[j][j] = root;
-            inv_diag[j] = 1.0 / root;
+            let inv = 1.0 / d;
+            inv_d[j] = inv;
             for i in j + 1..6 {
-                let dot: f64 = l[i][..j].iter().zip(&l[j][..j]).map(|(p, q)| p * q).sum();
-                l[i][j] = (a[(i, j)] - dot) * inv_diag[j];
+                let mut v = a[tri(i, j)];
+                for k in 0..j {
+                    v -= l[i][k] * w[j][k];
+                }
+                w[i][j] = v;
+                l[i][j] = v * inv;
             }
         }
-        Some(Chol6 { l, inv_diag })
+        Some(Ldl6 { l, inv_d })
     }
 
-    /// `A⁻¹ b`: forward substitution with `L`, back substitution with `Lᵀ`.
+    /// `A⁻¹ b`: forward substitution with `L`, scaling by `D⁻¹`, back substitution
+    /// with `Lᵀ`.
     fn solve(&self, b: &Vector6<f64>) -> Vector6<f64> {
         let l = &self.l;
         let mut y = [0.0f64; 6];
@@ -680,14 +801,14 @@ impl Chol6 {
             for k in 0..i {
                 v -= l[i][k] * y[k];
             }
-            y[i] = v * self.inv_diag[i];
+            y[i] = v;
         }
         for i in (0..6).rev() {
-            let mut v = y[i];
+            let mut v = y[i] * self.inv_d[i];
             for k in i + 1..6 {
                 v -= l[k][i] * y[k];
             }
-            y[i] = v * self.inv_diag[i];
+            y[i] = v;
         }
         Vector6::from(y)
     }
@@ -698,16 +819,16 @@ impl Chol6 {
 /// perturbation of [`corner_jacobian`]; `a.ne.jtj` holds the lower triangle). Below
 /// [`POLISH_SHIFT_TOLERANCE`] the corners cannot tell the two poses apart; a genuine
 /// flip is pixels away to first order even where the true corners nearly agree.
-fn linear_shift(a: &Solution, b: &Solution) -> f64 {
+fn linear_shift(a: &Solution, b: &Solution, turn: &Turn) -> f64 {
     let dt = b.trans - a.trans;
-    let dr = Rotation3::from_matrix_unchecked(b.rot * a.rot.transpose()).scaled_axis();
+    let dr = turn.vector;
     let d = Vector6::new(dt.x, dt.y, dt.z, dr.x, dr.y, dr.z);
     let m = &a.ne.jtj;
     let mut q = 0.0;
     for i in 0..6 {
-        q += m[(i, i)] * d[i] * d[i];
+        q += m[tri(i, i)] * d[i] * d[i];
         for k in 0..i {
-            q += 2.0 * m[(i, k)] * d[i] * d[k];
+            q += 2.0 * m[tri(i, k)] * d[i] * d[k];
         }
     }
     (q.max(0.0) / 4.0).sqrt()
@@ -716,7 +837,8 @@ fn linear_shift(a: &Solution, b: &Solution) -> f64 {
 /// RMS corner displacement, px, that the Gauss-Newton `step` computed from `ne`
 /// predicts: `sqrt(sᵀ JᵀJ s / 4)`, and `JᵀJ s = -Jᵀr` for that step.
 fn corner_shift(step: &Vector6<f64>, ne: &NormalEquations) -> f64 {
-    (-step.dot(&ne.jtr) / 4.0).max(0.0).sqrt()
+    let dot: f64 = step.iter().zip(&ne.jtr).map(|(s, g)| s * g).sum();
+    (-dot / 4.0).max(0.0).sqrt()
 }
 
 /// Signs of the tag corners' (x, y) in units of half the edge, in [`tag_corners`] order.
@@ -725,11 +847,11 @@ const CORNER_SIGNS: [(f64, f64); 4] = [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1
 /// The Gauss-Newton system of the corner fit at one pose.
 #[derive(Clone, Copy)]
 struct NormalEquations {
-    /// JᵀJ (6x6) with J the 8x6 corner Jacobian of [`corner_jacobian`]: the lower
-    /// triangle only (the upper stays zero), which is what nalgebra's Cholesky reads.
-    jtj: Matrix6<f64>,
+    /// JᵀJ (6x6) with J the 8x6 corner Jacobian of [`corner_jacobian`], packed (the
+    /// lower triangle is all the factorization reads).
+    jtj: Packed6,
     /// Jᵀr with r the residuals `projected - observed`, px.
-    jtr: Vector6<f64>,
+    jtr: [f64; 6],
     /// |r|², px².
     sq: f64,
 }
@@ -739,65 +861,76 @@ impl NormalEquations {
     fn rms(&self) -> f64 {
         (self.sq / 4.0).sqrt()
     }
+
+    /// Add one Jacobian row whose entries are zero outside `idx` (ascending), with
+    /// residual `r`: the u row of a corner has no dy term and the v row no dx term, so
+    /// each skips the products of its zero (unrolled to constant indices).
+    #[inline(always)]
+    fn add_row<const N: usize>(&mut self, idx: [usize; N], vals: [f64; N], r: f64) {
+        for a in 0..N {
+            for b in 0..=a {
+                self.jtj[tri(idx[a], idx[b])] += vals[a] * vals[b];
+            }
+            self.jtr[idx[a]] += vals[a] * r;
+        }
+        self.sq += r * r;
+    }
 }
 
 /// [`NormalEquations`] at rotation `rot`, translation `trans` for a tag of half-edge
-/// `half`, from the same closed-form rows as [`corner_model`] (`None` if a corner is
-/// behind the camera).
+/// `half`, written into `out`, from the same closed-form rows as [`corner_model`];
+/// `false` (and `out` unspecified) if a corner is behind the camera.
 fn normal_equations(
     cam: &CameraModel,
     rot: &Matrix3<f64>,
     trans: &Vector3<f64>,
     half: f64,
     ideal: &[Vector2<f64>; 4],
-) -> Option<NormalEquations> {
+    out: &mut NormalEquations,
+) -> bool {
     let (ex, ey) = (rot.column(0) * half, rot.column(1) * half);
-    let mut ne = NormalEquations {
-        jtj: Matrix6::zeros(),
-        jtr: Vector6::zeros(),
+    *out = NormalEquations {
+        jtj: [0.0; 21],
+        jtr: [0.0; 6],
         sq: 0.0,
     };
     for (&(sx, sy), obs) in CORNER_SIGNS.iter().zip(ideal) {
         let a = ex * sx + ey * sy;
         let p = a + trans;
         if p.z.is_nan() || p.z < super::camera::MIN_DEPTH {
-            return None;
+            return false;
         }
         let iz = 1.0 / p.z;
         let (xn, yn) = (p.x * iz, p.y * iz);
-        let res = [cam.fx * xn + cam.cx - obs.x, cam.fy * yn + cam.cy - obs.y];
+        let (ru, rv) = (cam.fx * xn + cam.cx - obs.x, cam.fy * yn + cam.cy - obs.y);
+        // d(u)/dP = fx/z (1, 0, -xn), d(v)/dP = fy/z (0, 1, -yn); the rotation part of a
+        // row is a x d(.)/dP.
         let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * xn * iz);
         let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * yn * iz);
-        // The u row has no dy term and the v row no dx term: each row skips the
-        // products of its zero (the lower triangle only: it is all the Cholesky reads).
-        for (d, r, zero) in [(du, res[0], 1), (dv, res[1], 0)] {
-            let c = a.cross(&d);
-            let row = [d.x, d.y, d.z, c.x, c.y, c.z];
-            for i in 0..6 {
-                if i == zero {
-                    continue;
-                }
-                for k in 0..=i {
-                    if k != zero {
-                        ne.jtj[(i, k)] += row[i] * row[k];
-                    }
-                }
-                ne.jtr[i] += row[i] * r;
-            }
-            ne.sq += r * r;
-        }
+        let (cu, cv) = (a.cross(&du), a.cross(&dv));
+        out.add_row([0, 2, 3, 4, 5], [du.x, du.z, cu.x, cu.y, cu.z], ru);
+        out.add_row([1, 2, 3, 4, 5], [dv.y, dv.z, cv.x, cv.y, cv.z], rv);
     }
-    Some(ne)
+    true
 }
 
 /// JᵀJ of the corner fit at pose `t` (lower triangle, as in [`NormalEquations`]): the
 /// information of the pose per unit corner variance. `None` if a corner is behind the
 /// camera.
-fn information(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<Matrix6<f64>> {
+fn information(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<Packed6> {
     let rot = t.rotation.to_rotation_matrix().into_inner();
     // JᵀJ does not depend on the observed corners; any will do for the pass.
     let origin = [Vector2::zeros(); 4];
-    normal_equations(cam, &rot, &t.translation.vector, size / 2.0, &origin).map(|ne| ne.jtj)
+    let mut ne = Solution::UNSET.ne;
+    normal_equations(
+        cam,
+        &rot,
+        &t.translation.vector,
+        size / 2.0,
+        &origin,
+        &mut ne,
+    )
+    .then_some(ne.jtj)
 }
 
 /// Jacobian (8x6) of the four ideal corner pixels with respect to the pose
@@ -1052,6 +1185,10 @@ mod tests {
                 };
                 let jtr = j.transpose() * r;
                 let step = -(inv * jtr);
+                // Converged: the step would move the corners by under the tolerance.
+                if (-step.dot(&jtr) / 4.0).max(0.0).sqrt() < POLISH_SHIFT_TOLERANCE {
+                    break;
+                }
                 let next = perturb(&best, &step);
                 let e = rms_error(cam, &next, ideal, size);
                 if e.is_nan() || e > err {
@@ -1059,9 +1196,6 @@ mod tests {
                 }
                 best = next;
                 err = e;
-                if (-step.dot(&jtr) / 4.0).max(0.0).sqrt() < POLISH_SHIFT_TOLERANCE {
-                    break;
-                }
             }
             (best, err)
         };
@@ -1076,9 +1210,7 @@ mod tests {
                 let dt = ralt.translation.vector - best.translation.vector;
                 let d = Vector6::new(dt.x, dt.y, dt.z, dr.x, dr.y, dr.z);
                 let shift = ((j * d).norm_squared() / 4.0).sqrt();
-                if rotation_difference(&ralt, &best) < MERGED_ANGLE
-                    || shift < POLISH_SHIFT_TOLERANCE
-                {
+                if rotation_difference(&ralt, &best) < MERGED_ANGLE || shift < MERGED_SHIFT {
                     (None, ealt_ippe)
                 } else {
                     (Some(ralt), ealt)
@@ -1128,27 +1260,27 @@ mod tests {
     const SAME: f64 = 1e-9;
 
     #[test]
-    fn chol6_matches_nalgebra_and_refuses_what_is_not_positive_definite() {
+    fn ldl6_matches_nalgebra_and_refuses_what_is_not_positive_definite() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let n = Normal::new(0.0, 1.0).unwrap();
         for _ in 0..200 {
             let m = SMatrix::<f64, 8, 6>::from_fn(|_, _| n.sample(&mut rng));
             let a = m.transpose() * m;
             let b = Vector6::from_fn(|_, _| n.sample(&mut rng));
-            let ours = Chol6::new(&a).unwrap().solve(&b);
+            let ours = Ldl6::new(&pack_lower(&a)).unwrap().solve(&b);
             let theirs = a.cholesky().unwrap().solve(&b);
             assert!((ours - theirs).norm() <= 1e-9 * (1.0 + theirs.norm()));
-            // Only the lower triangle is read.
-            let lower = a.lower_triangle();
-            assert_eq!(Chol6::new(&lower).unwrap().solve(&b), ours);
+            // Packing keeps the lower triangle, and unpacking restores the matrix.
+            assert_eq!(pack_lower(&a.lower_triangle()), pack_lower(&a));
+            assert_eq!(symmetric_from_lower(&pack_lower(&a)), a);
         }
         let mut singular = Matrix6::identity();
         singular[(3, 3)] = 0.0;
-        assert!(Chol6::new(&singular).is_none());
-        assert!(Chol6::new(&-Matrix6::identity()).is_none());
+        assert!(Ldl6::new(&pack_lower(&singular)).is_none());
+        assert!(Ldl6::new(&pack_lower(&-Matrix6::identity())).is_none());
         let mut nan = Matrix6::identity();
         nan[(2, 2)] = f64::NAN;
-        assert!(Chol6::new(&nan).is_none());
+        assert!(Ldl6::new(&pack_lower(&nan)).is_none());
     }
 
     #[test]
@@ -1234,7 +1366,9 @@ mod tests {
             .unwrap();
         assert_eq!(all.len(), tags.len());
         for ((c, size), got) in tags.iter().zip(&all) {
-            let one = est.solve_with(&mut PnpScratch::new(), c, *size, 0.5).unwrap();
+            let one = est
+                .solve_with(&mut PnpScratch::new(), c, *size, 0.5)
+                .unwrap();
             assert_eq!(got, &one);
         }
         assert!(all[..all.len() - 1].iter().all(Option::is_some));
@@ -1243,16 +1377,41 @@ mod tests {
     }
 
     #[test]
-    fn same_rotation_agrees_with_the_angle() {
-        let base = oblique_pose();
-        for angle in [0.0, 0.5e-3, 0.99e-3, 1.01e-3, 2e-3, 0.1, 3.0] {
-            let turn =
-                UnitQuaternion::from_scaled_axis(Vector3::new(0.3, -0.8, 0.52).normalize() * angle);
-            let other = Isometry3::from_parts(base.translation, turn * base.rotation);
-            assert_eq!(
-                same_rotation(&base, &other),
-                rotation_difference(&base, &other) < MERGED_ANGLE,
-                "{angle}"
+    fn rotation_between_agrees_with_nalgebra_at_every_angle() {
+        let base = oblique_pose().rotation.to_rotation_matrix().into_inner();
+        let axis = Vector3::new(0.3, -0.8, 0.52).normalize();
+        for angle in [
+            0.0, 1e-9, 0.5e-3, 0.99e-3, 1.01e-3, 2e-3, 0.1, 1.0, 3.0, 3.1,
+        ] {
+            let turn = UnitQuaternion::from_scaled_axis(axis * angle);
+            let other = turn.to_rotation_matrix().into_inner() * base;
+            let got = rotation_between(&base, &other);
+            assert!((got.angle - angle).abs() < 1e-12, "{angle}: {}", got.angle);
+            assert!(
+                (got.vector - axis * angle).norm() < 1e-9,
+                "{angle}: {}",
+                got.vector
+            );
+        }
+        // A half turn: the angle is right, whatever the axis.
+        let half = UnitQuaternion::from_scaled_axis(axis * std::f64::consts::PI);
+        let other = half.to_rotation_matrix().into_inner() * base;
+        let got = rotation_between(&base, &other);
+        assert!((got.angle - std::f64::consts::PI).abs() < 1e-7);
+        assert!((got.vector.norm() - std::f64::consts::PI).abs() < 1e-7);
+    }
+
+    #[test]
+    fn exp_rotation_matches_nalgebra_on_both_sides_of_the_series() {
+        let axis = Vector3::new(-0.2, 0.7, 0.4).normalize();
+        for angle in [0.0, 1e-12, 1e-6, 0.01, 0.0299, 0.0301, 0.3, 2.0, 3.1] {
+            let w = axis * angle;
+            let ours = exp_rotation(&w);
+            let theirs = *Rotation3::new(w).matrix();
+            assert!(
+                (ours - theirs).norm() < 1e-15,
+                "{angle}: {}",
+                (ours - theirs).norm()
             );
         }
     }
