@@ -553,7 +553,10 @@ impl Synthesizer {
             scene: scene.clone(),
             sigma,
             rng: noise::rng(seed, NoiseSource::Corners),
-            estimator: PoseEstimator::new(camera).map_err(vision_err)?,
+            // The stage's own polish, so its poses are the stage's.
+            estimator: PoseEstimator::new(camera)
+                .map_err(vision_err)?
+                .with_polish(vision.polish_iterations),
             vision: vision.clone(),
         })
     }

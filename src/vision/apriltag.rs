@@ -457,6 +457,18 @@ impl Detector {
     /// `min_decision_margin` are dropped. The image is read in place (no copy) except in
     /// the blur-at-full-resolution case explained on `modifies_input`.
     pub fn detect(&mut self, img: &GrayImage<'_>) -> Result<Vec<Detection>, VisionError> {
+        let mut out = Vec::new();
+        self.detect_into(img, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Detector::detect`] into `out` (cleared first), reusing its allocation.
+    pub fn detect_into(
+        &mut self,
+        img: &GrayImage<'_>,
+        out: &mut Vec<Detection>,
+    ) -> Result<(), VisionError> {
+        out.clear();
         let guard = self.run_c(img)?;
         // SAFETY: `za` is a valid zarray of `apriltag_detection_t*` until `guard` drops.
         let (n, el_sz, data) = unsafe {
@@ -466,7 +478,7 @@ impl Detector {
         if n > 0 && (data.is_null() || el_sz != std::mem::size_of::<*mut u8>()) {
             return Err(VisionError::NullFromC("apriltag_detector_detect (zarray)"));
         }
-        let mut out = Vec::with_capacity(n.max(0) as usize);
+        out.reserve(n.max(0) as usize);
         for i in 0..n.max(0) as usize {
             // SAFETY: `i < size`, each element is a pointer-sized `apriltag_detection_t*`
             // (checked `el_sz`), valid until `guard` frees them all.
@@ -491,7 +503,7 @@ impl Detector {
                 center: Vector2::new(d.c[0], d.c[1]) - Vector2::repeat(APRILTAG_PIXEL_OFFSET),
             });
         }
-        Ok(out)
+        Ok(())
     }
 }
 

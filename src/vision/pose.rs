@@ -135,7 +135,7 @@ pub struct PnpScratch {
     /// Their ideal (undistorted) pixels.
     ideal: Vector<Point2d>,
     /// The IPPE solutions of every tag of a frame ([`PoseEstimator::solve_all`]).
-    solutions: Vec<IppeSolutions>,
+    solutions: Vec<(IppeSolutions, [Vector2<f64>; 4], f64)>,
 }
 
 impl PnpScratch {
@@ -233,13 +233,27 @@ impl PoseEstimator {
         scratch: &mut PnpScratch,
         tags: impl IntoIterator<Item = &'a [Vector2<f64>; 4]>,
     ) -> Result<Vec<[Vector2<f64>; 4]>, VisionError> {
-        let tags: Vec<[Vector2<f64>; 4]> = tags.into_iter().copied().collect();
-        if self.camera.is_undistorted() || tags.is_empty() {
-            return Ok(tags);
+        let mut out = Vec::new();
+        self.undistort_into(scratch, tags, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`PoseEstimator::undistort_all`] into `out` (cleared first), reusing its
+    /// allocation.
+    pub fn undistort_into<'a>(
+        &self,
+        scratch: &mut PnpScratch,
+        tags: impl IntoIterator<Item = &'a [Vector2<f64>; 4]>,
+        out: &mut Vec<[Vector2<f64>; 4]>,
+    ) -> Result<(), VisionError> {
+        out.clear();
+        out.extend(tags.into_iter().copied());
+        if self.camera.is_undistorted() || out.is_empty() {
+            return Ok(());
         }
         let src = &mut scratch.distorted;
         src.clear();
-        for p in tags.iter().flatten() {
+        for p in out.iter().flatten() {
             src.push(Point2d::new(p.x, p.y));
         }
         calib3d::undistort_points(
@@ -251,17 +265,17 @@ impl PoseEstimator {
             &self.k,
         )?;
         let ideal = scratch.ideal.as_slice();
-        if ideal.len() != 4 * tags.len() {
+        if ideal.len() != 4 * out.len() {
             return Err(VisionError::BadImage(format!(
                 "undistortPoints returned {} points for {}",
                 ideal.len(),
-                4 * tags.len()
+                4 * out.len()
             )));
         }
-        Ok(ideal
-            .chunks_exact(4)
-            .map(|c| std::array::from_fn(|i| Vector2::new(c[i].x, c[i].y)))
-            .collect())
+        for (o, c) in out.iter_mut().zip(ideal.chunks_exact(4)) {
+            *o = std::array::from_fn(|i| Vector2::new(c[i].x, c[i].y));
+        }
+        Ok(())
     }
 
     /// IPPE on ideal corners (detector order) of a square of edge `size`, m
@@ -301,25 +315,41 @@ impl PoseEstimator {
         tags: impl IntoIterator<Item = (&'a [Vector2<f64>; 4], f64)>,
         pixel_noise: f64,
     ) -> Result<Vec<Option<TagPose>>, VisionError> {
-        let tags: Vec<(&[Vector2<f64>; 4], f64)> = tags.into_iter().collect();
+        let mut out = Vec::new();
+        self.solve_all_into(scratch, tags, pixel_noise, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`PoseEstimator::solve_all`] into `out` (cleared first), reusing its allocation.
+    pub fn solve_all_into<'a>(
+        &self,
+        scratch: &mut PnpScratch,
+        tags: impl IntoIterator<Item = (&'a [Vector2<f64>; 4], f64)>,
+        pixel_noise: f64,
+        out: &mut Vec<Option<TagPose>>,
+    ) -> Result<(), VisionError> {
+        out.clear();
         let mut ippe = std::mem::take(&mut scratch.solutions);
         ippe.clear();
-        for &(ideal, size) in &tags {
+        let mut failed = None;
+        for (ideal, size) in tags {
             match self.ippe_with(scratch, ideal, size) {
-                Ok(s) => ippe.push(s),
+                Ok(s) => ippe.push((s, *ideal, size)),
                 Err(e) => {
-                    scratch.solutions = ippe;
-                    return Err(e);
+                    failed = Some(e);
+                    break;
                 }
             }
         }
-        let out = tags
-            .iter()
-            .zip(&ippe)
-            .map(|(&(ideal, size), sols)| self.finish(sols, ideal, size, pixel_noise))
-            .collect();
+        if failed.is_none() {
+            out.extend(
+                ippe.iter()
+                    .map(|(sols, ideal, size)| self.finish(sols, ideal, *size, pixel_noise)),
+            );
+        }
+        ippe.clear();
         scratch.solutions = ippe;
-        Ok(out)
+        failed.map_or(Ok(()), Err)
     }
 
     /// OpenCV `solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)` alone on ideal corners (detector

@@ -128,6 +128,8 @@ pub struct VisionStage {
     gray: Mat,
     /// Reused OpenCV buffers of the undistortion and pose calls.
     scratch: PnpScratch,
+    /// Reused per-frame results.
+    frame: FrameBuffers,
 }
 
 impl VisionStage {
@@ -144,6 +146,7 @@ impl VisionStage {
             sizes,
             gray: Mat::default(),
             scratch: PnpScratch::new(),
+            frame: FrameBuffers::default(),
         })
     }
 
@@ -174,6 +177,18 @@ impl VisionStage {
     where
         I: MatTraitConst + ToInputArray,
     {
+        self.with_gray(image, |stage, view| stage.observe_gray(view))
+    }
+
+    /// `f` on a gray view of `image` (see [`VisionStage::observe`]).
+    fn with_gray<I, T>(
+        &mut self,
+        image: &I,
+        f: impl FnOnce(&mut Self, &GrayImage<'_>) -> Result<T, VisionError>,
+    ) -> Result<T, VisionError>
+    where
+        I: MatTraitConst + ToInputArray,
+    {
         self.check_size(image.cols(), image.rows())?;
         let typ = image.typ();
         if typ == CV_8UC1 && image.is_continuous() {
@@ -182,7 +197,7 @@ impl VisionStage {
                 image.rows() as u32,
                 image.data_bytes()?,
             )?;
-            return self.observe_gray(&view);
+            return f(self, &view);
         }
         let mut gray = std::mem::take(&mut self.gray);
         let converted = match typ {
@@ -198,7 +213,7 @@ impl VisionStage {
         };
         let out = converted.map_err(VisionError::from).and_then(|()| {
             let view = GrayImage::new(gray.cols() as u32, gray.rows() as u32, gray.data_bytes()?)?;
-            self.observe_gray(&view)
+            f(self, &view)
         });
         self.gray = gray;
         out
@@ -207,24 +222,47 @@ impl VisionStage {
     /// Detect, solve and judge every tag in a borrowed 8-bit gray image of the
     /// calibrated size (no copy: the detector reads the caller's bytes).
     pub fn observe_gray(&mut self, image: &GrayImage<'_>) -> Result<Vec<Observation>, VisionError> {
-        self.check_size(image.width as i32, image.height as i32)?;
-        let detections = self.detector.detect(image)?;
-        let ideal = self
-            .pose
-            .undistort_all(&mut self.scratch, detections.iter().map(|d| &d.corners))?;
-        let sizes: Vec<f64> = detections.iter().map(|d| self.sizes.get(d.id)).collect();
-        let noise = self.params.covariance.pixel_noise;
-        let poses = self.pose.solve_all(
-            &mut self.scratch,
-            ideal.iter().zip(sizes.iter().copied()),
-            noise,
-        )?;
-        Ok(detections
-            .into_iter()
-            .zip(ideal)
-            .zip(sizes.into_iter().zip(poses))
-            .map(|((det, ideal), (size, pose))| self.judge(det, ideal, size, pose))
+        self.solve_frame(image)?;
+        let f = &self.frame;
+        Ok(f.detections
+            .iter()
+            .zip(&f.ideal)
+            .zip(f.sizes.iter().zip(&f.poses))
+            .map(|((det, ideal), (&size, pose))| {
+                let outcome = self.outcome(det.id, size, pose.as_ref());
+                Observation {
+                    detection: *det,
+                    ideal_corners: *ideal,
+                    size,
+                    pose: *pose,
+                    outcome,
+                }
+            })
             .collect())
+    }
+
+    /// Detect every tag in `image` and solve its pose, into the reused frame buffers:
+    /// one batched undistort, then IPPE for every tag before any is polished (each
+    /// side's code and data stay in cache through its own loop).
+    fn solve_frame(&mut self, image: &GrayImage<'_>) -> Result<(), VisionError> {
+        self.check_size(image.width as i32, image.height as i32)?;
+        let f = &mut self.frame;
+        self.detector.detect_into(image, &mut f.detections)?;
+        self.pose.undistort_into(
+            &mut self.scratch,
+            f.detections.iter().map(|d| &d.corners),
+            &mut f.ideal,
+        )?;
+        f.sizes.clear();
+        f.sizes
+            .extend(f.detections.iter().map(|d| self.sizes.get(d.id)));
+        let noise = self.params.covariance.pixel_noise;
+        self.pose.solve_all_into(
+            &mut self.scratch,
+            f.ideal.iter().zip(f.sizes.iter().copied()),
+            noise,
+            &mut f.poses,
+        )
     }
 
     /// An error unless the frame has the calibrated size.
@@ -239,30 +277,21 @@ impl VisionStage {
         Ok(())
     }
 
-    /// Checks and measurement for one detection with its ideal corners, tag edge (m)
-    /// and pose.
-    fn judge(
+    /// The measurement of tag `id` (edge `size`, m) at `pose`, or why there is none.
+    fn outcome(
         &self,
-        detection: Detection,
-        ideal: [Vector2<f64>; 4],
+        id: u32,
         size: f64,
-        pose: Option<TagPose>,
-    ) -> Observation {
+        pose: Option<&TagPose>,
+    ) -> Result<TagMeasurement, Rejection> {
         let p = &self.params;
-        let outcome = match &pose {
+        match pose {
             None => Err(Rejection::NoPose),
             Some(tp) if tp.ambiguity > p.max_ambiguity => Err(Rejection::Ambiguous {
                 ratio: tp.ambiguity,
                 limit: p.max_ambiguity,
             }),
-            Some(tp) => self.accept(detection.id, tp, size),
-        };
-        Observation {
-            detection,
-            ideal_corners: ideal,
-            size,
-            pose,
-            outcome,
+            Some(tp) => self.accept(id, tp, size),
         }
     }
 
@@ -325,33 +354,49 @@ impl VisionStage {
     where
         I: MatTraitConst + ToInputArray,
     {
-        let obs = self.observe(image)?;
-        Ok(Self::detections(stamp, seq, obs))
+        self.with_gray(image, |stage, view| stage.process_gray(stamp, seq, view))
     }
 
     /// [`VisionStage::process`] on a borrowed 8-bit gray image (e.g. a simulator frame's
     /// bytes through `GrayImage::new(width, height, &bytes)`), with no copy and no Mat.
+    /// The same measurements as [`VisionStage::observe_gray`]'s accepted outcomes,
+    /// without building the observations.
     pub fn process_gray(
         &mut self,
         stamp: Time,
         seq: u64,
         image: &GrayImage<'_>,
     ) -> Result<Stamped<TagDetections>, VisionError> {
-        let obs = self.observe_gray(image)?;
-        Ok(Self::detections(stamp, seq, obs))
-    }
-
-    /// The accepted measurements of a frame's observations.
-    fn detections(stamp: Time, seq: u64, obs: Vec<Observation>) -> Stamped<TagDetections> {
-        let tags = obs.into_iter().filter_map(|o| o.outcome.ok()).collect();
-        Stamped::new(
+        self.solve_frame(image)?;
+        let f = &self.frame;
+        let tags = f
+            .detections
+            .iter()
+            .zip(f.sizes.iter().zip(&f.poses))
+            .filter_map(|(det, (&size, pose))| self.outcome(det.id, size, pose.as_ref()).ok())
+            .collect();
+        Ok(Stamped::new(
             stamp,
             TagDetections {
                 frame_seq: seq,
                 tags,
             },
-        )
+        ))
     }
+}
+
+/// The per-frame buffers of [`VisionStage`], kept between frames so that a frame
+/// allocates only what it returns.
+#[derive(Debug, Default)]
+struct FrameBuffers {
+    /// The detector's accepted detections.
+    detections: Vec<Detection>,
+    /// Their corners in ideal pixels.
+    ideal: Vec<[Vector2<f64>; 4]>,
+    /// Their tag edges, m.
+    sizes: Vec<f64>,
+    /// Their poses (`None`: no solution in front of the camera).
+    poses: Vec<Option<TagPose>>,
 }
 
 #[cfg(test)]
@@ -365,6 +410,60 @@ mod tests {
     #[test]
     fn stage_can_move_to_a_pipeline_thread() {
         assert_send::<VisionStage>();
+    }
+
+    #[test]
+    fn process_gives_the_accepted_outcomes_of_observe_frame_after_frame() {
+        use crate::vision::{Renderer, SceneTag, TagBitmap, TagFamily};
+        let cam = CameraModel::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/calib/camera.toml"
+        )))
+        .unwrap();
+        let p = super::super::RawVision::default().validate().unwrap();
+        let mut s = VisionStage::new(&p, &cam, TagSizes::uniform(0.162)).unwrap();
+        // Three tags, one of them seen head-on far away (ambiguous, rejected).
+        let poses = [
+            Isometry3::from_parts(
+                Translation3::new(-0.3, 0.0, 1.2),
+                UnitQuaternion::from_euler_angles(0.0, 0.4, 0.0),
+            ),
+            Isometry3::from_parts(
+                Translation3::new(0.25, 0.05, 1.0),
+                UnitQuaternion::from_euler_angles(0.1, -0.3, 0.0),
+            ),
+            Isometry3::translation(0.0, -0.2, 3.0),
+        ];
+        let bitmaps: Vec<TagBitmap> = (0..3)
+            .map(|i| TagBitmap::new(TagFamily::Tag36h11, 5 + i).unwrap())
+            .collect();
+        let scene: Vec<SceneTag> = bitmaps
+            .iter()
+            .zip(poses)
+            .map(|(bitmap, camera_from_tag)| SceneTag {
+                bitmap,
+                size: 0.162,
+                camera_from_tag,
+            })
+            .collect();
+        let frame = Renderer::new(&cam).unwrap().render(170, &scene).unwrap();
+        let empty = Renderer::new(&cam).unwrap().render(170, &[]).unwrap();
+        // Frames of different tag counts in turn: the reused buffers carry nothing over.
+        for (seq, image) in [&frame, &empty, &frame].into_iter().enumerate() {
+            let obs = s.observe(image).unwrap();
+            let got = s.process(1.5, seq as u64, image).unwrap();
+            let want: Vec<TagMeasurement> =
+                obs.iter().filter_map(|o| o.outcome.clone().ok()).collect();
+            assert_eq!(got.value.tags, want);
+            assert_eq!((got.stamp, got.value.frame_seq), (1.5, seq as u64));
+        }
+        let obs = s.observe(&frame).unwrap();
+        assert_eq!(obs.len(), 3);
+        assert_eq!(
+            obs.iter().filter(|o| o.outcome.is_ok()).count(),
+            2,
+            "{obs:?}"
+        );
     }
 
     #[test]
