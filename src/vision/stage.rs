@@ -452,8 +452,7 @@ mod tests {
         for (seq, image) in [&frame, &empty, &frame].into_iter().enumerate() {
             let obs = s.observe(image).unwrap();
             let got = s.process(1.5, seq as u64, image).unwrap();
-            let want: Vec<TagMeasurement> =
-                obs.iter().filter_map(|o| o.outcome.clone().ok()).collect();
+            let want: Vec<TagMeasurement> = obs.iter().filter_map(|o| o.outcome.ok()).collect();
             assert_eq!(got.value.tags, want);
             assert_eq!((got.stamp, got.value.frame_seq), (1.5, seq as u64));
         }
