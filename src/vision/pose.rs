@@ -786,23 +786,30 @@ const fn tri(i: usize, k: usize) -> usize {
 /// and a Cholesky's six square roots sit on the critical path of the elimination,
 /// which `L D Lᵀ` does without (perf of the `pose_per_tag/stage_path` bench).
 struct Ldl6 {
-    /// `L` row by row, strictly below the diagonal (the unit diagonal is implied).
-    l: [[f64; 6]; 6],
+    /// `L` strictly below the diagonal, packed row by row (entry `(i, k)`, `i > k`, at
+    /// [`sub`]`(i, k)`; the unit diagonal is implied). Small enough to initialize in
+    /// registers: a 6x6 array here cost a `memset` call per factorization.
+    l: [f64; 15],
     /// `1 / D[i]`.
     inv_d: [f64; 6],
+}
+
+/// Where entry `(i, k)`, `i > k`, of a strictly lower 6x6 triangle lives in [`Ldl6`].
+const fn sub(i: usize, k: usize) -> usize {
+    i * (i - 1) / 2 + k
 }
 
 impl Ldl6 {
     /// Factor `a`. `None` unless positive definite (a non-positive or NaN pivot).
     fn new(a: &Packed6) -> Option<Ldl6> {
-        let mut l = [[0.0f64; 6]; 6];
-        // `w[i][k] = L[i][k] D[k]`, so each inner product takes one product per term.
-        let mut w = [[0.0f64; 6]; 6];
+        let mut l = [0.0f64; 15];
+        // `w(i, k) = L(i, k) D(k)`, so each inner product takes one product per term.
+        let mut w = [0.0f64; 15];
         let mut inv_d = [0.0f64; 6];
         for j in 0..6 {
             let mut d = a[tri(j, j)];
             for k in 0..j {
-                d -= l[j][k] * w[j][k];
+                d -= l[sub(j, k)] * w[sub(j, k)];
             }
             if d.is_nan() || d <= 0.0 {
                 return None;
@@ -812,10 +819,10 @@ impl Ldl6 {
             for i in j + 1..6 {
                 let mut v = a[tri(i, j)];
                 for k in 0..j {
-                    v -= l[i][k] * w[j][k];
+                    v -= l[sub(i, k)] * w[sub(j, k)];
                 }
-                w[i][j] = v;
-                l[i][j] = v * inv;
+                w[sub(i, j)] = v;
+                l[sub(i, j)] = v * inv;
             }
         }
         Some(Ldl6 { l, inv_d })
@@ -829,14 +836,14 @@ impl Ldl6 {
         for i in 0..6 {
             let mut v = b[i];
             for k in 0..i {
-                v -= l[i][k] * y[k];
+                v -= l[sub(i, k)] * y[k];
             }
             y[i] = v;
         }
         for i in (0..6).rev() {
             let mut v = y[i] * self.inv_d[i];
             for k in i + 1..6 {
-                v -= l[k][i] * y[k];
+                v -= l[sub(k, i)] * y[k];
             }
             y[i] = v;
         }
@@ -891,25 +898,14 @@ impl NormalEquations {
     fn rms(&self) -> f64 {
         (self.sq / 4.0).sqrt()
     }
-
-    /// Add one Jacobian row whose entries are zero outside `idx` (ascending), with
-    /// residual `r`: the u row of a corner has no dy term and the v row no dx term, so
-    /// each skips the products of its zero (unrolled to constant indices).
-    #[inline(always)]
-    fn add_row<const N: usize>(&mut self, idx: [usize; N], vals: [f64; N], r: f64) {
-        for a in 0..N {
-            for b in 0..=a {
-                self.jtj[tri(idx[a], idx[b])] += vals[a] * vals[b];
-            }
-            self.jtr[idx[a]] += vals[a] * r;
-        }
-        self.sq += r * r;
-    }
 }
 
 /// [`NormalEquations`] at rotation `rot`, translation `trans` for a tag of half-edge
 /// `half`, written into `out`, from the same closed-form rows as [`corner_model`];
-/// `false` (and `out` unspecified) if a corner is behind the camera.
+/// `false` (and `out` unspecified) if a corner is behind the camera. The Jacobian is
+/// built column by column (eight rows each), so every entry of JᵀJ and Jᵀr is a dot
+/// product of two 8-vectors, which the compiler turns into packed SIMD; accumulating
+/// row by row into 28 sums instead spilled them to memory (twice as slow).
 fn normal_equations(
     cam: &CameraModel,
     rot: &Matrix3<f64>,
@@ -919,28 +915,61 @@ fn normal_equations(
     out: &mut NormalEquations,
 ) -> bool {
     let (ex, ey) = (rot.column(0) * half, rot.column(1) * half);
-    *out = NormalEquations {
-        jtj: [0.0; 21],
-        jtr: [0.0; 6],
-        sq: 0.0,
+    // One corner's two Jacobian rows (translation, rotation) and residuals; `None`
+    // behind the camera.
+    let corner =
+        |(sx, sy): (f64, f64), obs: &Vector2<f64>| -> Option<([f64; 6], [f64; 6], f64, f64)> {
+            let a = ex * sx + ey * sy;
+            let p = a + trans;
+            if p.z.is_nan() || p.z < super::camera::MIN_DEPTH {
+                return None;
+            }
+            let iz = 1.0 / p.z;
+            let (xn, yn) = (p.x * iz, p.y * iz);
+            // d(u)/dP = fx/z (1, 0, -xn), d(v)/dP = fy/z (0, 1, -yn); the rotation part of
+            // a row is a x d(.)/dP.
+            let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * xn * iz);
+            let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * yn * iz);
+            let (cu, cv) = (a.cross(&du), a.cross(&dv));
+            Some((
+                [du.x, du.y, du.z, cu.x, cu.y, cu.z],
+                [dv.x, dv.y, dv.z, cv.x, cv.y, cv.z],
+                cam.fx * xn + cam.cx - obs.x,
+                cam.fy * yn + cam.cy - obs.y,
+            ))
+        };
+    let [s0, s1, s2, s3] = CORNER_SIGNS;
+    let (Some(c0), Some(c1), Some(c2), Some(c3)) = (
+        corner(s0, &ideal[0]),
+        corner(s1, &ideal[1]),
+        corner(s2, &ideal[2]),
+        corner(s3, &ideal[3]),
+    ) else {
+        return false;
     };
-    for (&(sx, sy), obs) in CORNER_SIGNS.iter().zip(ideal) {
-        let a = ex * sx + ey * sy;
-        let p = a + trans;
-        if p.z.is_nan() || p.z < super::camera::MIN_DEPTH {
-            return false;
+    // `cols[c][2i]` is d(u_i)/d(param c), `cols[c][2i + 1]` d(v_i)/d(param c), built
+    // whole (no zeroing pass).
+    let cols: [[f64; 8]; 6] = std::array::from_fn(|c| {
+        [
+            c0.0[c], c0.1[c], c1.0[c], c1.1[c], c2.0[c], c2.1[c], c3.0[c], c3.1[c],
+        ]
+    });
+    let res = [c0.2, c0.3, c1.2, c1.3, c2.2, c2.3, c3.2, c3.3];
+    let dot = |a: &[f64; 8], b: &[f64; 8]| -> f64 {
+        let mut s = [0.0f64; 2];
+        for k in 0..4 {
+            s[0] += a[2 * k] * b[2 * k];
+            s[1] += a[2 * k + 1] * b[2 * k + 1];
         }
-        let iz = 1.0 / p.z;
-        let (xn, yn) = (p.x * iz, p.y * iz);
-        let (ru, rv) = (cam.fx * xn + cam.cx - obs.x, cam.fy * yn + cam.cy - obs.y);
-        // d(u)/dP = fx/z (1, 0, -xn), d(v)/dP = fy/z (0, 1, -yn); the rotation part of a
-        // row is a x d(.)/dP.
-        let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * xn * iz);
-        let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * yn * iz);
-        let (cu, cv) = (a.cross(&du), a.cross(&dv));
-        out.add_row([0, 2, 3, 4, 5], [du.x, du.z, cu.x, cu.y, cu.z], ru);
-        out.add_row([1, 2, 3, 4, 5], [dv.y, dv.z, cv.x, cv.y, cv.z], rv);
+        s[0] + s[1]
+    };
+    for i in 0..6 {
+        for k in 0..=i {
+            out.jtj[tri(i, k)] = dot(&cols[i], &cols[k]);
+        }
+        out.jtr[i] = dot(&cols[i], &res);
     }
+    out.sq = dot(&res, &res);
     true
 }
 
