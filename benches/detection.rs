@@ -214,18 +214,10 @@ fn bench_stage(c: &mut Criterion) {
                 });
                 report_ratio(&format!("{name}/{label}"), &mut ratios);
             }
-            // The floor of any stage built on OpenCV's IPPE: the detector, the batched
-            // undistort and solvePnPGeneric(IPPE_SQUARE) per tag, nothing else.
-            let floor_est = PoseEstimator::new(&cam).expect("estimator");
-            let ippe_in = IppeInputs {
-                k: cam.camera_matrix_mat().expect("K"),
-                no_dist: Mat::default(),
-                object: tag_corners(SIZE)
-                    .iter()
-                    .map(|c| Point3d::new(c.x, c.y, c.z))
-                    .collect(),
-            };
-            let mut floor_scratch = PnpScratch::new();
+            // The floor of any stage built on OpenCV's IPPE: the detector and
+            // solvePnPGeneric(IPPE_SQUARE) per tag on its corners (OpenCV undistorts
+            // them inside, as in the stage), nothing else.
+            let ippe_in = IppeInputs::new(&cam);
             let (mut rv, mut tv) = (Vector::new(), Vector::new());
             let mut floor_det = Detector::new(&p.detector).expect("detector");
             let mut ratios = Vec::new();
@@ -239,12 +231,9 @@ fn bench_stage(c: &mut Criterion) {
                         },
                         || {
                             let dets = floor_det.detect(&view).expect("detect");
-                            let ideal = floor_est
-                                .undistort_all(&mut floor_scratch, dets.iter().map(|d| &d.corners))
-                                .expect("undistort");
-                            let imgs: Vec<Vector<Point2d>> = ideal
+                            let imgs: Vec<Vector<Point2d>> = dets
                                 .iter()
-                                .map(|i| i.iter().map(|p| Point2d::new(p.x, p.y)).collect())
+                                .map(|d| d.corners.iter().map(|p| Point2d::new(p.x, p.y)).collect())
                                 .collect();
                             opencv_ippe_all(&ippe_in, &imgs, &mut rv, &mut tv);
                         },
@@ -309,12 +298,25 @@ fn bench_stage(c: &mut Criterion) {
     g.finish();
 }
 
-/// The fixed inputs of the bare OpenCV IPPE call: K, no distortion (the corners are
-/// already ideal), the tag's object points.
+/// The fixed inputs of the bare OpenCV IPPE call as the stage makes it: K, the
+/// camera's distortion (the corners are the detector's), the tag's object points.
 struct IppeInputs {
     k: Mat,
-    no_dist: Mat,
+    dist: Mat,
     object: Vector<Point3d>,
+}
+
+impl IppeInputs {
+    fn new(cam: &CameraModel) -> IppeInputs {
+        IppeInputs {
+            k: cam.camera_matrix_mat().expect("K"),
+            dist: cam.dist_coeffs_mat().expect("distortion"),
+            object: tag_corners(SIZE)
+                .iter()
+                .map(|c| Point3d::new(c.x, c.y, c.z))
+                .collect(),
+        }
+    }
 }
 
 /// OpenCV's `solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)` alone on every tag's ideal
@@ -331,7 +333,7 @@ fn opencv_ippe_all(
                 &inp.object,
                 img,
                 &inp.k,
-                &inp.no_dist,
+                &inp.dist,
                 rv,
                 tv,
                 false,
@@ -353,9 +355,9 @@ fn stage_path(
     corners: &[[nalgebra::Vector2<f64>; 4]],
     model: &CovarianceModel,
 ) {
-    let ideal = est.undistort_all(scratch, corners).expect("undistort");
+    let tags = corners.iter().map(|c| (c, SIZE));
     let poses = est
-        .solve_all(scratch, ideal.iter().map(|i| (i, SIZE)), model.pixel_noise)
+        .solve_all(scratch, tags, Pixels::Distorted, model.pixel_noise)
         .expect("solve");
     for tp in poses {
         black_box(est.measurement(&tp.expect("pose"), SIZE, model));
@@ -407,7 +409,6 @@ fn bench_pose(c: &mut Criterion) {
         })
     });
     // The parts, to see where the time goes.
-    let ideals: Vec<_> = obs.iter().map(|o| o.ideal_corners).collect();
     g.bench_function("part_undistort_batched", |b| {
         cpu_iter(b, || {
             black_box(
@@ -425,24 +426,15 @@ fn bench_pose(c: &mut Criterion) {
     });
     g.bench_function("part_ippe_polish", |b| {
         cpu_iter(b, || {
-            let tags = ideals.iter().map(|i| (i, SIZE));
-            black_box(
-                est.solve_all(&mut scratch, tags, model.pixel_noise)
-                    .expect("solve"),
-            );
+            let tags = corners.iter().map(|c| (c, SIZE));
+            let poses = est.solve_all(&mut scratch, tags, Pixels::Distorted, model.pixel_noise);
+            black_box(poses.expect("solve"));
         })
     });
     // OpenCV's solvePnPGeneric(IPPE_SQUARE) alone, both solutions, no polish, on
     // buffers reused across calls: the floor of the OpenCV path.
-    let ippe_in = IppeInputs {
-        k: cam.camera_matrix_mat().expect("K"),
-        no_dist: Mat::default(),
-        object: tag_corners(SIZE)
-            .iter()
-            .map(|c| Point3d::new(c.x, c.y, c.z))
-            .collect(),
-    };
-    let imgs: Vec<Vector<Point2d>> = ideals
+    let ippe_in = IppeInputs::new(&cam);
+    let imgs: Vec<Vector<Point2d>> = corners
         .iter()
         .map(|i| i.iter().map(|p| Point2d::new(p.x, p.y)).collect())
         .collect();

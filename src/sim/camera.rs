@@ -604,10 +604,9 @@ impl Synthesizer {
         size: f64,
     ) -> Result<Option<TagMeasurement>, SimError> {
         let v = &self.vision;
-        let ideal = self.estimator.undistort(px).map_err(vision_err)?;
         let Some(pose) = self
             .estimator
-            .solve(&ideal, size, v.covariance.pixel_noise)
+            .solve_distorted(px, size, v.covariance.pixel_noise)
             .map_err(vision_err)?
         else {
             return Ok(None);

@@ -14,7 +14,7 @@ pub use apriltag::{Detection, Detector, DetectorParams, GrayImage, TagFamily};
 pub use camera::{CameraModel, Mount, RawCamera};
 pub use config::{CovarianceModel, RawVision, VisionParams};
 pub use error::VisionError;
-pub use pose::{PnpScratch, PoseEstimator, TagPose};
+pub use pose::{Pixels, PnpScratch, PoseEstimator, TagPose};
 pub use render::{Renderer, SceneTag};
 pub use stage::{Observation, Rejection, TagSizes, VisionStage};
 pub use tag::{tag_corners, tag_frame_from_floor, TagBitmap};

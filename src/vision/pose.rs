@@ -1,8 +1,12 @@
-//! Tag pose from its four corners: OpenCV `undistortPoints` (one batched call for all
-//! corners of a frame), `solvePnPGeneric` with `SOLVEPNP_IPPE_SQUARE` (both IPPE
-//! solutions, with their reprojection errors), the ambiguity ratio, and the floor-plane
-//! measurement in `base_link` with its covariance. The OpenCV inputs and outputs live in
-//! a reused [`PnpScratch`], so a tag costs one `solvePnPGeneric` call and no allocation
+//! Tag pose from its four corners: OpenCV `solvePnPGeneric` with `SOLVEPNP_IPPE_SQUARE`
+//! (both IPPE solutions, with their reprojection errors), the ambiguity ratio, and the
+//! floor-plane measurement in `base_link` with its covariance. The vision stage hands
+//! OpenCV the detector's corners with the camera's distortion ([`Pixels::Distorted`]:
+//! OpenCV undistorts them inside the call) and fits the polish through the lens model,
+//! in the pixels where the detector's corner noise lives; corners already undistorted
+//! (OpenCV `undistortPoints`, one batched call per frame: [`PoseEstimator::undistort_all`])
+//! take the pinhole path ([`Pixels::Ideal`]). The OpenCV inputs and outputs live in a
+//! reused [`PnpScratch`], so a tag costs one `solvePnPGeneric` call and no allocation
 //! in the binding.
 //!
 //! Both IPPE solutions are then polished by a few Gauss-Newton steps on the corner
@@ -21,8 +25,9 @@
 //! # Covariance model
 //! Corner pixels carry independent Gaussian noise of `pixel_noise` px. To first order
 //! the pose's 6-D covariance is `sigma^2 (J^T J)^-1`, where `J` (8x6) is the Jacobian of
-//! the four projected corners with respect to a perturbation of the tag pose
-//! (translation, rotation vector) at the solution. This carries the geometry exactly:
+//! the four projected corners (through the lens model on the stage's path) with
+//! respect to a perturbation of the tag pose (translation, rotation vector) at the
+//! solution. This carries the geometry exactly:
 //! `J` shrinks as 1/distance (position sigma grows ~ d, depth ~ d^2) and loses rank
 //! as the tag turns edge-on or becomes too small for perspective to resolve its tilt
 //! (yaw sigma grows). Corner noise itself grows as the tag turns away, so `sigma` is
@@ -113,6 +118,18 @@ impl TagPose {
         let c = n.dot(&(-t)) / t.norm().max(f64::MIN_POSITIVE);
         c.clamp(-1.0, 1.0)
     }
+}
+
+/// Which pixels a tag's corners are given in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pixels {
+    /// Undistorted (pinhole) pixels, e.g. from [`PoseEstimator::undistort_all`]: the
+    /// fit is on the pinhole projection.
+    Ideal,
+    /// As the sensor saw them (the detector's output): OpenCV's IPPE undistorts them
+    /// itself, and the polish fits the corners through the lens distortion, in the
+    /// pixels where the detector's corner noise lives. No separate undistortion pass.
+    Distorted,
 }
 
 /// The OpenCV buffers of the pose calls, kept between calls so that a tag costs no
@@ -289,6 +306,27 @@ impl PoseEstimator {
         self.solve_with(&mut PnpScratch::new(), ideal, size, pixel_noise)
     }
 
+    /// The pose of a tag from its corners as the detector reported them (distorted
+    /// pixels, detector order), edge `size`, m: what the vision stage computes
+    /// ([`Pixels::Distorted`]; allocates its buffers).
+    pub fn solve_distorted(
+        &self,
+        px: &[Vector2<f64>; 4],
+        size: f64,
+        pixel_noise: f64,
+    ) -> Result<Option<TagPose>, VisionError> {
+        let mut out = Vec::with_capacity(1);
+        let mut scratch = PnpScratch::new();
+        self.solve_all_into(
+            &mut scratch,
+            [(px, size)],
+            Pixels::Distorted,
+            pixel_noise,
+            &mut out,
+        )?;
+        Ok(out.pop().flatten())
+    }
+
     /// IPPE on ideal corners (detector order) of a square of edge `size`, m, with
     /// reused buffers. `Ok(None)` when OpenCV finds no finite solution in front of the
     /// camera. The same as [`PoseEstimator::ippe_with`] then [`PoseEstimator::finish`].
@@ -299,24 +337,26 @@ impl PoseEstimator {
         size: f64,
         pixel_noise: f64,
     ) -> Result<Option<TagPose>, VisionError> {
-        let ippe = self.ippe_with(scratch, ideal, size)?;
-        Ok(self.finish(&ippe, ideal, size, pixel_noise))
+        let ippe = self.ippe_with(scratch, ideal, size, Pixels::Ideal)?;
+        Ok(self.finish(&ippe, ideal, size, pixel_noise, Pixels::Ideal))
     }
 
-    /// The poses of every tag of a frame: `tags` holds each tag's ideal corners
-    /// (detector order) and edge, m; the result is [`PoseEstimator::solve_with`] of
-    /// each, in order. OpenCV's IPPE runs for every tag before any is checked and
-    /// polished, so each side's code and data stay in cache through its own loop
-    /// (interleaved per tag, the polish cost ~4 times as much right after a detection:
+    /// The poses of every tag of a frame: `tags` holds each tag's corners (detector
+    /// order, in `pixels`) and edge, m; the result is, in order, the pose
+    /// [`PoseEstimator::solve_with`] gives (for ideal corners). OpenCV's IPPE runs for
+    /// every tag before any is checked and polished, so each side's code and data stay
+    /// in cache through its own loop (interleaved per tag, the polish cost ~4 times as
+    /// much right after a detection:
     /// `cargo bench --bench detection -- overhead_interleaved_cpu/8tags/dec2`).
     pub fn solve_all<'a>(
         &self,
         scratch: &mut PnpScratch,
         tags: impl IntoIterator<Item = (&'a [Vector2<f64>; 4], f64)>,
+        pixels: Pixels,
         pixel_noise: f64,
     ) -> Result<Vec<Option<TagPose>>, VisionError> {
         let mut out = Vec::new();
-        self.solve_all_into(scratch, tags, pixel_noise, &mut out)?;
+        self.solve_all_into(scratch, tags, pixels, pixel_noise, &mut out)?;
         Ok(out)
     }
 
@@ -325,6 +365,7 @@ impl PoseEstimator {
         &self,
         scratch: &mut PnpScratch,
         tags: impl IntoIterator<Item = (&'a [Vector2<f64>; 4], f64)>,
+        pixels: Pixels,
         pixel_noise: f64,
         out: &mut Vec<Option<TagPose>>,
     ) -> Result<(), VisionError> {
@@ -332,9 +373,9 @@ impl PoseEstimator {
         let mut ippe = std::mem::take(&mut scratch.solutions);
         ippe.clear();
         let mut failed = None;
-        for (ideal, size) in tags {
-            match self.ippe_with(scratch, ideal, size) {
-                Ok(s) => ippe.push((s, *ideal, size)),
+        for (corners, size) in tags {
+            match self.ippe_with(scratch, corners, size, pixels) {
+                Ok(s) => ippe.push((s, *corners, size)),
                 Err(e) => {
                     failed = Some(e);
                     break;
@@ -342,10 +383,9 @@ impl PoseEstimator {
             }
         }
         if failed.is_none() {
-            out.extend(
-                ippe.iter()
-                    .map(|(sols, ideal, size)| self.finish(sols, ideal, *size, pixel_noise)),
-            );
+            out.extend(ippe.iter().map(|(sols, corners, size)| {
+                self.finish(sols, corners, *size, pixel_noise, pixels)
+            }));
         }
         ippe.clear();
         scratch.solutions = ippe;
@@ -358,20 +398,27 @@ impl PoseEstimator {
     fn ippe_with(
         &self,
         scratch: &mut PnpScratch,
-        ideal: &[Vector2<f64>; 4],
+        corners: &[Vector2<f64>; 4],
         size: f64,
+        pixels: Pixels,
     ) -> Result<IppeSolutions, VisionError> {
         scratch.set_object(size);
-        for (o, p) in scratch.image.as_mut_slice().iter_mut().zip(ideal) {
+        for (o, p) in scratch.image.as_mut_slice().iter_mut().zip(corners) {
             *o = Point2d::new(p.x, p.y);
         }
+        // Distorted corners are undistorted by OpenCV inside the call (it undistorts
+        // its input in any case; with no distortion that pass is the identity).
+        let dist = match pixels {
+            Pixels::Ideal => &self.no_dist,
+            Pixels::Distorted => &self.dist,
+        };
         // Reprojection errors are computed here (`rms_error`, on our own projection),
         // so OpenCV is not asked for them: that saves it two projectPoints calls.
         let n = calib3d::solve_pnp_generic(
             &scratch.object,
             &scratch.image,
             &self.k,
-            &self.no_dist,
+            dist,
             &mut scratch.rvecs,
             &mut scratch.tvecs,
             false,
@@ -394,7 +441,7 @@ impl PoseEstimator {
         Ok(out)
     }
 
-    /// The pose from IPPE's solutions `ippe` of the ideal corners `ideal`: both
+    /// The pose from IPPE's solutions `ippe` of the corners `ideal` (in `pixels`): both
     /// checked, polished, compared. `None` when no solution is finite and in front of
     /// the camera.
     fn finish(
@@ -403,8 +450,10 @@ impl PoseEstimator {
         ideal: &[Vector2<f64>; 4],
         size: f64,
         pixel_noise: f64,
+        pixels: Pixels,
     ) -> Option<TagPose> {
         let half = size / 2.0;
+        let lens = self.lens(pixels);
         // Each solution as (rotation matrix, translation, normal equations there), built
         // in place: the normal equations give its reprojection error now and the
         // polish's first step.
@@ -418,7 +467,7 @@ impl PoseEstimator {
             let s = &mut sols[found];
             s.rot = exp_rotation(&r);
             s.trans = t;
-            if normal_equations(&self.camera, &s.rot, &s.trans, half, ideal, &mut s.ne)
+            if normal_equations(&self.camera, lens, &s.rot, &s.trans, half, ideal, &mut s.ne)
                 && s.ne.rms().is_finite()
             {
                 found += 1;
@@ -439,7 +488,7 @@ impl PoseEstimator {
         // best one's minimum there is no second minimum, and its unpolished IPPE error
         // stands for how badly the flip fits.
         let iters = self.polish_iterations;
-        refine(&self.camera, best, ideal, half, iters);
+        refine(&self.camera, lens, best, ideal, half, iters);
         let error = best.ne.rms();
         let (alternative, alternative_error) = if found < 2 {
             (None, f64::INFINITY)
@@ -447,7 +496,7 @@ impl PoseEstimator {
             (Some(alt.isometry()), alt.ne.rms())
         } else {
             let ippe_error = alt.ne.rms();
-            refine(&self.camera, alt, ideal, half, iters);
+            refine(&self.camera, lens, alt, ideal, half, iters);
             // The same minimum: the same rotation, or poses the corners cannot tell
             // apart (the flip slid down the flat valley of a near head-on view and
             // the polish stopped where its steps fell below what it resolves).
@@ -468,6 +517,15 @@ impl PoseEstimator {
             ambiguity,
             information: Some(symmetric_from_lower(&best.ne.jtj)),
         })
+    }
+
+    /// The distortion the corner fit goes through for corners in `pixels` (`None`:
+    /// the pinhole projection).
+    fn lens(&self, pixels: Pixels) -> Option<&[f64; 5]> {
+        match pixels {
+            Pixels::Distorted if !self.camera.is_undistorted() => Some(&self.camera.distortion),
+            _ => None,
+        }
     }
 
     /// The floor measurement of a tag pose: centre and outward-normal yaw in
@@ -726,6 +784,7 @@ impl Solution {
 /// [`POLISH_SHIFT_TOLERANCE`] (that step is not taken: its pass would only confirm it).
 fn refine(
     cam: &CameraModel,
+    lens: Option<&[f64; 5]>,
     sol: &mut Solution,
     ideal: &[Vector2<f64>; 4],
     half: f64,
@@ -742,7 +801,7 @@ fn refine(
         }
         let rot = exp_rotation(&Vector3::new(step[3], step[4], step[5])) * sol.rot;
         let trans = sol.trans + Vector3::new(step[0], step[1], step[2]);
-        if !normal_equations(cam, &rot, &trans, half, ideal, &mut next) {
+        if !normal_equations(cam, lens, &rot, &trans, half, ideal, &mut next) {
             break;
         }
         if next.rms().is_nan() || next.rms() > sol.ne.rms() {
@@ -900,6 +959,35 @@ impl NormalEquations {
     }
 }
 
+/// OpenCV's distortion `k = [k1, k2, p1, p2, k3]` of the normalized point `(x, y)`
+/// (as [`CameraModel::distort_normalized`]) with its 2x2 Jacobian `d[row][col]`
+/// (rows: distorted x, y; columns: x, y). `None` beyond
+/// [`MAX_NORMALIZED_R2`](super::camera::MAX_NORMALIZED_R2), where the polynomial folds
+/// back on itself.
+fn distort_with_jacobian(k: &[f64; 5], x: f64, y: f64) -> Option<(f64, f64, [[f64; 2]; 2])> {
+    let [k1, k2, p1, p2, k3] = *k;
+    let r2 = x * x + y * y;
+    if r2.is_nan() || r2 > super::camera::MAX_NORMALIZED_R2 {
+        return None;
+    }
+    let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+    // d(radial)/d(r2), and d(r2) = 2 x dx + 2 y dy.
+    let dr = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2);
+    let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+    let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+    let d = [
+        [
+            radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x,
+            2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y,
+        ],
+        [
+            2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y,
+            radial + 2.0 * y * y * dr + 6.0 * p1 * y + 2.0 * p2 * x,
+        ],
+    ];
+    Some((xd, yd, d))
+}
+
 /// [`NormalEquations`] at rotation `rot`, translation `trans` for a tag of half-edge
 /// `half`, written into `out`, from the same closed-form rows as [`corner_model`];
 /// `false` (and `out` unspecified) if a corner is behind the camera. The Jacobian is
@@ -908,6 +996,7 @@ impl NormalEquations {
 /// row by row into 28 sums instead spilled them to memory (twice as slow).
 fn normal_equations(
     cam: &CameraModel,
+    lens: Option<&[f64; 5]>,
     rot: &Matrix3<f64>,
     trans: &Vector3<f64>,
     half: f64,
@@ -916,7 +1005,7 @@ fn normal_equations(
 ) -> bool {
     let (ex, ey) = (rot.column(0) * half, rot.column(1) * half);
     // One corner's two Jacobian rows (translation, rotation) and residuals; `None`
-    // behind the camera.
+    // behind the camera (or, through a lens, beyond the distortion model's range).
     let corner =
         |(sx, sy): (f64, f64), obs: &Vector2<f64>| -> Option<([f64; 6], [f64; 6], f64, f64)> {
             let a = ex * sx + ey * sy;
@@ -926,16 +1015,23 @@ fn normal_equations(
             }
             let iz = 1.0 / p.z;
             let (xn, yn) = (p.x * iz, p.y * iz);
-            // d(u)/dP = fx/z (1, 0, -xn), d(v)/dP = fy/z (0, 1, -yn); the rotation part of
-            // a row is a x d(.)/dP.
-            let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * xn * iz);
-            let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * yn * iz);
+            // The distorted normalized point and its 2x2 Jacobian `d` in the normalized
+            // point (the identity without a lens).
+            let (xd, yd, d) = match lens {
+                None => (xn, yn, [[1.0, 0.0], [0.0, 1.0]]),
+                Some(k) => distort_with_jacobian(k, xn, yn)?,
+            };
+            // d(u)/dP = fx/z (d00, d01, -(d00 xn + d01 yn)), likewise v with fy and d's
+            // second row (the pinhole derivative through the lens); the rotation part of a
+            // row is a x d(.)/dP.
+            let du = Vector3::new(d[0][0], d[0][1], -(d[0][0] * xn + d[0][1] * yn)) * (cam.fx * iz);
+            let dv = Vector3::new(d[1][0], d[1][1], -(d[1][0] * xn + d[1][1] * yn)) * (cam.fy * iz);
             let (cu, cv) = (a.cross(&du), a.cross(&dv));
             Some((
                 [du.x, du.y, du.z, cu.x, cu.y, cu.z],
                 [dv.x, dv.y, dv.z, cv.x, cv.y, cv.z],
-                cam.fx * xn + cam.cx - obs.x,
-                cam.fy * yn + cam.cy - obs.y,
+                cam.fx * xd + cam.cx - obs.x,
+                cam.fy * yd + cam.cy - obs.y,
             ))
         };
     let [s0, s1, s2, s3] = CORNER_SIGNS;
@@ -981,8 +1077,11 @@ fn information(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<Packe
     // JᵀJ does not depend on the observed corners; any will do for the pass.
     let origin = [Vector2::zeros(); 4];
     let mut ne = Solution::UNSET.ne;
+    // The camera's lens, as the stage's fit of the detector's corners goes through it.
+    let lens = (!cam.is_undistorted()).then_some(&cam.distortion);
     normal_equations(
         cam,
+        lens,
         &rot,
         &t.translation.vector,
         size / 2.0,
@@ -1087,7 +1186,11 @@ mod tests {
     use rand_distr::{Distribution, Normal};
 
     fn camera() -> CameraModel {
-        let raw = crate::vision::camera::RawCamera {
+        CameraModel::new(&camera_raw()).unwrap()
+    }
+
+    fn camera_raw() -> crate::vision::camera::RawCamera {
+        crate::vision::camera::RawCamera {
             width: 640,
             height: 480,
             fx: 500.0,
@@ -1104,8 +1207,7 @@ mod tests {
                 pitch: 0.15,
                 yaw: 0.0,
             },
-        };
-        CameraModel::new(&raw).unwrap()
+        }
     }
 
     fn oblique_pose() -> Isometry3<f64> {
@@ -1319,6 +1421,58 @@ mod tests {
     const SAME: f64 = 1e-9;
 
     #[test]
+    fn the_lens_jacobian_matches_the_model_and_central_differences() {
+        let mut raw = camera_raw();
+        raw.distortion = vec![-0.3, 0.1, 0.002, -0.003, -0.02];
+        let cam = CameraModel::new(&raw).unwrap();
+        let k = cam.distortion;
+        let h = 1e-7;
+        for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.5, 0.4), (0.7, 0.1)] {
+            let (xd, yd, d) = distort_with_jacobian(&k, x, y).unwrap();
+            let m = cam.distort_normalized(Vector2::new(x, y));
+            assert!((xd - m.x).abs() < 1e-15 && (yd - m.y).abs() < 1e-15);
+            for (col, (dx, dy)) in [(h, 0.0), (0.0, h)].into_iter().enumerate() {
+                let p = cam.distort_normalized(Vector2::new(x + dx, y + dy));
+                let q = cam.distort_normalized(Vector2::new(x - dx, y - dy));
+                let num = (p - q) / (2.0 * h);
+                assert!((num.x - d[0][col]).abs() < 1e-7, "({x}, {y}) col {col}");
+                assert!((num.y - d[1][col]).abs() < 1e-7, "({x}, {y}) col {col}");
+            }
+        }
+        // Beyond the model's range: no value.
+        assert!(distort_with_jacobian(&k, 2.0, 1.0).is_none());
+        assert!(distort_with_jacobian(&k, f64::NAN, 0.0).is_none());
+    }
+
+    #[test]
+    fn detector_pixels_through_a_strong_lens_give_the_exact_pose() {
+        // A wide-angle lens: the fit through the lens model on the detector's pixels
+        // recovers the pose as exactly as undistorting first and fitting the pinhole.
+        let mut raw = camera_raw();
+        raw.distortion = vec![-0.3, 0.1, 0.001, -0.002, 0.0];
+        let cam = CameraModel::new(&raw).unwrap();
+        let est = PoseEstimator::new(&cam).unwrap();
+        let size = 0.162;
+        for t in poses().into_iter().take(7) {
+            let px: [Vector2<f64>; 4] = std::array::from_fn(|i| {
+                let c = tag_corners(size)[i];
+                cam.project(&(t * nalgebra::Point3::from(c)).coords)
+                    .unwrap()
+            });
+            let lens = est.solve_distorted(&px, size, 0.5).unwrap().unwrap();
+            let ideal = est.undistort(&px).unwrap();
+            let via_ideal = est.solve(&ideal, size, 0.5).unwrap().unwrap();
+            for p in [&lens, &via_ideal] {
+                let dt = (p.camera_from_tag.translation.vector - t.translation.vector).norm();
+                assert!(dt < 1e-6, "{dt} m");
+                assert!(rotation_difference(&p.camera_from_tag, &t) < 1e-5);
+            }
+            assert!(lens.error < POLISH_SHIFT_TOLERANCE, "{}", lens.error);
+            assert!(lens.ambiguity < 0.6 && lens.information.is_some());
+        }
+    }
+
+    #[test]
     fn ldl6_matches_nalgebra_and_refuses_what_is_not_positive_definite() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let n = Normal::new(0.0, 1.0).unwrap();
@@ -1421,7 +1575,12 @@ mod tests {
             .collect();
         tags.push(([Vector2::new(f64::NAN, 0.0); 4], 0.162));
         let all = est
-            .solve_all(&mut scratch, tags.iter().map(|(c, s)| (c, *s)), 0.5)
+            .solve_all(
+                &mut scratch,
+                tags.iter().map(|(c, s)| (c, *s)),
+                Pixels::Ideal,
+                0.5,
+            )
             .unwrap();
         assert_eq!(all.len(), tags.len());
         for ((c, size), got) in tags.iter().zip(&all) {
@@ -1432,7 +1591,10 @@ mod tests {
         }
         assert!(all[..all.len() - 1].iter().all(Option::is_some));
         assert_eq!(all.last(), Some(&None));
-        assert!(est.solve_all(&mut scratch, [], 0.5).unwrap().is_empty());
+        assert!(est
+            .solve_all(&mut scratch, [], Pixels::Ideal, 0.5)
+            .unwrap()
+            .is_empty());
     }
 
     #[test]

@@ -1,12 +1,13 @@
 //! `VisionStage`: the whole vision step for one frame — gray conversion, AprilTag
-//! detection, corner undistortion, IPPE pose, acceptance checks and the floor-plane
+//! detection, IPPE pose (OpenCV undistorts the corners inside `solvePnPGeneric`; the
+//! polish fits them through the lens model), acceptance checks and the floor-plane
 //! measurements the EKF takes. Pure: no threads, no clock (the capture time comes in).
 
 use super::apriltag::{Detection, Detector, GrayImage};
 use super::camera::CameraModel;
 use super::config::VisionParams;
 use super::error::VisionError;
-use super::pose::{PnpScratch, PoseEstimator, TagPose};
+use super::pose::{Pixels, PnpScratch, PoseEstimator, TagPose};
 use crate::msg::{TagDetections, TagMeasurement};
 use crate::time::{Stamped, Time};
 use crate::world::World;
@@ -223,6 +224,13 @@ impl VisionStage {
     /// calibrated size (no copy: the detector reads the caller's bytes).
     pub fn observe_gray(&mut self, image: &GrayImage<'_>) -> Result<Vec<Observation>, VisionError> {
         self.solve_frame(image)?;
+        // The ideal corners are for the caller (the fit used the detector's own pixels).
+        let f = &mut self.frame;
+        self.pose.undistort_into(
+            &mut self.scratch,
+            f.detections.iter().map(|d| &d.corners),
+            &mut f.ideal,
+        )?;
         let f = &self.frame;
         Ok(f.detections
             .iter()
@@ -241,25 +249,26 @@ impl VisionStage {
             .collect())
     }
 
-    /// Detect every tag in `image` and solve its pose, into the reused frame buffers:
-    /// one batched undistort, then IPPE for every tag before any is polished (each
-    /// side's code and data stay in cache through its own loop).
+    /// Detect every tag in `image` and solve its pose, into the reused frame buffers.
+    /// The fit takes the detector's corners as they are (OpenCV's IPPE undistorts them
+    /// itself, the polish goes through the lens model), and IPPE runs for every tag
+    /// before any is polished (each side's code and data stay in cache through its own
+    /// loop).
     fn solve_frame(&mut self, image: &GrayImage<'_>) -> Result<(), VisionError> {
         self.check_size(image.width as i32, image.height as i32)?;
         let f = &mut self.frame;
         self.detector.detect_into(image, &mut f.detections)?;
-        self.pose.undistort_into(
-            &mut self.scratch,
-            f.detections.iter().map(|d| &d.corners),
-            &mut f.ideal,
-        )?;
         f.sizes.clear();
         f.sizes
             .extend(f.detections.iter().map(|d| self.sizes.get(d.id)));
         let noise = self.params.covariance.pixel_noise;
         self.pose.solve_all_into(
             &mut self.scratch,
-            f.ideal.iter().zip(f.sizes.iter().copied()),
+            f.detections
+                .iter()
+                .map(|d| &d.corners)
+                .zip(f.sizes.iter().copied()),
+            Pixels::Distorted,
             noise,
             &mut f.poses,
         )
@@ -391,7 +400,7 @@ impl VisionStage {
 struct FrameBuffers {
     /// The detector's accepted detections.
     detections: Vec<Detection>,
-    /// Their corners in ideal pixels.
+    /// Their corners in ideal pixels (filled for [`VisionStage::observe_gray`] only).
     ideal: Vec<[Vector2<f64>; 4]>,
     /// Their tag edges, m.
     sizes: Vec<f64>,
