@@ -19,7 +19,7 @@
 //! `reused_buffers_give_the_reference_pose_and_ambiguity` change without the polish.
 //! Head-on views, where IPPE is weakest, are what the motor calibration rig uses: with
 //! 0 or 2 iterations `tests/pipeline_calibrate_sim.rs` misses its 5 % bound or loses
-//! the tag as ambiguous. The polish costs ~1.4 us per tag (`cargo bench --bench
+//! the tag as ambiguous. The polish costs ~1.3 us per tag (`cargo bench --bench
 //! detection`); 0 remains available where CPU matters more.
 //!
 //! # Covariance model
