@@ -74,6 +74,33 @@ fn interleaved_ratio(
     Duration::from_nanos((stage_ns - bare_ns).max(iters as i128) as u64)
 }
 
+/// Bench `name/label`: `stage` after the bare detector on `view` in every iteration, in
+/// thread CPU time (`interleaved_ratio`), then print its median overhead ratio.
+fn overhead_cpu(
+    g: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    name: &str,
+    label: &str,
+    bare: &mut Detector,
+    view: &GrayImage<'_>,
+    mut stage: impl FnMut(),
+) {
+    let mut ratios = Vec::new();
+    g.bench_function(BenchmarkId::new(name, label), |b| {
+        b.iter_custom(|iters| {
+            interleaved_ratio(
+                iters,
+                thread_cpu_now,
+                || {
+                    black_box(bare.detect_count(view).expect("detect"));
+                },
+                &mut stage,
+                &mut ratios,
+            )
+        })
+    });
+    report_ratio(&format!("{name}/{label}"), &mut ratios);
+}
+
 /// Print the median of the per-sample overhead ratios of bench `name`.
 fn report_ratio(name: &str, ratios: &mut [f64]) {
     ratios.sort_by(f64::total_cmp);
@@ -220,28 +247,21 @@ fn bench_stage(c: &mut Criterion) {
             let ippe_in = IppeInputs::new(&cam);
             let (mut rv, mut tv) = (Vector::new(), Vector::new());
             let mut floor_det = Detector::new(&p.detector).expect("detector");
-            let mut ratios = Vec::new();
-            g.bench_function(BenchmarkId::new("overhead_opencv_floor_cpu", &label), |b| {
-                b.iter_custom(|iters| {
-                    interleaved_ratio(
-                        iters,
-                        thread_cpu_now,
-                        || {
-                            black_box(bare.detect_count(&view).expect("detect"));
-                        },
-                        || {
-                            let dets = floor_det.detect(&view).expect("detect");
-                            let imgs: Vec<Vector<Point2d>> = dets
-                                .iter()
-                                .map(|d| d.corners.iter().map(|p| Point2d::new(p.x, p.y)).collect())
-                                .collect();
-                            opencv_ippe_all(&ippe_in, &imgs, &mut rv, &mut tv);
-                        },
-                        &mut ratios,
-                    )
-                })
-            });
-            report_ratio(&format!("overhead_opencv_floor_cpu/{label}"), &mut ratios);
+            overhead_cpu(
+                &mut g,
+                "overhead_opencv_floor_cpu",
+                &label,
+                &mut bare,
+                &view,
+                || {
+                    let dets = floor_det.detect(&view).expect("detect");
+                    let imgs: Vec<Vector<Point2d>> = dets
+                        .iter()
+                        .map(|d| d.corners.iter().map(|p| Point2d::new(p.x, p.y)).collect())
+                        .collect();
+                    opencv_ippe_all(&ippe_in, &imgs, &mut rv, &mut tv);
+                },
+            );
             // The stage without the pose polish (`polish_iterations = 0`).
             let mut fast = VisionStage::new(
                 &VisionParams {
@@ -252,23 +272,16 @@ fn bench_stage(c: &mut Criterion) {
                 TagSizes::uniform(SIZE),
             )
             .expect("stage");
-            let mut ratios = Vec::new();
-            g.bench_function(BenchmarkId::new("overhead_unpolished_cpu", &label), |b| {
-                b.iter_custom(|iters| {
-                    interleaved_ratio(
-                        iters,
-                        thread_cpu_now,
-                        || {
-                            black_box(bare.detect_count(&view).expect("detect"));
-                        },
-                        || {
-                            black_box(fast.process(0.0, 0, &gray).expect("process"));
-                        },
-                        &mut ratios,
-                    )
-                })
-            });
-            report_ratio(&format!("overhead_unpolished_cpu/{label}"), &mut ratios);
+            overhead_cpu(
+                &mut g,
+                "overhead_unpolished_cpu",
+                &label,
+                &mut bare,
+                &view,
+                || {
+                    black_box(fast.process(0.0, 0, &gray).expect("process"));
+                },
+            );
             g.bench_function(BenchmarkId::new("bare_c_cpu", &label), |b| {
                 cpu_iter(b, || bare.detect_count(&view).expect("detect"))
             });
@@ -276,23 +289,16 @@ fn bench_stage(c: &mut Criterion) {
             // place. Its median is what interleaving alone adds (cache, allocator),
             // ~0 if the method is sound (floored at 1 ns per iteration like the others).
             let mut other = Detector::new(&p.detector).expect("detector");
-            let mut ratios = Vec::new();
-            g.bench_function(BenchmarkId::new("overhead_null_cpu", &label), |b| {
-                b.iter_custom(|iters| {
-                    interleaved_ratio(
-                        iters,
-                        thread_cpu_now,
-                        || {
-                            black_box(bare.detect_count(&view).expect("detect"));
-                        },
-                        || {
-                            black_box(other.detect_count(&view).expect("detect"));
-                        },
-                        &mut ratios,
-                    )
-                })
-            });
-            report_ratio(&format!("overhead_null_cpu/{label}"), &mut ratios);
+            overhead_cpu(
+                &mut g,
+                "overhead_null_cpu",
+                &label,
+                &mut bare,
+                &view,
+                || {
+                    black_box(other.detect_count(&view).expect("detect"));
+                },
+            );
         }
     }
     g.finish();
