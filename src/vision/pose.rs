@@ -71,7 +71,8 @@ pub struct TagPose {
     pub camera_from_tag: Isometry3<f64>,
     /// The other IPPE solution (the tilt-flipped one), if IPPE gave two.
     pub alternative: Option<Isometry3<f64>>,
-    /// RMS corner distance of the chosen solution, px (ideal pixels).
+    /// RMS corner distance of the chosen solution, px, in the pixels its corners came in
+    /// ([`Pixels`]; the detector's own on the vision stage's path).
     pub error: f64,
     /// RMS corner distance of the alternative, px (infinite if IPPE gave none).
     pub alternative_error: f64,
@@ -141,7 +142,7 @@ pub struct PnpScratch {
     object: Vector<Point3d>,
     /// Edge length `object` was built for, m (NaN until first use).
     object_size: f64,
-    /// The four ideal corners of the tag being solved.
+    /// The four corners of the tag being solved (ideal or distorted pixels).
     image: Vector<Point2d>,
     /// IPPE's rotation vectors (one per solution, written in place by OpenCV).
     rvecs: Vector<Vec3d>,
@@ -441,13 +442,13 @@ impl PoseEstimator {
         Ok(out)
     }
 
-    /// The pose from IPPE's solutions `ippe` of the corners `ideal` (in `pixels`): both
+    /// The pose from IPPE's solutions `ippe` of the corners `corners` (in `pixels`): both
     /// checked, polished, compared. `None` when no solution is finite and in front of
     /// the camera.
     fn finish(
         &self,
         ippe: &IppeSolutions,
-        ideal: &[Vector2<f64>; 4],
+        corners: &[Vector2<f64>; 4],
         size: f64,
         pixel_noise: f64,
         pixels: Pixels,
@@ -467,8 +468,15 @@ impl PoseEstimator {
             let s = &mut sols[found];
             s.rot = exp_rotation(&r);
             s.trans = t;
-            if normal_equations(&self.camera, lens, &s.rot, &s.trans, half, ideal, &mut s.ne)
-                && s.ne.rms().is_finite()
+            if normal_equations(
+                &self.camera,
+                lens,
+                &s.rot,
+                &s.trans,
+                half,
+                corners,
+                &mut s.ne,
+            ) && s.ne.rms().is_finite()
             {
                 found += 1;
             }
@@ -488,7 +496,7 @@ impl PoseEstimator {
         // best one's minimum there is no second minimum, and its unpolished IPPE error
         // stands for how badly the flip fits.
         let iters = self.polish_iterations;
-        refine(&self.camera, lens, best, ideal, half, iters);
+        refine(&self.camera, lens, best, corners, half, iters);
         let error = best.ne.rms();
         let (alternative, alternative_error) = if found < 2 {
             (None, f64::INFINITY)
@@ -496,7 +504,7 @@ impl PoseEstimator {
             (Some(alt.isometry()), alt.ne.rms())
         } else {
             let ippe_error = alt.ne.rms();
-            refine(&self.camera, lens, alt, ideal, half, iters);
+            refine(&self.camera, lens, alt, corners, half, iters);
             // The same minimum: the same rotation, or poses the corners cannot tell
             // apart (the flip slid down the flat valley of a near head-on view and
             // the polish stopped where its steps fell below what it resolves).
@@ -911,10 +919,10 @@ impl Ldl6 {
 }
 
 /// RMS corner difference, px, between solution `b` and `a` to first order at `a`:
-/// `sqrt(δᵀ JᵀJ δ / 4)` with δ = (translation, rotation vector) from `a` to `b` (the
-/// perturbation of [`corner_jacobian`]; `a.ne.jtj` holds the lower triangle). Below
-/// [`POLISH_SHIFT_TOLERANCE`] the corners cannot tell the two poses apart; a genuine
-/// flip is pixels away to first order even where the true corners nearly agree.
+/// `sqrt(δᵀ JᵀJ δ / 4)` with δ = (translation, rotation vector `turn` from `a` to `b`)
+/// (the perturbation of [`corner_jacobian`]; `a.ne.jtj` is JᵀJ packed). Below
+/// [`MERGED_SHIFT`] the corners cannot tell the two poses apart; a genuine flip is
+/// pixels away to first order even where the true corners nearly agree.
 fn linear_shift(a: &Solution, b: &Solution, turn: &Turn) -> f64 {
     let dt = b.trans - a.trans;
     let dr = turn.vector;
