@@ -304,42 +304,37 @@ impl PoseEstimator {
         size: f64,
         pixel_noise: f64,
     ) -> Result<Option<TagPose>, VisionError> {
-        self.solve_with(&mut PnpScratch::new(), ideal, size, pixel_noise)
+        let scratch = &mut PnpScratch::new();
+        self.solve_with(scratch, ideal, size, Pixels::Ideal, pixel_noise)
     }
 
     /// The pose of a tag from its corners as the detector reported them (distorted
     /// pixels, detector order), edge `size`, m: what the vision stage computes
-    /// ([`Pixels::Distorted`]; allocates its buffers).
+    /// (allocates its buffers; see [`PoseEstimator::solve_with`]).
     pub fn solve_distorted(
         &self,
         px: &[Vector2<f64>; 4],
         size: f64,
         pixel_noise: f64,
     ) -> Result<Option<TagPose>, VisionError> {
-        let mut out = Vec::with_capacity(1);
-        let mut scratch = PnpScratch::new();
-        self.solve_all_into(
-            &mut scratch,
-            [(px, size)],
-            Pixels::Distorted,
-            pixel_noise,
-            &mut out,
-        )?;
-        Ok(out.pop().flatten())
+        let scratch = &mut PnpScratch::new();
+        self.solve_with(scratch, px, size, Pixels::Distorted, pixel_noise)
     }
 
-    /// IPPE on ideal corners (detector order) of a square of edge `size`, m, with
-    /// reused buffers. `Ok(None)` when OpenCV finds no finite solution in front of the
-    /// camera. The same as [`PoseEstimator::ippe_with`] then [`PoseEstimator::finish`].
+    /// IPPE on the corners (detector order, in `pixels`) of a square of edge `size`, m,
+    /// with reused buffers. `Ok(None)` when OpenCV finds no finite solution in front
+    /// of the camera. The same as [`PoseEstimator::ippe_with`] then
+    /// [`PoseEstimator::finish`].
     pub fn solve_with(
         &self,
         scratch: &mut PnpScratch,
-        ideal: &[Vector2<f64>; 4],
+        corners: &[Vector2<f64>; 4],
         size: f64,
+        pixels: Pixels,
         pixel_noise: f64,
     ) -> Result<Option<TagPose>, VisionError> {
-        let ippe = self.ippe_with(scratch, ideal, size, Pixels::Ideal)?;
-        Ok(self.finish(&ippe, ideal, size, pixel_noise, Pixels::Ideal))
+        let ippe = self.ippe_with(scratch, corners, size, pixels)?;
+        Ok(self.finish(&ippe, corners, size, pixel_noise, pixels))
     }
 
     /// The poses of every tag of a frame: `tags` holds each tag's corners (detector
@@ -1593,7 +1588,7 @@ mod tests {
         assert_eq!(all.len(), tags.len());
         for ((c, size), got) in tags.iter().zip(&all) {
             let one = est
-                .solve_with(&mut PnpScratch::new(), c, *size, 0.5)
+                .solve_with(&mut PnpScratch::new(), c, *size, Pixels::Ideal, 0.5)
                 .unwrap();
             assert_eq!(got, &one);
         }
@@ -1672,7 +1667,7 @@ mod tests {
                 samples += 1;
                 // Polished on reused buffers: the reference, to rounding.
                 let new = polished
-                    .solve_with(&mut scratch, &c, size, pixel_noise)
+                    .solve_with(&mut scratch, &c, size, Pixels::Ideal, pixel_noise)
                     .unwrap()
                     .unwrap();
                 let old = reference_solve(&polished, &c, size, pixel_noise).unwrap();
@@ -1689,7 +1684,7 @@ mod tests {
                 assert!(dt.norm() < SAME);
                 // Unpolished: the ratio of OpenCV's two IPPE solutions' errors, exactly.
                 let fast = raw
-                    .solve_with(&mut scratch, &c, size, pixel_noise)
+                    .solve_with(&mut scratch, &c, size, Pixels::Ideal, pixel_noise)
                     .unwrap()
                     .unwrap();
                 let ippe = reference_ippe(&raw, &c, size);

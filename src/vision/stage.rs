@@ -232,21 +232,28 @@ impl VisionStage {
             &mut f.ideal,
         )?;
         let f = &self.frame;
-        Ok(f.detections
-            .iter()
+        Ok(self
+            .outcomes()
             .zip(&f.ideal)
-            .zip(f.sizes.iter().zip(&f.poses))
-            .map(|((det, ideal), (&size, pose))| {
-                let outcome = self.outcome(det.id, size, pose.as_ref());
-                Observation {
-                    detection: *det,
-                    ideal_corners: *ideal,
-                    size,
-                    pose: *pose,
-                    outcome,
-                }
+            .map(|((i, outcome), ideal)| Observation {
+                detection: f.detections[i],
+                ideal_corners: *ideal,
+                size: f.sizes[i],
+                pose: f.poses[i],
+                outcome,
             })
             .collect())
+    }
+
+    /// Each tag of the frame last solved ([`VisionStage::solve_frame`]): its index in
+    /// the frame buffers and its measurement, or why there is none.
+    fn outcomes(&self) -> impl Iterator<Item = (usize, Result<TagMeasurement, Rejection>)> + '_ {
+        let f = &self.frame;
+        f.detections
+            .iter()
+            .zip(f.sizes.iter().zip(&f.poses))
+            .enumerate()
+            .map(|(i, (det, (&size, pose)))| (i, self.outcome(det.id, size, pose.as_ref())))
     }
 
     /// Detect every tag in `image` and solve its pose, into the reused frame buffers.
@@ -377,13 +384,7 @@ impl VisionStage {
         image: &GrayImage<'_>,
     ) -> Result<Stamped<TagDetections>, VisionError> {
         self.solve_frame(image)?;
-        let f = &self.frame;
-        let tags = f
-            .detections
-            .iter()
-            .zip(f.sizes.iter().zip(&f.poses))
-            .filter_map(|(det, (&size, pose))| self.outcome(det.id, size, pose.as_ref()).ok())
-            .collect();
+        let tags = self.outcomes().filter_map(|(_, o)| o.ok()).collect();
         Ok(Stamped::new(
             stamp,
             TagDetections {
@@ -416,6 +417,18 @@ mod tests {
 
     fn assert_send<T: Send>() {}
 
+    /// The shipped camera and the default `[vision]` settings, 0.162 m tags.
+    fn default_stage() -> (CameraModel, VisionStage) {
+        let cam = CameraModel::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/calib/camera.toml"
+        )))
+        .unwrap();
+        let p = super::super::RawVision::default().validate().unwrap();
+        let s = VisionStage::new(&p, &cam, TagSizes::uniform(0.162)).unwrap();
+        (cam, s)
+    }
+
     #[test]
     fn stage_can_move_to_a_pipeline_thread() {
         assert_send::<VisionStage>();
@@ -424,13 +437,7 @@ mod tests {
     #[test]
     fn process_gives_the_accepted_outcomes_of_observe_frame_after_frame() {
         use crate::vision::{Renderer, SceneTag, TagBitmap, TagFamily};
-        let cam = CameraModel::load(std::path::Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/calib/camera.toml"
-        )))
-        .unwrap();
-        let p = super::super::RawVision::default().validate().unwrap();
-        let mut s = VisionStage::new(&p, &cam, TagSizes::uniform(0.162)).unwrap();
+        let (cam, mut s) = default_stage();
         // Three tags, one of them seen head-on far away (ambiguous, rejected).
         let poses = [
             Isometry3::from_parts(
@@ -476,13 +483,7 @@ mod tests {
 
     #[test]
     fn geometry_measurement_checks_visibility() {
-        let cam = CameraModel::load(std::path::Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/calib/camera.toml"
-        )))
-        .unwrap();
-        let p = super::super::RawVision::default().validate().unwrap();
-        let s = VisionStage::new(&p, &cam, TagSizes::uniform(0.162)).unwrap();
+        let (_, s) = default_stage();
         let ahead = Isometry3::from_parts(
             Translation3::new(0.0, 0.0, 1.0),
             UnitQuaternion::from_euler_angles(0.0, 0.3, 0.0),
