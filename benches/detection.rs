@@ -19,7 +19,7 @@ use opencv::calib3d;
 use opencv::core::{no_array, Mat, Point2d, Point3d, Vec3d, Vector};
 use opencv::imgproc;
 use opencv::prelude::*;
-use roomba::config::Section;
+use roomba::settings::Section;
 use roomba::vision::apriltag::estimate_tag_pose_c;
 use roomba::vision::*;
 use std::hint::black_box;

@@ -4,11 +4,12 @@
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::Vector2;
-use roomba::config::{Config, Robot};
+use roomba::config::Config;
+use roomba::world::Robot;
 use roomba::geometry::{Pose2, Rect};
 use roomba::planning::grid::Grid;
 use roomba::planning::{plan, PlannerParams};
-use roomba::report::coverage::CoverageMap;
+use roomba::metrics::coverage::CoverageMap;
 use roomba::world::World;
 use std::path::Path;
 

@@ -30,7 +30,7 @@ fn sim(mode: Option<&str>) -> Simulator {
         text.push_str("\n[sim]\nstart_pose = [0.6, 0.6, 0.0]\n");
     }
     let cfg = Config::parse(&text, &path).expect("default world");
-    let mut s = Simulator::new(&cfg).expect("simulator");
+    let mut s = cfg.simulator().expect("simulator");
     if mode.is_some() {
         let cam = CameraModel::load(&root.join("calib/camera.toml")).expect("camera.toml");
         s.attach_camera(&cam).expect("camera");

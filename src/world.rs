@@ -1,7 +1,8 @@
 //! The world: the rectangular room, its rectangular obstacles and the AprilTag
-//! landmarks on walls and obstacle faces, read from `[world]` and validated.
+//! landmarks on walls and obstacle faces, read from `[world]` and validated; and the
+//! robot body (`[robot]`) as the planner and the coverage evaluator see it.
 
-use crate::config::{check, FieldError};
+use crate::settings::{check, FieldError, Section};
 use crate::geometry::{Pose2, Rect};
 use nalgebra::Vector2;
 use serde::Deserialize;
@@ -220,3 +221,60 @@ impl World {
         self.tags.iter().find(|t| t.id == id)
     }
 }
+
+/// The robot body as the planner and the coverage evaluator see it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawRobot {
+    /// m, the robot as a circle (seed: 12.5 cm).
+    pub radius: f64,
+    /// [length along x, width along y], m (seed: 0.19 x 0.16).
+    pub footprint: Vec<f64>,
+}
+
+impl Default for RawRobot {
+    fn default() -> Self {
+        Self {
+            radius: 0.125,
+            footprint: vec![0.19, 0.16],
+        }
+    }
+}
+
+/// Validated robot body.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Robot {
+    /// Bounding circle radius, m.
+    pub radius: f64,
+    /// Footprint length along body x, m.
+    pub length: f64,
+    /// Footprint width along body y, m.
+    pub width: f64,
+}
+
+impl Section for RawRobot {
+    type Params = Robot;
+    fn validate(&self) -> Result<Robot, FieldError> {
+        let radius = check::positive("radius", self.radius, "m")?;
+        let [length, width] = check::array::<2>(
+            "footprint",
+            &self.footprint,
+            "two positive numbers [length, width] (m)",
+        )?;
+        if length <= 0.0 || width <= 0.0 {
+            return Err(FieldError::new(
+                "footprint",
+                format!(
+                    "must be two positive numbers [length, width] (m), got {:?}",
+                    self.footprint
+                ),
+            ));
+        }
+        Ok(Robot {
+            radius,
+            length,
+            width,
+        })
+    }
+}
+

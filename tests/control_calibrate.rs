@@ -5,10 +5,11 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use roomba::calibrate::{
+use roomba::calibration::{
     calibrate, fit_axis, save, write_atomic, Axis, CalibError, CalibPlan, Rig, Sample,
 };
-use roomba::control::{BasePlant, ControlParams, MotorParams};
+use roomba::calibration::plant::{BasePlant, MotorParams};
+use roomba::control::ControlParams;
 use roomba::drive::{DriveParams, Mecanum, MotorCalib};
 use roomba::geometry::Pose2;
 use roomba::msg::{Twist, WheelPwm};
@@ -95,7 +96,7 @@ impl Rig for PlantRig {
 }
 
 /// The whole procedure with the default settings.
-fn run(rig: &mut PlantRig) -> Result<roomba::calibrate::CalibReport, CalibError> {
+fn run(rig: &mut PlantRig) -> Result<roomba::calibration::CalibReport, CalibError> {
     calibrate(
         rig,
         &DriveParams::default(),
@@ -215,8 +216,8 @@ fn tuning_slows_down_for_the_seeds_delay() {
     let d = DriveParams::default();
     let c = ControlParams::default();
     let cal = MotorCalib::default();
-    let a = roomba::calibrate::tune(&d, &c, &cal, &fast).unwrap();
-    let b = roomba::calibrate::tune(&d, &c, &cal, &slow).unwrap();
+    let a = roomba::calibration::tune(&d, &c, &cal, &fast).unwrap();
+    let b = roomba::calibration::tune(&d, &c, &cal, &slow).unwrap();
     assert!(b.pid.position.kp < a.pid.position.kp, "{a:?} {b:?}");
     assert!(
         b.position_step.overshoot <= 0.05 && b.position_step.arrived,

@@ -4,8 +4,9 @@
 //! follower stops (and says why) when localization is too uncertain.
 
 use nalgebra::{Matrix3, Vector2};
-use roomba::control::plant::ClosedLoop;
-use roomba::control::{BasePlant, ControlParams, FollowStatus, Follower, MotorParams, StopReason};
+use roomba::calibration::plant::ClosedLoop;
+use roomba::calibration::plant::{BasePlant, MotorParams};
+use roomba::control::{ControlParams, FollowStatus, Follower, StopReason};
 use roomba::drive::{DriveParams, Mecanum, MotorCalib, MotorModel};
 use roomba::geometry::Pose2;
 use roomba::msg::{PoseEstimate, WheelPwm};

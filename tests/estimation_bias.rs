@@ -33,7 +33,7 @@ fn params(bias: bool) -> EkfParams {
         ..Default::default()
     };
     let tb: Option<TwistBiasParams> = {
-        use roomba::config::Section;
+        use roomba::settings::Section;
         tb.validate().ok().and_then(|p| p.twist_bias)
     };
     EkfParams {

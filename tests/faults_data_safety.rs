@@ -73,7 +73,7 @@ impl Kind {
     /// Rewrite `path` with `text` through the production writer.
     fn write(self, path: &Path, text: &str) {
         match self {
-            Kind::Motors => roomba::calibrate::write_atomic(path, text.as_bytes()).unwrap(),
+            Kind::Motors => roomba::calibration::write_atomic(path, text.as_bytes()).unwrap(),
             Kind::Camera => roomba::app::calibrate_camera::write_atomic(path, text).unwrap(),
         }
     }

@@ -102,7 +102,7 @@ struct Rig {
 impl Rig {
     fn new(extra: &str) -> Rig {
         let cfg = config(extra);
-        let mut sim = Simulator::new(&cfg).unwrap();
+        let mut sim = cfg.simulator().unwrap();
         let path = sim.attach_megapi(None).unwrap();
         let sent = Arc::new(AtomicU64::new(0));
         let fail_writes = Arc::new(AtomicBool::new(false));

@@ -162,7 +162,7 @@ mod board {
             speed in -255i16..=255,
         ) {
             let cfg = Config::load(&repo("config.toml")).unwrap();
-            let mut sim = Simulator::new(&cfg).unwrap();
+            let mut sim = cfg.simulator().unwrap();
             let path = sim.attach_megapi(None).unwrap();
             let mut host = serialport::new(path.to_string_lossy(), 115_200)
                 .timeout(Duration::ZERO)

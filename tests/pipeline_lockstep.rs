@@ -4,13 +4,13 @@
 //! check what it achieved against the product's targets; the same seed gives the same
 //! run bit for bit.
 
-use roomba::calibrate::CalibPlan;
+use roomba::calibration::CalibPlan;
 use roomba::config::Config;
 use roomba::geometry::Pose2;
-use roomba::pipeline::calib_sim::calibrate_in_sim;
-use roomba::pipeline::{run_lockstep, RunOutcome, SimSetup};
+use roomba::calibration::sim_rig::calibrate_in_sim;
+use roomba::runtime::{run_lockstep, RunOutcome, SimSetup};
 use roomba::planning::plan;
-use roomba::report::coverage::{poses_from_waypoints, CoverageMap};
+use roomba::metrics::coverage::{poses_from_waypoints, CoverageMap};
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::Path;
@@ -80,7 +80,7 @@ fn calibrate_and_run(
     cfg: &Config,
     camera: CameraModel,
     calib_pose: Pose2,
-) -> (roomba::pipeline::RunTrace, f64) {
+) -> (roomba::runtime::RunTrace, f64) {
     let mut cp = CalibPlan {
         delay: cfg.sim.delay,
         ..CalibPlan::default()
@@ -112,7 +112,7 @@ fn calibrate_and_run(
 
 /// Closest the true footprint came to a wall or an obstacle over the run, m (corner to
 /// edge distances, exact for two non-overlapping rectangles).
-fn closest_approach(cfg: &Config, trace: &roomba::pipeline::RunTrace) -> f64 {
+fn closest_approach(cfg: &Config, trace: &roomba::runtime::RunTrace) -> f64 {
     let w = &cfg.world;
     let size = nalgebra::Vector2::new(cfg.robot.length, cfg.robot.width);
     let mut best = f64::INFINITY;
@@ -187,7 +187,7 @@ fn same_seed_same_run() {
     };
     let (a, b) = (run(), run());
     assert_eq!(a.truth.len(), b.truth.len());
-    let bytes = |t: &roomba::pipeline::RunTrace| -> Vec<u8> {
+    let bytes = |t: &roomba::runtime::RunTrace| -> Vec<u8> {
         t.truth.iter().flat_map(|s| s.to_le_bytes()).collect()
     };
     assert!(

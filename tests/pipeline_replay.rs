@@ -4,12 +4,12 @@
 
 use roomba::config::Config;
 use roomba::drive::MotorCalib;
-use roomba::pipeline::record::{LogSink, Sink};
-use roomba::pipeline::replay::{replay, replay_file};
-use roomba::pipeline::{plan_start, run_lockstep_into, RunOutcome, SimSetup};
+use roomba::runlog::sink::{LogSink, Sink};
+use roomba::runtime::replay::{replay, replay_file};
+use roomba::runtime::{plan_start, run_lockstep_into, RunOutcome, SimSetup};
 use roomba::planning::{plan, write_plan, Waypoint};
-use roomba::report::run_report::write_report;
-use roomba::report::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
+use roomba::metrics::summary::write_report;
+use roomba::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::{Path, PathBuf};

@@ -8,16 +8,16 @@ use roomba::config::Config;
 use roomba::drive::MotorCalib;
 use roomba::hw::camera::{CameraError, Frame, FrameSource};
 use roomba::msg::WheelPwm;
-use roomba::pipeline::replay::replay;
-use roomba::pipeline::sim_devices::sim_devices;
-use roomba::pipeline::threaded::{
+use roomba::runtime::replay::replay;
+use roomba::runtime::sim_devices::sim_devices;
+use roomba::runtime::threaded::{
     run_threaded, CameraFeed, Devices, EStop, LiveStatus, Shutdown, StageFaults, ThreadedRun,
     ThreadedSetup,
 };
-use roomba::pipeline::{plan_start, run_lockstep, RunOutcome, SimSetup};
+use roomba::runtime::{plan_start, run_lockstep, RunOutcome, SimSetup};
 use roomba::planning::Waypoint;
-use roomba::report::runlog::Level;
-use roomba::report::runlog::{Record, RunLog};
+use roomba::runlog::Level;
+use roomba::runlog::{Record, RunLog};
 use roomba::sim::CameraMode;
 use roomba::time::Stamped;
 use roomba::vision::CameraModel;
@@ -189,7 +189,7 @@ fn threaded_run_completes_like_lockstep_and_replays_bit_for_bit() {
     .unwrap();
     assert_eq!(lock.outcome, RunOutcome::Done);
     let ls = lock.summary();
-    let data = roomba::report::run_report::RunData::from_log(&log(records.clone())).unwrap();
+    let data = roomba::metrics::summary::RunData::from_log(&log(records.clone())).unwrap();
     let ts = data.summary(&data.coverage_map().summary());
     eprintln!(
         "lockstep: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:.4}\nthreaded: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:?}",

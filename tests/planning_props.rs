@@ -3,10 +3,11 @@
 
 use nalgebra::Vector2;
 use proptest::prelude::*;
-use roomba::config::{Config, Robot};
+use roomba::config::Config;
+use roomba::world::Robot;
 use roomba::geometry::{point_segment_distance, Rect};
 use roomba::planning::{plan, HeadingMode, LegKind, Planner, PlannerParams, SecondPass};
-use roomba::report::coverage::{poses_from_waypoints, CoverageMap};
+use roomba::metrics::coverage::{poses_from_waypoints, CoverageMap};
 use roomba::world::World;
 use std::path::Path;
 

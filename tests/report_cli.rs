@@ -6,8 +6,8 @@
 use nalgebra::{Matrix3, Vector3};
 use roomba::geometry::Pose2;
 use roomba::msg::{PoseEstimate, TagMeasurement};
-use roomba::report::run_report::{interpolate, RunData};
-use roomba::report::runlog::{
+use roomba::metrics::summary::{interpolate, RunData};
+use roomba::runlog::{
     read_run_log, Level, Record, RunLogOptions, RunLogReader, RunLogWriter,
 };
 use std::path::{Path, PathBuf};

@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roomba::geometry::Pose2;
 use roomba::msg::{PoseEstimate, TagMeasurement, Twist, WheelPwm};
-use roomba::report::runlog::{
+use roomba::runlog::{
     read_run_log, Level, Record, RunLogOptions, RunLogReader, RunLogWriter, KINDS,
 };
 use std::path::Path;

@@ -6,8 +6,8 @@
 use roomba::config::Config;
 use roomba::estimation::Estimator;
 use roomba::msg::WheelPwm;
-use roomba::report::run_report::write_report;
-use roomba::report::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
+use roomba::metrics::summary::write_report;
+use roomba::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use roomba::sim::Simulator;
 use roomba::vision::camera::CameraModel;
 use std::path::Path;
@@ -18,7 +18,7 @@ fn report_of_a_simulated_drive() {
     let base = std::fs::read_to_string(root.join("config.toml")).unwrap();
     let text = format!("{base}\n[sim]\ncamera = \"fast\"\n");
     let cfg = Config::parse(&text, &root.join("config.toml")).unwrap();
-    let mut sim = Simulator::new(&cfg).unwrap();
+    let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&CameraModel::load(&root.join("calib/camera.toml")).unwrap())
         .unwrap();
     let start = sim.true_pose();

@@ -42,7 +42,7 @@ fn renderer(cfg: &Config) -> Renderer {
 
 /// The real vision stage (detector, undistortion, IPPE, checks) of the default config.
 fn stage() -> VisionStage {
-    VisionStage::from_config(&config(""), &camera()).unwrap()
+    config("").vision_stage(&camera()).unwrap()
 }
 
 fn observe(px: &[u8]) -> Vec<Observation> {
@@ -149,7 +149,7 @@ fn hidden_tags_are_not_drawn() {
 #[test]
 fn frames_keep_capture_time_and_arrive_after_the_delay() {
     let cfg = config("[sim]\nfps = 10\ndelay = 0.9\n");
-    let mut sim = Simulator::new(&cfg).unwrap();
+    let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&camera()).unwrap();
     sim.advance_to(0.85).unwrap();
     assert!(sim.take_frames().is_empty(), "nothing before the delay");
@@ -237,7 +237,7 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
 #[test]
 fn fast_mode_simulator_delivers_delayed_detections() {
     let cfg = config("[sim]\ncamera = \"fast\"\nstart_pose = [0.8, 0.3, 2.6]\n");
-    let mut sim = Simulator::new(&cfg).unwrap();
+    let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&camera()).unwrap();
     sim.advance_to(1.0).unwrap();
     let d = sim.take_detections();
@@ -256,9 +256,9 @@ fn truth_at(sim: &Simulator, t: f64) -> Pose2 {
 #[test]
 fn lockstep_frames_measure_the_pose_at_their_capture_time() {
     let cfg = config("[sim]\nstart_pose = [0.8, 0.3, 2.6]\n");
-    let mut sim = Simulator::new(&cfg).unwrap();
+    let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&camera()).unwrap();
-    let mut stage = VisionStage::from_config(&cfg, &camera()).unwrap();
+    let mut stage = cfg.vision_stage(&camera()).unwrap();
     // Turn slowly on the spot: the view changes between capture and delivery.
     sim.set_wheel_pwm(roomba::msg::WheelPwm([-60, 60, -60, 60]));
     let mut checked = 0;
@@ -295,7 +295,7 @@ fn fast_mode_same_seed_same_detections() {
         let cfg = config(&format!(
             "[sim]\ncamera = \"fast\"\nseed = {seed}\nstart_pose = [0.8, 0.3, 2.6]\n"
         ));
-        let mut sim = Simulator::new(&cfg).unwrap();
+        let mut sim = cfg.simulator().unwrap();
         sim.attach_camera(&camera()).unwrap();
         sim.set_wheel_pwm(roomba::msg::WheelPwm([-70, 80, -70, 80]));
         sim.advance_to(3.0).unwrap();
@@ -311,7 +311,7 @@ fn fast_mode_same_seed_same_detections() {
 #[test]
 fn dropped_frames_leave_sequence_gaps() {
     let cfg = config("[sim]\ncamera = \"fast\"\n[sim.faults]\ndrop_frames = 0.3\n");
-    let mut sim = Simulator::new(&cfg).unwrap();
+    let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&camera()).unwrap();
     let mut d = Vec::new();
     for k in 1..=21 {

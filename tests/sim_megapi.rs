@@ -53,7 +53,7 @@ fn send(sim: &mut Simulator, host: &mut TTYPort, bytes: &[u8]) {
 }
 
 fn sim_with_board(extra: &str) -> (Simulator, TTYPort) {
-    let mut sim = Simulator::new(&config(extra)).unwrap();
+    let mut sim = config(extra).simulator().unwrap();
     let path = sim.attach_megapi(None).unwrap();
     let host = open_host(&path);
     sim.step().unwrap();
@@ -251,7 +251,7 @@ mod real_driver {
     /// the board's link.
     fn setup(extra: &str) -> (Config, Simulator, MotorDriver<SerialConnector>) {
         let cfg = config(extra);
-        let mut sim = Simulator::new(&cfg).unwrap();
+        let mut sim = cfg.simulator().unwrap();
         sim.set_true_pose(roomba::geometry::Pose2::new(0.4, 0.6, 0.0))
             .unwrap();
         let path = sim.attach_megapi(None).unwrap();

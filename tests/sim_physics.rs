@@ -75,7 +75,7 @@ fn assert_close(got: Twist, want: Twist, what: &str) {
 
 fn centred_sim(extra: &str) -> (Config, Simulator) {
     let cfg = config(extra);
-    let mut sim = Simulator::new(&cfg).unwrap();
+    let mut sim = cfg.simulator().unwrap();
     sim.set_true_pose(Pose2::new(0.5, 0.5, 0.0)).unwrap();
     (cfg, sim)
 }

@@ -7,7 +7,7 @@ use opencv::core::{Mat, Rect, Scalar, Size, Vector, CV_8UC1};
 use opencv::imgcodecs;
 use opencv::imgproc;
 use roomba::app::calibrate_camera::{run_camera, CameraArgs};
-use roomba::vision::calibration::{calibrate, find_corners, Board};
+use roomba::calibration::chessboard::{calibrate, find_corners, Board};
 use roomba::vision::{CameraModel, Renderer};
 use std::path::Path;
 

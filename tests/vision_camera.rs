@@ -8,7 +8,7 @@ use opencv::imgcodecs;
 use opencv::imgproc;
 use opencv::prelude::*;
 use opencv::videoio::{self, VideoWriter};
-use roomba::config::Section;
+use roomba::settings::Section;
 use roomba::hw::camera::{CameraError, FileCamera, FrameSource};
 use roomba::vision::*;
 use std::path::Path;

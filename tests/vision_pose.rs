@@ -8,7 +8,7 @@ use opencv::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use roomba::config::Section;
+use roomba::settings::Section;
 use roomba::geometry::Pose2;
 use roomba::vision::pose::rotation_difference;
 use roomba::vision::*;
@@ -290,7 +290,7 @@ fn measurement_in_base_link_matches_the_world() {
     let text = std::fs::read_to_string("config.toml").unwrap();
     let cfg = roomba::config::Config::parse(&text, Path::new("config.toml")).unwrap();
     let cam = shipped_camera();
-    let mut stage = VisionStage::from_config(&cfg, &cam).unwrap();
+    let mut stage = cfg.vision_stage(&cam).unwrap();
     // Robot in the lower left, facing the right wall (tags 3, 4, 5 face -x at x = 2.5).
     let robot = Pose2::new(1.3, 1.0, 0.15);
     let cam_in_map = cam.camera_in_map(&robot);

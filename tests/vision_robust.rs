@@ -7,7 +7,7 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use roomba::config::Section;
+use roomba::settings::Section;
 use roomba::vision::*;
 use std::path::Path;
 

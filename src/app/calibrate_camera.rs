@@ -3,7 +3,7 @@
 //! `calib/camera.toml` atomically (temp file, fsync, rename), keeping the mount.
 
 use crate::hw::camera::IMAGE_EXTENSIONS;
-use crate::vision::calibration::{calibrate, find_corners, Board, DEFAULT_MIN_VIEWS};
+use crate::calibration::chessboard::{calibrate, find_corners, Board, DEFAULT_MIN_VIEWS};
 use crate::vision::camera::{CameraModel, Mount, RawCamera};
 use anyhow::{bail, Context};
 use opencv::core::Size;
@@ -62,14 +62,14 @@ fn image_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 /// Write `text` to `path` atomically with the one calibration writer,
-/// [`crate::calibrate::write_atomic`] (temp file, fsync, rename, fsync the directory),
+/// [`crate::calibration::write_atomic`] (temp file, fsync, rename, fsync the directory),
 /// creating the folder first. A crash leaves either the old or the new file.
 pub fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("{}: cannot create", dir.display()))?;
     }
-    crate::calibrate::write_atomic(path, text.as_bytes())?;
+    crate::calibration::write_atomic(path, text.as_bytes())?;
     Ok(())
 }
 

@@ -2,7 +2,7 @@
 
 use crate::config::Config;
 use crate::planning::PlanFile;
-use crate::report::coverage::{poses_from_waypoints, CoverageMap};
+use crate::metrics::coverage::{poses_from_waypoints, CoverageMap};
 use crate::report::draw;
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -3,7 +3,7 @@
 
 use crate::config::Config;
 use crate::planning::{plan, write_plan};
-use crate::report::coverage::{poses_from_waypoints, CoverageMap};
+use crate::metrics::coverage::{poses_from_waypoints, CoverageMap};
 use crate::report::draw;
 use anyhow::Context;
 use serde::Serialize;

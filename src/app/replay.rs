@@ -1,7 +1,7 @@
 //! `roomba replay RUN`: re-run the EKF and the follower on a run's recorded detections
 //! and commands; succeed only when every estimate and command is bit-identical.
 
-use crate::pipeline::replay::replay_file;
+use crate::runtime::replay::replay_file;
 use std::path::PathBuf;
 use std::process::ExitCode;
 

@@ -10,12 +10,12 @@ use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
 use crate::hw::serial::{Connector, SerialConnector};
-use crate::pipeline::record::Sink;
-use crate::pipeline::threaded::{
+use crate::runlog::sink::Sink;
+use crate::runtime::threaded::{
     run_threaded, CameraFeed, Devices, EStop, Shutdown, ThreadedSetup, Timebase, WallTime,
 };
-use crate::pipeline::{plan_start, RunOutcome};
-use crate::report::runlog::Record;
+use crate::runtime::{plan_start, RunOutcome};
+use crate::runlog::Record;
 use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::Context;

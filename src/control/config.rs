@@ -2,7 +2,7 @@
 //! arrival tolerances and the localization-uncertainty bound.
 
 use super::PidGains;
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
 /// `[control]` as written (every key optional; defaults documented in README).

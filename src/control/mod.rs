@@ -3,12 +3,10 @@
 mod config;
 pub mod follower;
 pub mod pid;
-pub mod plant;
 
 pub use config::{ControlParams, RawControl};
 pub use follower::{FollowStatus, Follower, FollowerOutput, Progress, StopReason};
 pub use pid::{Pid, PidGains};
-pub use plant::{BasePlant, MotorParams};
 
 /// Errors of the control library.
 #[derive(Debug, thiserror::Error)]

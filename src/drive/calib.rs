@@ -159,14 +159,14 @@ impl MotorCalib {
             path: path.to_path_buf(),
             line: e
                 .span()
-                .map(|s| crate::config::line_of(text, s.start))
+                .map(|s| crate::settings::line_of(text, s.start))
                 .unwrap_or(0),
             message: e.message().lines().next().unwrap_or("").to_string(),
         })?;
         c.validate()
             .map_err(|(key, message)| DriveError::CalibInvalid {
                 path: path.to_path_buf(),
-                line: crate::config::locate(text, &key).unwrap_or(0),
+                line: crate::settings::locate(text, &key).unwrap_or(0),
                 key,
                 message,
             })?;

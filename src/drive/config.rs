@@ -1,7 +1,7 @@
 //! `[drive]` config section: base geometry, port map and wheel signs, the serial
 //! driver's timing, and the minimum-motion policy of the deadband compensation.
 
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 use std::path::PathBuf;
 

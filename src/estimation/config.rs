@@ -1,7 +1,7 @@
 //! `[ekf]` config section: the serde form and its validated parameters (noise model,
 //! gate, landmark mode, delay compensation mode and history window).
 
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
 /// How a measurement that arrives late (capture-to-arrival delay) is used.

@@ -55,7 +55,7 @@ struct Record {
 /// measurement counts once, under the outcome it has in the current timeline: when a
 /// rollback changes a later measurement's outcome (a gated one now passes, say), its
 /// count moves, so late and on-time delivery of the same data give the same counts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub struct Counters {
     /// Measurements fused into a known tag.
     pub applied: u64,

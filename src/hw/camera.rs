@@ -19,7 +19,7 @@
 //! longer than `stall_timeout` is reported once as [`CameraError::Stalled`] (the frame
 //! that ended the gap is kept and returned by the next call).
 
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use crate::time::{Clock, Stamped, Time};
 use opencv::core::{Mat, CV_8UC1, CV_8UC3, CV_8UC4};
 use opencv::imgcodecs;

@@ -11,7 +11,7 @@ use crate::msg::WheelPwm;
 use crate::time::{Stamped, Time};
 use std::io::{self, Read, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -319,7 +319,7 @@ const HEALTHY_AFTER: f64 = 5.0;
 const READ_CHUNK: usize = 256;
 
 /// Counters for the run log.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct DriverStats {
     /// Motor cycles sent (four frames each).
     pub cycles: u64,
@@ -762,6 +762,48 @@ impl<C: Connector> Drop for MotorDriver<C> {
         }
         // Release the panic hook's second handle so the port can be opened again.
         self.stop_handle.replace(None);
+    }
+}
+
+/// A serial connector that counts the bytes its links send, so the lock-step runner
+/// can wait until the virtual board has read them (the pty is a real kernel device).
+pub struct CountingConnector {
+    /// The real connector.
+    pub inner: SerialConnector,
+    /// Bytes sent by every link it made.
+    pub sent: Arc<AtomicU64>,
+}
+
+/// A link of a [`CountingConnector`].
+pub struct CountingLink<L: Link> {
+    inner: L,
+    sent: Arc<AtomicU64>,
+}
+
+impl<L: Link> Link for CountingLink<L> {
+    fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
+        self.inner.send(bytes)?;
+        self.sent.fetch_add(bytes.len() as u64, Ordering::SeqCst);
+        Ok(())
+    }
+
+    fn poll_read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        self.inner.poll_read(buf)
+    }
+
+    fn emergency_writer(&self) -> Option<Box<dyn io::Write + Send>> {
+        self.inner.emergency_writer()
+    }
+}
+
+impl Connector for CountingConnector {
+    type Link = CountingLink<<SerialConnector as Connector>::Link>;
+    fn connect(&mut self) -> Result<Self::Link, SerialError> {
+        let inner = self.inner.connect()?;
+        Ok(CountingLink {
+            inner,
+            sent: self.sent.clone(),
+        })
     }
 }
 

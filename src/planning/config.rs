@@ -1,6 +1,6 @@
 //! `[planner]` config section: the serde form and its validated parameters.
 
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
 /// What to append after the first coverage pass.

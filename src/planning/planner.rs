@@ -8,7 +8,7 @@ use super::grid::{component_of, label_components, Cell, Grid};
 use super::plan_file::Waypoint;
 use super::simplify::rdp;
 use super::{HeadingMode, PlannerParams, SecondPass};
-use crate::config::Robot;
+use crate::world::Robot;
 use crate::geometry::wrap_angle;
 use crate::world::World;
 use nalgebra::Vector2;

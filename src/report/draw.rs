@@ -3,7 +3,7 @@
 
 use crate::geometry::Rect;
 use crate::planning::{LegKind, Plan};
-use crate::report::coverage::{CellClass, CoverageMap};
+use crate::metrics::coverage::{CellClass, CoverageMap};
 use crate::world::World;
 use nalgebra::Vector2;
 use opencv::core::{Mat, Point, Scalar, Vector, CV_8UC3};

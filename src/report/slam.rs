@@ -4,8 +4,9 @@
 
 use crate::geometry::{Pose2, Rect};
 use crate::report::draw::{self, colour, Band, Bgr, Canvas, Line, Panel};
-use crate::report::run_report::{ReportError, RunData, RunSummary};
-use crate::report::runlog::foxglove::ellipse_95;
+use super::ReportError;
+use crate::metrics::summary::{RunData, RunSummary};
+use crate::runlog::foxglove::ellipse_95;
 use crate::time::Time;
 use nalgebra::Vector2;
 use std::path::Path;

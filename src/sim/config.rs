@@ -6,7 +6,7 @@
 //! `roomba calibrate` has something to find and the controller is tested against a
 //! plant it does not know exactly.
 
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
 /// Lowest physics rate accepted, Hz: the wheel lags (~0.1 s) and a 0.3 m/s robot

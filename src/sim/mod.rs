@@ -23,7 +23,6 @@ pub use physics::{
     integrate, CollisionEvent, Contact, Obstruction, Physics, TruthSample, PWM_LIMIT,
 };
 
-use crate::config::Config;
 use crate::drive::megapi::Frame;
 use crate::geometry::Pose2;
 use crate::msg::TagDetections;
@@ -99,17 +98,24 @@ pub struct Simulator {
 }
 
 impl Simulator {
-    /// A simulator for `config` with the robot at `[sim] start_pose`.
-    pub fn new(config: &Config) -> Result<Self, SimError> {
-        let params = config.sim.clone();
+    /// A simulator of `world` and the robot body `robot`, the truth as `params` says,
+    /// the rendered camera as `vision` detects (tag family), with the robot at
+    /// `[sim] start_pose`.
+    pub fn new(
+        params: &SimParams,
+        world: &World,
+        robot: &Robot,
+        vision: &VisionParams,
+    ) -> Result<Self, SimError> {
+        let params = params.clone();
         let [x, y, yaw] = params.start_pose;
         let start = Pose2::new(x, y, yaw);
-        let physics = Physics::new(&params, &config.robot, &config.world, start)?;
+        let physics = Physics::new(&params, robot, world, start)?;
         let dt_nanos = (params.dt() * 1e9).round() as u64;
         let mut sim = Simulator {
             params,
-            vision: config.vision.clone(),
-            world: config.world.clone(),
+            vision: vision.clone(),
+            world: world.clone(),
             clock: SimClock::new(),
             steps: 0,
             dt_nanos,
@@ -413,6 +419,11 @@ impl Pacer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
+
+    fn new_sim(c: &Config) -> Result<Simulator, SimError> {
+        Simulator::new(&c.sim, &c.world, &c.robot, &c.vision)
+    }
 
     fn config(extra: &str) -> Config {
         let text = format!(
@@ -423,7 +434,7 @@ mod tests {
 
     #[test]
     fn placing_the_robot_rewrites_the_truth_of_that_instant() {
-        let mut sim = Simulator::new(&config("")).unwrap();
+        let mut sim = new_sim(&config("")).unwrap();
         let p = Pose2::new(0.4, 0.6, 0.7);
         sim.set_true_pose(p).unwrap();
         assert_eq!(sim.truth().len(), 1);
@@ -438,7 +449,7 @@ mod tests {
 
     #[test]
     fn advance_to_stops_at_the_step_at_or_before_the_target() {
-        let mut s = Simulator::new(&config("")).unwrap();
+        let mut s = new_sim(&config("")).unwrap();
         s.advance_to(0.0101).unwrap();
         assert_eq!(s.truth().len(), 5, "t = 0 plus 4 steps of 2.5 ms");
         assert!((s.now() - 0.01).abs() < 1e-12);
@@ -449,7 +460,7 @@ mod tests {
 
     #[test]
     fn ports_map_onto_wheels_through_the_true_wiring() {
-        let mut s = Simulator::new(&config("")).unwrap();
+        let mut s = new_sim(&config("")).unwrap();
         // FL is on port 11 with sign -1: physical +100 is -100 on the wire.
         s.set_wheel_pwm(WheelPwm([100, 0, 0, 0]));
         assert_eq!(s.port_pwm(11), -100);
@@ -476,7 +487,7 @@ mod tests {
         assert!(Pacer::new(f64::INFINITY, 0.0, 0.0).is_err());
         // Driven by a (simulated) wall clock, the simulator follows at the speed factor.
         let wall = SimClock::new();
-        let mut s = Simulator::new(&config("")).unwrap();
+        let mut s = new_sim(&config("")).unwrap();
         let p = Pacer::start(2.0, &wall, &s.clock()).unwrap();
         wall.advance(0.25);
         let sleep = s.advance_paced(&p, wall.now()).unwrap();
@@ -495,11 +506,11 @@ mod tests {
 
     #[test]
     fn bad_start_pose_is_an_error_not_a_panic() {
-        let e = Simulator::new(&config("")).map(|_| ());
+        let e = new_sim(&config("")).map(|_| ());
         assert!(e.is_ok());
         let text = "[world]\nwidth = 2.0\nheight = 2.0\n[sim]\nstart_pose = [0.0, 0.0, 0.0]\n";
         let cfg = Config::parse(text, Path::new("t.toml")).unwrap();
-        let e = Simulator::new(&cfg).unwrap_err();
+        let e = new_sim(&cfg).unwrap_err();
         assert!(e.to_string().contains("cannot place"), "{e}");
     }
 }

@@ -8,7 +8,7 @@
 
 use super::config::{SimParams, WheelTruth};
 use super::noise::{self, NoiseSource, OuNoise};
-use crate::config::Robot;
+use crate::world::Robot;
 use crate::drive::Mecanum;
 use crate::geometry::{Pose2, Rect};
 use crate::msg::Twist;
@@ -32,6 +32,16 @@ pub enum Obstruction {
     Wall,
     /// Obstacle `i` of the world.
     Obstacle(usize),
+}
+
+impl std::fmt::Display for Obstruction {
+    /// What was hit, as the run log writes it.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Obstruction::Wall => write!(f, "wall"),
+            Obstruction::Obstacle(i) => write!(f, "obstacle {i}"),
+        }
+    }
 }
 
 /// One collision: the moment the footprint first touched something.
@@ -478,7 +488,7 @@ pub fn integrate(pose: &Pose2, t: &Twist, dt: f64) -> Pose2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Section;
+    use crate::settings::Section;
     use crate::sim::RawSim;
 
     fn world() -> World {
@@ -507,7 +517,7 @@ mod tests {
     #[test]
     fn deadband_then_linear() {
         let params = RawSim::default().validate().unwrap();
-        let robot = crate::config::RawRobot::default().validate().unwrap();
+        let robot = crate::world::RawRobot::default().validate().unwrap();
         let ph = Physics::new(&params, &robot, &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
         let w = &ph.wheels[1];
         assert_eq!(w.steady_speed(38), 0.0);
@@ -520,7 +530,7 @@ mod tests {
     #[test]
     fn rejects_blocked_start() {
         let params = RawSim::default().validate().unwrap();
-        let robot = crate::config::RawRobot::default().validate().unwrap();
+        let robot = crate::world::RawRobot::default().validate().unwrap();
         assert!(Physics::new(&params, &robot, &world(), Pose2::new(0.01, 1.0, 0.0)).is_err());
         assert!(Physics::new(&params, &robot, &world(), Pose2::new(f64::NAN, 1.0, 0.0)).is_err());
     }

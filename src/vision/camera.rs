@@ -19,7 +19,7 @@
 //! [`CameraModel::base_from_camera`] maps optical-frame points into `base_link`.
 
 use super::error::VisionError;
-use crate::config::{check, locate, FieldError};
+use crate::settings::{check, locate, FieldError};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -228,7 +228,7 @@ impl CameraModel {
             path: path.to_path_buf(),
             line: e
                 .span()
-                .map(|s| crate::config::line_of(text, s.start))
+                .map(|s| crate::settings::line_of(text, s.start))
                 .unwrap_or(0),
             message: e.message().lines().next().unwrap_or("").to_string(),
         })?;

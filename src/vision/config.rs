@@ -2,7 +2,7 @@
 //! covariance model; the serde form and its validated parameters.
 
 use super::apriltag::{DetectorParams, TagFamily, MAX_HAMMING_LIMIT};
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use crate::hw::camera::{CameraSourceParams, RawCameraSource};
 use serde::Deserialize;
 

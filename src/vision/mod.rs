@@ -1,7 +1,7 @@
 //! AprilTag detection, camera model and tag pose measurements (pure library).
 
+#[allow(unsafe_code)] // the one exception: the wrapper over the C detector
 pub mod apriltag;
-pub mod calibration;
 pub mod camera;
 mod config;
 pub mod error;

@@ -1503,7 +1503,7 @@ mod tests {
     fn measurement_from_the_solver_information_equals_the_recomputed_one() {
         let cam = camera();
         let est = PoseEstimator::new(&cam).unwrap();
-        use crate::config::Section;
+        use crate::settings::Section;
         let model = crate::vision::RawVision::default()
             .validate()
             .unwrap()

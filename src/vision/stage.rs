@@ -151,13 +151,14 @@ impl VisionStage {
         })
     }
 
-    /// A stage from the validated config and the camera calibration.
-    pub fn from_config(
-        cfg: &crate::config::Config,
+    /// A stage for the tags of `world` (their sizes), with the camera calibration.
+    pub fn for_world(
+        params: &VisionParams,
+        world: &crate::world::World,
         camera: &CameraModel,
     ) -> Result<VisionStage, VisionError> {
-        let sizes = TagSizes::from_world(&cfg.world, cfg.vision.default_tag_size);
-        Self::new(&cfg.vision, camera, sizes)
+        let sizes = TagSizes::from_world(world, params.default_tag_size);
+        Self::new(params, camera, sizes)
     }
 
     /// The camera.
@@ -412,7 +413,7 @@ struct FrameBuffers {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Section;
+    use crate::settings::Section;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
     fn assert_send<T: Send>() {}

@@ -2,8 +2,7 @@
 //! the serial driver in real time, and the robot's pose comes from the USB camera and
 //! the detector looking at a fixed tag.
 
-use super::PipelineError;
-use crate::calibrate::{calibrate, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv};
+use crate::calibration::{calibrate, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv};
 use crate::config::Config;
 use crate::geometry::Pose2;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
@@ -87,12 +86,12 @@ pub fn calibrate_on_robot(
     cfg: &Config,
     camera: &CameraModel,
     plan: &CalibPlan,
-) -> Result<CalibReport, PipelineError> {
+) -> Result<CalibReport, CalibError> {
     let clock = MonotonicClock::new();
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
     let cam = OpenCvCamera::open(&cfg.vision.camera, camera.width, camera.height, shared)
-        .map_err(|e| PipelineError::Stage(format!("camera: {e}")))?;
-    let vision = VisionStage::from_config(cfg, camera)?;
+        .map_err(|e| rig_err("opening the camera", e))?;
+    let vision = cfg.vision_stage(camera)?;
     let mut driver = MotorDriver::new(
         &cfg.drive,
         SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud),
@@ -114,5 +113,5 @@ pub fn calibrate_on_robot(
     let result = calibrate(&mut rig, &cfg.drive, &cfg.control, plan);
     // Every exit path leaves the wheels stopped (Drop sends stop frames too).
     let _ = driver.stop();
-    result.map_err(|e| PipelineError::Stage(e.to_string()))
+    result
 }

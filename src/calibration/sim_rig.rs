@@ -3,9 +3,8 @@
 //! the robot's pose comes from the camera (rendered frame and the real detector, or
 //! synthesized detections in fast mode) looking at a fixed tag. No SLAM, no truth.
 
-use super::lockstep::CountingConnector;
-use super::PipelineError;
-use crate::calibrate::{
+use crate::hw::serial::CountingConnector;
+use crate::calibration::{
     calibrate, pose_from_tags, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
 };
 use crate::config::Config;
@@ -182,13 +181,13 @@ pub fn calibrate_in_sim(
     camera: &CameraModel,
     start: Pose2,
     plan: &CalibPlan,
-) -> Result<CalibReport, PipelineError> {
-    let mut sim = Simulator::new(cfg)?;
+) -> Result<CalibReport, CalibError> {
+    let mut sim = cfg.simulator()?;
     sim.set_true_pose(start)?;
     let port = sim.attach_megapi(None)?;
     sim.attach_camera(camera)?;
     let vision = match cfg.sim.camera {
-        CameraMode::Render => Some(VisionStage::from_config(cfg, camera)?),
+        CameraMode::Render => Some(cfg.vision_stage(camera)?),
         CameraMode::Fast => None,
     };
     let sent = Arc::new(AtomicU64::new(0));
@@ -210,8 +209,7 @@ pub fn calibrate_in_sim(
         settle: SETTLE,
         connect_timeout: CONNECT_TIMEOUT,
     };
-    let report = calibrate(&mut rig, &cfg.drive, &cfg.control, plan)
-        .map_err(|e| PipelineError::Stage(e.to_string()))?;
+    let report = calibrate(&mut rig, &cfg.drive, &cfg.control, plan)?;
     // Every exit path leaves the wheels stopped.
     let _ = driver.stop();
     Ok(report)

@@ -2,7 +2,7 @@
 //! `cornerSubPix` per view, `calibrateCamera` over the usable views, RMS reprojection
 //! error. Pure: images in, intrinsics out (file handling lives in `app`).
 
-use super::error::VisionError;
+use crate::vision::VisionError;
 use nalgebra::Vector2;
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, Vector, CV_8UC1};

@@ -4,7 +4,7 @@
 //! sink in the order the stages applied them (the order `roomba replay` re-applies).
 
 use crate::estimation::Estimator;
-use crate::report::runlog::{frame_record, Level, Record, RunLogError, RunLogWriter};
+use crate::runlog::{frame_record, Level, Record, RunLogError, RunLogWriter};
 use crate::time::Time;
 use crossbeam_channel::Sender;
 use opencv::prelude::MatTraitConst;
@@ -20,14 +20,6 @@ impl Sink for Vec<Record> {
     fn put(&mut self, rec: Record) {
         self.push(rec);
     }
-}
-
-/// A sink that drops everything (runs whose caller only wants the in-memory trace).
-#[derive(Debug, Default)]
-pub struct Discard;
-
-impl Sink for Discard {
-    fn put(&mut self, _rec: Record) {}
 }
 
 /// Streams records into an MCAP run log; chunks are closed as the writer's options
@@ -106,9 +98,9 @@ impl Sink for ChannelSink {
 
 /// Log frame `seq` (every `[pipeline] log_frame_every`th, downsampled) into `sink`;
 /// only a logged frame is copied.
-pub(crate) fn log_frame(
+pub fn log_frame(
     sink: &mut dyn Sink,
-    p: &super::PipelineParams,
+    p: &crate::config::PipelineParams,
     seq: u64,
     stamp: Time,
     image: &impl MatTraitConst,
@@ -128,7 +120,7 @@ pub(crate) fn log_frame(
 }
 
 /// An info event record.
-pub(crate) fn event(t: Time, text: &str) -> Record {
+pub fn event(t: Time, text: &str) -> Record {
     Record::Event {
         t,
         level: Level::Info,
@@ -137,7 +129,7 @@ pub(crate) fn event(t: Time, text: &str) -> Record {
 }
 
 /// The landmark map as a record.
-pub(crate) fn landmarks_record(t: Time, est: &Estimator) -> Record {
+pub fn landmarks_record(t: Time, est: &Estimator) -> Record {
     Record::Landmarks {
         t,
         tags: est

@@ -1,13 +1,10 @@
-//! Configuration in two steps: `RawConfig` (serde, `deny_unknown_fields`, exactly what
-//! the TOML says) and the validated `Config` (units and ranges checked), with errors that
-//! name the file, the line, the key path and what was expected.
-//!
-//! Each stage owns its own section: `estimation::RawEkf`, `vision::RawVision`, … each
-//! implement [`Section`], so a module's keys, defaults and checks live beside the code
-//! that uses them and this file only assembles them.
+//! How every settings file is read and checked (the leaf of the crate's config): a TOML
+//! file parses into serde structs with `deny_unknown_fields`, which validate into
+//! unit-checked values; errors name the file, the line, the key path and what was
+//! expected. `config.toml`, `calib/motors.toml` and `calib/camera.toml` all load
+//! through [`load_toml`].
 
-use crate::world::{RawWorld, World};
-use serde::Deserialize;
+use serde::de::DeserializeOwned;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
@@ -121,14 +118,16 @@ pub mod check {
     }
 }
 
-/// Errors loading a config file.
+/// Errors loading a settings file (config, motor or camera calibration).
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("{path}: cannot read config: {source}")]
+    #[error("{path}: cannot read {what}: {source}")]
     Io {
         /// The file.
         path: PathBuf,
+        /// What the file is, e.g. `config` or `motor calibration`.
+        what: &'static str,
         /// Why.
         source: std::io::Error,
     },
@@ -154,209 +153,57 @@ pub enum ConfigError {
     },
 }
 
-/// The robot body as the planner and the coverage evaluator see it.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RawRobot {
-    /// m, the robot as a circle (seed: 12.5 cm).
-    pub radius: f64,
-    /// [length along x, width along y], m (seed: 0.19 x 0.16).
-    pub footprint: Vec<f64>,
+
+/// Read the file `path` (`what` names it in the error, e.g. `config`).
+pub fn read_text(path: &Path, what: &'static str) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        path: path.to_path_buf(),
+        what,
+        source,
+    })
 }
 
-impl Default for RawRobot {
-    fn default() -> Self {
-        Self {
-            radius: 0.125,
-            footprint: vec![0.19, 0.16],
-        }
+/// Deserialize TOML `text` (reported against `path`): syntax, wrong types, missing and
+/// unknown keys are errors with the line.
+pub fn parse_toml<T: DeserializeOwned>(text: &str, path: &Path) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| ConfigError::Parse {
+        path: path.to_path_buf(),
+        line: e.span().map(|s| line_of(text, s.start)).unwrap_or(0),
+        message: first_line(e.message()),
+    })
+}
+
+/// A validation error of `text`'s key, with the line the key is written on.
+pub fn located(text: &str, path: &Path, error: FieldError) -> ConfigError {
+    ConfigError::Invalid {
+        path: path.to_path_buf(),
+        line: locate(text, &error.key).unwrap_or(0),
+        error,
     }
 }
 
-/// Validated robot body.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Robot {
-    /// Bounding circle radius, m.
-    pub radius: f64,
-    /// Footprint length along body x, m.
-    pub length: f64,
-    /// Footprint width along body y, m.
-    pub width: f64,
+/// Parse TOML `text` into its serde form and validate it: the one way every settings
+/// file (config, motor and camera calibration) becomes checked values.
+pub fn parse_validated<T: DeserializeOwned, P>(
+    text: &str,
+    path: &Path,
+    validate: impl FnOnce(T) -> Result<P, FieldError>,
+) -> Result<P, ConfigError> {
+    let raw: T = parse_toml(text, path)?;
+    validate(raw).map_err(|e| located(text, path, e))
 }
 
-impl Section for RawRobot {
-    type Params = Robot;
-    fn validate(&self) -> Result<Robot, FieldError> {
-        let radius = check::positive("radius", self.radius, "m")?;
-        let [length, width] = check::array::<2>(
-            "footprint",
-            &self.footprint,
-            "two positive numbers [length, width] (m)",
-        )?;
-        if length <= 0.0 || width <= 0.0 {
-            return Err(FieldError::new(
-                "footprint",
-                format!(
-                    "must be two positive numbers [length, width] (m), got {:?}",
-                    self.footprint
-                ),
-            ));
-        }
-        Ok(Robot {
-            radius,
-            length,
-            width,
-        })
-    }
+/// Read, parse and validate the settings file `path`.
+pub fn load_toml<T: DeserializeOwned, P>(
+    path: &Path,
+    what: &'static str,
+    validate: impl FnOnce(T) -> Result<P, FieldError>,
+) -> Result<P, ConfigError> {
+    let text = read_text(path, what)?;
+    parse_validated(&text, path, validate)
 }
 
-/// The coverage evaluator's settings.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RawCoverage {
-    /// Evaluation cell edge, m.
-    pub cell: f64,
-}
-
-impl Default for RawCoverage {
-    fn default() -> Self {
-        Self { cell: 0.01 }
-    }
-}
-
-/// Validated coverage settings.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CoverageParams {
-    /// Cell edge, m.
-    pub cell: f64,
-}
-
-impl Section for RawCoverage {
-    type Params = CoverageParams;
-    fn validate(&self) -> Result<CoverageParams, FieldError> {
-        Ok(CoverageParams {
-            cell: check::in_range("cell", self.cell, 0.001, 0.5, "m")?,
-        })
-    }
-}
-
-/// The whole file as written.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RawConfig {
-    /// Room, obstacles, tags.
-    pub world: RawWorld,
-    /// Robot body.
-    #[serde(default)]
-    pub robot: RawRobot,
-    /// Coverage planner.
-    #[serde(default)]
-    pub planner: crate::planning::RawPlanner,
-    /// Coverage evaluator.
-    #[serde(default)]
-    pub coverage: RawCoverage,
-    /// EKF SLAM and delay compensation.
-    #[serde(default)]
-    pub ekf: crate::estimation::RawEkf,
-    /// Detector and measurement model.
-    #[serde(default)]
-    pub vision: crate::vision::RawVision,
-    /// Kinematics, ports, serial driver.
-    #[serde(default)]
-    pub drive: crate::drive::RawDrive,
-    /// Waypoint follower.
-    #[serde(default)]
-    pub control: crate::control::RawControl,
-    /// Simulator: true robot parameters, camera rendering, faults.
-    #[serde(default)]
-    pub sim: crate::sim::RawSim,
-    /// Threads, channels, rates.
-    #[serde(default)]
-    pub pipeline: crate::pipeline::RawPipeline,
-}
-
-/// The validated configuration every stage is built from.
-#[derive(Debug, Clone)]
-pub struct Config {
-    /// Where it was read from (for messages and relative paths).
-    pub source: PathBuf,
-    /// Room, obstacles, tags.
-    pub world: World,
-    /// Robot body.
-    pub robot: Robot,
-    /// Coverage planner.
-    pub planner: crate::planning::PlannerParams,
-    /// Coverage evaluator.
-    pub coverage: CoverageParams,
-    /// EKF SLAM and delay compensation.
-    pub ekf: crate::estimation::EkfParams,
-    /// Detector and measurement model.
-    pub vision: crate::vision::VisionParams,
-    /// Kinematics, ports, serial driver.
-    pub drive: crate::drive::DriveParams,
-    /// Waypoint follower.
-    pub control: crate::control::ControlParams,
-    /// Simulator: true robot parameters, camera rendering, faults.
-    pub sim: crate::sim::SimParams,
-    /// Threads, channels, rates.
-    pub pipeline: crate::pipeline::PipelineParams,
-}
-
-impl Config {
-    /// Read and validate a config file.
-    pub fn load(path: &Path) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::parse(&text, path)
-    }
-
-    /// Parse and validate `text`, reporting errors against `path`.
-    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: path.to_path_buf(),
-            line: e.span().map(|s| line_of(text, s.start)).unwrap_or(0),
-            message: first_line(e.message()),
-        })?;
-        raw.validate(path.to_path_buf())
-            .map_err(|error| ConfigError::Invalid {
-                path: path.to_path_buf(),
-                line: locate(text, &error.key).unwrap_or(0),
-                error,
-            })
-    }
-}
-
-impl RawConfig {
-    /// Validate every section; the first error wins (it names its full key path).
-    pub fn validate(&self, source: PathBuf) -> Result<Config, FieldError> {
-        let world = self.world.validate().map_err(|e| e.within("world"))?;
-        let robot = self.robot.validate().map_err(|e| e.within("robot"))?;
-        let planner = self.planner.validate().map_err(|e| e.within("planner"))?;
-        let coverage = self.coverage.validate().map_err(|e| e.within("coverage"))?;
-        let ekf = self.ekf.validate().map_err(|e| e.within("ekf"))?;
-        let vision = self.vision.validate().map_err(|e| e.within("vision"))?;
-        let drive = self.drive.validate().map_err(|e| e.within("drive"))?;
-        let control = self.control.validate().map_err(|e| e.within("control"))?;
-        let sim = self.sim.validate().map_err(|e| e.within("sim"))?;
-        let pipeline = self.pipeline.validate().map_err(|e| e.within("pipeline"))?;
-        Ok(Config {
-            source,
-            world,
-            robot,
-            planner,
-            coverage,
-            ekf,
-            vision,
-            drive,
-            control,
-            sim,
-            pipeline,
-        })
-    }
-}
-
+/// The first line of a parser message, trimmed.
 fn first_line(s: &str) -> String {
     s.lines().next().unwrap_or("").trim().to_string()
 }

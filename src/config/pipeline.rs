@@ -1,6 +1,6 @@
 //! `[pipeline]` config section: rates, channel capacities and the run's limits.
 
-use crate::config::{check, FieldError, Section};
+use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
 /// `[pipeline]` as written (every key optional).

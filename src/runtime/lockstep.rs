@@ -3,24 +3,24 @@
 //! at a time. Deterministic for a seed; used by `roomba sim --lockstep`, `make demo`
 //! and the end-to-end tests.
 
-use super::record::{event, landmarks_record, log_frame, Discard, Sink};
 use super::stages::{CameraWatch, ControlStage, ControlStep, EstimatorStage, RunLimits};
-use super::trace::{RunOutcome, RunTrace};
+use super::RunOutcome;
 use super::PipelineError;
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::geometry::Pose2;
-use crate::hw::serial::{Connector, Link, MotorDriver, SerialConnector, SerialError, TickOutcome};
-use crate::msg::{PoseEstimate, TagDetections, WheelPwm};
+use crate::hw::serial::{CountingConnector, MotorDriver, SerialConnector, TickOutcome};
+use crate::msg::{TagDetections, WheelPwm};
 use crate::planning::Waypoint;
-use crate::report::run_report::RUN_ENDED;
-use crate::report::runlog::from_trace::obstruction_name;
-use crate::report::runlog::Record;
+use crate::metrics::summary::{RunData, RunInfo, RunSummary, RUN_ENDED};
+use crate::planning::PlanFile;
+use std::path::PathBuf;
+use crate::runlog::sink::{event, landmarks_record, log_frame, Sink};
+use crate::runlog::Record;
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
 use opencv::core::Mat;
-use std::io;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -42,47 +42,6 @@ pub struct SimSetup<'a> {
     pub plan: Vec<Waypoint>,
 }
 
-/// A serial connector that counts the bytes its links send, so the lock-step runner
-/// can wait until the virtual board has read them (the pty is a real kernel device).
-pub(crate) struct CountingConnector {
-    /// The real connector.
-    pub(crate) inner: SerialConnector,
-    /// Bytes sent by every link it made.
-    pub(crate) sent: Arc<AtomicU64>,
-}
-
-pub(crate) struct CountingLink<L: Link> {
-    inner: L,
-    sent: Arc<AtomicU64>,
-}
-
-impl<L: Link> Link for CountingLink<L> {
-    fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
-        self.inner.send(bytes)?;
-        self.sent.fetch_add(bytes.len() as u64, Ordering::SeqCst);
-        Ok(())
-    }
-
-    fn poll_read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        self.inner.poll_read(buf)
-    }
-
-    fn emergency_writer(&self) -> Option<Box<dyn io::Write + Send>> {
-        self.inner.emergency_writer()
-    }
-}
-
-impl Connector for CountingConnector {
-    type Link = CountingLink<<SerialConnector as Connector>::Link>;
-    fn connect(&mut self) -> Result<Self::Link, SerialError> {
-        let inner = self.inner.connect()?;
-        Ok(CountingLink {
-            inner,
-            sent: self.sent.clone(),
-        })
-    }
-}
-
 /// The start pose a plan implies: its first waypoint, facing its first heading.
 pub fn plan_start(plan: &[Waypoint]) -> Pose2 {
     let yaw = plan.iter().find_map(|w| w.theta).unwrap_or(0.0);
@@ -91,9 +50,47 @@ pub fn plan_start(plan: &[Waypoint]) -> Pose2 {
         .unwrap_or_default()
 }
 
-/// Run the plan in the simulator in lock-step; returns the full trace.
-pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<RunTrace, PipelineError> {
-    run_lockstep_into(setup, &mut Discard)
+/// A lock-step run kept in memory: how it ended and every record it produced.
+#[derive(Debug, Clone)]
+pub struct LockstepRun {
+    /// How it ended.
+    pub outcome: RunOutcome,
+    /// The records, in the order the stages applied them (no `Meta`).
+    pub records: Vec<Record>,
+}
+
+impl LockstepRun {
+    /// The run's records gathered for its figures (`setup` is the one it ran).
+    pub fn data(&self, setup: &SimSetup<'_>) -> RunData {
+        let plan = PlanFile {
+            lines: (2..setup.plan.len() + 2).collect(),
+            waypoints: setup.plan.clone(),
+        };
+        let info = RunInfo {
+            mode: "sim-lockstep".into(),
+            seed: Some(setup.config.sim.seed),
+            started: String::new(),
+        };
+        RunData::from_records(
+            PathBuf::from("lockstep"),
+            setup.config.clone(),
+            Some(plan),
+            info,
+            &self.records,
+        )
+    }
+
+    /// The run's figures: the one summary, from its records.
+    pub fn summary(&self, setup: &SimSetup<'_>) -> RunSummary {
+        self.data(setup).run_summary()
+    }
+}
+
+/// Run the plan in the simulator in lock-step into an in-memory sink.
+pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<LockstepRun, PipelineError> {
+    let mut records = Vec::new();
+    let outcome = run_lockstep_into(setup, &mut records)?;
+    Ok(LockstepRun { outcome, records })
 }
 
 /// How often (simulated time) the lock-step run logs the landmark map, s: often enough
@@ -110,15 +107,15 @@ const PROGRESS_LOG_PERIOD: f64 = 1.0;
 
 /// Run the plan in the simulator in lock-step, streaming every record into `sink` in
 /// the order the stages applied it (the caller writes the `Meta` record first);
-/// returns the full trace.
+/// returns how the run ended.
 pub fn run_lockstep_into(
     setup: &SimSetup<'_>,
     sink: &mut dyn Sink,
-) -> Result<RunTrace, PipelineError> {
+) -> Result<RunOutcome, PipelineError> {
     let cfg = setup.config;
     let p = &cfg.pipeline;
     let start = plan_start(&setup.plan);
-    let mut sim = Simulator::new(cfg)?;
+    let mut sim = cfg.simulator()?;
     sim.set_true_pose(start)?;
     let port = sim.attach_megapi(None)?;
     sim.attach_camera(&setup.camera)?;
@@ -129,13 +126,14 @@ pub fn run_lockstep_into(
         sent: sent.clone(),
     };
     let mut driver = MotorDriver::new(&cfg.drive, connector);
-    let mut vision = VisionStage::from_config(cfg, &setup.camera)?;
+    let mut vision = cfg.vision_stage(&setup.camera)?;
     let mut ekf = EstimatorStage::new(cfg, 0.0, start)?;
     let mut control =
         ControlStage::new(cfg, &setup.calib, &setup.plan, RunLimits::from_config(cfg))?;
 
     let mut watch = CameraWatch::new(1.0 / cfg.sim.fps);
-    let mut trace = RunTrace::new(cfg, &setup.plan, start);
+    let mut reached = 0;
+    let mut remaining = 0.0;
     let mut log = StreamState::default();
     sink.put(Record::TrueTags {
         t: 0.0,
@@ -162,29 +160,26 @@ pub fn run_lockstep_into(
                 .map_err(|e| PipelineError::Stage(format!("frame {}: {e}", f.seq)))?;
             log_frame(sink, p, f.seq, frame.stamp, &mat);
             let det = vision.process(frame.stamp, f.seq, &mat)?;
-            apply_detections(&mut ekf, &mut trace, sink, det, t)?;
+            apply_detections(&mut ekf, sink, det, t)?;
         }
         for det in synthesized {
-            apply_detections(&mut ekf, &mut trace, sink, det, t)?;
+            apply_detections(&mut ekf, sink, det, t)?;
         }
         if let Some(e) = watch.check(t) {
-            trace.event(t, &e);
             sink.put(event(t, &e));
         }
         let estimate = ekf.tick(t)?;
-        trace.estimates.push((t, estimate));
         sink.put(Record::Estimate { t, estimate });
 
         // Control: hold still until the first fix, then follow.
         let step = control.step(t, &estimate, ekf.fixed(), watch.ok());
-        trace.reached = step.reached;
+        reached = step.reached;
         if ekf.fixed() {
-            trace.progress.push((t, step.reached, step.remaining));
+            remaining = step.remaining;
         }
         log.progress(t, &step, sink);
         let cmd = step.cmd;
         ekf.control(t, cmd.expected)?;
-        trace.commands.push((t, cmd.expected, cmd.pwm));
         sink.put(Record::Command {
             t,
             twist: cmd.expected,
@@ -193,14 +188,12 @@ pub fn run_lockstep_into(
         let before = sent.load(Ordering::SeqCst);
         let tick_out = driver.tick(t);
         if let TickOutcome::Sent(pwm) = tick_out {
-            trace.sent_pwm.push((t, pwm));
             sink.put(Record::Pwm { t, pwm });
         }
         if sent.load(Ordering::SeqCst) > before {
             sync_board(&mut sim, sent.load(Ordering::SeqCst))?;
         }
         for e in &step.events {
-            trace.event(t, e);
             sink.put(event(t, e));
         }
         if t - log.landmarks_at >= LANDMARK_LOG_PERIOD {
@@ -228,23 +221,28 @@ pub fn run_lockstep_into(
     }
     sim.advance(p.settle.max(0.2))?;
     log.sim(&sim, sink);
-    trace.finish(&sim, ekf.estimator(), outcome, driver.stats().clone());
     if let Err(e) = &stop_result {
-        trace.event(sim.now(), &format!("stop frames not sent: {e}"));
+        sink.put(event(sim.now(), &format!("stop frames not sent: {e}")));
     }
     let t_end = sim.now();
-    sink.put(event(t_end, &format!("{RUN_ENDED}{}", trace.outcome)));
+    sink.put(event(t_end, &format!("{RUN_ENDED}{outcome}")));
     sink.put(landmarks_record(t_end, ekf.estimator()));
+    let total = setup.plan.len();
     sink.put(Record::Progress {
         t: t_end,
-        index: trace.reached.min(trace.plan.len()),
-        total: trace.plan.len(),
-        remaining_m: trace.progress.last().map_or(0.0, |p| p.2),
+        index: reached.min(total),
+        total,
+        remaining_m: remaining,
     });
-    if let Ok(json) = serde_json::to_string(&trace.summary()) {
-        sink.put(Record::Stats { t: t_end, json });
-    }
-    Ok(trace)
+    let stats = serde_json::json!({
+        "ekf": ekf.estimator().counters(),
+        "driver": driver.stats(),
+    });
+    sink.put(Record::Stats {
+        t: t_end,
+        json: stats.to_string(),
+    });
+    Ok(outcome)
 }
 
 /// What the lock-step run has already streamed of the simulator's ground truth.
@@ -283,7 +281,7 @@ impl StreamState {
             sink.put(Record::Collision {
                 t: c.time,
                 pose: c.pose,
-                with: obstruction_name(&c.with),
+                with: c.with.to_string(),
             });
         }
         self.collisions = sim.collisions().len();
@@ -313,21 +311,17 @@ impl StreamState {
 
 fn apply_detections(
     ekf: &mut EstimatorStage,
-    trace: &mut RunTrace,
     sink: &mut dyn Sink,
     det: Stamped<TagDetections>,
     arrival: Time,
 ) -> Result<(), PipelineError> {
-    let outcomes = ekf.detections(&det)?;
+    ekf.detections(&det)?;
     sink.put(Record::Detections {
         t_capture: det.stamp,
         t_arrival: arrival,
         frame_seq: det.value.frame_seq,
         tags: det.value.tags.clone(),
     });
-    trace
-        .detections
-        .push((det.stamp, arrival, det.value, outcomes));
     Ok(())
 }
 
@@ -354,5 +348,3 @@ pub(crate) fn sync_board(sim: &mut Simulator, sent: u64) -> Result<(), PipelineE
     }
 }
 
-/// The pose estimate type the trace keeps, re-exported for the report.
-pub type Estimate = PoseEstimate;

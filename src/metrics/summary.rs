@@ -1,6 +1,7 @@
-//! `roomba report`'s figures: a run log turned into the run's trajectories, landmark
-//! map and errors (`RunData`), its summary (`RunSummary`: coverage, collisions,
-//! RMSEs, NEES, latency, progress) and the files a report writes.
+//! The figures of a run, computed once, from its records: the records gathered into
+//! the run's trajectories, landmark map and errors (`RunData`), and the one summary
+//! (`RunSummary`: coverage, collisions, RMSEs, NEES, latency, path, progress) that
+//! `roomba sim`, `roomba run`, `roomba report` and the tests all print or check.
 //!
 //! Conventions: the coverage trajectory is the true one in simulation (what the floor
 //! saw), else the estimated one. Pose errors compare each estimate with the truth
@@ -13,17 +14,16 @@ use crate::config::Config;
 use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::PoseEstimate;
 use crate::planning::PlanFile;
-use crate::report::coverage::{CoverageMap, CoverageSummary};
-use crate::report::draw::{self, DrawError};
-use crate::report::runlog::{Level, Record, RunLog, RunLogError};
+use super::coverage::{CoverageMap, CoverageSummary};
+use crate::runlog::{Level, Record, RunLog, RunLogError};
 use crate::time::Time;
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
-/// Errors building a report.
+/// Errors gathering a run's figures from its records.
 #[derive(Debug, thiserror::Error)]
-pub enum ReportError {
+pub enum MetricsError {
     /// The log could not be read.
     #[error(transparent)]
     Log(#[from] RunLogError),
@@ -40,17 +40,6 @@ pub enum ReportError {
         path: PathBuf,
         /// `config` or `plan`.
         what: &'static str,
-        /// Why.
-        reason: String,
-    },
-    /// A picture could not be drawn or written.
-    #[error(transparent)]
-    Draw(#[from] DrawError),
-    /// A file could not be written.
-    #[error("{path}: {reason}")]
-    Write {
-        /// The file.
-        path: PathBuf,
         /// Why.
         reason: String,
     },
@@ -84,6 +73,17 @@ pub struct PoseError {
     /// Normalized estimation error squared (3 degrees of freedom), when the
     /// covariance is invertible.
     pub nees: Option<f64>,
+}
+
+/// What kind of run a log holds, from its `Meta` record.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RunInfo {
+    /// `run`, `sim-lockstep-render`, ...
+    pub mode: String,
+    /// Simulator seed.
+    pub seed: Option<u64>,
+    /// Wall-clock start.
+    pub started: String,
 }
 
 /// Everything a report is drawn from, gathered from the records.
@@ -132,8 +132,8 @@ pub struct RunData {
 }
 
 impl RunData {
-    /// Gather a run log's records.
-    pub fn from_log(log: &RunLog) -> Result<RunData, ReportError> {
+    /// Gather a run log's records (the config and plan come from its `Meta` record).
+    pub fn from_log(log: &RunLog) -> Result<RunData, MetricsError> {
         let path = log.path.clone();
         let Some((config_toml, plan_csv, mode, seed, started)) =
             log.records.iter().find_map(|r| match r {
@@ -148,9 +148,9 @@ impl RunData {
                 _ => None,
             })
         else {
-            return Err(ReportError::NoMeta { path });
+            return Err(MetricsError::NoMeta { path });
         };
-        let stored = |what, reason: String| ReportError::Stored {
+        let stored = |what, reason: String| MetricsError::Stored {
             path: path.clone(),
             what,
             reason,
@@ -165,15 +165,34 @@ impl RunData {
                     .map_err(|e| stored("plan", e.to_string()))?,
             )
         };
+        let run = RunInfo {
+            mode: mode.clone(),
+            seed: *seed,
+            started: started.clone(),
+        };
+        let mut d = RunData::from_records(path.clone(), config, plan, run, &log.records);
+        d.truncated = log.truncated.clone();
+        Ok(d)
+    }
+
+    /// Gather the records of a run of `plan` with `config` (a run kept in memory; a
+    /// `Meta` record among them is skipped).
+    pub fn from_records(
+        path: PathBuf,
+        config: Config,
+        plan: Option<PlanFile>,
+        run: RunInfo,
+        records: &[Record],
+    ) -> RunData {
         let mut d = RunData {
-            path: path.clone(),
+            path,
             tag_truth: TagTruth::Config,
             true_tags: config.world.tags.iter().map(|t| (t.id, t.pose)).collect(),
             config,
             plan,
-            mode: mode.clone(),
-            seed: *seed,
-            started: started.clone(),
+            mode: run.mode,
+            seed: run.seed,
+            started: run.started,
             truth: vec![],
             estimates: vec![],
             landmarks: vec![],
@@ -184,10 +203,10 @@ impl RunData {
             stats: None,
             events: vec![],
             span: None,
-            records: log.records.len(),
-            truncated: log.truncated.clone(),
+            records: records.len(),
+            truncated: None,
         };
-        for r in &log.records {
+        for r in records {
             if let Some(t) = r.time().filter(|t| t.is_finite()) {
                 d.span = Some(match d.span {
                     None => (t, t),
@@ -232,7 +251,7 @@ impl RunData {
         d.truth.sort_by(|a, b| a.0.total_cmp(&b.0));
         d.estimates.sort_by(|a, b| a.0.total_cmp(&b.0));
         d.landmarks.sort_by(|a, b| a.0.total_cmp(&b.0));
-        Ok(d)
+        d
     }
 
     /// True in simulation (the log has ground truth).
@@ -308,7 +327,12 @@ impl RunData {
         map
     }
 
-    /// The summary figures.
+    /// The summary figures, with the coverage of [`RunData::coverage_map`].
+    pub fn run_summary(&self) -> RunSummary {
+        self.summary(&self.coverage_map().summary())
+    }
+
+    /// The summary figures, with the coverage already evaluated.
     pub fn summary(&self, coverage: &CoverageSummary) -> RunSummary {
         let errs = self.pose_errors();
         let rms = |v: &mut dyn Iterator<Item = f64>| {
@@ -335,22 +359,9 @@ impl RunData {
             .map(|w| w[0].distance(&w[1]))
             .filter(|d| d.is_finite())
             .sum();
-        let (stats_p50, stats_p99) = match &self.stats {
-            Some(v) => (
-                v.get("latency_p50_ms").and_then(|x| x.as_f64()),
-                v.get("latency_p99_ms").and_then(|x| x.as_f64()),
-            ),
-            None => (None, None),
-        };
-        let det_p50 = percentile(&self.detection_latency, 0.50).map(|s| s * 1e3);
-        let det_p99 = percentile(&self.detection_latency, 0.99).map(|s| s * 1e3);
-        let (latency_p50_ms, latency_p99_ms, latency_source) = if stats_p99.is_some() {
-            (stats_p50, stats_p99, "stats")
-        } else if det_p99.is_some() {
-            (det_p50, det_p99, "detections")
-        } else {
-            (None, None, "none")
-        };
+        // Capture to the EKF: each detection record's arrival minus its capture stamp.
+        let latency_p50_ms = percentile(&self.detection_latency, 0.50).map(|s| s * 1e3);
+        let latency_p99_ms = percentile(&self.detection_latency, 0.99).map(|s| s * 1e3);
         let (reached, total) = self
             .progress
             .unwrap_or((0, self.plan.as_ref().map_or(0, |p| p.waypoints.len())));
@@ -385,9 +396,6 @@ impl RunData {
             nees_samples: nees.len(),
             latency_p50_ms,
             latency_p99_ms,
-            latency_source,
-            detection_latency_p50_ms: det_p50,
-            detection_latency_p99_ms: det_p99,
             detection_frames: self.detection_frames,
             estimates: self.estimates.len(),
             waypoints_reached: reached,
@@ -493,17 +501,11 @@ pub struct RunSummary {
     pub nees_mean: Option<f64>,
     /// Estimates that entered the NEES mean.
     pub nees_samples: usize,
-    /// Median latency, ms (from `latency_source`).
+    /// Capture-to-EKF latency (arrival minus capture of each detection record),
+    /// median, ms.
     pub latency_p50_ms: Option<f64>,
-    /// 99th-percentile latency, ms (from `latency_source`).
+    /// Capture-to-EKF latency, 99th percentile, ms.
     pub latency_p99_ms: Option<f64>,
-    /// `stats` (the pipeline's capture-to-EKF figure) or `detections` (arrival minus
-    /// capture of every detection record), or `none`.
-    pub latency_source: &'static str,
-    /// Median detection arrival-minus-capture, ms.
-    pub detection_latency_p50_ms: Option<f64>,
-    /// 99th-percentile detection arrival-minus-capture, ms.
-    pub detection_latency_p99_ms: Option<f64>,
     /// Detection records (frames).
     pub detection_frames: usize,
     /// Estimate records.
@@ -600,10 +602,9 @@ impl RunSummary {
             (
                 "latency p50 / p99",
                 format!(
-                    "{} / {} ({})",
+                    "{} / {}",
                     opt(self.latency_p50_ms, "ms", 0),
                     opt(self.latency_p99_ms, "ms", 0),
-                    self.latency_source
                 ),
             ),
             (
@@ -621,63 +622,6 @@ impl RunSummary {
         }
         out
     }
-}
-
-/// The files a report wrote.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ReportFiles {
-    /// Coverage map.
-    pub coverage_png: PathBuf,
-    /// SLAM map.
-    pub slam_png: PathBuf,
-    /// SLAM map over time.
-    pub slam_gif: PathBuf,
-    /// Pose errors and sigma over time.
-    pub errors_png: PathBuf,
-    /// The summary.
-    pub summary_json: PathBuf,
-}
-
-/// Build the report of `log` into `out`: every picture and `summary.json`.
-pub fn write_report(log: &RunLog, out: &Path) -> Result<(RunSummary, ReportFiles), ReportError> {
-    let data = RunData::from_log(log)?;
-    std::fs::create_dir_all(out).map_err(|e| ReportError::Write {
-        path: out.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    let map = data.coverage_map();
-    let summary = data.summary(&map.summary());
-    let files = ReportFiles {
-        coverage_png: out.join("coverage.png"),
-        slam_png: out.join("slam.png"),
-        slam_gif: out.join("slam.gif"),
-        errors_png: out.join("errors.png"),
-        summary_json: out.join("summary.json"),
-    };
-    let truncated = if summary.truncated {
-        " (TRUNCATED LOG)"
-    } else {
-        ""
-    };
-    let caption = format!(
-        "coverage {:.1} % of free floor, {:.1} % of reachable ({} trajectory){truncated}",
-        100.0 * summary.coverage_free,
-        100.0 * summary.coverage_reachable,
-        summary.trajectory
-    );
-    draw::coverage_png(&data.config.world, &map, &caption, &files.coverage_png)?;
-    crate::report::slam::slam_png(&data, &summary, &files.slam_png)?;
-    crate::report::slam::slam_gif(&data, &files.slam_gif)?;
-    crate::report::slam::errors_png(&data, &files.errors_png)?;
-    let text = serde_json::to_string_pretty(&summary).map_err(|e| ReportError::Write {
-        path: files.summary_json.clone(),
-        reason: e.to_string(),
-    })?;
-    std::fs::write(&files.summary_json, text + "\n").map_err(|e| ReportError::Write {
-        path: files.summary_json.clone(),
-        reason: e.to_string(),
-    })?;
-    Ok((summary, files))
 }
 
 #[cfg(test)]

@@ -9,7 +9,7 @@ use crate::drive::MotorCalib;
 use crate::geometry::Pose2;
 use crate::msg::{PoseEstimate, TagDetections, Twist};
 use crate::planning::PlanFile;
-use crate::report::runlog::{Record, RunLog};
+use crate::runlog::{Record, RunLog};
 use crate::time::{Stamped, Time};
 use serde::Serialize;
 use std::collections::VecDeque;
@@ -193,7 +193,7 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
 
 /// Replay the run log at `path` (a `.mcap` file or a run folder).
 pub fn replay_file(path: &Path) -> Result<ReplayReport, PipelineError> {
-    let log = crate::report::runlog::read_run_log(path)
+    let log = crate::runlog::read_run_log(path)
         .map_err(|e| PipelineError::Stage(e.to_string()))?;
     replay(&log)
 }

@@ -2,7 +2,7 @@
 //! and lag → body twist → pose): what the calibration identifies, used to tune the PID
 //! gains on a simulated closed loop and to test the follower without hardware.
 
-use super::{Follower, FollowerOutput};
+use crate::control::{Follower, FollowerOutput};
 use crate::drive::megapi::MAX_SPEED;
 use crate::drive::{Mecanum, MotorModel};
 use crate::geometry::{wrap_angle, Pose2};

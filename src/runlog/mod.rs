@@ -9,7 +9,7 @@
 //! complete chunk; the reader says when a log was cut short.
 
 pub mod foxglove;
-pub mod from_trace;
+pub mod sink;
 pub mod wire;
 
 use crate::geometry::Pose2;

@@ -10,7 +10,7 @@
 //! the clock every frame and show up as control-loop jitter.)
 
 use super::lockstep::StreamState;
-use super::record::Sink;
+use crate::runlog::sink::Sink;
 use super::threaded::{
     CameraFeed, Devices, FrameArrival, Newest, SimDevice, SimEnd, StageFaults, Timebase,
 };
@@ -122,7 +122,7 @@ impl SimDevice for SimThread {
         sink: &mut dyn Sink,
     ) -> Result<SimEnd, PipelineError> {
         let mut log = StreamState::default();
-        sink.put(crate::report::runlog::Record::TrueTags {
+        sink.put(crate::runlog::Record::TrueTags {
             t: self.sim.now(),
             tags: self
                 .sim
@@ -267,7 +267,7 @@ pub fn sim_devices(
     start: Pose2,
     speed: f64,
 ) -> Result<Devices, PipelineError> {
-    let mut sim = Simulator::new(cfg)?;
+    let mut sim = cfg.simulator()?;
     sim.set_true_pose(start)?;
     let port = sim.attach_megapi(None)?;
     // Fast mode: the simulator synthesizes detections in its step. Rendered mode: the

@@ -10,11 +10,11 @@
 //! The EKF is the only writer of `Command`, `Detections` and `Estimate` records, in
 //! the order it applied them: that order is what `roomba replay` re-applies.
 
-use super::record::{event, landmarks_record, log_frame, ChannelSink, Sink};
+use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink};
 use super::stages::{CameraWatch, ControlStage, EstimatorStage, RunLimits};
 use super::state::StateBuffer;
 use super::stats::{LoopStats, PipelineStats, Series};
-use super::trace::RunOutcome;
+use super::RunOutcome;
 use super::PipelineError;
 use crate::config::Config;
 use crate::drive::MotorCalib;
@@ -23,8 +23,8 @@ use crate::hw::camera::{CameraError, Frame, FrameSource};
 use crate::hw::serial::{MotorDriver, SerialConnector, TickOutcome};
 use crate::msg::{PoseEstimate, TagDetections, Twist, WheelPwm};
 use crate::planning::Waypoint;
-use crate::report::run_report::RUN_ENDED;
-use crate::report::runlog::{Level, Record};
+use crate::metrics::summary::RUN_ENDED;
+use crate::runlog::{Level, Record};
 use crate::time::{Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
 use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError, SendTimeoutError, Sender};
@@ -428,8 +428,6 @@ struct StageReport {
     loops: Option<LoopStats>,
     /// Named counters.
     counters: BTreeMap<&'static str, u64>,
-    /// Capture-to-applied latency samples (EKF), s.
-    latency: Option<Series>,
     /// The simulator's end state.
     sim: Option<SimEnd>,
 }
@@ -570,7 +568,7 @@ pub fn run_threaded<S: Sink + Send>(
                 let mut frame_sink = ChannelSink::new(rec_tx.clone());
                 let det = s.spawn(move || {
                     stage("detector", shutdown, || {
-                        let mut vision = VisionStage::from_config(cfg, camera_model)?;
+                        let mut vision = cfg.vision_stage(camera_model)?;
                         let mut rep = StageReport::default();
                         loop {
                             faults.check("detector", tb.now())?;
@@ -617,7 +615,6 @@ pub fn run_threaded<S: Sink + Send>(
             s.spawn(move || {
                 stage("ekf", shutdown, || {
                     let mut loops = LoopStats::new("ekf", period);
-                    let mut latency = Series::default();
                     let mut next = t0;
                     let mut landmarks_at = t0;
                     let mut last_t = t0;
@@ -641,7 +638,6 @@ pub fn run_threaded<S: Sink + Send>(
                             });
                         }
                         for d in det_rx.try_iter() {
-                            latency.push(t - d.stamp);
                             ekf.detections(&d)?;
                             sink.put(Record::Detections {
                                 t_capture: d.stamp,
@@ -671,7 +667,6 @@ pub fn run_threaded<S: Sink + Send>(
                     let c = *ekf.estimator().counters();
                     let mut rep = StageReport {
                         loops: Some(loops),
-                        latency: Some(latency),
                         ..StageReport::default()
                     };
                     rep.counters.insert("measurements_applied", c.applied);
@@ -727,9 +722,7 @@ pub fn run_threaded<S: Sink + Send>(
                                 total: step.total,
                                 eta: step.eta,
                                 remaining: step.remaining,
-                                sigma: (estimate.cov[(0, 0)] + estimate.cov[(1, 1)])
-                                    .max(0.0)
-                                    .sqrt(),
+                                sigma: estimate.position_sigma(),
                                 pose: estimate.pose,
                                 localized: fixed,
                             };
@@ -848,9 +841,6 @@ pub fn run_threaded<S: Sink + Send>(
         for (name, r) in &reports {
             if let Some(l) = &r.loops {
                 stats.loops.push(l.summary());
-            }
-            if let Some(lat) = &r.latency {
-                stats.set_latency(lat);
             }
             for (k, v) in &r.counters {
                 stats.counters.insert(format!("{name}.{k}"), *v);

@@ -3,7 +3,7 @@
 //! stage (follower, lost-localization search turn, motor model, the run's end rules).
 //! No threads, channels or clock reads: every call is given its time.
 
-use super::trace::RunOutcome;
+use super::RunOutcome;
 use super::PipelineError;
 use crate::config::Config;
 use crate::control::{FollowStatus, Follower, StopReason};

@@ -131,12 +131,6 @@ pub struct LoopSummary {
 /// Everything the pipeline measured about itself.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct PipelineStats {
-    /// Capture-to-EKF-applied latency, median, ms.
-    pub latency_p50_ms: Option<f64>,
-    /// Capture-to-EKF-applied latency, 99th percentile, ms.
-    pub latency_p99_ms: Option<f64>,
-    /// Latency samples (detections applied).
-    pub latency_samples: usize,
     /// Periodic loops.
     pub loops: Vec<LoopSummary>,
     /// Items dropped by each newest-kept queue.
@@ -153,13 +147,6 @@ pub struct PipelineStats {
 }
 
 impl PipelineStats {
-    /// Take the latency figures from `s` (s).
-    pub fn set_latency(&mut self, s: &Series) {
-        self.latency_p50_ms = s.quantile(0.5).map(|v| v * 1e3);
-        self.latency_p99_ms = s.quantile(0.99).map(|v| v * 1e3);
-        self.latency_samples = s.len();
-    }
-
     /// Judge the figures against the bounds; fills `bounds_ok` and `violations`.
     pub fn check_bounds(&mut self, max_period_p99: f64, max_frame_drop_fraction: f64) {
         self.violations.clear();
@@ -190,13 +177,7 @@ impl PipelineStats {
 
     /// The printed table.
     pub fn lines(&self) -> Vec<String> {
-        let f = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.0}"));
-        let mut out = vec![format!(
-            "latency            p50 {} ms, p99 {} ms capture to EKF ({} detections)",
-            f(self.latency_p50_ms),
-            f(self.latency_p99_ms),
-            self.latency_samples
-        )];
+        let mut out = Vec::new();
         for l in &self.loops {
             out.push(format!(
                 "loop {:<13} {} runs, period p50 {:.1} / p99 {:.1} / max {:.1} ms (nominal {:.1}), jitter p99 {:.1} ms",

@@ -1,0 +1,264 @@
+//! Fits of the ladder: gain and deadband per axis with the residual, and every wheel jointly with the rollers' efficiencies.
+
+use super::*;
+use crate::calibration::plant::ClosedLoop;
+use crate::calibration::plant::{BasePlant, MotorParams};
+use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
+use crate::drive::{
+    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
+};
+use crate::geometry::{wrap_angle, Pose2};
+use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
+use crate::msg::{TagDetections, Twist, WheelPwm};
+use crate::planning::Waypoint;
+use crate::time::Time;
+use nalgebra::{DMatrix, DVector};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+
+/// Rounds of the alternating per-wheel fit (wheel lines given the efficiencies, then
+/// efficiencies given the lines); it converges to 1e-6 in a handful.
+const WHEEL_FIT_ROUNDS: usize = 30;
+/// The alternating fit stops when no efficiency moved more than this.
+const WHEEL_FIT_TOLERANCE: f64 = 1e-9;
+/// A component's weight is capped at that of a misfit this fraction of the overall one,
+/// so one nearly exact component cannot take the whole fit.
+const MIN_WEIGHT_SIGMA_FRACTION: f64 = 0.05;
+/// A step is used by the per-wheel fit only if its PWM exceeds every wheel's fitted
+/// deadband by this much: below it a wheel stands still and the line does not hold.
+const ABOVE_DEADBAND: f64 = 2.0;
+
+/// Joint least-squares fit of each wheel's line `w_i = gain_i × (|pwm| - deadband_i)`
+/// and the strafe and yaw efficiencies from every ladder step of the three axes.
+///
+/// A step with pattern `P` (the axis' signs) and PWM `p` turns wheel `i` at
+/// `P_i sgn(p) w_i(|p|)`; the body moves at `E J⁺ ω` with `J⁺` the mecanum forward
+/// kinematics and `E = diag(1, strafe, rotate)`. The forward, strafe and rotate
+/// patterns multiplied into the rows of `J⁺` give all four Hadamard vectors, so the
+/// four wheels are separable (the single pattern of one axis sees only three combinations
+/// of them). Rows are in body speed at the wheel (m/s; the yaw row times the lever).
+pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibError> {
+    let lever = kin.lever;
+    // (pattern × sign, |pwm|, measured twist) of every step that moved.
+    let steps: Vec<([f64; 4], f64, [f64; 3])> = fits
+        .iter()
+        .flat_map(|f| {
+            let pat = f.axis.pattern().map(f64::from);
+            f.samples
+                .iter()
+                .filter(|s| s.speed.abs() >= MOVING_WHEEL_SPEED && s.twist.is_finite())
+                .map(move |s| {
+                    let sg = s.pwm.signum();
+                    (
+                        pat.map(|x| x * sg),
+                        s.pwm.abs(),
+                        [s.twist.vx, s.twist.vy, s.twist.wz * lever],
+                    )
+                })
+        })
+        .collect();
+    // Rows of J⁺ per unit wheel speed, in m/s at the wheel.
+    let jp = {
+        let q = kin.wheel_radius / 4.0;
+        [[q, q, q, q], [-q, q, q, -q], [-q, q, -q, q]]
+    };
+    let mut eff = [1.0; 3];
+    let mut sigma = [1.0; 3]; // misfit per component (x, y, yaw × lever), for the weights
+    let mut lines = [(0.0, 0.0); 4]; // (gain, deadband)
+    let mut floor = 0.0; // PWM a step must exceed to be used
+    let bad = |gain: f64, deadband: f64| CalibError::BadFit {
+        axis: "wheels",
+        gain,
+        deadband,
+    };
+    let mut residual = 0.0;
+    for _ in 0..WHEEL_FIT_ROUNDS {
+        let used: Vec<_> = steps.iter().filter(|s| s.1 > floor).collect();
+        if used.len() < 2 * MIN_MOVING_STEPS {
+            return Err(CalibError::TooFewMoving {
+                axis: "wheels",
+                moving: used.len(),
+                total: steps.len(),
+            });
+        }
+        // Lines given the efficiencies: unknowns (a_i, b_i), w_i = a_i |p| + b_i.
+        let n = used.len() * 3;
+        let mut a = DMatrix::<f64>::zeros(n, 8);
+        let mut y = DVector::<f64>::zeros(n);
+        for (k, (pat, p, v)) in used.iter().enumerate() {
+            for c in 0..3 {
+                let r = 3 * k + c;
+                let wt = 1.0 / sigma[c];
+                y[r] = wt * v[c];
+                for i in 0..4 {
+                    let m = wt * eff[c] * jp[c][i] * pat[i];
+                    a[(r, i)] = m * p;
+                    a[(r, 4 + i)] = m;
+                }
+            }
+        }
+        let theta = a
+            .clone()
+            .svd(true, true)
+            .solve(&y, 1e-12)
+            .map_err(|_| bad(f64::NAN, f64::NAN))?;
+        for i in 0..4 {
+            let gain = theta[i];
+            let deadband = -theta[4 + i] / gain;
+            if !(gain.is_finite() && gain > 0.0 && deadband.is_finite()) {
+                return Err(bad(gain, deadband));
+            }
+            lines[i] = (gain, deadband);
+        }
+        // Efficiencies given the lines: per axis, measured = e × kinematic.
+        let mut moved: f64 = 0.0;
+        for c in 1..3 {
+            let (mut num, mut den) = (0.0, 0.0);
+            for (pat, p, v) in &used {
+                let u: f64 = (0..4)
+                    .map(|i| jp[c][i] * pat[i] * lines[i].0 * (p - lines[i].1))
+                    .sum();
+                num += v[c] * u;
+                den += u * u;
+            }
+            if den <= 0.0 {
+                return Err(bad(f64::NAN, f64::NAN));
+            }
+            moved = moved.max((num / den - eff[c]).abs());
+            eff[c] = num / den;
+        }
+        let mut sq_c = [0.0; 3];
+        for (pat, p, v) in &used {
+            for c in 0..3 {
+                let u: f64 = (0..4)
+                    .map(|i| jp[c][i] * pat[i] * lines[i].0 * (p - lines[i].1))
+                    .sum();
+                sq_c[c] += (v[c] - eff[c] * u).powi(2);
+            }
+        }
+        let sq: f64 = sq_c.iter().sum();
+        residual = (sq / n as f64).sqrt() / kin.wheel_radius;
+        // Feasible weighted least squares: each component weighted by its own misfit
+        // (the tag gives yaw far more precisely than position, per metre at the wheel).
+        let rms = (sq / n as f64).sqrt();
+        for c in 0..3 {
+            sigma[c] = (sq_c[c] / used.len() as f64)
+                .sqrt()
+                .max(MIN_WEIGHT_SIGMA_FRACTION * rms)
+                .max(f64::MIN_POSITIVE);
+        }
+        let new_floor = lines.iter().map(|l| l.1).fold(0.0, f64::max) + ABOVE_DEADBAND;
+        let floor_moved = (new_floor - floor).abs() > 0.5;
+        floor = floor.max(new_floor);
+        if moved < WHEEL_FIT_TOLERANCE && !floor_moved {
+            break;
+        }
+    }
+    for &(gain, deadband) in &lines {
+        if !(0.0..255.0).contains(&deadband) {
+            return Err(bad(gain, deadband));
+        }
+    }
+    let wheel = |i: usize| WheelCalib {
+        gain: lines[i].0,
+        deadband: lines[i].1,
+    };
+    Ok(WheelsCalib {
+        fl: wheel(0),
+        fr: wheel(1),
+        bl: wheel(2),
+        br: wheel(3),
+        strafe: eff[1],
+        rotate: eff[2],
+        residual,
+    })
+}
+
+/// Least-squares fit of `|speed| = gain × (|pwm| - deadband)` over the steps that
+/// moved; the residual is the RMS misfit in wheel rad/s.
+pub fn fit_axis(axis: Axis, samples: &[Sample]) -> Result<AxisCalib, CalibError> {
+    let mut pts = Vec::new();
+    for s in samples {
+        if s.speed.abs() < MOVING_WHEEL_SPEED {
+            continue;
+        }
+        if s.speed.signum() != s.pwm.signum() {
+            return Err(CalibError::WrongDirection {
+                axis: axis.name(),
+                pwm: s.pwm,
+                speed: s.speed,
+            });
+        }
+        pts.push((s.pwm.abs(), s.speed.abs()));
+    }
+    if pts.len() < MIN_MOVING_STEPS {
+        return Err(CalibError::TooFewMoving {
+            axis: axis.name(),
+            moving: pts.len(),
+            total: samples.len(),
+        });
+    }
+    let n = pts.len() as f64;
+    let mx = pts.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    if sxx <= 0.0 {
+        return Err(CalibError::TooFewMoving {
+            axis: axis.name(),
+            moving: 1,
+            total: samples.len(),
+        });
+    }
+    let gain = sxy / sxx;
+    let intercept = my - gain * mx;
+    let deadband = -intercept / gain;
+    if !(gain.is_finite() && gain > 0.0 && deadband.is_finite() && (0.0..255.0).contains(&deadband))
+    {
+        return Err(CalibError::BadFit {
+            axis: axis.name(),
+            gain,
+            deadband,
+        });
+    }
+    let residual = (pts
+        .iter()
+        .map(|p| (p.1 - (gain * p.0 + intercept)).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    Ok(AxisCalib {
+        gain,
+        deadband,
+        residual,
+    })
+}
+
+/// Ladder and fit for every axis.
+pub fn identify(
+    rig: &mut dyn Rig,
+    drive: &DriveParams,
+    plan: &CalibPlan,
+) -> Result<[AxisFit; 3], CalibError> {
+    let kin = Mecanum::new(drive);
+    let mut fits = Vec::with_capacity(3);
+    for (axis, ap) in Axis::ALL.into_iter().zip(plan.axes.iter()) {
+        let samples = measure_axis(rig, &kin, axis, ap)?;
+        let calib = fit_axis(axis, &samples)?;
+        fits.push(AxisFit {
+            axis,
+            calib,
+            samples,
+        });
+    }
+    let mut it = fits.into_iter();
+    match (it.next(), it.next(), it.next()) {
+        (Some(a), Some(b), Some(c)) => Ok([a, b, c]),
+        _ => Err(CalibError::Invalid {
+            key: "axes",
+            message: "expected three axes".into(),
+        }),
+    }
+}
+

@@ -1,0 +1,285 @@
+//! The PWM ladder: per motion axis, steps of rising PWM, each measured as the pose change seen from a tag.
+
+use super::*;
+use crate::calibration::plant::ClosedLoop;
+use crate::calibration::plant::{BasePlant, MotorParams};
+use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
+use crate::drive::{
+    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
+};
+use crate::geometry::{wrap_angle, Pose2};
+use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
+use crate::msg::{TagDetections, Twist, WheelPwm};
+use crate::planning::Waypoint;
+use crate::time::Time;
+use nalgebra::{DMatrix, DVector};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+
+/// A motion axis of the base.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Axis {
+    /// Along body x.
+    Forward,
+    /// Along body y (left positive).
+    Strafe,
+    /// Yaw, counter-clockwise positive.
+    Rotate,
+}
+
+impl Axis {
+    /// All three, in file order.
+    pub const ALL: [Axis; 3] = [Axis::Forward, Axis::Strafe, Axis::Rotate];
+
+    /// Name as in `motors.toml`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Axis::Forward => "forward",
+            Axis::Strafe => "strafe",
+            Axis::Rotate => "rotate",
+        }
+    }
+
+    /// Wheel PWM pattern for a positive motion on this axis (the signs of the inverse
+    /// kinematics' column).
+    pub fn pattern(self) -> [i16; 4] {
+        match self {
+            Axis::Forward => [1, 1, 1, 1],
+            Axis::Strafe => [-1, 1, 1, -1],
+            Axis::Rotate => [-1, 1, -1, 1],
+        }
+    }
+
+    /// Motion along this axis in `delta` (m, or rad for rotate).
+    pub fn displacement(self, delta: &Pose2) -> f64 {
+        match self {
+            Axis::Forward => delta.x,
+            Axis::Strafe => delta.y,
+            Axis::Rotate => wrap_angle(delta.yaw),
+        }
+    }
+
+    /// Wheel speed (rad/s) that explains a measured motion `delta` (in the start body
+    /// frame) over `duration` on this axis.
+    pub fn wheel_speed(self, kin: &Mecanum, delta: &Pose2, duration: f64) -> f64 {
+        let r = kin.wheel_radius;
+        match self {
+            Axis::Forward => delta.x / duration / r,
+            Axis::Strafe => delta.y / duration / r,
+            Axis::Rotate => wrap_angle(delta.yaw) / duration * kin.lever / r,
+        }
+    }
+}
+
+/// Ladder for one axis: PWM magnitudes (each driven forward then back, so the robot
+/// stays near the tag) and the hold time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisPlan {
+    /// PWM magnitudes, ascending.
+    pub pwm: Vec<f64>,
+    /// First hold per step, s.
+    pub hold: f64,
+    /// A step that moved less than this (m, or rad for rotate) is driven again, held
+    /// longer in proportion, so slow steps near the deadband are not lost in the tag
+    /// pose noise (they decide the deadband estimate).
+    pub target: f64,
+    /// Longest hold, s (keeps the robot near its tag).
+    pub max_hold: f64,
+}
+
+/// The whole ladder plus the model facts the tuning needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibPlan {
+    /// Forward, strafe, rotate ladders.
+    pub axes: [AxisPlan; 3],
+    /// Wheel speed time constant assumed by the tuning, s. A first-order lag does not
+    /// change a rest-to-rest displacement (the distance lost while speeding up is made
+    /// up while coasting down), so at-rest tag observations cannot see it; it comes
+    /// from the motor datasheet or a logged step.
+    pub tau: f64,
+    /// Measured localization delay (capture to estimate), s.
+    pub delay: f64,
+    /// Largest step-test overshoot the tuning accepts, as a fraction of the step.
+    pub max_overshoot: f64,
+    /// Relative model error the gains must tolerate: the step test runs on a plant with
+    /// gain × (1 ∓ mismatch) and deadband × (1 ± mismatch) and takes the worse.
+    pub mismatch: f64,
+}
+
+impl Default for CalibPlan {
+    fn default() -> Self {
+        // Forward/strafe: ≤ 0.45 m/s × 0.6 s ≈ 0.27 m per step. Rotate: shorter holds so
+        // the tag stays in view (≤ ~25° per step).
+        let lin = AxisPlan {
+            pwm: vec![50.0, 65.0, 80.0, 100.0, 125.0, 150.0, 180.0],
+            hold: 0.6,
+            target: 0.12,
+            max_hold: 3.0,
+        };
+        Self {
+            axes: [
+                lin.clone(),
+                lin,
+                AxisPlan {
+                    pwm: vec![50.0, 60.0, 70.0, 85.0, 100.0, 120.0],
+                    hold: 0.25,
+                    target: 0.3,
+                    max_hold: 2.0,
+                },
+            ],
+            tau: 0.1,
+            delay: 0.1,
+            max_overshoot: 0.05,
+            mismatch: 0.1,
+        }
+    }
+}
+
+/// Steps whose wheel speed is below this are taken as "did not move" (tag-pose noise
+/// of a few mm over a sub-second hold is ~0.2 rad/s of wheel speed).
+const MOVING_WHEEL_SPEED: f64 = 0.5;
+
+/// A re-driven slow step aims this much past the target, so noise on the first
+/// measurement does not leave it just short.
+const RETRY_MARGIN: f64 = 1.1;
+
+/// A line needs two points; three give a residual with one degree of freedom.
+pub const MIN_MOVING_STEPS: usize = 3;
+
+/// One ladder measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Signed PWM applied.
+    pub pwm: f64,
+    /// Measured wheel speed, rad/s (signed).
+    pub speed: f64,
+    /// The constant body twist that explains the measured rest-to-rest motion over the
+    /// on-time (SE(2) logarithm of the motion, divided by the on-time), in the body
+    /// frame at the step's start: what the per-wheel fit uses.
+    pub twist: Twist,
+}
+
+/// The fit of one axis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisFit {
+    /// Which axis.
+    pub axis: Axis,
+    /// Gain, deadband and RMS residual.
+    pub calib: AxisCalib,
+    /// Every measurement.
+    pub samples: Vec<Sample>,
+}
+
+/// Run the ladder of `axis` on the rig. Refuses if no tag is visible.
+pub fn measure_axis(
+    rig: &mut dyn Rig,
+    kin: &Mecanum,
+    axis: Axis,
+    plan: &AxisPlan,
+) -> Result<Vec<Sample>, CalibError> {
+    if !(plan.hold.is_finite() && plan.hold > 0.0 && plan.max_hold >= plan.hold) {
+        return Err(CalibError::Invalid {
+            key: "hold",
+            message: format!(
+                "must be a positive duration (s) no longer than max_hold, got hold {} max_hold {}",
+                plan.hold, plan.max_hold
+            ),
+        });
+    }
+    if !(plan.target.is_finite() && plan.target >= 0.0) {
+        return Err(CalibError::Invalid {
+            key: "target",
+            message: format!("must be a non-negative distance, got {}", plan.target),
+        });
+    }
+    let mut samples = Vec::with_capacity(plan.pwm.len() * 2);
+    for (k, &mag) in plan.pwm.iter().enumerate() {
+        if !(mag.is_finite() && mag > 0.0 && mag <= 255.0) {
+            return Err(CalibError::Invalid {
+                key: "pwm",
+                message: format!("ladder PWM must be in (0, 255], got {mag}"),
+            });
+        }
+        // Forth then back, so the robot ends each pair where it started.
+        let mut pair = [(0.0, 0.0, Twist::default()); 2];
+        for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
+            *slot = measure_step(rig, kin, axis, sign * mag, plan.hold, k)?;
+        }
+        let short = pair
+            .iter()
+            .filter(|(speed, moved, _)| speed.abs() >= MOVING_WHEEL_SPEED && *moved > 0.0)
+            .map(|(_, moved, _)| *moved)
+            .fold(f64::INFINITY, f64::min);
+        if short < plan.target && plan.hold < plan.max_hold {
+            // Once, long enough to clear the target (rest-to-rest motion is proportional
+            // to the on-time); again forth then back, so the robot never wanders off.
+            let hold = (plan.hold * RETRY_MARGIN * plan.target / short).min(plan.max_hold);
+            for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
+                *slot = measure_step(rig, kin, axis, sign * mag, hold, k)?;
+            }
+        }
+        for ((speed, _, twist), sign) in pair.into_iter().zip([1.0, -1.0]) {
+            samples.push(Sample {
+                pwm: sign * mag,
+                speed,
+                twist,
+            });
+        }
+    }
+    Ok(samples)
+}
+
+/// One ladder step: observe, drive `pwm` for `hold`, observe; the wheel speed that
+/// explains the motion, the distance (or angle) moved along the axis and the mean body
+/// twist.
+fn measure_step(
+    rig: &mut dyn Rig,
+    kin: &Mecanum,
+    axis: Axis,
+    pwm: f64,
+    hold: f64,
+    k: usize,
+) -> Result<(f64, f64, Twist), CalibError> {
+    let step = |what: &str| format!("{what} {} step {} (PWM {pwm})", axis.name(), k + 1);
+    let before = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+        when: step("before"),
+    })?;
+    // Lossless: |pwm| ≤ 255 (checked by the caller).
+    let p = pwm.round() as i16;
+    let pat = axis.pattern();
+    let on = rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), hold)?;
+    if !(on.is_finite() && on > 0.0) {
+        return Err(CalibError::Rig {
+            when: step("during"),
+            message: format!("reported an on-time of {on} s"),
+        });
+    }
+    let after = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+        when: step("after"),
+    })?;
+    let delta = before.between(&after);
+    Ok((
+        axis.wheel_speed(kin, &delta, on),
+        axis.displacement(&delta).abs(),
+        twist_of_motion(&delta, on),
+    ))
+}
+
+/// The constant body twist that moves the robot by `delta` (start body frame) in
+/// `duration`: the SE(2) logarithm divided by the time. Exact for an arc, which a
+/// rest-to-rest step whose wheels keep their speed ratios is.
+pub fn twist_of_motion(delta: &Pose2, duration: f64) -> Twist {
+    let th = wrap_angle(delta.yaw);
+    // (x, y) = V(th) (vx, vy) T with V = [a -b; b a].
+    let (a, b) = if th.abs() < 1e-9 {
+        (1.0 - th * th / 6.0, th / 2.0)
+    } else {
+        (th.sin() / th, (1.0 - th.cos()) / th)
+    };
+    let det = a * a + b * b;
+    let vx = (a * delta.x + b * delta.y) / det;
+    let vy = (-b * delta.x + a * delta.y) / det;
+    Twist::new(vx / duration, vy / duration, th / duration)
+}
+

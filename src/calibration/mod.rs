@@ -1,0 +1,275 @@
+//! Motor calibration and PID tuning (the library behind `roomba calibrate`) and the
+//! camera's chessboard calibration: one home for everything that measures the robot.
+//!
+//! - `ladder`: a PWM ladder per motion axis measured from a tag in view;
+//! - `fit`: a least-squares fit of gain and deadband per axis with its residual, and a
+//!   joint fit of every wheel's own gain and deadband and the rollers' strafe and yaw
+//!   efficiencies from the same steps (the forward, strafe and rotate patterns
+//!   together make every wheel observable);
+//! - `tune` and `plant`: PID gains from the identified first-order-plus-delay model
+//!   (SIMC start, refined by a search on the simulated closed loop), a step test
+//!   reporting overshoot and settling;
+//! - `rig`: the procedure is written against [`Rig`] ("observe the robot's pose from a
+//!   tag", "apply this PWM for T seconds, then stop and settle"); `sim_rig` (virtual
+//!   MegaPi plus simulated camera) and `robot_rig` (USB camera, real MegaPi) implement it;
+//! - `chessboard`: camera intrinsics from chessboard views;
+//! - here: the whole procedure ([`calibrate`]) and the atomic write of `calib/motors.toml`.
+
+pub mod chessboard;
+mod fit;
+mod ladder;
+pub mod plant;
+mod rig;
+pub mod robot_rig;
+pub mod sim_rig;
+mod tune;
+
+pub use fit::{fit_axis, fit_wheels, identify};
+pub use ladder::{measure_axis, twist_of_motion, Axis, AxisFit, AxisPlan, CalibPlan, Sample, MIN_MOVING_STEPS};
+pub use rig::{pose_from_tags, DriverRig, Rig, RigEnv};
+pub use tune::{step_test, tune, StepResult, Tuning};
+
+use crate::calibration::plant::ClosedLoop;
+use crate::calibration::plant::{BasePlant, MotorParams};
+use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
+use crate::drive::{
+    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
+};
+use crate::geometry::{wrap_angle, Pose2};
+use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
+use crate::msg::{TagDetections, Twist, WheelPwm};
+use crate::planning::Waypoint;
+use crate::time::Time;
+use nalgebra::{DMatrix, DVector};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+
+/// Errors of the calibration procedure, with the values involved.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibError {
+    /// No tag in view when a measurement was needed.
+    #[error("no AprilTag in view {when}: place the robot facing a tag 0.4-1.0 m away and retry")]
+    NoTag {
+        /// Which measurement.
+        when: String,
+    },
+    /// The rig failed (serial, camera, simulator).
+    #[error("calibration rig failed {when}: {message}")]
+    Rig {
+        /// Which step.
+        when: String,
+        /// The rig's message.
+        message: String,
+    },
+    /// Too few ladder steps produced motion to fit a line.
+    #[error("{axis}: only {moving} of {total} ladder steps moved the robot; need at least {MIN_MOVING_STEPS} (raise the ladder's PWM)")]
+    TooFewMoving {
+        /// Axis name.
+        axis: &'static str,
+        /// Steps that moved.
+        moving: usize,
+        /// Steps tried.
+        total: usize,
+    },
+    /// The fit is not physical (negative gain, deadband outside the PWM range).
+    #[error("{axis}: fit is not physical: gain {gain} rad/s per PWM, deadband {deadband} PWM")]
+    BadFit {
+        /// Axis name.
+        axis: &'static str,
+        /// Fitted gain.
+        gain: f64,
+        /// Fitted deadband.
+        deadband: f64,
+    },
+    /// The robot moved against the commanded direction.
+    #[error("{axis}: PWM {pwm} moved the robot the wrong way ({speed:.3} wheel rad/s): check [drive] signs and ports")]
+    WrongDirection {
+        /// Axis name.
+        axis: &'static str,
+        /// The PWM.
+        pwm: f64,
+        /// Measured wheel speed.
+        speed: f64,
+    },
+    /// A bad plan or model parameter.
+    #[error("invalid calibration setting {key}: {message}")]
+    Invalid {
+        /// Setting.
+        key: &'static str,
+        /// What was expected and found.
+        message: String,
+    },
+    /// Writing the calibration file failed; the old file is untouched.
+    #[error("{path}: cannot write calibration ({step}): {source}; the previous file is unchanged")]
+    Write {
+        /// Target file.
+        path: PathBuf,
+        /// Which step failed.
+        step: &'static str,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Serialization of the file failed.
+    #[error("{0}")]
+    Drive(#[from] crate::drive::DriveError),
+    /// The simulator (the observation rig in simulation) failed.
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
+    /// The vision stage or a chessboard view failed.
+    #[error(transparent)]
+    Vision(#[from] crate::vision::VisionError),
+}
+
+/// Everything a calibration run found, printable for the user.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibReport {
+    /// Per-axis fits with their samples.
+    pub fits: [AxisFit; 3],
+    /// The joint per-wheel fit of the same samples.
+    pub wheels: WheelsCalib,
+    /// PID tuning and step tests.
+    pub tuning: Tuning,
+    /// The file contents to write.
+    pub calib: MotorCalib,
+}
+
+impl fmt::Display for CalibReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for fit in &self.fits {
+            let c = &fit.calib;
+            writeln!(
+                f,
+                "{:<8} gain {:.5} rad/s per PWM  deadband {:.1} PWM  residual {:.3} rad/s ({} steps)",
+                fit.axis.name(),
+                c.gain,
+                c.deadband,
+                c.residual,
+                fit.samples.len()
+            )?;
+        }
+        let w = &self.wheels;
+        for (name, c) in ["FL", "FR", "BL", "BR"].iter().zip(w.to_array()) {
+            writeln!(
+                f,
+                "wheel {name} gain {:.5} rad/s per PWM  deadband {:.1} PWM",
+                c.gain, c.deadband
+            )?;
+        }
+        writeln!(
+            f,
+            "rollers  strafe efficiency {:.3}  rotate efficiency {:.3}  residual {:.3} rad/s",
+            w.strafe, w.rotate, w.residual
+        )?;
+        let t = &self.tuning;
+        let loops = [
+            (
+                "position",
+                t.pid.position.kp,
+                t.simc.0,
+                &t.position_step,
+                "m",
+                t.position_ok,
+            ),
+            (
+                "heading",
+                t.pid.heading.kp,
+                t.simc.1,
+                &t.heading_step,
+                "rad",
+                t.heading_ok,
+            ),
+        ];
+        for (name, kp, simc, step, unit, ok) in loops {
+            let spec = if ok {
+                ""
+            } else {
+                "  (no gain met the overshoot spec: SIMC kept)"
+            };
+            writeln!(
+                f,
+                "{name:<8} kp {kp:.3} (SIMC {simc:.3}): step {:.2} {unit} overshoot {:.1} % settling {:.2} s{spec}",
+                step.step,
+                100.0 * step.overshoot,
+                step.settling,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The whole procedure: ladders, fits, tuning. Nothing is written.
+pub fn calibrate(
+    rig: &mut dyn Rig,
+    drive: &DriveParams,
+    control: &ControlParams,
+    plan: &CalibPlan,
+) -> Result<CalibReport, CalibError> {
+    let fits = identify(rig, drive, plan)?;
+    let wheels = fit_wheels(&Mecanum::new(drive), &fits)?;
+    let mut calib = MotorCalib {
+        forward: fits[0].calib,
+        strafe: fits[1].calib,
+        rotate: fits[2].calib,
+        wheels: Some(wheels),
+        pid: None,
+    };
+    let tuning = tune(drive, control, &calib, plan)?;
+    calib.pid = Some(tuning.pid);
+    Ok(CalibReport {
+        fits,
+        wheels,
+        tuning,
+        calib,
+    })
+}
+
+/// Write `report`'s calibration to `path` atomically (unless `dry_run`) and return the
+/// file's text, which the CLI prints either way.
+pub fn save(report: &CalibReport, path: &Path, dry_run: bool) -> Result<String, CalibError> {
+    let text = report
+        .calib
+        .to_toml("calib/motors.toml: written by `roomba calibrate`")?;
+    if !dry_run {
+        write_atomic(path, text.as_bytes())?;
+    }
+    Ok(text)
+}
+
+/// Replace `path` with `bytes` so that a crash or error at any point leaves either the
+/// old file or the new one, never a torn one ([`crate::files::write_atomic`]).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CalibError> {
+    crate::files::write_atomic(path, bytes).map_err(|e| CalibError::Write {
+        path: path.to_path_buf(),
+        step: e.step,
+        source: e.source,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msg::TagMeasurement;
+    use nalgebra::Matrix3;
+
+    #[test]
+    fn pose_from_tags_picks_the_asked_or_nearest_tag() {
+        let tag = |id, x: f64| TagMeasurement {
+            id,
+            rel: Pose2::new(x, 0.0, std::f64::consts::PI),
+            cov: Matrix3::identity(),
+        };
+        let dets = TagDetections {
+            frame_seq: 1,
+            tags: vec![tag(4, 1.0), tag(7, 0.5)],
+        };
+        let (id, p) = pose_from_tags(&dets, None).unwrap();
+        assert_eq!(id, 7);
+        // Tag 0.5 m ahead facing the robot: the robot is 0.5 m in front of the tag.
+        assert!((p.x - 0.5).abs() < 1e-12 && p.y.abs() < 1e-12);
+        assert_eq!(pose_from_tags(&dets, Some(4)).unwrap().0, 4);
+        assert!(pose_from_tags(&dets, Some(9)).is_none());
+        assert!(pose_from_tags(&TagDetections::default(), None).is_none());
+    }
+}
+
