@@ -5,11 +5,11 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::Vector2;
 use roomba::config::Config;
-use roomba::world::Robot;
 use roomba::geometry::{Pose2, Rect};
+use roomba::metrics::coverage::CoverageMap;
 use roomba::planning::grid::Grid;
 use roomba::planning::{plan, PlannerParams};
-use roomba::metrics::coverage::CoverageMap;
+use roomba::world::Robot;
 use roomba::world::World;
 use std::path::Path;
 

@@ -153,7 +153,6 @@ pub enum ConfigError {
     },
 }
 
-
 /// Read the file `path` (`what` names it in the error, e.g. `config`).
 pub fn read_text(path: &Path, what: &'static str) -> Result<String, ConfigError> {
     std::fs::read_to_string(path).map_err(|source| ConfigError::Io {

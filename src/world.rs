@@ -2,8 +2,8 @@
 //! landmarks on walls and obstacle faces, read from `[world]` and validated; and the
 //! robot body (`[robot]`) as the planner and the coverage evaluator see it.
 
-use crate::settings::{check, FieldError, Section};
 use crate::geometry::{Pose2, Rect};
+use crate::settings::{check, FieldError, Section};
 use nalgebra::Vector2;
 use serde::Deserialize;
 
@@ -277,4 +277,3 @@ impl Section for RawRobot {
         })
     }
 }
-

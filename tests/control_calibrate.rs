@@ -5,10 +5,10 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use roomba::calibration::plant::{BasePlant, MotorParams};
 use roomba::calibration::{
     calibrate, fit_axis, save, write_atomic, Axis, CalibError, CalibPlan, Rig, Sample,
 };
-use roomba::calibration::plant::{BasePlant, MotorParams};
 use roomba::control::ControlParams;
 use roomba::drive::{DriveParams, Mecanum, MotorCalib};
 use roomba::geometry::Pose2;

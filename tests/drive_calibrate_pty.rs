@@ -5,8 +5,8 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use roomba::calibration::{calibrate, CalibError, CalibPlan, DriverRig, RigEnv};
 use roomba::calibration::plant::{BasePlant, MotorParams};
+use roomba::calibration::{calibrate, CalibError, CalibPlan, DriverRig, RigEnv};
 use roomba::control::ControlParams;
 use roomba::drive::megapi::{encode_banner, Decoder, Frame, ACK};
 use roomba::drive::{DriveParams, Mecanum, PortMap};

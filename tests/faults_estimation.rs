@@ -23,13 +23,13 @@ use opencv::core::Mat;
 use opencv::prelude::*;
 use proptest::prelude::*;
 use roomba::config::Config;
-use roomba::settings::Section;
 use roomba::control::Follower;
 use roomba::drive::{MotorCalib, MotorModel, RawDrive};
 use roomba::estimation::{EkfParams, Estimator, RejectReason, UpdateOutcome};
 use roomba::geometry::Pose2;
 use roomba::msg::{PoseEstimate, TagDetections, TagMeasurement, Twist};
 use roomba::planning::Waypoint;
+use roomba::settings::Section;
 use roomba::time::{Stamped, Time};
 use roomba::vision::{
     CameraModel, RawVision, Renderer, SceneTag, TagBitmap, TagFamily, TagSizes, VisionStage,

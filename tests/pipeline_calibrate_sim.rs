@@ -3,10 +3,10 @@
 //! camera; it must recover the simulator's true gain and deadband per axis, and each
 //! wheel's own gain and deadband and the rollers' efficiencies, within 5 %.
 
+use roomba::calibration::sim_rig::calibrate_in_sim;
 use roomba::calibration::CalibPlan;
 use roomba::config::Config;
 use roomba::geometry::Pose2;
-use roomba::calibration::sim_rig::calibrate_in_sim;
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::Path;

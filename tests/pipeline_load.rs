@@ -5,11 +5,11 @@
 
 use roomba::config::Config;
 use roomba::drive::MotorCalib;
+use roomba::planning::Waypoint;
+use roomba::runlog::Record;
 use roomba::runtime::sim_devices::sim_devices;
 use roomba::runtime::threaded::{run_threaded, EStop, Shutdown, StageFaults, ThreadedSetup};
 use roomba::runtime::{plan_start, RunOutcome};
-use roomba::planning::Waypoint;
-use roomba::runlog::Record;
 use roomba::vision::CameraModel;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};

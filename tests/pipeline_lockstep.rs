@@ -4,13 +4,13 @@
 //! check what it achieved against the product's targets; the same seed gives the same
 //! run bit for bit.
 
+use roomba::calibration::sim_rig::calibrate_in_sim;
 use roomba::calibration::CalibPlan;
 use roomba::config::Config;
 use roomba::geometry::Pose2;
-use roomba::calibration::sim_rig::calibrate_in_sim;
-use roomba::runtime::{run_lockstep, RunOutcome, SimSetup};
-use roomba::planning::plan;
 use roomba::metrics::coverage::{poses_from_waypoints, CoverageMap};
+use roomba::planning::plan;
+use roomba::runtime::{run_lockstep, RunOutcome, SimSetup};
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::Path;

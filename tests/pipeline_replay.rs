@@ -4,12 +4,12 @@
 
 use roomba::config::Config;
 use roomba::drive::MotorCalib;
+use roomba::metrics::summary::write_report;
+use roomba::planning::{plan, write_plan, Waypoint};
 use roomba::runlog::sink::{LogSink, Sink};
+use roomba::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use roomba::runtime::replay::{replay, replay_file};
 use roomba::runtime::{plan_start, run_lockstep_into, RunOutcome, SimSetup};
-use roomba::planning::{plan, write_plan, Waypoint};
-use roomba::metrics::summary::write_report;
-use roomba::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::{Path, PathBuf};

@@ -8,6 +8,9 @@ use roomba::config::Config;
 use roomba::drive::MotorCalib;
 use roomba::hw::camera::{CameraError, Frame, FrameSource};
 use roomba::msg::WheelPwm;
+use roomba::planning::Waypoint;
+use roomba::runlog::Level;
+use roomba::runlog::{Record, RunLog};
 use roomba::runtime::replay::replay;
 use roomba::runtime::sim_devices::sim_devices;
 use roomba::runtime::threaded::{
@@ -15,9 +18,6 @@ use roomba::runtime::threaded::{
     ThreadedSetup,
 };
 use roomba::runtime::{plan_start, run_lockstep, RunOutcome, SimSetup};
-use roomba::planning::Waypoint;
-use roomba::runlog::Level;
-use roomba::runlog::{Record, RunLog};
 use roomba::sim::CameraMode;
 use roomba::time::Stamped;
 use roomba::vision::CameraModel;

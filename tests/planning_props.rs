@@ -4,10 +4,10 @@
 use nalgebra::Vector2;
 use proptest::prelude::*;
 use roomba::config::Config;
-use roomba::world::Robot;
 use roomba::geometry::{point_segment_distance, Rect};
-use roomba::planning::{plan, HeadingMode, LegKind, Planner, PlannerParams, SecondPass};
 use roomba::metrics::coverage::{poses_from_waypoints, CoverageMap};
+use roomba::planning::{plan, HeadingMode, LegKind, Planner, PlannerParams, SecondPass};
+use roomba::world::Robot;
 use roomba::world::World;
 use std::path::Path;
 

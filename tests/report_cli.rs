@@ -5,11 +5,9 @@
 
 use nalgebra::{Matrix3, Vector3};
 use roomba::geometry::Pose2;
-use roomba::msg::{PoseEstimate, TagMeasurement};
 use roomba::metrics::summary::{interpolate, RunData};
-use roomba::runlog::{
-    read_run_log, Level, Record, RunLogOptions, RunLogReader, RunLogWriter,
-};
+use roomba::msg::{PoseEstimate, TagMeasurement};
+use roomba::runlog::{read_run_log, Level, Record, RunLogOptions, RunLogReader, RunLogWriter};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -3,10 +3,10 @@
 //! reported by `roomba report`: its figures agree with the pipeline's own summary.
 
 use roomba::config::Config;
-use roomba::runtime::{run_lockstep, SimSetup};
 use roomba::planning::plan;
 use roomba::runlog::from_trace::records_from_trace;
 use roomba::runlog::{Record, RunLogOptions, RunLogWriter};
+use roomba::runtime::{run_lockstep, SimSetup};
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::Path;

@@ -5,8 +5,8 @@
 
 use roomba::config::Config;
 use roomba::estimation::Estimator;
-use roomba::msg::WheelPwm;
 use roomba::metrics::summary::write_report;
+use roomba::msg::WheelPwm;
 use roomba::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use roomba::sim::Simulator;
 use roomba::vision::camera::CameraModel;

@@ -8,8 +8,8 @@ use opencv::imgcodecs;
 use opencv::imgproc;
 use opencv::prelude::*;
 use opencv::videoio::{self, VideoWriter};
-use roomba::settings::Section;
 use roomba::hw::camera::{CameraError, FileCamera, FrameSource};
+use roomba::settings::Section;
 use roomba::vision::*;
 use std::path::Path;
 

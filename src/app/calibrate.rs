@@ -3,11 +3,11 @@
 //! `calib/motors.toml` atomically; `roomba calibrate camera` for the intrinsics.
 
 use crate::app::calibrate_camera::{run_camera, CameraArgs};
+use crate::calibration::robot_rig::calibrate_on_robot;
+use crate::calibration::sim_rig::calibrate_in_sim;
 use crate::calibration::{save, CalibPlan};
 use crate::config::Config;
 use crate::geometry::Pose2;
-use crate::calibration::robot_rig::calibrate_on_robot;
-use crate::calibration::sim_rig::calibrate_in_sim;
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
 use std::path::PathBuf;

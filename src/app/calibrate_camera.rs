@@ -2,8 +2,8 @@
 //! calibration of the camera intrinsics; prints the RMS reprojection error and writes
 //! `calib/camera.toml` atomically (temp file, fsync, rename), keeping the mount.
 
-use crate::hw::camera::IMAGE_EXTENSIONS;
 use crate::calibration::chessboard::{calibrate, find_corners, Board, DEFAULT_MIN_VIEWS};
+use crate::hw::camera::IMAGE_EXTENSIONS;
 use crate::vision::camera::{CameraModel, Mount, RawCamera};
 use anyhow::{bail, Context};
 use opencv::core::Size;

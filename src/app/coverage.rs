@@ -1,8 +1,8 @@
 //! `roomba coverage`: evaluate a plan CSV as if followed exactly.
 
 use crate::config::Config;
-use crate::planning::PlanFile;
 use crate::metrics::coverage::{poses_from_waypoints, CoverageMap};
+use crate::planning::PlanFile;
 use crate::report::draw;
 use std::path::PathBuf;
 use std::process::ExitCode;

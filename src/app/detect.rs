@@ -2,7 +2,8 @@
 //! detection (id, hamming, margin, corners), the pose in the camera frame and the
 //! measurement in `base_link` (or why it was rejected), as text or JSON.
 
-use crate::config::{Config, Section};
+use crate::config::Config;
+use crate::settings::Section;
 use crate::vision::{CameraModel, Observation, TagSizes, VisionParams, VisionStage};
 use anyhow::Context;
 use opencv::imgcodecs;

@@ -2,8 +2,8 @@
 //! the pictures, print the figures.
 
 use crate::config::Config;
-use crate::planning::{plan, write_plan};
 use crate::metrics::coverage::{poses_from_waypoints, CoverageMap};
+use crate::planning::{plan, write_plan};
 use crate::report::draw;
 use anyhow::Context;
 use serde::Serialize;

@@ -4,9 +4,9 @@
 
 use crate::config::Config;
 use crate::geometry::Pose2;
+use crate::metrics::coverage::CoverageMap;
 use crate::runtime::threaded::LiveStatus;
 use crate::runtime::RunOutcome;
-use crate::metrics::coverage::CoverageMap;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 /// The bar and the coverage map it measures with.

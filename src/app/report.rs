@@ -1,7 +1,7 @@
 //! `roomba report RUN`: read a run log, write its pictures and summary, print the table
 //! (or the summary as JSON).
 
-use crate::metrics::summary::write_report;
+use crate::report::write_report;
 use crate::runlog::read_run_log;
 use std::path::PathBuf;
 use std::process::ExitCode;

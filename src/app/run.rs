@@ -11,11 +11,11 @@ use crate::drive::MotorCalib;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
 use crate::hw::serial::{Connector, SerialConnector};
 use crate::runlog::sink::Sink;
+use crate::runlog::Record;
 use crate::runtime::threaded::{
     run_threaded, CameraFeed, Devices, EStop, Shutdown, ThreadedSetup, Timebase, WallTime,
 };
 use crate::runtime::{plan_start, RunOutcome};
-use crate::runlog::Record;
 use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::Context;

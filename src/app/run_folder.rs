@@ -2,10 +2,11 @@
 //! (`--out DIR` or `runs/<timestamp>/`), the log's streaming sink, and the report and
 //! printed figures once the run has ended.
 
+use crate::metrics::summary::RunSummary;
+use crate::report::write_report;
 use crate::runlog::sink::LogSink;
-use crate::runtime::stats::PipelineStats;
-use crate::metrics::summary::{write_report, RunSummary};
 use crate::runlog::{new_run_dir, read_run_log, RunLogOptions, RunLogWriter, RUN_LOG_FILE};
+use crate::runtime::stats::PipelineStats;
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;

@@ -1,21 +1,9 @@
 //! Fits of the ladder: gain and deadband per axis with the residual, and every wheel jointly with the rollers' efficiencies.
 
+use super::ladder::MOVING_WHEEL_SPEED;
 use super::*;
-use crate::calibration::plant::ClosedLoop;
-use crate::calibration::plant::{BasePlant, MotorParams};
-use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
-use crate::drive::{
-    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
-};
-use crate::geometry::{wrap_angle, Pose2};
-use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
-use crate::msg::{TagDetections, Twist, WheelPwm};
-use crate::planning::Waypoint;
-use crate::time::Time;
+use crate::drive::{AxisCalib, DriveParams, Mecanum, WheelCalib, WheelsCalib};
 use nalgebra::{DMatrix, DVector};
-use std::fmt;
-use std::path::{Path, PathBuf};
-
 
 /// Rounds of the alternating per-wheel fit (wheel lines given the efficiencies, then
 /// efficiencies given the lines); it converges to 1e-6 in a handful.
@@ -261,4 +249,3 @@ pub fn identify(
         }),
     }
 }
-

@@ -1,21 +1,9 @@
 //! The PWM ladder: per motion axis, steps of rising PWM, each measured as the pose change seen from a tag.
 
 use super::*;
-use crate::calibration::plant::ClosedLoop;
-use crate::calibration::plant::{BasePlant, MotorParams};
-use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
-use crate::drive::{
-    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
-};
+use crate::drive::{AxisCalib, Mecanum};
 use crate::geometry::{wrap_angle, Pose2};
-use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
-use crate::msg::{TagDetections, Twist, WheelPwm};
-use crate::planning::Waypoint;
-use crate::time::Time;
-use nalgebra::{DMatrix, DVector};
-use std::fmt;
-use std::path::{Path, PathBuf};
-
+use crate::msg::{Twist, WheelPwm};
 
 /// A motion axis of the base.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -138,7 +126,7 @@ impl Default for CalibPlan {
 
 /// Steps whose wheel speed is below this are taken as "did not move" (tag-pose noise
 /// of a few mm over a sub-second hold is ~0.2 rad/s of wheel speed).
-const MOVING_WHEEL_SPEED: f64 = 0.5;
+pub(super) const MOVING_WHEEL_SPEED: f64 = 0.5;
 
 /// A re-driven slow step aims this much past the target, so noise on the first
 /// measurement does not leave it just short.
@@ -282,4 +270,3 @@ pub fn twist_of_motion(delta: &Pose2, duration: f64) -> Twist {
     let vy = (-b * delta.x + a * delta.y) / det;
     Twist::new(vx / duration, vy / duration, th / duration)
 }
-

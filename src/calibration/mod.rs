@@ -25,25 +25,16 @@ pub mod sim_rig;
 mod tune;
 
 pub use fit::{fit_axis, fit_wheels, identify};
-pub use ladder::{measure_axis, twist_of_motion, Axis, AxisFit, AxisPlan, CalibPlan, Sample, MIN_MOVING_STEPS};
+pub use ladder::{
+    measure_axis, twist_of_motion, Axis, AxisFit, AxisPlan, CalibPlan, Sample, MIN_MOVING_STEPS,
+};
 pub use rig::{pose_from_tags, DriverRig, Rig, RigEnv};
 pub use tune::{step_test, tune, StepResult, Tuning};
 
-use crate::calibration::plant::ClosedLoop;
-use crate::calibration::plant::{BasePlant, MotorParams};
-use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
-use crate::drive::{
-    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
-};
-use crate::geometry::{wrap_angle, Pose2};
-use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
-use crate::msg::{TagDetections, Twist, WheelPwm};
-use crate::planning::Waypoint;
-use crate::time::Time;
-use nalgebra::{DMatrix, DVector};
+use crate::control::ControlParams;
+use crate::drive::{DriveParams, Mecanum, MotorCalib, WheelsCalib};
 use std::fmt;
 use std::path::{Path, PathBuf};
-
 
 /// Errors of the calibration procedure, with the values involved.
 #[derive(Debug, thiserror::Error)]
@@ -272,4 +263,3 @@ mod tests {
         assert!(pose_from_tags(&TagDetections::default(), None).is_none());
     }
 }
-

@@ -1,21 +1,11 @@
 //! The calibration rig: what the procedure needs of the robot (observe a pose from a tag, apply PWM then stop and settle), and `DriverRig`, the rig over the real serial driver.
 
 use super::*;
-use crate::calibration::plant::ClosedLoop;
-use crate::calibration::plant::{BasePlant, MotorParams};
-use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
-use crate::drive::{
-    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
-};
-use crate::geometry::{wrap_angle, Pose2};
+use crate::geometry::Pose2;
 use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
-use crate::msg::{TagDetections, Twist, WheelPwm};
-use crate::planning::Waypoint;
+use crate::msg::{TagDetections, WheelPwm};
 use crate::time::Time;
-use nalgebra::{DMatrix, DVector};
 use std::fmt;
-use std::path::{Path, PathBuf};
-
 
 /// What the procedure needs from the robot or the simulator.
 pub trait Rig {
@@ -186,4 +176,3 @@ impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
         }
     }
 }
-

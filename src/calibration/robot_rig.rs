@@ -49,7 +49,7 @@ impl RigEnv for RobotRigEnv {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        super::calib_sim::median_of_observations(|| self.observe_once())
+        super::sim_rig::median_of_observations(|| self.observe_once())
     }
 }
 
@@ -73,7 +73,7 @@ impl RobotRigEnv {
             .vision
             .process(frame.stamp, frame.value.seq, &frame.value.image)
             .map_err(|e| rig_err("detecting", e))?;
-        Ok(super::calib_sim::observe_pose(
+        Ok(super::sim_rig::observe_pose(
             &self.world,
             &dets.value,
             &mut self.tag,

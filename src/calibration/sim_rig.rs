@@ -4,6 +4,8 @@
 //! synthesized detections in fast mode) looking at a fixed tag. No SLAM, no truth.
 
 use crate::hw::serial::CountingConnector;
+use std::time::Duration;
+
 use crate::calibration::{
     calibrate, pose_from_tags, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
 };
@@ -17,6 +19,11 @@ use crate::vision::{CameraModel, VisionStage};
 use opencv::core::Mat;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+
+/// How long (wall time) calibration waits for bytes the driver wrote to reach the
+/// virtual board through the kernel's pty before declaring the link stuck. The
+/// transfer is a kernel copy; this bound only turns a wedged pty into an error.
+const PTY_SYNC_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Frames taken per observation at rest; their median pose is used, so one frame with
 /// a missed or poorly placed tag does not end or skew the calibration.
@@ -70,7 +77,8 @@ impl RigEnv for SimRigEnv<'_> {
     }
 
     fn on_tick(&mut self, _outcome: TickOutcome) -> Result<(), CalibError> {
-        super::lockstep::sync_board(self.sim, self.sent.load(Ordering::SeqCst))
+        self.sim
+            .require_synced(self.sent.load(Ordering::SeqCst), PTY_SYNC_TIMEOUT)
             .map_err(|e| rig_err("syncing the virtual MegaPi", e))
     }
 }

@@ -4,18 +4,9 @@ use super::*;
 use crate::calibration::plant::ClosedLoop;
 use crate::calibration::plant::{BasePlant, MotorParams};
 use crate::control::{ControlParams, FollowStatus, Follower, PidGains};
-use crate::drive::{
-    AxisCalib, DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib, WheelCalib, WheelsCalib,
-};
-use crate::geometry::{wrap_angle, Pose2};
-use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
-use crate::msg::{TagDetections, Twist, WheelPwm};
+use crate::drive::{DriveParams, Mecanum, MotorCalib, MotorModel, PidCalib};
+use crate::geometry::Pose2;
 use crate::planning::Waypoint;
-use crate::time::Time;
-use nalgebra::{DMatrix, DVector};
-use std::fmt;
-use std::path::{Path, PathBuf};
-
 
 /// Result of a simulated step of the follower.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -262,4 +253,3 @@ pub fn tune(
         heading_ok,
     })
 }
-

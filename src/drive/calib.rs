@@ -5,6 +5,7 @@
 
 use super::DriveError;
 use crate::control::PidGains;
+use crate::settings::{load_toml, parse_validated, FieldError};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -146,48 +147,33 @@ const MAX_DEADBAND: f64 = 200.0;
 impl MotorCalib {
     /// Read and validate `path`.
     pub fn load(path: &Path) -> Result<Self, DriveError> {
-        let text = std::fs::read_to_string(path).map_err(|source| DriveError::CalibRead {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::parse(&text, path)
+        Ok(load_toml(path, "motor calibration", |c: MotorCalib| {
+            c.validate().map(|()| c)
+        })?)
     }
 
     /// Parse and validate `text` (reported against `path`).
     pub fn parse(text: &str, path: &Path) -> Result<Self, DriveError> {
-        let c: MotorCalib = toml::from_str(text).map_err(|e| DriveError::CalibParse {
-            path: path.to_path_buf(),
-            line: e
-                .span()
-                .map(|s| crate::settings::line_of(text, s.start))
-                .unwrap_or(0),
-            message: e.message().lines().next().unwrap_or("").to_string(),
-        })?;
-        c.validate()
-            .map_err(|(key, message)| DriveError::CalibInvalid {
-                path: path.to_path_buf(),
-                line: crate::settings::locate(text, &key).unwrap_or(0),
-                key,
-                message,
-            })?;
-        Ok(c)
+        Ok(parse_validated(text, path, |c: MotorCalib| {
+            c.validate().map(|()| c)
+        })?)
     }
 
-    /// Check every value; the error is (key, what was expected and found).
-    pub fn validate(&self) -> Result<(), (String, String)> {
+    /// Check every value; the error names the key and what was expected and found.
+    pub fn validate(&self) -> Result<(), FieldError> {
         for (name, a) in [
             ("forward", &self.forward),
             ("strafe", &self.strafe),
             ("rotate", &self.rotate),
         ] {
             if !(a.gain.is_finite() && a.gain > 0.0) {
-                return Err((
+                return Err(FieldError::new(
                     format!("{name}.gain"),
                     format!("must be a positive number (rad/s per PWM), got {}", a.gain),
                 ));
             }
             if !(a.deadband.is_finite() && (0.0..=MAX_DEADBAND).contains(&a.deadband)) {
-                return Err((
+                return Err(FieldError::new(
                     format!("{name}.deadband"),
                     format!(
                         "must be a number in [0, {MAX_DEADBAND}] (PWM), got {}",
@@ -196,7 +182,7 @@ impl MotorCalib {
                 ));
             }
             if !(a.residual.is_finite() && a.residual >= 0.0) {
-                return Err((
+                return Err(FieldError::new(
                     format!("{name}.residual"),
                     format!("must be a non-negative number (rad/s), got {}", a.residual),
                 ));
@@ -206,13 +192,13 @@ impl MotorCalib {
             let names = ["fl", "fr", "bl", "br"];
             for (name, c) in names.iter().zip(w.to_array()) {
                 if !(c.gain.is_finite() && c.gain > 0.0) {
-                    return Err((
+                    return Err(FieldError::new(
                         format!("wheels.{name}.gain"),
                         format!("must be a positive number (rad/s per PWM), got {}", c.gain),
                     ));
                 }
                 if !(c.deadband.is_finite() && (0.0..=MAX_DEADBAND).contains(&c.deadband)) {
-                    return Err((
+                    return Err(FieldError::new(
                         format!("wheels.{name}.deadband"),
                         format!(
                             "must be a number in [0, {MAX_DEADBAND}] (PWM), got {}",
@@ -223,7 +209,7 @@ impl MotorCalib {
             }
             for (name, e) in [("strafe", w.strafe), ("rotate", w.rotate)] {
                 if !(e.is_finite() && EFFICIENCY_RANGE.contains(&e)) {
-                    return Err((
+                    return Err(FieldError::new(
                         format!("wheels.{name}"),
                         format!(
                             "must be an efficiency in [{}, {}] (relative to forward), got {e}",
@@ -234,8 +220,8 @@ impl MotorCalib {
                 }
             }
             if !(w.residual.is_finite() && w.residual >= 0.0) {
-                return Err((
-                    "wheels.residual".into(),
+                return Err(FieldError::new(
+                    "wheels.residual",
                     format!("must be a non-negative number (rad/s), got {}", w.residual),
                 ));
             }
@@ -243,15 +229,15 @@ impl MotorCalib {
         if let Some(p) = &self.pid {
             for (name, g) in [("position", &p.position), ("heading", &p.heading)] {
                 if !g.is_valid() {
-                    return Err((
+                    return Err(FieldError::new(
                         format!("pid.{name}"),
                         format!("gains must be finite and non-negative, got {g:?}"),
                     ));
                 }
             }
             if !(p.delay.is_finite() && p.delay >= 0.0) {
-                return Err((
-                    "pid.delay".into(),
+                return Err(FieldError::new(
+                    "pid.delay",
                     format!("must be a non-negative number (s), got {}", p.delay),
                 ));
             }

@@ -2,9 +2,9 @@
 //! along a trajectory (the seed's definition: a cell is covered if its centre lies
 //! inside the footprint at some pose), against free and reachable floor.
 
-use crate::world::Robot;
 use crate::geometry::{wrap_angle, Pose2};
 use crate::planning::grid::{component_of, squared_edt, Grid};
+use crate::world::Robot;
 use crate::world::World;
 use nalgebra::Vector2;
 use serde::Serialize;

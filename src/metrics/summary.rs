@@ -10,16 +10,16 @@
 //! (simulation's `TrueTags`, else the config's surveyed tags) with no alignment: the
 //! `map` frame is anchored by the start pose, so any offset is a real error.
 
+use super::coverage::{CoverageMap, CoverageSummary};
 use crate::config::Config;
 use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::PoseEstimate;
 use crate::planning::PlanFile;
-use super::coverage::{CoverageMap, CoverageSummary};
 use crate::runlog::{Level, Record, RunLog, RunLogError};
 use crate::time::Time;
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Errors gathering a run's figures from its records.
 #[derive(Debug, thiserror::Error)]

@@ -2,8 +2,8 @@
 //! and the plan and coverage pictures built on them.
 
 use crate::geometry::Rect;
-use crate::planning::{LegKind, Plan};
 use crate::metrics::coverage::{CellClass, CoverageMap};
+use crate::planning::{LegKind, Plan};
 use crate::world::World;
 use nalgebra::Vector2;
 use opencv::core::{Mat, Point, Scalar, Vector, CV_8UC3};

@@ -84,4 +84,3 @@ pub fn write_report(log: &RunLog, out: &Path) -> Result<(RunSummary, ReportFiles
     })?;
     Ok((summary, files))
 }
-

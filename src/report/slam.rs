@@ -2,10 +2,10 @@
 //! estimates with 95 % ellipses, true tags, room and obstacles), `slam.gif` (the same
 //! map over time) and `errors.png` (pose error with its 1- and 3-sigma bands).
 
-use crate::geometry::{Pose2, Rect};
-use crate::report::draw::{self, colour, Band, Bgr, Canvas, Line, Panel};
 use super::ReportError;
+use crate::geometry::{Pose2, Rect};
 use crate::metrics::summary::{RunData, RunSummary};
+use crate::report::draw::{self, colour, Band, Bgr, Canvas, Line, Panel};
 use crate::runlog::foxglove::ellipse_95;
 use crate::time::Time;
 use nalgebra::Vector2;

@@ -4,26 +4,26 @@
 //! and the end-to-end tests.
 
 use super::stages::{CameraWatch, ControlStage, ControlStep, EstimatorStage, RunLimits};
-use super::RunOutcome;
 use super::PipelineError;
+use super::RunOutcome;
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::geometry::Pose2;
 use crate::hw::serial::{CountingConnector, MotorDriver, SerialConnector, TickOutcome};
-use crate::msg::{TagDetections, WheelPwm};
-use crate::planning::Waypoint;
 use crate::metrics::summary::{RunData, RunInfo, RunSummary, RUN_ENDED};
+use crate::msg::{TagDetections, WheelPwm};
 use crate::planning::PlanFile;
-use std::path::PathBuf;
+use crate::planning::Waypoint;
 use crate::runlog::sink::{event, landmarks_record, log_frame, Sink};
 use crate::runlog::Record;
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
-use crate::vision::{CameraModel, VisionStage};
+use crate::vision::CameraModel;
 use opencv::core::Mat;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// How long (wall time) the runner waits for bytes the driver wrote to reach the
 /// virtual board through the kernel's pty before declaring the link stuck. The
@@ -132,7 +132,7 @@ pub fn run_lockstep_into(
         ControlStage::new(cfg, &setup.calib, &setup.plan, RunLimits::from_config(cfg))?;
 
     let mut watch = CameraWatch::new(1.0 / cfg.sim.fps);
-    let mut reached = 0;
+    let mut reached;
     let mut remaining = 0.0;
     let mut log = StreamState::default();
     sink.put(Record::TrueTags {
@@ -191,7 +191,7 @@ pub fn run_lockstep_into(
             sink.put(Record::Pwm { t, pwm });
         }
         if sent.load(Ordering::SeqCst) > before {
-            sync_board(&mut sim, sent.load(Ordering::SeqCst))?;
+            sim.require_synced(sent.load(Ordering::SeqCst), PTY_SYNC_TIMEOUT)?;
         }
         for e in &step.events {
             sink.put(event(t, e));
@@ -213,7 +213,7 @@ pub fn run_lockstep_into(
     driver.command(end, WheelPwm::STOP);
     let stop_result = driver.stop();
     if stop_result.is_ok() {
-        sync_board(&mut sim, sent.load(Ordering::SeqCst))?;
+        sim.require_synced(sent.load(Ordering::SeqCst), PTY_SYNC_TIMEOUT)?;
         sink.put(Record::Pwm {
             t: end,
             pwm: WheelPwm::STOP,
@@ -324,27 +324,3 @@ fn apply_detections(
     });
     Ok(())
 }
-
-/// Wait until the virtual board has read every byte the driver wrote (the pty is a
-/// kernel device; this makes lock-step runs independent of scheduling).
-pub(crate) fn sync_board(sim: &mut Simulator, sent: u64) -> Result<(), PipelineError> {
-    let t0 = Instant::now();
-    loop {
-        sim.poll_megapi();
-        let Some(board) = sim.megapi() else {
-            return Ok(());
-        };
-        if !board.is_plugged() || board.stats().bytes_received >= sent {
-            return Ok(());
-        }
-        if t0.elapsed() > PTY_SYNC_TIMEOUT {
-            return Err(PipelineError::Stage(format!(
-                "virtual MegaPi read {} of {sent} bytes within {:?}",
-                board.stats().bytes_received,
-                PTY_SYNC_TIMEOUT
-            )));
-        }
-        std::thread::yield_now();
-    }
-}
-

@@ -193,7 +193,6 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
 
 /// Replay the run log at `path` (a `.mcap` file or a run folder).
 pub fn replay_file(path: &Path) -> Result<ReplayReport, PipelineError> {
-    let log = crate::runlog::read_run_log(path)
-        .map_err(|e| PipelineError::Stage(e.to_string()))?;
+    let log = crate::runlog::read_run_log(path).map_err(|e| PipelineError::Stage(e.to_string()))?;
     replay(&log)
 }

@@ -10,7 +10,6 @@
 //! the clock every frame and show up as control-loop jitter.)
 
 use super::lockstep::StreamState;
-use crate::runlog::sink::Sink;
 use super::threaded::{
     CameraFeed, Devices, FrameArrival, Newest, SimDevice, SimEnd, StageFaults, Timebase,
 };
@@ -20,6 +19,7 @@ use crate::geometry::Pose2;
 use crate::hw::camera::{CameraError, Frame, FrameSource};
 use crate::hw::serial::SerialConnector;
 use crate::msg::TagDetections;
+use crate::runlog::sink::Sink;
 use crate::sim::camera::{Renderer, Scene};
 use crate::sim::{CameraMode, Pacer, Simulator};
 use crate::time::{Clock, MonotonicClock, SimClock, Stamped, Time};

@@ -3,8 +3,8 @@
 //! stage (follower, lost-localization search turn, motor model, the run's end rules).
 //! No threads, channels or clock reads: every call is given its time.
 
-use super::RunOutcome;
 use super::PipelineError;
+use super::RunOutcome;
 use crate::config::Config;
 use crate::control::{FollowStatus, Follower, StopReason};
 use crate::drive::{MotorCalib, MotorCommand, MotorModel};

@@ -10,23 +10,23 @@
 //! The EKF is the only writer of `Command`, `Detections` and `Estimate` records, in
 //! the order it applied them: that order is what `roomba replay` re-applies.
 
-use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink};
 use super::stages::{CameraWatch, ControlStage, EstimatorStage, RunLimits};
 use super::state::StateBuffer;
-use super::stats::{LoopStats, PipelineStats, Series};
-use super::RunOutcome;
+use super::stats::{LoopStats, PipelineStats};
 use super::PipelineError;
+use super::RunOutcome;
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::geometry::Pose2;
 use crate::hw::camera::{CameraError, Frame, FrameSource};
 use crate::hw::serial::{MotorDriver, SerialConnector, TickOutcome};
+use crate::metrics::summary::RUN_ENDED;
 use crate::msg::{PoseEstimate, TagDetections, Twist, WheelPwm};
 use crate::planning::Waypoint;
-use crate::metrics::summary::RUN_ENDED;
+use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink};
 use crate::runlog::{Level, Record};
 use crate::time::{Stamped, Time};
-use crate::vision::{CameraModel, VisionStage};
+use crate::vision::CameraModel;
 use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError, SendTimeoutError, Sender};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -402,7 +402,8 @@ pub struct LiveStatus {
     pub eta: f64,
     /// Path left, m.
     pub remaining: f64,
-    /// 1-sigma position uncertainty, m.
+    /// 1-sigma position uncertainty along its worst axis, m (`PoseEstimate::position_sigma`,
+    /// the figure the follower gates on).
     pub sigma: f64,
     /// Latest pose estimate.
     pub pose: Pose2,

@@ -30,7 +30,8 @@ use crate::msg::WheelPwm;
 use crate::time::Stamped;
 use crate::time::{Clock, SimClock, Time};
 use crate::vision::CameraModel;
-use crate::world::{TagPlacement, World};
+use crate::vision::VisionParams;
+use crate::world::{Robot, TagPlacement, World};
 use camera::{SimCamera, SimFrame};
 use megapi::{BoardEvent, VirtualMegaPi};
 use std::path::{Path, PathBuf};
@@ -55,6 +56,16 @@ pub enum SimError {
     /// The pseudo-terminal could not be created or configured.
     #[error("sim: virtual MegaPi pty: {0}")]
     Pty(String),
+    /// The virtual board did not read what the driver wrote in time.
+    #[error("sim: virtual MegaPi read {received} of {sent} bytes within {timeout:?}")]
+    BoardStuck {
+        /// Bytes the board read.
+        received: u64,
+        /// Bytes the driver wrote.
+        sent: u64,
+        /// How long it was given (wall time).
+        timeout: std::time::Duration,
+    },
     /// Rendering or synthesising camera output failed (OpenCV, tag bitmaps).
     #[error("sim: camera: {0}")]
     Render(String),
@@ -128,6 +139,26 @@ impl Simulator {
         };
         sim.truth.push(sim.physics.truth(0.0));
         Ok(sim)
+    }
+
+    /// [`Simulator::sync_megapi`] for a lock-step runner: an error when a plugged board
+    /// has not read all `sent` bytes within `timeout` (an unplugged one reads nothing).
+    pub fn require_synced(
+        &mut self,
+        sent: u64,
+        timeout: std::time::Duration,
+    ) -> Result<(), SimError> {
+        if self.sync_megapi(sent, timeout) {
+            return Ok(());
+        }
+        match self.board.as_ref() {
+            Some(board) if board.is_plugged() => Err(SimError::BoardStuck {
+                received: board.stats().bytes_received,
+                sent,
+                timeout,
+            }),
+            _ => Ok(()),
+        }
     }
 
     /// The simulated clock (clone it for the stages).

@@ -8,11 +8,11 @@
 
 use super::config::{SimParams, WheelTruth};
 use super::noise::{self, NoiseSource, OuNoise};
-use crate::world::Robot;
 use crate::drive::Mecanum;
 use crate::geometry::{Pose2, Rect};
 use crate::msg::Twist;
 use crate::time::Time;
+use crate::world::Robot;
 use crate::world::World;
 use nalgebra::Vector2;
 

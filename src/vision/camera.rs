@@ -19,10 +19,10 @@
 //! [`CameraModel::base_from_camera`] maps optical-frame points into `base_link`.
 
 use super::error::VisionError;
-use crate::settings::{check, locate, FieldError};
+use crate::settings::{check, load_toml, parse_validated, FieldError};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Columns are the optical frame's x (right), y (down), z (forward) axes expressed in the
 /// camera body frame (x forward, y left, z up).
@@ -204,40 +204,22 @@ impl CameraModel {
     /// A model from explicit values (validated like a file). Used by the simulator and
     /// tests to build cameras without a file.
     pub fn new(raw: &RawCamera) -> Result<CameraModel, VisionError> {
-        raw.validate().map_err(|e| VisionError::CalibInvalid {
-            path: PathBuf::new(),
-            line: 0,
-            key: e.key,
-            message: e.message,
-        })
+        raw.validate().map_err(VisionError::CalibInvalid)
     }
 
     /// Read and validate `calib/camera.toml` (or any file of that shape). Errors name the
     /// file, the line and the key.
     pub fn load(path: &Path) -> Result<CameraModel, VisionError> {
-        let text = std::fs::read_to_string(path).map_err(|source| VisionError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::parse(&text, path)
+        Ok(load_toml(path, "camera calibration", |raw: RawCamera| {
+            raw.validate()
+        })?)
     }
 
     /// Parse and validate TOML `text`, reporting errors against `path`.
     pub fn parse(text: &str, path: &Path) -> Result<CameraModel, VisionError> {
-        let raw: RawCamera = toml::from_str(text).map_err(|e| VisionError::CalibParse {
-            path: path.to_path_buf(),
-            line: e
-                .span()
-                .map(|s| crate::settings::line_of(text, s.start))
-                .unwrap_or(0),
-            message: e.message().lines().next().unwrap_or("").to_string(),
-        })?;
-        raw.validate().map_err(|e| VisionError::CalibInvalid {
-            path: path.to_path_buf(),
-            line: locate(text, &e.key).unwrap_or(0),
-            key: e.key,
-            message: e.message,
-        })
+        Ok(parse_validated(text, path, |raw: RawCamera| {
+            raw.validate()
+        })?)
     }
 
     /// The serde form (to save after calibration).
@@ -399,12 +381,8 @@ impl CameraModel {
 
     /// The model as TOML text in the `calib/camera.toml` layout, with a header comment.
     pub fn to_toml(&self) -> Result<String, VisionError> {
-        let body = toml::to_string(&self.to_raw()).map_err(|e| VisionError::CalibInvalid {
-            path: PathBuf::new(),
-            line: 0,
-            key: String::new(),
-            message: format!("cannot serialize: {e}"),
-        })?;
+        let body =
+            toml::to_string(&self.to_raw()).map_err(|e| VisionError::CalibWrite(e.to_string()))?;
         Ok(format!("{CAMERA_TOML_HEADER}{body}"))
     }
 }
@@ -518,7 +496,13 @@ mod tests {
             "{msg}"
         );
         let err = CameraModel::parse("width = 3", Path::new("c.toml")).unwrap_err();
-        assert!(matches!(err, VisionError::CalibParse { .. }), "{err}");
+        assert!(
+            matches!(
+                err,
+                VisionError::CalibFile(crate::settings::ConfigError::Parse { .. })
+            ),
+            "{err}"
+        );
     }
 
     #[test]

@@ -2,8 +2,8 @@
 //! covariance model; the serde form and its validated parameters.
 
 use super::apriltag::{DetectorParams, TagFamily, MAX_HAMMING_LIMIT};
-use crate::settings::{check, FieldError, Section};
 use crate::hw::camera::{CameraSourceParams, RawCameraSource};
+use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
 /// `[vision]` as written (every key optional).

@@ -1,41 +1,18 @@
 //! `VisionError`: everything that can go wrong in the vision library (calibration
 //! file, detector construction, image format, OpenCV calls), with the offending value.
 
-use std::path::PathBuf;
-
 /// Errors of the vision library.
 #[derive(Debug, thiserror::Error)]
 pub enum VisionError {
-    /// The camera calibration file could not be read or written.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// Why.
-        source: std::io::Error,
-    },
-    /// The camera calibration file is not valid TOML of the expected shape.
-    #[error("{path}:{line}: {message}")]
-    CalibParse {
-        /// The file.
-        path: PathBuf,
-        /// 1-based line (0 when unknown).
-        line: usize,
-        /// The parser's message.
-        message: String,
-    },
-    /// A calibration value is out of range.
-    #[error("{path}:{line}: {key}: {message}")]
-    CalibInvalid {
-        /// The file (empty when validated from memory).
-        path: PathBuf,
-        /// 1-based line of the key (0 when unknown).
-        line: usize,
-        /// The key path, e.g. `mount.z`.
-        key: String,
-        /// What was expected and what was found.
-        message: String,
-    },
+    /// The camera calibration file could not be read, or is not valid.
+    #[error(transparent)]
+    CalibFile(#[from] crate::settings::ConfigError),
+    /// A camera model built from values (not a file) is not valid.
+    #[error("camera calibration: {0}")]
+    CalibInvalid(crate::settings::FieldError),
+    /// The model could not be serialized.
+    #[error("cannot serialize the camera calibration: {0}")]
+    CalibWrite(String),
     /// A tag family name the library does not know.
     #[error("unknown tag family {0:?} (expected tag36h11, tag25h9 or tagStandard41h12)")]
     UnknownFamily(String),
