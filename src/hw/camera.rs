@@ -19,14 +19,13 @@
 //! longer than `stall_timeout` is reported once as [`CameraError::Stalled`] (the frame
 //! that ended the gap is kept and returned by the next call).
 
-use crate::settings::{check, FieldError, Section};
 use crate::time::{Clock, Stamped, Time};
+pub use crate::vision::{CameraSourceParams, Fourcc, RawCameraSource};
 use opencv::core::{Mat, CV_8UC1, CV_8UC3, CV_8UC4};
 use opencv::imgcodecs;
 use opencv::imgproc;
 use opencv::prelude::*;
 use opencv::videoio::{self, VideoCapture};
-use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -109,31 +108,10 @@ pub trait FrameSource: Send {
     fn next_frame(&mut self) -> Result<Option<Stamped<Frame>>, CameraError>;
 }
 
-/// Pixel format requested from the webcam.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-pub enum Fourcc {
-    /// Motion JPEG: full frame rate at 640x480 over USB 2, decoded on the host.
-    #[serde(rename = "MJPG")]
-    Mjpg,
-    /// Raw YUV 4:2:2: no decode cost, but limited by USB bandwidth.
-    #[serde(rename = "YUYV")]
-    Yuyv,
-}
-
-impl Fourcc {
-    /// The four characters.
-    pub fn chars(self) -> [char; 4] {
-        match self {
-            Fourcc::Mjpg => ['M', 'J', 'P', 'G'],
-            Fourcc::Yuyv => ['Y', 'U', 'Y', 'V'],
-        }
-    }
-
-    /// OpenCV's integer code.
-    pub fn code(self) -> Result<i32, CameraError> {
-        let [a, b, c, d] = self.chars();
-        Ok(videoio::VideoWriter::fourcc(a, b, c, d)?)
-    }
+/// OpenCV's integer code of a pixel format.
+pub fn fourcc_code(f: Fourcc) -> Result<i32, CameraError> {
+    let [a, b, c, d] = f.chars();
+    Ok(videoio::VideoWriter::fourcc(a, b, c, d)?)
 }
 
 /// Render an OpenCV FOURCC code as text.
@@ -141,87 +119,6 @@ fn fourcc_text(code: i32) -> String {
     (0..4)
         .map(|i| char::from(((code >> (8 * i)) & 0xff) as u8))
         .collect()
-}
-
-/// `[vision.camera]` as written: the webcam device and its capture settings (the image
-/// size comes from `calib/camera.toml`, which is only valid at that size).
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RawCameraSource {
-    /// `/dev/videoN` or a device index ("0").
-    pub device: String,
-    /// "MJPG" or "YUYV".
-    pub fourcc: Fourcc,
-    /// Requested frame rate, Hz.
-    pub fps: f64,
-    /// Longest wait for one frame before `Timeout`, s.
-    pub read_timeout: f64,
-    /// A gap between frames longer than this is reported as `Stalled`, s.
-    pub stall_timeout: f64,
-    /// Capture-to-grab latency assumed when the driver gives no timestamp, s.
-    pub capture_offset: f64,
-    /// Driver timestamps implying a frame older than this are not trusted, s.
-    pub max_timestamp_age: f64,
-}
-
-impl Default for RawCameraSource {
-    fn default() -> Self {
-        Self {
-            device: "/dev/video0".into(),
-            fourcc: Fourcc::Mjpg,
-            fps: 30.0,
-            read_timeout: 1.0,
-            stall_timeout: 0.5,
-            capture_offset: 0.03,
-            max_timestamp_age: 1.0,
-        }
-    }
-}
-
-/// Validated webcam settings.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CameraSourceParams {
-    /// Device path or index.
-    pub device: String,
-    /// Pixel format.
-    pub fourcc: Fourcc,
-    /// Frame rate, Hz.
-    pub fps: f64,
-    /// Read timeout, s.
-    pub read_timeout: f64,
-    /// Stall limit, s.
-    pub stall_timeout: f64,
-    /// Fallback latency, s.
-    pub capture_offset: f64,
-    /// Largest trusted timestamp age, s.
-    pub max_timestamp_age: f64,
-}
-
-impl Section for RawCameraSource {
-    type Params = CameraSourceParams;
-    fn validate(&self) -> Result<CameraSourceParams, FieldError> {
-        if self.device.trim().is_empty() {
-            return Err(FieldError::new(
-                "device",
-                "must be a device path like /dev/video0 or an index, got an empty string",
-            ));
-        }
-        let fps = check::in_range("fps", self.fps, 1.0, 240.0, "Hz")?;
-        let read_timeout = check::in_range("read_timeout", self.read_timeout, 0.05, 30.0, "s")?;
-        let stall_timeout = check::in_range("stall_timeout", self.stall_timeout, 0.01, 30.0, "s")?;
-        let capture_offset = check::in_range("capture_offset", self.capture_offset, 0.0, 2.0, "s")?;
-        let max_timestamp_age =
-            check::in_range("max_timestamp_age", self.max_timestamp_age, 0.01, 10.0, "s")?;
-        Ok(CameraSourceParams {
-            device: self.device.trim().to_string(),
-            fourcc: self.fourcc,
-            fps,
-            read_timeout,
-            stall_timeout,
-            capture_offset,
-            max_timestamp_age,
-        })
-    }
 }
 
 /// Where a frame's stamp came from.
@@ -357,7 +254,7 @@ impl OpenCvCamera {
                     .into(),
             });
         }
-        let code = params.fourcc.code()?;
+        let code = fourcc_code(params.fourcc)?;
         cap.set(videoio::CAP_PROP_FOURCC, f64::from(code))?;
         cap.set(videoio::CAP_PROP_FRAME_WIDTH, f64::from(width))?;
         cap.set(videoio::CAP_PROP_FRAME_HEIGHT, f64::from(height))?;
@@ -714,7 +611,7 @@ mod tests {
         .unwrap_err();
         assert_eq!(e.key, "fps");
         assert!(toml::from_str::<RawCameraSource>("fourcc = \"H264\"").is_err());
-        assert_eq!(fourcc_text(Fourcc::Mjpg.code().unwrap()), "MJPG");
+        assert_eq!(fourcc_text(fourcc_code(Fourcc::Mjpg).unwrap()), "MJPG");
     }
 
     #[test]

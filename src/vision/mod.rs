@@ -12,7 +12,9 @@ pub mod tag;
 
 pub use apriltag::{Detection, Detector, DetectorParams, GrayImage, TagFamily};
 pub use camera::{CameraModel, Mount, RawCamera};
-pub use config::{CovarianceModel, RawVision, VisionParams};
+pub use config::{
+    CameraSourceParams, CovarianceModel, Fourcc, RawCameraSource, RawVision, VisionParams,
+};
 pub use error::VisionError;
 pub use pose::{Pixels, PnpScratch, PoseEstimator, TagPose};
 pub use render::{Renderer, SceneTag};
