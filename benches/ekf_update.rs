@@ -6,7 +6,7 @@
 //! time: on a shared machine other processes would otherwise inflate every figure by
 //! whatever share of the core they take.
 
-#[path = "../tests/estimation_support/mod.rs"]
+#[path = "../tests/it/estimation_support.rs"]
 mod estimation_support;
 
 use criterion::measurement::{Measurement, ValueFormatter};

@@ -240,7 +240,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CalibError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msg::TagMeasurement;
+    use crate::geometry::Pose2;
+    use crate::msg::{TagDetections, TagMeasurement};
     use nalgebra::Matrix3;
 
     #[test]

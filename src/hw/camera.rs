@@ -549,6 +549,7 @@ pub fn read_stamps(path: &Path) -> Result<Vec<Time>, CameraError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::settings::Section;
     use crate::time::SimClock;
 
     #[test]

@@ -96,7 +96,12 @@ fn every_module_uses_only_modules_below_it() {
     let mut checked = 0;
     for f in &files {
         let rel = f.strip_prefix(&src).unwrap();
-        let first = rel.components().next().unwrap().as_os_str().to_string_lossy();
+        let first = rel
+            .components()
+            .next()
+            .unwrap()
+            .as_os_str()
+            .to_string_lossy();
         let module = first.trim_end_matches(".rs").to_string();
         if module == "lib" || module == "main" {
             continue;
@@ -114,7 +119,10 @@ fn every_module_uses_only_modules_below_it() {
             }
         }
     }
-    assert!(checked > 300, "only {checked} crate:: paths found: is the scan broken?");
+    assert!(
+        checked > 300,
+        "only {checked} crate:: paths found: is the scan broken?"
+    );
     assert!(
         upward.is_empty(),
         "imports against the dependency rule of src/lib.rs:\n{upward:#?}"
@@ -123,8 +131,8 @@ fn every_module_uses_only_modules_below_it() {
 
 #[test]
 fn lib_rs_declares_the_modules_in_that_order() {
-    let lib = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("src/lib.rs"))
-        .unwrap();
+    let lib =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("src/lib.rs")).unwrap();
     let declared: Vec<&str> = lib
         .lines()
         .filter_map(|l| l.strip_prefix("pub mod "))
@@ -136,7 +144,8 @@ fn lib_rs_declares_the_modules_in_that_order() {
 #[test]
 fn the_scan_sees_an_upward_import() {
     // Negative control: a library line naming the runtime is found.
-    let text = "use crate::runtime::PipelineError;\n#[cfg(test)]\nmod tests {\n    use crate::app;\n}\n";
+    let text =
+        "use crate::runtime::PipelineError;\n#[cfg(test)]\nmod tests {\n    use crate::app;\n}\n";
     let refs = crate_refs(&without_tests(text));
     assert_eq!(refs, vec!["runtime".to_string()]);
 }

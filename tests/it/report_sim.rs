@@ -5,10 +5,9 @@
 
 use roomba::config::Config;
 use roomba::estimation::Estimator;
-use roomba::metrics::summary::write_report;
 use roomba::msg::WheelPwm;
+use roomba::report::write_report;
 use roomba::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
-use roomba::sim::Simulator;
 use roomba::vision::camera::CameraModel;
 use std::path::Path;
 

@@ -240,7 +240,6 @@ fn report_figures_equal_the_known_errors() {
         "landmark_rmse_m",
     );
     close(&v, 900.0, 1e-9, "latency_p99_ms");
-    assert_eq!(v["latency_source"], "detections");
     assert_eq!(v["collisions"], 1);
     close(&v, s.end, 1e-12, "duration_s");
     let len: f64 = waypoints().windows(2).map(|w| w[0].distance(&w[1])).sum();
@@ -321,7 +320,7 @@ fn robot_run_without_truth_reports_the_estimate() {
 }
 
 #[test]
-fn stats_latency_wins_over_detections() {
+fn latency_comes_from_the_detection_records_not_the_stats() {
     let d = tempfile::tempdir().unwrap();
     let mut s = synthetic(true);
     s.records.push(Record::Stats {
@@ -331,9 +330,10 @@ fn stats_latency_wins_over_detections() {
     let log = write_log(d.path(), &s.records, 200);
     let data = RunData::from_log(&read_run_log(&log).unwrap()).unwrap();
     let sum = data.summary(&data.coverage_map().summary());
-    assert_eq!(sum.latency_p99_ms, Some(931.5));
-    assert_eq!(sum.latency_source, "stats");
-    assert!((sum.detection_latency_p99_ms.unwrap() - 900.0).abs() < 1e-9);
+    // One definition: arrival minus capture of each detection record. A runner's own
+    // statistics object is kept as it was logged, and figures no latency.
+    assert!((sum.latency_p99_ms.unwrap() - 900.0).abs() < 1e-9);
+    assert!((sum.latency_p50_ms.unwrap() - 900.0).abs() < 1e-9);
     assert_eq!(sum.pipeline_stats.unwrap()["drops"], 2);
 }
 

@@ -9,13 +9,15 @@ use roomba::calibration::CalibPlan;
 use roomba::config::Config;
 use roomba::geometry::Pose2;
 use roomba::metrics::coverage::{poses_from_waypoints, CoverageMap};
+use roomba::metrics::summary::RunSummary;
 use roomba::planning::plan;
-use roomba::runtime::{run_lockstep, RunOutcome, SimSetup};
+use roomba::runlog::Record;
+use roomba::runtime::{run_lockstep, LockstepRun, RunOutcome, SimSetup};
 use roomba::sim::CameraMode;
 use roomba::vision::CameraModel;
 use std::path::Path;
 
-const SMALL_ROOM: &str = include_str!("data/small_room.toml");
+const SMALL_ROOM: &str = include_str!("../data/small_room.toml");
 
 fn setup() -> (Config, CameraModel) {
     let mut cfg = Config::parse(SMALL_ROOM, Path::new("small.toml")).unwrap();
@@ -46,10 +48,10 @@ fn a_calibrated_robot_covers_the_small_room() {
         calib,
         plan: p.waypoints.clone(),
     };
-    let trace = run_lockstep(&setup).unwrap();
-    let s = trace.summary();
+    let run = run_lockstep(&setup).unwrap();
+    let s = run.summary(&setup);
     eprintln!("{}", serde_json::to_string_pretty(&s).unwrap());
-    assert_eq!(trace.outcome, RunOutcome::Done, "{}", s.outcome);
+    assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
     assert_eq!(s.waypoints_reached, s.waypoints_total);
     assert!(
         s.coverage_reachable >= 0.99,
@@ -57,30 +59,27 @@ fn a_calibrated_robot_covers_the_small_room() {
         s.coverage_reachable
     );
     assert_eq!(s.collisions, 0, "collisions");
-    assert!(s.pose_rmse_m <= 0.02, "pose RMSE {}", s.pose_rmse_m);
-    assert!(
-        s.landmark_rmse_m <= 0.01,
-        "landmark RMSE {}",
-        s.landmark_rmse_m
-    );
-    assert!(
-        (850.0..=1000.0).contains(&s.latency_p50_ms),
-        "latency {}",
-        s.latency_p50_ms
-    );
+    let pose = s.pose_rmse_m.unwrap();
+    assert!(pose <= 0.02, "pose RMSE {pose}");
+    let landmarks = s.landmark_rmse_m.unwrap();
+    assert!(landmarks <= 0.01, "landmark RMSE {landmarks}");
+    let latency = s.latency_p50_ms.unwrap();
+    assert!((850.0..=1000.0).contains(&latency), "latency {latency}");
     // The wheels were stopped at the end: the last PWM the driver wrote is zero.
-    assert_eq!(
-        trace.sent_pwm.last().map(|x| x.1),
-        Some(roomba::msg::WheelPwm::STOP)
-    );
+    let last_pwm = run.records.iter().rev().find_map(|r| match r {
+        Record::Pwm { pwm, .. } => Some(*pwm),
+        _ => None,
+    });
+    assert_eq!(last_pwm, Some(roomba::msg::WheelPwm::STOP));
 }
 
-/// Calibrate and run the plan of `cfg`'s world; the trace and the plan's coverage.
+/// Calibrate and run the plan of `cfg`'s world; the run, its summary and the plan's
+/// coverage.
 fn calibrate_and_run(
     cfg: &Config,
     camera: CameraModel,
     calib_pose: Pose2,
-) -> (roomba::runtime::RunTrace, f64) {
+) -> (LockstepRun, RunSummary, f64) {
     let mut cp = CalibPlan {
         delay: cfg.sim.delay,
         ..CalibPlan::default()
@@ -107,17 +106,23 @@ fn calibrate_and_run(
         calib,
         plan: p.waypoints.clone(),
     };
-    (run_lockstep(&setup).unwrap(), planned)
+    let run = run_lockstep(&setup).unwrap();
+    let summary = run.summary(&setup);
+    (run, summary, planned)
 }
 
 /// Closest the true footprint came to a wall or an obstacle over the run, m (corner to
 /// edge distances, exact for two non-overlapping rectangles).
-fn closest_approach(cfg: &Config, trace: &roomba::runtime::RunTrace) -> f64 {
+fn closest_approach(cfg: &Config, run: &LockstepRun) -> f64 {
     let w = &cfg.world;
     let size = nalgebra::Vector2::new(cfg.robot.length, cfg.robot.width);
     let mut best = f64::INFINITY;
-    for t in &trace.truth {
-        let fp = roomba::geometry::Rect::new(t.pose.translation(), size, t.pose.yaw);
+    let truth = run.records.iter().filter_map(|r| match r {
+        Record::Truth { pose, .. } => Some(*pose),
+        _ => None,
+    });
+    for pose in truth {
+        let fp = roomba::geometry::Rect::new(pose.translation(), size, pose.yaw);
         for c in fp.corners() {
             best = best
                 .min(c.x)
@@ -146,10 +151,9 @@ fn the_default_world_meets_the_targets() {
     let mut cfg = Config::load(&root.join("config.toml")).unwrap();
     cfg.sim.camera = CameraMode::Fast;
     let camera = CameraModel::load(&root.join("calib/camera.toml")).unwrap();
-    let (trace, planned) = calibrate_and_run(&cfg, camera, Pose2::new(0.6, 1.25, 0.0));
-    let s = trace.summary();
+    let (run, s, planned) = calibrate_and_run(&cfg, camera, Pose2::new(0.6, 1.25, 0.0));
     eprintln!("{}", serde_json::to_string_pretty(&s).unwrap());
-    assert_eq!(trace.outcome, RunOutcome::Done, "{}", s.outcome);
+    assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
     assert_eq!(s.collisions, 0, "collisions");
     assert!(s.coverage_reachable >= 0.99, "{}", s.coverage_reachable);
     assert!(
@@ -159,15 +163,13 @@ fn the_default_world_meets_the_targets() {
     );
     assert!(s.coverage_free >= 0.95, "free coverage {}", s.coverage_free);
     // The perimeter passes 2 cm from the walls: the true footprint kept a clearance.
-    let closest = closest_approach(&cfg, &trace);
+    let closest = closest_approach(&cfg, &run);
     eprintln!("closest approach of the true footprint: {closest:.4} m");
     assert!(closest >= 0.005, "closest approach {closest} m");
-    assert!(s.pose_rmse_m <= 0.02, "pose RMSE {}", s.pose_rmse_m);
-    assert!(
-        s.landmark_rmse_m <= 0.02,
-        "landmark RMSE {}",
-        s.landmark_rmse_m
-    );
+    let pose = s.pose_rmse_m.unwrap();
+    assert!(pose <= 0.02, "pose RMSE {pose}");
+    let landmarks = s.landmark_rmse_m.unwrap();
+    assert!(landmarks <= 0.02, "landmark RMSE {landmarks}");
 }
 
 #[test]
@@ -186,19 +188,23 @@ fn same_seed_same_run() {
         run_lockstep(&setup).unwrap()
     };
     let (a, b) = (run(), run());
-    assert_eq!(a.truth.len(), b.truth.len());
-    let bytes = |t: &roomba::runtime::RunTrace| -> Vec<u8> {
-        t.truth.iter().flat_map(|s| s.to_le_bytes()).collect()
+    // The same records, bit for bit (truth, estimates, commands, everything).
+    assert_eq!(a.records.len(), b.records.len());
+    let bytes = |r: &LockstepRun| -> Vec<u8> {
+        r.records
+            .iter()
+            .flat_map(|x| serde_json::to_vec(x).unwrap())
+            .collect()
     };
     assert!(
         bytes(&a) == bytes(&b),
-        "ground truth differs between two runs with one seed"
+        "the records differ between two runs with one seed"
     );
-    assert_eq!(a.estimates.len(), b.estimates.len());
-    for ((ta, ea), (tb, eb)) in a.estimates.iter().zip(&b.estimates) {
-        assert_eq!(ta.to_bits(), tb.to_bits());
-        assert_eq!(ea.pose.x.to_bits(), eb.pose.x.to_bits());
-        assert_eq!(ea.pose.y.to_bits(), eb.pose.y.to_bits());
-        assert_eq!(ea.pose.yaw.to_bits(), eb.pose.yaw.to_bits());
-    }
+    let truth = |r: &LockstepRun| {
+        r.records
+            .iter()
+            .filter(|x| matches!(x, Record::Truth { .. }))
+            .count()
+    };
+    assert!(truth(&a) > 100, "{} truth records", truth(&a));
 }

@@ -3,7 +3,7 @@
 //! average NIS lie inside their 95 % chi-square bounds; a filter told the wrong
 //! measurement noise fails the same checks (negative control).
 
-mod estimation_support;
+use crate::estimation_support;
 
 use estimation_support::{drive, simulate, wall_tags, Delivery, Run, FRAME_TICKS};
 use roomba::estimation::{DelayMode, EkfParams};

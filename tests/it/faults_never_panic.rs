@@ -146,7 +146,6 @@ proptest! {
 mod board {
     //! The virtual MegaPi's parser behind its real pty.
     use super::*;
-    use roomba::sim::Simulator;
     use std::io::Write;
     use std::time::Duration;
 

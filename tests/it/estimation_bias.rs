@@ -4,7 +4,7 @@
 //! clearly better than without it (the forward prediction over the last 0.9 s uses
 //! the corrected twist), it recovers the bias, and it stays consistent (NEES).
 
-mod estimation_support;
+use crate::estimation_support;
 
 use estimation_support::{
     drive, gauss, odometry, rmse, simulate_driving, wall_tags, Delivery, Run, DELAY_TICKS, TICK,

@@ -2,7 +2,7 @@
 //! random sequences of predicts, initialisations, updates and gated measurements:
 //! identical means and covariances to 1e-9.
 
-mod estimation_support;
+use crate::estimation_support;
 
 use estimation_support::{gauss, uniform, DenseEkf, DenseOutcome};
 use nalgebra::{Matrix3, Vector3};

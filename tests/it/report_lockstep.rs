@@ -1,10 +1,10 @@
 //! A lock-step run of the production stages (fast camera, EKF, follower, serial driver
-//! into the virtual MegaPi), logged through `records_from_trace` and `RunLogWriter`,
-//! reported by `roomba report`: its figures agree with the pipeline's own summary.
+//! into the virtual MegaPi) kept in memory, then written through `RunLogWriter` and
+//! reported by `roomba report`: the figures from the file are those from memory (one
+//! summary, computed once from the records).
 
 use roomba::config::Config;
 use roomba::planning::plan;
-use roomba::runlog::from_trace::records_from_trace;
 use roomba::runlog::{Record, RunLogOptions, RunLogWriter};
 use roomba::runtime::{run_lockstep, SimSetup};
 use roomba::sim::CameraMode;
@@ -30,8 +30,8 @@ fn report_agrees_with_the_pipeline_summary() {
         calib: roomba::drive::MotorCalib::default(),
         plan: waypoints,
     };
-    let trace = run_lockstep(&setup).unwrap();
-    let want = trace.summary();
+    let run = run_lockstep(&setup).unwrap();
+    let want = run.summary(&setup);
     let meta = Record::Meta {
         // The fast camera, as the run had it.
         config_toml: format!("{text}\n[sim]\ncamera = \"fast\"\n"),
@@ -46,8 +46,9 @@ fn report_agrees_with_the_pipeline_summary() {
     let d = tempfile::tempdir().unwrap();
     let log = d.path().join("run.mcap");
     let mut w = RunLogWriter::create(&log, RunLogOptions::default()).unwrap();
-    for r in records_from_trace(&trace, meta) {
-        w.write(&r).unwrap();
+    w.write(&meta).unwrap();
+    for r in &run.records {
+        w.write(r).unwrap();
     }
     w.finish().unwrap();
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_roomba"))
@@ -61,23 +62,21 @@ fn report_agrees_with_the_pipeline_summary() {
     eprintln!("pipeline {}", serde_json::to_string(&want).unwrap());
     eprintln!("report   {got}");
     let f = |k: &str| got[k].as_f64().unwrap_or(f64::NAN);
+    let o = |v: Option<f64>| v.unwrap_or(f64::NAN);
     // Same evaluator, trajectory and start: identical coverage.
     assert_eq!(f("coverage_free"), want.coverage_free);
     assert_eq!(f("coverage_reachable"), want.coverage_reachable);
     assert_eq!(got["collisions"], want.collisions);
     assert_eq!(f("path_length_m"), want.path_length_m);
-    // The same tags, truth and definition (`run_report::landmark_rmse`): identical.
-    assert_eq!(f("landmark_rmse_m"), want.landmark_rmse_m);
-    assert_eq!(f("latency_p99_ms"), want.latency_p99_ms);
+    // The same tags, truth and definition (`metrics::summary::landmark_rmse`): identical.
+    assert_eq!(f("landmark_rmse_m"), o(want.landmark_rmse_m));
+    assert_eq!(f("latency_p99_ms"), o(want.latency_p99_ms));
     assert_eq!(got["waypoints_reached"], want.waypoints_reached);
-    // Truth interpolated here, nearest physics step there: within a few percent.
-    let rel = (f("pose_rmse_m") - want.pose_rmse_m).abs() / want.pose_rmse_m;
-    assert!(
-        rel < 0.05,
-        "pose RMSE {} vs {}",
-        f("pose_rmse_m"),
-        want.pose_rmse_m
-    );
-    assert!((f("duration_s") - want.duration_s).abs() < 0.05);
+    // The same records and the same definition: the pose figures agree exactly too.
+    assert!(want.pose_rmse_m.is_some_and(|e| e > 0.0));
+    assert_eq!(f("pose_rmse_m"), o(want.pose_rmse_m));
+    assert_eq!(f("yaw_rmse_deg"), o(want.yaw_rmse_deg));
+    assert_eq!(f("nees_mean"), o(want.nees_mean));
+    assert_eq!(f("duration_s"), want.duration_s);
     assert_eq!(got["truncated"], false);
 }

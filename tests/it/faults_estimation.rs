@@ -15,7 +15,7 @@
 //!   state; one beyond it is rejected, counted, and leaves the state alone; two frames of
 //!   one stream delivered out of order give the in-order state.
 
-mod estimation_support;
+use crate::estimation_support;
 
 use estimation_support::{drive, simulate, wall_tags, Delivery, Run};
 use nalgebra::{DMatrix, Isometry3, Matrix3, Translation3, UnitQuaternion};

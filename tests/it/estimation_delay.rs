@@ -3,7 +3,7 @@
 //! `lagged_forward` (the seed) and `none`; late and out-of-order delivery under
 //! `replay` against on-time delivery; determinism.
 
-mod estimation_support;
+use crate::estimation_support;
 
 use estimation_support::{drive, odometry, rmse, simulate, wall_tags, Delivery, DELAY_TICKS, TICK};
 use roomba::estimation::{DelayMode, EkfParams};

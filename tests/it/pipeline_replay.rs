@@ -4,8 +4,8 @@
 
 use roomba::config::Config;
 use roomba::drive::MotorCalib;
-use roomba::metrics::summary::write_report;
 use roomba::planning::{plan, write_plan, Waypoint};
+use roomba::report::write_report;
 use roomba::runlog::sink::{LogSink, Sink};
 use roomba::runlog::{read_run_log, Record, RunLogOptions, RunLogWriter};
 use roomba::runtime::replay::{replay, replay_file};
@@ -69,7 +69,7 @@ fn logged_run(cfg: &Config, waypoints: &[Waypoint], path: &Path) -> RunOutcome {
     .with_run_start(String::new(), 0.0, plan_start(waypoints));
     let mut sink = LogSink::new(RunLogWriter::create(path, RunLogOptions::default()).unwrap());
     sink.put(meta);
-    let trace = run_lockstep_into(
+    let outcome = run_lockstep_into(
         &SimSetup {
             config: cfg,
             camera: CameraModel::load(&repo("calib/camera.toml")).unwrap(),
@@ -80,7 +80,7 @@ fn logged_run(cfg: &Config, waypoints: &[Waypoint], path: &Path) -> RunOutcome {
     )
     .unwrap();
     assert!(sink.finish().is_ok());
-    trace.outcome
+    outcome
 }
 
 #[test]

@@ -24,7 +24,7 @@ use roomba::vision::CameraModel;
 use std::path::{Path, PathBuf};
 
 const ROOM: &str = concat!(
-    include_str!("data/small_room.toml"),
+    include_str!("../data/small_room.toml"),
     r#"[pipeline]
 timeout = 120.0
 "#
@@ -180,19 +180,19 @@ fn threaded_run_completes_like_lockstep_and_replays_bit_for_bit() {
     assert_eq!(run.sim.as_ref().unwrap().collisions, 0);
 
     // The same plan in lock-step: the figures agree within 20 %.
-    let lock = run_lockstep(&SimSetup {
+    let lock_setup = SimSetup {
         config: &cfg,
         camera: camera(),
         calib: MotorCalib::default(),
         plan: plan(),
-    })
-    .unwrap();
+    };
+    let lock = run_lockstep(&lock_setup).unwrap();
     assert_eq!(lock.outcome, RunOutcome::Done);
-    let ls = lock.summary();
+    let ls = lock.summary(&lock_setup);
     let data = roomba::metrics::summary::RunData::from_log(&log(records.clone())).unwrap();
     let ts = data.summary(&data.coverage_map().summary());
     eprintln!(
-        "lockstep: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:.4}\nthreaded: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:?}",
+        "lockstep: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:?}\nthreaded: duration {:.1} s, path {:.2} m, coverage {:.3}, rmse {:?}",
         ls.duration_s, ls.path_length_m, ls.coverage_free, ls.pose_rmse_m,
         ts.duration_s, ts.path_length_m, ts.coverage_free, ts.pose_rmse_m
     );
@@ -201,12 +201,9 @@ fn threaded_run_completes_like_lockstep_and_replays_bit_for_bit() {
     assert!(within(ts.coverage_free, ls.coverage_free));
     assert!(within(ts.duration_s, ls.duration_s));
     let rmse = ts.pose_rmse_m.unwrap();
-    assert!(
-        within(rmse, ls.pose_rmse_m),
-        "pose RMSE {rmse} vs {}",
-        ls.pose_rmse_m
-    );
-    let lat = run.stats.latency_p50_ms.unwrap();
+    let lock_rmse = ls.pose_rmse_m.unwrap();
+    assert!(within(rmse, lock_rmse), "pose RMSE {rmse} vs {lock_rmse}");
+    let lat = ts.latency_p50_ms.unwrap();
     assert!((850.0..1200.0).contains(&lat), "latency p50 {lat} ms");
 
     // Replay: every estimate and command bit-identical.

@@ -6,7 +6,7 @@
 //! ahead of the robot at every start and behind it at every stop, and only learns of
 //! it 0.9 s later).
 
-mod estimation_support;
+use crate::estimation_support;
 
 use estimation_support::{
     drive, odometry, rmse, simulate_driving, wall_tags, Delivery, DELAY_TICKS, TICK,

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 const ROOM: &str = concat!(
-    include_str!("data/small_room.toml"),
+    include_str!("../data/small_room.toml"),
     r#"[sim]
 camera = "render"
 fps = 30.0
