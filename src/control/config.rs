@@ -5,7 +5,7 @@ use super::PidGains;
 use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
-/// `[control]` as written (every key optional; defaults documented in README).
+/// `[control]` as written (every key optional; defaults in docs/config.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RawControl {

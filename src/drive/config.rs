@@ -26,7 +26,7 @@ impl<T: Copy> PerWheel<T> {
     }
 }
 
-/// `[drive]` as written (every key optional; defaults documented in README).
+/// `[drive]` as written (every key optional; defaults in docs/config.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RawDrive {

@@ -1063,8 +1063,8 @@ const DOWNDATE_COLS: usize = 4;
 ///
 /// Compiled twice, for the x86-64 baseline (2-wide SSE2) and for AVX2 (4-wide), and
 /// chosen once per call at run time; the block loop lives inside, so the dispatch,
-/// the call and the broadcast of each block's constants are not paid 26 times per
-/// update at N = 32 (that overhead was 0.4 µs of 4 µs). No FMA: the AVX2 path does
+/// the call and the broadcast of each block's constants are paid once per update, not
+/// once per block (docs/benchmarks.md has the cost). No FMA: the AVX2 path does
 /// the same multiplies and adds in the same order, so every machine computes the
 /// same bits (replay and the determinism tests rely on it).
 #[multiversion::multiversion(targets("x86_64+avx+avx2"))]

@@ -553,8 +553,8 @@ struct Control {
 /// Pieces of a lag transient are at most this many time constants long (20 ms at
 /// the default 0.1 s, the control tick): the pose moves by the exact arc of each
 /// piece's mean twist, and over a fifth of a time constant the twist changes by under
-/// a fifth of the step, so the arc's error is second order: ~10 um over a scripted
-/// 3 s of starts, turns and strafes (unit test below), against millimetres of tag noise.
+/// a fifth of the step, so the arc's error is second order, far below the tag noise
+/// (the unit test below bounds it over scripted starts, turns and strafes).
 const LAG_PIECE: f64 = 0.2;
 
 /// After this many time constants a transient is over (e^-15 ≈ 3e-7 of the step):

@@ -24,9 +24,9 @@ pub enum HeadingMode {
     Fixed,
 }
 
-/// Default perimeter clearance beyond the radius, m. The band the perimeter leaves
-/// along the room's 11.6 m of walls and obstacle faces is this wide: 0.05 m (the seed's
-/// margin) leaves ~10 % of the default room's floor uncovered; 0.02 m leaves ~4 %.
+/// Default perimeter clearance beyond the radius, m. The perimeter pass leaves a band
+/// this wide along every wall and obstacle face uncovered, so it is as small as the
+/// localization allows (the seed's 0.05 m left a large share of a small room's floor).
 pub const DEFAULT_PERIMETER_MARGIN: f64 = 0.02;
 
 /// `[planner]` as written.

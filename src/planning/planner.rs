@@ -22,9 +22,9 @@ const TURN_ANGLE: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// pocket: it gets a turn in place instead of a drive around it.
 const SPIN_EXTENT: f64 = 0.5;
 
-/// A link segment at least this long is driven facing its travel direction, m: the
-/// default world's 15 s transfer along a wall, held facing the wall, saw no tag and
-/// drifted 8 cm sideways; a row-to-row step (0.1 m) keeps its heading.
+/// A link segment at least this long is driven facing its travel direction, m: a long
+/// transfer along a wall held facing the wall sees no tag and drifts sideways; a
+/// row-to-row step (0.1 m) keeps its heading.
 const LINK_FACE_TRAVEL: f64 = 0.3;
 
 /// A clearance gradient below this (per unit of probe distance; a distance field's

@@ -46,8 +46,8 @@ const WALL_SHADE: [f32; 4] = [0.0, -12.0, 8.0, -6.0];
 /// not occluded by its own obstacle.
 const OCCLUSION_EPS: f64 = 0.01;
 /// Canvas pixels per background pixel along each axis: the textured room is ray-cast at
-/// this coarser resolution and upscaled (tags are warped at full resolution after), which
-/// makes rendering 4x cheaper and only softens the background's texture.
+/// this coarser resolution and upscaled (tags are warped at full resolution after): a
+/// quarter of the rays, and only the background's texture is softened.
 const BACKGROUND_SCALE: i32 = 2;
 /// Length of the pre-drawn pixel noise table (a prime, so offsets do not repeat rows).
 const NOISE_TABLE_LEN: usize = 1_000_003;
@@ -668,7 +668,7 @@ impl SimFrame {
         crate::vision::GrayImage::new(self.width, self.height, &self.data)
     }
 
-    /// The frame as an OpenCV gray `Mat` (a copy, ~30 us), for the vision stage's
+    /// The frame as an OpenCV gray `Mat` (a copy), for the vision stage's
     /// `process`.
     pub fn to_mat(&self) -> Result<Mat, SimError> {
         crate::vision::tag::gray_mat_from_pixels(self.width as i32, self.height as i32, &self.data)

@@ -56,7 +56,7 @@ impl Default for RawFaults {
     }
 }
 
-/// `[sim]` as written (every key optional; defaults documented in README).
+/// `[sim]` as written (every key optional; defaults in docs/config.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RawSim {
