@@ -61,16 +61,20 @@ fn image_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Write `text` to `path` atomically with the one calibration writer,
-/// [`crate::calibration::write_atomic`] (temp file, fsync, rename, fsync the directory),
+/// Write `text` to `path` atomically with the one atomic writer,
+/// [`crate::files::write_atomic`] (temp file, fsync, rename, fsync the directory),
 /// creating the folder first. A crash leaves either the old or the new file.
 pub fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("{}: cannot create", dir.display()))?;
     }
-    crate::calibration::write_atomic(path, text.as_bytes())?;
-    Ok(())
+    crate::files::write_atomic(path, text.as_bytes()).with_context(|| {
+        format!(
+            "{}: cannot write the camera calibration; the previous file is unchanged",
+            path.display()
+        )
+    })
 }
 
 /// Run the calibration.

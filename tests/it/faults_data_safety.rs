@@ -1,7 +1,7 @@
 //! Data safety (issue 8, item 14): a process SIGKILLed while writing `calib/*.toml`
 //! leaves either the old or the new file, never a torn one. The writer is this test
 //! binary itself, re-executed as a child that rewrites a calibration in a loop with the
-//! production writers (`calibrate::write_atomic`, used by `roomba calibrate`, and
+//! production writers (`calibration::write_atomic`, used by `roomba calibrate`, and
 //! `app::calibrate_camera::write_atomic`, used by `roomba calibrate camera`); the parent
 //! kills it 100 times at varied points and checks the file each time.
 
@@ -120,6 +120,13 @@ fn calibration_writer_child_process() {
     }
 }
 
+/// The child test's full name in this binary (`<module>::calibration_writer_child_process`,
+/// the module path without the binary's crate name).
+fn child_test_name() -> String {
+    let module = module_path!().split_once("::").map_or("", |m| m.1);
+    format!("{module}::calibration_writer_child_process")
+}
+
 #[test]
 fn killed_calibration_writes_leave_the_old_or_the_new_file() {
     let dir = tempfile::tempdir().unwrap();
@@ -134,7 +141,7 @@ fn killed_calibration_writes_leave_the_old_or_the_new_file() {
             let mut child = Command::new(&me)
                 .args([
                     "--exact",
-                    "calibration_writer_child_process",
+                    &child_test_name(),
                     "--nocapture",
                     "--test-threads=1",
                 ])

@@ -5,6 +5,7 @@
 mod cli_plan;
 mod cli_run;
 mod config_errors;
+mod config_reference;
 mod control_calibrate;
 mod control_follower;
 mod drive_calibrate_pty;
