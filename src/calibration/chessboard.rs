@@ -2,7 +2,7 @@
 //! `cornerSubPix` per view, `calibrateCamera` over the usable views, RMS reprojection
 //! error. Pure: images in, intrinsics out (file handling lives in `app`).
 
-use crate::vision::VisionError;
+use super::CalibError;
 use nalgebra::Vector2;
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, Vector, CV_8UC1};
@@ -34,9 +34,9 @@ pub struct Board {
 
 impl Board {
     /// Parse `COLSxROWS` (e.g. `9x6`) with square edge `square` m.
-    pub fn parse(spec: &str, square: f64) -> Result<Board, VisionError> {
+    pub fn parse(spec: &str, square: f64) -> Result<Board, CalibError> {
         let bad = || {
-            VisionError::InvalidSetting(format!(
+            CalibError::Chessboard(format!(
                 "board must be COLSxROWS inner corners, both >= 3, e.g. 9x6; got {spec:?}"
             ))
         };
@@ -47,7 +47,7 @@ impl Board {
             return Err(bad());
         }
         if !(square.is_finite() && square > 0.0 && square < 1.0) {
-            return Err(VisionError::InvalidSetting(format!(
+            return Err(CalibError::Chessboard(format!(
                 "square must be a size in (0, 1) m, got {square}"
             )));
         }
@@ -77,9 +77,9 @@ impl Board {
 
 /// Find the board's inner corners in a gray image, refined to sub-pixel; `None` if the
 /// whole board is not visible.
-pub fn find_corners(gray: &Mat, board: &Board) -> Result<Option<Vector<Point2f>>, VisionError> {
+pub fn find_corners(gray: &Mat, board: &Board) -> Result<Option<Vector<Point2f>>, CalibError> {
     if gray.typ() != CV_8UC1 || gray.empty() {
-        return Err(VisionError::BadImage(format!(
+        return Err(CalibError::Chessboard(format!(
             "calibration images must be 8-bit gray, got type {} ({}x{})",
             gray.typ(),
             gray.cols(),
@@ -131,9 +131,9 @@ pub fn calibrate(
     board: &Board,
     size: Size,
     min_views: usize,
-) -> Result<Calibration, VisionError> {
+) -> Result<Calibration, CalibError> {
     if views.len() < min_views.max(1) {
-        return Err(VisionError::Calibration(format!(
+        return Err(CalibError::Chessboard(format!(
             "only {} usable view(s) of the {}x{} board, need at least {min_views}: take more pictures with the whole board visible, at varied angles and distances",
             views.len(),
             board.cols,
@@ -148,7 +148,7 @@ pub fn calibrate(
     let mut tvecs: Vector<Mat> = Vector::new();
     let rms =
         calib3d::calibrate_camera_def(&obj, &img, size, &mut k, &mut d, &mut rvecs, &mut tvecs)?;
-    let at = |r: i32, c: i32| -> Result<f64, VisionError> { Ok(*k.at_2d::<f64>(r, c)?) };
+    let at = |r: i32, c: i32| -> Result<f64, CalibError> { Ok(*k.at_2d::<f64>(r, c)?) };
     let mut dist = [0.0; 5];
     let dv = d.data_typed::<f64>()?;
     for (o, v) in dist.iter_mut().zip(dv) {
@@ -169,7 +169,7 @@ pub fn calibrate(
         .chain(cal.distortion.iter())
         .any(|v| !v.is_finite())
     {
-        return Err(VisionError::Calibration(format!(
+        return Err(CalibError::Chessboard(format!(
             "diverged (non-finite result {cal:?})"
         )));
     }

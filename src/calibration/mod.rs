@@ -107,9 +107,15 @@ pub enum CalibError {
     /// The simulator (the observation rig in simulation) failed.
     #[error(transparent)]
     Sim(#[from] crate::sim::SimError),
-    /// The vision stage or a chessboard view failed.
+    /// The vision stage failed.
     #[error(transparent)]
     Vision(#[from] crate::vision::VisionError),
+    /// A chessboard spec, view or calibration is not usable.
+    #[error("chessboard: {0}")]
+    Chessboard(String),
+    /// An OpenCV call of the chessboard calibration failed.
+    #[error("opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
 }
 
 /// Everything a calibration run found, printable for the user.
