@@ -37,31 +37,30 @@
 //! `Sigma = cov_scale * G Sigma6 G^T + diag(min_sigma_xy^2, min_sigma_xy^2, min_sigma_yaw^2)`.
 //! `cov_scale` covers what the corner model misses (blur, rolling shutter, intrinsics),
 //! the floors cover the extrinsic calibration. `J` and `G` are both closed-form.
+//!
+//! # Layout
+//! This file holds the public API, the choice between IPPE's two solutions and the
+//! measurement covariance; `ippe` the OpenCV call, `polish` the Gauss-Newton polish
+//! through the lens model, `linalg` the small linear algebra both use.
+
+mod ippe;
+mod linalg;
+mod polish;
 
 use super::camera::CameraModel;
 use super::config::CovarianceModel;
 use super::error::VisionError;
 use super::tag::{floor_from_tag_frame, tag_corners};
 use crate::geometry::Pose2;
-use nalgebra::{
-    Isometry3, Matrix3, Matrix6, Rotation3, RowVector3, SMatrix, Translation3, UnitQuaternion,
-    Vector2, Vector3, Vector6,
+use ippe::IppeSolutions;
+use linalg::{
+    exp_rotation, pack_lower, rotation_between, symmetric_from_lower, tri, Ldl6, Packed6, Turn,
 };
+use nalgebra::{Isometry3, Matrix3, Matrix6, RowVector3, SMatrix, Vector2, Vector3, Vector6};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, Vec3d, Vector};
-
-/// OpenCV's IPPE solutions of one tag as it returned them (rotation vector and
-/// translation of each, at most two), before any check: the input of
-/// [`PoseEstimator::finish`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct IppeSolutions {
-    /// How many of the arrays hold a solution.
-    count: usize,
-    /// Rotation vectors (Rodrigues), camera from tag.
-    rvecs: [[f64; 3]; 2],
-    /// Translations of the tag centre in the camera frame, m.
-    tvecs: [[f64; 3]; 2],
-}
+use polish::{normal_equations, refine, Solution};
+pub use polish::{DEFAULT_POLISH_ITERATIONS, MAX_POLISH_ITERATIONS};
 
 /// A tag pose from IPPE with the evidence about its reliability.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -388,55 +387,6 @@ impl PoseEstimator {
         failed.map_or(Ok(()), Err)
     }
 
-    /// OpenCV `solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)` alone on ideal corners (detector
-    /// order) of a square of edge `size`, m, with reused buffers: its solutions as
-    /// returned, before any check.
-    fn ippe_with(
-        &self,
-        scratch: &mut PnpScratch,
-        corners: &[Vector2<f64>; 4],
-        size: f64,
-        pixels: Pixels,
-    ) -> Result<IppeSolutions, VisionError> {
-        scratch.set_object(size);
-        for (o, p) in scratch.image.as_mut_slice().iter_mut().zip(corners) {
-            *o = Point2d::new(p.x, p.y);
-        }
-        // Distorted corners are undistorted by OpenCV inside the call (it undistorts
-        // its input in any case; with no distortion that pass is the identity).
-        let dist = match pixels {
-            Pixels::Ideal => &self.no_dist,
-            Pixels::Distorted => &self.dist,
-        };
-        // Reprojection errors are computed here (`rms_error`, on our own projection),
-        // so OpenCV is not asked for them: that saves it two projectPoints calls.
-        let n = calib3d::solve_pnp_generic(
-            &scratch.object,
-            &scratch.image,
-            &self.k,
-            dist,
-            &mut scratch.rvecs,
-            &mut scratch.tvecs,
-            false,
-            calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
-            &opencv::core::no_array(),
-            &opencv::core::no_array(),
-            &mut opencv::core::no_array(),
-        )?;
-        let mut out = IppeSolutions {
-            count: 0,
-            rvecs: [[f64::NAN; 3]; 2],
-            tvecs: [[f64::NAN; 3]; 2],
-        };
-        let (rvecs, tvecs) = (scratch.rvecs.as_slice(), scratch.tvecs.as_slice());
-        for (r, t) in rvecs.iter().zip(tvecs).take(n.max(0) as usize).take(2) {
-            out.rvecs[out.count] = [r[0], r[1], r[2]];
-            out.tvecs[out.count] = [t[0], t[1], t[2]];
-            out.count += 1;
-        }
-        Ok(out)
-    }
-
     /// The pose from IPPE's solutions `ippe` of the corners `corners` (in `pixels`): both
     /// checked, polished, compared. `None` when no solution is finite and in front of
     /// the camera.
@@ -589,38 +539,6 @@ fn pixel_noise_at_cos(model: &CovarianceModel, cos: f64) -> f64 {
     model.pixel_noise * (1.0 + model.view_angle_gain * (1.0 / c - 1.0))
 }
 
-/// The four corners' ideal pixels for pose `t`.
-#[cfg(test)]
-fn project_corners(cam: &CameraModel, t: &Isometry3<f64>, size: f64) -> Option<[Vector2<f64>; 4]> {
-    let mut out = [Vector2::zeros(); 4];
-    for (o, c) in out.iter_mut().zip(tag_corners(size)) {
-        *o = cam.project_ideal(&(t * nalgebra::Point3::from(c)).coords)?;
-    }
-    Some(out)
-}
-
-/// RMS distance between projected and observed ideal corners, px (infinite if any
-/// corner falls behind the camera).
-#[cfg(test)]
-fn rms_error(cam: &CameraModel, t: &Isometry3<f64>, ideal: &[Vector2<f64>; 4], size: f64) -> f64 {
-    match project_corners(cam, t, size) {
-        Some(p) => rms_of(&p, ideal),
-        None => f64::INFINITY,
-    }
-}
-
-/// `T` perturbed by `d = (dt, dtheta)`: translation `t + dt`, rotation `exp(dtheta) R`
-/// (both in the camera frame). The tests' reference polish; [`refine`] applies the same
-/// perturbation to a rotation matrix.
-#[cfg(test)]
-fn perturb(t: &Isometry3<f64>, d: &Vector6<f64>) -> Isometry3<f64> {
-    let dr = UnitQuaternion::from_scaled_axis(Vector3::new(d[3], d[4], d[5]));
-    Isometry3::from_parts(
-        Translation3::from(t.translation.vector + Vector3::new(d[0], d[1], d[2])),
-        dr * t.rotation,
-    )
-}
-
 /// Two polished solutions whose corners differ by less than this, px RMS to first
 /// order ([`linear_shift`]), are the same minimum. Each polish stops where its next
 /// step would move the corners by under [`POLISH_SHIFT_TOLERANCE`], which along the
@@ -630,288 +548,6 @@ const MERGED_SHIFT: f64 = 0.05;
 
 /// Two polished solutions closer than this (rad) are the same minimum.
 const MERGED_ANGLE: f64 = 1e-3;
-
-/// The rotation taking `a` to `b` (`b aᵀ`) as a rotation vector and its angle, from
-/// the matrices (no quaternions): the skew part of `b aᵀ` is `sin θ` times the axis and
-/// its trace `1 + 2 cos θ`, so `θ = atan2(|skew|, cos θ)`, accurate at every angle
-/// (an `acos` of the trace loses half the digits near 0, where the merge test looks).
-fn rotation_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> Turn {
-    let m = b * a.transpose();
-    let s = 0.5
-        * Vector3::new(
-            m[(2, 1)] - m[(1, 2)],
-            m[(0, 2)] - m[(2, 0)],
-            m[(1, 0)] - m[(0, 1)],
-        );
-    let c = 0.5 * (m.trace() - 1.0);
-    let sn = s.norm();
-    let angle = sn.atan2(c);
-    // A half turn has no skew part to give the axis; it is no merge candidate either
-    // way (its corner shift is pixels), so any axis of length pi will do.
-    let vector = if sn > f64::MIN_POSITIVE {
-        s * (angle / sn)
-    } else if c >= 0.0 {
-        Vector3::zeros()
-    } else {
-        Vector3::new(angle, 0.0, 0.0)
-    };
-    Turn { vector, angle }
-}
-
-/// A relative rotation ([`rotation_between`]).
-struct Turn {
-    /// Rotation vector (axis times angle), rad.
-    vector: Vector3<f64>,
-    /// Its angle in [0, pi], rad.
-    angle: f64,
-}
-
-/// The rotation `exp([w]x)` of rotation vector `w` (Rodrigues:
-/// `R = cos θ I + (sin θ / θ) [w]x + ((1 - cos θ) / θ²) w wᵀ`). Below
-/// [`SERIES_ANGLE`] the two coefficients come from their Taylor series (exact to
-/// rounding there, with no `sin_cos` and no cancellation in `1 - cos θ`): the polish
-/// steps are almost all that small.
-fn exp_rotation(w: &Vector3<f64>) -> Matrix3<f64> {
-    let t2 = w.norm_squared();
-    let (a, b) = if t2 < SERIES_ANGLE * SERIES_ANGLE {
-        (
-            1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)),
-            0.5 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0))),
-        )
-    } else {
-        let t = t2.sqrt();
-        let (sin, cos) = t.sin_cos();
-        (sin / t, (1.0 - cos) / t2)
-    };
-    let c = 1.0 - b * t2;
-    let (x, y, z) = (w.x, w.y, w.z);
-    Matrix3::new(
-        c + b * x * x,
-        b * x * y - a * z,
-        b * x * z + a * y,
-        b * x * y + a * z,
-        c + b * y * y,
-        b * y * z - a * x,
-        b * x * z - a * y,
-        b * y * z + a * x,
-        c + b * z * z,
-    )
-}
-
-/// Largest angle, rad, whose Rodrigues coefficients [`exp_rotation`] takes from their
-/// series (to the θ⁶ term): the first term left out is under 2e-18 below it.
-const SERIES_ANGLE: f64 = 0.03;
-
-/// Default cap on the Gauss-Newton polish iterations (`[vision] polish_iterations`):
-/// the slowest alternative in the benchmark scene needs 4 to reach
-/// [`POLISH_SHIFT_TOLERANCE`] (see the module comment for why the polish stays on).
-pub const DEFAULT_POLISH_ITERATIONS: u32 = 6;
-
-/// Most polish iterations accepted: from IPPE it converges in 2-4, more is waste.
-pub const MAX_POLISH_ITERATIONS: u32 = 20;
-
-/// Polish iterations of the estimator this crate had before its buffers were reused
-/// (the reference of the unit tests).
-#[cfg(test)]
-const REFERENCE_POLISH_ITERATIONS: u32 = 6;
-
-/// The polish stops where its next Gauss-Newton step would move the corners by less
-/// than this, px RMS (the step is not taken). What is left is at most the step over
-/// one minus the convergence rate: from IPPE's best solution the rate is ~1e-3, so
-/// ~0.02 px, under 1/15 of the 0.3 px corner noise: the pose left is under 1/15 of its
-/// own standard deviation in every direction (the test is in pixels, so a poorly
-/// constrained direction is judged by how little the corners constrain it). Along the
-/// flat valley of a flipped alternative the rate reaches ~0.4, leaving up to ~0.03 px
-/// in its error, which only feeds the ambiguity ratio. In the benchmark scene this
-/// takes 0-1 steps for the best solution and 1-3 for the alternative.
-const POLISH_SHIFT_TOLERANCE: f64 = 0.02;
-
-/// RMS of the corner residuals `projected - observed`, px.
-#[cfg(test)]
-fn rms_of(p: &[Vector2<f64>; 4], ideal: &[Vector2<f64>; 4]) -> f64 {
-    let s: f64 = p
-        .iter()
-        .zip(ideal)
-        .map(|(a, b)| (a - b).norm_squared())
-        .sum();
-    (s / 4.0).sqrt()
-}
-
-/// One pose hypothesis during the polish: the rotation as a matrix (no quaternion
-/// round trips per step), the translation, and the normal equations at that pose.
-#[derive(Clone, Copy)]
-struct Solution {
-    /// Camera-from-tag rotation.
-    rot: Matrix3<f64>,
-    /// Tag centre in the camera frame, m.
-    trans: Vector3<f64>,
-    /// Corner fit at (`rot`, `trans`).
-    ne: NormalEquations,
-}
-
-impl Solution {
-    /// A slot not yet filled (NaN pose, zero system).
-    const UNSET: Solution = Solution {
-        rot: Matrix3::new(
-            f64::NAN,
-            f64::NAN,
-            f64::NAN,
-            f64::NAN,
-            f64::NAN,
-            f64::NAN,
-            f64::NAN,
-            f64::NAN,
-            f64::NAN,
-        ),
-        trans: Vector3::new(f64::NAN, f64::NAN, f64::NAN),
-        ne: NormalEquations {
-            jtj: [0.0; 21],
-            jtr: [0.0; 6],
-            sq: f64::NAN,
-        },
-    };
-
-    /// The pose as an isometry.
-    fn isometry(&self) -> Isometry3<f64> {
-        let rotation =
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(self.rot));
-        Isometry3::from_parts(Translation3::from(self.trans), rotation)
-    }
-}
-
-/// Gauss-Newton on the corner reprojection error from `sol`, in place, at most
-/// `iterations` steps; `sol` is left as it was when no step improves the fit. Each
-/// candidate is evaluated once ([`normal_equations`]: residuals, JᵀJ and Jᵀr in one
-/// pass over the corners), so a step costs one 6x6 factorization, one Rodrigues and
-/// one pass. It stops where the next step would move the corners by less than
-/// [`POLISH_SHIFT_TOLERANCE`] (that step is not taken: its pass would only confirm it).
-fn refine(
-    cam: &CameraModel,
-    lens: Option<&[f64; 5]>,
-    sol: &mut Solution,
-    ideal: &[Vector2<f64>; 4],
-    half: f64,
-    iterations: u32,
-) {
-    let mut next = sol.ne;
-    for _ in 0..iterations {
-        let Some(ldl) = Ldl6::new(&sol.ne.jtj) else {
-            break;
-        };
-        let step = -ldl.solve(&Vector6::from(sol.ne.jtr));
-        if corner_shift(&step, &sol.ne) < POLISH_SHIFT_TOLERANCE {
-            break;
-        }
-        let rot = exp_rotation(&Vector3::new(step[3], step[4], step[5])) * sol.rot;
-        let trans = sol.trans + Vector3::new(step[0], step[1], step[2]);
-        if !normal_equations(cam, lens, &rot, &trans, half, ideal, &mut next) {
-            break;
-        }
-        if next.rms().is_nan() || next.rms() > sol.ne.rms() {
-            break;
-        }
-        sol.rot = rot;
-        sol.trans = trans;
-        std::mem::swap(&mut sol.ne, &mut next);
-    }
-}
-
-/// The full symmetric matrix whose lower triangle `m` holds (the polish accumulates
-/// only that half).
-fn symmetric_from_lower(m: &Packed6) -> Matrix6<f64> {
-    Matrix6::from_fn(|i, k| m[tri(i.max(k), i.min(k))])
-}
-
-/// The lower triangle of `m`, packed.
-fn pack_lower(m: &Matrix6<f64>) -> Packed6 {
-    let mut p = [0.0; 21];
-    for i in 0..6 {
-        for k in 0..=i {
-            p[tri(i, k)] = m[(i, k)];
-        }
-    }
-    p
-}
-
-/// The lower triangle of a symmetric 6x6 matrix, row by row: entry `(i, k)`, `i >= k`,
-/// at [`tri`]`(i, k)`.
-type Packed6 = [f64; 21];
-
-/// Where entry `(i, k)`, `i >= k`, of a [`Packed6`] lives.
-const fn tri(i: usize, k: usize) -> usize {
-    i * (i + 1) / 2 + k
-}
-
-/// The `L D Lᵀ` factorization (`L` unit lower triangular, `D` diagonal) of a symmetric
-/// positive-definite 6x6 matrix, on plain arrays. The polish factors one per step: at
-/// this size nalgebra's generic Cholesky and triangular solves took ~3 times as long,
-/// and a Cholesky's six square roots sit on the critical path of the elimination,
-/// which `L D Lᵀ` does without (perf of the `pose_per_tag/stage_path` bench).
-struct Ldl6 {
-    /// `L` strictly below the diagonal, packed row by row (entry `(i, k)`, `i > k`, at
-    /// [`sub`]`(i, k)`; the unit diagonal is implied). Small enough to initialize in
-    /// registers: a 6x6 array here cost a `memset` call per factorization.
-    l: [f64; 15],
-    /// `1 / D[i]`.
-    inv_d: [f64; 6],
-}
-
-/// Where entry `(i, k)`, `i > k`, of a strictly lower 6x6 triangle lives in [`Ldl6`].
-const fn sub(i: usize, k: usize) -> usize {
-    i * (i - 1) / 2 + k
-}
-
-impl Ldl6 {
-    /// Factor `a`. `None` unless positive definite (a non-positive or NaN pivot).
-    fn new(a: &Packed6) -> Option<Ldl6> {
-        let mut l = [0.0f64; 15];
-        // `w(i, k) = L(i, k) D(k)`, so each inner product takes one product per term.
-        let mut w = [0.0f64; 15];
-        let mut inv_d = [0.0f64; 6];
-        for j in 0..6 {
-            let mut d = a[tri(j, j)];
-            for k in 0..j {
-                d -= l[sub(j, k)] * w[sub(j, k)];
-            }
-            if d.is_nan() || d <= 0.0 {
-                return None;
-            }
-            let inv = 1.0 / d;
-            inv_d[j] = inv;
-            for i in j + 1..6 {
-                let mut v = a[tri(i, j)];
-                for k in 0..j {
-                    v -= l[sub(i, k)] * w[sub(j, k)];
-                }
-                w[sub(i, j)] = v;
-                l[sub(i, j)] = v * inv;
-            }
-        }
-        Some(Ldl6 { l, inv_d })
-    }
-
-    /// `A⁻¹ b`: forward substitution with `L`, scaling by `D⁻¹`, back substitution
-    /// with `Lᵀ`.
-    fn solve(&self, b: &Vector6<f64>) -> Vector6<f64> {
-        let l = &self.l;
-        let mut y = [0.0f64; 6];
-        for i in 0..6 {
-            let mut v = b[i];
-            for k in 0..i {
-                v -= l[sub(i, k)] * y[k];
-            }
-            y[i] = v;
-        }
-        for i in (0..6).rev() {
-            let mut v = y[i] * self.inv_d[i];
-            for k in i + 1..6 {
-                v -= l[sub(k, i)] * y[k];
-            }
-            y[i] = v;
-        }
-        Vector6::from(y)
-    }
-}
 
 /// RMS corner difference, px, between solution `b` and `a` to first order at `a`:
 /// `sqrt(δᵀ JᵀJ δ / 4)` with δ = (translation, rotation vector `turn` from `a` to `b`)
@@ -931,145 +567,6 @@ fn linear_shift(a: &Solution, b: &Solution, turn: &Turn) -> f64 {
         }
     }
     (q.max(0.0) / 4.0).sqrt()
-}
-
-/// RMS corner displacement, px, that the Gauss-Newton `step` computed from `ne`
-/// predicts: `sqrt(sᵀ JᵀJ s / 4)`, and `JᵀJ s = -Jᵀr` for that step.
-fn corner_shift(step: &Vector6<f64>, ne: &NormalEquations) -> f64 {
-    let dot: f64 = step.iter().zip(&ne.jtr).map(|(s, g)| s * g).sum();
-    (-dot / 4.0).max(0.0).sqrt()
-}
-
-/// Signs of the tag corners' (x, y) in units of half the edge, in [`tag_corners`] order.
-const CORNER_SIGNS: [(f64, f64); 4] = [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)];
-
-/// The Gauss-Newton system of the corner fit at one pose.
-#[derive(Clone, Copy)]
-struct NormalEquations {
-    /// JᵀJ (6x6) with J the 8x6 corner Jacobian of [`corner_jacobian`], packed (the
-    /// lower triangle is all the factorization reads).
-    jtj: Packed6,
-    /// Jᵀr with r the residuals `projected - observed`, px.
-    jtr: [f64; 6],
-    /// |r|², px².
-    sq: f64,
-}
-
-impl NormalEquations {
-    /// RMS corner distance, px.
-    fn rms(&self) -> f64 {
-        (self.sq / 4.0).sqrt()
-    }
-}
-
-/// OpenCV's distortion `k = [k1, k2, p1, p2, k3]` of the normalized point `(x, y)`
-/// (as [`CameraModel::distort_normalized`]) with its 2x2 Jacobian `d[row][col]`
-/// (rows: distorted x, y; columns: x, y). `None` beyond
-/// [`MAX_NORMALIZED_R2`](super::camera::MAX_NORMALIZED_R2), where the polynomial folds
-/// back on itself.
-fn distort_with_jacobian(k: &[f64; 5], x: f64, y: f64) -> Option<(f64, f64, [[f64; 2]; 2])> {
-    let [k1, k2, p1, p2, k3] = *k;
-    let r2 = x * x + y * y;
-    if r2.is_nan() || r2 > super::camera::MAX_NORMALIZED_R2 {
-        return None;
-    }
-    let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-    // d(radial)/d(r2), and d(r2) = 2 x dx + 2 y dy.
-    let dr = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2);
-    let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
-    let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
-    let d = [
-        [
-            radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x,
-            2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y,
-        ],
-        [
-            2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y,
-            radial + 2.0 * y * y * dr + 6.0 * p1 * y + 2.0 * p2 * x,
-        ],
-    ];
-    Some((xd, yd, d))
-}
-
-/// [`NormalEquations`] at rotation `rot`, translation `trans` for a tag of half-edge
-/// `half`, written into `out`, from the same closed-form rows as [`corner_model`];
-/// `false` (and `out` unspecified) if a corner is behind the camera. The Jacobian is
-/// built column by column (eight rows each), so every entry of JᵀJ and Jᵀr is a dot
-/// product of two 8-vectors, which the compiler turns into packed SIMD; accumulating
-/// row by row into 28 sums instead spilled them to memory (twice as slow).
-fn normal_equations(
-    cam: &CameraModel,
-    lens: Option<&[f64; 5]>,
-    rot: &Matrix3<f64>,
-    trans: &Vector3<f64>,
-    half: f64,
-    ideal: &[Vector2<f64>; 4],
-    out: &mut NormalEquations,
-) -> bool {
-    let (ex, ey) = (rot.column(0) * half, rot.column(1) * half);
-    // One corner's two Jacobian rows (translation, rotation) and residuals; `None`
-    // behind the camera (or, through a lens, beyond the distortion model's range).
-    let corner =
-        |(sx, sy): (f64, f64), obs: &Vector2<f64>| -> Option<([f64; 6], [f64; 6], f64, f64)> {
-            let a = ex * sx + ey * sy;
-            let p = a + trans;
-            if p.z.is_nan() || p.z < super::camera::MIN_DEPTH {
-                return None;
-            }
-            let iz = 1.0 / p.z;
-            let (xn, yn) = (p.x * iz, p.y * iz);
-            // The distorted normalized point and its 2x2 Jacobian `d` in the normalized
-            // point (the identity without a lens).
-            let (xd, yd, d) = match lens {
-                None => (xn, yn, [[1.0, 0.0], [0.0, 1.0]]),
-                Some(k) => distort_with_jacobian(k, xn, yn)?,
-            };
-            // d(u)/dP = fx/z (d00, d01, -(d00 xn + d01 yn)), likewise v with fy and d's
-            // second row (the pinhole derivative through the lens); the rotation part of a
-            // row is a x d(.)/dP.
-            let du = Vector3::new(d[0][0], d[0][1], -(d[0][0] * xn + d[0][1] * yn)) * (cam.fx * iz);
-            let dv = Vector3::new(d[1][0], d[1][1], -(d[1][0] * xn + d[1][1] * yn)) * (cam.fy * iz);
-            let (cu, cv) = (a.cross(&du), a.cross(&dv));
-            Some((
-                [du.x, du.y, du.z, cu.x, cu.y, cu.z],
-                [dv.x, dv.y, dv.z, cv.x, cv.y, cv.z],
-                cam.fx * xd + cam.cx - obs.x,
-                cam.fy * yd + cam.cy - obs.y,
-            ))
-        };
-    let [s0, s1, s2, s3] = CORNER_SIGNS;
-    let (Some(c0), Some(c1), Some(c2), Some(c3)) = (
-        corner(s0, &ideal[0]),
-        corner(s1, &ideal[1]),
-        corner(s2, &ideal[2]),
-        corner(s3, &ideal[3]),
-    ) else {
-        return false;
-    };
-    // `cols[c][2i]` is d(u_i)/d(param c), `cols[c][2i + 1]` d(v_i)/d(param c), built
-    // whole (no zeroing pass).
-    let cols: [[f64; 8]; 6] = std::array::from_fn(|c| {
-        [
-            c0.0[c], c0.1[c], c1.0[c], c1.1[c], c2.0[c], c2.1[c], c3.0[c], c3.1[c],
-        ]
-    });
-    let res = [c0.2, c0.3, c1.2, c1.3, c2.2, c2.3, c3.2, c3.3];
-    let dot = |a: &[f64; 8], b: &[f64; 8]| -> f64 {
-        let mut s = [0.0f64; 2];
-        for k in 0..4 {
-            s[0] += a[2 * k] * b[2 * k];
-            s[1] += a[2 * k + 1] * b[2 * k + 1];
-        }
-        s[0] + s[1]
-    };
-    for i in 0..6 {
-        for k in 0..=i {
-            out.jtj[tri(i, k)] = dot(&cols[i], &cols[k]);
-        }
-        out.jtr[i] = dot(&cols[i], &res);
-    }
-    out.sq = dot(&res, &res);
-    true
 }
 
 /// JᵀJ of the corner fit at pose `t` (lower triangle, as in [`NormalEquations`]): the
@@ -1181,18 +678,72 @@ pub fn rotation_difference(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
 
 #[cfg(test)]
 mod tests {
+    use super::polish::POLISH_SHIFT_TOLERANCE;
     use super::*;
     use crate::geometry::wrap_angle;
+    use nalgebra::{Translation3, UnitQuaternion};
     use opencv::prelude::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
 
+    /// The four corners' ideal pixels for pose `t`.
+    fn project_corners(
+        cam: &CameraModel,
+        t: &Isometry3<f64>,
+        size: f64,
+    ) -> Option<[Vector2<f64>; 4]> {
+        let mut out = [Vector2::zeros(); 4];
+        for (o, c) in out.iter_mut().zip(tag_corners(size)) {
+            *o = cam.project_ideal(&(t * nalgebra::Point3::from(c)).coords)?;
+        }
+        Some(out)
+    }
+
+    /// RMS distance between projected and observed ideal corners, px (infinite if any
+    /// corner falls behind the camera).
+    fn rms_error(
+        cam: &CameraModel,
+        t: &Isometry3<f64>,
+        ideal: &[Vector2<f64>; 4],
+        size: f64,
+    ) -> f64 {
+        match project_corners(cam, t, size) {
+            Some(p) => rms_of(&p, ideal),
+            None => f64::INFINITY,
+        }
+    }
+
+    /// `T` perturbed by `d = (dt, dtheta)`: translation `t + dt`, rotation `exp(dtheta) R`
+    /// (both in the camera frame). The tests' reference polish; [`refine`] applies the same
+    /// perturbation to a rotation matrix.
+    fn perturb(t: &Isometry3<f64>, d: &Vector6<f64>) -> Isometry3<f64> {
+        let dr = UnitQuaternion::from_scaled_axis(Vector3::new(d[3], d[4], d[5]));
+        Isometry3::from_parts(
+            Translation3::from(t.translation.vector + Vector3::new(d[0], d[1], d[2])),
+            dr * t.rotation,
+        )
+    }
+
+    /// RMS of the corner residuals `projected - observed`, px.
+    fn rms_of(p: &[Vector2<f64>; 4], ideal: &[Vector2<f64>; 4]) -> f64 {
+        let s: f64 = p
+            .iter()
+            .zip(ideal)
+            .map(|(a, b)| (a - b).norm_squared())
+            .sum();
+        (s / 4.0).sqrt()
+    }
+
+    /// Polish iterations of the estimator this crate had before its buffers were reused
+    /// (the reference of the unit tests).
+    const REFERENCE_POLISH_ITERATIONS: u32 = 6;
+
     fn camera() -> CameraModel {
         CameraModel::new(&camera_raw()).unwrap()
     }
 
-    fn camera_raw() -> crate::vision::camera::RawCamera {
+    pub(super) fn camera_raw() -> crate::vision::camera::RawCamera {
         crate::vision::camera::RawCamera {
             width: 640,
             height: 480,
@@ -1213,7 +764,7 @@ mod tests {
         }
     }
 
-    fn oblique_pose() -> Isometry3<f64> {
+    pub(super) fn oblique_pose() -> Isometry3<f64> {
         Isometry3::from_parts(
             Translation3::new(0.1, -0.05, 1.2),
             UnitQuaternion::from_euler_angles(0.2, 0.5, -0.3),
@@ -1424,30 +975,6 @@ mod tests {
     const SAME: f64 = 1e-9;
 
     #[test]
-    fn the_lens_jacobian_matches_the_model_and_central_differences() {
-        let mut raw = camera_raw();
-        raw.distortion = vec![-0.3, 0.1, 0.002, -0.003, -0.02];
-        let cam = CameraModel::new(&raw).unwrap();
-        let k = cam.distortion;
-        let h = 1e-7;
-        for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.5, 0.4), (0.7, 0.1)] {
-            let (xd, yd, d) = distort_with_jacobian(&k, x, y).unwrap();
-            let m = cam.distort_normalized(Vector2::new(x, y));
-            assert!((xd - m.x).abs() < 1e-15 && (yd - m.y).abs() < 1e-15);
-            for (col, (dx, dy)) in [(h, 0.0), (0.0, h)].into_iter().enumerate() {
-                let p = cam.distort_normalized(Vector2::new(x + dx, y + dy));
-                let q = cam.distort_normalized(Vector2::new(x - dx, y - dy));
-                let num = (p - q) / (2.0 * h);
-                assert!((num.x - d[0][col]).abs() < 1e-7, "({x}, {y}) col {col}");
-                assert!((num.y - d[1][col]).abs() < 1e-7, "({x}, {y}) col {col}");
-            }
-        }
-        // Beyond the model's range: no value.
-        assert!(distort_with_jacobian(&k, 2.0, 1.0).is_none());
-        assert!(distort_with_jacobian(&k, f64::NAN, 0.0).is_none());
-    }
-
-    #[test]
     fn detector_pixels_through_a_strong_lens_give_the_exact_pose() {
         // A wide-angle lens: the fit through the lens model on the detector's pixels
         // recovers the pose as exactly as undistorting first and fitting the pinhole.
@@ -1473,30 +1000,6 @@ mod tests {
             assert!(lens.error < POLISH_SHIFT_TOLERANCE, "{}", lens.error);
             assert!(lens.ambiguity < 0.6 && lens.information.is_some());
         }
-    }
-
-    #[test]
-    fn ldl6_matches_nalgebra_and_refuses_what_is_not_positive_definite() {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let n = Normal::new(0.0, 1.0).unwrap();
-        for _ in 0..200 {
-            let m = SMatrix::<f64, 8, 6>::from_fn(|_, _| n.sample(&mut rng));
-            let a = m.transpose() * m;
-            let b = Vector6::from_fn(|_, _| n.sample(&mut rng));
-            let ours = Ldl6::new(&pack_lower(&a)).unwrap().solve(&b);
-            let theirs = a.cholesky().unwrap().solve(&b);
-            assert!((ours - theirs).norm() <= 1e-9 * (1.0 + theirs.norm()));
-            // Packing keeps the lower triangle, and unpacking restores the matrix.
-            assert_eq!(pack_lower(&a.lower_triangle()), pack_lower(&a));
-            assert_eq!(symmetric_from_lower(&pack_lower(&a)), a);
-        }
-        let mut singular = Matrix6::identity();
-        singular[(3, 3)] = 0.0;
-        assert!(Ldl6::new(&pack_lower(&singular)).is_none());
-        assert!(Ldl6::new(&pack_lower(&-Matrix6::identity())).is_none());
-        let mut nan = Matrix6::identity();
-        nan[(2, 2)] = f64::NAN;
-        assert!(Ldl6::new(&pack_lower(&nan)).is_none());
     }
 
     #[test]
@@ -1598,46 +1101,6 @@ mod tests {
             .solve_all(&mut scratch, [], Pixels::Ideal, 0.5)
             .unwrap()
             .is_empty());
-    }
-
-    #[test]
-    fn rotation_between_agrees_with_nalgebra_at_every_angle() {
-        let base = oblique_pose().rotation.to_rotation_matrix().into_inner();
-        let axis = Vector3::new(0.3, -0.8, 0.52).normalize();
-        for angle in [
-            0.0, 1e-9, 0.5e-3, 0.99e-3, 1.01e-3, 2e-3, 0.1, 1.0, 3.0, 3.1,
-        ] {
-            let turn = UnitQuaternion::from_scaled_axis(axis * angle);
-            let other = turn.to_rotation_matrix().into_inner() * base;
-            let got = rotation_between(&base, &other);
-            assert!((got.angle - angle).abs() < 1e-12, "{angle}: {}", got.angle);
-            assert!(
-                (got.vector - axis * angle).norm() < 1e-9,
-                "{angle}: {}",
-                got.vector
-            );
-        }
-        // A half turn: the angle is right, whatever the axis.
-        let half = UnitQuaternion::from_scaled_axis(axis * std::f64::consts::PI);
-        let other = half.to_rotation_matrix().into_inner() * base;
-        let got = rotation_between(&base, &other);
-        assert!((got.angle - std::f64::consts::PI).abs() < 1e-7);
-        assert!((got.vector.norm() - std::f64::consts::PI).abs() < 1e-7);
-    }
-
-    #[test]
-    fn exp_rotation_matches_nalgebra_on_both_sides_of_the_series() {
-        let axis = Vector3::new(-0.2, 0.7, 0.4).normalize();
-        for angle in [0.0, 1e-12, 1e-6, 0.01, 0.0299, 0.0301, 0.3, 2.0, 3.1] {
-            let w = axis * angle;
-            let ours = exp_rotation(&w);
-            let theirs = *Rotation3::new(w).matrix();
-            assert!(
-                (ours - theirs).norm() < 1e-15,
-                "{angle}: {}",
-                (ours - theirs).norm()
-            );
-        }
     }
 
     #[test]
