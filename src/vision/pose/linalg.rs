@@ -7,6 +7,7 @@ use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 /// the matrices (no quaternions): the skew part of `b aᵀ` is `sin θ` times the axis and
 /// its trace `1 + 2 cos θ`, so `θ = atan2(|skew|, cos θ)`, accurate at every angle
 /// (an `acos` of the trace loses half the digits near 0, where the merge test looks).
+#[inline]
 pub(super) fn rotation_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> Turn {
     let m = b * a.transpose();
     let s = 0.5
@@ -43,6 +44,7 @@ pub(super) struct Turn {
 /// [`SERIES_ANGLE`] the two coefficients come from their Taylor series (exact to
 /// rounding there, with no `sin_cos` and no cancellation in `1 - cos θ`): the polish
 /// steps are almost all that small.
+#[inline]
 pub(super) fn exp_rotation(w: &Vector3<f64>) -> Matrix3<f64> {
     let t2 = w.norm_squared();
     let (a, b) = if t2 < SERIES_ANGLE * SERIES_ANGLE {
@@ -76,11 +78,13 @@ const SERIES_ANGLE: f64 = 0.03;
 
 /// The full symmetric matrix whose lower triangle `m` holds (the polish accumulates
 /// only that half).
+#[inline]
 pub(super) fn symmetric_from_lower(m: &Packed6) -> Matrix6<f64> {
     Matrix6::from_fn(|i, k| m[tri(i.max(k), i.min(k))])
 }
 
 /// The lower triangle of `m`, packed.
+#[inline]
 pub(super) fn pack_lower(m: &Matrix6<f64>) -> Packed6 {
     let mut p = [0.0; 21];
     for i in 0..6 {
@@ -96,6 +100,7 @@ pub(super) fn pack_lower(m: &Matrix6<f64>) -> Packed6 {
 pub(super) type Packed6 = [f64; 21];
 
 /// Where entry `(i, k)`, `i >= k`, of a [`Packed6`] lives.
+#[inline]
 pub(super) const fn tri(i: usize, k: usize) -> usize {
     i * (i + 1) / 2 + k
 }
@@ -150,6 +155,7 @@ impl Ldl6 {
 
     /// `A⁻¹ b`: forward substitution with `L`, scaling by `D⁻¹`, back substitution
     /// with `Lᵀ`.
+    #[inline]
     pub(super) fn solve(&self, b: &Vector6<f64>) -> Vector6<f64> {
         let l = &self.l;
         let mut y = [0.0f64; 6];

@@ -129,6 +129,7 @@ pub(super) struct NormalEquations {
 
 impl NormalEquations {
     /// RMS corner distance, px.
+    #[inline]
     pub(super) fn rms(&self) -> f64 {
         (self.sq / 4.0).sqrt()
     }
