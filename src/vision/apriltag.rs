@@ -252,8 +252,8 @@ pub const MIN_IMAGE_SIDE: u32 = 32;
 
 /// What the C library's pixel coordinates exceed OpenCV's, px: it puts the image's
 /// top-left corner at (0, 0), so pixel centres sit at half-integers, while OpenCV (and
-/// [`super::camera::CameraModel`]) put the first pixel's centre at (0, 0). Measured on
-/// rendered frames at decimate 1, 2 and 3: mean offset 0.50 px in x and y.
+/// [`super::camera::CameraModel`]) put the first pixel's centre at (0, 0). Rendered
+/// frames at every decimation show that offset in x and y.
 pub const APRILTAG_PIXEL_OFFSET: f64 = 0.5;
 
 /// A borrowed 8-bit gray image: `height` rows of `stride` bytes, the first `width` of
@@ -335,7 +335,7 @@ impl Detection {
     /// Homography from tag coordinates ((-1,-1)..(1,1) across the detection square, x
     /// right, y down) to pixels, `H[2][2] = 1`; `corners[i]` is the image of
     /// (-1, 1), (1, 1), (1, -1), (-1, -1). Computed from the corners on demand (the
-    /// pose path does not use it, and a frame of 8 tags saves 4 us); `None` for a
+    /// pose path does not use it, so a frame does not pay for it); `None` for a
     /// degenerate quad.
     pub fn homography(&self) -> Option<Matrix3<f64>> {
         homography_from_corners(&self.corners)

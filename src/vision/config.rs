@@ -30,9 +30,10 @@ pub struct RawVision {
     pub max_ambiguity: f64,
     /// Most Gauss-Newton iterations polishing each IPPE solution on the corner
     /// reprojection error (0 = IPPE as it is; default 6; a solution stops earlier where
-    /// the next step would move its corners by under 0.02 px). The polish lowers the rotation RMS
-    /// under 0.3 px corner noise by ~10 % and steadies head-on views, for ~1.3 us per
-    /// tag (~1 % of the detector's CPU at 8 tags, decimate 2).
+    /// the next step would move its corners by under 0.02 px). The polish brings IPPE's
+    /// closed-form pose to the least-squares one, which lowers the rotation error under
+    /// corner noise and steadies head-on views, at a small fraction of the detector's
+    /// CPU.
     pub polish_iterations: u32,
     /// Corner noise, px (1 sigma), the base of the covariance model.
     pub pixel_noise: f64,

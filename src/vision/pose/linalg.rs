@@ -107,9 +107,9 @@ pub(super) const fn tri(i: usize, k: usize) -> usize {
 
 /// The `L D Lᵀ` factorization (`L` unit lower triangular, `D` diagonal) of a symmetric
 /// positive-definite 6x6 matrix, on plain arrays. The polish factors one per step: at
-/// this size nalgebra's generic Cholesky and triangular solves took ~3 times as long,
-/// and a Cholesky's six square roots sit on the critical path of the elimination,
-/// which `L D Lᵀ` does without (perf of the `pose_per_tag/stage_path` bench).
+/// this size nalgebra's generic Cholesky and triangular solves were much slower (perf
+/// of the `pose_per_tag/stage_path` bench), and a Cholesky's six square roots sit on
+/// the critical path of the elimination, which `L D Lᵀ` does without.
 pub(super) struct Ldl6 {
     /// `L` strictly below the diagonal, packed row by row (entry `(i, k)`, `i > k`, at
     /// [`sub`]`(i, k)`; the unit diagonal is implied). Small enough to initialize in

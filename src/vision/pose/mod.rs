@@ -11,16 +11,16 @@
 //!
 //! Both IPPE solutions are then polished by a few Gauss-Newton steps on the corner
 //! reprojection error (`[vision] polish_iterations`, at most 6 by default; a solution
-//! stops where the next step would move its corners by under 0.02 px, which from IPPE
-//! takes 0-1 steps for the best solution and 1-3 for the alternative). IPPE alone meets the
-//! 1 cm / 1 degree requirement at 1 m on the rendered test frames, but it is not the
-//! least-squares pose: under 0.3 px corner noise its rotation RMS is 1.25 degrees
-//! against 1.13 polished, and 4 of 500 noisy ambiguity decisions of the unit test
+//! stops where the next step would move its corners by under 0.02 px, which IPPE's
+//! starting point reaches in few steps). IPPE alone meets the 1 cm / 1 degree
+//! requirement at 1 m on the rendered test frames, but it is not the least-squares
+//! pose: under corner noise its rotation error is larger than the polished pose's, and
+//! some noisy ambiguity decisions of the unit test
 //! `reused_buffers_give_the_reference_pose_and_ambiguity` change without the polish.
 //! Head-on views, where IPPE is weakest, are what the motor calibration rig uses: with
 //! 0 or 2 iterations `tests/pipeline_calibrate_sim.rs` misses its 5 % bound or loses
-//! the tag as ambiguous. The polish costs ~1.3 us per tag (`cargo bench --bench
-//! detection`); 0 remains available where CPU matters more.
+//! the tag as ambiguous. The polish is cheap next to the OpenCV call (the figures are in
+//! `docs/benchmarks.md`); 0 remains available where CPU matters more.
 //!
 //! # Covariance model
 //! Corner pixels carry independent Gaussian noise of `pixel_noise` px. To first order
@@ -340,8 +340,8 @@ impl PoseEstimator {
     /// order, in `pixels`) and edge, m; the result is, in order, the pose
     /// [`PoseEstimator::solve_with`] gives (for ideal corners). OpenCV's IPPE runs for
     /// every tag before any is checked and polished, so each side's code and data stay
-    /// in cache through its own loop (interleaved per tag, the polish cost ~4 times as
-    /// much right after a detection:
+    /// in cache through its own loop (interleaved per tag, each OpenCV call evicts the
+    /// polish's code and data, so the polish runs cold right after a detection:
     /// `cargo bench --bench detection -- overhead_interleaved_cpu/8tags/dec2`).
     pub fn solve_all<'a>(
         &self,
@@ -527,8 +527,8 @@ const MIN_VIEW_COS: f64 = 0.017;
 
 /// Corner noise at view angle `angle`: `pixel_noise * (1 + view_angle_gain * (1/cos - 1))`.
 /// A foreshortened tag has short, steep edges whose intersection the detector locates
-/// less well; on rendered frames corner errors at 75-80 degrees were 2-3 times those
-/// at 20-40 degrees, which the default gain 0.3 reproduces (2.4x at 80 degrees).
+/// less well. The default gain 0.3 follows how corner errors grow with the view angle
+/// on rendered frames.
 pub fn effective_pixel_noise(model: &CovarianceModel, angle: f64) -> f64 {
     pixel_noise_at_cos(model, angle.cos())
 }
@@ -541,9 +541,10 @@ fn pixel_noise_at_cos(model: &CovarianceModel, cos: f64) -> f64 {
 
 /// Two polished solutions whose corners differ by less than this, px RMS to first
 /// order ([`linear_shift`]), are the same minimum. Each polish stops where its next
-/// step would move the corners by under [`POLISH_SHIFT_TOLERANCE`], which along the
-/// flat valley of a near head-on flip (convergence rate up to ~0.4) leaves it up to
-/// 1.7 times that from the minimum; a genuine second minimum is pixels away.
+/// step would move the corners by under [`POLISH_SHIFT_TOLERANCE`]; along the flat
+/// valley of a near head-on flip it converges slowly, which can leave it somewhat more
+/// than that from the minimum, so this threshold sits above the tolerance. A genuine
+/// second minimum is pixels away.
 const MERGED_SHIFT: f64 = 0.05;
 
 /// Two polished solutions closer than this (rad) are the same minimum.

@@ -8,22 +8,21 @@ use nalgebra::{
 };
 
 /// Default cap on the Gauss-Newton polish iterations (`[vision] polish_iterations`):
-/// the slowest alternative in the benchmark scene needs 4 to reach
+/// headroom over what the slowest alternative of the benchmark scene needs to reach
 /// [`POLISH_SHIFT_TOLERANCE`] (see the module comment for why the polish stays on).
 pub const DEFAULT_POLISH_ITERATIONS: u32 = 6;
 
-/// Most polish iterations accepted: from IPPE it converges in 2-4, more is waste.
+/// Most polish iterations accepted: from IPPE it converges in a few, more is waste.
 pub const MAX_POLISH_ITERATIONS: u32 = 20;
 
 /// The polish stops where its next Gauss-Newton step would move the corners by less
 /// than this, px RMS (the step is not taken). What is left is at most the step over
-/// one minus the convergence rate: from IPPE's best solution the rate is ~1e-3, so
-/// ~0.02 px, under 1/15 of the 0.3 px corner noise: the pose left is under 1/15 of its
-/// own standard deviation in every direction (the test is in pixels, so a poorly
-/// constrained direction is judged by how little the corners constrain it). Along the
-/// flat valley of a flipped alternative the rate reaches ~0.4, leaving up to ~0.03 px
-/// in its error, which only feeds the ambiguity ratio. In the benchmark scene this
-/// takes 0-1 steps for the best solution and 1-3 for the alternative.
+/// one minus the convergence rate: from IPPE's best solution the polish converges
+/// fast, so about this tolerance, under 1/15 of the 0.3 px corner noise: the pose left
+/// is under 1/15 of its own standard deviation in every direction (the test is in
+/// pixels, so a poorly constrained direction is judged by how little the corners
+/// constrain it). Along the flat valley of a flipped alternative it converges slowly
+/// and leaves somewhat more in its error, which only feeds the ambiguity ratio.
 pub(super) const POLISH_SHIFT_TOLERANCE: f64 = 0.02;
 
 /// One pose hypothesis during the polish: the rotation as a matrix (no quaternion
@@ -169,7 +168,7 @@ fn distort_with_jacobian(k: &[f64; 5], x: f64, y: f64) -> Option<(f64, f64, [[f6
 /// `false` (and `out` unspecified) if a corner is behind the camera. The Jacobian is
 /// built column by column (eight rows each), so every entry of JᵀJ and Jᵀr is a dot
 /// product of two 8-vectors, which the compiler turns into packed SIMD; accumulating
-/// row by row into 28 sums instead spilled them to memory (twice as slow).
+/// row by row into 28 sums instead spilled them to memory.
 pub(super) fn normal_equations(
     cam: &CameraModel,
     lens: Option<&[f64; 5]>,
