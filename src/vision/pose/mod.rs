@@ -436,7 +436,7 @@ impl PoseEstimator {
             (s0, s1)
         };
         // IPPE is closed-form, not the least-squares pose: under 0.3 px corner noise its
-        // rotation RMS is ~10 % above the polished one (unit test below). When a polish
+        // rotation error is above the polished one (the unit test below bounds both). When a polish
         // is configured both solutions get it; if the alternative then slides into the
         // best one's minimum there is no second minimum, and its unpolished IPPE error
         // stands for how badly the flip fits.
