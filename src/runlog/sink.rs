@@ -1,6 +1,7 @@
 //! Where a running pipeline puts its run-log records as they happen: a sink trait with
-//! the in-memory, the streaming-file and the channel implementations, and the record
-//! builders both runners share (events, landmark maps, logged frames). Records reach a
+//! the in-memory, the streaming-file and the channel implementations, a tee to two
+//! sinks, and the record builders both runners share (events, landmark maps, logged
+//! frames). Records reach a
 //! sink in the order the stages applied them (the order `roomba replay` re-applies).
 
 use crate::estimation::Estimator;
@@ -19,6 +20,43 @@ pub trait Sink {
 impl Sink for Vec<Record> {
     fn put(&mut self, rec: Record) {
         self.push(rec);
+    }
+}
+
+/// No sink: records are dropped (an optional sink, e.g. the live view when off).
+impl<S: Sink> Sink for Option<S> {
+    fn put(&mut self, rec: Record) {
+        if let Some(s) = self {
+            s.put(rec);
+        }
+    }
+}
+
+/// Gives every record to two sinks, the first a copy (e.g. the run log and the live
+/// view). Take them back with [`Tee::into_parts`] to close them.
+pub struct Tee<A, B> {
+    /// Gets a clone of each record.
+    pub first: A,
+    /// Gets each record itself.
+    pub second: B,
+}
+
+impl<A: Sink, B: Sink> Tee<A, B> {
+    /// A tee to `first` and `second`.
+    pub fn new(first: A, second: B) -> Self {
+        Self { first, second }
+    }
+
+    /// The two sinks.
+    pub fn into_parts(self) -> (A, B) {
+        (self.first, self.second)
+    }
+}
+
+impl<A: Sink, B: Sink> Sink for Tee<A, B> {
+    fn put(&mut self, rec: Record) {
+        self.first.put(rec.clone());
+        self.second.put(rec);
     }
 }
 
