@@ -2,7 +2,9 @@
 //! drive them: threads, bounded channels, the state buffer and shutdown (the only
 //! module that owns threads), the lock-step runner in simulated time, and replay.
 //! Every runner emits `Record`s into a `runlog::Sink`; figures come from the records.
+//! The live view (`live`) is a sink serving a run over Foxglove's WebSocket protocol.
 
+pub mod live;
 pub mod lockstep;
 pub mod replay;
 pub mod sim_devices;
