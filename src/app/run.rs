@@ -5,12 +5,12 @@
 
 use crate::app::coverage::load_checked_plan;
 use crate::app::progress::ProgressDisplay;
-use crate::app::run_folder::RunFolder;
+use crate::app::run_folder::{start_live, RunFolder};
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
 use crate::hw::serial::{Connector, SerialConnector};
-use crate::runlog::sink::Sink;
+use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
 use crate::runtime::threaded::{
     run_threaded, CameraFeed, Devices, EStop, Shutdown, ThreadedSetup, Timebase, WallTime,
@@ -19,6 +19,7 @@ use crate::runtime::{plan_start, RunOutcome};
 use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::Context;
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -47,6 +48,11 @@ pub struct Args {
     /// Print the summary as one JSON object (and no progress bar).
     #[arg(long)]
     pub json: bool,
+    /// Serve the run live to Foxglove (WebSocket) on ADDR. Bound to 127.0.0.1:8765
+    /// (this machine only) unless told: `--live 0.0.0.0:8765` serves the robot's network.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1,
+          default_missing_value = crate::runtime::live::DEFAULT_ADDR)]
+    pub live: Option<SocketAddr>,
 }
 
 /// Run `roomba run`.
@@ -89,6 +95,10 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     )
     .context("refusing to start: the camera cannot be opened")?;
 
+    // The live view last: it is dropped (and so stopped) on every way out from here.
+    let live =
+        start_live(args.live, &cfg).context("refusing to start: the live view cannot be served")?;
+
     let started = std::time::SystemTime::now();
     let folder = RunFolder::create(args.out.as_deref(), started)?;
     let timebase = Arc::new(WallTime::new(clock));
@@ -104,7 +114,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         started,
     )?
     .with_run_start(motors_toml, t0, start);
-    let mut sink = folder.sink()?;
+    let mut sink = Tee::new(folder.sink()?, live);
     sink.put(meta);
 
     let params = cfg.vision.camera.clone();
@@ -140,17 +150,21 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let result = run_threaded(&setup, devices, &shutdown, &estop, &mut sink, &mut |s| {
         bar.update(s)
     });
+    let (log, live) = sink.into_parts();
+    if let Some(live) = live {
+        live.close();
+    }
     let run = match result {
         Ok(r) => r,
         Err(e) => {
             // Keep what was logged; the run's error is the one to report.
-            let _ = sink.finish();
+            let _ = log.finish();
             return Err(e.into());
         }
     };
     bar.finish(&run.outcome);
     folder.finish(
-        sink,
+        log,
         args.json,
         Some(&run.stats),
         &[format!("outcome                {}", run.outcome)],

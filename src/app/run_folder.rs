@@ -1,15 +1,29 @@
 //! The run folder shared by `roomba run` and `roomba sim`: where the run log goes
 //! (`--out DIR` or `runs/<timestamp>/`), the log's streaming sink, and the report and
-//! printed figures once the run has ended.
+//! printed figures once the run has ended; and the live view (`--live`) beside the log.
 
+use crate::config::Config;
 use crate::metrics::summary::RunSummary;
 use crate::report::write_report;
 use crate::runlog::sink::LogSink;
 use crate::runlog::{new_run_dir, read_run_log, RunLogOptions, RunLogWriter, RUN_LOG_FILE};
+use crate::runtime::live::LiveSink;
 use crate::runtime::stats::PipelineStats;
 use anyhow::Context;
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
+
+/// The live view on `addr` (none without), its URL printed on stderr once it serves.
+/// Call before anything moves: an address that cannot be served is an error.
+pub fn start_live(addr: Option<SocketAddr>, cfg: &Config) -> anyhow::Result<Option<LiveSink>> {
+    let Some(addr) = addr else {
+        return Ok(None);
+    };
+    let live = LiveSink::start(addr, cfg)?;
+    eprintln!("live view: {} (open it in Foxglove)", live.url());
+    Ok(Some(live))
+}
 
 /// A run's folder and log file.
 pub struct RunFolder {

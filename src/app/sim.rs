@@ -4,17 +4,18 @@
 
 use crate::app::coverage::load_checked_plan;
 use crate::app::progress::ProgressDisplay;
-use crate::app::run_folder::RunFolder;
+use crate::app::run_folder::{start_live, RunFolder};
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::estimation::DelayMode;
-use crate::runlog::sink::Sink;
+use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
 use crate::runtime::sim_devices::sim_devices;
 use crate::runtime::threaded::{run_threaded, EStop, Shutdown, ThreadedSetup};
 use crate::runtime::{plan_start, run_lockstep_into, SimSetup};
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -70,6 +71,12 @@ pub struct Args {
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Serve the run live to Foxglove (WebSocket) on ADDR, best with `--speed` (a
+    /// lock-step run outpaces any viewer). Bound to 127.0.0.1:8765 (this machine only)
+    /// unless told: `--live 0.0.0.0:8765` serves the network.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1,
+          default_missing_value = crate::runtime::live::DEFAULT_ADDR)]
+    pub live: Option<SocketAddr>,
 }
 
 /// Largest `--speed`: beyond it the rendered camera and the detector cannot keep up
@@ -102,6 +109,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             DelayArg::None => DelayMode::None,
         };
     }
+    // Dropped (and so stopped) on every way out of this function.
+    let live = start_live(args.live, &cfg)?;
     let started = std::time::SystemTime::now();
     let folder = RunFolder::create(args.out.as_deref(), started)?;
     let camera_mode = match cfg.sim.camera {
@@ -123,7 +132,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         started,
     )?
     .with_run_start(motors_toml, 0.0, start);
-    let mut sink = folder.sink()?;
+    let mut sink = Tee::new(folder.sink()?, live);
     sink.put(meta);
     let stats = match args.speed {
         None => {
@@ -159,7 +168,11 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             Some(run.stats)
         }
     };
-    let summary = folder.finish(sink, args.json, stats.as_ref(), &[])?;
+    let (log, live) = sink.into_parts();
+    if let Some(live) = live {
+        live.close();
+    }
+    let summary = folder.finish(log, args.json, stats.as_ref(), &[])?;
     Ok(if summary.plan_complete && summary.collisions == 0 {
         ExitCode::SUCCESS
     } else {
