@@ -67,6 +67,9 @@ fn full_scene(d: &MessageData) -> bool {
 
 #[test]
 fn a_client_joining_a_running_sim_gets_pose_scene_and_coverage() {
+    let _serial = crate::pipeline_threaded::ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
     let mut cfg = Config::parse(ROOM, Path::new("room.toml")).unwrap();
     cfg.sim.camera = CameraMode::Fast;
     let cam = CameraModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/camera.toml"))

@@ -30,7 +30,9 @@ timeout = 120.0
 "#
 );
 
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+/// Real-time threaded runs take this first, one at a time: their timing figures would
+/// measure each other (the live-view test takes it too).
+pub(crate) static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Simulated seconds per wall second of these runs: fast enough for the suite, slow
 /// enough that two loaded cores keep every stage on time.
