@@ -10,6 +10,20 @@
 //! The EKF is the only writer of `Command`, `Detections` and `Estimate` records, in
 //! the order it applied them: that order is what `roomba replay` re-applies.
 
+mod channels;
+mod devices;
+mod faults;
+mod shutdown;
+mod sim;
+mod timebase;
+
+pub use channels::{FrameArrival, Newest};
+pub use devices::{CameraFeed, Devices};
+pub use faults::StageFaults;
+pub use shutdown::{EStop, Shutdown};
+pub use sim::{SimDevice, SimEnd};
+pub use timebase::{Timebase, WallTime};
+
 use super::stages::{CameraWatch, ControlStage, EstimatorStage, RunLimits};
 use super::state::StateBuffer;
 use super::stats::{LoopStats, PipelineStats};
@@ -27,9 +41,10 @@ use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink}
 use crate::runlog::{Level, Record};
 use crate::time::{Stamped, Time};
 use crate::vision::CameraModel;
-use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError, SendTimeoutError, Sender};
+use channels::send_blocking;
+use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError};
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -45,330 +60,6 @@ const LANDMARK_LOG_PERIOD: f64 = 1.0;
 
 /// How often the supervisor updates the live status (progress bar), wall s.
 const STATUS_PERIOD: Duration = Duration::from_millis(100);
-
-/// The clock the stages run on and how they wait for it.
-pub trait Timebase: Send + Sync {
-    /// Now, s.
-    fn now(&self) -> Time;
-    /// Wall time until `t` is due (zero when it is).
-    fn wall_until(&self, t: Time) -> Duration;
-    /// Sleep until `t` is due.
-    fn sleep_until(&self, t: Time) {
-        let d = self.wall_until(t);
-        if !d.is_zero() {
-            std::thread::sleep(d);
-        }
-    }
-}
-
-/// The robot's clock: CLOCK_MONOTONIC since the start of the process.
-#[derive(Debug, Clone, Default)]
-pub struct WallTime {
-    /// The clock.
-    clock: crate::time::MonotonicClock,
-}
-
-impl WallTime {
-    /// Stages run on `clock` (share it with the camera, which stamps with it).
-    pub fn new(clock: crate::time::MonotonicClock) -> Self {
-        Self { clock }
-    }
-}
-
-impl Timebase for WallTime {
-    fn now(&self) -> Time {
-        crate::time::Clock::now(&self.clock)
-    }
-    fn wall_until(&self, t: Time) -> Duration {
-        Duration::from_secs_f64((t - self.now()).clamp(0.0, 3600.0))
-    }
-}
-
-/// Why and whether the run is ending; shared by every stage, the signal handlers and
-/// the supervisor. The first reason given wins.
-#[derive(Debug, Clone, Default)]
-pub struct Shutdown {
-    /// Set by any stage (done, fatal fault) through [`Shutdown::request`].
-    flag: Arc<AtomicBool>,
-    /// Set asynchronously by SIGINT / SIGTERM (signal-hook writes only this flag).
-    interrupted: Arc<AtomicBool>,
-    /// The reason of the first request.
-    outcome: Arc<Mutex<Option<RunOutcome>>>,
-}
-
-impl Shutdown {
-    /// End the run for `why` (ignored when a reason is already set).
-    pub fn request(&self, why: RunOutcome) {
-        let mut g = match self.outcome.lock() {
-            Ok(g) => g,
-            Err(p) => p.into_inner(),
-        };
-        if g.is_none() {
-            *g = Some(why);
-        }
-        self.flag.store(true, Ordering::SeqCst);
-    }
-
-    /// True once the run is ending.
-    pub fn requested(&self) -> bool {
-        self.flag.load(Ordering::SeqCst) || self.interrupted.load(Ordering::SeqCst)
-    }
-
-    /// The flag a signal handler sets (Ctrl-C): async-signal-safe, a plain store.
-    pub fn interrupt_flag(&self) -> Arc<AtomicBool> {
-        self.interrupted.clone()
-    }
-
-    /// Why the run ended (a signal when nothing else was given).
-    pub fn outcome(&self) -> RunOutcome {
-        let g = match self.outcome.lock() {
-            Ok(g) => g,
-            Err(p) => p.into_inner(),
-        };
-        match (&*g, self.interrupted.load(Ordering::SeqCst)) {
-            (Some(o), _) => o.clone(),
-            (None, true) => RunOutcome::Aborted("interrupted (SIGINT/SIGTERM)".into()),
-            (None, false) => RunOutcome::Aborted("shutdown without a reason".into()),
-        }
-    }
-
-    /// Register SIGINT and SIGTERM to end the run.
-    pub fn on_signals(&self) -> Result<(), PipelineError> {
-        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register(sig, self.interrupt_flag())
-                .map_err(|e| PipelineError::Stage(format!("cannot install signal {sig}: {e}")))?;
-        }
-        Ok(())
-    }
-}
-
-/// The e-stop latch: while set, the driver sends zeros and ignores commands; only an
-/// explicit reset clears it. SIGUSR1 sets it, SIGUSR2 resets it (see
-/// [`EStop::on_signals`]).
-#[derive(Debug, Clone, Default)]
-pub struct EStop {
-    /// Latched request.
-    latched: Arc<AtomicBool>,
-    /// Reset request (consumed by the driver stage).
-    reset: Arc<AtomicBool>,
-}
-
-impl EStop {
-    /// Latch the e-stop.
-    pub fn trigger(&self) {
-        self.latched.store(true, Ordering::SeqCst);
-    }
-    /// Ask for the latch to be cleared.
-    pub fn reset(&self) {
-        self.reset.store(true, Ordering::SeqCst);
-    }
-    /// True while latched.
-    pub fn is_latched(&self) -> bool {
-        self.latched.load(Ordering::SeqCst)
-    }
-    /// Apply a pending reset; true when one was applied.
-    fn take_reset(&self) -> bool {
-        if self.reset.swap(false, Ordering::SeqCst) {
-            self.latched.store(false, Ordering::SeqCst);
-            true
-        } else {
-            false
-        }
-    }
-    /// SIGUSR1 latches, SIGUSR2 resets.
-    pub fn on_signals(&self) -> Result<(), PipelineError> {
-        let reg = |sig, flag: &Arc<AtomicBool>| {
-            signal_hook::flag::register(sig, flag.clone())
-                .map(|_| ())
-                .map_err(|e| PipelineError::Stage(format!("cannot install signal {sig}: {e}")))
-        };
-        reg(signal_hook::consts::SIGUSR1, &self.latched)?;
-        reg(signal_hook::consts::SIGUSR2, &self.reset)
-    }
-}
-
-/// A bounded sensor queue that keeps the newest items: a push into a full queue drops
-/// the oldest item and counts it.
-pub struct Newest<T> {
-    /// Producer side.
-    tx: Sender<T>,
-    /// Held so the producer can evict the oldest item.
-    rx: Receiver<T>,
-    /// Items dropped.
-    dropped: Arc<AtomicU64>,
-}
-
-impl<T> Clone for Newest<T> {
-    fn clone(&self) -> Self {
-        Self {
-            tx: self.tx.clone(),
-            rx: self.rx.clone(),
-            dropped: self.dropped.clone(),
-        }
-    }
-}
-
-impl<T> Newest<T> {
-    /// A queue of `capacity` (>= 1).
-    pub fn new(capacity: usize) -> (Self, Receiver<T>) {
-        let (tx, rx) = bounded(capacity.max(1));
-        (
-            Self {
-                tx,
-                rx: rx.clone(),
-                dropped: Arc::new(AtomicU64::new(0)),
-            },
-            rx,
-        )
-    }
-
-    /// Push, evicting the oldest when full.
-    pub fn push(&self, v: T) {
-        let mut v = v;
-        loop {
-            match self.tx.try_send(v) {
-                Ok(()) => return,
-                Err(crossbeam_channel::TrySendError::Full(back)) => {
-                    if self.rx.try_recv().is_ok() {
-                        self.dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                    v = back;
-                }
-                Err(crossbeam_channel::TrySendError::Disconnected(_)) => return,
-            }
-        }
-    }
-
-    /// Items dropped so far.
-    pub fn dropped(&self) -> u64 {
-        self.dropped.load(Ordering::Relaxed)
-    }
-}
-
-/// Send on a backpressure edge: block while the queue is full, but give up when the
-/// run is ending. Returns false when the item was not delivered.
-fn send_blocking<T>(tx: &Sender<T>, v: T, shutdown: &Shutdown) -> bool {
-    let mut v = v;
-    loop {
-        match tx.send_timeout(v, POLL) {
-            Ok(()) => return true,
-            Err(SendTimeoutError::Timeout(back)) => {
-                if shutdown.requested() {
-                    return false;
-                }
-                v = back;
-            }
-            Err(SendTimeoutError::Disconnected(_)) => return false,
-        }
-    }
-}
-
-/// Where the camera frames come from.
-pub enum CameraFeed {
-    /// A frame source, (re)opened by this factory (with backoff after failures).
-    Source(Box<dyn FnMut() -> Result<Box<dyn FrameSource>, CameraError> + Send>),
-    /// The simulator synthesizes the detections (fast mode): no camera or detector
-    /// thread; the devices push into the detection queue themselves.
-    Synthesized,
-}
-
-/// The arrival time (pipeline clock, ns) of the newest camera frame: written by the
-/// camera stage (or the simulator in fast mode), read by the EKF's stall watch.
-#[derive(Debug, Clone, Default)]
-pub struct FrameArrival(Arc<AtomicU64>);
-
-impl FrameArrival {
-    /// A frame arrived at `t`.
-    pub fn set(&self, t: Time) {
-        if t.is_finite() && t >= 0.0 {
-            self.0.fetch_max((t * 1e9).round() as u64, Ordering::SeqCst);
-        }
-    }
-    /// The newest arrival, `None` before the first frame.
-    pub fn get(&self) -> Option<Time> {
-        match self.0.load(Ordering::SeqCst) {
-            0 => None,
-            n => Some(n as f64 * 1e-9),
-        }
-    }
-}
-
-/// The devices a threaded run drives: the real robot's or the simulator's.
-pub struct Devices {
-    /// The clock every stage stamps and waits with.
-    pub timebase: Arc<dyn Timebase>,
-    /// The camera.
-    pub camera: CameraFeed,
-    /// The motor board's serial port.
-    pub serial: SerialConnector,
-    /// The camera's frame period, s (the stall watch's unit).
-    pub frame_period: f64,
-    /// The simulator thread when simulating: it is given the detection queue (fast
-    /// mode) and a record sink, and runs until told to stop.
-    pub sim: Option<Box<dyn SimDevice>>,
-}
-
-/// The simulator as the devices of a threaded run (see `pipeline::sim_devices`).
-pub trait SimDevice: Send {
-    /// Run until `stop` is set, pacing the simulation against the wall clock, feeding
-    /// frames to the camera feed and synthesized detections to `detections`,
-    /// streaming ground truth and collisions into `sink`. Returns the collisions seen.
-    fn run(
-        &mut self,
-        stop: &AtomicBool,
-        detections: Newest<Stamped<TagDetections>>,
-        arrival: &FrameArrival,
-        faults: &StageFaults,
-        sink: &mut dyn Sink,
-    ) -> Result<SimEnd, PipelineError>;
-}
-
-/// The simulator's state when its thread ended.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct SimEnd {
-    /// Contacts with walls or obstacles.
-    pub collisions: usize,
-    /// The PWM the virtual board was applying to each wired port at the end, `(port,
-    /// pwm)`: all zero when the run stopped the wheels.
-    pub port_pwm: Vec<(u8, i16)>,
-    /// Frames the virtual board decoded.
-    pub board_frames: u64,
-}
-
-/// Deliberate faults for the shutdown tests: a stage that panics at a time.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct StageFaults {
-    /// Panic in this stage (`camera`, `detector`, `ekf`, `follower`, `driver`) once
-    /// the pipeline clock passes the time.
-    pub panic_in: Option<(String, Time)>,
-    /// Fail (return an error from) this stage once the pipeline clock passes the time.
-    pub error_in: Option<(String, Time)>,
-    /// Simulation: the camera delivers nothing from the first time to the second.
-    pub camera_stall: Option<(Time, Time)>,
-}
-
-impl StageFaults {
-    /// Panic or fail when a fault for `stage` is due at `t`.
-    fn check(&self, stage: &str, t: Time) -> Result<(), PipelineError> {
-        if let Some((name, at)) = &self.error_in {
-            if name == stage && t >= *at {
-                return Err(PipelineError::Stage(format!(
-                    "injected error at t = {t:.3} s"
-                )));
-            }
-        }
-        if let Some((name, at)) = &self.panic_in {
-            if name == stage && t >= *at {
-                // A deliberate, configured fault: the shutdown path is what is tested.
-                #[allow(clippy::panic)]
-                {
-                    panic!("injected fault: {stage} panics at t = {t:.3} s");
-                }
-            }
-        }
-        Ok(())
-    }
-}
 
 /// What a threaded run is given.
 pub struct ThreadedSetup<'a> {
@@ -1051,32 +742,4 @@ fn driver_loop(
     rep.counters.insert("stale_cycles", st.stale_cycles);
     rep.loops = Some(loops);
     Ok(rep)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn newest_queue_drops_the_oldest_and_counts() {
-        let (q, rx) = Newest::new(2);
-        for k in 0..5 {
-            q.push(k);
-        }
-        assert_eq!(q.dropped(), 3);
-        assert_eq!(rx.try_iter().collect::<Vec<_>>(), vec![3, 4]);
-    }
-
-    #[test]
-    fn shutdown_keeps_the_first_reason() {
-        let s = Shutdown::default();
-        assert!(!s.requested());
-        s.request(RunOutcome::Done);
-        s.request(RunOutcome::Timeout);
-        assert!(s.requested());
-        assert_eq!(s.outcome(), RunOutcome::Done);
-        let i = Shutdown::default();
-        i.interrupt_flag().store(true, Ordering::SeqCst);
-        assert!(matches!(i.outcome(), RunOutcome::Aborted(r) if r.contains("interrupted")));
-    }
 }
