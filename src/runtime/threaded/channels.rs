@@ -1,9 +1,10 @@
 //! What passes between the threaded stages: the newest-kept sensor queue (`Newest`),
 //! the blocking send of a backpressure edge, the frame-arrival cell the stall watch
-//! reads.
+//! reads, and the named messages the channels carry.
 
 use super::shutdown::Shutdown;
 use super::POLL;
+use crate::msg::PoseEstimate;
 use crate::time::Time;
 use crossbeam_channel::{bounded, Receiver, SendTimeoutError, Sender};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -104,6 +105,21 @@ impl FrameArrival {
             n => Some(n as f64 * 1e-9),
         }
     }
+}
+
+/// What the EKF hands the follower every tick (the estimates queue keeps only the
+/// newest: the follower steps on the freshest state, never a backlog).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct EstimateMsg {
+    /// The EKF tick the estimate is for, s (pipeline clock).
+    pub t: Time,
+    /// The pose estimate at `t`.
+    pub estimate: PoseEstimate,
+    /// A tag has localized the robot (until then the follower holds still).
+    pub fixed: bool,
+    /// The camera is delivering frames (the stall watch's verdict; the follower holds
+    /// still while blind).
+    pub camera_ok: bool,
 }
 
 #[cfg(test)]

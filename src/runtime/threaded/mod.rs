@@ -35,13 +35,13 @@ use crate::geometry::Pose2;
 use crate::hw::camera::{CameraError, Frame, FrameSource};
 use crate::hw::serial::{MotorDriver, SerialConnector, TickOutcome};
 use crate::metrics::summary::RUN_ENDED;
-use crate::msg::{PoseEstimate, TagDetections, Twist, WheelPwm};
+use crate::msg::{TagDetections, Twist, WheelPwm};
 use crate::planning::Waypoint;
 use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink};
 use crate::runlog::{Level, Record};
 use crate::time::{Stamped, Time};
 use crate::vision::CameraModel;
-use channels::send_blocking;
+use channels::{send_blocking, EstimateMsg};
 use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -212,7 +212,7 @@ pub fn run_threaded<S: Sink + Send>(
     let (rec_tx, rec_rx) = unbounded::<Record>();
     let (frames, frame_rx) = Newest::<Stamped<Frame>>::new(p.frame_queue);
     let (dets, det_rx) = Newest::<Stamped<TagDetections>>::new(p.detection_queue);
-    let (ests, est_rx) = Newest::<(Time, PoseEstimate, bool, bool)>::new(1);
+    let (ests, est_rx) = Newest::<EstimateMsg>::new(1);
     let (cmd_tx, cmd_rx) = bounded::<Stamped<WheelPwm>>(p.command_queue);
     let (ctl_tx, ctl_rx) = bounded::<Stamped<Twist>>(p.command_queue);
     let sim_stop = AtomicBool::new(false);
@@ -348,7 +348,12 @@ pub fn run_threaded<S: Sink + Send>(
                         let estimate = ekf.tick(t)?;
                         state.push(t, estimate);
                         sink.put(Record::Estimate { t, estimate });
-                        ests.push((t, estimate, ekf.fixed(), watch.ok()));
+                        ests.push(EstimateMsg {
+                            t,
+                            estimate,
+                            fixed: ekf.fixed(),
+                            camera_ok: watch.ok(),
+                        });
                         if t - landmarks_at >= LANDMARK_LOG_PERIOD {
                             landmarks_at = t;
                             sink.put(landmarks_record(t, ekf.estimator()));
@@ -383,7 +388,12 @@ pub fn run_threaded<S: Sink + Send>(
                     let mut loops = LoopStats::new("follower", period);
                     let mut last_reached = usize::MAX;
                     while !shutdown.requested() {
-                        let (t, estimate, fixed, camera_ok) = match est_rx.recv_timeout(POLL) {
+                        let EstimateMsg {
+                            t,
+                            estimate,
+                            fixed,
+                            camera_ok,
+                        } = match est_rx.recv_timeout(POLL) {
                             Ok(e) => e,
                             Err(RecvTimeoutError::Timeout) => continue,
                             Err(RecvTimeoutError::Disconnected) => break,
