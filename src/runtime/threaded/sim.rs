@@ -1,8 +1,9 @@
-//! The simulator stage: the `SimDevice` a simulated run is given as its devices and
-//! the state it ends in (`SimEnd`).
+//! The simulator stage: the `SimDevice` a simulated run is given as its devices, the
+//! state it ends in (`SimEnd`), and the loop that runs it on its own thread.
 
 use super::channels::{FrameArrival, Newest};
 use super::faults::StageFaults;
+use super::stage::StageReport;
 use crate::msg::TagDetections;
 use crate::runlog::sink::Sink;
 use crate::runtime::PipelineError;
@@ -34,4 +35,36 @@ pub struct SimEnd {
     pub port_pwm: Vec<(u8, i16)>,
     /// Frames the virtual board decoded.
     pub board_frames: u64,
+}
+
+/// What the simulator stage is given (by value: the device owns the detection queue
+/// handle for as long as it runs).
+pub(super) struct SimLoop<'a> {
+    /// Set by the runner after the driver's stop frames and the settle time.
+    pub stop: &'a AtomicBool,
+    /// The detection queue (fast mode pushes synthesized detections into it).
+    pub detections: Newest<Stamped<TagDetections>>,
+    /// Where the simulated camera reports frame arrivals.
+    pub arrival: &'a FrameArrival,
+    /// Deliberate faults (the camera stall is the simulator's).
+    pub faults: &'a StageFaults,
+}
+
+/// The simulator stage: run the device until told to stop.
+pub(super) fn sim_loop(
+    dev: &mut dyn SimDevice,
+    ctx: SimLoop<'_>,
+    sink: &mut dyn Sink,
+) -> Result<StageReport, PipelineError> {
+    let SimLoop {
+        stop,
+        detections,
+        arrival,
+        faults,
+    } = ctx;
+    let end = dev.run(stop, detections, arrival, faults, sink)?;
+    let mut rep = StageReport::default();
+    rep.counters.insert("collisions", end.collisions as u64);
+    rep.sim = Some(end);
+    Ok(rep)
 }
