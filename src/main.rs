@@ -28,6 +28,9 @@ enum Command {
     /// Identify the motors and tune the PID gains (`--sim` in the simulator), or
     /// `calibrate camera` for the intrinsics; writes calib/*.toml atomically.
     Calibrate(roomba::app::calibrate::Args),
+    /// Capture camera-calibration views live (`--chessboard DIR`): a frame is saved when
+    /// the whole board is seen, still, and in a new part of the image.
+    Capture(roomba::app::capture::Args),
     /// Validate a config file and print the world it describes.
     CheckConfig(roomba::app::check_config::Args),
     /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
@@ -70,6 +73,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Coverage(a) => roomba::app::coverage::run(&a),
         Command::Sim(a) => roomba::app::sim::run(&a),
         Command::Calibrate(a) => roomba::app::calibrate::run(&a),
+        Command::Capture(a) => roomba::app::capture::run(&a),
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
         Command::Detect(a) => roomba::app::detect::run(&a),
         Command::Report(a) => roomba::app::report::run(&a),

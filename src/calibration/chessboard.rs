@@ -183,6 +183,138 @@ pub fn corners_vec(c: &Vector<Point2f>) -> Vec<Vector2<f64>> {
         .collect()
 }
 
+/// Where a board view lies in the image: its corners' bounding box, as fractions of the
+/// image's width and height.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ViewFootprint {
+    /// Centre, fraction of the width.
+    pub cx: f64,
+    /// Centre, fraction of the height.
+    pub cy: f64,
+    /// Width, fraction of the image width.
+    pub w: f64,
+    /// Height, fraction of the image height.
+    pub h: f64,
+}
+
+impl ViewFootprint {
+    /// The footprint of `corners` in a `width` x `height` image (`None` without corners).
+    pub fn of(corners: &[Vector2<f64>], width: u32, height: u32) -> Option<ViewFootprint> {
+        let (mut lo, mut hi) = (
+            Vector2::repeat(f64::INFINITY),
+            Vector2::repeat(f64::NEG_INFINITY),
+        );
+        for c in corners.iter().filter(|c| c.iter().all(|v| v.is_finite())) {
+            lo = lo.inf(c);
+            hi = hi.sup(c);
+        }
+        let (w, h) = (f64::from(width.max(1)), f64::from(height.max(1)));
+        (lo.x <= hi.x && lo.y <= hi.y).then(|| ViewFootprint {
+            cx: 0.5 * (lo.x + hi.x) / w,
+            cy: 0.5 * (lo.y + hi.y) / h,
+            w: (hi.x - lo.x) / w,
+            h: (hi.y - lo.y) / h,
+        })
+    }
+
+    /// Unlike `other` enough to teach a calibration something new: moved by more than
+    /// `shift` (fraction of the image), or `scale` times larger or smaller, or its
+    /// aspect changed by that factor (a tilt).
+    pub fn differs_from(&self, other: &ViewFootprint, shift: f64, scale: f64) -> bool {
+        let ratio = |a: f64, b: f64| (a.max(1e-9) / b.max(1e-9)).ln().abs();
+        let area = ratio(self.w * self.h, other.w * other.h);
+        let aspect = ratio(self.w / self.h.max(1e-9), other.w / other.h.max(1e-9));
+        (self.cx - other.cx).abs() > shift
+            || (self.cy - other.cy).abs() > shift
+            || area > scale.ln()
+            || aspect > scale.ln()
+    }
+}
+
+/// What [`ViewSelector::offer`] made of a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ViewVerdict {
+    /// No whole board in the frame.
+    NoBoard,
+    /// The board moves: a blurred or rolling-shutter view would bias the fit.
+    Moving,
+    /// Still, but like a view already kept.
+    Seen,
+    /// Still and new: keep it.
+    Keep,
+}
+
+/// Picks calibration views from a live stream: a frame is kept when the whole board is
+/// seen, still (its corners moved less than `still_px` since the previous frame), and in
+/// a new part of the image (unlike every view kept so far).
+#[derive(Debug, Clone)]
+pub struct ViewSelector {
+    /// Largest corner motion between two frames that counts as still, px.
+    pub still_px: f64,
+    /// Least centre shift that makes a view new, fraction of the image.
+    pub min_shift: f64,
+    /// Least size or aspect factor that makes a view new.
+    pub min_scale: f64,
+    /// The previous frame's corners.
+    previous: Option<Vec<Vector2<f64>>>,
+    /// Footprints of the views kept.
+    kept: Vec<ViewFootprint>,
+}
+
+impl ViewSelector {
+    /// A selector with these thresholds.
+    pub fn new(still_px: f64, min_shift: f64, min_scale: f64) -> Self {
+        Self {
+            still_px,
+            min_shift,
+            min_scale,
+            previous: None,
+            kept: Vec::new(),
+        }
+    }
+
+    /// Judge one frame's corners (`None`: no board found) in a `width` x `height` image.
+    pub fn offer(
+        &mut self,
+        corners: Option<&[Vector2<f64>]>,
+        width: u32,
+        height: u32,
+    ) -> ViewVerdict {
+        let Some(corners) = corners else {
+            self.previous = None;
+            return ViewVerdict::NoBoard;
+        };
+        let still = self.previous.as_ref().is_some_and(|p| {
+            p.len() == corners.len()
+                && p.iter()
+                    .zip(corners)
+                    .all(|(a, b)| (a - b).norm() <= self.still_px)
+        });
+        self.previous = Some(corners.to_vec());
+        if !still {
+            return ViewVerdict::Moving;
+        }
+        let Some(fp) = ViewFootprint::of(corners, width, height) else {
+            return ViewVerdict::NoBoard;
+        };
+        if self
+            .kept
+            .iter()
+            .all(|k| fp.differs_from(k, self.min_shift, self.min_scale))
+        {
+            self.kept.push(fp);
+            ViewVerdict::Keep
+        } else {
+            ViewVerdict::Seen
+        }
+    }
+
+    /// Footprints of the views kept so far.
+    pub fn kept(&self) -> &[ViewFootprint] {
+        &self.kept
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -208,5 +340,38 @@ mod tests {
             e.contains("only 0 usable") && e.contains("at least 8"),
             "{e}"
         );
+    }
+
+    fn grid(x0: f64, y0: f64, step: f64) -> Vec<Vector2<f64>> {
+        (0..6)
+            .flat_map(|j| {
+                (0..9).map(move |i| Vector2::new(x0 + step * i as f64, y0 + step * j as f64))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_view_is_kept_once_still_and_new() {
+        let mut s = ViewSelector::new(1.0, 0.1, 1.3);
+        let a = grid(100.0, 100.0, 20.0);
+        assert_eq!(s.offer(None, 640, 480), ViewVerdict::NoBoard);
+        // First sight: not yet known to be still.
+        assert_eq!(s.offer(Some(&a), 640, 480), ViewVerdict::Moving);
+        assert_eq!(s.offer(Some(&a), 640, 480), ViewVerdict::Keep);
+        // The same place again is not new.
+        assert_eq!(s.offer(Some(&a), 640, 480), ViewVerdict::Seen);
+        // Moving by 5 px between frames is not still.
+        let b = grid(105.0, 100.0, 20.0);
+        assert_eq!(s.offer(Some(&b), 640, 480), ViewVerdict::Moving);
+        // Far across the image and still: new.
+        let c = grid(400.0, 250.0, 20.0);
+        assert_eq!(s.offer(Some(&c), 640, 480), ViewVerdict::Moving);
+        assert_eq!(s.offer(Some(&c), 640, 480), ViewVerdict::Keep);
+        // Same centre as `c`, twice the size: new.
+        let d = grid(320.0, 200.0, 40.0);
+        let fd = ViewFootprint::of(&d, 640, 480).unwrap();
+        let fc = ViewFootprint::of(&c, 640, 480).unwrap();
+        assert!(fd.differs_from(&fc, 0.5, 1.3));
+        assert_eq!(s.kept().len(), 2);
     }
 }

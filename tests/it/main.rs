@@ -2,6 +2,7 @@
 //! forty). A module per area and file; the panic-hook test is its own binary
 //! (`tests/panic_stop.rs`) because a panic hook is process-wide.
 
+mod cli_capture;
 mod cli_plan;
 mod cli_run;
 mod config_errors;

@@ -44,7 +44,7 @@ fn board_image(b: &Board) -> Mat {
 }
 
 /// `n` views of the board from varied positions and angles, as gray frames.
-fn views(cam: &CameraModel, b: &Board, n: usize) -> Vec<Mat> {
+pub(crate) fn views(cam: &CameraModel, b: &Board, n: usize) -> Vec<Mat> {
     let r = Renderer::new(cam).unwrap();
     let pic = board_image(b);
     let s = b.square;
