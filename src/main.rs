@@ -31,6 +31,8 @@ enum Command {
     /// Capture camera-calibration views live (`--chessboard DIR`): a frame is saved when
     /// the whole board is seen, still, and in a new part of the image.
     Capture(roomba::app::capture::Args),
+    /// Check the camera, the board and each wheel (port and sign) before the first run.
+    CheckHw(roomba::app::check_hw::Args),
     /// Validate a config file and print the world it describes.
     CheckConfig(roomba::app::check_config::Args),
     /// Detect AprilTags in images: ids, corners, camera-frame pose, base_link measurement.
@@ -75,6 +77,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Calibrate(a) => roomba::app::calibrate::run(&a),
         Command::Capture(a) => roomba::app::capture::run(&a),
         Command::CheckConfig(a) => roomba::app::check_config::run(&a),
+        Command::CheckHw(a) => roomba::app::check_hw::run(&a),
         Command::Detect(a) => roomba::app::detect::run(&a),
         Command::Report(a) => roomba::app::report::run(&a),
         Command::Run(a) => roomba::app::run::run(&a),

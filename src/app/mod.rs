@@ -4,6 +4,7 @@ pub mod calibrate;
 pub mod calibrate_camera;
 pub mod capture;
 pub mod check_config;
+pub mod check_hw;
 pub mod coverage;
 pub mod detect;
 pub mod plan;

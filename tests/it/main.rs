@@ -3,6 +3,7 @@
 //! (`tests/panic_stop.rs`) because a panic hook is process-wide.
 
 mod cli_capture;
+mod cli_check_hw;
 mod cli_plan;
 mod cli_run;
 mod config_errors;
