@@ -4,7 +4,7 @@ CARGO ?= cargo
 OUT ?= out
 export APRILTAG_SYS_METHOD := pkg-config
 
-.PHONY: setup build demo test check fmt clippy bench clean
+.PHONY: setup build demo test check fmt clippy bench clean firmware-check
 
 setup:
 	@scripts/setup
@@ -33,6 +33,29 @@ clippy: setup
 	$(CARGO) clippy --all-targets -- -D warnings
 
 check: setup fmt clippy test
+
+# The serial driver against the real MegaPi firmware: Makeblock's Firmware_for_MegaPi
+# (third-party test data in ../shared, read-only) built for the ATmega2560, run on
+# simavr with UART0 on a pty (scripts/firmware/), and driven by the real MotorDriver
+# (tests/firmware.rs). FIRMWARE_BURST_SECS sets the 20 Hz burst's length (120 s).
+FIRMWARE_SRC ?= ../shared/external/makeblock-firmware
+FIRMWARE_OUT ?= target/firmware
+
+firmware-check:
+	@if [ ! -f "$(FIRMWARE_SRC)/examples/Firmware_for_MegaPi/Firmware_for_MegaPi.ino" ]; then \
+	  echo "firmware-check: the MegaPi firmware sources are missing: $(FIRMWARE_SRC) (from $$(pwd))" >&2; \
+	  echo "firmware-check: they live in ../shared next to the repository; set FIRMWARE_SRC=DIR to use another copy" >&2; \
+	  exit 1; \
+	fi
+	@scripts/setup --firmware
+	@echo "firmware-check: building Firmware_for_MegaPi and the simavr harness into $(FIRMWARE_OUT)/"
+	@$(MAKE) --no-print-directory -f scripts/firmware/firmware.mk -j2 FW_SRC=$(FIRMWARE_SRC) OUT=$(FIRMWARE_OUT)
+	@echo "firmware-check: not exercised under simavr: the servos (Servo library built, never driven),"
+	@echo "firmware-check:   the encoder/stepper slots and every sensor (no parts attached to the emulated pins),"
+	@echo "firmware-check:   the real H-bridges and motors (the check reads the chip's PWM registers and direction pins),"
+	@echo "firmware-check:   the USB adapter's DTR auto-reset (the harness reboots the chip when the test opens the port)"
+	FIRMWARE_HARNESS=$(abspath $(FIRMWARE_OUT))/harness FIRMWARE_ELF=$(abspath $(FIRMWARE_OUT))/Firmware_for_MegaPi.elf \
+	  $(CARGO) test --release --test firmware -- --ignored --test-threads=1 --nocapture
 
 bench: setup
 	$(CARGO) bench
