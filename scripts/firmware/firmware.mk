@@ -11,6 +11,12 @@
 #   (Tone.cpp and the library's MeIR.cpp both define the TIMER2 interrupt);
 # - Debian's arduino-core-avr has no Servo library: the Makeblock library's own copy
 #   (src/utility/avr/Servo.cpp) is built instead. Servos are not driven by any check.
+#
+# Everything builds and boots; what does not run under simavr is what is not on the
+# emulated chip: nothing is attached to its pins, so the servos, encoder motors,
+# steppers, sensors, the gyro (TWI) and the other UARTs run their code against empty
+# pins, and the H-bridges and motors are absent (the harness reads the MCU's PWM and
+# direction outputs). The USB adapter's DTR reset is the harness's `reset` command.
 
 FW_SRC ?= ../shared/external/makeblock-firmware
 OUT ?= target/firmware
