@@ -589,3 +589,39 @@ fn a_burst_at_20_hz_loses_no_frame() {
     }
     assert!(all_stopped(&board.motors()));
 }
+
+#[test]
+#[ignore = "needs the simavr harness: make firmware-check"]
+fn a_reboot_mid_run_is_counted_and_the_board_boots_stopped() {
+    let mut board = Board::start();
+    let mut host = Host::new(&board);
+    host.connect(&mut board);
+    let cmd = WheelPwm([90, 90, 90, 90]);
+    host.run_for(0.5, |_| Some(cmd));
+    assert!(!all_stopped(&board.motors()));
+    // A brown-out: the chip reboots while the driver keeps streaming. (No bootloader
+    // runs under simavr: the ELF starts at once, so the real board's ~1 s in the
+    // bootloader after a reset is not reproduced.)
+    let before = board.events().len();
+    board.power_on();
+    host.run_for(1.0, |_| Some(cmd));
+    let st = host.driver.stats().clone();
+    assert_eq!(st.board_reboots, 1, "the reboot banner is counted");
+    assert_eq!(st.version.as_deref(), Some(FIRMWARE_VERSION));
+    assert_eq!(board.state.lock().unwrap().boots, 2);
+    // The harness reports every port right after the reboot: all at zero.
+    let events = board.events();
+    let after: Vec<&Event> = events[before..].iter().take(DC_PORTS.len()).collect();
+    assert!(
+        after.iter().all(|e| e.duty == 0 && e.sim_us == 0),
+        "the firmware boots with every motor stopped: {after:?}"
+    );
+    eprintln!(
+        "reboot: counted; {} cycles, {} acks, {} garbage bytes; the chip's outputs after \
+         1 s: {:?}",
+        st.cycles,
+        st.acks,
+        st.garbage_bytes,
+        board.motors()
+    );
+}
