@@ -53,7 +53,8 @@ firmware-check:
 	@echo "firmware-check: not exercised under simavr: the servos (Servo library built, never driven),"
 	@echo "firmware-check:   the encoder/stepper slots and every sensor (no parts attached to the emulated pins),"
 	@echo "firmware-check:   the real H-bridges and motors (the check reads the chip's PWM registers and direction pins),"
-	@echo "firmware-check:   the USB adapter's DTR auto-reset (the harness reboots the chip when the test opens the port)"
+	@echo "firmware-check:   the USB adapter's DTR auto-reset (the harness reboots the chip when the test opens the port),"
+	@echo "firmware-check:   the bootloader (the ELF starts at once after a reset)"
 	FIRMWARE_HARNESS=$(abspath $(FIRMWARE_OUT))/harness FIRMWARE_ELF=$(abspath $(FIRMWARE_OUT))/Firmware_for_MegaPi.elf \
 	  $(CARGO) test --release --test firmware -- --ignored --test-threads=1 --nocapture
 
