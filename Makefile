@@ -56,7 +56,7 @@ firmware-check:
 	@echo "firmware-check:   the USB adapter's DTR auto-reset (the harness reboots the chip when the test opens the port),"
 	@echo "firmware-check:   the bootloader (the ELF starts at once after a reset)"
 	FIRMWARE_HARNESS=$(abspath $(FIRMWARE_OUT))/harness FIRMWARE_ELF=$(abspath $(FIRMWARE_OUT))/Firmware_for_MegaPi.elf \
-	  $(CARGO) test --release --test firmware -- --ignored --test-threads=1 --nocapture
+	  $(CARGO) test --test firmware -- --ignored --test-threads=1 --nocapture
 
 bench: setup
 	$(CARGO) bench
