@@ -1,5 +1,7 @@
-//! EKF benchmarks: one tag update at N = 8, 16, 32, 64 landmarks against the dense
-//! reference on the same inputs, one predict, and delayed updates at N = 32 that roll
+//! EKF benchmarks: one tag update at N = 8, 16, 32, 64 landmarks against two dense
+//! baselines on the same inputs (the textbook Joseph form with its n x n `I - K H`,
+//! O(n³), and a careful dense `P -= K S Kᵀ`, O(n² m)), one predict, and delayed
+//! updates at N = 32 that roll
 //! back 0.9 s over a 50 Hz history. Run: `cargo bench --bench ekf_update`.
 //!
 //! Times are the benchmark thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), not wall
@@ -11,7 +13,7 @@ mod estimation_support;
 
 use criterion::measurement::{Measurement, ValueFormatter};
 use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion, Throughput};
-use estimation_support::DenseEkf;
+use estimation_support::{DenseCovUpdate, DenseEkf};
 use nalgebra::{DMatrix, DVector, Matrix3};
 use roomba::estimation::{Ekf, EkfParams, Estimator};
 use roomba::geometry::Pose2;
@@ -159,6 +161,7 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         fixed: Vec::new(),
         // Only the update is benchmarked: β's walk matters for predict alone.
         bias_walk: (ekf.robot_dim() == 8).then_some([0.0; 5]),
+        cov_update: DenseCovUpdate::Joseph,
     }
 }
 
@@ -180,9 +183,14 @@ fn bench_update(c: &mut Crit) {
             sparse.update(&m),
             roomba::estimation::UpdateOutcome::Applied { .. }
         ));
+        let mut careful = dense.clone();
+        careful.cov_update = DenseCovUpdate::Careful;
         let mut dense = dense.clone();
         g.bench_with_input(BenchmarkId::new("dense_reference", n), &n, |b, _| {
             b.iter(|| black_box(dense.update(black_box(&m))))
+        });
+        g.bench_with_input(BenchmarkId::new("dense_careful", n), &n, |b, _| {
+            b.iter(|| black_box(careful.update(black_box(&m))))
         });
     }
     // The same without the twist-error state (`estimate_twist_bias = false`).

@@ -4,7 +4,7 @@
 
 use crate::estimation_support;
 
-use estimation_support::{gauss, uniform, DenseEkf, DenseOutcome};
+use estimation_support::{gauss, uniform, DenseCovUpdate, DenseEkf, DenseOutcome};
 use nalgebra::{Matrix3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -93,6 +93,16 @@ fn random_measurement(rng: &mut ChaCha8Rng, dense: &DenseEkf, id: u32) -> TagMea
 }
 
 fn run_sequence(seed: u64, max_tags: u32, steps: usize, params: &EkfParams) {
+    run_sequence_with(seed, max_tags, steps, params, DenseCovUpdate::Joseph);
+}
+
+fn run_sequence_with(
+    seed: u64,
+    max_tags: u32,
+    steps: usize,
+    params: &EkfParams,
+    cov_update: DenseCovUpdate,
+) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let start = Pose2::new(
         uniform(&mut rng, -1.0, 1.0),
@@ -102,6 +112,7 @@ fn run_sequence(seed: u64, max_tags: u32, steps: usize, params: &EkfParams) {
     let mut ekf = Ekf::new(params, &empty_world(), start).unwrap();
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
+    dense.cov_update = cov_update;
     if let Some(tb) = &params.twist_bias {
         dense.add_twist_bias(tb.prior_sigma, tb.walk_sigma);
     }
@@ -138,6 +149,20 @@ fn run_sequence(seed: u64, max_tags: u32, steps: usize, params: &EkfParams) {
     }
     assert!(applied > steps / 10, "too few updates exercised: {applied}");
     assert!(gated > 0, "the gate was never exercised");
+}
+
+#[test]
+fn the_careful_dense_baseline_equals_the_sparse_filter_too() {
+    // The O(n² m) baseline of the bench (`P -= K S Kᵀ`) is the same filter.
+    for seed in 0..3 {
+        run_sequence_with(
+            seed,
+            12,
+            400,
+            &EkfParams::default(),
+            DenseCovUpdate::Careful,
+        );
+    }
 }
 
 #[test]

@@ -38,7 +38,20 @@ pub enum DenseOutcome {
     Gated(f64),
 }
 
-/// A dense EKF SLAM written from the textbook: full F, full H, Joseph form.
+/// How a [`DenseEkf`] updates its covariance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DenseCovUpdate {
+    /// The textbook Joseph form: the full n x n `I - K H`, then
+    /// `(I - K H) P (I - K H)ᵀ + K R Kᵀ`: O(n³).
+    #[default]
+    Joseph,
+    /// A dense EKF written with care: `P -= K S Kᵀ` from `P Hᵀ` formed once, with H
+    /// still dense (no use of its two blocks): O(n² m) for m = 3 measurement rows.
+    Careful,
+}
+
+/// A dense EKF SLAM written from the textbook: full F, full H, Joseph form (or the
+/// careful dense form, [`DenseCovUpdate::Careful`]).
 #[derive(Debug, Clone)]
 pub struct DenseEkf {
     /// Mean.
@@ -55,6 +68,8 @@ pub struct DenseEkf {
     pub fixed: Vec<(u32, Pose2)>,
     /// Random-walk sigmas of the twist error β (x[3..8]) when it is in the state.
     pub bias_walk: Option<[f64; 5]>,
+    /// How the covariance is updated.
+    pub cov_update: DenseCovUpdate,
 }
 
 fn rot(yaw: f64) -> Matrix3<f64> {
@@ -75,6 +90,7 @@ impl DenseEkf {
             gate,
             fixed: Vec::new(),
             bias_walk: None,
+            cov_update: DenseCovUpdate::Joseph,
         }
     }
 
@@ -263,22 +279,34 @@ impl DenseEkf {
         let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
         rd.copy_from(&rm);
-        let s_mat = &hm * &self.p * hm.transpose() + &rd;
+        // P Hᵀ once (n x 3): the careful form builds S and K from it.
+        let pht = &self.p * hm.transpose();
+        let s_mat = &hm * &pht + &rd;
         let s_inv = s_mat.clone().try_inverse().expect("S invertible");
         let yd = DVector::from_column_slice(y.as_slice());
         let d2 = (yd.transpose() * &s_inv * &yd)[(0, 0)];
         if d2 > self.gate {
             return DenseOutcome::Gated(d2);
         }
-        let k = &self.p * hm.transpose() * &s_inv;
+        let k = &pht * &s_inv;
         self.x += &k * &yd;
         for i in 0..self.x.len() {
             if self.is_angle(i) {
                 self.x[i] = wrap_angle(self.x[i]);
             }
         }
-        let a = DMatrix::<f64>::identity(n, n) - &k * &hm;
-        self.p = &a * &self.p * a.transpose() + &k * rd * k.transpose();
+        match self.cov_update {
+            DenseCovUpdate::Joseph => {
+                let a = DMatrix::<f64>::identity(n, n) - &k * &hm;
+                self.p = &a * &self.p * a.transpose() + &k * rd * k.transpose();
+            }
+            DenseCovUpdate::Careful => {
+                // K S Kᵀ = P Hᵀ Kᵀ: one n x 3 by 3 x n product, then symmetrised.
+                self.p -= &pht * k.transpose();
+                let sym = (&self.p + self.p.transpose()) * 0.5;
+                self.p = sym;
+            }
+        }
         DenseOutcome::Applied(d2)
     }
 }
