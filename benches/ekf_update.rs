@@ -1,8 +1,8 @@
 //! EKF benchmarks: one tag update at N = 8, 16, 32, 64 landmarks against two dense
 //! baselines on the same inputs (the textbook Joseph form with its n x n `I - K H`,
 //! O(n³), and a careful dense `P -= K S Kᵀ`, O(n² m)), one predict, and delayed
-//! updates at N = 32 that roll
-//! back 0.9 s over a 50 Hz history. Run: `cargo bench --bench ekf_update`.
+//! updates at N = 32 that roll back 0.9 s over a 50 Hz history. Run:
+//! `cargo bench --bench ekf_update`.
 //!
 //! Times are the benchmark thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), not wall
 //! time: on a shared machine other processes would otherwise inflate every figure by
