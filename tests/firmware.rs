@@ -554,7 +554,10 @@ fn a_burst_at_20_hz_loses_no_frame() {
         harness_wall as f64 * 1e-6,
         st.acks
     );
-    let expect_cycles = (secs * p.rate) as usize;
+    // The cycle count is the host's timing (a loaded 2-core machine wakes late and the
+    // driver sends one cycle per wake-up, never a catch-up burst): 95 % of the rate.
+    // What the board must see is every frame that was sent, checked below exactly.
+    let expect_cycles = (0.95 * secs * p.rate) as usize;
     assert!(
         cycles.len() + 2 >= expect_cycles,
         "{} cycles in {secs} s at {} Hz",
@@ -604,7 +607,13 @@ fn a_reboot_mid_run_is_counted_and_the_board_boots_stopped() {
     // bootloader after a reset is not reproduced.)
     let before = board.events().len();
     board.power_on();
-    host.run_for(1.0, |_| Some(cmd));
+    // Until the driver has seen the new banner (bounded: an emulator slowed by a busy
+    // machine takes longer to boot than the real chip).
+    let t0 = std::time::Instant::now();
+    while host.driver.stats().board_reboots == 0 && t0.elapsed().as_secs_f64() < 10.0 {
+        host.run_for(0.1, |_| Some(cmd));
+    }
+    host.run_for(0.5, |_| Some(cmd));
     let st = host.driver.stats().clone();
     assert_eq!(st.board_reboots, 1, "the reboot banner is counted");
     assert_eq!(st.version.as_deref(), Some(FIRMWARE_VERSION));
