@@ -61,6 +61,12 @@ pub struct RawDrive {
     /// (the firmware acks every RUN; a hung board keeps its last PWM). 0 disables the
     /// check, for boards or simulators that do not ack.
     pub ack_timeout: f64,
+    /// The `ack_timeout` switched on when `ack_timeout` is 0 and the banner shows
+    /// Firmware_for_MegaPi (`Version: 0e.01...`, which acks every RUN), s; 0 never.
+    pub auto_ack_timeout: f64,
+    /// After a banner mid-run (the board rebooted: a brown-out), send nothing for this
+    /// long, then a reset and zeros; the wheels are commanded again only after it, s.
+    pub reboot_pause: f64,
     /// Motor calibration file (gain, deadband, PID), relative to the working directory.
     pub calib_file: PathBuf,
     /// Commands whose fastest wheel is below this are treated as "stop", rad/s: keeps
@@ -98,11 +104,19 @@ impl Default for RawDrive {
             reconnect_backoff_max: 5.0,
             fault_after: 5,
             ack_timeout: 0.0,
+            auto_ack_timeout: 1.0,
+            reboot_pause: 1.0,
             calib_file: PathBuf::from("calib/motors.toml"),
             rest_wheel_speed: 0.05,
             min_wheel_speed: 1.5,
         }
     }
+}
+
+/// Whether `port` is one the MegaPi firmware drives as a DC motor (1-4 and 9-12); any
+/// other number is silently ignored by the board, so that wheel would never turn.
+pub fn is_dc_motor_port(port: u8) -> bool {
+    matches!(port, 1..=4 | 9..=12)
 }
 
 /// Validated `[drive]` parameters.
@@ -136,6 +150,10 @@ pub struct DriveParams {
     pub fault_after: u32,
     /// Silence after which the link counts as lost, s (0 = never).
     pub ack_timeout: f64,
+    /// Ack timeout switched on by a Firmware_for_MegaPi banner, s (0 = never).
+    pub auto_ack_timeout: f64,
+    /// Quiet pause after a reboot banner mid-run, s.
+    pub reboot_pause: f64,
     /// Motor calibration file.
     pub calib_file: PathBuf,
     /// Rest threshold on the fastest wheel, rad/s.
@@ -177,6 +195,8 @@ impl RawDrive {
             reconnect_backoff_max: self.reconnect_backoff_max,
             fault_after: self.fault_after,
             ack_timeout: self.ack_timeout,
+            auto_ack_timeout: self.auto_ack_timeout,
+            reboot_pause: self.reboot_pause,
             calib_file: self.calib_file.clone(),
             rest_wheel_speed: self.rest_wheel_speed,
             min_wheel_speed: self.min_wheel_speed,
@@ -192,10 +212,13 @@ impl Section for RawDrive {
         check::in_range("half_width", self.half_width, 0.01, 1.0, "m")?;
         let ports = self.ports.to_array();
         for (i, name) in ["fl", "fr", "bl", "br"].iter().enumerate() {
-            if ports[i] == 0 {
+            if !is_dc_motor_port(ports[i]) {
                 return Err(FieldError::new(
                     format!("ports.{name}"),
-                    format!("must be a MegaPi port number 1-255, got {}", ports[i]),
+                    format!(
+                        "must be a MegaPi DC motor port (1-4 or 9-12), got {}",
+                        ports[i]
+                    ),
                 ));
             }
             if ports[..i].contains(&ports[i]) {
@@ -263,6 +286,19 @@ impl Section for RawDrive {
                 ),
             ));
         }
+        for (key, v) in [("auto_ack_timeout", self.auto_ack_timeout)] {
+            let v = check::in_range(key, v, 0.0, 60.0, "s")?;
+            if v > 0.0 && v < 2.0 / rate {
+                return Err(FieldError::new(
+                    key,
+                    format!(
+                        "must be 0 (off) or at least two send periods ({} s), got {v}",
+                        2.0 / rate
+                    ),
+                ));
+            }
+        }
+        check::in_range("reboot_pause", self.reboot_pause, 0.0, 30.0, "s")?;
         let rest_wheel_speed =
             check::non_negative("rest_wheel_speed", self.rest_wheel_speed, "rad/s")?;
         check::in_range(
@@ -307,6 +343,21 @@ mod tests {
         let r: RawDrive = toml::from_str("rate = -3.0").unwrap();
         let e = r.validate().unwrap_err();
         assert!(e.message.contains("-3"), "{e}");
+    }
+
+    #[test]
+    fn only_dc_motor_ports_are_accepted() {
+        for bad in [0u8, 5, 8, 13, 255] {
+            let mut r = RawDrive::default();
+            r.ports.fr = bad;
+            let e = r.validate().unwrap_err();
+            assert_eq!(e.key, "ports.fr");
+            assert!(e.message.contains(&format!("got {bad}")), "{e}");
+            assert!(e.message.contains("1-4 or 9-12"), "{e}");
+        }
+        let r: RawDrive =
+            toml::from_str("ports = { fl = 9, fr = 12, bl = 1, br = 4 }").unwrap();
+        assert_eq!(r.validate().unwrap().ports, [9, 12, 1, 4]);
     }
 
     #[test]

@@ -287,6 +287,12 @@ pub fn install_panic_stop(handle: StopHandle) {
     }));
 }
 
+/// Whether a banner's version is Makeblock's Firmware_for_MegaPi (`0e.01.018`), whose
+/// every RUN is acknowledged.
+pub fn is_megapi_firmware(version: &str) -> bool {
+    version.starts_with("0e.01")
+}
+
 /// Where the driver is.
 enum State<L> {
     /// No link; the next attempt is due at `retry_at`.
@@ -300,6 +306,14 @@ enum State<L> {
         link: L,
         /// Give up waiting (boards without auto-reset print nothing) at this time.
         deadline: Time,
+    },
+    /// The board rebooted mid-run (a banner while running): nothing is sent until
+    /// `until`, then a reset and zeros, as after a connect.
+    RebootPause {
+        /// The link.
+        link: L,
+        /// When the pause ends.
+        until: Time,
     },
     /// Sending at the fixed rate.
     Running {
@@ -351,7 +365,7 @@ pub struct DriverStats {
 pub enum TickOutcome {
     /// Not connected (waiting to retry, or retrying failed).
     Disconnected,
-    /// Connected, waiting for the banner.
+    /// Connected, waiting for the banner (or pausing after a reboot banner mid-run).
     AwaitingBanner,
     /// Nothing was due this tick.
     Idle,
@@ -381,6 +395,10 @@ pub struct MotorDriver<C: Connector> {
     fault_after: u32,
     /// Silence that counts as a lost link, s (0 = off).
     ack_timeout: f64,
+    /// The ack timeout a Firmware_for_MegaPi banner switches on when it is off, s.
+    auto_ack_timeout: f64,
+    /// Quiet pause after a reboot banner mid-run, s.
+    reboot_pause: f64,
     /// When the board last acknowledged (or the link came up).
     last_ack: Time,
     /// Current link state.
@@ -423,6 +441,8 @@ impl<C: Connector> MotorDriver<C> {
             backoff_max: p.reconnect_backoff_max,
             fault_after: p.fault_after,
             ack_timeout: p.ack_timeout,
+            auto_ack_timeout: p.auto_ack_timeout,
+            reboot_pause: p.reboot_pause,
             last_ack: 0.0,
             state: State::Disconnected {
                 retry_at: f64::NEG_INFINITY,
@@ -519,6 +539,7 @@ impl<C: Connector> MotorDriver<C> {
         match &self.state {
             State::Disconnected { retry_at } => *retry_at,
             State::AwaitBanner { deadline, .. } => (*deadline).min(self.next_send),
+            State::RebootPause { until, .. } => (*until).min(self.next_send),
             State::Running { .. } => self.next_send,
         }
     }
@@ -571,27 +592,26 @@ impl<C: Connector> MotorDriver<C> {
                             self.banner_timeout
                         );
                     }
-                    // Reset, then zeros: the first frames after (re)connect never move.
-                    let mut bytes = encode_reset().to_vec();
-                    bytes.extend(motor_bytes(&self.map, &WheelPwm::STOP));
-                    match send_on(&mut link, &bytes) {
-                        Ok(()) => {
-                            self.stats.cycles += 1;
-                            self.next_send = now + self.period;
-                            self.last_ack = now;
-                            (
-                                State::Running { link, since: now },
-                                TickOutcome::Sent(WheelPwm::STOP),
-                            )
-                        }
-                        Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
-                    }
+                    self.start_still(now, link)
                 }
                 Ok(_) => {
                     // Poll for the banner once a period, not in a busy loop.
                     self.next_send = now + self.period;
                     (
                         State::AwaitBanner { link, deadline },
+                        TickOutcome::AwaitingBanner,
+                    )
+                }
+            },
+            State::RebootPause { mut link, until } => match self.read(&mut link, false) {
+                Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
+                Ok(_) if now >= until => self.start_still(now, link),
+                Ok(_) => {
+                    // Nothing goes to the board while it boots; a command given now
+                    // is kept (and goes stale as usual), never sent before the reset.
+                    self.next_send = now + self.period;
+                    (
+                        State::RebootPause { link, until },
                         TickOutcome::AwaitingBanner,
                     )
                 }
@@ -624,6 +644,23 @@ impl<C: Connector> MotorDriver<C> {
                 let estop_now = estopped && !self.estop_acted;
                 match read {
                     Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
+                    Ok(true) => {
+                        // The board rebooted (brown-out): let it boot in peace, then
+                        // start still; the old command is not sent into its boot.
+                        tracing::warn!(
+                            "the MegaPi rebooted mid-run; pausing {} s before commanding again",
+                            self.reboot_pause
+                        );
+                        self.cmd = None;
+                        self.next_send = now + self.period;
+                        (
+                            State::RebootPause {
+                                link,
+                                until: now + self.reboot_pause,
+                            },
+                            TickOutcome::AwaitingBanner,
+                        )
+                    }
                     Ok(_) if now < self.next_send && !estop_now => {
                         (State::Running { link, since }, TickOutcome::Idle)
                     }
@@ -672,7 +709,9 @@ impl<C: Connector> MotorDriver<C> {
         self.cmd = None;
         let bytes = stop_bytes(&self.map);
         let link = match &mut self.state {
-            State::Running { link, .. } | State::AwaitBanner { link, .. } => link,
+            State::Running { link, .. }
+            | State::AwaitBanner { link, .. }
+            | State::RebootPause { link, .. } => link,
             State::Disconnected { .. } => {
                 // No link of our own: the panic-hook writer may still reach the board.
                 return if self.stop_handle.emergency_stop() {
@@ -685,6 +724,29 @@ impl<C: Connector> MotorDriver<C> {
             }
         };
         send_on(link, &bytes)
+    }
+
+    /// Reset, then zeros: the first frames after a (re)connect or a reboot never move.
+    fn start_still(&mut self, now: Time, mut link: C::Link) -> (State<C::Link>, TickOutcome) {
+        let mut bytes = encode_reset().to_vec();
+        bytes.extend(motor_bytes(&self.map, &WheelPwm::STOP));
+        match send_on(&mut link, &bytes) {
+            Ok(()) => {
+                self.stats.cycles += 1;
+                self.next_send = now + self.period;
+                self.last_ack = now;
+                (
+                    State::Running { link, since: now },
+                    TickOutcome::Sent(WheelPwm::STOP),
+                )
+            }
+            Err(e) => (self.lost(now, e), TickOutcome::Disconnected),
+        }
+    }
+
+    /// The ack timeout in force (configured, or switched on by the banner).
+    pub fn ack_timeout(&self) -> f64 {
+        self.ack_timeout
     }
 
     /// One counted attempt to open the port.
@@ -714,6 +776,16 @@ impl<C: Connector> MotorDriver<C> {
                             self.stats.board_reboots += 1;
                         }
                         tracing::info!("MegaPi banner: Version: {v}");
+                        if self.ack_timeout == 0.0
+                            && self.auto_ack_timeout > 0.0
+                            && is_megapi_firmware(&v)
+                        {
+                            tracing::info!(
+                                "Firmware_for_MegaPi acks every RUN: ack_timeout {} s",
+                                self.auto_ack_timeout
+                            );
+                            self.ack_timeout = self.auto_ack_timeout;
+                        }
                         self.stats.version = Some(v);
                     }
                     Reply::Value { .. } | Reply::Line(_) => {}
@@ -1076,6 +1148,82 @@ mod tests {
         wire.lock().unwrap().to_read = encode_banner("1");
         d.tick(0.2);
         assert_eq!(d.stats().board_reboots, 1);
+    }
+
+    #[test]
+    fn firmware_for_megapi_banner_switches_the_ack_timeout_on() {
+        let p = DriveParams::default();
+        // Another firmware (or none): the check stays off, silence is not a loss.
+        let (mut d, wire) = setup();
+        d.tick(0.0);
+        wire.lock().unwrap().to_read = encode_banner("1.2-other");
+        d.tick(0.0);
+        assert_eq!(d.ack_timeout(), 0.0);
+        for k in 1..60 {
+            assert_ne!(d.tick(0.05 * f64::from(k)), TickOutcome::Disconnected);
+        }
+        // Firmware_for_MegaPi: on, and a board that stops acking is noticed.
+        let (mut d, wire) = setup();
+        d.tick(0.0);
+        wire.lock().unwrap().to_read = encode_banner("0e.01.018");
+        d.tick(0.0);
+        assert_eq!(d.ack_timeout(), p.auto_ack_timeout);
+        let mut t = 0.0;
+        while d.tick(t) != TickOutcome::Disconnected {
+            t = d.next_deadline();
+            assert!(t <= p.auto_ack_timeout + p.period() + 1e-9, "not lost by {t}");
+        }
+        assert!(t > p.auto_ack_timeout - 1e-9, "lost too early, at {t}");
+        assert_eq!(d.stats().losses, 1);
+        // A configured ack_timeout is kept.
+        let wire = Shared::default();
+        let q = DriveParams {
+            ack_timeout: 0.5,
+            ..DriveParams::default()
+        };
+        let mut d = MotorDriver::new(&q, MemConnector(wire.clone()));
+        d.tick(0.0);
+        wire.lock().unwrap().to_read = encode_banner("0e.01.018");
+        d.tick(0.0);
+        assert_eq!(d.ack_timeout(), 0.5);
+    }
+
+    #[test]
+    fn a_reboot_banner_pauses_then_starts_still_before_commanding_again() {
+        let p = DriveParams::default();
+        let (mut d, wire) = setup();
+        d.tick(0.0);
+        wire.lock().unwrap().to_read = encode_banner("1");
+        d.tick(0.0);
+        d.command(0.0, WheelPwm([100; 4]));
+        assert_eq!(d.tick(0.05), TickOutcome::Sent(WheelPwm([100; 4])));
+        frames(&wire);
+        // Brown-out: the board reboots and prints its banner again.
+        wire.lock().unwrap().to_read = encode_banner("1");
+        let t0 = 0.1;
+        d.command(t0, WheelPwm([100; 4]));
+        assert_eq!(d.tick(t0), TickOutcome::AwaitingBanner);
+        assert_eq!(d.stats().board_reboots, 1);
+        let t = loop {
+            let t = d.next_deadline();
+            d.command(t, WheelPwm([100; 4]));
+            let out = d.tick(t);
+            if t < t0 + p.reboot_pause - 1e-9 {
+                assert_eq!(out, TickOutcome::AwaitingBanner, "at {t}");
+                assert!(frames(&wire).is_empty(), "sent into the boot at {t}");
+            } else {
+                assert_eq!(out, TickOutcome::Sent(WheelPwm::STOP), "at {t}");
+                break t;
+            }
+        };
+        assert!(t - t0 <= p.reboot_pause + p.period() + 1e-9, "{t}");
+        let f = frames(&wire);
+        assert_eq!(f[0], Frame::Reset, "a reset first after the pause");
+        assert_eq!(last_cycle(&f), [0; 4]);
+        // Only now are the wheels commanded again.
+        d.command(t, WheelPwm([100; 4]));
+        let t = d.next_deadline();
+        assert_eq!(d.tick(t), TickOutcome::Sent(WheelPwm([100; 4])));
     }
 
     #[test]
