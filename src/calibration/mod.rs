@@ -45,6 +45,13 @@ pub enum CalibError {
         /// Which measurement.
         when: String,
     },
+    /// A stop signal (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT) ended the calibration; the
+    /// rig sent the stop frames before returning this.
+    #[error("interrupted by {signal}: wheels stopped")]
+    Interrupted {
+        /// The signal's name.
+        signal: &'static str,
+    },
     /// The rig failed (serial, camera, simulator).
     #[error("calibration rig failed {when}: {message}")]
     Rig {

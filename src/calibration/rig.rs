@@ -3,6 +3,7 @@
 use super::*;
 use crate::geometry::Pose2;
 use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
+use crate::hw::signals::{signal_name, StopSignal};
 use crate::msg::{TagDetections, WheelPwm};
 use crate::time::Time;
 use std::fmt;
@@ -64,16 +65,34 @@ pub struct DriverRig<'a, C: Connector, E: RigEnv> {
     pub settle: f64,
     /// Longest wait for the driver to connect, s.
     pub connect_timeout: f64,
+    /// Set by the stop signals: checked before every driver tick (so within one
+    /// driver period during a step's hold and settle) and before every observation;
+    /// when set the rig sends the stop frames and returns [`CalibError::Interrupted`].
+    pub stop: StopSignal,
 }
 
 /// Slack when comparing times that are sums of periods, s.
 const TIME_EPS: f64 = 1e-9;
 
 impl<C: Connector, E: RigEnv> DriverRig<'_, C, E> {
+    /// Stop the wheels and fail if a stop signal arrived.
+    fn check_stop(&mut self) -> Result<(), CalibError> {
+        let Some(sig) = self.stop.raised() else {
+            return Ok(());
+        };
+        if let Err(e) = self.driver.stop() {
+            tracing::warn!("stop frames after {}: {e}", signal_name(sig));
+        }
+        Err(CalibError::Interrupted {
+            signal: signal_name(sig),
+        })
+    }
+
     /// Tick the driver until it is running (banner or banner timeout passed).
     fn connect(&mut self) -> Result<(), CalibError> {
         let give_up = self.env.now() + self.connect_timeout;
         while !self.driver.is_running() {
+            self.check_stop()?;
             let now = self.env.now();
             let outcome = self.driver.tick(now);
             self.env.on_tick(outcome)?;
@@ -121,7 +140,10 @@ fn rig_error(when: &str, e: impl fmt::Display) -> CalibError {
 
 impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        self.env.observe()
+        self.check_stop()?;
+        let pose = self.env.observe()?;
+        self.check_stop()?;
+        Ok(pose)
     }
 
     fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<f64, CalibError> {
@@ -131,13 +153,16 @@ impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
                 message: "a ladder step must not be all zeros".into(),
             });
         }
+        self.check_stop()?;
         self.connect()?;
         // Start on a send boundary, so the on-time is a whole number of periods.
         self.env.wait_until(self.driver.next_deadline())?;
+        self.check_stop()?;
         let end = self.env.now() + duration;
         let give_up = end + self.settle + self.connect_timeout;
         let (mut on, mut off) = (None, None);
         loop {
+            self.check_stop()?;
             let now = self.env.now();
             let want = if on.is_none() || now < end - TIME_EPS {
                 pwm

@@ -7,6 +7,7 @@ use crate::config::Config;
 use crate::geometry::Pose2;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
 use crate::hw::serial::{install_panic_stop, MotorDriver, SerialConnector};
+use crate::hw::signals::StopSignal;
 use crate::time::{Clock, MonotonicClock, Time};
 use crate::vision::{CameraModel, VisionStage};
 use std::sync::Arc;
@@ -87,6 +88,8 @@ pub fn calibrate_on_robot(
     camera: &CameraModel,
     plan: &CalibPlan,
 ) -> Result<CalibReport, CalibError> {
+    // Before anything can move: a stop signal ends the ladder with stop frames.
+    let stop = StopSignal::install().map_err(|e| rig_err("installing the signal handlers", e))?;
     let clock = MonotonicClock::new();
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
     let cam = OpenCvCamera::open(&cfg.vision.camera, camera.width, camera.height, shared)
@@ -109,6 +112,7 @@ pub fn calibrate_on_robot(
         env,
         settle: SETTLE,
         connect_timeout: CONNECT_TIMEOUT,
+        stop,
     };
     let result = calibrate(&mut rig, &cfg.drive, &cfg.control, plan);
     // Every exit path leaves the wheels stopped (Drop sends stop frames too).

@@ -216,6 +216,8 @@ pub fn calibrate_in_sim(
         env,
         settle: SETTLE,
         connect_timeout: CONNECT_TIMEOUT,
+        // The virtual board ends with the process: no signal handler needed.
+        stop: crate::hw::signals::StopSignal::default(),
     };
     let report = calibrate(&mut rig, &cfg.drive, &cfg.control, plan)?;
     // Every exit path leaves the wheels stopped.

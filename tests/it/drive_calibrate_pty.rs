@@ -1,6 +1,7 @@
 //! Calibration through the real serial driver: a pty stands in for the MegaPi, its
 //! frames drive a simulated base, a noisy tag pose observes it; the fit recovers the
-//! true gain and deadband within 5 %.
+//! true gain and deadband within 5 %. A stop signal mid-step ends the ladder with the
+//! stop frames within one driver period.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -12,6 +13,7 @@ use roomba::drive::megapi::{encode_banner, Decoder, Frame, ACK};
 use roomba::drive::{DriveParams, Mecanum, PortMap};
 use roomba::geometry::Pose2;
 use roomba::hw::serial::{MotorDriver, SerialConnector, TickOutcome};
+use roomba::hw::signals::StopSignal;
 use roomba::msg::WheelPwm;
 use serialport::{SerialPort, TTYPort};
 use std::io::{Read, Write};
@@ -44,6 +46,10 @@ struct PtyEnv {
     booted: bool,
     rng: ChaCha8Rng,
     noise: Normal<f64>,
+    /// Raise this signal on the flag once the clock passes the time (while moving).
+    signal_at: Option<(f64, StopSignal, i32)>,
+    /// When it was raised, and the PWM of the last cycle the board got before it.
+    raised: Option<(f64, WheelPwm)>,
 }
 
 impl PtyEnv {
@@ -88,6 +94,12 @@ impl RigEnv for PtyEnv {
         }
         // Land exactly on `t`: the driver compares deadlines exactly.
         self.t = self.t.max(t);
+        if let Some((at, flag, sig)) = &self.signal_at {
+            if self.raised.is_none() && self.t >= *at && self.pwm != WheelPwm::STOP {
+                flag.trigger(*sig);
+                self.raised = Some((self.t, self.pwm));
+            }
+        }
         Ok(())
     }
 
@@ -127,12 +139,15 @@ fn calibration_through_the_serial_driver_recovers_gain_and_deadband() {
         booted: false,
         rng: ChaCha8Rng::seed_from_u64(7),
         noise: Normal::new(0.0, 0.002).unwrap(),
+        signal_at: None,
+        raised: None,
     };
     let mut rig = DriverRig {
         driver: &mut driver,
         env,
         settle: 0.5,
         connect_timeout: 5.0,
+        stop: StopSignal::default(),
     };
     // Holds that are whole numbers of the driver's 50 ms period.
     let mut plan = CalibPlan::default();
@@ -155,4 +170,94 @@ fn calibration_through_the_serial_driver_recovers_gain_and_deadband() {
     println!("{report}");
     assert!(rig.env.t > 10.0, "the ladder ran on the simulated clock");
     assert_eq!(rig.driver.stats().connects, 1);
+}
+
+/// Every frame the board has not read yet (the driver wrote them before returning).
+fn drain(master: &mut TTYPort) -> Vec<Frame> {
+    master.set_timeout(Duration::from_millis(200)).unwrap();
+    let mut dec = Decoder::new();
+    let mut out = Vec::new();
+    let mut buf = [0u8; 256];
+    while let Ok(n) = master.read(&mut buf) {
+        if n == 0 {
+            break;
+        }
+        out.extend(dec.push(&buf[..n]));
+    }
+    out
+}
+
+#[test]
+fn a_stop_signal_mid_step_stops_the_wheels_within_one_driver_period() {
+    for (sig, name) in [
+        (nix::libc::SIGINT, "SIGINT"),
+        (nix::libc::SIGTERM, "SIGTERM"),
+        (nix::libc::SIGHUP, "SIGHUP"),
+        (nix::libc::SIGQUIT, "SIGQUIT"),
+    ] {
+        let (mut master, slave) = TTYPort::pair().expect("pty pair");
+        master.set_timeout(PTY_WAIT).unwrap();
+        let path = PathBuf::from(slave.name().unwrap());
+        let drive = DriveParams::default();
+        let mut driver = MotorDriver::new(&drive, SerialConnector::new(&path, drive.baud));
+        let stop = StopSignal::default();
+        let env = PtyEnv {
+            master,
+            _slave: slave,
+            dec: Decoder::new(),
+            map: PortMap::new(&drive),
+            plant: BasePlant::new(Mecanum::new(&drive), [truth(); 4], Pose2::identity()),
+            pwm: WheelPwm::STOP,
+            t: 0.0,
+            booted: false,
+            rng: ChaCha8Rng::seed_from_u64(7),
+            noise: Normal::new(0.0, 0.002).unwrap(),
+            // A few steps into the ladder, mid-hold.
+            signal_at: Some((4.03, stop.clone(), sig)),
+            raised: None,
+        };
+        let mut rig = DriverRig {
+            driver: &mut driver,
+            env,
+            settle: 0.5,
+            connect_timeout: 5.0,
+            stop,
+        };
+        let err = calibrate(
+            &mut rig,
+            &drive,
+            &ControlParams::default(),
+            &CalibPlan::default(),
+        )
+        .unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            format!("interrupted by {name}: wheels stopped")
+        );
+        let (at, moving) = rig.env.raised.expect("the signal was raised mid-step");
+        assert_ne!(moving, WheelPwm::STOP);
+        assert!(
+            rig.env.t - at <= drive.period() + 1e-9,
+            "{name}: stop frames {} s after the signal",
+            rig.env.t - at
+        );
+        // The board's last frames: a zero run on every wheel's port, then a reset.
+        let frames = drain(&mut rig.env.master);
+        let map = PortMap::new(&drive);
+        let n = frames.len();
+        assert!(n >= 5, "{name}: {frames:?}");
+        assert_eq!(frames[n - 1], Frame::Reset, "{name}");
+        let mut zeroed = [false; 4];
+        for f in &frames[n - 5..n - 1] {
+            match f {
+                Frame::MotorRun { port, speed } => {
+                    let (i, pwm) = map.from_wire(*port, *speed).unwrap();
+                    assert_eq!(pwm, 0, "{name}: {f:?}");
+                    zeroed[i] = true;
+                }
+                other => panic!("{name}: {other:?}"),
+            }
+        }
+        assert_eq!(zeroed, [true; 4], "{name}");
+    }
 }

@@ -1,5 +1,5 @@
 //! How a threaded run ends and how the wheels are stopped on request: the shared
-//! `Shutdown` (first reason wins, SIGINT/SIGTERM), the `EStop` latch
+//! `Shutdown` (first reason wins, SIGINT/SIGTERM/SIGHUP/SIGQUIT), the `EStop` latch
 //! (SIGUSR1/SIGUSR2) and their signal installation.
 
 use crate::runtime::{PipelineError, RunOutcome};
@@ -12,7 +12,8 @@ use std::sync::{Arc, Mutex};
 pub struct Shutdown {
     /// Set by any stage (done, fatal fault) through [`Shutdown::request`].
     flag: Arc<AtomicBool>,
-    /// Set asynchronously by SIGINT / SIGTERM (signal-hook writes only this flag).
+    /// Set asynchronously by SIGINT, SIGTERM, SIGHUP or SIGQUIT (signal-hook writes
+    /// only this flag).
     interrupted: Arc<AtomicBool>,
     /// The reason of the first request.
     outcome: Arc<Mutex<Option<RunOutcome>>>,
@@ -49,14 +50,17 @@ impl Shutdown {
         };
         match (&*g, self.interrupted.load(Ordering::SeqCst)) {
             (Some(o), _) => o.clone(),
-            (None, true) => RunOutcome::Aborted("interrupted (SIGINT/SIGTERM)".into()),
+            (None, true) => {
+                RunOutcome::Aborted("interrupted (SIGINT/SIGTERM/SIGHUP/SIGQUIT)".into())
+            }
             (None, false) => RunOutcome::Aborted("shutdown without a reason".into()),
         }
     }
 
-    /// Register SIGINT and SIGTERM to end the run.
+    /// Register SIGINT, SIGTERM, SIGHUP (a closed terminal or ssh session) and SIGQUIT
+    /// to end the run through the shutdown path, stop frames last.
     pub fn on_signals(&self) -> Result<(), PipelineError> {
-        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        for sig in crate::hw::signals::STOP_SIGNALS {
             signal_hook::flag::register(sig, self.interrupt_flag())
                 .map_err(|e| PipelineError::Stage(format!("cannot install signal {sig}: {e}")))?;
         }
