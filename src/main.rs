@@ -43,6 +43,8 @@ enum Command {
     Replay(roomba::app::replay::Args),
     /// Report a run log: coverage.png, slam.png, slam.gif, errors.png, summary.json.
     Report(roomba::app::report::Args),
+    /// Stop the wheels now: zeros to every wheel port and a reset, on `--port` or [drive].
+    Stop(roomba::app::stop::Args),
 }
 
 fn main() -> ExitCode {
@@ -82,6 +84,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Report(a) => roomba::app::report::run(&a),
         Command::Run(a) => roomba::app::run::run(&a),
         Command::Replay(a) => roomba::app::replay::run(&a),
+        Command::Stop(a) => roomba::app::stop::run(&a),
     }
 }
 

@@ -14,3 +14,4 @@ pub mod report;
 pub mod run;
 pub mod run_folder;
 pub mod sim;
+pub mod stop;

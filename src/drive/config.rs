@@ -355,8 +355,7 @@ mod tests {
             assert!(e.message.contains(&format!("got {bad}")), "{e}");
             assert!(e.message.contains("1-4 or 9-12"), "{e}");
         }
-        let r: RawDrive =
-            toml::from_str("ports = { fl = 9, fr = 12, bl = 1, br = 4 }").unwrap();
+        let r: RawDrive = toml::from_str("ports = { fl = 9, fr = 12, bl = 1, br = 4 }").unwrap();
         assert_eq!(r.validate().unwrap().ports, [9, 12, 1, 4]);
     }
 

@@ -1171,7 +1171,10 @@ mod tests {
         let mut t = 0.0;
         while d.tick(t) != TickOutcome::Disconnected {
             t = d.next_deadline();
-            assert!(t <= p.auto_ack_timeout + p.period() + 1e-9, "not lost by {t}");
+            assert!(
+                t <= p.auto_ack_timeout + p.period() + 1e-9,
+                "not lost by {t}"
+            );
         }
         assert!(t > p.auto_ack_timeout - 1e-9, "lost too early, at {t}");
         assert_eq!(d.stats().losses, 1);

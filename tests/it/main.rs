@@ -40,6 +40,7 @@ mod report_cli;
 mod report_lockstep;
 mod report_runlog;
 mod report_sim;
+mod safety_board;
 mod sim_camera;
 mod sim_megapi;
 mod sim_physics;
