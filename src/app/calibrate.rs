@@ -3,7 +3,7 @@
 //! `calib/motors.toml` atomically; `roomba calibrate camera` for the intrinsics.
 
 use crate::app::calibrate_camera::{run_camera, CameraArgs};
-use crate::calibration::robot_rig::calibrate_on_robot;
+use crate::calibration::robot_rig::{calibrate_on_robot, RobotOptions};
 use crate::calibration::sim_rig::calibrate_in_sim;
 use crate::calibration::{save, CalibPlan};
 use crate::config::Config;
@@ -15,6 +15,9 @@ use std::process::ExitCode;
 
 /// Longest hold of one ladder step, s.
 const MAX_HOLD: f64 = 1.2;
+/// Highest ladder PWM on the robot (the simulator's ladder goes to 180): the top steps
+/// add little to the fit and most of the risk.
+const ROBOT_MAX_PWM: f64 = 120.0;
 
 /// What to calibrate besides the motors.
 #[derive(clap::Subcommand, Debug)]
@@ -51,6 +54,11 @@ pub struct Args {
         allow_negative_numbers = true
     )]
     pub pose: Option<Vec<f64>>,
+    /// On the robot: the `[world]` tag placements are surveyed, so poses are measured
+    /// in the map frame and a step may pass from one tag to another. Without it, every
+    /// pose is in the frame of the first tag seen, which must stay in view.
+    #[arg(long, conflicts_with = "sim")]
+    pub tags_surveyed: bool,
     /// Where to write the calibration (default `[drive] calib_file`).
     #[arg(long, short)]
     pub output: Option<PathBuf>,
@@ -66,10 +74,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     let mut cfg = Config::load(&args.config)?;
     let camera = CameraModel::load(&args.camera)?;
-    let mut plan = CalibPlan {
-        delay: cfg.sim.delay,
-        ..CalibPlan::default()
-    };
+    // In the simulator the delay is the configured one; on the robot it is measured
+    // while calibrating (capture stamp to pose) and `[sim]` is never read.
+    let mut plan = CalibPlan::default();
+    if args.sim {
+        plan.delay = cfg.sim.delay;
+    }
     // Short holds keep the tag in view when the wheels are mismatched (a slow
     // left side turns the robot while it creeps forward).
     for axis in plan.axes.iter_mut() {
@@ -91,7 +101,14 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         };
         calibrate_in_sim(&cfg, &camera, start, &plan)?
     } else {
-        calibrate_on_robot(&cfg, &camera, &plan)?
+        for axis in plan.axes.iter_mut() {
+            axis.pwm.retain(|p| *p < ROBOT_MAX_PWM);
+            axis.pwm.push(ROBOT_MAX_PWM);
+        }
+        let options = RobotOptions {
+            tags_surveyed: args.tags_surveyed,
+        };
+        calibrate_on_robot(&cfg, &camera, &plan, options)?
     };
     print!("{report}");
     let out = args

@@ -28,7 +28,7 @@ pub use fit::{fit_axis, fit_wheels, identify};
 pub use ladder::{
     measure_axis, twist_of_motion, Axis, AxisFit, AxisPlan, CalibPlan, Sample, MIN_MOVING_STEPS,
 };
-pub use rig::{pose_from_tags, DriverRig, Rig, RigEnv};
+pub use rig::{check_wheels, pose_from_tags, DriverRig, Rig, RigEnv};
 pub use tune::{step_test, tune, StepResult, Tuning};
 
 use crate::control::ControlParams;
@@ -51,6 +51,31 @@ pub enum CalibError {
     Interrupted {
         /// The signal's name.
         signal: &'static str,
+    },
+    /// A ladder step tripped a limit (moved too far, or came too close to the tag): it
+    /// was cut short, the robot stopped and backed off by the same drive reversed.
+    #[error("step at PWM {pwm:?} aborted: {reason}; the robot stopped and backed off. Place it farther from the tag (0.6-1.0 m) and retry")]
+    StepLimit {
+        /// The step's PWM (FL, FR, BL, BR).
+        pwm: [i16; 4],
+        /// Which limit, with the value seen.
+        reason: String,
+    },
+    /// A wheel did not move the robot in the first check before the ladder.
+    #[error("wheel check: the {wheel} wheel (port {port}) did not move the robot at PWM {pwm} for {hold} s (moved {moved_mm:.1} mm, {turned_deg:.1} deg): check its cable, [drive] ports and the battery")]
+    WheelCheck {
+        /// Which wheel (FL, FR, BL, BR).
+        wheel: &'static str,
+        /// Its port.
+        port: u8,
+        /// The pulse's PWM.
+        pwm: i16,
+        /// The pulse's length, s.
+        hold: f64,
+        /// Translation seen, mm.
+        moved_mm: f64,
+        /// Rotation seen, degrees.
+        turned_deg: f64,
     },
     /// The rig failed (serial, camera, simulator).
     #[error("calibration rig failed {when}: {message}")]
@@ -210,6 +235,19 @@ pub fn calibrate(
     plan: &CalibPlan,
 ) -> Result<CalibReport, CalibError> {
     let fits = identify(rig, drive, plan)?;
+    // The delay the rig measured (on the robot: capture stamp to pose) over the plan's.
+    let measured;
+    let plan = match rig.measured_delay() {
+        Some(d) => {
+            tracing::info!("tuning for the measured capture-to-pose delay {d:.3} s");
+            measured = CalibPlan {
+                delay: d,
+                ..plan.clone()
+            };
+            &measured
+        }
+        None => plan,
+    };
     let wheels = fit_wheels(&Mecanum::new(drive), &fits)?;
     let mut calib = MotorCalib {
         forward: fits[0].calib,

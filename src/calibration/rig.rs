@@ -18,6 +18,11 @@ pub trait Rig {
     /// stop and wait until the robot is at rest again. Returns the time the PWM was
     /// actually applied (a driver sending at a fixed rate rounds to its period).
     fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<f64, CalibError>;
+    /// The capture-to-pose delay measured while observing, s, if the rig measures it
+    /// (the robot does; the simulator's is configured). Default: none.
+    fn measured_delay(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// The robot's pose in the frame of one tag, from a frame's detections: the tag `id`
@@ -36,6 +41,51 @@ pub fn pose_from_tags(dets: &TagDetections, id: Option<u32>) -> Option<(u32, Pos
         .map(|m| (m.id, m.rel.inverse()))
 }
 
+/// A pulse's motion below both of these counts as "the wheel did not turn": m, rad
+/// (tag-pose noise at rest is a few mm and a fraction of a degree).
+const CHECK_MIN_MOVE: f64 = 0.003;
+/// See [`CHECK_MIN_MOVE`].
+const CHECK_MIN_TURN: f64 = 0.01;
+
+/// The first check before any ladder: each wheel alone gets a short low-PWM pulse
+/// forward, which must move the robot (a mecanum wheel alone moves the base diagonally
+/// and turns it), then the same pulse back. A wheel that does not turn (unplugged,
+/// wrong port, flat battery) fails it by name before the ladder drives hard.
+pub fn check_wheels(
+    rig: &mut dyn Rig,
+    ports: [u8; 4],
+    pwm: i16,
+    hold: f64,
+) -> Result<(), CalibError> {
+    const NAMES: [&str; 4] = ["FL", "FR", "BL", "BR"];
+    for (i, wheel) in NAMES.iter().enumerate() {
+        let no_tag = |when: &str| CalibError::NoTag {
+            when: format!("{when} the {wheel} wheel's check"),
+        };
+        let before = rig.observe()?.ok_or_else(|| no_tag("before"))?;
+        let mut p = [0i16; 4];
+        p[i] = pwm;
+        rig.drive(WheelPwm(p), hold)?;
+        let after = rig.observe()?.ok_or_else(|| no_tag("after"))?;
+        let delta = before.inverse().compose(&after);
+        let moved = delta.translation().norm();
+        let turned = crate::geometry::wrap_angle(delta.yaw).abs();
+        if !(moved > CHECK_MIN_MOVE || turned > CHECK_MIN_TURN) {
+            return Err(CalibError::WheelCheck {
+                wheel,
+                port: ports[i],
+                pwm,
+                hold,
+                moved_mm: 1000.0 * moved,
+                turned_deg: turned.to_degrees(),
+            });
+        }
+        p[i] = -pwm;
+        rig.drive(WheelPwm(p), hold)?;
+    }
+    Ok(())
+}
+
 /// Time, waiting and the tag pose for a [`DriverRig`]: on the robot `wait_until`
 /// sleeps and `observe` asks the camera; in the simulator `wait_until` steps the
 /// physics (and the virtual MegaPi) and `observe` renders and detects.
@@ -51,6 +101,15 @@ pub trait RigEnv {
     fn on_tick(&mut self, outcome: TickOutcome) -> Result<(), CalibError> {
         let _ = outcome;
         Ok(())
+    }
+    /// Called on every tick while a step's PWM is on: a reason to cut the step short
+    /// (it moved too far, the tag is too close), if any. Default: none.
+    fn step_limit(&mut self) -> Result<Option<String>, CalibError> {
+        Ok(None)
+    }
+    /// The capture-to-pose delay measured so far, s (see [`Rig::measured_delay`]).
+    fn measured_delay(&self) -> Option<f64> {
+        None
     }
 }
 
@@ -131,6 +190,44 @@ impl<C: Connector, E: RigEnv> DriverRig<'_, C, E> {
     }
 }
 
+impl<C: Connector, E: RigEnv> DriverRig<'_, C, E> {
+    /// Undo a cut-short step: the same PWM reversed for as long as it was on (no
+    /// limit checks: it moves away from where the limit tripped), then stop and settle.
+    fn back_off(&mut self, pwm: WheelPwm, held: f64) -> Result<(), CalibError> {
+        let back = WheelPwm(pwm.0.map(|p| -p));
+        let end = self.env.now() + held.max(0.0);
+        let give_up = end + self.settle + self.connect_timeout;
+        let mut off = None;
+        loop {
+            self.check_stop()?;
+            let now = self.env.now();
+            let want = if now < end - TIME_EPS {
+                back
+            } else {
+                WheelPwm::STOP
+            };
+            self.driver.command(now, want);
+            let outcome = self.driver.tick(now);
+            self.env.on_tick(outcome)?;
+            if outcome == TickOutcome::Sent(WheelPwm::STOP)
+                && off.is_none()
+                && now >= end - TIME_EPS
+            {
+                off = Some(now);
+            }
+            match off {
+                Some(b) if now >= b + self.settle - TIME_EPS => return Ok(()),
+                _ if now > give_up => {
+                    let _ = self.driver.stop();
+                    return Err(rig_error("backing off", "the back-off did not finish"));
+                }
+                _ => {}
+            }
+            self.advance(now)?;
+        }
+    }
+}
+
 fn rig_error(when: &str, e: impl fmt::Display) -> CalibError {
     CalibError::Rig {
         when: when.into(),
@@ -139,6 +236,10 @@ fn rig_error(when: &str, e: impl fmt::Display) -> CalibError {
 }
 
 impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
+    fn measured_delay(&self) -> Option<f64> {
+        self.env.measured_delay()
+    }
+
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
         self.check_stop()?;
         let pose = self.env.observe()?;
@@ -161,10 +262,17 @@ impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
         let end = self.env.now() + duration;
         let give_up = end + self.settle + self.connect_timeout;
         let (mut on, mut off) = (None, None);
+        let mut tripped: Option<(String, f64)> = None;
         loop {
             self.check_stop()?;
             let now = self.env.now();
-            let want = if on.is_none() || now < end - TIME_EPS {
+            if let (Some(a), None, None) = (on, off, &tripped) {
+                if let Some(reason) = self.env.step_limit()? {
+                    tracing::warn!("ladder step {:?} cut short: {reason}", pwm.0);
+                    tripped = Some((reason, now - a));
+                }
+            }
+            let want = if tripped.is_none() && (on.is_none() || now < end - TIME_EPS) {
                 pwm
             } else {
                 WheelPwm::STOP
@@ -188,7 +296,13 @@ impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
                 _ => {}
             }
             match (on, off) {
-                (Some(a), Some(b)) if now >= b + self.settle - TIME_EPS => return Ok(b - a),
+                (Some(a), Some(b)) if now >= b + self.settle - TIME_EPS => {
+                    if let Some((reason, held)) = tripped {
+                        self.back_off(pwm, held)?;
+                        return Err(CalibError::StepLimit { pwm: pwm.0, reason });
+                    }
+                    return Ok(b - a);
+                }
                 _ if now > give_up => {
                     return Err(CalibError::Rig {
                         when: "during a ladder step".into(),

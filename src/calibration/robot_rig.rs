@@ -1,13 +1,18 @@
 //! `roomba calibrate` on the robot: the calibration procedure drives the MegaPi through
 //! the serial driver in real time, and the robot's pose comes from the USB camera and
-//! the detector looking at a fixed tag.
+//! the detector looking at a fixed tag. Safer than the simulator's rig: stop signals,
+//! a first check that each wheel turns, limits on every step, poses in one tag's frame
+//! unless the tags are surveyed, and the delay it tunes for measured, not configured.
 
-use crate::calibration::{calibrate, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv};
+use crate::calibration::{
+    calibrate, check_wheels, pose_from_tags, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
+};
 use crate::config::Config;
 use crate::geometry::Pose2;
 use crate::hw::camera::{FrameSource, OpenCvCamera};
 use crate::hw::serial::{install_panic_stop, MotorDriver, SerialConnector};
 use crate::hw::signals::StopSignal;
+use crate::msg::TagDetections;
 use crate::time::{Clock, MonotonicClock, Time};
 use crate::vision::{CameraModel, VisionStage};
 use std::sync::Arc;
@@ -20,13 +25,36 @@ const CONNECT_TIMEOUT: f64 = 5.0;
 /// Frames read and discarded before an observation, so the one used was captured
 /// after the robot came to rest (the capture buffer holds at most this many).
 const STALE_FRAMES: usize = 2;
+/// A step is cut short (then backed off) once the robot is this far from where it
+/// started the step, m: the ladder's steps are meant to move ~0.1-0.25 m.
+pub const MAX_STEP_DISTANCE: f64 = 0.3;
+/// ... or once the tag is nearer than this, m (the robot must not run into its wall).
+pub const MIN_TAG_RANGE: f64 = 0.25;
+/// The first check's pulse per wheel: PWM (physical direction) and length, s. Low,
+/// but above the deadband of the MegaPi's geared motors.
+pub const CHECK_PWM: i16 = 90;
+/// See [`CHECK_PWM`].
+pub const CHECK_HOLD: f64 = 0.5;
+
+/// How the robot's poses are measured.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RobotOptions {
+    /// The `[world]` tag placements are surveyed: measure in the map frame (the ladder
+    /// may pass from one tag to the next). Otherwise in the frame of the first tag seen.
+    pub tags_surveyed: bool,
+}
 
 struct RobotRigEnv {
     clock: MonotonicClock,
-    camera: OpenCvCamera,
+    camera: Box<dyn FrameSource>,
     vision: VisionStage,
     world: crate::world::World,
+    options: RobotOptions,
     tag: Option<u32>,
+    /// The pose at rest before the current step (the last observation).
+    rest: Option<Pose2>,
+    /// Capture stamp to pose available, per frame detected, s.
+    delays: Vec<f64>,
 }
 
 fn rig_err(when: &str, e: impl std::fmt::Display) -> CalibError {
@@ -50,15 +78,62 @@ impl RigEnv for RobotRigEnv {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        super::sim_rig::median_of_observations(|| self.observe_once())
+        let pose = super::sim_rig::median_of_observations(|| self.observe_once())?;
+        self.rest = pose;
+        Ok(pose)
+    }
+
+    fn step_limit(&mut self) -> Result<Option<String>, CalibError> {
+        let Some(dets) = self.detect(0)? else {
+            return Ok(None);
+        };
+        let Some(m) = dets
+            .tags
+            .iter()
+            .filter(|m| m.rel.is_finite())
+            .min_by(|a, b| {
+                a.rel
+                    .translation()
+                    .norm()
+                    .total_cmp(&b.rel.translation().norm())
+            })
+        else {
+            return Ok(None);
+        };
+        let range = m.rel.translation().norm();
+        if range < MIN_TAG_RANGE {
+            return Ok(Some(format!(
+                "tag {} is {range:.2} m away (limit {MIN_TAG_RANGE} m)",
+                m.id
+            )));
+        }
+        if let (Some(rest), Some(now)) = (self.rest, self.pose(&dets)) {
+            let moved = (now.translation() - rest.translation()).norm();
+            if moved > MAX_STEP_DISTANCE {
+                return Ok(Some(format!(
+                    "moved {moved:.2} m in one step (limit {MAX_STEP_DISTANCE} m)"
+                )));
+            }
+        }
+        Ok(None)
+    }
+
+    fn measured_delay(&self) -> Option<f64> {
+        let mut d = self.delays.clone();
+        if d.is_empty() {
+            return None;
+        }
+        d.sort_by(f64::total_cmp);
+        Some(d[d.len() / 2])
     }
 }
 
 impl RobotRigEnv {
-    /// One fresh camera frame's pose, if a tag is in it.
-    fn observe_once(&mut self) -> Result<Option<Pose2>, CalibError> {
+    /// The detections of a camera frame, after discarding `stale` buffered ones; the
+    /// capture-to-detections delay of each is recorded.
+    fn detect(&mut self, stale: usize) -> Result<Option<TagDetections>, CalibError> {
         let mut last = None;
-        for _ in 0..=STALE_FRAMES {
+        for _ in 0..=stale {
             last = self
                 .camera
                 .next_frame()
@@ -74,19 +149,42 @@ impl RobotRigEnv {
             .vision
             .process(frame.stamp, frame.value.seq, &frame.value.image)
             .map_err(|e| rig_err("detecting", e))?;
-        Ok(super::sim_rig::observe_pose(
-            &self.world,
-            &dets.value,
-            &mut self.tag,
-        ))
+        let delay = self.clock.now() - frame.stamp;
+        if delay.is_finite() && delay >= 0.0 {
+            self.delays.push(delay);
+        }
+        Ok(Some(dets.value))
+    }
+
+    /// The robot's pose from one frame's detections: in the map frame if the tags are
+    /// surveyed, else in the frame of the ladder's one tag.
+    fn pose(&mut self, dets: &TagDetections) -> Option<Pose2> {
+        if self.options.tags_surveyed {
+            super::sim_rig::observe_pose(&self.world, dets, &mut self.tag)
+        } else {
+            pose_from_tags(dets, self.tag).map(|(id, p)| {
+                self.tag.get_or_insert(id);
+                p
+            })
+        }
+    }
+
+    /// One fresh camera frame's pose, if a tag is in it.
+    fn observe_once(&mut self) -> Result<Option<Pose2>, CalibError> {
+        match self.detect(STALE_FRAMES)? {
+            Some(dets) => Ok(self.pose(&dets)),
+            None => Ok(None),
+        }
     }
 }
 
-/// Calibrate the real robot (it must face a tag 0.4-1.0 m away).
+/// Calibrate the real robot (it must face a tag 0.6-1.0 m away) with the configured
+/// camera.
 pub fn calibrate_on_robot(
     cfg: &Config,
     camera: &CameraModel,
     plan: &CalibPlan,
+    options: RobotOptions,
 ) -> Result<CalibReport, CalibError> {
     // Before anything can move: a stop signal ends the ladder with stop frames.
     let stop = StopSignal::install().map_err(|e| rig_err("installing the signal handlers", e))?;
@@ -94,6 +192,20 @@ pub fn calibrate_on_robot(
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
     let cam = OpenCvCamera::open(&cfg.vision.camera, camera.width, camera.height, shared)
         .map_err(|e| rig_err("opening the camera", e))?;
+    calibrate_with_camera(cfg, camera, Box::new(cam), clock, plan, options, stop)
+}
+
+/// [`calibrate_on_robot`] with a camera already open (stamping on `clock`) and the stop
+/// flag installed.
+pub fn calibrate_with_camera(
+    cfg: &Config,
+    camera: &CameraModel,
+    source: Box<dyn FrameSource>,
+    clock: MonotonicClock,
+    plan: &CalibPlan,
+    options: RobotOptions,
+    stop: StopSignal,
+) -> Result<CalibReport, CalibError> {
     let vision = cfg.vision_stage(camera)?;
     let mut driver = MotorDriver::new(
         &cfg.drive,
@@ -102,10 +214,13 @@ pub fn calibrate_on_robot(
     install_panic_stop(driver.stop_handle());
     let env = RobotRigEnv {
         clock,
-        camera: cam,
+        camera: source,
         vision,
         world: cfg.world.clone(),
+        options,
         tag: None,
+        rest: None,
+        delays: Vec::new(),
     };
     let mut rig = DriverRig {
         driver: &mut driver,
@@ -114,7 +229,8 @@ pub fn calibrate_on_robot(
         connect_timeout: CONNECT_TIMEOUT,
         stop,
     };
-    let result = calibrate(&mut rig, &cfg.drive, &cfg.control, plan);
+    let result = check_wheels(&mut rig, cfg.drive.ports, CHECK_PWM, CHECK_HOLD)
+        .and_then(|()| calibrate(&mut rig, &cfg.drive, &cfg.control, plan));
     // Every exit path leaves the wheels stopped (Drop sends stop frames too).
     let _ = driver.stop();
     result

@@ -1,13 +1,14 @@
 //! Calibration through the real serial driver: a pty stands in for the MegaPi, its
 //! frames drive a simulated base, a noisy tag pose observes it; the fit recovers the
 //! true gain and deadband within 5 %. A stop signal mid-step ends the ladder with the
-//! stop frames within one driver period.
+//! stop frames within one driver period; the first wheel check names a dead wheel; a
+//! step that moves too far is cut short and backed off.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use roomba::calibration::plant::{BasePlant, MotorParams};
-use roomba::calibration::{calibrate, CalibError, CalibPlan, DriverRig, RigEnv};
+use roomba::calibration::{calibrate, check_wheels, CalibError, CalibPlan, DriverRig, RigEnv};
 use roomba::control::ControlParams;
 use roomba::drive::megapi::{encode_banner, Decoder, Frame, ACK};
 use roomba::drive::{DriveParams, Mecanum, PortMap};
@@ -50,6 +51,10 @@ struct PtyEnv {
     signal_at: Option<(f64, StopSignal, i32)>,
     /// When it was raised, and the PWM of the last cycle the board got before it.
     raised: Option<(f64, WheelPwm)>,
+    /// Cut a step short once the base is this far from its last observed pose, m.
+    limit: Option<f64>,
+    /// The true pose at the last observation.
+    rest: Pose2,
 }
 
 impl PtyEnv {
@@ -110,7 +115,16 @@ impl RigEnv for PtyEnv {
         Ok(())
     }
 
+    fn step_limit(&mut self) -> Result<Option<String>, CalibError> {
+        let moved = (self.plant.pose().translation() - self.rest.translation()).norm();
+        Ok(self
+            .limit
+            .filter(|l| moved > *l)
+            .map(|l| format!("moved {moved:.3} m (limit {l} m)")))
+    }
+
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
+        self.rest = self.plant.pose();
         let p = self.plant.pose();
         let n = &self.noise;
         Ok(Some(Pose2::new(
@@ -141,6 +155,8 @@ fn calibration_through_the_serial_driver_recovers_gain_and_deadband() {
         noise: Normal::new(0.0, 0.002).unwrap(),
         signal_at: None,
         raised: None,
+        limit: None,
+        rest: Pose2::identity(),
     };
     let mut rig = DriverRig {
         driver: &mut driver,
@@ -215,6 +231,8 @@ fn a_stop_signal_mid_step_stops_the_wheels_within_one_driver_period() {
             // A few steps into the ladder, mid-hold.
             signal_at: Some((4.03, stop.clone(), sig)),
             raised: None,
+            limit: None,
+            rest: Pose2::identity(),
         };
         let mut rig = DriverRig {
             driver: &mut driver,
@@ -260,4 +278,99 @@ fn a_stop_signal_mid_step_stops_the_wheels_within_one_driver_period() {
         }
         assert_eq!(zeroed, [true; 4], "{name}");
     }
+}
+
+/// A board on a pty driving a base whose wheels are `wheels`, behind a fresh driver.
+fn pty_rig_parts(wheels: [MotorParams; 4]) -> (MotorDriver<SerialConnector>, PtyEnv) {
+    let (mut master, slave) = TTYPort::pair().expect("pty pair");
+    master.set_timeout(PTY_WAIT).unwrap();
+    let path = PathBuf::from(slave.name().unwrap());
+    let drive = DriveParams::default();
+    let driver = MotorDriver::new(&drive, SerialConnector::new(&path, drive.baud));
+    let env = PtyEnv {
+        master,
+        _slave: slave,
+        dec: Decoder::new(),
+        map: PortMap::new(&drive),
+        plant: BasePlant::new(Mecanum::new(&drive), wheels, Pose2::identity()),
+        pwm: WheelPwm::STOP,
+        t: 0.0,
+        booted: false,
+        rng: ChaCha8Rng::seed_from_u64(7),
+        noise: Normal::new(0.0, 0.0005).unwrap(),
+        signal_at: None,
+        raised: None,
+        limit: None,
+        rest: Pose2::identity(),
+    };
+    (driver, env)
+}
+
+#[test]
+fn the_wheel_check_passes_four_good_wheels_and_names_a_dead_one() {
+    let drive = DriveParams::default();
+    let (mut driver, env) = pty_rig_parts([truth(); 4]);
+    let mut rig = DriverRig {
+        driver: &mut driver,
+        env,
+        settle: 0.5,
+        connect_timeout: 5.0,
+        stop: StopSignal::default(),
+    };
+    check_wheels(&mut rig, drive.ports, 90, 0.5).unwrap();
+    // Each pulse is undone by the same pulse back: the robot ends near its start.
+    let end = rig.env.plant.pose();
+    assert!(end.translation().norm() < 0.02, "{end:?}");
+
+    let mut dead = [truth(); 4];
+    dead[2].gain = 0.0;
+    let (mut driver, env) = pty_rig_parts(dead);
+    let mut rig = DriverRig {
+        driver: &mut driver,
+        env,
+        settle: 0.5,
+        connect_timeout: 5.0,
+        stop: StopSignal::default(),
+    };
+    let err = check_wheels(&mut rig, drive.ports, 90, 0.5).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            CalibError::WheelCheck {
+                wheel: "BL",
+                port: 3,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("BL wheel (port 3)"), "{err}");
+}
+
+#[test]
+fn a_step_that_moves_too_far_is_cut_short_stopped_and_backed_off() {
+    let drive = DriveParams::default();
+    let (mut driver, mut env) = pty_rig_parts([truth(); 4]);
+    env.limit = Some(0.05);
+    let mut rig = DriverRig {
+        driver: &mut driver,
+        env,
+        settle: 0.5,
+        connect_timeout: 5.0,
+        stop: StopSignal::default(),
+    };
+    let mut plan = CalibPlan::default();
+    plan.axes[0].pwm = vec![180.0];
+    plan.axes[0].hold = 1.2;
+    plan.axes[0].max_hold = 1.2;
+    let err = calibrate(&mut rig, &drive, &ControlParams::default(), &plan).unwrap_err();
+    assert!(
+        matches!(&err, CalibError::StepLimit { reason, .. } if reason.contains("limit 0.05 m")),
+        "{err}"
+    );
+    // Cut at the limit (not after the full 1.2 s, ~0.4 m) and backed off to near the
+    // start; the wheels are still.
+    let end = rig.env.plant.pose();
+    assert!(end.translation().norm() < 0.03, "{end:?}");
+    assert_eq!(rig.env.pwm, WheelPwm::STOP);
 }
