@@ -204,6 +204,9 @@ pub fn calibrate_in_sim(
         sent: sent.clone(),
     };
     let mut driver = MotorDriver::new(&cfg.drive, connector);
+    // The virtual board dies with the process, but the path is the robot's: a panic
+    // writes the stop frames here as it does in `roomba run`.
+    crate::hw::serial::install_panic_stop(driver.stop_handle());
     let env = SimRigEnv {
         sim: &mut sim,
         vision,

@@ -286,17 +286,15 @@ impl Section for RawDrive {
                 ),
             ));
         }
-        for (key, v) in [("auto_ack_timeout", self.auto_ack_timeout)] {
-            let v = check::in_range(key, v, 0.0, 60.0, "s")?;
-            if v > 0.0 && v < 2.0 / rate {
-                return Err(FieldError::new(
-                    key,
-                    format!(
-                        "must be 0 (off) or at least two send periods ({} s), got {v}",
-                        2.0 / rate
-                    ),
-                ));
-            }
+        let auto = check::in_range("auto_ack_timeout", self.auto_ack_timeout, 0.0, 60.0, "s")?;
+        if auto > 0.0 && auto < 2.0 / rate {
+            return Err(FieldError::new(
+                "auto_ack_timeout",
+                format!(
+                    "must be 0 (off) or at least two send periods ({} s), got {auto}",
+                    2.0 / rate
+                ),
+            ));
         }
         check::in_range("reboot_pause", self.reboot_pause, 0.0, 30.0, "s")?;
         let rest_wheel_speed =

@@ -126,6 +126,9 @@ pub fn run_lockstep_into(
         sent: sent.clone(),
     };
     let mut driver = MotorDriver::new(&cfg.drive, connector);
+    // The virtual board dies with the process, but the path is the robot's: a panic
+    // writes the stop frames here as it does in `roomba run`.
+    crate::hw::serial::install_panic_stop(driver.stop_handle());
     let mut vision = cfg.vision_stage(&setup.camera)?;
     let mut ekf = EstimatorStage::new(cfg, 0.0, start)?;
     let mut control =

@@ -140,7 +140,7 @@ fn a_port_that_is_not_a_dc_motor_port_is_refused_by_key_and_value() {
     let dir = tempfile::tempdir().unwrap();
     let base = std::fs::read_to_string(repo("config.toml")).unwrap();
     for (wheel, bad) in [("fl", 5u8), ("br", 13), ("bl", 0)] {
-        let mut ports = vec![("fl", 11u8), ("fr", 2), ("bl", 3), ("br", 10)];
+        let mut ports = [("fl", 11u8), ("fr", 2), ("bl", 3), ("br", 10)];
         for p in ports.iter_mut() {
             if p.0 == wheel {
                 p.1 = bad;
