@@ -2,6 +2,7 @@
 
 pub mod calibrate;
 pub mod calibrate_camera;
+pub mod camera_source;
 pub mod capture;
 pub mod check_config;
 pub mod check_hw;

@@ -497,6 +497,121 @@ impl FrameSource for FileCamera {
     }
 }
 
+/// Longest single sleep while a [`PacedFile`] waits for a frame's time, wall s: the
+/// clock is read again after each (a clock that jumps is followed).
+const PACE_SLICE: std::time::Duration = std::time::Duration::from_millis(20);
+
+/// A [`FileCamera`] played in real time on the pipeline clock: the first frame is
+/// delivered at once and stamped with the clock's now, every later one when the clock
+/// has advanced by its stamp's offset from the first (the file's frame rate or its
+/// sidecar stamps), and stamped with that time. The size of every frame is checked
+/// against the size the camera calibration is for.
+pub struct PacedFile {
+    /// The file source.
+    inner: FileCamera,
+    /// The pipeline clock the stamps are put on.
+    clock: Arc<dyn Clock>,
+    /// Pipeline time minus file time, fixed at the first frame.
+    offset: Option<f64>,
+    /// A frame read ahead (the first, read to check the size at open).
+    pending: Option<Stamped<Frame>>,
+    /// The size the frames must have, px.
+    size: (u32, u32),
+}
+
+impl PacedFile {
+    /// Play `inner` on `clock`; the first frame is read now and must be `width` x
+    /// `height` px ([`CameraError::ModeRejected`] otherwise, [`CameraError::Open`] when
+    /// the source holds no frame).
+    pub fn new(
+        mut inner: FileCamera,
+        width: u32,
+        height: u32,
+        clock: Arc<dyn Clock>,
+    ) -> Result<PacedFile, CameraError> {
+        let first = inner.next_frame()?.ok_or_else(|| CameraError::Open {
+            source_name: inner.name.clone(),
+            reason: "it holds no frame".into(),
+        })?;
+        let s = PacedFile {
+            inner,
+            clock,
+            offset: None,
+            pending: None,
+            size: (width, height),
+        };
+        s.check_size(&first)?;
+        Ok(PacedFile {
+            pending: Some(first),
+            ..s
+        })
+    }
+
+    /// A frame of another size than the calibration's is refused.
+    fn check_size(&self, f: &Stamped<Frame>) -> Result<(), CameraError> {
+        let got = (f.value.image.cols() as u32, f.value.image.rows() as u32);
+        if got == self.size {
+            return Ok(());
+        }
+        Err(CameraError::ModeRejected {
+            source_name: self.inner.name.clone(),
+            asked: format!(
+                "{}x{} (the camera calibration's size)",
+                self.size.0, self.size.1
+            ),
+            got: format!("{}x{} (frame {})", got.0, got.1, f.value.seq),
+        })
+    }
+}
+
+impl FrameSource for PacedFile {
+    fn next_frame(&mut self) -> Result<Option<Stamped<Frame>>, CameraError> {
+        let f = match self.pending.take() {
+            Some(f) => f,
+            None => match self.inner.next_frame()? {
+                Some(f) => f,
+                None => return Ok(None),
+            },
+        };
+        self.check_size(&f)?;
+        let offset = *self.offset.get_or_insert(self.clock.now() - f.stamp);
+        let due = f.stamp + offset;
+        loop {
+            let left = due - self.clock.now();
+            if left.is_nan() || left <= 0.0 {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_secs_f64(left).min(PACE_SLICE));
+        }
+        Ok(Some(Stamped::new(due, f.value)))
+    }
+}
+
+/// The camera a command opens: the webcam of `[vision.camera]` (`params`) when
+/// `source` is `None`, otherwise the video file or image folder at `source` played
+/// at its frame rate ([`FileCamera`], its sidecar stamps if any) in real time on
+/// `clock` ([`PacedFile`]). Either way the frames are `width` x `height` px (the
+/// camera calibration's size: the webcam is opened at it, a file's frames must have
+/// it) and stamped on `clock`. This is what `--camera-source PATH`
+/// (`app::camera_source::CameraSourceArg`) selects.
+pub fn open_source(
+    source: Option<&Path>,
+    params: &CameraSourceParams,
+    width: u32,
+    height: u32,
+    clock: Arc<dyn Clock>,
+) -> Result<Box<dyn FrameSource>, CameraError> {
+    Ok(match source {
+        None => Box::new(OpenCvCamera::open(params, width, height, clock)?),
+        Some(path) => Box::new(PacedFile::new(
+            FileCamera::open(path, None, None)?,
+            width,
+            height,
+            clock,
+        )?),
+    })
+}
+
 /// Read a `seq,stamp` CSV (header optional); stamps must be finite and increasing and
 /// `seq` must count 0, 1, 2, ...
 pub fn read_stamps(path: &Path) -> Result<Vec<Time>, CameraError> {
