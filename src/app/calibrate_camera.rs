@@ -132,6 +132,7 @@ pub fn run_camera(args: &CameraArgs) -> anyhow::Result<ExitCode> {
     };
     let mount = base.map(|b| b.mount).unwrap_or(DEFAULT_MOUNT);
     let model = CameraModel::new(&RawCamera {
+        measured: true,
         width: size.width as u32,
         height: size.height as u32,
         fx: cal.fx,

@@ -3,12 +3,13 @@
 //! any wheel turns, then runs the threaded pipeline on the real devices, logs the run
 //! to `runs/<timestamp>/run.mcap`, reports it and prints the figures.
 
+use crate::app::camera_source::CameraSourceArg;
 use crate::app::coverage::load_checked_plan;
 use crate::app::progress::ProgressDisplay;
 use crate::app::run_folder::{start_live, RunFolder};
 use crate::config::Config;
 use crate::drive::MotorCalib;
-use crate::hw::camera::{FrameSource, OpenCvCamera};
+use crate::hw::camera::{open_source, FrameSource};
 use crate::hw::serial::{Connector, SerialConnector};
 use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
@@ -20,7 +21,7 @@ use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::Context;
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 
@@ -53,6 +54,13 @@ pub struct Args {
     #[arg(long, value_name = "ADDR", num_args = 0..=1,
           default_missing_value = crate::runtime::live::DEFAULT_ADDR)]
     pub live: Option<SocketAddr>,
+    /// Drive even with placeholder calibrations (`measured = false`, as shipped): the
+    /// guessed intrinsics, mount and motor gains make the estimates and moves wrong.
+    #[arg(long)]
+    pub allow_uncalibrated: bool,
+    /// The camera: the webcam, or `--camera-source PATH` (a rehearsal from a file).
+    #[command(flatten)]
+    pub camera_source: CameraSourceArg,
 }
 
 /// Run `roomba run`.
@@ -67,7 +75,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         .motors
         .clone()
         .unwrap_or_else(|| cfg.drive.calib_file.clone());
-    let calib = MotorCalib::load(&motors_path).with_context(|| {
+    let motors = MotorCalib::load_file(&motors_path).with_context(|| {
         format!(
             "refusing to move without a valid motor calibration (run `roomba calibrate` to make {})",
             motors_path.display()
@@ -79,6 +87,18 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             args.camera.display()
         )
     })?;
+    check_measured(
+        &[
+            (motors.measured, &motors_path, "roomba calibrate"),
+            (
+                camera.measured,
+                &args.camera,
+                "roomba calibrate camera --images DIR",
+            ),
+        ],
+        args.allow_uncalibrated,
+    )?;
+    let calib = motors.calib;
     let mut probe = SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud);
     drop(
         probe
@@ -87,13 +107,15 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     );
     let clock = MonotonicClock::new();
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
-    let first = OpenCvCamera::open(
-        &cfg.vision.camera,
-        camera.width,
-        camera.height,
-        shared.clone(),
-    )
-    .context("refusing to start: the camera cannot be opened")?;
+    let first = args
+        .camera_source
+        .open(
+            &cfg.vision.camera,
+            camera.width,
+            camera.height,
+            shared.clone(),
+        )
+        .context("refusing to start: the camera cannot be opened")?;
 
     // The live view last: it is dropped (and so stopped) on every way out from here.
     let live =
@@ -119,11 +141,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
 
     let params = cfg.vision.camera.clone();
     let (w, h) = (camera.width, camera.height);
+    let source = args.camera_source.camera_source.clone();
     let mut first = Some(first);
     let open = move || -> Result<Box<dyn FrameSource>, crate::hw::camera::CameraError> {
         match first.take() {
-            Some(cam) => Ok(Box::new(cam)),
-            None => Ok(Box::new(OpenCvCamera::open(&params, w, h, shared.clone())?)),
+            Some(cam) => Ok(cam),
+            None => open_source(source.as_deref(), &params, w, h, shared.clone()),
         }
     };
     let devices = Devices {
@@ -174,4 +197,33 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     } else {
         ExitCode::from(2)
     })
+}
+
+/// Refuse placeholder calibrations (`measured = false`) unless `allow`: each is
+/// `(measured, file, the command that makes a real one)`. Allowed ones are warned of.
+fn check_measured(files: &[(bool, &Path, &str)], allow: bool) -> anyhow::Result<()> {
+    let placeholders: Vec<String> = files
+        .iter()
+        .filter(|(measured, _, _)| !measured)
+        .map(|(_, path, cmd)| {
+            format!(
+                "{} is a placeholder (measured = false): `{cmd}` makes a measured one",
+                path.display()
+            )
+        })
+        .collect();
+    if placeholders.is_empty() {
+        return Ok(());
+    }
+    if allow {
+        for p in &placeholders {
+            tracing::warn!("--allow-uncalibrated: {p}");
+            eprintln!("roomba: warning: driving uncalibrated: {p}");
+        }
+        return Ok(());
+    }
+    anyhow::bail!(
+        "refusing to move with placeholder calibrations: {} (or pass --allow-uncalibrated to drive with them anyway)",
+        placeholders.join("; ")
+    )
 }

@@ -95,9 +95,9 @@ pub struct PidCalib {
     pub delay: f64,
 }
 
-/// The whole file.
+/// The whole file's values (whether they were measured is [`MotorCalibFile`]'s).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(from = "RawMotorCalib")]
 pub struct MotorCalib {
     /// Driving along body x.
     pub forward: AxisCalib,
@@ -113,6 +113,56 @@ pub struct MotorCalib {
     /// Follower gains; absent until `roomba calibrate` has tuned them.
     #[serde(default)]
     pub pid: Option<PidCalib>,
+}
+
+/// `calib/motors.toml` as written: the values and the `measured` key.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawMotorCalib {
+    /// False in a placeholder file (the shipped one); absent means measured (a file
+    /// written before the key existed was written by `roomba calibrate`).
+    #[serde(default = "measured_when_absent")]
+    measured: bool,
+    /// As [`MotorCalib::forward`].
+    forward: AxisCalib,
+    /// As [`MotorCalib::strafe`].
+    strafe: AxisCalib,
+    /// As [`MotorCalib::rotate`].
+    rotate: AxisCalib,
+    /// As [`MotorCalib::wheels`].
+    #[serde(default)]
+    wheels: Option<WheelsCalib>,
+    /// As [`MotorCalib::pid`].
+    #[serde(default)]
+    pid: Option<PidCalib>,
+}
+
+/// A file without `measured` predates the key, and only `roomba calibrate` wrote those.
+fn measured_when_absent() -> bool {
+    true
+}
+
+impl From<RawMotorCalib> for MotorCalib {
+    fn from(r: RawMotorCalib) -> Self {
+        Self {
+            forward: r.forward,
+            strafe: r.strafe,
+            rotate: r.rotate,
+            wheels: r.wheels,
+            pid: r.pid,
+        }
+    }
+}
+
+/// A motor calibration file as loaded: its values and whether they were measured
+/// (`measured = false` marks a placeholder, such as the shipped `calib/motors.toml`,
+/// which `roomba run` refuses unless `--allow-uncalibrated`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MotorCalibFile {
+    /// The values.
+    pub calib: MotorCalib,
+    /// The file's `measured` key (true when absent).
+    pub measured: bool,
 }
 
 impl Default for MotorCalib {
@@ -149,6 +199,17 @@ impl MotorCalib {
     pub fn load(path: &Path) -> Result<Self, DriveError> {
         Ok(load_toml(path, "motor calibration", |c: MotorCalib| {
             c.validate().map(|()| c)
+        })?)
+    }
+
+    /// Read and validate `path`, with its `measured` key.
+    pub fn load_file(path: &Path) -> Result<MotorCalibFile, DriveError> {
+        Ok(load_toml(path, "motor calibration", |r: RawMotorCalib| {
+            let calib = MotorCalib::from(r);
+            calib.validate().map(|()| MotorCalibFile {
+                calib,
+                measured: r.measured,
+            })
         })?)
     }
 
@@ -245,7 +306,8 @@ impl MotorCalib {
         Ok(())
     }
 
-    /// The file's text, with a header saying what wrote it.
+    /// The text of a measured calibration's file (`measured = true`: this is what
+    /// `roomba calibrate` writes), with a header saying what wrote it.
     pub fn to_toml(&self, header: &str) -> Result<String, DriveError> {
         let body = toml::to_string(self).map_err(|e| DriveError::CalibWrite {
             message: e.to_string(),
@@ -262,6 +324,7 @@ impl MotorCalib {
             "# the motor model when present), strafe/rotate: roller efficiency vs forward;\n",
         );
         out.push_str("# [forward] [strafe] [rotate]: the per-axis summary.\n");
+        out.push_str("measured = true\n\n");
         out.push_str(&body);
         Ok(out)
     }
@@ -330,8 +393,29 @@ mod tests {
     }
 
     #[test]
-    fn shipped_default_file_is_valid() {
+    fn shipped_default_file_is_valid_and_says_it_is_a_placeholder() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/motors.toml");
         MotorCalib::load(&path).unwrap();
+        assert!(!MotorCalib::load_file(&path).unwrap().measured);
+    }
+
+    #[test]
+    fn measured_is_written_true_and_absent_means_measured() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.toml");
+        let text = MotorCalib::default().to_toml("test").unwrap();
+        std::fs::write(&path, &text).unwrap();
+        assert!(MotorCalib::load_file(&path).unwrap().measured);
+        let old = text.replace("measured = true\n", "");
+        assert_ne!(old, text);
+        std::fs::write(&path, &old).unwrap();
+        assert!(MotorCalib::load_file(&path).unwrap().measured);
+        std::fs::write(&path, text.replace("measured = true", "measured = false")).unwrap();
+        let f = MotorCalib::load_file(&path).unwrap();
+        assert!(!f.measured);
+        assert_eq!(f.calib, MotorCalib::default());
+        let e =
+            MotorCalib::parse(&text.replace("measured = true", "measured = 3"), &path).unwrap_err();
+        assert!(e.to_string().contains("measured"), "{e}");
     }
 }

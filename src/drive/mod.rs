@@ -6,7 +6,7 @@ pub mod kinematics;
 pub mod megapi;
 pub mod motor;
 
-pub use calib::{AxisCalib, MotorCalib, PidCalib, WheelCalib, WheelsCalib};
+pub use calib::{AxisCalib, MotorCalib, MotorCalibFile, PidCalib, WheelCalib, WheelsCalib};
 pub use config::{DriveParams, PerWheel, RawDrive};
 pub use kinematics::{Mecanum, PortMap};
 pub use motor::{MotorCommand, MotorModel};

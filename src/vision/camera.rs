@@ -78,6 +78,11 @@ pub struct Mount {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawCamera {
+    /// False in a placeholder file (the shipped one: guessed intrinsics and mount);
+    /// absent means measured (a file written before the key existed came from
+    /// `roomba calibrate camera`).
+    #[serde(default = "measured_when_absent")]
+    pub measured: bool,
     /// Image width the intrinsics were calibrated for, px.
     pub width: u32,
     /// Image height, px.
@@ -100,6 +105,11 @@ pub struct RawCamera {
     pub mount: Mount,
 }
 
+/// A file without `measured` predates the key: `roomba calibrate camera` wrote it.
+fn measured_when_absent() -> bool {
+    true
+}
+
 fn zero_distortion() -> Vec<f64> {
     vec![0.0; 5]
 }
@@ -107,6 +117,8 @@ fn zero_distortion() -> Vec<f64> {
 /// A validated pinhole camera with OpenCV (Brown-Conrady) distortion, mounted on the robot.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraModel {
+    /// The values were measured (`roomba calibrate camera`), not a placeholder.
+    pub measured: bool,
     /// Image width, px.
     pub width: u32,
     /// Image height, px.
@@ -173,6 +185,7 @@ impl RawCamera {
         check::in_range("mount.pitch", m.pitch, -pi / 2.0, pi / 2.0, "rad")?;
         check::in_range("mount.yaw", m.yaw, -pi, pi, "rad")?;
         Ok(CameraModel {
+            measured: self.measured,
             width,
             height,
             fx,
@@ -225,6 +238,7 @@ impl CameraModel {
     /// The serde form (to save after calibration).
     pub fn to_raw(&self) -> RawCamera {
         RawCamera {
+            measured: self.measured,
             width: self.width,
             height: self.height,
             fx: self.fx,
@@ -410,6 +424,7 @@ mod tests {
 
     fn raw() -> RawCamera {
         RawCamera {
+            measured: true,
             width: 640,
             height: 480,
             fx: 500.0,
@@ -511,5 +526,26 @@ mod tests {
         let cam = CameraModel::load(&path).unwrap();
         assert_eq!((cam.width, cam.height), (640, 480));
         assert!(cam.mount.z > 0.05 && cam.mount.z < 0.2);
+        assert!(!cam.measured, "the shipped file is a placeholder");
+    }
+
+    #[test]
+    fn measured_round_trips_and_absent_means_measured() {
+        let cam = CameraModel::new(&raw()).unwrap();
+        let text = cam.to_toml().unwrap();
+        assert!(text.contains("measured = true"), "{text}");
+        let old = text.replace("measured = true\n", "");
+        assert_ne!(old, text);
+        assert!(
+            CameraModel::parse(&old, Path::new("c.toml"))
+                .unwrap()
+                .measured
+        );
+        let placeholder = text.replace("measured = true", "measured = false");
+        assert!(
+            !CameraModel::parse(&placeholder, Path::new("c.toml"))
+                .unwrap()
+                .measured
+        );
     }
 }

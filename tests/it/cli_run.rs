@@ -102,6 +102,7 @@ fn refuses_when_the_port_or_the_camera_cannot_be_opened() {
             motors.to_str().unwrap(),
             "--port",
             "/dev/ttyNOPE",
+            "--allow-uncalibrated",
         ],
         &repo("config.toml"),
     );
@@ -123,7 +124,13 @@ fn refuses_when_the_port_or_the_camera_cannot_be_opened() {
     .unwrap();
     let (ok, err) = run(
         &c,
-        &["--motors", motors.to_str().unwrap(), "--port", &slave_path],
+        &[
+            "--motors",
+            motors.to_str().unwrap(),
+            "--port",
+            &slave_path,
+            "--allow-uncalibrated",
+        ],
         &cfg,
     );
     assert!(!ok);
@@ -140,4 +147,77 @@ fn refuses_when_the_port_or_the_camera_cannot_be_opened() {
     let n = master.read(&mut buf).unwrap_or(0);
     assert_eq!(n, 0, "bytes reached the motor board: {:?}", &buf[..n]);
     drop(slave);
+}
+
+#[test]
+fn refuses_placeholder_calibrations_naming_the_commands_unless_allowed() {
+    let c = case();
+    let motors = repo("calib/motors.toml");
+    let base = [
+        "--motors",
+        motors.to_str().unwrap(),
+        "--port",
+        "/dev/ttyNOPE",
+    ];
+    // The shipped files are placeholders: refused, each named with its command.
+    let (ok, err) = run(&c, &base, &repo("config.toml"));
+    assert!(!ok);
+    assert!(
+        err.contains("placeholder")
+            && err.contains("motors.toml")
+            && err.contains("`roomba calibrate` makes")
+            && err.contains("camera.toml")
+            && err.contains("`roomba calibrate camera --images DIR` makes")
+            && err.contains("--allow-uncalibrated"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("serial port"),
+        "checked before the port: {err}"
+    );
+    assert!(!c.dir.path().join("run").exists(), "a run folder was made");
+
+    // The flag lets them through (to the next check, the port).
+    let mut allowed = base.to_vec();
+    allowed.push("--allow-uncalibrated");
+    let (ok, err) = run(&c, &allowed, &repo("config.toml"));
+    assert!(!ok);
+    assert!(
+        err.contains("serial port cannot be opened") && err.contains("driving uncalibrated"),
+        "{err}"
+    );
+
+    // Measured files (as the calibrations write them) pass without the flag; only
+    // the placeholder one of the two is named.
+    let cam = c.dir.path().join("camera.toml");
+    let text = std::fs::read_to_string(repo("calib/camera.toml")).unwrap();
+    std::fs::write(&cam, text.replace("measured = false", "measured = true")).unwrap();
+    let mut measured_cam = base.to_vec();
+    measured_cam.extend(["--camera", cam.to_str().unwrap()]);
+    let (ok, err) = run(&c, &measured_cam, &repo("config.toml"));
+    assert!(!ok);
+    assert!(
+        err.contains("motors.toml is a placeholder") && !err.contains("camera.toml"),
+        "{err}"
+    );
+    let mot = c.dir.path().join("motors.toml");
+    let text = std::fs::read_to_string(&motors).unwrap();
+    std::fs::write(&mot, text.replace("measured = false", "measured = true")).unwrap();
+    let (ok, err) = run(
+        &c,
+        &[
+            "--motors",
+            mot.to_str().unwrap(),
+            "--camera",
+            cam.to_str().unwrap(),
+            "--port",
+            "/dev/ttyNOPE",
+        ],
+        &repo("config.toml"),
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("serial port cannot be opened") && !err.contains("placeholder"),
+        "{err}"
+    );
 }

@@ -299,6 +299,10 @@ fn atomic_write_replaces_or_keeps_the_old_file() {
     assert_eq!(save(&report, &path, false).unwrap(), text);
     let back = MotorCalib::load(&path).unwrap();
     assert_eq!(back, report.calib);
+    assert!(
+        MotorCalib::load_file(&path).unwrap().measured,
+        "`roomba calibrate` writes measured = true"
+    );
     assert!(roomba::files::temp_files(&path).is_empty());
     // A directory that does not exist is an error naming the file.
     let e = write_atomic(Path::new("/nonexistent/dir/motors.toml"), b"x").unwrap_err();

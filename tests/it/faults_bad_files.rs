@@ -109,35 +109,35 @@ fn broken_motors() -> Vec<(String, &'static str)> {
     vec![
         (
             edit(&m, "gain = 0.07", "gain = nan"),
-            "calib/motors.toml:8: forward.gain: must be a positive number (rad/s per PWM), got NaN",
+            "calib/motors.toml:11: forward.gain: must be a positive number (rad/s per PWM), got NaN",
         ),
         (
             edit(&m, "gain = 0.06", "gain = -0.06"),
-            "calib/motors.toml:13: strafe.gain: must be a positive number (rad/s per PWM), got -0.06",
+            "calib/motors.toml:16: strafe.gain: must be a positive number (rad/s per PWM), got -0.06",
         ),
         (
             edit(&m, "deadband = 42.0", "deadband = -4.0"),
-            "calib/motors.toml:19: rotate.deadband: must be a number in [0, 200] (PWM), got -4",
+            "calib/motors.toml:22: rotate.deadband: must be a number in [0, 200] (PWM), got -4",
         ),
         (
             edit(&m, "deadband = 40.0", "deadband = 400.0"),
-            "calib/motors.toml:9: forward.deadband: must be a number in [0, 200] (PWM), got 400",
+            "calib/motors.toml:12: forward.deadband: must be a number in [0, 200] (PWM), got 400",
         ),
         (
             edit(&m, "delay = 0.0", "delay = -1.0"),
-            "calib/motors.toml:23: pid.delay: must be a non-negative number (s), got -1",
+            "calib/motors.toml:26: pid.delay: must be a non-negative number (s), got -1",
         ),
         (
             edit(&m, "residual = 0.0\n\n[strafe]", "residual = 0.0\nslip = 2\n\n[strafe]"),
-            "calib/motors.toml:11: unknown field `slip`, expected one of `gain`, `deadband`, `residual`",
+            "calib/motors.toml:14: unknown field `slip`, expected one of `gain`, `deadband`, `residual`",
         ),
         (
             edit(&m, "[forward]\ngain = 0.07\n", "[forward]\n"),
-            "calib/motors.toml:7: missing field `gain`",
+            "calib/motors.toml:10: missing field `gain`",
         ),
         (
             edit(&m, "kp = 1.5", "kp = \"big\""),
-            "calib/motors.toml:26: invalid type: string \"big\", expected f64",
+            "calib/motors.toml:29: invalid type: string \"big\", expected f64",
         ),
     ]
 }
@@ -159,32 +159,32 @@ fn broken_cameras() -> Vec<(String, &'static str)> {
     vec![
         (
             edit(&c, "fx = 500.0", "fx = nan"),
-            ":12: fx: must be a positive number (px), got NaN",
+            ":15: fx: must be a positive number (px), got NaN",
         ),
         (
             edit(&c, "fy = 500.0", "fy = -500.0"),
-            ":13: fy: must be a positive number (px), got -500",
+            ":16: fy: must be a positive number (px), got -500",
         ),
         (
             edit(&c, "width = 640", "width = -640"),
-            ":10: invalid value: integer `-640`, expected u32",
+            ":13: invalid value: integer `-640`, expected u32",
         ),
         (
             edit(&c, "fy = 500.0", "fy = 500.0\nfz = 1.0"),
-            ":14: unknown field `fz`, expected one of `width`, `height`, `fx`, `fy`, `cx`, `cy`, `distortion`, `rms`, `mount`",
+            ":17: unknown field `fz`, expected one of `measured`, `width`, `height`, `fx`, `fy`, `cx`, `cy`, `distortion`, `rms`, `mount`",
         ),
         (edit(&c, "cx = 319.5\n", ""), "missing field `cx`"),
         (
             edit(&c, "distortion = [-0.05, 0.01, 0.0, 0.0, 0.0]", "distortion = [-0.05, 0.01]"),
-            ":16: distortion: must be five finite numbers [k1, k2, p1, p2, k3], got [-0.05, 0.01]",
+            ":19: distortion: must be five finite numbers [k1, k2, p1, p2, k3], got [-0.05, 0.01]",
         ),
         (
             edit(&c, "z = 0.10", "z = inf"),
-            ":21: mount.z: must be a number in [0, 2] (m), got inf",
+            ":24: mount.z: must be a number in [0, 2] (m), got inf",
         ),
         (
             edit(&c, "pitch = 0.0", "pitch = \"down\""),
-            ":23: invalid type: string \"down\", expected f64",
+            ":26: invalid type: string \"down\", expected f64",
         ),
         (
             edit(&c, "\n[mount]\n", "\n[mount]\nheight = 1\n"),

@@ -124,6 +124,7 @@ fn calibrate_command_writes_the_file_and_refuses_too_few_views() {
     let prior = dir.path().join("camera.toml");
     let mut raw = truth.to_raw();
     raw.mount.z = 0.137;
+    raw.measured = false;
     std::fs::write(&prior, CameraModel::new(&raw).unwrap().to_toml().unwrap()).unwrap();
     let args = CameraArgs {
         images: imgs_dir.clone(),
@@ -136,6 +137,10 @@ fn calibrate_command_writes_the_file_and_refuses_too_few_views() {
     run_camera(&args).unwrap();
     let out = CameraModel::load(&prior).unwrap();
     assert_eq!(out.mount.z, 0.137);
+    assert!(
+        out.measured,
+        "`roomba calibrate camera` writes measured = true"
+    );
     assert!((out.fx - truth.fx).abs() / truth.fx < REL_TOL);
     assert!(out.rms.is_some());
     let leftovers: Vec<_> = std::fs::read_dir(dir.path())

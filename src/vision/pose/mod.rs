@@ -746,6 +746,7 @@ mod tests {
 
     pub(super) fn camera_raw() -> crate::vision::camera::RawCamera {
         crate::vision::camera::RawCamera {
+            measured: true,
             width: 640,
             height: 480,
             fx: 500.0,
