@@ -58,6 +58,15 @@ pub enum CameraError {
         /// How long the read blocked, s.
         waited: f64,
     },
+    /// The device vanished or fails at once (unplugged, reset by the kernel): it must
+    /// be closed and opened again.
+    #[error("camera {source_name}: lost: {reason}")]
+    Lost {
+        /// Device.
+        source_name: String,
+        /// Why it counts as lost.
+        reason: String,
+    },
     /// Frames resumed after a gap longer than the stall timeout.
     #[error("camera {source_name}: stalled, {gap:.2} s without a frame (limit {limit:.2} s)")]
     Stalled {
@@ -212,6 +221,43 @@ fn set_v4l_select_timeout(timeout: f64) {
     }
 }
 
+/// A failed grab that took less than this fraction of the read timeout did not wait
+/// for a frame: the device is gone or broken, not slow.
+const LOST_FRACTION: f64 = 0.5;
+
+/// Whether the device node of `device` (a path, or an index `N` for `/dev/videoN`)
+/// still exists.
+fn device_present(device: &str) -> bool {
+    match device.parse::<u32>() {
+        Ok(n) => Path::new(&format!("/dev/video{n}")).exists(),
+        Err(_) => Path::new(device).exists(),
+    }
+}
+
+/// What a failed grab means (pure): the device is lost when its node has vanished or
+/// the grab failed at once (OpenCV's V4L2 backend returns false immediately on a
+/// vanished device), a timeout when it waited about the read timeout for a frame.
+pub fn grab_failure(device: &str, present: bool, waited: f64, read_timeout: f64) -> CameraError {
+    if !present {
+        CameraError::Lost {
+            source_name: device.to_string(),
+            reason: "the device node has vanished (unplugged?)".into(),
+        }
+    } else if waited < LOST_FRACTION * read_timeout {
+        CameraError::Lost {
+            source_name: device.to_string(),
+            reason: format!(
+                "grab failed at once ({waited:.3} s, the read timeout is {read_timeout:.2} s)"
+            ),
+        }
+    } else {
+        CameraError::Timeout {
+            source_name: device.to_string(),
+            waited,
+        }
+    }
+}
+
 /// A V4L2 webcam through OpenCV, set to the calibrated size, the configured FOURCC and
 /// frame rate, and a one-frame buffer so every grab returns a fresh frame.
 pub struct OpenCvCamera {
@@ -312,14 +358,25 @@ impl FrameSource for OpenCvCamera {
         }
         let name = self.params.device.clone();
         let started = self.clock.now();
-        let grabbed = self.cap.grab()?;
+        let grabbed = self.cap.grab();
         let now = self.clock.now();
         let mono = monotonic_seconds();
-        if !grabbed {
-            return Err(CameraError::Timeout {
-                source_name: name,
-                waited: now - started,
-            });
+        match grabbed {
+            Ok(true) => {}
+            Ok(false) => {
+                return Err(grab_failure(
+                    &name,
+                    device_present(&name),
+                    now - started,
+                    self.params.read_timeout,
+                ))
+            }
+            Err(e) => {
+                return Err(CameraError::Lost {
+                    source_name: name,
+                    reason: format!("grab failed: {e}"),
+                })
+            }
         }
         let driver_ms = self.cap.get(videoio::CAP_PROP_POS_MSEC)?;
         let mut raw = Mat::default();
@@ -697,6 +754,25 @@ mod tests {
         assert!((g - 0.8).abs() < 1e-9);
         clock.advance(0.033);
         assert_eq!(d.frame(clock.now()), None);
+    }
+
+    #[test]
+    fn a_grab_that_fails_at_once_or_on_a_vanished_node_is_lost() {
+        assert!(matches!(
+            grab_failure("/dev/video0", false, 1.0, 1.0),
+            CameraError::Lost { .. }
+        ));
+        let e = grab_failure("/dev/video0", true, 0.001, 1.0);
+        assert!(
+            matches!(e, CameraError::Lost { .. }) && e.to_string().contains("at once"),
+            "{e}"
+        );
+        assert!(matches!(
+            grab_failure("/dev/video0", true, 1.0, 1.0),
+            CameraError::Timeout { .. }
+        ));
+        assert!(!device_present("/dev/video-does-not-exist"));
+        assert!(!device_present("987"));
     }
 
     #[test]

@@ -79,47 +79,91 @@ pub const CAMERA_STALLED: &str = "camera stalled";
 /// Event text when frames come back after a stall; read back by replay.
 pub const CAMERA_RESUMED: &str = "camera resumed";
 
+/// Weight of each new frame interval in the measured frame period (an exponential
+/// average over about ten intervals).
+const PERIOD_SMOOTHING: f64 = 0.1;
+
+/// Frame intervals longer than this are gaps, not the camera's rate, s (a webcam
+/// slower than 1 Hz is not delivering).
+const MAX_FRAME_PERIOD: f64 = 1.0;
+
 /// Watches the age of the newest frame: the EKF then predicts only, and the control
 /// stage holds still instead of search-turning once the uncertainty passes its bound.
+/// The limit is [`STALL_FRAME_PERIODS`] periods of the rate the camera delivers (an
+/// exponential average of the intervals between frames), never less than that many
+/// configured periods: a webcam that auto-exposes down to 7.5 fps is slow, not
+/// stalled.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraWatch {
-    /// Age beyond which the camera counts as stalled, s.
-    limit: f64,
-    /// Arrival time of the newest frame.
-    last: Option<Time>,
+    /// The configured frame period, s (the floor of the measured one).
+    nominal: f64,
+    /// The measured frame period, s, once two frames have arrived.
+    measured: Option<f64>,
+    /// Arrival time of the newest frame and the frames counted up to it.
+    last: Option<(Time, u64)>,
     /// Currently stalled.
     stalled: bool,
 }
 
 impl CameraWatch {
-    /// A watch for a camera delivering a frame every `frame_period` s.
+    /// A watch for a camera configured to deliver a frame every `frame_period` s.
     pub fn new(frame_period: f64) -> Self {
         Self {
-            limit: STALL_FRAME_PERIODS * frame_period,
+            nominal: frame_period,
+            measured: None,
             last: None,
             stalled: false,
         }
     }
 
-    /// A frame arrived at `t`.
+    /// One more frame arrived at `t`.
     pub fn frame(&mut self, t: Time) {
-        self.last = Some(self.last.map_or(t, |l| l.max(t)));
+        let total = self.last.map_or(1, |(_, n)| n + 1);
+        self.frames(t, total);
+    }
+
+    /// `total` frames have arrived so far, the newest at `t` (a reader that polls the
+    /// newest arrival sees several frames at once).
+    pub fn frames(&mut self, t: Time, total: u64) {
+        let Some((lt, ln)) = self.last else {
+            self.last = Some((t, total));
+            return;
+        };
+        if !(t > lt && total > ln) {
+            return;
+        }
+        let per = (t - lt) / (total - ln) as f64;
+        if per <= MAX_FRAME_PERIOD {
+            self.measured = Some(match self.measured {
+                Some(m) => m + PERIOD_SMOOTHING * (per - m),
+                None => per,
+            });
+        }
+        self.last = Some((t, total));
+    }
+
+    /// The measured frame period, s (None before two frames).
+    pub fn measured_period(&self) -> Option<f64> {
+        self.measured
+    }
+
+    /// The age beyond which the camera counts as stalled, s.
+    pub fn limit(&self) -> f64 {
+        STALL_FRAME_PERIODS * self.measured.unwrap_or(self.nominal).max(self.nominal)
     }
 
     /// Check at `now`; returns the event text on a change (stalled or resumed).
     pub fn check(&mut self, now: Time) -> Option<String> {
-        let last = self.last?;
+        let (last, _) = self.last?;
         let age = now - last;
-        let stalled = age > self.limit;
+        let limit = self.limit();
+        let stalled = age > limit;
         if stalled == self.stalled {
             return None;
         }
         self.stalled = stalled;
         Some(if stalled {
-            format!(
-                "{CAMERA_STALLED}: no frame for {age:.2} s (limit {:.2} s)",
-                self.limit
-            )
+            format!("{CAMERA_STALLED}: no frame for {age:.2} s (limit {limit:.2} s)")
         } else {
             CAMERA_RESUMED.to_string()
         })
@@ -369,6 +413,40 @@ mod tests {
         w.frame(1.6);
         assert_eq!(w.check(1.6).as_deref(), Some(CAMERA_RESUMED));
         assert!(w.ok());
+    }
+
+    #[test]
+    fn stall_limit_follows_the_delivered_rate_with_the_configured_floor() {
+        // Configured 30 fps, delivering 7.5 fps (auto-exposure): slow, not stalled.
+        let mut w = CameraWatch::new(1.0 / 30.0);
+        let slow = 1.0 / 7.5;
+        let mut t = 0.0;
+        for k in 0..40 {
+            t += slow;
+            w.frame(t);
+            // From the second frame on, the rate is measured.
+            if k >= 1 {
+                assert_eq!(
+                    w.check(t + 0.99 * slow),
+                    None,
+                    "flagged between frames at {t}"
+                );
+            }
+        }
+        assert!((w.measured_period().unwrap() - slow).abs() < 1e-6);
+        assert!((w.limit() - 3.0 * slow).abs() < 1e-6);
+        // A real gap is still a stall.
+        assert!(w.check(t + 3.5 * slow).unwrap().starts_with(CAMERA_STALLED));
+        // A gap longer than a second is not taken as the rate.
+        w.frame(t + 5.0);
+        assert!((w.measured_period().unwrap() - slow).abs() < 1e-6);
+        // Faster than configured: the configured period is the floor.
+        let mut w = CameraWatch::new(0.1);
+        for k in 1..=20 {
+            w.frames(k as f64 * 0.05, 2 * k);
+        }
+        assert!((w.measured_period().unwrap() - 0.025).abs() < 1e-9);
+        assert!((w.limit() - 0.3).abs() < 1e-9);
     }
 
     #[test]

@@ -86,17 +86,23 @@ pub(super) fn send_blocking<T>(tx: &Sender<T>, v: T, shutdown: &Shutdown) -> boo
     }
 }
 
-/// The arrival time (pipeline clock, ns) of the newest camera frame: written by the
-/// camera stage (or the simulator in fast mode), read by the EKF's stall watch.
+/// The arrival time (pipeline clock, ns) of the newest camera frame and the frames
+/// counted so far: written by the camera stage (or the simulator in fast mode), read
+/// by the EKF's stall watch (which measures the delivered rate from them).
 #[derive(Debug, Clone, Default)]
-pub struct FrameArrival(Arc<AtomicU64>);
+pub struct FrameArrival(Arc<AtomicU64>, Arc<AtomicU64>);
 
 impl FrameArrival {
     /// A frame arrived at `t`.
     pub fn set(&self, t: Time) {
         if t.is_finite() && t >= 0.0 {
             self.0.fetch_max((t * 1e9).round() as u64, Ordering::SeqCst);
+            self.1.fetch_add(1, Ordering::SeqCst);
         }
+    }
+    /// Frames counted so far.
+    pub fn count(&self) -> u64 {
+        self.1.load(Ordering::SeqCst)
     }
     /// The newest arrival, `None` before the first frame.
     pub fn get(&self) -> Option<Time> {

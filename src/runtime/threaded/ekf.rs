@@ -26,7 +26,8 @@ pub(super) struct EkfLoop<'a> {
     pub period: f64,
     /// The estimator's start time, s (the first tick is one period after it).
     pub t0: Time,
-    /// The camera's frame period, s (the stall watch's unit).
+    /// The camera's configured frame period, s (the stall watch's floor; it measures
+    /// the delivered rate).
     pub frame_period: f64,
     /// The newest frame arrival, for the stall watch.
     pub arrival: &'a FrameArrival,
@@ -96,7 +97,7 @@ pub(super) fn ekf_loop(
             });
         }
         if let Some(a) = arrival.get() {
-            watch.frame(a);
+            watch.frames(a, arrival.count());
         }
         if let Some(e) = watch.check(t) {
             tracing::warn!("{e}");
