@@ -221,3 +221,46 @@ fn refuses_placeholder_calibrations_naming_the_commands_unless_allowed() {
         "{err}"
     );
 }
+
+#[test]
+fn camera_source_is_opened_by_run_and_a_wrong_size_is_refused() {
+    use opencv::core::{Mat, Scalar, Vector, CV_8UC1};
+    let c = case();
+    let frames = c.dir.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let img = Mat::new_rows_cols_with_default(240, 320, CV_8UC1, Scalar::all(128.0)).unwrap();
+    let p = frames.join("f0000.png");
+    assert!(opencv::imgcodecs::imwrite(p.to_str().unwrap(), &img, &Vector::new()).unwrap());
+    let (mut master, slave) = serialport::TTYPort::pair().unwrap();
+    let slave_path = slave.name().unwrap();
+    let motors = repo("calib/motors.toml");
+    let (ok, err) = run(
+        &c,
+        &[
+            "--motors",
+            motors.to_str().unwrap(),
+            "--port",
+            &slave_path,
+            "--allow-uncalibrated",
+            "--camera-source",
+            frames.to_str().unwrap(),
+        ],
+        &repo("config.toml"),
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("camera cannot be opened")
+            && err.contains("frames")
+            && err.contains("640x480")
+            && err.contains("320x240"),
+        "{err}"
+    );
+    use serialport::SerialPort;
+    master
+        .set_timeout(std::time::Duration::from_millis(50))
+        .unwrap();
+    let mut buf = [0u8; 64];
+    let n = master.read(&mut buf).unwrap_or(0);
+    assert_eq!(n, 0, "bytes reached the motor board: {:?}", &buf[..n]);
+    drop(slave);
+}
