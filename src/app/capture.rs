@@ -5,7 +5,7 @@
 
 use crate::calibration::chessboard::{corners_vec, find_corners, Board, ViewSelector, ViewVerdict};
 use crate::config::Config;
-use crate::hw::camera::{CameraError, FileCamera, FrameSource, OpenCvCamera};
+use crate::hw::camera::{CameraError, FrameSource};
 use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::{bail, Context};
@@ -52,18 +52,16 @@ const MIN_SCALE: f64 = 1.25;
 
 /// The webcam of `[vision.camera]` at the calibration's size, or the file source.
 fn open_source(args: &Args) -> anyhow::Result<Box<dyn FrameSource>> {
-    if let Some(path) = &args.camera_source {
-        return Ok(Box::new(FileCamera::open(path, None, None)?));
-    }
     let cfg = Config::load(&args.config)?;
     let camera = CameraModel::load(&args.camera)?;
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
-    Ok(Box::new(OpenCvCamera::open(
+    Ok(crate::hw::camera::open_source(
+        args.camera_source.as_deref(),
         &cfg.vision.camera,
         camera.width,
         camera.height,
         clock,
-    )?))
+    )?)
 }
 
 /// Run `roomba capture`.

@@ -10,7 +10,7 @@ use crate::calibration::{CalibError, DriverRig, Rig, RigEnv};
 use crate::config::Config;
 use crate::drive::Mecanum;
 use crate::geometry::Pose2;
-use crate::hw::camera::{CameraError, FileCamera, FrameSource, OpenCvCamera};
+use crate::hw::camera::{CameraError, FrameSource};
 use crate::hw::serial::{install_panic_stop, MotorDriver, SerialConnector};
 use crate::msg::WheelPwm;
 use crate::time::{Clock, MonotonicClock, Time};
@@ -137,16 +137,14 @@ fn open_source(
     camera: &CameraModel,
     clock: &MonotonicClock,
 ) -> Result<Box<dyn FrameSource>, CameraError> {
-    if let Some(path) = &args.camera_source {
-        return Ok(Box::new(FileCamera::open(path, None, None)?));
-    }
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
-    Ok(Box::new(OpenCvCamera::open(
+    crate::hw::camera::open_source(
+        args.camera_source.as_deref(),
         &cfg.vision.camera,
         camera.width,
         camera.height,
         shared,
-    )?))
+    )
 }
 
 /// The wheel names in `WheelPwm` order.
@@ -179,6 +177,9 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         cfg.drive.serial_path = port.clone();
     }
     let camera = CameraModel::load(&args.camera)?;
+    // SIGINT, SIGTERM, SIGHUP and SIGQUIT stop a wheel mid-pulse (the rig checks this
+    // before every driver tick); installed before the board is opened.
+    let stop = crate::hw::signals::StopSignal::install()?;
     let clock = MonotonicClock::new();
     let mut rows = Vec::new();
 
@@ -220,6 +221,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             env,
             settle: SETTLE,
             connect_timeout: CONNECT_TIMEOUT,
+            stop,
         };
         let result = wheel_rows(args, &cfg, &mut rig, &mut rows);
         // Every exit path leaves the wheels stopped (Drop sends stop frames too).
