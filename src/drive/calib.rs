@@ -416,6 +416,8 @@ mod tests {
         assert_eq!(f.calib, MotorCalib::default());
         let e =
             MotorCalib::parse(&text.replace("measured = true", "measured = 3"), &path).unwrap_err();
-        assert!(e.to_string().contains("measured"), "{e}");
+        // The line of the key and what was expected.
+        let e = e.to_string();
+        assert!(e.contains("m.toml:") && e.contains("boolean"), "{e}");
     }
 }
