@@ -177,12 +177,54 @@ fn observation_text(o: &Observation) -> String {
     s
 }
 
+/// What the pose of an image can be based on, by its size against the calibration's.
+enum Fit {
+    /// The calibration's own size.
+    Calibrated,
+    /// Another size of the same aspect: the intrinsics scaled by this factor.
+    Scaled(f64),
+    /// Another aspect: ids, corners, hamming and margin only, no pose.
+    DetectOnly,
+}
+
+/// How an image of `w` x `h` px relates to the calibration.
+fn fit(camera: &CameraModel, w: u32, h: u32) -> Fit {
+    if (w, h) == (camera.width, camera.height) {
+        return Fit::Calibrated;
+    }
+    let (sx, sy) = (
+        f64::from(w) / f64::from(camera.width),
+        f64::from(h) / f64::from(camera.height),
+    );
+    if (sx / sy - 1.0).abs() < 0.01 {
+        Fit::Scaled(sx)
+    } else {
+        Fit::DetectOnly
+    }
+}
+
+/// `camera` at `w` x `h`: intrinsics scaled by `s` (pixel centres stay centres).
+fn scaled_camera(camera: &CameraModel, w: u32, h: u32, s: f64) -> anyhow::Result<CameraModel> {
+    let mut raw = camera.to_raw();
+    raw.width = w;
+    raw.height = h;
+    raw.fx *= s;
+    raw.fy *= s;
+    raw.cx = (raw.cx + 0.5) * s - 0.5;
+    raw.cy = (raw.cy + 0.5) * s - 0.5;
+    Ok(CameraModel::new(&raw)?)
+}
+
 /// Run the detector on every image; unreadable ones are reported and make the exit
-/// code non-zero, the others are still processed.
+/// code non-zero, the others are still processed. An image of another size than the
+/// calibration still gets its ids, corners, hamming and margin: its pose comes from the
+/// intrinsics scaled to its size when the aspect matches (said so), else none (a note).
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let camera = CameraModel::load(&args.camera)?;
     let (params, sizes) = settings(args)?;
-    let mut stage = VisionStage::new(&params, &camera, sizes).context("building the detector")?;
+    let mut stage =
+        VisionStage::new(&params, &camera, sizes.clone()).context("building the detector")?;
+    let mut other: Option<((u32, u32), VisionStage)> = None;
     let mut failures = 0usize;
     let mut docs = Vec::new();
     for path in &args.images {
@@ -190,19 +232,84 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             .map_err(anyhow::Error::from)
             .and_then(|img| {
                 anyhow::ensure!(!img.empty(), "cannot read image (missing or not an image)");
-                Ok(stage.observe(&img)?)
+                let (w, h) = (img.cols().max(0) as u32, img.rows().max(0) as u32);
+                let f = fit(&camera, w, h);
+                let obs = match f {
+                    Fit::Calibrated => stage.observe(&img)?,
+                    Fit::Scaled(_) | Fit::DetectOnly => {
+                        if other.as_ref().is_none_or(|(size, _)| *size != (w, h)) {
+                            // Another aspect: any camera of this size detects the same
+                            // tags (the decode does not use the intrinsics); its poses
+                            // are not reported.
+                            let s = match f {
+                                Fit::Scaled(s) => s,
+                                _ => f64::from(w) / f64::from(camera.width),
+                            };
+                            let cam = scaled_camera(&camera, w, h, s)?;
+                            let st = VisionStage::new(&params, &cam, sizes.clone())
+                                .context("building the detector")?;
+                            other = Some(((w, h), st));
+                        }
+                        match other.as_mut() {
+                            Some((_, st)) => st.observe(&img)?,
+                            None => Vec::new(),
+                        }
+                    }
+                };
+                let note = match f {
+                    Fit::Calibrated => None,
+                    Fit::Scaled(s) => Some(format!(
+                        "the image is {w}x{h}, the calibration {}x{}: poses use its intrinsics scaled by {s:.4}",
+                        camera.width, camera.height
+                    )),
+                    Fit::DetectOnly => Some(format!(
+                        "the image is {w}x{h}, the calibration {}x{} (another aspect): ids, corners, hamming and margin only, no pose",
+                        camera.width, camera.height
+                    )),
+                };
+                Ok((obs, note, matches!(f, Fit::DetectOnly)))
             });
         match result {
-            Ok(obs) => {
+            Ok((mut obs, note, detect_only)) => {
+                if detect_only {
+                    for o in &mut obs {
+                        o.pose = None;
+                    }
+                }
                 if args.json {
+                    let tags: Vec<Value> = obs
+                        .iter()
+                        .map(|o| {
+                            let mut v = observation_json(o);
+                            if detect_only {
+                                v["base_link"] = Value::Null;
+                            }
+                            v
+                        })
+                        .collect();
                     docs.push(json!({
                         "file": path.display().to_string(),
-                        "tags": obs.iter().map(observation_json).collect::<Vec<_>>(),
+                        "note": note,
+                        "tags": tags,
                     }));
                 } else {
                     println!("{}: {} tag(s)", path.display(), obs.len());
+                    if let Some(n) = &note {
+                        println!("  note: {n}");
+                    }
                     for o in &obs {
-                        print!("{}", observation_text(o));
+                        let text = observation_text(o);
+                        if detect_only {
+                            // Only the detection lines: no pose, no base_link measurement.
+                            for l in text.lines().filter(|l| {
+                                !l.trim_start().starts_with("base_link")
+                                    && !l.trim_start().starts_with("rejected")
+                            }) {
+                                println!("{l}");
+                            }
+                        } else {
+                            print!("{text}");
+                        }
                     }
                 }
             }

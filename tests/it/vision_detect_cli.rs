@@ -93,3 +93,59 @@ fn detect_prints_tags_and_reports_unreadable_files() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("quad_decimate"));
 }
+
+#[test]
+fn detect_works_on_images_of_any_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.png");
+    write_tag_image(&good, 17);
+    let img = imgcodecs::imread(good.to_str().unwrap(), imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    // Half size, same aspect: poses from the scaled intrinsics, said so.
+    let half = dir.path().join("half.png");
+    let mut small = opencv::core::Mat::default();
+    opencv::imgproc::resize(
+        &img,
+        &mut small,
+        opencv::core::Size::new(320, 240),
+        0.0,
+        0.0,
+        opencv::imgproc::INTER_AREA,
+    )
+    .unwrap();
+    assert!(imgcodecs::imwrite(half.to_str().unwrap(), &small, &Vector::new()).unwrap());
+    // Another aspect (799x533, an ordinary photo's): ids and corners, no pose, a note.
+    let photo = dir.path().join("photo.png");
+    let mut odd = opencv::core::Mat::default();
+    opencv::imgproc::resize(
+        &img,
+        &mut odd,
+        opencv::core::Size::new(799, 533),
+        0.0,
+        0.0,
+        opencv::imgproc::INTER_LINEAR,
+    )
+    .unwrap();
+    assert!(imgcodecs::imwrite(photo.to_str().unwrap(), &odd, &Vector::new()).unwrap());
+    let out = roomba()
+        .args(["detect", "--config", "config.toml"])
+        .arg(&half)
+        .arg(&photo)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("half.png: 1 tag(s)"), "{stdout}");
+    assert!(stdout.contains("scaled by 0.5000"), "{stdout}");
+    assert!(stdout.contains("photo.png: 1 tag(s)"), "{stdout}");
+    assert!(
+        stdout.contains("another aspect") && stdout.contains("no pose"),
+        "{stdout}"
+    );
+    assert_eq!(stdout.matches("tag 17").count(), 2, "{stdout}");
+    // The half-size image still gives the 1 m pose (one base_link line), the photo none.
+    assert_eq!(stdout.matches("base_link").count(), 1, "{stdout}");
+}
