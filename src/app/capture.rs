@@ -3,9 +3,10 @@
 //! (`calibration::chessboard::ViewSelector`), until enough views are kept; then
 //! `roomba calibrate camera --images DIR` fits the intrinsics.
 
+use crate::app::camera_source::CameraSourceArg;
 use crate::calibration::chessboard::{corners_vec, find_corners, Board, ViewSelector, ViewVerdict};
 use crate::config::Config;
-use crate::hw::camera::{CameraError, FrameSource};
+use crate::hw::camera::CameraError;
 use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::{bail, Context};
@@ -40,29 +41,15 @@ pub struct Args {
     /// Camera calibration: only its image size is used (the size to capture at).
     #[arg(long, default_value = "calib/camera.toml")]
     pub camera: PathBuf,
-    /// Read frames from a video file or an image folder instead of the webcam.
-    #[arg(long, value_name = "PATH")]
-    pub camera_source: Option<PathBuf>,
+    /// `--camera-source PATH`: a video file or an image folder instead of the webcam.
+    #[command(flatten)]
+    pub camera_source: CameraSourceArg,
 }
 
 /// A new view's centre must move this far (fraction of the image), or its size or
 /// aspect change by this factor: views spread over the image pin the distortion.
 const MIN_SHIFT: f64 = 0.12;
 const MIN_SCALE: f64 = 1.25;
-
-/// The webcam of `[vision.camera]` at the calibration's size, or the file source.
-fn open_source(args: &Args) -> anyhow::Result<Box<dyn FrameSource>> {
-    let cfg = Config::load(&args.config)?;
-    let camera = CameraModel::load(&args.camera)?;
-    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
-    Ok(crate::hw::camera::open_source(
-        args.camera_source.as_deref(),
-        &cfg.vision.camera,
-        camera.width,
-        camera.height,
-        clock,
-    )?)
-}
 
 /// Run `roomba capture`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
@@ -84,7 +71,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     std::fs::create_dir_all(&args.chessboard)
         .with_context(|| format!("{}: cannot create the folder", args.chessboard.display()))?;
-    let mut source = open_source(args)?;
+    let cfg = Config::load(&args.config)?;
+    let camera = CameraModel::load(&args.camera)?;
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+    let mut source =
+        args.camera_source
+            .open(&cfg.vision.camera, camera.width, camera.height, clock)?;
     let mut selector = ViewSelector::new(args.still_px, MIN_SHIFT, MIN_SCALE);
     let (mut frames, mut with_board, mut first_stamp) = (0u64, 0u64, None);
     let mut saved: Vec<PathBuf> = Vec::new();

@@ -5,6 +5,7 @@
 //! wheel should move the base) or, with `--ask`, from the user. Prints a table of what
 //! passed and what to fix.
 
+use crate::app::camera_source::CameraSourceArg;
 use crate::calibration::sim_rig::{median_of_observations, observe_pose};
 use crate::calibration::{CalibError, DriverRig, Rig, RigEnv};
 use crate::config::Config;
@@ -31,9 +32,9 @@ pub struct Args {
     /// Camera calibration (the image size to ask for, and the tag distances).
     #[arg(long, default_value = "calib/camera.toml")]
     pub camera: PathBuf,
-    /// Read frames from a video file or an image folder instead of the webcam.
-    #[arg(long, value_name = "PATH")]
-    pub camera_source: Option<PathBuf>,
+    /// `--camera-source PATH`: a video file or an image folder instead of the webcam.
+    #[command(flatten)]
+    pub camera_source: CameraSourceArg,
     /// The MegaPi's serial port (default `[drive] serial_path`).
     #[arg(long)]
     pub port: Option<PathBuf>,
@@ -130,23 +131,6 @@ impl RigEnv for CheckEnv {
     }
 }
 
-/// Open the webcam of `[vision.camera]` at the calibration's size, or the file source.
-fn open_source(
-    args: &Args,
-    cfg: &Config,
-    camera: &CameraModel,
-    clock: &MonotonicClock,
-) -> Result<Box<dyn FrameSource>, CameraError> {
-    let shared: Arc<dyn Clock> = Arc::new(clock.clone());
-    crate::hw::camera::open_source(
-        args.camera_source.as_deref(),
-        &cfg.vision.camera,
-        camera.width,
-        camera.height,
-        shared,
-    )
-}
-
 /// The wheel names in `WheelPwm` order.
 const WHEELS: [(&str, &str); 4] = [
     ("fl", "front-left"),
@@ -184,7 +168,11 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let mut rows = Vec::new();
 
     // The camera.
-    let mut source = match open_source(args, &cfg, &camera, &clock) {
+    let shared: Arc<dyn Clock> = Arc::new(clock.clone());
+    let opened = args
+        .camera_source
+        .open(&cfg.vision.camera, camera.width, camera.height, shared);
+    let mut source = match opened {
         Ok(s) => Some(s),
         Err(e) => {
             rows.push(row(
@@ -326,7 +314,7 @@ fn camera_rows(
     rows.push(row(
         "camera timestamps",
         monotonic,
-        if args.camera_source.is_some() {
+        if args.camera_source.path().is_some() {
             "from the file's frame rate (or its sidecar)".to_string()
         } else {
             "driver buffer stamps on the monotonic clock, else grab time minus [vision.camera] capture_offset".to_string()
