@@ -3,7 +3,10 @@
 //! `calib/motors.toml` atomically; `roomba calibrate camera` for the intrinsics.
 
 use crate::app::calibrate_camera::{run_camera, CameraArgs};
-use crate::calibration::robot_rig::{calibrate_on_robot, RobotOptions};
+use crate::app::camera_source::CameraSourceArg;
+use crate::calibration::robot_rig::{
+    calibrate_on_robot, RobotOptions, MAX_STEP_DISTANCE, MIN_TAG_RANGE,
+};
 use crate::calibration::sim_rig::calibrate_in_sim;
 use crate::calibration::{save, CalibPlan};
 use crate::config::Config;
@@ -59,12 +62,34 @@ pub struct Args {
     /// pose is in the frame of the first tag seen, which must stay in view.
     #[arg(long, conflicts_with = "sim")]
     pub tags_surveyed: bool,
+    /// On the robot: a step is cut short, stopped and backed off once the robot has
+    /// moved this far from where the step began, m.
+    #[arg(long, conflicts_with = "sim", default_value_t = MAX_STEP_DISTANCE, value_parser = positive_metres, allow_negative_numbers = true)]
+    pub max_step: f64,
+    /// On the robot: ... or once the nearest tag is nearer than this, m.
+    #[arg(long, conflicts_with = "sim", default_value_t = MIN_TAG_RANGE, value_parser = positive_metres, allow_negative_numbers = true)]
+    pub min_range: f64,
+    /// On the robot: the MegaPi's serial port (default `[drive] serial_path`).
+    #[arg(long, conflicts_with = "sim")]
+    pub port: Option<PathBuf>,
+    /// On the robot: where the camera frames come from.
+    #[command(flatten)]
+    pub camera_source: CameraSourceArg,
     /// Where to write the calibration (default `[drive] calib_file`).
     #[arg(long, short)]
     pub output: Option<PathBuf>,
     /// Print the result without writing it.
     #[arg(long)]
     pub dry_run: bool,
+}
+
+/// A distance flag: a finite number of metres in (0, 5].
+fn positive_metres(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 5.0 => Ok(v),
+        Ok(v) => Err(format!("expected metres in (0, 5], got {v}")),
+        Err(_) => Err(format!("expected metres in (0, 5], got {s:?}")),
+    }
 }
 
 /// Run `roomba calibrate`.
@@ -84,6 +109,9 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     // left side turns the robot while it creeps forward).
     for axis in plan.axes.iter_mut() {
         axis.max_hold = axis.max_hold.min(MAX_HOLD);
+    }
+    if args.sim && args.camera_source.path().is_some() {
+        anyhow::bail!("--camera-source is for the robot; the simulator renders its own frames");
     }
     let report = if args.sim {
         if args.fast {
@@ -105,8 +133,14 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             axis.pwm.retain(|p| *p < ROBOT_MAX_PWM);
             axis.pwm.push(ROBOT_MAX_PWM);
         }
+        if let Some(port) = &args.port {
+            cfg.drive.serial_path = port.clone();
+        }
         let options = RobotOptions {
             tags_surveyed: args.tags_surveyed,
+            camera_source: args.camera_source.camera_source.clone(),
+            max_step: args.max_step,
+            min_range: args.min_range,
         };
         calibrate_on_robot(&cfg, &camera, &plan, options)?
     };
@@ -122,4 +156,40 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         println!("wrote {}", out.display());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser, Debug)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    #[test]
+    fn step_limits_default_to_the_constants_and_refuse_nonsense() {
+        let a = Cli::try_parse_from(["calibrate"]).unwrap().args;
+        assert_eq!(a.max_step, MAX_STEP_DISTANCE);
+        assert_eq!(a.min_range, MIN_TAG_RANGE);
+        let a = Cli::try_parse_from(["calibrate", "--max-step", "0.15", "--min-range", "0.4"])
+            .unwrap()
+            .args;
+        assert_eq!((a.max_step, a.min_range), (0.15, 0.4));
+        for bad in ["-0.1", "0", "NaN", "inf", "9", "far"] {
+            let e = Cli::try_parse_from(["calibrate", "--max-step", bad])
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("--max-step") && e.contains("expected metres in (0, 5]"),
+                "{bad}: {e}"
+            );
+        }
+        let e = Cli::try_parse_from(["calibrate", "--sim", "--port", "/dev/ttyUSB0"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--port"), "{e}");
+    }
 }

@@ -9,7 +9,7 @@ use crate::calibration::{
 };
 use crate::config::Config;
 use crate::geometry::Pose2;
-use crate::hw::camera::{FrameSource, OpenCvCamera};
+use crate::hw::camera::{open_source, FrameSource};
 use crate::hw::serial::{install_panic_stop, MotorDriver, SerialConnector};
 use crate::hw::signals::StopSignal;
 use crate::msg::TagDetections;
@@ -25,10 +25,10 @@ const CONNECT_TIMEOUT: f64 = 5.0;
 /// Frames read and discarded before an observation, so the one used was captured
 /// after the robot came to rest (the capture buffer holds at most this many).
 const STALE_FRAMES: usize = 2;
-/// A step is cut short (then backed off) once the robot is this far from where it
-/// started the step, m: the ladder's steps are meant to move ~0.1-0.25 m.
+/// Default of [`RobotOptions::max_step`]: the ladder's steps are meant to move
+/// ~0.1-0.25 m.
 pub const MAX_STEP_DISTANCE: f64 = 0.3;
-/// ... or once the tag is nearer than this, m (the robot must not run into its wall).
+/// Default of [`RobotOptions::min_range`].
 pub const MIN_TAG_RANGE: f64 = 0.25;
 /// The first check's pulse per wheel: PWM (physical direction) and length, s. Low,
 /// but above the deadband of the MegaPi's geared motors.
@@ -37,11 +37,31 @@ pub const CHECK_PWM: i16 = 90;
 pub const CHECK_HOLD: f64 = 0.5;
 
 /// How the robot's poses are measured.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct RobotOptions {
     /// The `[world]` tag placements are surveyed: measure in the map frame (the ladder
     /// may pass from one tag to the next). Otherwise in the frame of the first tag seen.
     pub tags_surveyed: bool,
+    /// Read the frames from this video file or image folder instead of the webcam of
+    /// `[vision.camera]` (a bench rehearsal).
+    pub camera_source: Option<std::path::PathBuf>,
+    /// A step is cut short (then backed off) once the robot is this far from where it
+    /// started the step, m.
+    pub max_step: f64,
+    /// ... or once the nearest tag is nearer than this, m (the robot must not run into
+    /// the tag's wall).
+    pub min_range: f64,
+}
+
+impl Default for RobotOptions {
+    fn default() -> Self {
+        Self {
+            tags_surveyed: false,
+            camera_source: None,
+            max_step: MAX_STEP_DISTANCE,
+            min_range: MIN_TAG_RANGE,
+        }
+    }
 }
 
 struct RobotRigEnv {
@@ -53,7 +73,9 @@ struct RobotRigEnv {
     tag: Option<u32>,
     /// The pose at rest before the current step (the last observation).
     rest: Option<Pose2>,
-    /// Capture stamp to pose available, per frame detected, s.
+    /// The capture stamp of the frame last detected, until its pose is taken.
+    captured: Option<Time>,
+    /// Capture stamp to pose available, per frame that gave a pose, s.
     delays: Vec<f64>,
 }
 
@@ -101,17 +123,19 @@ impl RigEnv for RobotRigEnv {
             return Ok(None);
         };
         let range = m.rel.translation().norm();
-        if range < MIN_TAG_RANGE {
+        let limit = self.options.min_range;
+        if range < limit {
             return Ok(Some(format!(
-                "tag {} is {range:.2} m away (limit {MIN_TAG_RANGE} m)",
+                "tag {} is {range:.2} m away (limit {limit} m)",
                 m.id
             )));
         }
         if let (Some(rest), Some(now)) = (self.rest, self.pose(&dets)) {
             let moved = (now.translation() - rest.translation()).norm();
-            if moved > MAX_STEP_DISTANCE {
+            let limit = self.options.max_step;
+            if moved > limit {
                 return Ok(Some(format!(
-                    "moved {moved:.2} m in one step (limit {MAX_STEP_DISTANCE} m)"
+                    "moved {moved:.2} m in one step (limit {limit} m)"
                 )));
             }
         }
@@ -129,8 +153,8 @@ impl RigEnv for RobotRigEnv {
 }
 
 impl RobotRigEnv {
-    /// The detections of a camera frame, after discarding `stale` buffered ones; the
-    /// capture-to-detections delay of each is recorded.
+    /// The detections of a camera frame, after discarding `stale` buffered ones; its
+    /// capture stamp is kept for [`Self::pose`]'s delay.
     fn detect(&mut self, stale: usize) -> Result<Option<TagDetections>, CalibError> {
         let mut last = None;
         for _ in 0..=stale {
@@ -149,24 +173,30 @@ impl RobotRigEnv {
             .vision
             .process(frame.stamp, frame.value.seq, &frame.value.image)
             .map_err(|e| rig_err("detecting", e))?;
-        let delay = self.clock.now() - frame.stamp;
-        if delay.is_finite() && delay >= 0.0 {
-            self.delays.push(delay);
-        }
+        self.captured = Some(frame.stamp);
         Ok(Some(dets.value))
     }
 
     /// The robot's pose from one frame's detections: in the map frame if the tags are
     /// surveyed, else in the frame of the ladder's one tag.
     fn pose(&mut self, dets: &TagDetections) -> Option<Pose2> {
-        if self.options.tags_surveyed {
+        let pose = if self.options.tags_surveyed {
             super::sim_rig::observe_pose(&self.world, dets, &mut self.tag)
         } else {
             pose_from_tags(dets, self.tag).map(|(id, p)| {
                 self.tag.get_or_insert(id);
                 p
             })
+        };
+        // The delay the follower will live with: from the frame's capture stamp to the
+        // pose it gives being available (detection and pose included).
+        if let (Some(_), Some(stamp)) = (pose, self.captured.take()) {
+            let delay = self.clock.now() - stamp;
+            if delay.is_finite() && delay >= 0.0 {
+                self.delays.push(delay);
+            }
         }
+        pose
     }
 
     /// One fresh camera frame's pose, if a tag is in it.
@@ -190,9 +220,15 @@ pub fn calibrate_on_robot(
     let stop = StopSignal::install().map_err(|e| rig_err("installing the signal handlers", e))?;
     let clock = MonotonicClock::new();
     let shared: Arc<dyn Clock> = Arc::new(clock.clone());
-    let cam = OpenCvCamera::open(&cfg.vision.camera, camera.width, camera.height, shared)
-        .map_err(|e| rig_err("opening the camera", e))?;
-    calibrate_with_camera(cfg, camera, Box::new(cam), clock, plan, options, stop)
+    let cam = open_source(
+        options.camera_source.as_deref(),
+        &cfg.vision.camera,
+        camera.width,
+        camera.height,
+        shared,
+    )
+    .map_err(|e| rig_err("opening the camera", e))?;
+    calibrate_with_camera(cfg, camera, cam, clock, plan, options, stop)
 }
 
 /// [`calibrate_on_robot`] with a camera already open (stamping on `clock`) and the stop
@@ -220,6 +256,7 @@ pub fn calibrate_with_camera(
         options,
         tag: None,
         rest: None,
+        captured: None,
         delays: Vec::new(),
     };
     let mut rig = DriverRig {
