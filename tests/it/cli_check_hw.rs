@@ -4,43 +4,14 @@
 //! own port, confirmed by the user (`--ask`, answered on stdin), ending with every
 //! motor at zero; a "no" names the sign to flip.
 
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-use opencv::core::Vector;
-use opencv::imgcodecs;
+use crate::support::tag_frames;
 use roomba::drive::megapi::Frame;
 use roomba::settings::Section;
 use roomba::sim::megapi::VirtualMegaPi;
 use roomba::sim::RawFaults;
-use roomba::vision::*;
 use std::io::Write;
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// Frames of tag 3 (a tag of config.toml) 0.8 m ahead, as a folder.
-fn frames(dir: &Path, n: usize) {
-    let cam = CameraModel::load(Path::new("calib/camera.toml")).unwrap();
-    let bm = TagBitmap::new(TagFamily::Tag36h11, 3).unwrap();
-    let t = Isometry3::from_parts(
-        Translation3::new(0.0, 0.0, 0.8),
-        UnitQuaternion::from_euler_angles(0.0, 0.3, 0.0),
-    );
-    let img = Renderer::new(&cam)
-        .unwrap()
-        .render(
-            170,
-            &[SceneTag {
-                bitmap: &bm,
-                size: 0.162,
-                camera_from_tag: t,
-            }],
-        )
-        .unwrap();
-    for i in 0..n {
-        let p = dir.join(format!("f_{i:03}.png"));
-        assert!(imgcodecs::imwrite(p.to_str().unwrap(), &img, &Vector::new()).unwrap());
-    }
-}
 
 /// Run check-hw with `answers` on stdin while the virtual board answers; the output,
 /// the exit status and every motor frame the board decoded.
@@ -48,7 +19,7 @@ fn check_hw(answers: &str) -> (bool, String, Vec<(u8, i16)>) {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("frames");
     std::fs::create_dir(&src).unwrap();
-    frames(&src, 90);
+    tag_frames(&src, 90);
     let mut board = VirtualMegaPi::new(&RawFaults::default().validate().unwrap(), 1, None).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_roomba"))
         .args([

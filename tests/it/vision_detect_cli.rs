@@ -1,32 +1,14 @@
 //! `roomba detect`: text and JSON output on rendered images, and an unreadable file
 //! reported with a non-zero exit while the other images are still processed.
 
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use crate::support::{tag_image, write_image};
 use opencv::core::Vector;
 use opencv::imgcodecs;
-use roomba::vision::*;
 use std::path::Path;
 use std::process::Command;
 
 fn write_tag_image(path: &Path, id: u32) {
-    let cam = CameraModel::load(Path::new("calib/camera.toml")).unwrap();
-    let bm = TagBitmap::new(TagFamily::Tag36h11, id).unwrap();
-    let t = Isometry3::from_parts(
-        Translation3::new(0.1, 0.0, 1.0),
-        UnitQuaternion::from_euler_angles(0.0, 0.5, 0.0),
-    );
-    let img = Renderer::new(&cam)
-        .unwrap()
-        .render(
-            170,
-            &[SceneTag {
-                bitmap: &bm,
-                size: 0.162,
-                camera_from_tag: t,
-            }],
-        )
-        .unwrap();
-    assert!(imgcodecs::imwrite(path.to_str().unwrap(), &img, &Vector::new()).unwrap());
+    write_image(path, &tag_image(id, 0.1, 1.0, 0.5));
 }
 
 fn roomba() -> Command {
