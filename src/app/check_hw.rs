@@ -6,15 +6,15 @@
 //! passed and what to fix.
 
 use crate::app::camera_source::CameraSourceArg;
-use crate::calibration::sim_rig::{median_of_observations, observe_pose};
-use crate::calibration::{CalibError, DriverRig, Rig, RigEnv};
+use crate::calibration::robot_rig::{CameraEnv, RobotOptions};
+use crate::calibration::{DriverRig, Rig};
 use crate::config::Config;
 use crate::drive::Mecanum;
 use crate::geometry::Pose2;
-use crate::hw::camera::{CameraError, FrameSource};
+use crate::hw::camera::FrameSource;
 use crate::hw::serial::{install_panic_stop, MotorDriver, SerialConnector};
 use crate::msg::WheelPwm;
-use crate::time::{Clock, MonotonicClock, Time};
+use crate::time::{Clock, MonotonicClock};
 use crate::vision::{CameraModel, VisionStage};
 use opencv::prelude::MatTraitConst;
 use std::io::BufRead;
@@ -86,51 +86,6 @@ fn row(check: &str, ok: bool, found: impl Into<String>, fix: impl Into<String>) 
     }
 }
 
-/// The camera for the wheel checks: frames, the vision stage and the wall clock.
-struct CheckEnv {
-    clock: MonotonicClock,
-    source: Box<dyn FrameSource>,
-    vision: VisionStage,
-    world: crate::world::World,
-    tag: Option<u32>,
-}
-
-impl RigEnv for CheckEnv {
-    fn now(&self) -> Time {
-        self.clock.now()
-    }
-
-    fn wait_until(&mut self, t: Time) -> Result<(), CalibError> {
-        let dt = t - self.clock.now();
-        if dt > 0.0 {
-            std::thread::sleep(Duration::from_secs_f64(dt));
-        }
-        Ok(())
-    }
-
-    fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        median_of_observations(|| {
-            let frame = loop {
-                match self.source.next_frame() {
-                    Ok(Some(f)) => break f,
-                    Ok(None) => return Ok(None),
-                    Err(CameraError::Timeout { .. } | CameraError::Stalled { .. }) => continue,
-                    Err(e) => {
-                        return Err(CalibError::Rig {
-                            when: "reading the camera".into(),
-                            message: e.to_string(),
-                        })
-                    }
-                }
-            };
-            let dets = self
-                .vision
-                .process(frame.stamp, frame.value.seq, &frame.value.image)?;
-            Ok(observe_pose(&self.world, &dets.value, &mut self.tag))
-        })
-    }
-}
-
 /// The wheel names in `WheelPwm` order.
 const WHEELS: [(&str, &str); 4] = [
     ("fl", "front-left"),
@@ -196,14 +151,30 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     );
     install_panic_stop(driver.stop_handle());
     let board_ok = board_rows(&mut driver, &clock, &cfg, &mut rows);
-    if board_ok && !args.no_wheels {
-        let env = CheckEnv {
-            clock: clock.clone(),
-            source: source.unwrap_or_else(|| Box::new(NoFrames)),
+    // The camera judges the wheels (or, with --ask, only watches the step limits).
+    let judge = match (args.ask, source) {
+        (_, Some(source)) => Some(source),
+        (true, None) => None,
+        (false, None) => {
+            rows.push(row(
+                "wheels",
+                false,
+                "not pulsed: no camera to judge them",
+                "fix the camera, or run with --ask",
+            ));
+            None
+        }
+    };
+    let wheels = !args.no_wheels && (args.ask || judge.is_some());
+    if board_ok && wheels {
+        // Poses in the frame of the first tag seen: the check needs no surveyed room.
+        let env = CameraEnv::new(
+            clock.clone(),
+            judge,
             vision,
-            world: cfg.world.clone(),
-            tag: None,
-        };
+            cfg.world.clone(),
+            RobotOptions::default(),
+        );
         let mut rig = DriverRig {
             driver: &mut driver,
             env,
@@ -230,17 +201,6 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             rows.len()
         );
         Ok(ExitCode::from(2))
-    }
-}
-
-/// A source with no frames, for the wheel checks when the camera did not open.
-struct NoFrames;
-
-impl FrameSource for NoFrames {
-    fn next_frame(
-        &mut self,
-    ) -> Result<Option<crate::time::Stamped<crate::hw::camera::Frame>>, CameraError> {
-        Ok(None)
     }
 }
 
@@ -394,7 +354,7 @@ fn board_rows(
 fn wheel_rows(
     args: &Args,
     cfg: &Config,
-    rig: &mut DriverRig<'_, SerialConnector, CheckEnv>,
+    rig: &mut DriverRig<'_, SerialConnector, CameraEnv>,
     rows: &mut Vec<Row>,
 ) -> anyhow::Result<()> {
     let kin = Mecanum::new(&cfg.drive);
@@ -437,49 +397,52 @@ fn wheel_rows(
             ));
             continue;
         };
-        // The base's motion in its own frame at the start, against the twist this wheel
-        // alone should give (a unit positive wheel speed through the kinematics).
-        let d = b.between(&a);
-        let mut w = [0.0; 4];
-        w[k] = 1.0;
-        let t = kin.forward(&w);
-        let expected = nalgebra::Vector3::new(t.vx, t.vy, t.wz * LEVER);
-        let seen = nalgebra::Vector3::new(d.x, d.y, d.yaw * LEVER);
-        let along = seen.dot(&expected.normalize());
-        let found = format!(
-            "moved {:+.3} m, {:+.3} m, {:+.1} deg",
-            d.x,
-            d.y,
-            d.yaw.to_degrees()
-        );
-        if seen.norm() < MIN_MOTION {
-            rows.push(row(
-                &check,
-                false,
-                found + " (nothing)",
-                format!(
-                    "no motion: check the wheel's power, or drive.ports.{key} (MegaPi ports 1-4 and 9-12); raise --pwm above the deadband"
-                ),
-            ));
-        } else if along > 0.5 * seen.norm() {
-            rows.push(row(&check, true, found, ""));
-        } else if along < -0.5 * seen.norm() {
-            rows.push(row(
-                &check,
-                false,
-                found + " (backwards)",
-                format!("flip drive.signs.{key}"),
-            ));
-        } else {
-            rows.push(row(
-                &check,
-                false,
-                found + " (not as this wheel moves the base)",
-                format!("another wheel turned: drive.ports.{key} names the wrong port"),
-            ));
-        }
+        let (ok, found, fix) = judge_wheel(&kin, k, &b, &a);
+        rows.push(row(&check, ok, found, fix.replace("{key}", key)));
     }
     Ok(())
+}
+
+/// Whether the motion from `before` to `after` is the one wheel `k` alone (a positive
+/// speed, through the kinematics) gives the base: (passed, what was seen, the fix, in
+/// which `{key}` stands for the wheel's config key).
+fn judge_wheel(kin: &Mecanum, k: usize, before: &Pose2, after: &Pose2) -> (bool, String, String) {
+    // The base's motion in its own frame at the start, against the twist this wheel
+    // alone should give.
+    let d = before.between(after);
+    let mut w = [0.0; 4];
+    w[k] = 1.0;
+    let t = kin.forward(&w);
+    let expected = nalgebra::Vector3::new(t.vx, t.vy, t.wz * LEVER);
+    let seen = nalgebra::Vector3::new(d.x, d.y, d.yaw * LEVER);
+    let along = seen.dot(&expected.normalize());
+    let found = format!(
+        "moved {:+.3} m, {:+.3} m, {:+.1} deg",
+        d.x,
+        d.y,
+        d.yaw.to_degrees()
+    );
+    if seen.norm() < MIN_MOTION {
+        (
+            false,
+            found + " (nothing)",
+            "no motion: check the wheel's power, or drive.ports.{key} (MegaPi ports 1-4 and 9-12); raise --pwm above the deadband".into(),
+        )
+    } else if along > 0.5 * seen.norm() {
+        (true, found, String::new())
+    } else if along < -0.5 * seen.norm() {
+        (
+            false,
+            found + " (backwards)",
+            "flip drive.signs.{key}".into(),
+        )
+    } else {
+        (
+            false,
+            found + " (not as this wheel moves the base)",
+            "another wheel turned: drive.ports.{key} names the wrong port".into(),
+        )
+    }
 }
 
 /// Print the result table.
@@ -494,5 +457,44 @@ fn print_table(rows: &[Row]) {
             r.found,
             r.fix
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::drive::DriveParams;
+
+    #[test]
+    fn each_wheel_is_judged_by_the_motion_it_alone_gives_the_base() {
+        let kin = Mecanum::new(&DriveParams::default());
+        let start = Pose2::new(1.0, 2.0, 0.7);
+        for k in 0..4 {
+            let mut w = [0.0; 4];
+            w[k] = 8.0; // rad/s, about what the check's PWM 90 gives
+            let t = kin.forward(&w);
+            // 0.3 s of this wheel alone, seen from a start pose that is not the origin.
+            let moved =
+                |s: f64| start.compose(&Pose2::new(t.vx * 0.3 * s, t.vy * 0.3 * s, t.wz * 0.3 * s));
+            let (ok, found, fix) = judge_wheel(&kin, k, &start, &moved(1.0));
+            assert!(ok && fix.is_empty(), "wheel {k}: {found} {fix}");
+            let (ok, found, fix) = judge_wheel(&kin, k, &start, &moved(-1.0));
+            assert!(!ok && found.contains("backwards") && fix.contains("flip drive.signs.{key}"));
+            let (ok, found, fix) = judge_wheel(&kin, k, &start, &moved(0.01));
+            assert!(!ok && found.contains("nothing") && fix.contains("drive.ports.{key}"));
+            // The motion of the wheel diagonally opposite on the other side (the
+            // wrong port): another direction altogether.
+            let mut other = [0.0; 4];
+            other[[1, 0, 3, 2][k]] = 8.0;
+            let o = kin.forward(&other);
+            let wrong = start.compose(&Pose2::new(o.vx * 0.3, o.vy * 0.3, o.wz * 0.3));
+            let (ok, found, fix) = judge_wheel(&kin, k, &start, &wrong);
+            assert!(
+                !ok,
+                "wheel {k} passed on wheel {}'s motion: {found}",
+                [1, 0, 3, 2][k]
+            );
+            assert!(fix.contains("wrong port") || fix.contains("flip"), "{fix}");
+        }
     }
 }

@@ -9,11 +9,11 @@ use crate::calibration::{
 };
 use crate::config::Config;
 use crate::geometry::Pose2;
-use crate::hw::camera::{open_source, FrameSource};
+use crate::hw::camera::{open_source, CameraError, Frame, FrameSource};
 use crate::hw::serial::{install_panic_stop, MotorDriver, SerialConnector};
 use crate::hw::signals::StopSignal;
 use crate::msg::TagDetections;
-use crate::time::{Clock, MonotonicClock, Time};
+use crate::time::{Clock, MonotonicClock, Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
 use std::sync::Arc;
 use std::time::Duration;
@@ -64,9 +64,13 @@ impl Default for RobotOptions {
     }
 }
 
-struct RobotRigEnv {
+/// The robot's camera as a [`RigEnv`]: poses from the detector on real frames in wall
+/// time, the step limits, and the capture-to-pose delay. `roomba calibrate` and
+/// `roomba check-hw` drive through it.
+pub struct CameraEnv {
     clock: MonotonicClock,
-    camera: Box<dyn FrameSource>,
+    /// `None`: no camera (`check-hw --ask` without one): no pose, no step limit.
+    camera: Option<Box<dyn FrameSource>>,
     vision: VisionStage,
     world: crate::world::World,
     options: RobotOptions,
@@ -86,7 +90,7 @@ fn rig_err(when: &str, e: impl std::fmt::Display) -> CalibError {
     }
 }
 
-impl RigEnv for RobotRigEnv {
+impl RigEnv for CameraEnv {
     fn now(&self) -> Time {
         self.clock.now()
     }
@@ -152,21 +156,64 @@ impl RigEnv for RobotRigEnv {
     }
 }
 
-impl RobotRigEnv {
+/// Consecutive camera timeouts (or stalls) tolerated while waiting for one frame.
+const MAX_TIMEOUTS: usize = 10;
+
+impl CameraEnv {
+    /// Frames from `camera` (stamping on `clock`; `None` for none), detections from
+    /// `vision`, poses as `options` say (the map of `world` if the tags are surveyed).
+    pub fn new(
+        clock: MonotonicClock,
+        camera: Option<Box<dyn FrameSource>>,
+        vision: VisionStage,
+        world: crate::world::World,
+        options: RobotOptions,
+    ) -> Self {
+        Self {
+            clock,
+            camera,
+            vision,
+            world,
+            options,
+            tag: None,
+            rest: None,
+            captured: None,
+            delays: Vec::new(),
+        }
+    }
+
+    /// The next frame; a few timeouts are waited out (an auto-exposing webcam).
+    fn next_frame(&mut self) -> Result<Option<Stamped<Frame>>, CalibError> {
+        let Some(camera) = self.camera.as_mut() else {
+            return Ok(None);
+        };
+        let mut timeouts = 0;
+        loop {
+            match camera.next_frame() {
+                Err(CameraError::Timeout { .. } | CameraError::Stalled { .. })
+                    if timeouts < MAX_TIMEOUTS =>
+                {
+                    timeouts += 1;
+                }
+                other => return other.map_err(|e| rig_err("reading the camera", e)),
+            }
+        }
+    }
+
     /// The detections of a camera frame, after discarding `stale` buffered ones; its
     /// capture stamp is kept for [`Self::pose`]'s delay.
     fn detect(&mut self, stale: usize) -> Result<Option<TagDetections>, CalibError> {
         let mut last = None;
         for _ in 0..=stale {
-            last = self
-                .camera
-                .next_frame()
-                .map_err(|e| rig_err("reading the camera", e))?;
+            last = self.next_frame()?;
         }
         let Some(frame) = last else {
+            if self.camera.is_none() {
+                return Ok(None);
+            }
             return Err(rig_err(
                 "reading the camera",
-                "the camera delivered no frame",
+                "the camera delivered no frame (a video or folder that ended?)",
             ));
         };
         let dets = self
@@ -248,17 +295,7 @@ pub fn calibrate_with_camera(
         SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud),
     );
     install_panic_stop(driver.stop_handle());
-    let env = RobotRigEnv {
-        clock,
-        camera: source,
-        vision,
-        world: cfg.world.clone(),
-        options,
-        tag: None,
-        rest: None,
-        captured: None,
-        delays: Vec::new(),
-    };
+    let env = CameraEnv::new(clock, Some(source), vision, cfg.world.clone(), options);
     let mut rig = DriverRig {
         driver: &mut driver,
         env,

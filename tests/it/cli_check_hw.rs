@@ -15,21 +15,16 @@ use std::time::{Duration, Instant};
 
 /// Run check-hw with `answers` on stdin while the virtual board answers; the output,
 /// the exit status and every motor frame the board decoded.
-fn check_hw(answers: &str) -> (bool, String, Vec<(u8, i16)>) {
+fn check_hw(ask: bool, answers: &str) -> (bool, String, Vec<(u8, i16)>) {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("frames");
     std::fs::create_dir(&src).unwrap();
-    tag_frames(&src, 90);
+    tag_frames(&src, 400);
     let mut board = VirtualMegaPi::new(&RawFaults::default().validate().unwrap(), 1, None).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_roomba"))
-        .args([
-            "check-hw",
-            "--ask",
-            "--pulse",
-            "0.2",
-            "--camera-seconds",
-            "1",
-        ])
+        .arg("check-hw")
+        .args(ask.then_some("--ask"))
+        .args(["--pulse", "0.2", "--camera-seconds", "1"])
         .arg("--camera-source")
         .arg(&src)
         .arg("--port")
@@ -71,7 +66,7 @@ fn check_hw(answers: &str) -> (bool, String, Vec<(u8, i16)>) {
 
 #[test]
 fn every_wheel_is_pulsed_alone_and_confirmed() {
-    let (ok, text, runs) = check_hw("y\ny\ny\ny\n");
+    let (ok, text, runs) = check_hw(true, "y\ny\ny\ny\n");
     assert!(ok, "{text}");
     assert!(
         text.contains("camera resolution") && text.contains("640x480"),
@@ -109,7 +104,30 @@ fn every_wheel_is_pulsed_alone_and_confirmed() {
 
 #[test]
 fn a_wheel_that_turned_backwards_names_its_sign() {
-    let (ok, text, _) = check_hw("y\nn\ny\ny\n");
+    let (ok, text, _) = check_hw(true, "y\nn\ny\ny\n");
     assert!(!ok, "{text}");
     assert!(text.contains("drive.signs.fr"), "{text}");
+}
+
+#[test]
+fn without_ask_the_camera_judges_and_a_still_view_is_no_motion() {
+    // The frames never change: every pulse must be judged "nothing moved", naming the
+    // wheel's port key, and the wheels must still end at zero.
+    let (ok, text, runs) = check_hw(false, "");
+    assert!(!ok, "{text}");
+    for key in ["fl", "fr", "bl", "br"] {
+        assert!(
+            text.contains(&format!("drive.ports.{key}")),
+            "no fix named for {key}: {text}"
+        );
+    }
+    assert_eq!(text.matches("(nothing)").count(), 4, "{text}");
+    for port in [11u8, 2, 3, 10] {
+        assert!(
+            runs.iter().any(|r| r.0 == port && r.1 != 0),
+            "port {port} never pulsed"
+        );
+        let last = runs.iter().rev().find(|(p, _)| *p == port).map(|r| r.1);
+        assert_eq!(last, Some(0), "port {port} was left at {last:?}");
+    }
 }
