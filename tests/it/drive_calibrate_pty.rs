@@ -55,6 +55,8 @@ struct PtyEnv {
     limit: Option<f64>,
     /// The true pose at the last observation.
     rest: Pose2,
+    /// The capture-to-pose delay this "camera" measured, s.
+    delay: Option<f64>,
 }
 
 impl PtyEnv {
@@ -123,6 +125,10 @@ impl RigEnv for PtyEnv {
             .map(|l| format!("moved {moved:.3} m (limit {l} m)")))
     }
 
+    fn measured_delay(&self) -> Option<f64> {
+        self.delay
+    }
+
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
         self.rest = self.plant.pose();
         let p = self.plant.pose();
@@ -137,26 +143,12 @@ impl RigEnv for PtyEnv {
 
 #[test]
 fn calibration_through_the_serial_driver_recovers_gain_and_deadband() {
-    let (mut master, slave) = TTYPort::pair().expect("pty pair");
-    master.set_timeout(PTY_WAIT).unwrap();
-    let path = PathBuf::from(slave.name().unwrap());
     let drive = DriveParams::default();
-    let mut driver = MotorDriver::new(&drive, SerialConnector::new(&path, drive.baud));
+    let (mut driver, env) = pty_rig_parts([truth(); 4], 0.002);
+    // The robot's camera measured 80 ms from capture to pose.
     let env = PtyEnv {
-        master,
-        _slave: slave,
-        dec: Decoder::new(),
-        map: PortMap::new(&drive),
-        plant: BasePlant::new(Mecanum::new(&drive), [truth(); 4], Pose2::identity()),
-        pwm: WheelPwm::STOP,
-        t: 0.0,
-        booted: false,
-        rng: ChaCha8Rng::seed_from_u64(7),
-        noise: Normal::new(0.0, 0.002).unwrap(),
-        signal_at: None,
-        raised: None,
-        limit: None,
-        rest: Pose2::identity(),
+        delay: Some(0.08),
+        ..env
     };
     let mut rig = DriverRig {
         driver: &mut driver,
@@ -184,6 +176,10 @@ fn calibration_through_the_serial_driver_recovers_gain_and_deadband() {
         );
     }
     println!("{report}");
+    // The gains are tuned for the delay measured, not the plan's.
+    let pid = report.calib.pid.expect("tuned gains");
+    assert_ne!(plan.delay, 0.08);
+    assert_eq!(pid.delay, 0.08, "tuned for {} s", pid.delay);
     assert!(rig.env.t > 10.0, "the ladder ran on the simulated clock");
     assert_eq!(rig.driver.stats().connects, 1);
 }
@@ -211,28 +207,13 @@ fn a_stop_signal_mid_step_stops_the_wheels_within_one_driver_period() {
         (nix::libc::SIGHUP, "SIGHUP"),
         (nix::libc::SIGQUIT, "SIGQUIT"),
     ] {
-        let (mut master, slave) = TTYPort::pair().expect("pty pair");
-        master.set_timeout(PTY_WAIT).unwrap();
-        let path = PathBuf::from(slave.name().unwrap());
         let drive = DriveParams::default();
-        let mut driver = MotorDriver::new(&drive, SerialConnector::new(&path, drive.baud));
+        let (mut driver, env) = pty_rig_parts([truth(); 4], 0.002);
         let stop = StopSignal::default();
+        // A few steps into the ladder, mid-hold.
         let env = PtyEnv {
-            master,
-            _slave: slave,
-            dec: Decoder::new(),
-            map: PortMap::new(&drive),
-            plant: BasePlant::new(Mecanum::new(&drive), [truth(); 4], Pose2::identity()),
-            pwm: WheelPwm::STOP,
-            t: 0.0,
-            booted: false,
-            rng: ChaCha8Rng::seed_from_u64(7),
-            noise: Normal::new(0.0, 0.002).unwrap(),
-            // A few steps into the ladder, mid-hold.
             signal_at: Some((4.03, stop.clone(), sig)),
-            raised: None,
-            limit: None,
-            rest: Pose2::identity(),
+            ..env
         };
         let mut rig = DriverRig {
             driver: &mut driver,
@@ -281,7 +262,9 @@ fn a_stop_signal_mid_step_stops_the_wheels_within_one_driver_period() {
 }
 
 /// A board on a pty driving a base whose wheels are `wheels`, behind a fresh driver.
-fn pty_rig_parts(wheels: [MotorParams; 4]) -> (MotorDriver<SerialConnector>, PtyEnv) {
+/// A driver on a fresh pty and the board-and-plant behind it: `wheels` true, poses
+/// observed with `noise` m (twice that in rad).
+fn pty_rig_parts(wheels: [MotorParams; 4], noise: f64) -> (MotorDriver<SerialConnector>, PtyEnv) {
     let (mut master, slave) = TTYPort::pair().expect("pty pair");
     master.set_timeout(PTY_WAIT).unwrap();
     let path = PathBuf::from(slave.name().unwrap());
@@ -297,11 +280,12 @@ fn pty_rig_parts(wheels: [MotorParams; 4]) -> (MotorDriver<SerialConnector>, Pty
         t: 0.0,
         booted: false,
         rng: ChaCha8Rng::seed_from_u64(7),
-        noise: Normal::new(0.0, 0.0005).unwrap(),
+        noise: Normal::new(0.0, noise).unwrap(),
         signal_at: None,
         raised: None,
         limit: None,
         rest: Pose2::identity(),
+        delay: None,
     };
     (driver, env)
 }
@@ -309,7 +293,7 @@ fn pty_rig_parts(wheels: [MotorParams; 4]) -> (MotorDriver<SerialConnector>, Pty
 #[test]
 fn the_wheel_check_passes_four_good_wheels_and_names_a_dead_one() {
     let drive = DriveParams::default();
-    let (mut driver, env) = pty_rig_parts([truth(); 4]);
+    let (mut driver, env) = pty_rig_parts([truth(); 4], 0.0005);
     let mut rig = DriverRig {
         driver: &mut driver,
         env,
@@ -324,7 +308,7 @@ fn the_wheel_check_passes_four_good_wheels_and_names_a_dead_one() {
 
     let mut dead = [truth(); 4];
     dead[2].gain = 0.0;
-    let (mut driver, env) = pty_rig_parts(dead);
+    let (mut driver, env) = pty_rig_parts(dead, 0.0005);
     let mut rig = DriverRig {
         driver: &mut driver,
         env,
@@ -350,7 +334,7 @@ fn the_wheel_check_passes_four_good_wheels_and_names_a_dead_one() {
 #[test]
 fn a_step_that_moves_too_far_is_cut_short_stopped_and_backed_off() {
     let drive = DriveParams::default();
-    let (mut driver, mut env) = pty_rig_parts([truth(); 4]);
+    let (mut driver, mut env) = pty_rig_parts([truth(); 4], 0.0005);
     env.limit = Some(0.05);
     let mut rig = DriverRig {
         driver: &mut driver,
