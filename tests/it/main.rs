@@ -5,8 +5,8 @@
 mod cli_capture;
 mod cli_check_hw;
 mod cli_plan;
+mod cli_robot;
 mod cli_run;
-mod cli_signals;
 mod config_errors;
 mod config_reference;
 mod control_calibrate;

@@ -1,7 +1,8 @@
-//! Real signals to real `roomba run` and `roomba calibrate` processes while their wheels
-//! turn: the process reads its frames from a folder (`--camera-source`) and drives a
-//! virtual MegaPi on a pseudo-terminal (`--port`); SIGINT, SIGTERM, SIGHUP and SIGQUIT
-//! each end it with zeros on every wheel's port within one driver period.
+//! The robot's commands as real processes: `roomba run` and `roomba calibrate` read
+//! their frames from a folder (`--camera-source`) and drive a virtual MegaPi on a
+//! pseudo-terminal (`--port`). SIGINT, SIGTERM, SIGHUP and SIGQUIT sent while the
+//! wheels turn each end the process with zeros on every wheel's port within one driver
+//! period; a whole run ends done, with its log reported and the wheels stopped.
 
 use crate::support::tag_frames;
 use nix::sys::signal::{kill, Signal};
@@ -57,7 +58,12 @@ impl Seen {
 /// let it turn for `after` s, send `sig`, and follow the board to the exit.
 fn signal_while_driving(args: &[&str], sig: Signal, after: f64) -> Seen {
     let dir = tempfile::tempdir().unwrap();
-    let src = dir.path().join("frames");
+    board_run(args, Some((sig, after)), dir.path())
+}
+
+/// [`signal_while_driving`], or with no signal a run left to end by itself, in `dir`.
+fn board_run(args: &[&str], signal: Option<(Signal, f64)>, dir: &Path) -> Seen {
+    let src = dir.join("frames");
     std::fs::create_dir(&src).unwrap();
     tag_frames(&src, 300);
     let mut board = VirtualMegaPi::new(&RawFaults::default().validate().unwrap(), 1, None).unwrap();
@@ -67,7 +73,7 @@ fn signal_while_driving(args: &[&str], sig: Signal, after: f64) -> Seen {
         .arg(&src)
         .arg("--port")
         .arg(board.path())
-        .current_dir(dir.path())
+        .current_dir(dir)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -87,7 +93,7 @@ fn signal_while_driving(args: &[&str], sig: Signal, after: f64) -> Seen {
         {
             moving_since = Some(now);
         }
-        if let (Some(m), None) = (moving_since, signalled) {
+        if let (Some(m), None, Some((sig, after))) = (moving_since, signalled, signal) {
             if now - m >= after {
                 kill(pid, sig).unwrap();
                 signalled = Some(now);
@@ -106,7 +112,10 @@ fn signal_while_driving(args: &[&str], sig: Signal, after: f64) -> Seen {
     let out = child.wait_with_output().unwrap();
     let text =
         String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    let signalled = signalled.unwrap_or_else(|| panic!("the wheels never turned: {text}"));
+    let signalled = match signal {
+        Some(_) => signalled.unwrap_or_else(|| panic!("the wheels never turned: {text}")),
+        None => f64::NAN,
+    };
     let runs = board
         .frame_log()
         .filter_map(|(t, f)| match f {
@@ -219,4 +228,55 @@ fn calibrate_stops_the_wheels_on_every_stop_signal() {
         );
         assert_stopped(&seen, sig);
     }
+}
+
+#[test]
+fn a_whole_run_from_a_camera_source_ends_done_and_is_reported() {
+    // The robot is put down on the plan's only waypoint: it localizes on the recorded
+    // tag, settles, and the plan is done; the log is closed and `roomba report` reads it.
+    let dir = tempfile::tempdir().unwrap();
+    let plan = dir.path().join("plan.csv");
+    std::fs::write(&plan, "x,y,theta\n0.6,1.25,0.0\n").unwrap();
+    let out = dir.path().join("run");
+    let cfg = repo("config.toml");
+    let camera = repo("calib/camera.toml");
+    let motors = repo("calib/motors.toml");
+    let seen = board_run(
+        &[
+            "run",
+            "--plan",
+            plan.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--camera",
+            camera.to_str().unwrap(),
+            "--motors",
+            motors.to_str().unwrap(),
+            "--allow-uncalibrated",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        None,
+        dir.path(),
+    );
+    assert_eq!(seen.code, Some(0), "{}", seen.text);
+    assert!(seen.text.contains("done"), "{}", seen.text);
+    // The board was driven (zeros at the fixed rate) and left with every port at zero.
+    for port in PORTS {
+        let last = seen.runs.iter().rev().find(|r| r.1 == port).map(|r| r.2);
+        assert_eq!(last, Some(0), "port {port} was left at {last:?}");
+    }
+    let report = Command::new(env!("CARGO_BIN_EXE_roomba"))
+        .arg("report")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&report.stdout);
+    assert!(
+        report.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&report.stderr)
+    );
+    assert!(text.contains("done") && text.contains("1/1"), "{text}");
+    assert!(out.join("summary.json").exists());
 }
