@@ -26,6 +26,9 @@ pub struct RawControl {
     pub lookahead: f64,
     /// A waypoint is reached within this distance, m.
     pub arrival_tolerance: f64,
+    /// How far the base may stray from a corner of the path it drives through without
+    /// stopping, m: sets the speed it passes the corner at.
+    pub corner_tolerance: f64,
     /// A waypoint's heading is reached within this, rad.
     pub heading_tolerance: f64,
     /// Stop (and say why) when the 1-sigma position uncertainty exceeds this, m.
@@ -47,6 +50,7 @@ impl Default for RawControl {
             max_yaw_accel: 4.0,
             lookahead: 0.15,
             arrival_tolerance: 0.01,
+            corner_tolerance: 0.02,
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
             settle_time: 0.3,
@@ -73,6 +77,8 @@ pub struct ControlParams {
     pub lookahead: f64,
     /// m.
     pub arrival_tolerance: f64,
+    /// m.
+    pub corner_tolerance: f64,
     /// rad.
     pub heading_tolerance: f64,
     /// m.
@@ -99,6 +105,7 @@ impl RawControl {
             max_yaw_accel: self.max_yaw_accel,
             lookahead: self.lookahead,
             arrival_tolerance: self.arrival_tolerance,
+            corner_tolerance: self.corner_tolerance,
             heading_tolerance: self.heading_tolerance,
             max_position_sigma: self.max_position_sigma,
             settle_time: self.settle_time,
@@ -120,6 +127,7 @@ impl Section for RawControl {
         check::in_range("max_yaw_accel", self.max_yaw_accel, 0.05, 50.0, "rad/s²")?;
         check::in_range("lookahead", self.lookahead, 0.0, 2.0, "m")?;
         check::in_range("arrival_tolerance", self.arrival_tolerance, 0.001, 0.5, "m")?;
+        check::in_range("corner_tolerance", self.corner_tolerance, 0.001, 0.2, "m")?;
         check::in_range(
             "heading_tolerance",
             self.heading_tolerance,

@@ -1,8 +1,12 @@
-//! The waypoint follower: tracks each plan segment through a look-ahead point (PID on
-//! the position error in `map`, rotated into the body frame so the base strafes),
-//! turns toward each waypoint's heading or holds it, limits speed and acceleration,
-//! switches waypoints on arrival, stops and says why when localization is too
-//! uncertain, and reports progress (index, distance remaining, ETA).
+//! The path follower: drives the plan as one path with a speed profile, stopping only
+//! where it must. Where the path goes on, a waypoint is passed at the speed its corner,
+//! the heading change of the segments beside it and the braking distance to the next
+//! stop allow (a backward pass over the plan), steering at a look-ahead point that does
+//! not cut sharp corners; the heading turns along a segment while the base translates
+//! (mecanum). It stops, with the position PID on the waypoint and the arrival
+//! tolerances, at the end and where the plan rotates in place; it slows as the position
+//! sigma grows and holds still (saying why) past its bound. Progress: index, distance
+//! remaining, ETA.
 
 use super::pid::{Pid, PidGains};
 use super::{ControlError, ControlParams};
@@ -22,6 +26,20 @@ const MAX_DT: f64 = 0.5;
 /// Stopped for uncertainty, the follower resumes once the position sigma is back below
 /// this fraction of the bound (hysteresis, so it does not toggle at the threshold).
 const RESUME_FRACTION: f64 = 0.8;
+
+/// Below this fraction of the sigma bound the follower drives at full speed; above it
+/// the speed falls linearly to [`SLOW_FLOOR`] of it at the bound.
+const SLOW_FROM: f64 = 0.5;
+/// See [`SLOW_FROM`].
+const SLOW_FLOOR: f64 = 0.25;
+
+/// A heading change along a segment may use this fraction of the yaw-rate limit (the
+/// rest is left to the heading loop and the yaw acceleration).
+const TURN_RATE_SHARE: f64 = 0.7;
+
+/// Corners sharper than this stop the look-ahead at the corner (the base would cut
+/// it), rad (20 deg).
+const SHARP_CORNER: f64 = 0.35;
 
 /// Why the follower is holding still.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -101,6 +119,13 @@ pub struct Follower {
     length_after: Vec<f64>,
     /// Heading change from waypoint i's target to the end, rad.
     turn_after: Vec<f64>,
+    /// Speed at which waypoint i may be passed, m/s (0: stop there, within the arrival
+    /// tolerances), from its corner, its segments' turns and braking for the next stop.
+    pass_speed: Vec<f64>,
+    /// Speed cap of the segment into waypoint i (its heading change must fit), m/s.
+    seg_cap: Vec<f64>,
+    /// `sin(φ/2)` of the turn φ the path makes at waypoint i.
+    half_turn: Vec<f64>,
     /// Waypoint being driven to.
     index: usize,
     /// Start of the current segment (the previous waypoint, or the pose at the start).
@@ -157,6 +182,7 @@ impl Follower {
             };
             turn_after[i] = turn_after[i + 1] + turn;
         }
+        let (pass_speed, seg_cap, half_turn) = speed_profile(params, waypoints, &headings);
         let p = params;
         Ok(Self {
             params: p.clone(),
@@ -164,6 +190,9 @@ impl Follower {
             headings,
             length_after,
             turn_after,
+            pass_speed,
+            seg_cap,
+            half_turn,
             index: 0,
             seg_start: None,
             hold: None,
@@ -215,6 +244,15 @@ impl Follower {
         let hold = *self.hold.get_or_insert(pose.yaw);
 
         let mut reached = None;
+        // Waypoints the path goes on through are passed once the robot is level with
+        // them (several in one step on short segments).
+        while self.index + 1 < self.waypoints.len()
+            && self.pass_speed[self.index] > 0.0
+            && self.passed(p)
+        {
+            reached = Some(self.index);
+            self.advance();
+        }
         if self.index < self.waypoints.len() && self.arrived(p, pose.yaw) {
             if self.index + 1 < self.waypoints.len() {
                 reached = Some(self.index);
@@ -233,7 +271,7 @@ impl Follower {
                         twist: Twist::default(),
                         status: FollowStatus::Settling,
                         progress: self.progress(p, pose.yaw),
-                        reached: None,
+                        reached,
                     };
                 }
             }
@@ -249,36 +287,79 @@ impl Follower {
                 reached,
             };
         }
+        let i = self.index;
         let start = self.seg_start.unwrap_or(p);
-        let target_heading = self.headings[self.index].unwrap_or(self.hold.unwrap_or(hold));
-        let goal = self.waypoints[self.index].pos();
-
-        // Look-ahead point on the segment, never past its end.
+        let goal = self.waypoints[i].pos();
         let seg = goal - start;
         let len = seg.norm();
-        let aim = if len > MIN_SEGMENT {
-            let u = seg / len;
-            let s = (p - start).dot(&u).clamp(0.0, len);
-            start + u * (s + self.params.lookahead).min(len)
+        // Where along the segment the robot is (0 at its start, 1 at the waypoint).
+        let (u, along) = if len > MIN_SEGMENT {
+            let t = seg / len;
+            let s = (p - start).dot(&t).clamp(0.0, len);
+            (s / len, len - s)
         } else {
-            goal
+            (1.0, 0.0)
         };
-        let e = aim - p;
-        let mut v = Vector2::new(self.pid_x.update(e.x, dt), self.pid_y.update(e.y, dt));
-        // Speed limit, and brake so the robot can stop at the waypoint.
-        let to_goal = (goal - p).norm();
-        let cap = self
-            .params
-            .max_speed
-            .min((2.0 * self.params.max_accel * to_goal).sqrt());
-        let speed = v.norm();
-        if speed > cap && speed > 0.0 {
-            v *= cap / speed;
+        // Slower as the localization gets less sure.
+        let bound = self.params.max_position_sigma;
+        let sure = ((bound - sigma) / (bound * (1.0 - SLOW_FROM))).clamp(SLOW_FLOOR, 1.0);
+        let stop_here = self.pass_speed[i] <= 0.0;
+        let mut v = if stop_here && (goal - p).norm() <= self.params.lookahead {
+            // The last stretch to a stop: the position loop on the waypoint itself.
+            let e = goal - p;
+            let v = Vector2::new(self.pid_x.update(e.x, dt), self.pid_y.update(e.y, dt));
+            let cap = self
+                .params
+                .max_speed
+                .min((2.0 * self.params.max_accel * e.norm()).sqrt())
+                .min(self.seg_cap[i])
+                * sure;
+            let speed = v.norm();
+            if speed > cap && speed > 0.0 {
+                v * (cap / speed)
+            } else {
+                v
+            }
+        } else {
+            // On the way: the profile's speed towards the look-ahead point.
+            let v_end = self.pass_speed[i];
+            let to_switch = (along - self.early(i)).max(0.0);
+            let speed = self
+                .seg_cap[i]
+                .min((v_end * v_end + 2.0 * self.params.max_accel * to_switch).sqrt())
+                * sure;
+            let aim = self.look_ahead(start, p);
+            let d = aim - p;
+            if d.norm() > 1e-9 {
+                d * (speed / d.norm())
+            } else {
+                Vector2::zeros()
+            }
+        };
+        if !v.iter().all(|c| c.is_finite()) {
+            v = Vector2::zeros();
         }
+        // The heading: turned along the segment as the base goes (a rotation in place
+        // turns straight to the target).
+        let hold_now = self.hold.unwrap_or(hold);
+        let to = self.headings[i].unwrap_or(hold_now);
+        let from = if i > 0 {
+            self.headings[i - 1].unwrap_or(hold_now)
+        } else {
+            hold_now
+        };
+        let turn = wrap_angle(to - from);
+        let (target_heading, wz_ff) = if len > MIN_SEGMENT && turn.abs() > 0.0 {
+            let along_speed = v.dot(&(seg / len)).max(0.0);
+            (wrap_angle(from + turn * u), turn / len * along_speed)
+        } else {
+            (to, 0.0)
+        };
         let (s, c) = pose.yaw.sin_cos();
         let body = Vector2::new(c * v.x + s * v.y, -s * v.x + c * v.y);
         let e_yaw = wrap_angle(target_heading - pose.yaw);
-        let wz = self.pid_yaw.update(e_yaw, dt);
+        let wz = (wz_ff + self.pid_yaw.update(e_yaw, dt))
+            .clamp(-self.params.max_yaw_rate, self.params.max_yaw_rate);
         let twist = self.limit_accel(Twist::new(body.x, body.y, wz), dt);
         self.last = twist;
         FollowerOutput {
@@ -286,6 +367,69 @@ impl Follower {
             status: FollowStatus::Following,
             progress: self.progress(p, pose.yaw),
             reached,
+        }
+    }
+
+    /// Close enough to a waypoint the path goes on through to steer for the next
+    /// segment: within the arrival tolerance, or level with it less the distance the
+    /// first half of the change of direction takes at the pass speed ([`Self::early`]),
+    /// so the turn is centred on the corner.
+    fn passed(&self, p: Vector2<f64>) -> bool {
+        let i = self.index;
+        let goal = self.waypoints[i].pos();
+        let start = self.seg_start.unwrap_or(p);
+        let seg = goal - start;
+        let len = seg.norm();
+        if (goal - p).norm() < self.params.arrival_tolerance {
+            return true;
+        }
+        len > MIN_SEGMENT && (goal - p).dot(&(seg / len)) <= self.early(i)
+    }
+
+    /// How far before waypoint `i` the base starts steering for the next segment, m:
+    /// half the change of direction at the pass speed `v` takes `v T / 2` with
+    /// `T = 2 v sin(φ/2) / a`.
+    fn early(&self, i: usize) -> f64 {
+        let v = self.pass_speed[i];
+        v * v * self.half_turn[i] / self.params.max_accel
+    }
+
+    /// The point `lookahead` further along the path than the robot's projection on
+    /// the current segment, carried over waypoints that are passed, but never past a
+    /// sharp corner or a stop.
+    fn look_ahead(&self, start: Vector2<f64>, p: Vector2<f64>) -> Vector2<f64> {
+        let mut i = self.index;
+        let goal = self.waypoints[i].pos();
+        let seg = goal - start;
+        let len = seg.norm();
+        if len <= MIN_SEGMENT {
+            return goal;
+        }
+        let t = seg / len;
+        let s = (p - start).dot(&t).clamp(0.0, len);
+        let mut left = self.params.lookahead;
+        let mut from = start + t * s;
+        let mut dir = t;
+        let mut to = goal;
+        loop {
+            let d = (to - from).norm();
+            if left <= d {
+                return from + dir * left;
+            }
+            left -= d;
+            // Carry on into the next segment only through a gentle corner.
+            if i + 1 >= self.waypoints.len() || self.pass_speed[i] <= 0.0 {
+                return to;
+            }
+            let next = self.waypoints[i + 1].pos();
+            let nd = next - to;
+            if nd.norm() <= MIN_SEGMENT || dir.angle(&nd) > SHARP_CORNER {
+                return to;
+            }
+            from = to;
+            dir = nd / nd.norm();
+            to = next;
+            i += 1;
         }
     }
 
@@ -378,4 +522,56 @@ impl Follower {
             eta: distance_remaining / self.params.max_speed + turn / self.params.max_yaw_rate,
         }
     }
+}
+
+/// The speed each waypoint may be passed at and each segment's cap, m/s, and each
+/// corner's `sin(φ/2)`: a waypoint is a stop (0) at the start, at the end and beside a
+/// rotation in place; a corner is passed at `sqrt(a e / sin(φ/2))` for a corner
+/// tolerance `e` and a turn of `φ` (the accelerations the base needs to change direction keep it within `e`);
+/// a segment that turns the heading by `Δθ` over `L` is capped at `L ω / Δθ`; then a
+/// backward pass brakes for every slower waypoint ahead.
+fn speed_profile(
+    params: &ControlParams,
+    waypoints: &[Waypoint],
+    headings: &[Option<f64>],
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let n = waypoints.len();
+    let vmax = params.max_speed;
+    let a = params.max_accel;
+    let omega = params.max_yaw_rate * TURN_RATE_SHARE;
+    let seg_vec = |i: usize| waypoints[i].pos() - waypoints[i - 1].pos();
+    let mut seg_cap = vec![vmax; n];
+    for i in 1..n {
+        let len = seg_vec(i).norm();
+        let turn = match (headings[i - 1], headings[i]) {
+            (Some(x), Some(y)) => wrap_angle(y - x).abs(),
+            _ => 0.0,
+        };
+        if len > MIN_SEGMENT && turn > params.heading_tolerance {
+            seg_cap[i] = vmax.min(len * omega / turn);
+        }
+    }
+    let mut pass = vec![0.0; n];
+    let mut half_turn = vec![0.0; n];
+    for i in 1..n.saturating_sub(1) {
+        let (a_in, a_out) = (seg_vec(i), seg_vec(i + 1));
+        if a_in.norm() <= MIN_SEGMENT || a_out.norm() <= MIN_SEGMENT {
+            continue; // a rotation in place on one side: stop
+        }
+        let phi = a_in.angle(&a_out);
+        let half = (0.5 * phi).sin();
+        half_turn[i] = half;
+        let corner = if half > 1e-9 {
+            (a * params.corner_tolerance / half).sqrt()
+        } else {
+            f64::INFINITY
+        };
+        pass[i] = vmax.min(corner).min(seg_cap[i]).min(seg_cap[i + 1]);
+    }
+    // Brake for what comes: v_i <= sqrt(v_{i+1}^2 + 2 a L_{i+1}).
+    for i in (1..n.saturating_sub(1)).rev() {
+        let l = seg_vec(i + 1).norm();
+        pass[i] = pass[i].min((pass[i + 1] * pass[i + 1] + 2.0 * a * l).sqrt());
+    }
+    (pass, seg_cap, half_turn)
 }
