@@ -146,6 +146,43 @@ pub struct Follower {
     stopped: Option<StopReason>,
     /// When the robot entered the last waypoint's tolerance (settling since).
     settling_since: Option<Time>,
+    /// The rotation in place under way, if any.
+    spin: Option<Spin>,
+}
+
+/// A rotation in place: its timed heading profile.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Spin {
+    /// The waypoint it turns to.
+    index: usize,
+    /// When it began.
+    t0: Time,
+    /// The heading it began at, rad.
+    from: f64,
+    /// The turn, rad (signed).
+    delta: f64,
+}
+
+/// Position and rate at `t` along a trapezoidal profile over `dist` with the peak rate
+/// `vmax` and the acceleration `a` (a triangle when `dist` is short).
+fn trapezoid(dist: f64, vmax: f64, a: f64, t: f64) -> (f64, f64) {
+    if !(dist > 0.0 && vmax > 0.0 && a > 0.0) || t.is_nan() || t <= 0.0 {
+        return (0.0, 0.0);
+    }
+    let peak = vmax.min((a * dist).sqrt());
+    let ta = peak / a;
+    let cruise = (dist - peak * ta) / peak;
+    let total = 2.0 * ta + cruise;
+    if t < ta {
+        (0.5 * a * t * t, a * t)
+    } else if t < ta + cruise {
+        (0.5 * peak * ta + peak * (t - ta), peak)
+    } else if t < total {
+        let r = total - t;
+        (dist - 0.5 * a * r * r, a * r)
+    } else {
+        (dist, 0.0)
+    }
 }
 
 impl Follower {
@@ -203,6 +240,7 @@ impl Follower {
             last_now: None,
             stopped: None,
             settling_since: None,
+            spin: None,
         })
     }
 
@@ -305,15 +343,24 @@ impl Follower {
         let sure = ((bound - sigma) / (bound * (1.0 - SLOW_FROM))).clamp(SLOW_FLOOR, 1.0);
         let stop_here = self.pass_speed[i] <= 0.0;
         let mut v = if stop_here && (goal - p).norm() <= self.params.lookahead {
-            // The last stretch to a stop: the position loop on the waypoint itself.
+            // The last stretch to a stop: the position loop on the waypoint itself,
+            // never slower than braking at half the acceleration limit would be (a
+            // low-gain loop alone creeps to the tolerance).
             let e = goal - p;
-            let v = Vector2::new(self.pid_x.update(e.x, dt), self.pid_y.update(e.y, dt));
+            let mut v = Vector2::new(self.pid_x.update(e.x, dt), self.pid_y.update(e.y, dt));
+            let brake = (self.params.max_accel
+                * (e.norm() - 0.5 * self.params.arrival_tolerance).max(0.0))
+            .sqrt();
             let cap = self
                 .params
                 .max_speed
                 .min((2.0 * self.params.max_accel * e.norm()).sqrt())
                 .min(self.seg_cap[i])
                 * sure;
+            let speed = v.norm();
+            if e.norm() > 1e-9 && speed < brake.min(cap) {
+                v = e * (brake.min(cap) / e.norm());
+            }
             let speed = v.norm();
             if speed > cap && speed > 0.0 {
                 v * (cap / speed)
@@ -324,8 +371,7 @@ impl Follower {
             // On the way: the profile's speed towards the look-ahead point.
             let v_end = self.pass_speed[i];
             let to_switch = (along - self.early(i)).max(0.0);
-            let speed = self
-                .seg_cap[i]
+            let speed = self.seg_cap[i]
                 .min((v_end * v_end + 2.0 * self.params.max_accel * to_switch).sqrt())
                 * sure;
             let aim = self.look_ahead(start, p);
@@ -352,6 +398,30 @@ impl Follower {
         let (target_heading, wz_ff) = if len > MIN_SEGMENT && turn.abs() > 0.0 {
             let along_speed = v.dot(&(seg / len)).max(0.0);
             (wrap_angle(from + turn * u), turn / len * along_speed)
+        } else if len <= MIN_SEGMENT {
+            // A rotation in place follows a timed profile from the heading it began
+            // at (feedforward, so a low-gain heading loop does not creep to the end).
+            let spin = match self.spin {
+                Some(sp) if sp.index == i => sp,
+                _ => {
+                    let sp = Spin {
+                        index: i,
+                        t0: now,
+                        from: pose.yaw,
+                        delta: wrap_angle(to - pose.yaw),
+                    };
+                    self.spin = Some(sp);
+                    sp
+                }
+            };
+            let (angle, rate) = trapezoid(
+                spin.delta.abs(),
+                self.params.max_yaw_rate * TURN_RATE_SHARE,
+                self.params.max_yaw_accel * TURN_RATE_SHARE,
+                now - spin.t0,
+            );
+            let sign = spin.delta.signum();
+            (wrap_angle(spin.from + sign * angle), sign * rate)
         } else {
             (to, 0.0)
         };
@@ -463,6 +533,7 @@ impl Follower {
             tracing::warn!("follower stopped: {reason}");
         }
         self.stopped = Some(reason);
+        self.spin = None;
         self.pid_x.reset();
         self.pid_y.reset();
         self.pid_yaw.reset();
@@ -574,4 +645,32 @@ fn speed_profile(
         pass[i] = pass[i].min((pass[i + 1] * pass[i + 1] + 2.0 * a * l).sqrt());
     }
     (pass, seg_cap, half_turn)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trapezoid_reaches_its_distance_within_its_limits() {
+        for (dist, vmax, a) in [(3.0f64, 1.0f64, 2.0f64), (0.1, 1.0, 2.0), (1.0, 0.5, 0.5)] {
+            let peak = vmax.min((a * dist).sqrt());
+            let total = 2.0 * peak / a + (dist - peak * peak / a) / peak;
+            let mut last = (0.0, 0.0);
+            let dt = 1e-3;
+            let mut t = 0.0;
+            while t < total + 0.5 {
+                let (s, v) = trapezoid(dist, vmax, a, t);
+                assert!(v <= vmax + 1e-9 && s <= dist + 1e-9 && s >= last.0 - 1e-12);
+                assert!((v - last.1).abs() <= a * dt + 1e-9, "acceleration at {t}");
+                // The rate is the derivative of the position.
+                assert!((s - last.0 - 0.5 * (v + last.1) * dt).abs() < 1e-6);
+                last = (s, v);
+                t += dt;
+            }
+            assert_eq!(last, (dist, 0.0));
+        }
+        assert_eq!(trapezoid(0.0, 1.0, 1.0, 1.0), (0.0, 0.0));
+        assert_eq!(trapezoid(1.0, 1.0, 1.0, f64::NAN), (0.0, 0.0));
+    }
 }
