@@ -37,6 +37,10 @@ const SLOW_FLOOR: f64 = 0.25;
 /// rest is left to the heading loop and the yaw acceleration).
 const TURN_RATE_SHARE: f64 = 0.7;
 
+/// The last stretch to a stop is never slower than braking at this share of the
+/// acceleration limit (with room for the error a delayed estimate carries).
+const BRAKE_SHARE: f64 = 0.25;
+
 /// Corners sharper than this stop the look-ahead at the corner (the base would cut
 /// it), rad (20 deg).
 const SHARP_CORNER: f64 = 0.35;
@@ -344,11 +348,12 @@ impl Follower {
         let stop_here = self.pass_speed[i] <= 0.0;
         let mut v = if stop_here && (goal - p).norm() <= self.params.lookahead {
             // The last stretch to a stop: the position loop on the waypoint itself,
-            // never slower than braking at half the acceleration limit would be (a
-            // low-gain loop alone creeps to the tolerance).
+            // never slower than braking at [`BRAKE_SHARE`] of the acceleration limit
+            // would be (a low-gain loop alone creeps to the tolerance).
             let e = goal - p;
             let mut v = Vector2::new(self.pid_x.update(e.x, dt), self.pid_y.update(e.y, dt));
-            let brake = (self.params.max_accel
+            let brake = (BRAKE_SHARE
+                * self.params.max_accel
                 * (e.norm() - 0.5 * self.params.arrival_tolerance).max(0.0))
             .sqrt();
             let cap = self
