@@ -268,6 +268,15 @@ impl RunData {
         }
     }
 
+    /// The coverage trajectory with its times (truth in simulation, else estimates).
+    pub fn timed_trajectory(&self) -> Vec<Timed<Pose2>> {
+        if self.has_truth() {
+            self.truth.clone()
+        } else {
+            self.estimates.iter().map(|(t, e)| (*t, e.pose)).collect()
+        }
+    }
+
     /// The true pose at `t`, linearly interpolated (yaw along the shorter arc);
     /// `None` outside the truth's time span.
     pub fn truth_at(&self, t: Time) -> Option<Pose2> {
@@ -359,6 +368,7 @@ impl RunData {
             .map(|w| w[0].distance(&w[1]))
             .filter(|d| d.is_finite())
             .sum();
+        let time = TimeBreakdown::of(&self.timed_trajectory());
         // Capture to the EKF: each detection record's arrival minus its capture stamp.
         let latency_p50_ms = percentile(&self.detection_latency, 0.50).map(|s| s * 1e3);
         let latency_p99_ms = percentile(&self.detection_latency, 0.99).map(|s| s * 1e3);
@@ -386,6 +396,14 @@ impl RunData {
             collisions: self.collisions.len(),
             duration_s: self.span.map_or(0.0, |(a, b)| b - a),
             path_length_m,
+            time_moving_s: time.moving,
+            time_rotating_s: time.rotating,
+            time_stopped_s: time.stopped,
+            mean_speed_mps: if time.moving > 0.0 {
+                time.distance / time.moving
+            } else {
+                0.0
+            },
             pose_rmse_m,
             yaw_rmse_deg,
             landmark_rmse_m,
@@ -408,6 +426,49 @@ impl RunData {
             truncated_reason: self.truncated.clone(),
             pipeline_stats: self.stats.clone(),
         }
+    }
+}
+
+/// Where a run's time went, from its trajectory.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct TimeBreakdown {
+    moving: f64,
+    rotating: f64,
+    stopped: f64,
+    /// Distance covered while moving, m.
+    distance: f64,
+}
+
+/// Below this speed the base is not translating, m/s.
+const MOVING_SPEED: f64 = 0.01;
+/// Below this yaw rate (and not translating) the base is still, rad/s.
+const ROTATING_RATE: f64 = 0.05;
+
+impl TimeBreakdown {
+    /// Each interval between two poses counted as moving, rotating or stopped by its
+    /// mean speed and yaw rate.
+    fn of(traj: &[Timed<Pose2>]) -> Self {
+        let mut b = Self::default();
+        for w in traj.windows(2) {
+            let dt = w[1].0 - w[0].0;
+            if !(dt.is_finite() && dt > 0.0) {
+                continue;
+            }
+            let d = w[0].1.distance(&w[1].1);
+            let turn = wrap_angle(w[1].1.yaw - w[0].1.yaw).abs();
+            if !(d.is_finite() && turn.is_finite()) {
+                continue;
+            }
+            if d / dt > MOVING_SPEED {
+                b.moving += dt;
+                b.distance += d;
+            } else if turn / dt > ROTATING_RATE {
+                b.rotating += dt;
+            } else {
+                b.stopped += dt;
+            }
+        }
+        b
     }
 }
 
@@ -485,6 +546,14 @@ pub struct RunSummary {
     pub duration_s: f64,
     /// Length of the coverage trajectory, m.
     pub path_length_m: f64,
+    /// Time spent translating (faster than 1 cm/s), s.
+    pub time_moving_s: f64,
+    /// Time spent turning in place (not translating, faster than 0.05 rad/s), s.
+    pub time_rotating_s: f64,
+    /// Time spent still (neither), s; the three add up to the trajectory's span.
+    pub time_stopped_s: f64,
+    /// Mean translational speed while moving, m/s.
+    pub mean_speed_mps: f64,
     /// Position RMSE of the estimates against interpolated truth, m.
     pub pose_rmse_m: Option<f64>,
     /// Yaw RMSE, degrees.
@@ -553,6 +622,16 @@ impl RunSummary {
                 ),
             ),
             ("duration", format!("{:.1} s", self.duration_s)),
+            (
+                "time",
+                format!(
+                    "{:.1} s moving at {:.3} m/s, {:.1} s rotating, {:.1} s stopped",
+                    self.time_moving_s,
+                    self.mean_speed_mps,
+                    self.time_rotating_s,
+                    self.time_stopped_s
+                ),
+            ),
             (
                 "path length",
                 format!("{:.2} m ({})", self.path_length_m, self.trajectory),
@@ -627,6 +706,36 @@ impl RunSummary {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn time_is_split_into_moving_rotating_and_stopped() {
+        // 2 s still, 4 s at 0.1 m/s, 3 s turning at 0.5 rad/s, 1 s still.
+        let mut traj = vec![];
+        let mut pose = Pose2::new(1.0, 1.0, 0.0);
+        let mut t = 0.0;
+        for k in 0..100 {
+            traj.push((t, pose));
+            let dt = 0.1;
+            pose = match k {
+                20..=59 => Pose2::new(pose.x + 0.1 * dt, pose.y, pose.yaw),
+                60..=89 => Pose2::new(pose.x, pose.y, wrap_angle(pose.yaw + 0.5 * dt)),
+                _ => pose,
+            };
+            t += dt;
+        }
+        let b = TimeBreakdown::of(&traj);
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        assert!(near(b.moving, 4.0) && near(b.rotating, 3.0), "{b:?}");
+        assert!(near(b.stopped, 9.9 - 7.0), "{b:?}");
+        assert!(near(b.distance / b.moving, 0.1), "{b:?}");
+        // NaN poses and repeated stamps are skipped, not counted.
+        let bad = vec![
+            (0.0, pose),
+            (0.0, pose),
+            (0.1, Pose2::new(f64::NAN, 0.0, 0.0)),
+        ];
+        assert_eq!(TimeBreakdown::of(&bad), TimeBreakdown::default());
+    }
 
     #[test]
     fn percentile_is_nearest_rank() {
