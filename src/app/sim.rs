@@ -12,7 +12,7 @@ use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
 use crate::runtime::sim_devices::sim_devices;
 use crate::runtime::threaded::{run_threaded, EStop, Shutdown, ThreadedSetup};
-use crate::runtime::{plan_start, run_lockstep_into, SimSetup};
+use crate::runtime::{plan_start, run_lockstep_recorded, SimSetup};
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
 use std::net::SocketAddr;
@@ -142,7 +142,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
                 calib,
                 plan: plan.waypoints,
             };
-            run_lockstep_into(&setup, &mut sink)?;
+            run_lockstep_recorded(&setup, &mut sink)?;
             None
         }
         Some(speed) => {

@@ -278,18 +278,16 @@ impl Canvas {
         Ok(())
     }
 
-    /// Width and height in pixels and the pixels as RGB bytes, row by row (for GIF).
-    pub fn rgb(&self) -> Result<(u16, u16, Vec<u8>), DrawError> {
+    /// The picture's size and its pixels, BGR, row by row.
+    pub fn bgr(&self) -> Result<(u16, u16, Vec<u8>), DrawError> {
         let (w, h) = (self.img.cols(), self.img.rows());
-        let mut out = Vec::with_capacity((w * h * 3).max(0) as usize);
-        for y in 0..h {
-            for x in 0..w {
-                let p = self.img.at_2d::<opencv::core::Vec3b>(y, x)?;
-                out.extend_from_slice(&[p[2], p[1], p[0]]);
-            }
-        }
         let dim = |v: i32| u16::try_from(v).unwrap_or(u16::MAX);
-        Ok((dim(w), dim(h), out))
+        let bytes = if self.img.is_continuous() {
+            self.img.data_bytes()?.to_vec()
+        } else {
+            self.img.try_clone()?.data_bytes()?.to_vec()
+        };
+        Ok((dim(w), dim(h), bytes))
     }
 
     /// Write the picture as PNG.

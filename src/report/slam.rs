@@ -25,8 +25,10 @@ const SIGMA3: Bgr = [248, 235, 222];
 pub const GIF_FRAMES: usize = 80;
 /// Delay between GIF frames, centiseconds.
 const GIF_DELAY_CS: u16 = 10;
-/// NeuQuant speed for GIF palettes (1 best .. 30 fastest); 10 is the crate's default.
-const GIF_QUANT_SPEED: i32 = 10;
+/// Levels per channel of the GIF's fixed palette (a 6x6x6 colour cube): the pictures
+/// are a few flat colours, and a fixed palette is ~50x faster than quantizing each
+/// frame (NeuQuant took 0.1 s a frame, most of a fast run's wall time).
+const GIF_LEVELS: u8 = 6;
 /// Longest room side in the GIF, px (smaller than the PNGs to keep the file small).
 const GIF_SIZE_PX: f64 = 420.0;
 /// Trajectory points closer than this are merged when drawing, m (well below a pixel).
@@ -152,17 +154,23 @@ pub fn slam_gif(d: &RunData, path: &Path) -> Result<(), ReportError> {
         let mut cv = Canvas::new(w.width, w.height, scale)?;
         draw_map(&mut cv, d, Some(t))?;
         cv.caption(&format!("t = {:.1} s", t - t0))?;
-        let (fw, fh, rgb) = cv.rgb()?;
+        let (fw, fh, bgr) = cv.bgr()?;
         if enc.is_none() {
             let Some(wr) = writer.take() else {
                 return Err(gif_err("GIF writer lost".into()));
             };
-            let mut e = gif::Encoder::new(wr, fw, fh, &[]).map_err(|e| gif_err(e.to_string()))?;
+            let mut e = gif::Encoder::new(wr, fw, fh, &cube_palette())
+                .map_err(|e| gif_err(e.to_string()))?;
             e.set_repeat(gif::Repeat::Infinite)
                 .map_err(|e| gif_err(e.to_string()))?;
             enc = Some(e);
         }
-        let mut frame = gif::Frame::from_rgb_speed(fw, fh, &rgb, GIF_QUANT_SPEED);
+        let mut frame = gif::Frame {
+            width: fw,
+            height: fh,
+            buffer: std::borrow::Cow::Owned(cube_indices(&bgr)),
+            ..gif::Frame::default()
+        };
         frame.delay = if k + 1 == n {
             GIF_DELAY_CS * 20
         } else {
@@ -177,6 +185,41 @@ pub fn slam_gif(d: &RunData, path: &Path) -> Result<(), ReportError> {
         std::io::Write::flush(&mut wr).map_err(|e| gif_err(e.to_string()))?;
     }
     Ok(())
+}
+
+/// The fixed GIF palette: every colour of a `GIF_LEVELS`-level cube, RGB.
+fn cube_palette() -> Vec<u8> {
+    let step = 255 / (GIF_LEVELS - 1);
+    let mut p = Vec::with_capacity(3 * usize::from(GIF_LEVELS).pow(3));
+    for r in 0..GIF_LEVELS {
+        for g in 0..GIF_LEVELS {
+            for b in 0..GIF_LEVELS {
+                p.extend_from_slice(&[r * step, g * step, b * step]);
+            }
+        }
+    }
+    p
+}
+
+/// Each BGR pixel's index in [`cube_palette`]: the nearest level per channel.
+fn cube_indices(bgr: &[u8]) -> Vec<u8> {
+    let step = 255 / u16::from(GIF_LEVELS - 1);
+    let mut level = [0u8; 256];
+    for (c, l) in level.iter_mut().enumerate() {
+        let c = u16::try_from(c).unwrap_or(255);
+        *l = u8::try_from((c + step / 2) / step).unwrap_or(GIF_LEVELS - 1);
+    }
+    let n = GIF_LEVELS;
+    bgr.chunks_exact(3)
+        .map(|p| {
+            let (b, g, r) = (
+                level[usize::from(p[0])],
+                level[usize::from(p[1])],
+                level[usize::from(p[2])],
+            );
+            (r * n + g) * n + b
+        })
+        .collect()
 }
 
 /// `errors.png`: x, y and yaw error of the estimate against the truth with the
@@ -238,4 +281,32 @@ pub fn errors_png(d: &RunData, path: &Path) -> Result<(), ReportError> {
     };
     draw::panels_png(&panels, "time (s)", caption, path)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_gif_palette_maps_its_own_colours_to_themselves_and_others_near() {
+        let pal = cube_palette();
+        assert_eq!(pal.len(), 3 * 216);
+        let bgr: Vec<u8> = pal
+            .chunks_exact(3)
+            .flat_map(|c| [c[2], c[1], c[0]])
+            .collect();
+        let idx = cube_indices(&bgr);
+        assert_eq!(idx, (0..=215u8).collect::<Vec<_>>());
+        // Any colour lands within half a level (25.5) of itself on every channel.
+        for bgr in [[235u8, 205, 170], [10, 250, 128], [255, 0, 77]] {
+            let i = usize::from(cube_indices(&bgr)[0]);
+            let rgb = &pal[3 * i..3 * i + 3];
+            for (c, want) in [bgr[2], bgr[1], bgr[0]].into_iter().enumerate() {
+                assert!(
+                    (i32::from(rgb[c]) - i32::from(want)).abs() <= 26,
+                    "{bgr:?} -> {rgb:?}"
+                );
+            }
+        }
+    }
 }

@@ -14,7 +14,7 @@ use crate::metrics::summary::{RunData, RunInfo, RunSummary, RUN_ENDED};
 use crate::msg::{TagDetections, WheelPwm};
 use crate::planning::PlanFile;
 use crate::planning::Waypoint;
-use crate::runlog::sink::{event, landmarks_record, log_frame, Sink};
+use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink};
 use crate::runlog::Record;
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
@@ -104,6 +104,25 @@ const TRUTH_LOG_PERIOD: f64 = 0.02;
 
 /// How often the run logs progress when no waypoint is reached, s.
 const PROGRESS_LOG_PERIOD: f64 = 1.0;
+
+/// [`run_lockstep_into`] with `sink` fed on a recorder thread, so serializing and
+/// compressing the log (most of a fast run's cost) runs beside the simulation
+/// instead of inside its loop. The records and their order are the same.
+pub fn run_lockstep_recorded<S: Sink + Send>(
+    setup: &SimSetup<'_>,
+    sink: &mut S,
+) -> Result<RunOutcome, PipelineError> {
+    let (tx, rx) = crossbeam_channel::unbounded();
+    std::thread::scope(|s| {
+        let recorder = s.spawn(move || super::threaded::recorder::recorder_loop(rx, sink));
+        // The sender is dropped when the run returns, which ends the recorder.
+        let outcome = run_lockstep_into(setup, &mut ChannelSink::new(tx));
+        if recorder.join().is_err() {
+            return Err(PipelineError::Stage("the recorder thread panicked".into()));
+        }
+        outcome
+    })
+}
 
 /// Run the plan in the simulator in lock-step, streaming every record into `sink` in
 /// the order the stages applied it (the caller writes the `Meta` record first);

@@ -13,7 +13,9 @@ pub mod state;
 pub mod stats;
 pub mod threaded;
 
-pub use lockstep::{plan_start, run_lockstep, run_lockstep_into, LockstepRun, SimSetup};
+pub use lockstep::{
+    plan_start, run_lockstep, run_lockstep_into, run_lockstep_recorded, LockstepRun, SimSetup,
+};
 pub use stages::RECOVERY_YAW_RATE;
 
 /// Errors that end a run.

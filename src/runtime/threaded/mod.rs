@@ -25,7 +25,7 @@ mod driver;
 mod ekf;
 mod faults;
 mod follower;
-mod recorder;
+pub(crate) mod recorder;
 mod shutdown;
 mod sim;
 mod stage;

@@ -6,7 +6,7 @@ use crossbeam_channel::Receiver;
 
 /// Put every record into `recorder` in arrival order until every sender has hung up
 /// (each stage's sink and the runner's own, dropped last).
-pub(super) fn recorder_loop<S: Sink>(records: Receiver<Record>, recorder: &mut S) {
+pub(crate) fn recorder_loop<S: Sink>(records: Receiver<Record>, recorder: &mut S) {
     for rec in records.iter() {
         recorder.put(rec);
     }
