@@ -3,14 +3,21 @@
 use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
+/// Added to a time limit set from the plan (first fix, settling, a slow start), s.
+pub const TIME_LIMIT_SLACK: f64 = 60.0;
+
 /// `[pipeline]` as written (every key optional).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RawPipeline {
     /// Follower and EKF output rate, Hz.
     pub control_rate: f64,
-    /// Give up after this long (simulated seconds in `sim`, wall seconds in `run`).
+    /// Give up after this long (simulated seconds in `sim`, wall seconds in `run`);
+    /// 0 sets it from the plan: `timeout_factor` times its expected duration plus a
+    /// minute.
     pub timeout: f64,
+    /// The time limit's multiple of the plan's expected duration (when `timeout` = 0).
+    pub timeout_factor: f64,
     /// Abort when the follower has been stopped (lost localization) this long, s.
     pub stopped_abort: f64,
     /// Frames queue between camera and detector (sensor edge: newest kept).
@@ -40,7 +47,8 @@ impl Default for RawPipeline {
     fn default() -> Self {
         Self {
             control_rate: 20.0,
-            timeout: 1800.0,
+            timeout: 0.0,
+            timeout_factor: 3.0,
             stopped_abort: 60.0,
             frame_queue: 1,
             detection_queue: 4,
@@ -61,8 +69,10 @@ impl Default for RawPipeline {
 pub struct PipelineParams {
     /// Follower and EKF output rate, Hz.
     pub control_rate: f64,
-    /// Run time limit, s.
+    /// Run time limit, s; 0: from the plan ([`PipelineParams::time_limit`]).
     pub timeout: f64,
+    /// Multiple of the plan's expected duration.
+    pub timeout_factor: f64,
     /// Abort after the follower has been stopped this long, s.
     pub stopped_abort: f64,
     /// Frame queue capacity.
@@ -94,6 +104,7 @@ impl Default for PipelineParams {
         PipelineParams {
             control_rate: r.control_rate,
             timeout: r.timeout,
+            timeout_factor: r.timeout_factor,
             stopped_abort: r.stopped_abort,
             frame_queue: r.frame_queue,
             detection_queue: r.detection_queue,
@@ -114,6 +125,16 @@ impl PipelineParams {
     pub fn period(&self) -> f64 {
         1.0 / self.control_rate
     }
+
+    /// The run's time limit for a plan expected to take `expected` s: `timeout` if set,
+    /// else `timeout_factor` times the expectation plus [`TIME_LIMIT_SLACK`].
+    pub fn time_limit(&self, expected: f64) -> f64 {
+        if self.timeout > 0.0 {
+            self.timeout
+        } else {
+            self.timeout_factor * expected.max(0.0) + TIME_LIMIT_SLACK
+        }
+    }
 }
 
 impl Section for RawPipeline {
@@ -131,7 +152,14 @@ impl Section for RawPipeline {
         };
         Ok(PipelineParams {
             control_rate: check::in_range("control_rate", self.control_rate, 1.0, 200.0, "Hz")?,
-            timeout: check::positive("timeout", self.timeout, "s")?,
+            timeout: check::non_negative("timeout", self.timeout, "s")?,
+            timeout_factor: check::in_range(
+                "timeout_factor",
+                self.timeout_factor,
+                1.0,
+                100.0,
+                "x",
+            )?,
             stopped_abort: check::positive("stopped_abort", self.stopped_abort, "s")?,
             frame_queue: cap("frame_queue", self.frame_queue)?,
             detection_queue: cap("detection_queue", self.detection_queue)?,

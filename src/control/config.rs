@@ -50,7 +50,7 @@ impl Default for RawControl {
             max_yaw_accel: 4.0,
             lookahead: 0.15,
             arrival_tolerance: 0.01,
-            corner_tolerance: 0.02,
+            corner_tolerance: 0.01,
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
             settle_time: 0.3,

@@ -41,6 +41,25 @@ const TURN_RATE_SHARE: f64 = 0.7;
 /// acceleration limit (with room for the error a delayed estimate carries).
 const BRAKE_SHARE: f64 = 0.25;
 
+/// The base answers a command this late (wheel lag, a control period, what the
+/// estimate's delay compensation leaves), s: every braking curve and corner speed
+/// leaves room for it.
+const REACTION: f64 = 0.15;
+/// Braking curves use this share of the acceleration limit (the rest is margin for a
+/// base that brakes less well than it was calibrated).
+const PROFILE_ACCEL_SHARE: f64 = 0.5;
+
+/// The highest speed from which the base stops within `d` at deceleration `a` after
+/// reacting for [`REACTION`] s, ending at `v_end`: `v τ + (v² - v_end²) / (2a) = d`.
+fn braking_speed(d: f64, a: f64, v_end: f64) -> f64 {
+    let d = d.max(0.0);
+    let at = a * REACTION;
+    (at * at + v_end * v_end + 2.0 * a * d).sqrt() - at
+}
+
+/// Expected extra time of each stop (the last centimetres to the tolerance), s.
+const STOP_TIME: f64 = 0.5;
+
 /// Corners sharper than this stop the look-ahead at the corner (the base would cut
 /// it), rad (20 deg).
 const SHARP_CORNER: f64 = 0.35;
@@ -121,8 +140,6 @@ pub struct Follower {
     headings: Vec<Option<f64>>,
     /// Path length from waypoint i to the end, m.
     length_after: Vec<f64>,
-    /// Heading change from waypoint i's target to the end, rad.
-    turn_after: Vec<f64>,
     /// Speed at which waypoint i may be passed, m/s (0: stop there, within the arrival
     /// tolerances), from its corner, its segments' turns and braking for the next stop.
     pass_speed: Vec<f64>,
@@ -130,6 +147,10 @@ pub struct Follower {
     seg_cap: Vec<f64>,
     /// `sin(φ/2)` of the turn φ the path makes at waypoint i.
     half_turn: Vec<f64>,
+    /// Expected time from waypoint i to the end along the profile, s.
+    time_after: Vec<f64>,
+    /// When the follower first drove (for the measured pace).
+    started: Option<Time>,
     /// Waypoint being driven to.
     index: usize,
     /// Start of the current segment (the previous waypoint, or the pose at the start).
@@ -213,27 +234,27 @@ impl Follower {
             headings.push(carry);
         }
         let mut length_after = vec![0.0; n];
-        let mut turn_after = vec![0.0; n];
         for i in (0..n.saturating_sub(1)).rev() {
             length_after[i] =
                 length_after[i + 1] + (waypoints[i + 1].pos() - waypoints[i].pos()).norm();
-            let turn = match (headings[i], headings[i + 1]) {
-                (Some(a), Some(b)) => wrap_angle(b - a).abs(),
-                _ => 0.0,
-            };
-            turn_after[i] = turn_after[i + 1] + turn;
         }
         let (pass_speed, seg_cap, half_turn) = speed_profile(params, waypoints, &headings);
+        let seg_time = segment_times(params, waypoints, &headings, &pass_speed, &seg_cap);
+        let mut time_after = vec![0.0; n];
+        for i in (0..n.saturating_sub(1)).rev() {
+            time_after[i] = time_after[i + 1] + seg_time[i + 1];
+        }
         let p = params;
         Ok(Self {
             params: p.clone(),
             waypoints: waypoints.to_vec(),
             headings,
             length_after,
-            turn_after,
             pass_speed,
             seg_cap,
             half_turn,
+            time_after,
+            started: None,
             index: 0,
             seg_start: None,
             hold: None,
@@ -282,6 +303,7 @@ impl Follower {
             return self.hold_still(StopReason::Uncertain { sigma, bound }, Some(p));
         }
         self.stopped = None;
+        self.started.get_or_insert(now);
         self.seg_start.get_or_insert(p);
         let hold = *self.hold.get_or_insert(pose.yaw);
 
@@ -352,14 +374,19 @@ impl Follower {
             // would be (a low-gain loop alone creeps to the tolerance).
             let e = goal - p;
             let mut v = Vector2::new(self.pid_x.update(e.x, dt), self.pid_y.update(e.y, dt));
-            let brake = (BRAKE_SHARE
-                * self.params.max_accel
-                * (e.norm() - 0.5 * self.params.arrival_tolerance).max(0.0))
-            .sqrt();
+            let brake = braking_speed(
+                e.norm() - 0.5 * self.params.arrival_tolerance,
+                BRAKE_SHARE * self.params.max_accel,
+                0.0,
+            );
             let cap = self
                 .params
                 .max_speed
-                .min((2.0 * self.params.max_accel * e.norm()).sqrt())
+                .min(braking_speed(
+                    e.norm(),
+                    PROFILE_ACCEL_SHARE * self.params.max_accel,
+                    0.0,
+                ))
                 .min(self.seg_cap[i])
                 * sure;
             let speed = v.norm();
@@ -376,9 +403,11 @@ impl Follower {
             // On the way: the profile's speed towards the look-ahead point.
             let v_end = self.pass_speed[i];
             let to_switch = (along - self.early(i)).max(0.0);
-            let speed = self.seg_cap[i]
-                .min((v_end * v_end + 2.0 * self.params.max_accel * to_switch).sqrt())
-                * sure;
+            let speed = self.seg_cap[i].min(braking_speed(
+                to_switch,
+                PROFILE_ACCEL_SHARE * self.params.max_accel,
+                v_end,
+            )) * sure;
             let aim = self.look_ahead(start, p);
             let d = aim - p;
             if d.norm() > 1e-9 {
@@ -590,21 +619,38 @@ impl Follower {
         let turn_here = self.headings[self.index]
             .map(|t| wrap_angle(t - yaw).abs())
             .unwrap_or(0.0);
-        let turn = turn_here + self.turn_after[self.index];
+        let turn_here_time = turn_here / (self.params.max_yaw_rate * TURN_RATE_SHARE);
+        let planned = here / self.params.max_speed + turn_here_time + self.time_after[self.index];
+        // The plan's expected time left, scaled by the pace measured so far (once a
+        // tenth of the plan is done, so the start's acceleration does not dominate).
+        let total_time = self.time_after.first().copied().unwrap_or(0.0);
+        let done = total_time - planned;
+        let pace = match (self.started, self.last_now) {
+            (Some(t0), Some(now)) if done > 0.1 * total_time && done > 0.0 => {
+                ((now - t0) / done).clamp(0.2, 20.0)
+            }
+            _ => 1.0,
+        };
         Progress {
             index: self.index,
             total,
             distance_remaining,
-            eta: distance_remaining / self.params.max_speed + turn / self.params.max_yaw_rate,
+            eta: planned * pace,
         }
+    }
+
+    /// The plan's expected duration along the speed profile, s (what the run's time
+    /// limit is set from).
+    pub fn expected_duration(&self) -> f64 {
+        self.time_after.first().copied().unwrap_or(0.0)
     }
 }
 
 /// The speed each waypoint may be passed at and each segment's cap, m/s, and each
 /// corner's `sin(φ/2)`: a waypoint is a stop (0) at the start, at the end and beside a
-/// rotation in place; a corner is passed at `sqrt(a e / sin(φ/2))` for a corner
-/// tolerance `e` and a turn of `φ` (the accelerations the base needs to change direction keep it within `e`);
-/// a segment that turns the heading by `Δθ` over `L` is capped at `L ω / Δθ`; then a
+/// rotation in place; a corner turning the path by `φ` is passed at the speed whose
+/// overshoot (changing direction at the acceleration limit, after the reaction time)
+/// stays within the corner tolerance; a segment that turns the heading by `Δθ` over `L` is capped at `L ω / Δθ`; then a
 /// backward pass brakes for every slower waypoint ahead.
 fn speed_profile(
     params: &ControlParams,
@@ -637,17 +683,20 @@ fn speed_profile(
         let phi = a_in.angle(&a_out);
         let half = (0.5 * phi).sin();
         half_turn[i] = half;
+        // The overshoot past the corner, `v² s / a + v τ s` with `s = sin(φ/2)` (the
+        // change of direction, then the reaction), kept to the corner tolerance.
         let corner = if half > 1e-9 {
-            (a * params.corner_tolerance / half).sqrt()
+            let (q, l) = (half / a, REACTION * half);
+            ((l * l + 4.0 * q * params.corner_tolerance).sqrt() - l) / (2.0 * q)
         } else {
             f64::INFINITY
         };
         pass[i] = vmax.min(corner).min(seg_cap[i]).min(seg_cap[i + 1]);
     }
-    // Brake for what comes: v_i <= sqrt(v_{i+1}^2 + 2 a L_{i+1}).
+    // Brake for what comes.
     for i in (1..n.saturating_sub(1)).rev() {
         let l = seg_vec(i + 1).norm();
-        pass[i] = pass[i].min((pass[i + 1] * pass[i + 1] + 2.0 * a * l).sqrt());
+        pass[i] = pass[i].min(braking_speed(l, PROFILE_ACCEL_SHARE * a, pass[i + 1]));
     }
     (pass, seg_cap, half_turn)
 }
@@ -678,4 +727,51 @@ mod tests {
         assert_eq!(trapezoid(0.0, 1.0, 1.0, 1.0), (0.0, 0.0));
         assert_eq!(trapezoid(1.0, 1.0, 1.0, f64::NAN), (0.0, 0.0));
     }
+}
+
+/// Expected time of each segment (into waypoint i) along the profile, s: a trapezoid
+/// from the pass speed before to the one after under the segment's cap, or a timed
+/// rotation in place, plus [`STOP_TIME`] at each stop.
+fn segment_times(
+    params: &ControlParams,
+    waypoints: &[Waypoint],
+    headings: &[Option<f64>],
+    pass: &[f64],
+    seg_cap: &[f64],
+) -> Vec<f64> {
+    let n = waypoints.len();
+    let a = params.max_accel;
+    let mut out = vec![0.0; n];
+    for i in 1..n {
+        let len = (waypoints[i].pos() - waypoints[i - 1].pos()).norm();
+        let turn = match (headings[i - 1], headings[i]) {
+            (Some(x), Some(y)) => wrap_angle(y - x).abs(),
+            _ => 0.0,
+        };
+        let stop = if pass[i] <= 0.0 { STOP_TIME } else { 0.0 };
+        out[i] = stop
+            + if len <= MIN_SEGMENT {
+                let w = params.max_yaw_rate * TURN_RATE_SHARE;
+                let al = params.max_yaw_accel * TURN_RATE_SHARE;
+                let peak = w.min((al * turn).sqrt());
+                if peak > 0.0 {
+                    2.0 * peak / al + (turn - peak * peak / al) / peak
+                } else {
+                    0.0
+                }
+            } else {
+                let (v0, v1, vc) = (pass[i - 1], pass[i], seg_cap[i]);
+                let peak = vc.min(((2.0 * a * len + v0 * v0 + v1 * v1) / 2.0).sqrt());
+                let ramps =
+                    (peak * peak - v0 * v0) / (2.0 * a) + (peak * peak - v1 * v1) / (2.0 * a);
+                if peak > 0.0 {
+                    (peak - v0).max(0.0) / a
+                        + (peak - v1).max(0.0) / a
+                        + (len - ramps).max(0.0) / peak
+                } else {
+                    0.0
+                }
+            };
+    }
+    out
 }

@@ -150,8 +150,12 @@ pub fn run_lockstep_into(
     crate::hw::serial::install_panic_stop(driver.stop_handle());
     let mut vision = cfg.vision_stage(&setup.camera)?;
     let mut ekf = EstimatorStage::new(cfg, 0.0, start)?;
-    let mut control =
-        ControlStage::new(cfg, &setup.calib, &setup.plan, RunLimits::from_config(cfg))?;
+    let mut control = ControlStage::new(
+        cfg,
+        &setup.calib,
+        &setup.plan,
+        RunLimits::from_config(cfg, &setup.plan),
+    )?;
 
     let mut watch = CameraWatch::new(1.0 / cfg.sim.fps);
     let mut reached;

@@ -99,14 +99,15 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
             .map_err(|e| bad(log, &format!("stored motor calibration: {e}")))?
     };
     let p = &cfg.pipeline;
+    let base = RunLimits::from_config(&cfg, &plan.waypoints);
     let limits = RunLimits {
-        timeout: t0 + p.timeout,
+        timeout: t0 + base.timeout,
         first_fix_timeout: if p.first_fix_timeout > 0.0 {
             t0 + p.first_fix_timeout
         } else {
             0.0
         },
-        ..RunLimits::from_config(&cfg)
+        ..base
     };
     let mut ekf = EstimatorStage::new(&cfg, t0, Pose2::new(x, y, yaw))?;
     let mut control = ControlStage::new(&cfg, &calib, &plan.waypoints, limits)?;

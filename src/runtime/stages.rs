@@ -189,14 +189,16 @@ pub struct RunLimits {
 }
 
 impl RunLimits {
-    /// From `[pipeline]`.
-    pub fn from_config(cfg: &Config) -> Self {
+    /// From `[pipeline]`, for `plan` (the time limit follows from its expected
+    /// duration unless `[pipeline] timeout` is set).
+    pub fn from_config(cfg: &Config, plan: &[Waypoint]) -> Self {
         let p = &cfg.pipeline;
+        let expected = Follower::new(&cfg.control, plan).map_or(0.0, |f| f.expected_duration());
         Self {
             first_fix_timeout: p.first_fix_timeout,
             stopped_abort: p.stopped_abort,
             settle: p.settle,
-            timeout: p.timeout,
+            timeout: p.time_limit(expected),
         }
     }
 }
@@ -456,7 +458,7 @@ mod tests {
             &c,
             &MotorCalib::default(),
             &plan(),
-            RunLimits::from_config(&c),
+            RunLimits::from_config(&c, &plan()),
         )
         .unwrap();
         let step = s.step(1.0, &est(1.0), false, true);
@@ -475,7 +477,7 @@ mod tests {
             &c,
             &MotorCalib::default(),
             &plan(),
-            RunLimits::from_config(&c),
+            RunLimits::from_config(&c, &plan()),
         )
         .unwrap();
         let mut t = 0.0;

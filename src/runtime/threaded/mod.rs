@@ -130,7 +130,7 @@ pub fn run_threaded<S: Sink + Send>(
     let arrival = FrameArrival::default();
     let tb: &dyn Timebase = &*timebase;
     let t0 = setup.t0;
-    let limits = run_limits(cfg, t0);
+    let limits = run_limits(cfg, t0, &setup.plan);
     // Validate everything that can fail before a thread starts or a wheel turns.
     let mut ekf = EstimatorStage::new(cfg, t0, setup.start)?;
     let mut control = ControlStage::new(cfg, &setup.calib, &setup.plan, limits)?;
@@ -288,16 +288,17 @@ pub fn run_threaded<S: Sink + Send>(
 
 /// The follower's limits: the `[pipeline]` timeouts counted from the estimator's
 /// start `t0` (a first-fix timeout of zero stays off).
-fn run_limits(cfg: &Config, t0: Time) -> RunLimits {
+fn run_limits(cfg: &Config, t0: Time, plan: &[Waypoint]) -> RunLimits {
     let p = &cfg.pipeline;
+    let limits = RunLimits::from_config(cfg, plan);
     RunLimits {
-        timeout: t0 + p.timeout,
+        timeout: t0 + limits.timeout,
         first_fix_timeout: if p.first_fix_timeout > 0.0 {
             t0 + p.first_fix_timeout
         } else {
             0.0
         },
-        ..RunLimits::from_config(cfg)
+        ..limits
     }
 }
 
