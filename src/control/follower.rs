@@ -701,34 +701,6 @@ fn speed_profile(
     (pass, seg_cap, half_turn)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_trapezoid_reaches_its_distance_within_its_limits() {
-        for (dist, vmax, a) in [(3.0f64, 1.0f64, 2.0f64), (0.1, 1.0, 2.0), (1.0, 0.5, 0.5)] {
-            let peak = vmax.min((a * dist).sqrt());
-            let total = 2.0 * peak / a + (dist - peak * peak / a) / peak;
-            let mut last = (0.0, 0.0);
-            let dt = 1e-3;
-            let mut t = 0.0;
-            while t < total + 0.5 {
-                let (s, v) = trapezoid(dist, vmax, a, t);
-                assert!(v <= vmax + 1e-9 && s <= dist + 1e-9 && s >= last.0 - 1e-12);
-                assert!((v - last.1).abs() <= a * dt + 1e-9, "acceleration at {t}");
-                // The rate is the derivative of the position.
-                assert!((s - last.0 - 0.5 * (v + last.1) * dt).abs() < 1e-6);
-                last = (s, v);
-                t += dt;
-            }
-            assert_eq!(last, (dist, 0.0));
-        }
-        assert_eq!(trapezoid(0.0, 1.0, 1.0, 1.0), (0.0, 0.0));
-        assert_eq!(trapezoid(1.0, 1.0, 1.0, f64::NAN), (0.0, 0.0));
-    }
-}
-
 /// Expected time of each segment (into waypoint i) along the profile, s: a trapezoid
 /// from the pass speed before to the one after under the segment's cap, or a timed
 /// rotation in place, plus [`STOP_TIME`] at each stop.
@@ -774,4 +746,32 @@ fn segment_times(
             };
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trapezoid_reaches_its_distance_within_its_limits() {
+        for (dist, vmax, a) in [(3.0f64, 1.0f64, 2.0f64), (0.1, 1.0, 2.0), (1.0, 0.5, 0.5)] {
+            let peak = vmax.min((a * dist).sqrt());
+            let total = 2.0 * peak / a + (dist - peak * peak / a) / peak;
+            let mut last = (0.0, 0.0);
+            let dt = 1e-3;
+            let mut t = 0.0;
+            while t < total + 0.5 {
+                let (s, v) = trapezoid(dist, vmax, a, t);
+                assert!(v <= vmax + 1e-9 && s <= dist + 1e-9 && s >= last.0 - 1e-12);
+                assert!((v - last.1).abs() <= a * dt + 1e-9, "acceleration at {t}");
+                // The rate is the derivative of the position.
+                assert!((s - last.0 - 0.5 * (v + last.1) * dt).abs() < 1e-6);
+                last = (s, v);
+                t += dt;
+            }
+            assert_eq!(last, (dist, 0.0));
+        }
+        assert_eq!(trapezoid(0.0, 1.0, 1.0, 1.0), (0.0, 0.0));
+        assert_eq!(trapezoid(1.0, 1.0, 1.0, f64::NAN), (0.0, 0.0));
+    }
 }
