@@ -740,46 +740,127 @@ impl<'a> Planner<'a> {
         .collect()
     }
 
+    /// A leg whose heading may turn while it is driven: a link held at the heading
+    /// (short, between rows), in the travel mode. The robot's circle clears every
+    /// obstacle on any planned point, so the turn is safe anywhere on it.
+    fn turns_in_link(&self, leg: &Leg, hs: &[Option<f64>]) -> bool {
+        self.params.heading == HeadingMode::Travel
+            && leg.kind == LegKind::Link
+            && leg.points.len() >= 2
+            && hs.iter().all(Option::is_none)
+    }
+
+    /// Emit link `leg` turning from `from` to `to` along it, half of the turn by its
+    /// middle; a half turn (ambiguous either way) turns past the link's direction of
+    /// travel, so the camera sweeps where the base goes.
+    fn emit_turning_link(&self, leg: &Leg, from: f64, to: f64, out: &mut Vec<Waypoint>) {
+        let pts = &leg.points;
+        let Some((&first, &last)) = pts.first().zip(pts.last()) else {
+            return;
+        };
+        let total: f64 = pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+        let d = last - first;
+        let turn = wrap_angle(to - from);
+        if total < 1e-9 || turn.abs() < SAME_HEADING {
+            for p in pts {
+                push_waypoint(out, *p, from);
+            }
+            return;
+        }
+        // Through the travel direction when that is on the way (and always for a
+        // half turn), else straight: the heading at the middle.
+        let travel = d.y.atan2(d.x);
+        let via = wrap_angle(travel - from);
+        let signed = if turn.abs() > 0.75 * std::f64::consts::PI
+            && via.abs() > SAME_HEADING
+            && via.signum() != turn.signum()
+        {
+            // The other way round, past the direction of travel.
+            turn - std::f64::consts::TAU * turn.signum()
+        } else {
+            turn
+        };
+        let mid = from + 0.5 * signed;
+        let end = from + signed;
+        // Headings proportional to the distance along the link, through `mid`.
+        let heading_at = |s: f64| {
+            let f = (s / total).clamp(0.0, 1.0);
+            if f <= 0.5 {
+                from + (mid - from) * 2.0 * f
+            } else {
+                mid + (end - mid) * (2.0 * f - 1.0)
+            }
+        };
+        push_waypoint(out, first, from);
+        let mut s = 0.0;
+        let mut half_done = false;
+        for w in pts.windows(2) {
+            let len = (w[1] - w[0]).norm();
+            if !half_done && s + len >= 0.5 * total && len > 1e-9 {
+                let m = w[0] + (w[1] - w[0]) * ((0.5 * total - s) / len);
+                push_waypoint(out, m, wrap_angle(mid));
+                half_done = true;
+            }
+            s += len;
+            push_waypoint(out, w[1], wrap_angle(heading_at(s)));
+        }
+    }
+
     /// Append the waypoints of `legs`, rotating in place where the heading changes.
     fn emit(&self, legs: &[Leg], heading: &mut f64, out: &mut Vec<Waypoint>) {
-        let push = |out: &mut Vec<Waypoint>, p: Vector2<f64>, h: f64| {
-            if let Some(last) = out.last() {
-                let same_pos = (last.pos() - p).norm() < 1e-9;
-                let same_h = last
-                    .theta
-                    .is_some_and(|t| wrap_angle(t - h).abs() < SAME_HEADING);
-                if same_pos && same_h {
-                    return;
+        for (k, leg) in legs.iter().enumerate() {
+            let hs = self.segment_headings(leg);
+            if self.turns_in_link(leg, &hs) {
+                // A short link between rows: turn to the next leg's heading while
+                // driving it (mecanum), through the link's own direction, instead of
+                // stopping to rotate in place at its end.
+                let next = legs[k + 1..]
+                    .iter()
+                    .find_map(|l| self.segment_headings(l).into_iter().flatten().next());
+                if let Some(next) = next {
+                    self.emit_turning_link(leg, *heading, next, out);
+                    *heading = next;
+                    continue;
                 }
             }
-            out.push(Waypoint {
-                x: p.x,
-                y: p.y,
-                theta: Some(h),
-            });
-        };
-        for leg in legs {
-            let hs = self.segment_headings(leg);
             if leg.points.len() == 1 {
-                push(out, leg.points[0], *heading);
+                push_waypoint(out, leg.points[0], *heading);
                 if leg.kind == LegKind::Spin && self.params.heading == HeadingMode::Travel {
                     // Four quarter turns (each unambiguous) bring the heading back.
                     for _ in 0..4 {
                         *heading = wrap_angle(*heading + FRAC_PI_2);
-                        push(out, leg.points[0], *heading);
+                        push_waypoint(out, leg.points[0], *heading);
                     }
                 }
             }
             for (w, h) in leg.points.windows(2).zip(hs) {
                 let h = h.unwrap_or(*heading);
                 if wrap_angle(h - *heading).abs() > SAME_HEADING {
-                    push(out, w[0], h);
+                    push_waypoint(out, w[0], h);
                     *heading = h;
                 }
-                push(out, w[1], *heading);
+                push_waypoint(out, w[1], *heading);
             }
         }
     }
+}
+
+/// Append a waypoint unless it repeats the last one (same place and heading).
+fn push_waypoint(out: &mut Vec<Waypoint>, p: Vector2<f64>, h: f64) {
+    if let Some(last) = out.last() {
+        let same_pos = (last.pos() - p).norm() < 1e-9;
+        let same_h = last
+            .theta
+            .is_some_and(|t| wrap_angle(t - h).abs() < SAME_HEADING);
+        if same_pos && same_h {
+            return;
+        }
+    }
+    out.push(Waypoint {
+        x: p.x,
+        y: p.y,
+        theta: Some(h),
+    });
 }
 
 /// Figures of a waypoint list.

@@ -166,7 +166,7 @@ fn bad_stage_settings_name_file_line_key_and_expectation() {
         ),
         (
             "[pipeline]\ntimeout = -3.0",
-            "pipeline.timeout: must be a positive number (s), got -3",
+            "pipeline.timeout: must be a non-negative number (s), got -3",
         ),
         (
             "[pipeline]\nfirst_fix_timeout = -1.0",

@@ -255,7 +255,14 @@ fn progress_and_bad_plans() {
     assert_eq!(out.progress.index, 0);
     assert_eq!(out.progress.total, 2);
     assert!((out.progress.distance_remaining - 2.0).abs() < 1e-9);
-    assert!((out.progress.eta - (2.0 / p.max_speed)).abs() < 1e-9);
+    // The plan's time along the profile (never faster than the speed limit), before
+    // any pace is measured.
+    assert!(out.progress.eta >= 2.0 / p.max_speed, "{:?}", out.progress);
+    assert!(
+        (out.progress.eta - (1.0 / p.max_speed + f.expected_duration())).abs() < 1e-9,
+        "{:?}",
+        out.progress
+    );
     assert!(Follower::new(&p, &[]).is_err());
     let e = Follower::new(&p, &[wp(f64::NAN, 0.0, None)]).unwrap_err();
     assert!(e.to_string().contains("waypoint 0"), "{e}");

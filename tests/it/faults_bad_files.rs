@@ -309,7 +309,7 @@ fn roomba_sim_refuses_each_broken_file_before_any_motor_moves() {
         ),
         (
             "[pipeline]\ntimeout = -3.0\n",
-            "pipeline.timeout: must be a positive number (s), got -3",
+            "pipeline.timeout: must be a non-negative number (s), got -3",
         ),
         ("[ekf]\nlag = nan\n", "ekf.lag"),
         (

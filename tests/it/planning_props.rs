@@ -260,3 +260,69 @@ fn long_links_face_their_travel_direction() {
     }
     assert!(checked > 0, "the default plan has long links");
 }
+
+#[test]
+fn short_links_turn_the_heading_on_the_way_without_rotating_in_place() {
+    // Between two rows the base turns while it drives the link (through the link's
+    // own direction at its middle), so no row end rotates in place.
+    let cfg = Config::load(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config.toml")
+            .as_path(),
+    )
+    .unwrap();
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let w = &p.waypoints;
+    let mut turning_links = 0;
+    for leg in p.legs.iter().filter(|l| l.kind == LegKind::Link) {
+        let (a, b) = (leg.points[0], *leg.points.last().unwrap());
+        let d = b - a;
+        if d.norm() >= 0.3 || d.norm() < 1e-6 {
+            continue;
+        }
+        let at = |q: Vector2<f64>| {
+            w.iter()
+                .rposition(|x| (x.pos() - q).norm() < 1e-9)
+                .map(|i| (i, w[i].theta.unwrap()))
+        };
+        let (Some((ia, ha)), Some((ib, hb))) = (at(a), at(b)) else {
+            continue;
+        };
+        if roomba::geometry::wrap_angle(hb - ha).abs() < 1e-3 {
+            continue;
+        }
+        turning_links += 1;
+        // No rotation in place at either end: a's last waypoint is followed by a move,
+        // and b is reached with the next row's heading.
+        assert!(
+            (w[ia + 1].pos() - a).norm() > 1e-6,
+            "rotation in place at {a:?}"
+        );
+        assert!(
+            w.get(ib + 1).is_none_or(|n| (n.pos() - b).norm() > 1e-6),
+            "rotation in place at {b:?}"
+        );
+        // Every heading step on the link is at most a quarter turn, and when the link
+        // turns the base right round, the middle faces the link's side.
+        for k in ia..ib {
+            let step = roomba::geometry::wrap_angle(w[k + 1].theta.unwrap() - w[k].theta.unwrap());
+            assert!(
+                step.abs() <= std::f64::consts::FRAC_PI_2 + 1e-6,
+                "step {step} at {k}"
+            );
+        }
+        if roomba::geometry::wrap_angle(hb - ha).abs() > 3.0 {
+            let travel = d.y.atan2(d.x);
+            let off = |x: &roomba::planning::Waypoint| {
+                roomba::geometry::wrap_angle(x.theta.unwrap() - travel).abs()
+            };
+            assert!(
+                w[ia + 1..ib]
+                    .iter()
+                    .all(|x| off(x) < std::f64::consts::FRAC_PI_2 + 1e-6),
+                "a half turn away from the travel direction {travel}"
+            );
+        }
+    }
+    assert!(turning_links >= 10, "{turning_links} links turn the base");
+}
