@@ -657,6 +657,13 @@ impl<'a> Planner<'a> {
             self.emit(&mirrored, &mut heading, &mut waypoints);
             joined.extend(mirrored);
         }
+        // The grid's clearance is exact only to a cell: around a rotated obstacle a
+        // traced point can fall a millimetre short of the perimeter distance, which
+        // the plan check (exact geometry) refuses. Push such points out.
+        let required = self.perimeter_dist.min(self.safe_dist);
+        for w in waypoints.iter_mut() {
+            push_clear(self.world, required, w);
+        }
         let stats = stats(&waypoints, n_rows, n_cells, n_loops);
         Ok(Plan {
             waypoints,
@@ -842,6 +849,31 @@ impl<'a> Planner<'a> {
                 push_waypoint(out, w[1], *heading);
             }
         }
+    }
+}
+
+/// Move `w` up the world's exact clearance until it has `required`: at most a few
+/// small steps, each the shortfall.
+fn push_clear(world: &World, required: f64, w: &mut Waypoint) {
+    let target = required;
+    for _ in 0..8 {
+        let p = w.pos();
+        let c = world.clearance(p);
+        if !(c < target - 1e-9) {
+            return;
+        }
+        let h = 1e-4;
+        let (ex, ey) = (Vector2::new(h, 0.0), Vector2::new(0.0, h));
+        let g = Vector2::new(
+            world.clearance(p + ex) - world.clearance(p - ex),
+            world.clearance(p + ey) - world.clearance(p - ey),
+        );
+        if !(g.norm() > 0.0) {
+            return;
+        }
+        let q = p + g / g.norm() * (target - c);
+        w.x = q.x;
+        w.y = q.y;
     }
 }
 

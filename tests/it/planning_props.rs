@@ -326,3 +326,22 @@ fn short_links_turn_the_heading_on_the_way_without_rotating_in_place() {
     }
     assert!(turning_links >= 10, "{turning_links} links turn the base");
 }
+
+#[test]
+fn a_living_room_with_rotated_obstacles_plans_within_its_own_clearance() {
+    // The grid's clearance is exact to a cell only; around rotated obstacles traced
+    // points used to fall a millimetre short, and the plan check refused the plan.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let cfg = Config::load(&root.join("tests/data/living_room.toml")).unwrap();
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let required = cfg.robot.radius + cfg.planner.margin.min(cfg.planner.perimeter_margin);
+    for (i, w) in p.waypoints.iter().enumerate() {
+        let c = cfg.world.clearance(w.pos());
+        assert!(
+            c >= required - 1e-9,
+            "waypoint {i} {:?}: clearance {c} < {required}",
+            w.pos()
+        );
+    }
+    assert!(p.waypoints.len() > 1000 && p.stats.path_length_m > 300.0);
+}
