@@ -859,7 +859,7 @@ fn push_clear(world: &World, required: f64, w: &mut Waypoint) {
     for _ in 0..8 {
         let p = w.pos();
         let c = world.clearance(p);
-        if !(c < target - 1e-9) {
+        if c.is_nan() || c >= target - 1e-9 {
             return;
         }
         let h = 1e-4;
@@ -868,10 +868,11 @@ fn push_clear(world: &World, required: f64, w: &mut Waypoint) {
             world.clearance(p + ex) - world.clearance(p - ex),
             world.clearance(p + ey) - world.clearance(p - ey),
         );
-        if !(g.norm() > 0.0) {
+        let n = g.norm();
+        if n.is_nan() || n <= 0.0 {
             return;
         }
-        let q = p + g / g.norm() * (target - c);
+        let q = p + g / n * (target - c);
         w.x = q.x;
         w.y = q.y;
     }
