@@ -11,7 +11,9 @@ pub struct Waypoint {
     pub x: f64,
     /// y in `map`, m.
     pub y: f64,
-    /// Heading to hold on arrival, rad; `None` keeps the current heading.
+    /// Heading on arrival, rad; `None` keeps the current heading. The follower turns
+    /// to it along the segment into the waypoint (mecanum: while translating), and a
+    /// waypoint at the previous one's place with a new heading rotates in place.
     pub theta: Option<f64>,
 }
 
