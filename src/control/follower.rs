@@ -149,6 +149,8 @@ pub struct Follower {
     half_turn: Vec<f64>,
     /// Expected time from waypoint i to the end along the profile, s.
     time_after: Vec<f64>,
+    /// Expected time of the segment into waypoint i, s.
+    seg_time: Vec<f64>,
     /// When the follower first drove (for the measured pace).
     started: Option<Time>,
     /// Waypoint being driven to.
@@ -254,6 +256,7 @@ impl Follower {
             seg_cap,
             half_turn,
             time_after,
+            seg_time,
             started: None,
             index: 0,
             seg_start: None,
@@ -619,8 +622,27 @@ impl Follower {
         let turn_here = self.headings[self.index]
             .map(|t| wrap_angle(t - yaw).abs())
             .unwrap_or(0.0);
-        let turn_here_time = turn_here / (self.params.max_yaw_rate * TURN_RATE_SHARE);
-        let planned = here / self.params.max_speed + turn_here_time + self.time_after[self.index];
+        // The rest of the current segment: its expected time by the share left (of
+        // its length, or of its turn in place); from the start pose, at full speed.
+        let i = self.index;
+        let current = if i == 0 {
+            here / self.params.max_speed + turn_here / (self.params.max_yaw_rate * TURN_RATE_SHARE)
+        } else {
+            let len = (self.waypoints[i].pos() - self.waypoints[i - 1].pos()).norm();
+            let turn = match (self.headings[i - 1], self.headings[i]) {
+                (Some(a), Some(b)) => wrap_angle(b - a).abs(),
+                _ => 0.0,
+            };
+            let share = if len > MIN_SEGMENT {
+                here / len
+            } else if turn > 0.0 {
+                turn_here / turn
+            } else {
+                1.0
+            };
+            self.seg_time[i] * share.clamp(0.0, 1.0)
+        };
+        let planned = current + self.time_after[i];
         // The plan's expected time left, scaled by the pace measured so far (once a
         // tenth of the plan is done, so the start's acceleration does not dominate).
         let total_time = self.time_after.first().copied().unwrap_or(0.0);

@@ -304,3 +304,32 @@ fn square_completes_with_the_seeds_delay_and_a_miscalibrated_gain() {
         );
     }
 }
+
+#[test]
+fn the_eta_follows_the_pace_measured() {
+    // Half of a 4 m straight done in 40 s, where the profile expects about 9 s: the
+    // time left is the plan's, scaled by that pace.
+    let p = ControlParams::default();
+    let plan = [wp(0.0, 0.0, Some(0.0)), wp(4.0, 0.0, Some(0.0))];
+    let at = |x: f64| PoseEstimate {
+        pose: Pose2::new(x, 0.0, 0.0),
+        cov: Matrix3::from_diagonal_element(1e-6),
+    };
+    let mut f = Follower::new(&p, &plan).unwrap();
+    let first = f.process(0.0, &at(0.0));
+    let expected = f.expected_duration();
+    assert!(
+        (first.progress.eta - expected).abs() < 0.5,
+        "{first:?} vs {expected}"
+    );
+    // Half of the only segment is left: half of its expected time at pace 1.
+    let at_pace_one = 0.5 * expected;
+    let slow = f.process(40.0, &at(2.0)).progress.eta;
+    let done = expected - at_pace_one;
+    let pace = 40.0 / done;
+    assert!(pace > 3.0, "pace {pace}");
+    assert!(
+        (slow - at_pace_one * pace).abs() < 0.05 * slow,
+        "eta {slow} vs {at_pace_one} x {pace}"
+    );
+}
