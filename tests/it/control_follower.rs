@@ -333,3 +333,32 @@ fn the_eta_follows_the_pace_measured() {
         "eta {slow} vs {at_pace_one} x {pace}"
     );
 }
+
+#[test]
+fn a_growing_position_sigma_slows_the_base_before_it_stops_it() {
+    // Mid-way along a long straight, the commanded speed at a small sigma, at 90 % of
+    // the bound, and past the bound.
+    let p = ControlParams::default();
+    let plan = [wp(0.0, 0.0, Some(0.0)), wp(3.0, 0.0, Some(0.0))];
+    let speed_at = |sigma: f64| {
+        let mut f = Follower::new(&p, &plan).unwrap();
+        let est = PoseEstimate {
+            pose: Pose2::new(1.0, 0.0, 0.0),
+            cov: Matrix3::from_diagonal_element(sigma * sigma),
+        };
+        // Let the acceleration limit settle at the speed asked for.
+        let mut out = f.process(0.0, &est);
+        for k in 1..40 {
+            out = f.process(0.05 * f64::from(k), &est);
+        }
+        (out.twist.vx.hypot(out.twist.vy), out.status)
+    };
+    let (fast, _) = speed_at(0.01);
+    let (slow, status) = speed_at(0.9 * p.max_position_sigma);
+    let (stopped, held) = speed_at(1.1 * p.max_position_sigma);
+    assert!((fast - p.max_speed).abs() < 1e-6, "{fast}");
+    assert!(slow < 0.5 * fast && slow > 0.0, "{slow} vs {fast}");
+    assert_eq!(status, FollowStatus::Following);
+    assert_eq!(stopped, 0.0);
+    assert!(matches!(held, FollowStatus::Stopped(_)), "{held:?}");
+}
