@@ -604,23 +604,12 @@ impl Synthesizer {
         size: f64,
     ) -> Result<Option<TagMeasurement>, SimError> {
         let v = &self.vision;
-        let Some(pose) = self
+        let pose = self
             .estimator
             .solve_distorted(px, size, v.covariance.pixel_noise)
-            .map_err(vision_err)?
-        else {
-            return Ok(None);
-        };
-        if pose.ambiguity > v.max_ambiguity
-            || pose.distance() > v.max_distance
-            || pose.view_angle() > v.max_view_angle
-        {
-            return Ok(None);
-        }
-        Ok(self
-            .estimator
-            .measurement(&pose, size, &v.covariance)
-            .map(|(rel, cov)| TagMeasurement { id, rel, cov }))
+            .map_err(vision_err)?;
+        // The vision stage's own decision (ambiguity, distance, view angle).
+        Ok(crate::vision::stage::decide(&self.estimator, v, id, size, pose.as_ref()).ok())
     }
 
     /// The measurements a detection from robot pose `robot` would give: the visible

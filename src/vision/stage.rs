@@ -8,6 +8,7 @@ use super::camera::CameraModel;
 use super::config::VisionParams;
 use super::error::VisionError;
 use super::pose::{Pixels, PnpScratch, PoseEstimator, TagPose};
+use super::tag::floor_from_tag_frame;
 use crate::msg::{TagDetections, TagMeasurement};
 use crate::time::{Stamped, Time};
 use crate::world::World;
@@ -16,6 +17,23 @@ use opencv::core::{Mat, ToInputArray, CV_8UC1, CV_8UC3, CV_8UC4};
 use opencv::imgproc;
 use opencv::prelude::*;
 use std::collections::HashMap;
+
+/// An ambiguous view is resolved by uprightness only when one solution's tag axis is
+/// within this of vertical and the other's is not, rad (14 deg: tags are hung by hand).
+const UPRIGHT_TOLERANCE: f64 = 0.25;
+/// ... or when both solutions put the tag within this of each other on the floor, m,
+const SAME_FLOOR_POSITION: f64 = 0.01;
+/// ... and this in yaw, rad (3 deg).
+const SAME_FLOOR_YAW: f64 = 0.05;
+
+/// The tag at `camera_from_tag` on the floor plane of `base_link` (x, y, yaw).
+fn floor_from(
+    base_from_camera: &nalgebra::Isometry3<f64>,
+    camera_from_tag: &nalgebra::Isometry3<f64>,
+) -> Option<crate::geometry::Pose2> {
+    let (rel, _, _) = floor_from_tag_frame(&(base_from_camera * camera_from_tag));
+    rel.is_finite().then_some(rel)
+}
 
 /// Tag sizes by id: those listed in the world, a default for the rest (SLAM).
 #[derive(Debug, Clone, PartialEq)]
@@ -301,15 +319,13 @@ impl VisionStage {
         size: f64,
         pose: Option<&TagPose>,
     ) -> Result<TagMeasurement, Rejection> {
-        let p = &self.params;
-        match pose {
-            None => Err(Rejection::NoPose),
-            Some(tp) if tp.ambiguity > p.max_ambiguity => Err(Rejection::Ambiguous {
-                ratio: tp.ambiguity,
-                limit: p.max_ambiguity,
-            }),
-            Some(tp) => self.accept(id, tp, size),
-        }
+        decide(&self.pose, &self.params, id, size, pose)
+    }
+
+    /// See [`resolve`].
+    #[cfg(test)]
+    fn resolve(&self, tp: &TagPose) -> Option<TagPose> {
+        resolve(self.pose.camera(), tp)
     }
 
     /// The measurement the stage would make of tag `id` whose true pose in the optical
@@ -336,28 +352,7 @@ impl VisionStage {
             return None;
         }
         let tp = TagPose::exact(*camera_from_tag);
-        Some(self.accept(id, &tp, size))
-    }
-
-    /// Distance and view-angle checks, then the measurement.
-    fn accept(&self, id: u32, tp: &TagPose, size: f64) -> Result<TagMeasurement, Rejection> {
-        let p = &self.params;
-        if tp.distance() > p.max_distance {
-            return Err(Rejection::TooFar {
-                distance: tp.distance(),
-                limit: p.max_distance,
-            });
-        }
-        if tp.view_angle() > p.max_view_angle {
-            return Err(Rejection::Grazing {
-                angle: tp.view_angle(),
-                limit: p.max_view_angle,
-            });
-        }
-        match self.pose.measurement(tp, size, &p.covariance) {
-            Some((rel, cov)) => Ok(TagMeasurement { id, rel, cov }),
-            None => Err(Rejection::Degenerate),
-        }
+        Some(accept(&self.pose, &self.params, id, &tp, size))
     }
 
     /// The stage's step: the accepted measurements of frame `seq`, stamped with its
@@ -410,6 +405,92 @@ struct FrameBuffers {
     poses: Vec<Option<TagPose>>,
 }
 
+/// The stage's decision on tag `id` (edge `size`, m) at `pose`: its measurement, or
+/// why there is none. One home for it: the simulator's fast mode decides through it.
+pub fn decide(
+    estimator: &PoseEstimator,
+    params: &VisionParams,
+    id: u32,
+    size: f64,
+    pose: Option<&TagPose>,
+) -> Result<TagMeasurement, Rejection> {
+    match pose {
+        None => Err(Rejection::NoPose),
+        Some(tp) if tp.ambiguity > params.max_ambiguity => match resolve(estimator.camera(), tp) {
+            Some(chosen) => accept(estimator, params, id, &chosen, size),
+            None => Err(Rejection::Ambiguous {
+                ratio: tp.ambiguity,
+                limit: params.max_ambiguity,
+            }),
+        },
+        Some(tp) => accept(estimator, params, id, tp, size),
+    }
+}
+
+/// An ambiguous view kept by what is known of it. The two IPPE solutions share the
+/// tag's position; they differ in its orientation. Tags stand upright on vertical
+/// faces, so where only one solution is upright it is the tag; where both give the
+/// same measurement on the floor (the flip only tilts the tag forward or back), or the
+/// flip slid into the same minimum (no alternative), the pose is kept with the
+/// covariance its corners give. Otherwise `None`: the view cannot say which.
+pub fn resolve(camera: &CameraModel, tp: &TagPose) -> Option<TagPose> {
+    let Some(alt) = tp.alternative else {
+        return Some(*tp);
+    };
+    let base = camera.base_from_camera();
+    let tilt = |camera_from_tag: &nalgebra::Isometry3<f64>| {
+        let down = (base * camera_from_tag).rotation * nalgebra::Vector3::y();
+        down.angle(&-nalgebra::Vector3::z())
+    };
+    let other = TagPose {
+        camera_from_tag: alt,
+        alternative: Some(tp.camera_from_tag),
+        error: tp.alternative_error,
+        alternative_error: tp.error,
+        information: None,
+        ..*tp
+    };
+    let (best_up, alt_up) = (tilt(&tp.camera_from_tag), tilt(&alt));
+    if best_up <= UPRIGHT_TOLERANCE && alt_up > UPRIGHT_TOLERANCE {
+        return Some(*tp);
+    }
+    if alt_up <= UPRIGHT_TOLERANCE && best_up > UPRIGHT_TOLERANCE {
+        return Some(other);
+    }
+    // Both upright (or neither): the same measurement on the floor, or none.
+    let a = floor_from(&base, &tp.camera_from_tag)?;
+    let b = floor_from(&base, &alt)?;
+    let same = (a.translation() - b.translation()).norm() < SAME_FLOOR_POSITION
+        && crate::geometry::wrap_angle(a.yaw - b.yaw).abs() < SAME_FLOOR_YAW;
+    same.then_some(*tp)
+}
+
+/// The distance and view-angle checks, then the measurement with its covariance.
+fn accept(
+    estimator: &PoseEstimator,
+    p: &VisionParams,
+    id: u32,
+    tp: &TagPose,
+    size: f64,
+) -> Result<TagMeasurement, Rejection> {
+    if tp.distance() > p.max_distance {
+        return Err(Rejection::TooFar {
+            distance: tp.distance(),
+            limit: p.max_distance,
+        });
+    }
+    if tp.view_angle() > p.max_view_angle {
+        return Err(Rejection::Grazing {
+            angle: tp.view_angle(),
+            limit: p.max_view_angle,
+        });
+    }
+    match estimator.measurement(tp, size, &p.covariance) {
+        Some((rel, cov)) => Ok(TagMeasurement { id, rel, cov }),
+        None => Err(Rejection::Degenerate),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -439,7 +520,8 @@ mod tests {
     fn process_gives_the_accepted_outcomes_of_observe_frame_after_frame() {
         use crate::vision::{Renderer, SceneTag, TagBitmap, TagFamily};
         let (cam, mut s) = default_stage();
-        // Three tags, one of them seen head-on far away (ambiguous, rejected).
+        // Three tags, one of them seen head-on far away (ambiguous, but one minimum:
+        // kept, with the large yaw variance its corners give).
         let poses = [
             Isometry3::from_parts(
                 Translation3::new(-0.3, 0.0, 1.2),
@@ -477,9 +559,62 @@ mod tests {
         assert_eq!(obs.len(), 3);
         assert_eq!(
             obs.iter().filter(|o| o.outcome.is_ok()).count(),
-            2,
+            3,
             "{obs:?}"
         );
+        let far = obs.iter().find(|o| o.detection.id == 7).unwrap();
+        let m = far.outcome.as_ref().unwrap();
+        let p = far.pose.unwrap();
+        assert!(p.ambiguity > s.params.max_ambiguity, "{p:?}");
+        // Its position is the tag's; its yaw is honest about what a head-on view says.
+        assert!(
+            (m.rel.x - 3.09).abs() < 0.03 && m.rel.y.abs() < 0.01,
+            "{m:?}"
+        );
+        let yaw_sigma = m.cov[(2, 2)].sqrt();
+        let yaw_err = crate::geometry::wrap_angle(m.rel.yaw - std::f64::consts::PI).abs();
+        assert!(yaw_sigma > 0.1 && yaw_err < 3.0 * yaw_sigma, "{m:?}");
+    }
+
+    #[test]
+    fn an_ambiguous_view_keeps_the_upright_solution_or_none() {
+        let (cam, s) = default_stage();
+        // Tag 1 m ahead of the robot, upright on a wall facing it (x right = -y_base,
+        // y down = -z_base, z into the wall = +x_base), at the camera's height.
+        let base = cam.base_from_camera();
+        let r = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        let rot = UnitQuaternion::from_matrix(&r);
+        let upright_in_base =
+            Isometry3::from_parts(Translation3::new(1.0, 0.0, base.translation.vector.z), rot);
+        let upright = base.inverse() * upright_in_base;
+        // The flip IPPE offers: the tag tilted back by 0.5 rad about its own x axis.
+        let tilted = upright * UnitQuaternion::from_euler_angles(0.5, 0.0, 0.0);
+        let ambiguous = |best: Isometry3<f64>, alt: Isometry3<f64>| TagPose {
+            camera_from_tag: best,
+            alternative: Some(alt),
+            error: 0.3,
+            alternative_error: 0.35,
+            ambiguity: 0.9,
+            information: None,
+        };
+        // The tilted one fits a little better: the upright one is the tag.
+        let got = s.resolve(&ambiguous(tilted, upright)).unwrap();
+        assert!(got.camera_from_tag.rotation.angle_to(&upright.rotation) < 1e-9);
+        let got = s.resolve(&ambiguous(upright, tilted)).unwrap();
+        assert!(got.camera_from_tag.rotation.angle_to(&upright.rotation) < 1e-9);
+        // Two upright solutions that disagree in yaw on the floor: no way to tell.
+        let turned = upright * UnitQuaternion::from_euler_angles(0.0, 0.4, 0.0);
+        assert!(s.resolve(&ambiguous(upright, turned)).is_none());
+        // Through the stage: the measurement is the upright tag's, 1 m ahead, facing
+        // the robot.
+        let m = s
+            .outcome(4, 0.162, Some(&ambiguous(tilted, upright)))
+            .unwrap();
+        assert!(
+            (m.rel.x - 1.0).abs() < 1e-6 && m.rel.y.abs() < 1e-6,
+            "{m:?}"
+        );
+        assert!(crate::geometry::wrap_angle(m.rel.yaw - std::f64::consts::PI).abs() < 1e-6);
     }
 
     #[test]
