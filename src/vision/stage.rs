@@ -25,9 +25,6 @@ const UPRIGHT_TOLERANCE: f64 = 0.25;
 const SAME_FLOOR_POSITION: f64 = 0.01;
 /// ... and this in yaw, rad (3 deg).
 const SAME_FLOOR_YAW: f64 = 0.05;
-/// Two solutions closer than this on the floor give the tag's position even when they
-/// disagree on its yaw, m.
-const AMBIGUOUS_POSITION: f64 = 0.03;
 
 /// The tag at `camera_from_tag` on the floor plane of `base_link` (x, y, yaw).
 fn floor_from(
@@ -421,7 +418,7 @@ pub fn decide(
         None => Err(Rejection::NoPose),
         Some(tp) if tp.ambiguity > params.max_ambiguity => match resolve(estimator.camera(), tp) {
             Some(chosen) => accept(estimator, params, id, &chosen, size),
-            None => position_only(estimator, params, id, tp, size).ok_or(Rejection::Ambiguous {
+            None => Err(Rejection::Ambiguous {
                 ratio: tp.ambiguity,
                 limit: params.max_ambiguity,
             }),
@@ -435,8 +432,7 @@ pub fn decide(
 /// faces, so where only one solution is upright it is the tag; where both give the
 /// same measurement on the floor (the flip only tilts the tag forward or back), or the
 /// flip slid into the same minimum (no alternative), the pose is kept with the
-/// covariance its corners give. Otherwise `None`: the orientation cannot be told (the
-/// position may still be: [`decide`] then keeps it with an uncertain yaw).
+/// covariance its corners give. Otherwise `None`: the view cannot say which.
 pub fn resolve(camera: &CameraModel, tp: &TagPose) -> Option<TagPose> {
     let Some(alt) = tp.alternative else {
         return Some(*tp);
@@ -467,31 +463,6 @@ pub fn resolve(camera: &CameraModel, tp: &TagPose) -> Option<TagPose> {
     let same = (a.translation() - b.translation()).norm() < SAME_FLOOR_POSITION
         && crate::geometry::wrap_angle(a.yaw - b.yaw).abs() < SAME_FLOOR_YAW;
     same.then_some(*tp)
-}
-
-/// Two upright solutions that put the tag at one place but disagree on its yaw (a
-/// head-on view: the flip turns it about the vertical): the position is known, the yaw
-/// only to within the two. The measurement at their middle yaw, its variance grown by
-/// the square of the half-difference; `None` when the positions disagree too.
-fn position_only(
-    estimator: &PoseEstimator,
-    params: &VisionParams,
-    id: u32,
-    tp: &TagPose,
-    size: f64,
-) -> Option<TagMeasurement> {
-    let alt = tp.alternative?;
-    let base = estimator.camera().base_from_camera();
-    let a = floor_from(&base, &tp.camera_from_tag)?;
-    let b = floor_from(&base, &alt)?;
-    if (a.translation() - b.translation()).norm() >= AMBIGUOUS_POSITION {
-        return None;
-    }
-    let half = 0.5 * crate::geometry::wrap_angle(b.yaw - a.yaw);
-    let mut m = accept(estimator, params, id, tp, size).ok()?;
-    m.rel.yaw = crate::geometry::wrap_angle(a.yaw + half);
-    m.cov[(2, 2)] += half * half;
-    Some(m)
 }
 
 /// The distance and view-angle checks, then the measurement with its covariance.

@@ -245,34 +245,21 @@ fn distortion_round_trip_matches_opencv() {
 }
 
 #[test]
-fn frontal_far_tags_keep_their_position_and_grazing_ones_are_rejected() {
+fn frontal_far_tags_are_ambiguous_and_grazing_ones_rejected() {
     let cam = pinhole_camera();
     let mut stage = VisionStage::new(&params(1.0), &cam, TagSizes::uniform(SIZE)).unwrap();
-    // Head-on at 2 and 3 m both IPPE solutions fit the corners alike (ambiguous), but
-    // they share the position and the tag is upright: kept, its position exact and its
-    // yaw with the large variance a head-on view gives.
-    let ahead = cam.base_from_camera().translation.vector.x;
+    // Head-on at 2 m: both IPPE solutions fit the corners equally well.
     for d in [2.0, 3.0] {
         let obs = stage
             .observe(&render(&cam, &[(3, tag_pose(d, 0.0, 0.0, 0.0, 0.0))]))
             .unwrap();
         assert_eq!(obs.len(), 1);
-        let ratio = obs[0].pose.map(|p| p.ambiguity).unwrap();
-        assert!(ratio > 0.6, "{d} m head-on: ratio {ratio}");
-        let m = obs[0]
-            .outcome
-            .as_ref()
-            .unwrap_or_else(|e| panic!("{d} m: {e:?}"));
-        // Within three sigma of its own covariance (a far head-on tag's range is the
-        // least certain part).
-        let (sx, sy) = (m.cov[(0, 0)].sqrt(), m.cov[(1, 1)].sqrt());
         assert!(
-            (m.rel.x - (d + ahead)).abs() < 3.0 * sx && m.rel.y.abs() < 3.0 * sy,
-            "{d} m: {m:?}"
+            matches!(obs[0].outcome, Err(Rejection::Ambiguous { .. })),
+            "{d} m head-on: {:?} (ratio {:?})",
+            obs[0].outcome,
+            obs[0].pose.map(|p| p.ambiguity)
         );
-        let sigma = m.cov[(2, 2)].sqrt();
-        let err = roomba::geometry::wrap_angle(m.rel.yaw - std::f64::consts::PI).abs();
-        assert!(sigma > 0.1 && err < 3.0 * sigma, "{d} m: {m:?}");
     }
     // Grazing (80 degrees at 1 m): detected, but beyond the view-angle limit.
     let obs = stage
