@@ -245,22 +245,32 @@ fn distortion_round_trip_matches_opencv() {
 }
 
 #[test]
-fn frontal_far_tags_are_ambiguous_and_grazing_ones_rejected() {
+fn frontal_far_tags_keep_what_they_know_and_grazing_ones_are_rejected() {
     let cam = pinhole_camera();
     let mut stage = VisionStage::new(&params(1.0), &cam, TagSizes::uniform(SIZE)).unwrap();
-    // Head-on at 2 m: both IPPE solutions fit the corners equally well.
-    for d in [2.0, 3.0] {
+    let seen = |stage: &mut VisionStage, d: f64| {
         let obs = stage
             .observe(&render(&cam, &[(3, tag_pose(d, 0.0, 0.0, 0.0, 0.0))]))
             .unwrap();
         assert_eq!(obs.len(), 1);
-        assert!(
-            matches!(obs[0].outcome, Err(Rejection::Ambiguous { .. })),
-            "{d} m head-on: {:?} (ratio {:?})",
-            obs[0].outcome,
-            obs[0].pose.map(|p| p.ambiguity)
-        );
-    }
+        let ratio = obs[0].pose.map(|p| p.ambiguity).unwrap();
+        assert!(ratio > 0.6, "{d} m head-on: ratio {ratio}");
+        obs[0].outcome.clone()
+    };
+    // Head-on at 2 m both IPPE solutions fit the corners alike, but only one of them
+    // is upright (or both say the same on the floor): kept, within three sigma of its
+    // own covariance.
+    let ahead = cam.base_from_camera().translation.vector.x;
+    let m = seen(&mut stage, 2.0).unwrap();
+    let s = |i: usize| m.cov[(i, i)].sqrt();
+    assert!((m.rel.x - (2.0 + ahead)).abs() < 3.0 * s(0) && m.rel.y.abs() < 3.0 * s(1));
+    let yaw_err = roomba::geometry::wrap_angle(m.rel.yaw - std::f64::consts::PI).abs();
+    assert!(yaw_err < 3.0 * s(2), "{m:?}");
+    // At 3 m both solutions are upright and disagree on the yaw: rejected.
+    assert!(
+        matches!(seen(&mut stage, 3.0), Err(Rejection::Ambiguous { .. })),
+        "3 m head-on"
+    );
     // Grazing (80 degrees at 1 m): detected, but beyond the view-angle limit.
     let obs = stage
         .observe(&render(
