@@ -255,7 +255,7 @@ fn frontal_far_tags_keep_what_they_know_and_grazing_ones_are_rejected() {
         assert_eq!(obs.len(), 1);
         let ratio = obs[0].pose.map(|p| p.ambiguity).unwrap();
         assert!(ratio > 0.6, "{d} m head-on: ratio {ratio}");
-        obs[0].outcome.clone()
+        obs[0].outcome
     };
     // Head-on at 2 m both IPPE solutions fit the corners alike, but only one of them
     // is upright (or both say the same on the floor): kept, within three sigma of its
