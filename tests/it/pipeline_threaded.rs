@@ -358,8 +358,11 @@ fn camera_stall_is_flagged_the_robot_holds_still_and_resumes() {
         .iter()
         .find(|e| e.2 == "camera resumed")
         .expect("resume reported");
+    // The stall ends on the simulator's physics clock (400 Hz): the first frame after
+    // it may be stamped up to one physics step before `b`.
+    let tick = 1.0 / cfg.sim.physics_rate;
     assert!(
-        resumed.0 >= b && resumed.0 <= b + 0.5,
+        resumed.0 >= b - tick - 1e-9 && resumed.0 <= b + 0.5,
         "resumed at {}",
         resumed.0
     );
