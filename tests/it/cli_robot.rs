@@ -15,6 +15,14 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// The signals every motor-moving command must stop the wheels on.
+const STOP_SIGNALS: [Signal; 4] = [
+    Signal::SIGINT,
+    Signal::SIGTERM,
+    Signal::SIGHUP,
+    Signal::SIGQUIT,
+];
+
 /// config.toml's wheel ports.
 const PORTS: [u8; 4] = [11, 2, 3, 10];
 /// config.toml's `[drive] rate` is 20 Hz.
@@ -177,12 +185,7 @@ fn run_stops_the_wheels_on_every_stop_signal() {
     assert!(out.status.success());
     let camera = repo("calib/camera.toml");
     let motors = repo("calib/motors.toml");
-    for sig in [
-        Signal::SIGINT,
-        Signal::SIGTERM,
-        Signal::SIGHUP,
-        Signal::SIGQUIT,
-    ] {
+    for sig in STOP_SIGNALS {
         let seen = signal_while_driving(
             &[
                 "run",
@@ -207,12 +210,7 @@ fn run_stops_the_wheels_on_every_stop_signal() {
 fn calibrate_stops_the_wheels_on_every_stop_signal() {
     let cfg = repo("config.toml");
     let camera = repo("calib/camera.toml");
-    for sig in [
-        Signal::SIGINT,
-        Signal::SIGTERM,
-        Signal::SIGHUP,
-        Signal::SIGQUIT,
-    ] {
+    for sig in STOP_SIGNALS {
         // Mid-pulse of the first wheel check (0.5 s at PWM 90).
         let seen = signal_while_driving(
             &[
