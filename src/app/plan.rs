@@ -54,6 +54,10 @@ pub struct PlanSummary {
     pub planned_coverage_reachable: f64,
     /// Fraction of covered floor covered twice or more.
     pub planned_overlap: f64,
+    /// Largest distance between sweep rows, m.
+    pub row_spacing_m: f64,
+    /// Strip of floor two neighbouring rows both sweep at that spacing, m.
+    pub row_overlap_m: f64,
     /// Required clearance, m.
     pub safe_distance_m: f64,
     /// Time to plan, ms.
@@ -109,6 +113,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         planned_coverage_free: c.coverage_free,
         planned_coverage_reachable: c.coverage_reachable,
         planned_overlap: c.overlap,
+        row_spacing_m: p.row_spacing,
+        row_overlap_m: p.row_overlap,
         safe_distance_m: p.safe_dist,
         plan_ms,
         csv: args.output.display().to_string(),
@@ -126,6 +132,11 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             s.path_length_m, s.turns, s.rotations
         );
         println!("coverage    {:.2} % of free floor, {:.2} % of reachable floor (planned), overlap {:.1} %", 100.0 * s.planned_coverage_free, 100.0 * s.planned_coverage_reachable, 100.0 * s.planned_overlap);
+        println!(
+            "rows        at most {:.3} m apart: neighbours share {:.1} cm",
+            s.row_spacing_m,
+            100.0 * s.row_overlap_m
+        );
         println!(
             "clearance   {:.3} m (radius {} + margin {})",
             s.safe_distance_m, cfg.robot.radius, cfg.planner.margin

@@ -29,6 +29,12 @@ pub enum HeadingMode {
 /// localization allows (the seed's 0.05 m left a large share of a small room's floor).
 pub const DEFAULT_PERIMETER_MARGIN: f64 = 0.02;
 
+/// Default strip two neighbouring rows share, m. Measured in the simulator (see
+/// docs/benchmarks.md, "Row overlap"), rows 1 cm to either side of their ideal line
+/// still cover all the reachable floor, and each centimetre of overlap costs about 4 %
+/// of the path; 2 cm is twice the pose RMSE of a default run.
+pub const DEFAULT_ROW_OVERLAP: f64 = 0.02;
+
 /// `[planner]` as written.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -37,8 +43,13 @@ pub struct RawPlanner {
     pub resolution: f64,
     /// Clearance beyond the robot radius, m.
     pub margin: f64,
-    /// Distance between sweep rows, m.
-    pub row_spacing: f64,
+    /// Largest distance between sweep rows, m; when absent it follows from the
+    /// footprint and `row_overlap`.
+    pub row_spacing: Option<f64>,
+    /// Width of the strip two neighbouring rows both sweep, m: the allowance for the
+    /// robot's lateral error, which would otherwise leave an uncovered line between
+    /// rows.
+    pub row_overlap: f64,
     /// Ramer-Douglas-Peucker tolerance, m.
     pub simplify_tolerance: f64,
     /// "none" or "mirrored".
@@ -63,7 +74,8 @@ impl Default for RawPlanner {
         Self {
             resolution: 0.01,
             margin: 0.05,
-            row_spacing: 0.10,
+            row_spacing: None,
+            row_overlap: DEFAULT_ROW_OVERLAP,
             simplify_tolerance: 0.01,
             second_pass: SecondPass::None,
             heading: HeadingMode::Travel,
@@ -82,8 +94,11 @@ pub struct PlannerParams {
     pub resolution: f64,
     /// Clearance beyond the robot radius, m.
     pub margin: f64,
-    /// Distance between sweep rows, m (an upper bound: rows are spread evenly).
-    pub row_spacing: f64,
+    /// Largest distance between sweep rows, m, when set by hand (rows are spread
+    /// evenly, so it is an upper bound).
+    pub row_spacing: Option<f64>,
+    /// Strip neighbouring rows share, m, when `row_spacing` is not set.
+    pub row_overlap: f64,
     /// RDP tolerance, m.
     pub simplify_tolerance: f64,
     /// Second pass policy.
@@ -101,6 +116,26 @@ pub struct PlannerParams {
 }
 
 impl PlannerParams {
+    /// The footprint's extent across the rows of a sweep for `robot` (rows along x
+    /// when `along_x`), at the heading it keeps on them, m.
+    pub fn across_rows(&self, robot: &crate::world::Robot, along_x: bool) -> f64 {
+        // Angle between the body x axis and the rows.
+        let rel = match self.heading {
+            HeadingMode::Travel => 0.0,
+            HeadingMode::Fixed if along_x => self.fixed_heading,
+            HeadingMode::Fixed => self.fixed_heading - std::f64::consts::FRAC_PI_2,
+        };
+        let (s, c) = rel.sin_cos();
+        s.abs() * robot.length + c.abs() * robot.width
+    }
+
+    /// The largest distance between rows of a sweep: `row_spacing` when set, else the
+    /// footprint across the rows less `row_overlap`.
+    pub fn row_spacing_for(&self, robot: &crate::world::Robot, along_x: bool) -> f64 {
+        self.row_spacing
+            .unwrap_or_else(|| self.across_rows(robot, along_x) - self.row_overlap)
+    }
+
     /// The least clearance any waypoint of a plan has (robot radius plus the smaller
     /// margin in use): what a plan file is checked against.
     pub fn waypoint_clearance(&self, radius: f64) -> f64 {
@@ -125,6 +160,7 @@ impl RawPlanner {
             resolution: self.resolution,
             margin: self.margin,
             row_spacing: self.row_spacing,
+            row_overlap: self.row_overlap,
             simplify_tolerance: self.simplify_tolerance,
             second_pass: self.second_pass,
             heading: self.heading,
@@ -154,18 +190,21 @@ impl Section for RawPlanner {
             self.margin,
             "m (at most `margin`)",
         )?;
-        check::in_range("row_spacing", self.row_spacing, 0.005, 10.0, "m")?;
+        if let Some(r) = self.row_spacing {
+            check::in_range("row_spacing", r, 0.005, 10.0, "m")?;
+            if r < self.resolution {
+                return Err(FieldError::new(
+                    "row_spacing",
+                    format!(
+                        "must be at least one grid cell (resolution = {} m), got {r}",
+                        self.resolution
+                    ),
+                ));
+            }
+        }
+        check::in_range("row_overlap", self.row_overlap, 0.0, 1.0, "m")?;
         check::non_negative("simplify_tolerance", self.simplify_tolerance, "m")?;
         check::finite("fixed_heading", self.fixed_heading, "rad")?;
-        if self.row_spacing < self.resolution {
-            return Err(FieldError::new(
-                "row_spacing",
-                format!(
-                    "must be at least one grid cell (resolution = {} m), got {}",
-                    self.resolution, self.row_spacing
-                ),
-            ));
-        }
         if let Some(s) = &self.start {
             check::array::<2>("start", s, "two numbers [x, y] (m)")?;
         }

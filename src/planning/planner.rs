@@ -44,6 +44,16 @@ pub enum PlanningError {
         /// Required clearance, m.
         safe_dist: f64,
     },
+    /// The overlap leaves no distance between rows.
+    #[error("planner.row_overlap = {overlap} m leaves rows {spacing:.3} m apart: it must be less than the footprint's {across:.3} m across the rows minus one grid cell")]
+    RowOverlap {
+        /// The overlap, m.
+        overlap: f64,
+        /// The spacing it gives, m.
+        spacing: f64,
+        /// The footprint across the rows, m.
+        across: f64,
+    },
     /// The start position cannot be used.
     #[error("planner.start = [{x}, {y}] must be a finite point inside the room")]
     BadStart {
@@ -113,6 +123,10 @@ pub struct Plan {
     pub safe_dist: f64,
     /// Clearance of the perimeter pass, m (robot radius + perimeter margin).
     pub perimeter_dist: f64,
+    /// Largest distance between the sweep's rows, m (they are spread evenly).
+    pub row_spacing: f64,
+    /// The strip two neighbouring rows at that spacing both sweep, m.
+    pub row_overlap: f64,
 }
 
 /// The planner's view of the room: grid, clearance, safe set.
@@ -140,6 +154,16 @@ impl<'a> Planner<'a> {
         robot: &'a Robot,
         params: &'a PlannerParams,
     ) -> Result<Planner<'a>, PlanningError> {
+        for along_x in [true, false] {
+            let spacing = params.row_spacing_for(robot, along_x);
+            if spacing < params.resolution {
+                return Err(PlanningError::RowOverlap {
+                    overlap: params.row_overlap,
+                    spacing,
+                    across: params.across_rows(robot, along_x),
+                });
+            }
+        }
         let grid = Grid::new(world, params.resolution);
         let safe_dist = robot.radius + params.margin;
         let safe = grid.safe_mask(safe_dist);
@@ -440,7 +464,7 @@ impl<'a> Planner<'a> {
         let n = if v1 == v0 {
             1
         } else {
-            (span / self.params.row_spacing - 1e-9).ceil() as usize + 1
+            (span / self.params.row_spacing_for(self.robot, along_x) - 1e-9).ceil() as usize + 1
         };
         let mut rows = Vec::new();
         let mut last = usize::MAX;
@@ -671,6 +695,9 @@ impl<'a> Planner<'a> {
             stats,
             safe_dist: self.safe_dist,
             perimeter_dist: self.perimeter_dist,
+            row_spacing: self.params.row_spacing_for(self.robot, along_x),
+            row_overlap: self.params.across_rows(self.robot, along_x)
+                - self.params.row_spacing_for(self.robot, along_x),
         })
     }
 

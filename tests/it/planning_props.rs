@@ -343,5 +343,64 @@ fn a_living_room_with_rotated_obstacles_plans_within_its_own_clearance() {
             w.pos()
         );
     }
-    assert!(p.waypoints.len() > 1000 && p.stats.path_length_m > 300.0);
+    assert!(p.waypoints.len() > 800 && p.stats.path_length_m > 200.0);
+}
+
+#[test]
+fn rows_are_spaced_by_the_footprint_less_the_overlap_unless_set() {
+    let w = World {
+        width: 2.5,
+        height: 2.0,
+        obstacles: vec![],
+        tags: vec![],
+    };
+    let rows_of = |p: &PlannerParams| {
+        let plan = plan(&w, &robot(), p).unwrap();
+        let mut ys: Vec<f64> = plan
+            .legs
+            .iter()
+            .filter(|l| l.kind == LegKind::Row)
+            .map(|l| l.points[0].y)
+            .collect();
+        ys.sort_by(f64::total_cmp);
+        (plan, ys)
+    };
+    // Travel heading: 0.16 m across the rows less 2 cm.
+    let (p, ys) = rows_of(&PlannerParams::default());
+    assert!((p.row_spacing - 0.14).abs() < 1e-12 && (p.row_overlap - 0.02).abs() < 1e-12);
+    let gaps: Vec<f64> = ys.windows(2).map(|g| g[1] - g[0]).collect();
+    assert!(gaps.iter().all(|&g| g <= 0.14 + 1e-9), "{gaps:?}");
+    // More overlap, more rows; a hand-set spacing wins over the overlap.
+    let more = PlannerParams {
+        row_overlap: 0.06,
+        ..PlannerParams::default()
+    };
+    let (p, dense) = rows_of(&more);
+    assert!((p.row_spacing - 0.10).abs() < 1e-12 && dense.len() > ys.len());
+    let set = PlannerParams {
+        row_spacing: Some(0.10),
+        row_overlap: 0.0,
+        ..PlannerParams::default()
+    };
+    assert_eq!(rows_of(&set).1.len(), dense.len());
+    // A fixed heading across the rows sweeps with the footprint's length.
+    let fixed = PlannerParams {
+        heading: HeadingMode::Fixed,
+        fixed_heading: std::f64::consts::FRAC_PI_2,
+        ..PlannerParams::default()
+    };
+    assert!((rows_of(&fixed).0.row_spacing - 0.17).abs() < 1e-9);
+    // An overlap as wide as the footprint leaves no rows: an error naming the key.
+    let e = Planner::new(
+        &w,
+        &robot(),
+        &PlannerParams {
+            row_overlap: 0.16,
+            ..PlannerParams::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("planner.row_overlap = 0.16"), "{e}");
 }
