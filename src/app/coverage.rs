@@ -50,7 +50,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             100.0 * s.coverage_reachable,
             100.0 * s.overlap
         );
-        draw::coverage_png(&cfg.world, &map, &caption, png)?;
+        draw::coverage_png(&cfg.world, &map, None, &caption, png)?;
     }
     if args.json {
         println!("{}", serde_json::to_string(&s)?);

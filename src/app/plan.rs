@@ -132,11 +132,19 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             s.path_length_m, s.turns, s.rotations
         );
         println!("coverage    {:.2} % of free floor, {:.2} % of reachable floor (planned), overlap {:.1} %", 100.0 * s.planned_coverage_free, 100.0 * s.planned_coverage_reachable, 100.0 * s.planned_overlap);
-        println!(
-            "rows        at most {:.3} m apart: neighbours share {:.1} cm",
-            s.row_spacing_m,
-            100.0 * s.row_overlap_m
-        );
+        if s.row_overlap_m >= 0.0 {
+            println!(
+                "rows        at most {:.3} m apart: neighbours share {:.1} cm",
+                s.row_spacing_m,
+                100.0 * s.row_overlap_m
+            );
+        } else {
+            println!(
+                "rows        at most {:.3} m apart: {:.1} cm left between neighbours",
+                s.row_spacing_m,
+                -100.0 * s.row_overlap_m
+            );
+        }
         println!(
             "clearance   {:.3} m (radius {} + margin {})",
             s.safe_distance_m, cfg.robot.radius, cfg.planner.margin

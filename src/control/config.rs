@@ -33,6 +33,11 @@ pub struct RawControl {
     pub heading_tolerance: f64,
     /// Stop (and say why) when the 1-sigma position uncertainty exceeds this, m.
     pub max_position_sigma: f64,
+    /// Near a wall, this many sigmas of the position uncertainty across the wall must
+    /// fit between the robot and the wall; where they do not, the follower keeps the
+    /// robot off the wall by the difference (at most `[planner] margin`). 0 turns the
+    /// guard off.
+    pub wall_sigmas: f64,
     /// At the last waypoint, hold still this long and re-check the (possibly delayed)
     /// estimate before declaring the plan done, s; a late correction is then acted on.
     /// Make it longer than the uncompensated part of the localization delay.
@@ -53,6 +58,7 @@ impl Default for RawControl {
             corner_tolerance: 0.01,
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
+            wall_sigmas: 0.0,
             settle_time: 0.3,
         }
     }
@@ -83,6 +89,8 @@ pub struct ControlParams {
     pub heading_tolerance: f64,
     /// m.
     pub max_position_sigma: f64,
+    /// Sigmas of slack to keep from walls.
+    pub wall_sigmas: f64,
     /// s.
     pub settle_time: f64,
 }
@@ -108,6 +116,7 @@ impl RawControl {
             corner_tolerance: self.corner_tolerance,
             heading_tolerance: self.heading_tolerance,
             max_position_sigma: self.max_position_sigma,
+            wall_sigmas: self.wall_sigmas,
             settle_time: self.settle_time,
         }
     }
@@ -136,6 +145,7 @@ impl Section for RawControl {
             "rad",
         )?;
         check::positive("max_position_sigma", self.max_position_sigma, "m")?;
+        check::in_range("wall_sigmas", self.wall_sigmas, 0.0, 10.0, "sigmas")?;
         check::in_range("settle_time", self.settle_time, 0.0, 10.0, "s")?;
         Ok(self.params())
     }

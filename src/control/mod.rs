@@ -1,11 +1,14 @@
-//! PID, the waypoint follower and the base model it is tuned and tested on (pure library).
+//! PID, the waypoint follower, its wall guard and the base model it is tuned and tested
+//! on (pure library).
 
 mod config;
 pub mod follower;
+mod guard;
 pub mod pid;
 
 pub use config::{ControlParams, RawControl};
 pub use follower::{FollowStatus, Follower, FollowerOutput, Progress, StopReason};
+pub use guard::{Guarded, WallGuard};
 pub use pid::{Pid, PidGains};
 
 /// Errors of the control library.

@@ -116,6 +116,14 @@ impl CoverageMap {
         }
     }
 
+    /// Centre of the cell of flat index `k`, m.
+    pub fn centre(&self, k: usize) -> Vector2<f64> {
+        Vector2::new(
+            ((k % self.nx) as f64 + 0.5) * self.cell,
+            ((k / self.nx) as f64 + 0.5) * self.cell,
+        )
+    }
+
     /// Mark the cells under the footprint at `pose`.
     ///
     /// Row by row: for a cell row at height y the footprint's x-range is the

@@ -86,6 +86,37 @@ pub struct RunInfo {
     pub started: String,
 }
 
+/// The start of every touch-up event's text (`touch-up N: ...`), written by the
+/// control stage when a round starts or finds nothing to do.
+pub const TOUCH_UP_EVENT: &str = "touch-up";
+
+/// In a touch-up event, the words that say a round started (`touch-up N: K patches,
+/// ...`).
+pub const TOUCH_UP_STARTED: &str = " patches, ";
+
+/// What the touch-up after the plan did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TouchUpSummary {
+    /// Rounds started.
+    pub rounds: usize,
+    /// When the first round started, s from the run's start.
+    pub started_s: f64,
+    /// From then to the end, s.
+    pub duration_s: f64,
+    /// Path driven from then on, m.
+    pub path_length_m: f64,
+    /// Coverage of the reachable floor before the touch-up (truth in simulation).
+    pub coverage_reachable_before: f64,
+    /// Coverage of the free floor before the touch-up.
+    pub coverage_free_before: f64,
+    /// Coverage of the reachable floor at the end.
+    pub coverage_reachable_after: f64,
+    /// The estimate's own coverage of the reachable floor before the touch-up.
+    pub estimated_reachable_before: f64,
+    /// The estimate's own coverage at the end.
+    pub estimated_reachable_after: f64,
+}
+
 /// Everything a report is drawn from, gathered from the records.
 #[derive(Debug, Clone)]
 pub struct RunData {
@@ -323,17 +354,72 @@ impl RunData {
     /// The coverage map of the coverage trajectory, evaluated exactly as `roomba
     /// coverage` evaluates a plan (same grid, safe distance and start component).
     pub fn coverage_map(&self) -> CoverageMap {
+        self.coverage_map_of(&self.coverage_trajectory())
+    }
+
+    /// The coverage map of any trajectory of this run (same grid and reachability).
+    pub fn coverage_map_of(&self, traj: &[Pose2]) -> CoverageMap {
         let cfg = &self.config;
         let safe = cfg.robot.radius + cfg.planner.margin;
-        let traj = self.coverage_trajectory();
         let start = self
             .plan
             .as_ref()
             .and_then(|p| p.waypoints.first().map(|w| w.pos()))
             .or_else(|| traj.first().map(|p| p.translation()));
         let mut map = CoverageMap::new(&cfg.world, &cfg.robot, safe, cfg.coverage.cell, start);
-        map.add_trajectory(&traj);
+        map.add_trajectory(traj);
         map
+    }
+
+    /// When the first touch-up round started and how many rounds started; `None`
+    /// when no touch-up was planned.
+    pub fn touch_up_start(&self) -> Option<(Time, usize)> {
+        let started: Vec<Time> = self
+            .events
+            .iter()
+            .filter(|e| e.2.starts_with(TOUCH_UP_EVENT) && e.2.contains(TOUCH_UP_STARTED))
+            .map(|e| e.0)
+            .collect();
+        started.first().map(|&t| (t, started.len()))
+    }
+
+    /// The coverage map of the trajectory before the first touch-up round (`None`
+    /// without one).
+    pub fn coverage_map_before_touch_up(&self) -> Option<CoverageMap> {
+        let (t0, _) = self.touch_up_start()?;
+        let timed = self.timed_trajectory();
+        let cut = timed.partition_point(|p| p.0 < t0);
+        let before: Vec<Pose2> = timed[..cut].iter().map(|p| p.1).collect();
+        Some(self.coverage_map_of(&before))
+    }
+
+    /// What the touch-up did: coverage before it (the same trajectory as the run's
+    /// coverage, cut at its start) and the estimate's own view before and after.
+    fn touch_up_summary(&self, after: &CoverageSummary) -> Option<TouchUpSummary> {
+        let (t0, rounds) = self.touch_up_start()?;
+        let timed = self.timed_trajectory();
+        let cut = timed.partition_point(|p| p.0 < t0);
+        let b = self.coverage_map_before_touch_up()?.summary();
+        let est: Vec<Pose2> = self.estimates.iter().map(|e| e.1.pose).collect();
+        let est_cut = self.estimates.partition_point(|e| e.0 < t0);
+        let eb = self.coverage_map_of(&est[..est_cut]).summary();
+        let ea = self.coverage_map_of(&est).summary();
+        let path_length_m = timed[cut.saturating_sub(1)..]
+            .windows(2)
+            .map(|w| w[0].1.distance(&w[1].1))
+            .filter(|d| d.is_finite())
+            .sum();
+        Some(TouchUpSummary {
+            rounds,
+            started_s: t0 - self.span.map_or(0.0, |s| s.0),
+            duration_s: self.span.map_or(0.0, |s| s.1) - t0,
+            path_length_m,
+            coverage_reachable_before: b.coverage_reachable,
+            coverage_free_before: b.coverage_free,
+            coverage_reachable_after: after.coverage_reachable,
+            estimated_reachable_before: eb.coverage_reachable,
+            estimated_reachable_after: ea.coverage_reachable,
+        })
     }
 
     /// The summary figures, with the coverage of [`RunData::coverage_map`].
@@ -425,6 +511,7 @@ impl RunData {
             truncated: self.truncated.is_some(),
             truncated_reason: self.truncated.clone(),
             pipeline_stats: self.stats.clone(),
+            touch_up: self.touch_up_summary(coverage),
         }
     }
 }
@@ -597,6 +684,8 @@ pub struct RunSummary {
     pub truncated_reason: Option<String>,
     /// The pipeline's last statistics object, as logged.
     pub pipeline_stats: Option<serde_json::Value>,
+    /// What the touch-up after the plan did (none planned: `None`).
+    pub touch_up: Option<TouchUpSummary>,
 }
 
 impl RunSummary {
@@ -645,6 +734,22 @@ impl RunSummary {
                 format!("{:.2} %", 100.0 * self.coverage_reachable),
             ),
             ("overlap", format!("{:.1} %", 100.0 * self.overlap)),
+            (
+                "touch-up",
+                match &self.touch_up {
+                    Some(u) => format!(
+                        "{} rounds, {:.1} s, {:.2} m: reachable {:.2} % -> {:.2} % (estimate {:.2} % -> {:.2} %)",
+                        u.rounds,
+                        u.duration_s,
+                        u.path_length_m,
+                        100.0 * u.coverage_reachable_before,
+                        100.0 * u.coverage_reachable_after,
+                        100.0 * u.estimated_reachable_before,
+                        100.0 * u.estimated_reachable_after
+                    ),
+                    None => "none".to_string(),
+                },
+            ),
             ("collisions", self.collisions.to_string()),
             (
                 "waypoints",

@@ -35,6 +35,10 @@ pub const DEFAULT_PERIMETER_MARGIN: f64 = 0.02;
 /// of the path; 2 cm is twice the pose RMSE of a default run.
 pub const DEFAULT_ROW_OVERLAP: f64 = 0.02;
 
+/// Most touch-up rounds accepted (each round plans over what the last one missed; a
+/// patch still missed after a few is one the robot cannot sweep).
+pub const MAX_TOUCH_UP_ROUNDS: u32 = 10;
+
 /// `[planner]` as written.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -67,6 +71,12 @@ pub struct RawPlanner {
     pub perimeter_margin: f64,
     /// Where the robot starts, [x, y] m; the plan begins at the safe point nearest to it.
     pub start: Option<Vec<f64>>,
+    /// After the plan, go back over the floor the robot's own estimate says it missed.
+    pub touch_up: bool,
+    /// Missed patches smaller than this are left, m².
+    pub touch_up_min_area: f64,
+    /// Most touch-up rounds (each plans over what is still missed).
+    pub touch_up_rounds: u32,
 }
 
 impl Default for RawPlanner {
@@ -83,6 +93,9 @@ impl Default for RawPlanner {
             perimeter: true,
             perimeter_margin: DEFAULT_PERIMETER_MARGIN,
             start: None,
+            touch_up: true,
+            touch_up_min_area: 0.002,
+            touch_up_rounds: 2,
         }
     }
 }
@@ -113,6 +126,12 @@ pub struct PlannerParams {
     pub perimeter_margin: f64,
     /// Start position, m.
     pub start: Option<[f64; 2]>,
+    /// Touch up the missed floor after the plan.
+    pub touch_up: bool,
+    /// Smallest patch touched up, m².
+    pub touch_up_min_area: f64,
+    /// Most touch-up rounds.
+    pub touch_up_rounds: u32,
 }
 
 impl PlannerParams {
@@ -174,6 +193,9 @@ impl RawPlanner {
                     None
                 }
             }),
+            touch_up: self.touch_up,
+            touch_up_min_area: self.touch_up_min_area,
+            touch_up_rounds: self.touch_up_rounds,
         }
     }
 }
@@ -203,6 +225,22 @@ impl Section for RawPlanner {
             }
         }
         check::in_range("row_overlap", self.row_overlap, 0.0, 1.0, "m")?;
+        check::in_range(
+            "touch_up_min_area",
+            self.touch_up_min_area,
+            0.0,
+            100.0,
+            "m²",
+        )?;
+        if self.touch_up_rounds > MAX_TOUCH_UP_ROUNDS {
+            return Err(FieldError::new(
+                "touch_up_rounds",
+                format!(
+                    "must be at most {MAX_TOUCH_UP_ROUNDS}, got {}",
+                    self.touch_up_rounds
+                ),
+            ));
+        }
         check::non_negative("simplify_tolerance", self.simplify_tolerance, "m")?;
         check::finite("fixed_heading", self.fixed_heading, "rad")?;
         if let Some(s) = &self.start {

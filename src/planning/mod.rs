@@ -1,5 +1,6 @@
 //! Offline coverage planning: occupancy grid with exact clearance, perimeter loops,
-//! boustrophedon sweep, A* reconnection, RDP simplification, the plan CSV.
+//! boustrophedon sweep, A* reconnection, RDP simplification, touch-up of missed floor,
+//! the plan CSV.
 
 pub mod astar;
 mod config;
@@ -8,7 +9,9 @@ pub mod grid;
 pub mod plan_file;
 pub mod planner;
 pub mod simplify;
+pub mod touch_up;
 
 pub use config::{HeadingMode, PlannerParams, RawPlanner, SecondPass};
 pub use plan_file::{write_plan, PlanError, PlanFile, Waypoint};
 pub use planner::{plan, Leg, LegKind, Plan, PlanStats, Planner, PlanningError};
+pub use touch_up::{touch_up, TouchUp};

@@ -131,9 +131,9 @@ pub struct Plan {
 
 /// The planner's view of the room: grid, clearance, safe set.
 pub struct Planner<'a> {
-    world: &'a World,
-    robot: &'a Robot,
-    params: &'a PlannerParams,
+    pub(super) world: &'a World,
+    pub(super) robot: &'a Robot,
+    pub(super) params: &'a PlannerParams,
     /// The occupancy grid with clearance.
     pub grid: Grid,
     /// Safe cells of the start's connected component.
@@ -632,6 +632,30 @@ impl<'a> Planner<'a> {
             }
         }
 
+        let (joined, waypoints) =
+            self.assemble(legs, cur, self.params.second_pass == SecondPass::Mirrored);
+        let stats = stats(&waypoints, n_rows, n_cells, n_loops);
+        Ok(Plan {
+            waypoints,
+            legs: joined,
+            stats,
+            safe_dist: self.safe_dist,
+            perimeter_dist: self.perimeter_dist,
+            row_spacing: self.params.row_spacing_for(self.robot, along_x),
+            row_overlap: self.params.across_rows(self.robot, along_x)
+                - self.params.row_spacing_for(self.robot, along_x),
+        })
+    }
+
+    /// Join consecutive legs with safe links, give every waypoint its heading, append
+    /// the mirrored pass when asked, and push points out to the exact clearance.
+    /// `cur` stands in for an empty leg list.
+    pub(super) fn assemble(
+        &self,
+        legs: Vec<Leg>,
+        cur: Vector2<f64>,
+        mirrored: bool,
+    ) -> (Vec<Leg>, Vec<Waypoint>) {
         // Join consecutive legs: through the sweep's safe set, or where a leg ends in
         // the perimeter band, through the perimeter's.
         let mut astar = AStar::new(self.grid.nx, self.grid.ny, &self.safe);
@@ -669,7 +693,7 @@ impl<'a> Planner<'a> {
             theta: Some(heading),
         }];
         self.emit(&joined, &mut heading, &mut waypoints);
-        if self.params.second_pass == SecondPass::Mirrored {
+        if mirrored {
             let mirrored: Vec<Leg> = joined
                 .iter()
                 .rev()
@@ -688,17 +712,7 @@ impl<'a> Planner<'a> {
         for w in waypoints.iter_mut() {
             push_clear(self.world, required, w);
         }
-        let stats = stats(&waypoints, n_rows, n_cells, n_loops);
-        Ok(Plan {
-            waypoints,
-            legs: joined,
-            stats,
-            safe_dist: self.safe_dist,
-            perimeter_dist: self.perimeter_dist,
-            row_spacing: self.params.row_spacing_for(self.robot, along_x),
-            row_overlap: self.params.across_rows(self.robot, along_x)
-                - self.params.row_spacing_for(self.robot, along_x),
-        })
+        (joined, waypoints)
     }
 
     /// The heading the robot should have at the start.

@@ -57,6 +57,8 @@ pub mod colour {
     pub const COVERED: Bgr = [90, 200, 90];
     /// Covered more than once.
     pub const OVERLAP: Bgr = [40, 140, 40];
+    /// Covered by the touch-up after the plan (and not before).
+    pub const TOUCH_UP: Bgr = [230, 160, 40];
     /// Reachable but missed.
     pub const MISSED: Bgr = [60, 60, 230];
     /// Free but unreachable.
@@ -405,13 +407,16 @@ pub fn plan_png(world: &World, plan: &Plan, caption: &str, path: &Path) -> Resul
 pub fn coverage_png(
     world: &World,
     map: &CoverageMap,
+    before_touch_up: Option<&CoverageMap>,
     caption: &str,
     path: &Path,
 ) -> Result<(), DrawError> {
     let mut cv = Canvas::new(world.width, world.height, default_scale(world))?;
     cv.cells(map.nx, map.ny, map.cell, |k| {
+        let touched = before_touch_up.is_some_and(|b| b.visits.get(k) == Some(&0));
         Some(match (map.class[k], map.visits[k]) {
             (CellClass::Obstacle, _) => colour::OBSTACLE,
+            (_, v) if v > 0 && touched => colour::TOUCH_UP,
             (_, v) if v > 1 => colour::OVERLAP,
             (_, 1) => colour::COVERED,
             (CellClass::Reachable, _) => colour::MISSED,

@@ -70,7 +70,14 @@ pub fn write_report(log: &RunLog, out: &Path) -> Result<(RunSummary, ReportFiles
         100.0 * summary.coverage_reachable,
         summary.trajectory
     );
-    draw::coverage_png(&data.config.world, &map, &caption, &files.coverage_png)?;
+    let before = data.coverage_map_before_touch_up();
+    draw::coverage_png(
+        &data.config.world,
+        &map,
+        before.as_ref(),
+        &caption,
+        &files.coverage_png,
+    )?;
     slam::slam_png(&data, &summary, &files.slam_png)?;
     slam::slam_gif(&data, &files.slam_gif)?;
     slam::errors_png(&data, &files.errors_png)?;

@@ -253,7 +253,7 @@ pub fn run_lockstep_into(
     let t_end = sim.now();
     sink.put(event(t_end, &format!("{RUN_ENDED}{outcome}")));
     sink.put(landmarks_record(t_end, ekf.estimator()));
-    let total = setup.plan.len();
+    let total = control.total();
     sink.put(Record::Progress {
         t: t_end,
         index: reached.min(total),

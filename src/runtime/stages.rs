@@ -6,12 +6,14 @@
 use super::PipelineError;
 use super::RunOutcome;
 use crate::config::Config;
-use crate::control::{FollowStatus, Follower, StopReason};
-use crate::drive::{MotorCalib, MotorCommand, MotorModel};
+use crate::control::{FollowStatus, Follower, StopReason, WallGuard};
+use crate::drive::{MotorCalib, MotorCommand, MotorModel, PidCalib};
 use crate::estimation::{Estimator, UpdateOutcome};
 use crate::geometry::Pose2;
+use crate::metrics::coverage::{CellClass, CoverageMap};
+use crate::metrics::summary::{TOUCH_UP_EVENT, TOUCH_UP_STARTED};
 use crate::msg::{PoseEstimate, TagDetections, Twist};
-use crate::planning::Waypoint;
+use crate::planning::{touch_up, Waypoint};
 use crate::time::{Stamped, Time};
 
 /// Yaw rate of the search turn when localization is lost, rad/s: slow enough for the
@@ -229,14 +231,18 @@ pub struct ControlStep {
 pub struct ControlStage {
     /// The waypoint follower.
     follower: Follower,
+    /// Keeps an uncertain robot off the walls.
+    guard: WallGuard,
     /// Twist to PWM through the motor calibration.
     motor: MotorModel,
     /// The run's limits.
     limits: RunLimits,
     /// Waypoints reached so far.
     reached: usize,
-    /// Waypoints in the plan.
+    /// Waypoints in the plan and the touch-ups so far.
     total: usize,
+    /// Waypoints before the current follower's (the plan's, when touching up).
+    base: usize,
     /// Since when the follower has been stopped (for the abort rule).
     stopped_since: Option<Time>,
     /// When the plan was completed.
@@ -245,6 +251,22 @@ pub struct ControlStage {
     remaining: f64,
     /// Last time-left estimate, s.
     eta: f64,
+    /// The floor the estimate says the footprint has swept, for the touch-up.
+    swept: Option<Swept>,
+    /// The run's config (the touch-up plans with it).
+    cfg: Config,
+    /// The tuned gains, for the touch-up's follower.
+    gains: Option<PidCalib>,
+}
+
+/// The estimated sweep and the touch-up rounds.
+struct Swept {
+    /// Cells under the estimated footprint so far.
+    map: CoverageMap,
+    /// The last estimated pose added.
+    last: Option<Pose2>,
+    /// Touch-up rounds started.
+    rounds: u32,
 }
 
 impl ControlStage {
@@ -259,17 +281,108 @@ impl ControlStage {
         if let Some(pid) = calib.pid {
             follower.set_gains(pid.position, pid.heading);
         }
+        let swept = cfg.planner.touch_up.then(|| Swept {
+            map: CoverageMap::new(
+                &cfg.world,
+                &cfg.robot,
+                cfg.robot.radius + cfg.planner.margin,
+                cfg.coverage.cell,
+                plan.first().map(|w| w.pos()),
+            ),
+            last: None,
+            rounds: 0,
+        });
         Ok(Self {
             follower,
+            guard: WallGuard::new(
+                &cfg.world,
+                cfg.robot.radius,
+                cfg.control.wall_sigmas,
+                cfg.planner.margin,
+            ),
             motor: MotorModel::new(&cfg.drive, calib),
             limits,
             reached: 0,
             total: plan.len(),
+            base: 0,
             stopped_since: None,
             done_at: None,
             remaining: f64::NAN,
             eta: f64::NAN,
+            swept,
+            cfg: cfg.clone(),
+            gains: calib.pid,
         })
+    }
+
+    /// Mark the floor under the estimated footprint (densified from the last pose).
+    fn sweep(&mut self, estimate: &PoseEstimate) {
+        if let Some(s) = &mut self.swept {
+            let p = estimate.pose;
+            match s.last {
+                Some(a) => s.map.add_trajectory(&[a, p]),
+                None => s.map.add_pose(&p),
+            }
+            s.last = Some(p);
+        }
+    }
+
+    /// At the end of the plan (or of a touch-up), plan the next touch-up round over
+    /// the reachable floor the estimate says was missed. Returns its event text, or
+    /// `None` when there is nothing (more) to do and the run may end.
+    fn next_touch_up(&mut self, estimate: &PoseEstimate) -> Option<(String, bool)> {
+        let s = self.swept.as_mut()?;
+        let p = &self.cfg.planner;
+        if s.rounds >= p.touch_up_rounds {
+            return None;
+        }
+        s.rounds += 1;
+        let missed: Vec<_> = (0..s.map.class.len())
+            .filter(|&k| s.map.class[k] == CellClass::Reachable && s.map.visits[k] == 0)
+            .map(|k| s.map.centre(k))
+            .collect();
+        let round = s.rounds;
+        let plan = match touch_up(
+            &self.cfg.world,
+            &self.cfg.robot,
+            p,
+            &missed,
+            estimate.pose.translation(),
+            p.touch_up_min_area,
+        ) {
+            Ok(plan) => plan,
+            Err(e) => return Some((format!("{TOUCH_UP_EVENT} {round}: not planned: {e}"), false)),
+        };
+        if plan.waypoints.is_empty() {
+            return Some((
+                format!(
+                    "{TOUCH_UP_EVENT} {round}: nothing missed (no patch of {} m² or more)",
+                    p.touch_up_min_area
+                ),
+                false,
+            ));
+        }
+        let Ok(mut follower) = Follower::new(&self.cfg.control, &plan.waypoints) else {
+            return None;
+        };
+        if let Some(pid) = self.gains {
+            follower.set_gains(pid.position, pid.heading);
+        }
+        if self.cfg.pipeline.timeout <= 0.0 {
+            // The limit follows the plan: the touch-up gets its own share.
+            self.limits.timeout += self.cfg.pipeline.time_limit(follower.expected_duration());
+        }
+        self.follower = follower;
+        self.base = self.total;
+        self.reached = self.total;
+        self.total += plan.waypoints.len();
+        Some((
+            format!(
+                "{TOUCH_UP_EVENT} {round}: {}{TOUCH_UP_STARTED}{:.4} m² missed, {:.2} m to drive",
+                plan.patches, plan.area_m2, plan.path_length_m
+            ),
+            true,
+        ))
     }
 
     /// One control period at `t` with the estimate at `t`; `fixed` once localized;
@@ -295,9 +408,12 @@ impl ControlStage {
             }
             (Twist::default(), FollowStatus::Settling)
         } else {
-            let out = self.follower.process(t, estimate);
+            self.sweep(estimate);
+            let g = self.guard.steer_by(estimate);
+            self.follower.set_local_bound(g.bound);
+            let out = self.follower.process(t, &g.steer);
             if let Some(k) = out.reached {
-                self.reached = self.reached.max(k + 1);
+                self.reached = self.reached.max(self.base + k + 1);
             }
             self.remaining = out.progress.distance_remaining;
             self.eta = out.progress.eta;
@@ -314,8 +430,18 @@ impl ControlStage {
         let cmd = self.motor.command(&twist);
         match status {
             FollowStatus::Done if self.done_at.is_none() => {
-                self.done_at = Some(t);
-                events.push("plan complete".to_string());
+                if self.swept.as_ref().is_none_or(|s| s.rounds == 0) {
+                    events.push("plan complete".to_string());
+                }
+                match self.next_touch_up(estimate) {
+                    Some((text, started)) => {
+                        events.push(text);
+                        if !started {
+                            self.done_at = Some(t);
+                        }
+                    }
+                    None => self.done_at = Some(t),
+                }
             }
             FollowStatus::Stopped(reason) => {
                 let since = match self.stopped_since {
@@ -364,6 +490,11 @@ impl ControlStage {
     /// Waypoints reached so far.
     pub fn reached(&self) -> usize {
         self.reached
+    }
+
+    /// Waypoints of the plan and of the touch-ups planned so far.
+    pub fn total(&self) -> usize {
+        self.total
     }
 }
 

@@ -36,6 +36,7 @@ mod pipeline_load;
 mod pipeline_lockstep;
 mod pipeline_replay;
 mod pipeline_threaded;
+mod pipeline_touch_up;
 mod planning_props;
 mod report_cli;
 mod report_lockstep;

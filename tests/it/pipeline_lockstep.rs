@@ -75,7 +75,7 @@ fn a_calibrated_robot_covers_the_small_room() {
 
 /// Calibrate and run the plan of `cfg`'s world; the run, its summary and the plan's
 /// coverage.
-fn calibrate_and_run(
+pub fn calibrate_and_run(
     cfg: &Config,
     camera: CameraModel,
     calib_pose: Pose2,

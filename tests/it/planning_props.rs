@@ -404,3 +404,67 @@ fn rows_are_spaced_by_the_footprint_less_the_overlap_unless_set() {
     .to_string();
     assert!(e.contains("planner.row_overlap = 0.16"), "{e}");
 }
+
+#[test]
+fn touch_up_sweeps_each_missed_patch_and_ignores_crumbs() {
+    let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml")).unwrap();
+    let (w, r, p) = (&cfg.world, &cfg.robot, &cfg.planner);
+    // A 3 cm strip missed between two rows, a spot by the obstacle, and a crumb.
+    let cells = |x0: f64, x1: f64, y0: f64, y1: f64| {
+        let mut v = Vec::new();
+        let mut x = x0;
+        while x < x1 {
+            let mut y = y0;
+            while y < y1 {
+                v.push(Vector2::new(x, y));
+                y += 0.01;
+            }
+            x += 0.01;
+        }
+        v
+    };
+    let mut missed = cells(0.40, 2.10, 0.700, 0.730);
+    missed.extend(cells(1.70, 1.76, 1.10, 1.16));
+    let crumb = cells(0.50, 0.52, 2.00, 2.02);
+    missed.extend(crumb.iter().copied());
+    let from = Vector2::new(2.2, 2.2);
+    let t = roomba::planning::touch_up(w, r, p, &missed, from, 0.002).unwrap();
+    assert_eq!(t.patches, 2, "{t:?}");
+    assert!(
+        (t.area_m2 - (170.0 * 3.0 + 36.0) * 1e-4).abs() < 1e-3,
+        "{t:?}"
+    );
+    // Driven exactly, the waypoints sweep every missed cell of both patches.
+    let mut cov = CoverageMap::new(w, r, r.radius + p.margin, 0.01, Some(from));
+    cov.add_trajectory(&poses_from_waypoints(&t.waypoints));
+    let swept = |q: &Vector2<f64>| {
+        let k = (q.y / 0.01).floor() as usize * cov.nx + (q.x / 0.01).floor() as usize;
+        cov.visits[k] > 0
+    };
+    let left: Vec<_> = missed
+        .iter()
+        .filter(|q| !crumb.contains(q) && !swept(q))
+        .collect();
+    assert!(
+        left.is_empty(),
+        "{} cells left, e.g. {:?}",
+        left.len(),
+        left.first()
+    );
+    // Nearest patch first: the spot by the obstacle comes before the far strip.
+    let first_sweep = t.waypoints[1].pos();
+    assert!(
+        (first_sweep - Vector2::new(1.73, 1.13)).norm() < 0.2,
+        "{first_sweep:?}"
+    );
+    // Every segment keeps the perimeter clearance.
+    let pts: Vec<_> = t.waypoints.iter().map(|w| w.pos()).collect();
+    let m = min_segment_clearance(w, &pts[1..]);
+    assert!(
+        m >= r.radius + p.perimeter_margin - p.resolution,
+        "clearance {m}"
+    );
+    // Nothing missed (or only crumbs): nothing to drive.
+    let none = roomba::planning::touch_up(w, r, p, &crumb, from, 0.002).unwrap();
+    assert!(none.waypoints.is_empty() && none.patches == 0, "{none:?}");
+}
