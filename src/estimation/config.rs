@@ -1,5 +1,6 @@
 //! `[ekf]` config section: the serde form and its validated parameters (noise model,
-//! gate, landmark mode, delay compensation mode and history window).
+//! gate, landmark mode and survey prior, start prior, delay compensation mode and
+//! history window).
 
 use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
@@ -23,17 +24,22 @@ pub enum DelayMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LandmarkMode {
-    /// SLAM: every tag is initialised at first sight from the measurement.
+    /// SLAM: a tag of `[[world.tags]]` enters with its surveyed pose as the prior
+    /// (`landmark_prior`), any other tag is initialised at first sight from the
+    /// measurement.
     Slam,
     /// Localization: the tags of `[[world.tags]]` are the map; unknown tags are rejected.
     Localization,
 }
 
-/// How the world's tags enter the filter in localization mode.
+/// How the world's (surveyed) tags enter the filter, in both modes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LandmarkPrior {
-    /// In the state with a diagonal prior covariance (`landmark_sigma`); refined online.
+    /// In the state with a diagonal prior covariance (`landmark_sigma`, the survey's
+    /// uncertainty); refined online. Localization puts them all in at the start, SLAM
+    /// adds each at its first sight (the same thing: an unseen tag is uncorrelated
+    /// with everything), so the state only grows with the tags seen.
     Covariance,
     /// Held fixed outside the state (treated as exact); the state is the robot only.
     Fixed,
@@ -58,11 +64,12 @@ pub struct RawEkf {
     pub gate_chi2: f64,
     /// "slam" | "localization".
     pub landmarks: LandmarkMode,
-    /// "covariance" | "fixed" (localization only).
+    /// "covariance" | "fixed": how the world's tags enter (both modes).
     pub landmark_prior: LandmarkPrior,
-    /// Prior 1-sigma of a world tag [x, y, yaw], m, m, rad.
+    /// Survey 1-sigma of a world tag [x, y, yaw], m, m, rad.
     pub landmark_sigma: Vec<f64>,
-    /// 1-sigma of the start pose [x, y, yaw], m, m, rad.
+    /// 1-sigma of the start pose [x, y, yaw], m, m, rad: how well the robot is put
+    /// down at the plan's start.
     pub initial_sigma: Vec<f64>,
     /// Position variance per metre driven, m²/m, along each body axis.
     pub q_lin_per_m: f64,
@@ -91,10 +98,16 @@ const DEFAULT_WHEEL_LAG: f64 = 0.1;
 /// misconfiguration (or a units slip, ms for s).
 const MAX_WHEEL_LAG: f64 = 2.0;
 
-/// Default prior 1-sigma of a world tag: hand-taped tags, 2 cm and 3 degrees.
-const DEFAULT_LANDMARK_SIGMA: [f64; 3] = [0.02, 0.02, 0.05];
-/// Default start pose 1-sigma: the robot is placed by hand at the plan's start.
-const DEFAULT_INITIAL_SIGMA: [f64; 3] = [0.01, 0.01, 0.01];
+/// Default survey 1-sigma of a world tag: hand-taped tags measured with a tape, 2 cm
+/// and 2 degrees.
+const DEFAULT_LANDMARK_SIGMA: [f64; 3] = [0.02, 0.02, 0.035];
+/// Default start pose 1-sigma: the robot is put down by hand near the plan's start,
+/// 10 cm and 10 degrees (a weak prior: the first tag fix places it in the room).
+const DEFAULT_INITIAL_SIGMA: [f64; 3] = [0.10, 0.10, 0.175];
+/// Largest position sigma of a prior, m: beyond a room's size it says nothing.
+const MAX_PRIOR_SIGMA_XY: f64 = 10.0;
+/// Largest yaw sigma of a prior, rad (π: the heading is unknown).
+const MAX_PRIOR_SIGMA_YAW: f64 = std::f64::consts::PI;
 /// Default standstill variance rate: about 0.3 mm and 0.02 degrees per sqrt(s).
 const DEFAULT_Q_FLOOR: [f64; 3] = [1e-7, 1e-7, 1e-7];
 /// Default prior 1-sigma of the twist error: a calibrated base is within about 5 %
@@ -174,9 +187,9 @@ pub struct EkfParams {
     pub gate_chi2: f64,
     /// SLAM or localization.
     pub landmarks: LandmarkMode,
-    /// Prior policy in localization mode.
+    /// How the world's tags enter the filter.
     pub landmark_prior: LandmarkPrior,
-    /// Prior 1-sigma of world tags [x, y, yaw].
+    /// Survey 1-sigma of world tags [x, y, yaw].
     pub landmark_sigma: [f64; 3],
     /// Start pose 1-sigma [x, y, yaw].
     pub initial_sigma: [f64; 3],
@@ -229,6 +242,30 @@ fn sigmas<const N: usize>(key: &str, v: &[f64], what: &str) -> Result<[f64; N], 
     Ok(a)
 }
 
+/// A pose prior's 1-sigma [x, y, yaw]: each in [0, 10] m or [0, π] rad, and all
+/// positive when `positive` (a zero variance in the state makes P singular).
+fn pose_sigmas(key: &str, v: &[f64], positive: bool) -> Result<[f64; 3], FieldError> {
+    let what = if positive {
+        "three positive numbers [x, y, yaw]"
+    } else {
+        "three non-negative numbers [x, y, yaw]"
+    };
+    let a = sigmas::<3>(key, v, &format!("{what} (m, m, rad)"))?;
+    let limits = [MAX_PRIOR_SIGMA_XY, MAX_PRIOR_SIGMA_XY, MAX_PRIOR_SIGMA_YAW];
+    if a.iter().zip(limits).any(|(s, hi)| *s > hi) {
+        return Err(FieldError::new(
+            key,
+            format!(
+                "must be {what}, at most {MAX_PRIOR_SIGMA_XY} m and {MAX_PRIOR_SIGMA_YAW:.4} rad, got {v:?}"
+            ),
+        ));
+    }
+    if positive && a.contains(&0.0) {
+        return Err(FieldError::new(key, format!("must be {what}, got {v:?}")));
+    }
+    Ok(a)
+}
+
 impl Section for RawEkf {
     type Params = EkfParams;
     fn validate(&self) -> Result<EkfParams, FieldError> {
@@ -238,28 +275,22 @@ impl Section for RawEkf {
         let wheel_lag = check::in_range("wheel_lag", self.wheel_lag, 0.0, MAX_WHEEL_LAG, "s")?;
         let gate_chi2 =
             check::in_range("gate_chi2", self.gate_chi2, 0.1, 1e12, "chi-square, 3 dof")?;
-        let landmark_sigma = sigmas(
-            "landmark_sigma",
-            &self.landmark_sigma,
-            "three non-negative numbers [x, y, yaw] (m, m, rad)",
-        )?;
-        if landmark_sigma.contains(&0.0)
-            && self.landmarks == LandmarkMode::Localization
-            && self.landmark_prior == LandmarkPrior::Covariance
-        {
-            return Err(FieldError::new(
-                "landmark_sigma",
-                format!(
-                    "must be three positive numbers with landmark_prior = \"covariance\" (use \"fixed\" for exact tags), got {:?}",
-                    self.landmark_sigma
-                ),
-            ));
-        }
-        let initial_sigma = sigmas(
-            "initial_sigma",
-            &self.initial_sigma,
-            "three non-negative numbers [x, y, yaw] (m, m, rad)",
-        )?;
+        // In the state (covariance prior) a tag's survey sigma must be positive; held
+        // fixed it is not used.
+        let landmark_sigma = if self.landmark_prior == LandmarkPrior::Covariance {
+            pose_sigmas("landmark_sigma", &self.landmark_sigma, true).map_err(|e| {
+                FieldError::new(
+                    e.key,
+                    format!(
+                        "{} with landmark_prior = \"covariance\" (use \"fixed\" for exact tags)",
+                        e.message
+                    ),
+                )
+            })?
+        } else {
+            pose_sigmas("landmark_sigma", &self.landmark_sigma, false)?
+        };
+        let initial_sigma = pose_sigmas("initial_sigma", &self.initial_sigma, false)?;
         let floor = sigmas(
             "q_floor",
             &self.q_floor,
@@ -351,6 +382,35 @@ mod tests {
             toml::from_str("landmarks = \"localization\"\nlandmark_sigma = [0.0, 0.1, 0.1]")
                 .unwrap();
         assert_eq!(raw.validate().unwrap_err().key, "landmark_sigma");
+        // The survey prior is used in SLAM mode too; held fixed it may be zero.
+        let raw: RawEkf = toml::from_str("landmark_sigma = [0.02, 0.0, 0.03]").unwrap();
+        let e = raw.validate().unwrap_err();
+        assert_eq!(e.key, "landmark_sigma");
+        assert!(e.message.contains("covariance"), "{e}");
+        let raw: RawEkf =
+            toml::from_str("landmark_prior = \"fixed\"\nlandmark_sigma = [0.0, 0.0, 0.0]").unwrap();
+        assert_eq!(raw.validate().unwrap().landmark_prior, LandmarkPrior::Fixed);
+        for bad in [
+            "landmark_sigma = [0.02, 0.02, 4.0]",
+            "landmark_sigma = [11.0, 0.02, 0.03]",
+            "initial_sigma = [0.1, 0.1, 3.2]",
+            "initial_sigma = [0.1, -0.1, 0.1]",
+            "initial_sigma = [0.1, 0.1]",
+        ] {
+            let raw: RawEkf = toml::from_str(bad).unwrap();
+            let e = raw.validate().unwrap_err();
+            assert!(bad.starts_with(&e.key), "{bad}: {e}");
+            let shown = bad
+                .split('=')
+                .nth(1)
+                .unwrap()
+                .trim()
+                .trim_matches(['[', ']']);
+            let first = shown.split(',').next().unwrap();
+            assert!(e.message.contains(first), "{bad}: {e}");
+        }
+        let raw: RawEkf = toml::from_str("initial_sigma = [0.0, 0.0, 0.0]").unwrap();
+        assert_eq!(raw.validate().unwrap().initial_sigma, [0.0; 3]);
 
         let raw: RawEkf =
             toml::from_str("estimate_twist_bias = true\nbias_walk_sigma = [0.001, 0.001]").unwrap();

@@ -270,8 +270,13 @@ pub fn predict_pose(est: &PoseEstimate, dt: f64, tw: &Twist, noise: &ProcessNois
 pub struct Ekf {
     /// Mean, covariance, landmark slots.
     state: State,
-    /// Localization with fixed tags: the world's tags, outside the state.
+    /// `landmark_prior = "fixed"`: the world's tags, outside the state.
     fixed: Arc<Vec<(u32, Pose2)>>,
+    /// SLAM with the covariance prior: the world's tags not yet in the state; each
+    /// enters with its surveyed pose and `survey_sigma` at its first sight.
+    survey: Arc<Vec<(u32, Pose2)>>,
+    /// Survey 1-sigma of a world tag [x, y, yaw] (`landmark_sigma`).
+    survey_sigma: [f64; 3],
     /// Localization mode: unknown tags are rejected instead of initialised.
     localization: bool,
     /// Chi-square gate on 3 dof.
@@ -296,8 +301,9 @@ pub struct Ekf {
 }
 
 impl Ekf {
-    /// A filter at `start` with the `[ekf]` initial covariance; in localization mode
-    /// the world's tags are loaded (into the state with their prior, or held fixed).
+    /// A filter at `start` with the `[ekf]` initial covariance. The world's tags are
+    /// held fixed (`landmark_prior = "fixed"`), or are priors: in localization mode
+    /// all in the state from the start, in SLAM mode each added at its first sight.
     pub fn new(params: &EkfParams, world: &World, start: Pose2) -> Result<Ekf, Error> {
         if !start.is_finite() {
             return Err(Error::NonFinitePose {
@@ -308,9 +314,18 @@ impl Ekf {
         }
         let start = Pose2::new(start.x, start.y, start.yaw);
         let localization = params.landmarks == LandmarkMode::Localization;
-        let in_state = localization && params.landmark_prior == LandmarkPrior::Covariance;
-        let fixed: Vec<(u32, Pose2)> = if localization && !in_state {
-            world.tags.iter().map(|t| (t.id, t.pose)).collect()
+        let covariance = params.landmark_prior == LandmarkPrior::Covariance;
+        let in_state = localization && covariance;
+        let surveyed = || {
+            world
+                .tags
+                .iter()
+                .map(|t| (t.id, Pose2::new(t.pose.x, t.pose.y, t.pose.yaw)))
+                .collect::<Vec<_>>()
+        };
+        let fixed = if covariance { Vec::new() } else { surveyed() };
+        let survey = if covariance && !localization {
+            surveyed()
         } else {
             Vec::new()
         };
@@ -350,6 +365,8 @@ impl Ekf {
                 rdim,
             },
             fixed: Arc::new(fixed),
+            survey: Arc::new(survey),
+            survey_sigma: params.landmark_sigma,
             localization,
             gate_chi2: params.gate_chi2,
             noise: params.noise,
@@ -470,6 +487,10 @@ impl Ekf {
 
     fn fixed_pose(&self, id: u32) -> Option<Pose2> {
         self.fixed.iter().find(|(i, _)| *i == id).map(|(_, p)| *p)
+    }
+
+    fn survey_pose(&self, id: u32) -> Option<Pose2> {
+        self.survey.iter().find(|(i, _)| *i == id).map(|(_, p)| *p)
     }
 
     /// The snapshot-able part (for the history).
@@ -648,6 +669,8 @@ impl Ekf {
             self.correct(&rel, &r, &tag, Some(o))
         } else if let Some(tag) = self.fixed_pose(m.id) {
             self.correct(&rel, &r, &tag, None)
+        } else if let Some(tag) = self.survey_pose(m.id) {
+            self.first_sight_of_surveyed(m.id, &tag, &rel, &r)
         } else if self.localization {
             rejected(RejectReason::UnknownTag { id: m.id })
         } else {
@@ -764,6 +787,41 @@ impl Ekf {
     #[cfg(test)]
     fn cached_diagonal(&self) -> Option<&[f64]> {
         self.diag_ok.then_some(&self.diag[..])
+    }
+
+    /// A surveyed tag seen for the first time (SLAM): it enters the state at its
+    /// surveyed pose with the survey covariance and no correlation (nothing has
+    /// observed it yet, exactly as if it had been in the state from the start), and
+    /// the measurement is then fused as a correction. That is what ties the robot and
+    /// the map to the room's frame rather than to where the robot was put down. A
+    /// gated or refused measurement takes the tag out again: the state is as before.
+    fn first_sight_of_surveyed(
+        &mut self,
+        id: u32,
+        tag: &Pose2,
+        rel: &Pose2,
+        r: &Matrix3<f64>,
+    ) -> UpdateOutcome {
+        let n = self.dim();
+        let m = n + POSE_DIM;
+        self.state.p.resize_mut(m, m, 0.0);
+        let var = self.survey_sigma.map(|s| s * s);
+        for (a, v) in var.iter().enumerate() {
+            self.state.p[(n + a, n + a)] = *v;
+        }
+        if self.diag_ok {
+            self.diag.extend_from_slice(&var);
+        }
+        self.state.x.extend_from_slice(&[tag.x, tag.y, tag.yaw]);
+        self.state.ids.push(id);
+        let out = self.correct(rel, r, tag, Some(n));
+        if !out.changed_state() {
+            self.state.p.resize_mut(n, n, 0.0);
+            self.state.x.truncate(n);
+            self.state.ids.pop();
+            self.diag.truncate(n);
+        }
+        out
     }
 
     /// Add a tag at robot ⊕ rel with P_ll = G_r P_rr G_rᵀ + G_z R G_zᵀ and the
@@ -1283,6 +1341,87 @@ mod tests {
         ));
         assert!(ekf.pose().pose.x > 1.0 && ekf.pose().cov[(0, 0)] < before[(0, 0)]);
         assert_eq!(ekf.landmark(4).unwrap().pose, Pose2::new(2.0, 0.0, 3.0));
+    }
+
+    /// The measurement of `tag` from `robot` (exact).
+    fn seen(id: u32, robot: &Pose2, tag: &Pose2, var: f64) -> TagMeasurement {
+        let h = measurement::predict(robot, tag).h;
+        meas(id, h[0], h[1], h[2], var)
+    }
+
+    #[test]
+    fn slam_first_fix_on_a_surveyed_tag_puts_the_robot_in_the_room() {
+        // Put down 5 cm and 5 degrees off the plan's start, which the filter starts at.
+        let start = Pose2::new(1.0, 1.0, 0.0);
+        let truth = Pose2::new(1.04, 0.97, 0.087);
+        let w = world();
+        let mut ekf = Ekf::new(&base_params(), &w, start).unwrap();
+        assert_eq!(ekf.dim(), 3, "surveyed tags enter at their first sight");
+        let before = ekf.pose().position_sigma();
+        for t in &w.tags {
+            let o = ekf.update(&seen(t.id, &truth, &t.pose, 1e-6));
+            assert!(matches!(o, UpdateOutcome::Applied { .. }), "{o:?}");
+        }
+        assert_eq!(ekf.landmark_ids(), &[4, 9]);
+        // One look at each, linearised 5 degrees off: within a few millimetres.
+        let p = ekf.pose();
+        let err = (p.pose.translation() - truth.translation()).norm();
+        assert!(err < 5e-3, "{err} m from the truth");
+        assert!((p.pose.yaw - truth.yaw).abs() < 5e-3, "{}", p.pose.yaw);
+        assert!(p.position_sigma() < 0.4 * before, "{}", p.position_sigma());
+        // The map stays at the survey (exact here): the robot moved, not the tags.
+        for t in &w.tags {
+            let lm = ekf.landmark(t.id).unwrap();
+            assert!((lm.pose.translation() - t.pose.translation()).norm() < 5e-3);
+            assert!(!lm.fixed);
+        }
+        assert!(is_spd(&ekf.covariance()));
+        // A tag not in the survey is still placed from the robot.
+        assert_eq!(
+            ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4)),
+            UpdateOutcome::Initialized
+        );
+        assert_eq!(ekf.dim(), 12);
+    }
+
+    #[test]
+    fn a_gated_first_sight_of_a_surveyed_tag_leaves_the_state_as_it_was() {
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
+        ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4));
+        // Warm the cached diagonal, then a view of tag 4 three metres off.
+        ekf.predict(0.1, &Twist::default()).unwrap();
+        let (x, p) = (ekf.mean().to_vec(), ekf.covariance());
+        let far = seen(4, &Pose2::new(4.0, 1.0, 0.0), &world().tags[0].pose, 1e-6);
+        assert!(matches!(ekf.update(&far), UpdateOutcome::Gated { .. }));
+        assert_eq!((ekf.mean().to_vec(), ekf.covariance()), (x, p));
+        assert_eq!(ekf.landmark_ids(), &[3]);
+        assert!(ekf.landmark(4).is_none());
+        // The same tag seen where it is enters normally afterwards.
+        let ok = seen(4, &Pose2::new(1.0, 1.0, 0.0), &world().tags[0].pose, 1e-6);
+        assert!(matches!(ekf.update(&ok), UpdateOutcome::Applied { .. }));
+        assert_eq!(ekf.landmark_ids(), &[3, 4]);
+        assert!(ekf.cached_diagonal().is_some());
+    }
+
+    #[test]
+    fn slam_with_fixed_survey_holds_world_tags_and_maps_the_rest() {
+        let params = EkfParams {
+            landmark_prior: LandmarkPrior::Fixed,
+            ..base_params()
+        };
+        let truth = Pose2::new(1.03, 1.02, -0.05);
+        let mut ekf = Ekf::new(&params, &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
+        let tag = world().tags[0].pose;
+        assert!(matches!(
+            ekf.update(&seen(4, &truth, &tag, 1e-6)),
+            UpdateOutcome::Applied { .. }
+        ));
+        assert_eq!(ekf.dim(), 3);
+        assert!(ekf.landmark(4).unwrap().fixed);
+        assert_eq!(
+            ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4)),
+            UpdateOutcome::Initialized
+        );
     }
 
     #[test]
