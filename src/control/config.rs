@@ -5,6 +5,14 @@ use super::PidGains;
 use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
+/// Default start bound on the position sigma, m: what a first look at two or three
+/// surveyed tags (2 cm each) from the start gives, and within the planner's 5 cm
+/// margin, so the first waypoints cannot touch a wall.
+const DEFAULT_LOCALIZE_SIGMA: f64 = 0.05;
+
+/// Smallest start bound accepted, m: a millimetre is below what tags give.
+const MIN_LOCALIZE_SIGMA: f64 = 0.001;
+
 /// `[control]` as written (every key optional; defaults in docs/config.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -33,6 +41,9 @@ pub struct RawControl {
     pub heading_tolerance: f64,
     /// Stop (and say why) when the 1-sigma position uncertainty exceeds this, m.
     pub max_position_sigma: f64,
+    /// At the start, hold the wheels at zero until the 1-sigma position uncertainty is
+    /// at or below this (the first tag fixes have placed the robot in the room), m.
+    pub localize_sigma: f64,
     /// At the last waypoint, hold still this long and re-check the (possibly delayed)
     /// estimate before declaring the plan done, s; a late correction is then acted on.
     /// Make it longer than the uncompensated part of the localization delay.
@@ -53,6 +64,7 @@ impl Default for RawControl {
             corner_tolerance: 0.01,
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
+            localize_sigma: DEFAULT_LOCALIZE_SIGMA,
             settle_time: 0.3,
         }
     }
@@ -83,6 +95,8 @@ pub struct ControlParams {
     pub heading_tolerance: f64,
     /// m.
     pub max_position_sigma: f64,
+    /// m.
+    pub localize_sigma: f64,
     /// s.
     pub settle_time: f64,
 }
@@ -108,6 +122,7 @@ impl RawControl {
             corner_tolerance: self.corner_tolerance,
             heading_tolerance: self.heading_tolerance,
             max_position_sigma: self.max_position_sigma,
+            localize_sigma: self.localize_sigma,
             settle_time: self.settle_time,
         }
     }
@@ -136,6 +151,14 @@ impl Section for RawControl {
             "rad",
         )?;
         check::positive("max_position_sigma", self.max_position_sigma, "m")?;
+        // Above the follower's own bound the robot would start only to stop at once.
+        check::in_range(
+            "localize_sigma",
+            self.localize_sigma,
+            MIN_LOCALIZE_SIGMA,
+            self.max_position_sigma,
+            "m, at most max_position_sigma",
+        )?;
         check::in_range("settle_time", self.settle_time, 0.0, 10.0, "s")?;
         Ok(self.params())
     }
@@ -158,5 +181,13 @@ mod tests {
         let r: RawControl = toml::from_str("lookahead = 5.0").unwrap();
         assert_eq!(r.validate().unwrap_err().key, "lookahead");
         assert!(toml::from_str::<RawControl>("speed = 1").is_err());
+        for (bad, shown) in [("0.0", "0"), ("0.2", "0.2"), ("nan", "NaN")] {
+            let r: RawControl = toml::from_str(&format!("localize_sigma = {bad}")).unwrap();
+            let e = r.validate().unwrap_err();
+            assert_eq!(e.key, "localize_sigma", "{bad}: {e}");
+            assert!(e.message.contains(shown), "{e}");
+        }
+        let r: RawControl = toml::from_str("localize_sigma = 0.15").unwrap();
+        assert_eq!(r.validate().unwrap().localize_sigma, 0.15);
     }
 }

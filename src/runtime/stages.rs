@@ -1,6 +1,7 @@
 //! The run's stages as plain structs shared by the lock-step and the threaded runners:
 //! the estimator stage (EKF with the run's first-fix bookkeeping) and the control
-//! stage (follower, lost-localization search turn, motor model, the run's end rules).
+//! stage (follower, the start's localization bound, lost-localization search turn,
+//! motor model, the run's end rules).
 //! No threads, channels or clock reads: every call is given its time.
 
 use super::PipelineError;
@@ -224,8 +225,9 @@ pub struct ControlStep {
     pub end: Option<RunOutcome>,
 }
 
-/// The follower with the run's rules: hold still until the first fix, search-turn when
-/// lost, end when done (after settling), stopped too long, or out of time.
+/// The follower with the run's rules: hold still until localized (a tag fused and the
+/// position sigma at or below `[control] localize_sigma`), search-turn when lost, end
+/// when done (after settling), stopped too long, or out of time.
 pub struct ControlStage {
     /// The waypoint follower.
     follower: Follower,
@@ -245,6 +247,10 @@ pub struct ControlStage {
     remaining: f64,
     /// Last time-left estimate, s.
     eta: f64,
+    /// The start's bound on the position sigma, m (`[control] localize_sigma`).
+    localize_sigma: f64,
+    /// Latched once the robot has been localized well enough to start.
+    localized: bool,
 }
 
 impl ControlStage {
@@ -269,12 +275,14 @@ impl ControlStage {
             done_at: None,
             remaining: f64::NAN,
             eta: f64::NAN,
+            localize_sigma: cfg.control.localize_sigma,
+            localized: false,
         })
     }
 
-    /// One control period at `t` with the estimate at `t`; `fixed` once localized;
-    /// `camera_ok` unless the camera has stalled (then an uncertain robot holds still:
-    /// turning to look for tags only helps when frames arrive).
+    /// One control period at `t` with the estimate at `t`; `fixed` once a tag has been
+    /// fused; `camera_ok` unless the camera has stalled (then an uncertain robot holds
+    /// still: turning to look for tags only helps when frames arrive).
     pub fn step(
         &mut self,
         t: Time,
@@ -284,12 +292,31 @@ impl ControlStage {
     ) -> ControlStep {
         let mut events = Vec::new();
         let mut end = None;
+        // The start pose is only a weak prior: the wheels stay at zero until the tags
+        // have placed the robot in the room, however long the first fix takes.
+        let sigma = estimate.position_sigma();
+        if !self.localized && fixed && sigma <= self.localize_sigma {
+            self.localized = true;
+            events.push(format!(
+                "localized: position sigma {:.1} cm (bound {:.1} cm)",
+                sigma * 100.0,
+                self.localize_sigma * 100.0
+            ));
+        }
         let (twist, status) = if self.done_at.is_some() {
             (Twist::default(), FollowStatus::Done)
-        } else if !fixed {
+        } else if !self.localized {
             if self.limits.first_fix_timeout > 0.0 && t > self.limits.first_fix_timeout {
+                let why = if fixed {
+                    format!(
+                        "position sigma {sigma:.3} m still above [control] localize_sigma {} m",
+                        self.localize_sigma
+                    )
+                } else {
+                    "no tag seen".to_string()
+                };
                 end = Some(RunOutcome::Aborted(format!(
-                    "no localization fix within {} s: no tag seen",
+                    "no localization fix within {} s: {why}",
                     self.limits.first_fix_timeout
                 )));
             }
@@ -364,6 +391,11 @@ impl ControlStage {
     /// Waypoints reached so far.
     pub fn reached(&self) -> usize {
         self.reached
+    }
+
+    /// True once the robot has been localized well enough to start moving.
+    pub fn localized(&self) -> bool {
+        self.localized
     }
 }
 
@@ -468,6 +500,74 @@ mod tests {
         assert!(
             matches!(step.end, Some(RunOutcome::Aborted(ref r)) if r.contains("no localization fix"))
         );
+    }
+
+    fn est_sigma(sigma: f64) -> PoseEstimate {
+        PoseEstimate {
+            pose: Pose2::new(1.0, 1.0, 0.0),
+            cov: Matrix3::from_diagonal(&nalgebra::Vector3::new(sigma * sigma, 1e-6, 1e-4)),
+        }
+    }
+
+    #[test]
+    fn holds_the_wheels_at_zero_until_the_position_sigma_is_under_the_bound() {
+        let c = cfg();
+        let bound = c.control.localize_sigma;
+        let mut s = ControlStage::new(
+            &c,
+            &MotorCalib::default(),
+            &plan(),
+            RunLimits::from_config(&c, &plan()),
+        )
+        .unwrap();
+        // A tag fused, but the estimate is not sure enough yet: still, no end.
+        for k in 0..20 {
+            let step = s.step(0.1 * f64::from(k), &est_sigma(2.0 * bound), true, true);
+            assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+            assert_eq!(step.status, FollowStatus::Settling);
+            assert_eq!(step.end, None);
+        }
+        assert!(!s.localized());
+        // Under the bound: latched, and the follower drives.
+        let step = s.step(2.1, &est_sigma(0.9 * bound), true, true);
+        assert!(s.localized());
+        assert!(
+            step.events.iter().any(|e| e.starts_with("localized")),
+            "{:?}",
+            step.events
+        );
+        assert_eq!(step.status, FollowStatus::Following);
+        // Later growth of the sigma is the follower's business, not a new start.
+        let step = s.step(2.2, &est_sigma(2.0 * bound), true, true);
+        assert!(s.localized());
+        assert!(step.events.iter().all(|e| !e.starts_with("localized")));
+        // Never under the bound: the run ends at the first-fix timeout, saying why.
+        let mut s = ControlStage::new(
+            &c,
+            &MotorCalib::default(),
+            &plan(),
+            RunLimits::from_config(&c, &plan()),
+        )
+        .unwrap();
+        let step = s.step(5.5, &est_sigma(2.0 * bound), true, true);
+        assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        match step.end {
+            Some(RunOutcome::Aborted(r)) => {
+                assert!(r.contains("localize_sigma") && r.contains("0.100"), "{r}")
+            }
+            e => panic!("{e:?}"),
+        }
+        // The sigma alone is not enough: without a tag fused the robot never starts.
+        let mut s = ControlStage::new(
+            &c,
+            &MotorCalib::default(),
+            &plan(),
+            RunLimits::from_config(&c, &plan()),
+        )
+        .unwrap();
+        let step = s.step(1.0, &est_sigma(0.001), false, true);
+        assert_eq!(step.status, FollowStatus::Settling);
+        assert!(!s.localized());
     }
 
     #[test]
