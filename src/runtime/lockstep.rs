@@ -89,7 +89,19 @@ impl LockstepRun {
 /// Run the plan in the simulator in lock-step into an in-memory sink.
 pub fn run_lockstep(setup: &SimSetup<'_>) -> Result<LockstepRun, PipelineError> {
     let mut records = Vec::new();
-    let outcome = run_lockstep_into(setup, &mut records)?;
+    let outcome = run_into(setup, None, &mut records)?;
+    Ok(LockstepRun { outcome, records })
+}
+
+/// [`run_lockstep`] with the robot put down at `true_start` rather than exactly at
+/// the plan's start (a placement error by hand). The filter still starts at the
+/// plan's start, as on the robot: only the tags can tell it where it is.
+pub fn run_lockstep_placed(
+    setup: &SimSetup<'_>,
+    true_start: Pose2,
+) -> Result<LockstepRun, PipelineError> {
+    let mut records = Vec::new();
+    let outcome = run_into(setup, Some(true_start), &mut records)?;
     Ok(LockstepRun { outcome, records })
 }
 
@@ -131,11 +143,21 @@ pub fn run_lockstep_into(
     setup: &SimSetup<'_>,
     sink: &mut dyn Sink,
 ) -> Result<RunOutcome, PipelineError> {
+    run_into(setup, None, sink)
+}
+
+/// The lock-step run, the robot truly at `placed` (default: the plan's start).
+fn run_into(
+    setup: &SimSetup<'_>,
+    placed: Option<Pose2>,
+    sink: &mut dyn Sink,
+) -> Result<RunOutcome, PipelineError> {
     let cfg = setup.config;
     let p = &cfg.pipeline;
+    // The filter's start comes from the plan, never from the simulator's truth.
     let start = plan_start(&setup.plan);
     let mut sim = cfg.simulator()?;
-    sim.set_true_pose(start)?;
+    sim.set_true_pose(placed.unwrap_or(start))?;
     let port = sim.attach_megapi(None)?;
     sim.attach_camera(&setup.camera)?;
 

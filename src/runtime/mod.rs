@@ -14,7 +14,8 @@ pub mod stats;
 pub mod threaded;
 
 pub use lockstep::{
-    plan_start, run_lockstep, run_lockstep_into, run_lockstep_recorded, LockstepRun, SimSetup,
+    plan_start, run_lockstep, run_lockstep_into, run_lockstep_placed, run_lockstep_recorded,
+    LockstepRun, SimSetup,
 };
 pub use stages::RECOVERY_YAW_RATE;
 
