@@ -131,10 +131,13 @@ impl Default for RawEkf {
             landmark_prior: LandmarkPrior::Covariance,
             landmark_sigma: DEFAULT_LANDMARK_SIGMA.to_vec(),
             initial_sigma: DEFAULT_INITIAL_SIGMA.to_vec(),
-            q_lin_per_m: 0.0025,
-            q_lin_per_rad: 0.0001,
-            q_yaw_per_m: 0.001,
-            q_yaw_per_rad: 0.01,
+            // Tuned on the closed loop (docs/ekf.md, "Consistency"): with the twist
+            // error estimated, what is left of odometry is about 1 cm per √m and 2
+            // degrees per √rad; ten times more made the filter 6x under-confident.
+            q_lin_per_m: 0.0001,
+            q_lin_per_rad: 0.00002,
+            q_yaw_per_m: 0.0004,
+            q_yaw_per_rad: 0.0015,
             q_floor: DEFAULT_Q_FLOOR.to_vec(),
             estimate_twist_bias: true,
             bias_prior_sigma: DEFAULT_BIAS_PRIOR_SIGMA.to_vec(),
