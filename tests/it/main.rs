@@ -16,6 +16,7 @@ mod drive_kinematics;
 mod drive_megapi;
 mod drive_serial;
 mod estimation_bias;
+mod estimation_closed_loop;
 mod estimation_consistency;
 mod estimation_delay;
 mod estimation_dense;
