@@ -13,6 +13,9 @@ const DEFAULT_LOCALIZE_SIGMA: f64 = 0.05;
 /// Smallest start bound accepted, m: a millimetre is below what tags give.
 const MIN_LOCALIZE_SIGMA: f64 = 0.001;
 
+/// Largest start bound accepted, m: a metre off is not localized in any room.
+const MAX_LOCALIZE_SIGMA: f64 = 1.0;
+
 /// `[control]` as written (every key optional; defaults in docs/config.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -42,7 +45,8 @@ pub struct RawControl {
     /// Stop (and say why) when the 1-sigma position uncertainty exceeds this, m.
     pub max_position_sigma: f64,
     /// At the start, hold the wheels at zero until the 1-sigma position uncertainty is
-    /// at or below this (the first tag fixes have placed the robot in the room), m.
+    /// at or below this (the first tag fixes have placed the robot in the room), m;
+    /// never above `max_position_sigma` (else it would start only to stop at once).
     pub localize_sigma: f64,
     /// At the last waypoint, hold still this long and re-check the (possibly delayed)
     /// estimate before declaring the plan done, s; a late correction is then acted on.
@@ -151,13 +155,12 @@ impl Section for RawControl {
             "rad",
         )?;
         check::positive("max_position_sigma", self.max_position_sigma, "m")?;
-        // Above the follower's own bound the robot would start only to stop at once.
         check::in_range(
             "localize_sigma",
             self.localize_sigma,
             MIN_LOCALIZE_SIGMA,
-            self.max_position_sigma,
-            "m, at most max_position_sigma",
+            MAX_LOCALIZE_SIGMA,
+            "m",
         )?;
         check::in_range("settle_time", self.settle_time, 0.0, 10.0, "s")?;
         Ok(self.params())
@@ -181,7 +184,7 @@ mod tests {
         let r: RawControl = toml::from_str("lookahead = 5.0").unwrap();
         assert_eq!(r.validate().unwrap_err().key, "lookahead");
         assert!(toml::from_str::<RawControl>("speed = 1").is_err());
-        for (bad, shown) in [("0.0", "0"), ("0.2", "0.2"), ("nan", "NaN")] {
+        for (bad, shown) in [("0.0", "0"), ("2.0", "2"), ("nan", "NaN")] {
             let r: RawControl = toml::from_str(&format!("localize_sigma = {bad}")).unwrap();
             let e = r.validate().unwrap_err();
             assert_eq!(e.key, "localize_sigma", "{bad}: {e}");

@@ -275,7 +275,11 @@ impl ControlStage {
             done_at: None,
             remaining: f64::NAN,
             eta: f64::NAN,
-            localize_sigma: cfg.control.localize_sigma,
+            // Above the follower's own bound it would start only to stop at once.
+            localize_sigma: cfg
+                .control
+                .localize_sigma
+                .min(cfg.control.max_position_sigma),
             localized: false,
         })
     }
