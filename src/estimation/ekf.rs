@@ -1426,7 +1426,13 @@ mod tests {
 
     #[test]
     fn cached_diagonal_is_bit_identical_to_p() {
-        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::identity()).unwrap();
+        // The views below are arbitrary, not of one world: no gate, so every one of
+        // them goes through the update that maintains the cache.
+        let params = EkfParams {
+            gate_chi2: 1e12,
+            ..base_params()
+        };
+        let mut ekf = Ekf::new(&params, &world(), Pose2::identity()).unwrap();
         let check = |ekf: &Ekf| {
             if let Some(d) = ekf.cached_diagonal() {
                 let p = ekf.covariance();

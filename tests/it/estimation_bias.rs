@@ -42,6 +42,7 @@ fn params(bias: bool) -> EkfParams {
         twist_bias: if bias { tb } else { None },
         // The synthetic base drives each command at once.
         wheel_lag: 0.0,
+        initial_sigma: estimation_support::START_SIGMA,
         ..defaults
     }
 }

@@ -63,6 +63,7 @@ fn monte_carlo(told_scale: f64, delivery: Delivery) -> Stats {
         delay_mode: DelayMode::Replay,
         // The synthetic base drives each command at once.
         wheel_lag: 0.0,
+        initial_sigma: estimation_support::START_SIGMA,
         ..EkfParams::default()
     };
     let tags = wall_tags(2.5, 2.5, 3);

@@ -22,6 +22,7 @@ fn params(mode: DelayMode) -> EkfParams {
         noise: odometry(),
         // The synthetic base drives each command at once.
         wheel_lag: 0.0,
+        initial_sigma: estimation_support::START_SIGMA,
         ..EkfParams::default()
     }
 }

@@ -476,6 +476,12 @@ pub struct Run {
     pub believed_start: Pose2,
 }
 
+/// The start prior of the synthetic runs, m, m, rad. Their world lists no surveyed
+/// tags, so the map is anchored to the start pose: known to a centimetre, as before
+/// the weak hand-placement default (a 10 degree anchor makes pure EKF SLAM
+/// inconsistent through the linearisation alone).
+pub const START_SIGMA: [f64; 3] = [0.01, 0.01, 0.01];
+
 /// Simulate `script` from `start` among `tags`: the true start is `start` plus a
 /// draw with the 1-sigma `start_sigma`, truth noise from `noise` x `proc_scale`,
 /// measurement noise from `meas_cov(range, 1)`, reported covariance
