@@ -23,6 +23,12 @@ const STOP_SIGNALS: [Signal; 4] = [
     Signal::SIGQUIT,
 ];
 
+/// Where the robot stands when it sees tag 3 of config.toml (2.5, 0.6, facing -x) as
+/// the frames of `tag_frames` show it (0.889 m ahead, yaw 162.8 degrees in
+/// `base_link`, per `roomba detect`): the plan starts there, so the first view
+/// agrees with the surveyed map (a view that does not is gated, and the robot stays).
+const TAG3_VIEW_START: &str = "1.651,0.337,0.300";
+
 /// config.toml's wheel ports.
 const PORTS: [u8; 4] = [11, 2, 3, 10];
 /// config.toml's `[drive] rate` is 20 Hz.
@@ -173,16 +179,15 @@ fn assert_stopped(seen: &Seen, sig: Signal) {
 
 #[test]
 fn run_stops_the_wheels_on_every_stop_signal() {
+    // From the view's pose along the bottom wall: the frames never change, so the
+    // robot keeps driving towards the second waypoint until the signal.
     let plan = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(
+        plan.path(),
+        format!("x,y,theta\n{TAG3_VIEW_START}\n2.2,0.337,0.0\n2.2,0.8,1.57\n"),
+    )
+    .unwrap();
     let cfg = repo("config.toml");
-    let out = Command::new(env!("CARGO_BIN_EXE_roomba"))
-        .args(["plan", "--config"])
-        .arg(&cfg)
-        .arg("-o")
-        .arg(plan.path())
-        .output()
-        .unwrap();
-    assert!(out.status.success());
     let camera = repo("calib/camera.toml");
     let motors = repo("calib/motors.toml");
     for sig in STOP_SIGNALS {
@@ -234,7 +239,7 @@ fn a_whole_run_from_a_camera_source_ends_done_and_is_reported() {
     // tag, settles, and the plan is done; the log is closed and `roomba report` reads it.
     let dir = tempfile::tempdir().unwrap();
     let plan = dir.path().join("plan.csv");
-    std::fs::write(&plan, "x,y,theta\n0.6,1.25,0.0\n").unwrap();
+    std::fs::write(&plan, format!("x,y,theta\n{TAG3_VIEW_START}\n")).unwrap();
     let out = dir.path().join("run");
     let cfg = repo("config.toml");
     let camera = repo("calib/camera.toml");

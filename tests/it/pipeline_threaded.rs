@@ -44,17 +44,21 @@ fn config(mode: CameraMode) -> Config {
     cfg
 }
 
-/// The config text a run used (the tests vary only `[control] max_position_sigma`).
+/// The config text a run used (the tests vary only `[control] max_position_sigma`
+/// and `[ekf] landmark_sigma`).
 fn config_text(cfg: &Config) -> String {
     let base = Config::parse(ROOM, Path::new("room.toml")).unwrap();
-    if cfg.control.max_position_sigma == base.control.max_position_sigma {
-        ROOM.to_string()
-    } else {
-        format!(
-            "{ROOM}[control]\nmax_position_sigma = {}\n",
+    let mut text = ROOM.to_string();
+    if cfg.control.max_position_sigma != base.control.max_position_sigma {
+        text += &format!(
+            "[control]\nmax_position_sigma = {}\n",
             cfg.control.max_position_sigma
-        )
+        );
     }
+    if cfg.ekf.landmark_sigma != base.ekf.landmark_sigma {
+        text += &format!("[ekf]\nlandmark_sigma = {:?}\n", cfg.ekf.landmark_sigma);
+    }
+    text
 }
 
 fn camera() -> CameraModel {
@@ -327,8 +331,12 @@ fn events(records: &[Record]) -> Vec<(f64, Level, String)> {
 
 #[test]
 fn camera_stall_is_flagged_the_robot_holds_still_and_resumes() {
-    // A tight bound so the uncertainty passes it within the stall.
-    let text = format!("{ROOM}[control]\nmax_position_sigma = 0.04\n");
+    // A tight bound so the uncertainty passes it within the stall, over a room
+    // surveyed to 5 mm: with the 2 cm default survey the position sigma of this short
+    // loop stays near 4 cm and never falls under the 3.2 cm the follower resumes at.
+    let text = format!(
+        "{ROOM}[control]\nmax_position_sigma = 0.04\n[ekf]\nlandmark_sigma = [0.005, 0.005, 0.01]\n"
+    );
     let mut cfg = Config::parse(&text, Path::new("room.toml")).unwrap();
     cfg.sim.camera = CameraMode::Fast;
     let (a, b) = (5.0, 20.0);
@@ -378,9 +386,10 @@ fn camera_stall_is_flagged_the_robot_holds_still_and_resumes() {
         .filter(|(t, p)| *t > stop.0 + 0.2 && *t < resumed.0 && *p != WheelPwm::STOP)
         .collect();
     assert!(moving.is_empty(), "driving while stalled: {moving:?}");
+    // The first frame back may bring the sigma under the bound in the same tick.
     assert!(ev
         .iter()
-        .any(|e| e.2 == "follower resumed" && e.0 > resumed.0));
+        .any(|e| e.2 == "follower resumed" && e.0 >= resumed.0));
     assert_eq!(run.outcome, RunOutcome::Done);
     assert_wheels_stopped(&run, &records);
     let rep = replay(&log(records)).unwrap();
