@@ -46,21 +46,19 @@ fn camera() -> CameraModel {
 /// The simulated robot calibrated once for every test here (the robot is the same).
 fn calib() -> MotorCalib {
     static CALIB: OnceLock<MotorCalib> = OnceLock::new();
-    CALIB
-        .get_or_init(|| {
-            let cfg = config("");
-            let mut cp = CalibPlan {
-                delay: cfg.sim.delay,
-                ..CalibPlan::default()
-            };
-            for a in cp.axes.iter_mut() {
-                a.max_hold = a.max_hold.min(1.2);
-            }
-            calibrate_in_sim(&cfg, &camera(), Pose2::new(0.75, 0.75, 0.0), &cp)
-                .unwrap()
-                .calib
-        })
-        .clone()
+    *CALIB.get_or_init(|| {
+        let cfg = config("");
+        let mut cp = CalibPlan {
+            delay: cfg.sim.delay,
+            ..CalibPlan::default()
+        };
+        for a in cp.axes.iter_mut() {
+            a.max_hold = a.max_hold.min(1.2);
+        }
+        calibrate_in_sim(&cfg, &camera(), Pose2::new(0.75, 0.75, 0.0), &cp)
+            .unwrap()
+            .calib
+    })
 }
 
 fn room_plan(cfg: &Config) -> Vec<Waypoint> {
