@@ -46,8 +46,8 @@ pub struct RawControl {
     pub max_position_sigma: f64,
     /// Near a wall, this many sigmas of the position uncertainty across the wall must
     /// fit between the robot and the wall; where they do not, the follower keeps the
-    /// robot off the wall by the difference (at most `[planner] margin`). 0 turns the
-    /// guard off.
+    /// robot off the wall by the difference (at most `[planner] margin`, never past
+    /// the middle between two walls). 0 turns the guard off.
     pub wall_sigmas: f64,
     /// At the start, hold the wheels at zero until the 1-sigma position uncertainty is
     /// at or below this (the first tag fixes have placed the robot in the room), m;
@@ -73,7 +73,7 @@ impl Default for RawControl {
             corner_tolerance: 0.01,
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
-            wall_sigmas: 0.0,
+            wall_sigmas: 2.0,
             localize_sigma: DEFAULT_LOCALIZE_SIGMA,
             settle_time: 0.3,
         }

@@ -171,8 +171,6 @@ pub struct Follower {
     last_now: Option<Time>,
     /// Holding for uncertainty.
     stopped: Option<StopReason>,
-    /// A tighter bound on the position sigma for this step (near a wall), m.
-    local_bound: Option<f64>,
     /// When the robot entered the last waypoint's tolerance (settling since).
     settling_since: Option<Time>,
     /// The rotation in place under way, if any.
@@ -269,7 +267,6 @@ impl Follower {
             last: Twist::default(),
             last_now: None,
             stopped: None,
-            local_bound: None,
             settling_since: None,
             spin: None,
         })
@@ -280,19 +277,6 @@ impl Follower {
         self.pid_x.gains = position;
         self.pid_y.gains = position;
         self.pid_yaw.gains = heading;
-    }
-
-    /// Bound the position sigma tighter than `max_position_sigma` for the next steps
-    /// (`None`: the configured bound): where the robot is, the walls leave less room
-    /// for its uncertainty. It slows and holds by this bound as by the configured one.
-    pub fn set_local_bound(&mut self, bound: Option<f64>) {
-        self.local_bound = bound;
-    }
-
-    /// The sigma bound in force, m.
-    fn sigma_bound(&self) -> f64 {
-        let b = self.params.max_position_sigma;
-        self.local_bound.map_or(b, |l| l.min(b))
     }
 
     /// Index of the waypoint being driven to.
@@ -313,7 +297,7 @@ impl Follower {
         }
         let p = pose.translation();
         let sigma = est.position_sigma();
-        let bound = self.sigma_bound();
+        let bound = self.params.max_position_sigma;
         let resume = match self.stopped {
             Some(_) => sigma < bound * RESUME_FRACTION,
             None => sigma <= bound,
@@ -384,7 +368,7 @@ impl Follower {
             (1.0, 0.0)
         };
         // Slower as the localization gets less sure.
-        let bound = self.sigma_bound();
+        let bound = self.params.max_position_sigma;
         let sure = ((bound - sigma) / (bound * (1.0 - SLOW_FROM))).clamp(SLOW_FLOOR, 1.0);
         let stop_here = self.pass_speed[i] <= 0.0;
         let mut v = if stop_here && (goal - p).norm() <= self.params.lookahead {

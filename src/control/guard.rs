@@ -17,9 +17,6 @@ pub struct Guarded {
     pub steer: PoseEstimate,
     /// How far it was moved towards the nearest wall, m.
     pub push: f64,
-    /// The largest position sigma the walls here leave room for, m (none far from
-    /// walls).
-    pub bound: Option<f64>,
 }
 
 /// Shifts the estimate the follower steers by towards the nearest wall or obstacle.
@@ -49,20 +46,17 @@ impl WallGuard {
         }
     }
 
-    /// What the guard makes of `est`: the estimate to steer by and the sigma bound
-    /// where the robot is. The shift is how far `sigmas` sigmas along the direction
+    /// What the guard makes of `est`: the estimate to steer by. The shift is how far `sigmas` sigmas along the direction
     /// to the nearest wall exceed the slack (the clearance less the radius), capped
     /// at `max_push` and at the middle between two walls; the pose moves that far
     /// towards the wall, so the follower, steering it back onto the plan, takes the
-    /// robot away from it. The bound is the largest position sigma whose `sigmas`
-    /// sigmas across the wall fit into the slack plus that room: beyond it the robot
-    /// cannot be kept off the wall and should stop to look for tags. Far from walls,
-    /// or when certain, the estimate is unchanged and there is no bound.
+    /// robot away from it. Far from walls, or when certain, the estimate is unchanged.
+    /// Where even the room is too little, the guard only narrows the risk: the
+    /// follower's `max_position_sigma` is what stops a lost robot.
     pub fn steer_by(&self, est: &PoseEstimate) -> Guarded {
         let none = Guarded {
             steer: *est,
             push: 0.0,
-            bound: None,
         };
         let p = est.pose.translation();
         if self.sigmas <= 0.0 || !p.x.is_finite() || !p.y.is_finite() {
@@ -85,7 +79,7 @@ impl WallGuard {
         };
         let cov = est.cov.fixed_view::<2, 2>(0, 0);
         let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
-        let room = self.room_away(p, away, clearance, self.max_push);
+        let room = self.room_away(p, away, self.max_push);
         let want = (self.sigmas * sigma_along - slack).clamp(0.0, room);
         // The bound on sigma_along, scaled to the largest sigma the follower checks.
         let scale = if sigma_along > 0.0 {
@@ -97,28 +91,26 @@ impl WallGuard {
         let mut steer = *est;
         steer.pose.x -= away.x * want;
         steer.pose.y -= away.y * want;
-        Guarded {
-            steer,
-            push: want,
-            bound,
-        }
+        Guarded { steer, push: want }
     }
 
     /// How far, up to `want`, the robot can move from `p` along `away` with its
-    /// clearance growing all the way: between two walls, no further than the middle,
-    /// so the guard never pushes the robot from one wall towards the other (and the
-    /// shift stays continuous where the nearest wall changes sides).
-    fn room_away(&self, p: Vector2<f64>, away: Vector2<f64>, clearance: f64, want: f64) -> f64 {
-        let grows = |d: f64| self.world.clearance(p + away * d) >= clearance + d - GRADIENT_STEP;
-        if grows(want) {
+    /// clearance still rising: between two walls, no further than the middle, so the
+    /// guard never pushes the robot from one wall towards the other (and the shift
+    /// stays continuous where the nearest wall changes sides); out of a corner, as far
+    /// as it likes.
+    fn room_away(&self, p: Vector2<f64>, away: Vector2<f64>, want: f64) -> f64 {
+        let at = |d: f64| self.world.clearance(p + away * d);
+        let rising = |d: f64| at(d) > at(d - RISE_STEP);
+        if rising(want) {
             return want;
         }
-        // Clearance along the ray rises with slope 1 up to the middle, then falls:
-        // bisect for where it stops rising.
+        // Clearance along the ray rises up to the middle, then falls: bisect for where
+        // it stops rising.
         let (mut lo, mut hi) = (0.0, want);
         for _ in 0..MIDDLE_BISECTIONS {
             let mid = 0.5 * (lo + hi);
-            if grows(mid) {
+            if rising(mid) {
                 lo = mid;
             } else {
                 hi = mid;
@@ -127,6 +119,10 @@ impl WallGuard {
         lo
     }
 }
+
+/// Step over which the clearance must grow for the robot to be still moving away
+/// from the walls, m.
+const RISE_STEP: f64 = 1e-3;
 
 /// Bisection steps for the middle between two walls (5 cm / 2^8 = 0.2 mm).
 const MIDDLE_BISECTIONS: usize = 8;
@@ -164,18 +160,13 @@ mod tests {
         let r = g.steer_by(&est(1.0, 0.145, 0.025));
         let (s, push) = (r.steer, r.push);
         assert!((push - 0.03).abs() < 1e-6, "{push}");
-        // 2 cm of slack and 5 cm of room: 2 sigma may be 7 cm.
-        assert!((r.bound.unwrap() - 0.035).abs() < 1e-6, "{r:?}");
         assert!((s.pose.y - 0.115).abs() < 1e-6 && (s.pose.x - 1.0).abs() < 1e-6);
         assert_eq!(s.pose.yaw, 0.3);
         assert_eq!(s.cov, est(1.0, 0.145, 0.025).cov);
         // Only the sigma across the wall counts: certain in y, unsure along x.
         let mut e = est(1.0, 0.145, 0.005);
         e.cov[(0, 0)] = 0.1 * 0.1;
-        let r = g.steer_by(&e);
-        assert_eq!(r.push, 0.0);
-        // The bound is on the largest sigma: 20 times the one across the wall.
-        assert!((r.bound.unwrap() - 0.7).abs() < 1e-6, "{r:?}");
+        assert_eq!(g.steer_by(&e).push, 0.0);
         // The shift is capped.
         assert!((g.steer_by(&est(1.0, 0.145, 0.2)).push - 0.05).abs() < 1e-9);
     }
@@ -186,19 +177,17 @@ mod tests {
         let none = |e: PoseEstimate| Guarded {
             steer: e,
             push: 0.0,
-            bound: None,
         };
         // Far from walls; by a wall with 2 sigma plus the room to spare.
         for e in [est(1.0, 1.0, 0.1), est(1.0, 0.195, 0.009)] {
             assert_eq!(g.steer_by(&e), none(e));
         }
-        // Certain enough by a wall: no shift, but a bound.
-        let r = g.steer_by(&est(1.0, 0.145, 0.009));
-        assert_eq!((r.push, r.bound.is_some()), (0.0, true));
+        // Certain enough by a wall: no shift.
+        assert_eq!(g.steer_by(&est(1.0, 0.145, 0.009)).push, 0.0);
         let off = WallGuard::new(&room(), 0.125, 0.0, 0.05);
         assert_eq!(off.steer_by(&est(1.0, 0.145, 0.1)).push, 0.0);
         let r = g.steer_by(&est(f64::NAN, 0.1, 0.1));
-        assert_eq!((r.push, r.bound), (0.0, None));
+        assert_eq!(r.push, 0.0);
     }
 
     #[test]
@@ -216,12 +205,18 @@ mod tests {
         let r = g.steer_by(&est(0.15, 1.0, 0.03));
         assert!((r.push - 0.01).abs() < 5e-4, "{r:?}");
         assert!((r.steer.pose.x - 0.14).abs() < 5e-4, "{r:?}");
-        // 2.5 cm of slack and 1 cm of room: 2 sigma may be 3.5 cm, so 3 cm stops.
-        assert!((r.bound.unwrap() - 0.0175).abs() < 5e-4, "{r:?}");
         // At the middle, nothing; just past it, a shift the other way that is small.
         assert!(g.steer_by(&est(0.16, 1.0, 0.03)).push < 5e-4);
         let r = g.steer_by(&est(0.165, 1.0, 0.03));
         assert!(r.push < 0.006 && r.steer.pose.x > 0.165, "{r:?}");
+    }
+
+    #[test]
+    fn out_of_a_corner_the_room_is_not_cut_at_the_diagonal() {
+        let g = WallGuard::new(&room(), 0.125, 2.0, 0.05);
+        // On the corner's diagonal the clearance still rises along either wall normal.
+        let r = g.steer_by(&est(0.145, 0.145, 0.03));
+        assert!((r.push - 0.04).abs() < 1e-3, "{r:?}");
     }
 
     #[test]

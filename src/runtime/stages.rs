@@ -441,7 +441,6 @@ impl ControlStage {
         } else {
             self.sweep(estimate);
             let g = self.guard.steer_by(estimate);
-            self.follower.set_local_bound(g.bound);
             let out = self.follower.process(t, &g.steer);
             if let Some(k) = out.reached {
                 self.reached = self.reached.max(self.base + k + 1);
