@@ -11,6 +11,7 @@ use crate::calibration::sim_rig::calibrate_in_sim;
 use crate::calibration::{save, CalibPlan};
 use crate::config::Config;
 use crate::geometry::Pose2;
+use crate::sim::randomize::randomize;
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
 use std::path::PathBuf;
@@ -57,6 +58,10 @@ pub struct Args {
         allow_negative_numbers = true
     )]
     pub pose: Option<Vec<f64>>,
+    /// In the simulator, domain randomization: the robot, camera and room drawn with
+    /// the seed R, as `roomba sim --randomize R` draws them (printed).
+    #[arg(long, value_name = "R", requires = "sim")]
+    pub randomize: Option<u64>,
     /// On the robot: the `[world]` tag placements are surveyed, so poses are measured
     /// in the map frame and a step may pass from one tag to another. Without it, every
     /// pose is in the frame of the first tag seen, which must stay in view.
@@ -116,6 +121,10 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let report = if args.sim {
         if args.fast {
             cfg.sim.camera = CameraMode::Fast;
+        }
+        if let Some(r) = args.randomize {
+            let (w, h) = (cfg.world.width, cfg.world.height);
+            println!("{}", randomize(&mut cfg.sim, r, w, h));
         }
         let start = match &args.pose {
             Some(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => {

@@ -155,6 +155,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         serial: SerialConnector::new(&cfg.drive.serial_path, cfg.drive.baud),
         frame_period: 1.0 / cfg.vision.camera.fps,
         sim: None,
+        detection_errors: None,
     };
     let setup = ThreadedSetup {
         config: &cfg,

@@ -13,6 +13,7 @@ use crate::runlog::Record;
 use crate::runtime::sim_devices::sim_devices;
 use crate::runtime::threaded::{run_threaded, EStop, Shutdown, ThreadedSetup};
 use crate::runtime::{plan_start, run_lockstep_recorded, SimSetup};
+use crate::sim::randomize::randomize;
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
 use std::net::SocketAddr;
@@ -62,6 +63,12 @@ pub struct Args {
     /// Seed of every noise source (default `[sim] seed`).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Domain randomization: draw every mismatch of the simulated robot, camera and
+    /// room from its documented range with the seed R (independent of `--seed`; the
+    /// same R in `roomba calibrate --sim` is the same robot). The draw is printed and
+    /// stored in the run log.
+    #[arg(long, value_name = "R")]
+    pub randomize: Option<u64>,
     /// Override `[ekf] delay_mode`.
     #[arg(long, value_enum)]
     pub delay_mode: Option<DelayArg>,
@@ -102,6 +109,18 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     if let Some(seed) = args.seed {
         cfg.sim.seed = seed;
     }
+    let drawn = args.randomize.map(|r| {
+        let (w, h) = (cfg.world.width, cfg.world.height);
+        randomize(&mut cfg.sim, r, w, h)
+    });
+    if let Some(d) = &drawn {
+        // Beside a JSON summary on stdout, the block goes to stderr.
+        if args.json {
+            eprintln!("{d}");
+        } else {
+            println!("{d}");
+        }
+    }
     if let Some(m) = args.delay_mode {
         cfg.ekf.delay_mode = match m {
             DelayArg::Replay => DelayMode::Replay,
@@ -131,7 +150,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         Some(cfg.sim.seed),
         started,
     )?
-    .with_run_start(motors_toml, 0.0, start);
+    .with_run_start(motors_toml, 0.0, start)
+    .with_randomized(drawn);
     let mut sink = Tee::new(folder.sink()?, live);
     sink.put(meta);
     let stats = match args.speed {

@@ -99,19 +99,27 @@ impl SimRigEnv<'_> {
                     .map_err(|e| rig_err("rendering", e))?;
                 self.seq += 1;
                 let t = self.sim.now();
-                vision
+                let mut det = vision
                     .process(t, self.seq, &mat)
-                    .map_err(|e| rig_err("detecting", e))?
-                    .value
-                    .tags
+                    .map_err(|e| rig_err("detecting", e))?;
+                self.sim
+                    .corrupt_detections(&mut det)
+                    .map_err(|e| rig_err("detecting", e))?;
+                det.value.tags
             }
             None => {
                 let Some(cam) = self.sim.camera() else {
                     return Err(rig_err("observing", "no camera attached"));
                 };
-                cam.synthesizer()
+                self.seq += 1;
+                let mut tags = cam
+                    .synthesizer()
                     .detect(&pose)
-                    .map_err(|e| rig_err("synthesizing", e))?
+                    .map_err(|e| rig_err("synthesizing", e))?;
+                cam.detection_errors()
+                    .apply(self.seq, &mut tags)
+                    .map_err(|e| rig_err("synthesizing", e))?;
+                tags
             }
         };
         let dets = TagDetections {
@@ -191,7 +199,8 @@ pub fn calibrate_in_sim(
     plan: &CalibPlan,
 ) -> Result<CalibReport, CalibError> {
     let mut sim = cfg.simulator()?;
-    sim.set_true_pose(start)?;
+    // Put down by hand near `start`: calibration measures where it really stands.
+    sim.place_robot(start)?;
     let port = sim.attach_megapi(None)?;
     sim.attach_camera(camera)?;
     let vision = match cfg.sim.camera {

@@ -758,6 +758,7 @@ mod tests {
                 started: String::new(),
                 motors_toml: String::new(),
                 start: None,
+                randomized: None,
             },
             Record::Truth {
                 t: 0.0,

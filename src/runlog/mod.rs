@@ -83,6 +83,10 @@ pub enum Record {
         /// m, rad). `None` in logs written before replay existed.
         #[serde(default)]
         start: Option<[f64; 4]>,
+        /// `--randomize R`: the simulator's drawn robot, camera and room, as the
+        /// `[sim]` TOML block `roomba sim` printed. `None` when not randomized.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        randomized: Option<String>,
     },
     /// The tags detected in one frame.
     Detections {
@@ -281,6 +285,7 @@ impl Record {
             started: iso8601_utc(started),
             motors_toml: String::new(),
             start: None,
+            randomized: None,
         })
     }
 
@@ -295,6 +300,7 @@ impl Record {
                 mode,
                 seed,
                 started,
+                randomized,
                 ..
             } => Record::Meta {
                 config_toml,
@@ -305,6 +311,35 @@ impl Record {
                 started,
                 motors_toml,
                 start: Some([t0, pose.x, pose.y, pose.yaw]),
+                randomized,
+            },
+            other => other,
+        }
+    }
+
+    /// This `Meta` record with the `--randomize` draw (other records unchanged).
+    pub fn with_randomized(self, drawn: Option<String>) -> Record {
+        match self {
+            Record::Meta {
+                config_toml,
+                plan_csv,
+                camera_toml,
+                mode,
+                seed,
+                started,
+                motors_toml,
+                start,
+                ..
+            } => Record::Meta {
+                config_toml,
+                plan_csv,
+                camera_toml,
+                mode,
+                seed,
+                started,
+                motors_toml,
+                start,
+                randomized: drawn,
             },
             other => other,
         }
@@ -1060,6 +1095,7 @@ mod tests {
                 started: "1970-01-01T00:00:00Z".into(),
                 motors_toml: String::new(),
                 start: None,
+                randomized: None,
             }
         );
         let e = Record::meta_from_files(&p.with_extension("x"), &p, None, "sim", None, UNIX_EPOCH);

@@ -135,7 +135,8 @@ pub fn run_lockstep_into(
     let p = &cfg.pipeline;
     let start = plan_start(&setup.plan);
     let mut sim = cfg.simulator()?;
-    sim.set_true_pose(start)?;
+    // Put down by hand near the plan's start; the estimator starts at the start itself.
+    sim.place_robot(start)?;
     let port = sim.attach_megapi(None)?;
     sim.attach_camera(&setup.camera)?;
 
@@ -185,7 +186,9 @@ pub fn run_lockstep_into(
             let mat = Mat::new_rows_cols_with_data(f.height as i32, f.width as i32, &f.data)
                 .map_err(|e| PipelineError::Stage(format!("frame {}: {e}", f.seq)))?;
             log_frame(sink, p, f.seq, frame.stamp, &mat);
-            let det = vision.process(frame.stamp, f.seq, &mat)?;
+            let mut det = vision.process(frame.stamp, f.seq, &mat)?;
+            // The simulated detector's misses, false and wrong detections.
+            sim.corrupt_detections(&mut det)?;
             apply_detections(&mut ekf, sink, det, t)?;
         }
         for det in synthesized {

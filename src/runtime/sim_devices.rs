@@ -5,7 +5,9 @@
 //!
 //! Rendering runs on its own thread, off the simulated clock: the physics thread
 //! samples the true pose at each capture time and hands it over; the renderer has the
-//! whole capture-to-delivery delay to draw it, and delivers it at capture + delay. (In
+//! whole capture-to-delivery delay to draw it, and delivers it when the simulated
+//! camera's timing says (stamp offset and jitter, per-frame delay, losses), drawn
+//! through the true camera with the motion blur of its exposure. (In
 //! lock-step, rendering inside the physics step is free; in real time it would stall
 //! the clock every frame and show up as control-loop jitter.)
 
@@ -21,6 +23,8 @@ use crate::hw::serial::SerialConnector;
 use crate::msg::TagDetections;
 use crate::runlog::sink::Sink;
 use crate::sim::camera::{Renderer, Scene};
+use crate::sim::detections::DetectionErrors;
+use crate::sim::timing::{Capture, FrameTiming};
 use crate::sim::{CameraMode, Pacer, Simulator};
 use crate::time::{Clock, MonotonicClock, SimClock, Stamped, Time};
 use crate::vision::CameraModel;
@@ -82,12 +86,14 @@ impl FrameSource for ChannelFrames {
 
 /// Off-clock rendering (rendered mode): the renderer and the capture schedule.
 struct OffClockCamera {
-    /// Draws a frame from a true pose.
+    /// Draws a frame from true poses (the true camera).
     renderer: Renderer,
     /// Capture period, s.
     period: f64,
-    /// Capture-to-delivery delay, s.
-    delay: f64,
+    /// Exposure time, s (ending at each capture instant).
+    exposure: f64,
+    /// Stamps, per-frame delays and losses.
+    timing: FrameTiming,
     /// Next capture time, s.
     next: Time,
     /// Next frame sequence number.
@@ -95,6 +101,10 @@ struct OffClockCamera {
     /// The pacing clock (the renderer waits for delivery times on it).
     timebase: PacedSimTime,
 }
+
+/// One capture handed to the renderer: stamp, delivery time, sequence number and the
+/// true poses at the start and the end of the exposure.
+type CaptureJob = (Time, Time, u64, Pose2, Pose2);
 
 /// The simulator thread's state.
 struct SimThread {
@@ -131,9 +141,11 @@ impl SimDevice for SimThread {
                 .map(|t| (t.id, t.pose))
                 .collect(),
         });
-        let (cap_tx, cap_rx) = crossbeam_channel::unbounded::<(Time, u64, Pose2)>();
-        let camera = self.camera.take();
-        let mut capture = camera.as_ref().map(|c| (c.next, c.period, c.seq));
+        let (cap_tx, cap_rx) = crossbeam_channel::unbounded::<CaptureJob>();
+        let mut camera = self.camera.take();
+        let mut capture = camera
+            .as_mut()
+            .map(|c| (c.next, c.period, c.seq, c.exposure, c.timing.clone()));
         let frames = self.frames.clone();
         std::thread::scope(|s| -> Result<(), PipelineError> {
             let render = camera.map(|mut cam| {
@@ -146,10 +158,13 @@ impl SimDevice for SimThread {
                     let sleep = self.sim.advance_paced(&self.pacer, self.wall.now())?;
                     let now = self.sim.now();
                     // Captures due by now, from the true pose at their time.
-                    if let Some((next, period, seq)) = capture.as_mut() {
+                    if let Some((next, period, seq, exposure, timing)) = capture.as_mut() {
                         while *next <= now {
-                            let pose = truth_at(&self.sim, *next);
-                            let _ = cap_tx.send((*next, *seq, pose));
+                            let to = truth_at(&self.sim, *next);
+                            let from = truth_at(&self.sim, *next - *exposure);
+                            if let Capture::Delivered { stamp, delivery } = timing.capture(*next) {
+                                let _ = cap_tx.send((stamp, delivery, *seq, from, to));
+                            }
                             *seq += 1;
                             *next += *period;
                         }
@@ -209,18 +224,18 @@ fn truth_at(sim: &Simulator, t: Time) -> Pose2 {
 /// capture time + delay (newest kept), mark its arrival for the stall watch.
 fn render_loop(
     cam: &mut OffClockCamera,
-    rx: &Receiver<(Time, u64, Pose2)>,
+    rx: &Receiver<CaptureJob>,
     frames: &Newest<Stamped<Frame>>,
     arrival: &FrameArrival,
     faults: &StageFaults,
     stop: &AtomicBool,
 ) -> Result<(), PipelineError> {
-    let mut pending: std::collections::VecDeque<Stamped<Frame>> = Default::default();
+    let mut pending: std::collections::VecDeque<(Time, Stamped<Frame>)> = Default::default();
     loop {
         // Deliver what is due.
         let now = cam.timebase.now();
-        while pending.front().is_some_and(|f| f.stamp + cam.delay <= now) {
-            if let Some(f) = pending.pop_front() {
+        while pending.front().is_some_and(|(d, _)| *d <= now) {
+            if let Some((_, f)) = pending.pop_front() {
                 let stalled = faults
                     .camera_stall
                     .is_some_and(|(a, b)| now >= a && now < b);
@@ -234,12 +249,12 @@ fn render_loop(
             return Ok(());
         }
         let wait = match pending.front() {
-            Some(f) => cam.timebase.wall_until(f.stamp + cam.delay).min(SIM_POLL),
+            Some((d, _)) => cam.timebase.wall_until(*d).min(SIM_POLL),
             None => SIM_POLL,
         };
         match rx.recv_timeout(wait) {
-            Ok((t, seq, pose)) => {
-                let data = cam.renderer.render(&pose)?;
+            Ok((t, delivery, seq, from, to)) => {
+                let data = cam.renderer.render_moving(&from, &to)?;
                 let c = cam.renderer.camera();
                 let image = crate::vision::tag::gray_mat_from_pixels(
                     c.width as i32,
@@ -247,7 +262,7 @@ fn render_loop(
                     &data,
                 )
                 .map_err(|e| PipelineError::Stage(format!("sim frame {seq}: {e}")))?;
-                pending.push_back(Stamped::new(t, Frame { seq, image }));
+                pending.push_back((delivery, Stamped::new(t, Frame { seq, image })));
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => {
@@ -268,7 +283,8 @@ pub fn sim_devices(
     speed: f64,
 ) -> Result<Devices, PipelineError> {
     let mut sim = cfg.simulator()?;
-    sim.set_true_pose(start)?;
+    // Put down by hand near `start` (the estimator starts at `start` itself).
+    sim.place_robot(start)?;
     let port = sim.attach_megapi(None)?;
     // Fast mode: the simulator synthesizes detections in its step. Rendered mode: the
     // frames are drawn off the clock (see the module note), not inside the step.
@@ -290,7 +306,7 @@ pub fn sim_devices(
             let scene = Scene::new(sim.world(), p.wall_height, p.obstacle_height);
             Some(OffClockCamera {
                 renderer: Renderer::new(
-                    camera,
+                    &p.camera_truth.true_camera(camera)?,
                     &scene,
                     TagFamily::Tag36h11,
                     p.blur,
@@ -298,7 +314,8 @@ pub fn sim_devices(
                     p.seed,
                 )?,
                 period: 1.0 / p.fps,
-                delay: p.delay,
+                exposure: p.camera_truth.exposure,
+                timing: FrameTiming::new(p),
                 next: 0.0,
                 seq: 0,
                 timebase: (*timebase).clone(),
@@ -317,9 +334,22 @@ pub fn sim_devices(
             }))
         }
     };
+    // Rendered mode: the real detector runs in the pipeline's detector stage, which
+    // adds the simulated detector's errors (fast mode: the synthesiser adds them).
+    let detection_errors = match cfg.sim.camera {
+        CameraMode::Fast => None,
+        CameraMode::Render => Some(DetectionErrors::new(
+            cfg.sim.detection,
+            cfg.sim.seed,
+            sim.world(),
+            camera,
+            &cfg.vision,
+        )?),
+    };
     Ok(Devices {
         timebase,
         camera: camera_feed,
+        detection_errors,
         serial: SerialConnector::new(&port, cfg.drive.baud),
         frame_period: 1.0 / cfg.sim.fps,
         sim: Some(Box::new(SimThread {

@@ -1,16 +1,24 @@
 //! The simulated camera: what the robot's camera sees from a true pose. Rendered mode
 //! draws 640x480 gray frames (textured floor, walls and obstacles by ray casting; tags
 //! from `apriltag_to_image` warped into place with OpenCV `warpPerspective`; the lens
-//! distortion applied with one `remap`; optional blur and noise). Fast mode synthesises
-//! the detections from geometry instead (projected corners plus noise, then the vision
-//! library's corners-to-measurement path, covariance model included). Both use one visibility rule: a tag is seen
+//! distortion applied with one `remap`; motion blur over the exposure, optional blur
+//! and noise). Fast mode synthesises the detections from geometry instead (projected
+//! corners plus noise, then the vision library's corners-to-measurement path,
+//! covariance model included). Both see through the TRUE camera (the calibration plus
+//! the `[sim]` intrinsics, distortion and mount errors), while detections are measured
+//! through the calibrated one, as the vision stage measures them. Both use one
+//! visibility rule: a tag is seen
 //! only when all its corners are in front of the camera, it faces the camera, and no
 //! obstacle blocks the line of sight to any corner.
 
+use super::detections::DetectionErrors;
 use super::noise::{self, NoiseSource};
+use super::physics::TruthSample;
+use super::timing::{Capture, FrameTiming};
 use super::SimError;
 use crate::geometry::{Pose2, Rect};
 use crate::msg::TagMeasurement;
+use crate::time::Time;
 use crate::vision::pose::PoseEstimator;
 use crate::vision::render::{Renderer as VisionRenderer, SceneTag};
 use crate::vision::VisionParams;
@@ -339,6 +347,14 @@ impl Renderer {
 
     /// Render the frame seen from robot pose `robot`: `width * height` gray bytes.
     pub fn render(&mut self, robot: &Pose2) -> Result<Vec<u8>, SimError> {
+        self.render_moving(robot, robot)
+    }
+
+    /// Render a frame exposed while the robot moved from `from` to `to`: drawn from
+    /// the mid-exposure pose and blurred along the image motion of the visible tags
+    /// (one straight kernel per frame: their mean motion).
+    pub fn render_moving(&mut self, from: &Pose2, to: &Pose2) -> Result<Vec<u8>, SimError> {
+        let robot = &mid_pose(from, to);
         let map_from_cam = self.camera().camera_in_map(robot);
         self.draw_background(&map_from_cam)?;
         let visible = self
@@ -358,6 +374,10 @@ impl Renderer {
             .tags_renderer
             .finish(&self.canvas)
             .map_err(vision_err)?;
+        let motion = self.image_motion(from, to, &visible);
+        if motion.norm() >= MIN_MOTION_BLUR_PX {
+            out = motion_blur(&out, motion)?;
+        }
         if self.blur > 0.0 {
             let mut b = Mat::default();
             imgproc::gaussian_blur(
@@ -381,6 +401,38 @@ impl Renderer {
             }
         }
         Ok(px)
+    }
+
+    /// Mean image displacement (px) of the visible tags' centres (or, with none in
+    /// view, of a point 1.5 m ahead) between the camera at `from` and at `to`.
+    fn image_motion(&self, from: &Pose2, to: &Pose2, visible: &[VisibleTag]) -> Vector2<f64> {
+        if from == to {
+            return Vector2::zeros();
+        }
+        let cam = self.camera();
+        let (a, b) = (cam.camera_in_map(from), cam.camera_in_map(to));
+        let shift = |p: Vector3<f64>| -> Option<Vector2<f64>> {
+            let pa = cam.project(&(a.inverse() * Point3::from(p)).coords)?;
+            let pb = cam.project(&(b.inverse() * Point3::from(p)).coords)?;
+            Some(pb - pa)
+        };
+        let mut sum = Vector2::zeros();
+        let mut n = 0.0;
+        for v in visible {
+            let t = &self.scene.world.tags[v.index];
+            if let Some(d) = shift(tag_frame_from_floor(&t.pose, t.height).translation.vector) {
+                sum += d;
+                n += 1.0;
+            }
+        }
+        if n == 0.0 {
+            let ahead = a * Point3::new(0.0, 0.0, 1.5);
+            if let Some(d) = shift(ahead.coords) {
+                return d;
+            }
+            return Vector2::zeros();
+        }
+        sum / n
     }
 
     /// Ray-cast floor, walls and obstacles into the ideal canvas.
@@ -511,11 +563,67 @@ impl Renderer {
     }
 }
 
+/// Halfway from `a` to `b` (yaw along the shorter way); `a` itself when they are equal.
+pub fn mid_pose(a: &Pose2, b: &Pose2) -> Pose2 {
+    Pose2::new(
+        0.5 * (a.x + b.x),
+        0.5 * (a.y + b.y),
+        a.yaw + 0.5 * crate::geometry::wrap_angle(b.yaw - a.yaw),
+    )
+}
+
+/// Image motion below this (px over the exposure) is not blurred.
+const MIN_MOTION_BLUR_PX: f64 = 0.5;
+/// Longest motion-blur kernel, px (a frame smeared further is lost anyway).
+const MAX_MOTION_BLUR_PX: f64 = 40.0;
+
+/// `img` smeared along `d` (px): a normalised line kernel, anti-aliased.
+fn motion_blur(img: &Mat, d: Vector2<f64>) -> Result<Mat, SimError> {
+    let len = d.norm().min(MAX_MOTION_BLUR_PX);
+    let d = d.normalize() * len;
+    let side = (len.ceil() as i32) | 1;
+    let mut k = Mat::new_rows_cols_with_default(side, side, cv::CV_32FC1, Scalar::all(0.0))
+        .map_err(cv_err)?;
+    // Fixed-point endpoints (4 fractional bits) keep the direction of short lines.
+    let c = f64::from(side - 1) / 2.0;
+    let fix = |v: f64| (v * 16.0).round() as i32;
+    imgproc::line(
+        &mut k,
+        cv::Point::new(fix(c - d.x / 2.0), fix(c - d.y / 2.0)),
+        cv::Point::new(fix(c + d.x / 2.0), fix(c + d.y / 2.0)),
+        Scalar::all(1.0),
+        1,
+        imgproc::LINE_AA,
+        4,
+    )
+    .map_err(cv_err)?;
+    let total = cv::sum_elems(&k).map_err(cv_err)?[0];
+    if total <= 0.0 {
+        return Ok(img.clone());
+    }
+    let mut kn = Mat::default();
+    k.convert_to(&mut kn, cv::CV_32FC1, 1.0 / total, 0.0)
+        .map_err(cv_err)?;
+    let mut out = Mat::default();
+    imgproc::filter_2d(
+        img,
+        &mut out,
+        -1,
+        &kn,
+        cv::Point::new(-1, -1),
+        0.0,
+        cv::BORDER_REPLICATE,
+    )
+    .map_err(cv_err)?;
+    Ok(out)
+}
+
 /// Fast-mode camera: detections synthesised from geometry. The noisy corners go
 /// through the vision library's undistortion, IPPE pose, acceptance checks and
 /// covariance model, exactly as a detection's corners do in the vision stage.
 pub struct Synthesizer {
-    /// The true camera.
+    /// The true camera (projection and the image bounds); the estimator measures with
+    /// the calibrated one.
     camera: CameraModel,
     /// What it looks at.
     scene: Scene,
@@ -540,7 +648,7 @@ impl std::fmt::Debug for Synthesizer {
 
 impl Synthesizer {
     /// A synthesiser for `camera` in `scene` with true corner noise `sigma` px,
-    /// measuring with the `[vision]` settings.
+    /// measuring with the `[vision]` settings (the true camera is the calibrated one).
     pub fn new(
         camera: &CameraModel,
         scene: &Scene,
@@ -548,13 +656,26 @@ impl Synthesizer {
         seed: u64,
         vision: &VisionParams,
     ) -> Result<Self, SimError> {
+        Self::with_cameras(camera, camera, scene, sigma, seed, vision)
+    }
+
+    /// A synthesiser whose corners are projected through the `truth` camera and
+    /// measured through the `calibrated` one, as the vision stage measures them.
+    pub fn with_cameras(
+        truth: &CameraModel,
+        calibrated: &CameraModel,
+        scene: &Scene,
+        sigma: f64,
+        seed: u64,
+        vision: &VisionParams,
+    ) -> Result<Self, SimError> {
         Ok(Self {
-            camera: camera.clone(),
+            camera: truth.clone(),
             scene: scene.clone(),
             sigma,
             rng: noise::rng(seed, NoiseSource::Corners),
             // The stage's own polish, so its poses are the stage's.
-            estimator: PoseEstimator::new(camera)
+            estimator: PoseEstimator::new(calibrated)
                 .map_err(vision_err)?
                 .with_polish(vision.polish_iterations),
             vision: vision.clone(),
@@ -666,7 +787,10 @@ impl SimFrame {
 }
 
 /// The camera device of the simulator: captures at the configured rate from the true
-/// pose and delivers each output `delay` seconds after its capture time, which it keeps.
+/// pose through the true camera (intrinsics, distortion and mount off the calibrated
+/// ones), stamps and delivers each output as [`FrameTiming`] decides (stamp offset and
+/// jitter, per-frame delay, independent and burst losses), and adds the detector's
+/// errors to synthesised detections.
 #[derive(Debug)]
 pub struct SimCamera {
     /// Render frames or synthesise detections.
@@ -677,29 +801,37 @@ pub struct SimCamera {
     next_capture: u64,
     /// Next sequence number.
     seq: u64,
-    /// Capture-to-delivery delay, s.
-    delay: f64,
-    /// Frames waiting for delivery or to be read (in capture order).
-    frames: std::collections::VecDeque<crate::time::Stamped<SimFrame>>,
-    /// Detections waiting for delivery or to be read.
-    detections: std::collections::VecDeque<crate::time::Stamped<crate::msg::TagDetections>>,
+    /// Exposure time, s (each ends at its capture instant).
+    exposure: f64,
+    /// Frames waiting for delivery or to be read (capture order), with delivery time.
+    frames: std::collections::VecDeque<(Time, crate::time::Stamped<SimFrame>)>,
+    /// Detections waiting for delivery or to be read, with delivery time.
+    detections: std::collections::VecDeque<(Time, crate::time::Stamped<crate::msg::TagDetections>)>,
     /// Rendered mode.
     renderer: Option<Renderer>,
     /// Fast mode (also the geometry oracle in rendered mode).
     synth: Synthesizer,
-    /// Frame-drop fault probability.
-    drop_p: f64,
-    /// Frame-drop decisions.
-    drop_rng: ChaCha8Rng,
-    /// Captures lost to the fault.
+    /// Stamps, delays and losses.
+    timing: FrameTiming,
+    /// Missed, false and wrong detections.
+    errors: DetectionErrors,
+    /// Captures lost (fault and bursts).
     dropped: u64,
+    /// Captures lost in bursts.
+    burst_lost: u64,
     /// Outputs discarded because nobody read them in time.
     overflowed: u64,
 }
 
+/// The true pose at `t` from the physics samples (the one at or before it).
+pub fn pose_at(truth: &[TruthSample], t: Time) -> Option<Pose2> {
+    let k = truth.partition_point(|s| s.time <= t + 1e-12);
+    truth.get(k.checked_sub(1)?).map(|s| s.pose)
+}
+
 impl SimCamera {
-    /// The camera `camera` in `world` with the `[sim]` settings; fast mode measures
-    /// with the `[vision]` settings.
+    /// The camera `camera` (the calibration) in `world` with the `[sim]` settings;
+    /// fast mode measures with the `[vision]` settings.
     pub fn new(
         params: &super::SimParams,
         camera: &CameraModel,
@@ -707,9 +839,10 @@ impl SimCamera {
         vision: &VisionParams,
     ) -> Result<Self, SimError> {
         let scene = Scene::new(world, params.wall_height, params.obstacle_height);
+        let truth = params.camera_truth.true_camera(camera)?;
         let renderer = match params.camera {
             super::CameraMode::Render => Some(Renderer::new(
-                camera,
+                &truth,
                 &scene,
                 TagFamily::Tag36h11,
                 params.blur,
@@ -723,14 +856,22 @@ impl SimCamera {
             period_nanos: (1e9 / params.fps).round() as u64,
             next_capture: 0,
             seq: 0,
-            delay: params.delay,
+            exposure: params.camera_truth.exposure,
             frames: Default::default(),
             detections: Default::default(),
             renderer,
-            synth: Synthesizer::new(camera, &scene, params.corner_noise, params.seed, vision)?,
-            drop_p: params.faults.drop_frames,
-            drop_rng: noise::rng(params.seed, NoiseSource::FrameDrops),
+            synth: Synthesizer::with_cameras(
+                &truth,
+                camera,
+                &scene,
+                params.corner_noise,
+                params.seed,
+                vision,
+            )?,
+            timing: FrameTiming::new(params),
+            errors: DetectionErrors::new(params.detection, params.seed, world, camera, vision)?,
             dropped: 0,
+            burst_lost: 0,
             overflowed: 0,
         })
     }
@@ -740,7 +881,7 @@ impl SimCamera {
         self.mode
     }
 
-    /// The renderer (rendered mode), e.g. to draw a frame from any pose.
+    /// The renderer (rendered mode, the true camera), e.g. to draw a frame from any pose.
     pub fn renderer(&mut self) -> Option<&mut Renderer> {
         self.renderer.as_mut()
     }
@@ -750,8 +891,15 @@ impl SimCamera {
         &mut self.synth
     }
 
-    /// Capture if one is due at `t_nanos`, from the true pose `robot`.
-    pub fn tick(&mut self, t_nanos: u64, robot: &Pose2) -> Result<(), SimError> {
+    /// The detector's errors (applied to rendered frames' detections by whoever runs
+    /// the detector; already applied to synthesised ones).
+    pub fn detection_errors(&self) -> &DetectionErrors {
+        &self.errors
+    }
+
+    /// Capture if one is due at `t_nanos`; `truth` holds the physics samples up to
+    /// now (the exposure spans the last `exposure` seconds).
+    pub fn tick(&mut self, t_nanos: u64, truth: &[TruthSample]) -> Result<(), SimError> {
         if t_nanos < self.next_capture {
             return Ok(());
         }
@@ -759,24 +907,39 @@ impl SimCamera {
             self.next_capture += self.period_nanos;
         }
         let t = t_nanos as f64 * 1e-9;
+        let Some(end) = pose_at(truth, t) else {
+            return Ok(());
+        };
+        let start = pose_at(truth, t - self.exposure).unwrap_or(end);
         let seq = self.seq;
         self.seq += 1;
-        if self.drop_p > 0.0 && self.drop_rng.gen::<f64>() < self.drop_p {
-            self.dropped += 1;
-            return Ok(());
-        }
+        let (stamp, delivery) = match self.timing.capture(t) {
+            Capture::Delivered { stamp, delivery } => (stamp, delivery),
+            Capture::Dropped => {
+                self.dropped += 1;
+                return Ok(());
+            }
+            Capture::Burst => {
+                self.dropped += 1;
+                self.burst_lost += 1;
+                return Ok(());
+            }
+        };
         match self.renderer.as_mut() {
             Some(r) => {
-                let data = r.render(robot)?;
+                let data = r.render_moving(&start, &end)?;
                 let cam = r.camera();
-                self.frames.push_back(crate::time::Stamped::new(
-                    t,
-                    SimFrame {
-                        seq,
-                        width: cam.width,
-                        height: cam.height,
-                        data,
-                    },
+                self.frames.push_back((
+                    delivery,
+                    crate::time::Stamped::new(
+                        stamp,
+                        SimFrame {
+                            seq,
+                            width: cam.width,
+                            height: cam.height,
+                            data,
+                        },
+                    ),
                 ));
                 if self.frames.len() > MAX_UNREAD_OUTPUTS {
                     self.frames.pop_front();
@@ -784,13 +947,17 @@ impl SimCamera {
                 }
             }
             None => {
-                let tags = self.synth.detect(robot)?;
-                self.detections.push_back(crate::time::Stamped::new(
-                    t,
-                    crate::msg::TagDetections {
-                        frame_seq: seq,
-                        tags,
-                    },
+                let mut tags = self.synth.detect(&mid_pose(&start, &end))?;
+                self.errors.apply(seq, &mut tags)?;
+                self.detections.push_back((
+                    delivery,
+                    crate::time::Stamped::new(
+                        stamp,
+                        crate::msg::TagDetections {
+                            frame_seq: seq,
+                            tags,
+                        },
+                    ),
                 ));
                 if self.detections.len() > MAX_UNREAD_OUTPUTS {
                     self.detections.pop_front();
@@ -801,14 +968,14 @@ impl SimCamera {
         Ok(())
     }
 
-    /// Frames whose delivery time (capture + delay) has come by `now`, oldest first.
+    /// Frames whose delivery time has come by `now`, oldest first.
     pub fn take_frames(&mut self, now: crate::time::Time) -> Vec<crate::time::Stamped<SimFrame>> {
         let n = self
             .frames
             .iter()
-            .take_while(|f| f.stamp + self.delay <= now + DELIVERY_SLACK)
+            .take_while(|(d, _)| *d <= now + DELIVERY_SLACK)
             .count();
-        self.frames.drain(..n).collect()
+        self.frames.drain(..n).map(|(_, f)| f).collect()
     }
 
     /// Detections (fast mode) whose delivery time has come by `now`, oldest first.
@@ -819,14 +986,19 @@ impl SimCamera {
         let n = self
             .detections
             .iter()
-            .take_while(|f| f.stamp + self.delay <= now + DELIVERY_SLACK)
+            .take_while(|(d, _)| *d <= now + DELIVERY_SLACK)
             .count();
-        self.detections.drain(..n).collect()
+        self.detections.drain(..n).map(|(_, d)| d).collect()
     }
 
-    /// Captures lost to the frame-drop fault.
+    /// Captures lost, to the frame-drop fault or in bursts.
     pub fn dropped(&self) -> u64 {
         self.dropped
+    }
+
+    /// Captures lost in bursts.
+    pub fn burst_lost(&self) -> u64 {
+        self.burst_lost
     }
 
     /// Outputs discarded because they were not read.
@@ -837,3 +1009,126 @@ impl SimCamera {
 
 /// Rounding slack when comparing delivery times, s (the clock is integer ns).
 const DELIVERY_SLACK: f64 = 1e-9;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use std::path::Path;
+
+    fn config(extra: &str) -> Config {
+        let text = format!("{}\n[sim]\n{extra}", include_str!("../../config.toml"));
+        Config::parse(&text, Path::new("t.toml")).unwrap()
+    }
+
+    fn calibrated() -> CameraModel {
+        CameraModel::parse(include_str!("../../calib/camera.toml"), Path::new("c.toml")).unwrap()
+    }
+
+    /// Sum of absolute horizontal and vertical gray differences of a 640x480 frame.
+    fn gradients(px: &[u8]) -> (f64, f64) {
+        let (w, h) = (640usize, 480usize);
+        let (mut gx, mut gy) = (0.0, 0.0);
+        for y in 0..h - 1 {
+            for x in 0..w - 1 {
+                let p = f64::from(px[y * w + x]);
+                gx += (f64::from(px[y * w + x + 1]) - p).abs();
+                gy += (f64::from(px[(y + 1) * w + x]) - p).abs();
+            }
+        }
+        (gx, gy)
+    }
+
+    #[test]
+    fn a_turning_robot_blurs_the_frame_along_the_image_motion() {
+        let cfg = config("blur = 0.0\npixel_noise = 0.0\n");
+        let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
+        let mut r = Renderer::new(&calibrated(), &scene, TagFamily::Tag36h11, 0.0, 0.0, 1).unwrap();
+        let at = Pose2::new(0.8, 0.3, 2.6);
+        let still = r.render(&at).unwrap();
+        // Turning 1 rad/s over a 20 ms exposure: ~10 px of horizontal image motion.
+        let from = Pose2::new(at.x, at.y, at.yaw - 0.01);
+        let to = Pose2::new(at.x, at.y, at.yaw + 0.01);
+        let moving = r.render_moving(&from, &to).unwrap();
+        assert_ne!(still, moving);
+        let (sx, sy) = gradients(&still);
+        let (mx, my) = gradients(&moving);
+        // Smeared horizontally: the horizontal contrast drops much more than the vertical.
+        assert!(mx < 0.85 * sx, "horizontal {sx} -> {mx}");
+        assert!(my > 0.9 * sy, "vertical {sy} -> {my}");
+        assert!(mx / sx < my / sy - 0.1, "{mx}/{sx} vs {my}/{sy}");
+        // Standing still (start = end): the sharp frame.
+        assert_eq!(r.render_moving(&at, &at).unwrap(), still);
+    }
+
+    #[test]
+    fn fast_mode_projects_through_the_true_camera_and_measures_through_the_calibration() {
+        let cfg = config("");
+        let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
+        let cal = calibrated();
+        let truth = cfg.sim.camera_truth.true_camera(&cal).unwrap();
+        let exact = Synthesizer::new(&cal, &scene, 0.0, 1, &cfg.vision).unwrap();
+        let off = Synthesizer::with_cameras(&truth, &cal, &scene, 0.0, 1, &cfg.vision).unwrap();
+        let at = Pose2::new(0.8, 0.3, 2.6);
+        let (a, b) = (exact.corners(&at), off.corners(&at));
+        assert!(!a.is_empty() && a.len() == b.len());
+        for ((i, pa), (j, pb)) in a.iter().zip(&b) {
+            assert_eq!(i, j);
+            let d = (pa[0] - pb[0]).norm();
+            assert!(d > 2.0, "tag {i}: the true image differs by {d} px");
+        }
+        // Measured through the calibration, the tag is where the mismatch puts it:
+        // off its true pose relative to the robot (the exact camera: within noise-free
+        // solver accuracy).
+        let tag = &cfg.world.tags[a[0].0];
+        let want = at.between(&tag.pose);
+        let err = |s: &Synthesizer, px: &[Vector2<f64>; 4]| {
+            let m = s.measure(tag.id, px, tag.size).unwrap().unwrap();
+            (m.rel.translation() - want.translation()).norm()
+        };
+        assert!(err(&exact, &a[0].1) < 0.002);
+        assert!(err(&off, &b[0].1) > 0.005, "{}", err(&off, &b[0].1));
+    }
+
+    #[test]
+    fn synthesised_detections_carry_the_detector_errors() {
+        let ids = |extra: &str| -> (usize, Vec<u32>) {
+            let cfg = config(&format!(
+                "camera = \"fast\"\nstart_pose = [0.8, 0.3, 2.6]\n{extra}"
+            ));
+            let mut sim = cfg.simulator().unwrap();
+            sim.attach_camera(&calibrated()).unwrap();
+            let mut d = Vec::new();
+            for k in 1..=30 {
+                sim.advance_to(f64::from(k)).unwrap();
+                d.extend(sim.take_detections());
+            }
+            let ids = d.iter().flat_map(|x| &x.value.tags).map(|m| m.id).collect();
+            (d.len(), ids)
+        };
+        let (frames, clean) = ids("miss_rate = 0.0\nfalse_rate = 0.0\nwrong_id_rate = 0.0\n");
+        let n0 = clean.len();
+        assert!(frames > 250 && n0 >= frames, "{frames} frames, {n0} tags");
+        let in_view: std::collections::BTreeSet<u32> = clean.iter().copied().collect();
+        let others = |v: &[u32]| v.iter().filter(|id| !in_view.contains(id)).count();
+        let (_, missed) = ids("miss_rate = 0.3\nfalse_rate = 0.0\nwrong_id_rate = 0.0\n");
+        assert!(
+            (missed.len() as f64) < 0.85 * n0 as f64,
+            "misses: {} of {n0}",
+            missed.len()
+        );
+        let (_, wrong) = ids("miss_rate = 0.0\nfalse_rate = 0.0\nwrong_id_rate = 0.2\n");
+        assert_eq!(wrong.len(), n0, "a wrong decode keeps the detection");
+        assert!(
+            others(&wrong) as f64 > 0.1 * n0 as f64,
+            "wrong decodes: {}",
+            others(&wrong)
+        );
+        let (_, phantoms) = ids("miss_rate = 0.0\nfalse_rate = 0.5\nwrong_id_rate = 0.0\n");
+        assert!(
+            others(&phantoms) > 50,
+            "false detections of other ids: {}",
+            others(&phantoms)
+        );
+    }
+}

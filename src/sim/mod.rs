@@ -1,4 +1,8 @@
 //! The simulator: world, robot physics, rendered camera, virtual MegaPi, simulated clock.
+//! Its truth differs from every model the runtime holds: motors, geometry, floor,
+//! camera (intrinsics, mount, timing, losses), detections, where the robot is put
+//! down ([`Simulator::place_robot`]) and where the tags really are (the surveyed
+//! `[world]` poses plus errors: [`Simulator::true_tags`]).
 //!
 //! [`Simulator`] is stepped by its caller (the lock-step runner calls
 //! [`Simulator::advance_to`]; the threaded `roomba sim` paces it against the monotonic
@@ -13,11 +17,17 @@
 
 pub mod camera;
 mod config;
+pub mod detections;
 pub mod megapi;
 mod noise;
 mod physics;
+pub mod randomize;
+pub mod timing;
 
-pub use config::{CameraMode, FaultParams, RawFaults, RawSim, SimParams, WheelTruth};
+pub use config::{
+    CameraMode, CameraTruth, DetectionTruth, FaultParams, PlacementTruth, RawFaults, RawSim, Rug,
+    SimParams, WheelTruth,
+};
 pub use noise::{NoiseSource, OuNoise};
 pub use physics::{
     integrate, CollisionEvent, Contact, Obstruction, Physics, TruthSample, PWM_LIMIT,
@@ -122,6 +132,7 @@ impl Simulator {
         let [x, y, yaw] = params.start_pose;
         let start = Pose2::new(x, y, yaw);
         let physics = Physics::new(&params, robot, world, start)?;
+        let world = &surveyed_off(world, &params);
         let dt_nanos = (params.dt() * 1e9).round() as u64;
         let mut sim = Simulator {
             params,
@@ -271,7 +282,7 @@ impl Simulator {
     /// in the `[sim] camera` mode; it captures from the first step on.
     pub fn attach_camera(&mut self, camera: &CameraModel) -> Result<(), SimError> {
         let mut cam = SimCamera::new(&self.params, camera, &self.world, &self.vision)?;
-        cam.tick(self.steps * self.dt_nanos, &self.physics.pose())?;
+        cam.tick(self.steps * self.dt_nanos, &self.truth)?;
         self.camera = Some(cam);
         Ok(())
     }
@@ -332,7 +343,7 @@ impl Simulator {
         self.clock.set(t);
         self.truth.push(self.physics.truth(t));
         if let Some(cam) = self.camera.as_mut() {
-            cam.tick(nanos, &self.physics.pose())?;
+            cam.tick(nanos, &self.truth)?;
         }
         Ok(())
     }
@@ -383,12 +394,51 @@ impl Simulator {
         Ok(())
     }
 
+    /// Put the robot down by hand at `nominal` (e.g. the plan's start): the true pose
+    /// is `nominal` plus an error within `[sim] placement_error` (uniform over the disc
+    /// and the yaw interval), drawn from the mismatch seed; a draw whose footprint is
+    /// not free is drawn again closer in. Returns where it really stands.
+    pub fn place_robot(&mut self, nominal: Pose2) -> Result<Pose2, SimError> {
+        let pl = self.params.placement;
+        let mut rng = noise::rng(self.params.mismatch_seed(), NoiseSource::Placement);
+        for k in 0..PLACEMENT_TRIES {
+            // Each retry shrinks the error: the nominal pose itself comes last.
+            let scale = 1.0 - f64::from(k) / f64::from(PLACEMENT_TRIES - 1);
+            let r = pl.start_xy * scale * rand::Rng::gen::<f64>(&mut rng).sqrt();
+            let a = rand::Rng::gen_range(&mut rng, -std::f64::consts::PI..std::f64::consts::PI);
+            let dyaw = pl.start_yaw * scale * rand::Rng::gen_range(&mut rng, -1.0..=1.0);
+            let pose = Pose2::new(
+                nominal.x + r * a.cos(),
+                nominal.y + r * a.sin(),
+                nominal.yaw + dyaw,
+            );
+            if pose.is_finite() && self.physics.obstruction(&pose).is_none() {
+                self.set_true_pose(pose)?;
+                return Ok(pose);
+            }
+        }
+        self.set_true_pose(nominal)?;
+        Ok(nominal)
+    }
+
+    /// Apply the detector's errors (`[sim]` miss, false and wrong-id rates) to the
+    /// detections the vision stage made of a rendered frame of this simulator.
+    /// Synthesised detections (fast mode) already carry them.
+    pub fn corrupt_detections(&self, det: &mut Stamped<TagDetections>) -> Result<(), SimError> {
+        match self.camera.as_ref() {
+            Some(c) => c
+                .detection_errors()
+                .apply(det.value.frame_seq, &mut det.value.tags),
+            None => Ok(()),
+        }
+    }
+
     /// Ground truth at every physics step since the start.
     pub fn truth(&self) -> &[TruthSample] {
         &self.truth
     }
 
-    /// The true tags.
+    /// The true tags: the surveyed `[world]` poses plus the survey errors.
     pub fn true_tags(&self) -> &[TagPlacement] {
         &self.world.tags
     }
@@ -402,6 +452,32 @@ impl Simulator {
     pub fn physics(&self) -> &Physics {
         &self.physics
     }
+}
+
+/// Draws of the hand placement before the nominal pose itself is used.
+const PLACEMENT_TRIES: u32 = 8;
+
+/// `world` with its tags where they really are: each moved along its wall (the face
+/// it is on) and turned, uniformly within `[sim] tag_survey_error`, from the mismatch
+/// seed. The runtime keeps reading the surveyed poses of `[world]`.
+pub fn surveyed_off(world: &World, params: &SimParams) -> World {
+    let pl = params.placement;
+    let mut w = world.clone();
+    if pl.tag_xy == 0.0 && pl.tag_yaw == 0.0 {
+        return w;
+    }
+    let mut rng = noise::rng(params.mismatch_seed(), NoiseSource::TagSurvey);
+    for t in w.tags.iter_mut() {
+        let along = pl.tag_xy * rand::Rng::gen_range(&mut rng, -1.0..=1.0);
+        let dyaw = pl.tag_yaw * rand::Rng::gen_range(&mut rng, -1.0..=1.0);
+        let (s, c) = t.pose.yaw.sin_cos();
+        t.pose = Pose2::new(
+            t.pose.x - s * along,
+            t.pose.y + c * along,
+            t.pose.yaw + dyaw,
+        );
+    }
+    w
 }
 
 /// Maps wall-clock time onto simulated time at a speed factor, for running the
@@ -527,6 +603,81 @@ mod tests {
             (sleep - s.dt() / 2.0).abs() < 1e-9,
             "half a step of wall time: {sleep}"
         );
+    }
+
+    #[test]
+    fn the_robot_is_put_down_near_the_nominal_start_within_bounds_per_seed() {
+        let nominal = Pose2::new(1.0, 1.0, 0.3);
+        let place = |extra: &str| {
+            let mut sim = new_sim(&config(extra)).unwrap();
+            let p = sim.place_robot(nominal).unwrap();
+            assert_eq!(sim.true_pose(), p);
+            assert_eq!(sim.truth()[0].pose, p, "the truth starts there");
+            p
+        };
+        let mut dist = Vec::new();
+        for seed in 1..40 {
+            let p = place(&format!("seed = {seed}\n"));
+            let d = (p.translation() - nominal.translation()).norm();
+            let dyaw = crate::geometry::wrap_angle(p.yaw - nominal.yaw).abs();
+            assert!(
+                d <= 0.05 + 1e-12 && dyaw <= 0.087 + 1e-12,
+                "seed {seed}: {p:?}"
+            );
+            assert_eq!(p, place(&format!("seed = {seed}\n")), "deterministic");
+            dist.push(d);
+        }
+        assert!(
+            dist.iter().all(|d| *d > 0.0),
+            "never exactly the plan's start"
+        );
+        assert!(
+            dist.iter().any(|d| *d > 0.03),
+            "the whole range is used: {dist:?}"
+        );
+        assert_ne!(place("seed = 1\n"), place("seed = 2\n"));
+        // Off: exactly the nominal pose.
+        assert_eq!(place("placement_error = [0.0, 0.0]\n"), nominal);
+        // Near a wall the draw stays free (a blocked one is drawn again closer in).
+        let mut sim = new_sim(&config("placement_error = [0.2, 0.2]\n")).unwrap();
+        let p = sim.place_robot(Pose2::new(0.11, 1.0, 0.0)).unwrap();
+        assert!(sim.physics().obstruction(&p).is_none(), "{p:?}");
+    }
+
+    #[test]
+    fn the_tags_are_off_their_surveyed_poses_along_their_walls() {
+        let text = format!(
+            "{}\n[sim]\nstart_pose = [0.5, 0.5, 0.0]\n",
+            include_str!("../../config.toml")
+        );
+        let cfg = Config::parse(&text, Path::new("t.toml")).unwrap();
+        let sim = new_sim(&cfg).unwrap();
+        let mut moved = 0;
+        for (t, s) in sim.true_tags().iter().zip(&cfg.world.tags) {
+            assert_eq!(t.id, s.id);
+            let d = t.pose.translation() - s.pose.translation();
+            let normal = nalgebra::Vector2::new(s.pose.yaw.cos(), s.pose.yaw.sin());
+            assert!(
+                d.dot(&normal).abs() < 1e-9,
+                "along the wall: {t:?} vs {s:?}"
+            );
+            assert!(d.norm() <= 0.02 + 1e-12);
+            let dyaw = crate::geometry::wrap_angle(t.pose.yaw - s.pose.yaw).abs();
+            assert!(dyaw <= 0.035 + 1e-12);
+            if d.norm() > 1e-3 {
+                moved += 1;
+            }
+        }
+        assert!(moved >= 12, "{moved} of 16 tags moved");
+        let again = new_sim(&cfg).unwrap();
+        assert_eq!(again.true_tags(), sim.true_tags(), "deterministic per seed");
+        let mut off = cfg.clone();
+        off.sim.placement.tag_xy = 0.0;
+        off.sim.placement.tag_yaw = 0.0;
+        assert_eq!(new_sim(&off).unwrap().true_tags(), &cfg.world.tags[..]);
+        let mut other = cfg.clone();
+        other.sim.mismatch_seed = Some(9);
+        assert_ne!(new_sim(&other).unwrap().true_tags(), sim.true_tags());
     }
 
     #[test]

@@ -24,6 +24,18 @@ pub enum NoiseSource {
     FrameDrops,
     /// Dropped serial bytes.
     SerialDrops,
+    /// Bursts of lost frames.
+    FrameBursts,
+    /// Frame stamp jitter and per-frame delay.
+    FrameTiming,
+    /// Missed, false and wrongly decoded detections.
+    Detections,
+    /// The hand placement of the robot at the start.
+    Placement,
+    /// The tags' survey errors.
+    TagSurvey,
+    /// `--randomize`: the drawn robot, camera and room.
+    Randomize,
 }
 
 impl NoiseSource {
@@ -36,8 +48,19 @@ impl NoiseSource {
             NoiseSource::Corners => 13,
             NoiseSource::FrameDrops => 14,
             NoiseSource::SerialDrops => 15,
+            NoiseSource::FrameBursts => 16,
+            NoiseSource::FrameTiming => 17,
+            NoiseSource::Detections => 18,
+            NoiseSource::Placement => 19,
+            NoiseSource::TagSurvey => 20,
+            NoiseSource::Randomize => 21,
         }
     }
+}
+
+/// The ChaCha stream number of `source` (for RNGs seeded otherwise, e.g. per frame).
+pub fn stream(source: NoiseSource) -> u64 {
+    source.stream()
 }
 
 /// The RNG of `source` for `seed`.

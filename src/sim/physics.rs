@@ -1,12 +1,14 @@
-//! Robot physics: port PWM -> wheel speed (per-wheel gain, deadband, first-order lag,
-//! correlated noise) -> mecanum forward kinematics (the drive's `Mecanum` with the true geometry) -> slip -> pose, integrated at a
-//! fixed rate, with footprint-rectangle collisions against walls and obstacles that
+//! Robot physics: port PWM -> wheel speed (per-wheel saturating curve above the
+//! deadband, forward/reverse asymmetry, stiction, battery sag, first-order lag,
+//! correlated noise) -> each wheel's true radius -> mecanum forward kinematics (the
+//! drive's `Mecanum` with the true geometry) -> slip (more on the rug) -> pose,
+//! integrated at a fixed rate, with footprint-rectangle collisions against walls and obstacles that
 //! are detected, counted, logged and never passed through. A robot in contact keeps
 //! the part of its motion that does not push into what it touches (frictionless
 //! contact: the twist is projected onto the non-penetrating directions), so it can
 //! slide along, turn and back away from a wall.
 
-use super::config::{SimParams, WheelTruth};
+use super::config::{Rug, SimParams, WheelTruth};
 use super::noise::{self, NoiseSource, OuNoise};
 use crate::drive::Mecanum;
 use crate::geometry::{Pose2, Rect};
@@ -24,6 +26,16 @@ const CONTACT_BISECTIONS: u32 = 12;
 /// Gauss-Seidel sweeps over the contacts when projecting the twist: a footprint touches
 /// at most a few points, and each sweep satisfies every constraint once.
 const CONTACT_SWEEPS: usize = 8;
+/// A wheel with stiction slower than this (rad/s, 1.5 mm/s at the rim) and no drive
+/// left is held by static friction: it stops and needs the breakaway PWM to start.
+const STICK_SPEED: f64 = 0.05;
+/// Gains never sag below this fraction of their fresh value (a flat battery stops
+/// the robot long before; the bound keeps absurd `battery_sag` runs finite).
+const MIN_SAG_FACTOR: f64 = 0.1;
+/// Seconds per hour (`battery_sag` is per hour).
+const HOUR: f64 = 3600.0;
+/// Largest slip fraction, rug included (the `slip` key's own bound).
+const MAX_SLIP: f64 = 0.9;
 
 /// What the robot hit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -96,29 +108,61 @@ struct Wheel {
     speed: f64,
     /// Correlated speed noise (unit variance).
     noise: OuNoise,
+    /// Whether the wheel is turning (kinetic friction: the running deadband applies);
+    /// a stopped one needs the breakaway PWM to start.
+    turning: bool,
+}
+
+/// The shape of the PWM-to-speed curve shared by the wheels.
+#[derive(Debug, Clone, Copy)]
+struct Curve {
+    /// `saturation / (1 - saturation)`: speed = gain * excess / (1 + c * excess / span),
+    /// so the speed at full PWM is `1 - saturation` of the linear one.
+    c: f64,
+    /// Gain factor left by the battery sag now.
+    sag: f64,
 }
 
 impl Wheel {
-    /// Steady-state forward speed for a port PWM: zero in the deadband, then linear.
-    fn steady_speed(&self, pwm: i16) -> f64 {
+    /// Steady-state forward speed for a port PWM with a turning wheel: zero in the
+    /// deadband, then the saturating curve, the reverse gain when it turns backwards.
+    fn steady_speed(&self, pwm: i16, curve: Curve) -> f64 {
         let p = f64::from(pwm.clamp(-PWM_LIMIT, PWM_LIMIT));
         let excess = p.abs() - self.truth.deadband;
         if excess <= 0.0 {
-            0.0
-        } else {
-            self.truth.sign * p.signum() * self.truth.gain * excess
+            return 0.0;
         }
+        let span = (f64::from(PWM_LIMIT) - self.truth.deadband).max(1.0);
+        let dir = self.truth.sign * p.signum();
+        let gain = if dir < 0.0 {
+            self.truth.gain * self.truth.reverse_gain
+        } else {
+            self.truth.gain
+        };
+        dir * gain * curve.sag * excess / (1.0 + curve.c * excess / span)
     }
 
-    fn step(&mut self, pwm: i16, dt: f64, noise_frac: f64) -> f64 {
+    fn step(&mut self, pwm: i16, dt: f64, noise_frac: f64, curve: Curve) -> f64 {
         let n = self.noise.step(dt);
-        let target = self.steady_speed(pwm) * (1.0 + noise_frac * n);
+        let sticky = self.truth.breakaway > self.truth.deadband;
+        if sticky && !self.turning {
+            if f64::from(pwm.clamp(-PWM_LIMIT, PWM_LIMIT)).abs() <= self.truth.breakaway {
+                self.speed = 0.0;
+                return 0.0;
+            }
+            self.turning = true;
+        }
+        let target = self.steady_speed(pwm, curve) * (1.0 + noise_frac * n);
         let alpha = if self.truth.time_constant > 0.0 {
             1.0 - (-dt / self.truth.time_constant).exp()
         } else {
             1.0
         };
         self.speed += (target - self.speed) * alpha;
+        if sticky && target == 0.0 && self.speed.abs() < STICK_SPEED {
+            self.speed = 0.0;
+            self.turning = false;
+        }
         self.speed
     }
 }
@@ -144,6 +188,12 @@ pub struct Physics {
     slip_sigma: f64,
     /// Wheel speed noise (fraction).
     speed_noise: f64,
+    /// `saturation / (1 - saturation)` of the PWM curve.
+    saturation_c: f64,
+    /// Gain lost per second of running (battery sag), fraction.
+    sag_per_s: f64,
+    /// The patch of higher slip, if any.
+    rug: Option<Rug>,
     /// True pose.
     pose: Pose2,
     /// True body velocity over the last step.
@@ -170,6 +220,7 @@ impl Physics {
                 params.noise_correlation,
                 noise::rng(params.seed, NoiseSource::Wheel(i as u8)),
             ),
+            turning: false,
         });
         let mut slip_rng = noise::rng(params.seed, NoiseSource::Slip);
         let slip_noise = std::array::from_fn(|_| {
@@ -192,6 +243,9 @@ impl Physics {
             slip_noise,
             slip_sigma: params.slip_noise,
             speed_noise: params.speed_noise,
+            saturation_c: params.saturation / (1.0 - params.saturation),
+            sag_per_s: params.battery_sag / HOUR,
+            rug: params.rug,
             pose: start,
             twist: Twist::default(),
             in_contact: false,
@@ -282,14 +336,25 @@ impl Physics {
 
     /// Advance by one step of `dt` seconds ending at `t_end`.
     pub fn step(&mut self, dt: f64, t_end: Time) {
+        let curve = Curve {
+            c: self.saturation_c,
+            sag: (1.0 - self.sag_per_s * t_end).max(MIN_SAG_FACTOR),
+        };
         let mut w = [0.0; 4];
         for (i, wheel) in self.wheels.iter_mut().enumerate() {
-            w[i] = wheel.step(self.pwm[i], dt, self.speed_noise);
+            // The rim speed is the true radius's: scale onto the nominal-radius model.
+            w[i] = wheel.step(self.pwm[i], dt, self.speed_noise, curve)
+                * (1.0 + wheel.truth.radius_error);
         }
         let k = self.geometry.forward(&w);
+        let on_rug = self
+            .rug
+            .filter(|r| r.contains(self.pose.x, self.pose.y))
+            .map(|r| r.slip);
         let s: [f64; 3] = std::array::from_fn(|i| {
             let n = self.slip_noise[i].step(dt);
-            (1.0 - self.slip[i] + self.slip_sigma * n).clamp(0.0, 1.0)
+            let slip = (self.slip[i] + on_rug.map_or(0.0, |r| r[i])).min(MAX_SLIP);
+            (1.0 - slip + self.slip_sigma * n).clamp(0.0, 1.0)
         });
         let body = Twist::new(k.vx * s[0], k.vy * s[1], k.wz * s[2]);
         let next = integrate(&self.pose, &body, dt);
@@ -520,11 +585,161 @@ mod tests {
         let robot = crate::world::RawRobot::default().validate().unwrap();
         let ph = Physics::new(&params, &robot, &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
         let w = &ph.wheels[1];
-        assert_eq!(w.steady_speed(38), 0.0);
-        assert_eq!(w.steady_speed(-30), 0.0);
+        // The linear curve (no saturation, fresh battery): deadband, then gain.
+        let linear = Curve { c: 0.0, sag: 1.0 };
+        assert_eq!(w.steady_speed(38, linear), 0.0);
+        assert_eq!(w.steady_speed(-30, linear), 0.0);
         let g = params.wheels[1].gain;
-        assert!((w.steady_speed(138) - 100.0 * g).abs() < 1e-12);
-        assert!((w.steady_speed(1000) - (255.0 - 38.0) * g).abs() < 1e-12);
+        assert!((w.steady_speed(138, linear) - 100.0 * g).abs() < 1e-12);
+        assert!((w.steady_speed(1000, linear) - (255.0 - 38.0) * g).abs() < 1e-12);
+    }
+
+    fn physics_with(extra: &str) -> (SimParams, Physics) {
+        let raw: RawSim = toml::from_str(extra).unwrap();
+        let params = raw.validate().unwrap();
+        let robot = crate::world::RawRobot::default().validate().unwrap();
+        let ph = Physics::new(&params, &robot, &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
+        (params, ph)
+    }
+
+    /// Steady wheel speeds (mean over 2 s after 1 s of settling) under `pwm`.
+    fn settled_speeds(ph: &mut Physics, pwm: [i16; 4]) -> [f64; 4] {
+        ph.set_wheel_pwm(pwm);
+        let dt = 1.0 / 400.0;
+        let mut t = 0.0;
+        for _ in 0..400 {
+            t += dt;
+            ph.step(dt, t);
+        }
+        let mut sum = [0.0; 4];
+        for _ in 0..800 {
+            t += dt;
+            ph.step(dt, t);
+            for (s, w) in sum.iter_mut().zip(ph.wheel_speeds()) {
+                *s += w / 800.0;
+            }
+        }
+        sum
+    }
+
+    #[test]
+    fn the_pwm_curve_saturates_towards_full_pwm() {
+        let (p, ph) = physics_with("saturation = 0.2\nbattery_sag = 0.0\n");
+        let w = &ph.wheels[1];
+        let curve = Curve {
+            c: ph.saturation_c,
+            sag: 1.0,
+        };
+        let g = p.wheels[1].gain;
+        let db = p.wheels[1].deadband;
+        let full = w.steady_speed(255, curve);
+        assert!((full - 0.8 * g * (255.0 - db)).abs() < 1e-9, "{full}");
+        // Concave: each step of 20 PWM adds less speed than the one before.
+        let v: Vec<f64> = (0..8)
+            .map(|k| w.steady_speed(100 + 20 * k, curve))
+            .collect();
+        for d in v.windows(3) {
+            assert!(d[1] > d[0] && d[2] - d[1] < d[1] - d[0], "{v:?}");
+        }
+        // Near the deadband it is the linear gain.
+        let small = w.steady_speed((db + 2.0) as i16, curve);
+        assert!((small / (2.0 * g) - 1.0).abs() < 0.02, "{small}");
+    }
+
+    #[test]
+    fn reverse_gain_makes_each_wheel_asymmetric() {
+        let (p, ph) = physics_with("saturation = 0.0\nreverse_gain = [0.8, 1.2, 1.0, 1.0]\n");
+        let curve = Curve { c: 0.0, sag: 1.0 };
+        for i in 0..2 {
+            let w = &ph.wheels[i];
+            // PWM on the wire: the mounting sign maps it onto wheel rotation.
+            let fwd = w.steady_speed((150.0 * p.wheels[i].sign) as i16, curve);
+            let rev = w.steady_speed((-150.0 * p.wheels[i].sign) as i16, curve);
+            assert!(fwd > 0.0 && rev < 0.0);
+            let want = p.wheels[i].reverse_gain;
+            assert!((-rev / fwd - want).abs() < 1e-12, "wheel {i}: {fwd} {rev}");
+        }
+    }
+
+    #[test]
+    fn a_stopped_wheel_needs_the_breakaway_a_turning_one_only_the_deadband() {
+        let (p, mut ph) = physics_with(
+            "deadband = [40.0, 40.0, 40.0, 40.0]\nbreakaway = [60.0, 60.0, 60.0, 60.0]\n",
+        );
+        // PWM 50 (between deadband and breakaway) on a stopped wheel: it stays still.
+        let at50 = p.wheels.map(|w| (50.0 * w.sign) as i16);
+        assert_eq!(settled_speeds(&mut ph, at50), [0.0; 4]);
+        assert_eq!(ph.pose(), Pose2::new(1.0, 1.0, 0.0), "no creep");
+        // Started with 80, then back to 50: it keeps turning.
+        settled_speeds(&mut ph, p.wheels.map(|w| (80.0 * w.sign) as i16));
+        let running = settled_speeds(&mut ph, at50);
+        for (i, v) in running.iter().enumerate() {
+            let want = p.wheels[i].gain * 10.0;
+            assert!(*v > 0.5 * want, "wheel {i} kept turning: {running:?}");
+        }
+        // Stopped (PWM 0), it is held again: 50 does not restart it.
+        settled_speeds(&mut ph, [0; 4]);
+        assert_eq!(settled_speeds(&mut ph, at50), [0.0; 4]);
+    }
+
+    #[test]
+    fn battery_sag_lowers_the_gains_over_the_run() {
+        let (p, ph) = physics_with("saturation = 0.0\nbattery_sag = 0.1\n");
+        let w = &ph.wheels[1];
+        let pwm = (150.0 * p.wheels[1].sign) as i16;
+        let at = |t: f64| {
+            let curve = Curve {
+                c: 0.0,
+                sag: (1.0 - ph.sag_per_s * t).max(MIN_SAG_FACTOR),
+            };
+            w.steady_speed(pwm, curve)
+        };
+        assert!((at(3600.0) / at(0.0) - 0.9).abs() < 1e-12);
+        assert!((at(1800.0) / at(0.0) - 0.95).abs() < 1e-12);
+    }
+
+    /// Mean body twist (vx) over `secs` of full-forward PWM from `start`.
+    fn mean_vx(ph: &mut Physics, p: &SimParams, start: Pose2, secs: f64) -> f64 {
+        ph.set_pose(start).unwrap();
+        ph.set_wheel_pwm(p.wheels.map(|w| (160.0 * w.sign) as i16));
+        let dt = 1.0 / 400.0;
+        let n = (secs / dt) as usize;
+        let mut t = 0.0;
+        let mut sum = 0.0;
+        for k in 0..n {
+            t += dt;
+            ph.step(dt, t);
+            // The second half: the wheel lags (<= 0.12 s) have settled.
+            if k >= n / 2 {
+                sum += ph.twist().vx;
+            }
+        }
+        sum / (n - n / 2) as f64
+    }
+
+    #[test]
+    fn wheel_radius_errors_scale_each_wheels_rim_speed() {
+        let (p, mut ph) = physics_with(
+            "radius_error = [0.0, 0.0, 0.0, 0.0]\nslip_noise = 0.0\nspeed_noise = 0.0\n",
+        );
+        let base = mean_vx(&mut ph, &p, Pose2::new(0.3, 1.0, 0.0), 1.6);
+        let (p2, mut ph2) = physics_with(
+            "radius_error = [0.05, 0.05, 0.05, 0.05]\nslip_noise = 0.0\nspeed_noise = 0.0\n",
+        );
+        let bigger = mean_vx(&mut ph2, &p2, Pose2::new(0.3, 1.0, 0.0), 1.6);
+        assert!((bigger / base - 1.05).abs() < 1e-6, "{base} {bigger}");
+    }
+
+    #[test]
+    fn the_rug_slips_more_than_the_floor() {
+        let extra = "slip_noise = 0.0\nspeed_noise = 0.0\nslip = [0.04, 0.1, 0.06]\n\
+                     rug = [0.0, 1.2, 2.0, 2.0]\nrug_slip = [0.2, 0.1, 0.1]\n";
+        let (p, mut ph) = physics_with(extra);
+        // Along y = 0.5 (off the rug) and y = 1.6 (on it), 1.6 s forward.
+        let off = mean_vx(&mut ph, &p, Pose2::new(0.3, 0.5, 0.0), 1.6);
+        let on = mean_vx(&mut ph, &p, Pose2::new(0.3, 1.6, 0.0), 1.6);
+        let want = (1.0 - 0.24) / (1.0 - 0.04);
+        assert!((on / off - want).abs() < 2e-3, "off {off}, on {on}");
     }
 
     #[test]

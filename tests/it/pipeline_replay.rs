@@ -65,6 +65,7 @@ fn logged_run(cfg: &Config, waypoints: &[Waypoint], path: &Path) -> RunOutcome {
         started: "2026-12-13T00:00:00Z".into(),
         motors_toml: String::new(),
         start: None,
+        randomized: None,
     }
     .with_run_start(String::new(), 0.0, plan_start(waypoints));
     let mut sink = LogSink::new(RunLogWriter::create(path, RunLogOptions::default()).unwrap());

@@ -94,6 +94,7 @@ fn meta(cfg_text: &str, plan: &[Waypoint]) -> Record {
         started: "2026-12-13T00:00:00Z".into(),
         motors_toml: String::new(),
         start: None,
+        randomized: None,
     }
     .with_run_start(String::new(), 0.0, plan_start(plan))
 }

@@ -69,6 +69,7 @@ fn synthetic(with_truth: bool) -> Synthetic {
         started: "2026-12-13T00:00:00Z".into(),
         motors_toml: String::new(),
         start: None,
+        randomized: None,
     }];
     if with_truth {
         for (t, p) in &track {

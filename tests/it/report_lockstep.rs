@@ -42,6 +42,7 @@ fn report_agrees_with_the_pipeline_summary() {
         started: "2026-12-13T00:00:00Z".into(),
         motors_toml: String::new(),
         start: None,
+        randomized: None,
     };
     let d = tempfile::tempdir().unwrap();
     let log = d.path().join("run.mcap");

@@ -47,6 +47,7 @@ fn every_kind(rng: &mut ChaCha8Rng, t: f64) -> Vec<Record> {
             started: "2026-12-13T01:02:03Z".into(),
             motors_toml: String::new(),
             start: None,
+            randomized: None,
         },
         Record::Detections {
             t_capture: t - 0.9,

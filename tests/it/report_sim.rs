@@ -34,6 +34,7 @@ fn report_of_a_simulated_drive() {
         started: "2026-12-13T00:00:00Z".into(),
         motors_toml: String::new(),
         start: None,
+        randomized: None,
     })
     .unwrap();
     w.write(&Record::TrueTags {

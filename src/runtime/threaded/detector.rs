@@ -9,6 +9,7 @@ use crate::hw::camera::Frame;
 use crate::msg::TagDetections;
 use crate::runlog::sink::{log_frame, Sink};
 use crate::runtime::PipelineError;
+use crate::sim::detections::DetectionErrors;
 use crate::time::Stamped;
 use crate::vision::CameraModel;
 use crossbeam_channel::{Receiver, RecvTimeoutError};
@@ -25,6 +26,8 @@ pub(super) struct DetectorLoop<'a> {
     pub frames: Receiver<Stamped<Frame>>,
     /// To the EKF (the newest detections kept).
     pub detections: Newest<Stamped<TagDetections>>,
+    /// In simulation, the simulated detector's errors added to what it found.
+    pub errors: Option<DetectionErrors>,
 }
 
 /// The detector stage: detect on every frame until the run ends; a frame the
@@ -43,6 +46,7 @@ pub(super) fn detector_loop(
         camera,
         frames,
         detections,
+        errors,
     } = ctx;
     let p = &config.pipeline;
     let mut vision = config.vision_stage(camera)?;
@@ -53,7 +57,12 @@ pub(super) fn detector_loop(
             Ok(f) => {
                 log_frame(sink, p, f.value.seq, f.stamp, &f.value.image);
                 match vision.process(f.stamp, f.value.seq, &f.value.image) {
-                    Ok(d) => detections.push(d),
+                    Ok(mut d) => {
+                        if let Some(e) = errors {
+                            e.apply(d.value.frame_seq, &mut d.value.tags)?;
+                        }
+                        detections.push(d)
+                    }
                     Err(e) => {
                         rep.count("detector_errors");
                         tracing::warn!("detector: frame {}: {e}", f.value.seq);

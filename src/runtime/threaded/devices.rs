@@ -29,4 +29,7 @@ pub struct Devices {
     /// The simulator thread when simulating: it is given the detection queue (fast
     /// mode) and a record sink, and runs until told to stop.
     pub sim: Option<Box<dyn SimDevice>>,
+    /// The simulated detector's errors (misses, false and wrong detections), applied
+    /// by the detector stage after the real detector (rendered simulation only).
+    pub detection_errors: Option<crate::sim::detections::DetectionErrors>,
 }

@@ -126,6 +126,7 @@ pub fn run_threaded<S: Sink + Send>(
         serial,
         frame_period,
         sim,
+        detection_errors,
     } = devices;
     let arrival = FrameArrival::default();
     let tb: &dyn Timebase = &*timebase;
@@ -192,6 +193,7 @@ pub fn run_threaded<S: Sink + Send>(
                     camera: &setup.camera,
                     frames: frame_rx,
                     detections: dets.clone(),
+                    errors: detection_errors,
                 };
                 let mut det_sink = sink();
                 let det = s.spawn(move || {
