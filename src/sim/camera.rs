@@ -1063,7 +1063,11 @@ mod tests {
 
     #[test]
     fn fast_mode_projects_through_the_true_camera_and_measures_through_the_calibration() {
-        let cfg = config("");
+        // The realistic camera errors (the shipped defaults are off for now).
+        let cfg = config(
+            "intrinsics_error = [0.012, 0.008, 2.5, -1.8]\n\
+             mount_error = [0.004, -0.003, 0.002, 0.003, 0.017, -0.012]\n",
+        );
         let scene = Scene::new(&cfg.world, cfg.sim.wall_height, cfg.sim.obstacle_height);
         let cal = calibrated();
         let truth = cfg.sim.camera_truth.true_camera(&cal).unwrap();

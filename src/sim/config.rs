@@ -10,7 +10,7 @@
 
 use crate::settings::{check, FieldError, Section};
 use crate::vision::CameraModel;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Lowest physics rate accepted, Hz: the wheel lags (~0.1 s) and a 0.3 m/s robot
 /// moving 1.5 mm per step need at least this to integrate and collide faithfully.
@@ -22,7 +22,7 @@ pub const MAX_PHYSICS_RATE: f64 = 20_000.0;
 pub const MEGAPI_PORTS: std::ops::RangeInclusive<u8> = 1..=12;
 
 /// How the simulated camera produces what the detector stage consumes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum CameraMode {
     /// 640x480 gray frames rendered with OpenCV, detected by the real detector.
@@ -32,7 +32,7 @@ pub enum CameraMode {
 }
 
 /// `[sim.faults]` as written.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RawFaults {
     /// Probability that a byte sent to the virtual MegaPi is lost.
@@ -60,7 +60,7 @@ impl Default for RawFaults {
 }
 
 /// `[sim]` as written (every key optional; defaults in docs/config.md).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RawSim {
     /// Seed of every noise source.
@@ -155,8 +155,61 @@ pub struct RawSim {
     pub faults: RawFaults,
 }
 
+/// The keys whose realistic mismatch [`RawSim::realistic`] has but the shipped default
+/// leaves at 0 (off) for now: with them on, `roomba calibrate --sim` or the closed loop
+/// fails (the runtime does not cope yet; docs/config.md says what each costs).
+pub const OFF_UNTIL_THE_RUNTIME_COPES: &[&str] = &[
+    "wheel_radius",
+    "half_length",
+    "half_width",
+    "saturation",
+    "reverse_gain",
+    "breakaway",
+    "intrinsics_error",
+    "distortion_error",
+    "mount_error",
+    "stamp_offset",
+    "stamp_jitter",
+    "delay_jitter",
+    "exposure",
+    "false_rate",
+    "wrong_id_rate",
+    "placement_error",
+    "tag_survey_error",
+];
+
 impl Default for RawSim {
+    /// The shipped truth: [`RawSim::realistic`] with the keys of
+    /// [`OFF_UNTIL_THE_RUNTIME_COPES`] at their nominal (no mismatch) values.
     fn default() -> Self {
+        Self {
+            wheel_radius: 0.03,
+            half_length: 0.066,
+            half_width: 0.056,
+            saturation: 0.0,
+            reverse_gain: vec![1.0; 4],
+            // No stiction: a stopped wheel starts at its deadband.
+            breakaway: vec![44.0, 38.0, 49.0, 41.0],
+            intrinsics_error: vec![0.0; 4],
+            distortion_error: vec![0.0; 5],
+            mount_error: vec![0.0; 6],
+            stamp_offset: 0.0,
+            stamp_jitter: 0.0,
+            delay_jitter: 0.0,
+            exposure: 0.0,
+            false_rate: 0.0,
+            wrong_id_rate: 0.0,
+            placement_error: vec![0.0, 0.0],
+            tag_survey_error: vec![0.0, 0.0],
+            ..Self::realistic()
+        }
+    }
+}
+
+impl RawSim {
+    /// A plausible real robot, camera and room: every mismatch at a realistic,
+    /// non-zero value (what the shipped default becomes once the runtime copes).
+    pub fn realistic() -> Self {
         Self {
             seed: 1,
             physics_rate: 400.0,
@@ -860,8 +913,8 @@ mod tests {
     }
 
     #[test]
-    fn every_default_mismatch_is_realistic_and_not_zero() {
-        let p = RawSim::default().validate().unwrap();
+    fn every_realistic_mismatch_is_not_zero_and_the_default_differs_only_where_off() {
+        let p = RawSim::realistic().validate().unwrap();
         let nominal = crate::drive::RawDrive::default().validate().unwrap();
         for (truth, nom) in [
             (p.wheel_radius, nominal.wheel_radius),
@@ -885,6 +938,16 @@ mod tests {
         assert!(d.miss_rate > 0.0 && d.false_rate > 0.0 && d.wrong_id_rate > 0.0);
         let pl = &p.placement;
         assert!(pl.start_xy > 0.0 && pl.start_yaw > 0.0 && pl.tag_xy > 0.0 && pl.tag_yaw > 0.0);
+        // The shipped default: the realistic truth but for the keys left off.
+        let table = |r: &RawSim| match serde_json::to_value(r).unwrap() {
+            serde_json::Value::Object(m) => m,
+            other => panic!("{other}"),
+        };
+        let (real, shipped) = (table(&RawSim::realistic()), table(&RawSim::default()));
+        for (k, v) in &real {
+            let off = OFF_UNTIL_THE_RUNTIME_COPES.contains(&k.as_str());
+            assert_eq!(shipped[k] != *v, off, "{k}: {v} vs shipped {}", shipped[k]);
+        }
     }
 
     #[test]
@@ -894,7 +957,7 @@ mod tests {
             std::path::Path::new("camera.toml"),
         )
         .unwrap();
-        let p = RawSim::default().validate().unwrap();
+        let p = RawSim::realistic().validate().unwrap();
         let t = p.camera_truth.true_camera(&cal).unwrap();
         assert!((t.fx / cal.fx - 1.012).abs() < 1e-12);
         assert!((t.fy / cal.fy - 1.008).abs() < 1e-12);

@@ -26,7 +26,7 @@ pub mod timing;
 
 pub use config::{
     CameraMode, CameraTruth, DetectionTruth, FaultParams, PlacementTruth, RawFaults, RawSim, Rug,
-    SimParams, WheelTruth,
+    SimParams, WheelTruth, OFF_UNTIL_THE_RUNTIME_COPES,
 };
 pub use noise::{NoiseSource, OuNoise};
 pub use physics::{
@@ -608,8 +608,12 @@ mod tests {
     #[test]
     fn the_robot_is_put_down_near_the_nominal_start_within_bounds_per_seed() {
         let nominal = Pose2::new(1.0, 1.0, 0.3);
+        // The realistic hand placement (the shipped default is off for now).
         let place = |extra: &str| {
-            let mut sim = new_sim(&config(extra)).unwrap();
+            let mut sim = new_sim(&config(&format!(
+                "placement_error = [0.05, 0.087]\n{extra}"
+            )))
+            .unwrap();
             let p = sim.place_robot(nominal).unwrap();
             assert_eq!(sim.true_pose(), p);
             assert_eq!(sim.truth()[0].pose, p, "the truth starts there");
@@ -637,7 +641,8 @@ mod tests {
         );
         assert_ne!(place("seed = 1\n"), place("seed = 2\n"));
         // Off: exactly the nominal pose.
-        assert_eq!(place("placement_error = [0.0, 0.0]\n"), nominal);
+        let mut sim = new_sim(&config("placement_error = [0.0, 0.0]\n")).unwrap();
+        assert_eq!(sim.place_robot(nominal).unwrap(), nominal);
         // Near a wall the draw stays free (a blocked one is drawn again closer in).
         let mut sim = new_sim(&config("placement_error = [0.2, 0.2]\n")).unwrap();
         let p = sim.place_robot(Pose2::new(0.11, 1.0, 0.0)).unwrap();
@@ -647,7 +652,7 @@ mod tests {
     #[test]
     fn the_tags_are_off_their_surveyed_poses_along_their_walls() {
         let text = format!(
-            "{}\n[sim]\nstart_pose = [0.5, 0.5, 0.0]\n",
+            "{}\n[sim]\nstart_pose = [0.5, 0.5, 0.0]\ntag_survey_error = [0.02, 0.035]\n",
             include_str!("../../config.toml")
         );
         let cfg = Config::parse(&text, Path::new("t.toml")).unwrap();

@@ -2,7 +2,7 @@
 //! (motors, geometry, floor and rug, camera intrinsics, mount and timing, losses,
 //! detection errors) drawn uniformly from its documented randomization range with the
 //! seed R, independent of the noise seed; the placement and survey errors are drawn
-//! with R too (within their configured bounds). The draw is reported as a `[sim]`
+//! with R too, within the realistic bounds (5 cm and 5 deg, 2 cm and 2 deg). The draw is reported as a `[sim]`
 //! TOML block, which reproduces it when pasted into a config.
 
 use super::config::{Rug, SimParams};
@@ -77,6 +77,11 @@ pub const MISS_RATE: (f64, f64) = (0.0, 0.05);
 pub const FALSE_RATE: (f64, f64) = (0.0, 0.01);
 /// ... of the wrong decode rate.
 pub const WRONG_ID_RATE: (f64, f64) = (0.0, 0.01);
+/// The bounds of the hand placement error under randomization: [distance m, yaw rad]
+/// (the realistic ones, whatever `[sim] placement_error` says).
+pub const PLACEMENT_ERROR: [f64; 2] = [0.05, 0.087];
+/// ... and of the tags' survey errors: [along the wall m, yaw rad].
+pub const TAG_SURVEY_ERROR: [f64; 2] = [0.02, 0.035];
 
 fn draw(rng: &mut ChaCha8Rng, (lo, hi): (f64, f64)) -> f64 {
     if hi > lo {
@@ -143,6 +148,9 @@ pub fn randomize(params: &mut SimParams, r: u64, width: f64, height: f64) -> Str
     d.miss_rate = round(draw(g, MISS_RATE));
     d.false_rate = round(draw(g, FALSE_RATE));
     d.wrong_id_rate = round(draw(g, WRONG_ID_RATE));
+    let pl = &mut params.placement;
+    [pl.start_xy, pl.start_yaw] = PLACEMENT_ERROR;
+    [pl.tag_xy, pl.tag_yaw] = TAG_SURVEY_ERROR;
     params.mismatch_seed = Some(r);
     describe(params, r)
 }
