@@ -731,6 +731,41 @@ mod tests {
     }
 
     #[test]
+    fn the_true_geometry_sets_the_kinematics() {
+        let quiet = "slip_noise = 0.0\nspeed_noise = 0.0\n";
+        let nominal =
+            format!("{quiet}wheel_radius = 0.03\nhalf_length = 0.066\nhalf_width = 0.056\n");
+        let off =
+            format!("{quiet}wheel_radius = 0.0306\nhalf_length = 0.0672\nhalf_width = 0.0551\n");
+        let (p, mut a) = physics_with(&nominal);
+        let (_, mut b) = physics_with(&off);
+        // Forward: the rim speed scales with the radius.
+        let (va, vb) = (
+            mean_vx(&mut a, &p, Pose2::new(0.3, 1.0, 0.0), 1.6),
+            mean_vx(&mut b, &p, Pose2::new(0.3, 1.0, 0.0), 1.6),
+        );
+        assert!((vb / va - 1.02).abs() < 1e-6, "{va} {vb}");
+        // Turning in place: the yaw rate scales with radius / (half length + half width).
+        let turn = |ph: &mut Physics| {
+            ph.set_pose(Pose2::new(1.0, 1.0, 0.0)).unwrap();
+            let pwm = [-150.0, 150.0, -150.0, 150.0];
+            ph.set_wheel_pwm(std::array::from_fn(|i| (pwm[i] * p.wheels[i].sign) as i16));
+            let dt = 1.0 / 400.0;
+            let mut sum = 0.0;
+            for k in 0..640 {
+                ph.step(dt, 10.0 + k as f64 * dt);
+                if k >= 320 {
+                    sum += ph.twist().wz;
+                }
+            }
+            sum / 320.0
+        };
+        let (wa, wb) = (turn(&mut a), turn(&mut b));
+        let want = (0.0306 / 0.03) * (0.122 / 0.1223);
+        assert!((wb / wa - want).abs() < 1e-3, "{wa} {wb} vs {want}");
+    }
+
+    #[test]
     fn the_rug_slips_more_than_the_floor() {
         let extra = "slip_noise = 0.0\nspeed_noise = 0.0\nslip = [0.04, 0.1, 0.06]\n\
                      rug = [0.0, 1.2, 2.0, 2.0]\nrug_slip = [0.2, 0.1, 0.1]\n";

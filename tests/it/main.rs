@@ -45,6 +45,7 @@ mod safety_board;
 mod sim_camera;
 mod sim_megapi;
 mod sim_physics;
+mod sim_randomize;
 mod support;
 mod vision_calibration;
 mod vision_camera;

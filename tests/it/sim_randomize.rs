@@ -1,0 +1,71 @@
+//! `--randomize R`: `roomba sim` and `roomba calibrate --sim` draw the same robot,
+//! camera and room for the same R whatever `--seed` says, print the draw as a `[sim]`
+//! block, and the run log's meta record keeps it.
+
+use roomba::runlog::{read_run_log, Record};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+/// The `[sim]` block a command printed (from its header to its last comment line).
+fn block(stdout: &str) -> String {
+    let start = stdout.find("# --randomize").expect("the draw is printed");
+    let rest = &stdout[start..];
+    let end = rest.find("# placement and survey").expect("block end");
+    let line_end = rest[end..].find('\n').map_or(rest.len(), |k| end + k);
+    rest[..line_end].to_string()
+}
+
+fn sim(dir: &Path, plan: &Path, r: &str, seed: &str, out: &str) -> String {
+    let o = Command::new(env!("CARGO_BIN_EXE_roomba"))
+        .current_dir(repo(""))
+        .args(["sim", "--fast", "--randomize", r, "--seed", seed, "--plan"])
+        .arg(plan)
+        .arg("--out")
+        .arg(dir.join(out))
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn the_draw_is_printed_the_same_in_both_commands_and_kept_in_the_meta_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = dir.path().join("plan.csv");
+    std::fs::write(&plan, "x,y,theta\n0.6,1.25,0\n0.7,1.25,\n").unwrap();
+    let a = block(&sim(dir.path(), &plan, "3", "1", "a"));
+    assert!(a.starts_with("# --randomize 3"), "{a}");
+    assert!(a.contains("\n[sim]\ngain = ["), "{a}");
+    // Another noise seed: the same robot; another R: another one.
+    assert_eq!(block(&sim(dir.path(), &plan, "3", "9", "b")), a);
+    assert_ne!(block(&sim(dir.path(), &plan, "4", "1", "c")), a);
+    let log = read_run_log(&dir.path().join("a").join("run.mcap")).unwrap();
+    let stored = log.records.iter().find_map(|r| match r {
+        Record::Meta { randomized, .. } => Some(randomized.clone()),
+        _ => None,
+    });
+    assert_eq!(
+        stored,
+        Some(Some(a.clone())),
+        "the meta record keeps the draw"
+    );
+    // Calibration prints the same draw (whether or not it then finds the robot).
+    let o = Command::new(env!("CARGO_BIN_EXE_roomba"))
+        .current_dir(repo(""))
+        .args([
+            "calibrate",
+            "--sim",
+            "--fast",
+            "--pose",
+            "0.6,1.25,0",
+            "--randomize",
+            "3",
+            "--dry-run",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(block(&String::from_utf8_lossy(&o.stdout)), a);
+}
