@@ -81,13 +81,6 @@ impl WallGuard {
         let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
         let room = self.room_away(p, away, self.max_push);
         let want = (self.sigmas * sigma_along - slack).clamp(0.0, room);
-        // The bound on sigma_along, scaled to the largest sigma the follower checks.
-        let scale = if sigma_along > 0.0 {
-            sigma / sigma_along
-        } else {
-            1.0
-        };
-        let bound = Some(((slack + room).max(0.0) / self.sigmas) * scale);
         let mut steer = *est;
         steer.pose.x -= away.x * want;
         steer.pose.y -= away.y * want;
