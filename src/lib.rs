@@ -10,9 +10,9 @@
 //! basics       files (atomic writes), geometry, time (Clock, Stamped), msg
 //! settings     how every settings file is read and checked (load_toml, FieldError)
 //! world        room, obstacles, tag placements, robot body
-//! planning     grid + clearance, sweep, A*, RDP, plan CSV       ┐ pure libraries:
+//! planning     grid + clearance, sweep, A*, RDP, touch-up, CSV  ┐ pure libraries:
 //! estimation   EKF SLAM, motion/measurement models, delay        │ no threads,
-//! control      PID, path follower                                │ no channels,
+//! control      PID, path follower, wall guard                    │ no channels,
 //! drive        mecanum kinematics, MegaPi protocol, motor model  │ no clock reads
 //! vision       apriltag wrapper, camera model, tag pose, stage   ┘
 //! hw           real devices: OpenCV camera, MegaPi serial driver
