@@ -77,6 +77,8 @@ pub struct RawPlanner {
     pub touch_up_min_area: f64,
     /// Most touch-up rounds (each plans over what is still missed).
     pub touch_up_rounds: u32,
+    /// Missed floor counts when within this of the plan's own sweep, m.
+    pub touch_up_reach: f64,
 }
 
 impl Default for RawPlanner {
@@ -96,6 +98,7 @@ impl Default for RawPlanner {
             touch_up: true,
             touch_up_min_area: 0.002,
             touch_up_rounds: 2,
+            touch_up_reach: 0.2,
         }
     }
 }
@@ -132,6 +135,8 @@ pub struct PlannerParams {
     pub touch_up_min_area: f64,
     /// Most touch-up rounds.
     pub touch_up_rounds: u32,
+    /// How far from the plan's sweep missed floor is touched up, m.
+    pub touch_up_reach: f64,
 }
 
 impl PlannerParams {
@@ -196,6 +201,7 @@ impl RawPlanner {
             touch_up: self.touch_up,
             touch_up_min_area: self.touch_up_min_area,
             touch_up_rounds: self.touch_up_rounds,
+            touch_up_reach: self.touch_up_reach,
         }
     }
 }
@@ -232,6 +238,7 @@ impl Section for RawPlanner {
             100.0,
             "m²",
         )?;
+        check::in_range("touch_up_reach", self.touch_up_reach, 0.0, 100.0, "m")?;
         if self.touch_up_rounds > MAX_TOUCH_UP_ROUNDS {
             return Err(FieldError::new(
                 "touch_up_rounds",

@@ -11,9 +11,10 @@ use crate::control::{FollowStatus, Follower, StopReason, WallGuard};
 use crate::drive::{MotorCalib, MotorCommand, MotorModel, PidCalib};
 use crate::estimation::{Estimator, UpdateOutcome};
 use crate::geometry::Pose2;
-use crate::metrics::coverage::{CellClass, CoverageMap};
+use crate::metrics::coverage::{poses_from_waypoints, CellClass, CoverageMap};
 use crate::metrics::summary::{TOUCH_UP_EVENT, TOUCH_UP_STARTED};
 use crate::msg::{PoseEstimate, TagDetections, Twist};
+use crate::planning::grid::squared_edt;
 use crate::planning::{touch_up, Waypoint};
 use crate::time::{Stamped, Time};
 
@@ -269,10 +270,27 @@ pub struct ControlStage {
 struct Swept {
     /// Cells under the estimated footprint so far.
     map: CoverageMap,
+    /// The reachable cells the plan meant to sweep: within reach of its footprint.
+    intended: Vec<bool>,
     /// The last estimated pose added.
     last: Option<Pose2>,
     /// Touch-up rounds started.
     rounds: u32,
+}
+
+/// The reachable cells within `reach` of the footprint swept along `plan` followed
+/// exactly: the floor the plan is about. A full coverage plan means all the reachable
+/// floor (its own gaps are narrower than a row); a plan for one corner means that
+/// corner, not the whole room.
+fn intended_floor(map: &CoverageMap, plan: &[Waypoint], reach: f64) -> Vec<bool> {
+    let mut planned = map.clone();
+    planned.add_trajectory(&poses_from_waypoints(plan));
+    let swept: Vec<bool> = planned.visits.iter().map(|&v| v > 0).collect();
+    let d2 = squared_edt(map.nx, map.ny, &swept);
+    let r2 = (reach / map.cell).powi(2) + 1e-9;
+    (0..swept.len())
+        .map(|k| map.class[k] == CellClass::Reachable && d2[k] <= r2)
+        .collect()
 }
 
 impl ControlStage {
@@ -287,16 +305,21 @@ impl ControlStage {
         if let Some(pid) = calib.pid {
             follower.set_gains(pid.position, pid.heading);
         }
-        let swept = cfg.planner.touch_up.then(|| Swept {
-            map: CoverageMap::new(
+        let swept = cfg.planner.touch_up.then(|| {
+            let map = CoverageMap::new(
                 &cfg.world,
                 &cfg.robot,
                 cfg.robot.radius + cfg.planner.margin,
                 cfg.coverage.cell,
                 plan.first().map(|w| w.pos()),
-            ),
-            last: None,
-            rounds: 0,
+            );
+            let intended = intended_floor(&map, plan, cfg.planner.touch_up_reach);
+            Swept {
+                map,
+                intended,
+                last: None,
+                rounds: 0,
+            }
         });
         Ok(Self {
             follower,
@@ -350,7 +373,7 @@ impl ControlStage {
         }
         s.rounds += 1;
         let missed: Vec<_> = (0..s.map.class.len())
-            .filter(|&k| s.map.class[k] == CellClass::Reachable && s.map.visits[k] == 0)
+            .filter(|&k| s.intended[k] && s.map.visits[k] == 0)
             .map(|k| s.map.centre(k))
             .collect();
         let round = s.rounds;
@@ -541,7 +564,7 @@ mod tests {
 
     fn cfg() -> Config {
         Config::parse(
-            "[world]\nwidth = 2.0\nheight = 2.0\n[pipeline]\nfirst_fix_timeout = 5.0\nsettle = 0.5\n",
+            "[world]\nwidth = 2.0\nheight = 2.0\n[pipeline]\nfirst_fix_timeout = 5.0\nsettle = 0.5\n[planner]\ntouch_up = false\n",
             Path::new("t.toml"),
         )
         .unwrap()

@@ -176,6 +176,7 @@ pub const OFF_UNTIL_THE_RUNTIME_COPES: &[&str] = &[
     "wrong_id_rate",
     "placement_error",
     "tag_survey_error",
+    "rug",
 ];
 
 impl Default for RawSim {
@@ -201,6 +202,9 @@ impl Default for RawSim {
             wrong_id_rate: 0.0,
             placement_error: vec![0.0, 0.0],
             tag_survey_error: vec![0.0, 0.0],
+            // The rug's extra yaw slip in a turn in place leaves the yaw 0.2-0.3 rad
+            // off, beyond what the filter's rotation noise allows (docs/benchmarks.md).
+            rug: vec![],
             ..Self::realistic()
         }
     }
