@@ -77,7 +77,7 @@ pub struct RawPlanner {
     pub touch_up_min_area: f64,
     /// Most touch-up rounds (each plans over what is still missed).
     pub touch_up_rounds: u32,
-    /// Missed floor counts when within this of the plan's own sweep, m.
+    /// Gaps in the plan's own sweep narrower than twice this count as its floor, m.
     pub touch_up_reach: f64,
 }
 
@@ -98,7 +98,7 @@ impl Default for RawPlanner {
             touch_up: true,
             touch_up_min_area: 0.002,
             touch_up_rounds: 2,
-            touch_up_reach: 0.2,
+            touch_up_reach: 0.1,
         }
     }
 }
@@ -135,7 +135,7 @@ pub struct PlannerParams {
     pub touch_up_min_area: f64,
     /// Most touch-up rounds.
     pub touch_up_rounds: u32,
-    /// How far from the plan's sweep missed floor is touched up, m.
+    /// Half the widest gap of the plan's sweep that is touched up, m.
     pub touch_up_reach: f64,
 }
 

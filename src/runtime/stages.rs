@@ -278,18 +278,24 @@ struct Swept {
     rounds: u32,
 }
 
-/// The reachable cells within `reach` of the footprint swept along `plan` followed
-/// exactly: the floor the plan is about. A full coverage plan means all the reachable
-/// floor (its own gaps are narrower than a row); a plan for one corner means that
-/// corner, not the whole room.
+/// The reachable floor the plan is about: the footprint swept along `plan` followed
+/// exactly, with every gap narrower than twice `reach` closed (a morphological
+/// closing, walls and obstacles counting as closed). A coverage plan's gaps between
+/// rows are inside it; the floor around a plan for one corner is not.
 fn intended_floor(map: &CoverageMap, plan: &[Waypoint], reach: f64) -> Vec<bool> {
     let mut planned = map.clone();
     planned.add_trajectory(&poses_from_waypoints(plan));
-    let swept: Vec<bool> = planned.visits.iter().map(|&v| v > 0).collect();
-    let d2 = squared_edt(map.nx, map.ny, &swept);
     let r2 = (reach / map.cell).powi(2) + 1e-9;
+    let swept: Vec<bool> = planned.visits.iter().map(|&v| v > 0).collect();
+    let near = squared_edt(map.nx, map.ny, &swept);
+    // Dilated by `reach`, with the floor no one can sweep taken as swept.
+    let open: Vec<bool> = (0..swept.len())
+        .map(|k| near[k] > r2 && map.class[k] == CellClass::Reachable)
+        .collect();
+    // Eroded back: farther than `reach` from anything left open.
+    let far = squared_edt(map.nx, map.ny, &open);
     (0..swept.len())
-        .map(|k| map.class[k] == CellClass::Reachable && d2[k] <= r2)
+        .map(|k| map.class[k] == CellClass::Reachable && (swept[k] || far[k] > r2))
         .collect()
 }
 
