@@ -291,58 +291,23 @@ impl Record {
 
     /// This `Meta` record with the motor calibration's text and the estimator's start
     /// (what `roomba replay` needs); other records are returned unchanged.
-    pub fn with_run_start(self, motors_toml: String, t0: Time, pose: Pose2) -> Record {
-        match self {
-            Record::Meta {
-                config_toml,
-                plan_csv,
-                camera_toml,
-                mode,
-                seed,
-                started,
-                randomized,
-                ..
-            } => Record::Meta {
-                config_toml,
-                plan_csv,
-                camera_toml,
-                mode,
-                seed,
-                started,
-                motors_toml,
-                start: Some([t0, pose.x, pose.y, pose.yaw]),
-                randomized,
-            },
-            other => other,
+    pub fn with_run_start(mut self, motors: String, t0: Time, pose: Pose2) -> Record {
+        if let Record::Meta {
+            motors_toml, start, ..
+        } = &mut self
+        {
+            *motors_toml = motors;
+            *start = Some([t0, pose.x, pose.y, pose.yaw]);
         }
+        self
     }
 
     /// This `Meta` record with the `--randomize` draw (other records unchanged).
-    pub fn with_randomized(self, drawn: Option<String>) -> Record {
-        match self {
-            Record::Meta {
-                config_toml,
-                plan_csv,
-                camera_toml,
-                mode,
-                seed,
-                started,
-                motors_toml,
-                start,
-                ..
-            } => Record::Meta {
-                config_toml,
-                plan_csv,
-                camera_toml,
-                mode,
-                seed,
-                started,
-                motors_toml,
-                start,
-                randomized: drawn,
-            },
-            other => other,
+    pub fn with_randomized(mut self, drawn: Option<String>) -> Record {
+        if let Record::Meta { randomized, .. } = &mut self {
+            *randomized = drawn;
         }
+        self
     }
 }
 
