@@ -9,10 +9,12 @@ use crate::app::progress::ProgressDisplay;
 use crate::app::run_folder::{start_live, RunFolder};
 use crate::config::Config;
 use crate::drive::MotorCalib;
+use crate::geometry::Pose2;
 use crate::hw::camera::{open_source, FrameSource};
 use crate::hw::serial::{Connector, SerialConnector};
 use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
+use crate::runtime::resume::{resume_from_file, resume_line};
 use crate::runtime::threaded::{
     run_threaded, CameraFeed, Devices, EStop, Shutdown, ThreadedSetup, Timebase, WallTime,
 };
@@ -58,6 +60,13 @@ pub struct Args {
     /// guessed intrinsics, mount and motor gains make the estimates and moves wrong.
     #[arg(long)]
     pub allow_uncalibrated: bool,
+    /// Continue the interrupted run logged at RUN (its `run.mcap` or folder): its map,
+    /// the floor it swept, the plan's first waypoint not yet reached. Leave the robot
+    /// where it stopped (or put it back there): it starts from the pose the run ended
+    /// with, as a weak prior. Refused when RUN followed another plan, ran in another
+    /// room, was done, or ends before its first map.
+    #[arg(long, value_name = "RUN")]
+    pub resume: Option<PathBuf>,
     /// The camera: the webcam, or `--camera-source PATH` (a rehearsal from a file).
     #[command(flatten)]
     pub camera_source: CameraSourceArg,
@@ -71,6 +80,13 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         cfg.drive.serial_path = port.clone();
     }
     let plan = load_checked_plan(&cfg, &args.plan)?;
+    let resume = match &args.resume {
+        Some(run) => Some(resume_from_file(run, &cfg, &plan.waypoints)?),
+        None => None,
+    };
+    if let Some(r) = &resume {
+        eprintln!("{}", resume_line(r, plan.waypoints.len()));
+    }
     let motors_path = args
         .motors
         .clone()
@@ -125,7 +141,10 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let folder = RunFolder::create(args.out.as_deref(), started)?;
     let timebase = Arc::new(WallTime::new(clock));
     let t0 = timebase.now();
-    let start = plan_start(&plan.waypoints);
+    let start = match &resume {
+        Some(r) => Pose2::new(r.pose[0], r.pose[1], r.pose[2]),
+        None => plan_start(&plan.waypoints),
+    };
     let motors_toml = std::fs::read_to_string(&motors_path).unwrap_or_default();
     let meta = Record::meta_from_files(
         &args.config,
@@ -135,7 +154,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         None,
         started,
     )?
-    .with_run_start(motors_toml, t0, start);
+    .with_run_start(motors_toml, t0, start)
+    .with_resumed(resume.clone());
     let mut sink = Tee::new(folder.sink()?, live);
     sink.put(meta);
 
@@ -165,6 +185,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         start,
         t0,
         faults: Default::default(),
+        resume,
+        stop_after: None,
     };
     let shutdown = Shutdown::default();
     shutdown.on_signals()?;

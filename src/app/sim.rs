@@ -8,9 +8,11 @@ use crate::app::run_folder::{start_live, RunFolder};
 use crate::config::Config;
 use crate::drive::MotorCalib;
 use crate::estimation::DelayMode;
+use crate::geometry::Pose2;
 use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
-use crate::runtime::sim_devices::sim_devices;
+use crate::runtime::resume::{resume_from_file, resume_line};
+use crate::runtime::sim_devices::{sim_devices, sim_devices_at};
 use crate::runtime::threaded::{run_threaded, EStop, Shutdown, ThreadedSetup};
 use crate::runtime::{plan_start, run_lockstep_recorded, SimSetup};
 use crate::sim::randomize::randomize;
@@ -69,6 +71,16 @@ pub struct Args {
     /// stored in the run log.
     #[arg(long, value_name = "R")]
     pub randomize: Option<u64>,
+    /// Continue the interrupted run logged at RUN (its `run.mcap` or folder): its map,
+    /// the floor it swept and the plan's first waypoint it had not reached; the
+    /// simulated robot stands where it left it. Refused when RUN followed another
+    /// plan, ran in another room, was done, or ends before its first map.
+    #[arg(long, value_name = "RUN")]
+    pub resume: Option<PathBuf>,
+    /// End the run after this much simulated time as if it were interrupted (stop
+    /// frames sent, log closed), so that it can be resumed.
+    #[arg(long, value_name = "SECONDS")]
+    pub stop_after: Option<f64>,
     /// Override `[ekf] delay_mode`.
     #[arg(long, value_enum)]
     pub delay_mode: Option<DelayArg>,
@@ -100,6 +112,18 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         if !(x.is_finite() && x > 0.0 && x <= MAX_SPEED) {
             anyhow::bail!("--speed: expected a factor of real time in (0, {MAX_SPEED}], got {x}");
         }
+    }
+    if let Some(s) = args.stop_after {
+        if !(s.is_finite() && s > 0.0) {
+            anyhow::bail!("--stop-after: expected a positive number of seconds, got {s}");
+        }
+    }
+    let resume = match &args.resume {
+        Some(run) => Some(resume_from_file(run, &cfg, &plan.waypoints)?),
+        None => None,
+    };
+    if let Some(r) = &resume {
+        eprintln!("{}", resume_line(r, plan.waypoints.len()));
     }
     if args.fast {
         cfg.sim.camera = CameraMode::Fast;
@@ -140,7 +164,10 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         None => format!("sim-lockstep-{camera_mode}"),
         Some(x) => format!("sim-threaded-{camera_mode}-x{x}"),
     };
-    let start = plan_start(&plan.waypoints);
+    let start = match &resume {
+        Some(r) => Pose2::new(r.pose[0], r.pose[1], r.pose[2]),
+        None => plan_start(&plan.waypoints),
+    };
     let motors_toml = std::fs::read_to_string(&args.motors).unwrap_or_default();
     let meta = Record::meta_from_files(
         &args.config,
@@ -151,7 +178,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         started,
     )?
     .with_run_start(motors_toml, 0.0, start)
-    .with_randomized(drawn);
+    .with_randomized(drawn)
+    .with_resumed(resume.clone());
     let mut sink = Tee::new(folder.sink()?, live);
     sink.put(meta);
     let stats = match args.speed {
@@ -161,6 +189,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
                 camera,
                 calib,
                 plan: plan.waypoints,
+                resume,
+                stop_after: args.stop_after,
             };
             run_lockstep_recorded(&setup, &mut sink)?;
             None
@@ -174,8 +204,14 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
                 start,
                 t0: 0.0,
                 faults: Default::default(),
+                stop_after: args.stop_after,
+                resume: resume.clone(),
             };
-            let devices = sim_devices(&cfg, &camera, start, speed)?;
+            // The simulated robot stands where the run resumed left it.
+            let devices = match resume.as_ref().and_then(|r| r.true_pose) {
+                Some([x, y, yaw]) => sim_devices_at(&cfg, &camera, Pose2::new(x, y, yaw), speed)?,
+                None => sim_devices(&cfg, &camera, start, speed)?,
+            };
             let shutdown = Shutdown::default();
             shutdown.on_signals()?;
             let estop = EStop::default();

@@ -272,11 +272,11 @@ pub struct Ekf {
     state: State,
     /// `landmark_prior = "fixed"`: the world's tags, outside the state.
     fixed: Arc<Vec<(u32, Pose2)>>,
-    /// SLAM with the covariance prior: the world's tags not yet in the state; each
-    /// enters with its surveyed pose and `survey_sigma` at its first sight.
-    survey: Arc<Vec<(u32, Pose2)>>,
-    /// Survey 1-sigma of a world tag [x, y, yaw] (`landmark_sigma`).
-    survey_sigma: [f64; 3],
+    /// SLAM with the covariance prior: the tags not yet in the state with a prior;
+    /// each enters with its pose and covariance at its first sight. The world's tags
+    /// at their surveyed pose and `landmark_sigma`; a resumed run's map at what the
+    /// run before it estimated.
+    survey: Arc<Vec<(u32, Pose2, Matrix3<f64>)>>,
     /// Localization mode: unknown tags are rejected instead of initialised.
     localization: bool,
     /// Chi-square gate on 3 dof.
@@ -324,8 +324,13 @@ impl Ekf {
                 .collect::<Vec<_>>()
         };
         let fixed = if covariance { Vec::new() } else { surveyed() };
+        let survey_cov =
+            Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
         let survey = if covariance && !localization {
             surveyed()
+                .into_iter()
+                .map(|(id, pose)| (id, pose, survey_cov))
+                .collect()
         } else {
             Vec::new()
         };
@@ -366,7 +371,6 @@ impl Ekf {
             },
             fixed: Arc::new(fixed),
             survey: Arc::new(survey),
-            survey_sigma: params.landmark_sigma,
             localization,
             gate_chi2: params.gate_chi2,
             noise: params.noise,
@@ -448,6 +452,61 @@ impl Ekf {
         })
     }
 
+    /// Start from a map an earlier run estimated (`roomba sim|run --resume`): each
+    /// `(id, pose, marginal covariance)` becomes that tag's prior, replacing its
+    /// survey. In SLAM it enters at its first sight; in localization mode a tag
+    /// already in the state takes the prior's mean and covariance (a tag outside the
+    /// world is not used there); a tag held fixed stays as surveyed. The tags enter
+    /// uncorrelated: the earlier run's cross-covariances are not in its log, which
+    /// keeps each tag's own uncertainty and loses only what the map knew of their
+    /// relative placement. Call before the first update. Returns the tags adopted.
+    pub fn adopt_map(&mut self, map: &[(u32, Pose2, Matrix3<f64>)]) -> Result<usize, Error> {
+        let mut adopted = 0;
+        for (id, pose, cov) in map {
+            let (id, pose) = (*id, *pose);
+            let cov = (cov + cov.transpose()) * 0.5;
+            let bad = || Error::BadMapPrior {
+                id,
+                x: pose.x,
+                y: pose.y,
+                yaw: pose.yaw,
+                vx: cov[(0, 0)],
+                vy: cov[(1, 1)],
+                vyaw: cov[(2, 2)],
+            };
+            if !pose.is_finite() || cov.iter().any(|v| !v.is_finite()) || cov.cholesky().is_none() {
+                return Err(bad());
+            }
+            if self.fixed_pose(id).is_some() {
+                continue;
+            }
+            if let Some(slot) = self.slot(id) {
+                let o = self.offset(slot);
+                self.state.x[o..o + POSE_DIM].copy_from_slice(&[pose.x, pose.y, pose.yaw]);
+                let n = self.dim();
+                for j in 0..n {
+                    for a in 0..POSE_DIM {
+                        self.state.p[(o + a, j)] = 0.0;
+                        self.state.p[(j, o + a)] = 0.0;
+                    }
+                }
+                for a in 0..POSE_DIM {
+                    for b in 0..POSE_DIM {
+                        self.state.p[(o + a, o + b)] = cov[(a, b)];
+                    }
+                }
+                self.diag_ok = false;
+                adopted += 1;
+            } else if !self.localization {
+                let survey = Arc::make_mut(&mut self.survey);
+                survey.retain(|(i, _, _)| *i != id);
+                survey.push((id, pose, cov));
+                adopted += 1;
+            }
+        }
+        Ok(adopted)
+    }
+
     /// Every landmark: the estimated ones in state order, then the fixed ones.
     pub fn landmarks(&self) -> Vec<Landmark> {
         let mut out: Vec<Landmark> = (0..self.state.ids.len())
@@ -489,8 +548,11 @@ impl Ekf {
         self.fixed.iter().find(|(i, _)| *i == id).map(|(_, p)| *p)
     }
 
-    fn survey_pose(&self, id: u32) -> Option<Pose2> {
-        self.survey.iter().find(|(i, _)| *i == id).map(|(_, p)| *p)
+    fn survey_prior(&self, id: u32) -> Option<(Pose2, Matrix3<f64>)> {
+        self.survey
+            .iter()
+            .find(|(i, _, _)| *i == id)
+            .map(|(_, p, c)| (*p, *c))
     }
 
     /// The snapshot-able part (for the history).
@@ -669,8 +731,8 @@ impl Ekf {
             self.correct(&rel, &r, &tag, Some(o))
         } else if let Some(tag) = self.fixed_pose(m.id) {
             self.correct(&rel, &r, &tag, None)
-        } else if let Some(tag) = self.survey_pose(m.id) {
-            self.first_sight_of_surveyed(m.id, &tag, &rel, &r)
+        } else if let Some((tag, cov)) = self.survey_prior(m.id) {
+            self.first_sight_of_surveyed(m.id, &tag, &cov, &rel, &r)
         } else if self.localization {
             rejected(RejectReason::UnknownTag { id: m.id })
         } else {
@@ -789,8 +851,8 @@ impl Ekf {
         self.diag_ok.then_some(&self.diag[..])
     }
 
-    /// A surveyed tag seen for the first time (SLAM): it enters the state at its
-    /// surveyed pose with the survey covariance and no correlation (nothing has
+    /// A tag with a prior seen for the first time (SLAM): it enters the state at its
+    /// prior pose with the prior covariance and no correlation (nothing has
     /// observed it yet, exactly as if it had been in the state from the start), and
     /// the measurement is then fused as a correction. That is what ties the robot and
     /// the map to the room's frame rather than to where the robot was put down. A
@@ -799,18 +861,21 @@ impl Ekf {
         &mut self,
         id: u32,
         tag: &Pose2,
+        cov: &Matrix3<f64>,
         rel: &Pose2,
         r: &Matrix3<f64>,
     ) -> UpdateOutcome {
         let n = self.dim();
         let m = n + POSE_DIM;
         self.state.p.resize_mut(m, m, 0.0);
-        let var = self.survey_sigma.map(|s| s * s);
-        for (a, v) in var.iter().enumerate() {
-            self.state.p[(n + a, n + a)] = *v;
+        for a in 0..POSE_DIM {
+            for b in 0..POSE_DIM {
+                self.state.p[(n + a, n + b)] = cov[(a, b)];
+            }
         }
         if self.diag_ok {
-            self.diag.extend_from_slice(&var);
+            self.diag
+                .extend_from_slice(&[cov[(0, 0)], cov[(1, 1)], cov[(2, 2)]]);
         }
         self.state.x.extend_from_slice(&[tag.x, tag.y, tag.yaw]);
         self.state.ids.push(id);

@@ -22,6 +22,7 @@ use crate::geometry::Pose2;
 use crate::msg::{PoseEstimate, TagDetections, TagMeasurement, Twist};
 use crate::time::{Stamped, Time};
 use crate::world::World;
+use nalgebra::Matrix3;
 use std::collections::VecDeque;
 
 /// What happened at a record's time (replayed verbatim after a rollback).
@@ -146,10 +147,23 @@ pub struct Estimator {
 impl Estimator {
     /// An estimator at time `t0` with the robot at `start`.
     pub fn new(params: &EkfParams, world: &World, t0: Time, start: Pose2) -> Result<Self, Error> {
+        Self::with_map(params, world, t0, start, &[])
+    }
+
+    /// [`Estimator::new`] starting from the landmark `map` an earlier run estimated
+    /// (see [`Ekf::adopt_map`]): what `--resume` continues with.
+    pub fn with_map(
+        params: &EkfParams,
+        world: &World,
+        t0: Time,
+        start: Pose2,
+        map: &[(u32, Pose2, Matrix3<f64>)],
+    ) -> Result<Self, Error> {
         if !t0.is_finite() {
             return Err(Error::NonFiniteTime { t: t0 });
         }
-        let ekf = Ekf::new(params, world, start)?;
+        let mut ekf = Ekf::new(params, world, start)?;
+        ekf.adopt_map(map)?;
         let mut robot = RobotSnapshot::default();
         robot.capture(ekf.state());
         let first = Record {

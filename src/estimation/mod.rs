@@ -109,4 +109,25 @@ pub enum Error {
         /// yaw, rad.
         yaw: f64,
     },
+    /// A map prior (a resumed run's landmark) that is not a usable covariance.
+    #[error(
+        "map prior of tag {id}: pose ({x}, {y}, {yaw}) with covariance diagonal \
+         ({vx}, {vy}, {vyaw}) is not finite and positive definite"
+    )]
+    BadMapPrior {
+        /// Tag id.
+        id: u32,
+        /// x, m.
+        x: f64,
+        /// y, m.
+        y: f64,
+        /// yaw, rad.
+        yaw: f64,
+        /// Variance of x, m².
+        vx: f64,
+        /// Variance of y, m².
+        vy: f64,
+        /// Variance of yaw, rad².
+        vyaw: f64,
+    },
 }

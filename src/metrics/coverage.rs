@@ -2,8 +2,10 @@
 //! along a trajectory (the seed's definition: a cell is covered if its centre lies
 //! inside the footprint at some pose), against free and reachable floor.
 
+use super::summary::MetricsError;
 use crate::geometry::{wrap_angle, Pose2};
 use crate::planning::grid::{component_of, squared_edt, Grid};
+use crate::runlog::Cells;
 use crate::world::Robot;
 use crate::world::World;
 use nalgebra::Vector2;
@@ -224,6 +226,53 @@ impl CoverageMap {
             self.add_pose(p);
             prev = Some(*p);
         }
+    }
+
+    /// The visit counts, run-length coded (what a resumed run's log keeps of the
+    /// floor the runs before it swept).
+    pub fn to_cells(&self) -> Cells {
+        let mut runs: Vec<[u32; 2]> = Vec::new();
+        for &v in &self.visits {
+            match runs.last_mut() {
+                Some(r) if r[0] == u32::from(v) && r[1] < u32::MAX => r[1] += 1,
+                _ => runs.push([u32::from(v), 1]),
+            }
+        }
+        Cells {
+            nx: self.nx,
+            ny: self.ny,
+            cell: self.cell,
+            runs,
+        }
+    }
+
+    /// Add the visits of `cells` (from [`CoverageMap::to_cells`] of the same grid):
+    /// the floor swept before counts as swept here.
+    pub fn add_cells(&mut self, cells: &Cells) -> Result<(), MetricsError> {
+        let bad = |reason: String| Err(MetricsError::PriorFloor { reason });
+        if cells.nx != self.nx || cells.ny != self.ny || (cells.cell - self.cell).abs() > 1e-12 {
+            return bad(format!(
+                "a {} x {} grid of {} m cells, this run's is {} x {} of {} m \
+                 (a different room or [coverage] cell)",
+                cells.nx, cells.ny, cells.cell, self.nx, self.ny, self.cell
+            ));
+        }
+        let total: u64 = cells.runs.iter().map(|r| u64::from(r[1])).sum();
+        if total != self.visits.len() as u64 {
+            return bad(format!(
+                "its runs cover {total} cells, the grid has {}",
+                self.visits.len()
+            ));
+        }
+        let mut k = 0;
+        for &[count, len] in &cells.runs {
+            let add = u16::try_from(count).unwrap_or(u16::MAX);
+            for v in &mut self.visits[k..k + len as usize] {
+                *v = v.saturating_add(add);
+            }
+            k += len as usize;
+        }
+        Ok(())
     }
 
     /// The figures.

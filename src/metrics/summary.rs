@@ -15,7 +15,7 @@ use crate::config::Config;
 use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::PoseEstimate;
 use crate::planning::PlanFile;
-use crate::runlog::{Level, Record, RunLog, RunLogError};
+use crate::runlog::{Cells, Level, Record, Resumed, RunLog, RunLogError};
 use crate::time::Time;
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
@@ -41,6 +41,13 @@ pub enum MetricsError {
         /// `config` or `plan`.
         what: &'static str,
         /// Why.
+        reason: String,
+    },
+    /// The floor a resumed run's log stores for the runs before it does not fit this
+    /// run's coverage grid.
+    #[error("the floor stored for the runs before: {reason}")]
+    PriorFloor {
+        /// What does not fit.
         reason: String,
     },
 }
@@ -84,6 +91,8 @@ pub struct RunInfo {
     pub seed: Option<u64>,
     /// Wall-clock start.
     pub started: String,
+    /// The run it resumed (`--resume`), if any.
+    pub resumed: Option<Resumed>,
 }
 
 /// The start of every touch-up event's text (`touch-up N: ...`), written by the
@@ -160,13 +169,34 @@ pub struct RunData {
     pub records: usize,
     /// Why the log ends early, if it does.
     pub truncated: Option<String>,
+    /// The run it resumed and the floor swept before (`--resume`), if any.
+    pub resumed: Option<Resumed>,
+}
+
+/// What a resumed run adds to its summary: the runs before it, and the whole job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ResumeSummary {
+    /// The log it resumed.
+    pub from: String,
+    /// Runs before this one.
+    pub runs_before: u32,
+    /// The plan waypoint this run started from.
+    pub from_waypoint: usize,
+    /// Time of the runs before, s.
+    pub prior_duration_s: f64,
+    /// This run's and the runs' before, s.
+    pub total_duration_s: f64,
+    /// Path of all the runs, m.
+    pub total_path_length_m: f64,
+    /// Contacts in all the runs.
+    pub total_collisions: usize,
 }
 
 impl RunData {
     /// Gather a run log's records (the config and plan come from its `Meta` record).
     pub fn from_log(log: &RunLog) -> Result<RunData, MetricsError> {
         let path = log.path.clone();
-        let Some((config_toml, plan_csv, mode, seed, started)) =
+        let Some((config_toml, plan_csv, mode, seed, started, resumed)) =
             log.records.iter().find_map(|r| match r {
                 Record::Meta {
                     config_toml,
@@ -174,8 +204,9 @@ impl RunData {
                     mode,
                     seed,
                     started,
+                    resumed,
                     ..
-                } => Some((config_toml, plan_csv, mode, seed, started)),
+                } => Some((config_toml, plan_csv, mode, seed, started, resumed)),
                 _ => None,
             })
         else {
@@ -200,9 +231,16 @@ impl RunData {
             mode: mode.clone(),
             seed: *seed,
             started: started.clone(),
+            resumed: resumed.as_deref().cloned(),
         };
         let mut d = RunData::from_records(path.clone(), config, plan, run, &log.records);
         d.truncated = log.truncated.clone();
+        // The floor stored for the runs before must fit this run's grid.
+        if let Some(r) = &d.resumed {
+            for cells in std::iter::once(&r.swept_estimate).chain(&r.swept_truth) {
+                d.map_of(None, &[]).add_cells(cells)?;
+            }
+        }
         Ok(d)
     }
 
@@ -236,6 +274,7 @@ impl RunData {
             span: None,
             records: records.len(),
             truncated: None,
+            resumed: run.resumed,
         };
         for r in records {
             if let Some(t) = r.time().filter(|t| t.is_finite()) {
@@ -357,8 +396,27 @@ impl RunData {
         self.coverage_map_of(&self.coverage_trajectory())
     }
 
-    /// The coverage map of any trajectory of this run (same grid and reachability).
+    /// The coverage map of any trajectory of this run (same grid and reachability),
+    /// with the floor the runs before swept (truth when this run has it).
     pub fn coverage_map_of(&self, traj: &[Pose2]) -> CoverageMap {
+        let prior = self
+            .resumed
+            .as_ref()
+            .map(|r| match (&r.swept_truth, self.has_truth()) {
+                (Some(t), true) => t,
+                _ => &r.swept_estimate,
+            });
+        self.map_of(prior, traj)
+    }
+
+    /// The coverage map of estimated poses of this run, with the floor the runs before
+    /// estimated they swept (what the robot itself believes).
+    pub fn estimated_map_of(&self, traj: &[Pose2]) -> CoverageMap {
+        self.map_of(self.resumed.as_ref().map(|r| &r.swept_estimate), traj)
+    }
+
+    /// The run's coverage grid with `prior` visits and `traj` added.
+    fn map_of(&self, prior: Option<&Cells>, traj: &[Pose2]) -> CoverageMap {
         let cfg = &self.config;
         let safe = cfg.robot.radius + cfg.planner.margin;
         let start = self
@@ -367,6 +425,10 @@ impl RunData {
             .and_then(|p| p.waypoints.first().map(|w| w.pos()))
             .or_else(|| traj.first().map(|p| p.translation()));
         let mut map = CoverageMap::new(&cfg.world, &cfg.robot, safe, cfg.coverage.cell, start);
+        if let Some(cells) = prior {
+            // Checked to fit when the log was read; cells of another grid add nothing.
+            let _ = map.add_cells(cells);
+        }
         map.add_trajectory(traj);
         map
     }
@@ -402,8 +464,8 @@ impl RunData {
         let b = self.coverage_map_before_touch_up()?.summary();
         let est: Vec<Pose2> = self.estimates.iter().map(|e| e.1.pose).collect();
         let est_cut = self.estimates.partition_point(|e| e.0 < t0);
-        let eb = self.coverage_map_of(&est[..est_cut]).summary();
-        let ea = self.coverage_map_of(&est).summary();
+        let eb = self.estimated_map_of(&est[..est_cut]).summary();
+        let ea = self.estimated_map_of(&est).summary();
         let path_length_m = timed[cut.saturating_sub(1)..]
             .windows(2)
             .map(|w| w[0].1.distance(&w[1].1))
@@ -512,6 +574,18 @@ impl RunData {
             truncated_reason: self.truncated.clone(),
             pipeline_stats: self.stats.clone(),
             touch_up: self.touch_up_summary(coverage),
+            resumed: self.resumed.as_ref().map(|r| {
+                let duration = self.span.map_or(0.0, |(a, b)| b - a);
+                ResumeSummary {
+                    from: r.log.clone(),
+                    runs_before: r.runs,
+                    from_waypoint: r.next_waypoint,
+                    prior_duration_s: r.prior_duration_s,
+                    total_duration_s: r.prior_duration_s + duration,
+                    total_path_length_m: r.prior_path_length_m + path_length_m,
+                    total_collisions: r.prior_collisions + self.collisions.len(),
+                }
+            }),
         }
     }
 }
@@ -686,6 +760,8 @@ pub struct RunSummary {
     pub pipeline_stats: Option<serde_json::Value>,
     /// What the touch-up after the plan did (none planned: `None`).
     pub touch_up: Option<TouchUpSummary>,
+    /// The runs this one resumed (`--resume`; coverage counts their floor too).
+    pub resumed: Option<ResumeSummary>,
 }
 
 impl RunSummary {
@@ -751,6 +827,22 @@ impl RunSummary {
                 },
             ),
             ("collisions", self.collisions.to_string()),
+            (
+                "resumed",
+                match &self.resumed {
+                    Some(r) => format!(
+                        "from {} at waypoint {} ({} run(s) before, {:.1} s): all runs {:.1} s, {:.2} m, {} collisions",
+                        r.from,
+                        r.from_waypoint,
+                        r.runs_before,
+                        r.prior_duration_s,
+                        r.total_duration_s,
+                        r.total_path_length_m,
+                        r.total_collisions
+                    ),
+                    None => "no".to_string(),
+                },
+            ),
             (
                 "waypoints",
                 format!(
@@ -864,6 +956,7 @@ mod tests {
                 motors_toml: String::new(),
                 start: None,
                 randomized: None,
+                resumed: None,
             },
             Record::Truth {
                 t: 0.0,

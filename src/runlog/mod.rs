@@ -87,6 +87,9 @@ pub enum Record {
         /// `[sim]` TOML block `roomba sim` printed. `None` when not randomized.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         randomized: Option<String>,
+        /// `--resume RUN`: the run this one continues, and everything it needs of it.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        resumed: Option<Box<Resumed>>,
     },
     /// The tags detected in one frame.
     Detections {
@@ -286,6 +289,7 @@ impl Record {
             motors_toml: String::new(),
             start: None,
             randomized: None,
+            resumed: None,
         })
     }
 
@@ -302,6 +306,14 @@ impl Record {
         self
     }
 
+    /// This `Meta` record of a run resuming another (other records unchanged).
+    pub fn with_resumed(mut self, from: Option<Resumed>) -> Record {
+        if let Record::Meta { resumed, .. } = &mut self {
+            *resumed = from.map(Box::new);
+        }
+        self
+    }
+
     /// This `Meta` record with the `--randomize` draw (other records unchanged).
     pub fn with_randomized(mut self, drawn: Option<String>) -> Record {
         if let Record::Meta { randomized, .. } = &mut self {
@@ -309,6 +321,55 @@ impl Record {
         }
         self
     }
+}
+
+/// What a resumed run (`--resume RUN`) continues from, stored in its `Meta`: its
+/// start is rebuilt from this alone (`roomba replay` needs nothing else), and its
+/// figures count the floor the runs before it swept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Resumed {
+    /// The log resumed, as an absolute path when it could be made one.
+    pub log: String,
+    /// That log's `Meta::started` (tells the file resumed from one put in its place).
+    pub started: String,
+    /// Runs before this one (1 for the first resume of a run).
+    pub runs: u32,
+    /// The plan's first waypoint not yet reached (index into the plan).
+    pub next_waypoint: usize,
+    /// The pose estimate the run before ended with: x, y (m), yaw (rad).
+    pub pose: [f64; 3],
+    /// The simulated robot's true pose at that end (simulation only): where the
+    /// simulator puts it back, since nobody moved it.
+    pub true_pose: Option<[f64; 3]>,
+    /// The landmark map the run before ended with: id, pose, marginal covariance.
+    #[serde(with = "wire::landmarks")]
+    pub landmarks: Vec<(u32, Pose2, Matrix3<f64>)>,
+    /// Time the runs before took together, s.
+    pub prior_duration_s: f64,
+    /// Path the runs before drove together (truth in simulation), m.
+    pub prior_path_length_m: f64,
+    /// Contacts in the runs before.
+    pub prior_collisions: usize,
+    /// The floor the estimated footprint swept in the runs before.
+    pub swept_estimate: Cells,
+    /// The floor the true footprint swept in the runs before (simulation only).
+    pub swept_truth: Option<Cells>,
+}
+
+/// Visit counts of a coverage grid (`nx` x `ny` cells of `cell` m, row by row from
+/// the room's origin), run-length coded as `[count, cells]` pairs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Cells {
+    /// Cells along x.
+    pub nx: usize,
+    /// Cells along y.
+    pub ny: usize,
+    /// Cell edge, m.
+    pub cell: f64,
+    /// `[visits, run length]`, covering the grid in row order.
+    pub runs: Vec<[u32; 2]>,
 }
 
 /// A `Frame` record of a camera image taken at `t`: downsampled (area averaging) so
@@ -1061,6 +1122,7 @@ mod tests {
                 motors_toml: String::new(),
                 start: None,
                 randomized: None,
+                resumed: None,
             }
         );
         let e = Record::meta_from_files(&p.with_extension("x"), &p, None, "sim", None, UNIX_EPOCH);

@@ -15,7 +15,7 @@ use crate::msg::{TagDetections, WheelPwm};
 use crate::planning::PlanFile;
 use crate::planning::Waypoint;
 use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink};
-use crate::runlog::Record;
+use crate::runlog::{Record, Resumed};
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
 use crate::vision::CameraModel;
@@ -40,6 +40,10 @@ pub struct SimSetup<'a> {
     pub calib: MotorCalib,
     /// The plan to follow.
     pub plan: Vec<Waypoint>,
+    /// The run this one resumes (`--resume`): start from its map, pose and progress.
+    pub resume: Option<Resumed>,
+    /// End the run at this simulated time as if interrupted (`--stop-after`), s.
+    pub stop_after: Option<f64>,
 }
 
 /// The start pose a plan implies: its first waypoint, facing its first heading.
@@ -70,6 +74,7 @@ impl LockstepRun {
             mode: "sim-lockstep".into(),
             seed: Some(setup.config.sim.seed),
             started: String::new(),
+            resumed: setup.resume.clone(),
         };
         RunData::from_records(
             PathBuf::from("lockstep"),
@@ -154,12 +159,20 @@ fn run_into(
 ) -> Result<RunOutcome, PipelineError> {
     let cfg = setup.config;
     let p = &cfg.pipeline;
-    // The filter's start comes from the plan, never from the simulator's truth.
-    let start = plan_start(&setup.plan);
+    // The filter's start comes from the plan (or where the run resumed left its
+    // estimate), never from the simulator's truth.
+    let resume = setup.resume.as_ref();
+    let start = match resume {
+        Some(r) => Pose2::new(r.pose[0], r.pose[1], r.pose[2]),
+        None => plan_start(&setup.plan),
+    };
     let mut sim = cfg.simulator()?;
     // Put down by hand near the plan's start (or where a test says); the estimator
-    // starts at the start itself.
-    match placed {
+    // starts at the start itself. A resumed robot is where the run before left it.
+    let left = resume
+        .and_then(|r| r.true_pose)
+        .map(|[x, y, yaw]| Pose2::new(x, y, yaw));
+    match placed.or(left) {
         Some(p) => sim.set_true_pose(p)?,
         None => {
             sim.place_robot(start)?;
@@ -178,13 +191,18 @@ fn run_into(
     // writes the stop frames here as it does in `roomba run`.
     crate::hw::serial::install_panic_stop(driver.stop_handle());
     let mut vision = cfg.vision_stage(&setup.camera)?;
-    let mut ekf = EstimatorStage::new(cfg, 0.0, start)?;
-    let mut control = ControlStage::new(
-        cfg,
-        &setup.calib,
-        &setup.plan,
-        RunLimits::from_config(cfg, &setup.plan),
-    )?;
+    let mut ekf = match resume {
+        Some(r) => EstimatorStage::resumed(cfg, 0.0, r)?,
+        None => EstimatorStage::new(cfg, 0.0, start)?,
+    };
+    let limits = RunLimits {
+        stop_after: setup.stop_after,
+        ..RunLimits::from_config(cfg, &setup.plan)
+    };
+    let mut control = ControlStage::new(cfg, &setup.calib, &setup.plan, limits)?;
+    if let Some(r) = resume {
+        control.resume(r, &setup.plan)?;
+    }
 
     let mut watch = CameraWatch::new(1.0 / cfg.sim.fps);
     let mut reached;

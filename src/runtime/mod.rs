@@ -7,6 +7,7 @@
 pub mod live;
 pub mod lockstep;
 pub mod replay;
+pub mod resume;
 pub mod sim_devices;
 pub mod stages;
 pub mod state;
@@ -34,6 +35,14 @@ pub enum PipelineError {
     /// The follower could not be built.
     #[error(transparent)]
     Control(#[from] crate::control::ControlError),
+    /// A run log that `--resume` cannot continue, and why.
+    #[error("cannot resume {}: {why}", log.display())]
+    CannotResume {
+        /// The log.
+        log: std::path::PathBuf,
+        /// What is missing or does not match.
+        why: String,
+    },
     /// Anything else, with what happened.
     #[error("{0}")]
     Stage(String),

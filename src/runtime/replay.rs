@@ -68,15 +68,16 @@ fn twist_bits(t: &Twist) -> [u64; 3] {
 
 /// Replay `log`.
 pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
-    let Some((config_toml, plan_csv, motors_toml, start)) =
+    let Some((config_toml, plan_csv, motors_toml, start, resumed)) =
         log.records.iter().find_map(|r| match r {
             Record::Meta {
                 config_toml,
                 plan_csv,
                 motors_toml,
                 start,
+                resumed,
                 ..
-            } => Some((config_toml, plan_csv, motors_toml, *start)),
+            } => Some((config_toml, plan_csv, motors_toml, *start, resumed)),
             _ => None,
         })
     else {
@@ -109,8 +110,15 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
         },
         ..base
     };
-    let mut ekf = EstimatorStage::new(&cfg, t0, Pose2::new(x, y, yaw))?;
+    // A resumed run starts from what its meta stored of the run before.
+    let mut ekf = match resumed {
+        Some(r) => EstimatorStage::resumed(&cfg, t0, r)?,
+        None => EstimatorStage::new(&cfg, t0, Pose2::new(x, y, yaw))?,
+    };
     let mut control = ControlStage::new(&cfg, &calib, &plan.waypoints, limits)?;
+    if let Some(r) = resumed {
+        control.resume(r, &plan.waypoints)?;
+    }
     let mut recent: VecDeque<(Time, PoseEstimate, bool, bool)> = VecDeque::new();
     let mut camera_ok = true;
     let mut rep = ReplayReport {

@@ -275,7 +275,7 @@ fn render_loop(
 }
 
 /// The simulator's devices for a threaded run at `speed` times real time, the robot
-/// placed at `start`.
+/// put down by hand near `start` (the estimator starts at `start` itself).
 pub fn sim_devices(
     cfg: &Config,
     camera: &CameraModel,
@@ -283,8 +283,28 @@ pub fn sim_devices(
     speed: f64,
 ) -> Result<Devices, PipelineError> {
     let mut sim = cfg.simulator()?;
-    // Put down by hand near `start` (the estimator starts at `start` itself).
     sim.place_robot(start)?;
+    devices_of(sim, cfg, camera, speed)
+}
+
+/// [`sim_devices`] with the robot exactly at `pose` (where a resumed run left it).
+pub fn sim_devices_at(
+    cfg: &Config,
+    camera: &CameraModel,
+    pose: Pose2,
+    speed: f64,
+) -> Result<Devices, PipelineError> {
+    let mut sim = cfg.simulator()?;
+    sim.set_true_pose(pose)?;
+    devices_of(sim, cfg, camera, speed)
+}
+
+fn devices_of(
+    mut sim: Simulator,
+    cfg: &Config,
+    camera: &CameraModel,
+    speed: f64,
+) -> Result<Devices, PipelineError> {
     let port = sim.attach_megapi(None)?;
     // Fast mode: the simulator synthesizes detections in its step. Rendered mode: the
     // frames are drawn off the clock (see the module note), not inside the step.

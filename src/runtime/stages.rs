@@ -16,6 +16,7 @@ use crate::metrics::summary::{TOUCH_UP_EVENT, TOUCH_UP_STARTED};
 use crate::msg::{PoseEstimate, TagDetections, Twist};
 use crate::planning::grid::squared_edt;
 use crate::planning::{touch_up, Waypoint};
+use crate::runlog::Resumed;
 use crate::time::{Stamped, Time};
 
 /// Yaw rate of the search turn when localization is lost, rad/s: slow enough for the
@@ -37,6 +38,23 @@ impl EstimatorStage {
     pub fn new(cfg: &Config, t0: Time, start: Pose2) -> Result<Self, PipelineError> {
         Ok(Self {
             est: Estimator::new(&cfg.ekf, &cfg.world, t0, start)?,
+            fixed: false,
+        })
+    }
+
+    /// The estimator for a run resuming `from` at time `t0`: at the pose the run
+    /// before ended with (the config's weak start prior: the robot may have been
+    /// nudged), on the map it estimated.
+    pub fn resumed(cfg: &Config, t0: Time, from: &Resumed) -> Result<Self, PipelineError> {
+        let [x, y, yaw] = from.pose;
+        Ok(Self {
+            est: Estimator::with_map(
+                &cfg.ekf,
+                &cfg.world,
+                t0,
+                Pose2::new(x, y, yaw),
+                &from.landmarks,
+            )?,
             fixed: false,
         })
     }
@@ -72,6 +90,12 @@ impl EstimatorStage {
         &self.est
     }
 }
+
+/// Before the first fix, the robot holds still this long, s, then turns in place to
+/// look for a tag: a robot put down (or left by an interrupted run) facing a wall
+/// with no tag in view would otherwise wait for the first-fix timeout. Turning in
+/// place keeps the footprint inside the robot's circle.
+pub const SEARCH_AFTER: f64 = 1.0;
 
 /// Frames missing for this many frame periods mean the camera has stalled (one lost
 /// frame is noise; three in a row is a device problem).
@@ -190,6 +214,8 @@ pub struct RunLimits {
     pub settle: f64,
     /// End with `Timeout` at this time, s.
     pub timeout: f64,
+    /// End as if interrupted at this time (`roomba sim --stop-after`), s.
+    pub stop_after: Option<f64>,
 }
 
 impl RunLimits {
@@ -203,9 +229,13 @@ impl RunLimits {
             stopped_abort: p.stopped_abort,
             settle: p.settle,
             timeout: p.time_limit(expected),
+            stop_after: None,
         }
     }
 }
+
+/// The start of the outcome of a run ended by `--stop-after` (an interruption).
+pub const STOPPED_AFTER: &str = "interrupted (--stop-after";
 
 /// One control step's result.
 #[derive(Debug, Clone, PartialEq)]
@@ -264,6 +294,8 @@ pub struct ControlStage {
     localize_sigma: f64,
     /// Latched once the robot has been localized well enough to start.
     localized: bool,
+    /// Time of the first step (the search turn before the first fix counts from it).
+    first_step: Option<Time>,
 }
 
 /// The estimated sweep and the touch-up rounds.
@@ -353,7 +385,29 @@ impl ControlStage {
                 .localize_sigma
                 .min(cfg.control.max_position_sigma),
             localized: false,
+            first_step: None,
         })
+    }
+
+    /// Continue a run resumed `from` (see [`Resumed`]): drive from the plan's first
+    /// waypoint not yet reached (the rows before it are not driven again), with the
+    /// floor the runs before estimated they swept counted as swept for the touch-up.
+    /// `plan` is the whole plan the stage was built for.
+    pub fn resume(&mut self, from: &Resumed, plan: &[Waypoint]) -> Result<(), PipelineError> {
+        let next = from.next_waypoint.min(plan.len().saturating_sub(1));
+        let mut follower = Follower::new(&self.cfg.control, &plan[next..])?;
+        if let Some(pid) = self.gains {
+            follower.set_gains(pid.position, pid.heading);
+        }
+        self.follower = follower;
+        self.base = next;
+        self.reached = from.next_waypoint.min(plan.len());
+        if let Some(s) = &mut self.swept {
+            s.map
+                .add_cells(&from.swept_estimate)
+                .map_err(|e| PipelineError::Stage(format!("resume: {e}")))?;
+        }
+        Ok(())
     }
 
     /// Mark the floor under the estimated footprint (densified from the last pose).
@@ -438,6 +492,7 @@ impl ControlStage {
     ) -> ControlStep {
         let mut events = Vec::new();
         let mut end = None;
+        let first = *self.first_step.get_or_insert(t);
         // The start pose is only a weak prior: the wheels stay at zero until the tags
         // have placed the robot in the room, however long the first fix takes.
         let sigma = estimate.position_sigma();
@@ -466,7 +521,14 @@ impl ControlStage {
                     self.limits.first_fix_timeout
                 )));
             }
-            (Twist::default(), FollowStatus::Settling)
+            // No tag yet: look for one by turning in place (frames must be coming).
+            let search = !fixed && camera_ok && t - first >= SEARCH_AFTER;
+            let twist = if search {
+                Twist::new(0.0, 0.0, RECOVERY_YAW_RATE)
+            } else {
+                Twist::default()
+            };
+            (twist, FollowStatus::Settling)
         } else {
             self.sweep(estimate);
             let g = self.guard.steer_by(estimate);
@@ -533,6 +595,9 @@ impl ControlStage {
         }
         if end.is_none() && t >= self.limits.timeout {
             end = Some(RunOutcome::Timeout);
+        }
+        if let Some(s) = self.limits.stop_after.filter(|s| end.is_none() && t >= *s) {
+            end = Some(RunOutcome::Aborted(format!("{STOPPED_AFTER} {s} s)")));
         }
         ControlStep {
             cmd,

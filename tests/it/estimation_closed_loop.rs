@@ -98,6 +98,8 @@ fn a_robot_put_down_off_the_plan_start_is_placed_by_the_surveyed_tags() {
         camera: camera(),
         calib: calib(),
         plan: waypoints,
+        resume: None,
+        stop_after: None,
     };
     let run = run_lockstep_placed(&setup, truth).unwrap();
     let data = run.data(&setup);
@@ -159,6 +161,8 @@ fn short_run(cfg: &Config) -> LockstepRun {
         camera: camera(),
         calib: MotorCalib::default(),
         plan: waypoints,
+        resume: None,
+        stop_after: None,
     };
     run_lockstep(&setup).unwrap()
 }
@@ -192,6 +196,8 @@ fn nees_of(ekf: &str) -> (f64, f64) {
         camera: camera(),
         calib: calib(),
         plan: room_plan(&cfg),
+        resume: None,
+        stop_after: None,
     };
     let run = run_lockstep(&setup).unwrap();
     let s = run.summary(&setup);

@@ -90,6 +90,8 @@ fn a_client_joining_a_running_sim_gets_pose_scene_and_coverage() {
         start,
         t0: 0.0,
         faults: Default::default(),
+        resume: None,
+        stop_after: None,
     };
     let devices = sim_devices(&cfg, &cam, start, SPEED).unwrap();
     let live = LiveSink::start("127.0.0.1:0".parse().unwrap(), &cfg).unwrap();

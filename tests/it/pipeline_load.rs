@@ -94,6 +94,8 @@ fn under_load_frames_drop_oldest_first_and_the_loops_stay_within_bounds() {
         start,
         t0: 0.0,
         faults: StageFaults::default(),
+        resume: None,
+        stop_after: None,
     };
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let load = Load::start(cores);

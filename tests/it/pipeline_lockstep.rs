@@ -47,6 +47,8 @@ fn a_calibrated_robot_covers_the_small_room() {
         camera,
         calib,
         plan: p.waypoints.clone(),
+        resume: None,
+        stop_after: None,
     };
     let run = run_lockstep(&setup).unwrap();
     let s = run.summary(&setup);
@@ -105,6 +107,8 @@ pub fn calibrate_and_run(
         camera,
         calib,
         plan: p.waypoints.clone(),
+        resume: None,
+        stop_after: None,
     };
     let run = run_lockstep(&setup).unwrap();
     let summary = run.summary(&setup);
@@ -184,6 +188,8 @@ fn same_seed_same_run() {
             camera: camera.clone(),
             calib: roomba::drive::MotorCalib::default(),
             plan: waypoints.clone(),
+            resume: None,
+            stop_after: None,
         };
         run_lockstep(&setup).unwrap()
     };

@@ -66,6 +66,7 @@ fn logged_run(cfg: &Config, waypoints: &[Waypoint], path: &Path) -> RunOutcome {
         motors_toml: String::new(),
         start: None,
         randomized: None,
+        resumed: None,
     }
     .with_run_start(String::new(), 0.0, plan_start(waypoints));
     let mut sink = LogSink::new(RunLogWriter::create(path, RunLogOptions::default()).unwrap());
@@ -76,6 +77,8 @@ fn logged_run(cfg: &Config, waypoints: &[Waypoint], path: &Path) -> RunOutcome {
             camera: CameraModel::load(&repo("calib/camera.toml")).unwrap(),
             calib: MotorCalib::default(),
             plan: waypoints.to_vec(),
+            resume: None,
+            stop_after: None,
         },
         &mut sink,
     )

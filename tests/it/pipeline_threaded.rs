@@ -99,6 +99,7 @@ fn meta(cfg_text: &str, plan: &[Waypoint]) -> Record {
         motors_toml: String::new(),
         start: None,
         randomized: None,
+        resumed: None,
     }
     .with_run_start(String::new(), 0.0, plan_start(plan))
 }
@@ -134,6 +135,8 @@ fn run_with(
         start,
         t0: 0.0,
         faults,
+        resume: None,
+        stop_after: None,
     };
     let devices = devices(sim_devices(cfg, &cam, start, SPEED).unwrap());
     let shutdown = Shutdown::default();
@@ -192,6 +195,8 @@ fn threaded_run_completes_like_lockstep_and_replays_bit_for_bit() {
         camera: camera(),
         calib: MotorCalib::default(),
         plan: plan(),
+        resume: None,
+        stop_after: None,
     };
     let lock = run_lockstep(&lock_setup).unwrap();
     assert_eq!(lock.outcome, RunOutcome::Done);

@@ -70,6 +70,7 @@ fn synthetic(with_truth: bool) -> Synthetic {
         motors_toml: String::new(),
         start: None,
         randomized: None,
+        resumed: None,
     }];
     if with_truth {
         for (t, p) in &track {

@@ -29,6 +29,8 @@ fn report_agrees_with_the_pipeline_summary() {
         camera: CameraModel::load(&root.join("calib/camera.toml")).unwrap(),
         calib: roomba::drive::MotorCalib::default(),
         plan: waypoints,
+        resume: None,
+        stop_after: None,
     };
     let run = run_lockstep(&setup).unwrap();
     let want = run.summary(&setup);
@@ -43,6 +45,7 @@ fn report_agrees_with_the_pipeline_summary() {
         motors_toml: String::new(),
         start: None,
         randomized: None,
+        resumed: None,
     };
     let d = tempfile::tempdir().unwrap();
     let log = d.path().join("run.mcap");

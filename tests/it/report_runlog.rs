@@ -48,6 +48,7 @@ fn every_kind(rng: &mut ChaCha8Rng, t: f64) -> Vec<Record> {
             motors_toml: String::new(),
             start: None,
             randomized: None,
+            resumed: None,
         },
         Record::Detections {
             t_capture: t - 0.9,

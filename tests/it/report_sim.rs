@@ -35,6 +35,7 @@ fn report_of_a_simulated_drive() {
         motors_toml: String::new(),
         start: None,
         randomized: None,
+        resumed: None,
     })
     .unwrap();
     w.write(&Record::TrueTags {

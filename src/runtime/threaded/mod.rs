@@ -53,7 +53,7 @@ use crate::metrics::summary::RUN_ENDED;
 use crate::msg::{TagDetections, Twist, WheelPwm};
 use crate::planning::Waypoint;
 use crate::runlog::sink::{ChannelSink, Sink};
-use crate::runlog::{Level, Record};
+use crate::runlog::{Level, Record, Resumed};
 use crate::time::{Stamped, Time};
 use crate::vision::CameraModel;
 use camera::{camera_loop, CameraLoop};
@@ -94,6 +94,11 @@ pub struct ThreadedSetup<'a> {
     /// The estimator's start time on the devices' clock (the run log's meta records
     /// it, so `roomba replay` starts the same filter).
     pub t0: Time,
+    /// The run this one resumes (`--resume`): the map, progress and floor swept it
+    /// left; `start` is then where its estimate ended.
+    pub resume: Option<Resumed>,
+    /// End the run this long after `t0` as if interrupted (`--stop-after`), s.
+    pub stop_after: Option<f64>,
 }
 
 /// How a threaded run ended.
@@ -131,10 +136,19 @@ pub fn run_threaded<S: Sink + Send>(
     let arrival = FrameArrival::default();
     let tb: &dyn Timebase = &*timebase;
     let t0 = setup.t0;
-    let limits = run_limits(cfg, t0, &setup.plan);
+    let limits = RunLimits {
+        stop_after: setup.stop_after.map(|s| t0 + s),
+        ..run_limits(cfg, t0, &setup.plan)
+    };
     // Validate everything that can fail before a thread starts or a wheel turns.
-    let mut ekf = EstimatorStage::new(cfg, t0, setup.start)?;
+    let mut ekf = match &setup.resume {
+        Some(r) => EstimatorStage::resumed(cfg, t0, r)?,
+        None => EstimatorStage::new(cfg, t0, setup.start)?,
+    };
     let mut control = ControlStage::new(cfg, &setup.calib, &setup.plan, limits)?;
+    if let Some(r) = &setup.resume {
+        control.resume(r, &setup.plan)?;
+    }
     let state = StateBuffer::new(p.state_window);
     let live = Mutex::new(LiveStatus {
         total: setup.plan.len(),
