@@ -21,7 +21,7 @@
 //! calibration  motor ladder, fits, PID tuning, observation rigs, chessboard
 //! runlog       records, MCAP writer/reader, Foxglove schemas, sinks (file, live)
 //! metrics      coverage evaluation and the one run summary, from records
-//! runtime      the stages, lock-step and threaded runners, replay, statistics
+//! runtime      the stages, lock-step and threaded runners, replay, resume, statistics
 //! report       pictures from a run log
 //! app          one file per subcommand; main.rs parses and dispatches
 //! ```

@@ -264,3 +264,45 @@ fn camera_source_is_opened_by_run_and_a_wrong_size_is_refused() {
     assert_eq!(n, 0, "bytes reached the motor board: {:?}", &buf[..n]);
     drop(slave);
 }
+
+#[test]
+fn refuses_to_resume_a_run_of_another_room_before_anything_moves() {
+    let c = case();
+    // A short simulated run of another room, stopped early.
+    let small = repo("tests/data/small_room.toml");
+    let small_plan = c.dir.path().join("small.csv");
+    let other = c.dir.path().join("other");
+    for args in [
+        vec!["plan", "--config", small.to_str().unwrap(), "-o"],
+        vec![
+            "sim",
+            "--config",
+            small.to_str().unwrap(),
+            "--fast",
+            "--stop-after",
+            "5",
+            "--out",
+            other.to_str().unwrap(),
+            "--plan",
+        ],
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_roomba"))
+            .args(args)
+            .arg(&small_plan)
+            .output()
+            .unwrap();
+        assert!(out.stdout.len() + out.stderr.len() > 0);
+    }
+    assert!(other.join("run.mcap").exists());
+    let (ok, err) = run(
+        &c,
+        &["--resume", other.to_str().unwrap()],
+        &repo("config.toml"),
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("cannot resume") && err.contains("another room"),
+        "{err}"
+    );
+    assert!(!c.dir.path().join("run").exists(), "a run folder was made");
+}

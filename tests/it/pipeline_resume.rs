@@ -74,7 +74,13 @@ fn logged_run(
 /// The world's plan as `roomba plan` writes it and `roomba sim` reads it back.
 fn planned(cfg: &Config, dir: &Path) -> Vec<Waypoint> {
     let p = dir.join("planned.csv");
-    write_plan(&p, &plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap().waypoints).unwrap();
+    write_plan(
+        &p,
+        &plan(&cfg.world, &cfg.robot, &cfg.planner)
+            .unwrap()
+            .waypoints,
+    )
+    .unwrap();
     PlanFile::load(&p).unwrap().waypoints
 }
 
@@ -136,7 +142,10 @@ fn a_run_stopped_halfway_and_resumed_covers_what_the_whole_run_covers() {
         "{outcome:?}"
     );
     let first = summary_of(&first_log);
-    assert!(!first.plan_complete && first.coverage_reachable < 0.9, "{first:?}");
+    assert!(
+        !first.plan_complete && first.coverage_reachable < 0.9,
+        "{first:?}"
+    );
     assert!(first.duration_s < half + 1.0, "{}", first.duration_s);
 
     let from = resume_from_file(&dir.path().join("first"), &cfg, &waypoints).unwrap();
@@ -224,7 +233,10 @@ fn logs_that_cannot_be_resumed_are_refused_naming_what_does_not_match() {
     let mut other = waypoints.clone();
     other[3].x += 0.05;
     let e = refusal(resume_from(&log, &cfg, &other));
-    assert!(e.contains("another plan") && e.contains("plan line 5"), "{e}");
+    assert!(
+        e.contains("another plan") && e.contains("plan line 5"),
+        "{e}"
+    );
     let e = refusal(resume_from(&log, &cfg, &waypoints[1..]));
     assert!(e.contains("waypoints in the log"), "{e}");
 
@@ -233,7 +245,10 @@ fn logs_that_cannot_be_resumed_are_refused_naming_what_does_not_match() {
     moved.world.tags[0].pose.x += 0.1;
     let e = refusal(resume_from(&log, &moved, &waypoints));
     let id = cfg.world.tags[0].id;
-    assert!(e.contains("another room") && e.contains(&format!("tag {id}")), "{e}");
+    assert!(
+        e.contains("another room") && e.contains(&format!("tag {id}")),
+        "{e}"
+    );
     let mut wider = cfg.clone();
     wider.world.width += 0.5;
     let e = refusal(resume_from(&log, &wider, &waypoints));
@@ -290,20 +305,31 @@ fn roomba_sim_stops_after_and_resumes_from_the_command_line() {
     assert_eq!(code, 0, "{err}");
     let plan_csv = d("plan.csv");
     let sim = |extra: &[&str]| {
-        let mut args = vec!["sim", "--config", &cfg, "--plan", &plan_csv, "--fast", "--json"];
+        let mut args = vec![
+            "sim", "--config", &cfg, "--plan", &plan_csv, "--fast", "--json",
+        ];
         args.extend_from_slice(extra);
         roomba(&args)
     };
     let (code, out, err) = sim(&["--stop-after", "40", "--out", &d("a")]);
     assert_eq!(code, 2, "an interrupted run is not a success: {err}");
     let a: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-    assert!(a["outcome"].as_str().unwrap().contains("--stop-after 40"), "{a}");
+    assert!(
+        a["outcome"].as_str().unwrap().contains("--stop-after 40"),
+        "{a}"
+    );
     let (code, out, err) = sim(&["--resume", &d("a"), "--out", &d("b")]);
     assert_eq!(code, 0, "{err}");
-    assert!(err.contains("resuming") && err.contains("a/run.mcap"), "{err}");
+    assert!(
+        err.contains("resuming") && err.contains("a/run.mcap"),
+        "{err}"
+    );
     let b: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(b["plan_complete"], true, "{b}");
-    assert!(b["resumed"]["from"].as_str().unwrap().ends_with("a/run.mcap"));
+    assert!(b["resumed"]["from"]
+        .as_str()
+        .unwrap()
+        .ends_with("a/run.mcap"));
     assert!(b["coverage_reachable"].as_f64().unwrap() > 0.99, "{b}");
     // `roomba report` of the resumed run counts the floor of both.
     let (code, out, err) = roomba(&["report", &d("b"), "--json", "--out", &d("rb")]);
@@ -314,7 +340,10 @@ fn roomba_sim_stops_after_and_resumes_from_the_command_line() {
     // Refusals exit non-zero before anything moves, saying why.
     let (code, _, err) = sim(&["--resume", &d("b"), "--out", &d("c")]);
     assert_ne!(code, 0);
-    assert!(err.contains("cannot resume") && err.contains("nothing left"), "{err}");
+    assert!(
+        err.contains("cannot resume") && err.contains("nothing left"),
+        "{err}"
+    );
     let (code, _, err) = sim(&["--stop-after=-3", "--out", &d("c")]);
     assert_ne!(code, 0);
     assert!(err.contains("--stop-after") && err.contains("-3"), "{err}");
