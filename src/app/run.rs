@@ -9,7 +9,6 @@ use crate::app::progress::ProgressDisplay;
 use crate::app::run_folder::{start_live, RunFolder};
 use crate::config::Config;
 use crate::drive::MotorCalib;
-use crate::geometry::Pose2;
 use crate::hw::camera::{open_source, FrameSource};
 use crate::hw::serial::{Connector, SerialConnector};
 use crate::runlog::sink::{Sink, Tee};
@@ -142,7 +141,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let timebase = Arc::new(WallTime::new(clock));
     let t0 = timebase.now();
     let start = match &resume {
-        Some(r) => Pose2::new(r.pose[0], r.pose[1], r.pose[2]),
+        Some(r) => r.estimate.pose,
         None => plan_start(&plan.waypoints),
     };
     let motors_toml = std::fs::read_to_string(&motors_path).unwrap_or_default();

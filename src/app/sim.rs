@@ -165,7 +165,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         Some(x) => format!("sim-threaded-{camera_mode}-x{x}"),
     };
     let start = match &resume {
-        Some(r) => Pose2::new(r.pose[0], r.pose[1], r.pose[2]),
+        Some(r) => r.estimate.pose,
         None => plan_start(&plan.waypoints),
     };
     let motors_toml = std::fs::read_to_string(&args.motors).unwrap_or_default();

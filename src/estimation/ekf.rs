@@ -452,6 +452,27 @@ impl Ekf {
         })
     }
 
+    /// Replace the start's pose covariance (before the first update): a resumed run
+    /// starts as sure of its pose as the run before ended. `cov` must be finite and
+    /// positive definite.
+    pub fn set_pose_covariance(&mut self, cov: &Matrix3<f64>) -> Result<(), Error> {
+        let cov = (cov + cov.transpose()) * 0.5;
+        if cov.iter().any(|v| !v.is_finite()) || cov.cholesky().is_none() {
+            return Err(Error::BadStartCovariance {
+                vx: cov[(0, 0)],
+                vy: cov[(1, 1)],
+                vyaw: cov[(2, 2)],
+            });
+        }
+        for a in 0..POSE_DIM {
+            for b in 0..POSE_DIM {
+                self.state.p[(a, b)] = cov[(a, b)];
+            }
+        }
+        self.diag_ok = false;
+        Ok(())
+    }
+
     /// Start from a map an earlier run estimated (`roomba sim|run --resume`): each
     /// `(id, pose, marginal covariance)` becomes that tag's prior, replacing its
     /// survey. In SLAM it enters at its first sight; in localization mode a tag

@@ -147,22 +147,27 @@ pub struct Estimator {
 impl Estimator {
     /// An estimator at time `t0` with the robot at `start`.
     pub fn new(params: &EkfParams, world: &World, t0: Time, start: Pose2) -> Result<Self, Error> {
-        Self::with_map(params, world, t0, start, &[])
+        Self::with_map(params, world, t0, start, None, &[])
     }
 
     /// [`Estimator::new`] starting from the landmark `map` an earlier run estimated
-    /// (see [`Ekf::adopt_map`]): what `--resume` continues with.
+    /// (see [`Ekf::adopt_map`]) and, when given, the pose covariance `start_cov` in
+    /// place of `[ekf] initial_sigma`: what `--resume` continues with.
     pub fn with_map(
         params: &EkfParams,
         world: &World,
         t0: Time,
         start: Pose2,
+        start_cov: Option<Matrix3<f64>>,
         map: &[(u32, Pose2, Matrix3<f64>)],
     ) -> Result<Self, Error> {
         if !t0.is_finite() {
             return Err(Error::NonFiniteTime { t: t0 });
         }
         let mut ekf = Ekf::new(params, world, start)?;
+        if let Some(cov) = start_cov {
+            ekf.set_pose_covariance(&cov)?;
+        }
         ekf.adopt_map(map)?;
         let mut robot = RobotSnapshot::default();
         robot.capture(ekf.state());

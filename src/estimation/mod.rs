@@ -130,4 +130,17 @@ pub enum Error {
         /// Variance of yaw, rad².
         vyaw: f64,
     },
+    /// A start covariance (a resumed run's) that is not a usable covariance.
+    #[error(
+        "start pose covariance with diagonal ({vx}, {vy}, {vyaw}) is not finite and \
+         positive definite"
+    )]
+    BadStartCovariance {
+        /// Variance of x, m².
+        vx: f64,
+        /// Variance of y, m².
+        vy: f64,
+        /// Variance of yaw, rad².
+        vyaw: f64,
+    },
 }

@@ -337,8 +337,9 @@ pub struct Resumed {
     pub runs: u32,
     /// The plan's first waypoint not yet reached (index into the plan).
     pub next_waypoint: usize,
-    /// The pose estimate the run before ended with: x, y (m), yaw (rad).
-    pub pose: [f64; 3],
+    /// The pose estimate the run before ended with, and its covariance.
+    #[serde(with = "wire::estimate")]
+    pub estimate: PoseEstimate,
     /// The simulated robot's true pose at that end (simulation only): where the
     /// simulator puts it back, since nobody moved it.
     pub true_pose: Option<[f64; 3]>,

@@ -163,7 +163,7 @@ fn run_into(
     // estimate), never from the simulator's truth.
     let resume = setup.resume.as_ref();
     let start = match resume {
-        Some(r) => Pose2::new(r.pose[0], r.pose[1], r.pose[2]),
+        Some(r) => r.estimate.pose,
         None => plan_start(&setup.plan),
     };
     let mut sim = cfg.simulator()?;

@@ -95,7 +95,7 @@ pub fn resume_from(
         started: data.started.clone(),
         runs: prior.map_or(0, |p| p.runs) + 1,
         next_waypoint: next,
-        pose: [last.pose.x, last.pose.y, last.pose.yaw],
+        estimate: last,
         true_pose: data.truth.last().map(|(_, p)| [p.x, p.y, p.yaw]),
         landmarks,
         prior_duration_s: prior.map_or(0.0, |p| p.prior_duration_s) + summary.duration_s,

@@ -18,10 +18,16 @@ use crate::planning::grid::squared_edt;
 use crate::planning::{touch_up, Waypoint};
 use crate::runlog::Resumed;
 use crate::time::{Stamped, Time};
+use nalgebra::{Matrix3, Vector3};
 
 /// Yaw rate of the search turn when localization is lost, rad/s: slow enough for the
 /// camera to detect tags sweeping past (a tag stays in view for ~1 s at 0.5 rad/s).
 pub const RECOVERY_YAW_RATE: f64 = 0.5;
+
+/// What a resumed run adds to the pose covariance the run before ended with, 1-sigma
+/// (x m, y m, yaw rad): the base coasting after its last estimate (a turn at a row end
+/// goes on for a few degrees once the wheels are stopped), and a nudge.
+pub const RESUME_SIGMA: [f64; 3] = [0.02, 0.02, 0.1];
 
 /// The delay-compensated EKF as a pipeline stage. Its inputs, in the order they are
 /// applied, fully determine its outputs: that order is what the run log records and
@@ -42,20 +48,24 @@ impl EstimatorStage {
         })
     }
 
-    /// The estimator for a run resuming `from` at time `t0`: at the pose the run
-    /// before ended with (the config's weak start prior: the robot may have been
-    /// nudged), on the map it estimated.
+    /// The estimator for a run resuming `from` at time `t0`: on the map the run
+    /// before estimated, at the pose it ended with and its covariance widened by
+    /// [`RESUME_SIGMA`], localized as that run was (the robot may drive on at once, as
+    /// it would have without the interruption; a robot moved by hand is the start
+    /// prior's case, not this one).
     pub fn resumed(cfg: &Config, t0: Time, from: &Resumed) -> Result<Self, PipelineError> {
-        let [x, y, yaw] = from.pose;
+        let e = &from.estimate;
+        let widen = Matrix3::from_diagonal(&Vector3::from(RESUME_SIGMA.map(|s| s * s)));
         Ok(Self {
             est: Estimator::with_map(
                 &cfg.ekf,
                 &cfg.world,
                 t0,
-                Pose2::new(x, y, yaw),
+                e.pose,
+                Some(e.cov + widen),
                 &from.landmarks,
             )?,
-            fixed: false,
+            fixed: true,
         })
     }
 
@@ -90,12 +100,6 @@ impl EstimatorStage {
         &self.est
     }
 }
-
-/// Before the first fix, the robot holds still this long, s, then turns in place to
-/// look for a tag: a robot put down (or left by an interrupted run) facing a wall
-/// with no tag in view would otherwise wait for the first-fix timeout. Turning in
-/// place keeps the footprint inside the robot's circle.
-pub const SEARCH_AFTER: f64 = 1.0;
 
 /// Frames missing for this many frame periods mean the camera has stalled (one lost
 /// frame is noise; three in a row is a device problem).
@@ -294,8 +298,6 @@ pub struct ControlStage {
     localize_sigma: f64,
     /// Latched once the robot has been localized well enough to start.
     localized: bool,
-    /// Time of the first step (the search turn before the first fix counts from it).
-    first_step: Option<Time>,
 }
 
 /// The estimated sweep and the touch-up rounds.
@@ -385,7 +387,6 @@ impl ControlStage {
                 .localize_sigma
                 .min(cfg.control.max_position_sigma),
             localized: false,
-            first_step: None,
         })
     }
 
@@ -492,7 +493,6 @@ impl ControlStage {
     ) -> ControlStep {
         let mut events = Vec::new();
         let mut end = None;
-        let first = *self.first_step.get_or_insert(t);
         // The start pose is only a weak prior: the wheels stay at zero until the tags
         // have placed the robot in the room, however long the first fix takes.
         let sigma = estimate.position_sigma();
@@ -521,14 +521,7 @@ impl ControlStage {
                     self.limits.first_fix_timeout
                 )));
             }
-            // No tag yet: look for one by turning in place (frames must be coming).
-            let search = !fixed && camera_ok && t - first >= SEARCH_AFTER;
-            let twist = if search {
-                Twist::new(0.0, 0.0, RECOVERY_YAW_RATE)
-            } else {
-                Twist::default()
-            };
-            (twist, FollowStatus::Settling)
+            (Twist::default(), FollowStatus::Settling)
         } else {
             self.sweep(estimate);
             let g = self.guard.steer_by(estimate);
