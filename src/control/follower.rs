@@ -229,12 +229,7 @@ impl Follower {
             }
         }
         let n = waypoints.len();
-        let mut headings = Vec::with_capacity(n);
-        let mut carry = None;
-        for w in waypoints {
-            carry = w.theta.or(carry);
-            headings.push(carry);
-        }
+        let headings = headings_of(waypoints);
         let mut length_after = vec![0.0; n];
         for i in (0..n.saturating_sub(1)).rev() {
             length_after[i] =
@@ -668,6 +663,35 @@ impl Follower {
     }
 }
 
+/// The heading in force at each waypoint: its own theta, else the last one before.
+fn headings_of(waypoints: &[Waypoint]) -> Vec<Option<f64>> {
+    let mut carry = None;
+    waypoints
+        .iter()
+        .map(|w| {
+            carry = w.theta.or(carry);
+            carry
+        })
+        .collect()
+}
+
+/// The expected time to follow `waypoints` along the speed profile, s: what
+/// [`Follower::expected_duration`] gives without building a follower (a run's time
+/// limit is set from it). 0 for a plan the follower would refuse.
+pub fn expected_duration(params: &ControlParams, waypoints: &[Waypoint]) -> f64 {
+    let finite = waypoints
+        .iter()
+        .all(|w| w.x.is_finite() && w.y.is_finite() && w.theta.is_none_or(f64::is_finite));
+    if waypoints.is_empty() || !finite {
+        return 0.0;
+    }
+    let headings = headings_of(waypoints);
+    let (pass_speed, seg_cap, _) = speed_profile(params, waypoints, &headings);
+    let seg_time = segment_times(params, waypoints, &headings, &pass_speed, &seg_cap);
+    // Summed from the end, as the follower's time-after table is (bit-identical).
+    seg_time[1..].iter().rev().fold(0.0, |acc, t| acc + t)
+}
+
 /// The speed each waypoint may be passed at and each segment's cap, m/s, and each
 /// corner's `sin(φ/2)`: a waypoint is a stop (0) at the start, at the end and beside a
 /// rotation in place; a corner turning the path by `φ` is passed at the speed whose
@@ -795,5 +819,26 @@ mod tests {
         }
         assert_eq!(trapezoid(0.0, 1.0, 1.0, 1.0), (0.0, 0.0));
         assert_eq!(trapezoid(1.0, 1.0, 1.0, f64::NAN), (0.0, 0.0));
+    }
+
+    #[test]
+    fn the_free_expected_duration_is_the_followers_to_the_bit() {
+        let params = ControlParams::default();
+        let w = |x: f64, y: f64, theta: Option<f64>| Waypoint { x, y, theta };
+        let plan = vec![
+            w(0.2, 0.2, Some(0.0)),
+            w(1.0, 0.2, None),
+            w(1.0, 0.2, Some(1.5)),
+            w(1.0, 0.9, None),
+            w(0.3, 1.4, Some(3.0)),
+        ];
+        let f = Follower::new(&params, &plan).unwrap();
+        assert!(f.expected_duration() > 5.0);
+        assert_eq!(
+            expected_duration(&params, &plan).to_bits(),
+            f.expected_duration().to_bits()
+        );
+        assert_eq!(expected_duration(&params, &[]), 0.0);
+        assert_eq!(expected_duration(&params, &[w(f64::NAN, 0.0, None)]), 0.0);
     }
 }

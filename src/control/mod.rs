@@ -7,7 +7,9 @@ mod guard;
 pub mod pid;
 
 pub use config::{ControlParams, RawControl};
-pub use follower::{FollowStatus, Follower, FollowerOutput, Progress, StopReason};
+pub use follower::{
+    expected_duration, FollowStatus, Follower, FollowerOutput, Progress, StopReason,
+};
 pub use guard::{Guarded, WallGuard};
 pub use pid::{Pid, PidGains};
 

@@ -1471,6 +1471,59 @@ mod tests {
     }
 
     #[test]
+    fn an_adopted_map_replaces_the_survey_and_enters_at_first_sight() {
+        let w = world();
+        let truth = Pose2::new(1.0, 1.0, 0.0);
+        let tight = Matrix3::from_diagonal_element(1e-6);
+        // Tag 4 mapped 1 cm off its survey by a run before; tag 7 found by it.
+        let t4 = Pose2::new(2.0, 0.01, 3.0);
+        let t7 = Pose2::new(3.0, 1.5, 3.14);
+        let mut ekf = Ekf::new(&base_params(), &w, truth).unwrap();
+        assert_eq!(ekf.adopt_map(&[(4, t4, tight), (7, t7, tight)]).unwrap(), 2);
+        assert_eq!(ekf.dim(), 3, "priors enter at their first sight");
+        for (id, tag) in [(4, t4), (7, t7)] {
+            let o = ekf.update(&seen(id, &truth, &tag, 1e-4));
+            assert!(matches!(o, UpdateOutcome::Applied { .. }), "{id}: {o:?}");
+            let lm = ekf.landmark(id).unwrap();
+            assert!((lm.pose.translation() - tag.translation()).norm() < 1e-3);
+            assert!(lm.cov[(0, 0)] <= 1e-6 + 1e-12, "{}", lm.cov);
+        }
+        assert!(is_spd(&ekf.covariance()));
+        // In localization mode the tags already in the state take the prior; a tag
+        // outside the world is not used.
+        let loc = EkfParams {
+            landmarks: LandmarkMode::Localization,
+            ..base_params()
+        };
+        let mut ekf = Ekf::new(&loc, &w, truth).unwrap();
+        assert_eq!(ekf.adopt_map(&[(4, t4, tight), (7, t7, tight)]).unwrap(), 1);
+        let lm = ekf.landmark(4).unwrap();
+        assert_eq!(lm.pose, t4);
+        assert_eq!(lm.cov, tight);
+        assert!(is_spd(&ekf.covariance()));
+        // A covariance that is no covariance is an error naming the tag.
+        let e = ekf
+            .adopt_map(&[(9, t7, Matrix3::from_diagonal_element(-1.0))])
+            .unwrap_err();
+        assert!(e.to_string().contains("tag 9"), "{e}");
+        assert!(ekf
+            .adopt_map(&[(9, Pose2::new(f64::NAN, 0.0, 0.0), tight)])
+            .is_err());
+    }
+
+    #[test]
+    fn a_resumed_start_covariance_replaces_the_initial_sigma() {
+        let mut ekf = Ekf::new(&base_params(), &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
+        let cov = Matrix3::from_diagonal(&Vector3::new(4e-4, 9e-4, 1e-2));
+        ekf.set_pose_covariance(&cov).unwrap();
+        assert_eq!(ekf.pose().cov, cov);
+        assert!(ekf.set_pose_covariance(&Matrix3::zeros()).is_err());
+        assert!(ekf
+            .set_pose_covariance(&Matrix3::from_diagonal_element(f64::INFINITY))
+            .is_err());
+    }
+
+    #[test]
     fn a_gated_first_sight_of_a_surveyed_tag_leaves_the_state_as_it_was() {
         let mut ekf = Ekf::new(&base_params(), &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
         ekf.update(&meas(3, 1.0, 0.5, 3.0, 1e-4));

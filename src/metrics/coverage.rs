@@ -343,6 +343,39 @@ pub fn poses_from_waypoints(w: &[crate::planning::Waypoint]) -> Vec<Pose2> {
 mod tests {
     use super::*;
 
+    #[test]
+    fn visits_round_trip_through_cells_and_add_up() {
+        let w = World {
+            width: 1.0,
+            height: 0.8,
+            obstacles: vec![],
+            tags: vec![],
+        };
+        let robot = Robot {
+            radius: 0.125,
+            length: 0.19,
+            width: 0.16,
+        };
+        let mut a = CoverageMap::new(&w, &robot, 0.1, 0.02, None);
+        a.add_trajectory(&[Pose2::new(0.3, 0.3, 0.0), Pose2::new(0.7, 0.3, 0.0)]);
+        a.add_pose(&Pose2::new(0.5, 0.3, 0.0));
+        let cells = a.to_cells();
+        assert!(cells.runs.len() < a.visits.len() / 4, "run-length coded");
+        let mut b = CoverageMap::new(&w, &robot, 0.1, 0.02, None);
+        b.add_cells(&cells).unwrap();
+        assert_eq!(b.visits, a.visits);
+        // Added to what is there: a second visit is overlap.
+        b.add_cells(&cells).unwrap();
+        assert!(b.visits.iter().zip(&a.visits).all(|(x, y)| *x == 2 * *y));
+        // Another grid is refused, saying which.
+        let mut c = CoverageMap::new(&w, &robot, 0.1, 0.01, None);
+        let e = c.add_cells(&cells).unwrap_err().to_string();
+        assert!(e.contains("0.02 m cells") && e.contains("0.01"), "{e}");
+        let mut short = cells.clone();
+        short.runs.pop();
+        assert!(b.add_cells(&short).is_err());
+    }
+
     fn room() -> (World, Robot) {
         (
             World {

@@ -457,11 +457,18 @@ impl RunData {
 
     /// What the touch-up did: coverage before it (the same trajectory as the run's
     /// coverage, cut at its start) and the estimate's own view before and after.
-    fn touch_up_summary(&self, after: &CoverageSummary) -> Option<TouchUpSummary> {
+    fn touch_up_summary(
+        &self,
+        after: &CoverageSummary,
+        before: Option<&CoverageSummary>,
+    ) -> Option<TouchUpSummary> {
         let (t0, rounds) = self.touch_up_start()?;
         let timed = self.timed_trajectory();
         let cut = timed.partition_point(|p| p.0 < t0);
-        let b = self.coverage_map_before_touch_up()?.summary();
+        let b = match before {
+            Some(b) => *b,
+            None => self.coverage_map_before_touch_up()?.summary(),
+        };
         let est: Vec<Pose2> = self.estimates.iter().map(|e| e.1.pose).collect();
         let est_cut = self.estimates.partition_point(|e| e.0 < t0);
         let eb = self.estimated_map_of(&est[..est_cut]).summary();
@@ -491,6 +498,16 @@ impl RunData {
 
     /// The summary figures, with the coverage already evaluated.
     pub fn summary(&self, coverage: &CoverageSummary) -> RunSummary {
+        self.summary_with(coverage, None)
+    }
+
+    /// [`RunData::summary`] with the coverage before the touch-up too, when the caller
+    /// has already evaluated it (the report draws that map).
+    pub fn summary_with(
+        &self,
+        coverage: &CoverageSummary,
+        before_touch_up: Option<&CoverageSummary>,
+    ) -> RunSummary {
         let errs = self.pose_errors();
         let rms = |v: &mut dyn Iterator<Item = f64>| {
             let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
@@ -573,7 +590,7 @@ impl RunData {
             truncated: self.truncated.is_some(),
             truncated_reason: self.truncated.clone(),
             pipeline_stats: self.stats.clone(),
-            touch_up: self.touch_up_summary(coverage),
+            touch_up: self.touch_up_summary(coverage, before_touch_up),
             resumed: self.resumed.as_ref().map(|r| {
                 let duration = self.span.map_or(0.0, |(a, b)| b - a);
                 ResumeSummary {

@@ -51,7 +51,11 @@ pub fn write_report(log: &RunLog, out: &Path) -> Result<(RunSummary, ReportFiles
         reason: e.to_string(),
     })?;
     let map = data.coverage_map();
-    let summary = data.summary(&map.summary());
+    let before = data.coverage_map_before_touch_up();
+    let summary = data.summary_with(
+        &map.summary(),
+        before.as_ref().map(|m| m.summary()).as_ref(),
+    );
     let files = ReportFiles {
         coverage_png: out.join("coverage.png"),
         slam_png: out.join("slam.png"),
@@ -70,7 +74,6 @@ pub fn write_report(log: &RunLog, out: &Path) -> Result<(RunSummary, ReportFiles
         100.0 * summary.coverage_reachable,
         summary.trajectory
     );
-    let before = data.coverage_map_before_touch_up();
     draw::coverage_png(
         &data.config.world,
         &map,

@@ -6,8 +6,10 @@
 
 use super::PipelineError;
 use super::RunOutcome;
-use crate::config::Config;
-use crate::control::{FollowStatus, Follower, StopReason, WallGuard};
+use crate::config::{Config, PipelineParams};
+use crate::control::{
+    expected_duration, ControlParams, FollowStatus, Follower, StopReason, WallGuard,
+};
 use crate::drive::{MotorCalib, MotorCommand, MotorModel, PidCalib};
 use crate::estimation::{Estimator, UpdateOutcome};
 use crate::geometry::Pose2;
@@ -15,9 +17,10 @@ use crate::metrics::coverage::{poses_from_waypoints, CellClass, CoverageMap};
 use crate::metrics::summary::{TOUCH_UP_EVENT, TOUCH_UP_STARTED};
 use crate::msg::{PoseEstimate, TagDetections, Twist};
 use crate::planning::grid::squared_edt;
-use crate::planning::{touch_up, Waypoint};
+use crate::planning::{touch_up, PlannerParams, Waypoint};
 use crate::runlog::Resumed;
 use crate::time::{Stamped, Time};
+use crate::world::{Robot, World};
 use nalgebra::{Matrix3, Vector3};
 
 /// Yaw rate of the search turn when localization is lost, rad/s: slow enough for the
@@ -227,7 +230,7 @@ impl RunLimits {
     /// duration unless `[pipeline] timeout` is set).
     pub fn from_config(cfg: &Config, plan: &[Waypoint]) -> Self {
         let p = &cfg.pipeline;
-        let expected = Follower::new(&cfg.control, plan).map_or(0.0, |f| f.expected_duration());
+        let expected = expected_duration(&cfg.control, plan);
         Self {
             first_fix_timeout: p.first_fix_timeout,
             stopped_abort: p.stopped_abort,
@@ -290,14 +293,28 @@ pub struct ControlStage {
     eta: f64,
     /// The floor the estimate says the footprint has swept, for the touch-up.
     swept: Option<Swept>,
-    /// The run's config (the touch-up plans with it).
-    cfg: Config,
+    /// What the touch-up (and a resumed run's follower) plans and drives with.
+    setup: FollowSetup,
     /// The tuned gains, for the touch-up's follower.
     gains: Option<PidCalib>,
     /// The start's bound on the position sigma, m (`[control] localize_sigma`).
     localize_sigma: f64,
     /// Latched once the robot has been localized well enough to start.
     localized: bool,
+}
+
+/// The parts of the config the stage plans and builds followers with after its start.
+struct FollowSetup {
+    /// The room (the touch-up's planner).
+    world: World,
+    /// The robot body.
+    robot: Robot,
+    /// `[planner]`: the touch-up's keys and clearances.
+    planner: PlannerParams,
+    /// `[control]`: the followers' limits.
+    control: ControlParams,
+    /// `[pipeline]`: the time limit of a touch-up.
+    pipeline: PipelineParams,
 }
 
 /// The estimated sweep and the touch-up rounds.
@@ -379,7 +396,13 @@ impl ControlStage {
             remaining: f64::NAN,
             eta: f64::NAN,
             swept,
-            cfg: cfg.clone(),
+            setup: FollowSetup {
+                world: cfg.world.clone(),
+                robot: cfg.robot.clone(),
+                planner: cfg.planner.clone(),
+                control: cfg.control.clone(),
+                pipeline: cfg.pipeline.clone(),
+            },
             gains: calib.pid,
             // Above the follower's own bound it would start only to stop at once.
             localize_sigma: cfg
@@ -396,7 +419,7 @@ impl ControlStage {
     /// `plan` is the whole plan the stage was built for.
     pub fn resume(&mut self, from: &Resumed, plan: &[Waypoint]) -> Result<(), PipelineError> {
         let next = from.next_waypoint.min(plan.len().saturating_sub(1));
-        let mut follower = Follower::new(&self.cfg.control, &plan[next..])?;
+        let mut follower = Follower::new(&self.setup.control, &plan[next..])?;
         if let Some(pid) = self.gains {
             follower.set_gains(pid.position, pid.heading);
         }
@@ -428,7 +451,7 @@ impl ControlStage {
     /// `None` when there is nothing (more) to do and the run may end.
     fn next_touch_up(&mut self, estimate: &PoseEstimate) -> Option<(String, bool)> {
         let s = self.swept.as_mut()?;
-        let p = &self.cfg.planner;
+        let p = &self.setup.planner;
         if s.rounds >= p.touch_up_rounds {
             return None;
         }
@@ -439,8 +462,8 @@ impl ControlStage {
             .collect();
         let round = s.rounds;
         let plan = match touch_up(
-            &self.cfg.world,
-            &self.cfg.robot,
+            &self.setup.world,
+            &self.setup.robot,
             p,
             &missed,
             estimate.pose.translation(),
@@ -458,15 +481,15 @@ impl ControlStage {
                 false,
             ));
         }
-        let Ok(mut follower) = Follower::new(&self.cfg.control, &plan.waypoints) else {
+        let Ok(mut follower) = Follower::new(&self.setup.control, &plan.waypoints) else {
             return None;
         };
         if let Some(pid) = self.gains {
             follower.set_gains(pid.position, pid.heading);
         }
-        if self.cfg.pipeline.timeout <= 0.0 {
+        if self.setup.pipeline.timeout <= 0.0 {
             // The limit follows the plan: the touch-up gets its own share.
-            self.limits.timeout += self.cfg.pipeline.time_limit(follower.expected_duration());
+            self.limits.timeout += self.setup.pipeline.time_limit(follower.expected_duration());
         }
         self.follower = follower;
         self.base = self.total;
@@ -649,6 +672,16 @@ mod tests {
         ]
     }
 
+    fn stage(c: &Config) -> ControlStage {
+        ControlStage::new(
+            c,
+            &MotorCalib::default(),
+            &plan(),
+            RunLimits::from_config(c, &plan()),
+        )
+        .unwrap()
+    }
+
     fn est(x: f64) -> PoseEstimate {
         PoseEstimate {
             pose: Pose2::new(x, 1.0, 0.0),
@@ -707,13 +740,7 @@ mod tests {
     #[test]
     fn holds_still_until_fixed_then_aborts_at_the_first_fix_timeout() {
         let c = cfg();
-        let mut s = ControlStage::new(
-            &c,
-            &MotorCalib::default(),
-            &plan(),
-            RunLimits::from_config(&c, &plan()),
-        )
-        .unwrap();
+        let mut s = stage(&c);
         let step = s.step(1.0, &est(1.0), false, true);
         assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
         assert_eq!(step.end, None);
@@ -734,13 +761,7 @@ mod tests {
     fn holds_the_wheels_at_zero_until_the_position_sigma_is_under_the_bound() {
         let c = cfg();
         let bound = c.control.localize_sigma;
-        let mut s = ControlStage::new(
-            &c,
-            &MotorCalib::default(),
-            &plan(),
-            RunLimits::from_config(&c, &plan()),
-        )
-        .unwrap();
+        let mut s = stage(&c);
         // A tag fused, but the estimate is not sure enough yet: still, no end.
         for k in 0..20 {
             let step = s.step(0.1 * f64::from(k), &est_sigma(2.0 * bound), true, true);
@@ -763,13 +784,7 @@ mod tests {
         assert!(s.localized());
         assert!(step.events.iter().all(|e| !e.starts_with("localized")));
         // Never under the bound: the run ends at the first-fix timeout, saying why.
-        let mut s = ControlStage::new(
-            &c,
-            &MotorCalib::default(),
-            &plan(),
-            RunLimits::from_config(&c, &plan()),
-        )
-        .unwrap();
+        let mut s = stage(&c);
         let step = s.step(5.5, &est_sigma(2.0 * bound), true, true);
         assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
         match step.end {
@@ -779,28 +794,36 @@ mod tests {
             e => panic!("{e:?}"),
         }
         // The sigma alone is not enough: without a tag fused the robot never starts.
-        let mut s = ControlStage::new(
-            &c,
-            &MotorCalib::default(),
-            &plan(),
-            RunLimits::from_config(&c, &plan()),
-        )
-        .unwrap();
+        let mut s = stage(&c);
         let step = s.step(1.0, &est_sigma(0.001), false, true);
         assert_eq!(step.status, FollowStatus::Settling);
         assert!(!s.localized());
     }
 
     #[test]
-    fn done_ends_after_settling_and_reports_once() {
+    fn stop_after_ends_the_run_as_interrupted() {
         let c = cfg();
         let mut s = ControlStage::new(
             &c,
             &MotorCalib::default(),
             &plan(),
-            RunLimits::from_config(&c, &plan()),
+            RunLimits {
+                stop_after: Some(0.5),
+                ..RunLimits::from_config(&c, &plan())
+            },
         )
         .unwrap();
+        assert_eq!(s.step(0.45, &est(1.0), true, true).end, None);
+        match s.step(0.5, &est(1.0), true, true).end {
+            Some(RunOutcome::Aborted(r)) => assert!(r.starts_with(STOPPED_AFTER), "{r}"),
+            e => panic!("{e:?}"),
+        }
+    }
+
+    #[test]
+    fn done_ends_after_settling_and_reports_once() {
+        let c = cfg();
+        let mut s = stage(&c);
         let mut t = 0.0;
         let mut done_events = 0;
         let mut end = None;
