@@ -62,6 +62,9 @@ pub struct RawEkf {
     pub wheel_lag: f64,
     /// Mahalanobis gate: chi-square threshold on 3 degrees of freedom.
     pub gate_chi2: f64,
+    /// Relocalize after this many frames in a row whose every known tag was gated,
+    /// all placing the robot at one pose (0: never).
+    pub relocalize_after: u32,
     /// "slam" | "localization".
     pub landmarks: LandmarkMode,
     /// "covariance" | "fixed": how the world's tags enter (both modes).
@@ -117,6 +120,9 @@ const DEFAULT_BIAS_PRIOR_SIGMA: [f64; 5] = [0.05, 0.05, 0.05, 0.1, 0.1];
 /// 1 % and 0.02 rad/m per minute (0.0013 · √60 ≈ 0.01).
 const DEFAULT_BIAS_WALK_SIGMA: [f64; 5] = [0.0013, 0.0013, 0.0013, 0.0026, 0.0026];
 
+/// Largest `relocalize_after`: a minute of frames at 30 fps.
+const MAX_RELOCALIZE_AFTER: u32 = 1800;
+
 impl Default for RawEkf {
     fn default() -> Self {
         Self {
@@ -127,6 +133,8 @@ impl Default for RawEkf {
             wheel_lag: DEFAULT_WHEEL_LAG,
             // chi-square, 3 dof, 99.9 %: one good measurement in a thousand is gated.
             gate_chi2: 16.27,
+            // Half a second at 10 fps: longer than a burst of false detections.
+            relocalize_after: 5,
             landmarks: LandmarkMode::Slam,
             landmark_prior: LandmarkPrior::Covariance,
             landmark_sigma: DEFAULT_LANDMARK_SIGMA.to_vec(),
@@ -188,6 +196,9 @@ pub struct EkfParams {
     pub wheel_lag: f64,
     /// Chi-square gate (3 dof).
     pub gate_chi2: f64,
+    /// Frames gated in a row, agreeing on one pose, before the robot is relocalized
+    /// from them (0: never).
+    pub relocalize_after: u32,
     /// SLAM or localization.
     pub landmarks: LandmarkMode,
     /// How the world's tags enter the filter.
@@ -213,6 +224,7 @@ impl Default for EkfParams {
             max_future: raw.max_future,
             wheel_lag: raw.wheel_lag,
             gate_chi2: raw.gate_chi2,
+            relocalize_after: raw.relocalize_after,
             landmarks: raw.landmarks,
             landmark_prior: raw.landmark_prior,
             landmark_sigma: DEFAULT_LANDMARK_SIGMA,
@@ -325,6 +337,15 @@ impl Section for RawEkf {
                 ),
             ));
         }
+        if self.relocalize_after > MAX_RELOCALIZE_AFTER {
+            return Err(FieldError::new(
+                "relocalize_after",
+                format!(
+                    "must be at most {MAX_RELOCALIZE_AFTER} frames (0 turns it off), got {}",
+                    self.relocalize_after
+                ),
+            ));
+        }
         Ok(EkfParams {
             delay_mode: self.delay_mode,
             lag,
@@ -332,6 +353,7 @@ impl Section for RawEkf {
             max_future,
             wheel_lag,
             gate_chi2,
+            relocalize_after: self.relocalize_after,
             landmarks: self.landmarks,
             landmark_prior: self.landmark_prior,
             landmark_sigma,

@@ -78,6 +78,10 @@ pub enum UpdateOutcome {
         /// Why.
         reason: RejectReason,
     },
+    /// The robot was put where this measurement of a known tag says it is (a
+    /// relocalization after the estimate diverged): its pose and covariance follow
+    /// from the tag's and the measurement's alone.
+    Relocalized,
 }
 
 impl UpdateOutcome {
@@ -85,7 +89,7 @@ impl UpdateOutcome {
     pub fn changed_state(&self) -> bool {
         matches!(
             self,
-            UpdateOutcome::Applied { .. } | UpdateOutcome::Initialized
+            UpdateOutcome::Applied { .. } | UpdateOutcome::Initialized | UpdateOutcome::Relocalized
         )
     }
 }
@@ -761,6 +765,98 @@ impl Ekf {
         }
     }
 
+    /// A tag the filter knows (in the state, held fixed, or with a prior) and how
+    /// well: its pose and the trace of its position covariance, m² (0 when fixed).
+    pub fn known_tag(&self, id: u32) -> Option<(Pose2, f64)> {
+        if let Some(slot) = self.slot(id) {
+            let o = self.offset(slot);
+            let n = self.dim();
+            let p = block(self.state.p.as_slice(), n, o);
+            let x = &self.state.x;
+            return Some((Pose2::new(x[o], x[o + 1], x[o + 2]), p[(0, 0)] + p[(1, 1)]));
+        }
+        if let Some(tag) = self.fixed_pose(id) {
+            return Some((tag, 0.0));
+        }
+        self.survey_prior(id)
+            .map(|(tag, cov)| (tag, cov[(0, 0)] + cov[(1, 1)]))
+    }
+
+    /// Put the robot where the measurement `m` of a known tag says it is, forgetting
+    /// what the filter believed of the robot: robot = tag ⊕ rel⁻¹, with
+    /// P_rr = G_t P_tt G_tᵀ + G_z R G_zᵀ and the robot's cross-covariances G_t P_t·
+    /// (the robot is now a function of the tag and the measurement). The map is
+    /// untouched. A surveyed tag not yet in the state enters it first with its prior.
+    /// What the filter does when its estimate has diverged (a contact that stopped or
+    /// pushed the robot while the wheels turned): every tag in view is gated, and
+    /// would stay gated. `Rejected` when the tag is unknown or the measurement unusable.
+    pub fn relocalize(&mut self, m: &TagMeasurement) -> UpdateOutcome {
+        let r = match measurement::effective_covariance(&m.rel, &m.cov) {
+            Ok(r) => r,
+            Err(Invalid::NonFinite) => return rejected(RejectReason::NonFinite),
+            Err(Invalid::NotPositiveDefinite) => {
+                return rejected(RejectReason::NotPositiveDefinite)
+            }
+        };
+        if r.diagonal().amax() > MAX_MEASUREMENT_VARIANCE {
+            return rejected(RejectReason::CovarianceTooLarge);
+        }
+        let (tag, o) = if let Some(slot) = self.slot(m.id) {
+            let o = self.offset(slot);
+            let x = &self.state.x;
+            (Pose2::new(x[o], x[o + 1], x[o + 2]), Some(o))
+        } else if let Some(tag) = self.fixed_pose(m.id) {
+            (tag, None)
+        } else if let Some((tag, cov)) = self.survey_prior(m.id) {
+            let n = self.dim();
+            self.state.p.resize_mut(n + POSE_DIM, n + POSE_DIM, 0.0);
+            for a in 0..POSE_DIM {
+                for b in 0..POSE_DIM {
+                    self.state.p[(n + a, n + b)] = cov[(a, b)];
+                }
+            }
+            self.state.x.extend_from_slice(&[tag.x, tag.y, tag.yaw]);
+            self.state.ids.push(m.id);
+            (tag, Some(n))
+        } else {
+            return rejected(RejectReason::UnknownTag { id: m.id });
+        };
+        let (robot, g_tag, g_meas) = robot_from_tag_jacobians(&tag, &m.rel);
+        let n = self.dim();
+        let data = self.state.p.as_mut_slice();
+        // P read from its lower triangle (the authoritative half).
+        let get = |d: &[f64], i: usize, j: usize| if i >= j { d[j * n + i] } else { d[i * n + j] };
+        let ptt = match o {
+            Some(o) => block(data, n, o),
+            None => Matrix3::zeros(),
+        };
+        let prr = g_tag * ptt * g_tag.transpose() + g_meas * r * g_meas.transpose();
+        let prr = (prr + prr.transpose()) * 0.5;
+        if !robot.is_finite() || prr.iter().any(|v| !v.is_finite()) {
+            return rejected(RejectReason::NonFinite);
+        }
+        for j in POSE_DIM..n {
+            let v = match o {
+                Some(o) => {
+                    g_tag * Vector3::new(get(data, o, j), get(data, o + 1, j), get(data, o + 2, j))
+                }
+                None => Vector3::zeros(),
+            };
+            for a in 0..POSE_DIM {
+                data[j * n + a] = v[a];
+                data[a * n + j] = v[a];
+            }
+        }
+        for a in 0..POSE_DIM {
+            for b in 0..POSE_DIM {
+                data[b * n + a] = prr[(a, b)];
+            }
+        }
+        self.state.x[..POSE_DIM].copy_from_slice(&[robot.x, robot.y, robot.yaw]);
+        self.diag_ok = false;
+        UpdateOutcome::Relocalized
+    }
+
     /// The EKF correction with H = [H_r at 0, H_l at `lm` (absent for a fixed tag)].
     ///
     /// S comes from the six rows of T = P Hᵀ at H's blocks; one O(n) pass then builds
@@ -959,6 +1055,47 @@ impl Ekf {
         self.state.ids.push(id);
         UpdateOutcome::Initialized
     }
+}
+
+/// The robot pose at which a tag at `tag` is seen at `rel` (in `base_link`):
+/// tag ⊕ rel⁻¹.
+pub(crate) fn robot_from_tag(tag: &Pose2, rel: &Pose2) -> Pose2 {
+    robot_from_tag_jacobians(tag, rel).0
+}
+
+/// [`robot_from_tag`] with its Jacobians in the tag's pose and in `rel`.
+fn robot_from_tag_jacobians(tag: &Pose2, rel: &Pose2) -> (Pose2, Matrix3<f64>, Matrix3<f64>) {
+    let (dx, dy, dth) = (rel.x, rel.y, rel.yaw);
+    let phi = tag.yaw - dth;
+    let (s, c) = phi.sin_cos();
+    let robot = Pose2::new(
+        tag.x - c * dx + s * dy,
+        tag.y - s * dx - c * dy,
+        wrap_angle(phi),
+    );
+    let g_tag = Matrix3::new(
+        1.0,
+        0.0,
+        s * dx + c * dy,
+        0.0,
+        1.0,
+        -c * dx + s * dy,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let g_meas = Matrix3::new(
+        -c,
+        s,
+        -(s * dx + c * dy),
+        -s,
+        -c,
+        c * dx - s * dy,
+        0.0,
+        0.0,
+        -1.0,
+    );
+    (robot, g_tag, g_meas)
 }
 
 /// H's two non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`.
@@ -1509,6 +1646,45 @@ mod tests {
         assert!(ekf
             .adopt_map(&[(9, Pose2::new(f64::NAN, 0.0, 0.0), tight)])
             .is_err());
+    }
+
+    #[test]
+    fn relocalizing_puts_the_robot_where_the_tag_says_and_keeps_the_map() {
+        let w = world();
+        let truth = Pose2::new(1.2, 0.8, 0.3);
+        let mut ekf = Ekf::new(&base_params(), &w, truth).unwrap();
+        // Map both tags, then move the filter's robot far off by hand.
+        for t in &w.tags {
+            ekf.update(&seen(t.id, &truth, &t.pose, 1e-4));
+        }
+        let map: Vec<_> = w.tags.iter().map(|t| ekf.landmark(t.id).unwrap()).collect();
+        ekf.state.x[0] += 0.5;
+        ekf.state.x[2] -= 0.4;
+        let o = ekf.relocalize(&seen(4, &truth, &map[0].pose, 1e-4));
+        assert_eq!(o, UpdateOutcome::Relocalized);
+        let p = ekf.pose();
+        assert!(p.pose.distance(&truth) < 0.01 && (p.pose.yaw - truth.yaw).abs() < 0.01);
+        // As sure as the tag and one look at it allow, correlated with that tag.
+        assert!(
+            p.position_sigma() > 0.005 && p.position_sigma() < 0.05,
+            "{}",
+            p.position_sigma()
+        );
+        assert!(is_spd(&ekf.covariance()));
+        for (t, before) in w.tags.iter().zip(&map) {
+            assert_eq!(
+                ekf.landmark(t.id).unwrap().pose,
+                before.pose,
+                "the map is kept"
+            );
+        }
+        // An unknown tag is refused.
+        assert!(matches!(
+            ekf.relocalize(&meas(77, 1.0, 0.0, 0.0, 1e-4)),
+            UpdateOutcome::Rejected {
+                reason: RejectReason::UnknownTag { id: 77 }
+            }
+        ));
     }
 
     #[test]

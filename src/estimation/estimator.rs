@@ -15,10 +15,11 @@
 
 use super::config::{DelayMode, EkfParams, ProcessNoise};
 use super::ekf::{
-    predict_pose, Ekf, Landmark, RejectReason, RobotSnapshot, State, TwistBias, UpdateOutcome,
+    predict_pose, robot_from_tag, Ekf, Landmark, RejectReason, RobotSnapshot, State, TwistBias,
+    UpdateOutcome,
 };
 use super::Error;
-use crate::geometry::Pose2;
+use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::{PoseEstimate, TagDetections, TagMeasurement, Twist};
 use crate::time::{Stamped, Time};
 use crate::world::World;
@@ -34,7 +35,16 @@ enum Event {
     Advance,
     /// A tag measurement captured at this time.
     Measurement(TagMeasurement),
+    /// The robot put where this measurement says it is (the estimate had diverged).
+    Relocalize(TagMeasurement),
 }
+
+/// Two frames' implied robot poses within this distance agree (the robot moves a few
+/// centimetres between frames), m.
+const RELOCALIZE_AGREE_M: f64 = 0.1;
+
+/// ... and within this yaw, rad.
+const RELOCALIZE_AGREE_RAD: f64 = 0.15;
 
 /// The state after one event.
 #[derive(Debug, Clone)]
@@ -79,6 +89,9 @@ pub struct Counters {
     pub rollbacks: u64,
     /// Measurement updates recomputed while replaying after a rollback.
     pub replayed_updates: u64,
+    /// Relocalizations: the robot put where a tag said it was after frames whose
+    /// every known tag was gated (the estimate had diverged).
+    pub relocalized: u64,
 }
 
 impl Counters {
@@ -88,6 +101,7 @@ impl Counters {
             UpdateOutcome::Applied { .. } => &mut self.applied,
             UpdateOutcome::Initialized => &mut self.initialized,
             UpdateOutcome::Gated { .. } => &mut self.gated,
+            UpdateOutcome::Relocalized => &mut self.relocalized,
             UpdateOutcome::Rejected { reason } => match reason {
                 RejectReason::NonFinite => &mut self.rejected_nan,
                 RejectReason::NotPositiveDefinite
@@ -142,6 +156,10 @@ pub struct Estimator {
     last_twist: Twist,
     /// Outcome counters.
     counters: Counters,
+    /// `[ekf] relocalize_after` (0: never).
+    relocalize_after: u32,
+    /// Where the frames gated in a row so far put the robot.
+    diverged: Vec<Pose2>,
 }
 
 impl Estimator {
@@ -191,6 +209,8 @@ impl Estimator {
             now: t0,
             last_twist: Twist::default(),
             counters: Counters::default(),
+            relocalize_after: params.relocalize_after,
+            diverged: Vec::new(),
         })
     }
 
@@ -306,12 +326,95 @@ impl Estimator {
         Ok(out[0])
     }
 
-    /// Add every tag of one frame (one rollback for the whole frame).
+    /// Add every tag of one frame (one rollback for the whole frame). Frames whose
+    /// every known tag is gated, `[ekf] relocalize_after` in a row and all placing
+    /// the robot at one pose, are the estimate's own evidence that it has diverged
+    /// (a contact stopped or pushed the robot while the wheels turned): the robot is
+    /// then relocalized from the best-known tag of the last of them.
     pub fn add_detections(
         &mut self,
         d: &Stamped<TagDetections>,
     ) -> Result<Vec<UpdateOutcome>, Error> {
-        self.add_batch(d.stamp, &d.value.tags)
+        let out = self.add_batch(d.stamp, &d.value.tags)?;
+        self.watch_divergence(d.stamp, &d.value.tags, &out)?;
+        Ok(out)
+    }
+
+    /// The divergence rule of [`Estimator::add_detections`].
+    fn watch_divergence(
+        &mut self,
+        stamp: Time,
+        ms: &[TagMeasurement],
+        out: &[UpdateOutcome],
+    ) -> Result<(), Error> {
+        if self.relocalize_after == 0 {
+            return Ok(());
+        }
+        if out.iter().any(|o| o.changed_state()) {
+            self.diverged.clear();
+            return Ok(());
+        }
+        // The best-known tag among the gated ones, and where it puts the robot.
+        let best = ms
+            .iter()
+            .zip(out)
+            .filter(|(_, o)| matches!(o, UpdateOutcome::Gated { .. }))
+            .filter_map(|(m, _)| {
+                let (tag, spread) = self.ekf.known_tag(m.id)?;
+                Some((spread, *m, robot_from_tag(&tag, &m.rel)))
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        let Some((_, m, implied)) = best else {
+            return Ok(());
+        };
+        // Frames that disagree on the pose are noise (false detections), not evidence.
+        let agrees = self.diverged.iter().all(|p| {
+            p.distance(&implied) <= RELOCALIZE_AGREE_M
+                && wrap_angle(p.yaw - implied.yaw).abs() <= RELOCALIZE_AGREE_RAD
+        });
+        if !agrees {
+            self.diverged.clear();
+        }
+        self.diverged.push(implied);
+        if self.diverged.len() < self.relocalize_after as usize {
+            return Ok(());
+        }
+        self.diverged.clear();
+        self.insert_event(stamp, Event::Relocalize(m))
+    }
+
+    /// Insert `event` at `stamp` (after the records at that time) and replay the
+    /// records after it.
+    fn insert_event(&mut self, stamp: Time, event: Event) -> Result<(), Error> {
+        let head = self.head().t;
+        let t = match self.mode {
+            DelayMode::Replay => stamp.max(self.oldest()),
+            DelayMode::LaggedForward | DelayMode::None => head,
+        };
+        if t >= head {
+            if let Some(o) = self.append(t, event)? {
+                self.counters.count(&o);
+            }
+            return Ok(());
+        }
+        let k = self.records.partition_point(|r| r.t <= t);
+        self.counters.rollbacks += 1;
+        self.restore(k - 1);
+        self.predict_span(self.records[k - 1].t, t)?;
+        let o = self.apply(&event);
+        let mut rec = Record {
+            t,
+            event,
+            robot: RobotSnapshot::default(),
+            full: None,
+            outcome: o,
+        };
+        snapshot(&self.ekf, &mut rec, o.is_some_and(|o| o.changed_state()));
+        self.records.insert(k, rec);
+        if let Some(o) = &o {
+            self.counters.count(o);
+        }
+        self.replay_from(k + 1)
     }
 
     fn add_batch(
@@ -465,6 +568,7 @@ impl Estimator {
     fn apply(&mut self, event: &Event) -> Option<UpdateOutcome> {
         match event {
             Event::Measurement(m) => Some(self.ekf.update(m)),
+            Event::Relocalize(m) => Some(self.ekf.relocalize(m)),
             Event::Start | Event::Advance => None,
         }
     }
@@ -717,6 +821,142 @@ mod tests {
         assert!(e
             .set_control(2.0, Twist::new(f64::INFINITY, 0.0, 0.0))
             .is_err());
+    }
+
+    /// A filter that believes it is at the origin, sure of it to 1 mm, in a room of
+    /// two surveyed tags; the robot is truly at `truth`.
+    fn diverged(relocalize_after: u32) -> Estimator {
+        let mut w = world();
+        for (id, pose) in [
+            (1, Pose2::new(2.0, 1.0, 3.1)),
+            (2, Pose2::new(1.0, 3.0, -1.6)),
+        ] {
+            w.tags.push(crate::world::TagPlacement {
+                id,
+                pose,
+                size: 0.16,
+                height: 0.1,
+            });
+        }
+        let params = EkfParams {
+            initial_sigma: [1e-3, 1e-3, 1e-3],
+            landmark_sigma: [1e-3, 1e-3, 1e-3],
+            relocalize_after,
+            ..EkfParams::default()
+        };
+        Estimator::new(&params, &w, 0.0, Pose2::identity()).unwrap()
+    }
+
+    /// A frame of tag `id` (at `tag`) seen exactly from `robot` at `t`.
+    fn frame(t: Time, seq: u64, robot: &Pose2, tags: &[(u32, Pose2)]) -> Stamped<TagDetections> {
+        let tags = tags
+            .iter()
+            .map(|(id, tag)| {
+                let h = crate::estimation::measurement::predict(robot, tag).h;
+                TagMeasurement {
+                    id: *id,
+                    rel: Pose2::new(h[0], h[1], h[2]),
+                    cov: Matrix3::from_diagonal_element(1e-4),
+                }
+            })
+            .collect();
+        Stamped::new(
+            t,
+            TagDetections {
+                frame_seq: seq,
+                tags,
+            },
+        )
+    }
+
+    #[test]
+    fn frames_gated_in_a_row_that_agree_relocalize_the_robot() {
+        let truth = Pose2::new(0.4, 0.3, 0.2);
+        let t1 = (1, Pose2::new(2.0, 1.0, 3.1));
+        let mut e = diverged(5);
+        for k in 0..4 {
+            let t = 0.1 * f64::from(k + 1);
+            e.advance_to(t).unwrap();
+            let out = e
+                .add_detections(&frame(t, k as u64, &truth, &[t1]))
+                .unwrap();
+            assert!(matches!(out[0], UpdateOutcome::Gated { .. }), "{out:?}");
+        }
+        assert_eq!(e.counters().relocalized, 0, "four frames are not enough");
+        e.advance_to(0.5).unwrap();
+        e.add_detections(&frame(0.5, 4, &truth, &[t1])).unwrap();
+        assert_eq!(e.counters().relocalized, 1);
+        let p = e.latest();
+        assert!(p.pose.distance(&truth) < 1e-9, "{:?}", p.pose);
+        assert!((p.pose.yaw - truth.yaw).abs() < 1e-9);
+        assert!(p.position_sigma() > 1e-3 && p.position_sigma() < 0.05);
+        // From there on the tags are fused again.
+        e.advance_to(0.6).unwrap();
+        let out = e
+            .add_detections(&frame(
+                0.6,
+                5,
+                &truth,
+                &[t1, (2, Pose2::new(1.0, 3.0, -1.6))],
+            ))
+            .unwrap();
+        assert!(
+            out.iter()
+                .all(|o| matches!(o, UpdateOutcome::Applied { .. })),
+            "{out:?}"
+        );
+    }
+
+    #[test]
+    fn gated_frames_that_disagree_or_a_rule_turned_off_relocalize_nothing() {
+        let t1 = (1, Pose2::new(2.0, 1.0, 3.1));
+        // Each frame places the robot somewhere else (false detections): no evidence.
+        let mut e = diverged(3);
+        for k in 0..12 {
+            let t = 0.1 * f64::from(k + 1);
+            let at = Pose2::new(0.4 + 0.3 * f64::from(k % 2), 0.3, 0.2);
+            e.advance_to(t).unwrap();
+            e.add_detections(&frame(t, k as u64, &at, &[t1])).unwrap();
+        }
+        assert_eq!(e.counters().relocalized, 0);
+        // Off: never, however many.
+        let mut e = diverged(0);
+        let truth = Pose2::new(0.4, 0.3, 0.2);
+        for k in 0..12 {
+            let t = 0.1 * f64::from(k + 1);
+            e.advance_to(t).unwrap();
+            e.add_detections(&frame(t, k as u64, &truth, &[t1]))
+                .unwrap();
+        }
+        assert_eq!(e.counters().relocalized, 0);
+        assert_eq!(e.counters().gated, 12);
+    }
+
+    #[test]
+    fn a_late_relocalizing_frame_rolls_back_and_the_replay_keeps_it() {
+        // The delayed frames arrive 0.5 s after capture, the robot driving on.
+        let truth = Pose2::new(0.4, 0.3, 0.0);
+        let t1 = (1, Pose2::new(2.0, 1.0, 3.1));
+        let mut e = diverged(3);
+        e.set_control(0.0, Twist::new(0.1, 0.0, 0.0)).unwrap();
+        for k in 0..3 {
+            let capture = 0.1 * f64::from(k + 1);
+            let seen_from = Pose2::new(truth.x + 0.1 * capture, truth.y, 0.0);
+            e.advance_to(capture + 0.5).unwrap();
+            e.add_detections(&frame(capture, k as u64, &seen_from, &[t1]))
+                .unwrap();
+        }
+        assert_eq!(e.counters().relocalized, 1);
+        // At 0.8 s the robot is 0.08 m further along from where it truly was at 0.
+        let p = e.latest().pose;
+        assert!(
+            (p.x - (truth.x + 0.08)).abs() < 2e-3 && (p.y - truth.y).abs() < 2e-3,
+            "{p:?}"
+        );
+        // A later late control replays through the relocalization and keeps it.
+        e.set_control(0.7, Twist::new(0.1, 0.0, 0.0)).unwrap();
+        assert_eq!(e.counters().relocalized, 1);
+        assert!(e.latest().pose.distance(&p) < 1e-9);
     }
 
     fn lagged(mode: DelayMode, lag: f64) -> Estimator {

@@ -15,7 +15,7 @@ use crate::msg::{TagDetections, WheelPwm};
 use crate::planning::PlanFile;
 use crate::planning::Waypoint;
 use crate::runlog::sink::{event, landmarks_record, log_frame, ChannelSink, Sink};
-use crate::runlog::{Record, Resumed};
+use crate::runlog::{Level, Record, Resumed};
 use crate::sim::Simulator;
 use crate::time::{Stamped, Time};
 use crate::vision::CameraModel;
@@ -397,5 +397,12 @@ fn apply_detections(
         frame_seq: det.value.frame_seq,
         tags: det.value.tags.clone(),
     });
+    if let Some(text) = ekf.take_relocalization() {
+        sink.put(Record::Event {
+            t: arrival,
+            level: Level::Warn,
+            text,
+        });
+    }
     Ok(())
 }

@@ -32,6 +32,9 @@ pub const RECOVERY_YAW_RATE: f64 = 0.5;
 /// goes on for a few degrees once the wheels are stopped), and a nudge.
 pub const RESUME_SIGMA: [f64; 3] = [0.02, 0.02, 0.1];
 
+/// Event text when the filter relocalized the robot (followed by why and how far).
+pub const RELOCALIZED: &str = "relocalized";
+
 /// The delay-compensated EKF as a pipeline stage. Its inputs, in the order they are
 /// applied, fully determine its outputs: that order is what the run log records and
 /// what `roomba replay` re-applies.
@@ -40,6 +43,10 @@ pub struct EstimatorStage {
     est: Estimator,
     /// A tag has been fused or mapped: the robot may move.
     fixed: bool,
+    /// The last relocalization reported, if not yet taken: its event text.
+    relocalized: Option<String>,
+    /// `[ekf] relocalize_after`, for the event's text.
+    relocalize_after: u32,
 }
 
 impl EstimatorStage {
@@ -48,6 +55,8 @@ impl EstimatorStage {
         Ok(Self {
             est: Estimator::new(&cfg.ekf, &cfg.world, t0, start)?,
             fixed: false,
+            relocalized: None,
+            relocalize_after: cfg.ekf.relocalize_after,
         })
     }
 
@@ -69,6 +78,8 @@ impl EstimatorStage {
                 &from.landmarks,
             )?,
             fixed: true,
+            relocalized: None,
+            relocalize_after: cfg.ekf.relocalize_after,
         })
     }
 
@@ -82,7 +93,26 @@ impl EstimatorStage {
         &mut self,
         det: &Stamped<TagDetections>,
     ) -> Result<Vec<UpdateOutcome>, PipelineError> {
-        Ok(self.est.add_detections(det)?)
+        let (before, n) = (self.est.latest(), self.est.counters().relocalized);
+        let out = self.est.add_detections(det)?;
+        if self.est.counters().relocalized > n {
+            let after = self.est.latest();
+            self.relocalized = Some(format!(
+                "{RELOCALIZED}: every tag in view gated for {} frames (a contact, or an estimate \
+                 that diverged); the estimate moved {:.3} m and {:.1} deg to where the tags put it",
+                self.relocalize_after,
+                before.pose.distance(&after.pose),
+                crate::geometry::wrap_angle(after.pose.yaw - before.pose.yaw)
+                    .abs()
+                    .to_degrees()
+            ));
+        }
+        Ok(out)
+    }
+
+    /// The event text of a relocalization since the last call, if there was one.
+    pub fn take_relocalization(&mut self) -> Option<String> {
+        self.relocalized.take()
     }
 
     /// Bring the filter up to `t` and return the estimate the follower steers by.

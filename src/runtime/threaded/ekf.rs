@@ -95,6 +95,10 @@ pub(super) fn ekf_loop(
                 frame_seq: d.value.frame_seq,
                 tags: d.value.tags.clone(),
             });
+            if let Some(e) = ekf.take_relocalization() {
+                tracing::warn!("{e}");
+                sink.put(warn(t, &e));
+            }
         }
         if let Some(a) = arrival.get() {
             watch.frames(a, arrival.count());
