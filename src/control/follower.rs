@@ -76,6 +76,8 @@ pub enum StopReason {
     },
     /// The pose estimate has NaN or infinite components.
     InvalidPose,
+    /// Backing off a contact (the run's control stage drives the back-off).
+    Contact,
 }
 
 impl std::fmt::Display for StopReason {
@@ -86,6 +88,7 @@ impl std::fmt::Display for StopReason {
                 "position uncertainty {sigma:.3} m exceeds the bound {bound:.3} m"
             ),
             StopReason::InvalidPose => write!(f, "pose estimate is not finite"),
+            StopReason::Contact => write!(f, "backing off a contact"),
         }
     }
 }
@@ -277,6 +280,17 @@ impl Follower {
     /// Index of the waypoint being driven to.
     pub fn index(&self) -> usize {
         self.index
+    }
+
+    /// Give up the waypoint being driven to and drive to the next (a waypoint that
+    /// contacts keep the robot from); the last one is kept. Returns whether it moved on.
+    pub fn skip(&mut self) -> bool {
+        if self.index + 1 < self.waypoints.len() {
+            self.advance();
+            true
+        } else {
+            false
+        }
     }
 
     /// One control step at `now` with the current pose estimate.

@@ -1,12 +1,14 @@
-//! PID, the waypoint follower, its wall guard and the base model it is tuned and tested
-//! on (pure library).
+//! PID, the waypoint follower, its wall guard, contact detection and the base model
+//! it is tuned and tested on (pure library).
 
 mod config;
+pub mod contact;
 pub mod follower;
 mod guard;
 pub mod pid;
 
 pub use config::{ControlParams, RawControl};
+pub use contact::{Contact, ContactWatch};
 pub use follower::{
     expected_duration, FollowStatus, Follower, FollowerOutput, Progress, StopReason,
 };

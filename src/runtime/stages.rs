@@ -7,8 +7,11 @@
 use super::PipelineError;
 use super::RunOutcome;
 use crate::config::{Config, PipelineParams};
+use crate::control::contact::{
+    backoff_twist, BACKOFF_HOLD, BACKOFF_SPEED, BACKOFF_TIME, CONTACT_WINDOW,
+};
 use crate::control::{
-    expected_duration, ControlParams, FollowStatus, Follower, StopReason, WallGuard,
+    expected_duration, ContactWatch, ControlParams, FollowStatus, Follower, StopReason, WallGuard,
 };
 use crate::drive::{MotorCalib, MotorCommand, MotorModel, PidCalib};
 use crate::estimation::{Estimator, UpdateOutcome};
@@ -21,7 +24,7 @@ use crate::planning::{touch_up, PlannerParams, Waypoint};
 use crate::runlog::Resumed;
 use crate::time::{Stamped, Time};
 use crate::world::{Robot, World};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// Yaw rate of the search turn when localization is lost, rad/s: slow enough for the
 /// camera to detect tags sweeping past (a tag stays in view for ~1 s at 0.5 rad/s).
@@ -240,6 +243,12 @@ impl CameraWatch {
     }
 }
 
+/// Event text when the control stage finds a contact (followed by the evidence).
+pub const CONTACT_EVENT: &str = "contact";
+
+/// Contacts on the way to one waypoint before it is given up for the next.
+const MAX_CONTACTS_PER_WAYPOINT: u32 = 3;
+
 /// The run-level limits the control stage enforces.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RunLimits {
@@ -331,6 +340,12 @@ pub struct ControlStage {
     localize_sigma: f64,
     /// Latched once the robot has been localized well enough to start.
     localized: bool,
+    /// Commanded against estimated travel: the evidence of a contact.
+    contact: ContactWatch,
+    /// The back-off under way: when it began and the direction backed away from.
+    backoff: Option<(Time, Vector2<f64>)>,
+    /// Contacts on the way to the current waypoint: (follower index, count).
+    contacts: (usize, u32),
 }
 
 /// The parts of the config the stage plans and builds followers with after its start.
@@ -440,6 +455,9 @@ impl ControlStage {
                 .localize_sigma
                 .min(cfg.control.max_position_sigma),
             localized: false,
+            contact: ContactWatch::default(),
+            backoff: None,
+            contacts: (0, 0),
         })
     }
 
@@ -575,6 +593,19 @@ impl ControlStage {
                 )));
             }
             (Twist::default(), FollowStatus::Settling)
+        } else if let Some((since, heading)) = self.backoff {
+            // Backing off a contact, then still for the tags to settle the estimate.
+            let dt = t - since;
+            if dt >= BACKOFF_TIME + BACKOFF_HOLD {
+                self.backoff = None;
+                self.contact.clear();
+            }
+            let twist = if dt < BACKOFF_TIME {
+                backoff_twist(&estimate.pose, &heading)
+            } else {
+                Twist::default()
+            };
+            (twist, FollowStatus::Stopped(StopReason::Contact))
         } else {
             self.sweep(estimate);
             let g = self.guard.steer_by(estimate);
@@ -592,7 +623,34 @@ impl ControlStage {
                 }
                 _ => out.twist,
             };
-            (twist, out.status)
+            match self.contact.step(t, &estimate.pose, &twist) {
+                Some(c) => {
+                    let index = self.follower.index();
+                    let n = if self.contacts.0 == index {
+                        self.contacts.1 + 1
+                    } else {
+                        1
+                    };
+                    self.contacts = (index, n);
+                    events.push(format!(
+                        "{CONTACT_EVENT}: {:.2} m commanded in {CONTACT_WINDOW} s, the estimate \
+                         moved {:.2} m; backing off {:.0} cm",
+                        c.commanded,
+                        c.moved,
+                        100.0 * BACKOFF_SPEED * BACKOFF_TIME
+                    ));
+                    if n >= MAX_CONTACTS_PER_WAYPOINT && self.follower.skip() {
+                        events.push(format!(
+                            "waypoint {} skipped after {n} contacts on the way to it",
+                            self.base + index
+                        ));
+                        self.contacts = (self.follower.index(), 0);
+                    }
+                    self.backoff = Some((t, c.heading));
+                    (Twist::default(), FollowStatus::Stopped(StopReason::Contact))
+                }
+                None => (twist, out.status),
+            }
         };
         let cmd = self.motor.command(&twist);
         match status {
@@ -848,6 +906,82 @@ mod tests {
             Some(RunOutcome::Aborted(r)) => assert!(r.starts_with(STOPPED_AFTER), "{r}"),
             e => panic!("{e:?}"),
         }
+    }
+
+    #[test]
+    fn a_robot_that_does_not_move_while_commanded_backs_off_then_gives_up_the_waypoint() {
+        let c = cfg();
+        let line = vec![
+            Waypoint {
+                x: 0.5,
+                y: 1.0,
+                theta: Some(0.0),
+            },
+            Waypoint {
+                x: 1.5,
+                y: 1.0,
+                theta: Some(0.0),
+            },
+            Waypoint {
+                x: 1.5,
+                y: 1.5,
+                theta: Some(0.0),
+            },
+        ];
+        let mut s = ControlStage::new(
+            &c,
+            &MotorCalib::default(),
+            &line,
+            RunLimits::from_config(&c, &line),
+        )
+        .unwrap();
+        // The robot reached the first waypoint and is stuck 0.3 m on, the tags holding
+        // the estimate there while the follower drives on.
+        let mut t = 0.0;
+        let mut x = 0.5;
+        while s.reached() == 0 {
+            t += 0.05;
+            s.step(t, &est(x), true, true);
+            x = 0.5;
+        }
+        let mut contacts = Vec::new();
+        let mut skipped = None;
+        let mut backing = 0;
+        while t < 40.0 && skipped.is_none() {
+            t += 0.05;
+            let step = s.step(t, &est(0.8), true, true);
+            if step.status == FollowStatus::Stopped(StopReason::Contact) {
+                // Backing off means backwards along the row (-x), then still.
+                assert!(step.cmd.expected.vx <= 1e-9, "{:?}", step.cmd.expected);
+                backing += 1;
+            }
+            for e in &step.events {
+                if e.starts_with(CONTACT_EVENT) {
+                    contacts.push(t);
+                } else if e.contains("skipped") {
+                    skipped = Some(e.clone());
+                }
+            }
+            assert_eq!(step.end, None, "{:?}", step.end);
+        }
+        assert_eq!(
+            contacts.len(),
+            MAX_CONTACTS_PER_WAYPOINT as usize,
+            "{contacts:?}"
+        );
+        // Each needs a whole window of evidence after the back-off before it.
+        assert!(contacts[0] >= CONTACT_WINDOW);
+        for w in contacts.windows(2) {
+            assert!(
+                w[1] - w[0] >= BACKOFF_TIME + BACKOFF_HOLD + CONTACT_WINDOW - 0.1,
+                "{w:?}"
+            );
+        }
+        // The loop ends at the third contact: two whole back-offs before it.
+        assert!(backing as f64 * 0.05 >= 2.0 * (BACKOFF_TIME + BACKOFF_HOLD) - 0.2);
+        assert!(skipped
+            .unwrap()
+            .contains("waypoint 1 skipped after 3 contacts"));
     }
 
     #[test]
