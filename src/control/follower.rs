@@ -282,6 +282,11 @@ impl Follower {
         self.index
     }
 
+    /// The waypoint being driven to (`None` once past the last).
+    pub fn target(&self) -> Option<Waypoint> {
+        self.waypoints.get(self.index).copied()
+    }
+
     /// Give up the waypoint being driven to and drive to the next (a waypoint that
     /// contacts keep the robot from); the last one is kept. Returns whether it moved on.
     pub fn skip(&mut self) -> bool {

@@ -1614,7 +1614,7 @@ mod tests {
         let tight = Matrix3::from_diagonal_element(1e-6);
         // Tag 4 mapped 1 cm off its survey by a run before; tag 7 found by it.
         let t4 = Pose2::new(2.0, 0.01, 3.0);
-        let t7 = Pose2::new(3.0, 1.5, 3.14);
+        let t7 = Pose2::new(3.0, 1.5, 3.1);
         let mut ekf = Ekf::new(&base_params(), &w, truth).unwrap();
         assert_eq!(ekf.adopt_map(&[(4, t4, tight), (7, t7, tight)]).unwrap(), 2);
         assert_eq!(ekf.dim(), 3, "priors enter at their first sight");

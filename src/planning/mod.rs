@@ -14,4 +14,4 @@ pub mod touch_up;
 pub use config::{HeadingMode, PlannerParams, RawPlanner, SecondPass};
 pub use plan_file::{write_plan, PlanError, PlanFile, Waypoint};
 pub use planner::{plan, Leg, LegKind, Plan, PlanStats, Planner, PlanningError};
-pub use touch_up::{touch_up, TouchUp};
+pub use touch_up::{link, touch_up, TouchUp};

@@ -265,7 +265,7 @@ impl<'a> Planner<'a> {
 
     /// True when every cell the segment a-b touches is set in `mask` (see
     /// [`Planner::segment_safe`]).
-    fn segment_in(&self, mask: &[bool], a: Vector2<f64>, b: Vector2<f64>) -> bool {
+    pub(super) fn segment_in(&self, mask: &[bool], a: Vector2<f64>, b: Vector2<f64>) -> bool {
         let ok = |i: i64, j: i64| {
             i >= 0
                 && j >= 0
@@ -334,7 +334,7 @@ impl<'a> Planner<'a> {
     /// A safe polyline from `a` to `b` (both cell centres of cells of `mask`, with
     /// `astar` searching `mask`): the straight segment when it is safe, otherwise A*
     /// simplified by RDP.
-    fn connect(
+    pub(super) fn connect(
         &self,
         mask: &[bool],
         astar: &mut AStar<'_>,

@@ -1,6 +1,8 @@
 //! Touch-up planning: short sweeps over the floor a run missed, from where the robot
-//! is, nearest patch first, joined by the planner's own safe links.
+//! is, nearest patch first, joined by the planner's own safe links; and the same links
+//! as detours, from wherever a contact left the robot back to its path.
 
+use super::astar::AStar;
 use super::grid::{component_of, feature_transform, label_components, Cell};
 use super::planner::{stats, Leg, LegKind, Planner, PlanningError};
 use super::{PlannerParams, Waypoint};
@@ -144,6 +146,33 @@ impl Planner<'_> {
         })
     }
 
+    /// A safe way from `from` to `to` through the perimeter band's safe set (the most
+    /// the planner allows near walls): the straight segment when it is safe, else A*
+    /// simplified, from the safe cell nearest `from` to the one nearest `to`. Starts
+    /// at `from` and ends at `to`.
+    pub fn link(
+        &self,
+        from: Vector2<f64>,
+        to: Vector2<f64>,
+    ) -> Result<Vec<Vector2<f64>>, PlanningError> {
+        let mask = &self.perimeter_safe;
+        if self.segment_in(mask, from, to) {
+            return Ok(vec![from, to]);
+        }
+        let a = self.grid.center(self.nearest_in(mask, from)?);
+        let b = self.grid.center(self.nearest_in(mask, to)?);
+        let mut astar = AStar::new(self.grid.nx, self.grid.ny, mask);
+        let mut pts = self.connect(mask, &mut astar, a, b);
+        if pts.first().is_some_and(|p| (p - from).norm() > 1e-9) {
+            pts.insert(0, from);
+        }
+        match pts.last_mut() {
+            Some(last) => *last = to,
+            None => pts.push(to),
+        }
+        Ok(pts)
+    }
+
     /// The cell of `mask` nearest to `p` (the robot may stand a little outside the
     /// perimeter band after a pass).
     fn nearest_in(&self, mask: &[bool], p: Vector2<f64>) -> Result<Cell, PlanningError> {
@@ -159,6 +188,17 @@ impl Planner<'_> {
                 safe_dist: self.perimeter_dist,
             })
     }
+}
+
+/// A safe way from `from` to `to` in `world` (see [`Planner::link`]).
+pub fn link(
+    world: &World,
+    robot: &Robot,
+    params: &PlannerParams,
+    from: Vector2<f64>,
+    to: Vector2<f64>,
+) -> Result<Vec<Vector2<f64>>, PlanningError> {
+    Planner::new(world, robot, params)?.link(from, to)
 }
 
 /// Plan the touch-up of `missed` floor in `world` from `from`.

@@ -11,7 +11,8 @@ use crate::control::contact::{
     backoff_twist, BACKOFF_HOLD, BACKOFF_SPEED, BACKOFF_TIME, CONTACT_WINDOW,
 };
 use crate::control::{
-    expected_duration, ContactWatch, ControlParams, FollowStatus, Follower, StopReason, WallGuard,
+    expected_duration, ContactWatch, ControlParams, FollowStatus, Follower, FollowerOutput,
+    StopReason, WallGuard,
 };
 use crate::drive::{MotorCalib, MotorCommand, MotorModel, PidCalib};
 use crate::estimation::{Estimator, UpdateOutcome};
@@ -20,7 +21,7 @@ use crate::metrics::coverage::{poses_from_waypoints, CellClass, CoverageMap};
 use crate::metrics::summary::{TOUCH_UP_EVENT, TOUCH_UP_STARTED};
 use crate::msg::{PoseEstimate, TagDetections, Twist};
 use crate::planning::grid::squared_edt;
-use crate::planning::{touch_up, PlannerParams, Waypoint};
+use crate::planning::{link, touch_up, PlannerParams, Waypoint};
 use crate::runlog::Resumed;
 use crate::time::{Stamped, Time};
 use crate::world::{Robot, World};
@@ -346,6 +347,8 @@ pub struct ControlStage {
     backoff: Option<(Time, Vector2<f64>)>,
     /// Contacts on the way to the current waypoint: (follower index, count).
     contacts: (usize, u32),
+    /// After a back-off, the way round what was hit to the waypoint being driven to.
+    detour: Option<Follower>,
 }
 
 /// The parts of the config the stage plans and builds followers with after its start.
@@ -458,6 +461,7 @@ impl ControlStage {
             contact: ContactWatch::default(),
             backoff: None,
             contacts: (0, 0),
+            detour: None,
         })
     }
 
@@ -480,6 +484,47 @@ impl ControlStage {
                 .map_err(|e| PipelineError::Stage(format!("resume: {e}")))?;
         }
         Ok(())
+    }
+
+    /// The detour from the estimate to the waypoint being driven to, through the
+    /// planner's safe set, when the straight way is not safe (a contact pushed the
+    /// robot off its path, or the waypoint lies round what it hit). Returns its event.
+    fn plan_detour(&mut self, estimate: &PoseEstimate) -> Option<String> {
+        let target = self.follower.target()?;
+        let s = &self.setup;
+        let pts = link(
+            &s.world,
+            &s.robot,
+            &s.planner,
+            estimate.pose.translation(),
+            target.pos(),
+        )
+        .ok()?;
+        if pts.len() <= 2 {
+            return None;
+        }
+        let mut wps: Vec<Waypoint> = pts[1..]
+            .iter()
+            .map(|p| Waypoint {
+                x: p.x,
+                y: p.y,
+                theta: None,
+            })
+            .collect();
+        if let Some(last) = wps.last_mut() {
+            *last = target;
+        }
+        let mut f = Follower::new(&s.control, &wps).ok()?;
+        if let Some(pid) = self.gains {
+            f.set_gains(pid.position, pid.heading);
+        }
+        let length: f64 = pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+        self.detour = Some(f);
+        Some(format!(
+            "detour: {} points, {length:.2} m round to waypoint {}",
+            wps.len(),
+            self.base + self.follower.index()
+        ))
     }
 
     /// Mark the floor under the estimated footprint (densified from the last pose).
@@ -599,6 +644,9 @@ impl ControlStage {
             if dt >= BACKOFF_TIME + BACKOFF_HOLD {
                 self.backoff = None;
                 self.contact.clear();
+                if let Some(e) = self.plan_detour(estimate) {
+                    events.push(e);
+                }
             }
             let twist = if dt < BACKOFF_TIME {
                 backoff_twist(&estimate.pose, &heading)
@@ -609,12 +657,38 @@ impl ControlStage {
         } else {
             self.sweep(estimate);
             let g = self.guard.steer_by(estimate);
-            let out = self.follower.process(t, &g.steer);
-            if let Some(k) = out.reached {
-                self.reached = self.reached.max(self.base + k + 1);
-            }
-            self.remaining = out.progress.distance_remaining;
-            self.eta = out.progress.eta;
+            let detoured = match &mut self.detour {
+                Some(d) => {
+                    let out = d.process(t, &g.steer);
+                    if out.status == FollowStatus::Done {
+                        self.detour = None;
+                        None
+                    } else {
+                        Some(out)
+                    }
+                }
+                None => None,
+            };
+            let out = match detoured {
+                // The detour ends at the plan's waypoint: the plan goes on from there.
+                Some(out) => FollowerOutput {
+                    status: match out.status {
+                        FollowStatus::Settling => FollowStatus::Following,
+                        s => s,
+                    },
+                    reached: None,
+                    ..out
+                },
+                None => {
+                    let out = self.follower.process(t, &g.steer);
+                    if let Some(k) = out.reached {
+                        self.reached = self.reached.max(self.base + k + 1);
+                    }
+                    self.remaining = out.progress.distance_remaining;
+                    self.eta = out.progress.eta;
+                    out
+                }
+            };
             // Lost: turn in place (always safe: the footprint stays inside the robot's
             // circle) until the camera finds a tag and the follower resumes.
             let twist = match out.status {

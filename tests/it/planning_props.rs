@@ -468,3 +468,22 @@ fn touch_up_sweeps_each_missed_patch_and_ignores_crumbs() {
     let none = roomba::planning::touch_up(w, r, p, &crumb, from, 0.002).unwrap();
     assert!(none.waypoints.is_empty() && none.patches == 0, "{none:?}");
 }
+
+#[test]
+fn a_detour_goes_round_the_obstacle_in_the_way_and_is_straight_when_nothing_is() {
+    let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml")).unwrap();
+    let (w, r, p) = (&cfg.world, &cfg.robot, &cfg.planner);
+    // Across the 0.4 m obstacle in the middle of the room.
+    let (from, to) = (Vector2::new(0.7, 1.25), Vector2::new(1.8, 1.25));
+    let d = roomba::planning::link(w, r, p, from, to).unwrap();
+    assert!(d.len() > 2, "{d:?}");
+    assert_eq!((d[0], *d.last().unwrap()), (from, to));
+    let m = min_segment_clearance(w, &d);
+    assert!(
+        m >= r.radius + p.perimeter_margin - p.resolution,
+        "clearance {m}"
+    );
+    // Nothing in the way: the straight segment.
+    let clear = roomba::planning::link(w, r, p, from, Vector2::new(0.7, 2.0)).unwrap();
+    assert_eq!(clear, vec![from, Vector2::new(0.7, 2.0)]);
+}
