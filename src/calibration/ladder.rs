@@ -182,6 +182,14 @@ pub fn measure_axis(
         });
     }
     let mut samples = Vec::with_capacity(plan.pwm.len() * 2);
+    // Where the ladder starts: a pair that ends far from here (forth and back do not
+    // cancel on a robot whose wheels are stronger one way, or whose radius is off) is
+    // followed by a way back, so the robot does not walk out of the tag's view.
+    let mut home: Option<Pose2> = None;
+    // There first, then back.
+    let order = [1.0, -1.0];
+    // (|PWM|, speed along the axis) of the last pair that moved, m/s or rad/s.
+    let mut last_moving: Option<(f64, f64)> = None;
     for (k, &mag) in plan.pwm.iter().enumerate() {
         if !(mag.is_finite() && mag > 0.0 && mag <= 255.0) {
             return Err(CalibError::Invalid {
@@ -189,25 +197,57 @@ pub fn measure_axis(
                 message: format!("ladder PWM must be in (0, 255], got {mag}"),
             });
         }
-        // Forth then back, so the robot ends each pair where it started.
+        // A step that the last one says would go further than the tag's view allows
+        // is held shorter (speed grows with PWM): a robot faster than the default one
+        // does not drive the tag out of view, or onto it, in one step.
+        let reach = match axis {
+            Axis::Rotate => MAX_STEP_TURN,
+            _ => MAX_STEP_TRAVEL,
+        };
+        let hold = match last_moving {
+            Some((p, v)) if v > 0.0 && v * mag / p * plan.hold > reach => {
+                (reach / (v * mag / p)).max(MIN_HOLD.min(plan.hold))
+            }
+            _ => plan.hold,
+        };
+        // There and back, so the robot ends each pair where it started.
         let mut pair = [(0.0, 0.0, Twist::default()); 2];
-        for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
-            *slot = measure_step(rig, kin, axis, sign * mag, plan.hold, k)?;
+        let mut end = Pose2::identity();
+        for (slot, sign) in pair.iter_mut().zip(order) {
+            let (step, before, after) = measure_step(rig, kin, axis, sign * mag, hold, k)?;
+            home.get_or_insert(before);
+            *slot = step;
+            end = after;
         }
         let short = pair
             .iter()
             .filter(|(speed, moved, _)| speed.abs() >= MOVING_WHEEL_SPEED && *moved > 0.0)
             .map(|(_, moved, _)| *moved)
             .fold(f64::INFINITY, f64::min);
-        if short < plan.target && plan.hold < plan.max_hold {
+        let mut held = hold;
+        if short < plan.target && hold < plan.max_hold {
             // Once, long enough to clear the target (rest-to-rest motion is proportional
             // to the on-time); again forth then back, so the robot never wanders off.
-            let hold = (plan.hold * RETRY_MARGIN * plan.target / short).min(plan.max_hold);
-            for (slot, sign) in pair.iter_mut().zip([1.0, -1.0]) {
-                *slot = measure_step(rig, kin, axis, sign * mag, hold, k)?;
+            held = (hold * RETRY_MARGIN * plan.target / short).min(plan.max_hold);
+            let hold = held;
+            for (slot, sign) in pair.iter_mut().zip(order) {
+                let (step, _, after) = measure_step(rig, kin, axis, sign * mag, hold, k)?;
+                *slot = step;
+                end = after;
             }
         }
-        for ((speed, _, twist), sign) in pair.into_iter().zip([1.0, -1.0]) {
+        let moved = pair[0].1.min(pair[1].1);
+        if pair
+            .iter()
+            .all(|(speed, _, _)| speed.abs() >= MOVING_WHEEL_SPEED)
+            && held > 0.0
+        {
+            last_moving = Some((mag, moved / held));
+        }
+        if let Some(home) = &home {
+            return_home(rig, home, end, k)?;
+        }
+        for ((speed, _, twist), sign) in pair.into_iter().zip(order) {
             samples.push(Sample {
                 pwm: sign * mag,
                 speed,
@@ -216,6 +256,80 @@ pub fn measure_axis(
         }
     }
     Ok(samples)
+}
+
+/// Longest travel of one ladder step, m (the default robot's fastest step, 0.27 m at
+/// PWM 180, stays just under it), and longest turn, rad.
+const MAX_STEP_TRAVEL: f64 = 0.28;
+/// See [`MAX_STEP_TRAVEL`].
+const MAX_STEP_TURN: f64 = 0.6;
+
+/// Shortest hold the step-length rule gives, s (the wheels' lag is about 0.1 s).
+const MIN_HOLD: f64 = 0.25;
+
+/// Off the ladder's start by more than this after a pair, the robot is brought back:
+/// m, rad. A robot whose forth and back cancel never is, and its ladder is as before.
+const HOME_TOLERANCE_M: f64 = 0.04;
+/// See [`HOME_TOLERANCE_M`].
+const HOME_TOLERANCE_RAD: f64 = 0.1;
+
+/// Correction pulses per axis of the way home.
+const HOME_PULSES: usize = 4;
+
+/// PWM of the way home (above every deadband the ladder has seen), and the longest
+/// pulse, s.
+const HOME_PWM: i16 = 90;
+/// See [`HOME_PWM`].
+const HOME_MAX_PULSE: f64 = 0.6;
+
+/// Bring the robot from `now` back near `home` (the ladder's start, both seen from
+/// the tags) when it has drifted: turn first (the tag stays in view), then forward,
+/// then sideways, in short pulses each measured from the tag. A way home that loses
+/// the tag ends quietly: the next step's own check says so.
+fn return_home(rig: &mut dyn Rig, home: &Pose2, now: Pose2, k: usize) -> Result<(), CalibError> {
+    let far = |p: &Pose2| {
+        let d = p.between(home);
+        d.translation().norm() > HOME_TOLERANCE_M || wrap_angle(d.yaw).abs() > HOME_TOLERANCE_RAD
+    };
+    if !far(&now) {
+        return Ok(());
+    }
+    let mut now = now;
+    for axis in [Axis::Rotate, Axis::Forward, Axis::Strafe] {
+        let tol = match axis {
+            Axis::Rotate => HOME_TOLERANCE_RAD,
+            _ => HOME_TOLERANCE_M,
+        };
+        // Speed of a pulse: measured by the first, refined by each.
+        let mut rate: Option<f64> = None;
+        for _ in 0..HOME_PULSES {
+            let off = axis.displacement(&now.between(home));
+            if off.abs() <= 0.5 * tol {
+                break;
+            }
+            let hold = match rate {
+                Some(v) if v > 0.0 => (0.8 * off.abs() / v).clamp(0.05, HOME_MAX_PULSE),
+                _ => 0.15,
+            };
+            let p = HOME_PWM * off.signum() as i16;
+            let pat = axis.pattern();
+            let on = rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), hold)?;
+            let Some(after) = rig.observe()? else {
+                return Ok(());
+            };
+            let moved = axis.displacement(&now.between(&after)).abs();
+            if on > 0.0 && moved > 0.0 {
+                rate = Some(moved / on);
+            }
+            tracing::debug!(
+                "{} ladder after step {}: way home, PWM {p} for {hold:.2} s moved {moved:.3}",
+                axis.name(),
+                k + 1
+            );
+            now = after;
+        }
+    }
+    Ok(())
 }
 
 /// One ladder step: observe, drive `pwm` for `hold`, observe; the wheel speed that
@@ -228,7 +342,7 @@ fn measure_step(
     pwm: f64,
     hold: f64,
     k: usize,
-) -> Result<(f64, f64, Twist), CalibError> {
+) -> Result<((f64, f64, Twist), Pose2, Pose2), CalibError> {
     let step = |what: &str| format!("{what} {} step {} (PWM {pwm})", axis.name(), k + 1);
     let before = rig.observe()?.ok_or_else(|| CalibError::NoTag {
         when: step("before"),
@@ -248,9 +362,13 @@ fn measure_step(
     })?;
     let delta = before.between(&after);
     Ok((
-        axis.wheel_speed(kin, &delta, on),
-        axis.displacement(&delta).abs(),
-        twist_of_motion(&delta, on),
+        (
+            axis.wheel_speed(kin, &delta, on),
+            axis.displacement(&delta).abs(),
+            twist_of_motion(&delta, on),
+        ),
+        before,
+        after,
     ))
 }
 

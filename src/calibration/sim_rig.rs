@@ -160,6 +160,9 @@ pub fn observe_pose(
 }
 
 /// Observe `OBSERVATIONS` times with `once` and take the median of the poses found.
+/// When none of them saw a tag, up to [`MORE_OBSERVATIONS`] more frames are looked at
+/// until [`MIN_POSES`] poses are found: frames are lost in bursts, and a burst is not
+/// a robot out of view.
 pub fn median_of_observations(
     mut once: impl FnMut() -> Result<Option<Pose2>, CalibError>,
 ) -> Result<Option<Pose2>, CalibError> {
@@ -169,8 +172,24 @@ pub fn median_of_observations(
             poses.push(p);
         }
     }
+    if poses.is_empty() {
+        for _ in 0..MORE_OBSERVATIONS {
+            if let Some(p) = once()? {
+                poses.push(p);
+                if poses.len() >= MIN_POSES {
+                    break;
+                }
+            }
+        }
+    }
     Ok(median_pose(&poses))
 }
+
+/// Frames looked at beyond [`OBSERVATIONS`] when those saw no tag.
+pub const MORE_OBSERVATIONS: usize = 15;
+
+/// Poses those extra frames look for (a median of three rejects one outlier).
+const MIN_POSES: usize = 3;
 
 /// Component-wise median of poses (yaw unwrapped around the first), `None` if empty.
 pub fn median_pose(poses: &[Pose2]) -> Option<Pose2> {

@@ -42,6 +42,9 @@ struct PlantRig {
     mirrored: bool,
     /// Observations left before the tag is lost (None: never).
     tag_budget: Option<usize>,
+    /// Extra on-time of every forward drive, as a share (wheels stronger forward
+    /// than back: a step there and back ends further on).
+    forward_bias: f64,
 }
 
 impl PlantRig {
@@ -59,6 +62,7 @@ impl PlantRig {
             range: 1.0,
             mirrored: false,
             tag_budget: None,
+            forward_bias: 0.0,
         }
     }
 }
@@ -84,14 +88,16 @@ impl Rig for PlantRig {
     }
 
     fn drive(&mut self, pwm: WheelPwm, duration: f64) -> Result<f64, CalibError> {
-        let n = (duration / H).round() as usize;
+        let forward = pwm.0.iter().all(|p| *p > 0);
+        let extra = if forward { self.forward_bias } else { 0.0 };
+        let n = (duration * (1.0 + extra) / H).round() as usize;
         for _ in 0..n {
             self.plant.step(&pwm, H);
         }
         for _ in 0..(SETTLE / H) as usize {
             self.plant.step(&WheelPwm::STOP, H);
         }
-        Ok(n as f64 * H)
+        Ok((n as f64 * H) / (1.0 + extra))
     }
 }
 
@@ -310,4 +316,17 @@ fn atomic_write_replaces_or_keeps_the_old_file() {
         e.to_string().contains("/nonexistent/dir/motors.toml"),
         "{e}"
     );
+}
+
+#[test]
+fn a_robot_stronger_forward_than_back_is_brought_home_and_calibrates() {
+    // 30 % more forward than back: each pair there and back ends up to 8 cm further on,
+    // past the tag's 0.45 m of view within the ladder, unless brought back.
+    let mut rig = PlantRig::new(3);
+    rig.forward_bias = 0.3;
+    rig.range = 0.45;
+    let report = run(&mut rig).expect("calibrates");
+    let end = rig.plant.pose();
+    assert!(end.translation().norm() < 0.1, "ended at {end:?}");
+    assert!(report.fits.iter().all(|f| f.calib.gain > 0.0));
 }
