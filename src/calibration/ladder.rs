@@ -214,7 +214,11 @@ pub fn measure_axis(
         let mut pair = [(0.0, 0.0, Twist::default()); 2];
         let mut end = Pose2::identity();
         for (slot, sign) in pair.iter_mut().zip(order) {
-            let (step, before, after) = measure_step(rig, kin, axis, sign * mag, hold, k)?;
+            let Step {
+                measured: step,
+                before,
+                after,
+            } = measure_step(rig, kin, axis, sign * mag, hold, k)?;
             home.get_or_insert(before);
             *slot = step;
             end = after;
@@ -231,7 +235,11 @@ pub fn measure_axis(
             held = (hold * RETRY_MARGIN * plan.target / short).min(plan.max_hold);
             let hold = held;
             for (slot, sign) in pair.iter_mut().zip(order) {
-                let (step, _, after) = measure_step(rig, kin, axis, sign * mag, hold, k)?;
+                let Step {
+                    measured: step,
+                    after,
+                    ..
+                } = measure_step(rig, kin, axis, sign * mag, hold, k)?;
                 *slot = step;
                 end = after;
             }
@@ -342,7 +350,7 @@ fn measure_step(
     pwm: f64,
     hold: f64,
     k: usize,
-) -> Result<((f64, f64, Twist), Pose2, Pose2), CalibError> {
+) -> Result<Step, CalibError> {
     let step = |what: &str| format!("{what} {} step {} (PWM {pwm})", axis.name(), k + 1);
     let before = rig.observe()?.ok_or_else(|| CalibError::NoTag {
         when: step("before"),
@@ -361,15 +369,26 @@ fn measure_step(
         when: step("after"),
     })?;
     let delta = before.between(&after);
-    Ok((
-        (
+    Ok(Step {
+        measured: (
             axis.wheel_speed(kin, &delta, on),
             axis.displacement(&delta).abs(),
             twist_of_motion(&delta, on),
         ),
         before,
         after,
-    ))
+    })
+}
+
+/// One measured ladder step.
+struct Step {
+    /// The wheel speed that explains the motion, the distance (or angle) moved along
+    /// the axis, and the mean body twist.
+    measured: (f64, f64, Twist),
+    /// The pose seen before the step.
+    before: Pose2,
+    /// The pose seen after it.
+    after: Pose2,
 }
 
 /// The constant body twist that moves the robot by `delta` (start body frame) in
