@@ -735,16 +735,10 @@ impl Ekf {
     /// first time is initialised (SLAM); a rejected or gated measurement leaves the
     /// state untouched.
     pub fn update(&mut self, m: &TagMeasurement) -> UpdateOutcome {
-        let r = match measurement::effective_covariance(&m.rel, &m.cov) {
+        let r = match usable_covariance(m) {
             Ok(r) => r,
-            Err(Invalid::NonFinite) => return rejected(RejectReason::NonFinite),
-            Err(Invalid::NotPositiveDefinite) => {
-                return rejected(RejectReason::NotPositiveDefinite)
-            }
+            Err(refused) => return refused,
         };
-        if r.diagonal().amax() > MAX_MEASUREMENT_VARIANCE {
-            return rejected(RejectReason::CovarianceTooLarge);
-        }
         let rel = Pose2::new(m.rel.x, m.rel.y, m.rel.yaw);
         if let Some(slot) = self.slot(m.id) {
             let o = self.offset(slot);
@@ -791,16 +785,10 @@ impl Ekf {
     /// pushed the robot while the wheels turned): every tag in view is gated, and
     /// would stay gated. `Rejected` when the tag is unknown or the measurement unusable.
     pub fn relocalize(&mut self, m: &TagMeasurement) -> UpdateOutcome {
-        let r = match measurement::effective_covariance(&m.rel, &m.cov) {
+        let r = match usable_covariance(m) {
             Ok(r) => r,
-            Err(Invalid::NonFinite) => return rejected(RejectReason::NonFinite),
-            Err(Invalid::NotPositiveDefinite) => {
-                return rejected(RejectReason::NotPositiveDefinite)
-            }
+            Err(refused) => return refused,
         };
-        if r.diagonal().amax() > MAX_MEASUREMENT_VARIANCE {
-            return rejected(RejectReason::CovarianceTooLarge);
-        }
         let (tag, o) = if let Some(slot) = self.slot(m.id) {
             let o = self.offset(slot);
             let x = &self.state.x;
@@ -1055,6 +1043,21 @@ impl Ekf {
         self.state.ids.push(id);
         UpdateOutcome::Initialized
     }
+}
+
+/// The covariance the filter uses for `m`, or the refusal of an unusable one.
+fn usable_covariance(m: &TagMeasurement) -> Result<Matrix3<f64>, UpdateOutcome> {
+    let r = match measurement::effective_covariance(&m.rel, &m.cov) {
+        Ok(r) => r,
+        Err(Invalid::NonFinite) => return Err(rejected(RejectReason::NonFinite)),
+        Err(Invalid::NotPositiveDefinite) => {
+            return Err(rejected(RejectReason::NotPositiveDefinite))
+        }
+    };
+    if r.diagonal().amax() > MAX_MEASUREMENT_VARIANCE {
+        return Err(rejected(RejectReason::CovarianceTooLarge));
+    }
+    Ok(r)
 }
 
 /// The robot pose at which a tag at `tag` is seen at `rel` (in `base_link`):

@@ -402,14 +402,7 @@ impl Estimator {
         self.restore(k - 1);
         self.predict_span(self.records[k - 1].t, t)?;
         let o = self.apply(&event);
-        let mut rec = Record {
-            t,
-            event,
-            robot: RobotSnapshot::default(),
-            full: None,
-            outcome: o,
-        };
-        snapshot(&self.ekf, &mut rec, o.is_some_and(|o| o.changed_state()));
+        let rec = self.record(t, event, o);
         self.records.insert(k, rec);
         if let Some(o) = &o {
             self.counters.count(o);
@@ -549,8 +542,8 @@ impl Estimator {
         Ok(o)
     }
 
-    /// Record the live filter's state after `event` at `t`, prune the window.
-    fn push(&mut self, t: Time, event: Event, o: Option<UpdateOutcome>) {
+    /// The history record of the live filter's state after `event` (outcome `o`) at `t`.
+    fn record(&self, t: Time, event: Event, o: Option<UpdateOutcome>) -> Record {
         let mut rec = Record {
             t,
             event,
@@ -559,6 +552,12 @@ impl Estimator {
             outcome: o,
         };
         snapshot(&self.ekf, &mut rec, o.is_some_and(|o| o.changed_state()));
+        rec
+    }
+
+    /// Record the live filter's state after `event` at `t`, prune the window.
+    fn push(&mut self, t: Time, event: Event, o: Option<UpdateOutcome>) {
+        let rec = self.record(t, event, o);
         self.records.push_back(rec);
         self.prune();
     }
