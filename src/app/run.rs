@@ -14,10 +14,11 @@ use crate::hw::serial::{Connector, SerialConnector};
 use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
 use crate::runtime::resume::{resume_from_file, resume_line};
+use crate::runtime::start_pose;
 use crate::runtime::threaded::{
     run_threaded, CameraFeed, Devices, EStop, Shutdown, ThreadedSetup, Timebase, WallTime,
 };
-use crate::runtime::{plan_start, RunOutcome};
+use crate::runtime::RunOutcome;
 use crate::time::{Clock, MonotonicClock};
 use crate::vision::CameraModel;
 use anyhow::Context;
@@ -140,10 +141,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let folder = RunFolder::create(args.out.as_deref(), started)?;
     let timebase = Arc::new(WallTime::new(clock));
     let t0 = timebase.now();
-    let start = match &resume {
-        Some(r) => r.estimate.pose,
-        None => plan_start(&plan.waypoints),
-    };
+    let start = start_pose(resume.as_ref(), &plan.waypoints);
     let motors_toml = std::fs::read_to_string(&motors_path).unwrap_or_default();
     let meta = Record::meta_from_files(
         &args.config,

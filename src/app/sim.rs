@@ -13,8 +13,9 @@ use crate::runlog::sink::{Sink, Tee};
 use crate::runlog::Record;
 use crate::runtime::resume::{resume_from_file, resume_line};
 use crate::runtime::sim_devices::{sim_devices, sim_devices_at};
+use crate::runtime::start_pose;
 use crate::runtime::threaded::{run_threaded, EStop, Shutdown, ThreadedSetup};
-use crate::runtime::{plan_start, run_lockstep_recorded, SimSetup};
+use crate::runtime::{run_lockstep_recorded, SimSetup};
 use crate::sim::randomize::randomize;
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
@@ -164,10 +165,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         None => format!("sim-lockstep-{camera_mode}"),
         Some(x) => format!("sim-threaded-{camera_mode}-x{x}"),
     };
-    let start = match &resume {
-        Some(r) => r.estimate.pose,
-        None => plan_start(&plan.waypoints),
-    };
+    let start = start_pose(resume.as_ref(), &plan.waypoints);
     let motors_toml = std::fs::read_to_string(&args.motors).unwrap_or_default();
     let meta = Record::meta_from_files(
         &args.config,

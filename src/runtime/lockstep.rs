@@ -54,6 +54,12 @@ pub fn plan_start(plan: &[Waypoint]) -> Pose2 {
         .unwrap_or_default()
 }
 
+/// Where the estimator starts: where the run resumed left its estimate, else the
+/// plan's start.
+pub fn start_pose(resume: Option<&Resumed>, plan: &[Waypoint]) -> Pose2 {
+    resume.map_or_else(|| plan_start(plan), |r| r.estimate.pose)
+}
+
 /// A lock-step run kept in memory: how it ended and every record it produced.
 #[derive(Debug, Clone)]
 pub struct LockstepRun {
@@ -162,10 +168,7 @@ fn run_into(
     // The filter's start comes from the plan (or where the run resumed left its
     // estimate), never from the simulator's truth.
     let resume = setup.resume.as_ref();
-    let start = match resume {
-        Some(r) => r.estimate.pose,
-        None => plan_start(&setup.plan),
-    };
+    let start = start_pose(resume, &setup.plan);
     let mut sim = cfg.simulator()?;
     // Put down by hand near the plan's start (or where a test says); the estimator
     // starts at the start itself. A resumed robot is where the run before left it.

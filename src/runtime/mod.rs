@@ -16,7 +16,7 @@ pub mod threaded;
 
 pub use lockstep::{
     plan_start, run_lockstep, run_lockstep_into, run_lockstep_placed, run_lockstep_recorded,
-    LockstepRun, SimSetup,
+    start_pose, LockstepRun, SimSetup,
 };
 pub use stages::RECOVERY_YAW_RATE;
 

@@ -87,8 +87,9 @@ pub fn resume_from(
         .min(plan.len());
     let estimates: Vec<_> = data.estimates.iter().map(|e| e.1.pose).collect();
     let swept_estimate = data.estimated_map_of(&estimates).to_cells();
-    let swept_truth = data.has_truth().then(|| data.coverage_map().to_cells());
-    let summary = data.summary(&data.coverage_map().summary());
+    let covered = data.coverage_map();
+    let swept_truth = data.has_truth().then(|| covered.to_cells());
+    let summary = data.summary(&covered.summary());
     let log_path = std::path::absolute(&log.path).unwrap_or_else(|_| log.path.clone());
     Ok(Resumed {
         log: log_path.display().to_string(),

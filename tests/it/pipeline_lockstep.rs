@@ -7,6 +7,7 @@
 use roomba::calibration::sim_rig::calibrate_in_sim;
 use roomba::calibration::CalibPlan;
 use roomba::config::Config;
+use roomba::drive::MotorCalib;
 use roomba::geometry::Pose2;
 use roomba::metrics::coverage::{poses_from_waypoints, CoverageMap};
 use roomba::metrics::summary::RunSummary;
@@ -31,16 +32,7 @@ fn setup() -> (Config, CameraModel) {
 #[test]
 fn a_calibrated_robot_covers_the_small_room() {
     let (cfg, camera) = setup();
-    let mut cp = CalibPlan {
-        delay: cfg.sim.delay,
-        ..CalibPlan::default()
-    };
-    for a in cp.axes.iter_mut() {
-        a.max_hold = a.max_hold.min(1.2);
-    }
-    let calib = calibrate_in_sim(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0), &cp)
-        .unwrap()
-        .calib;
+    let calib = calibrated(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0));
     let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
     let setup = SimSetup {
         config: &cfg,
@@ -75,13 +67,9 @@ fn a_calibrated_robot_covers_the_small_room() {
     assert_eq!(last_pwm, Some(roomba::msg::WheelPwm::STOP));
 }
 
-/// Calibrate and run the plan of `cfg`'s world; the run, its summary and the plan's
-/// coverage.
-pub fn calibrate_and_run(
-    cfg: &Config,
-    camera: CameraModel,
-    calib_pose: Pose2,
-) -> (LockstepRun, RunSummary, f64) {
+/// `roomba calibrate --sim` of `cfg`'s robot from `pose` (holds capped at 1.2 s to keep
+/// the tests short), as the tests use it.
+pub fn calibrated(cfg: &Config, camera: &CameraModel, pose: Pose2) -> MotorCalib {
     let mut cp = CalibPlan {
         delay: cfg.sim.delay,
         ..CalibPlan::default()
@@ -89,9 +77,17 @@ pub fn calibrate_and_run(
     for a in cp.axes.iter_mut() {
         a.max_hold = a.max_hold.min(1.2);
     }
-    let calib = calibrate_in_sim(cfg, &camera, calib_pose, &cp)
-        .unwrap()
-        .calib;
+    calibrate_in_sim(cfg, camera, pose, &cp).unwrap().calib
+}
+
+/// Calibrate and run the plan of `cfg`'s world; the run, its summary and the plan's
+/// coverage.
+pub fn calibrate_and_run(
+    cfg: &Config,
+    camera: CameraModel,
+    calib_pose: Pose2,
+) -> (LockstepRun, RunSummary, f64) {
+    let calib = calibrated(cfg, &camera, calib_pose);
     let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
     let mut cov = CoverageMap::new(
         &cfg.world,

@@ -3,8 +3,7 @@
 //! covers in about the same time, and logs that cannot be resumed are refused saying
 //! what does not match.
 
-use roomba::calibration::sim_rig::calibrate_in_sim;
-use roomba::calibration::CalibPlan;
+use crate::pipeline_lockstep::calibrated;
 use roomba::config::Config;
 use roomba::drive::MotorCalib;
 use roomba::geometry::Pose2;
@@ -101,16 +100,7 @@ fn a_run_stopped_halfway_and_resumed_covers_what_the_whole_run_covers() {
     let cfg_path = repo("config.toml");
     let cfg = fast(&cfg_path);
     let camera = CameraModel::load(&repo("calib/camera.toml")).unwrap();
-    let mut cp = CalibPlan {
-        delay: cfg.sim.delay,
-        ..CalibPlan::default()
-    };
-    for a in cp.axes.iter_mut() {
-        a.max_hold = a.max_hold.min(1.2);
-    }
-    let calib = calibrate_in_sim(&cfg, &camera, Pose2::new(0.6, 1.25, 0.0), &cp)
-        .unwrap()
-        .calib;
+    let calib = calibrated(&cfg, &camera, Pose2::new(0.6, 1.25, 0.0));
     let dir = tempfile::tempdir().unwrap();
     let waypoints = planned(&cfg, dir.path());
 
