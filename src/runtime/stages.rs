@@ -51,6 +51,8 @@ pub struct EstimatorStage {
     relocalized: Option<String>,
     /// `[ekf] relocalize_after`, for the event's text.
     relocalize_after: u32,
+    /// The estimate of the last tick (how far a relocalization moved it).
+    last: Option<PoseEstimate>,
 }
 
 impl EstimatorStage {
@@ -61,6 +63,7 @@ impl EstimatorStage {
             fixed: false,
             relocalized: None,
             relocalize_after: cfg.ekf.relocalize_after,
+            last: None,
         })
     }
 
@@ -84,6 +87,7 @@ impl EstimatorStage {
             fixed: true,
             relocalized: None,
             relocalize_after: cfg.ekf.relocalize_after,
+            last: None,
         })
     }
 
@@ -97,9 +101,11 @@ impl EstimatorStage {
         &mut self,
         det: &Stamped<TagDetections>,
     ) -> Result<Vec<UpdateOutcome>, PipelineError> {
-        let (before, n) = (self.est.latest(), self.est.counters().relocalized);
+        let n = self.est.counters().relocalized;
         let out = self.est.add_detections(det)?;
         if self.est.counters().relocalized > n {
+            // Against the estimate of the last tick: no pose query per frame for it.
+            let before = self.last.unwrap_or_else(|| self.est.latest());
             let after = self.est.latest();
             self.relocalized = Some(format!(
                 "{RELOCALIZED}: every tag in view gated for {} frames (a contact, or an estimate \
@@ -124,7 +130,9 @@ impl EstimatorStage {
         self.est.advance_to(t)?;
         let c = self.est.counters();
         self.fixed |= c.applied + c.initialized > 0;
-        Ok(self.est.latest())
+        let e = self.est.latest();
+        self.last = Some(e);
+        Ok(e)
     }
 
     /// True once a tag has localized the robot.
