@@ -377,6 +377,21 @@ mod tests {
     }
 
     #[test]
+    fn relocalize_after_is_bounded_and_names_its_key() {
+        let raw: RawEkf = toml::from_str("relocalize_after = 0").unwrap();
+        assert_eq!(raw.validate().unwrap().relocalize_after, 0);
+        let raw: RawEkf = toml::from_str("relocalize_after = 5000").unwrap();
+        let e = raw.validate().unwrap_err();
+        assert_eq!(e.key, "relocalize_after");
+        assert!(
+            e.message.contains("5000") && e.message.contains("1800"),
+            "{}",
+            e.message
+        );
+        assert!(toml::from_str::<RawEkf>("relocalize_after = -1").is_err());
+    }
+
+    #[test]
     fn parses_modes_and_names_bad_keys() {
         let raw: RawEkf = toml::from_str(
             "delay_mode = \"lagged_forward\"\nlag = 0.5\nlandmarks = \"localization\"\nlandmark_prior = \"fixed\"",
