@@ -6,6 +6,7 @@ use crate::geometry::{Pose2, Rect};
 use crate::settings::{check, FieldError, Section};
 use nalgebra::Vector2;
 use serde::Deserialize;
+use std::f64::consts::PI;
 
 /// Default black-square edge of a tag, m (the seed's printed tags).
 pub const DEFAULT_TAG_SIZE: f64 = 0.162;
@@ -220,7 +221,36 @@ impl World {
     pub fn tag(&self, id: u32) -> Option<&TagPlacement> {
         self.tags.iter().find(|t| t.id == id)
     }
+
+    /// Where to put the robot down for `roomba calibrate`: facing a tag from
+    /// [`CALIBRATION_DISTANCE`] along its normal, at the spot with the most room
+    /// around it (the ladder drives about 0.3 m each way and turns). `None` when no
+    /// tag has [`CALIBRATION_CLEARANCE`] of free floor there.
+    pub fn calibration_pose(&self) -> Option<(u32, Pose2)> {
+        self.tags
+            .iter()
+            .filter_map(|t| {
+                let (s, c) = t.pose.yaw.sin_cos();
+                let p =
+                    Vector2::new(t.pose.x, t.pose.y) + CALIBRATION_DISTANCE * Vector2::new(c, s);
+                let room = self.clearance(p);
+                (room >= CALIBRATION_CLEARANCE).then_some((
+                    room,
+                    t.id,
+                    Pose2::new(p.x, p.y, crate::geometry::wrap_angle(t.pose.yaw + PI)),
+                ))
+            })
+            .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
+            .map(|(_, id, pose)| (id, pose))
+    }
 }
+
+/// How far in front of its tag [`World::calibration_pose`] puts the robot, m: the
+/// middle of the 0.4-1.0 m the ladder wants.
+pub const CALIBRATION_DISTANCE: f64 = 0.7;
+/// Free floor [`World::calibration_pose`] needs round the robot's centre, m: its
+/// radius and a ladder step.
+pub const CALIBRATION_CLEARANCE: f64 = 0.4;
 
 /// The robot body as the planner and the coverage evaluator see it.
 #[derive(Debug, Clone, Deserialize)]
@@ -275,5 +305,43 @@ impl Section for RawRobot {
             length,
             width,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn world(text: &str) -> World {
+        #[derive(Deserialize)]
+        struct File {
+            world: RawWorld,
+        }
+        let f: File = toml::from_str(text).unwrap();
+        f.world.validate().unwrap()
+    }
+
+    #[test]
+    fn the_calibration_pose_faces_the_tag_with_the_most_room() {
+        // Tag 0 faces a wall 0.9 m away; tag 1 has the room's middle in front of it.
+        let w = world(
+            "[world]\nwidth = 3.0\nheight = 1.6\n\
+             [[world.tags]]\nid = 0\npose = [0.5, 0.0, 1.5708]\n\
+             [[world.tags]]\nid = 1\npose = [0.0, 0.8, 0.0]\n",
+        );
+        let (id, p) = w.calibration_pose().unwrap();
+        assert_eq!(id, 1);
+        assert!((p.x - CALIBRATION_DISTANCE).abs() < 1e-9 && (p.y - 0.8).abs() < 1e-9);
+        assert!(
+            (crate::geometry::wrap_angle(p.yaw - PI)).abs() < 1e-9,
+            "{p:?}"
+        );
+        // An obstacle in front of every tag: nowhere to calibrate.
+        let w = world(
+            "[world]\nwidth = 3.0\nheight = 1.6\n\
+             [[world.obstacles]]\ncenter = [0.8, 0.8]\nsize = [0.4, 1.6]\n\
+             [[world.tags]]\nid = 1\npose = [0.0, 0.8, 0.0]\n",
+        );
+        assert_eq!(w.calibration_pose(), None);
     }
 }

@@ -49,8 +49,8 @@ pub struct Args {
     /// In the simulator, synthesize detections instead of rendering frames.
     #[arg(long, requires = "sim")]
     pub fast: bool,
-    /// In the simulator, where the robot stands (x,y,yaw; it must face a tag);
-    /// default `[sim] start_pose`.
+    /// In the simulator, where the robot is put down (x,y,yaw; it must face a tag);
+    /// default: 0.7 m in front of the tag with the most free floor round that spot.
     #[arg(
         long,
         requires = "sim",
@@ -131,10 +131,19 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
                 Pose2::new(v[0], v[1], v[2])
             }
             Some(v) => anyhow::bail!("--pose: expected three finite numbers x,y,yaw, got {v:?}"),
-            None => {
-                let [x, y, yaw] = cfg.sim.start_pose;
-                Pose2::new(x, y, yaw)
-            }
+            None => match cfg.world.calibration_pose() {
+                Some((id, p)) => {
+                    println!(
+                        "put down facing tag {id}: ({:.2}, {:.2}, {:.2})",
+                        p.x, p.y, p.yaw
+                    );
+                    p
+                }
+                None => {
+                    let [x, y, yaw] = cfg.sim.start_pose;
+                    Pose2::new(x, y, yaw)
+                }
+            },
         };
         calibrate_in_sim(&cfg, &camera, start, &plan)?
     } else {

@@ -61,6 +61,8 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
         deadband,
     };
     let mut residual = 0.0;
+    // Wheels whose line crossed zero speed below zero PWM: pinned through the origin.
+    let mut pinned = [false; 4];
     for _ in 0..WHEEL_FIT_ROUNDS {
         let used: Vec<_> = steps.iter().filter(|s| s.1 > floor).collect();
         if used.len() < 2 * MIN_MOVING_STEPS {
@@ -82,7 +84,8 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
                 for i in 0..4 {
                     let m = wt * eff[c] * jp[c][i] * pat[i];
                     a[(r, i)] = m * p;
-                    a[(r, 4 + i)] = m;
+                    // A zero column: the minimum-norm solution leaves its term at 0.
+                    a[(r, 4 + i)] = if pinned[i] { 0.0 } else { m };
                 }
             }
         }
@@ -91,13 +94,21 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
             .svd(true, true)
             .solve(&y, 1e-12)
             .map_err(|_| bad(f64::NAN, f64::NAN))?;
+        let mut repin = false;
         for i in 0..4 {
             let gain = theta[i];
-            let deadband = -theta[4 + i] / gain;
+            let deadband = if pinned[i] { 0.0 } else { -theta[4 + i] / gain };
             if !(gain.is_finite() && gain > 0.0 && deadband.is_finite()) {
                 return Err(bad(gain, deadband));
             }
-            lines[i] = (gain, deadband);
+            if deadband < 0.0 {
+                pinned[i] = true;
+                repin = true;
+            }
+            lines[i] = (gain, deadband.max(0.0));
+        }
+        if repin {
+            continue;
         }
         // Efficiencies given the lines: per axis, measured = e × kinematic.
         let mut moved: f64 = 0.0;
@@ -163,8 +174,90 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
     })
 }
 
+/// The steps of one axis worth fitting: a step that moved the wrong way is an
+/// outlier (a tag switch, a misread) while fewer steps did so than went the right
+/// way, and the wiring's fault only when as many did; then the steps far off the
+/// axis' line (more than [`OUTLIER_MADS`] robust sigmas, at most [`MAX_OUTLIERS`]).
+/// Each step dropped is logged.
+pub fn screen(axis: Axis, samples: &[Sample]) -> Result<Vec<Sample>, CalibError> {
+    let moving = |s: &&Sample| s.speed.abs() >= MOVING_WHEEL_SPEED;
+    let wrong = |s: &&Sample| s.speed.signum() != s.pwm.signum();
+    let n_wrong = samples.iter().filter(moving).filter(wrong).count();
+    let n_right = samples.iter().filter(moving).count() - n_wrong;
+    if n_wrong > 0 && n_wrong >= n_right {
+        let worst = samples
+            .iter()
+            .filter(moving)
+            .filter(wrong)
+            .max_by(|a, b| a.pwm.abs().total_cmp(&b.pwm.abs()));
+        if let Some(s) = worst {
+            return Err(CalibError::WrongDirection {
+                axis: axis.name(),
+                pwm: s.pwm,
+                speed: s.speed,
+            });
+        }
+    }
+    let mut kept: Vec<Sample> = Vec::with_capacity(samples.len());
+    for s in samples {
+        if moving(&s) && wrong(&s) {
+            tracing::warn!(
+                "{}: PWM {} moved {:.3} wheel rad/s the wrong way, unlike {n_right} other steps: dropped as an outlier",
+                axis.name(),
+                s.pwm,
+                s.speed
+            );
+        } else {
+            kept.push(*s);
+        }
+    }
+    for _ in 0..MAX_OUTLIERS {
+        let Ok(line) = fit_axis(axis, &kept) else {
+            break;
+        };
+        let misfit = |s: &Sample| {
+            let model = line.gain * (s.pwm.abs() - line.deadband).max(0.0);
+            (s.speed.abs() - model).abs()
+        };
+        let used: Vec<usize> = (0..kept.len()).filter(|&i| moving(&&kept[i])).collect();
+        if used.len() <= MIN_MOVING_STEPS + 1 {
+            break;
+        }
+        let mut r: Vec<f64> = used.iter().map(|&i| misfit(&kept[i])).collect();
+        r.sort_by(f64::total_cmp);
+        let sigma = (1.4826 * r[r.len() / 2]).max(MIN_OUTLIER_SIGMA);
+        let Some(&worst) = used
+            .iter()
+            .max_by(|&&a, &&b| misfit(&kept[a]).total_cmp(&misfit(&kept[b])))
+        else {
+            break;
+        };
+        if misfit(&kept[worst]) <= OUTLIER_MADS * sigma {
+            break;
+        }
+        tracing::warn!(
+            "{}: PWM {} moved {:.3} wheel rad/s, {:.2} off the line: dropped as an outlier",
+            axis.name(),
+            kept[worst].pwm,
+            kept[worst].speed,
+            misfit(&kept[worst])
+        );
+        kept.remove(worst);
+    }
+    Ok(kept)
+}
+
+/// A step further off its axis' line than this many robust sigmas is dropped.
+const OUTLIER_MADS: f64 = 5.0;
+/// At most this many steps per axis are dropped as off the line.
+const MAX_OUTLIERS: usize = 2;
+/// The robust sigma is at least this, wheel rad/s (the tag noise of a step).
+const MIN_OUTLIER_SIGMA: f64 = 0.1;
+
 /// Least-squares fit of `|speed| = gain × (|pwm| - deadband)` over the steps that
-/// moved; the residual is the RMS misfit in wheel rad/s.
+/// moved; the residual is the RMS misfit in wheel rad/s. A line that would cross
+/// zero speed below zero PWM (a curve that bends, stiction above the deadband) is
+/// pinned through the origin: deadband 0.
 pub fn fit_axis(axis: Axis, samples: &[Sample]) -> Result<AxisCalib, CalibError> {
     let mut pts = Vec::new();
     for s in samples {
@@ -199,9 +292,17 @@ pub fn fit_axis(axis: Axis, samples: &[Sample]) -> Result<AxisCalib, CalibError>
             total: samples.len(),
         });
     }
-    let gain = sxy / sxx;
-    let intercept = my - gain * mx;
-    let deadband = -intercept / gain;
+    let mut gain = sxy / sxx;
+    let mut intercept = my - gain * mx;
+    let mut deadband = -intercept / gain;
+    if gain > 0.0 && deadband < 0.0 {
+        let (sxx0, sxy0) = pts
+            .iter()
+            .fold((0.0, 0.0), |(a, b), p| (a + p.0 * p.0, b + p.0 * p.1));
+        gain = sxy0 / sxx0;
+        intercept = 0.0;
+        deadband = 0.0;
+    }
     if !(gain.is_finite() && gain > 0.0 && deadband.is_finite() && (0.0..255.0).contains(&deadband))
     {
         return Err(CalibError::BadFit {
@@ -232,7 +333,7 @@ pub fn identify(
     let kin = Mecanum::new(drive);
     let mut fits = Vec::with_capacity(3);
     for (axis, ap) in Axis::ALL.into_iter().zip(plan.axes.iter()) {
-        let samples = measure_axis(rig, &kin, axis, ap)?;
+        let samples = screen(axis, &measure_axis(rig, &kin, axis, ap)?)?;
         let calib = fit_axis(axis, &samples)?;
         fits.push(AxisFit {
             axis,

@@ -112,7 +112,7 @@ impl Default for CalibPlan {
                 AxisPlan {
                     pwm: vec![50.0, 60.0, 70.0, 85.0, 100.0, 120.0],
                     hold: 0.25,
-                    target: 0.3,
+                    target: 0.2,
                     max_hold: 2.0,
                 },
             ],
@@ -127,6 +127,11 @@ impl Default for CalibPlan {
 /// Steps whose wheel speed is below this are taken as "did not move" (tag-pose noise
 /// of a few mm over a sub-second hold is ~0.2 rad/s of wheel speed).
 pub(super) const MOVING_WHEEL_SPEED: f64 = 0.5;
+
+/// The part of a step's on-time a robot may spend not yet moving (stiction, the
+/// wheels' lag, the driver's first frame), s: a longer step is extrapolated from a
+/// shorter one assuming it, so it never goes further than predicted.
+const ASSUMED_DEAD_TIME: f64 = 0.3;
 
 /// A re-driven slow step aims this much past the target, so noise on the first
 /// measurement does not leave it just short.
@@ -182,14 +187,39 @@ pub fn measure_axis(
         });
     }
     let mut samples = Vec::with_capacity(plan.pwm.len() * 2);
-    // Where the ladder starts: a pair that ends far from here (forth and back do not
-    // cancel on a robot whose wheels are stronger one way, or whose radius is off) is
-    // followed by a way back, so the robot does not walk out of the tag's view.
-    let mut home: Option<Pose2> = None;
+    // Where the ladder starts, turned to face its tag (a robot put down by hand, or
+    // turned by the last axis, may look at it from the edge of the view): a pair that
+    // ends far from here (forth and back do not cancel on a robot whose wheels are
+    // stronger one way, or whose radius is off) is followed by a way back, so the robot
+    // does not walk out of the tag's view.
+    let start = rig.observe()?.ok_or_else(|| CalibError::NoTag {
+        when: format!("before the {} ladder", axis.name()),
+    })?;
+    let home = facing_tag(rig, start);
+    return_home(rig, &home, start, 0)?;
     // There first, then back.
     let order = [1.0, -1.0];
-    // (|PWM|, speed along the axis) of the last pair that moved, m/s or rad/s.
-    let mut last_moving: Option<(f64, f64)> = None;
+    // (|PWM|, speed along the axis, m/s or rad/s, and yaw rate, rad/s) of the last
+    // pair that moved.
+    let mut last_moving: Option<(f64, f64, f64)> = None;
+    // A step that would go further than the tag's view allows is held shorter:
+    // along the axis, and (driving straight or sideways) in the turn a mismatched
+    // base makes on the way, so a robot unlike the default one keeps its tag in view.
+    let reach = match axis {
+        Axis::Forward => MAX_STEP_TRAVEL,
+        Axis::Strafe => MAX_STEP_SIDEWAYS,
+        Axis::Rotate => MAX_STEP_TURN,
+    };
+    let capped = |hold: f64, along: f64, turn: f64| {
+        let mut h = hold;
+        if along > 0.0 {
+            h = h.min(reach / along);
+        }
+        if axis != Axis::Rotate && turn > 0.0 {
+            h = h.min(MAX_STEP_SIDE_TURN / turn);
+        }
+        h.max(MIN_HOLD.min(plan.hold))
+    };
     for (k, &mag) in plan.pwm.iter().enumerate() {
         if !(mag.is_finite() && mag > 0.0 && mag <= 255.0) {
             return Err(CalibError::Invalid {
@@ -197,18 +227,10 @@ pub fn measure_axis(
                 message: format!("ladder PWM must be in (0, 255], got {mag}"),
             });
         }
-        // A step that the last one says would go further than the tag's view allows
-        // is held shorter (speed grows with PWM): a robot faster than the default one
-        // does not drive the tag out of view, or onto it, in one step.
-        let reach = match axis {
-            Axis::Rotate => MAX_STEP_TURN,
-            _ => MAX_STEP_TRAVEL,
-        };
+        // Speeds grow with PWM: the last pair's, scaled.
         let hold = match last_moving {
-            Some((p, v)) if v > 0.0 && v * mag / p * plan.hold > reach => {
-                (reach / (v * mag / p)).max(MIN_HOLD.min(plan.hold))
-            }
-            _ => plan.hold,
+            Some((p, v, w)) => capped(plan.hold, v * mag / p, w * mag / p),
+            None => plan.hold,
         };
         // There and back, so the robot ends each pair where it started.
         let mut pair = [(0.0, 0.0, Twist::default()); 2];
@@ -216,10 +238,9 @@ pub fn measure_axis(
         for (slot, sign) in pair.iter_mut().zip(order) {
             let Step {
                 measured: step,
-                before,
                 after,
+                ..
             } = measure_step(rig, kin, axis, sign * mag, hold, k)?;
-            home.get_or_insert(before);
             *slot = step;
             end = after;
         }
@@ -232,7 +253,17 @@ pub fn measure_axis(
         if short < plan.target && hold < plan.max_hold {
             // Once, long enough to clear the target (rest-to-rest motion is proportional
             // to the on-time); again forth then back, so the robot never wanders off.
-            held = (hold * RETRY_MARGIN * plan.target / short).min(plan.max_hold);
+            // Moved ∝ (on-time - dead time): a robot that sticks before it moves goes
+            // further in a longer step than the on-time alone says.
+            let dead = ASSUMED_DEAD_TIME.min(0.5 * hold);
+            let turn = pair.iter().map(|s| s.2.wz.abs()).fold(0.0, f64::max);
+            let rate = 1.0 / (hold - dead);
+            held = capped(
+                (dead + (hold - dead) * RETRY_MARGIN * plan.target / short).min(plan.max_hold),
+                short * rate,
+                turn * hold * rate,
+            )
+            .max(hold);
             let hold = held;
             for (slot, sign) in pair.iter_mut().zip(order) {
                 let Step {
@@ -250,11 +281,10 @@ pub fn measure_axis(
             .all(|(speed, _, _)| speed.abs() >= MOVING_WHEEL_SPEED)
             && held > 0.0
         {
-            last_moving = Some((mag, moved / held));
+            let turn = pair.iter().map(|s| s.2.wz.abs()).fold(0.0, f64::max);
+            last_moving = Some((mag, moved / held, turn));
         }
-        if let Some(home) = &home {
-            return_home(rig, home, end, k)?;
-        }
+        return_home(rig, &home, end, k)?;
         for ((speed, _, twist), sign) in pair.into_iter().zip(order) {
             samples.push(Sample {
                 pwm: sign * mag,
@@ -266,11 +296,28 @@ pub fn measure_axis(
     Ok(samples)
 }
 
+/// `at` turned to face the tag the rig measured it against, when the rig knows where
+/// that tag stands; else `at`.
+fn facing_tag(rig: &dyn Rig, at: Pose2) -> Pose2 {
+    match rig.tag_position() {
+        Some(tag) => {
+            let d = tag - at.translation();
+            Pose2::new(at.x, at.y, at.yaw + wrap_angle(d.y.atan2(d.x) - at.yaw))
+        }
+        None => at,
+    }
+}
+
 /// Longest travel of one ladder step, m (the default robot's fastest step, 0.27 m at
 /// PWM 180, stays just under it), and longest turn, rad.
 const MAX_STEP_TRAVEL: f64 = 0.28;
 /// See [`MAX_STEP_TRAVEL`].
-const MAX_STEP_TURN: f64 = 0.6;
+const MAX_STEP_TURN: f64 = 0.4;
+/// Longest sideways travel of one strafe step, m: across the line of sight, the tag
+/// moves in the image by about this over its distance.
+const MAX_STEP_SIDEWAYS: f64 = 0.18;
+/// Longest turn of one forward or strafe step, rad.
+const MAX_STEP_SIDE_TURN: f64 = 0.2;
 
 /// Shortest hold the step-length rule gives, s (the wheels' lag is about 0.1 s).
 const MIN_HOLD: f64 = 0.25;
@@ -369,13 +416,22 @@ fn measure_step(
         when: step("after"),
     })?;
     let delta = before.between(&after);
+    tracing::debug!(
+        "{}: on {on:.2} s, from ({:.3}, {:.3}, {:.3}) to ({:.3}, {:.3}, {:.3})",
+        step("ladder"),
+        before.x,
+        before.y,
+        before.yaw,
+        after.x,
+        after.y,
+        after.yaw
+    );
     Ok(Step {
         measured: (
             axis.wheel_speed(kin, &delta, on),
             axis.displacement(&delta).abs(),
             twist_of_motion(&delta, on),
         ),
-        before,
         after,
     })
 }
@@ -385,8 +441,6 @@ struct Step {
     /// The wheel speed that explains the motion, the distance (or angle) moved along
     /// the axis, and the mean body twist.
     measured: (f64, f64, Twist),
-    /// The pose seen before the step.
-    before: Pose2,
     /// The pose seen after it.
     after: Pose2,
 }

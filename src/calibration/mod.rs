@@ -12,23 +12,29 @@
 //! - `rig`: the procedure is written against [`Rig`] ("observe the robot's pose from a
 //!   tag", "apply this PWM for T seconds, then stop and settle"); `sim_rig` (virtual
 //!   MegaPi plus simulated camera) and `robot_rig` (USB camera, real MegaPi) implement it;
+//! - `observe`: the robot's pose at rest, the median over frames of one tag's view,
+//!   the tag held from a step's start to its end;
 //! - `chessboard`: camera intrinsics from chessboard views;
 //! - here: the whole procedure ([`calibrate`]) and the atomic write of `calib/motors.toml`.
 
 pub mod chessboard;
 mod fit;
 mod ladder;
+mod observe;
 pub mod plant;
 mod rig;
 pub mod robot_rig;
 pub mod sim_rig;
 mod tune;
 
-pub use fit::{fit_axis, fit_wheels, identify};
+pub use fit::{fit_axis, fit_wheels, identify, screen};
 pub use ladder::{
     measure_axis, twist_of_motion, Axis, AxisFit, AxisPlan, CalibPlan, Sample, MIN_MOVING_STEPS,
 };
-pub use rig::{check_wheels, pose_from_tags, DriverRig, Rig, RigEnv};
+pub use observe::{
+    median_pose, sightings, Sighting, TagLock, MIN_SIGHTINGS, MORE_OBSERVATIONS, OBSERVATIONS,
+};
+pub use rig::{check_wheels, DriverRig, Rig, RigEnv};
 pub use tune::{step_test, tune, StepResult, Tuning};
 
 use crate::control::ControlParams;
@@ -286,32 +292,4 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CalibError> {
         step: e.step,
         source: e.source,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::geometry::Pose2;
-    use crate::msg::{TagDetections, TagMeasurement};
-    use nalgebra::Matrix3;
-
-    #[test]
-    fn pose_from_tags_picks_the_asked_or_nearest_tag() {
-        let tag = |id, x: f64| TagMeasurement {
-            id,
-            rel: Pose2::new(x, 0.0, std::f64::consts::PI),
-            cov: Matrix3::identity(),
-        };
-        let dets = TagDetections {
-            frame_seq: 1,
-            tags: vec![tag(4, 1.0), tag(7, 0.5)],
-        };
-        let (id, p) = pose_from_tags(&dets, None).unwrap();
-        assert_eq!(id, 7);
-        // Tag 0.5 m ahead facing the robot: the robot is 0.5 m in front of the tag.
-        assert!((p.x - 0.5).abs() < 1e-12 && p.y.abs() < 1e-12);
-        assert_eq!(pose_from_tags(&dets, Some(4)).unwrap().0, 4);
-        assert!(pose_from_tags(&dets, Some(9)).is_none());
-        assert!(pose_from_tags(&TagDetections::default(), None).is_none());
-    }
 }

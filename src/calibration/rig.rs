@@ -4,8 +4,9 @@ use super::*;
 use crate::geometry::Pose2;
 use crate::hw::serial::{Connector, MotorDriver, TickOutcome};
 use crate::hw::signals::{signal_name, StopSignal};
-use crate::msg::{TagDetections, WheelPwm};
+use crate::msg::WheelPwm;
 use crate::time::Time;
+use nalgebra::Vector2;
 use std::fmt;
 
 /// What the procedure needs from the robot or the simulator.
@@ -23,22 +24,12 @@ pub trait Rig {
     fn measured_delay(&self) -> Option<f64> {
         None
     }
-}
-
-/// The robot's pose in the frame of one tag, from a frame's detections: the tag `id`
-/// if given (keep the same tag for a whole ladder), else the nearest one. For
-/// [`Rig::observe`]: the tag is fixed, so this pose moves exactly as the robot does.
-pub fn pose_from_tags(dets: &TagDetections, id: Option<u32>) -> Option<(u32, Pose2)> {
-    dets.tags
-        .iter()
-        .filter(|m| id.is_none_or(|want| m.id == want) && m.rel.is_finite())
-        .min_by(|a, b| {
-            a.rel
-                .translation()
-                .norm()
-                .total_cmp(&b.rel.translation().norm())
-        })
-        .map(|m| (m.id, m.rel.inverse()))
+    /// Where the tag the last observation was measured against stands, in the frame of
+    /// [`Rig::observe`]'s poses, if the rig knows: the ladder turns to face it before
+    /// each axis. Default: unknown.
+    fn tag_position(&self) -> Option<Vector2<f64>> {
+        None
+    }
 }
 
 /// A pulse's motion below both of these counts as "the wheel did not turn": m, rad
@@ -109,6 +100,10 @@ pub trait RigEnv {
     }
     /// The capture-to-pose delay measured so far, s (see [`Rig::measured_delay`]).
     fn measured_delay(&self) -> Option<f64> {
+        None
+    }
+    /// See [`Rig::tag_position`].
+    fn tag_position(&self) -> Option<Vector2<f64>> {
         None
     }
 }
@@ -238,6 +233,10 @@ fn rig_error(when: &str, e: impl fmt::Display) -> CalibError {
 impl<C: Connector, E: RigEnv> Rig for DriverRig<'_, C, E> {
     fn measured_delay(&self) -> Option<f64> {
         self.env.measured_delay()
+    }
+
+    fn tag_position(&self) -> Option<Vector2<f64>> {
+        self.env.tag_position()
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {

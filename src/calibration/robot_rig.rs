@@ -5,7 +5,8 @@
 //! unless the tags are surveyed, and the delay it tunes for measured, not configured.
 
 use crate::calibration::{
-    calibrate, check_wheels, pose_from_tags, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
+    calibrate, check_wheels, sightings, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
+    Sighting, TagLock,
 };
 use crate::config::Config;
 use crate::geometry::Pose2;
@@ -15,6 +16,7 @@ use crate::hw::signals::StopSignal;
 use crate::msg::TagDetections;
 use crate::time::{Clock, MonotonicClock, Stamped, Time};
 use crate::vision::{CameraModel, VisionStage};
+use nalgebra::Vector2;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -74,7 +76,8 @@ pub struct CameraEnv {
     vision: VisionStage,
     world: crate::world::World,
     options: RobotOptions,
-    tag: Option<u32>,
+    /// The tag the calibration measures against.
+    lock: TagLock,
     /// The pose at rest before the current step (the last observation).
     rest: Option<Pose2>,
     /// The capture stamp of the frame last detected, until its pose is taken.
@@ -104,7 +107,10 @@ impl RigEnv for CameraEnv {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        let pose = super::sim_rig::median_of_observations(|| self.observe_once())?;
+        let mut lock = self.lock.clone();
+        let pose = lock.observe(|| self.observe_once());
+        self.lock = lock;
+        let pose = pose?;
         self.rest = pose;
         Ok(pose)
     }
@@ -134,7 +140,9 @@ impl RigEnv for CameraEnv {
                 m.id
             )));
         }
-        if let (Some(rest), Some(now)) = (self.rest, self.pose(&dets)) {
+        let seen = self.sightings(&dets);
+        let now = self.lock.pose_of_frame(&seen);
+        if let (Some(rest), Some(now)) = (self.rest, now) {
             let moved = (now.translation() - rest.translation()).norm();
             let limit = self.options.max_step;
             if moved > limit {
@@ -144,6 +152,11 @@ impl RigEnv for CameraEnv {
             }
         }
         Ok(None)
+    }
+
+    fn tag_position(&self) -> Option<Vector2<f64>> {
+        self.lock
+            .tag_position(self.options.tags_surveyed.then_some(&self.world))
     }
 
     fn measured_delay(&self) -> Option<f64> {
@@ -174,8 +187,8 @@ impl CameraEnv {
             camera,
             vision,
             world,
+            lock: TagLock::new(options.tags_surveyed),
             options,
-            tag: None,
             rest: None,
             captured: None,
             delays: Vec::new(),
@@ -224,33 +237,27 @@ impl CameraEnv {
         Ok(Some(dets.value))
     }
 
-    /// The robot's pose from one frame's detections: in the map frame if the tags are
-    /// surveyed, else in the frame of the ladder's one tag.
-    fn pose(&mut self, dets: &TagDetections) -> Option<Pose2> {
-        let pose = if self.options.tags_surveyed {
-            super::sim_rig::observe_pose(&self.world, dets, &mut self.tag)
-        } else {
-            pose_from_tags(dets, self.tag).map(|(id, p)| {
-                self.tag.get_or_insert(id);
-                p
-            })
-        };
+    /// Every tag's view of the robot in one frame's detections: in the map frame if
+    /// the tags are surveyed, else each in its own tag's frame.
+    fn sightings(&mut self, dets: &TagDetections) -> Vec<Sighting> {
+        let world = self.options.tags_surveyed.then_some(&self.world);
+        let seen = sightings(world, dets);
         // The delay the follower will live with: from the frame's capture stamp to the
         // pose it gives being available (detection and pose included).
-        if let (Some(_), Some(stamp)) = (pose, self.captured.take()) {
+        if let (false, Some(stamp)) = (seen.is_empty(), self.captured.take()) {
             let delay = self.clock.now() - stamp;
             if delay.is_finite() && delay >= 0.0 {
                 self.delays.push(delay);
             }
         }
-        pose
+        seen
     }
 
-    /// One fresh camera frame's pose, if a tag is in it.
-    fn observe_once(&mut self) -> Result<Option<Pose2>, CalibError> {
+    /// One fresh camera frame's sightings.
+    fn observe_once(&mut self) -> Result<Vec<Sighting>, CalibError> {
         match self.detect(STALE_FRAMES)? {
-            Some(dets) => Ok(self.pose(&dets)),
-            None => Ok(None),
+            Some(dets) => Ok(self.sightings(&dets)),
+            None => Ok(Vec::new()),
         }
     }
 }

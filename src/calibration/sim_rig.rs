@@ -7,7 +7,7 @@ use crate::hw::serial::CountingConnector;
 use std::time::Duration;
 
 use crate::calibration::{
-    calibrate, pose_from_tags, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv,
+    calibrate, sightings, CalibError, CalibPlan, CalibReport, DriverRig, RigEnv, Sighting, TagLock,
 };
 use crate::config::Config;
 use crate::geometry::Pose2;
@@ -16,6 +16,7 @@ use crate::msg::TagDetections;
 use crate::sim::{CameraMode, Simulator};
 use crate::time::Time;
 use crate::vision::{CameraModel, VisionStage};
+use nalgebra::Vector2;
 use opencv::core::Mat;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -24,10 +25,6 @@ use std::sync::Arc;
 /// virtual board through the kernel's pty before declaring the link stuck. The
 /// transfer is a kernel copy; this bound only turns a wedged pty into an error.
 const PTY_SYNC_TIMEOUT: Duration = Duration::from_secs(2);
-
-/// Frames taken per observation at rest; their median pose is used, so one frame with
-/// a missed or poorly placed tag does not end or skew the calibration.
-pub const OBSERVATIONS: usize = 5;
 
 /// Time to let the wheels spin down after each ladder step, s (several time constants).
 const SETTLE: f64 = 0.6;
@@ -39,8 +36,8 @@ struct SimRigEnv<'a> {
     sim: &'a mut Simulator,
     vision: Option<VisionStage>,
     sent: Arc<AtomicU64>,
-    /// The tag the whole calibration measures against (the first one seen).
-    tag: Option<u32>,
+    /// The tag the calibration measures against.
+    lock: TagLock,
     seq: u64,
 }
 
@@ -73,7 +70,16 @@ impl RigEnv for SimRigEnv<'_> {
     }
 
     fn observe(&mut self) -> Result<Option<Pose2>, CalibError> {
-        median_of_observations(|| self.observe_once())
+        let mut lock = self.lock.clone();
+        let pose = lock.observe(|| self.observe_once());
+        self.lock = lock;
+        pose
+    }
+
+    fn tag_position(&self) -> Option<Vector2<f64>> {
+        let world = self.sim.world();
+        self.lock
+            .tag_position((!world.tags.is_empty()).then_some(world))
     }
 
     fn on_tick(&mut self, _outcome: TickOutcome) -> Result<(), CalibError> {
@@ -84,8 +90,8 @@ impl RigEnv for SimRigEnv<'_> {
 }
 
 impl SimRigEnv<'_> {
-    /// One camera frame's pose, if a tag is in it.
-    fn observe_once(&mut self) -> Result<Option<Pose2>, CalibError> {
+    /// One camera frame's sightings.
+    fn observe_once(&mut self) -> Result<Vec<Sighting>, CalibError> {
         let pose = self.sim.true_pose();
         let tags = match self.vision.as_mut() {
             Some(vision) => {
@@ -126,87 +132,10 @@ impl SimRigEnv<'_> {
             frame_seq: self.seq,
             tags,
         };
-        Ok(observe_pose(self.sim.world(), &dets, &mut self.tag))
+        let world = self.sim.world();
+        let surveyed = (!world.tags.is_empty()).then_some(world);
+        Ok(sightings(surveyed, &dets))
     }
-}
-
-/// The robot's pose in a fixed frame from one frame's detections. With tags placed in
-/// the world, the `map` frame: the nearest tag with a known placement gives
-/// `tag ⊕ rel⁻¹`, so the ladder may pass from one tag to the next as the robot turns.
-/// Without placements, the frame of the first tag seen (which must then stay in view).
-pub fn observe_pose(
-    world: &crate::world::World,
-    dets: &TagDetections,
-    tag: &mut Option<u32>,
-) -> Option<Pose2> {
-    let placed = dets
-        .tags
-        .iter()
-        .filter(|m| m.rel.is_finite())
-        .filter_map(|m| world.tag(m.id).map(|t| (m, t)))
-        .min_by(|a, b| {
-            a.0.rel
-                .translation()
-                .norm()
-                .total_cmp(&b.0.rel.translation().norm())
-        });
-    if let Some((m, t)) = placed {
-        return Some(t.pose.compose(&m.rel.inverse()));
-    }
-    pose_from_tags(dets, *tag).map(|(id, p)| {
-        tag.get_or_insert(id);
-        p
-    })
-}
-
-/// Observe `OBSERVATIONS` times with `once` and take the median of the poses found.
-/// When none of them saw a tag, up to [`MORE_OBSERVATIONS`] more frames are looked at
-/// until [`MIN_POSES`] poses are found: frames are lost in bursts, and a burst is not
-/// a robot out of view.
-pub fn median_of_observations(
-    mut once: impl FnMut() -> Result<Option<Pose2>, CalibError>,
-) -> Result<Option<Pose2>, CalibError> {
-    let mut poses = Vec::with_capacity(OBSERVATIONS);
-    for _ in 0..OBSERVATIONS {
-        if let Some(p) = once()? {
-            poses.push(p);
-        }
-    }
-    if poses.is_empty() {
-        for _ in 0..MORE_OBSERVATIONS {
-            if let Some(p) = once()? {
-                poses.push(p);
-                if poses.len() >= MIN_POSES {
-                    break;
-                }
-            }
-        }
-    }
-    Ok(median_pose(&poses))
-}
-
-/// Frames looked at beyond [`OBSERVATIONS`] when those saw no tag.
-pub const MORE_OBSERVATIONS: usize = 15;
-
-/// Poses those extra frames look for (a median of three rejects one outlier).
-const MIN_POSES: usize = 3;
-
-/// Component-wise median of poses (yaw unwrapped around the first), `None` if empty.
-pub fn median_pose(poses: &[Pose2]) -> Option<Pose2> {
-    let first = poses.first()?;
-    let med = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let yaw0 = first.yaw;
-    Some(Pose2::new(
-        med(poses.iter().map(|p| p.x).collect()),
-        med(poses.iter().map(|p| p.y).collect()),
-        yaw0 + med(poses
-            .iter()
-            .map(|p| crate::geometry::wrap_angle(p.yaw - yaw0))
-            .collect()),
-    ))
 }
 
 /// Calibrate the simulated robot from `start` (which must face a tag) with the
@@ -235,11 +164,12 @@ pub fn calibrate_in_sim(
     // The virtual board dies with the process, but the path is the robot's: a panic
     // writes the stop frames here as it does in `roomba run`.
     crate::hw::serial::install_panic_stop(driver.stop_handle());
+    let lock = TagLock::new(!sim.world().tags.is_empty());
     let env = SimRigEnv {
         sim: &mut sim,
         vision,
         sent,
-        tag: None,
+        lock,
         seq: 0,
     };
     let mut rig = DriverRig {

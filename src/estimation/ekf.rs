@@ -1067,7 +1067,7 @@ pub(crate) fn robot_from_tag(tag: &Pose2, rel: &Pose2) -> Pose2 {
 }
 
 /// [`robot_from_tag`] with its Jacobians in the tag's pose and in `rel`.
-fn robot_from_tag_jacobians(tag: &Pose2, rel: &Pose2) -> (Pose2, Matrix3<f64>, Matrix3<f64>) {
+pub fn robot_from_tag_jacobians(tag: &Pose2, rel: &Pose2) -> (Pose2, Matrix3<f64>, Matrix3<f64>) {
     let (dx, dy, dth) = (rel.x, rel.y, rel.yaw);
     let phi = tag.yaw - dth;
     let (s, c) = phi.sin_cos();

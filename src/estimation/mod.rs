@@ -14,7 +14,8 @@ pub use config::{
     DelayMode, EkfParams, LandmarkMode, LandmarkPrior, ProcessNoise, RawEkf, TwistBiasParams,
 };
 pub use ekf::{
-    predict_pose, Ekf, Landmark, RejectReason, TwistBias, UpdateOutcome, MAX_MEASUREMENT_VARIANCE,
+    predict_pose, robot_from_tag_jacobians, Ekf, Landmark, RejectReason, TwistBias, UpdateOutcome,
+    MAX_MEASUREMENT_VARIANCE,
 };
 pub use estimator::{Counters, Estimator};
 pub use measurement::MEASUREMENT_VARIANCE_FLOOR;

@@ -9,6 +9,7 @@ use super::config::VisionParams;
 use super::error::VisionError;
 use super::pose::{Pixels, PnpScratch, PoseEstimator, TagPose};
 use super::tag::floor_from_tag_frame;
+use crate::geometry::Pose2;
 use crate::msg::{TagDetections, TagMeasurement};
 use crate::time::{Stamped, Time};
 use crate::world::World;
@@ -418,7 +419,7 @@ pub fn decide(
         None => Err(Rejection::NoPose),
         Some(tp) if tp.ambiguity > params.max_ambiguity => match resolve(estimator.camera(), tp) {
             Some(chosen) => accept(estimator, params, id, &chosen, size),
-            None => Err(Rejection::Ambiguous {
+            None => straddle(estimator, params, id, tp, size).ok_or(Rejection::Ambiguous {
                 ratio: tp.ambiguity,
                 limit: params.max_ambiguity,
             }),
@@ -442,14 +443,7 @@ pub fn resolve(camera: &CameraModel, tp: &TagPose) -> Option<TagPose> {
         let down = (base * camera_from_tag).rotation * nalgebra::Vector3::y();
         down.angle(&-nalgebra::Vector3::z())
     };
-    let other = TagPose {
-        camera_from_tag: alt,
-        alternative: Some(tp.camera_from_tag),
-        error: tp.alternative_error,
-        alternative_error: tp.error,
-        information: None,
-        ..*tp
-    };
+    let other = flipped(tp, alt);
     let (best_up, alt_up) = (tilt(&tp.camera_from_tag), tilt(&alt));
     if best_up <= UPRIGHT_TOLERANCE && alt_up > UPRIGHT_TOLERANCE {
         return Some(*tp);
@@ -463,6 +457,54 @@ pub fn resolve(camera: &CameraModel, tp: &TagPose) -> Option<TagPose> {
     let same = (a.translation() - b.translation()).norm() < SAME_FLOOR_POSITION
         && crate::geometry::wrap_angle(a.yaw - b.yaw).abs() < SAME_FLOOR_YAW;
     same.then_some(*tp)
+}
+
+/// `tp`'s other IPPE solution `alt` as a pose of its own.
+fn flipped(tp: &TagPose, alt: nalgebra::Isometry3<f64>) -> TagPose {
+    TagPose {
+        camera_from_tag: alt,
+        alternative: Some(tp.camera_from_tag),
+        error: tp.alternative_error,
+        alternative_error: tp.error,
+        information: None,
+        ..*tp
+    }
+}
+
+/// Two solutions of an ambiguous view further apart on the floor than this are not
+/// straddled, m (they share the tag's centre, so they agree to the corner noise).
+const MAX_STRADDLE_POSITION: f64 = 0.05;
+
+/// An ambiguous view that [`resolve`] cannot decide (both solutions upright, turned
+/// apart in yaw): the tag's position is known, its yaw only to within the two. The
+/// measurement is their midpoint on the floor, each component's variance widened by
+/// its half-difference squared, so the filter takes the position and little of the
+/// yaw. A tag seen head-on, as at every row end facing a wall, is kept this way.
+fn straddle(
+    estimator: &PoseEstimator,
+    params: &VisionParams,
+    id: u32,
+    tp: &TagPose,
+    size: f64,
+) -> Option<TagMeasurement> {
+    let alt = flipped(tp, tp.alternative?);
+    let a = accept(estimator, params, id, tp, size).ok()?;
+    let b = accept(estimator, params, id, &alt, size).ok()?;
+    let d = b.rel.translation() - a.rel.translation();
+    if d.norm() > MAX_STRADDLE_POSITION {
+        return None;
+    }
+    let dyaw = crate::geometry::wrap_angle(b.rel.yaw - a.rel.yaw);
+    let rel = Pose2::new(
+        a.rel.x + 0.5 * d.x,
+        a.rel.y + 0.5 * d.y,
+        crate::geometry::wrap_angle(a.rel.yaw + 0.5 * dyaw),
+    );
+    let mut cov = 0.5 * (a.cov + b.cov);
+    for (i, half) in [0.5 * d.x, 0.5 * d.y, 0.5 * dyaw].into_iter().enumerate() {
+        cov[(i, i)] += half * half;
+    }
+    Some(TagMeasurement { id, rel, cov })
 }
 
 /// The distance and view-angle checks, then the measurement with its covariance.

@@ -239,12 +239,12 @@ fn refuses_without_a_tag() {
     assert!(matches!(e, CalibError::NoTag { .. }));
     assert!(
         e.to_string()
-            .contains("no AprilTag in view before forward step 1"),
+            .contains("no AprilTag in view before the forward ladder"),
         "{e}"
     );
     // Lost mid-ladder: says where.
     let mut rig = PlantRig::new(0);
-    rig.tag_budget = Some(9);
+    rig.tag_budget = Some(10);
     let e = run(&mut rig).unwrap_err();
     assert!(e.to_string().contains("after forward step 2"), "{e}");
 }

@@ -266,11 +266,16 @@ fn frontal_far_tags_keep_what_they_know_and_grazing_ones_are_rejected() {
     assert!((m.rel.x - (2.0 + ahead)).abs() < 3.0 * s(0) && m.rel.y.abs() < 3.0 * s(1));
     let yaw_err = roomba::geometry::wrap_angle(m.rel.yaw - std::f64::consts::PI).abs();
     assert!(yaw_err < 3.0 * s(2), "{m:?}");
-    // At 3 m both solutions are upright and disagree on the yaw: rejected.
-    assert!(
-        matches!(seen(&mut stage, 3.0), Err(Rejection::Ambiguous { .. })),
-        "3 m head-on"
-    );
+    // At 3 m both solutions are upright and disagree on the yaw: the position they
+    // share is kept, the yaw only to within the two (a wide sigma that covers it).
+    let m = seen(&mut stage, 3.0).unwrap();
+    let s = |i: usize| m.cov[(i, i)].sqrt();
+    assert!((m.rel.x - (3.0 + ahead)).abs() < 3.0 * s(0) && m.rel.y.abs() < 3.0 * s(1));
+    let yaw_err = roomba::geometry::wrap_angle(m.rel.yaw - std::f64::consts::PI).abs();
+    assert!(yaw_err < 3.0 * s(2) && s(2) > 0.05, "3 m head-on: {m:?}");
+    // Across the line of sight the tag is placed to a centimetre; its range, from its
+    // size in the image at 3 m, to several.
+    assert!(s(1) < 0.02 && s(0) < 0.1, "the position is known: {m:?}");
     // Grazing (80 degrees at 1 m): detected, but beyond the view-angle limit.
     let obs = stage
         .observe(&render(
