@@ -36,6 +36,14 @@ pub const RECOVERY_YAW_RATE: f64 = 0.5;
 /// goes on for a few degrees once the wheels are stopped), and a nudge.
 pub const RESUME_SIGMA: [f64; 3] = [0.02, 0.02, 0.1];
 
+/// Event text when the follower gave a waypoint up for lack of progress.
+pub const STUCK_EVENT: &str = "stuck";
+/// Time without progress after which a waypoint is given up, s (a row of the 6 m
+/// living room takes 35 s, but every second of it shortens the distance left).
+pub const STUCK_AFTER: f64 = 30.0;
+/// Progress is the distance left shrinking by this, m.
+const STUCK_PROGRESS: f64 = 0.05;
+
 /// Event text when the filter relocalized the robot (followed by why and how far).
 pub const RELOCALIZED: &str = "relocalized";
 
@@ -357,6 +365,8 @@ pub struct ControlStage {
     contacts: (usize, u32),
     /// After a back-off, the way round what was hit to the waypoint being driven to.
     detour: Option<Follower>,
+    /// When the distance left last shrank by [`STUCK_PROGRESS`], and to what.
+    progressed: Option<(Time, f64)>,
 }
 
 /// The parts of the config the stage plans and builds followers with after its start.
@@ -407,6 +417,35 @@ fn intended_floor(map: &CoverageMap, plan: &[Waypoint], reach: f64) -> Vec<bool>
 }
 
 impl ControlStage {
+    /// A follower that commands and gets nowhere (held by the wall guard in a gap the
+    /// estimate says is too narrow, or against what it cannot see) would hold the run
+    /// until its time limit: after [`STUCK_AFTER`] without the distance left shrinking,
+    /// the waypoint is given up (the touch-up comes back for the floor it leaves).
+    fn watch_progress(&mut self, t: Time, status: &FollowStatus, events: &mut Vec<String>) {
+        let holding = matches!(
+            status,
+            FollowStatus::Done | FollowStatus::Stopped(StopReason::Uncertain { .. })
+        );
+        match self.progressed {
+            // Shorter, or a new path (the touch-up's) that starts longer.
+            Some((_, best)) if (self.remaining - best).abs() > STUCK_PROGRESS => {
+                self.progressed = Some((t, self.remaining));
+            }
+            Some((since, _)) if !holding && t - since > STUCK_AFTER => {
+                let index = self.base + self.follower.index();
+                if self.follower.skip() {
+                    events.push(format!(
+                        "{STUCK_EVENT}: no progress for {STUCK_AFTER:.0} s; waypoint {index} skipped"
+                    ));
+                }
+                self.progressed = Some((t, self.remaining));
+            }
+            Some(_) if holding => self.progressed = Some((t, self.remaining)),
+            Some(_) => {}
+            None => self.progressed = Some((t, self.remaining)),
+        }
+    }
+
     /// The stage for `plan`, with the calibration's tuned gains when it has them.
     pub fn new(
         cfg: &Config,
@@ -470,6 +509,7 @@ impl ControlStage {
             backoff: None,
             contacts: (0, 0),
             detour: None,
+            progressed: None,
         })
     }
 
@@ -679,14 +719,17 @@ impl ControlStage {
             };
             let out = match detoured {
                 // The detour ends at the plan's waypoint: the plan goes on from there.
-                Some(out) => FollowerOutput {
-                    status: match out.status {
-                        FollowStatus::Settling => FollowStatus::Following,
-                        s => s,
-                    },
-                    reached: None,
-                    ..out
-                },
+                Some(out) => {
+                    self.progressed = None;
+                    FollowerOutput {
+                        status: match out.status {
+                            FollowStatus::Settling => FollowStatus::Following,
+                            s => s,
+                        },
+                        reached: None,
+                        ..out
+                    }
+                }
                 None => {
                     let out = self.follower.process(t, &g.steer);
                     if let Some(k) = out.reached {
@@ -694,6 +737,7 @@ impl ControlStage {
                     }
                     self.remaining = out.progress.distance_remaining;
                     self.eta = out.progress.eta;
+                    self.watch_progress(t, &out.status, &mut events);
                     out
                 }
             };
@@ -729,6 +773,8 @@ impl ControlStage {
                         self.contacts = (self.follower.index(), 0);
                     }
                     self.backoff = Some((t, c.heading));
+                    // The contact handling is progress of its own kind.
+                    self.progressed = None;
                     (Twist::default(), FollowStatus::Stopped(StopReason::Contact))
                 }
                 None => (twist, out.status),
@@ -988,6 +1034,36 @@ mod tests {
             Some(RunOutcome::Aborted(r)) => assert!(r.starts_with(STOPPED_AFTER), "{r}"),
             e => panic!("{e:?}"),
         }
+    }
+
+    #[test]
+    fn a_follower_that_gets_nowhere_gives_the_waypoint_up_after_the_stuck_time() {
+        let c = cfg();
+        let stuck = |remaining: &dyn Fn(f64) -> f64, status: FollowStatus| {
+            let mut s = stage(&c);
+            let mut events = Vec::new();
+            let mut t = 0.0;
+            while t < STUCK_AFTER + 1.0 {
+                s.remaining = remaining(t);
+                s.watch_progress(t, &status, &mut events);
+                t += 0.5;
+            }
+            (s.follower.index(), events)
+        };
+        // Held where it is while commanding: given up once, after STUCK_AFTER.
+        let (index, events) = stuck(&|_| 1.0, FollowStatus::Following);
+        assert_eq!(index, 1, "{events:?}");
+        assert_eq!(events.len(), 1, "{events:?}");
+        assert!(events[0].starts_with(STUCK_EVENT), "{events:?}");
+        // Slow but getting there, or holding for its uncertainty: kept.
+        let (index, events) = stuck(&|t| 1.0 - 0.01 * t, FollowStatus::Following);
+        assert_eq!((index, events.len()), (0, 0), "{events:?}");
+        let uncertain = FollowStatus::Stopped(StopReason::Uncertain {
+            sigma: 0.1,
+            bound: 0.05,
+        });
+        let (index, events) = stuck(&|_| 1.0, uncertain);
+        assert_eq!((index, events.len()), (0, 0), "{events:?}");
     }
 
     #[test]
