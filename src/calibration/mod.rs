@@ -122,6 +122,13 @@ pub enum CalibError {
         speed: f64,
     },
     /// A bad plan or model parameter.
+    /// The fitted calibration has a value `calib/motors.toml` does not accept (e.g. a
+    /// roller efficiency beyond what rollers do): nothing is written.
+    #[error("the calibration measured {field}: not written; check the tag's placement and the floor, and retry")]
+    Implausible {
+        /// The key, what was expected and what was found.
+        field: crate::settings::FieldError,
+    },
     #[error("invalid calibration setting {key}: {message}")]
     Invalid {
         /// Setting.
@@ -264,6 +271,10 @@ pub fn calibrate(
     };
     let tuning = tune(drive, control, &calib, plan)?;
     calib.pid = Some(tuning.pid);
+    // What `roomba run` would refuse to load is not a calibration.
+    calib
+        .validate()
+        .map_err(|field| CalibError::Implausible { field })?;
     Ok(CalibReport {
         fits,
         wheels,
