@@ -39,25 +39,28 @@ pub const SLIP: [(f64, f64); 3] = [(0.02, 0.08), (0.05, 0.15), (0.03, 0.1)];
 pub const RUG_SIDE: (f64, f64) = (0.5, 1.0);
 /// ... of the rug's extra slip.
 pub const RUG_SLIP: [(f64, f64); 3] = [(0.0, 0.15), (0.0, 0.2), (0.0, 0.15)];
-/// ... of the intrinsics errors: fx, fy (fractions), cx, cy (px).
+/// ... of the intrinsics errors: fx, fy (fractions), cx, cy (px): what a chessboard
+/// calibration (`roomba calibrate camera`) leaves; wider is a camera to calibrate
+/// again (docs/benchmarks.md measures what twice this costs).
 pub const INTRINSICS_ERROR: [(f64, f64); 4] =
-    [(-0.03, 0.03), (-0.03, 0.03), (-8.0, 8.0), (-8.0, 8.0)];
-/// ... of the distortion errors.
+    [(-0.015, 0.015), (-0.015, 0.015), (-4.0, 4.0), (-4.0, 4.0)];
+/// ... of the distortion errors (the same calibration's).
 pub const DISTORTION_ERROR: [(f64, f64); 5] = [
-    (-0.05, 0.05),
-    (-0.02, 0.02),
-    (-0.002, 0.002),
-    (-0.002, 0.002),
+    (-0.025, 0.025),
+    (-0.01, 0.01),
+    (-0.001, 0.001),
+    (-0.001, 0.001),
     (0.0, 0.0),
 ];
-/// ... of the mount errors: x, y, z (m), roll, pitch, yaw (rad).
+/// ... of the mount errors: x, y, z (m), roll, pitch, yaw (rad): a camera mount
+/// measured with a ruler and a square.
 pub const MOUNT_ERROR: [(f64, f64); 6] = [
     (-0.005, 0.005),
     (-0.005, 0.005),
     (-0.005, 0.005),
     (-0.01, 0.01),
-    (-0.03, 0.03),
-    (-0.03, 0.03),
+    (-0.02, 0.02),
+    (-0.015, 0.015),
 ];
 /// ... of the stamp offset, s.
 pub const STAMP_OFFSET: (f64, f64) = (0.0, 0.03);
