@@ -37,6 +37,7 @@ mod pipeline_load;
 mod pipeline_lockstep;
 mod pipeline_replay;
 mod pipeline_resume;
+mod pipeline_robustness;
 mod pipeline_threaded;
 mod pipeline_touch_up;
 mod planning_props;
