@@ -46,12 +46,6 @@ pub struct RawVision {
     pub min_sigma_xy: f64,
     /// Floor on the yaw sigma, rad.
     pub min_sigma_yaw: f64,
-    /// The camera's yaw as mounted, 1 sigma, rad: an error the calibration leaves
-    /// turns every measurement about the camera.
-    pub mount_yaw_sigma: f64,
-    /// The camera's range scale, 1 sigma (a fraction): a focal length off by this
-    /// makes every tag this much nearer or farther.
-    pub range_scale_sigma: f64,
     /// Tags farther than this from the camera are dropped, m.
     pub max_distance: f64,
     /// Tags whose normal is more than this away from the line of sight are dropped, rad.
@@ -80,8 +74,6 @@ impl Default for RawVision {
             cov_scale: 2.0,
             min_sigma_xy: 0.01,
             min_sigma_yaw: 0.02,
-            mount_yaw_sigma: 0.0,
-            range_scale_sigma: 0.0,
             max_distance: 4.0,
             max_view_angle: 1.309,
             default_tag_size: crate::world::DEFAULT_TAG_SIZE,
@@ -103,10 +95,6 @@ pub struct CovarianceModel {
     pub min_sigma_xy: f64,
     /// Floor on the yaw sigma, rad.
     pub min_sigma_yaw: f64,
-    /// Camera yaw error, 1 sigma, rad.
-    pub mount_yaw_sigma: f64,
-    /// Range scale error, 1 sigma.
-    pub range_scale_sigma: f64,
 }
 
 /// Validated `[vision]` parameters.
@@ -178,10 +166,6 @@ impl Section for RawVision {
         let cov_scale = check::in_range("cov_scale", self.cov_scale, 0.1, 100.0, "")?;
         let min_sigma_xy = check::in_range("min_sigma_xy", self.min_sigma_xy, 0.0, 1.0, "m")?;
         let min_sigma_yaw = check::in_range("min_sigma_yaw", self.min_sigma_yaw, 0.0, 1.0, "rad")?;
-        let mount_yaw_sigma =
-            check::in_range("mount_yaw_sigma", self.mount_yaw_sigma, 0.0, 0.2, "rad")?;
-        let range_scale_sigma =
-            check::in_range("range_scale_sigma", self.range_scale_sigma, 0.0, 0.2, "")?;
         let max_distance = check::in_range("max_distance", self.max_distance, 0.05, 50.0, "m")?;
         let max_view_angle = check::in_range(
             "max_view_angle",
@@ -213,8 +197,6 @@ impl Section for RawVision {
                 cov_scale,
                 min_sigma_xy,
                 min_sigma_yaw,
-                mount_yaw_sigma,
-                range_scale_sigma,
             },
             max_distance,
             max_view_angle,

@@ -370,8 +370,6 @@ fn covariance_matches_monte_carlo_corner_noise() {
         cov_scale: 1.0,
         min_sigma_xy: 0.0,
         min_sigma_yaw: 0.0,
-        mount_yaw_sigma: 0.0,
-        range_scale_sigma: 0.0,
     };
     let noise = Normal::new(0.0, model.pixel_noise).unwrap();
     let max_ambiguity = RawVision::default().max_ambiguity;

@@ -36,9 +36,7 @@
 //! outward normal in `base_link`):
 //! `Sigma = cov_scale * G Sigma6 G^T + diag(min_sigma_xy^2, min_sigma_xy^2, min_sigma_yaw^2)`.
 //! `cov_scale` covers what the corner model misses (blur, rolling shutter, intrinsics),
-//! the floors cover the extrinsic calibration. `J` and `G` are both closed-form. Then
-//! the camera's calibration errors: `mount_yaw_sigma^2 t t^T + range_scale_sigma^2 s
-//! s^T`, with `t` a turn about the camera and `s` a scaling away from it.
+//! the floors cover the extrinsic calibration. `J` and `G` are both closed-form.
 //!
 //! # Layout
 //! This file holds the public API, the choice between IPPE's two solutions and the
@@ -519,14 +517,6 @@ impl PoseEstimator {
         cov[(0, 0)] += fxy;
         cov[(1, 1)] += fxy;
         cov[(2, 2)] += fyaw;
-        // The camera's own calibration errors, as noise: a yaw error turns the tag about
-        // the camera, a focal length error scales its offset from the camera.
-        let cam = base.translation.vector;
-        let (dx, dy) = (rel.x - cam.x, rel.y - cam.y);
-        let turn = Vector3::new(-dy, dx, 1.0);
-        let scale = Vector3::new(dx, dy, 0.0);
-        cov += turn * turn.transpose() * model.mount_yaw_sigma.powi(2)
-            + scale * scale.transpose() * model.range_scale_sigma.powi(2);
         cov.iter().all(|v| v.is_finite()).then_some((rel, cov))
     }
 }
