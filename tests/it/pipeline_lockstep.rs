@@ -1,6 +1,7 @@
 //! End to end in lock-step: plan a small room and the default world, calibrate the
 //! simulated robot (per wheel), follow the plan with the production stages (fast camera,
-//! delay-compensated EKF, follower, real serial driver into the virtual MegaPi), and
+//! and once rendered frames through the real detector; delay-compensated EKF,
+//! follower, real serial driver into the virtual MegaPi), and
 //! check what it achieved against the product's targets; the same seed gives the same
 //! run bit for bit.
 
@@ -65,6 +66,37 @@ fn a_calibrated_robot_covers_the_small_room() {
         _ => None,
     });
     assert_eq!(last_pwm, Some(roomba::msg::WheelPwm::STOP));
+}
+
+#[test]
+fn rendered_frames_and_the_real_detector_cover_the_small_room() {
+    // The camera the demo uses: frames rendered from the true pose through the true
+    // camera, the AprilTag C library on each, the vision stage's measurements.
+    let (mut cfg, camera) = setup();
+    let calib = calibrated(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0));
+    cfg.sim.camera = CameraMode::Render;
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let setup = SimSetup {
+        config: &cfg,
+        camera,
+        calib,
+        plan: p.waypoints.clone(),
+        resume: None,
+        stop_after: None,
+    };
+    let run = run_lockstep(&setup).unwrap();
+    let s = run.summary(&setup);
+    eprintln!("{}", serde_json::to_string_pretty(&s).unwrap());
+    assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
+    assert!(s.detection_frames > 100, "{} frames", s.detection_frames);
+    assert!(s.coverage_reachable >= 0.99, "{}", s.coverage_reachable);
+    assert_eq!(s.collisions, 0, "collisions");
+    let pose = s.pose_rmse_m.unwrap();
+    assert!(pose <= 0.02, "pose RMSE {pose}");
+    let landmarks = s.landmark_rmse_m.unwrap();
+    assert!(landmarks <= 0.01, "landmark RMSE {landmarks}");
+    let nees = s.nees_mean.unwrap();
+    assert!((1.0..=6.0).contains(&nees), "NEES {nees}");
 }
 
 /// `roomba calibrate --sim` of `cfg`'s robot from `pose` (holds capped at 1.2 s to keep
