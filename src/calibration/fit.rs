@@ -2,7 +2,7 @@
 
 use super::ladder::MOVING_WHEEL_SPEED;
 use super::*;
-use crate::drive::{AxisCalib, DriveParams, Mecanum, WheelCalib, WheelsCalib};
+use crate::drive::{AxisCalib, DriveParams, Mecanum, WheelCalib, WheelLine, WheelsCalib};
 use nalgebra::{DMatrix, DVector};
 
 /// Rounds of the alternating per-wheel fit (wheel lines given the efficiencies, then
@@ -13,12 +13,16 @@ const WHEEL_FIT_TOLERANCE: f64 = 1e-9;
 /// A component's weight is capped at that of a misfit this fraction of the overall one,
 /// so one nearly exact component cannot take the whole fit.
 const MIN_WEIGHT_SIGMA_FRACTION: f64 = 0.05;
+/// Weight of the prior that a wheel is as strong backward as forward, against the
+/// data's own column norms: enough to fix the one combination the ladder cannot see,
+/// too little to move the others.
+const PRIOR_WEIGHT: f64 = 1e-3;
 /// A step is used by the per-wheel fit only if its PWM exceeds every wheel's fitted
 /// deadband by this much: below it a wheel stands still and the line does not hold.
 const ABOVE_DEADBAND: f64 = 2.0;
 
-/// Joint least-squares fit of each wheel's line `w_i = gain_i × (|pwm| - deadband_i)`
-/// and the strafe and yaw efficiencies from every ladder step of the three axes.
+/// Joint least-squares fit of each wheel's lines `w_i = gain_i × (|pwm| - deadband_i)`,
+/// one for each way the wheel turns, and the strafe and yaw efficiencies from every ladder step of the three axes.
 ///
 /// A step with pattern `P` (the axis' signs) and PWM `p` turns wheel `i` at
 /// `P_i sgn(p) w_i(|p|)`; the body moves at `E J⁺ ω` with `J⁺` the mecanum forward
@@ -27,6 +31,28 @@ const ABOVE_DEADBAND: f64 = 2.0;
 /// four wheels are separable (the single pattern of one axis sees only three combinations
 /// of them). Rows are in body speed at the wheel (m/s; the yaw row times the lever).
 pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibError> {
+    let (same, rss_same, n) = fit_wheel_lines(kin, fits, false)?;
+    let Ok((split, rss_split, _)) = fit_wheel_lines(kin, fits, true) else {
+        return Ok(same);
+    };
+    // Each wheel's second line only when the steps say so: an F test of the eight
+    // parameters it adds (half the steps per line is a noisier line otherwise).
+    let dof = n.saturating_sub(18).max(1) as f64;
+    let f = ((rss_same - rss_split) / 8.0) / (rss_split / dof).max(f64::MIN_POSITIVE);
+    Ok(if f > SPLIT_F { split } else { same })
+}
+
+/// An F statistic above this keeps a wheel's backward line apart from its forward one
+/// (about the 1 % point for 8 and 100 degrees of freedom).
+const SPLIT_F: f64 = 2.7;
+
+/// [`fit_wheels`] with one line per wheel (`split` false) or one per wheel and direction;
+/// with the weighted squared misfit and the number of rows.
+fn fit_wheel_lines(
+    kin: &Mecanum,
+    fits: &[AxisFit],
+    split: bool,
+) -> Result<(WheelsCalib, f64, usize), CalibError> {
     let lever = kin.lever;
     // (pattern × sign, |pwm|, measured twist) of every step that moved.
     let steps: Vec<([f64; 4], f64, [f64; 3])> = fits
@@ -53,7 +79,11 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
     };
     let mut eff = [1.0; 3];
     let mut sigma = [1.0; 3]; // misfit per component (x, y, yaw × lever), for the weights
-    let mut lines = [(0.0, 0.0); 4]; // (gain, deadband)
+                              // (gain, deadband) of wheel i turning forward (line i) and backward (line 4 + i):
+                              // a motor and gearbox are rarely as strong one way as the other.
+    let mut lines = [(0.0, 0.0); 8];
+    // The line a step drives wheel i on: its direction is the pattern's sign.
+    let line = |pat: &[f64; 4], i: usize| if split && pat[i] < 0.0 { 4 + i } else { i };
     let mut floor = 0.0; // PWM a step must exceed to be used
     let bad = |gain: f64, deadband: f64| CalibError::BadFit {
         axis: "wheels",
@@ -61,8 +91,10 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
         deadband,
     };
     let mut residual = 0.0;
-    // Wheels whose line crossed zero speed below zero PWM: pinned through the origin.
-    let mut pinned = [false; 4];
+    // The unweighted squared misfit and the rows it is over, for the F test.
+    let (mut rss, mut rows) = (0.0, 0);
+    // Lines that crossed zero speed below zero PWM: pinned through the origin.
+    let mut pinned = [false; 8];
     for _ in 0..WHEEL_FIT_ROUNDS {
         let used: Vec<_> = steps.iter().filter(|s| s.1 > floor).collect();
         if used.len() < 2 * MIN_MOVING_STEPS {
@@ -72,21 +104,32 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
                 total: steps.len(),
             });
         }
-        // Lines given the efficiencies: unknowns (a_i, b_i), w_i = a_i |p| + b_i.
+        // Lines given the efficiencies: unknowns (a_k, b_k), w = a_k |p| + b_k.
         let n = used.len() * 3;
-        let mut a = DMatrix::<f64>::zeros(n, 8);
-        let mut y = DVector::<f64>::zeros(n);
+        let mut a = DMatrix::<f64>::zeros(n + 8, 16);
+        let mut y = DVector::<f64>::zeros(n + 8);
         for (k, (pat, p, v)) in used.iter().enumerate() {
             for c in 0..3 {
                 let r = 3 * k + c;
                 let wt = 1.0 / sigma[c];
                 y[r] = wt * v[c];
                 for i in 0..4 {
+                    let k = line(pat, i);
                     let m = wt * eff[c] * jp[c][i] * pat[i];
-                    a[(r, i)] = m * p;
+                    a[(r, k)] = m * p;
                     // A zero column: the minimum-norm solution leaves its term at 0.
-                    a[(r, 4 + i)] = if pinned[i] { 0.0 } else { m };
+                    a[(r, 8 + k)] = if pinned[k] { 0.0 } else { m };
                 }
+            }
+        }
+        // The three patterns cannot tell front wheels stronger forward and back wheels
+        // stronger backward from the opposite (one combination per PWM is unseen): a
+        // weak prior, each wheel as strong both ways, settles that combination alone.
+        for i in (0..4).filter(|_| split) {
+            for (row, col) in [(n + i, i), (n + 4 + i, 8 + i)] {
+                let scale = PRIOR_WEIGHT * a.column(col).norm().max(a.column(col + 4).norm());
+                a[(row, col)] = scale;
+                a[(row, col + 4)] = -scale;
             }
         }
         let theta = a
@@ -95,17 +138,17 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
             .solve(&y, 1e-12)
             .map_err(|_| bad(f64::NAN, f64::NAN))?;
         let mut repin = false;
-        for i in 0..4 {
-            let gain = theta[i];
-            let deadband = if pinned[i] { 0.0 } else { -theta[4 + i] / gain };
+        for k in (0..8).filter(|&k| split || k < 4) {
+            let gain = theta[k];
+            let deadband = if pinned[k] { 0.0 } else { -theta[8 + k] / gain };
             if !(gain.is_finite() && gain > 0.0 && deadband.is_finite()) {
                 return Err(bad(gain, deadband));
             }
             if deadband < 0.0 {
-                pinned[i] = true;
+                pinned[k] = true;
                 repin = true;
             }
-            lines[i] = (gain, deadband.max(0.0));
+            lines[k] = (gain, deadband.max(0.0));
         }
         if repin {
             continue;
@@ -116,7 +159,10 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
             let (mut num, mut den) = (0.0, 0.0);
             for (pat, p, v) in &used {
                 let u: f64 = (0..4)
-                    .map(|i| jp[c][i] * pat[i] * lines[i].0 * (p - lines[i].1))
+                    .map(|i| {
+                        let (g, d) = lines[line(pat, i)];
+                        jp[c][i] * pat[i] * g * (p - d)
+                    })
                     .sum();
                 num += v[c] * u;
                 den += u * u;
@@ -131,13 +177,17 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
         for (pat, p, v) in &used {
             for c in 0..3 {
                 let u: f64 = (0..4)
-                    .map(|i| jp[c][i] * pat[i] * lines[i].0 * (p - lines[i].1))
+                    .map(|i| {
+                        let (g, d) = lines[line(pat, i)];
+                        jp[c][i] * pat[i] * g * (p - d)
+                    })
                     .sum();
                 sq_c[c] += (v[c] - eff[c] * u).powi(2);
             }
         }
         let sq: f64 = sq_c.iter().sum();
         residual = (sq / n as f64).sqrt() / kin.wheel_radius;
+        (rss, rows) = (sq, n);
         // Feasible weighted least squares: each component weighted by its own misfit
         // (the tag gives yaw far more precisely than position, per metre at the wheel).
         let rms = (sq / n as f64).sqrt();
@@ -154,6 +204,11 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
             break;
         }
     }
+    if !split {
+        for i in 0..4 {
+            lines[4 + i] = lines[i];
+        }
+    }
     for &(gain, deadband) in &lines {
         if !(0.0..255.0).contains(&deadband) {
             return Err(bad(gain, deadband));
@@ -162,8 +217,12 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
     let wheel = |i: usize| WheelCalib {
         gain: lines[i].0,
         deadband: lines[i].1,
+        reverse: split.then_some(WheelLine {
+            gain: lines[4 + i].0,
+            deadband: lines[4 + i].1,
+        }),
     };
-    Ok(WheelsCalib {
+    let wheels = WheelsCalib {
         fl: wheel(0),
         fr: wheel(1),
         bl: wheel(2),
@@ -171,7 +230,8 @@ pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibE
         strafe: eff[1],
         rotate: eff[2],
         residual,
-    })
+    };
+    Ok((wheels, rss, rows))
 }
 
 /// The steps of one axis worth fitting: a step that moved the wrong way is an

@@ -192,10 +192,11 @@ impl fmt::Display for CalibReport {
         }
         let w = &self.wheels;
         for (name, c) in ["FL", "FR", "BL", "BR"].iter().zip(w.to_array()) {
+            let (rg, rd) = c.line(false);
             writeln!(
                 f,
-                "wheel {name} gain {:.5} rad/s per PWM  deadband {:.1} PWM",
-                c.gain, c.deadband
+                "wheel {name} gain {:.5} rad/s per PWM  deadband {:.1} PWM  (backward {:.5}, {:.1})",
+                c.gain, c.deadband, rg, rd
             )?;
         }
         writeln!(

@@ -32,6 +32,30 @@ pub struct WheelCalib {
     pub gain: f64,
     /// PWM magnitude below which this wheel does not turn.
     pub deadband: f64,
+    /// Turning backwards, when fitted apart: a motor and gearbox are rarely as strong
+    /// one way as the other. Absent (a file from before): the same line both ways.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reverse: Option<WheelLine>,
+}
+
+/// One way of one wheel: speed `gain × (|pwm| - deadband)` above its deadband.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WheelLine {
+    /// Wheel speed per PWM unit above the deadband, rad/s per PWM.
+    pub gain: f64,
+    /// PWM magnitude below which the wheel does not turn this way.
+    pub deadband: f64,
+}
+
+impl WheelCalib {
+    /// (gain, deadband) for turning forward (`true`) or backward.
+    pub fn line(&self, forward: bool) -> (f64, f64) {
+        match (forward, self.reverse) {
+            (false, Some(r)) => (r.gain, r.deadband),
+            _ => (self.gain, self.deadband),
+        }
+    }
 }
 
 /// Per-wheel calibration: four motors that differ (gain and deadband each), and how
@@ -267,6 +291,23 @@ impl MotorCalib {
                         ),
                     ));
                 }
+                if let Some(r) = c.reverse {
+                    if !(r.gain.is_finite() && r.gain > 0.0) {
+                        return Err(FieldError::new(
+                            format!("wheels.{name}.reverse.gain"),
+                            format!("must be a positive number (rad/s per PWM), got {}", r.gain),
+                        ));
+                    }
+                    if !(r.deadband.is_finite() && (0.0..=MAX_DEADBAND).contains(&r.deadband)) {
+                        return Err(FieldError::new(
+                            format!("wheels.{name}.reverse.deadband"),
+                            format!(
+                                "must be a number in [0, {MAX_DEADBAND}] (PWM), got {}",
+                                r.deadband
+                            ),
+                        ));
+                    }
+                }
             }
             for (name, e) in [("strafe", w.strafe), ("rotate", w.rotate)] {
                 if !(e.is_finite() && EFFICIENCY_RANGE.contains(&e)) {
@@ -366,11 +407,27 @@ mod tests {
         let w = WheelCalib {
             gain: 0.06,
             deadband: 44.0,
+            reverse: None,
         };
+        let fr = WheelCalib {
+            gain: 0.0712,
+            reverse: Some(WheelLine {
+                gain: 0.0655,
+                deadband: 47.5,
+            }),
+            ..w
+        };
+        assert_eq!(fr.line(true), (0.0712, 44.0));
+        assert_eq!(fr.line(false), (0.0655, 47.5));
+        assert_eq!(
+            w.line(false),
+            (0.06, 44.0),
+            "no reverse line: the same both ways"
+        );
         let c = MotorCalib {
             wheels: Some(WheelsCalib {
                 fl: w,
-                fr: WheelCalib { gain: 0.0712, ..w },
+                fr,
                 bl: w,
                 br: w,
                 strafe: 0.93,
@@ -390,6 +447,9 @@ mod tests {
         let bad = text.replace("gain = 0.0712", "gain = -0.0712");
         let e = MotorCalib::parse(&bad, Path::new("m.toml")).unwrap_err();
         assert!(e.to_string().contains("wheels.fr.gain"), "{e}");
+        let bad = text.replace("deadband = 47.5", "deadband = 300.0");
+        let e = MotorCalib::parse(&bad, Path::new("m.toml")).unwrap_err();
+        assert!(e.to_string().contains("wheels.fr.reverse.deadband"), "{e}");
     }
 
     #[test]

@@ -6,7 +6,9 @@ pub mod kinematics;
 pub mod megapi;
 pub mod motor;
 
-pub use calib::{AxisCalib, MotorCalib, MotorCalibFile, PidCalib, WheelCalib, WheelsCalib};
+pub use calib::{
+    AxisCalib, MotorCalib, MotorCalibFile, PidCalib, WheelCalib, WheelLine, WheelsCalib,
+};
 pub use config::{DriveParams, PerWheel, RawDrive};
 pub use kinematics::{Mecanum, PortMap};
 pub use motor::{MotorCommand, MotorModel};

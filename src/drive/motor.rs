@@ -113,8 +113,10 @@ impl MotorModel {
             }
             let gain = match &self.wheels {
                 Some(w) => {
-                    db[i] = w[i].deadband;
-                    w[i].gain
+                    // The wheel's line for the way it is to turn.
+                    let (gain, deadband) = w[i].line(speeds[i] >= 0.0);
+                    db[i] = deadband;
+                    gain
                 }
                 None => {
                     let mut gain = 0.0;
@@ -222,7 +224,11 @@ mod tests {
     #[test]
     fn per_wheel_inverse_uses_each_wheels_line_and_the_efficiencies() {
         use crate::drive::{WheelCalib, WheelsCalib};
-        let wheel = |gain, deadband| WheelCalib { gain, deadband };
+        let wheel = |gain, deadband| WheelCalib {
+            gain,
+            deadband,
+            reverse: None,
+        };
         let calib = MotorCalib {
             wheels: Some(WheelsCalib {
                 fl: wheel(0.060, 44.0),
@@ -252,6 +258,21 @@ mod tests {
         assert!((f64::from(c.pwm.0[1]) - want).abs() <= 0.5, "{c:?}");
         assert!(c.pwm.0[0] < 0 && c.pwm.0[3] < 0);
         assert!((c.expected.vy - 0.1).abs() < 1e-12);
+        // A wheel weaker backwards: driving back, it runs on its reverse line.
+        let mut weak = calib;
+        if let Some(ws) = weak.wheels.as_mut() {
+            ws.fl.reverse = Some(crate::drive::WheelLine {
+                gain: 0.05,
+                deadband: 50.0,
+            });
+        }
+        let m = MotorModel::new(&p, &weak);
+        let back = m.command(&Twist::new(-0.2, 0.0, 0.0));
+        let want = -(50.0 + 0.2 / p.wheel_radius / 0.05);
+        assert!((f64::from(back.pwm.0[0]) - want).abs() <= 0.5, "{back:?}");
+        let ahead = m.command(&Twist::new(0.2, 0.0, 0.0));
+        let want = w[0].deadband + 0.2 / p.wheel_radius / w[0].gain;
+        assert!((f64::from(ahead.pwm.0[0]) - want).abs() <= 0.5, "{ahead:?}");
     }
 
     #[test]

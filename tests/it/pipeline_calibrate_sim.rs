@@ -100,3 +100,35 @@ fn refuses_when_no_tag_is_in_view() {
     .unwrap_err();
     assert!(err.to_string().contains("no AprilTag in view"), "{err}");
 }
+
+#[test]
+fn each_wheel_is_fitted_both_ways_on_a_base_weaker_one_way() {
+    // Each wheel's reverse gain off its forward one by up to 10 %, as the simulator's
+    // truth: the fit's backward line over its forward one recovers each within 4 %.
+    let mut cfg = Config::load(&root("config.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let truth = [0.9, 1.1, 0.95, 1.05];
+    for (w, r) in cfg.sim.wheels.iter_mut().zip(truth) {
+        w.reverse_gain = r;
+    }
+    let camera = CameraModel::load(&root("calib/camera.toml")).unwrap();
+    let plan = CalibPlan {
+        delay: cfg.sim.delay,
+        ..CalibPlan::default()
+    };
+    let report = calibrate_in_sim(&cfg, &camera, Pose2::new(0.6, 1.25, 0.0), &plan).unwrap();
+    let wheels = report.calib.wheels.unwrap().to_array();
+    for (i, (w, r)) in wheels.iter().zip(truth).enumerate() {
+        let back = w.reverse.expect("a backward line").gain;
+        let ratio = back / w.gain;
+        assert!(
+            (ratio - r).abs() < 0.04,
+            "wheel {i}: {ratio} for {r}: {w:?}"
+        );
+        // The deadband is one wheel's, whichever way.
+        let d = cfg.sim.wheels[i].deadband;
+        assert!((w.deadband - d).abs() < 4.0 && (w.reverse.unwrap().deadband - d).abs() < 4.0);
+    }
+    // The report prints each wheel's backward line.
+    assert!(report.to_string().contains("(backward "), "{report}");
+}
