@@ -24,6 +24,18 @@ pub enum HeadingMode {
     Fixed,
 }
 
+/// When the perimeter pass is driven.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PerimeterOrder {
+    /// Before the sweep (the classic headland first).
+    First,
+    /// After the sweep: the pass closest to the walls is driven once the map has
+    /// been refined by the whole sweep, not on the surveyed tags alone. Measured no
+    /// better on randomized robots (docs/benchmarks.md), so not the default.
+    Last,
+}
+
 /// Default perimeter clearance beyond the radius, m. The perimeter pass leaves a band
 /// this wide along every wall and obstacle face uncovered, so it is as small as the
 /// localization allows (the seed's 0.05 m left a large share of a small room's floor).
@@ -64,6 +76,8 @@ pub struct RawPlanner {
     pub fixed_heading: f64,
     /// A pass along the walls and around each obstacle at the safe distance.
     pub perimeter: bool,
+    /// "first" or "last": the perimeter pass before or after the sweep.
+    pub perimeter_order: PerimeterOrder,
     /// Clearance beyond the robot radius of the perimeter pass, m (at most `margin`).
     /// The perimeter is driven with a footprint corner towards the wall, which a yaw
     /// error moves along the wall rather than into it, so it can go closer than the
@@ -93,6 +107,7 @@ impl Default for RawPlanner {
             heading: HeadingMode::Travel,
             fixed_heading: 0.0,
             perimeter: true,
+            perimeter_order: PerimeterOrder::First,
             perimeter_margin: DEFAULT_PERIMETER_MARGIN,
             start: None,
             touch_up: true,
@@ -125,6 +140,8 @@ pub struct PlannerParams {
     pub fixed_heading: f64,
     /// Perimeter pass on/off.
     pub perimeter: bool,
+    /// The perimeter pass before or after the sweep.
+    pub perimeter_order: PerimeterOrder,
     /// Clearance beyond the radius of the perimeter pass, m (<= margin).
     pub perimeter_margin: f64,
     /// Start position, m.
@@ -190,6 +207,7 @@ impl RawPlanner {
             heading: self.heading,
             fixed_heading: self.fixed_heading,
             perimeter: self.perimeter,
+            perimeter_order: self.perimeter_order,
             perimeter_margin: self.perimeter_margin,
             start: self.start.as_ref().and_then(|v| {
                 if v.len() == 2 {
@@ -274,5 +292,21 @@ mod tests {
         );
         let r: RawPlanner = toml::from_str("perimeter = false").unwrap();
         assert!((r.validate().unwrap().waypoint_clearance(0.125) - 0.175).abs() < 1e-12);
+    }
+
+    #[test]
+    fn perimeter_order_is_first_or_last() {
+        assert_eq!(
+            RawPlanner::default().validate().unwrap().perimeter_order,
+            PerimeterOrder::First
+        );
+        let r: RawPlanner = toml::from_str("perimeter_order = \"last\"").unwrap();
+        assert_eq!(r.validate().unwrap().perimeter_order, PerimeterOrder::Last);
+        let e = toml::from_str::<RawPlanner>("perimeter_order = \"middle\"").unwrap_err();
+        let m = e.to_string();
+        assert!(
+            m.contains("perimeter_order") && m.contains("`first`"),
+            "{m}"
+        );
     }
 }

@@ -11,7 +11,7 @@ pub mod planner;
 pub mod simplify;
 pub mod touch_up;
 
-pub use config::{HeadingMode, PlannerParams, RawPlanner, SecondPass};
+pub use config::{HeadingMode, PerimeterOrder, PlannerParams, RawPlanner, SecondPass};
 pub use plan_file::{write_plan, PlanError, PlanFile, Waypoint};
 pub use planner::{plan, Leg, LegKind, Plan, PlanStats, Planner, PlanningError};
 pub use touch_up::{link, touch_up, TouchUp};

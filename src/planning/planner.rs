@@ -7,7 +7,7 @@ use super::contour::trace_boundaries;
 use super::grid::{component_of, label_components, Cell, Grid};
 use super::plan_file::Waypoint;
 use super::simplify::rdp;
-use super::{HeadingMode, PlannerParams, SecondPass};
+use super::{HeadingMode, PerimeterOrder, PlannerParams, SecondPass};
 use crate::geometry::wrap_angle;
 use crate::world::Robot;
 use crate::world::World;
@@ -18,6 +18,13 @@ use std::f64::consts::FRAC_PI_2;
 const SAME_HEADING: f64 = 1e-3;
 /// A change of travel direction larger than this counts as a turn, rad (10 deg).
 const TURN_ANGLE: f64 = 10.0 * std::f64::consts::PI / 180.0;
+/// Nearer the middle of the floor than this, m, the start's heading is left as the
+/// first leg's.
+const FACE_ROOM_MIN_DISTANCE: f64 = 0.3;
+
+/// Under this turn, rad, the start faces along its first leg.
+const FACE_ROOM_MIN_TURN: f64 = 0.1;
+
 /// A perimeter piece spanning less than this fraction of the robot's width is a
 /// pocket: it gets a turn in place instead of a drive around it.
 const SPIN_EXTENT: f64 = 0.5;
@@ -528,19 +535,9 @@ impl<'a> Planner<'a> {
         cells
     }
 
-    /// Plan the coverage path.
-    pub fn plan(mut self) -> Result<Plan, PlanningError> {
-        let start = self.start_cell()?;
-        self.restrict_to_component(start);
-        let mut cur = self.grid.center(start);
-        // The plan begins at the start cell (in the sweep's safe set, so the robot is
-        // placed with the full clearance), then moves out to the perimeter band.
-        let mut legs: Vec<Leg> = vec![Leg {
-            kind: LegKind::Link,
-            points: vec![cur],
-        }];
-
-        // Perimeter loops, nearest first, each entered at its nearest vertex.
+    /// The perimeter loops from `cur`, nearest first, each entered at its nearest
+    /// vertex, appended to `legs`; returns how many there were.
+    fn perimeter_legs(&self, cur: &mut Vector2<f64>, legs: &mut Vec<Leg>) -> usize {
         let mut loops = if self.params.perimeter {
             self.perimeter_loops()
         } else {
@@ -552,7 +549,7 @@ impl<'a> Planner<'a> {
                 .iter()
                 .enumerate()
                 .flat_map(|(li, (l, _))| l.iter().enumerate().map(move |(vi, p)| (li, vi, p)))
-                .map(|(li, vi, p)| (li, vi, (p - cur).norm_squared()))
+                .map(|(li, vi, p)| (li, vi, (p - *cur).norm_squared()))
                 .min_by(|a, b| a.2.total_cmp(&b.2))
                 .unwrap_or((0, 0, 0.0));
             let (lp, closed) = loops.remove(li);
@@ -567,7 +564,7 @@ impl<'a> Planner<'a> {
             } else {
                 lp
             };
-            cur = *pts.last().unwrap_or(&cur);
+            *cur = *pts.last().unwrap_or(cur);
             let extent = pts.iter().map(|p| (p - pts[0]).norm()).fold(0.0, f64::max);
             if extent < SPIN_EXTENT * self.robot.width {
                 legs.push(Leg {
@@ -582,7 +579,12 @@ impl<'a> Planner<'a> {
             }
         }
 
-        // Sweep cells, greedy nearest entry.
+        n_loops
+    }
+
+    /// The sweep from `cur`, cell by cell (greedy nearest entry), appended to `legs`;
+    /// returns the row direction and the numbers of rows and cells.
+    fn sweep_legs(&self, cur: &mut Vector2<f64>, legs: &mut Vec<Leg>) -> (bool, usize, usize) {
         let (along_x, rows) = self.rows();
         let n_rows = rows.len();
         let mut cells = Self::cells(&rows);
@@ -602,7 +604,7 @@ impl<'a> Planner<'a> {
                     let r = if first_row { c[0] } else { c[c.len() - 1] };
                     for low in [true, false] {
                         let p = uv(if low { r.1 } else { r.2 }, r.0);
-                        let d = (p - cur).norm_squared();
+                        let d = (p - *cur).norm_squared();
                         if best.is_none_or(|b| d < b.0 - 1e-12) {
                             best = Some((d, ci, first_row, low));
                         }
@@ -623,7 +625,7 @@ impl<'a> Planner<'a> {
                 } else {
                     vec![uv(a, v), uv(b, v)]
                 };
-                cur = *pts.last().unwrap_or(&cur);
+                *cur = *pts.last().unwrap_or(cur);
                 legs.push(Leg {
                     kind: LegKind::Row,
                     points: pts,
@@ -632,8 +634,37 @@ impl<'a> Planner<'a> {
             }
         }
 
-        let (joined, waypoints) =
+        (along_x, n_rows, n_cells)
+    }
+
+    /// Plan the coverage path.
+    pub fn plan(mut self) -> Result<Plan, PlanningError> {
+        let start = self.start_cell()?;
+        self.restrict_to_component(start);
+        let mut cur = self.grid.center(start);
+        // The plan begins at the start cell (in the sweep's safe set, so the robot is
+        // placed with the full clearance), then moves out to the perimeter band.
+        let mut legs: Vec<Leg> = vec![Leg {
+            kind: LegKind::Link,
+            points: vec![cur],
+        }];
+
+        let (along_x, n_rows, n_cells, n_loops) = match self.params.perimeter_order {
+            PerimeterOrder::First => {
+                let n_loops = self.perimeter_legs(&mut cur, &mut legs);
+                let (along_x, n_rows, n_cells) = self.sweep_legs(&mut cur, &mut legs);
+                (along_x, n_rows, n_cells, n_loops)
+            }
+            PerimeterOrder::Last => {
+                let (along_x, n_rows, n_cells) = self.sweep_legs(&mut cur, &mut legs);
+                let n_loops = self.perimeter_legs(&mut cur, &mut legs);
+                (along_x, n_rows, n_cells, n_loops)
+            }
+        };
+
+        let (joined, mut waypoints) =
             self.assemble(legs, cur, self.params.second_pass == SecondPass::Mirrored);
+        self.face_the_room(&mut waypoints);
         let stats = stats(&waypoints, n_rows, n_cells, n_loops);
         Ok(Plan {
             waypoints,
@@ -645,6 +676,46 @@ impl<'a> Planner<'a> {
             row_overlap: self.params.across_rows(self.robot, along_x)
                 - self.params.row_spacing_for(self.robot, along_x),
         })
+    }
+
+    /// With `heading = "travel"`, the robot is put down facing the middle of the floor
+    /// it will sweep, where most tags are in view, and turns to its first row once
+    /// localized: facing along a wall from a corner, it sees only the far wall's tags,
+    /// nearly head-on, which fix its heading and the distance to that wall poorly.
+    fn face_the_room(&self, waypoints: &mut Vec<Waypoint>) {
+        if self.params.heading != HeadingMode::Travel {
+            return;
+        }
+        let Some(&first) = waypoints.first() else {
+            return;
+        };
+        let (mut sum, mut n) = (Vector2::zeros(), 0usize);
+        for (k, &s) in self.safe.iter().enumerate() {
+            if s {
+                sum += self.grid.center(self.grid.cell_of_index(k));
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return;
+        }
+        let to_middle = sum / n as f64 - Vector2::new(first.x, first.y);
+        if to_middle.norm() < FACE_ROOM_MIN_DISTANCE {
+            return;
+        }
+        let facing = to_middle.y.atan2(to_middle.x);
+        let turn = first
+            .theta
+            .map_or(f64::INFINITY, |t| wrap_angle(facing - t).abs());
+        if turn > FACE_ROOM_MIN_TURN {
+            waypoints.insert(
+                0,
+                Waypoint {
+                    theta: Some(facing),
+                    ..first
+                },
+            );
+        }
     }
 
     /// Join consecutive legs with safe links, give every waypoint its heading, append

@@ -6,7 +6,9 @@ use proptest::prelude::*;
 use roomba::config::Config;
 use roomba::geometry::{point_segment_distance, Rect};
 use roomba::metrics::coverage::{poses_from_waypoints, CoverageMap};
-use roomba::planning::{plan, HeadingMode, LegKind, Planner, PlannerParams, SecondPass};
+use roomba::planning::{
+    plan, HeadingMode, LegKind, PerimeterOrder, Planner, PlannerParams, SecondPass,
+};
 use roomba::world::Robot;
 use roomba::world::World;
 use std::path::Path;
@@ -486,4 +488,62 @@ fn a_detour_goes_round_the_obstacle_in_the_way_and_is_straight_when_nothing_is()
     // Nothing in the way: the straight segment.
     let clear = roomba::planning::link(w, r, p, from, Vector2::new(0.7, 2.0)).unwrap();
     assert_eq!(clear, vec![from, Vector2::new(0.7, 2.0)]);
+}
+
+#[test]
+fn the_perimeter_comes_before_or_after_the_sweep_and_the_start_faces_the_room() {
+    let cfg = Config::load(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config.toml")
+            .as_path(),
+    )
+    .unwrap();
+    let kinds = |p: &roomba::planning::Plan| -> (usize, usize, usize, usize) {
+        let pos = |k: LegKind| p.legs.iter().position(|l| l.kind == k).unwrap();
+        let rpos = |k: LegKind| p.legs.iter().rposition(|l| l.kind == k).unwrap();
+        (
+            pos(LegKind::Row),
+            rpos(LegKind::Row),
+            pos(LegKind::Perimeter),
+            rpos(LegKind::Perimeter),
+        )
+    };
+    // The default: the perimeter first; asked, the sweep first.
+    assert_eq!(cfg.planner.perimeter_order, PerimeterOrder::First);
+    let first = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let params = PlannerParams {
+        perimeter_order: PerimeterOrder::Last,
+        ..cfg.planner.clone()
+    };
+    let last = plan(&cfg.world, &cfg.robot, &params).unwrap();
+    let (_, last_row, first_perimeter, _) = kinds(&last);
+    assert!(last_row < first_perimeter, "{last_row} {first_perimeter}");
+    let (first_row, _, _, last_perimeter) = kinds(&first);
+    assert!(last_perimeter < first_row, "{last_perimeter} {first_row}");
+    // The same floor either way, and the same clearance from the walls.
+    let cover = |p: &roomba::planning::Plan| {
+        let mut cov = CoverageMap::new(&cfg.world, &cfg.robot, p.safe_dist, 0.01, None);
+        cov.add_trajectory(&poses_from_waypoints(&p.waypoints));
+        cov.summary().coverage_reachable
+    };
+    assert!((cover(&last) - cover(&first)).abs() < 0.005);
+    assert!((last.perimeter_dist - first.perimeter_dist).abs() < 1e-12);
+
+    // The robot is put down at the start facing the middle of the room (the default
+    // room is symmetric about its diagonal: 45 degrees from the corner), then turns
+    // in place to its first row.
+    let (w0, w1) = (last.waypoints[0], last.waypoints[1]);
+    assert!((w0.pos() - w1.pos()).norm() < 1e-12);
+    let to_middle = Vector2::new(1.25, 1.25) - w0.pos();
+    let facing = to_middle.y.atan2(to_middle.x);
+    assert!((w0.theta.unwrap() - facing).abs() < 0.02, "{:?}", w0.theta);
+    let row = last.legs[last_row].points[1] - last.legs[last_row].points[0];
+    assert!(roomba::geometry::wrap_angle(w1.theta.unwrap() - row.y.atan2(row.x)).abs() < 1e-6);
+    // A fixed heading keeps its heading at the start.
+    let fixed = PlannerParams {
+        heading: HeadingMode::Fixed,
+        ..cfg.planner.clone()
+    };
+    let p = plan(&cfg.world, &cfg.robot, &fixed).unwrap();
+    assert!(p.waypoints[0].theta.unwrap().abs() < 1e-12);
 }
