@@ -160,7 +160,7 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         gate: EkfParams::default().gate_chi2,
         fixed: Vec::new(),
         // Only the update is benchmarked: β's walk matters for predict alone.
-        bias_walk: (ekf.robot_dim() == 8).then_some([0.0; 5]),
+        bias_walk: (ekf.robot_dim() == 9).then_some([0.0; 6]),
         cov_update: DenseCovUpdate::Joseph,
     }
 }

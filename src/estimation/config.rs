@@ -2,6 +2,7 @@
 //! gate, landmark mode and survey prior, start prior, delay compensation mode and
 //! history window).
 
+use super::motion::BIAS_DIM;
 use crate::settings::{check, FieldError, Section};
 use serde::Deserialize;
 
@@ -87,9 +88,9 @@ pub struct RawEkf {
     /// Estimate the body-twist error of the base (docs/ekf.md, "Twist bias").
     pub estimate_twist_bias: bool,
     /// Prior 1-sigma of the twist error [scale vx, scale vy, scale wz, yaw per m
-    /// forward, yaw per m leftward] (1, 1, 1, rad/m, rad/m).
+    /// forward, yaw per m leftward, crab] (1, 1, 1, rad/m, rad/m, rad).
     pub bias_prior_sigma: Vec<f64>,
-    /// Random-walk 1-sigma of the same five per √s.
+    /// Random-walk 1-sigma of the same six per √s.
     pub bias_walk_sigma: Vec<f64>,
 }
 
@@ -115,10 +116,10 @@ const MAX_PRIOR_SIGMA_YAW: f64 = std::f64::consts::PI;
 const DEFAULT_Q_FLOOR: [f64; 3] = [1e-7, 1e-7, 1e-7];
 /// Default prior 1-sigma of the twist error: a calibrated base is within about 5 %
 /// on each axis and curves by under 0.1 rad per metre driven.
-const DEFAULT_BIAS_PRIOR_SIGMA: [f64; 5] = [0.05, 0.05, 0.05, 0.1, 0.1];
+const DEFAULT_BIAS_PRIOR_SIGMA: [f64; BIAS_DIM] = [0.05, 0.05, 0.05, 0.1, 0.1, 0.03];
 /// Default random walk of the twist error per √s: slow (battery sag, carpet), about
 /// 1 % and 0.02 rad/m per minute (0.0013 · √60 ≈ 0.01).
-const DEFAULT_BIAS_WALK_SIGMA: [f64; 5] = [0.0013, 0.0013, 0.0013, 0.0026, 0.0026];
+const DEFAULT_BIAS_WALK_SIGMA: [f64; BIAS_DIM] = [0.0013, 0.0013, 0.0013, 0.0026, 0.0026, 0.0004];
 
 /// Largest `relocalize_after`: a minute of frames at 30 fps.
 const MAX_RELOCALIZE_AFTER: u32 = 1800;
@@ -170,14 +171,14 @@ pub struct ProcessNoise {
     pub floor: [f64; 3],
 }
 
-/// The twist-error state (docs/ekf.md, "Twist bias"): five numbers β with
-/// vx' = (1 + β₀) vx, vy' = (1 + β₁) vy, wz' = (1 + β₂) wz + β₃ vx + β₄ vy.
+/// The twist-error state (docs/ekf.md, "Twist bias"): six numbers β with
+/// vx' = (1 + β₀) vx − β₅ vy, vy' = (1 + β₁) vy + β₅ vx, wz' = (1 + β₂) wz + β₃ vx + β₄ vy.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TwistBiasParams {
     /// Prior 1-sigma of β.
-    pub prior_sigma: [f64; 5],
+    pub prior_sigma: [f64; BIAS_DIM],
     /// Random-walk 1-sigma of β per √s.
-    pub walk_sigma: [f64; 5],
+    pub walk_sigma: [f64; BIAS_DIM],
 }
 
 /// Validated `[ekf]` parameters.
@@ -321,12 +322,12 @@ impl Section for RawEkf {
         let prior_sigma = sigmas(
             "bias_prior_sigma",
             &self.bias_prior_sigma,
-            "five non-negative numbers [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward]",
+            "six non-negative numbers [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward, crab rad]",
         )?;
         let walk_sigma = sigmas(
             "bias_walk_sigma",
             &self.bias_walk_sigma,
-            "five non-negative numbers per √s [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward]",
+            "six non-negative numbers per √s [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward, crab rad]",
         )?;
         if self.estimate_twist_bias && prior_sigma.iter().chain(&walk_sigma).all(|s| *s == 0.0) {
             return Err(FieldError::new(

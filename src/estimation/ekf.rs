@@ -110,7 +110,7 @@ pub struct Landmark {
 /// The estimated twist error of the base (docs/ekf.md, "Twist bias"): the base drives
 /// vx' = (1 + scale[0]) vx, vy' = (1 + scale[1]) vy and
 /// wz' = (1 + scale[2]) wz + yaw_per_m[0] vx + yaw_per_m[1] vy for the command
-/// (vx, vy, wz).
+/// (vx, vy, wz), its (vx, vy) turned by the small angle `crab`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TwistBias {
     /// Relative speed errors along vx, vy and wz (0.02 = 2 % fast).
@@ -118,7 +118,10 @@ pub struct TwistBias {
     /// Yaw rate per forward and per leftward speed, rad/m: the curve of a commanded
     /// straight line or strafe.
     pub yaw_per_m: [f64; 2],
-    /// Marginal 1-sigma of the five, in the same order (scale, then yaw_per_m).
+    /// The angle, rad, by which the base moves off the commanded direction (a camera
+    /// mount yawed off its calibration turns every measured motion so).
+    pub crab: f64,
+    /// Marginal 1-sigma of the six, in the same order (scale, yaw_per_m, crab).
     pub sigma: [f64; BIAS_DIM],
 }
 
@@ -127,6 +130,7 @@ impl TwistBias {
         TwistBias {
             scale: [b[0], b[1], b[2]],
             yaw_per_m: [b[3], b[4]],
+            crab: b[5],
             sigma,
         }
     }
@@ -1308,7 +1312,7 @@ fn b_run(
 
 /// The robot-landmark rows of the pose columns in the augmented predict:
 /// P[j, pose] ← F_pose P[j, pose] + ∂pose/∂β P[j, β], one pass reading each row's
-/// five β entries once. Not inlined, so the slices arrive as distinct arguments and
+/// six β entries once. Not inlined, so the slices arrive as distinct arguments and
 /// the loop vectorises.
 #[inline(never)]
 fn predict_rows(
@@ -1320,12 +1324,12 @@ fn predict_rows(
     let [c0, c1, c2] = pose;
     let len = c0.len();
     let (c1, c2) = (&mut c1[..len], &mut c2[..len]);
-    let [b0, b1, b2, b3, b4] = beta.map(|s| &s[..len]);
+    let [b0, b1, b2, b3, b4, b5] = beta.map(|s| &s[..len]);
     let g: [[f64; BIAS_DIM]; 3] = std::array::from_fn(|a| std::array::from_fn(|k| fb[(a, k)]));
     for i in 0..len {
-        let b = [b0[i], b1[i], b2[i], b3[i], b4[i]];
+        let b = [b0[i], b1[i], b2[i], b3[i], b4[i], b5[i]];
         let dot = |r: &[f64; BIAS_DIM]| {
-            r[0] * b[0] + r[1] * b[1] + r[2] * b[2] + r[3] * b[3] + r[4] * b[4]
+            r[0] * b[0] + r[1] * b[1] + r[2] * b[2] + r[3] * b[3] + r[4] * b[4] + r[5] * b[5]
         };
         let yaw = c2[i];
         c0[i] += f2[0] * yaw + dot(&g[0]);

@@ -33,15 +33,17 @@ pub fn displacement(tw: &Twist, dt: f64) -> Pose2 {
 }
 
 /// Entries of the twist-error state β (docs/ekf.md, "Twist bias").
-pub const BIAS_DIM: usize = 5;
+pub const BIAS_DIM: usize = 6;
 
 /// The twist the base really drives for the commanded `tw` under the error `b`:
-/// vx' = (1 + b₀) vx, vy' = (1 + b₁) vy, wz' = (1 + b₂) wz + b₃ vx + b₄ vy. Linear in
-/// the command, so a stopped robot stays stopped whatever the error.
+/// vx' = (1 + b₀) vx − b₅ vy, vy' = (1 + b₁) vy + b₅ vx,
+/// wz' = (1 + b₂) wz + b₃ vx + b₄ vy (b₅: the small angle by which the base moves off
+/// the commanded direction, the crab). Linear in the command, so a stopped robot
+/// stays stopped whatever the error.
 pub fn biased_twist(tw: &Twist, b: &[f64; BIAS_DIM]) -> Twist {
     Twist::new(
-        (1.0 + b[0]) * tw.vx,
-        (1.0 + b[1]) * tw.vy,
+        (1.0 + b[0]) * tw.vx - b[5] * tw.vy,
+        (1.0 + b[1]) * tw.vy + b[5] * tw.vx,
         (1.0 + b[2]) * tw.wz + b[3] * tw.vx + b[4] * tw.vy,
     )
 }
@@ -99,6 +101,8 @@ pub fn bias_jacobian(
     jt[(2, 2)] = tw.wz;
     jt[(2, 3)] = tw.vx;
     jt[(2, 4)] = tw.vy;
+    jt[(0, 5)] = -tw.vy;
+    jt[(1, 5)] = tw.vx;
     rot * jd * jt
 }
 
@@ -242,7 +246,7 @@ mod tests {
     fn bias_jacobian_matches_finite_differences() {
         let noise = EkfParams::default().noise;
         let pose = Pose2::new(0.4, -1.2, 2.0);
-        let b = [0.03, -0.02, 0.05, 0.08, -0.04];
+        let b = [0.03, -0.02, 0.05, 0.08, -0.04, 0.02];
         for (tw, dt) in [
             (Twist::new(0.3, 0.1, -0.9), 0.3),
             (Twist::new(0.2, -0.1, 1e-9), 0.05),

@@ -17,7 +17,10 @@ use roomba::msg::{PoseEstimate, Twist};
 const SEEDS: u64 = 12;
 /// The base's true twist error: vx 4 % fast, vy 3 % slow, turns 6 % short, and it
 /// curves 0.15 rad per metre commanded straight and -0.1 rad per metre strafed.
-const TRUE_BIAS: [f64; 5] = [0.04, -0.03, -0.06, 0.15, -0.1];
+const TRUE_BIAS: [f64; 6] = [0.04, -0.03, -0.06, 0.15, -0.1, 0.0];
+/// The same base whose motion is also turned 0.02 rad off the commanded direction
+/// (what a camera mount yawed 1.1 degrees off its calibration looks like).
+const CRAB_BIAS: [f64; 6] = [0.04, -0.03, -0.06, 0.15, -0.1, 0.02];
 /// With the state, the RMSEs must be at most this share of those without it.
 const MAX_RATIO: f64 = 0.7;
 /// Standard normal quantile of 0.975: two-sided 95 % bounds.
@@ -49,13 +52,13 @@ fn params(bias: bool) -> EkfParams {
 
 /// A drive whose base has the twist error TRUE_BIAS at the start, then random-walking
 /// with the filter's own `bias_walk_sigma` (so the truth follows the filter's model).
-fn run(seed: u64) -> Run {
+fn run(seed: u64, truth: [f64; 6]) -> Run {
     use rand::SeedableRng;
     let tags = wall_tags(2.5, 2.5, 3);
     let p = params(true);
     let walk = p.twist_bias.expect("bias params").walk_sigma;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7000 + seed);
-    let mut b = TRUE_BIAS;
+    let mut b = truth;
     simulate_driving(
         seed,
         Pose2::new(0.5, 0.5, 0.0),
@@ -95,14 +98,16 @@ fn nees(est: &[PoseEstimate], truth: &[Pose2]) -> Vec<f64> {
         .collect()
 }
 
-#[test]
-fn twist_bias_state_removes_the_replay_lag() {
+/// Over SEEDS drives of a base with the error `truth`: the mean RMSEs without and
+/// with the state [position m, yaw rad, final |yaw error| rad], the mean estimated
+/// bias, the time-averaged mean NEES with the state and that without it.
+fn compare(truth: [f64; 6]) -> ([[f64; 3]; 2], [f64; 6], Vec<f64>, f64) {
     let mut sum = [[0.0; 3]; 2];
     let mut nees_sum: Vec<f64> = Vec::new();
-    let mut bias_sum = [0.0; 5];
+    let mut bias_sum = [0.0; 6];
     let mut nees_off = 0.0;
     for seed in 0..SEEDS {
-        let r = run(seed);
+        let r = run(seed, truth);
         for (i, on) in [false, true].into_iter().enumerate() {
             let (est, e, _) = drive(&r, &params(on), Delivery::Fixed(DELAY_TICKS));
             let (p, a) = rmse(&est, &r.truth);
@@ -119,9 +124,10 @@ fn twist_bias_state_removes_the_replay_lag() {
                     tb.scale[2],
                     tb.yaw_per_m[0],
                     tb.yaw_per_m[1],
+                    tb.crab,
                 ];
                 eprintln!("seed {seed}: estimated bias {b:.3?} sigma {:.3?}", tb.sigma);
-                for k in 0..5 {
+                for k in 0..6 {
                     bias_sum[k] += b[k] / SEEDS as f64;
                 }
                 let v = nees(&est, &r.truth);
@@ -140,6 +146,12 @@ fn twist_bias_state_removes_the_replay_lag() {
             }
         }
     }
+    (sum, bias_sum, nees_sum, nees_off)
+}
+
+#[test]
+fn twist_bias_state_removes_the_replay_lag() {
+    let (sum, bias_sum, nees_sum, nees_off) = compare(TRUE_BIAS);
     let [off, on] = sum;
     eprintln!(
         "0.9 s late, replay, mean of {SEEDS} seeds (position RMSE m, yaw RMSE rad, final |yaw error| rad): without twist bias {off:.4?}, with {on:.4?}"
@@ -165,4 +177,26 @@ fn twist_bias_state_removes_the_replay_lag() {
     let (lo, hi) = (q(-Z975), q(Z975));
     eprintln!("mean NEES with twist bias {mean:.2} (95 % bounds [{lo:.2}, {hi:.2}]), without {nees_off:.2}");
     assert!(mean >= lo && mean <= hi, "NEES {mean} outside [{lo}, {hi}]");
+}
+
+/// The time-averaged NEES after the first 2 s.
+fn tail_mean(nees: &[f64]) -> f64 {
+    let tail = &nees[(2.0 / TICK) as usize..];
+    tail.iter().sum::<f64>() / tail.len() as f64
+}
+
+#[test]
+fn a_base_moving_off_the_commanded_direction_is_estimated() {
+    let (sum, bias_sum, nees_sum, nees_off) = compare(CRAB_BIAS);
+    let [off, on] = sum;
+    let nees = tail_mean(&nees_sum);
+    eprintln!(
+        "crab: without {off:.4?}, with {on:.4?}; estimated {bias_sum:.3?}, true {CRAB_BIAS:?}; NEES {nees:.2} (without {nees_off:.2})"
+    );
+    // The crab is recovered, the estimate is better for it, and it stays consistent
+    // where the filter without the state is not.
+    assert!((bias_sum[5] - CRAB_BIAS[5]).abs() < 0.005, "{bias_sum:?}");
+    assert!(on[0] < off[0] && on[1] < off[1], "{on:?} vs {off:?}");
+    assert!((1.0..6.0).contains(&nees), "NEES {nees}");
+    assert!(nees_off > 6.0, "NEES without the state {nees_off}");
 }

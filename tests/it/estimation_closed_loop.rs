@@ -213,7 +213,8 @@ fn the_closed_loop_filter_is_neither_over_nor_under_confident() {
     assert!(inside(nees), "NEES mean {nees} outside {NEES_RANGE:?}");
     assert!(pose <= 0.02, "pose RMSE {pose} m");
     // The check bites both ways: 25x the process noise (the defaults before the
-    // tuning) is under-confident, 1/25 of it over-confident.
+    // tuning) is under-confident, 1/100 of it over-confident (the twist-error state
+    // absorbs part of what a smaller noise leaves, so 1/25 no longer is).
     let scaled = |k: f64| {
         format!(
             "q_lin_per_m = {}\nq_lin_per_rad = {}\nq_yaw_per_m = {}\nq_yaw_per_rad = {}\n",
@@ -229,7 +230,7 @@ fn the_closed_loop_filter_is_neither_over_nor_under_confident() {
         under < NEES_RANGE.0,
         "under-confident filter passed: {under}"
     );
-    let (over, _) = nees_of(&scaled(1.0 / 25.0));
-    eprintln!("1/25 process noise: NEES mean {over:.2}");
+    let (over, _) = nees_of(&scaled(1.0 / 100.0));
+    eprintln!("1/100 process noise: NEES mean {over:.2}");
     assert!(over > NEES_RANGE.1, "over-confident filter passed: {over}");
 }

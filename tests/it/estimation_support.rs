@@ -66,8 +66,8 @@ pub struct DenseEkf {
     pub gate: f64,
     /// Tags held fixed (localization with exact tags): not in the state.
     pub fixed: Vec<(u32, Pose2)>,
-    /// Random-walk sigmas of the twist error β (x[3..8]) when it is in the state.
-    pub bias_walk: Option<[f64; 5]>,
+    /// Random-walk sigmas of the twist error β (x[3..9]) when it is in the state.
+    pub bias_walk: Option<[f64; 6]>,
     /// How the covariance is updated.
     pub cov_update: DenseCovUpdate,
 }
@@ -96,22 +96,22 @@ impl DenseEkf {
 
     /// Put the twist error β in the state (before any landmark): zero mean, prior
     /// sigmas `prior`, random walk `walk` per √s.
-    pub fn add_twist_bias(&mut self, prior: [f64; 5], walk: [f64; 5]) {
+    pub fn add_twist_bias(&mut self, prior: [f64; 6], walk: [f64; 6]) {
         assert_eq!(self.x.len(), 3, "add β before the landmarks");
-        self.x = self.x.clone().insert_rows(3, 5, 0.0);
-        let mut p = DMatrix::zeros(8, 8);
+        self.x = self.x.clone().insert_rows(3, 6, 0.0);
+        let mut p = DMatrix::zeros(9, 9);
         p.view_mut((0, 0), (3, 3)).copy_from(&self.p);
-        for k in 0..5 {
+        for k in 0..6 {
             p[(3 + k, 3 + k)] = prior[k] * prior[k];
         }
         self.p = p;
         self.bias_walk = Some(walk);
     }
 
-    /// Entries of the robot block: 3, or 8 with β.
+    /// Entries of the robot block: 3, or 9 with β.
     pub fn rdim(&self) -> usize {
         if self.bias_walk.is_some() {
-            8
+            9
         } else {
             3
         }
@@ -145,10 +145,13 @@ impl DenseEkf {
         let yaw = self.x[2];
         let tw = match self.bias_walk {
             Some(_) => {
-                let b = [self.x[3], self.x[4], self.x[5], self.x[6], self.x[7]];
+                let b = [
+                    self.x[3], self.x[4], self.x[5], self.x[6], self.x[7], self.x[8],
+                ];
+                // β₅ turns the commanded (vx, vy) by a small angle.
                 Twist::new(
-                    cmd.vx * (1.0 + b[0]),
-                    cmd.vy * (1.0 + b[1]),
+                    cmd.vx * (1.0 + b[0]) - b[5] * cmd.vy,
+                    cmd.vy * (1.0 + b[1]) + b[5] * cmd.vx,
                     cmd.wz * (1.0 + b[2]) + b[3] * cmd.vx + b[4] * cmd.vy,
                 )
             }
@@ -194,14 +197,16 @@ impl DenseEkf {
         f[(1, 2)] = d[0];
         if self.bias_walk.is_some() {
             // ∂twist/∂β, then ∂pose/∂β = R ∂d/∂twist ∂twist/∂β.
-            let mut jt = nalgebra::SMatrix::<f64, 3, 5>::zeros();
+            let mut jt = nalgebra::SMatrix::<f64, 3, 6>::zeros();
             jt[(0, 0)] = cmd.vx;
             jt[(1, 1)] = cmd.vy;
             jt[(2, 2)] = cmd.wz;
             jt[(2, 3)] = cmd.vx;
             jt[(2, 4)] = cmd.vy;
+            jt[(0, 5)] = -cmd.vy;
+            jt[(1, 5)] = cmd.vx;
             let fb = r * jd * jt;
-            f.view_mut((0, 3), (3, 5)).copy_from(&fb);
+            f.view_mut((0, 3), (3, 6)).copy_from(&fb);
         }
         let dist = (tw.vx * tw.vx + tw.vy * tw.vy).sqrt() * dt;
         let turn = th.abs();
@@ -217,7 +222,7 @@ impl DenseEkf {
         let mut q = DMatrix::<f64>::zeros(n, n);
         q.view_mut((0, 0), (3, 3)).copy_from(&q3);
         if let Some(walk) = self.bias_walk {
-            for k in 0..5 {
+            for k in 0..6 {
                 q[(3 + k, 3 + k)] = walk[k] * walk[k] * dt;
             }
         }
