@@ -92,6 +92,9 @@ pub struct RawEkf {
     pub bias_prior_sigma: Vec<f64>,
     /// Random-walk 1-sigma of the same six per √s.
     pub bias_walk_sigma: Vec<f64>,
+    /// Prior 1-sigma of the camera's range scale κ (docs/ekf.md, "Range scale"):
+    /// every measured tag position is (1 + κ) times the true one. 0 turns it off.
+    pub range_scale_sigma: f64,
 }
 
 /// Default wheel lag, s: the MegaPi's geared DC motors reach 63 % of a new speed in
@@ -121,6 +124,12 @@ const DEFAULT_BIAS_PRIOR_SIGMA: [f64; BIAS_DIM] = [0.05, 0.05, 0.05, 0.1, 0.1, 0
 /// 1 % and 0.02 rad/m per minute (0.0013 · √60 ≈ 0.01).
 const DEFAULT_BIAS_WALK_SIGMA: [f64; BIAS_DIM] = [0.0013, 0.0013, 0.0013, 0.0026, 0.0026, 0.0004];
 
+/// Default prior 1-sigma of the range scale: a chessboard calibration leaves the focal
+/// length within about 1.5 %, and distortion adds as much off the image centre.
+const DEFAULT_RANGE_SCALE_SIGMA: f64 = 0.02;
+/// Largest range-scale sigma accepted: a camera 20 % off in range is not calibrated.
+const MAX_RANGE_SCALE_SIGMA: f64 = 0.2;
+
 /// Largest `relocalize_after`: a minute of frames at 30 fps.
 const MAX_RELOCALIZE_AFTER: u32 = 1800;
 
@@ -136,6 +145,7 @@ impl Default for RawEkf {
             gate_chi2: 16.27,
             // Half a second at 10 fps: longer than a burst of false detections.
             relocalize_after: 5,
+            range_scale_sigma: DEFAULT_RANGE_SCALE_SIGMA,
             landmarks: LandmarkMode::Slam,
             landmark_prior: LandmarkPrior::Covariance,
             landmark_sigma: DEFAULT_LANDMARK_SIGMA.to_vec(),
@@ -212,6 +222,8 @@ pub struct EkfParams {
     pub noise: ProcessNoise,
     /// The twist-error state, when `estimate_twist_bias` is on.
     pub twist_bias: Option<TwistBiasParams>,
+    /// Prior 1-sigma of the range scale κ, when estimated (`range_scale_sigma` > 0).
+    pub range_scale: Option<f64>,
 }
 
 impl Default for EkfParams {
@@ -241,6 +253,7 @@ impl Default for EkfParams {
                 prior_sigma: DEFAULT_BIAS_PRIOR_SIGMA,
                 walk_sigma: DEFAULT_BIAS_WALK_SIGMA,
             }),
+            range_scale: (raw.range_scale_sigma > 0.0).then_some(raw.range_scale_sigma),
         }
     }
 }
@@ -347,6 +360,13 @@ impl Section for RawEkf {
                 ),
             ));
         }
+        let range_scale_sigma = check::in_range(
+            "range_scale_sigma",
+            self.range_scale_sigma,
+            0.0,
+            MAX_RANGE_SCALE_SIGMA,
+            "a fraction; 0 turns the range-scale state off",
+        )?;
         Ok(EkfParams {
             delay_mode: self.delay_mode,
             lag,
@@ -364,6 +384,7 @@ impl Section for RawEkf {
                 prior_sigma,
                 walk_sigma,
             }),
+            range_scale: (range_scale_sigma > 0.0).then_some(range_scale_sigma),
         })
     }
 }
@@ -375,6 +396,19 @@ mod tests {
     #[test]
     fn defaults_validate_to_default_params() {
         assert_eq!(RawEkf::default().validate().unwrap(), EkfParams::default());
+    }
+
+    #[test]
+    fn range_scale_sigma_is_bounded_and_zero_turns_it_off() {
+        let p = RawEkf::default().validate().unwrap();
+        assert_eq!(p.range_scale, Some(DEFAULT_RANGE_SCALE_SIGMA));
+        let r: RawEkf = toml::from_str("range_scale_sigma = 0.0").unwrap();
+        assert_eq!(r.validate().unwrap().range_scale, None);
+        for bad in ["0.5", "-0.01", "nan"] {
+            let r: RawEkf = toml::from_str(&format!("range_scale_sigma = {bad}")).unwrap();
+            let e = r.validate().unwrap_err();
+            assert_eq!(e.key, "range_scale_sigma", "{bad}");
+        }
     }
 
     #[test]

@@ -291,8 +291,10 @@ pub struct Ekf {
     gate_chi2: f64,
     /// Process noise coefficients.
     noise: ProcessNoise,
-    /// The twist-error model, when estimated (β sits at x[3..8]).
+    /// The twist-error model, when estimated (β sits at x[3..9]).
     bias: Option<TwistBiasParams>,
+    /// Index of the range scale κ, when estimated: the robot block's last entry.
+    scale: Option<usize>,
     /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
     /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
@@ -347,7 +349,10 @@ impl Ekf {
         } else {
             Vec::new()
         };
-        let rdim = POSE_DIM + params.twist_bias.map_or(0, |_| BIAS_DIM);
+        let rdim = POSE_DIM
+            + params.twist_bias.map_or(0, |_| BIAS_DIM)
+            + usize::from(params.range_scale.is_some());
+        let scale = params.range_scale.map(|_| rdim - 1);
         let n = rdim + POSE_DIM * tags.len();
         let mut x = Vec::with_capacity(n);
         x.extend_from_slice(&[start.x, start.y, start.yaw]);
@@ -361,6 +366,11 @@ impl Ekf {
             for (k, s) in tb.prior_sigma.iter().enumerate() {
                 p[(POSE_DIM + k, POSE_DIM + k)] = s * s;
             }
+        }
+        if let (Some(k), Some(sigma)) = (scale, params.range_scale) {
+            // κ starts at zero (the camera calibration is trusted) with its prior.
+            x.push(0.0);
+            p[(k, k)] = sigma * sigma;
         }
         for (k, t) in tags.iter().enumerate() {
             let pose = Pose2::new(t.pose.x, t.pose.y, t.pose.yaw);
@@ -383,6 +393,7 @@ impl Ekf {
             gate_chi2: params.gate_chi2,
             noise: params.noise,
             bias: params.twist_bias,
+            scale,
             b: Vec::new(),
             diag: Vec::new(),
             diag_next: Vec::new(),
@@ -414,7 +425,36 @@ impl Ekf {
         Some(TwistBias::new(b, sigma))
     }
 
-    /// The mean `[robot x, y, yaw, (β,) tag x, y, yaw, …]`.
+    /// The camera's estimated range scale κ and its 1-sigma, if estimated
+    /// (`[ekf] range_scale_sigma`): the camera measures a tag's distance along its
+    /// optical axis (forward, base_link x) (1 + κ) times the true one. A focal length
+    /// off its calibration scales the depth PnP finds, not the bearing.
+    pub fn range_scale(&self) -> Option<(f64, f64)> {
+        let k = self.scale?;
+        let n = self.dim();
+        Some((
+            self.state.x[k],
+            self.state.p.as_slice()[k * n + k].max(0.0).sqrt(),
+        ))
+    }
+
+    /// 1 + κ (1 without the range-scale state).
+    fn range_factor(&self) -> f64 {
+        self.scale.map_or(1.0, |k| 1.0 + self.state.x[k])
+    }
+
+    /// A measurement and its covariance in true distances, rel_x / (1 + κ), for the
+    /// places that invert it (initialisation, relocalization) and so take κ as known.
+    fn descaled(&self, rel: &Pose2, r: &Matrix3<f64>) -> (Pose2, Matrix3<f64>) {
+        let f = self.range_factor();
+        if f == 1.0 {
+            return (*rel, *r);
+        }
+        let d = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0, 1.0));
+        (Pose2::new(rel.x / f, rel.y, rel.yaw), d * r * d)
+    }
+
+    /// The mean `[robot x, y, yaw, (β,) (κ,) tag x, y, yaw, …]`.
     pub fn mean(&self) -> &[f64] {
         &self.state.x
     }
@@ -813,7 +853,8 @@ impl Ekf {
         } else {
             return rejected(RejectReason::UnknownTag { id: m.id });
         };
-        let (robot, g_tag, g_meas) = robot_from_tag_jacobians(&tag, &m.rel);
+        let (rel, r) = self.descaled(&m.rel, &r);
+        let (robot, g_tag, g_meas) = robot_from_tag_jacobians(&tag, &rel);
         let n = self.dim();
         let data = self.state.p.as_mut_slice();
         // P read from its lower triangle (the authoritative half).
@@ -868,14 +909,21 @@ impl Ekf {
             yaw: self.state.x[2],
         };
         let pred = measurement::predict(&robot, tag);
-        let y = measurement::innovation(z, &pred.h);
+        // With the range scale, h_x = (1 + κ) h_x(robot, tag): the pose and tag
+        // blocks' x rows scale by 1 + κ, and κ's column is (h_x, 0, 0).
+        let f = self.range_factor();
+        let fd = Matrix3::from_diagonal(&Vector3::new(f, 1.0, 1.0));
+        let hz = Vector3::new(f * pred.h[0], pred.h[1], pred.h[2]);
+        let y = measurement::innovation(z, &hz);
         let h = Blocks {
-            hr: pred.h_robot,
-            hl: pred.h_tag,
+            hr: fd * pred.h_robot,
+            hl: fd * pred.h_tag,
             lm,
+            hk: [if self.scale.is_some() { pred.h[0] } else { 0.0 }, 0.0],
+            k: self.scale,
         };
         let p = self.state.p.as_slice();
-        // S = H T + R, from the rows of T at the two blocks only.
+        // S = H T + R, from the rows of T at H's non-zero columns only.
         let mut s = *r;
         let blocks = [(0, &h.hr), (lm.unwrap_or(0), &h.hl)];
         let used = if lm.is_some() { 2 } else { 1 };
@@ -886,6 +934,14 @@ impl Ekf {
                     for (a, ta) in t.iter().enumerate() {
                         s[(c, a)] += hb[(c, k)] * ta;
                     }
+                }
+            }
+        }
+        if let Some(k) = h.k {
+            let t = h.row_at(p, n, k);
+            for (c, hc) in h.hk.iter().enumerate() {
+                for (a, ta) in t.iter().enumerate() {
+                    s[(c, a)] += hc * ta;
                 }
             }
         }
@@ -933,7 +989,7 @@ impl Ekf {
             ok: true,
         };
         // The state stays untouched if the update would make a variance non-positive.
-        if !fill_b(p, n, &h, out) {
+        if !fill_b(p, n, self.state.rdim, &h, out) {
             return rejected(RejectReason::WouldLosePositiveDefiniteness);
         }
         let (b0, rest) = self.b.split_at(n);
@@ -1001,6 +1057,8 @@ impl Ekf {
     /// Add a tag at robot ⊕ rel with P_ll = G_r P_rr G_rᵀ + G_z R G_zᵀ and the
     /// cross-covariances P_l· = G_r P_r· (with the robot and every other tag).
     fn initialize(&mut self, id: u32, rel: &Pose2, r: &Matrix3<f64>) -> UpdateOutcome {
+        let (rel, r) = self.descaled(rel, r);
+        let (rel, r) = (&rel, &r);
         let robot = Pose2 {
             x: self.state.x[0],
             y: self.state.x[1],
@@ -1105,7 +1163,8 @@ pub fn robot_from_tag_jacobians(tag: &Pose2, rel: &Pose2) -> (Pose2, Matrix3<f64
     (robot, g_tag, g_meas)
 }
 
-/// H's two non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`.
+/// H's non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`, and ∂h/∂κ
+/// (one column, the x row only) at `k`.
 struct Blocks {
     /// ∂h/∂robot (columns 0..3).
     hr: Matrix3<f64>,
@@ -1113,6 +1172,10 @@ struct Blocks {
     hl: Matrix3<f64>,
     /// Offset of the tag's block; `None` for a fixed tag (not in the state).
     lm: Option<usize>,
+    /// ∂h_xy/∂κ (zero without the range-scale state).
+    hk: [f64; 2],
+    /// Index of κ, when estimated.
+    k: Option<usize>,
 }
 
 impl Blocks {
@@ -1121,20 +1184,22 @@ impl Blocks {
     /// of the tag measurement's Jacobians (tested in `measurement`): H_l = Rᵀ ⊕ 1 and
     /// H_r = [−Rᵀ ⊕ −1 | (dy, −dx) in column 2], so
     /// t = (Rᵀ (pl − pr)_xy + pr_yaw (dy, −dx), pl_yaw − pr_yaw): 13 flops, not 33.
+    /// `pk` = P[i, κ] adds κ's column (zero without it). The range scale multiplies
+    /// both blocks' x rows alike, so the structure holds.
     #[inline(always)]
-    fn row(&self, pr: [f64; 3], pl: [f64; 3]) -> [f64; 3] {
+    fn row(&self, pr: [f64; 3], pl: [f64; 3], pk: f64) -> [f64; 3] {
         let (hr, hl) = (&self.hr, &self.hl);
         let e0 = pl[0] - pr[0];
         let e1 = pl[1] - pr[1];
         [
-            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2],
-            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2],
+            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hk[0] * pk,
+            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2] + self.hk[1] * pk,
             pl[2] - pr[2],
         ]
     }
 
     /// Row `i` of T for any `i`, each entry read from P's lower triangle (the slow
-    /// path for the six rows inside H's blocks).
+    /// path for the rows inside H's blocks and the robot block).
     fn row_at(&self, p: &[f64], n: usize, i: usize) -> [f64; 3] {
         let at = |j: usize| if i >= j { p[j * n + i] } else { p[i * n + j] };
         let pr = [at(0), at(1), at(2)];
@@ -1142,7 +1207,8 @@ impl Blocks {
             Some(o) => [at(o), at(o + 1), at(o + 2)],
             None => [0.0; 3],
         };
-        self.row(pr, pl)
+        let pk = self.k.map_or(0.0, at);
+        self.row(pr, pl, pk)
     }
 }
 
@@ -1179,17 +1245,24 @@ impl LowerSolve {
 /// the tag's columns below it. Only the six rows inside H's blocks take the slow path.
 /// The same pass computes the new diagonal P[i, i] − |B[i, ·]|²: false if an entry
 /// would not be positive (or is NaN).
-fn fill_b(p: &[f64], n: usize, h: &Blocks, mut out: BRows) -> bool {
+fn fill_b(p: &[f64], n: usize, rdim: usize, h: &Blocks, mut out: BRows) -> bool {
     let (r0, rest) = p.split_at(n);
     let (r1, rest) = rest.split_at(n);
     let r2 = &rest[..n];
-    for i in 0..POSE_DIM {
+    // P[i, κ] below the robot block lies down κ's column; without κ any column
+    // does (its factor hk is zero).
+    let kc = match h.k {
+        Some(k) => &p[k * n..(k + 1) * n],
+        None => r0,
+    };
+    // The robot block (pose, β, κ): the slow path, whatever lies where.
+    for i in 0..rdim {
         out.put(i, h.row_at(p, n, i));
     }
     match h.lm {
         None => {
-            for i in POSE_DIM..n {
-                out.put(i, h.row([r0[i], r1[i], r2[i]], [0.0; 3]));
+            for i in rdim..n {
+                out.put(i, h.row([r0[i], r1[i], r2[i]], [0.0; 3], kc[i]));
             }
         }
         Some(o) => {
@@ -1201,19 +1274,19 @@ fn fill_b(p: &[f64], n: usize, h: &Blocks, mut out: BRows) -> bool {
             g.resize(POSE_DIM * o, 0.0);
             let (g0, rest) = g.split_at_mut(o);
             let (g1, g2) = rest.split_at_mut(o);
-            for i in POSE_DIM..o {
+            for i in rdim..o {
                 let c = &p[i * n + o..i * n + o + POSE_DIM];
                 (g0[i], g1[i], g2[i]) = (c[0], c[1], c[2]);
             }
             let gl = [&g[..o], &g[o..2 * o], &g[2 * o..3 * o]];
-            out.run(h, POSE_DIM..o, [r0, r1, r2], gl);
+            out.run(h, rdim..o, [r0, r1, r2], gl, kc);
             *out.gather = g;
             for i in o..o + POSE_DIM {
                 out.put(i, h.row_at(p, n, i));
             }
             let (l0, rest) = p[o * n..].split_at(n);
             let (l1, rest) = rest.split_at(n);
-            out.run(h, o + POSE_DIM..n, [r0, r1, r2], [l0, l1, &rest[..n]]);
+            out.run(h, o + POSE_DIM..n, [r0, r1, r2], [l0, l1, &rest[..n]], kc);
         }
     }
     out.ok
@@ -1251,9 +1324,16 @@ impl BRows<'_> {
         self.ok &= d > 0.0;
     }
 
-    /// Rows `rows` of B, with `r` and `l` the robot and tag columns of P indexed by
-    /// row (entries outside `rows` are not read).
-    fn run(&mut self, h: &Blocks, rows: std::ops::Range<usize>, r: [&[f64]; 3], l: [&[f64]; 3]) {
+    /// Rows `rows` of B, with `r`, `l` and `k` the robot, tag and κ columns of P
+    /// indexed by row (entries outside `rows` are not read).
+    fn run(
+        &mut self,
+        h: &Blocks,
+        rows: std::ops::Range<usize>,
+        r: [&[f64]; 3],
+        l: [&[f64]; 3],
+        k: &[f64],
+    ) {
         let n = self.next.len();
         let rg = rows.clone();
         let (b0, rest) = self.b.split_at_mut(n);
@@ -1261,6 +1341,7 @@ impl BRows<'_> {
         let bad = b_run(
             r.map(|c| &c[rg.clone()]),
             l.map(|c| &c[rg.clone()]),
+            &k[rg.clone()],
             &mut b0[rg.clone()],
             &mut b1[rg.clone()],
             &mut b2[rg.clone()],
@@ -1284,6 +1365,7 @@ impl BRows<'_> {
 fn b_run(
     r: [&[f64]; 3],
     l: [&[f64]; 3],
+    k: &[f64],
     b0: &mut [f64],
     b1: &mut [f64],
     b2: &mut [f64],
@@ -1296,9 +1378,10 @@ fn b_run(
     let (b0, b1, b2, diag) = (&mut b0[..len], &mut b1[..len], &mut b2[..len], &diag[..len]);
     let (r0, r1, r2) = (&r[0][..len], &r[1][..len], &r[2][..len]);
     let (l0, l1, l2) = (&l[0][..len], &l[1][..len], &l[2][..len]);
+    let k = &k[..len];
     let mut bad = 0;
     for i in 0..len {
-        let t = h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]]);
+        let t = h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]], k[i]);
         let [v0, v1, v2] = solve.solve(t);
         b0[i] = v0;
         b1[i] = v1;
@@ -1452,10 +1535,12 @@ mod tests {
         }
     }
 
-    /// The filter without the twist-error state (these tests count state entries).
+    /// The filter without the twist-error and range-scale states (these tests count
+    /// state entries).
     fn base_params() -> EkfParams {
         EkfParams {
             twist_bias: None,
+            range_scale: None,
             ..EkfParams::default()
         }
     }
@@ -1692,6 +1777,60 @@ mod tests {
                 reason: RejectReason::UnknownTag { id: 77 }
             }
         ));
+    }
+
+    #[test]
+    fn a_camera_long_in_range_is_estimated_not_taken_as_the_robot_off() {
+        // Two exact tags ahead at 1 m and 2 m; the camera measures every distance along
+        // its axis 1.5 % long. Moving the robot back would explain one tag, not both:
+        // κ explains both, and the robot stays where it is.
+        let params = EkfParams {
+            landmark_prior: LandmarkPrior::Fixed,
+            ..base_params()
+        };
+        let with = EkfParams {
+            range_scale: Some(0.02),
+            ..params.clone()
+        };
+        let w = World {
+            tags: vec![
+                TagPlacement {
+                    id: 1,
+                    pose: Pose2::new(2.0, 1.0, std::f64::consts::PI),
+                    size: 0.16,
+                    height: 0.1,
+                },
+                TagPlacement {
+                    id: 2,
+                    pose: Pose2::new(3.0, 1.5, std::f64::consts::PI),
+                    size: 0.16,
+                    height: 0.1,
+                },
+            ],
+            ..world()
+        };
+        let truth = Pose2::new(1.0, 1.0, 0.0);
+        let kappa = 0.015;
+        let run = |p: &EkfParams| {
+            let mut ekf = Ekf::new(p, &w, truth).unwrap();
+            for _ in 0..200 {
+                for t in &w.tags {
+                    let rel = measurement::predict(&truth, &t.pose).h;
+                    let m = meas(t.id, (1.0 + kappa) * rel[0], rel[1], rel[2], 1e-5);
+                    assert!(ekf.update(&m).changed_state());
+                }
+            }
+            ekf
+        };
+        let ekf = run(&with);
+        let (k, sigma) = ekf.range_scale().unwrap();
+        assert!((k - kappa).abs() < 0.001, "kappa {k} sigma {sigma}");
+        assert!(sigma < 0.005, "{sigma}");
+        assert!(ekf.pose().pose.distance(&truth) < 0.002, "{:?}", ekf.pose());
+        // Without the state, the robot is placed wrong by about the error at 1-2 m.
+        let ekf = run(&params);
+        assert!(ekf.range_scale().is_none());
+        assert!(ekf.pose().pose.distance(&truth) > 0.01, "{:?}", ekf.pose());
     }
 
     #[test]

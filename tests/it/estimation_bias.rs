@@ -46,6 +46,8 @@ fn params(bias: bool) -> EkfParams {
         // The synthetic base drives each command at once.
         wheel_lag: 0.0,
         initial_sigma: estimation_support::START_SIGMA,
+        // The synthetic camera measures true distances: the test isolates β.
+        range_scale: None,
         ..defaults
     }
 }

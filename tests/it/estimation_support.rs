@@ -70,6 +70,8 @@ pub struct DenseEkf {
     pub bias_walk: Option<[f64; 6]>,
     /// How the covariance is updated.
     pub cov_update: DenseCovUpdate,
+    /// The camera's range scale κ is in the state, last in the robot block.
+    pub range_scale: bool,
 }
 
 fn rot(yaw: f64) -> Matrix3<f64> {
@@ -91,6 +93,7 @@ impl DenseEkf {
             fixed: Vec::new(),
             bias_walk: None,
             cov_update: DenseCovUpdate::Joseph,
+            range_scale: false,
         }
     }
 
@@ -108,12 +111,32 @@ impl DenseEkf {
         self.bias_walk = Some(walk);
     }
 
-    /// Entries of the robot block: 3, or 9 with β.
+    /// Put the range scale κ in the state (after β, before any landmark): zero mean,
+    /// prior sigma `sigma`, constant. A measurement's x (along the camera's axis) is
+    /// (1 + κ) times the true one.
+    pub fn add_range_scale(&mut self, sigma: f64) {
+        let n = self.x.len();
+        assert_eq!(n, self.rdim(), "add κ before the landmarks");
+        self.x = self.x.clone().insert_rows(n, 1, 0.0);
+        let mut p = DMatrix::zeros(n + 1, n + 1);
+        p.view_mut((0, 0), (n, n)).copy_from(&self.p);
+        p[(n, n)] = sigma * sigma;
+        self.p = p;
+        self.range_scale = true;
+    }
+
+    /// Entries of the robot block: 3, 9 with β, one more with κ.
     pub fn rdim(&self) -> usize {
-        if self.bias_walk.is_some() {
-            9
+        let b = if self.bias_walk.is_some() { 9 } else { 3 };
+        b + usize::from(self.range_scale)
+    }
+
+    /// 1 + κ (1 without κ).
+    fn range_factor(&self) -> f64 {
+        if self.range_scale {
+            1.0 + self.x[self.rdim() - 1]
         } else {
-            3
+            1.0
         }
     }
 
@@ -241,10 +264,14 @@ impl DenseEkf {
         let (rx, ry, ryaw) = (self.x[0], self.x[1], self.x[2]);
         let fixed = self.fixed.iter().find(|(i, _)| *i == m.id).map(|(_, p)| *p);
         let slot = self.ids.iter().position(|&i| i == m.id);
+        let f = self.range_factor();
         if slot.is_none() && fixed.is_none() {
-            // Initialise: x' = [x; robot ⊕ z], P' = J P Jᵀ + Jz R Jzᵀ.
+            // Initialise: x' = [x; robot ⊕ z], P' = J P Jᵀ + Jz R Jzᵀ, with z's x in
+            // true distance (divided by 1 + κ, κ taken as known).
             let r = rot(ryaw);
-            let t = r * Vector3::new(m.rel.x, m.rel.y, m.rel.yaw);
+            let t = r * Vector3::new(m.rel.x / f, m.rel.y, m.rel.yaw);
+            let dz = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0, 1.0));
+            let rm = dz * rm * dz;
             let mut j = DMatrix::<f64>::zeros(n + 3, n);
             j.view_mut((0, 0), (n, n)).fill_with_identity();
             j.view_mut((n, 0), (3, 3)).fill_with_identity();
@@ -272,7 +299,8 @@ impl DenseEkf {
         };
         let rt = rot(ryaw).transpose();
         let e = rt * Vector3::new(lx - rx, ly - ry, 0.0);
-        let h = Vector3::new(e[0], e[1], wrap_angle(lyaw - ryaw));
+        // h_x = (1 + κ) e_x: the x row scales, and ∂h_x/∂κ = e_x.
+        let h = Vector3::new(f * e[0], e[1], wrap_angle(lyaw - ryaw));
         let mut hm = DMatrix::<f64>::zeros(3, n);
         let (s, c) = ryaw.sin_cos();
         hm.view_mut((0, 0), (3, 3))
@@ -280,6 +308,12 @@ impl DenseEkf {
         if let Some(slot) = slot {
             hm.view_mut((0, self.rdim() + 3 * slot), (3, 3))
                 .copy_from(&rt);
+        }
+        for j in 0..n {
+            hm[(0, j)] *= f;
+        }
+        if self.range_scale {
+            hm[(0, self.rdim() - 1)] = e[0];
         }
         let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
