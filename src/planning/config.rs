@@ -30,9 +30,9 @@ pub enum HeadingMode {
 pub enum PerimeterOrder {
     /// Before the sweep (the classic headland first).
     First,
-    /// After the sweep: the pass closest to the walls is driven once the map has
-    /// been refined by the whole sweep, not on the surveyed tags alone. Measured no
-    /// better on randomized robots (docs/benchmarks.md), so not the default.
+    /// After the sweep: the pass closest to the walls is driven once the map, the
+    /// camera's range scale and the base's twist error have converged over the whole
+    /// sweep, not on the surveyed tags alone.
     Last,
 }
 
@@ -107,7 +107,7 @@ impl Default for RawPlanner {
             heading: HeadingMode::Travel,
             fixed_heading: 0.0,
             perimeter: true,
-            perimeter_order: PerimeterOrder::First,
+            perimeter_order: PerimeterOrder::Last,
             perimeter_margin: DEFAULT_PERIMETER_MARGIN,
             start: None,
             touch_up: true,
@@ -298,7 +298,7 @@ mod tests {
     fn perimeter_order_is_first_or_last() {
         assert_eq!(
             RawPlanner::default().validate().unwrap().perimeter_order,
-            PerimeterOrder::First
+            PerimeterOrder::Last
         );
         let r: RawPlanner = toml::from_str("perimeter_order = \"last\"").unwrap();
         assert_eq!(r.validate().unwrap().perimeter_order, PerimeterOrder::Last);

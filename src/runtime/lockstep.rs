@@ -312,9 +312,13 @@ fn run_into(
         total,
         remaining_m: remaining,
     });
+    // What the filter learnt of the robot and the camera: (estimate, sigma).
+    let tb = ekf.estimator().twist_bias();
     let stats = serde_json::json!({
         "ekf": ekf.estimator().counters(),
         "driver": driver.stats(),
+        "range_scale": ekf.estimator().ekf().range_scale(),
+        "twist_bias": tb.map(|b| (b.scale, b.yaw_per_m, b.crab)),
     });
     sink.put(Record::Stats {
         t: t_end,

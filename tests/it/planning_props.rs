@@ -508,14 +508,14 @@ fn the_perimeter_comes_before_or_after_the_sweep_and_the_start_faces_the_room() 
             rpos(LegKind::Perimeter),
         )
     };
-    // The default: the perimeter first; asked, the sweep first.
-    assert_eq!(cfg.planner.perimeter_order, PerimeterOrder::First);
-    let first = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    // The default: the sweep first, the perimeter once the estimate has converged.
+    assert_eq!(cfg.planner.perimeter_order, PerimeterOrder::Last);
+    let last = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
     let params = PlannerParams {
-        perimeter_order: PerimeterOrder::Last,
+        perimeter_order: PerimeterOrder::First,
         ..cfg.planner.clone()
     };
-    let last = plan(&cfg.world, &cfg.robot, &params).unwrap();
+    let first = plan(&cfg.world, &cfg.robot, &params).unwrap();
     let (_, last_row, first_perimeter, _) = kinds(&last);
     assert!(last_row < first_perimeter, "{last_row} {first_perimeter}");
     let (first_row, _, _, last_perimeter) = kinds(&first);
