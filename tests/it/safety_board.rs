@@ -254,8 +254,12 @@ fn after_a_reboot_banner_nothing_is_sent_for_the_pause_then_reset_and_zeros() {
     );
     let paused_at = t;
     assert_eq!(d.stats().board_reboots, 1);
-    // Through the pause the host sends nothing, whatever it is told.
+    // Through the pause the host sends nothing, whatever it is told. A cycle the
+    // driver sent before the banner reached it (the pty's latency on a loaded
+    // machine) is still in the pipe: it was sent before the pause, so drop it.
     master.set_timeout(Duration::ZERO).unwrap();
+    let mut before = [0u8; 256];
+    while matches!(master.read(&mut before), Ok(k) if k > 0) {}
     let mut dec = Decoder::new();
     let mut seen = Vec::new();
     let mut buf = [0u8; 64];
