@@ -34,17 +34,7 @@ fn setup() -> (Config, CameraModel) {
 fn a_calibrated_robot_covers_the_small_room() {
     let (cfg, camera) = setup();
     let calib = calibrated(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0));
-    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
-    let setup = SimSetup {
-        config: &cfg,
-        camera,
-        calib,
-        plan: p.waypoints.clone(),
-        resume: None,
-        stop_after: None,
-    };
-    let run = run_lockstep(&setup).unwrap();
-    let s = run.summary(&setup);
+    let (run, s, _) = run_plan(&cfg, camera, calib);
     eprintln!("{}", serde_json::to_string_pretty(&s).unwrap());
     assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
     assert_eq!(s.waypoints_reached, s.waypoints_total);
@@ -75,17 +65,7 @@ fn rendered_frames_and_the_real_detector_cover_the_small_room() {
     let (mut cfg, camera) = setup();
     let calib = calibrated(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0));
     cfg.sim.camera = CameraMode::Render;
-    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
-    let setup = SimSetup {
-        config: &cfg,
-        camera,
-        calib,
-        plan: p.waypoints.clone(),
-        resume: None,
-        stop_after: None,
-    };
-    let run = run_lockstep(&setup).unwrap();
-    let s = run.summary(&setup);
+    let (run, s, _) = run_plan(&cfg, camera, calib);
     eprintln!("{}", serde_json::to_string_pretty(&s).unwrap());
     assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
     assert!(s.detection_frames > 100, "{} frames", s.detection_frames);
@@ -120,6 +100,16 @@ pub fn calibrate_and_run(
     calib_pose: Pose2,
 ) -> (LockstepRun, RunSummary, f64) {
     let calib = calibrated(cfg, &camera, calib_pose);
+    run_plan(cfg, camera, calib)
+}
+
+/// Run the plan of `cfg`'s world with the motors `calib`; the run, its summary and the
+/// plan's coverage.
+pub fn run_plan(
+    cfg: &Config,
+    camera: CameraModel,
+    calib: MotorCalib,
+) -> (LockstepRun, RunSummary, f64) {
     let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
     let mut cov = CoverageMap::new(
         &cfg.world,
