@@ -919,7 +919,7 @@ impl Ekf {
             hr: fd * pred.h_robot,
             hl: fd * pred.h_tag,
             lm,
-            hk: [if self.scale.is_some() { pred.h[0] } else { 0.0 }, 0.0],
+            hk: self.scale.map_or(0.0, |_| pred.h[0]),
             k: self.scale,
         };
         let p = self.state.p.as_slice();
@@ -939,10 +939,8 @@ impl Ekf {
         }
         if let Some(k) = h.k {
             let t = h.row_at(p, n, k);
-            for (c, hc) in h.hk.iter().enumerate() {
-                for (a, ta) in t.iter().enumerate() {
-                    s[(c, a)] += hc * ta;
-                }
+            for (a, ta) in t.iter().enumerate() {
+                s[(0, a)] += h.hk * ta;
             }
         }
         let s = (s + s.transpose()) * 0.5;
@@ -1058,7 +1056,7 @@ impl Ekf {
     /// cross-covariances P_l· = G_r P_r· (with the robot and every other tag).
     fn initialize(&mut self, id: u32, rel: &Pose2, r: &Matrix3<f64>) -> UpdateOutcome {
         let (rel, r) = self.descaled(rel, r);
-        let (rel, r) = (&rel, &r);
+        let (rel, r) = (&rel, &r); // the rest reads them by reference, as passed in
         let robot = Pose2 {
             x: self.state.x[0],
             y: self.state.x[1],
@@ -1172,8 +1170,8 @@ struct Blocks {
     hl: Matrix3<f64>,
     /// Offset of the tag's block; `None` for a fixed tag (not in the state).
     lm: Option<usize>,
-    /// ∂h_xy/∂κ (zero without the range-scale state).
-    hk: [f64; 2],
+    /// ∂h_x/∂κ (zero without the range-scale state; h_y and h_yaw do not depend on κ).
+    hk: f64,
     /// Index of κ, when estimated.
     k: Option<usize>,
 }
@@ -1192,8 +1190,8 @@ impl Blocks {
         let e0 = pl[0] - pr[0];
         let e1 = pl[1] - pr[1];
         [
-            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hk[0] * pk,
-            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2] + self.hk[1] * pk,
+            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hk * pk,
+            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2],
             pl[2] - pr[2],
         ]
     }
