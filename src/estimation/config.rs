@@ -127,7 +127,7 @@ const DEFAULT_BIAS_WALK_SIGMA: [f64; BIAS_DIM] = [0.0013, 0.0013, 0.0013, 0.0026
 /// Default prior 1-sigma of the range scale: a chessboard calibration leaves the focal
 /// length within a percent or two. A wider prior inflates the position sigma until
 /// κ has converged, and the wall guard then keeps the first passes off the walls
-/// (2 %: the default world's free coverage fell from 95.1 to 94.7 %).
+/// (docs/benchmarks.md, "The crab, the range scale and the perimeter last").
 const DEFAULT_RANGE_SCALE_SIGMA: f64 = 0.01;
 /// Largest range-scale sigma accepted: a camera 20 % off in range is not calibrated.
 const MAX_RANGE_SCALE_SIGMA: f64 = 0.2;
