@@ -15,7 +15,10 @@ use std::path::Path;
 fn report_of_a_simulated_drive() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let base = std::fs::read_to_string(root.join("config.toml")).unwrap();
-    let text = format!("{base}\n[sim]\ncamera = \"fast\"\n");
+    // Exact frame timing, so the latency the report finds is the configured delay.
+    let text = format!(
+        "{base}\n[sim]\ncamera = \"fast\"\nstamp_offset = 0.0\nstamp_jitter = 0.0\ndelay_jitter = 0.0\n"
+    );
     let cfg = Config::parse(&text, &root.join("config.toml")).unwrap();
     let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&CameraModel::load(&root.join("calib/camera.toml")).unwrap())

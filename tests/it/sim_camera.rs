@@ -17,6 +17,13 @@ const POS_TOL: f64 = 0.01;
 /// The issue's bound on the recovered tag yaw at 1 m, rad.
 const YAW_TOL: f64 = 1.0 * std::f64::consts::PI / 180.0;
 
+/// The simulator's timing made exact (the stamp is the mid-exposure time and every
+/// frame takes the configured delay); the unit tests of `sim::timing` cover the jitter.
+/// The true camera is the calibrated one.
+const EXACT_CAMERA: &str = "intrinsics_error = [0.0, 0.0, 0.0, 0.0]\n\
+    distortion_error = [0.0, 0.0, 0.0, 0.0, 0.0]\nmount_error = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n";
+const EXACT_TIMING: &str = "stamp_offset = 0.0\nstamp_jitter = 0.0\ndelay_jitter = 0.0\n";
+
 fn config(extra: &str) -> Config {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml");
     let text = std::fs::read_to_string(&path).unwrap();
@@ -148,7 +155,7 @@ fn hidden_tags_are_not_drawn() {
 
 #[test]
 fn frames_keep_capture_time_and_arrive_after_the_delay() {
-    let cfg = config("[sim]\nfps = 10\ndelay = 0.9\n");
+    let cfg = config(&format!("[sim]\nfps = 10\ndelay = 0.9\n{EXACT_TIMING}"));
     let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&camera()).unwrap();
     sim.advance_to(0.85).unwrap();
@@ -236,7 +243,9 @@ fn fast_mode_matches_rendered_detection_and_its_covariance_is_honest() {
 
 #[test]
 fn fast_mode_simulator_delivers_delayed_detections() {
-    let cfg = config("[sim]\ncamera = \"fast\"\nstart_pose = [0.8, 0.3, 2.6]\n");
+    let cfg = config(&format!(
+        "[sim]\ncamera = \"fast\"\nstart_pose = [0.8, 0.3, 2.6]\n{EXACT_TIMING}"
+    ));
     let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&camera()).unwrap();
     sim.advance_to(1.0).unwrap();
@@ -255,7 +264,10 @@ fn truth_at(sim: &Simulator, t: f64) -> Pose2 {
 
 #[test]
 fn lockstep_frames_measure_the_pose_at_their_capture_time() {
-    let cfg = config("[sim]\nstart_pose = [0.8, 0.3, 2.6]\n");
+    // The exact camera too: this checks the timing, not the calibration's errors.
+    let cfg = config(&format!(
+        "[sim]\nstart_pose = [0.8, 0.3, 2.6]\n{EXACT_TIMING}{EXACT_CAMERA}"
+    ));
     let mut sim = cfg.simulator().unwrap();
     sim.attach_camera(&camera()).unwrap();
     let mut stage = cfg.vision_stage(&camera()).unwrap();
@@ -274,7 +286,7 @@ fn lockstep_frames_measure_the_pose_at_their_capture_time() {
                 .unwrap();
             let at = truth_at(&sim, d.stamp);
             for m in &d.value.tags {
-                let want = at.between(&cfg.world.tag(m.id).unwrap().pose);
+                let want = at.between(&sim.world().tag(m.id).unwrap().pose);
                 let err = (m.rel.translation() - want.translation()).norm();
                 assert!(
                     err < 0.03,

@@ -24,13 +24,24 @@ fn config(extra: &str) -> Config {
     Config::parse(&format!("{text}\n{extra}"), &path).unwrap()
 }
 
-/// The twist the true model predicts for physical PWM `pwm`.
+/// The twist the true model predicts for physical PWM `pwm`: each wheel's deadband,
+/// gain, reverse gain, radius error and the shared saturating curve (the battery sag
+/// over these few seconds is under 0.01 %).
 fn expected(cfg: &Config, pwm: [i16; 4]) -> Twist {
     let p = &cfg.sim;
+    let c = p.saturation / (1.0 - p.saturation);
     let w: [f64; 4] = std::array::from_fn(|i| {
+        let t = &p.wheels[i];
         let x = f64::from(pwm[i]);
-        let excess = (x.abs() - p.wheels[i].deadband).max(0.0);
-        x.signum() * p.wheels[i].gain * excess
+        let excess = (x.abs() - t.deadband).max(0.0);
+        let span = 255.0 - t.deadband;
+        // `pwm` is physical: positive turns the wheel forward.
+        let gain = if x < 0.0 {
+            t.gain * t.reverse_gain
+        } else {
+            t.gain
+        };
+        x.signum() * gain * excess / (1.0 + c * excess / span) * (1.0 + t.radius_error)
     });
     let k = Mecanum {
         wheel_radius: p.wheel_radius,
