@@ -2,7 +2,9 @@
 
 use super::ladder::MOVING_WHEEL_SPEED;
 use super::*;
-use crate::drive::{AxisCalib, DriveParams, Mecanum, WheelCalib, WheelLine, WheelsCalib};
+use crate::drive::{
+    AxisCalib, DriveParams, Mecanum, WheelCalib, WheelCurve, WheelLine, WheelsCalib, MAX_CURVATURE,
+};
 use nalgebra::{DMatrix, DVector};
 
 /// Rounds of the alternating per-wheel fit (wheel lines given the efficiencies, then
@@ -10,19 +12,27 @@ use nalgebra::{DMatrix, DVector};
 const WHEEL_FIT_ROUNDS: usize = 30;
 /// The alternating fit stops when no efficiency moved more than this.
 const WHEEL_FIT_TOLERANCE: f64 = 1e-9;
+/// ... and no deadband more than this, PWM (the curve's linearisation point).
+const DEADBAND_TOLERANCE: f64 = 1e-6;
 /// A component's weight is capped at that of a misfit this fraction of the overall one,
 /// so one nearly exact component cannot take the whole fit.
 const MIN_WEIGHT_SIGMA_FRACTION: f64 = 0.05;
-/// Weight of the prior that a wheel is as strong backward as forward, against the
-/// data's own column norms: enough to fix the one combination the ladder cannot see,
-/// too little to move the others.
-const PRIOR_WEIGHT: f64 = 1e-3;
+/// The combination of the eight lines (FL, FR, BL, BR forward, then backward) no
+/// ladder pattern sees: the front wheels faster forward and slower backward, the back
+/// wheels the opposite (the mecanum's fourth Hadamard vector, which moves no body).
+const UNSEEN_LINES: [f64; 8] = [1.0, 1.0, -1.0, -1.0, -1.0, -1.0, 1.0, 1.0];
+/// Weight of the prior row on [`UNSEEN_LINES`], against the data's mean column norm:
+/// the data cannot see that combination, except through what the model leaves out
+/// (stiction on the low steps), which must not set it.
+const KERNEL_PRIOR_WEIGHT: f64 = 1.0;
 /// A step is used by the per-wheel fit only if its PWM exceeds every wheel's fitted
 /// deadband by this much: below it a wheel stands still and the line does not hold.
 const ABOVE_DEADBAND: f64 = 2.0;
 
-/// Joint least-squares fit of each wheel's lines `w_i = gain_i × (|pwm| - deadband_i)`,
-/// one for each way the wheel turns, and the strafe and yaw efficiencies from every ladder step of the three axes.
+/// Joint least-squares fit of each wheel's curve `w_i = gain_i × x (1 − q x / span_i)`,
+/// `x = |pwm| − deadband_i` ([`crate::drive::WheelCurve`]), one for each way the wheel
+/// turns, the curvature `q` shared by the four, and the strafe and yaw efficiencies,
+/// from every ladder step of the three axes.
 ///
 /// A step with pattern `P` (the axis' signs) and PWM `p` turns wheel `i` at
 /// `P_i sgn(p) w_i(|p|)`; the body moves at `E J⁺ ω` with `J⁺` the mecanum forward
@@ -30,73 +40,177 @@ const ABOVE_DEADBAND: f64 = 2.0;
 /// patterns multiplied into the rows of `J⁺` give all four Hadamard vectors, so the
 /// four wheels are separable (the single pattern of one axis sees only three combinations
 /// of them). Rows are in body speed at the wheel (m/s; the yaw row times the lever).
+///
+/// Each row is weighted by the misfit of its axis and component in the plainest fit
+/// (one line per wheel): a short turn in place measures its yaw well and its drift
+/// poorly (a tag's orientation noise swings the position round it), a straight step
+/// the other way round. With those weights held, each added shape is kept only when
+/// the steps ask for it (an F test): the backward lines apart from the forward ones,
+/// and the curvature (straight lines otherwise).
 pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibError> {
-    let (same, rss_same, n) = fit_wheel_lines(kin, fits, false)?;
-    let Ok((split, rss_split, _)) = fit_wheel_lines(kin, fits, true) else {
-        return Ok(same);
+    let steps = wheel_steps(kin, fits);
+    let plain = fit_wheel_curves(kin, &steps, false, 0.0, None)?;
+    let held = plain.held;
+    let same = fit_curved(kin, &steps, false, &held, plain)?;
+    let Ok(split_line) = fit_wheel_curves(kin, &steps, true, 0.0, Some(&held)) else {
+        return Ok(same.wheels);
     };
+    let split = fit_curved(kin, &steps, true, &held, split_line)?;
     // Each wheel's second line only when the steps say so: an F test of the eight
     // parameters it adds (half the steps per line is a noisier line otherwise).
-    let dof = n.saturating_sub(18).max(1) as f64;
-    let f = ((rss_same - rss_split) / 8.0) / (rss_split / dof).max(f64::MIN_POSITIVE);
-    Ok(if f > SPLIT_F { split } else { same })
+    let params = 18 + usize::from(split.wheels.curvature > 0.0);
+    let dof = split.rows.saturating_sub(params).max(1) as f64;
+    let f = ((same.rss - split.rss) / 8.0) / (split.rss / dof).max(f64::MIN_POSITIVE);
+    Ok(if f > SPLIT_F {
+        split.wheels
+    } else {
+        same.wheels
+    })
 }
 
 /// An F statistic above this keeps a wheel's backward line apart from its forward one
-/// (about the 1 % point for 8 and 100 degrees of freedom).
-const SPLIT_F: f64 = 2.7;
+/// (about the 0.1 % point for 8 and 100 degrees of freedom: the weights, nine misfits
+/// estimated from a few dozen steps, make the statistic wider than its F law).
+const SPLIT_F: f64 = 3.9;
+/// An F statistic above this keeps the curvature (about the 5 % point for 1 and 100
+/// degrees of freedom: motors do flatten towards full PWM, so the bar is lower than
+/// for the eight backward lines; the weights from the straight fit, which the bend
+/// inflates, make it stricter still).
+const CURVE_F: f64 = 3.9;
+/// Golden-section steps of the curvature search: the bracket shrinks to 1e-6 of
+/// [`MAX_CURVATURE`].
+const CURVE_SEARCH_STEPS: usize = 30;
 
-/// [`fit_wheels`] with one line per wheel (`split` false) or one per wheel and direction;
-/// with the weighted squared misfit and the number of rows.
-fn fit_wheel_lines(
-    kin: &Mecanum,
-    fits: &[AxisFit],
-    split: bool,
-) -> Result<(WheelsCalib, f64, usize), CalibError> {
-    let lever = kin.lever;
-    // (pattern × sign, |pwm|, measured twist) of every step that moved.
-    let steps: Vec<([f64; 4], f64, [f64; 3])> = fits
-        .iter()
+/// One ladder step as the per-wheel fit sees it.
+#[derive(Debug, Clone, Copy)]
+struct WheelStep {
+    /// The axis it was driven on (0 forward, 1 strafe, 2 rotate).
+    axis: usize,
+    /// The axis' pattern times the PWM's sign.
+    pat: [f64; 4],
+    /// |PWM|.
+    pwm: f64,
+    /// Measured body twist at the wheel: vx, vy, wz × lever (m/s).
+    v: [f64; 3],
+}
+
+/// Every step of `fits` that moved.
+fn wheel_steps(kin: &Mecanum, fits: &[AxisFit]) -> Vec<WheelStep> {
+    fits.iter()
         .flat_map(|f| {
+            let axis = Axis::ALL.iter().position(|a| *a == f.axis).unwrap_or(0);
             let pat = f.axis.pattern().map(f64::from);
             f.samples
                 .iter()
                 .filter(|s| s.speed.abs() >= MOVING_WHEEL_SPEED && s.twist.is_finite())
-                .map(move |s| {
-                    let sg = s.pwm.signum();
-                    (
-                        pat.map(|x| x * sg),
-                        s.pwm.abs(),
-                        [s.twist.vx, s.twist.vy, s.twist.wz * lever],
-                    )
+                .map(move |s| WheelStep {
+                    axis,
+                    pat: pat.map(|x| x * s.pwm.signum()),
+                    pwm: s.pwm.abs(),
+                    v: [s.twist.vx, s.twist.vy, s.twist.wz * kin.lever],
                 })
         })
-        .collect();
+        .collect()
+}
+
+/// What the fits compared with each other hold fixed, from the plainest one: the
+/// weights, and the PWM a step must exceed (the same steps in each).
+#[derive(Debug, Clone, Copy)]
+struct Held {
+    /// Misfit per axis and component, m/s.
+    sigma: [[f64; 3]; 3],
+    /// PWM floor.
+    floor: f64,
+}
+
+/// A per-wheel fit and what the comparisons need.
+#[derive(Debug, Clone, Copy)]
+struct WheelFit {
+    /// The fitted wheels.
+    wheels: WheelsCalib,
+    /// Weighted squared misfit.
+    rss: f64,
+    /// Rows (three per step used).
+    rows: usize,
+    /// The weights and floor it used (held or estimated).
+    held: Held,
+}
+
+/// `line` (straight curves), or the fit at the curvature that fits best (a
+/// golden-section search over [0, [`MAX_CURVATURE`]]) when it explains significantly
+/// more.
+fn fit_curved(
+    kin: &Mecanum,
+    steps: &[WheelStep],
+    split: bool,
+    held: &Held,
+    line: WheelFit,
+) -> Result<WheelFit, CalibError> {
+    let rss = |q: f64| {
+        fit_wheel_curves(kin, steps, split, q, Some(held)).map_or(f64::INFINITY, |f| f.rss)
+    };
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    let (mut lo, mut hi) = (0.0, MAX_CURVATURE);
+    let (mut a, mut b) = (hi - g * (hi - lo), lo + g * (hi - lo));
+    let (mut fa, mut fb) = (rss(a), rss(b));
+    for _ in 0..CURVE_SEARCH_STEPS {
+        if fa <= fb {
+            (hi, b, fb) = (b, a, fa);
+            a = hi - g * (hi - lo);
+            fa = rss(a);
+        } else {
+            (lo, a, fa) = (a, b, fb);
+            b = lo + g * (hi - lo);
+            fb = rss(b);
+        }
+    }
+    let q = 0.5 * (lo + hi);
+    let Ok(curved) = fit_wheel_curves(kin, steps, split, q, Some(held)) else {
+        return Ok(line);
+    };
+    let params = if split { 19 } else { 11 };
+    let dof = curved.rows.saturating_sub(params).max(1) as f64;
+    let f = (line.rss - curved.rss) / (curved.rss / dof).max(f64::MIN_POSITIVE);
+    Ok(if f > CURVE_F { curved } else { line })
+}
+
+/// One curve per wheel (`split` false) or one per wheel and direction, at curvature
+/// `q`, by alternating least squares. `held`: each axis and component's misfit to
+/// weight its rows by and the PWM floor; `None` estimates both from the fit itself
+/// (feasible weighted least squares; the floor clears every fitted deadband). The
+/// curve's bend is linearised about the previous round's deadband, so each round
+/// stays a linear problem.
+fn fit_wheel_curves(
+    kin: &Mecanum,
+    steps: &[WheelStep],
+    split: bool,
+    q: f64,
+    held: Option<&Held>,
+) -> Result<WheelFit, CalibError> {
     // Rows of J⁺ per unit wheel speed, in m/s at the wheel.
     let jp = {
         let q = kin.wheel_radius / 4.0;
         [[q, q, q, q], [-q, q, q, -q], [-q, q, -q, q]]
     };
     let mut eff = [1.0; 3];
-    let mut sigma = [1.0; 3]; // misfit per component (x, y, yaw × lever), for the weights
-                              // (gain, deadband) of wheel i turning forward (line i) and backward (line 4 + i):
-                              // a motor and gearbox are rarely as strong one way as the other.
+    let mut sigma = held.map_or([[1.0; 3]; 3], |h| h.sigma);
+    // (gain, deadband) of wheel i turning forward (line i) and backward (line 4 + i):
+    // a motor and gearbox are rarely as strong one way as the other.
     let mut lines = [(0.0, 0.0); 8];
     // The line a step drives wheel i on: its direction is the pattern's sign.
     let line = |pat: &[f64; 4], i: usize| if split && pat[i] < 0.0 { 4 + i } else { i };
-    let mut floor = 0.0; // PWM a step must exceed to be used
+    let mut floor = held.map_or(0.0, |h| h.floor); // PWM a step must exceed to be used
     let bad = |gain: f64, deadband: f64| CalibError::BadFit {
         axis: "wheels",
         gain,
         deadband,
     };
     let mut residual = 0.0;
-    // The unweighted squared misfit and the rows it is over, for the F test.
     let (mut rss, mut rows) = (0.0, 0);
     // Lines that crossed zero speed below zero PWM: pinned through the origin.
     let mut pinned = [false; 8];
     for _ in 0..WHEEL_FIT_ROUNDS {
-        let used: Vec<_> = steps.iter().filter(|s| s.1 > floor).collect();
+        let used: Vec<&WheelStep> = steps.iter().filter(|s| s.pwm > floor).collect();
         if used.len() < 2 * MIN_MOVING_STEPS {
             return Err(CalibError::TooFewMoving {
                 axis: "wheels",
@@ -104,32 +218,42 @@ fn fit_wheel_lines(
                 total: steps.len(),
             });
         }
-        // Lines given the efficiencies: unknowns (a_k, b_k), w = a_k |p| + b_k.
+        // Curves given the efficiencies: unknowns (a_k, b_k), w = a_k z_k(|p|) + b_k
+        // with z = |p| − q x̂² / span at the last deadband (z = |p| for a line).
+        let z = |k: usize, p: f64| {
+            let d = lines[k].1;
+            let x = (p - d).max(0.0);
+            p - q * x * x / (255.0 - d).max(1.0)
+        };
         let n = used.len() * 3;
-        let mut a = DMatrix::<f64>::zeros(n + 8, 16);
-        let mut y = DVector::<f64>::zeros(n + 8);
-        for (k, (pat, p, v)) in used.iter().enumerate() {
+        let mut a = DMatrix::<f64>::zeros(n + 2, 16);
+        let mut y = DVector::<f64>::zeros(n + 2);
+        for (k, st) in used.iter().enumerate() {
             for c in 0..3 {
                 let r = 3 * k + c;
-                let wt = 1.0 / sigma[c];
-                y[r] = wt * v[c];
-                for i in 0..4 {
-                    let k = line(pat, i);
-                    let m = wt * eff[c] * jp[c][i] * pat[i];
-                    a[(r, k)] = m * p;
+                let wt = 1.0 / sigma[st.axis][c];
+                y[r] = wt * st.v[c];
+                for (i, jpi) in jp[c].iter().enumerate() {
+                    let k = line(&st.pat, i);
+                    let m = wt * eff[c] * jpi * st.pat[i];
+                    a[(r, k)] = m * z(k, st.pwm);
                     // A zero column: the minimum-norm solution leaves its term at 0.
                     a[(r, 8 + k)] = if pinned[k] { 0.0 } else { m };
                 }
             }
         }
         // The three patterns cannot tell front wheels stronger forward and back wheels
-        // stronger backward from the opposite (one combination per PWM is unseen): a
-        // weak prior, each wheel as strong both ways, settles that combination alone.
-        for i in (0..4).filter(|_| split) {
-            for (row, col) in [(n + i, i), (n + 4 + i, 8 + i)] {
-                let scale = PRIOR_WEIGHT * a.column(col).norm().max(a.column(col + 4).norm());
-                a[(row, col)] = scale;
-                a[(row, col + 4)] = -scale;
+        // stronger backward from the opposite (one combination of the eight lines is
+        // unseen, for the gains and for the deadbands): a prior row on exactly that
+        // combination settles it at "as strong both ways", and nothing else.
+        if split {
+            for (row, offset) in [(n, 0), (n + 1, 8)] {
+                let scale = KERNEL_PRIOR_WEIGHT
+                    * (0..8).map(|l| a.column(offset + l).norm()).sum::<f64>()
+                    / 8.0;
+                for (l, k) in UNSEEN_LINES.iter().enumerate() {
+                    a[(row, offset + l)] = scale * k;
+                }
             }
         }
         let theta = a
@@ -138,6 +262,7 @@ fn fit_wheel_lines(
             .solve(&y, 1e-12)
             .map_err(|_| bad(f64::NAN, f64::NAN))?;
         let mut repin = false;
+        let mut deadband_moved: f64 = 0.0;
         for k in (0..8).filter(|&k| split || k < 4) {
             let gain = theta[k];
             let deadband = if pinned[k] { 0.0 } else { -theta[8 + k] / gain };
@@ -148,24 +273,35 @@ fn fit_wheel_lines(
                 pinned[k] = true;
                 repin = true;
             }
+            deadband_moved = deadband_moved.max((deadband.max(0.0) - lines[k].1).abs());
             lines[k] = (gain, deadband.max(0.0));
         }
         if repin {
             continue;
         }
-        // Efficiencies given the lines: per axis, measured = e × kinematic.
+        let curve = |k: usize, p: f64| {
+            WheelCurve {
+                gain: lines[k].0,
+                deadband: lines[k].1,
+                curvature: q,
+            }
+            .speed(p)
+        };
+        // The kinematic body speed of a step's wheels on component c.
+        let kinematic = |st: &WheelStep, c: usize| -> f64 {
+            (0..4)
+                .map(|i| jp[c][i] * st.pat[i] * curve(line(&st.pat, i), st.pwm))
+                .sum()
+        };
+        // Efficiencies given the curves: per axis, measured = e × kinematic.
         let mut moved: f64 = 0.0;
         for c in 1..3 {
             let (mut num, mut den) = (0.0, 0.0);
-            for (pat, p, v) in &used {
-                let u: f64 = (0..4)
-                    .map(|i| {
-                        let (g, d) = lines[line(pat, i)];
-                        jp[c][i] * pat[i] * g * (p - d)
-                    })
-                    .sum();
-                num += v[c] * u;
-                den += u * u;
+            for st in &used {
+                let u = kinematic(st, c);
+                let w = sigma[st.axis][c].powi(-2);
+                num += w * st.v[c] * u;
+                den += w * u * u;
             }
             if den <= 0.0 {
                 return Err(bad(f64::NAN, f64::NAN));
@@ -173,34 +309,40 @@ fn fit_wheel_lines(
             moved = moved.max((num / den - eff[c]).abs());
             eff[c] = num / den;
         }
-        let mut sq_c = [0.0; 3];
-        for (pat, p, v) in &used {
+        // Misfits: unweighted (the residual), per axis and component (the weights) and
+        // weighted (the comparisons).
+        let mut sq_g = [[0.0; 3]; 3];
+        let mut count = [0usize; 3];
+        let (mut sq, mut wsq) = (0.0, 0.0);
+        for st in &used {
+            count[st.axis] += 1;
             for c in 0..3 {
-                let u: f64 = (0..4)
-                    .map(|i| {
-                        let (g, d) = lines[line(pat, i)];
-                        jp[c][i] * pat[i] * g * (p - d)
-                    })
-                    .sum();
-                sq_c[c] += (v[c] - eff[c] * u).powi(2);
+                let e2 = (st.v[c] - eff[c] * kinematic(st, c)).powi(2);
+                sq_g[st.axis][c] += e2;
+                sq += e2;
+                wsq += e2 / sigma[st.axis][c].powi(2);
             }
         }
-        let sq: f64 = sq_c.iter().sum();
         residual = (sq / n as f64).sqrt() / kin.wheel_radius;
-        (rss, rows) = (sq, n);
-        // Feasible weighted least squares: each component weighted by its own misfit
-        // (the tag gives yaw far more precisely than position, per metre at the wheel).
-        let rms = (sq / n as f64).sqrt();
-        for c in 0..3 {
-            sigma[c] = (sq_c[c] / used.len() as f64)
-                .sqrt()
-                .max(MIN_WEIGHT_SIGMA_FRACTION * rms)
-                .max(f64::MIN_POSITIVE);
+        (rss, rows) = (wsq, n);
+        if held.is_none() {
+            let rms = (sq / n as f64).sqrt();
+            for (g, sg) in sigma.iter_mut().enumerate() {
+                for c in 0..3 {
+                    sg[c] = (sq_g[g][c] / count[g].max(1) as f64)
+                        .sqrt()
+                        .max(MIN_WEIGHT_SIGMA_FRACTION * rms)
+                        .max(f64::MIN_POSITIVE);
+                }
+            }
         }
-        let new_floor = lines.iter().map(|l| l.1).fold(0.0, f64::max) + ABOVE_DEADBAND;
-        let floor_moved = (new_floor - floor).abs() > 0.5;
-        floor = floor.max(new_floor);
-        if moved < WHEEL_FIT_TOLERANCE && !floor_moved {
+        let mut floor_moved = false;
+        if held.is_none() {
+            let new_floor = lines.iter().map(|l| l.1).fold(0.0, f64::max) + ABOVE_DEADBAND;
+            floor_moved = (new_floor - floor).abs() > 0.5;
+            floor = floor.max(new_floor);
+        }
+        if moved < WHEEL_FIT_TOLERANCE && !floor_moved && deadband_moved < DEADBAND_TOLERANCE {
             break;
         }
     }
@@ -222,16 +364,21 @@ fn fit_wheel_lines(
             deadband: lines[4 + i].1,
         }),
     };
-    let wheels = WheelsCalib {
-        fl: wheel(0),
-        fr: wheel(1),
-        bl: wheel(2),
-        br: wheel(3),
-        strafe: eff[1],
-        rotate: eff[2],
-        residual,
-    };
-    Ok((wheels, rss, rows))
+    Ok(WheelFit {
+        wheels: WheelsCalib {
+            fl: wheel(0),
+            fr: wheel(1),
+            bl: wheel(2),
+            br: wheel(3),
+            strafe: eff[1],
+            rotate: eff[2],
+            residual,
+            curvature: q,
+        },
+        rss,
+        rows,
+        held: Held { sigma, floor },
+    })
 }
 
 /// The steps of one axis worth fitting: a step that moved the wrong way is an
@@ -272,35 +419,56 @@ pub fn screen(axis: Axis, samples: &[Sample]) -> Result<Vec<Sample>, CalibError>
         }
     }
     for _ in 0..MAX_OUTLIERS {
-        let Ok(line) = fit_axis(axis, &kept) else {
-            break;
-        };
-        let misfit = |s: &Sample| {
-            let model = line.gain * (s.pwm.abs() - line.deadband).max(0.0);
-            (s.speed.abs() - model).abs()
-        };
         let used: Vec<usize> = (0..kept.len()).filter(|&i| moving(&&kept[i])).collect();
         if used.len() <= MIN_MOVING_STEPS + 1 {
             break;
         }
-        let mut r: Vec<f64> = used.iter().map(|&i| misfit(&kept[i])).collect();
-        r.sort_by(f64::total_cmp);
-        let sigma = (1.4826 * r[r.len() / 2]).max(MIN_OUTLIER_SIGMA);
-        let Some(&worst) = used
-            .iter()
-            .max_by(|&&a, &&b| misfit(&kept[a]).total_cmp(&misfit(&kept[b])))
-        else {
+        // Each step against the line of the others, its own PWM level left out: a
+        // misread pair (a tag switch seen going there and again coming back) cannot
+        // pull the line it is judged by.
+        let mut worst: Option<(usize, f64, f64)> = None; // (index, misfit, score)
+        for &i in &used {
+            let level = kept[i].pwm.abs();
+            let rest: Vec<Sample> = kept
+                .iter()
+                .filter(|s| s.pwm.abs() != level)
+                .copied()
+                .collect();
+            let Ok(line) = fit_axis(axis, &rest) else {
+                continue;
+            };
+            let model = |s: &Sample| line.gain * (s.pwm.abs() - line.deadband).max(0.0);
+            let mut r: Vec<f64> = rest
+                .iter()
+                .filter(moving)
+                .map(|s| (s.speed.abs() - model(s)).abs())
+                .collect();
+            if r.is_empty() {
+                continue;
+            }
+            r.sort_by(f64::total_cmp);
+            let sigma = (1.4826 * r[r.len() / 2]).max(MIN_OUTLIER_SIGMA);
+            let off = (kept[i].speed.abs() - model(&kept[i])).abs();
+            // Off by many sigmas and by a good part of the speed: a misread, not the
+            // curve bending away from a line (the fastest step of a saturating motor).
+            let gross = off > GROSS_FRACTION * model(&kept[i]).max(MIN_OUTLIER_SIGMA);
+            let score = if gross { off / sigma } else { 0.0 };
+            if worst.is_none_or(|w| score > w.2) {
+                worst = Some((i, off, score));
+            }
+        }
+        let Some((worst, off, score)) = worst else {
             break;
         };
-        if misfit(&kept[worst]) <= OUTLIER_MADS * sigma {
+        if score <= OUTLIER_MADS {
             break;
         }
         tracing::warn!(
-            "{}: PWM {} moved {:.3} wheel rad/s, {:.2} off the line: dropped as an outlier",
+            "{}: PWM {} moved {:.3} wheel rad/s, {:.2} off the line of the other steps: dropped as an outlier",
             axis.name(),
             kept[worst].pwm,
             kept[worst].speed,
-            misfit(&kept[worst])
+            off
         );
         kept.remove(worst);
     }
@@ -313,6 +481,8 @@ const OUTLIER_MADS: f64 = 5.0;
 const MAX_OUTLIERS: usize = 2;
 /// The robust sigma is at least this, wheel rad/s (the tag noise of a step).
 const MIN_OUTLIER_SIGMA: f64 = 0.1;
+/// An outlier is also off by at least this fraction of the speed its line predicts.
+const GROSS_FRACTION: f64 = 0.2;
 
 /// Least-squares fit of `|speed| = gain × (|pwm| - deadband)` over the steps that
 /// moved; the residual is the RMS misfit in wheel rad/s. A line that would cross

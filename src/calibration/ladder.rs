@@ -197,8 +197,16 @@ pub fn measure_axis(
     })?;
     let home = facing_tag(rig, start);
     return_home(rig, &home, start, 0)?;
-    // There first, then back.
-    let order = [1.0, -1.0];
+    // There first, then back; but a forward ladder that starts near its tag backs away
+    // first, or its fastest step would end too close to the tag to see it.
+    let near = rig
+        .tag_position()
+        .is_some_and(|tag| (tag - home.translation()).norm() < BACK_FIRST_WITHIN);
+    let order = if axis == Axis::Forward && near {
+        [-1.0, 1.0]
+    } else {
+        [1.0, -1.0]
+    };
     // (|PWM|, speed along the axis, m/s or rad/s, and yaw rate, rad/s) of the last
     // pair that moved.
     let mut last_moving: Option<(f64, f64, f64)> = None;
@@ -318,6 +326,9 @@ const MAX_STEP_TURN: f64 = 0.4;
 const MAX_STEP_SIDEWAYS: f64 = 0.18;
 /// Longest turn of one forward or strafe step, rad.
 const MAX_STEP_SIDE_TURN: f64 = 0.2;
+
+/// A forward ladder whose tag is nearer than this, m, drives each pair backward first.
+const BACK_FIRST_WITHIN: f64 = 0.8;
 
 /// Shortest hold the step-length rule gives, s (the wheels' lag is about 0.1 s).
 const MIN_HOLD: f64 = 0.25;

@@ -204,6 +204,17 @@ impl fmt::Display for CalibReport {
             "rollers  strafe efficiency {:.3}  rotate efficiency {:.3}  residual {:.3} rad/s",
             w.strafe, w.rotate, w.residual
         )?;
+        // What the bend costs at full PWM: the line would promise this much more.
+        writeln!(
+            f,
+            "curve    {:.1} % below the line at full PWM{}",
+            100.0 * w.curvature,
+            if w.curvature > 0.0 {
+                ""
+            } else {
+                " (straight: the steps ask for no bend)"
+            }
+        )?;
         let t = &self.tuning;
         let loops = [
             (

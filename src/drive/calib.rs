@@ -56,6 +56,65 @@ impl WheelCalib {
             _ => (self.gain, self.deadband),
         }
     }
+
+    /// The curve for turning forward (`true`) or backward, with the wheels' shared
+    /// `curvature` ([`WheelsCalib::curvature`]).
+    pub fn curve(&self, forward: bool, curvature: f64) -> WheelCurve {
+        let (gain, deadband) = self.line(forward);
+        WheelCurve {
+            gain,
+            deadband,
+            curvature,
+        }
+    }
+}
+
+/// Largest PWM magnitude the board takes.
+const FULL_PWM: f64 = 255.0;
+
+/// One way of one wheel as a curve: speed `gain × x × (1 − curvature × x / span)` for
+/// `x = |pwm| − deadband` above the deadband, `span = 255 − deadband`. Curvature 0 is
+/// the straight line; a motor whose speed flattens towards full PWM (back-EMF, a
+/// sagging supply) bends below it, by `curvature` of the line's speed at full PWM.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WheelCurve {
+    /// Slope at the deadband, rad/s per PWM.
+    pub gain: f64,
+    /// PWM magnitude below which the wheel does not turn.
+    pub deadband: f64,
+    /// Fraction of the line's full-PWM speed the curve has lost there, in
+    /// [0, [`MAX_CURVATURE`]] (below 0.5 the curve rises all the way to 255).
+    pub curvature: f64,
+}
+
+/// Largest curvature: at 0.5 the curve would stop rising at full PWM.
+pub const MAX_CURVATURE: f64 = 0.45;
+
+impl WheelCurve {
+    /// PWM above the deadband to full PWM.
+    fn span(&self) -> f64 {
+        (FULL_PWM - self.deadband).max(1.0)
+    }
+
+    /// Wheel speed magnitude (rad/s) at PWM magnitude `pwm`: 0 inside the deadband.
+    pub fn speed(&self, pwm: f64) -> f64 {
+        let x = (pwm.abs().min(FULL_PWM) - self.deadband).max(0.0);
+        self.gain * x * (1.0 - self.curvature * x / self.span())
+    }
+
+    /// Speed magnitude at full PWM, rad/s.
+    pub fn top_speed(&self) -> f64 {
+        self.speed(FULL_PWM)
+    }
+
+    /// PWM above the deadband that turns the wheel at `speed` (magnitude, rad/s): the
+    /// curve inverted, capped at full PWM. The root is written without dividing by
+    /// the curvature, so a straight line is `speed / gain` exactly.
+    pub fn excess_for(&self, speed: f64) -> f64 {
+        let w = speed.abs();
+        let disc = (1.0 - 4.0 * self.curvature * w / (self.gain * self.span())).max(0.0);
+        (2.0 * w / (self.gain * (1.0 + disc.sqrt()))).min(self.span())
+    }
 }
 
 /// Per-wheel calibration: four motors that differ (gain and deadband each), and how
@@ -81,6 +140,10 @@ pub struct WheelsCalib {
     /// RMS misfit of the joint fit, body speed at the wheel expressed as wheel rad/s.
     #[serde(default)]
     pub residual: f64,
+    /// How the wheels' speed flattens towards full PWM, shared by the four
+    /// ([`WheelCurve::curvature`]); 0 or absent (a file from before): straight lines.
+    #[serde(default)]
+    pub curvature: f64,
 }
 
 impl WheelsCalib {
@@ -327,6 +390,15 @@ impl MotorCalib {
                     format!("must be a non-negative number (rad/s), got {}", w.residual),
                 ));
             }
+            if !(w.curvature.is_finite() && (0.0..=MAX_CURVATURE).contains(&w.curvature)) {
+                return Err(FieldError::new(
+                    "wheels.curvature",
+                    format!(
+                        "must be a number in [0, {MAX_CURVATURE}] (fraction of the line's speed at full PWM), got {}",
+                        w.curvature
+                    ),
+                ));
+            }
         }
         if let Some(p) = &self.pid {
             for (name, g) in [("position", &p.position), ("heading", &p.heading)] {
@@ -433,6 +505,7 @@ mod tests {
                 strafe: 0.93,
                 rotate: 0.97,
                 residual: 0.1,
+                curvature: 0.12,
             }),
             ..MotorCalib::default()
         };
@@ -447,9 +520,49 @@ mod tests {
         let bad = text.replace("gain = 0.0712", "gain = -0.0712");
         let e = MotorCalib::parse(&bad, Path::new("m.toml")).unwrap_err();
         assert!(e.to_string().contains("wheels.fr.gain"), "{e}");
+        let bad = text.replace("curvature = 0.12", "curvature = 0.6");
+        let e = MotorCalib::parse(&bad, Path::new("m.toml")).unwrap_err();
+        assert!(e.to_string().contains("wheels.curvature"), "{e}");
+        let old = text.replace("curvature = 0.12\n", "");
+        assert_eq!(
+            MotorCalib::parse(&old, Path::new("m.toml"))
+                .unwrap()
+                .wheels
+                .unwrap()
+                .curvature,
+            0.0,
+            "a file from before the key: straight lines"
+        );
         let bad = text.replace("deadband = 47.5", "deadband = 300.0");
         let e = MotorCalib::parse(&bad, Path::new("m.toml")).unwrap_err();
         assert!(e.to_string().contains("wheels.fr.reverse.deadband"), "{e}");
+    }
+
+    #[test]
+    fn a_curve_is_inverted_exactly_and_a_straight_one_is_the_line() {
+        let line = WheelCurve {
+            gain: 0.06,
+            deadband: 44.0,
+            curvature: 0.0,
+        };
+        assert_eq!(line.speed(30.0), 0.0, "inside the deadband");
+        assert!((line.speed(144.0) - 6.0).abs() < 1e-12);
+        assert!((line.excess_for(6.0) - 100.0).abs() < 1e-12);
+        assert!((line.excess_for(-6.0) - 100.0).abs() < 1e-12);
+        let bent = WheelCurve {
+            curvature: 0.2,
+            ..line
+        };
+        // At full PWM the curve has lost `curvature` of the line's speed.
+        assert!((bent.top_speed() - 0.8 * line.top_speed()).abs() < 1e-12);
+        for pwm in [50.0, 90.0, 140.0, 200.0, 255.0] {
+            let w = bent.speed(pwm);
+            assert!(w < line.speed(pwm), "{pwm}: below the line");
+            let back = bent.deadband + bent.excess_for(w);
+            assert!((back - pwm).abs() < 1e-9, "{pwm} -> {w} -> {back}");
+        }
+        // Faster than the top: capped at full PWM.
+        assert!((bent.deadband + bent.excess_for(100.0) - 255.0).abs() < 1e-12);
     }
 
     #[test]

@@ -7,7 +7,8 @@ pub mod megapi;
 pub mod motor;
 
 pub use calib::{
-    AxisCalib, MotorCalib, MotorCalibFile, PidCalib, WheelCalib, WheelLine, WheelsCalib,
+    AxisCalib, MotorCalib, MotorCalibFile, PidCalib, WheelCalib, WheelCurve, WheelLine,
+    WheelsCalib, MAX_CURVATURE,
 };
 pub use config::{DriveParams, PerWheel, RawDrive};
 pub use kinematics::{Mecanum, PortMap};

@@ -1,12 +1,12 @@
 //! The motor model and deadband compensation: a body twist becomes four wheel PWMs
-//! through the per-wheel calibration (`PWM = sign(w) × (deadband + |w| / gain)` with each
-//! wheel's own gain and deadband, the strafe and yaw parts scaled up by the rollers'
-//! efficiencies), or, for a per-axis file, with gain and deadband blended over the axes
-//! a wheel serves; with the
-//! minimum-motion policy (small moves are lifted above stiction, near-zero commands
-//! are exact zeros) and direction-preserving desaturation.
+//! through the per-wheel calibration (each wheel's own curve for the way it turns,
+//! inverted: `PWM = sign(w) × (deadband + x(|w|))`, the strafe and yaw parts scaled up
+//! by the rollers' efficiencies), or, for a per-axis file, a line with gain and
+//! deadband blended over the axes a wheel serves; with the minimum-motion policy
+//! (small moves are lifted above stiction, near-zero commands are exact zeros) and
+//! direction-preserving desaturation.
 
-use super::calib::{AxisCalib, MotorCalib, WheelCalib};
+use super::calib::{AxisCalib, MotorCalib, WheelCalib, WheelCurve};
 use super::kinematics::Mecanum;
 use super::DriveParams;
 use crate::msg::{Twist, WheelPwm};
@@ -43,6 +43,8 @@ pub struct MotorModel {
     axes: [AxisCalib; 3],
     /// Calibration per wheel, FL, FR, BL, BR, when the file has it.
     wheels: Option<[WheelCalib; 4]>,
+    /// The wheels' shared curvature (0 for a per-axis file: lines).
+    curvature: f64,
     /// Body speed per kinematic speed on each axis (forward, strafe, rotate), relative
     /// to forward: the inverse divides by it so the body moves as asked. All 1 for a
     /// per-axis file, whose gains already include it.
@@ -60,6 +62,7 @@ impl MotorModel {
             kin: Mecanum::new(p),
             axes: [calib.forward, calib.strafe, calib.rotate],
             wheels: calib.wheels.map(|w| w.to_array()),
+            curvature: calib.wheels.map_or(0.0, |w| w.curvature),
             efficiency: calib.wheels.map_or([1.0; 3], |w| [1.0, w.strafe, w.rotate]),
             rest_wheel_speed: p.rest_wheel_speed,
             min_wheel_speed: p.min_wheel_speed,
@@ -101,52 +104,57 @@ impl MotorModel {
         if lifted {
             scale = self.min_wheel_speed / wmax;
         }
-        // Per wheel, its own gain and deadband; for a per-axis file, those of the axes
-        // it serves, weighted by how much of its speed each axis asks for (a pure-axis
+        // Per wheel, its own curve; for a per-axis file, the line of the axes it
+        // serves, weighted by how much of its speed each axis asks for (a pure-axis
         // motion uses that axis' values).
-        let mut lin = [0.0; 4];
-        let mut db = [0.0; 4];
+        let mut curves = [WheelCurve {
+            gain: 1.0,
+            deadband: 0.0,
+            curvature: 0.0,
+        }; 4];
+        let mut want = [0.0; 4];
         for i in 0..4 {
             let weight: f64 = (0..3).map(|a| c[a][i].abs()).sum();
             if weight <= 0.0 {
                 continue;
             }
-            let gain = match &self.wheels {
-                Some(w) => {
-                    // The wheel's line for the way it is to turn.
-                    let (gain, deadband) = w[i].line(speeds[i] >= 0.0);
-                    db[i] = deadband;
-                    gain
-                }
+            curves[i] = match &self.wheels {
+                // The wheel's curve for the way it is to turn.
+                Some(w) => w[i].curve(speeds[i] >= 0.0, self.curvature),
                 None => {
-                    let mut gain = 0.0;
+                    let (mut gain, mut deadband) = (0.0, 0.0);
                     for (a, axis) in self.axes.iter().enumerate() {
                         let share = c[a][i].abs() / weight;
                         gain += share * axis.gain;
-                        db[i] += share * axis.deadband;
+                        deadband += share * axis.deadband;
                     }
-                    gain
+                    WheelCurve {
+                        gain,
+                        deadband,
+                        curvature: 0.0,
+                    }
                 }
             };
-            lin[i] = speeds[i] * scale / gain;
+            want[i] = speeds[i] * scale;
         }
         let active: [bool; 4] =
             std::array::from_fn(|i| speeds[i].abs() >= IDLE_WHEEL_FRACTION * wmax);
-        // Desaturate: shrink the linear part so the largest PWM is exactly 255.
+        // Desaturate: shrink every wheel's speed alike so the one with the least room
+        // runs at full PWM (the direction of motion is kept).
         let mut shrink: f64 = 1.0;
         for i in 0..4 {
-            if active[i] && lin[i] != 0.0 {
-                let room = (PWM_MAX - db[i]).max(0.0);
-                shrink = shrink.min(room / lin[i].abs());
+            if active[i] && want[i] != 0.0 {
+                shrink = shrink.min(curves[i].top_speed() / want[i].abs());
             }
         }
         let saturated = shrink < 1.0;
         let mut pwm = [0i16; 4];
         for i in 0..4 {
-            if active[i] && lin[i] != 0.0 {
-                let mag = (db[i] + lin[i].abs() * shrink).min(PWM_MAX);
+            if active[i] && want[i] != 0.0 {
+                let cv = &curves[i];
+                let mag = (cv.deadband + cv.excess_for(want[i] * shrink)).min(PWM_MAX);
                 // Lossless: mag is in [0, 255].
-                pwm[i] = (lin[i].signum() * mag).round() as i16;
+                pwm[i] = (want[i].signum() * mag).round() as i16;
             }
         }
         let k = scale * shrink;
@@ -238,6 +246,7 @@ mod tests {
                 strafe: 0.9,
                 rotate: 0.95,
                 residual: 0.0,
+                curvature: 0.0,
             }),
             ..MotorCalib::default()
         };
@@ -273,6 +282,52 @@ mod tests {
         let ahead = m.command(&Twist::new(0.2, 0.0, 0.0));
         let want = w[0].deadband + 0.2 / p.wheel_radius / w[0].gain;
         assert!((f64::from(ahead.pwm.0[0]) - want).abs() <= 0.5, "{ahead:?}");
+    }
+
+    #[test]
+    fn a_bent_curve_asks_more_pwm_than_its_line_and_desaturates_in_speed() {
+        use crate::drive::{WheelCalib, WheelsCalib};
+        let wheel = WheelCalib {
+            gain: 0.06,
+            deadband: 44.0,
+            reverse: None,
+        };
+        let wheels = |curvature| MotorCalib {
+            wheels: Some(WheelsCalib {
+                fl: wheel,
+                fr: wheel,
+                bl: wheel,
+                br: wheel,
+                strafe: 1.0,
+                rotate: 1.0,
+                residual: 0.0,
+                curvature,
+            }),
+            ..MotorCalib::default()
+        };
+        let p = DriveParams::default();
+        let line = MotorModel::new(&p, &wheels(0.0));
+        let bent = MotorModel::new(&p, &wheels(0.2));
+        let curve = wheel.curve(true, 0.2);
+        for v in [0.1, 0.2, 0.3] {
+            let (a, b) = (
+                line.command(&Twist::new(v, 0.0, 0.0)),
+                bent.command(&Twist::new(v, 0.0, 0.0)),
+            );
+            assert!(b.pwm.0[0] > a.pwm.0[0], "{v}: {a:?} {b:?}");
+            // The curve at the PWM sent gives the speed asked for (to the rounding).
+            let got = curve.speed(f64::from(b.pwm.0[0])) * p.wheel_radius;
+            assert!((got - v).abs() < 0.002, "{v}: {got}");
+            assert!(!b.saturated);
+        }
+        // Beyond the bent curve's top speed: full PWM, the expected twist its top.
+        let c = bent.command(&Twist::new(0.5, 0.0, 0.0));
+        assert!(
+            c.saturated && c.pwm.0.iter().all(|x| x.abs() == 255),
+            "{c:?}"
+        );
+        let top = curve.top_speed() * p.wheel_radius;
+        assert!((c.expected.vx - top).abs() < 1e-9, "{c:?} vs {top}");
     }
 
     #[test]

@@ -156,54 +156,21 @@ pub struct RawSim {
 }
 
 /// The keys whose realistic mismatch [`RawSim::realistic`] has but the shipped default
-/// leaves at 0 (off) for now: with them on, `roomba calibrate --sim` or the closed loop
-/// fails (the runtime does not cope yet; docs/config.md says what each costs).
-pub const OFF_UNTIL_THE_RUNTIME_COPES: &[&str] = &[
-    "wheel_radius",
-    "half_length",
-    "half_width",
-    "saturation",
-    "reverse_gain",
-    "breakaway",
-    "intrinsics_error",
-    "distortion_error",
-    "mount_error",
-    "stamp_offset",
-    "stamp_jitter",
-    "delay_jitter",
-    "exposure",
-    "false_rate",
-    "wrong_id_rate",
-    "placement_error",
-    "tag_survey_error",
-    "rug",
-];
+/// leaves at 0 (off): with them on, the default world misses a `make demo` target
+/// (docs/config.md says what each costs).
+pub const OFF_UNTIL_THE_RUNTIME_COPES: &[&str] = &["distortion_error", "rug"];
 
 impl Default for RawSim {
     /// The shipped truth: [`RawSim::realistic`] with the keys of
     /// [`OFF_UNTIL_THE_RUNTIME_COPES`] at their nominal (no mismatch) values.
     fn default() -> Self {
         Self {
-            wheel_radius: 0.03,
-            half_length: 0.066,
-            half_width: 0.056,
-            saturation: 0.0,
-            reverse_gain: vec![1.0; 4],
-            // No stiction: a stopped wheel starts at its deadband.
-            breakaway: vec![44.0, 38.0, 49.0, 41.0],
-            intrinsics_error: vec![0.0; 4],
+            // A lens distortion off its calibration places the tags at the image edge
+            // sideways the same way frame after frame; the wall guard then keeps the
+            // robot further off the walls (docs/benchmarks.md, "Realistic defaults").
             distortion_error: vec![0.0; 5],
-            mount_error: vec![0.0; 6],
-            stamp_offset: 0.0,
-            stamp_jitter: 0.0,
-            delay_jitter: 0.0,
-            exposure: 0.0,
-            false_rate: 0.0,
-            wrong_id_rate: 0.0,
-            placement_error: vec![0.0, 0.0],
-            tag_survey_error: vec![0.0, 0.0],
-            // The rug's extra yaw slip in a turn in place leaves the yaw 0.2-0.3 rad
-            // off, beyond what the filter's rotation noise allows (docs/benchmarks.md).
+            // The rug's extra yaw slip leaves the estimate centimetres off after turns
+            // on it, which the blind corners then turn into contacts (docs/benchmarks.md).
             rug: vec![],
             ..Self::realistic()
         }

@@ -135,13 +135,14 @@ fn a_robot_put_down_off_the_plan_start_is_placed_by_the_surveyed_tags() {
     );
     assert!(pos < 0.015, "{pos} m off after the fix");
     assert!(yaw < 2f64.to_radians(), "{yaw} rad off after the fix");
-    // And it stays in the room's frame while the robot drives off.
+    // And it stays in the room's frame while the robot drives off, within what the
+    // tags' survey (up to 2 cm off) and the camera's own errors allow.
     let worst = errs
         .iter()
         .filter(|e| e.t >= localized && e.t < localized + 5.0)
         .map(|e| e.err.x.hypot(e.err.y))
         .fold(0.0, f64::max);
-    assert!(worst < 0.02, "{worst} m off within 5 s of the fix");
+    assert!(worst < 0.03, "{worst} m off within 5 s of the fix");
     // The map is in the room's frame, and the run is as good as one put down exactly.
     assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
     assert_eq!(s.collisions, 0);

@@ -1,7 +1,8 @@
 //! `roomba calibrate` in the simulator: the calibration procedure drives the real
 //! serial driver into the virtual MegaPi on a pty and measures the motion with the
-//! camera; it must recover the simulator's true gain and deadband per axis, and each
-//! wheel's own gain and deadband and the rollers' efficiencies, within 5 %.
+//! camera; each wheel's fitted curve must predict the simulator's true wheel speed
+//! (a curve of another shape, off nominal) both ways, and the rollers' efficiencies,
+//! within the bounds below.
 
 use roomba::calibration::sim_rig::calibrate_in_sim;
 use roomba::calibration::CalibPlan;
@@ -15,75 +16,94 @@ fn root(p: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
+/// The speed the simulator's truth gives wheel `i` at physical PWM `pwm` (a turning
+/// wheel, so its running deadband), as the calibration sees it: forward-equivalent
+/// (the forward slip taken off) and on the nominal radius (the true one and the
+/// wheel's own error folded in). The battery sag over a calibration is under 0.5 %.
+fn true_speed(cfg: &Config, i: usize, pwm: f64) -> f64 {
+    let p = &cfg.sim;
+    let t = &p.wheels[i];
+    let x = (pwm.abs() - t.deadband).max(0.0);
+    let c = p.saturation / (1.0 - p.saturation);
+    let gain = if pwm < 0.0 {
+        t.gain * t.reverse_gain
+    } else {
+        t.gain
+    };
+    let rim = gain * x / (1.0 + c * x / (255.0 - t.deadband)) * (1.0 + t.radius_error);
+    rim * p.wheel_radius / cfg.drive.wheel_radius * (1.0 - p.slip[0])
+}
+
+/// PWMs the follower uses (0.25 m/s is about PWM 190 on these wheels).
+const USED_PWM: [f64; 5] = [70.0, 100.0, 130.0, 160.0, 190.0];
+
 #[test]
-fn recovers_the_true_gain_and_deadband_within_5_percent() {
+fn the_fitted_curves_predict_the_true_wheel_speeds() {
+    // The shipped truth: wheels off their nominal radius and each other, a motor
+    // curve that flattens towards full PWM, each wheel weaker or stronger backward,
+    // stiction, a camera off its calibration, the tags off their survey.
     let mut cfg = Config::load(&root("config.toml")).unwrap();
     cfg.sim.camera = CameraMode::Fast;
     let camera = CameraModel::load(&root("calib/camera.toml")).unwrap();
-    let mut plan = CalibPlan {
+    let plan = CalibPlan {
         delay: cfg.sim.delay,
         ..CalibPlan::default()
     };
-    for a in plan.axes.iter_mut() {
-        a.max_hold = a.max_hold.min(1.2);
-    }
     // Facing the obstacle's tag 0.45 m ahead, clear of every wall.
     let report = calibrate_in_sim(&cfg, &camera, Pose2::new(0.6, 1.25, 0.0), &plan).unwrap();
-    // The truth per axis: the wheels' mean gain less that axis's slip, mean deadband.
-    let w = &cfg.sim.wheels;
-    let gain = w.iter().map(|w| w.gain).sum::<f64>() / 4.0;
-    let deadband = w.iter().map(|w| w.deadband).sum::<f64>() / 4.0;
-    let axes = [
-        report.calib.forward,
-        report.calib.strafe,
-        report.calib.rotate,
-    ];
-    for (k, (axis, name)) in axes.iter().zip(["forward", "strafe", "rotate"]).enumerate() {
-        let want_gain = gain * (1.0 - cfg.sim.slip[k]);
-        let eg = (axis.gain - want_gain).abs() / want_gain;
-        let ed = (axis.deadband - deadband).abs() / deadband;
-        assert!(
-            eg <= 0.05,
-            "{name}: gain {} vs true {want_gain} ({:.1} %)",
-            axis.gain,
-            100.0 * eg
-        );
-        assert!(
-            ed <= 0.05,
-            "{name}: deadband {} vs true {deadband} ({:.1} %)",
-            axis.deadband,
-            100.0 * ed
-        );
-    }
-    // Per wheel: the forward-equivalent gain (true gain less the forward slip), the
-    // deadband, and the strafe and yaw slip relative to forward.
     let wheels = report.calib.wheels.expect("per-wheel calibration");
-    for (k, (got, truth)) in wheels.to_array().iter().zip(w.iter()).enumerate() {
-        let want_gain = truth.gain * (1.0 - cfg.sim.slip[0]);
-        let eg = (got.gain - want_gain).abs() / want_gain;
-        let ed = (got.deadband - truth.deadband).abs() / truth.deadband;
-        eprintln!(
-            "wheel {k}: gain {:.5} vs {want_gain:.5} ({:.1} %), deadband {:.2} vs {} ({:.1} %)",
-            got.gain,
-            100.0 * eg,
-            got.deadband,
-            truth.deadband,
-            100.0 * ed
+    eprintln!("{report}");
+    // The curve bends: a straight line through these wheels mispredicts the ends.
+    assert!(wheels.curvature > 0.05, "curvature {}", wheels.curvature);
+    // Each wheel's curve, both ways, at the PWMs the follower uses.
+    let mut worst: f64 = 0.0;
+    for (i, w) in wheels.to_array().iter().enumerate() {
+        for forward in [true, false] {
+            let curve = w.curve(forward, wheels.curvature);
+            for p in USED_PWM {
+                let want = true_speed(&cfg, i, if forward { p } else { -p });
+                let e = (curve.speed(p) - want) / want;
+                worst = worst.max(e.abs());
+                assert!(
+                    (curve.speed(p) - want).abs() <= (SPEED_TOL * want).max(SPEED_FLOOR),
+                    "wheel {i} {} at PWM {p}: {:.3} rad/s vs true {want:.3} ({:+.1} %)",
+                    if forward { "forward" } else { "backward" },
+                    curve.speed(p),
+                    100.0 * e
+                );
+            }
+        }
+        let d = cfg.sim.wheels[i].deadband;
+        assert!(
+            (w.deadband - d).abs() < 5.0,
+            "wheel {i}: deadband {} vs {d}",
+            w.deadband
         );
-        assert!(eg <= 0.05 && ed <= 0.05, "wheel {k}: {got:?} vs {truth:?}");
     }
-    for (got, k) in [(wheels.strafe, 1), (wheels.rotate, 2)] {
-        let want = (1.0 - cfg.sim.slip[k]) / (1.0 - cfg.sim.slip[0]);
+    eprintln!("worst wheel speed error {:.1} %", 100.0 * worst);
+    // The rollers: strafe and yaw relative to forward (the yaw also on the true lever).
+    let p = &cfg.sim;
+    let lever = (p.half_length + p.half_width) / (cfg.drive.half_length + cfg.drive.half_width);
+    for (got, k, scale) in [(wheels.strafe, 1, 1.0), (wheels.rotate, 2, 1.0 / lever)] {
+        let want = (1.0 - p.slip[k]) / (1.0 - p.slip[0]) * scale;
         eprintln!("efficiency {k}: {got:.4} vs {want:.4}");
         assert!(
-            (got - want).abs() / want <= 0.05,
+            (got - want).abs() / want <= EFFICIENCY_TOL,
             "efficiency {k}: {got} vs {want}"
         );
     }
     // The nominal file was deliberately wrong: calibration had something to find.
     let nominal = roomba::drive::MotorCalib::load(&root("calib/motors.toml")).unwrap();
-    assert!((nominal.forward.gain - axes[0].gain).abs() / axes[0].gain > 0.05);
+    assert!((nominal.forward.gain - report.calib.forward.gain).abs() / nominal.forward.gain > 0.05);
 }
+
+/// How far a fitted wheel speed may be off the truth: the camera's own errors (its
+/// focal length 1.2 % long) and the tags' pose noise over sub-second steps.
+const SPEED_TOL: f64 = 0.08;
+/// ... or this much, wheel rad/s, near the deadband (the tag noise over a slow step).
+const SPEED_FLOOR: f64 = 0.2;
+/// How far a roller efficiency may be off the truth.
+const EFFICIENCY_TOL: f64 = 0.08;
 
 #[test]
 fn refuses_when_no_tag_is_in_view() {
@@ -104,7 +124,7 @@ fn refuses_when_no_tag_is_in_view() {
 #[test]
 fn each_wheel_is_fitted_both_ways_on_a_base_weaker_one_way() {
     // Each wheel's reverse gain off its forward one by up to 10 %, as the simulator's
-    // truth: the fit's backward line over its forward one recovers each within 4 %.
+    // truth: the fit's backward curve over its forward one recovers each within 6 %.
     let mut cfg = Config::load(&root("config.toml")).unwrap();
     cfg.sim.camera = CameraMode::Fast;
     let truth = [0.9, 1.1, 0.95, 1.05];
@@ -117,17 +137,24 @@ fn each_wheel_is_fitted_both_ways_on_a_base_weaker_one_way() {
         ..CalibPlan::default()
     };
     let report = calibrate_in_sim(&cfg, &camera, Pose2::new(0.6, 1.25, 0.0), &plan).unwrap();
-    let wheels = report.calib.wheels.unwrap().to_array();
-    for (i, (w, r)) in wheels.iter().zip(truth).enumerate() {
-        let back = w.reverse.expect("a backward line").gain;
-        let ratio = back / w.gain;
-        assert!(
-            (ratio - r).abs() < 0.04,
-            "wheel {i}: {ratio} for {r}: {w:?}"
-        );
-        // The deadband is one wheel's, whichever way.
+    let calib = report.calib.wheels.unwrap();
+    for (i, (w, r)) in calib.to_array().iter().zip(truth).enumerate() {
+        assert!(w.reverse.is_some(), "wheel {i}: a backward line");
+        // Backward over forward speed where the follower drives.
+        for p in [100.0, 160.0] {
+            let ratio =
+                w.curve(false, calib.curvature).speed(p) / w.curve(true, calib.curvature).speed(p);
+            let want = true_speed(&cfg, i, -p) / true_speed(&cfg, i, p);
+            eprintln!("wheel {i} PWM {p}: {ratio:.3} for {want:.3}");
+            assert!(
+                (ratio - want).abs() < 0.06,
+                "wheel {i} at PWM {p}: {ratio} for {want} ({r}): {w:?}"
+            );
+        }
+        // The deadband is one wheel's, whichever way (within what the curve's bend and
+        // the stiction leave of it: the speeds above are what the follower uses).
         let d = cfg.sim.wheels[i].deadband;
-        assert!((w.deadband - d).abs() < 4.0 && (w.reverse.unwrap().deadband - d).abs() < 4.0);
+        assert!((w.deadband - d).abs() < 8.0 && (w.reverse.unwrap().deadband - d).abs() < 8.0);
     }
     // The report prints each wheel's backward line.
     assert!(report.to_string().contains("(backward "), "{report}");
