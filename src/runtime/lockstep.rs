@@ -4,6 +4,7 @@
 //! and the end-to-end tests.
 
 use super::stages::{CameraWatch, ControlStage, ControlStep, EstimatorStage, RunLimits};
+use super::stats::Learnt;
 use super::PipelineError;
 use super::RunOutcome;
 use crate::config::Config;
@@ -312,13 +313,12 @@ fn run_into(
         total,
         remaining_m: remaining,
     });
-    // What the filter learnt of the robot and the camera: (estimate, sigma).
-    let tb = ekf.estimator().twist_bias();
+    let learnt = Learnt::of(ekf.estimator());
     let stats = serde_json::json!({
         "ekf": ekf.estimator().counters(),
         "driver": driver.stats(),
-        "range_scale": ekf.estimator().ekf().range_scale(),
-        "twist_bias": tb.map(|b| (b.scale, b.yaw_per_m, b.crab)),
+        "range_scale": learnt.range_scale,
+        "twist_bias": learnt.twist_bias,
     });
     sink.put(Record::Stats {
         t: t_end,

@@ -123,6 +123,16 @@ fn under_load_frames_drop_oldest_first_and_the_loops_stay_within_bounds() {
         assert!(st.drops.contains_key(q), "{q} drops not reported");
     }
     assert!(st.bounds_ok, "{:?}", st.violations);
+    // What the filter learnt of the camera and the base is in the statistics, printed
+    // and in the run log's stats record.
+    let (k, sk) = st.learnt.range_scale.expect("the range scale");
+    assert!(k.is_finite() && sk > 0.0 && sk < 0.01, "{k} {sk}");
+    assert!(st.learnt.twist_bias.is_some());
+    assert!(st.lines().iter().any(|l| l.starts_with("filter learnt")));
+    let logged = records.iter().any(|r| {
+        matches!(r, Record::Stats { json, .. } if json.contains("\"learnt\"") && json.contains("range_scale"))
+    });
+    assert!(logged, "the stats record carries what was learnt");
     let dropped = st.drops["frames"];
     assert!(
         dropped > 0,

@@ -410,6 +410,9 @@ impl Joined {
             for (k, v) in &r.counters {
                 stats.counters.insert(format!("{name}.{k}"), *v);
             }
+            if let Some(l) = r.learnt {
+                stats.learnt = l;
+            }
         }
         for (queue, n) in drops {
             stats.drops.insert(queue.into(), n);

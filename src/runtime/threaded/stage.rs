@@ -7,7 +7,7 @@ use super::shutdown::Shutdown;
 use super::sim::SimEnd;
 use super::timebase::Timebase;
 use crate::runlog::{Level, Record};
-use crate::runtime::stats::LoopStats;
+use crate::runtime::stats::{Learnt, LoopStats};
 use crate::runtime::{PipelineError, RunOutcome};
 use crate::time::Time;
 use std::collections::BTreeMap;
@@ -32,6 +32,8 @@ pub(super) struct StageReport {
     pub counters: BTreeMap<&'static str, u64>,
     /// The simulator's end state.
     pub sim: Option<SimEnd>,
+    /// What the filter learnt (the EKF stage's).
+    pub learnt: Option<Learnt>,
 }
 
 impl StageReport {
