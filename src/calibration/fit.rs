@@ -1,4 +1,4 @@
-//! Fits of the ladder: gain and deadband per axis with the residual, and every wheel jointly with the rollers' efficiencies.
+//! Fits of the ladder: gain and deadband per axis with the residual, every wheel's curve (each way, the bend shared) jointly with the rollers' efficiencies, and the screen that drops misread steps.
 
 use super::ladder::MOVING_WHEEL_SPEED;
 use super::*;
@@ -7,8 +7,8 @@ use crate::drive::{
 };
 use nalgebra::{DMatrix, DVector};
 
-/// Rounds of the alternating per-wheel fit (wheel lines given the efficiencies, then
-/// efficiencies given the lines); it converges to 1e-6 in a handful.
+/// Rounds of the alternating per-wheel fit (wheel curves given the efficiencies, then
+/// efficiencies given the curves); it converges to 1e-6 in a handful.
 const WHEEL_FIT_ROUNDS: usize = 30;
 /// The alternating fit stops when no efficiency moved more than this.
 const WHEEL_FIT_TOLERANCE: f64 = 1e-9;
