@@ -24,6 +24,7 @@ use crate::msg::{PoseEstimate, TagDetections, TagMeasurement, Twist};
 use crate::time::{Stamped, Time};
 use crate::world::World;
 use nalgebra::Matrix3;
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 /// What happened at a record's time (replayed verbatim after a rollback).
@@ -248,6 +249,14 @@ impl Estimator {
     /// unless `[ekf] estimate_twist_bias` is on.
     pub fn twist_bias(&self) -> Option<TwistBias> {
         self.ekf.twist_bias()
+    }
+
+    /// What the filter has learnt of the robot and the camera so far.
+    pub fn learnt(&self) -> Learnt {
+        Learnt {
+            range_scale: self.ekf.range_scale(),
+            twist_bias: self.twist_bias().map(|b| (b.scale, b.yaw_per_m, b.crab)),
+        }
     }
 
     /// The landmark map with marginal covariances (newest filter time).
@@ -764,6 +773,44 @@ fn for_each_segment(
         }
         cur = end;
         idx = Some(next);
+    }
+}
+
+/// What the filter learnt of the robot and the camera by the end of a run, each with
+/// its 1-sigma: on the robot this is where a focal length or a mount off its
+/// calibration, or wheels off theirs, show.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Learnt {
+    /// The camera's range scale κ and its sigma (absent when not estimated).
+    pub range_scale: Option<(f64, f64)>,
+    /// The twist error: speed scales (vx, vy, wz), yaw per metre (forward, left) and
+    /// the crab, rad (absent when not estimated).
+    pub twist_bias: Option<([f64; 3], [f64; 2], f64)>,
+}
+
+impl Learnt {
+    /// The summary table's line, when the filter estimated either.
+    pub fn line(&self) -> Option<String> {
+        let mut parts = Vec::new();
+        if let Some((k, s)) = self.range_scale {
+            parts.push(format!(
+                "camera range {:+.2} % (sigma {:.2} %)",
+                100.0 * k,
+                100.0 * s
+            ));
+        }
+        if let Some((scale, yaw, crab)) = self.twist_bias {
+            parts.push(format!(
+                "speed errors vx {:+.1} % vy {:+.1} % wz {:+.1} %, yaw {:+.3}/{:+.3} rad/m, crab {:+.2} deg",
+                100.0 * scale[0],
+                100.0 * scale[1],
+                100.0 * scale[2],
+                yaw[0],
+                yaw[1],
+                crab.to_degrees()
+            ));
+        }
+        (!parts.is_empty()).then(|| parts.join("; "))
     }
 }
 

@@ -17,7 +17,7 @@ pub use ekf::{
     predict_pose, robot_from_tag_jacobians, Ekf, Landmark, RejectReason, TwistBias, UpdateOutcome,
     MAX_MEASUREMENT_VARIANCE,
 };
-pub use estimator::{Counters, Estimator};
+pub use estimator::{Counters, Estimator, Learnt};
 pub use measurement::MEASUREMENT_VARIANCE_FLOOR;
 
 /// Largest body speed a twist may ask for, m/s. The robot drives at a fraction of a

@@ -12,6 +12,7 @@
 
 use super::coverage::{CoverageMap, CoverageSummary};
 use crate::config::Config;
+use crate::estimation::Learnt;
 use crate::geometry::{wrap_angle, Pose2};
 use crate::msg::PoseEstimate;
 use crate::planning::PlanFile;
@@ -906,6 +907,16 @@ impl RunSummary {
             ),
             ("records", self.records.to_string()),
         ];
+        // What the filter learnt, from the runner's own statistics (both runners log it).
+        let learnt = self
+            .pipeline_stats
+            .as_ref()
+            .and_then(|v| v.get("learnt"))
+            .and_then(|v| serde_json::from_value::<Learnt>(v.clone()).ok())
+            .and_then(|l| l.line());
+        if let Some(l) = learnt {
+            rows.push(("filter learnt", l));
+        }
         if let Some(r) = &self.truncated_reason {
             rows.push(("TRUNCATED", r.clone()));
         }

@@ -4,7 +4,6 @@
 //! and the end-to-end tests.
 
 use super::stages::{CameraWatch, ControlStage, ControlStep, EstimatorStage, RunLimits};
-use super::stats::Learnt;
 use super::PipelineError;
 use super::RunOutcome;
 use crate::config::Config;
@@ -313,12 +312,10 @@ fn run_into(
         total,
         remaining_m: remaining,
     });
-    let learnt = Learnt::of(ekf.estimator());
     let stats = serde_json::json!({
         "ekf": ekf.estimator().counters(),
         "driver": driver.stats(),
-        "range_scale": learnt.range_scale,
-        "twist_bias": learnt.twist_bias,
+        "learnt": ekf.estimator().learnt(),
     });
     sink.put(Record::Stats {
         t: t_end,

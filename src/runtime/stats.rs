@@ -2,7 +2,7 @@
 //! periodic stage, queue drops and stage counters; printed at the end and logged as
 //! the run's final `stats` record.
 
-use crate::estimation::Estimator;
+use crate::estimation::Learnt;
 use crate::time::Time;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -129,54 +129,6 @@ pub struct LoopSummary {
     pub late_p99_ms: f64,
 }
 
-/// What the filter learnt of the robot and the camera by the end of a run, each with
-/// its 1-sigma: on the robot this is where a focal length or a mount off its
-/// calibration, or wheels off theirs, show.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
-pub struct Learnt {
-    /// The camera's range scale κ and its sigma (absent when not estimated).
-    pub range_scale: Option<(f64, f64)>,
-    /// The twist error: speed scales (vx, vy, wz), yaw per metre (forward, left) and
-    /// the crab, rad (absent when not estimated).
-    pub twist_bias: Option<([f64; 3], [f64; 2], f64)>,
-}
-
-impl Learnt {
-    /// Read off `estimator`.
-    pub fn of(estimator: &Estimator) -> Self {
-        Self {
-            range_scale: estimator.ekf().range_scale(),
-            twist_bias: estimator
-                .twist_bias()
-                .map(|b| (b.scale, b.yaw_per_m, b.crab)),
-        }
-    }
-
-    /// The printed line, when the filter estimated either.
-    pub fn line(&self) -> Option<String> {
-        let mut parts = Vec::new();
-        if let Some((k, s)) = self.range_scale {
-            parts.push(format!(
-                "camera range {:+.2} % (sigma {:.2} %)",
-                100.0 * k,
-                100.0 * s
-            ));
-        }
-        if let Some((scale, yaw, crab)) = self.twist_bias {
-            parts.push(format!(
-                "speed errors vx {:+.1} % vy {:+.1} % wz {:+.1} %, yaw {:+.3}/{:+.3} rad/m, crab {:+.2} deg",
-                100.0 * scale[0],
-                100.0 * scale[1],
-                100.0 * scale[2],
-                yaw[0],
-                yaw[1],
-                crab.to_degrees()
-            ));
-        }
-        (!parts.is_empty()).then(|| format!("filter learnt      {}", parts.join("; ")))
-    }
-}
-
 /// Everything the pipeline measured about itself.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct PipelineStats {
@@ -243,7 +195,6 @@ impl PipelineStats {
         }
         let drops: Vec<String> = self.drops.iter().map(|(k, v)| format!("{k} {v}")).collect();
         out.push(format!("dropped            {}", drops.join(", ")));
-        out.extend(self.learnt.line());
         for v in &self.violations {
             out.push(format!("OUT OF BOUNDS      {v}"));
         }

@@ -123,12 +123,12 @@ fn under_load_frames_drop_oldest_first_and_the_loops_stay_within_bounds() {
         assert!(st.drops.contains_key(q), "{q} drops not reported");
     }
     assert!(st.bounds_ok, "{:?}", st.violations);
-    // What the filter learnt of the camera and the base is in the statistics, printed
-    // and in the run log's stats record.
+    // What the filter learnt of the camera and the base is in the statistics and in
+    // the run log's stats record (the summary table prints it from there).
     let (k, sk) = st.learnt.range_scale.expect("the range scale");
     assert!(k.is_finite() && sk > 0.0 && sk < 0.01, "{k} {sk}");
     assert!(st.learnt.twist_bias.is_some());
-    assert!(st.lines().iter().any(|l| l.starts_with("filter learnt")));
+    assert!(st.learnt.line().is_some_and(|l| l.contains("camera range")));
     let logged = records.iter().any(|r| {
         matches!(r, Record::Stats { json, .. } if json.contains("\"learnt\"") && json.contains("range_scale"))
     });

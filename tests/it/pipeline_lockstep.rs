@@ -195,6 +195,17 @@ fn the_default_world_meets_the_targets() {
     assert!(pose <= 0.02, "pose RMSE {pose}");
     let landmarks = s.landmark_rmse_m.unwrap();
     assert!(landmarks <= 0.02, "landmark RMSE {landmarks}");
+    // The table says what the filter learnt: the camera's focal length is 1.2 % long,
+    // so the tags look nearer (a negative range scale).
+    let table = s.table();
+    let line = table
+        .lines()
+        .find(|l| l.starts_with("filter learnt"))
+        .unwrap_or_else(|| panic!("{table}"));
+    assert!(
+        line.contains("camera range -") && line.contains("crab"),
+        "{line}"
+    );
 }
 
 #[test]

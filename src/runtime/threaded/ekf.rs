@@ -10,7 +10,7 @@ use crate::runlog::sink::{landmarks_record, Sink};
 use crate::runlog::Record;
 use crate::runtime::stages::{CameraWatch, EstimatorStage};
 use crate::runtime::state::StateBuffer;
-use crate::runtime::stats::{Learnt, LoopStats};
+use crate::runtime::stats::LoopStats;
 use crate::runtime::PipelineError;
 use crate::time::{Stamped, Time};
 use crossbeam_channel::Receiver;
@@ -126,7 +126,7 @@ pub(super) fn ekf_loop(
     let c = *ekf.estimator().counters();
     let mut rep = StageReport {
         loops: Some(loops),
-        learnt: Some(Learnt::of(ekf.estimator())),
+        learnt: Some(ekf.estimator().learnt()),
         ..StageReport::default()
     };
     rep.counters.insert("measurements_applied", c.applied);
