@@ -98,7 +98,7 @@ struct WheelStep {
 fn wheel_steps(kin: &Mecanum, fits: &[AxisFit]) -> Vec<WheelStep> {
     fits.iter()
         .flat_map(|f| {
-            let axis = Axis::ALL.iter().position(|a| *a == f.axis).unwrap_or(0);
+            let axis = f.axis.index();
             let pat = f.axis.pattern().map(f64::from);
             f.samples
                 .iter()
@@ -221,9 +221,13 @@ fn fit_wheel_curves(
         // Curves given the efficiencies: unknowns (a_k, b_k), w = a_k z_k(|p|) + b_k
         // with z = |p| − q x̂² / span at the last deadband (z = |p| for a line).
         let z = |k: usize, p: f64| {
-            let d = lines[k].1;
-            let x = (p - d).max(0.0);
-            p - q * x * x / (255.0 - d).max(1.0)
+            let last = WheelCurve {
+                gain: lines[k].0,
+                deadband: lines[k].1,
+                curvature: q,
+            };
+            let x = (p - last.deadband).max(0.0);
+            p - q * x * x / last.span()
         };
         let n = used.len() * 3;
         let mut a = DMatrix::<f64>::zeros(n + 2, 16);

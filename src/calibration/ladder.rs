@@ -20,6 +20,15 @@ impl Axis {
     /// All three, in file order.
     pub const ALL: [Axis; 3] = [Axis::Forward, Axis::Strafe, Axis::Rotate];
 
+    /// Position in [`Axis::ALL`].
+    pub fn index(self) -> usize {
+        match self {
+            Axis::Forward => 0,
+            Axis::Strafe => 1,
+            Axis::Rotate => 2,
+        }
+    }
+
     /// Name as in `motors.toml`.
     pub fn name(self) -> &'static str {
         match self {

@@ -3,6 +3,7 @@
 //! `[strafe]`, `[rotate]`, all a file from before per-wheel calibration has), and the
 //! follower's PID gains; parsed with located, validated errors.
 
+use super::motor::PWM_MAX;
 use super::DriveError;
 use crate::control::PidGains;
 use crate::settings::{load_toml, parse_validated, FieldError};
@@ -69,9 +70,6 @@ impl WheelCalib {
     }
 }
 
-/// Largest PWM magnitude the board takes.
-const FULL_PWM: f64 = 255.0;
-
 /// One way of one wheel as a curve: speed `gain × x × (1 − curvature × x / span)` for
 /// `x = |pwm| − deadband` above the deadband, `span = 255 − deadband`. Curvature 0 is
 /// the straight line; a motor whose speed flattens towards full PWM (back-EMF, a
@@ -92,19 +90,19 @@ pub const MAX_CURVATURE: f64 = 0.45;
 
 impl WheelCurve {
     /// PWM above the deadband to full PWM.
-    fn span(&self) -> f64 {
-        (FULL_PWM - self.deadband).max(1.0)
+    pub fn span(&self) -> f64 {
+        (PWM_MAX - self.deadband).max(1.0)
     }
 
     /// Wheel speed magnitude (rad/s) at PWM magnitude `pwm`: 0 inside the deadband.
     pub fn speed(&self, pwm: f64) -> f64 {
-        let x = (pwm.abs().min(FULL_PWM) - self.deadband).max(0.0);
+        let x = (pwm.abs().min(PWM_MAX) - self.deadband).max(0.0);
         self.gain * x * (1.0 - self.curvature * x / self.span())
     }
 
     /// Speed magnitude at full PWM, rad/s.
     pub fn top_speed(&self) -> f64 {
-        self.speed(FULL_PWM)
+        self.speed(PWM_MAX)
     }
 
     /// PWM above the deadband that turns the wheel at `speed` (magnitude, rad/s): the
