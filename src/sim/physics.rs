@@ -123,23 +123,32 @@ struct Curve {
     sag: f64,
 }
 
-impl Wheel {
-    /// Steady-state forward speed for a port PWM with a turning wheel: zero in the
-    /// deadband, then the saturating curve, the reverse gain when it turns backwards.
-    fn steady_speed(&self, pwm: i16, curve: Curve) -> f64 {
+impl WheelTruth {
+    /// This wheel's steady-state forward speed, rad/s, for a port PWM while it turns:
+    /// zero in the deadband, then the saturating curve with `c` (`saturation / (1 -
+    /// saturation)`) and the battery's gain factor `sag`, the reverse gain when it
+    /// turns backwards. The rim's radius error is not in it.
+    pub fn steady_speed(&self, pwm: i16, c: f64, sag: f64) -> f64 {
         let p = f64::from(pwm.clamp(-PWM_LIMIT, PWM_LIMIT));
-        let excess = p.abs() - self.truth.deadband;
+        let excess = p.abs() - self.deadband;
         if excess <= 0.0 {
             return 0.0;
         }
-        let span = (f64::from(PWM_LIMIT) - self.truth.deadband).max(1.0);
-        let dir = self.truth.sign * p.signum();
+        let span = (f64::from(PWM_LIMIT) - self.deadband).max(1.0);
+        let dir = self.sign * p.signum();
         let gain = if dir < 0.0 {
-            self.truth.gain * self.truth.reverse_gain
+            self.gain * self.reverse_gain
         } else {
-            self.truth.gain
+            self.gain
         };
-        dir * gain * curve.sag * excess / (1.0 + curve.c * excess / span)
+        dir * gain * sag * excess / (1.0 + c * excess / span)
+    }
+}
+
+impl Wheel {
+    /// Steady-state forward speed for a port PWM with a turning wheel (the truth's).
+    fn steady_speed(&self, pwm: i16, curve: Curve) -> f64 {
+        self.truth.steady_speed(pwm, curve.c, curve.sag)
     }
 
     fn step(&mut self, pwm: i16, dt: f64, noise_frac: f64, curve: Curve) -> f64 {

@@ -23,14 +23,10 @@ fn root(p: &str) -> std::path::PathBuf {
 fn true_speed(cfg: &Config, i: usize, pwm: f64) -> f64 {
     let p = &cfg.sim;
     let t = &p.wheels[i];
-    let x = (pwm.abs() - t.deadband).max(0.0);
+    // The port PWM that turns the wheel this way (lossless: |pwm| <= 190).
+    let port = (t.sign * pwm).round() as i16;
     let c = p.saturation / (1.0 - p.saturation);
-    let gain = if pwm < 0.0 {
-        t.gain * t.reverse_gain
-    } else {
-        t.gain
-    };
-    let rim = gain * x / (1.0 + c * x / (255.0 - t.deadband)) * (1.0 + t.radius_error);
+    let rim = t.steady_speed(port, c, 1.0).abs() * (1.0 + t.radius_error);
     rim * p.wheel_radius / cfg.drive.wheel_radius * (1.0 - p.slip[0])
 }
 
