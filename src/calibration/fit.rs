@@ -49,29 +49,69 @@ const ABOVE_DEADBAND: f64 = 2.0;
 /// and the curvature (straight lines otherwise).
 pub fn fit_wheels(kin: &Mecanum, fits: &[AxisFit]) -> Result<WheelsCalib, CalibError> {
     let steps = wheel_steps(kin, fits);
-    let plain = fit_wheel_curves(kin, &steps, false, 0.0, None)?;
+    let plain = fit_wheel_curves(kin, &steps, Split::None, 0.0, None)?;
     let held = plain.held;
-    let same = fit_curved(kin, &steps, false, &held, plain)?;
-    let Ok(split_line) = fit_wheel_curves(kin, &steps, true, 0.0, Some(&held)) else {
-        return Ok(same.wheels);
-    };
-    let split = fit_curved(kin, &steps, true, &held, split_line)?;
-    // Each wheel's second line only when the steps say so: an F test of the eight
-    // parameters it adds (half the steps per line is a noisier line otherwise).
-    let params = 18 + usize::from(split.wheels.curvature > 0.0);
-    let dof = split.rows.saturating_sub(params).max(1) as f64;
-    let f = ((same.rss - split.rss) / 8.0) / (split.rss / dof).max(f64::MIN_POSITIVE);
-    Ok(if f > SPLIT_F {
-        split.wheels
-    } else {
-        same.wheels
-    })
+    let mut best = fit_curved(kin, &steps, Split::None, &held, plain)?;
+    // Each wheel's backward line only when the steps say so (half the steps per line
+    // is a noisier line otherwise), in two nested F tests: first its own gain (a
+    // gearbox weaker one way: a base that curves when it backs), then its own
+    // deadband too. One test of all eight added parameters dilutes the gains, which
+    // matter most, among the deadbands, which the steps see poorly.
+    for (split, threshold) in [(Split::Gains, GAIN_SPLIT_F), (Split::Full, SPLIT_F)] {
+        let Ok(line) = fit_wheel_curves(kin, &steps, split, 0.0, Some(&held)) else {
+            continue;
+        };
+        let fit = fit_curved(kin, &steps, split, &held, line)?;
+        let added = split.params() - best.split.params();
+        let params = split.params() + usize::from(fit.wheels.curvature > 0.0);
+        let dof = fit.rows.saturating_sub(params).max(1) as f64;
+        let f = ((best.rss - fit.rss) / added as f64) / (fit.rss / dof).max(f64::MIN_POSITIVE);
+        tracing::debug!(?split, f, threshold, rows = fit.rows, "backward lines: F");
+        if f > threshold {
+            best = fit;
+        }
+    }
+    Ok(best.wheels)
 }
 
-/// An F statistic above this keeps a wheel's backward line apart from its forward one
-/// (about the 0.1 % point for 8 and 100 degrees of freedom: the weights, nine misfits
+/// How far the backward lines are a wheel's own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Split {
+    /// One line per wheel, both ways.
+    None,
+    /// Each way its own gain, one zero-speed crossing (intercept) per wheel.
+    Gains,
+    /// Each way its own gain and deadband.
+    Full,
+}
+
+impl Split {
+    /// Parameters of the fit: gains, intercepts and the two efficiencies (the prior
+    /// row pins one combination of the backward gains, and of the deadbands).
+    fn params(self) -> usize {
+        match self {
+            Split::None => 10,
+            Split::Gains => 13,
+            Split::Full => 16,
+        }
+    }
+
+    /// The intercept column (of eight) line `k` (0-3 forward, 4-7 backward) uses.
+    fn intercept(self, k: usize) -> usize {
+        match self {
+            Split::Full => k,
+            Split::None | Split::Gains => k % 4,
+        }
+    }
+}
+
+/// An F statistic above this gives each wheel its own backward gain (about the 0.1 %
+/// point for 3 and 100 degrees of freedom, widened as [`SPLIT_F`] is).
+const GAIN_SPLIT_F: f64 = 4.5;
+/// An F statistic above this gives each wheel its own backward deadband too (about
+/// the 0.1 % point for 3 and 100 degrees of freedom: the weights, nine misfits
 /// estimated from a few dozen steps, make the statistic wider than its F law).
-const SPLIT_F: f64 = 3.9;
+const SPLIT_F: f64 = 6.5;
 /// An F statistic above this keeps the curvature (about the 5 % point for 1 and 100
 /// degrees of freedom: motors do flatten towards full PWM, so the bar is lower than
 /// for the eight backward lines; the weights from the straight fit, which the bend
@@ -132,6 +172,8 @@ struct WheelFit {
     rss: f64,
     /// Rows (three per step used).
     rows: usize,
+    /// Which lines it gave each way.
+    split: Split,
     /// The weights and floor it used (held or estimated).
     held: Held,
 }
@@ -142,7 +184,7 @@ struct WheelFit {
 fn fit_curved(
     kin: &Mecanum,
     steps: &[WheelStep],
-    split: bool,
+    split: Split,
     held: &Held,
     line: WheelFit,
 ) -> Result<WheelFit, CalibError> {
@@ -168,9 +210,9 @@ fn fit_curved(
     let Ok(curved) = fit_wheel_curves(kin, steps, split, q, Some(held)) else {
         return Ok(line);
     };
-    let params = if split { 19 } else { 11 };
-    let dof = curved.rows.saturating_sub(params).max(1) as f64;
+    let dof = curved.rows.saturating_sub(split.params() + 1).max(1) as f64;
     let f = (line.rss - curved.rss) / (curved.rss / dof).max(f64::MIN_POSITIVE);
+    tracing::debug!(f, q, ?split, threshold = CURVE_F, "curvature: F");
     Ok(if f > CURVE_F { curved } else { line })
 }
 
@@ -183,7 +225,7 @@ fn fit_curved(
 fn fit_wheel_curves(
     kin: &Mecanum,
     steps: &[WheelStep],
-    split: bool,
+    split: Split,
     q: f64,
     held: Option<&Held>,
 ) -> Result<WheelFit, CalibError> {
@@ -198,7 +240,14 @@ fn fit_wheel_curves(
     // a motor and gearbox are rarely as strong one way as the other.
     let mut lines = [(0.0, 0.0); 8];
     // The line a step drives wheel i on: its direction is the pattern's sign.
-    let line = |pat: &[f64; 4], i: usize| if split && pat[i] < 0.0 { 4 + i } else { i };
+    let line = |pat: &[f64; 4], i: usize| {
+        if split != Split::None && pat[i] < 0.0 {
+            4 + i
+        } else {
+            i
+        }
+    };
+    let icol = |k: usize| split.intercept(k);
     let mut floor = held.map_or(0.0, |h| h.floor); // PWM a step must exceed to be used
     let bad = |gain: f64, deadband: f64| CalibError::BadFit {
         axis: "wheels",
@@ -207,7 +256,8 @@ fn fit_wheel_curves(
     };
     let mut residual = 0.0;
     let (mut rss, mut rows) = (0.0, 0);
-    // Lines that crossed zero speed below zero PWM: pinned through the origin.
+    // Intercepts whose lines crossed zero speed below zero PWM: pinned through the
+    // origin.
     let mut pinned = [false; 8];
     for _ in 0..WHEEL_FIT_ROUNDS {
         let used: Vec<&WheelStep> = steps.iter().filter(|s| s.pwm > floor).collect();
@@ -242,7 +292,7 @@ fn fit_wheel_curves(
                     let m = wt * eff[c] * jpi * st.pat[i];
                     a[(r, k)] = m * z(k, st.pwm);
                     // A zero column: the minimum-norm solution leaves its term at 0.
-                    a[(r, 8 + k)] = if pinned[k] { 0.0 } else { m };
+                    a[(r, 8 + icol(k))] = if pinned[icol(k)] { 0.0 } else { m };
                 }
             }
         }
@@ -250,14 +300,17 @@ fn fit_wheel_curves(
         // stronger backward from the opposite (one combination of the eight lines is
         // unseen, for the gains and for the deadbands): a prior row on exactly that
         // combination settles it at "as strong both ways", and nothing else.
-        if split {
-            for (row, offset) in [(n, 0), (n + 1, 8)] {
-                let scale = KERNEL_PRIOR_WEIGHT
-                    * (0..8).map(|l| a.column(offset + l).norm()).sum::<f64>()
-                    / 8.0;
-                for (l, k) in UNSEEN_LINES.iter().enumerate() {
-                    a[(row, offset + l)] = scale * k;
-                }
+        let priors: &[(usize, usize)] = match split {
+            Split::None => &[],
+            Split::Gains => &[(n, 0)],
+            Split::Full => &[(n, 0), (n + 1, 8)],
+        };
+        for &(row, offset) in priors {
+            let scale = KERNEL_PRIOR_WEIGHT
+                * (0..8).map(|l| a.column(offset + l).norm()).sum::<f64>()
+                / 8.0;
+            for (l, k) in UNSEEN_LINES.iter().enumerate() {
+                a[(row, offset + l)] = scale * k;
             }
         }
         let theta = a
@@ -267,14 +320,18 @@ fn fit_wheel_curves(
             .map_err(|_| bad(f64::NAN, f64::NAN))?;
         let mut repin = false;
         let mut deadband_moved: f64 = 0.0;
-        for k in (0..8).filter(|&k| split || k < 4) {
+        for k in (0..8).filter(|&k| split != Split::None || k < 4) {
             let gain = theta[k];
-            let deadband = if pinned[k] { 0.0 } else { -theta[8 + k] / gain };
+            let deadband = if pinned[icol(k)] {
+                0.0
+            } else {
+                -theta[8 + icol(k)] / gain
+            };
             if !(gain.is_finite() && gain > 0.0 && deadband.is_finite()) {
                 return Err(bad(gain, deadband));
             }
             if deadband < 0.0 {
-                pinned[k] = true;
+                pinned[icol(k)] = true;
                 repin = true;
             }
             deadband_moved = deadband_moved.max((deadband.max(0.0) - lines[k].1).abs());
@@ -350,7 +407,7 @@ fn fit_wheel_curves(
             break;
         }
     }
-    if !split {
+    if split == Split::None {
         for i in 0..4 {
             lines[4 + i] = lines[i];
         }
@@ -363,7 +420,7 @@ fn fit_wheel_curves(
     let wheel = |i: usize| WheelCalib {
         gain: lines[i].0,
         deadband: lines[i].1,
-        reverse: split.then_some(WheelLine {
+        reverse: (split != Split::None).then_some(WheelLine {
             gain: lines[4 + i].0,
             deadband: lines[4 + i].1,
         }),
@@ -381,6 +438,7 @@ fn fit_wheel_curves(
         },
         rss,
         rows,
+        split,
         held: Held { sigma, floor },
     })
 }

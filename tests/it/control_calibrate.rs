@@ -181,6 +181,11 @@ fn per_wheel_fit_recovers_each_wheel_and_the_roller_efficiencies() {
                 want.deadband
             );
         }
+        // As strong both ways: one line per wheel (the F tests find no backward one).
+        assert!(
+            w.to_array().iter().all(|g| g.reverse.is_none()),
+            "seed {seed}: {w:?}"
+        );
         assert!(within(w.strafe, 0.9, 0.03), "strafe {}", w.strafe);
         assert!(within(w.rotate, 0.95, 0.03), "rotate {}", w.rotate);
         assert!(report.to_string().contains("wheel FL"));

@@ -77,6 +77,18 @@ fn the_fitted_curves_predict_the_true_wheel_speeds() {
         );
     }
     eprintln!("worst wheel speed error {:.1} %", 100.0 * worst);
+    // The right wheels stronger backward than the left ones: a base that curves when
+    // it backs unless each wheel keeps its own backward gain. That side-to-side
+    // asymmetry (what the yaw sees) is recovered, at PWM 130.
+    let side = |ratio: &dyn Fn(usize) -> f64| 0.5 * (ratio(1) + ratio(3) - ratio(0) - ratio(2));
+    let fitted = side(&|i| {
+        let w = &wheels.to_array()[i];
+        w.curve(false, wheels.curvature).speed(130.0) / w.curve(true, wheels.curvature).speed(130.0)
+    });
+    let truth = side(&|i| true_speed(&cfg, i, -130.0) / true_speed(&cfg, i, 130.0));
+    eprintln!("backward side-to-side asymmetry {fitted:.3} for {truth:.3}");
+    assert!(wheels.to_array().iter().all(|w| w.reverse.is_some()));
+    assert!((fitted - truth).abs() < 0.03, "{fitted} for {truth}");
     // The rollers: strafe and yaw relative to forward (the yaw also on the true lever).
     let p = &cfg.sim;
     let lever = (p.half_length + p.half_width) / (cfg.drive.half_length + cfg.drive.half_width);
