@@ -40,8 +40,11 @@ enum Event {
     Relocalize(TagMeasurement),
 }
 
-/// Two frames' implied robot poses within this distance agree (the robot moves a few
-/// centimetres between frames), m.
+/// Two frames agree when the corrections they ask of the estimate (the implied robot
+/// pose minus the estimate at the frame's capture, in the map frame) are within this
+/// distance, m: the estimate's odometry carries the robot between frames, so a
+/// diverged estimate is seen to be so while the robot drives or turns (a yaw error
+/// only grows the position part by the distance driven times that error).
 const RELOCALIZE_AGREE_M: f64 = 0.1;
 
 /// ... and within this yaw, rad.
@@ -159,7 +162,7 @@ pub struct Estimator {
     counters: Counters,
     /// `[ekf] relocalize_after` (0: never).
     relocalize_after: u32,
-    /// Where the frames gated in a row so far put the robot.
+    /// The corrections the frames gated in a row so far ask of the estimate.
     diverged: Vec<Pose2>,
 }
 
@@ -336,8 +339,8 @@ impl Estimator {
     }
 
     /// Add every tag of one frame (one rollback for the whole frame). Frames whose
-    /// every known tag is gated, `[ekf] relocalize_after` in a row and all placing
-    /// the robot at one pose, are the estimate's own evidence that it has diverged
+    /// every known tag is gated, `[ekf] relocalize_after` in a row and all asking
+    /// one correction of the estimate, are the estimate's own evidence that it has diverged
     /// (a contact stopped or pushed the robot while the wheels turned): the robot is
     /// then relocalized from the best-known tag of the last of them.
     pub fn add_detections(
@@ -376,15 +379,24 @@ impl Estimator {
         let Some((_, m, implied)) = best else {
             return Ok(());
         };
-        // Frames that disagree on the pose are noise (false detections), not evidence.
+        let Some(est) = self.pose_at(stamp) else {
+            return Ok(());
+        };
+        let asked = Pose2::new(
+            implied.x - est.pose.x,
+            implied.y - est.pose.y,
+            wrap_angle(implied.yaw - est.pose.yaw),
+        );
+        // Frames that disagree on the correction are noise (false detections), not
+        // evidence.
         let agrees = self.diverged.iter().all(|p| {
-            p.distance(&implied) <= RELOCALIZE_AGREE_M
-                && wrap_angle(p.yaw - implied.yaw).abs() <= RELOCALIZE_AGREE_RAD
+            p.distance(&asked) <= RELOCALIZE_AGREE_M
+                && wrap_angle(p.yaw - asked.yaw).abs() <= RELOCALIZE_AGREE_RAD
         });
         if !agrees {
             self.diverged.clear();
         }
-        self.diverged.push(implied);
+        self.diverged.push(asked);
         if self.diverged.len() < self.relocalize_after as usize {
             return Ok(());
         }
@@ -951,6 +963,26 @@ mod tests {
                 .all(|o| matches!(o, UpdateOutcome::Applied { .. })),
             "{out:?}"
         );
+    }
+
+    #[test]
+    fn a_diverged_estimate_is_relocalized_while_the_robot_turns() {
+        // Turning at 1 rad/s, the five frames' implied poses are 0.4 rad apart; the
+        // correction each asks of the estimate (which turns with the robot) is one.
+        let truth = |t: f64| Pose2::new(0.4, 0.3, 0.2 + t);
+        let t1 = (1, Pose2::new(2.0, 1.0, 3.1));
+        let mut e = diverged(5);
+        e.set_control(0.0, Twist::new(0.0, 0.0, 1.0)).unwrap();
+        for k in 0..5 {
+            let t = 0.1 * f64::from(k + 1);
+            e.advance_to(t).unwrap();
+            e.add_detections(&frame(t, k as u64, &truth(t), &[t1]))
+                .unwrap();
+        }
+        assert_eq!(e.counters().relocalized, 1);
+        let p = e.latest().pose;
+        assert!(p.distance(&truth(0.5)) < 0.01, "{p:?}");
+        assert!(wrap_angle(p.yaw - truth(0.5).yaw).abs() < 0.01, "{p:?}");
     }
 
     #[test]
