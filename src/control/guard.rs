@@ -29,8 +29,8 @@ pub struct WallGuard {
     /// How many sigmas of position uncertainty, along the direction to the nearest
     /// wall, must fit into the slack between the robot and the wall (0: no guard).
     sigmas: f64,
-    /// Largest shift, m: the guard never keeps the robot further off a wall than this
-    /// beyond its plan (the sweep's own margin).
+    /// Largest shift from one wall or obstacle, m: the guard never keeps the robot
+    /// further off a wall than this beyond its plan (the sweep's own margin).
     max_push: f64,
 }
 
@@ -46,13 +46,17 @@ impl WallGuard {
         }
     }
 
-    /// What the guard makes of `est`: the estimate to steer by. The shift is how far `sigmas` sigmas along the direction
-    /// to the nearest wall exceed the slack (the clearance less the radius), capped
-    /// at `max_push` and at the middle between two walls; the pose moves that far
-    /// towards the wall, so the follower, steering it back onto the plan, takes the
-    /// robot away from it. Far from walls, or when certain, the estimate is unchanged.
-    /// Where even the room is too little, the guard only narrows the risk: the
-    /// follower's `max_position_sigma` is what stops a lost robot.
+    /// What the guard makes of `est`: the estimate to steer by. Each wall and obstacle
+    /// within reach asks for a shift: how far `sigmas` sigmas of the position
+    /// uncertainty across it (along its normal) exceed the slack (the distance to it
+    /// less the radius), at most `max_push`. The pose moves by the sum of those
+    /// shifts towards them, so the follower, steering it back onto the plan, takes
+    /// the robot away from them. In a corner both walls push (the nearest alone would
+    /// leave the robot on the other one); between two walls their pushes cancel at
+    /// the middle, so the guard never takes the robot from one wall towards the
+    /// other. Far from walls, or when certain, the estimate is unchanged. Where even
+    /// the room is too little, the guard only narrows the risk: the follower's
+    /// `max_position_sigma` is what stops a lost robot.
     pub fn steer_by(&self, est: &PoseEstimate) -> Guarded {
         let none = Guarded {
             steer: *est,
@@ -63,62 +67,52 @@ impl WallGuard {
             return none;
         }
         let clearance = self.world.clearance(p);
-        let slack = clearance - self.radius;
         // Cheap exit: even the largest sigma fits with the room to spare.
         let sigma = est.position_sigma();
-        let exceeds = (self.sigmas * sigma).partial_cmp(&(slack - self.max_push))
+        let exceeds = (self.sigmas * sigma).partial_cmp(&(clearance - self.radius))
             == Some(std::cmp::Ordering::Greater);
         if !exceeds || clearance <= 0.0 {
             return none;
         }
-        let h = GRADIENT_STEP;
-        let c = |dx: f64, dy: f64| self.world.clearance(p + Vector2::new(dx, dy));
-        let grad = Vector2::new(c(h, 0.0) - c(-h, 0.0), c(0.0, h) - c(0.0, -h));
-        let Some(away) = grad.try_normalize(1e-12) else {
-            return none;
-        };
         let cov = est.cov.fixed_view::<2, 2>(0, 0);
-        let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
-        let room = self.room_away(p, away, self.max_push);
-        let want = (self.sigmas * sigma_along - slack).clamp(0.0, room);
+        let mut shift = Vector2::<f64>::zeros();
+        for (distance, away) in self.boundaries(p) {
+            let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
+            let want =
+                (self.sigmas * sigma_along - (distance - self.radius)).clamp(0.0, self.max_push);
+            shift -= away * want;
+        }
         let mut steer = *est;
-        steer.pose.x -= away.x * want;
-        steer.pose.y -= away.y * want;
-        Guarded { steer, push: want }
+        steer.pose.x += shift.x;
+        steer.pose.y += shift.y;
+        Guarded {
+            steer,
+            push: shift.norm(),
+        }
     }
 
-    /// How far, up to `want`, the robot can move from `p` along `away` with its
-    /// clearance still rising: between two walls, no further than the middle, so the
-    /// guard never pushes the robot from one wall towards the other (and the shift
-    /// stays continuous where the nearest wall changes sides); out of a corner, as far
-    /// as it likes.
-    fn room_away(&self, p: Vector2<f64>, away: Vector2<f64>, want: f64) -> f64 {
-        let at = |d: f64| self.world.clearance(p + away * d);
-        let rising = |d: f64| at(d) > at(d - RISE_STEP);
-        if rising(want) {
-            return want;
-        }
-        // Clearance along the ray rises up to the middle, then falls: bisect for where
-        // it stops rising.
-        let (mut lo, mut hi) = (0.0, want);
-        for _ in 0..MIDDLE_BISECTIONS {
-            let mid = 0.5 * (lo + hi);
-            if rising(mid) {
-                lo = mid;
-            } else {
-                hi = mid;
+    /// Each wall and obstacle: the distance from `p` to it and the unit direction
+    /// away from it (an obstacle's from a central difference of its distance; none
+    /// for one that `p` is inside or on).
+    fn boundaries(&self, p: Vector2<f64>) -> Vec<(f64, Vector2<f64>)> {
+        let (w, h) = (self.world.width, self.world.height);
+        let mut out = vec![
+            (p.x, Vector2::new(1.0, 0.0)),
+            (p.y, Vector2::new(0.0, 1.0)),
+            (w - p.x, Vector2::new(-1.0, 0.0)),
+            (h - p.y, Vector2::new(0.0, -1.0)),
+        ];
+        let step = GRADIENT_STEP;
+        for o in &self.world.obstacles {
+            let d = |dx: f64, dy: f64| o.distance(p + Vector2::new(dx, dy));
+            let grad = Vector2::new(d(step, 0.0) - d(-step, 0.0), d(0.0, step) - d(0.0, -step));
+            if let Some(away) = grad.try_normalize(1e-12) {
+                out.push((d(0.0, 0.0), away));
             }
         }
-        lo
+        out
     }
 }
-
-/// Step over which the clearance must grow for the robot to be still moving away
-/// from the walls, m.
-const RISE_STEP: f64 = 1e-3;
-
-/// Bisection steps for the middle between two walls (5 cm / 2^8 = 0.2 mm).
-const MIDDLE_BISECTIONS: usize = 8;
 
 #[cfg(test)]
 mod tests {
@@ -184,7 +178,7 @@ mod tests {
     }
 
     #[test]
-    fn between_two_walls_it_stops_at_the_middle() {
+    fn between_two_walls_the_pushes_cancel_at_the_middle() {
         // A corridor 0.32 m wide: x in [0, 0.32] beside an obstacle from x = 0.32.
         let mut w = room();
         w.obstacles.push(crate::geometry::Rect::new(
@@ -193,31 +187,55 @@ mod tests {
             0.0,
         ));
         let g = WallGuard::new(&w, 0.125, 2.0, 0.05);
-        // At x = 0.15 (clearance 0.15, the middle 1 cm away), sigma 3 cm wants a
-        // 3.5 cm shift; the middle allows 1 cm.
+        // At x = 0.15 (the middle 1 cm away), sigma 3 cm: the wall asks 3.5 cm, the
+        // obstacle 1.5 cm the other way.
         let r = g.steer_by(&est(0.15, 1.0, 0.03));
-        assert!((r.push - 0.01).abs() < 5e-4, "{r:?}");
-        assert!((r.steer.pose.x - 0.14).abs() < 5e-4, "{r:?}");
-        // At the middle, nothing; just past it, a shift the other way that is small.
-        assert!(g.steer_by(&est(0.16, 1.0, 0.03)).push < 5e-4);
+        assert!((r.push - 0.02).abs() < 1e-6, "{r:?}");
+        assert!((r.steer.pose.x - 0.13).abs() < 1e-6, "{r:?}");
+        // At the middle, nothing; just past it, the other way.
+        assert!(g.steer_by(&est(0.16, 1.0, 0.03)).push < 1e-6);
         let r = g.steer_by(&est(0.165, 1.0, 0.03));
-        assert!(r.push < 0.006 && r.steer.pose.x > 0.165, "{r:?}");
+        assert!(
+            (r.push - 0.01).abs() < 1e-6 && r.steer.pose.x > 0.165,
+            "{r:?}"
+        );
+        // Steered from a plan at x = 0.15, the robot settles where the steered pose is
+        // on the plan: between the plan and the middle, never past it.
+        let mut x = 0.15;
+        for _ in 0..100 {
+            x += 0.2 * (0.15 - g.steer_by(&est(x, 1.0, 0.03)).steer.pose.x);
+        }
+        assert!(x > 0.15 && x < 0.16, "{x}");
     }
 
     #[test]
-    fn out_of_a_corner_the_room_is_not_cut_at_the_diagonal() {
+    fn in_a_corner_both_walls_push() {
         let g = WallGuard::new(&room(), 0.125, 2.0, 0.05);
-        // On the corner's diagonal the clearance still rises along either wall normal.
+        // On the diagonal each wall asks 6 - 2 = 4 cm.
         let r = g.steer_by(&est(0.145, 0.145, 0.03));
-        assert!((r.push - 0.04).abs() < 1e-3, "{r:?}");
+        assert!((r.steer.pose.x - 0.105).abs() < 1e-6, "{r:?}");
+        assert!((r.steer.pose.y - 0.105).abs() < 1e-6, "{r:?}");
+        // Off it, each wall by its own slack: the nearer one more.
+        let r = g.steer_by(&est(0.14, 0.16, 0.03));
+        assert!((r.steer.pose.x - (0.14 - 0.045)).abs() < 1e-6, "{r:?}");
+        assert!((r.steer.pose.y - (0.16 - 0.025)).abs() < 1e-6, "{r:?}");
     }
 
     #[test]
-    fn in_a_corner_it_pushes_towards_the_nearer_wall() {
-        let g = WallGuard::new(&room(), 0.125, 2.0, 0.05);
-        let r = g.steer_by(&est(0.14, 0.16, 0.03));
-        let (s, push) = (r.steer, r.push);
-        assert!(push > 0.0);
-        assert!(s.pose.x < 0.14 && (s.pose.y - 0.16).abs() < 1e-6, "{s:?}");
+    fn an_obstacle_pushes_along_its_own_normal() {
+        // A square rotated 45 degrees: beside its face the push is along the face's
+        // normal, not an axis.
+        let mut w = room();
+        w.obstacles.push(crate::geometry::Rect::new(
+            Vector2::new(1.0, 1.0),
+            Vector2::new(0.4, 0.4),
+            std::f64::consts::FRAC_PI_4,
+        ));
+        let g = WallGuard::new(&w, 0.125, 2.0, 0.05);
+        let n = Vector2::new(1.0, 1.0) / 2f64.sqrt();
+        let p = Vector2::new(1.0, 1.0) + n * (0.2 + 0.145);
+        let r = g.steer_by(&est(p.x, p.y, 0.025));
+        let moved = Vector2::new(r.steer.pose.x, r.steer.pose.y) - p;
+        assert!((moved + n * 0.03).norm() < 1e-5, "{moved:?}");
     }
 }
