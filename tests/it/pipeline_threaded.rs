@@ -361,10 +361,12 @@ fn camera_stall_is_flagged_the_robot_holds_still_and_resumes() {
         .expect("stall reported");
     let period = 1.0 / cfg.sim.fps;
     // The last frame before the stall arrived at most one frame period before `a`;
-    // the watch fires 3 periods after it, at the next EKF tick.
+    // the watch fires 3 periods after it, at the next EKF tick. The threads run on
+    // the wall clock: under a loaded test suite a tick may be scheduled late (0.05 s
+    // of slack failed twice in full runs), so the upper bound allows a few ticks.
     assert!(
         stalled.0 >= a + 2.0 * period - 1e-9
-            && stalled.0 <= a + 3.0 * period + cfg.pipeline.period() + 0.05,
+            && stalled.0 <= a + 3.0 * period + 4.0 * cfg.pipeline.period() + 0.05,
         "stall flagged at {}",
         stalled.0
     );
