@@ -53,6 +53,10 @@ pub struct RawControl {
     /// at or below this (the first tag fixes have placed the robot in the room), m;
     /// never above `max_position_sigma` (else it would start only to stop at once).
     pub localize_sigma: f64,
+    /// Not yet localized this long after the start, the robot turns in place (its
+    /// footprint stays inside its circle) until the camera finds tags near enough to
+    /// place it, s; 0 keeps it still until `[pipeline] first_fix_timeout`.
+    pub search_turn_after: f64,
     /// At the last waypoint, hold still this long and re-check the (possibly delayed)
     /// estimate before declaring the plan done, s; a late correction is then acted on.
     /// Make it longer than the uncompensated part of the localization delay.
@@ -75,6 +79,9 @@ impl Default for RawControl {
             max_position_sigma: 0.15,
             wall_sigmas: 2.0,
             localize_sigma: DEFAULT_LOCALIZE_SIGMA,
+            // A third of the default first-fix timeout: the first frames have had time
+            // to place a robot that sees a tag, and the turn has time to find one.
+            search_turn_after: 10.0,
             settle_time: 0.3,
         }
     }
@@ -110,6 +117,8 @@ pub struct ControlParams {
     /// m.
     pub localize_sigma: f64,
     /// s.
+    pub search_turn_after: f64,
+    /// s.
     pub settle_time: f64,
 }
 
@@ -136,6 +145,7 @@ impl RawControl {
             max_position_sigma: self.max_position_sigma,
             wall_sigmas: self.wall_sigmas,
             localize_sigma: self.localize_sigma,
+            search_turn_after: self.search_turn_after,
             settle_time: self.settle_time,
         }
     }
@@ -173,6 +183,13 @@ impl Section for RawControl {
             "m",
         )?;
         check::in_range("settle_time", self.settle_time, 0.0, 10.0, "s")?;
+        check::in_range(
+            "search_turn_after",
+            self.search_turn_after,
+            0.0,
+            3600.0,
+            "s",
+        )?;
         Ok(self.params())
     }
 }

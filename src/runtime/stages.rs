@@ -260,6 +260,9 @@ impl CameraWatch {
     }
 }
 
+/// Event text when the start's wait for a fix turns to look for tags.
+pub const SEARCH_EVENT: &str = "searching";
+
 /// Event text when the control stage finds a contact (followed by the evidence).
 pub const CONTACT_EVENT: &str = "contact";
 
@@ -357,6 +360,12 @@ pub struct ControlStage {
     localize_sigma: f64,
     /// Latched once the robot has been localized well enough to start.
     localized: bool,
+    /// When the first control step ran (the start of the wait for a fix).
+    first_step: Option<Time>,
+    /// `[control] search_turn_after`, s (0: never).
+    search_turn_after: f64,
+    /// The start's search turn has been announced.
+    searching: bool,
     /// Commanded against estimated travel: the evidence of a contact.
     contact: ContactWatch,
     /// The back-off under way: when it began and the direction backed away from.
@@ -505,6 +514,9 @@ impl ControlStage {
                 .localize_sigma
                 .min(cfg.control.max_position_sigma),
             localized: false,
+            first_step: None,
+            search_turn_after: cfg.control.search_turn_after,
+            searching: false,
             contact: ContactWatch::default(),
             backoff: None,
             contacts: (0, 0),
@@ -657,6 +669,7 @@ impl ControlStage {
     ) -> ControlStep {
         let mut events = Vec::new();
         let mut end = None;
+        let first_step = *self.first_step.get_or_insert(t);
         // The start pose is only a weak prior: the wheels stay at zero until the tags
         // have placed the robot in the room, however long the first fix takes.
         let sigma = estimate.position_sigma();
@@ -685,7 +698,28 @@ impl ControlStage {
                     self.limits.first_fix_timeout
                 )));
             }
-            (Twist::default(), FollowStatus::Settling)
+            // No fix yet (no tag in view, or only far ones): turn in place to find
+            // nearer tags. Only a turn: the footprint stays inside the robot's circle,
+            // which the plan's start clears, and the robot translates only once
+            // localized.
+            let search = self.search_turn_after > 0.0
+                && t - first_step >= self.search_turn_after
+                && camera_ok
+                && end.is_none();
+            if search && !self.searching {
+                self.searching = true;
+                events.push(format!(
+                    "{SEARCH_EVENT}: not localized after {} s (position sigma {:.1} cm), turning in place to find tags",
+                    self.search_turn_after,
+                    sigma * 100.0
+                ));
+            }
+            let twist = if search {
+                Twist::new(0.0, 0.0, RECOVERY_YAW_RATE)
+            } else {
+                Twist::default()
+            };
+            (twist, FollowStatus::Settling)
         } else if let Some((since, heading)) = self.backoff {
             // Backing off a contact, then still for the tags to settle the estimate.
             let dt = t - since;
@@ -964,6 +998,47 @@ mod tests {
         assert!(
             matches!(step.end, Some(RunOutcome::Aborted(ref r)) if r.contains("no localization fix"))
         );
+    }
+
+    #[test]
+    fn not_localized_it_turns_in_place_to_find_tags_then_still_aborts_in_time() {
+        let mut c = cfg();
+        c.control.search_turn_after = 1.0;
+        let mut s = stage(&c);
+        // A far tag fused, the sigma above the bound: still, then a turn in place.
+        let far = est_sigma(0.08);
+        let step = s.step(0.0, &far, true, true);
+        assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        let step = s.step(0.95, &far, true, true);
+        assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        let step = s.step(1.0, &far, true, true);
+        let e = step.cmd.expected;
+        assert!(e.wz > 0.0 && e.vx == 0.0 && e.vy == 0.0, "{e:?}");
+        assert_ne!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        assert!(
+            step.events.iter().any(|e| e.starts_with(SEARCH_EVENT)),
+            "{:?}",
+            step.events
+        );
+        assert_eq!(step.status, FollowStatus::Settling);
+        // No frames (a stalled camera): turning finds nothing, so it holds still.
+        let step = s.step(1.5, &far, true, false);
+        assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        // The first-fix timeout still ends the run, the wheels stopped.
+        let step = s.step(5.5, &far, true, true);
+        assert!(
+            matches!(step.end, Some(RunOutcome::Aborted(_))),
+            "{:?}",
+            step.end
+        );
+        assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        // Turned off: still throughout.
+        c.control.search_turn_after = 0.0;
+        let mut s = stage(&c);
+        for k in 0..50 {
+            let step = s.step(0.1 * f64::from(k), &far, true, true);
+            assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        }
     }
 
     fn est_sigma(sigma: f64) -> PoseEstimate {
