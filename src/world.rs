@@ -227,17 +227,39 @@ impl World {
     /// around it (the ladder drives about 0.3 m each way and turns). `None` when no
     /// tag has [`CALIBRATION_CLEARANCE`] of free floor there.
     pub fn calibration_pose(&self) -> Option<(u32, Pose2)> {
+        self.calibration_pose_at(&[0.0])
+    }
+
+    /// The spot to calibrate from again when the one of [`World::calibration_pose`]
+    /// was refused: [`CALIBRATION_VIEW_ANGLE`] off a tag's normal, to either side, the
+    /// same distance out. Seen head-on, a tag's orientation is ill-determined (IPPE's
+    /// two solutions mirror each other about the line of sight) and a camera whose
+    /// focal lengths differ makes a frontal square look turned, so the robot's position
+    /// from it swings round the tag as the robot strafes; seen from the side it does
+    /// not. `None` when no such spot has [`CALIBRATION_CLEARANCE`] of free floor.
+    pub fn calibration_pose_oblique(&self) -> Option<(u32, Pose2)> {
+        self.calibration_pose_at(&[-CALIBRATION_VIEW_ANGLE, CALIBRATION_VIEW_ANGLE])
+    }
+
+    /// The spot with the most room among those `angles` off each tag's normal.
+    fn calibration_pose_at(&self, angles: &[f64]) -> Option<(u32, Pose2)> {
         self.tags
             .iter()
-            .filter_map(|t| {
-                let (s, c) = t.pose.yaw.sin_cos();
-                let p =
-                    Vector2::new(t.pose.x, t.pose.y) + CALIBRATION_DISTANCE * Vector2::new(c, s);
+            .flat_map(|t| {
+                angles.iter().map(move |off| {
+                    let dir = t.pose.yaw + off;
+                    let (s, c) = dir.sin_cos();
+                    let p = Vector2::new(t.pose.x, t.pose.y)
+                        + CALIBRATION_DISTANCE * Vector2::new(c, s);
+                    (t, p, crate::geometry::wrap_angle(dir + PI))
+                })
+            })
+            .filter_map(|(t, p, facing)| {
                 let room = self.clearance(p);
                 (room >= CALIBRATION_CLEARANCE).then_some((
                     room,
                     t.id,
-                    Pose2::new(p.x, p.y, crate::geometry::wrap_angle(t.pose.yaw + PI)),
+                    Pose2::new(p.x, p.y, facing),
                 ))
             })
             .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
@@ -245,6 +267,9 @@ impl World {
     }
 }
 
+/// How far off its tag's normal [`World::calibration_pose_oblique`] puts the robot,
+/// rad (25 deg).
+pub const CALIBRATION_VIEW_ANGLE: f64 = 0.436;
 /// How far in front of its tag [`World::calibration_pose`] puts the robot, m: the
 /// middle of the 0.4-1.0 m the ladder wants.
 pub const CALIBRATION_DISTANCE: f64 = 0.7;
@@ -343,5 +368,30 @@ mod tests {
              [[world.tags]]\nid = 1\npose = [0.0, 0.8, 0.0]\n",
         );
         assert_eq!(w.calibration_pose(), None);
+    }
+    #[test]
+    fn the_oblique_calibration_pose_is_25_degrees_off_the_normal_or_none() {
+        let w = world(
+            "[world]\nwidth = 3.0\nheight = 2.0\n\
+             [[world.tags]]\nid = 1\npose = [0.0, 1.0, 0.0]\n",
+        );
+        let (id, p) = w.calibration_pose_oblique().unwrap();
+        assert_eq!(id, 1);
+        let tag = Vector2::new(0.0, 1.0);
+        let off = p.translation() - tag;
+        assert!((off.norm() - CALIBRATION_DISTANCE).abs() < 1e-9, "{p:?}");
+        assert!(
+            (off.y.atan2(off.x).abs() - CALIBRATION_VIEW_ANGLE).abs() < 1e-9,
+            "{p:?}"
+        );
+        let to_tag = tag - p.translation();
+        assert!(crate::geometry::wrap_angle(p.yaw - to_tag.y.atan2(to_tag.x)).abs() < 1e-9);
+        // A 1.2 m corridor: 25 degrees off, 0.7 m out, is 0.3 m from a side wall.
+        let narrow = world(
+            "[world]\nwidth = 3.0\nheight = 1.2\n\
+             [[world.tags]]\nid = 0\npose = [0.0, 0.6, 0.0]\n",
+        );
+        assert!(narrow.calibration_pose_oblique().is_none());
+        assert!(narrow.calibration_pose().is_some());
     }
 }

@@ -14,6 +14,7 @@ use crate::geometry::Pose2;
 use crate::sim::randomize::randomize;
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
+use crate::world::CALIBRATION_VIEW_ANGLE;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -126,9 +127,9 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             let (w, h) = (cfg.world.width, cfg.world.height);
             println!("{}", randomize(&mut cfg.sim, r, w, h));
         }
-        let start = match &args.pose {
+        match &args.pose {
             Some(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => {
-                Pose2::new(v[0], v[1], v[2])
+                calibrate_in_sim(&cfg, &camera, Pose2::new(v[0], v[1], v[2]), &plan)?
             }
             Some(v) => anyhow::bail!("--pose: expected three finite numbers x,y,yaw, got {v:?}"),
             None => match cfg.world.calibration_pose() {
@@ -137,15 +138,32 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
                         "put down facing tag {id}: ({:.2}, {:.2}, {:.2})",
                         p.x, p.y, p.yaw
                     );
-                    p
+                    match calibrate_in_sim(&cfg, &camera, p, &plan) {
+                        Ok(report) => report,
+                        // As a person would: put down again, off the tag's normal
+                        // (seen head-on its orientation is ill-determined), and retry.
+                        Err(e) => match cfg.world.calibration_pose_oblique() {
+                            Some((id, p)) => {
+                                println!("refused from there: {e}");
+                                println!(
+                                    "put down again facing tag {id} from {:.0} degrees off its normal: ({:.2}, {:.2}, {:.2})",
+                                    CALIBRATION_VIEW_ANGLE.to_degrees(),
+                                    p.x,
+                                    p.y,
+                                    p.yaw
+                                );
+                                calibrate_in_sim(&cfg, &camera, p, &plan)?
+                            }
+                            None => return Err(e.into()),
+                        },
+                    }
                 }
                 None => {
                     let [x, y, yaw] = cfg.sim.start_pose;
-                    Pose2::new(x, y, yaw)
+                    calibrate_in_sim(&cfg, &camera, Pose2::new(x, y, yaw), &plan)?
                 }
             },
-        };
-        calibrate_in_sim(&cfg, &camera, start, &plan)?
+        }
     } else {
         for axis in plan.axes.iter_mut() {
             axis.pwm.retain(|p| *p < ROBOT_MAX_PWM);

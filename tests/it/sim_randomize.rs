@@ -69,3 +69,39 @@ fn the_draw_is_printed_the_same_in_both_commands_and_kept_in_the_meta_record() {
         .unwrap();
     assert_eq!(block(&String::from_utf8_lossy(&o.stdout)), a);
 }
+
+#[test]
+fn a_calibration_refused_head_on_is_retried_off_the_tags_normal() {
+    // R = 10's focal lengths are 2 % off each other: from the tag with the most room,
+    // seen head-on, its strafe reads 1.6 times forward and the fit is refused; put
+    // down again 25 degrees off a tag's normal, it calibrates.
+    let o = Command::new(env!("CARGO_BIN_EXE_roomba"))
+        .current_dir(repo(""))
+        .args([
+            "calibrate",
+            "--sim",
+            "--fast",
+            "--randomize",
+            "10",
+            "--dry-run",
+        ])
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let refused = out.find("refused from there: the calibration measured wheels.strafe");
+    let again = out.find("put down again facing tag");
+    assert!(refused.is_some() && again > refused, "{out}");
+    // The written strafe efficiency is one rollers have (R = 10's truth: 0.93).
+    let strafe: f64 = out
+        .lines()
+        .find_map(|l| l.strip_prefix("rollers  strafe efficiency "))
+        .and_then(|l| l.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .expect("a rollers line");
+    assert!((strafe - 0.93).abs() < 0.1, "{out}");
+}
