@@ -31,6 +31,16 @@ fn sim(dir: &Path, plan: &Path, r: &str, seed: &str, out: &str) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
+/// `roomba calibrate --sim --fast --dry-run` with `args`, from the repository.
+fn calibrate(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_roomba"))
+        .current_dir(repo(""))
+        .args(["calibrate", "--sim", "--fast", "--dry-run"])
+        .args(args)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn the_draw_is_printed_the_same_in_both_commands_and_kept_in_the_meta_record() {
     let dir = tempfile::tempdir().unwrap();
@@ -53,20 +63,7 @@ fn the_draw_is_printed_the_same_in_both_commands_and_kept_in_the_meta_record() {
         "the meta record keeps the draw"
     );
     // Calibration prints the same draw (whether or not it then finds the robot).
-    let o = Command::new(env!("CARGO_BIN_EXE_roomba"))
-        .current_dir(repo(""))
-        .args([
-            "calibrate",
-            "--sim",
-            "--fast",
-            "--pose",
-            "0.6,1.25,0",
-            "--randomize",
-            "3",
-            "--dry-run",
-        ])
-        .output()
-        .unwrap();
+    let o = calibrate(&["--pose", "0.6,1.25,0", "--randomize", "3"]);
     assert_eq!(block(&String::from_utf8_lossy(&o.stdout)), a);
 }
 
@@ -75,18 +72,7 @@ fn a_calibration_refused_head_on_is_retried_off_the_tags_normal() {
     // R = 10's focal lengths are 2 % off each other: from the tag with the most room,
     // seen head-on, its strafe reads 1.6 times forward and the fit is refused; put
     // down again 25 degrees off a tag's normal, it calibrates.
-    let o = Command::new(env!("CARGO_BIN_EXE_roomba"))
-        .current_dir(repo(""))
-        .args([
-            "calibrate",
-            "--sim",
-            "--fast",
-            "--randomize",
-            "10",
-            "--dry-run",
-        ])
-        .output()
-        .unwrap();
+    let o = calibrate(&["--randomize", "10"]);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(
         o.status.success(),
