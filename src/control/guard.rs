@@ -76,12 +76,15 @@ impl WallGuard {
         }
         let cov = est.cov.fixed_view::<2, 2>(0, 0);
         let mut shift = Vector2::<f64>::zeros();
-        for (distance, away) in self.boundaries(p) {
+        // Only what is within reach can ask for a shift: no sigma along any direction
+        // exceeds the total one.
+        let reach = self.radius + self.sigmas * sigma;
+        self.for_each_boundary(p, reach, |distance, away| {
             let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
             let want =
                 (self.sigmas * sigma_along - (distance - self.radius)).clamp(0.0, self.max_push);
             shift -= away * want;
-        }
+        });
         let mut steer = *est;
         steer.pose.x += shift.x;
         steer.pose.y += shift.y;
@@ -91,26 +94,34 @@ impl WallGuard {
         }
     }
 
-    /// Each wall and obstacle: the distance from `p` to it and the unit direction
-    /// away from it (an obstacle's from a central difference of its distance; none
-    /// for one that `p` is inside or on).
-    fn boundaries(&self, p: Vector2<f64>) -> Vec<(f64, Vector2<f64>)> {
+    /// Each wall and obstacle nearer `p` than `reach`: `f` of the distance to it and the
+    /// unit direction away from it (an obstacle's from a central difference of its
+    /// distance; none for one that `p` is inside or on). No allocation: this runs at
+    /// the control rate.
+    fn for_each_boundary(&self, p: Vector2<f64>, reach: f64, mut f: impl FnMut(f64, Vector2<f64>)) {
         let (w, h) = (self.world.width, self.world.height);
-        let mut out = vec![
+        for (distance, away) in [
             (p.x, Vector2::new(1.0, 0.0)),
             (p.y, Vector2::new(0.0, 1.0)),
             (w - p.x, Vector2::new(-1.0, 0.0)),
             (h - p.y, Vector2::new(0.0, -1.0)),
-        ];
+        ] {
+            if distance < reach {
+                f(distance, away);
+            }
+        }
         let step = GRADIENT_STEP;
         for o in &self.world.obstacles {
             let d = |dx: f64, dy: f64| o.distance(p + Vector2::new(dx, dy));
+            let distance = d(0.0, 0.0);
+            if distance >= reach {
+                continue;
+            }
             let grad = Vector2::new(d(step, 0.0) - d(-step, 0.0), d(0.0, step) - d(0.0, -step));
             if let Some(away) = grad.try_normalize(1e-12) {
-                out.push((d(0.0, 0.0), away));
+                f(distance, away);
             }
         }
-        out
     }
 }
 
