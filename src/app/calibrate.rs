@@ -98,6 +98,41 @@ fn positive_metres(s: &str) -> Result<f64, String> {
     }
 }
 
+/// `roomba calibrate --sim` without `--pose`: put down facing the tag with the most
+/// room (else at `[sim] start_pose`); refused there, put down again off a tag's
+/// normal, as a person would (seen head-on, a tag's orientation is ill-determined),
+/// and retried once.
+fn calibrate_sim_unplaced(
+    cfg: &Config,
+    camera: &CameraModel,
+    plan: &CalibPlan,
+) -> anyhow::Result<crate::calibration::CalibReport> {
+    let Some((id, p)) = cfg.world.calibration_pose() else {
+        let [x, y, yaw] = cfg.sim.start_pose;
+        return Ok(calibrate_in_sim(cfg, camera, Pose2::new(x, y, yaw), plan)?);
+    };
+    println!(
+        "put down facing tag {id}: ({:.2}, {:.2}, {:.2})",
+        p.x, p.y, p.yaw
+    );
+    let e = match calibrate_in_sim(cfg, camera, p, plan) {
+        Ok(report) => return Ok(report),
+        Err(e) => e,
+    };
+    let Some((id, p)) = cfg.world.calibration_pose_oblique() else {
+        return Err(e.into());
+    };
+    println!("refused from there: {e}");
+    println!(
+        "put down again facing tag {id} from {:.0} degrees off its normal: ({:.2}, {:.2}, {:.2})",
+        CALIBRATION_VIEW_ANGLE.to_degrees(),
+        p.x,
+        p.y,
+        p.yaw
+    );
+    Ok(calibrate_in_sim(cfg, camera, p, plan)?)
+}
+
 /// Run `roomba calibrate`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     if let Some(Target::Camera(c)) = &args.target {
@@ -132,37 +167,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
                 calibrate_in_sim(&cfg, &camera, Pose2::new(v[0], v[1], v[2]), &plan)?
             }
             Some(v) => anyhow::bail!("--pose: expected three finite numbers x,y,yaw, got {v:?}"),
-            None => match cfg.world.calibration_pose() {
-                Some((id, p)) => {
-                    println!(
-                        "put down facing tag {id}: ({:.2}, {:.2}, {:.2})",
-                        p.x, p.y, p.yaw
-                    );
-                    match calibrate_in_sim(&cfg, &camera, p, &plan) {
-                        Ok(report) => report,
-                        // As a person would: put down again, off the tag's normal
-                        // (seen head-on its orientation is ill-determined), and retry.
-                        Err(e) => match cfg.world.calibration_pose_oblique() {
-                            Some((id, p)) => {
-                                println!("refused from there: {e}");
-                                println!(
-                                    "put down again facing tag {id} from {:.0} degrees off its normal: ({:.2}, {:.2}, {:.2})",
-                                    CALIBRATION_VIEW_ANGLE.to_degrees(),
-                                    p.x,
-                                    p.y,
-                                    p.yaw
-                                );
-                                calibrate_in_sim(&cfg, &camera, p, &plan)?
-                            }
-                            None => return Err(e.into()),
-                        },
-                    }
-                }
-                None => {
-                    let [x, y, yaw] = cfg.sim.start_pose;
-                    calibrate_in_sim(&cfg, &camera, Pose2::new(x, y, yaw), &plan)?
-                }
-            },
+            None => calibrate_sim_unplaced(&cfg, &camera, &plan)?,
         }
     } else {
         for axis in plan.axes.iter_mut() {
