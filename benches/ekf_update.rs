@@ -163,6 +163,7 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         bias_walk: ekf.twist_bias().map(|_| [0.0; 6]),
         cov_update: DenseCovUpdate::Joseph,
         range_scale: ekf.range_scale().is_some(),
+        lateral_scale: ekf.lateral_scale().is_some(),
     }
 }
 

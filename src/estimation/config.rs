@@ -95,6 +95,11 @@ pub struct RawEkf {
     /// Prior 1-sigma of the camera's range scale κ (docs/ekf.md, "Range scale"):
     /// every measured tag position is (1 + κ) times the true one. 0 turns it off.
     pub range_scale_sigma: f64,
+    /// Prior 1-sigma of the camera's lateral scale λ (docs/ekf.md, "Range scale"):
+    /// every measured tag position across the optical axis is (1 + λ) times the true
+    /// one, as when fx and fy are off their calibration by different fractions. 0
+    /// turns it off.
+    pub lateral_scale_sigma: f64,
 }
 
 /// Default wheel lag, s: the MegaPi's geared DC motors reach 63 % of a new speed in
@@ -129,6 +134,9 @@ const DEFAULT_BIAS_WALK_SIGMA: [f64; BIAS_DIM] = [0.0013, 0.0013, 0.0013, 0.0026
 /// κ has converged, and the wall guard then keeps the first passes off the walls
 /// (docs/benchmarks.md, "The crab, the range scale and the perimeter last").
 const DEFAULT_RANGE_SCALE_SIGMA: f64 = 0.01;
+/// Default prior 1-sigma of the lateral scale: a chessboard calibration leaves fx and
+/// fy each within a percent or so, and λ is about their difference.
+const DEFAULT_LATERAL_SCALE_SIGMA: f64 = 0.01;
 /// Largest range-scale sigma accepted: a camera 20 % off in range is not calibrated.
 const MAX_RANGE_SCALE_SIGMA: f64 = 0.2;
 
@@ -148,6 +156,7 @@ impl Default for RawEkf {
             // Half a second at 10 fps: longer than a burst of false detections.
             relocalize_after: 5,
             range_scale_sigma: DEFAULT_RANGE_SCALE_SIGMA,
+            lateral_scale_sigma: DEFAULT_LATERAL_SCALE_SIGMA,
             landmarks: LandmarkMode::Slam,
             landmark_prior: LandmarkPrior::Covariance,
             landmark_sigma: DEFAULT_LANDMARK_SIGMA.to_vec(),
@@ -226,6 +235,8 @@ pub struct EkfParams {
     pub twist_bias: Option<TwistBiasParams>,
     /// Prior 1-sigma of the range scale κ, when estimated (`range_scale_sigma` > 0).
     pub range_scale: Option<f64>,
+    /// Prior 1-sigma of the lateral scale λ, when estimated (`lateral_scale_sigma` > 0).
+    pub lateral_scale: Option<f64>,
 }
 
 impl Default for EkfParams {
@@ -256,6 +267,7 @@ impl Default for EkfParams {
                 walk_sigma: DEFAULT_BIAS_WALK_SIGMA,
             }),
             range_scale: (raw.range_scale_sigma > 0.0).then_some(raw.range_scale_sigma),
+            lateral_scale: (raw.lateral_scale_sigma > 0.0).then_some(raw.lateral_scale_sigma),
         }
     }
 }
@@ -369,6 +381,13 @@ impl Section for RawEkf {
             MAX_RANGE_SCALE_SIGMA,
             "a fraction; 0 turns the range-scale state off",
         )?;
+        let lateral_scale_sigma = check::in_range(
+            "lateral_scale_sigma",
+            self.lateral_scale_sigma,
+            0.0,
+            MAX_RANGE_SCALE_SIGMA,
+            "a fraction; 0 turns the lateral-scale state off",
+        )?;
         Ok(EkfParams {
             delay_mode: self.delay_mode,
             lag,
@@ -387,6 +406,7 @@ impl Section for RawEkf {
                 walk_sigma,
             }),
             range_scale: (range_scale_sigma > 0.0).then_some(range_scale_sigma),
+            lateral_scale: (lateral_scale_sigma > 0.0).then_some(lateral_scale_sigma),
         })
     }
 }
@@ -401,15 +421,28 @@ mod tests {
     }
 
     #[test]
-    fn range_scale_sigma_is_bounded_and_zero_turns_it_off() {
+    fn range_and_lateral_scale_sigmas_are_bounded_and_zero_turns_each_off() {
         let p = RawEkf::default().validate().unwrap();
         assert_eq!(p.range_scale, Some(DEFAULT_RANGE_SCALE_SIGMA));
+        assert_eq!(p.lateral_scale, Some(DEFAULT_LATERAL_SCALE_SIGMA));
         let r: RawEkf = toml::from_str("range_scale_sigma = 0.0").unwrap();
-        assert_eq!(r.validate().unwrap().range_scale, None);
-        for bad in ["0.5", "-0.01", "nan"] {
-            let r: RawEkf = toml::from_str(&format!("range_scale_sigma = {bad}")).unwrap();
-            let e = r.validate().unwrap_err();
-            assert_eq!(e.key, "range_scale_sigma", "{bad}");
+        let v = r.validate().unwrap();
+        assert_eq!(
+            (v.range_scale, v.lateral_scale),
+            (None, Some(DEFAULT_LATERAL_SCALE_SIGMA))
+        );
+        let r: RawEkf = toml::from_str("lateral_scale_sigma = 0.0").unwrap();
+        let v = r.validate().unwrap();
+        assert_eq!(
+            (v.range_scale, v.lateral_scale),
+            (Some(DEFAULT_RANGE_SCALE_SIGMA), None)
+        );
+        for key in ["range_scale_sigma", "lateral_scale_sigma"] {
+            for bad in ["0.5", "-0.01", "nan"] {
+                let r: RawEkf = toml::from_str(&format!("{key} = {bad}")).unwrap();
+                let e = r.validate().unwrap_err();
+                assert_eq!(e.key, key, "{bad}");
+            }
         }
     }
 

@@ -293,8 +293,10 @@ pub struct Ekf {
     noise: ProcessNoise,
     /// The twist-error model, when estimated (β sits at x[3..9]).
     bias: Option<TwistBiasParams>,
-    /// Index of the range scale κ, when estimated: the robot block's last entry.
+    /// Index of the range scale κ, when estimated: after β in the robot block.
     scale: Option<usize>,
+    /// Index of the lateral scale λ, when estimated: the robot block's last entry.
+    lateral: Option<usize>,
     /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
     /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
@@ -351,8 +353,12 @@ impl Ekf {
         };
         let rdim = POSE_DIM
             + params.twist_bias.map_or(0, |_| BIAS_DIM)
-            + usize::from(params.range_scale.is_some());
-        let scale = params.range_scale.map(|_| rdim - 1);
+            + usize::from(params.range_scale.is_some())
+            + usize::from(params.lateral_scale.is_some());
+        let lateral = params.lateral_scale.map(|_| rdim - 1);
+        let scale = params
+            .range_scale
+            .map(|_| rdim - 1 - usize::from(lateral.is_some()));
         let n = rdim + POSE_DIM * tags.len();
         let mut x = Vec::with_capacity(n);
         x.extend_from_slice(&[start.x, start.y, start.yaw]);
@@ -369,6 +375,11 @@ impl Ekf {
         }
         if let (Some(k), Some(sigma)) = (scale, params.range_scale) {
             // κ starts at zero (the camera calibration is trusted) with its prior.
+            x.push(0.0);
+            p[(k, k)] = sigma * sigma;
+        }
+        if let (Some(k), Some(sigma)) = (lateral, params.lateral_scale) {
+            // λ likewise.
             x.push(0.0);
             p[(k, k)] = sigma * sigma;
         }
@@ -394,6 +405,7 @@ impl Ekf {
             noise: params.noise,
             bias: params.twist_bias,
             scale,
+            lateral,
             b: Vec::new(),
             diag: Vec::new(),
             diag_next: Vec::new(),
@@ -407,7 +419,8 @@ impl Ekf {
         self.state.x.len()
     }
 
-    /// R, the robot block's size: 3 (x, y, yaw), or 8 with the twist error β.
+    /// R, the robot block's size: 3 (x, y, yaw), 6 more with the twist error β, one
+    /// more with each of the range scale κ and the lateral scale λ.
     pub fn robot_dim(&self) -> usize {
         self.state.rdim
     }
@@ -438,20 +451,37 @@ impl Ekf {
         ))
     }
 
-    /// 1 + κ (1 without the range-scale state).
-    fn range_factor(&self) -> f64 {
-        self.scale.map_or(1.0, |k| 1.0 + self.state.x[k])
+    /// The camera's estimated lateral scale λ and its 1-sigma, if estimated
+    /// (`[ekf] lateral_scale_sigma`): the camera measures a tag's offset across its
+    /// optical axis (base_link y) (1 + λ) times the true one. fx and fy off their
+    /// calibration by different fractions do that: the depth follows fy (a tag's
+    /// height does not foreshorten as it turns, its width does), the offset across
+    /// follows fx / fy.
+    pub fn lateral_scale(&self) -> Option<(f64, f64)> {
+        let k = self.lateral?;
+        let n = self.dim();
+        Some((
+            self.state.x[k],
+            self.state.p.as_slice()[k * n + k].max(0.0).sqrt(),
+        ))
     }
 
-    /// A measurement and its covariance in true distances, rel_x / (1 + κ), for the
-    /// places that invert it (initialisation, relocalization) and so take κ as known.
+    /// (1 + κ, 1 + λ): each 1 without its state.
+    fn scale_factors(&self) -> (f64, f64) {
+        let at = |i: Option<usize>| i.map_or(1.0, |k| 1.0 + self.state.x[k]);
+        (at(self.scale), at(self.lateral))
+    }
+
+    /// A measurement and its covariance in true distances, (rel_x / (1 + κ),
+    /// rel_y / (1 + λ)), for the places that invert it (initialisation,
+    /// relocalization) and so take κ and λ as known.
     fn descaled(&self, rel: &Pose2, r: &Matrix3<f64>) -> (Pose2, Matrix3<f64>) {
-        let f = self.range_factor();
-        if f == 1.0 {
+        let (f, g) = self.scale_factors();
+        if f == 1.0 && g == 1.0 {
             return (*rel, *r);
         }
-        let d = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0, 1.0));
-        (Pose2::new(rel.x / f, rel.y, rel.yaw), d * r * d)
+        let d = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0 / g, 1.0));
+        (Pose2::new(rel.x / f, rel.y / g, rel.yaw), d * r * d)
     }
 
     /// The mean `[robot x, y, yaw, (β,) (κ,) tag x, y, yaw, …]`.
@@ -909,11 +939,12 @@ impl Ekf {
             yaw: self.state.x[2],
         };
         let pred = measurement::predict(&robot, tag);
-        // With the range scale, h_x = (1 + κ) h_x(robot, tag): the pose and tag
-        // blocks' x rows scale by 1 + κ, and κ's column is (h_x, 0, 0).
-        let f = self.range_factor();
-        let fd = Matrix3::from_diagonal(&Vector3::new(f, 1.0, 1.0));
-        let hz = Vector3::new(f * pred.h[0], pred.h[1], pred.h[2]);
+        // With the range and lateral scales, h_x = (1 + κ) h_x(robot, tag) and
+        // h_y = (1 + λ) h_y(robot, tag): the pose and tag blocks' x and y rows scale
+        // by 1 + κ and 1 + λ, κ's column is (h_x, 0, 0) and λ's (0, h_y, 0).
+        let (f, g) = self.scale_factors();
+        let fd = Matrix3::from_diagonal(&Vector3::new(f, g, 1.0));
+        let hz = Vector3::new(f * pred.h[0], g * pred.h[1], pred.h[2]);
         let y = measurement::innovation(z, &hz);
         let h = Blocks {
             hr: fd * pred.h_robot,
@@ -921,6 +952,8 @@ impl Ekf {
             lm,
             hk: self.scale.map_or(0.0, |_| pred.h[0]),
             k: self.scale,
+            hl_y: self.lateral.map_or(0.0, |_| pred.h[1]),
+            l: self.lateral,
         };
         let p = self.state.p.as_slice();
         // S = H T + R, from the rows of T at H's non-zero columns only.
@@ -941,6 +974,12 @@ impl Ekf {
             let t = h.row_at(p, n, k);
             for (a, ta) in t.iter().enumerate() {
                 s[(0, a)] += h.hk * ta;
+            }
+        }
+        if let Some(k) = h.l {
+            let t = h.row_at(p, n, k);
+            for (a, ta) in t.iter().enumerate() {
+                s[(1, a)] += h.hl_y * ta;
             }
         }
         let s = (s + s.transpose()) * 0.5;
@@ -1161,8 +1200,8 @@ pub fn robot_from_tag_jacobians(tag: &Pose2, rel: &Pose2) -> (Pose2, Matrix3<f64
     (robot, g_tag, g_meas)
 }
 
-/// H's non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`, and ∂h/∂κ
-/// (one column, the x row only) at `k`.
+/// H's non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`, ∂h/∂κ (one
+/// column, the x row only) at `k` and ∂h/∂λ (one column, the y row only) at `l`.
 struct Blocks {
     /// ∂h/∂robot (columns 0..3).
     hr: Matrix3<f64>,
@@ -1174,6 +1213,10 @@ struct Blocks {
     hk: f64,
     /// Index of κ, when estimated.
     k: Option<usize>,
+    /// ∂h_y/∂λ (zero without the lateral-scale state).
+    hl_y: f64,
+    /// Index of λ, when estimated.
+    l: Option<usize>,
 }
 
 impl Blocks {
@@ -1182,16 +1225,16 @@ impl Blocks {
     /// of the tag measurement's Jacobians (tested in `measurement`): H_l = Rᵀ ⊕ 1 and
     /// H_r = [−Rᵀ ⊕ −1 | (dy, −dx) in column 2], so
     /// t = (Rᵀ (pl − pr)_xy + pr_yaw (dy, −dx), pl_yaw − pr_yaw): 13 flops, not 33.
-    /// `pk` = P[i, κ] adds κ's column (zero without it). The range scale multiplies
-    /// both blocks' x rows alike, so the structure holds.
+    /// `pk` = (P[i, κ], P[i, λ]) adds κ's and λ's columns (zero without them). The
+    /// scales multiply both blocks' x and y rows alike, so the structure holds.
     #[inline(always)]
-    fn row(&self, pr: [f64; 3], pl: [f64; 3], pk: f64) -> [f64; 3] {
+    fn row(&self, pr: [f64; 3], pl: [f64; 3], pk: [f64; 2]) -> [f64; 3] {
         let (hr, hl) = (&self.hr, &self.hl);
         let e0 = pl[0] - pr[0];
         let e1 = pl[1] - pr[1];
         [
-            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hk * pk,
-            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2],
+            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hk * pk[0],
+            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2] + self.hl_y * pk[1],
             pl[2] - pr[2],
         ]
     }
@@ -1205,7 +1248,7 @@ impl Blocks {
             Some(o) => [at(o), at(o + 1), at(o + 2)],
             None => [0.0; 3],
         };
-        let pk = self.k.map_or(0.0, at);
+        let pk = [self.k.map_or(0.0, at), self.l.map_or(0.0, at)];
         self.row(pr, pl, pk)
     }
 }
@@ -1247,12 +1290,10 @@ fn fill_b(p: &[f64], n: usize, rdim: usize, h: &Blocks, mut out: BRows) -> bool 
     let (r0, rest) = p.split_at(n);
     let (r1, rest) = rest.split_at(n);
     let r2 = &rest[..n];
-    // P[i, κ] below the robot block lies down κ's column; without κ any column
-    // does (its factor hk is zero).
-    let kc = match h.k {
-        Some(k) => &p[k * n..(k + 1) * n],
-        None => r0,
-    };
+    // P[i, κ] and P[i, λ] below the robot block lie down their columns; without
+    // one any column does (its factor is zero).
+    let column = |i: Option<usize>| i.map_or(r0, |k| &p[k * n..(k + 1) * n]);
+    let kc = [column(h.k), column(h.l)];
     // The robot block (pose, β, κ): the slow path, whatever lies where.
     for i in 0..rdim {
         out.put(i, h.row_at(p, n, i));
@@ -1260,7 +1301,10 @@ fn fill_b(p: &[f64], n: usize, rdim: usize, h: &Blocks, mut out: BRows) -> bool 
     match h.lm {
         None => {
             for i in rdim..n {
-                out.put(i, h.row([r0[i], r1[i], r2[i]], [0.0; 3], kc[i]));
+                out.put(
+                    i,
+                    h.row([r0[i], r1[i], r2[i]], [0.0; 3], [kc[0][i], kc[1][i]]),
+                );
             }
         }
         Some(o) => {
@@ -1322,15 +1366,15 @@ impl BRows<'_> {
         self.ok &= d > 0.0;
     }
 
-    /// Rows `rows` of B, with `r`, `l` and `k` the robot, tag and κ columns of P
-    /// indexed by row (entries outside `rows` are not read).
+    /// Rows `rows` of B, with `r`, `l` and `k` the robot, tag and (κ, λ) columns of
+    /// P indexed by row (entries outside `rows` are not read).
     fn run(
         &mut self,
         h: &Blocks,
         rows: std::ops::Range<usize>,
         r: [&[f64]; 3],
         l: [&[f64]; 3],
-        k: &[f64],
+        k: [&[f64]; 2],
     ) {
         let n = self.next.len();
         let rg = rows.clone();
@@ -1339,7 +1383,7 @@ impl BRows<'_> {
         let bad = b_run(
             r.map(|c| &c[rg.clone()]),
             l.map(|c| &c[rg.clone()]),
-            &k[rg.clone()],
+            k.map(|c| &c[rg.clone()]),
             &mut b0[rg.clone()],
             &mut b1[rg.clone()],
             &mut b2[rg.clone()],
@@ -1363,7 +1407,7 @@ impl BRows<'_> {
 fn b_run(
     r: [&[f64]; 3],
     l: [&[f64]; 3],
-    k: &[f64],
+    k: [&[f64]; 2],
     b0: &mut [f64],
     b1: &mut [f64],
     b2: &mut [f64],
@@ -1376,10 +1420,10 @@ fn b_run(
     let (b0, b1, b2, diag) = (&mut b0[..len], &mut b1[..len], &mut b2[..len], &diag[..len]);
     let (r0, r1, r2) = (&r[0][..len], &r[1][..len], &r[2][..len]);
     let (l0, l1, l2) = (&l[0][..len], &l[1][..len], &l[2][..len]);
-    let k = &k[..len];
+    let (k0, k1) = (&k[0][..len], &k[1][..len]);
     let mut bad = 0;
     for i in 0..len {
-        let t = h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]], k[i]);
+        let t = h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]], [k0[i], k1[i]]);
         let [v0, v1, v2] = solve.solve(t);
         b0[i] = v0;
         b1[i] = v1;
@@ -1533,12 +1577,13 @@ mod tests {
         }
     }
 
-    /// The filter without the twist-error and range-scale states (these tests count
+    /// The filter without the twist-error and camera-scale states (these tests count
     /// state entries).
     fn base_params() -> EkfParams {
         EkfParams {
             twist_bias: None,
             range_scale: None,
+            lateral_scale: None,
             ..EkfParams::default()
         }
     }
@@ -1829,6 +1874,63 @@ mod tests {
         let ekf = run(&params);
         assert!(ekf.range_scale().is_none());
         assert!(ekf.pose().pose.distance(&truth) > 0.01, "{:?}", ekf.pose());
+    }
+
+    #[test]
+    fn a_camera_wide_across_its_axis_is_estimated_and_kept_apart_from_the_range() {
+        // Two exact tags ahead, one to the left and one to the right; the camera
+        // measures every offset across its axis 1.5 % wide (fx and fy off their
+        // calibration by different fractions), every distance along it true. No pose
+        // explains both offsets: λ does, and κ stays at zero.
+        let params = EkfParams {
+            landmark_prior: LandmarkPrior::Fixed,
+            range_scale: None,
+            lateral_scale: None,
+            ..base_params()
+        };
+        let with = EkfParams {
+            range_scale: Some(0.02),
+            lateral_scale: Some(0.02),
+            ..params.clone()
+        };
+        let tag = |id, x, y| TagPlacement {
+            id,
+            pose: Pose2::new(x, y, std::f64::consts::PI),
+            size: 0.16,
+            height: 0.1,
+        };
+        let w = World {
+            tags: vec![tag(1, 2.0, 1.6), tag(2, 3.0, 0.2)],
+            ..world()
+        };
+        let truth = Pose2::new(1.0, 1.0, 0.0);
+        let lambda = 0.015;
+        let run = |p: &EkfParams| {
+            let mut ekf = Ekf::new(p, &w, truth).unwrap();
+            let mut refused = 0;
+            for _ in 0..200 {
+                for t in &w.tags {
+                    let rel = measurement::predict(&truth, &t.pose).h;
+                    let m = meas(t.id, rel[0], (1.0 + lambda) * rel[1], rel[2], 1e-5);
+                    refused += usize::from(!ekf.update(&m).changed_state());
+                }
+            }
+            (ekf, refused)
+        };
+        let (ekf, refused) = run(&with);
+        assert_eq!(refused, 0);
+        let (l, sigma) = ekf.lateral_scale().unwrap();
+        assert!((l - lambda).abs() < 0.001, "lambda {l} sigma {sigma}");
+        assert!(sigma < 0.005, "{sigma}");
+        let (k, _) = ekf.range_scale().unwrap();
+        assert!(k.abs() < 0.001, "kappa {k}");
+        assert!(ekf.pose().pose.distance(&truth) < 0.002, "{:?}", ekf.pose());
+        // Without the state, the robot is placed wrong and views are refused.
+        let (ekf, refused) = run(&params);
+        assert!(ekf.lateral_scale().is_none());
+        let off = ekf.pose().pose.distance(&truth) + (ekf.pose().pose.yaw - truth.yaw).abs();
+        assert!(off > 0.005, "{:?}", ekf.pose());
+        assert!(refused > 0);
     }
 
     #[test]

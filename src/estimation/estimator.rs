@@ -258,6 +258,7 @@ impl Estimator {
     pub fn learnt(&self) -> Learnt {
         Learnt {
             range_scale: self.ekf.range_scale(),
+            lateral_scale: self.ekf.lateral_scale(),
             twist_bias: self.twist_bias().map(|b| (b.scale, b.yaw_per_m, b.crab)),
         }
     }
@@ -795,6 +796,10 @@ fn for_each_segment(
 pub struct Learnt {
     /// The camera's range scale κ and its sigma (absent when not estimated).
     pub range_scale: Option<(f64, f64)>,
+    /// The camera's lateral scale λ and its sigma (absent when not estimated, and in
+    /// the logs of runs from before it was).
+    #[serde(default)]
+    pub lateral_scale: Option<(f64, f64)>,
     /// The twist error: speed scales (vx, vy, wz), yaw per metre (forward, left) and
     /// the crab, rad (absent when not estimated).
     pub twist_bias: Option<([f64; 3], [f64; 2], f64)>,
@@ -807,6 +812,13 @@ impl Learnt {
         if let Some((k, s)) = self.range_scale {
             parts.push(format!(
                 "camera range {:+.2} % (sigma {:.2} %)",
+                100.0 * k,
+                100.0 * s
+            ));
+        }
+        if let Some((k, s)) = self.lateral_scale {
+            parts.push(format!(
+                "lateral {:+.2} % (sigma {:.2} %)",
                 100.0 * k,
                 100.0 * s
             ));

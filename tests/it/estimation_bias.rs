@@ -48,6 +48,7 @@ fn params(bias: bool) -> EkfParams {
         initial_sigma: estimation_support::START_SIGMA,
         // The synthetic camera measures true distances: the test isolates β.
         range_scale: None,
+        lateral_scale: None,
         ..defaults
     }
 }

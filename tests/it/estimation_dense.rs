@@ -119,6 +119,9 @@ fn run_sequence_with(
     if let Some(sigma) = params.range_scale {
         dense.add_range_scale(sigma);
     }
+    if let Some(sigma) = params.lateral_scale {
+        dense.add_lateral_scale(sigma);
+    }
     let (mut applied, mut gated) = (0, 0);
     for step in 0..steps {
         if rng.gen_bool(0.5) {
@@ -187,6 +190,18 @@ fn sparse_equals_dense_without_the_range_scale() {
 }
 
 #[test]
+fn sparse_equals_dense_with_the_lateral_scale_alone() {
+    let params = EkfParams {
+        range_scale: None,
+        lateral_scale: Some(0.02),
+        ..EkfParams::default()
+    };
+    for seed in 0..3 {
+        run_sequence(300 + seed, 12, 400, &params);
+    }
+}
+
+#[test]
 fn sparse_equals_dense_with_many_landmarks() {
     run_sequence(99, 40, 500, &EkfParams::default());
 }
@@ -225,13 +240,16 @@ fn localization_with_twist_bias_equals_dense() {
     };
     let start = Pose2::new(1.0, 0.5, 0.3);
     let mut ekf = Ekf::new(&params, &world, start).unwrap();
-    assert_eq!(ekf.robot_dim(), 10);
+    assert_eq!(ekf.robot_dim(), 11, "pose, β, κ, λ");
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
     let tb = params.twist_bias.unwrap();
     dense.add_twist_bias(tb.prior_sigma, tb.walk_sigma);
     if let Some(sigma) = params.range_scale {
         dense.add_range_scale(sigma);
+    }
+    if let Some(sigma) = params.lateral_scale {
+        dense.add_lateral_scale(sigma);
     }
     let prior = Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
     for t in &tags {
@@ -318,6 +336,9 @@ fn localization_fixed_equals_dense() {
     if let Some(sigma) = params.range_scale {
         dense.add_range_scale(sigma);
     }
+    if let Some(sigma) = params.lateral_scale {
+        dense.add_lateral_scale(sigma);
+    }
     dense.fixed = tags.iter().map(|t| (t.id, t.pose)).collect();
     let mut applied = 0;
     for step in 0..300 {
@@ -368,6 +389,9 @@ fn localization_prior_equals_dense() {
     }
     if let Some(sigma) = params.range_scale {
         dense.add_range_scale(sigma);
+    }
+    if let Some(sigma) = params.lateral_scale {
+        dense.add_lateral_scale(sigma);
     }
     let prior = Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
     for t in &tags {

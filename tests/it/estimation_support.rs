@@ -70,8 +70,10 @@ pub struct DenseEkf {
     pub bias_walk: Option<[f64; 6]>,
     /// How the covariance is updated.
     pub cov_update: DenseCovUpdate,
-    /// The camera's range scale κ is in the state, last in the robot block.
+    /// The camera's range scale κ is in the state, after β.
     pub range_scale: bool,
+    /// The camera's lateral scale λ is in the state, last in the robot block.
+    pub lateral_scale: bool,
 }
 
 fn rot(yaw: f64) -> Matrix3<f64> {
@@ -94,6 +96,7 @@ impl DenseEkf {
             bias_walk: None,
             cov_update: DenseCovUpdate::Joseph,
             range_scale: false,
+            lateral_scale: false,
         }
     }
 
@@ -117,6 +120,7 @@ impl DenseEkf {
     pub fn add_range_scale(&mut self, sigma: f64) {
         let n = self.x.len();
         assert_eq!(n, self.rdim(), "add κ before the landmarks");
+        assert!(!self.lateral_scale, "add κ before λ");
         self.x = self.x.clone().insert_rows(n, 1, 0.0);
         let mut p = DMatrix::zeros(n + 1, n + 1);
         p.view_mut((0, 0), (n, n)).copy_from(&self.p);
@@ -125,19 +129,41 @@ impl DenseEkf {
         self.range_scale = true;
     }
 
-    /// Entries of the robot block: 3, 9 with β, one more with κ.
-    pub fn rdim(&self) -> usize {
-        let b = if self.bias_walk.is_some() { 9 } else { 3 };
-        b + usize::from(self.range_scale)
+    /// Put the lateral scale λ in the state (after κ, before any landmark): zero
+    /// mean, prior sigma `sigma`, constant. A measurement's y (across the camera's
+    /// axis) is (1 + λ) times the true one.
+    pub fn add_lateral_scale(&mut self, sigma: f64) {
+        let n = self.x.len();
+        assert_eq!(n, self.rdim(), "add λ before the landmarks");
+        self.x = self.x.clone().insert_rows(n, 1, 0.0);
+        let mut p = DMatrix::zeros(n + 1, n + 1);
+        p.view_mut((0, 0), (n, n)).copy_from(&self.p);
+        p[(n, n)] = sigma * sigma;
+        self.p = p;
+        self.lateral_scale = true;
     }
 
-    /// 1 + κ (1 without κ).
-    fn range_factor(&self) -> f64 {
-        if self.range_scale {
-            1.0 + self.x[self.rdim() - 1]
-        } else {
-            1.0
-        }
+    /// Entries of the robot block: 3, 9 with β, one more with κ, one more with λ.
+    pub fn rdim(&self) -> usize {
+        let b = if self.bias_walk.is_some() { 9 } else { 3 };
+        b + usize::from(self.range_scale) + usize::from(self.lateral_scale)
+    }
+
+    /// Index of κ in the state, when there.
+    fn kappa_index(&self) -> Option<usize> {
+        self.range_scale
+            .then(|| self.rdim() - 1 - usize::from(self.lateral_scale))
+    }
+
+    /// Index of λ in the state, when there.
+    fn lambda_index(&self) -> Option<usize> {
+        self.lateral_scale.then(|| self.rdim() - 1)
+    }
+
+    /// (1 + κ, 1 + λ), each 1 without its state.
+    fn scale_factors(&self) -> (f64, f64) {
+        let at = |i: Option<usize>| i.map_or(1.0, |k| 1.0 + self.x[k]);
+        (at(self.kappa_index()), at(self.lambda_index()))
     }
 
     /// True for the state entries that are angles (robot yaw, tag yaws).
@@ -264,13 +290,13 @@ impl DenseEkf {
         let (rx, ry, ryaw) = (self.x[0], self.x[1], self.x[2]);
         let fixed = self.fixed.iter().find(|(i, _)| *i == m.id).map(|(_, p)| *p);
         let slot = self.ids.iter().position(|&i| i == m.id);
-        let f = self.range_factor();
+        let (f, g) = self.scale_factors();
         if slot.is_none() && fixed.is_none() {
-            // Initialise: x' = [x; robot ⊕ z], P' = J P Jᵀ + Jz R Jzᵀ, with z's x in
-            // true distance (divided by 1 + κ, κ taken as known).
+            // Initialise: x' = [x; robot ⊕ z], P' = J P Jᵀ + Jz R Jzᵀ, with z's x and y
+            // in true distance (divided by 1 + κ and 1 + λ, both taken as known).
             let r = rot(ryaw);
-            let t = r * Vector3::new(m.rel.x / f, m.rel.y, m.rel.yaw);
-            let dz = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0, 1.0));
+            let t = r * Vector3::new(m.rel.x / f, m.rel.y / g, m.rel.yaw);
+            let dz = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0 / g, 1.0));
             let rm = dz * rm * dz;
             let mut j = DMatrix::<f64>::zeros(n + 3, n);
             j.view_mut((0, 0), (n, n)).fill_with_identity();
@@ -299,8 +325,9 @@ impl DenseEkf {
         };
         let rt = rot(ryaw).transpose();
         let e = rt * Vector3::new(lx - rx, ly - ry, 0.0);
-        // h_x = (1 + κ) e_x: the x row scales, and ∂h_x/∂κ = e_x.
-        let h = Vector3::new(f * e[0], e[1], wrap_angle(lyaw - ryaw));
+        // h_x = (1 + κ) e_x, h_y = (1 + λ) e_y: the x and y rows scale, ∂h_x/∂κ = e_x
+        // and ∂h_y/∂λ = e_y.
+        let h = Vector3::new(f * e[0], g * e[1], wrap_angle(lyaw - ryaw));
         let mut hm = DMatrix::<f64>::zeros(3, n);
         let (s, c) = ryaw.sin_cos();
         hm.view_mut((0, 0), (3, 3))
@@ -311,9 +338,13 @@ impl DenseEkf {
         }
         for j in 0..n {
             hm[(0, j)] *= f;
+            hm[(1, j)] *= g;
         }
-        if self.range_scale {
-            hm[(0, self.rdim() - 1)] = e[0];
+        if let Some(k) = self.kappa_index() {
+            hm[(0, k)] = e[0];
+        }
+        if let Some(k) = self.lambda_index() {
+            hm[(1, k)] = e[1];
         }
         let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
