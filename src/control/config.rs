@@ -35,6 +35,10 @@ pub struct RawControl {
     pub max_yaw_accel: f64,
     /// Distance ahead of the robot's projection on the segment that it steers to, m.
     pub lookahead: f64,
+    /// Integral gain on the cross-track error while driving a segment, 1/s²: the
+    /// sideways speed per metre-second off the line that takes a base which drifts
+    /// sideways back onto it (0: pure pursuit alone).
+    pub cross_track_ki: f64,
     /// A waypoint is reached within this distance, m.
     pub arrival_tolerance: f64,
     /// How far the base may stray from a corner of the path it drives through without
@@ -73,6 +77,7 @@ impl Default for RawControl {
             max_yaw_rate: 1.5,
             max_yaw_accel: 4.0,
             lookahead: 0.15,
+            cross_track_ki: 1.0,
             arrival_tolerance: 0.01,
             corner_tolerance: 0.01,
             heading_tolerance: 0.05,
@@ -104,6 +109,8 @@ pub struct ControlParams {
     pub max_yaw_accel: f64,
     /// m.
     pub lookahead: f64,
+    /// 1/s².
+    pub cross_track_ki: f64,
     /// m.
     pub arrival_tolerance: f64,
     /// m.
@@ -139,6 +146,7 @@ impl RawControl {
             max_yaw_rate: self.max_yaw_rate,
             max_yaw_accel: self.max_yaw_accel,
             lookahead: self.lookahead,
+            cross_track_ki: self.cross_track_ki,
             arrival_tolerance: self.arrival_tolerance,
             corner_tolerance: self.corner_tolerance,
             heading_tolerance: self.heading_tolerance,
@@ -164,6 +172,7 @@ impl Section for RawControl {
         check::in_range("max_yaw_rate", self.max_yaw_rate, 0.05, 10.0, "rad/s")?;
         check::in_range("max_yaw_accel", self.max_yaw_accel, 0.05, 50.0, "rad/s²")?;
         check::in_range("lookahead", self.lookahead, 0.0, 2.0, "m")?;
+        check::in_range("cross_track_ki", self.cross_track_ki, 0.0, 10.0, "1/s²")?;
         check::in_range("arrival_tolerance", self.arrival_tolerance, 0.001, 0.5, "m")?;
         check::in_range("corner_tolerance", self.corner_tolerance, 0.001, 0.2, "m")?;
         check::in_range(
@@ -210,6 +219,10 @@ mod tests {
         assert!(e.message.contains("-1"), "{e}");
         let r: RawControl = toml::from_str("lookahead = 5.0").unwrap();
         assert_eq!(r.validate().unwrap_err().key, "lookahead");
+        for bad in ["-0.1", "11.0", "nan"] {
+            let r: RawControl = toml::from_str(&format!("cross_track_ki = {bad}")).unwrap();
+            assert_eq!(r.validate().unwrap_err().key, "cross_track_ki", "{bad}");
+        }
         assert!(toml::from_str::<RawControl>("speed = 1").is_err());
         for (bad, shown) in [("0.0", "0"), ("2.0", "2"), ("nan", "NaN")] {
             let r: RawControl = toml::from_str(&format!("localize_sigma = {bad}")).unwrap();

@@ -37,6 +37,10 @@ const SLOW_FLOOR: f64 = 0.25;
 /// rest is left to the heading loop and the yaw acceleration).
 const TURN_RATE_SHARE: f64 = 0.7;
 
+/// Largest cross-track correction of the integral loop, as a share of `max_speed`: a
+/// base that drifts sideways by more than this is not one the calibration describes.
+const CROSS_TRACK_LIMIT: f64 = 0.2;
+
 /// The last stretch to a stop is never slower than braking at this share of the
 /// acceleration limit (with room for the error a delayed estimate carries).
 const BRAKE_SHARE: f64 = 0.25;
@@ -168,6 +172,9 @@ pub struct Follower {
     pid_y: Pid,
     /// Heading loop.
     pid_yaw: Pid,
+    /// Integral loop on the cross-track error while on the way (pure pursuit alone
+    /// leaves a base that drifts sideways off the line by drift x look-ahead / speed).
+    pid_track: Pid,
     /// Last commanded body twist (for the acceleration limits).
     last: Twist,
     /// Time of the previous step.
@@ -262,6 +269,10 @@ impl Follower {
             pid_x: Pid::new(p.position, p.max_speed),
             pid_y: Pid::new(p.position, p.max_speed),
             pid_yaw: Pid::new(p.heading, p.max_yaw_rate),
+            pid_track: Pid::new(
+                PidGains::new(0.0, p.cross_track_ki, 0.0),
+                CROSS_TRACK_LIMIT * p.max_speed,
+            ),
             last: Twist::default(),
             last_now: None,
             stopped: None,
@@ -348,6 +359,8 @@ impl Follower {
                     self.pid_x.reset();
                     self.pid_y.reset();
                     self.pid_yaw.reset();
+                    self.pid_track.reset();
+                    self.pid_track.reset();
                     return FollowerOutput {
                         twist: Twist::default(),
                         status: FollowStatus::Settling,
@@ -427,11 +440,18 @@ impl Follower {
             )) * sure;
             let aim = self.look_ahead(start, p);
             let d = aim - p;
-            if d.norm() > 1e-9 {
+            let mut v = if d.norm() > 1e-9 {
                 d * (speed / d.norm())
             } else {
                 Vector2::zeros()
+            };
+            if len > MIN_SEGMENT && speed > 0.0 {
+                // Left of the line is positive; the integral pushes back across it.
+                let t = seg / len;
+                let left = Vector2::new(-t.y, t.x);
+                v -= left * self.pid_track.update((p - start).dot(&left), dt);
             }
+            v
         };
         if !v.iter().all(|c| c.is_finite()) {
             v = Vector2::zeros();
@@ -576,6 +596,7 @@ impl Follower {
         self.pid_x.reset();
         self.pid_y.reset();
         self.pid_yaw.reset();
+        self.pid_track.reset();
     }
 
     /// Zero twist with a reason; loops reset so nothing winds up while waiting.
@@ -588,6 +609,7 @@ impl Follower {
         self.pid_x.reset();
         self.pid_y.reset();
         self.pid_yaw.reset();
+        self.pid_track.reset();
         self.last = Twist::default();
         let progress = match p {
             Some(p) => self.progress(p, self.hold.unwrap_or(0.0)),

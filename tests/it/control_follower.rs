@@ -362,3 +362,50 @@ fn a_growing_position_sigma_slows_the_base_before_it_stops_it() {
     assert_eq!(stopped, 0.0);
     assert!(matches!(held, FollowStatus::Stopped(_)), "{held:?}");
 }
+
+/// Largest distance off the line y = `y` over the second half of a drive along x, m.
+fn off_the_line(poses: &[Pose2], x0: f64, x1: f64, y: f64) -> f64 {
+    poses
+        .iter()
+        .filter(|p| p.x > 0.5 * (x0 + x1) && p.x < x1 - 0.1)
+        .map(|p| (p.y - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn a_base_that_drifts_sideways_is_brought_back_onto_the_line() {
+    // One diagonal pair of wheels 20 % stronger than the other: commanded forward, the
+    // base also strafes. Pure pursuit alone settles off the line by drift x
+    // look-ahead / speed; the cross-track integral takes it back onto it.
+    let plan = [wp(0.2, 0.0, Some(0.0)), wp(2.2, 0.0, None)];
+    let drive = DriveParams::default();
+    let strong = MotorParams {
+        gain: 0.07 * 1.2,
+        ..motor(SEED_DEADBAND)
+    };
+    let weak = motor(SEED_DEADBAND);
+    let drift = |ki: f64| {
+        let params = ControlParams {
+            cross_track_ki: ki,
+            ..ControlParams::default()
+        };
+        let follower = Follower::new(&params, &plan).unwrap();
+        let plant = BasePlant::new(
+            Mecanum::new(&drive),
+            [strong, weak, weak, strong],
+            Pose2::identity(),
+        );
+        let motors = MotorModel::new(&drive, &calib(SEED_DEADBAND));
+        let mut l = ClosedLoop::new(follower, motors, plant, 0.0, PERIOD);
+        let (done, poses) = run(&mut l, 60.0);
+        assert!(done, "ki {ki}: not done by {} s", l.t);
+        off_the_line(&poses, 0.2, 2.2, 0.0)
+    };
+    let pursuit = drift(0.0);
+    let integral = drift(ControlParams::default().cross_track_ki);
+    assert!(pursuit > 0.005, "the base did not drift: {pursuit} m off");
+    assert!(
+        integral < 0.2 * pursuit && integral < 0.003,
+        "{integral} m off with the integral, {pursuit} m without"
+    );
+}
