@@ -164,6 +164,9 @@ pub struct Estimator {
     relocalize_after: u32,
     /// The corrections the frames gated in a row so far ask of the estimate.
     diverged: Vec<Pose2>,
+    /// The room and its obstacles (no tags): a relocalization must put the robot on
+    /// its floor.
+    room: World,
 }
 
 impl Estimator {
@@ -215,6 +218,10 @@ impl Estimator {
             counters: Counters::default(),
             relocalize_after: params.relocalize_after,
             diverged: Vec::new(),
+            room: World {
+                tags: Vec::new(),
+                ..world.clone()
+            },
         })
     }
 
@@ -367,14 +374,19 @@ impl Estimator {
             self.diverged.clear();
             return Ok(());
         }
-        // The best-known tag among the gated ones, and where it puts the robot.
+        // The best-known tag among the gated ones, and where it puts the robot. A tag
+        // that puts it off the floor (outside the room or inside an obstacle) is a
+        // misread or a false detection, not evidence.
         let best = ms
             .iter()
             .zip(out)
             .filter(|(_, o)| matches!(o, UpdateOutcome::Gated { .. }))
             .filter_map(|(m, _)| {
                 let (tag, spread) = self.ekf.known_tag(m.id)?;
-                Some((spread, *m, robot_from_tag(&tag, &m.rel)))
+                let implied = robot_from_tag(&tag, &m.rel);
+                self.room
+                    .is_free(implied.translation())
+                    .then_some((spread, *m, implied))
             })
             .min_by(|a, b| a.0.total_cmp(&b.0));
         let Some((_, m, implied)) = best else {
@@ -842,7 +854,7 @@ impl Learnt {
 mod tests {
     use super::*;
     use crate::estimation::{MAX_PREDICT_DT, MAX_TWIST_SPEED};
-    use nalgebra::Matrix3;
+    use nalgebra::{Matrix3, Vector2};
 
     fn world() -> World {
         World {
@@ -1020,6 +1032,35 @@ mod tests {
         }
         assert_eq!(e.counters().relocalized, 0);
         assert_eq!(e.counters().gated, 12);
+    }
+
+    #[test]
+    fn gated_frames_that_put_the_robot_off_the_floor_relocalize_nothing() {
+        // A misread tag, the same every frame: it puts the robot outside the 3 m room,
+        // then inside an obstacle. Neither is where a robot can be.
+        let t1 = (1, Pose2::new(2.0, 1.0, 3.1));
+        for (at, obstacles) in [
+            (Pose2::new(3.4, 0.3, 0.2), vec![]),
+            (
+                Pose2::new(0.4, 0.3, 0.2),
+                vec![crate::geometry::Rect::new(
+                    Vector2::new(0.4, 0.3),
+                    Vector2::new(0.2, 0.2),
+                    0.0,
+                )],
+            ),
+        ] {
+            let mut e = diverged(3);
+            e.room.obstacles = obstacles;
+            for k in 0..12u32 {
+                let t = 0.1 * f64::from(k + 1);
+                e.advance_to(t).unwrap();
+                e.add_detections(&frame(t, u64::from(k), &at, &[t1]))
+                    .unwrap();
+            }
+            assert_eq!(e.counters().relocalized, 0, "{at:?}");
+            assert_eq!(e.counters().gated, 12);
+        }
     }
 
     #[test]
