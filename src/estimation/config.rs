@@ -162,9 +162,11 @@ impl Default for RawEkf {
             landmark_sigma: DEFAULT_LANDMARK_SIGMA.to_vec(),
             initial_sigma: DEFAULT_INITIAL_SIGMA.to_vec(),
             // Tuned on the closed loop (docs/ekf.md, "Consistency"): with the twist
-            // error estimated, what is left of odometry is about 1 cm per √m and 2
-            // degrees per √rad; ten times more made the filter 6x under-confident.
-            q_lin_per_m: 0.0001,
+            // error estimated, what is left of odometry on the shipped robot is about
+            // 1 cm per √m and 2 degrees per √rad. Robots the calibration knows less
+            // well (a rug, a drifting diagonal pair) are over 2 cm per √m blind, so
+            // the position part is 2.2 cm per √m: the demo's NEES stays in [1, 6].
+            q_lin_per_m: 0.0005,
             q_lin_per_rad: 0.00002,
             q_yaw_per_m: 0.0004,
             q_yaw_per_rad: 0.0015,
