@@ -443,7 +443,12 @@ impl Ekf {
     /// optical axis (forward, base_link x) (1 + κ) times the true one. A focal length
     /// off its calibration scales the depth PnP finds, not the bearing.
     pub fn range_scale(&self) -> Option<(f64, f64)> {
-        let k = self.scale?;
+        self.entry_with_sigma(self.scale)
+    }
+
+    /// State entry `i` and its marginal 1-sigma, when there.
+    fn entry_with_sigma(&self, i: Option<usize>) -> Option<(f64, f64)> {
+        let k = i?;
         let n = self.dim();
         Some((
             self.state.x[k],
@@ -458,12 +463,7 @@ impl Ekf {
     /// height does not foreshorten as it turns, its width does), the offset across
     /// follows fx / fy.
     pub fn lateral_scale(&self) -> Option<(f64, f64)> {
-        let k = self.lateral?;
-        let n = self.dim();
-        Some((
-            self.state.x[k],
-            self.state.p.as_slice()[k * n + k].max(0.0).sqrt(),
-        ))
+        self.entry_with_sigma(self.lateral)
     }
 
     /// (1 + κ, 1 + λ): each 1 without its state.

@@ -118,28 +118,27 @@ impl DenseEkf {
     /// prior sigma `sigma`, constant. A measurement's x (along the camera's axis) is
     /// (1 + κ) times the true one.
     pub fn add_range_scale(&mut self, sigma: f64) {
-        let n = self.x.len();
-        assert_eq!(n, self.rdim(), "add κ before the landmarks");
         assert!(!self.lateral_scale, "add κ before λ");
+        self.push_constant(sigma, "κ");
+        self.range_scale = true;
+    }
+
+    /// One more robot-block entry, zero mean, prior sigma `sigma`, constant.
+    fn push_constant(&mut self, sigma: f64, name: &str) {
+        let n = self.x.len();
+        assert_eq!(n, self.rdim(), "add {name} before the landmarks");
         self.x = self.x.clone().insert_rows(n, 1, 0.0);
         let mut p = DMatrix::zeros(n + 1, n + 1);
         p.view_mut((0, 0), (n, n)).copy_from(&self.p);
         p[(n, n)] = sigma * sigma;
         self.p = p;
-        self.range_scale = true;
     }
 
     /// Put the lateral scale λ in the state (after κ, before any landmark): zero
     /// mean, prior sigma `sigma`, constant. A measurement's y (across the camera's
     /// axis) is (1 + λ) times the true one.
     pub fn add_lateral_scale(&mut self, sigma: f64) {
-        let n = self.x.len();
-        assert_eq!(n, self.rdim(), "add λ before the landmarks");
-        self.x = self.x.clone().insert_rows(n, 1, 0.0);
-        let mut p = DMatrix::zeros(n + 1, n + 1);
-        p.view_mut((0, 0), (n, n)).copy_from(&self.p);
-        p[(n, n)] = sigma * sigma;
-        self.p = p;
+        self.push_constant(sigma, "λ");
         self.lateral_scale = true;
     }
 
