@@ -356,11 +356,7 @@ impl Follower {
                     self.advance();
                 } else {
                     self.last = Twist::default();
-                    self.pid_x.reset();
-                    self.pid_y.reset();
-                    self.pid_yaw.reset();
-                    self.pid_track.reset();
-                    self.pid_track.reset();
+                    self.reset_loops();
                     return FollowerOutput {
                         twist: Twist::default(),
                         status: FollowStatus::Settling,
@@ -593,6 +589,11 @@ impl Follower {
             self.hold = Some(t);
         }
         self.index += 1;
+        self.reset_loops();
+    }
+
+    /// Forget every loop's integral and previous error.
+    fn reset_loops(&mut self) {
         self.pid_x.reset();
         self.pid_y.reset();
         self.pid_yaw.reset();
@@ -606,10 +607,7 @@ impl Follower {
         }
         self.stopped = Some(reason);
         self.spin = None;
-        self.pid_x.reset();
-        self.pid_y.reset();
-        self.pid_yaw.reset();
-        self.pid_track.reset();
+        self.reset_loops();
         self.last = Twist::default();
         let progress = match p {
             Some(p) => self.progress(p, self.hold.unwrap_or(0.0)),

@@ -293,10 +293,9 @@ pub struct Ekf {
     noise: ProcessNoise,
     /// The twist-error model, when estimated (β sits at x[3..9]).
     bias: Option<TwistBiasParams>,
-    /// Index of the range scale κ, when estimated: after β in the robot block.
-    scale: Option<usize>,
-    /// Index of the lateral scale λ, when estimated: the robot block's last entry.
-    lateral: Option<usize>,
+    /// Indices of the camera's scales, when estimated, by the measurement row each
+    /// scales: [κ (x, along the axis), λ (y, across it)], after β in the robot block.
+    scales: [Option<usize>; 2],
     /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
     /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
@@ -351,14 +350,14 @@ impl Ekf {
         } else {
             Vec::new()
         };
-        let rdim = POSE_DIM
-            + params.twist_bias.map_or(0, |_| BIAS_DIM)
-            + usize::from(params.range_scale.is_some())
-            + usize::from(params.lateral_scale.is_some());
-        let lateral = params.lateral_scale.map(|_| rdim - 1);
-        let scale = params
-            .range_scale
-            .map(|_| rdim - 1 - usize::from(lateral.is_some()));
+        let scale_priors = [params.range_scale, params.lateral_scale];
+        let mut rdim = POSE_DIM + params.twist_bias.map_or(0, |_| BIAS_DIM);
+        let scales = scale_priors.map(|prior| {
+            prior.map(|_| {
+                rdim += 1;
+                rdim - 1
+            })
+        });
         let n = rdim + POSE_DIM * tags.len();
         let mut x = Vec::with_capacity(n);
         x.extend_from_slice(&[start.x, start.y, start.yaw]);
@@ -373,15 +372,13 @@ impl Ekf {
                 p[(POSE_DIM + k, POSE_DIM + k)] = s * s;
             }
         }
-        if let (Some(k), Some(sigma)) = (scale, params.range_scale) {
-            // κ starts at zero (the camera calibration is trusted) with its prior.
-            x.push(0.0);
-            p[(k, k)] = sigma * sigma;
-        }
-        if let (Some(k), Some(sigma)) = (lateral, params.lateral_scale) {
-            // λ likewise.
-            x.push(0.0);
-            p[(k, k)] = sigma * sigma;
+        for (k, sigma) in scales.iter().zip(scale_priors) {
+            if let (Some(k), Some(sigma)) = (k, sigma) {
+                // κ and λ start at zero (the camera calibration is trusted) with
+                // their priors.
+                x.push(0.0);
+                p[(*k, *k)] = sigma * sigma;
+            }
         }
         for (k, t) in tags.iter().enumerate() {
             let pose = Pose2::new(t.pose.x, t.pose.y, t.pose.yaw);
@@ -404,8 +401,7 @@ impl Ekf {
             gate_chi2: params.gate_chi2,
             noise: params.noise,
             bias: params.twist_bias,
-            scale,
-            lateral,
+            scales,
             b: Vec::new(),
             diag: Vec::new(),
             diag_next: Vec::new(),
@@ -443,7 +439,7 @@ impl Ekf {
     /// optical axis (forward, base_link x) (1 + κ) times the true one. A focal length
     /// off its calibration scales the depth PnP finds, not the bearing.
     pub fn range_scale(&self) -> Option<(f64, f64)> {
-        self.entry_with_sigma(self.scale)
+        self.entry_with_sigma(self.scales[0])
     }
 
     /// State entry `i` and its marginal 1-sigma, when there.
@@ -463,13 +459,15 @@ impl Ekf {
     /// height does not foreshorten as it turns, its width does), the offset across
     /// follows fx / fy.
     pub fn lateral_scale(&self) -> Option<(f64, f64)> {
-        self.entry_with_sigma(self.lateral)
+        self.entry_with_sigma(self.scales[1])
     }
 
     /// (1 + κ, 1 + λ): each 1 without its state.
     fn scale_factors(&self) -> (f64, f64) {
-        let at = |i: Option<usize>| i.map_or(1.0, |k| 1.0 + self.state.x[k]);
-        (at(self.scale), at(self.lateral))
+        let [f, g] = self
+            .scales
+            .map(|i| i.map_or(1.0, |k| 1.0 + self.state.x[k]));
+        (f, g)
     }
 
     /// A measurement and its covariance in true distances, (rel_x / (1 + κ),
@@ -950,10 +948,8 @@ impl Ekf {
             hr: fd * pred.h_robot,
             hl: fd * pred.h_tag,
             lm,
-            hk: self.scale.map_or(0.0, |_| pred.h[0]),
-            k: self.scale,
-            hl_y: self.lateral.map_or(0.0, |_| pred.h[1]),
-            l: self.lateral,
+            hs: [0, 1].map(|row| self.scales[row].map_or(0.0, |_| pred.h[row])),
+            ks: self.scales,
         };
         let p = self.state.p.as_slice();
         // S = H T + R, from the rows of T at H's non-zero columns only.
@@ -970,16 +966,12 @@ impl Ekf {
                 }
             }
         }
-        if let Some(k) = h.k {
-            let t = h.row_at(p, n, k);
-            for (a, ta) in t.iter().enumerate() {
-                s[(0, a)] += h.hk * ta;
-            }
-        }
-        if let Some(k) = h.l {
-            let t = h.row_at(p, n, k);
-            for (a, ta) in t.iter().enumerate() {
-                s[(1, a)] += h.hl_y * ta;
+        for (row, (k, hs)) in h.ks.iter().zip(h.hs).enumerate() {
+            if let Some(k) = *k {
+                let t = h.row_at(p, n, k);
+                for (a, ta) in t.iter().enumerate() {
+                    s[(row, a)] += hs * ta;
+                }
             }
         }
         let s = (s + s.transpose()) * 0.5;
@@ -1200,8 +1192,8 @@ pub fn robot_from_tag_jacobians(tag: &Pose2, rel: &Pose2) -> (Pose2, Matrix3<f64
     (robot, g_tag, g_meas)
 }
 
-/// H's non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`, ∂h/∂κ (one
-/// column, the x row only) at `k` and ∂h/∂λ (one column, the y row only) at `l`.
+/// H's non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`, and ∂h/∂κ and
+/// ∂h/∂λ (one column each, the x row and the y row only) at `ks`.
 struct Blocks {
     /// ∂h/∂robot (columns 0..3).
     hr: Matrix3<f64>,
@@ -1209,14 +1201,11 @@ struct Blocks {
     hl: Matrix3<f64>,
     /// Offset of the tag's block; `None` for a fixed tag (not in the state).
     lm: Option<usize>,
-    /// ∂h_x/∂κ (zero without the range-scale state; h_y and h_yaw do not depend on κ).
-    hk: f64,
-    /// Index of κ, when estimated.
-    k: Option<usize>,
-    /// ∂h_y/∂λ (zero without the lateral-scale state).
-    hl_y: f64,
-    /// Index of λ, when estimated.
-    l: Option<usize>,
+    /// [∂h_x/∂κ, ∂h_y/∂λ], each zero without its state (κ scales the x row alone, λ
+    /// the y row alone; h_yaw depends on neither).
+    hs: [f64; 2],
+    /// Indices of [κ, λ], when estimated.
+    ks: [Option<usize>; 2],
 }
 
 impl Blocks {
@@ -1233,8 +1222,8 @@ impl Blocks {
         let e0 = pl[0] - pr[0];
         let e1 = pl[1] - pr[1];
         [
-            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hk * pk[0],
-            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2] + self.hl_y * pk[1],
+            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hs[0] * pk[0],
+            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2] + self.hs[1] * pk[1],
             pl[2] - pr[2],
         ]
     }
@@ -1248,7 +1237,7 @@ impl Blocks {
             Some(o) => [at(o), at(o + 1), at(o + 2)],
             None => [0.0; 3],
         };
-        let pk = [self.k.map_or(0.0, at), self.l.map_or(0.0, at)];
+        let pk = self.ks.map(|k| k.map_or(0.0, at));
         self.row(pr, pl, pk)
     }
 }
@@ -1293,7 +1282,7 @@ fn fill_b(p: &[f64], n: usize, rdim: usize, h: &Blocks, mut out: BRows) -> bool 
     // P[i, κ] and P[i, λ] below the robot block lie down their columns; without
     // one any column does (its factor is zero).
     let column = |i: Option<usize>| i.map_or(r0, |k| &p[k * n..(k + 1) * n]);
-    let kc = [column(h.k), column(h.l)];
+    let kc = h.ks.map(column);
     // The robot block (pose, β, κ): the slow path, whatever lies where.
     for i in 0..rdim {
         out.put(i, h.row_at(p, n, i));
