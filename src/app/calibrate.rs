@@ -8,13 +8,15 @@ use crate::calibration::robot_rig::{
     calibrate_on_robot, RobotOptions, MAX_STEP_DISTANCE, MIN_TAG_RANGE,
 };
 use crate::calibration::sim_rig::calibrate_in_sim;
+use crate::calibration::spot::{
+    calibration_pose, calibration_pose_oblique, CALIBRATION_VIEW_ANGLE,
+};
 use crate::calibration::{save, CalibPlan};
 use crate::config::Config;
 use crate::geometry::Pose2;
 use crate::sim::randomize::randomize;
 use crate::sim::CameraMode;
 use crate::vision::CameraModel;
-use crate::world::CALIBRATION_VIEW_ANGLE;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -107,7 +109,7 @@ fn calibrate_sim_unplaced(
     camera: &CameraModel,
     plan: &CalibPlan,
 ) -> anyhow::Result<crate::calibration::CalibReport> {
-    let Some((id, p)) = cfg.world.calibration_pose() else {
+    let Some((id, p)) = calibration_pose(&cfg.world) else {
         let [x, y, yaw] = cfg.sim.start_pose;
         return Ok(calibrate_in_sim(cfg, camera, Pose2::new(x, y, yaw), plan)?);
     };
@@ -119,7 +121,7 @@ fn calibrate_sim_unplaced(
         Ok(report) => return Ok(report),
         Err(e) => e,
     };
-    let Some((id, p)) = cfg.world.calibration_pose_oblique() else {
+    let Some((id, p)) = calibration_pose_oblique(&cfg.world) else {
         return Err(e.into());
     };
     println!("refused from there: {e}");

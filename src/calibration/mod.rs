@@ -15,6 +15,7 @@
 //! - `observe`: the robot's pose at rest, the median over frames of one tag's view,
 //!   the tag held from a step's start to its end;
 //! - `chessboard`: camera intrinsics from chessboard views;
+//! - `spot`: where in the world to put the robot down to calibrate;
 //! - here: the whole procedure ([`calibrate`]) and the atomic write of `calib/motors.toml`.
 
 pub mod chessboard;
@@ -25,6 +26,7 @@ pub mod plant;
 mod rig;
 pub mod robot_rig;
 pub mod sim_rig;
+pub mod spot;
 mod tune;
 
 pub use fit::{fit_axis, fit_wheels, identify, screen};
