@@ -820,21 +820,15 @@ pub struct Learnt {
 impl Learnt {
     /// The summary table's line, when the filter estimated either.
     pub fn line(&self) -> Option<String> {
-        let mut parts = Vec::new();
-        if let Some((k, s)) = self.range_scale {
-            parts.push(format!(
-                "camera range {:+.2} % (sigma {:.2} %)",
-                100.0 * k,
-                100.0 * s
-            ));
-        }
-        if let Some((k, s)) = self.lateral_scale {
-            parts.push(format!(
-                "lateral {:+.2} % (sigma {:.2} %)",
-                100.0 * k,
-                100.0 * s
-            ));
-        }
+        let mut parts: Vec<String> = [
+            ("camera range", self.range_scale),
+            ("lateral", self.lateral_scale),
+        ]
+        .into_iter()
+        .filter_map(|(name, v)| {
+            v.map(|(k, s)| format!("{name} {:+.2} % (sigma {:.2} %)", 100.0 * k, 100.0 * s))
+        })
+        .collect();
         if let Some((scale, yaw, crab)) = self.twist_bias {
             parts.push(format!(
                 "speed errors vx {:+.1} % vy {:+.1} % wz {:+.1} %, yaw {:+.3}/{:+.3} rad/m, crab {:+.2} deg",
@@ -855,6 +849,31 @@ mod tests {
     use super::*;
     use crate::estimation::{MAX_PREDICT_DT, MAX_TWIST_SPEED};
     use nalgebra::{Matrix3, Vector2};
+
+    #[test]
+    fn the_learnt_line_names_what_was_estimated() {
+        let none = Learnt {
+            range_scale: None,
+            lateral_scale: None,
+            twist_bias: None,
+        };
+        assert_eq!(none.line(), None);
+        let some = Learnt {
+            range_scale: Some((-0.0073, 0.0036)),
+            lateral_scale: Some((0.0052, 0.0037)),
+            twist_bias: Some(([-0.02, -0.025, 0.025], [0.0, -0.002], 0.0162)),
+        };
+        assert_eq!(
+            some.line().unwrap(),
+            "camera range -0.73 % (sigma 0.36 %); lateral +0.52 % (sigma 0.37 %); speed errors \
+             vx -2.0 % vy -2.5 % wz +2.5 %, yaw +0.000/-0.002 rad/m, crab +0.93 deg"
+        );
+        let lateral = Learnt {
+            lateral_scale: Some((0.01, 0.001)),
+            ..none
+        };
+        assert_eq!(lateral.line().unwrap(), "lateral +1.00 % (sigma 0.10 %)");
+    }
 
     fn world() -> World {
         World {
