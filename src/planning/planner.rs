@@ -38,6 +38,21 @@ const LINK_FACE_TRAVEL: f64 = 0.3;
 /// gradient is 1 next to a wall) is flat: no direction to the wall.
 const MIN_GRADIENT: f64 = 0.25;
 
+/// Along the perimeter pass the camera must see at least this far from the robot's
+/// centre, m: in a gap narrower than that in front of the camera (between an obstacle
+/// and a wall), the heading that faces the room faces the other side at a hand's
+/// width, and the robot drives blind through the gap.
+const PERIMETER_MIN_VIEW: f64 = 0.4;
+/// Only a perimeter segment at least this long may change its heading for the view,
+/// m: the staircase of short steps round a slanted outline keeps the heading the
+/// clearance gradient gives it (a turn in place at every step would cost more than a
+/// blind centimetre).
+const PERIMETER_VIEW_MIN_LEN: f64 = 0.2;
+/// The view is measured this far at most, m.
+const PERIMETER_VIEW_CAP: f64 = 1.5;
+/// Points along a perimeter segment where its view is measured.
+const PERIMETER_VIEW_SAMPLES: usize = 5;
+
 /// Two cell-boundary crossings closer than this (in units of the segment) are one
 /// crossing through a cell corner.
 const CORNER_EPS: f64 = 1e-9;
@@ -845,7 +860,27 @@ impl<'a> Planner<'a> {
                             -1.0
                         };
                         let wall = to_wall.y.atan2(to_wall.x);
-                        return Some(wrap_angle(wall - std::f64::consts::PI - s * corner));
+                        let facing_room = wrap_angle(wall - std::f64::consts::PI - s * corner);
+                        // In a narrow gap the room side is near too: the heading
+                        // among the footprint's other corner towards the wall and the
+                        // two along the gap that sees farthest.
+                        let view = |yaw: f64| self.segment_view(w[0], w[1], yaw);
+                        if d.norm() < PERIMETER_VIEW_MIN_LEN
+                            || view(facing_room) >= PERIMETER_MIN_VIEW
+                        {
+                            return Some(facing_room);
+                        }
+                        let candidates = [
+                            facing_room,
+                            wrap_angle(wall - std::f64::consts::PI + s * corner),
+                            travel,
+                            wrap_angle(travel + std::f64::consts::PI),
+                        ];
+                        let best = candidates.into_iter().map(|yaw| (view(yaw), yaw)).fold(
+                            (f64::NEG_INFINITY, facing_room),
+                            |a, b| if b.0 > a.0 { b } else { a },
+                        );
+                        return Some(best.1);
                     }
                     // Flat clearance (no wall in reach): the side with less clearance.
                     let n_left = Vector2::new(-d.y, d.x) / d.norm();
@@ -857,6 +892,31 @@ impl<'a> Planner<'a> {
             }
         })
         .collect()
+    }
+
+    /// How far the camera sees along `yaw` from points along `a`-`b`: the median over
+    /// [`PERIMETER_VIEW_SAMPLES`] points of the free distance from each (sphere tracing
+    /// on the clearance field), at most [`PERIMETER_VIEW_CAP`], m.
+    fn segment_view(&self, a: Vector2<f64>, b: Vector2<f64>, yaw: f64) -> f64 {
+        let dir = Vector2::new(yaw.cos(), yaw.sin());
+        let step = self.grid.res;
+        let mut views: Vec<f64> = (0..PERIMETER_VIEW_SAMPLES)
+            .map(|k| {
+                let u = (k as f64 + 0.5) / PERIMETER_VIEW_SAMPLES as f64;
+                let from = a + (b - a) * u;
+                let mut d = 0.0;
+                while d < PERIMETER_VIEW_CAP {
+                    let c = self.grid.clearance_at(from + dir * d);
+                    if c < step {
+                        break;
+                    }
+                    d += c;
+                }
+                d.min(PERIMETER_VIEW_CAP)
+            })
+            .collect();
+        views.sort_by(f64::total_cmp);
+        views[views.len() / 2]
     }
 
     /// A leg whose heading may turn while it is driven: a link held at the heading

@@ -547,3 +547,52 @@ fn the_perimeter_comes_before_or_after_the_sweep_and_the_start_faces_the_room() 
     let p = plan(&cfg.world, &cfg.robot, &fixed).unwrap();
     assert!(p.waypoints[0].theta.unwrap().abs() < 1e-12);
 }
+
+#[test]
+fn the_perimeter_pass_looks_along_a_narrow_gap_not_at_its_side() {
+    // A 0.35 m gap between an obstacle and the left wall: the heading that points the
+    // footprint's corner at the obstacle faces the wall 0.15 m away, and the robot
+    // would drive the gap blind; it faces along the gap instead. Along the open walls
+    // the pass keeps facing the room.
+    let world = World {
+        width: 3.0,
+        height: 2.4,
+        obstacles: vec![Rect::new(
+            Vector2::new(0.6, 1.2),
+            Vector2::new(0.5, 1.2),
+            0.0,
+        )],
+        tags: vec![],
+    };
+    let p = plan(&world, &robot(), &PlannerParams::default()).unwrap();
+    // Every segment through the gap, and the heading it is driven at (its end's).
+    let gap: Vec<_> = p
+        .waypoints
+        .windows(2)
+        .filter(|s| {
+            let (a, b) = (s[0], s[1]);
+            a.x < 0.3 && b.x < 0.3 && a.y.min(b.y) < 1.0 && a.y.max(b.y) > 1.4
+        })
+        .collect();
+    assert!(!gap.is_empty(), "the pass goes through the gap");
+    for s in &gap {
+        let theta = s[1].theta.unwrap();
+        assert!(
+            theta.sin().abs() > 0.99,
+            "through the gap at x = {:.3} the heading {theta:.3} faces a side",
+            s[1].x
+        );
+    }
+    // The right wall's pass (0.145 m off it) faces the room: the corner heading, off
+    // the wall's normal.
+    let right: Vec<_> = p
+        .waypoints
+        .windows(2)
+        .filter(|s| s.iter().all(|w| (w.x - 2.855).abs() < 0.006) && (s[1].y - s[0].y).abs() > 1.0)
+        .collect();
+    assert!(!right.is_empty());
+    for s in right {
+        let c = s[1].theta.unwrap().cos();
+        assert!(c < -0.5 && c > -0.95, "right wall heading {:?}", s[1].theta);
+    }
+}
