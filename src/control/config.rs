@@ -53,6 +53,10 @@ pub struct RawControl {
     /// robot off the wall by the difference (at most `[planner] margin`, never past
     /// the middle between two walls). 0 turns the guard off.
     pub wall_sigmas: f64,
+    /// The same within the robot's radius of a turn in place and during it, where the
+    /// footprint sweeps its whole circle and the wall ahead counts as much as the one
+    /// beside. 0 turns the guard off there.
+    pub turn_wall_sigmas: f64,
     /// At the start, hold the wheels at zero until the 1-sigma position uncertainty is
     /// at or below this (the first tag fixes have placed the robot in the room), m;
     /// never above `max_position_sigma` (else it would start only to stop at once).
@@ -82,7 +86,8 @@ impl Default for RawControl {
             corner_tolerance: 0.01,
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
-            wall_sigmas: 2.0,
+            wall_sigmas: 2.5,
+            turn_wall_sigmas: 3.0,
             localize_sigma: DEFAULT_LOCALIZE_SIGMA,
             // A third of the default first-fix timeout: the first frames have had time
             // to place a robot that sees a tag, and the turn has time to find one.
@@ -121,6 +126,8 @@ pub struct ControlParams {
     pub max_position_sigma: f64,
     /// Sigmas of slack to keep from walls.
     pub wall_sigmas: f64,
+    /// Sigmas of slack to keep from walls at a turn in place.
+    pub turn_wall_sigmas: f64,
     /// m.
     pub localize_sigma: f64,
     /// s.
@@ -152,6 +159,7 @@ impl RawControl {
             heading_tolerance: self.heading_tolerance,
             max_position_sigma: self.max_position_sigma,
             wall_sigmas: self.wall_sigmas,
+            turn_wall_sigmas: self.turn_wall_sigmas,
             localize_sigma: self.localize_sigma,
             search_turn_after: self.search_turn_after,
             settle_time: self.settle_time,
@@ -184,6 +192,13 @@ impl Section for RawControl {
         )?;
         check::positive("max_position_sigma", self.max_position_sigma, "m")?;
         check::in_range("wall_sigmas", self.wall_sigmas, 0.0, 10.0, "sigmas")?;
+        check::in_range(
+            "turn_wall_sigmas",
+            self.turn_wall_sigmas,
+            0.0,
+            10.0,
+            "sigmas",
+        )?;
         check::in_range(
             "localize_sigma",
             self.localize_sigma,

@@ -507,6 +507,25 @@ impl Follower {
         }
     }
 
+    /// At a turn in place, or within `within` of the waypoint where one starts: there
+    /// the footprint sweeps its whole circle (the wall guard keeps more slack).
+    pub fn turning_near(&self, p: Vector2<f64>, within: f64) -> bool {
+        let i = self.index;
+        let Some(w) = self.waypoints.get(i) else {
+            return false;
+        };
+        let start = self.seg_start.unwrap_or(p);
+        if (w.pos() - start).norm() <= MIN_SEGMENT {
+            return true;
+        }
+        let Some(next) = self.waypoints.get(i + 1) else {
+            return false;
+        };
+        let turns =
+            heading_turn(self.headings[i], self.headings[i + 1]) > self.params.heading_tolerance;
+        turns && (next.pos() - w.pos()).norm() <= MIN_SEGMENT && (w.pos() - p).norm() <= within
+    }
+
     /// Close enough to a waypoint the path goes on through to steer for the next
     /// segment: within the arrival tolerance, or level with it less the distance the
     /// first half of the change of direction takes at the pass speed ([`Self::early`]),
@@ -663,10 +682,7 @@ impl Follower {
             here / self.params.max_speed + turn_here / (self.params.max_yaw_rate * TURN_RATE_SHARE)
         } else {
             let len = (self.waypoints[i].pos() - self.waypoints[i - 1].pos()).norm();
-            let turn = match (self.headings[i - 1], self.headings[i]) {
-                (Some(a), Some(b)) => wrap_angle(b - a).abs(),
-                _ => 0.0,
-            };
+            let turn = heading_turn(self.headings[i - 1], self.headings[i]);
             let share = if len > MIN_SEGMENT {
                 here / len
             } else if turn > 0.0 {
@@ -699,6 +715,14 @@ impl Follower {
     /// limit is set from).
     pub fn expected_duration(&self) -> f64 {
         self.time_after.first().copied().unwrap_or(0.0)
+    }
+}
+
+/// How far the heading turns from `from` to `to`, rad (0 when either is held).
+fn heading_turn(from: Option<f64>, to: Option<f64>) -> f64 {
+    match (from, to) {
+        (Some(a), Some(b)) => wrap_angle(b - a).abs(),
+        _ => 0.0,
     }
 }
 
@@ -750,10 +774,7 @@ fn speed_profile(
     let mut seg_cap = vec![vmax; n];
     for i in 1..n {
         let len = seg_vec(i).norm();
-        let turn = match (headings[i - 1], headings[i]) {
-            (Some(x), Some(y)) => wrap_angle(y - x).abs(),
-            _ => 0.0,
-        };
+        let turn = heading_turn(headings[i - 1], headings[i]);
         if len > MIN_SEGMENT && turn > params.heading_tolerance {
             seg_cap[i] = vmax.min(len * omega / turn);
         }
@@ -801,10 +822,7 @@ fn segment_times(
     let mut out = vec![0.0; n];
     for i in 1..n {
         let len = (waypoints[i].pos() - waypoints[i - 1].pos()).norm();
-        let turn = match (headings[i - 1], headings[i]) {
-            (Some(x), Some(y)) => wrap_angle(y - x).abs(),
-            _ => 0.0,
-        };
+        let turn = heading_turn(headings[i - 1], headings[i]);
         let stop = if pass[i] <= 0.0 { STOP_TIME } else { 0.0 };
         out[i] = stop
             + if len <= MIN_SEGMENT {
@@ -858,6 +876,38 @@ mod tests {
         }
         assert_eq!(trapezoid(0.0, 1.0, 1.0, 1.0), (0.0, 0.0));
         assert_eq!(trapezoid(1.0, 1.0, 1.0, f64::NAN), (0.0, 0.0));
+    }
+
+    #[test]
+    fn a_turn_in_place_is_seen_from_a_radius_before_it() {
+        let params = ControlParams::default();
+        let w = |x: f64, y: f64, theta: Option<f64>| Waypoint { x, y, theta };
+        let plan = vec![
+            w(0.2, 0.2, Some(0.0)),
+            w(1.0, 0.2, Some(0.0)),
+            w(1.0, 0.2, Some(1.5)),
+            w(1.0, 0.9, Some(1.5)),
+            w(1.0, 1.5, Some(1.5)),
+        ];
+        let mut f = Follower::new(&params, &plan).unwrap();
+        let at = |x: f64, y: f64, yaw: f64| PoseEstimate {
+            pose: crate::geometry::Pose2::new(x, y, yaw),
+            cov: nalgebra::Matrix3::from_diagonal_element(1e-6),
+        };
+        // At the start: the first waypoint is where the robot is, a turn of nothing.
+        f.process(0.0, &at(0.2, 0.2, 0.0));
+        assert_eq!(f.index(), 1);
+        // On the way to the corner: far from it no, within the radius yes.
+        assert!(!f.turning_near(Vector2::new(0.5, 0.2), 0.125));
+        assert!(f.turning_near(Vector2::new(0.9, 0.2), 0.125));
+        // Turning at the corner.
+        f.process(1.0, &at(1.0, 0.2, 0.0));
+        assert_eq!(f.index(), 2);
+        assert!(f.turning_near(Vector2::new(1.0, 0.2), 0.125));
+        // On a straight leg whose end only goes on: no turn anywhere.
+        f.process(2.0, &at(1.0, 0.2, 1.5));
+        assert_eq!(f.index(), 3);
+        assert!(!f.turning_near(Vector2::new(1.0, 0.85), 0.125));
     }
 
     #[test]

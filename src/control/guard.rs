@@ -29,21 +29,30 @@ pub struct WallGuard {
     /// How many sigmas of position uncertainty, along the direction to the nearest
     /// wall, must fit into the slack between the robot and the wall (0: no guard).
     sigmas: f64,
+    /// The same at a turn in place, where every corner of the footprint sweeps the
+    /// robot's whole circle, and the wall ahead is as near as the one beside.
+    turn_sigmas: f64,
     /// Largest shift from one wall or obstacle, m: the guard never keeps the robot
     /// further off a wall than this beyond its plan (the sweep's own margin).
     max_push: f64,
 }
 
 impl WallGuard {
-    /// A guard for a robot of `radius` in `world` keeping `sigmas` sigmas of slack,
-    /// shifting by at most `max_push`.
-    pub fn new(world: &World, radius: f64, sigmas: f64, max_push: f64) -> Self {
+    /// A guard for a robot of `radius` in `world` keeping `sigmas` sigmas of slack
+    /// (`turn_sigmas` about a turn in place), shifting by at most `max_push`.
+    pub fn new(world: &World, radius: f64, sigmas: f64, turn_sigmas: f64, max_push: f64) -> Self {
         Self {
             world: world.clone(),
             radius,
             sigmas,
+            turn_sigmas,
             max_push,
         }
+    }
+
+    /// The robot's radius it guards, m.
+    pub fn radius(&self) -> f64 {
+        self.radius
     }
 
     /// What the guard makes of `est`: the estimate to steer by. Each wall and obstacle
@@ -56,20 +65,26 @@ impl WallGuard {
     /// the middle, so the guard never takes the robot from one wall towards the
     /// other. Far from walls, or when certain, the estimate is unchanged. Where even
     /// the room is too little, the guard only narrows the risk: the follower's
-    /// `max_position_sigma` is what stops a lost robot.
-    pub fn steer_by(&self, est: &PoseEstimate) -> Guarded {
+    /// `max_position_sigma` is what stops a lost robot. `turning`: the robot is at
+    /// (or about to make) a turn in place, so `turn_sigmas` count instead.
+    pub fn steer_by(&self, est: &PoseEstimate, turning: bool) -> Guarded {
         let none = Guarded {
             steer: *est,
             push: 0.0,
         };
         let p = est.pose.translation();
-        if self.sigmas <= 0.0 || !p.x.is_finite() || !p.y.is_finite() {
+        let sigmas = if turning {
+            self.turn_sigmas
+        } else {
+            self.sigmas
+        };
+        if sigmas <= 0.0 || !p.x.is_finite() || !p.y.is_finite() {
             return none;
         }
         let clearance = self.world.clearance(p);
         // Cheap exit: even the largest sigma fits with the room to spare.
         let sigma = est.position_sigma();
-        let exceeds = (self.sigmas * sigma).partial_cmp(&(clearance - self.radius))
+        let exceeds = (sigmas * sigma).partial_cmp(&(clearance - self.radius))
             == Some(std::cmp::Ordering::Greater);
         if !exceeds || clearance <= 0.0 {
             return none;
@@ -78,11 +93,10 @@ impl WallGuard {
         let mut shift = Vector2::<f64>::zeros();
         // Only what is within reach can ask for a shift: no sigma along any direction
         // exceeds the total one.
-        let reach = self.radius + self.sigmas * sigma;
+        let reach = self.radius + sigmas * sigma;
         self.for_each_boundary(p, reach, |distance, away| {
             let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
-            let want =
-                (self.sigmas * sigma_along - (distance - self.radius)).clamp(0.0, self.max_push);
+            let want = (sigmas * sigma_along - (distance - self.radius)).clamp(0.0, self.max_push);
             shift -= away * want;
         });
         let mut steer = *est;
@@ -153,9 +167,9 @@ mod tests {
 
     #[test]
     fn an_uncertain_robot_by_a_wall_steers_as_if_nearer_to_it() {
-        let g = WallGuard::new(&room(), 0.125, 2.0, 0.05);
+        let g = WallGuard::new(&room(), 0.125, 2.0, 2.0, 0.05);
         // 2 cm of slack to the bottom wall, 2 sigma = 5 cm: 3 cm towards the wall.
-        let r = g.steer_by(&est(1.0, 0.145, 0.025));
+        let r = g.steer_by(&est(1.0, 0.145, 0.025), false);
         let (s, push) = (r.steer, r.push);
         assert!((push - 0.03).abs() < 1e-6, "{push}");
         assert!((s.pose.y - 0.115).abs() < 1e-6 && (s.pose.x - 1.0).abs() < 1e-6);
@@ -164,27 +178,27 @@ mod tests {
         // Only the sigma across the wall counts: certain in y, unsure along x.
         let mut e = est(1.0, 0.145, 0.005);
         e.cov[(0, 0)] = 0.1 * 0.1;
-        assert_eq!(g.steer_by(&e).push, 0.0);
+        assert_eq!(g.steer_by(&e, false).push, 0.0);
         // The shift is capped.
-        assert!((g.steer_by(&est(1.0, 0.145, 0.2)).push - 0.05).abs() < 1e-9);
+        assert!((g.steer_by(&est(1.0, 0.145, 0.2), false).push - 0.05).abs() < 1e-9);
     }
 
     #[test]
     fn far_from_walls_or_certain_nothing_changes() {
-        let g = WallGuard::new(&room(), 0.125, 2.0, 0.05);
+        let g = WallGuard::new(&room(), 0.125, 2.0, 2.0, 0.05);
         let none = |e: PoseEstimate| Guarded {
             steer: e,
             push: 0.0,
         };
         // Far from walls; by a wall with 2 sigma plus the room to spare.
         for e in [est(1.0, 1.0, 0.1), est(1.0, 0.195, 0.009)] {
-            assert_eq!(g.steer_by(&e), none(e));
+            assert_eq!(g.steer_by(&e, false), none(e));
         }
         // Certain enough by a wall: no shift.
-        assert_eq!(g.steer_by(&est(1.0, 0.145, 0.009)).push, 0.0);
-        let off = WallGuard::new(&room(), 0.125, 0.0, 0.05);
-        assert_eq!(off.steer_by(&est(1.0, 0.145, 0.1)).push, 0.0);
-        let r = g.steer_by(&est(f64::NAN, 0.1, 0.1));
+        assert_eq!(g.steer_by(&est(1.0, 0.145, 0.009), false).push, 0.0);
+        let off = WallGuard::new(&room(), 0.125, 0.0, 0.0, 0.05);
+        assert_eq!(off.steer_by(&est(1.0, 0.145, 0.1), false).push, 0.0);
+        let r = g.steer_by(&est(f64::NAN, 0.1, 0.1), false);
         assert_eq!(r.push, 0.0);
     }
 
@@ -197,15 +211,15 @@ mod tests {
             Vector2::new(1.68, 1.0),
             0.0,
         ));
-        let g = WallGuard::new(&w, 0.125, 2.0, 0.05);
+        let g = WallGuard::new(&w, 0.125, 2.0, 2.0, 0.05);
         // At x = 0.15 (the middle 1 cm away), sigma 3 cm: the wall asks 3.5 cm, the
         // obstacle 1.5 cm the other way.
-        let r = g.steer_by(&est(0.15, 1.0, 0.03));
+        let r = g.steer_by(&est(0.15, 1.0, 0.03), false);
         assert!((r.push - 0.02).abs() < 1e-6, "{r:?}");
         assert!((r.steer.pose.x - 0.13).abs() < 1e-6, "{r:?}");
         // At the middle, nothing; just past it, the other way.
-        assert!(g.steer_by(&est(0.16, 1.0, 0.03)).push < 1e-6);
-        let r = g.steer_by(&est(0.165, 1.0, 0.03));
+        assert!(g.steer_by(&est(0.16, 1.0, 0.03), false).push < 1e-6);
+        let r = g.steer_by(&est(0.165, 1.0, 0.03), false);
         assert!(
             (r.push - 0.01).abs() < 1e-6 && r.steer.pose.x > 0.165,
             "{r:?}"
@@ -214,20 +228,35 @@ mod tests {
         // on the plan: between the plan and the middle, never past it.
         let mut x = 0.15;
         for _ in 0..100 {
-            x += 0.2 * (0.15 - g.steer_by(&est(x, 1.0, 0.03)).steer.pose.x);
+            x += 0.2 * (0.15 - g.steer_by(&est(x, 1.0, 0.03), false).steer.pose.x);
         }
         assert!(x > 0.15 && x < 0.16, "{x}");
     }
 
     #[test]
+    fn a_turn_in_place_keeps_its_own_slack() {
+        let g = WallGuard::new(&room(), 0.125, 2.0, 3.0, 0.05);
+        // 2 cm of slack, sigma 1.5 cm: driving asks 3 - 2 = 1 cm, turning 4.5 - 2.
+        let e = est(1.0, 0.145, 0.015);
+        assert!((g.steer_by(&e, false).push - 0.01).abs() < 1e-9);
+        let r = g.steer_by(&e, true);
+        assert!((r.push - 0.025).abs() < 1e-9, "{r:?}");
+        assert!((r.steer.pose.y - 0.12).abs() < 1e-9, "{r:?}");
+        // Off at a turn only.
+        let off = WallGuard::new(&room(), 0.125, 2.0, 0.0, 0.05);
+        assert_eq!(off.steer_by(&e, true).push, 0.0);
+        assert!(off.steer_by(&e, false).push > 0.0);
+    }
+
+    #[test]
     fn in_a_corner_both_walls_push() {
-        let g = WallGuard::new(&room(), 0.125, 2.0, 0.05);
+        let g = WallGuard::new(&room(), 0.125, 2.0, 2.0, 0.05);
         // On the diagonal each wall asks 6 - 2 = 4 cm.
-        let r = g.steer_by(&est(0.145, 0.145, 0.03));
+        let r = g.steer_by(&est(0.145, 0.145, 0.03), false);
         assert!((r.steer.pose.x - 0.105).abs() < 1e-6, "{r:?}");
         assert!((r.steer.pose.y - 0.105).abs() < 1e-6, "{r:?}");
         // Off it, each wall by its own slack: the nearer one more.
-        let r = g.steer_by(&est(0.14, 0.16, 0.03));
+        let r = g.steer_by(&est(0.14, 0.16, 0.03), false);
         assert!((r.steer.pose.x - (0.14 - 0.045)).abs() < 1e-6, "{r:?}");
         assert!((r.steer.pose.y - (0.16 - 0.025)).abs() < 1e-6, "{r:?}");
     }
@@ -242,10 +271,10 @@ mod tests {
             Vector2::new(0.4, 0.4),
             std::f64::consts::FRAC_PI_4,
         ));
-        let g = WallGuard::new(&w, 0.125, 2.0, 0.05);
+        let g = WallGuard::new(&w, 0.125, 2.0, 2.0, 0.05);
         let n = Vector2::new(1.0, 1.0) / 2f64.sqrt();
         let p = Vector2::new(1.0, 1.0) + n * (0.2 + 0.145);
-        let r = g.steer_by(&est(p.x, p.y, 0.025));
+        let r = g.steer_by(&est(p.x, p.y, 0.025), false);
         let moved = Vector2::new(r.steer.pose.x, r.steer.pose.y) - p;
         assert!((moved + n * 0.03).norm() < 1e-5, "{moved:?}");
     }

@@ -488,6 +488,7 @@ impl ControlStage {
                 &cfg.world,
                 cfg.robot.radius,
                 cfg.control.wall_sigmas,
+                cfg.control.turn_wall_sigmas,
                 cfg.planner.margin,
             ),
             motor: MotorModel::new(&cfg.drive, calib),
@@ -738,7 +739,15 @@ impl ControlStage {
             (twist, FollowStatus::Stopped(StopReason::Contact))
         } else {
             self.sweep(estimate);
-            let g = self.guard.steer_by(estimate);
+            // A turn in place sweeps the whole circle: from a radius before it, the
+            // guard keeps its turn slack.
+            let here = estimate.pose.translation();
+            let reach = self.guard.radius();
+            let turning = match &self.detour {
+                Some(d) => d.turning_near(here, reach),
+                None => self.follower.turning_near(here, reach),
+            };
+            let g = self.guard.steer_by(estimate, turning);
             let detoured = match &mut self.detour {
                 Some(d) => {
                     let out = d.process(t, &g.steer);
