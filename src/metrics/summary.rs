@@ -18,7 +18,7 @@ use crate::msg::PoseEstimate;
 use crate::planning::PlanFile;
 use crate::runlog::{Cells, Level, Record, Resumed, RunLog, RunLogError};
 use crate::time::Time;
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
 use serde::Serialize;
 use std::path::PathBuf;
 
@@ -152,8 +152,10 @@ pub struct RunData {
     pub true_tags: Vec<(u32, Pose2)>,
     /// Where `true_tags` came from.
     pub tag_truth: TagTruth,
-    /// Collisions: time and pose.
-    pub collisions: Vec<Timed<Pose2>>,
+    /// Collisions: time, true pose and what was hit.
+    pub collisions: Vec<(Time, Pose2, String)>,
+    /// Capture times of the frames in which a tag was detected, time-sorted.
+    pub tag_frames: Vec<Time>,
     /// Detection latency, arrival minus capture, s, per frame.
     pub detection_latency: Vec<f64>,
     /// Frames with detections.
@@ -172,6 +174,32 @@ pub struct RunData {
     pub truncated: Option<String>,
     /// The run it resumed and the floor swept before (`--resume`), if any.
     pub resumed: Option<Resumed>,
+}
+
+/// A run's first contact, against the estimate the follower steered by just before
+/// it: was the robot off by more than its filter said (over-confident), or was the
+/// uncertainty known and the room too small for it?
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FirstContact {
+    /// Time of the contact, s.
+    pub t_s: f64,
+    /// What was hit, e.g. `wall` or `obstacle 2`.
+    pub with: String,
+    /// Estimated position minus true position, m (its length).
+    pub position_error_m: f64,
+    /// The estimate's largest 1-sigma of position, m.
+    pub position_sigma_m: f64,
+    /// The position error in sigmas of the estimate's own covariance (Mahalanobis
+    /// distance, 2 dof; 2.5 or more in one contact of a hundred for a consistent
+    /// filter); `None` for a singular covariance.
+    pub position_sigmas: Option<f64>,
+    /// Estimated minus true yaw, degrees.
+    pub yaw_error_deg: f64,
+    /// The estimate's 1-sigma of yaw, degrees.
+    pub yaw_sigma_deg: f64,
+    /// Time since the capture of the last frame with a tag detected, s; `None` when
+    /// none had one before the contact.
+    pub since_tag_s: Option<f64>,
 }
 
 /// What a resumed run adds to its summary: the runs before it, and the whole job.
@@ -267,6 +295,7 @@ impl RunData {
             estimates: vec![],
             landmarks: vec![],
             collisions: vec![],
+            tag_frames: vec![],
             detection_latency: vec![],
             detection_frames: 0,
             progress: None,
@@ -292,13 +321,17 @@ impl RunData {
                     d.true_tags = tags.clone();
                     d.tag_truth = TagTruth::Simulation;
                 }
-                Record::Collision { t, pose, .. } => d.collisions.push((*t, *pose)),
+                Record::Collision { t, pose, with } => d.collisions.push((*t, *pose, with.clone())),
                 Record::Detections {
                     t_capture,
                     t_arrival,
+                    tags,
                     ..
                 } => {
                     d.detection_frames += 1;
+                    if !tags.is_empty() && t_capture.is_finite() {
+                        d.tag_frames.push(*t_capture);
+                    }
                     let l = t_arrival - t_capture;
                     if l.is_finite() {
                         d.detection_latency.push(l);
@@ -322,6 +355,7 @@ impl RunData {
         d.truth.sort_by(|a, b| a.0.total_cmp(&b.0));
         d.estimates.sort_by(|a, b| a.0.total_cmp(&b.0));
         d.landmarks.sort_by(|a, b| a.0.total_cmp(&b.0));
+        d.tag_frames.sort_by(f64::total_cmp);
         d
     }
 
@@ -383,6 +417,36 @@ impl RunData {
                 })
             })
             .collect()
+    }
+
+    /// The run's first contact against what the estimate said just before it; `None`
+    /// without a contact, or without an estimate and truth before it.
+    pub fn first_contact(&self) -> Option<FirstContact> {
+        let (t, _, with) = self.collisions.iter().min_by(|a, b| a.0.total_cmp(&b.0))?;
+        let k = self
+            .estimates
+            .partition_point(|e| e.0 <= *t)
+            .checked_sub(1)?;
+        let (te, e) = &self.estimates[k];
+        let truth = self.truth_at(*te)?;
+        let err = Vector2::new(e.pose.x - truth.x, e.pose.y - truth.y);
+        let cov = e.cov.fixed_view::<2, 2>(0, 0).into_owned();
+        let position_sigmas = cov
+            .try_inverse()
+            .map(|inv| (err.transpose() * inv * err)[(0, 0)])
+            .filter(|m| m.is_finite() && *m >= 0.0)
+            .map(f64::sqrt);
+        let seen = self.tag_frames.partition_point(|c| c <= t);
+        Some(FirstContact {
+            t_s: *t,
+            with: with.clone(),
+            position_error_m: err.norm(),
+            position_sigma_m: cov.symmetric_eigenvalues().max().max(0.0).sqrt(),
+            position_sigmas,
+            yaw_error_deg: wrap_angle(e.pose.yaw - truth.yaw).to_degrees(),
+            yaw_sigma_deg: e.cov[(2, 2)].max(0.0).sqrt().to_degrees(),
+            since_tag_s: seen.checked_sub(1).map(|i| t - self.tag_frames[i]),
+        })
     }
 
     /// The latest landmark snapshot at or before `t`.
@@ -592,6 +656,7 @@ impl RunData {
             truncated_reason: self.truncated.clone(),
             pipeline_stats: self.stats.clone(),
             touch_up: self.touch_up_summary(coverage, before_touch_up),
+            first_contact: self.first_contact(),
             resumed: self.resumed.as_ref().map(|r| {
                 let duration = self.span.map_or(0.0, |(a, b)| b - a);
                 ResumeSummary {
@@ -780,6 +845,8 @@ pub struct RunSummary {
     pub touch_up: Option<TouchUpSummary>,
     /// The runs this one resumed (`--resume`; coverage counts their floor too).
     pub resumed: Option<ResumeSummary>,
+    /// The first contact, with the estimate's error and uncertainty then (simulation).
+    pub first_contact: Option<FirstContact>,
 }
 
 impl RunSummary {
@@ -845,6 +912,28 @@ impl RunSummary {
                 },
             ),
             ("collisions", self.collisions.to_string()),
+            (
+                "first contact",
+                match &self.first_contact {
+                    Some(c) => format!(
+                        "{:.1} s, {}: {:.1} cm off at {} (sigma {:.1} cm), yaw {:+.1} deg (sigma {:.1}), {}",
+                        c.t_s,
+                        c.with,
+                        100.0 * c.position_error_m,
+                        c.position_sigmas
+                            .map_or("? sigma".to_string(), |m| format!("{m:.1} sigma")),
+                        100.0 * c.position_sigma_m,
+                        c.yaw_error_deg,
+                        c.yaw_sigma_deg,
+                        c.since_tag_s
+                            .map_or("no tag seen before".to_string(), |s| format!(
+                                "{s:.1} s since a tag"
+                            ))
+                    ),
+                    None if self.collisions == 0 => "none".to_string(),
+                    None => "no estimate before it".to_string(),
+                },
+            ),
             (
                 "resumed",
                 match &self.resumed {
@@ -931,6 +1020,7 @@ impl RunSummary {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::msg::TagMeasurement;
 
     #[test]
     fn time_is_split_into_moving_rotating_and_stopped() {
@@ -1013,6 +1103,93 @@ mod tests {
         let want = 2.0 * std::f64::consts::PI - 6.26;
         assert!((e[0].err.z + want).abs() < 1e-9, "{}", e[0].err.z);
         assert!(d.plan.is_none());
+    }
+
+    #[test]
+    fn the_first_contact_is_set_against_the_estimate_before_it() {
+        let meta = Record::Meta {
+            config_toml: "[world]\nwidth = 2.0\nheight = 2.0\n".into(),
+            plan_csv: String::new(),
+            camera_toml: String::new(),
+            mode: "sim".into(),
+            seed: None,
+            started: String::new(),
+            motors_toml: String::new(),
+            start: None,
+            randomized: None,
+            resumed: None,
+        };
+        let tag = TagMeasurement {
+            id: 3,
+            rel: Pose2::new(1.0, 0.0, 3.1),
+            cov: Matrix3::identity() * 1e-4,
+        };
+        let frame = |t: f64, tags: Vec<TagMeasurement>| Record::Detections {
+            t_capture: t,
+            t_arrival: t + 0.1,
+            frame_seq: 0,
+            tags,
+        };
+        // 3 cm off in x with sigma 1 cm across x and 2 cm along y: 3 sigma.
+        let estimate = |t: f64| Record::Estimate {
+            t,
+            estimate: PoseEstimate {
+                pose: Pose2::new(0.53, 0.2, 0.1),
+                cov: Matrix3::from_diagonal(&Vector3::new(1e-4, 4e-4, 0.0004)),
+            },
+        };
+        let truth = |t: f64| Record::Truth {
+            t,
+            pose: Pose2::new(0.5, 0.2, 0.1 - 0.02),
+        };
+        let recs = vec![
+            meta,
+            truth(0.0),
+            truth(10.0),
+            frame(1.0, vec![tag]),
+            frame(2.0, vec![]),
+            estimate(2.9),
+            Record::Collision {
+                t: 3.5,
+                pose: Pose2::new(0.5, 0.2, 0.08),
+                with: "wall".into(),
+            },
+            // Later ones are not the first; the estimate after it is not the one before.
+            Record::Collision {
+                t: 4.0,
+                pose: Pose2::new(0.5, 0.2, 0.08),
+                with: "obstacle 1".into(),
+            },
+            estimate(3.6),
+        ];
+        let log = RunLog {
+            path: PathBuf::from("x"),
+            records: recs,
+            truncated: None,
+        };
+        let d = RunData::from_log(&log).unwrap();
+        let c = d.first_contact().unwrap();
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        assert!(near(c.t_s, 3.5) && c.with == "wall", "{c:?}");
+        assert!(near(c.position_error_m, 0.03), "{c:?}");
+        assert!(near(c.position_sigmas.unwrap(), 3.0), "{c:?}");
+        assert!(near(c.position_sigma_m, 0.02), "{c:?}");
+        assert!(near(c.yaw_error_deg, 0.02f64.to_degrees()), "{c:?}");
+        assert!(near(c.yaw_sigma_deg, 0.02f64.to_degrees()), "{c:?}");
+        // The last frame with a tag was captured at 1 s; the one at 2 s saw none.
+        assert!(near(c.since_tag_s.unwrap(), 2.5), "{c:?}");
+        let table = d.run_summary().table();
+        assert!(
+            table.contains("3.0 sigma") && table.contains("2.5 s since a tag"),
+            "{table}"
+        );
+        // No contact, none; a contact before any estimate, none either.
+        let mut quiet = d.clone();
+        quiet.collisions.clear();
+        assert_eq!(quiet.first_contact(), None);
+        let mut early = d.clone();
+        early.collisions = vec![(1.0, Pose2::new(0.5, 0.2, 0.0), "wall".into())];
+        assert_eq!(early.first_contact(), None);
     }
 
     #[test]

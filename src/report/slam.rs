@@ -94,7 +94,7 @@ fn draw_map(cv: &mut Canvas, d: &RunData, t: Option<Time>) -> Result<(), ReportE
         cv.polyline(&[p.translation(), p.translation() + n], ESTIMATE, 1)?;
         cv.circle(p.translation(), 2, ESTIMATE, true)?;
     }
-    for (tc, p) in &d.collisions {
+    for (tc, p, _) in &d.collisions {
         if *tc <= until {
             cv.circle(p.translation(), 5, COLLISION, false)?;
         }

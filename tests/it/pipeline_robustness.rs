@@ -53,6 +53,19 @@ fn a_reduced_matrix_of_randomized_robots_is_done_covering_the_rooms() {
             "{w} R={r} not done:\n{text}\n{err}"
         );
     }
+    // Each row ends with its first contact set against the estimate then, or none.
+    for l in text.lines().filter(|l| l.contains(" | done |")) {
+        let last = l
+            .trim_end_matches('|')
+            .rsplit('|')
+            .next()
+            .unwrap_or("")
+            .trim();
+        assert!(
+            last == "none" || (last.contains(" sigma") && last.contains(" s since a tag")),
+            "no first contact in: {l}"
+        );
+    }
     let (runs, done, calib, _collided, reach, pose) = totals(&text);
     assert_eq!((runs, done, calib), (4, 4, 0), "{text}");
     assert!(
