@@ -1022,6 +1022,22 @@ mod tests {
     use super::*;
     use crate::msg::TagMeasurement;
 
+    /// The `Meta` record of a simulated run of `config_toml` with no plan.
+    fn meta(config_toml: &str) -> Record {
+        Record::Meta {
+            config_toml: config_toml.into(),
+            plan_csv: String::new(),
+            camera_toml: String::new(),
+            mode: "sim".into(),
+            seed: None,
+            started: String::new(),
+            motors_toml: String::new(),
+            start: None,
+            randomized: None,
+            resumed: None,
+        }
+    }
+
     #[test]
     fn time_is_split_into_moving_rotating_and_stopped() {
         // 2 s still, 4 s at 0.1 m/s, 3 s turning at 0.5 rad/s, 1 s still.
@@ -1064,18 +1080,7 @@ mod tests {
     #[test]
     fn yaw_error_wraps() {
         let recs = vec![
-            Record::Meta {
-                config_toml: "[world]\nwidth = 1.0\nheight = 1.0\n".into(),
-                plan_csv: String::new(),
-                camera_toml: String::new(),
-                mode: "sim".into(),
-                seed: None,
-                started: String::new(),
-                motors_toml: String::new(),
-                start: None,
-                randomized: None,
-                resumed: None,
-            },
+            meta("[world]\nwidth = 1.0\nheight = 1.0\n"),
             Record::Truth {
                 t: 0.0,
                 pose: Pose2::new(0.5, 0.5, -3.13),
@@ -1107,18 +1112,6 @@ mod tests {
 
     #[test]
     fn the_first_contact_is_set_against_the_estimate_before_it() {
-        let meta = Record::Meta {
-            config_toml: "[world]\nwidth = 2.0\nheight = 2.0\n".into(),
-            plan_csv: String::new(),
-            camera_toml: String::new(),
-            mode: "sim".into(),
-            seed: None,
-            started: String::new(),
-            motors_toml: String::new(),
-            start: None,
-            randomized: None,
-            resumed: None,
-        };
         let tag = TagMeasurement {
             id: 3,
             rel: Pose2::new(1.0, 0.0, 3.1),
@@ -1143,7 +1136,7 @@ mod tests {
             pose: Pose2::new(0.5, 0.2, 0.1 - 0.02),
         };
         let recs = vec![
-            meta,
+            meta("[world]\nwidth = 2.0\nheight = 2.0\n"),
             truth(0.0),
             truth(10.0),
             frame(1.0, vec![tag]),
