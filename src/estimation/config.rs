@@ -79,6 +79,9 @@ pub struct RawEkf {
     pub q_lin_per_m: f64,
     /// Position variance per radian turned, m²/rad.
     pub q_lin_per_rad: f64,
+    /// Extra position variance per metre driven sideways (the body y part of the
+    /// motion), m²/m: strafing and the diagonal lean on the rollers and on two wheels.
+    pub q_side_per_m: f64,
     /// Yaw variance per metre driven, rad²/m.
     pub q_yaw_per_m: f64,
     /// Yaw variance per radian turned, rad²/rad.
@@ -101,6 +104,9 @@ pub struct RawEkf {
     /// turns it off.
     pub lateral_scale_sigma: f64,
 }
+
+/// Default extra position variance per metre driven sideways, m²/m.
+const DEFAULT_Q_SIDE_PER_M: f64 = 0.0;
 
 /// Default wheel lag, s: the MegaPi's geared DC motors reach 63 % of a new speed in
 /// about 0.1 s, the time constant the motor calibration tunes for (`CalibPlan::tau`).
@@ -168,6 +174,7 @@ impl Default for RawEkf {
             // the position part is 2.2 cm per √m: the demo's NEES stays in [1, 6].
             q_lin_per_m: 0.0005,
             q_lin_per_rad: 0.00002,
+            q_side_per_m: DEFAULT_Q_SIDE_PER_M,
             q_yaw_per_m: 0.0004,
             q_yaw_per_rad: 0.0015,
             q_floor: DEFAULT_Q_FLOOR.to_vec(),
@@ -186,6 +193,8 @@ pub struct ProcessNoise {
     pub lin_per_m: f64,
     /// Position variance per radian turned, m²/rad.
     pub lin_per_rad: f64,
+    /// Extra position variance per metre driven sideways, m²/m.
+    pub side_per_m: f64,
     /// Yaw variance per metre driven, rad²/m.
     pub yaw_per_m: f64,
     /// Yaw variance per radian turned, rad²/rad.
@@ -260,6 +269,7 @@ impl Default for EkfParams {
             noise: ProcessNoise {
                 lin_per_m: raw.q_lin_per_m,
                 lin_per_rad: raw.q_lin_per_rad,
+                side_per_m: raw.q_side_per_m,
                 yaw_per_m: raw.q_yaw_per_m,
                 yaw_per_rad: raw.q_yaw_per_rad,
                 floor: DEFAULT_Q_FLOOR,
@@ -344,6 +354,7 @@ impl Section for RawEkf {
         let noise = ProcessNoise {
             lin_per_m: check::non_negative("q_lin_per_m", self.q_lin_per_m, "m²/m")?,
             lin_per_rad: check::non_negative("q_lin_per_rad", self.q_lin_per_rad, "m²/rad")?,
+            side_per_m: check::non_negative("q_side_per_m", self.q_side_per_m, "m²/m")?,
             yaw_per_m: check::non_negative("q_yaw_per_m", self.q_yaw_per_m, "rad²/m")?,
             yaw_per_rad: check::non_negative("q_yaw_per_rad", self.q_yaw_per_rad, "rad²/rad")?,
             floor,
@@ -445,6 +456,18 @@ mod tests {
                 let e = r.validate().unwrap_err();
                 assert_eq!(e.key, key, "{bad}");
             }
+        }
+    }
+
+    #[test]
+    fn sideways_noise_is_off_by_default_and_names_its_key() {
+        assert_eq!(EkfParams::default().noise.side_per_m, 0.0);
+        let raw: RawEkf = toml::from_str("q_side_per_m = 0.003").unwrap();
+        assert_eq!(raw.validate().unwrap().noise.side_per_m, 0.003);
+        for bad in ["-0.001", "nan"] {
+            let raw: RawEkf = toml::from_str(&format!("q_side_per_m = {bad}")).unwrap();
+            let e = raw.validate().unwrap_err();
+            assert_eq!(e.key, "q_side_per_m", "{bad}");
         }
     }
 

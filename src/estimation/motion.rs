@@ -156,7 +156,8 @@ pub fn compose_jacobian(yaw: f64, d: &Pose2) -> Matrix3<f64> {
 pub fn body_variances(tw: &Twist, dt: f64, noise: &ProcessNoise) -> [f64; 3] {
     let dist = tw.vx.hypot(tw.vy) * dt;
     let turn = (tw.wz * dt).abs();
-    let lin = noise.lin_per_m * dist + noise.lin_per_rad * turn;
+    let lin =
+        noise.lin_per_m * dist + noise.side_per_m * (tw.vy * dt).abs() + noise.lin_per_rad * turn;
     [
         lin + noise.floor[0] * dt,
         lin + noise.floor[1] * dt,
@@ -281,5 +282,29 @@ mod tests {
         let half = process_noise(0.3, &Twist::new(0.3, 0.1, 0.5), 0.1, &noise);
         assert!((whole - half * 2.0).norm() < 1e-15);
         assert!(whole.symmetric_eigenvalues().iter().all(|e| *e > 0.0));
+    }
+
+    #[test]
+    fn sideways_travel_adds_its_own_variance() {
+        let base = EkfParams::default().noise;
+        let side = ProcessNoise {
+            side_per_m: 0.003,
+            ..base
+        };
+        let dt = 0.5;
+        let q = |tw: Twist, n: &ProcessNoise| body_variances(&tw, dt, n);
+        // Forward: the key changes nothing.
+        assert_eq!(
+            q(Twist::new(0.2, 0.0, 0.3), &side),
+            q(Twist::new(0.2, 0.0, 0.3), &base)
+        );
+        // Sideways or diagonally: its variance per metre of the body-y travel, on both
+        // position axes; the yaw's is unchanged.
+        for tw in [Twist::new(0.0, -0.2, 0.0), Twist::new(0.15, 0.15, 0.1)] {
+            let (a, b) = (q(tw, &side), q(tw, &base));
+            let extra = 0.003 * (tw.vy * dt).abs();
+            assert!((a[0] - b[0] - extra).abs() < 1e-15 && (a[1] - b[1] - extra).abs() < 1e-15);
+            assert_eq!(a[2], b[2]);
+        }
     }
 }

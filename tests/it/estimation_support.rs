@@ -21,6 +21,7 @@ pub fn odometry() -> ProcessNoise {
     ProcessNoise {
         lin_per_m: 1e-4,
         lin_per_rad: 1e-5,
+        side_per_m: 0.0,
         yaw_per_m: 1e-4,
         yaw_per_rad: 2.5e-4,
         floor: [1e-7; 3],
