@@ -864,20 +864,21 @@ impl<'a> Planner<'a> {
                         // In a narrow gap the room side is near too: the heading
                         // among the footprint's other corner towards the wall and the
                         // two along the gap that sees farthest.
-                        let view = |yaw: f64| self.segment_view(w[0], w[1], yaw);
-                        if d.norm() < PERIMETER_VIEW_MIN_LEN
-                            || view(facing_room) >= PERIMETER_MIN_VIEW
-                        {
+                        if d.norm() < PERIMETER_VIEW_MIN_LEN {
                             return Some(facing_room);
                         }
-                        let candidates = [
-                            facing_room,
+                        let view = |yaw: f64| self.segment_view(w[0], w[1], yaw);
+                        let room_view = view(facing_room);
+                        if room_view >= PERIMETER_MIN_VIEW {
+                            return Some(facing_room);
+                        }
+                        let others = [
                             wrap_angle(wall - std::f64::consts::PI + s * corner),
                             travel,
                             wrap_angle(travel + std::f64::consts::PI),
                         ];
-                        let best = candidates.into_iter().map(|yaw| (view(yaw), yaw)).fold(
-                            (f64::NEG_INFINITY, facing_room),
+                        let best = others.into_iter().map(|yaw| (view(yaw), yaw)).fold(
+                            (room_view, facing_room),
                             |a, b| if b.0 > a.0 { b } else { a },
                         );
                         return Some(best.1);
@@ -900,23 +901,21 @@ impl<'a> Planner<'a> {
     fn segment_view(&self, a: Vector2<f64>, b: Vector2<f64>, yaw: f64) -> f64 {
         let dir = Vector2::new(yaw.cos(), yaw.sin());
         let step = self.grid.res;
-        let mut views: Vec<f64> = (0..PERIMETER_VIEW_SAMPLES)
-            .map(|k| {
-                let u = (k as f64 + 0.5) / PERIMETER_VIEW_SAMPLES as f64;
-                let from = a + (b - a) * u;
-                let mut d = 0.0;
-                while d < PERIMETER_VIEW_CAP {
-                    let c = self.grid.clearance_at(from + dir * d);
-                    if c < step {
-                        break;
-                    }
-                    d += c;
+        let mut views: [f64; PERIMETER_VIEW_SAMPLES] = std::array::from_fn(|k| {
+            let u = (k as f64 + 0.5) / PERIMETER_VIEW_SAMPLES as f64;
+            let from = a + (b - a) * u;
+            let mut d = 0.0;
+            while d < PERIMETER_VIEW_CAP {
+                let c = self.grid.clearance_at(from + dir * d);
+                if c < step {
+                    break;
                 }
-                d.min(PERIMETER_VIEW_CAP)
-            })
-            .collect();
+                d += c;
+            }
+            d.min(PERIMETER_VIEW_CAP)
+        });
         views.sort_by(f64::total_cmp);
-        views[views.len() / 2]
+        views[PERIMETER_VIEW_SAMPLES / 2]
     }
 
     /// A leg whose heading may turn while it is driven: a link held at the heading
