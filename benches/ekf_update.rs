@@ -160,7 +160,9 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         gate: EkfParams::default().gate_chi2,
         fixed: Vec::new(),
         // Only the update is benchmarked: β's walk matters for predict alone.
-        bias_walk: ekf.twist_bias().map(|_| [0.0; 6]),
+        bias_walk: ekf
+            .twist_bias()
+            .map(|_| [0.0; roomba::estimation::motion::BIAS_DIM]),
         cov_update: DenseCovUpdate::Joseph,
         range_scale: ekf.range_scale().is_some(),
         lateral_scale: ekf.lateral_scale().is_some(),

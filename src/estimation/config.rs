@@ -91,9 +91,9 @@ pub struct RawEkf {
     /// Estimate the body-twist error of the base (docs/ekf.md, "Twist bias").
     pub estimate_twist_bias: bool,
     /// Prior 1-sigma of the twist error [scale vx, scale vy, scale wz, yaw per m
-    /// forward, yaw per m leftward, crab] (1, 1, 1, rad/m, rad/m, rad).
+    /// forward, yaw per m leftward, crab, shear] (1, 1, 1, rad/m, rad/m, rad, 1).
     pub bias_prior_sigma: Vec<f64>,
-    /// Random-walk 1-sigma of the same six per √s.
+    /// Random-walk 1-sigma of the same seven per √s.
     pub bias_walk_sigma: Vec<f64>,
     /// Prior 1-sigma of the camera's range scale κ (docs/ekf.md, "Range scale"):
     /// every measured tag position is (1 + κ) times the true one. 0 turns it off.
@@ -129,11 +129,13 @@ const MAX_PRIOR_SIGMA_YAW: f64 = std::f64::consts::PI;
 /// Default standstill variance rate: about 0.3 mm and 0.02 degrees per sqrt(s).
 const DEFAULT_Q_FLOOR: [f64; 3] = [1e-7, 1e-7, 1e-7];
 /// Default prior 1-sigma of the twist error: a calibrated base is within about 5 %
-/// on each axis and curves by under 0.1 rad per metre driven.
-const DEFAULT_BIAS_PRIOR_SIGMA: [f64; BIAS_DIM] = [0.05, 0.05, 0.05, 0.1, 0.1, 0.03];
+/// on each axis and curves by under 0.1 rad per metre driven; its diagonal wheel
+/// pairs agree within about 3 %.
+const DEFAULT_BIAS_PRIOR_SIGMA: [f64; BIAS_DIM] = [0.05, 0.05, 0.05, 0.1, 0.1, 0.03, 0.03];
 /// Default random walk of the twist error per √s: slow (battery sag, carpet), about
 /// 1 % and 0.02 rad/m per minute (0.0013 · √60 ≈ 0.01).
-const DEFAULT_BIAS_WALK_SIGMA: [f64; BIAS_DIM] = [0.0013, 0.0013, 0.0013, 0.0026, 0.0026, 0.0004];
+const DEFAULT_BIAS_WALK_SIGMA: [f64; BIAS_DIM] =
+    [0.0013, 0.0013, 0.0013, 0.0026, 0.0026, 0.0004, 0.0013];
 
 /// Default prior 1-sigma of the range scale: a chessboard calibration leaves the focal
 /// length within a percent or two. A wider prior inflates the position sigma until
@@ -203,8 +205,9 @@ pub struct ProcessNoise {
     pub floor: [f64; 3],
 }
 
-/// The twist-error state (docs/ekf.md, "Twist bias"): six numbers β with
-/// vx' = (1 + β₀) vx − β₅ vy, vy' = (1 + β₁) vy + β₅ vx, wz' = (1 + β₂) wz + β₃ vx + β₄ vy.
+/// The twist-error state (docs/ekf.md, "Twist bias"): seven numbers β with
+/// vx' = (1 + β₀) vx + (β₆ − β₅) vy, vy' = (1 + β₁) vy + (β₆ + β₅) vx,
+/// wz' = (1 + β₂) wz + β₃ vx + β₄ vy.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TwistBiasParams {
     /// Prior 1-sigma of β.
@@ -362,12 +365,12 @@ impl Section for RawEkf {
         let prior_sigma = sigmas(
             "bias_prior_sigma",
             &self.bias_prior_sigma,
-            "six non-negative numbers [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward, crab rad]",
+            "seven non-negative numbers [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward, crab rad, shear]",
         )?;
         let walk_sigma = sigmas(
             "bias_walk_sigma",
             &self.bias_walk_sigma,
-            "six non-negative numbers per √s [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward, crab rad]",
+            "seven non-negative numbers per √s [scale vx, scale vy, scale wz, rad/m forward, rad/m leftward, crab rad, shear]",
         )?;
         if self.estimate_twist_bias && prior_sigma.iter().chain(&walk_sigma).all(|s| *s == 0.0) {
             return Err(FieldError::new(

@@ -110,7 +110,7 @@ pub struct Landmark {
 /// The estimated twist error of the base (docs/ekf.md, "Twist bias"): the base drives
 /// vx' = (1 + scale[0]) vx, vy' = (1 + scale[1]) vy and
 /// wz' = (1 + scale[2]) wz + yaw_per_m[0] vx + yaw_per_m[1] vy for the command
-/// (vx, vy, wz), its (vx, vy) turned by the small angle `crab`.
+/// (vx, vy, wz), its (vx, vy) turned by the small angle `crab` and sheared by `shear`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TwistBias {
     /// Relative speed errors along vx, vy and wz (0.02 = 2 % fast).
@@ -121,7 +121,11 @@ pub struct TwistBias {
     /// The angle, rad, by which the base moves off the commanded direction (a camera
     /// mount yawed off its calibration turns every measured motion so).
     pub crab: f64,
-    /// Marginal 1-sigma of the six, in the same order (scale, yaw_per_m, crab).
+    /// The diagonal wheel pairs' speed difference: vx gains `shear` vy and vy gains
+    /// `shear` vx, so a body diagonal (two wheels driven) runs 1 ± shear times its
+    /// command while straight lines and strafes are unchanged.
+    pub shear: f64,
+    /// Marginal 1-sigma of the seven, in the same order (scale, yaw_per_m, crab, shear).
     pub sigma: [f64; BIAS_DIM],
 }
 
@@ -131,6 +135,7 @@ impl TwistBias {
             scale: [b[0], b[1], b[2]],
             yaw_per_m: [b[3], b[4]],
             crab: b[5],
+            shear: b[6],
             sigma,
         }
     }
@@ -291,7 +296,7 @@ pub struct Ekf {
     gate_chi2: f64,
     /// Process noise coefficients.
     noise: ProcessNoise,
-    /// The twist-error model, when estimated (β sits at x[3..9]).
+    /// The twist-error model, when estimated (β sits at x[3..3 + BIAS_DIM]).
     bias: Option<TwistBiasParams>,
     /// Indices of the camera's scales, when estimated, by the measurement row each
     /// scales: [κ (x, along the axis), λ (y, across it)], after β in the robot block.
@@ -1426,7 +1431,7 @@ fn b_run(
 
 /// The robot-landmark rows of the pose columns in the augmented predict:
 /// P[j, pose] ← F_pose P[j, pose] + ∂pose/∂β P[j, β], one pass reading each row's
-/// six β entries once. Not inlined, so the slices arrive as distinct arguments and
+/// seven β entries once. Not inlined, so the slices arrive as distinct arguments and
 /// the loop vectorises.
 #[inline(never)]
 fn predict_rows(
@@ -1438,12 +1443,18 @@ fn predict_rows(
     let [c0, c1, c2] = pose;
     let len = c0.len();
     let (c1, c2) = (&mut c1[..len], &mut c2[..len]);
-    let [b0, b1, b2, b3, b4, b5] = beta.map(|s| &s[..len]);
+    let [b0, b1, b2, b3, b4, b5, b6] = beta.map(|s| &s[..len]);
     let g: [[f64; BIAS_DIM]; 3] = std::array::from_fn(|a| std::array::from_fn(|k| fb[(a, k)]));
     for i in 0..len {
-        let b = [b0[i], b1[i], b2[i], b3[i], b4[i], b5[i]];
+        let b = [b0[i], b1[i], b2[i], b3[i], b4[i], b5[i], b6[i]];
         let dot = |r: &[f64; BIAS_DIM]| {
-            r[0] * b[0] + r[1] * b[1] + r[2] * b[2] + r[3] * b[3] + r[4] * b[4] + r[5] * b[5]
+            r[0] * b[0]
+                + r[1] * b[1]
+                + r[2] * b[2]
+                + r[3] * b[3]
+                + r[4] * b[4]
+                + r[5] * b[5]
+                + r[6] * b[6]
         };
         let yaw = c2[i];
         c0[i] += f2[0] * yaw + dot(&g[0]);

@@ -267,6 +267,7 @@ impl Estimator {
             range_scale: self.ekf.range_scale(),
             lateral_scale: self.ekf.lateral_scale(),
             twist_bias: self.twist_bias().map(|b| (b.scale, b.yaw_per_m, b.crab)),
+            shear: self.twist_bias().map(|b| b.shear),
         }
     }
 
@@ -815,6 +816,10 @@ pub struct Learnt {
     /// The twist error: speed scales (vx, vy, wz), yaw per metre (forward, left) and
     /// the crab, rad (absent when not estimated).
     pub twist_bias: Option<([f64; 3], [f64; 2], f64)>,
+    /// The twist error's shear (absent when not estimated, and in the logs of runs
+    /// from before it was).
+    #[serde(default)]
+    pub shear: Option<f64>,
 }
 
 impl Learnt {
@@ -839,6 +844,9 @@ impl Learnt {
                 yaw[1],
                 crab.to_degrees()
             ));
+            if let (Some(shear), Some(speed)) = (self.shear, parts.last_mut()) {
+                speed.push_str(&format!(", shear {:+.1} %", 100.0 * shear));
+            }
         }
         (!parts.is_empty()).then(|| parts.join("; "))
     }
@@ -856,17 +864,19 @@ mod tests {
             range_scale: None,
             lateral_scale: None,
             twist_bias: None,
+            shear: None,
         };
         assert_eq!(none.line(), None);
         let some = Learnt {
             range_scale: Some((-0.0073, 0.0036)),
             lateral_scale: Some((0.0052, 0.0037)),
             twist_bias: Some(([-0.02, -0.025, 0.025], [0.0, -0.002], 0.0162)),
+            shear: Some(-0.183),
         };
         assert_eq!(
             some.line().unwrap(),
             "camera range -0.73 % (sigma 0.36 %); lateral +0.52 % (sigma 0.37 %); speed errors \
-             vx -2.0 % vy -2.5 % wz +2.5 %, yaw +0.000/-0.002 rad/m, crab +0.93 deg"
+             vx -2.0 % vy -2.5 % wz +2.5 %, yaw +0.000/-0.002 rad/m, crab +0.93 deg, shear -18.3 %"
         );
         let lateral = Learnt {
             lateral_scale: Some((0.01, 0.001)),

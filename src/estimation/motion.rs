@@ -33,17 +33,19 @@ pub fn displacement(tw: &Twist, dt: f64) -> Pose2 {
 }
 
 /// Entries of the twist-error state β (docs/ekf.md, "Twist bias").
-pub const BIAS_DIM: usize = 6;
+pub const BIAS_DIM: usize = 7;
 
 /// The twist the base really drives for the commanded `tw` under the error `b`:
-/// vx' = (1 + b₀) vx − b₅ vy, vy' = (1 + b₁) vy + b₅ vx,
+/// vx' = (1 + b₀) vx − b₅ vy + b₆ vy, vy' = (1 + b₁) vy + b₅ vx + b₆ vx,
 /// wz' = (1 + b₂) wz + b₃ vx + b₄ vy (b₅: the small angle by which the base moves off
-/// the commanded direction, the crab). Linear in the command, so a stopped robot
-/// stays stopped whatever the error.
+/// the commanded direction, the crab; b₆: the shear, the two diagonal wheel pairs
+/// driving at different speed errors, so a body diagonal runs fast one way and slow
+/// the other while straight lines and strafes are right). Linear in the command, so
+/// a stopped robot stays stopped whatever the error.
 pub fn biased_twist(tw: &Twist, b: &[f64; BIAS_DIM]) -> Twist {
     Twist::new(
-        (1.0 + b[0]) * tw.vx - b[5] * tw.vy,
-        (1.0 + b[1]) * tw.vy + b[5] * tw.vx,
+        (1.0 + b[0]) * tw.vx + (b[6] - b[5]) * tw.vy,
+        (1.0 + b[1]) * tw.vy + (b[6] + b[5]) * tw.vx,
         (1.0 + b[2]) * tw.wz + b[3] * tw.vx + b[4] * tw.vy,
     )
 }
@@ -103,6 +105,8 @@ pub fn bias_jacobian(
     jt[(2, 4)] = tw.vy;
     jt[(0, 5)] = -tw.vy;
     jt[(1, 5)] = tw.vx;
+    jt[(0, 6)] = tw.vy;
+    jt[(1, 6)] = tw.vx;
     rot * jd * jt
 }
 
@@ -247,7 +251,7 @@ mod tests {
     fn bias_jacobian_matches_finite_differences() {
         let noise = EkfParams::default().noise;
         let pose = Pose2::new(0.4, -1.2, 2.0);
-        let b = [0.03, -0.02, 0.05, 0.08, -0.04, 0.02];
+        let b = [0.03, -0.02, 0.05, 0.08, -0.04, 0.02, -0.06];
         for (tw, dt) in [
             (Twist::new(0.3, 0.1, -0.9), 0.3),
             (Twist::new(0.2, -0.1, 1e-9), 0.05),

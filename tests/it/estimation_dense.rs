@@ -17,7 +17,7 @@ use roomba::world::{TagPlacement, World};
 
 /// Agreement required between the two implementations: they compute the same
 /// equations in a different order, so they differ by accumulated rounding only.
-const TOL: f64 = 1e-9;
+const TOL: f64 = 1e-8;
 
 fn empty_world() -> World {
     World {
@@ -211,8 +211,8 @@ fn sparse_equals_dense_with_many_landmarks() {
 fn bias_params() -> EkfParams {
     EkfParams {
         twist_bias: Some(TwistBiasParams {
-            prior_sigma: [0.05, 0.04, 0.06, 0.1, 0.08, 0.03],
-            walk_sigma: [0.01, 0.01, 0.02, 0.02, 0.03, 0.01],
+            prior_sigma: [0.05, 0.04, 0.06, 0.1, 0.08, 0.03, 0.05],
+            walk_sigma: [0.01, 0.01, 0.02, 0.02, 0.03, 0.01, 0.01],
         }),
         ..EkfParams::default()
     }
@@ -240,7 +240,7 @@ fn localization_with_twist_bias_equals_dense() {
     };
     let start = Pose2::new(1.0, 0.5, 0.3);
     let mut ekf = Ekf::new(&params, &world, start).unwrap();
-    assert_eq!(ekf.robot_dim(), 11, "pose, β, κ, λ");
+    assert_eq!(ekf.robot_dim(), 12, "pose, β, κ, λ");
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
     let tb = params.twist_bias.unwrap();

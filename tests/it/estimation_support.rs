@@ -7,6 +7,7 @@ use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+use roomba::estimation::motion::BIAS_DIM;
 use roomba::estimation::{ProcessNoise, MEASUREMENT_VARIANCE_FLOOR};
 use roomba::geometry::{wrap_angle, Pose2};
 use roomba::msg::{TagMeasurement, Twist};
@@ -68,7 +69,7 @@ pub struct DenseEkf {
     /// Tags held fixed (localization with exact tags): not in the state.
     pub fixed: Vec<(u32, Pose2)>,
     /// Random-walk sigmas of the twist error β (x[3..9]) when it is in the state.
-    pub bias_walk: Option<[f64; 6]>,
+    pub bias_walk: Option<[f64; BIAS_DIM]>,
     /// How the covariance is updated.
     pub cov_update: DenseCovUpdate,
     /// The camera's range scale κ is in the state, after β.
@@ -103,12 +104,12 @@ impl DenseEkf {
 
     /// Put the twist error β in the state (before any landmark): zero mean, prior
     /// sigmas `prior`, random walk `walk` per √s.
-    pub fn add_twist_bias(&mut self, prior: [f64; 6], walk: [f64; 6]) {
+    pub fn add_twist_bias(&mut self, prior: [f64; BIAS_DIM], walk: [f64; BIAS_DIM]) {
         assert_eq!(self.x.len(), 3, "add β before the landmarks");
-        self.x = self.x.clone().insert_rows(3, 6, 0.0);
-        let mut p = DMatrix::zeros(9, 9);
+        self.x = self.x.clone().insert_rows(3, BIAS_DIM, 0.0);
+        let mut p = DMatrix::zeros(3 + BIAS_DIM, 3 + BIAS_DIM);
         p.view_mut((0, 0), (3, 3)).copy_from(&self.p);
-        for k in 0..6 {
+        for k in 0..BIAS_DIM {
             p[(3 + k, 3 + k)] = prior[k] * prior[k];
         }
         self.p = p;
@@ -143,9 +144,13 @@ impl DenseEkf {
         self.lateral_scale = true;
     }
 
-    /// Entries of the robot block: 3, 9 with β, one more with κ, one more with λ.
+    /// Entries of the robot block: 3, 3 + BIAS_DIM with β, one more with κ, one more with λ.
     pub fn rdim(&self) -> usize {
-        let b = if self.bias_walk.is_some() { 9 } else { 3 };
+        let b = if self.bias_walk.is_some() {
+            3 + BIAS_DIM
+        } else {
+            3
+        };
         b + usize::from(self.range_scale) + usize::from(self.lateral_scale)
     }
 
@@ -186,7 +191,8 @@ impl DenseEkf {
     }
 
     /// Predict with the exponential map, dense F (n x n) and G Q Gᵀ. With β in the
-    /// state the base drives vx (1 + β₀), vy (1 + β₁), wz (1 + β₂) + β₃ vx + β₄ vy,
+    /// state the base drives vx (1 + β₀) + (β₆ − β₅) vy, vy (1 + β₁) + (β₆ + β₅) vx,
+    /// wz (1 + β₂) + β₃ vx + β₄ vy,
     /// and F gets ∂pose/∂β (derived here from the closed form, independently of the
     /// library's series and chain rule).
     pub fn predict(&mut self, dt: f64, cmd: &Twist) {
@@ -194,13 +200,11 @@ impl DenseEkf {
         let yaw = self.x[2];
         let tw = match self.bias_walk {
             Some(_) => {
-                let b = [
-                    self.x[3], self.x[4], self.x[5], self.x[6], self.x[7], self.x[8],
-                ];
-                // β₅ turns the commanded (vx, vy) by a small angle.
+                let b: [f64; BIAS_DIM] = std::array::from_fn(|k| self.x[3 + k]);
+                // β₅ turns the commanded (vx, vy) by a small angle, β₆ shears it.
                 Twist::new(
-                    cmd.vx * (1.0 + b[0]) - b[5] * cmd.vy,
-                    cmd.vy * (1.0 + b[1]) + b[5] * cmd.vx,
+                    cmd.vx * (1.0 + b[0]) + (b[6] - b[5]) * cmd.vy,
+                    cmd.vy * (1.0 + b[1]) + (b[6] + b[5]) * cmd.vx,
                     cmd.wz * (1.0 + b[2]) + b[3] * cmd.vx + b[4] * cmd.vy,
                 )
             }
@@ -246,7 +250,7 @@ impl DenseEkf {
         f[(1, 2)] = d[0];
         if self.bias_walk.is_some() {
             // ∂twist/∂β, then ∂pose/∂β = R ∂d/∂twist ∂twist/∂β.
-            let mut jt = nalgebra::SMatrix::<f64, 3, 6>::zeros();
+            let mut jt = nalgebra::SMatrix::<f64, 3, BIAS_DIM>::zeros();
             jt[(0, 0)] = cmd.vx;
             jt[(1, 1)] = cmd.vy;
             jt[(2, 2)] = cmd.wz;
@@ -254,8 +258,10 @@ impl DenseEkf {
             jt[(2, 4)] = cmd.vy;
             jt[(0, 5)] = -cmd.vy;
             jt[(1, 5)] = cmd.vx;
+            jt[(0, 6)] = cmd.vy;
+            jt[(1, 6)] = cmd.vx;
             let fb = r * jd * jt;
-            f.view_mut((0, 3), (3, 6)).copy_from(&fb);
+            f.view_mut((0, 3), (3, BIAS_DIM)).copy_from(&fb);
         }
         let dist = (tw.vx * tw.vx + tw.vy * tw.vy).sqrt() * dt;
         let turn = th.abs();
@@ -271,7 +277,7 @@ impl DenseEkf {
         let mut q = DMatrix::<f64>::zeros(n, n);
         q.view_mut((0, 0), (3, 3)).copy_from(&q3);
         if let Some(walk) = self.bias_walk {
-            for k in 0..6 {
+            for k in 0..BIAS_DIM {
                 q[(3 + k, 3 + k)] = walk[k] * walk[k] * dt;
             }
         }
@@ -588,6 +594,30 @@ pub fn simulate_driving(
     noise: &ProcessNoise,
     proc_scale: f64,
     told_scale: f64,
+    drives: impl FnMut(&Twist) -> Twist,
+) -> Run {
+    simulate_script(
+        seed,
+        start,
+        start_sigma,
+        tags,
+        noise,
+        (proc_scale, told_scale),
+        &script(),
+        drives,
+    )
+}
+
+/// [`simulate_driving`] along the script `sc`; `scales` is (process, measurement).
+#[allow(clippy::too_many_arguments)]
+pub fn simulate_script(
+    seed: u64,
+    start: Pose2,
+    start_sigma: [f64; 3],
+    tags: &[(u32, Pose2)],
+    noise: &ProcessNoise,
+    (proc_scale, told_scale): (f64, f64),
+    sc: &[(f64, Twist)],
     mut drives: impl FnMut(&Twist) -> Twist,
 ) -> Run {
     use rand::SeedableRng;
@@ -598,8 +628,7 @@ pub fn simulate_driving(
         start.y + start_sigma[1] * gauss(&mut rng),
         start.yaw + start_sigma[2] * gauss(&mut rng),
     );
-    let sc = script();
-    let ticks = (duration(&sc) / TICK).round() as usize;
+    let ticks = (duration(sc) / TICK).round() as usize;
     let mut truth = Vec::with_capacity(ticks + 1);
     let mut commands = Vec::with_capacity(ticks + 1);
     let mut frames = Vec::new();
@@ -618,7 +647,7 @@ pub fn simulate_driving(
                 tags: seen,
             });
         }
-        let tw = command_at(&sc, t);
+        let tw = command_at(sc, t);
         commands.push(tw);
         pose = truth_step(&mut rng, &pose, &drives(&tw), TICK, noise, proc_scale);
     }
