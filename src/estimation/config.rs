@@ -70,7 +70,7 @@ pub struct RawEkf {
     pub landmarks: LandmarkMode,
     /// "covariance" | "fixed": how the world's tags enter (both modes).
     pub landmark_prior: LandmarkPrior,
-    /// Survey 1-sigma of a world tag [x, y, yaw], m, m, rad.
+    /// Survey 1-sigma of a world tag [across its face, along it, yaw], m, m, rad.
     pub landmark_sigma: Vec<f64>,
     /// 1-sigma of the start pose [x, y, yaw], m, m, rad: how well the robot is put
     /// down at the plan's start.
@@ -116,12 +116,17 @@ const DEFAULT_WHEEL_LAG: f64 = 0.1;
 /// misconfiguration (or a units slip, ms for s).
 const MAX_WHEEL_LAG: f64 = 2.0;
 
-/// Default survey 1-sigma of a world tag: hand-taped tags measured with a tape, 2 cm
-/// and 2 degrees.
-const DEFAULT_LANDMARK_SIGMA: [f64; 3] = [0.02, 0.02, 0.035];
+/// Default survey 1-sigma of a world tag [across its face, along it, yaw]: a tag
+/// taped flat on a wall is on the wall (5 mm: its card, and the wall's own place in
+/// the room as taped), and placed along it with a tape, 2 cm and 2 degrees.
+const DEFAULT_LANDMARK_SIGMA: [f64; 3] = [0.005, 0.02, 0.035];
 /// Default start pose 1-sigma: the robot is put down by hand near the plan's start,
 /// 10 cm and 10 degrees (a weak prior: the first tag fix places it in the room).
 const DEFAULT_INITIAL_SIGMA: [f64; 3] = [0.10, 0.10, 0.175];
+/// What `landmark_sigma`'s three numbers are.
+const LANDMARK_SIGMAS: &str = "[across the tag's face, along it, yaw]";
+/// What a pose sigma's three numbers are.
+const POSE_SIGMAS: &str = "[x, y, yaw]";
 /// Largest position sigma of a prior, m: beyond a room's size it says nothing.
 const MAX_PRIOR_SIGMA_XY: f64 = 10.0;
 /// Largest yaw sigma of a prior, rad (π: the heading is unknown).
@@ -302,11 +307,11 @@ fn sigmas<const N: usize>(key: &str, v: &[f64], what: &str) -> Result<[f64; N], 
 
 /// A pose prior's 1-sigma [x, y, yaw]: each in [0, 10] m or [0, π] rad, and all
 /// positive when `positive` (a zero variance in the state makes P singular).
-fn pose_sigmas(key: &str, v: &[f64], positive: bool) -> Result<[f64; 3], FieldError> {
+fn pose_sigmas(key: &str, v: &[f64], positive: bool, names: &str) -> Result<[f64; 3], FieldError> {
     let what = if positive {
-        "three positive numbers [x, y, yaw]"
+        format!("three positive numbers {names}")
     } else {
-        "three non-negative numbers [x, y, yaw]"
+        format!("three non-negative numbers {names}")
     };
     let a = sigmas::<3>(key, v, &format!("{what} (m, m, rad)"))?;
     let limits = [MAX_PRIOR_SIGMA_XY, MAX_PRIOR_SIGMA_XY, MAX_PRIOR_SIGMA_YAW];
@@ -336,7 +341,13 @@ impl Section for RawEkf {
         // In the state (covariance prior) a tag's survey sigma must be positive; held
         // fixed it is not used.
         let landmark_sigma = if self.landmark_prior == LandmarkPrior::Covariance {
-            pose_sigmas("landmark_sigma", &self.landmark_sigma, true).map_err(|e| {
+            pose_sigmas(
+                "landmark_sigma",
+                &self.landmark_sigma,
+                true,
+                LANDMARK_SIGMAS,
+            )
+            .map_err(|e| {
                 FieldError::new(
                     e.key,
                     format!(
@@ -346,9 +357,14 @@ impl Section for RawEkf {
                 )
             })?
         } else {
-            pose_sigmas("landmark_sigma", &self.landmark_sigma, false)?
+            pose_sigmas(
+                "landmark_sigma",
+                &self.landmark_sigma,
+                false,
+                LANDMARK_SIGMAS,
+            )?
         };
-        let initial_sigma = pose_sigmas("initial_sigma", &self.initial_sigma, false)?;
+        let initial_sigma = pose_sigmas("initial_sigma", &self.initial_sigma, false, POSE_SIGMAS)?;
         let floor = sigmas(
             "q_floor",
             &self.q_floor,
@@ -525,6 +541,7 @@ mod tests {
         let e = raw.validate().unwrap_err();
         assert_eq!(e.key, "landmark_sigma");
         assert!(e.message.contains("covariance"), "{e}");
+        assert!(e.message.contains("across the tag's face"), "{e}");
         let raw: RawEkf =
             toml::from_str("landmark_prior = \"fixed\"\nlandmark_sigma = [0.0, 0.0, 0.0]").unwrap();
         assert_eq!(raw.validate().unwrap().landmark_prior, LandmarkPrior::Fixed);

@@ -278,6 +278,26 @@ pub fn predict_pose(est: &PoseEstimate, dt: f64, tw: &Twist, noise: &ProcessNois
     }
 }
 
+/// The survey covariance of a tag at `pose` from `sigma` = [across its face, along
+/// it, yaw] (`[ekf] landmark_sigma`): a tag taped on a wall or an obstacle face lies
+/// on that face, so its position is known far better along the face's normal (the
+/// tag's x axis) than along the face, where the tape measure placed it.
+pub fn survey_covariance(pose: &Pose2, sigma: [f64; 3]) -> Matrix3<f64> {
+    let (s, c) = pose.yaw.sin_cos();
+    let [across, along, yaw] = sigma.map(|v| v * v);
+    Matrix3::new(
+        across * c * c + along * s * s,
+        (across - along) * c * s,
+        0.0,
+        (across - along) * c * s,
+        across * s * s + along * c * c,
+        0.0,
+        0.0,
+        0.0,
+        yaw,
+    )
+}
+
 /// The EKF SLAM filter.
 #[derive(Debug, Clone)]
 pub struct Ekf {
@@ -340,12 +360,10 @@ impl Ekf {
                 .collect::<Vec<_>>()
         };
         let fixed = if covariance { Vec::new() } else { surveyed() };
-        let survey_cov =
-            Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
         let survey = if covariance && !localization {
             surveyed()
                 .into_iter()
-                .map(|(id, pose)| (id, pose, survey_cov))
+                .map(|(id, pose)| (id, pose, survey_covariance(&pose, params.landmark_sigma)))
                 .collect()
         } else {
             Vec::new()
@@ -388,10 +406,9 @@ impl Ekf {
         for (k, t) in tags.iter().enumerate() {
             let pose = Pose2::new(t.pose.x, t.pose.y, t.pose.yaw);
             x.extend_from_slice(&[pose.x, pose.y, pose.yaw]);
-            for a in 0..POSE_DIM {
-                let i = rdim + POSE_DIM * k + a;
-                p[(i, i)] = params.landmark_sigma[a].powi(2);
-            }
+            let i = rdim + POSE_DIM * k;
+            p.fixed_view_mut::<3, 3>(i, i)
+                .copy_from(&survey_covariance(&pose, params.landmark_sigma));
         }
         Ok(Ekf {
             state: State {
@@ -1568,6 +1585,8 @@ fn rejected(reason: RejectReason) -> UpdateOutcome {
 mod tests {
     use super::*;
     use crate::world::TagPlacement;
+    use nalgebra::Vector2;
+    use std::f64::consts::FRAC_PI_2;
 
     fn meas(id: u32, x: f64, y: f64, yaw: f64, var: f64) -> TagMeasurement {
         TagMeasurement {
@@ -1740,6 +1759,51 @@ mod tests {
             UpdateOutcome::Initialized
         );
         assert_eq!(ekf.dim(), 12);
+    }
+
+    #[test]
+    fn a_tag_s_survey_is_tight_across_its_face_and_loose_along_it() {
+        let sigma = [0.005, 0.02, 0.035];
+        // Facing +x (on the x = 0 wall): x is across, y along.
+        let c = survey_covariance(&Pose2::new(0.0, 1.0, 0.0), sigma);
+        assert!((c[(0, 0)] - 0.005f64.powi(2)).abs() < 1e-15);
+        assert!((c[(1, 1)] - 0.02f64.powi(2)).abs() < 1e-15);
+        assert!(c[(0, 1)].abs() < 1e-15 && (c[(2, 2)] - 0.035f64.powi(2)).abs() < 1e-15);
+        // Facing -y (on the top wall): y is across.
+        let c = survey_covariance(&Pose2::new(1.0, 3.0, -FRAC_PI_2), sigma);
+        assert!((c[(1, 1)] - 0.005f64.powi(2)).abs() < 1e-12);
+        assert!((c[(0, 0)] - 0.02f64.powi(2)).abs() < 1e-12);
+        // On a rotated obstacle face: the variance along the normal is the across one.
+        let yaw = 0.6f64;
+        let c = survey_covariance(&Pose2::new(1.0, 1.0, yaw), sigma);
+        let n = Vector2::new(yaw.cos(), yaw.sin());
+        let xy = c.fixed_view::<2, 2>(0, 0);
+        assert!((n.dot(&(xy * n)) - 0.005f64.powi(2)).abs() < 1e-12);
+        assert!(is_spd(&DMatrix::from_column_slice(3, 3, c.as_slice())));
+    }
+
+    #[test]
+    fn a_first_sight_of_a_wall_tag_knows_the_wall_better_than_where_along_it() {
+        // The robot put down 10 cm off (its start prior), seeing only the x = 0 wall's
+        // tag: its distance to that wall comes out to the tag's across-face sigma and
+        // the measurement, its place along the wall only to the tape's 2 cm.
+        let w = World {
+            tags: vec![TagPlacement {
+                id: 9,
+                pose: Pose2::new(0.0, 2.0, 0.0),
+                size: 0.16,
+                height: 0.1,
+            }],
+            ..world()
+        };
+        let truth = Pose2::new(1.0, 2.0, std::f64::consts::PI);
+        let mut ekf = Ekf::new(&base_params(), &w, truth).unwrap();
+        let o = ekf.update(&seen(9, &truth, &w.tags[0].pose, 1e-6));
+        assert!(matches!(o, UpdateOutcome::Applied { .. }), "{o:?}");
+        let cov = ekf.pose().cov;
+        let (sx, sy) = (cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt());
+        assert!(sx < 0.008, "across the wall {sx} m");
+        assert!(sy > 0.015, "along the wall {sy} m");
     }
 
     #[test]

@@ -251,9 +251,8 @@ fn localization_with_twist_bias_equals_dense() {
     if let Some(sigma) = params.lateral_scale {
         dense.add_lateral_scale(sigma);
     }
-    let prior = Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
     for t in &tags {
-        dense.add_prior(t.id, t.pose, prior);
+        dense.add_prior(t.id, t.pose, survey_prior(&t.pose, params.landmark_sigma));
     }
     assert_same(&ekf, &dense, 0);
     for step in 0..300 {
@@ -393,9 +392,8 @@ fn localization_prior_equals_dense() {
     if let Some(sigma) = params.lateral_scale {
         dense.add_lateral_scale(sigma);
     }
-    let prior = Matrix3::from_diagonal(&Vector3::from(params.landmark_sigma.map(|s| s * s)));
     for t in &tags {
-        dense.add_prior(t.id, t.pose, prior);
+        dense.add_prior(t.id, t.pose, survey_prior(&t.pose, params.landmark_sigma));
     }
     assert_same(&ekf, &dense, 0);
     for step in 0..300 {
@@ -420,4 +418,12 @@ fn localization_prior_equals_dense() {
         }
         assert_same(&ekf, &dense, step);
     }
+}
+
+/// A tag's survey prior in `map`, built here from its rotation: `sigma` = [across the
+/// tag's face (its x axis), along it, yaw].
+fn survey_prior(pose: &Pose2, sigma: [f64; 3]) -> Matrix3<f64> {
+    let r = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), pose.yaw);
+    let local = Matrix3::from_diagonal(&Vector3::from(sigma.map(|s| s * s)));
+    r.matrix() * local * r.matrix().transpose()
 }
