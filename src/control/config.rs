@@ -87,7 +87,7 @@ impl Default for RawControl {
             heading_tolerance: 0.05,
             max_position_sigma: 0.15,
             wall_sigmas: 2.5,
-            turn_wall_sigmas: 4.5,
+            turn_wall_sigmas: 4.0,
             localize_sigma: DEFAULT_LOCALIZE_SIGMA,
             // A third of the default first-fix timeout: the first frames have had time
             // to place a robot that sees a tag, and the turn has time to find one.
