@@ -572,6 +572,17 @@ mod tests {
         let e = raw.validate().unwrap_err();
         assert_eq!(e.key, "bias_walk_sigma");
         assert!(e.message.contains("0.001"), "{e}");
+        // A config written for the six-entry twist error names the seven it needs.
+        let raw: RawEkf = toml::from_str(
+            "estimate_twist_bias = true\nbias_prior_sigma = [0.05, 0.05, 0.05, 0.1, 0.1, 0.03]",
+        )
+        .unwrap();
+        let e = raw.validate().unwrap_err();
+        assert_eq!(e.key, "bias_prior_sigma");
+        assert!(
+            e.message.contains("seven") && e.message.contains("shear"),
+            "{e}"
+        );
         let raw: RawEkf = toml::from_str("estimate_twist_bias = true").unwrap();
         let tb = raw.validate().unwrap().twist_bias.unwrap();
         assert_eq!(tb.prior_sigma, DEFAULT_BIAS_PRIOR_SIGMA);

@@ -283,19 +283,7 @@ pub fn predict_pose(est: &PoseEstimate, dt: f64, tw: &Twist, noise: &ProcessNois
 /// on that face, so its position is known far better along the face's normal (the
 /// tag's x axis) than along the face, where the tape measure placed it.
 pub fn survey_covariance(pose: &Pose2, sigma: [f64; 3]) -> Matrix3<f64> {
-    let (s, c) = pose.yaw.sin_cos();
-    let [across, along, yaw] = sigma.map(|v| v * v);
-    Matrix3::new(
-        across * c * c + along * s * s,
-        (across - along) * c * s,
-        0.0,
-        (across - along) * c * s,
-        across * s * s + along * c * c,
-        0.0,
-        0.0,
-        0.0,
-        yaw,
-    )
+    motion::turned_covariance(pose.yaw, sigma.map(|v| v * v))
 }
 
 /// The EKF SLAM filter.

@@ -835,7 +835,7 @@ impl Learnt {
         })
         .collect();
         if let Some((scale, yaw, crab)) = self.twist_bias {
-            parts.push(format!(
+            let mut speed = format!(
                 "speed errors vx {:+.1} % vy {:+.1} % wz {:+.1} %, yaw {:+.3}/{:+.3} rad/m, crab {:+.2} deg",
                 100.0 * scale[0],
                 100.0 * scale[1],
@@ -843,10 +843,11 @@ impl Learnt {
                 yaw[0],
                 yaw[1],
                 crab.to_degrees()
-            ));
-            if let (Some(shear), Some(speed)) = (self.shear, parts.last_mut()) {
+            );
+            if let Some(shear) = self.shear {
                 speed.push_str(&format!(", shear {:+.1} %", 100.0 * shear));
             }
+            parts.push(speed);
         }
         (!parts.is_empty()).then(|| parts.join("; "))
     }

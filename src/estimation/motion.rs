@@ -172,13 +172,18 @@ pub fn body_variances(tw: &Twist, dt: f64, noise: &ProcessNoise) -> [f64; 3] {
 /// The process noise of one step in `map`: the body-frame displacement variances
 /// rotated by the heading at the start of the step.
 pub fn process_noise(yaw: f64, tw: &Twist, dt: f64, noise: &ProcessNoise) -> Matrix3<f64> {
-    let [qx, qy, qyaw] = body_variances(tw, dt, noise);
+    turned_covariance(yaw, body_variances(tw, dt, noise))
+}
+
+/// The covariance in `map` of variances `[x, y, yaw]` along the axes of a frame at
+/// heading `yaw`: R diag(x, y) Rᵀ for the position block, the yaw uncorrelated (the
+/// process noise of a step in the body frame, a tag's survey in its own frame).
+pub fn turned_covariance(yaw: f64, [vx, vy, vyaw]: [f64; 3]) -> Matrix3<f64> {
     let (s, c) = yaw.sin_cos();
-    // R diag(qx, qy) R^T for the position block; yaw is uncorrelated in the body frame.
-    let xx = c * c * qx + s * s * qy;
-    let yy = s * s * qx + c * c * qy;
-    let xy = c * s * (qx - qy);
-    Matrix3::new(xx, xy, 0.0, xy, yy, 0.0, 0.0, 0.0, qyaw)
+    let xx = c * c * vx + s * s * vy;
+    let yy = s * s * vx + c * c * vy;
+    let xy = c * s * (vx - vy);
+    Matrix3::new(xx, xy, 0.0, xy, yy, 0.0, 0.0, 0.0, vyaw)
 }
 
 #[cfg(test)]

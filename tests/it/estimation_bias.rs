@@ -160,6 +160,8 @@ fn compare_with(
                     *s += x / SEEDS as f64;
                 }
             } else {
+                // Off is off: a filter without the state reports none.
+                assert_eq!(e.twist_bias().is_none(), p.twist_bias.is_none());
                 nees_off += tail_mean(&v) / SEEDS as f64;
             }
         }
