@@ -39,11 +39,16 @@ pub const SLIP: [(f64, f64); 3] = [(0.02, 0.08), (0.05, 0.15), (0.03, 0.1)];
 pub const RUG_SIDE: (f64, f64) = (0.5, 1.0);
 /// ... of the rug's extra slip.
 pub const RUG_SLIP: [(f64, f64); 3] = [(0.0, 0.15), (0.0, 0.2), (0.0, 0.15)];
-/// ... of the intrinsics errors: fx, fy (fractions), cx, cy (px): what a chessboard
-/// calibration (`roomba calibrate camera`) leaves; wider is a camera to calibrate
-/// again (docs/benchmarks.md measures what twice this costs).
+/// ... of the intrinsics errors: fx (fraction), fy's error less fx's (fraction), cx,
+/// cy (px): what a chessboard calibration (`roomba calibrate camera`) leaves. It fits
+/// the focal length to a per cent or two, but fx and fy together: their ratio (the
+/// pixels' aspect) to a few tenths of a per cent. Drawn apart (fx and fy each
+/// +-1.5 %, up to 3 % between them) they tilt a head-on tag by 2-4 degrees, which
+/// the motor calibration took for a base curving 0.3 rad/m (docs/benchmarks.md, "The
+/// check drive"); wider is a camera to calibrate again (the same file measures what
+/// twice the focal and centre ranges cost).
 pub const INTRINSICS_ERROR: [(f64, f64); 4] =
-    [(-0.015, 0.015), (-0.015, 0.015), (-4.0, 4.0), (-4.0, 4.0)];
+    [(-0.015, 0.015), (-0.003, 0.003), (-4.0, 4.0), (-4.0, 4.0)];
 /// ... of the distortion errors (the same calibration's).
 pub const DISTORTION_ERROR: [(f64, f64); 5] = [
     (-0.025, 0.025),
@@ -138,7 +143,8 @@ pub fn randomize(params: &mut SimParams, r: u64, width: f64, height: f64) -> Str
         slip: RUG_SLIP.map(|s| round(draw(g, s))),
     });
     let c = &mut params.camera_truth;
-    c.intrinsics_error = INTRINSICS_ERROR.map(|s| round(draw(g, s)));
+    let [fx, aspect, cx, cy] = INTRINSICS_ERROR.map(|s| draw(g, s));
+    c.intrinsics_error = [fx, fx + aspect, cx, cy].map(round);
     c.distortion_error = DISTORTION_ERROR.map(|s| round(draw(g, s)));
     c.mount_error = MOUNT_ERROR.map(|s| round(draw(g, s)));
     c.stamp_offset = round(draw(g, STAMP_OFFSET));
@@ -283,6 +289,14 @@ mod tests {
                 assert!((DEADBAND.0..=DEADBAND.1).contains(&w.deadband));
                 assert!(w.breakaway >= w.deadband && w.breakaway <= w.deadband + 20.0);
             }
+            // One focal length: fx anywhere in its range, fy within the aspect's of it.
+            let [fx, fy, ..] = p.camera_truth.intrinsics_error;
+            let ((lo, hi), (alo, ahi)) = (INTRINSICS_ERROR[0], INTRINSICS_ERROR[1]);
+            assert!((lo..=hi).contains(&fx), "fx {fx}");
+            assert!(
+                fy - fx >= alo - 1e-6 && fy - fx <= ahi + 1e-6,
+                "fx {fx} fy {fy}"
+            );
             let rug = p.rug.unwrap();
             assert!(rug.min[0] >= 0.0 && rug.max[0] <= 2.5 + 1e-9);
             assert!(rug.min[1] >= 0.0 && rug.max[1] <= 2.5 + 1e-9);

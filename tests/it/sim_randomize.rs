@@ -69,10 +69,16 @@ fn the_draw_is_printed_the_same_in_both_commands_and_kept_in_the_meta_record() {
 
 #[test]
 fn a_calibration_refused_head_on_is_retried_off_the_tags_normal() {
-    // R = 10's focal lengths are 2 % off each other: from the tag with the most room,
-    // seen head-on, its strafe reads 1.6 times forward and the fit is refused; put
-    // down again 25 degrees off a tag's normal, it calibrates.
-    let o = calibrate(&["--randomize", "10"]);
+    // A camera whose fx and fy are 2.4 % apart (a poor chessboard calibration; the
+    // randomized ones keep them within 0.3 %): from the tag with the most room, seen
+    // head-on, its strafe reads far from forward and the fit is refused; put down
+    // again 25 degrees off a tag's normal, it calibrates.
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(repo("config.toml")).unwrap()
+        + "\n[sim]\nintrinsics_error = [-0.012, 0.012, 0.0, 0.0]\n";
+    let path = dir.path().join("aspect.toml");
+    std::fs::write(&path, &text).unwrap();
+    let o = calibrate(&["--config", path.to_str().unwrap()]);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(
         o.status.success(),
@@ -82,12 +88,15 @@ fn a_calibration_refused_head_on_is_retried_off_the_tags_normal() {
     let refused = out.find("refused from there: the calibration measured wheels.strafe");
     let again = out.find("put down again facing tag");
     assert!(refused.is_some() && again > refused, "{out}");
-    // The written strafe efficiency is one rollers have (R = 10's truth: 0.93).
+    // The written strafe efficiency is one rollers have: the truth's within 0.15 (the
+    // aspect error still reads in it from 25 degrees off the normal, 0.835 for 0.94).
+    let cfg = roomba::config::Config::parse(&text, &path).unwrap();
+    let truth = (1.0 - cfg.sim.slip[1]) / (1.0 - cfg.sim.slip[0]);
     let strafe: f64 = out
         .lines()
         .find_map(|l| l.strip_prefix("rollers  strafe efficiency "))
         .and_then(|l| l.split_whitespace().next())
         .and_then(|v| v.parse().ok())
         .expect("a rollers line");
-    assert!((strafe - 0.93).abs() < 0.1, "{out}");
+    assert!((strafe - truth).abs() < 0.15, "{strafe} for {truth}: {out}");
 }
