@@ -315,7 +315,7 @@ pub fn measure_axis(
 
 /// `at` turned to face the tag the rig measured it against, when the rig knows where
 /// that tag stands; else `at`.
-fn facing_tag(rig: &dyn Rig, at: Pose2) -> Pose2 {
+pub(super) fn facing_tag(rig: &dyn Rig, at: Pose2) -> Pose2 {
     match rig.tag_position() {
         Some(tag) => {
             let d = tag - at.translation();
@@ -337,7 +337,7 @@ const MAX_STEP_SIDEWAYS: f64 = 0.18;
 const MAX_STEP_SIDE_TURN: f64 = 0.2;
 
 /// A forward ladder whose tag is nearer than this, m, drives each pair backward first.
-const BACK_FIRST_WITHIN: f64 = 0.8;
+pub(super) const BACK_FIRST_WITHIN: f64 = 0.8;
 
 /// Shortest hold the step-length rule gives, s (the wheels' lag is about 0.1 s).
 const MIN_HOLD: f64 = 0.25;
@@ -361,7 +361,12 @@ const HOME_MAX_PULSE: f64 = 0.6;
 /// the tags) when it has drifted: turn first (the tag stays in view), then forward,
 /// then sideways, in short pulses each measured from the tag. A way home that loses
 /// the tag ends quietly: the next step's own check says so.
-fn return_home(rig: &mut dyn Rig, home: &Pose2, now: Pose2, k: usize) -> Result<(), CalibError> {
+pub(super) fn return_home(
+    rig: &mut dyn Rig,
+    home: &Pose2,
+    now: Pose2,
+    k: usize,
+) -> Result<(), CalibError> {
     let far = |p: &Pose2| {
         let d = p.between(home);
         d.translation().norm() > HOME_TOLERANCE_M || wrap_angle(d.yaw).abs() > HOME_TOLERANCE_RAD
@@ -463,6 +468,24 @@ struct Step {
     measured: (f64, f64, Twist),
     /// The pose seen after it.
     after: Pose2,
+}
+
+/// Where the constant body `twist` held for `duration` takes the robot, in its start
+/// body frame: the SE(2) exponential, the inverse of [`twist_of_motion`].
+#[cfg(test)]
+pub(super) fn motion_of_twist(twist: &Twist, duration: f64) -> Pose2 {
+    let (x, y, th) = (
+        twist.vx * duration,
+        twist.vy * duration,
+        twist.wz * duration,
+    );
+    // (x, y) through V(th) = [a -b; b a].
+    let (a, b) = if th.abs() < 1e-9 {
+        (1.0 - th * th / 6.0, th / 2.0)
+    } else {
+        (th.sin() / th, (1.0 - th.cos()) / th)
+    };
+    Pose2::new(a * x - b * y, b * x + a * y, th)
 }
 
 /// The constant body twist that moves the robot by `delta` (start body frame) in

@@ -2,6 +2,8 @@
 //! camera's chessboard calibration: one home for everything that measures the robot.
 //!
 //! - `ladder`: a PWM ladder per motion axis measured from a tag in view;
+//! - `check_drive`: the fitted model asked for the cruising speed each way of each
+//!   translation axis, the base's remaining errors measured from the tag (`[body]`);
 //! - `fit`: a least-squares fit of gain and deadband per axis with its residual, and a
 //!   joint fit of every wheel's own gain and deadband and the rollers' strafe and yaw
 //!   efficiencies from the same steps (the forward, strafe and rotate patterns
@@ -18,6 +20,7 @@
 //! - `spot`: where in the world to put the robot down to calibrate;
 //! - here: the whole procedure ([`calibrate`]) and the atomic write of `calib/motors.toml`.
 
+mod check_drive;
 pub mod chessboard;
 mod fit;
 mod ladder;
@@ -29,6 +32,7 @@ pub mod sim_rig;
 pub mod spot;
 mod tune;
 
+pub use check_drive::{check_drive, fit_body, CheckMove};
 pub use fit::{fit_axis, fit_wheels, identify, screen};
 pub use ladder::{
     measure_axis, twist_of_motion, Axis, AxisFit, AxisPlan, CalibPlan, Sample, MIN_MOVING_STEPS,
@@ -172,6 +176,8 @@ pub struct CalibReport {
     pub fits: [AxisFit; 3],
     /// The joint per-wheel fit of the same samples.
     pub wheels: WheelsCalib,
+    /// The check drive's moves (its fit is `calib.body`).
+    pub moves: Vec<CheckMove>,
     /// PID tuning and step tests.
     pub tuning: Tuning,
     /// The file contents to write.
@@ -217,6 +223,28 @@ impl fmt::Display for CalibReport {
                 " (straight: the steps ask for no bend)"
             }
         )?;
+        if let Some(b) = &self.calib.body {
+            writeln!(
+                f,
+                "check    at {:.2} m/s ({} moves), per m/s asked for: along, across, turn",
+                b.speed,
+                self.moves.len()
+            )?;
+            for (name, col, along) in [
+                ("forward", b.forward, 0),
+                ("backward", b.backward, 0),
+                ("left", b.left, 1),
+                ("right", b.right, 1),
+            ] {
+                writeln!(
+                    f,
+                    "  {name:<8} {:6.1} %  {:+5.1} %  {:+.3} rad/m",
+                    100.0 * col[along],
+                    100.0 * col[1 - along],
+                    col[2]
+                )?;
+            }
+        }
         let t = &self.tuning;
         let loops = [
             (
@@ -281,8 +309,13 @@ pub fn calibrate(
         strafe: fits[1].calib,
         rotate: fits[2].calib,
         wheels: Some(wheels),
+        body: None,
         pid: None,
     };
+    // What the wheels do together at the speed the plan is driven at: the few per
+    // cent each wheel's fit is off add up to a base that curves or crabs.
+    let (body, moves) = check_drive(rig, drive, &calib, control.max_speed)?;
+    calib.body = Some(body);
     let tuning = tune(drive, control, &calib, plan)?;
     calib.pid = Some(tuning.pid);
     // What `roomba run` would refuse to load is not a calibration.
@@ -292,6 +325,7 @@ pub fn calibrate(
     Ok(CalibReport {
         fits,
         wheels,
+        moves,
         tuning,
         calib,
     })

@@ -73,6 +73,20 @@ impl RigEnv for SimRigEnv<'_> {
         let mut lock = self.lock.clone();
         let pose = lock.observe(|| self.observe_once());
         self.lock = lock;
+        // What the tag said against where the robot is (the simulator's truth, in the
+        // world frame; the tag's frame differs from it by the tag's survey error).
+        if let Ok(Some(seen)) = &pose {
+            let t = self.sim.true_pose();
+            tracing::debug!(
+                "observed ({:.3}, {:.3}, {:.3}), truth ({:.3}, {:.3}, {:.3})",
+                seen.x,
+                seen.y,
+                seen.yaw,
+                t.x,
+                t.y,
+                t.yaw
+            );
+        }
         pose
     }
 

@@ -1,7 +1,8 @@
 //! The motor calibration file `calib/motors.toml`: per-wheel gain and deadband with the
 //! per-axis roller efficiencies (`[wheels]`), the per-axis summary (`[forward]`,
-//! `[strafe]`, `[rotate]`, all a file from before per-wheel calibration has), and the
-//! follower's PID gains; parsed with located, validated errors.
+//! `[strafe]`, `[rotate]`, all a file from before per-wheel calibration has), the
+//! body's own errors at cruising speed (`[body]`) and the follower's PID gains;
+//! parsed with located, validated errors.
 
 use super::motor::PWM_MAX;
 use super::DriveError;
@@ -164,6 +165,148 @@ impl WheelsCalib {
     }
 }
 
+/// The base's own errors at cruising speed, as `roomba calibrate`'s check drive
+/// measured them after the wheel fit: for each way of each translation axis, the body
+/// twist the base made per m/s the fitted model was asked for (vx m/s, vy m/s, wz
+/// rad/s per m/s). The wheel fit gets each wheel within a few per cent; what those
+/// few per cent do together (a base that curves 0.3 rad per metre, or crabs as it
+/// strafes) is what a robot driving blind along a wall cannot afford, and is measured
+/// here directly. An exact base is `forward = backward = [1, 0, 0]`, `left = right =
+/// [0, 1, 0]`; the motor model asks for the command whose motion is the request.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BodyCalib {
+    /// Per m/s asked for forward (+x).
+    pub forward: [f64; 3],
+    /// Per m/s asked for backward (-x), signed as a forward command's: an exact base
+    /// gives `[1, 0, 0]` here too.
+    pub backward: [f64; 3],
+    /// Per m/s asked for to the left (+y).
+    pub left: [f64; 3],
+    /// Per m/s asked for to the right (-y), signed as a left command's.
+    pub right: [f64; 3],
+    /// The speed the check drove at, m/s.
+    pub speed: f64,
+}
+
+impl BodyCalib {
+    /// The exact base: motion as asked.
+    pub const EXACT: BodyCalib = BodyCalib {
+        forward: [1.0, 0.0, 0.0],
+        backward: [1.0, 0.0, 0.0],
+        left: [0.0, 1.0, 0.0],
+        right: [0.0, 1.0, 0.0],
+        speed: 0.0,
+    };
+
+    /// The motion (vx, vy, wz) the base makes for the command `u` (vx, vy, wz): each
+    /// translation axis' column for the way it is driven; the yaw as commanded (the
+    /// rotate efficiency already holds the turn in place).
+    pub fn motion(&self, u: [f64; 3]) -> [f64; 3] {
+        let cx = if u[0] >= 0.0 {
+            self.forward
+        } else {
+            self.backward
+        };
+        let cy = if u[1] >= 0.0 { self.left } else { self.right };
+        std::array::from_fn(|k| cx[k] * u[0] + cy[k] * u[1] + if k == 2 { u[2] } else { 0.0 })
+    }
+
+    /// The command whose [`BodyCalib::motion`] is `want`; `None` only where a
+    /// translation block is singular (a validated file never is). The motion is linear
+    /// in each quadrant of the command (the columns of the ways it goes) and
+    /// continuous across them, so the command is the solution of the quadrant it
+    /// lands in: `want`'s own first (a near-exact base's), then the others.
+    pub fn command_for(&self, want: [f64; 3]) -> Option<[f64; 3]> {
+        let solve = |sx: bool, sy: bool| -> Option<[f64; 3]> {
+            let cx = if sx { self.forward } else { self.backward };
+            let cy = if sy { self.left } else { self.right };
+            let det = cx[0] * cy[1] - cy[0] * cx[1];
+            if !(det.abs() > 1e-9) {
+                return None;
+            }
+            let ux = (want[0] * cy[1] - cy[0] * want[1]) / det;
+            let uy = (cx[0] * want[1] - want[0] * cx[1]) / det;
+            Some([ux, uy, want[2] - cx[2] * ux - cy[2] * uy])
+        };
+        let (sx, sy) = (want[0] >= 0.0, want[1] >= 0.0);
+        let mut first = None;
+        for (qx, qy) in [(sx, sy), (!sx, sy), (sx, !sy), (!sx, !sy)] {
+            let u = solve(qx, qy)?;
+            if (u[0] >= 0.0) == qx && (u[1] >= 0.0) == qy {
+                return Some(u);
+            }
+            first.get_or_insert(u);
+        }
+        // Only at a quadrant's edge, within rounding of it.
+        first
+    }
+}
+
+/// A `[body]` speed along the axis driven outside this, per m/s asked for, is not a
+/// base the wheel fit came near but a failed check.
+pub const BODY_ALONG_RANGE: std::ops::RangeInclusive<f64> = 0.5..=1.5;
+/// Largest `[body]` motion across the axis driven, m/s per m/s (a 19 degree crab).
+pub const BODY_MAX_ACROSS: f64 = 0.35;
+/// Largest `[body]` turn per metre driven, rad/m.
+pub const BODY_MAX_YAW: f64 = 2.0;
+
+impl BodyCalib {
+    /// Check every value; the error names `body.<key>` and what was expected.
+    pub fn validate(&self) -> Result<(), FieldError> {
+        if !(self.speed.is_finite() && self.speed > 0.0 && self.speed <= 2.0) {
+            return Err(FieldError::new(
+                "body.speed",
+                format!("must be a speed in (0, 2] (m/s), got {}", self.speed),
+            ));
+        }
+        for (name, col, along) in [
+            ("forward", self.forward, 0),
+            ("backward", self.backward, 0),
+            ("left", self.left, 1),
+            ("right", self.right, 1),
+        ] {
+            let key = format!("body.{name}");
+            if !col.iter().all(|v| v.is_finite()) {
+                return Err(FieldError::new(
+                    key,
+                    format!("must be three finite numbers [vx, vy, wz], got {col:?}"),
+                ));
+            }
+            if !BODY_ALONG_RANGE.contains(&col[along]) {
+                return Err(FieldError::new(
+                    key,
+                    format!(
+                        "its speed along the axis must be in [{}, {}] per m/s asked for, got {} ({col:?})",
+                        BODY_ALONG_RANGE.start(),
+                        BODY_ALONG_RANGE.end(),
+                        col[along]
+                    ),
+                ));
+            }
+            let across = col[1 - along];
+            if across.abs() > BODY_MAX_ACROSS {
+                return Err(FieldError::new(
+                    key,
+                    format!(
+                        "its speed across the axis must be within +-{BODY_MAX_ACROSS} per m/s asked for, got {across} ({col:?})"
+                    ),
+                ));
+            }
+            if col[2].abs() > BODY_MAX_YAW {
+                return Err(FieldError::new(
+                    key,
+                    format!(
+                        "its turn must be within +-{BODY_MAX_YAW} rad per metre, got {} ({col:?})",
+                        col[2]
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Roller efficiencies outside this range are not a slipping wheel but a failed fit.
 const EFFICIENCY_RANGE: std::ops::RangeInclusive<f64> = 0.2..=1.5;
 
@@ -195,6 +338,10 @@ pub struct MotorCalib {
     /// curves as far as the wheels differ).
     #[serde(default)]
     pub wheels: Option<WheelsCalib>,
+    /// The base's errors at cruising speed from the check drive; absent in a file
+    /// written before it (the wheels alone then).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub body: Option<BodyCalib>,
     /// Follower gains; absent until `roomba calibrate` has tuned them.
     #[serde(default)]
     pub pid: Option<PidCalib>,
@@ -217,6 +364,9 @@ struct RawMotorCalib {
     /// As [`MotorCalib::wheels`].
     #[serde(default)]
     wheels: Option<WheelsCalib>,
+    /// As [`MotorCalib::body`].
+    #[serde(default)]
+    body: Option<BodyCalib>,
     /// As [`MotorCalib::pid`].
     #[serde(default)]
     pid: Option<PidCalib>,
@@ -234,6 +384,7 @@ impl From<RawMotorCalib> for MotorCalib {
             strafe: r.strafe,
             rotate: r.rotate,
             wheels: r.wheels,
+            body: r.body,
             pid: r.pid,
         }
     }
@@ -271,6 +422,7 @@ impl Default for MotorCalib {
                 residual: 0.0,
             },
             wheels: None,
+            body: None,
             pid: None,
         }
     }
@@ -398,6 +550,9 @@ impl MotorCalib {
                 ));
             }
         }
+        if let Some(b) = &self.body {
+            b.validate()?;
+        }
         if let Some(p) = &self.pid {
             for (name, g) in [("position", &p.position), ("heading", &p.heading)] {
                 if !g.is_valid() {
@@ -470,6 +625,77 @@ mod tests {
         );
         let e = MotorCalib::parse("[forward]\ngain = 1\n", Path::new("m.toml")).unwrap_err();
         assert!(e.to_string().contains("m.toml"), "{e}");
+    }
+
+    /// A base that curves right going forward and crabs strafing left.
+    const BODY: BodyCalib = BodyCalib {
+        forward: [0.97, -0.03, -0.31],
+        backward: [1.02, 0.01, -0.12],
+        left: [0.08, 0.91, 0.05],
+        right: [0.02, 0.95, -0.2],
+        speed: 0.25,
+    };
+
+    #[test]
+    fn body_round_trip_and_errors() {
+        let c = MotorCalib {
+            body: Some(BODY),
+            ..MotorCalib::default()
+        };
+        let text = c.to_toml("test").unwrap();
+        assert!(text.contains("[body]"), "{text}");
+        assert_eq!(MotorCalib::parse(&text, Path::new("m.toml")).unwrap(), c);
+        // A file from before the check drive reads, without one.
+        let plain = MotorCalib::default().to_toml("test").unwrap();
+        assert!(!plain.contains("[body]"));
+        assert_eq!(
+            MotorCalib::parse(&plain, Path::new("m.toml")).unwrap().body,
+            None
+        );
+        for (from, to, key, what) in [
+            (
+                "left = [0.08, 0.91, 0.05]",
+                "left = [0.08, 0.41, 0.05]",
+                "body.left",
+                "0.41",
+            ),
+            (
+                "forward = [0.97, -0.03, -0.31]",
+                "forward = [0.97, -0.5, -0.31]",
+                "body.forward",
+                "-0.5",
+            ),
+            (
+                "right = [0.02, 0.95, -0.2]",
+                "right = [0.02, 0.95, -2.5]",
+                "body.right",
+                "-2.5",
+            ),
+            ("speed = 0.25", "speed = 0.0", "body.speed", "0"),
+        ] {
+            assert!(text.contains(from), "{from} in {text}");
+            let e = MotorCalib::parse(&text.replace(from, to), Path::new("m.toml")).unwrap_err();
+            let e = e.to_string();
+            assert!(e.contains(key) && e.contains(what), "{to}: {e}");
+        }
+        let short = text.replace("left = [0.08, 0.91, 0.05]", "left = [0.08, 0.91]");
+        assert!(MotorCalib::parse(&short, Path::new("m.toml")).is_err());
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn a_body_command_makes_the_motion_asked_for(
+            vx in -0.4f64..0.4, vy in -0.4f64..0.4, wz in -2.0f64..2.0,
+        ) {
+            let want = [vx, vy, wz];
+            let u = BODY.command_for(want).unwrap();
+            let got = BODY.motion(u);
+            for k in 0..3 {
+                proptest::prop_assert!((got[k] - want[k]).abs() < 1e-9, "{want:?} -> {u:?} -> {got:?}");
+            }
+            // The exact base asks for what it is asked for.
+            proptest::prop_assert_eq!(BodyCalib::EXACT.command_for(want).unwrap(), want);
+        }
     }
 
     #[test]

@@ -7,7 +7,7 @@ pub mod megapi;
 pub mod motor;
 
 pub use calib::{
-    AxisCalib, MotorCalib, MotorCalibFile, PidCalib, WheelCalib, WheelCurve, WheelLine,
+    AxisCalib, BodyCalib, MotorCalib, MotorCalibFile, PidCalib, WheelCalib, WheelCurve, WheelLine,
     WheelsCalib, MAX_CURVATURE,
 };
 pub use config::{DriveParams, PerWheel, RawDrive};

@@ -1,12 +1,13 @@
 //! The motor model and deadband compensation: a body twist becomes four wheel PWMs
 //! through the per-wheel calibration (each wheel's own curve for the way it turns,
 //! inverted: `PWM = sign(w) × (deadband + x(|w|))`, the strafe and yaw parts scaled up
-//! by the rollers' efficiencies), or, for a per-axis file, a line with gain and
+//! by the rollers' efficiencies, the request first taken through the inverse of the
+//! base's measured errors at cruising speed, `[body]`, when the file has them), or, for a per-axis file, a line with gain and
 //! deadband blended over the axes a wheel serves; with the minimum-motion policy
 //! (small moves are lifted above stiction, near-zero commands are exact zeros) and
 //! direction-preserving desaturation.
 
-use super::calib::{AxisCalib, MotorCalib, WheelCalib, WheelCurve};
+use super::calib::{AxisCalib, BodyCalib, MotorCalib, WheelCalib, WheelCurve};
 use super::kinematics::Mecanum;
 use super::DriveParams;
 use crate::msg::{Twist, WheelPwm};
@@ -49,6 +50,9 @@ pub struct MotorModel {
     /// to forward: the inverse divides by it so the body moves as asked. All 1 for a
     /// per-axis file, whose gains already include it.
     efficiency: [f64; 3],
+    /// The base's own errors at cruising speed, when the file has them: the wheels are
+    /// asked for the command whose motion is the request.
+    body: Option<BodyCalib>,
     /// Fastest-wheel speed under which a command is a stop, rad/s.
     rest_wheel_speed: f64,
     /// Fastest-wheel speed a moving command is lifted to, rad/s.
@@ -64,6 +68,7 @@ impl MotorModel {
             wheels: calib.wheels.map(|w| w.to_array()),
             curvature: calib.wheels.map_or(0.0, |w| w.curvature),
             efficiency: calib.wheels.map_or([1.0; 3], |w| [1.0, w.strafe, w.rotate]),
+            body: calib.body,
             rest_wheel_speed: p.rest_wheel_speed,
             min_wheel_speed: p.min_wheel_speed,
         }
@@ -86,7 +91,11 @@ impl MotorModel {
             return stop;
         }
         let cols = self.kin.axis_columns();
-        let u = [twist.vx, twist.vy, twist.wz];
+        let want = [twist.vx, twist.vy, twist.wz];
+        let u = match &self.body {
+            Some(b) => b.command_for(want).unwrap_or(want),
+            None => want,
+        };
         // Contribution of each axis to each wheel's speed, rad/s.
         let mut c = [[0.0; 4]; 3];
         for a in 0..3 {
@@ -199,6 +208,35 @@ mod tests {
         assert_eq!(c.expected, Twist::default());
         let c = m.command(&Twist::new(f64::NAN, 0.0, 0.0));
         assert_eq!(c.pwm, WheelPwm::STOP);
+    }
+
+    #[test]
+    fn a_base_that_curves_is_asked_to_turn_the_other_way() {
+        use crate::drive::BodyCalib;
+        // Curving right 0.3 rad per metre forward, crabbing 4 % to the right.
+        let body = BodyCalib {
+            forward: [0.98, -0.04, -0.3],
+            ..BodyCalib::EXACT
+        };
+        let with = MotorModel::new(
+            &DriveParams::default(),
+            &MotorCalib {
+                body: Some(body),
+                ..MotorCalib::default()
+            },
+        );
+        let want = Twist::new(0.2, 0.0, 0.0);
+        let c = with.command(&want);
+        // The wheels get what the plain model gives for the command that makes `want`.
+        let u = body.command_for([want.vx, want.vy, want.wz]).unwrap();
+        assert!(u[1] > 0.0 && u[2] > 0.05, "{u:?}");
+        assert_eq!(c.pwm, model().command(&Twist::new(u[0], u[1], u[2])).pwm);
+        // What the motion model integrates is still the request.
+        assert_eq!(c.expected, want);
+        // The right wheels (FR, BR) faster than the left ones: the turn to the left.
+        let p = c.pwm.0;
+        assert!(p[1] + p[3] > p[0] + p[2] + 8, "{p:?}");
+        assert_eq!(with.command(&Twist::default()).pwm, WheelPwm::STOP);
     }
 
     #[test]

@@ -167,3 +167,83 @@ fn each_wheel_is_fitted_both_ways_on_a_base_weaker_one_way() {
     // The report prints each wheel's backward line.
     assert!(report.to_string().contains("(backward "), "{report}");
 }
+
+/// The true motion per metre (along, across, turn) of a simulator with `cfg`'s truth
+/// under the PWM `model` gives for `twist`, held `hold` s from rest, then stopped.
+fn driven(
+    cfg: &Config,
+    model: &roomba::drive::MotorModel,
+    twist: roomba::msg::Twist,
+    hold: f64,
+) -> [f64; 3] {
+    let mut sim = cfg.simulator().unwrap();
+    let start = Pose2::new(1.0, 0.6, 0.0);
+    sim.set_true_pose(start).unwrap();
+    sim.set_wheel_pwm(model.command(&twist).pwm);
+    sim.advance(hold).unwrap();
+    sim.set_wheel_pwm(roomba::msg::WheelPwm::STOP);
+    sim.advance(0.8).unwrap();
+    let d = start.between(&sim.true_pose());
+    let travel = d.translation().norm();
+    [d.x / travel, d.y / travel, d.yaw / travel]
+}
+
+#[test]
+fn the_check_drive_measures_what_the_fitted_base_does_and_the_model_undoes_it() {
+    // Robot R = 1 of the robustness matrix: its fitted wheels leave a base that turns
+    // as it drives; the check drive sees it and the motor model then drives straighter.
+    let mut cfg = Config::load(&root("config.toml")).unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let (w, h) = (cfg.world.width, cfg.world.height);
+    roomba::sim::randomize::randomize(&mut cfg.sim, 1, w, h);
+    let camera = CameraModel::load(&root("calib/camera.toml")).unwrap();
+    let plan = CalibPlan {
+        delay: cfg.sim.delay,
+        ..CalibPlan::default()
+    };
+    let report = calibrate_in_sim(&cfg, &camera, Pose2::new(0.6, 1.25, 0.0), &plan).unwrap();
+    eprintln!("{report}");
+    let body = report.calib.body.expect("the check drive's [body]");
+    assert_eq!(report.moves.len(), 8);
+    assert!(
+        report.to_string().contains("check    at 0.25 m/s"),
+        "{report}"
+    );
+    let plain = roomba::drive::MotorModel::new(
+        &cfg.drive,
+        &roomba::drive::MotorCalib {
+            body: None,
+            ..report.calib
+        },
+    );
+    let checked = roomba::drive::MotorModel::new(&cfg.drive, &report.calib);
+    // Each way at the check's speed: what the check measured is what the base does
+    // (its turn per metre within the tag's noise over the check's 0.2 m moves), and
+    // it is undone (driven 0.5 m, so the check's own moves are not what is judged).
+    use roomba::msg::Twist;
+    for (name, twist, col, along) in [
+        ("forward", Twist::new(0.25, 0.0, 0.0), body.forward, 0),
+        ("backward", Twist::new(-0.25, 0.0, 0.0), body.backward, 0),
+        ("left", Twist::new(0.0, 0.25, 0.0), body.left, 1),
+    ] {
+        let before = driven(&cfg, &plain, twist, 2.0);
+        let after = driven(&cfg, &checked, twist, 2.0);
+        // Per metre of travel, signed as the check's columns: per m/s asked for.
+        let sign = (twist.vx + twist.vy).signum();
+        let (turn, fixed) = (sign * before[2], sign * after[2]);
+        eprintln!(
+            "{name}: turn {turn:+.3} rad/m measured {:+.3}, with [body] {fixed:+.3}; across {:+.3} -> {:+.3}",
+            col[2],
+            sign * before[1 - along],
+            sign * after[1 - along]
+        );
+        assert!(
+            (col[2] - turn).abs() < 0.08,
+            "{name}: {col:?} vs {before:?}"
+        );
+        assert!(
+            fixed.abs() < (0.5 * turn.abs()).max(0.04),
+            "{name}: {after:?} vs {before:?}"
+        );
+    }
+}
