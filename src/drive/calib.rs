@@ -222,7 +222,7 @@ impl BodyCalib {
             let cx = if sx { self.forward } else { self.backward };
             let cy = if sy { self.left } else { self.right };
             let det = cx[0] * cy[1] - cy[0] * cx[1];
-            if !(det.abs() > 1e-9) {
+            if det.is_nan() || det.abs() <= 1e-9 {
                 return None;
             }
             let ux = (want[0] * cy[1] - cy[0] * want[1]) / det;
