@@ -12,7 +12,7 @@
 //! (measured: docs/benchmarks.md, "The check drive"): the check trusts the camera's
 //! calibration, as the ladder does.
 
-use super::ladder::{facing_tag, return_home, twist_of_motion, Axis, BACK_FIRST_WITHIN};
+use super::ladder::{face_tag, return_home, twist_of_motion, Axis};
 use super::*;
 use crate::drive::{BodyCalib, MotorModel};
 use crate::geometry::Pose2;
@@ -98,11 +98,7 @@ pub fn check_drive(
     let start = look(rig)?.ok_or_else(|| CalibError::NoTag {
         when: "before the check drive".into(),
     })?;
-    let home = facing_tag(rig, start);
-    return_home(rig, &home, start, 0)?;
-    let near = rig
-        .tag_position()
-        .is_some_and(|tag| (tag - home.translation()).norm() < BACK_FIRST_WITHIN);
+    let (home, near) = face_tag(rig, start)?;
     let mut moves = Vec::with_capacity(4 * CHECK_ROUNDS);
     for round in 0..CHECK_ROUNDS {
         for axis in [Axis::Forward, Axis::Strafe] {

@@ -204,13 +204,9 @@ pub fn measure_axis(
     let start = rig.observe()?.ok_or_else(|| CalibError::NoTag {
         when: format!("before the {} ladder", axis.name()),
     })?;
-    let home = facing_tag(rig, start);
-    return_home(rig, &home, start, 0)?;
     // There first, then back; but a forward ladder that starts near its tag backs away
     // first, or its fastest step would end too close to the tag to see it.
-    let near = rig
-        .tag_position()
-        .is_some_and(|tag| (tag - home.translation()).norm() < BACK_FIRST_WITHIN);
+    let (home, near) = face_tag(rig, start)?;
     let order = if axis == Axis::Forward && near {
         [-1.0, 1.0]
     } else {
@@ -313,9 +309,21 @@ pub fn measure_axis(
     Ok(samples)
 }
 
+/// Turn from `start` to face the tag (the way home, [`facing_tag`]): the pose turned
+/// there, and whether the tag is nearer than [`BACK_FIRST_WITHIN`] (forward moves then
+/// back away first).
+pub(super) fn face_tag(rig: &mut dyn Rig, start: Pose2) -> Result<(Pose2, bool), CalibError> {
+    let home = facing_tag(rig, start);
+    return_home(rig, &home, start, 0)?;
+    let near = rig
+        .tag_position()
+        .is_some_and(|tag| (tag - home.translation()).norm() < BACK_FIRST_WITHIN);
+    Ok((home, near))
+}
+
 /// `at` turned to face the tag the rig measured it against, when the rig knows where
 /// that tag stands; else `at`.
-pub(super) fn facing_tag(rig: &dyn Rig, at: Pose2) -> Pose2 {
+fn facing_tag(rig: &dyn Rig, at: Pose2) -> Pose2 {
     match rig.tag_position() {
         Some(tag) => {
             let d = tag - at.translation();
@@ -337,7 +345,7 @@ const MAX_STEP_SIDEWAYS: f64 = 0.18;
 const MAX_STEP_SIDE_TURN: f64 = 0.2;
 
 /// A forward ladder whose tag is nearer than this, m, drives each pair backward first.
-pub(super) const BACK_FIRST_WITHIN: f64 = 0.8;
+const BACK_FIRST_WITHIN: f64 = 0.8;
 
 /// Shortest hold the step-length rule gives, s (the wheels' lag is about 0.1 s).
 const MIN_HOLD: f64 = 0.25;
