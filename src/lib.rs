@@ -18,7 +18,7 @@
 //! hw           real devices: OpenCV camera, MegaPi serial driver
 //! sim          simulated robot, camera, room, virtual MegaPi
 //! config       the aggregate Config of config.toml
-//! calibration  motor ladder, fits, PID tuning, observation rigs, chessboard
+//! calibration  motor ladder, fits, check drive, PID tuning, observation rigs, chessboard
 //! runlog       records, MCAP writer/reader, Foxglove schemas, sinks (file, live)
 //! metrics      coverage evaluation and the one run summary, from records
 //! runtime      the stages, lock-step and threaded runners, replay, resume, statistics
