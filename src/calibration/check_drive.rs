@@ -9,8 +9,8 @@
 //! then seems to turn by the change of that bias. The tag's centre alone cannot tell a
 //! turn from a sideways drift, and from two distances the base's own variation from
 //! one move to the next (a rug's edge, the wheels' lag) swamps the difference
-//! (measured: docs/benchmarks.md, "The check drive"): the check trusts the camera's
-//! calibration, as the ladder does.
+//! (measured: docs/benchmarks.md, "The camera's aspect and the check drive"): the
+//! check trusts the camera's calibration, as the ladder does.
 
 use super::ladder::{face_tag, return_home, twist_of_motion, Axis};
 use super::*;
@@ -26,7 +26,7 @@ const CHECK_TRAVEL: f64 = 0.2;
 /// Travel of one sideways move, m (the tag moves across the view).
 const CHECK_SIDEWAYS: f64 = 0.15;
 /// Rounds of the four moves; each way's column is the mean of its moves.
-pub const CHECK_ROUNDS: usize = 2;
+const CHECK_ROUNDS: usize = 2;
 
 /// Observations (each the median of a few frames) whose median places the robot
 /// before and after a move: a head-on tag's orientation varies by a degree or two

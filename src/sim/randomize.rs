@@ -45,8 +45,8 @@ pub const RUG_SLIP: [(f64, f64); 3] = [(0.0, 0.15), (0.0, 0.2), (0.0, 0.15)];
 /// pixels' aspect) to a few tenths of a per cent. Drawn apart (fx and fy each
 /// +-1.5 %, up to 3 % between them) they tilt a head-on tag by 2-4 degrees, which
 /// the motor calibration took for a base curving 0.3 rad/m (docs/benchmarks.md, "The
-/// check drive"); wider is a camera to calibrate again (the same file measures what
-/// twice the focal and centre ranges cost).
+/// camera's aspect and the check drive"); wider is a camera to calibrate again (the
+/// same file measures what twice the focal and centre ranges cost).
 pub const INTRINSICS_ERROR: [(f64, f64); 4] =
     [(-0.015, 0.015), (-0.003, 0.003), (-4.0, 4.0), (-4.0, 4.0)];
 /// ... of the distortion errors (the same calibration's).
