@@ -57,6 +57,13 @@ pub struct RawControl {
     /// footprint sweeps its whole circle and the wall ahead counts as much as the one
     /// beside. 0 turns the guard off there.
     pub turn_wall_sigmas: f64,
+    /// The sigmas the guard keeps (driving, not turning) once the position sigma across
+    /// the wall reaches `unsure_sigma`, from `wall_sigmas` at half of it, linearly: an
+    /// unsure robot is one whose tags are behind it, whose error grows before the next
+    /// fix; a sure one keeps `wall_sigmas` and the floor along the walls.
+    pub unsure_wall_sigmas: f64,
+    /// See `unsure_wall_sigmas`, m.
+    pub unsure_sigma: f64,
     /// At the start, hold the wheels at zero until the 1-sigma position uncertainty is
     /// at or below this (the first tag fixes have placed the robot in the room), m;
     /// never above `max_position_sigma` (else it would start only to stop at once).
@@ -88,6 +95,8 @@ impl Default for RawControl {
             max_position_sigma: 0.15,
             wall_sigmas: 2.5,
             turn_wall_sigmas: 4.0,
+            unsure_wall_sigmas: 3.5,
+            unsure_sigma: 0.03,
             localize_sigma: DEFAULT_LOCALIZE_SIGMA,
             // A third of the default first-fix timeout: the first frames have had time
             // to place a robot that sees a tag, and the turn has time to find one.
@@ -128,6 +137,10 @@ pub struct ControlParams {
     pub wall_sigmas: f64,
     /// Sigmas of slack to keep from walls at a turn in place.
     pub turn_wall_sigmas: f64,
+    /// Sigmas of slack to keep from walls once unsure.
+    pub unsure_wall_sigmas: f64,
+    /// m.
+    pub unsure_sigma: f64,
     /// m.
     pub localize_sigma: f64,
     /// s.
@@ -160,6 +173,8 @@ impl RawControl {
             max_position_sigma: self.max_position_sigma,
             wall_sigmas: self.wall_sigmas,
             turn_wall_sigmas: self.turn_wall_sigmas,
+            unsure_wall_sigmas: self.unsure_wall_sigmas,
+            unsure_sigma: self.unsure_sigma,
             localize_sigma: self.localize_sigma,
             search_turn_after: self.search_turn_after,
             settle_time: self.settle_time,
@@ -199,6 +214,14 @@ impl Section for RawControl {
             10.0,
             "sigmas",
         )?;
+        check::in_range(
+            "unsure_wall_sigmas",
+            self.unsure_wall_sigmas,
+            self.wall_sigmas,
+            10.0,
+            "sigmas (at least wall_sigmas)",
+        )?;
+        check::in_range("unsure_sigma", self.unsure_sigma, 0.001, 1.0, "m")?;
         check::in_range(
             "localize_sigma",
             self.localize_sigma,
@@ -247,5 +270,17 @@ mod tests {
         }
         let r: RawControl = toml::from_str("localize_sigma = 0.15").unwrap();
         assert_eq!(r.validate().unwrap().localize_sigma, 0.15);
+        // The unsure sigmas are at least the sure ones; the unsure sigma a length.
+        let r: RawControl = toml::from_str("wall_sigmas = 3.0\nunsure_wall_sigmas = 2.0").unwrap();
+        let e = r.validate().unwrap_err();
+        assert_eq!(e.key, "unsure_wall_sigmas");
+        assert!(
+            e.message.contains('2') && e.message.contains("wall_sigmas"),
+            "{e}"
+        );
+        for bad in ["0.0", "nan", "2.0"] {
+            let r: RawControl = toml::from_str(&format!("unsure_sigma = {bad}")).unwrap();
+            assert_eq!(r.validate().unwrap_err().key, "unsure_sigma", "{bad}");
+        }
     }
 }

@@ -35,6 +35,11 @@ pub struct WallGuard {
     /// Largest shift from one wall or obstacle, m: the guard never keeps the robot
     /// further off a wall than this beyond its plan (the sweep's own margin).
     max_push: f64,
+    /// The sigmas driving (not turning) once the sigma across a wall is `unsure_sigma`,
+    /// from `sigmas` at half of it ([`WallGuard::unsure`]).
+    unsure_sigmas: f64,
+    /// See `unsure_sigmas`, m.
+    unsure_sigma: f64,
 }
 
 impl WallGuard {
@@ -47,7 +52,32 @@ impl WallGuard {
             sigmas,
             turn_sigmas,
             max_push,
+            unsure_sigmas: sigmas,
+            unsure_sigma: f64::INFINITY,
         }
+    }
+
+    /// The same guard keeping `unsure_sigmas` sigmas, driving, once the sigma across a
+    /// wall is `unsure_sigma` (from its `sigmas` at half of it, linearly). The error
+    /// of a robot that sure stays that small until the next fix; one whose sigma has
+    /// grown is one whose tags are behind it, and its error grows on before the next.
+    pub fn unsure(mut self, unsure_sigmas: f64, unsure_sigma: f64) -> Self {
+        self.unsure_sigmas = unsure_sigmas;
+        self.unsure_sigma = unsure_sigma;
+        self
+    }
+
+    /// The sigmas kept for a sigma of `sigma` across a wall.
+    fn sigmas_for(&self, sigma: f64, turning: bool) -> f64 {
+        if turning {
+            return self.turn_sigmas;
+        }
+        let half = 0.5 * self.unsure_sigma;
+        let grown = ((sigma - half) / half).clamp(0.0, 1.0);
+        if grown.is_nan() {
+            return self.sigmas;
+        }
+        self.sigmas + (self.unsure_sigmas - self.sigmas) * grown
     }
 
     /// The robot's radius it guards, m.
@@ -73,17 +103,18 @@ impl WallGuard {
             push: 0.0,
         };
         let p = est.pose.translation();
-        let sigmas = if turning {
+        let base = if turning {
             self.turn_sigmas
         } else {
             self.sigmas
         };
-        if sigmas <= 0.0 || !p.x.is_finite() || !p.y.is_finite() {
+        if base <= 0.0 || !p.x.is_finite() || !p.y.is_finite() {
             return none;
         }
         let clearance = self.world.clearance(p);
         // Cheap exit: even the largest sigma fits with the room to spare.
         let sigma = est.position_sigma();
+        let sigmas = self.sigmas_for(sigma, turning);
         let exceeds = (sigmas * sigma).partial_cmp(&(clearance - self.radius))
             == Some(std::cmp::Ordering::Greater);
         if !exceeds || clearance <= 0.0 {
@@ -96,7 +127,8 @@ impl WallGuard {
         let reach = self.radius + sigmas * sigma;
         self.for_each_boundary(p, reach, |distance, away| {
             let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
-            let want = (sigmas * sigma_along - (distance - self.radius)).clamp(0.0, self.max_push);
+            let k = self.sigmas_for(sigma_along, turning);
+            let want = (k * sigma_along - (distance - self.radius)).clamp(0.0, self.max_push);
             shift -= away * want;
         });
         let mut steer = *est;
@@ -181,6 +213,26 @@ mod tests {
         assert_eq!(g.steer_by(&e, false).push, 0.0);
         // The shift is capped.
         assert!((g.steer_by(&est(1.0, 0.145, 0.2), false).push - 0.05).abs() < 1e-9);
+    }
+
+    #[test]
+    fn an_unsure_robot_keeps_more_sigmas_a_sure_one_the_same() {
+        // 2.5 sigmas while sure, 3.5 once the sigma is 3 cm, rising from 1.5 cm.
+        let g = WallGuard::new(&room(), 0.125, 2.5, 4.0, 0.2).unsure(3.5, 0.03);
+        let plain = WallGuard::new(&room(), 0.125, 2.5, 4.0, 0.2);
+        // Sure (1 cm, 2 cm of slack to the bottom wall): as without it.
+        let sure = est(1.0, 0.145, 0.01);
+        assert_eq!(g.steer_by(&sure, false), plain.steer_by(&sure, false));
+        assert!((g.steer_by(&sure, false).push - 0.005).abs() < 1e-9);
+        // Unsure (3 cm): 3.5 sigmas, 10.5 - 2 cm = 8.5 cm, against 5.5 cm.
+        let unsure = est(1.0, 0.145, 0.03);
+        assert!((g.steer_by(&unsure, false).push - 0.085).abs() < 1e-9);
+        assert!((plain.steer_by(&unsure, false).push - 0.055).abs() < 1e-9);
+        // Half way (2.25 cm): 3 sigmas.
+        let between = est(1.0, 0.145, 0.0225);
+        assert!((g.steer_by(&between, false).push - (3.0 * 0.0225 - 0.02)).abs() < 1e-9);
+        // A turn in place keeps its own sigmas.
+        assert_eq!(g.steer_by(&unsure, true), plain.steer_by(&unsure, true));
     }
 
     #[test]

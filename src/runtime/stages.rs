@@ -490,7 +490,8 @@ impl ControlStage {
                 cfg.control.wall_sigmas,
                 cfg.control.turn_wall_sigmas,
                 cfg.planner.margin,
-            ),
+            )
+            .unsure(cfg.control.unsure_wall_sigmas, cfg.control.unsure_sigma),
             motor: MotorModel::new(&cfg.drive, calib),
             limits,
             reached: 0,
