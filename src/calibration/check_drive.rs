@@ -12,7 +12,7 @@
 //! (measured: docs/benchmarks.md, "The camera's aspect and the check drive"): the
 //! check trusts the camera's calibration, as the ladder does.
 
-use super::ladder::{face_tag, return_home, twist_of_motion, Axis};
+use super::ladder::{drive_on, face_tag, return_home, twist_of_motion, Axis};
 use super::*;
 use crate::drive::{BodyCalib, MotorModel};
 use crate::geometry::Pose2;
@@ -163,13 +163,7 @@ fn check_move(
     let before = look(rig)?.ok_or_else(|| CalibError::NoTag {
         when: what("before"),
     })?;
-    let on = rig.drive(cmd.pwm, travel / asked.abs())?;
-    if !(on.is_finite() && on > 0.0) {
-        return Err(CalibError::Rig {
-            when: what("during"),
-            message: format!("reported an on-time of {on} s"),
-        });
-    }
+    let on = drive_on(rig, cmd.pwm, travel / asked.abs(), || what("during"))?;
     let after = look(rig)?.ok_or_else(|| CalibError::NoTag {
         when: what("after"),
     })?;

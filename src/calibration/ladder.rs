@@ -438,13 +438,12 @@ fn measure_step(
     // Lossless: |pwm| ≤ 255 (checked by the caller).
     let p = pwm.round() as i16;
     let pat = axis.pattern();
-    let on = rig.drive(WheelPwm(std::array::from_fn(|i| pat[i] * p)), hold)?;
-    if !(on.is_finite() && on > 0.0) {
-        return Err(CalibError::Rig {
-            when: step("during"),
-            message: format!("reported an on-time of {on} s"),
-        });
-    }
+    let on = drive_on(
+        rig,
+        WheelPwm(std::array::from_fn(|i| pat[i] * p)),
+        hold,
+        || step("during"),
+    )?;
     let after = rig.observe()?.ok_or_else(|| CalibError::NoTag {
         when: step("after"),
     })?;
@@ -467,6 +466,24 @@ fn measure_step(
         ),
         after,
     })
+}
+
+/// Drive `pwm` for `hold` on `rig` and return the on-time it reports, which must be a
+/// positive duration (`when` names the step in the error otherwise).
+pub(super) fn drive_on(
+    rig: &mut dyn Rig,
+    pwm: WheelPwm,
+    hold: f64,
+    when: impl FnOnce() -> String,
+) -> Result<f64, CalibError> {
+    let on = rig.drive(pwm, hold)?;
+    if !(on.is_finite() && on > 0.0) {
+        return Err(CalibError::Rig {
+            when: when(),
+            message: format!("reported an on-time of {on} s"),
+        });
+    }
+    Ok(on)
 }
 
 /// One measured ladder step.

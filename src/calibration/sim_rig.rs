@@ -75,7 +75,7 @@ impl RigEnv for SimRigEnv<'_> {
         self.lock = lock;
         // What the tag said against where the robot is (the simulator's truth, in the
         // world frame; the tag's frame differs from it by the tag's survey error).
-        if let Ok(Some(seen)) = &pose {
+        if let (Ok(Some(seen)), true) = (&pose, tracing::enabled!(tracing::Level::DEBUG)) {
             let t = self.sim.true_pose();
             tracing::debug!(
                 "observed ({:.3}, {:.3}, {:.3}), truth ({:.3}, {:.3}, {:.3})",
