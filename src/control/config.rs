@@ -64,6 +64,14 @@ pub struct RawControl {
     pub unsure_wall_sigmas: f64,
     /// See `unsure_wall_sigmas`, m.
     pub unsure_sigma: f64,
+    /// Once the guard lacks more than this much room (its sigmas do not fit where the
+    /// robot is, even shifted), the robot stops, turns in place to where the map says
+    /// a tag is in view and holds for a fix before driving on, m.
+    pub look_short: f64,
+    /// Longest hold of such a look at its heading, s (0: never look).
+    pub look_hold: f64,
+    /// Drive at least this far between two looks, m.
+    pub look_every: f64,
     /// At the start, hold the wheels at zero until the 1-sigma position uncertainty is
     /// at or below this (the first tag fixes have placed the robot in the room), m;
     /// never above `max_position_sigma` (else it would start only to stop at once).
@@ -97,6 +105,9 @@ impl Default for RawControl {
             turn_wall_sigmas: 4.0,
             unsure_wall_sigmas: 3.5,
             unsure_sigma: 0.03,
+            look_short: 0.01,
+            look_hold: 3.0,
+            look_every: 0.5,
             localize_sigma: DEFAULT_LOCALIZE_SIGMA,
             // A third of the default first-fix timeout: the first frames have had time
             // to place a robot that sees a tag, and the turn has time to find one.
@@ -141,6 +152,12 @@ pub struct ControlParams {
     pub unsure_wall_sigmas: f64,
     /// m.
     pub unsure_sigma: f64,
+    /// Room the guard may lack before the robot looks for a tag, m.
+    pub look_short: f64,
+    /// Longest hold of a look, s (0: never look).
+    pub look_hold: f64,
+    /// Distance between two looks, m.
+    pub look_every: f64,
     /// m.
     pub localize_sigma: f64,
     /// s.
@@ -175,6 +192,9 @@ impl RawControl {
             turn_wall_sigmas: self.turn_wall_sigmas,
             unsure_wall_sigmas: self.unsure_wall_sigmas,
             unsure_sigma: self.unsure_sigma,
+            look_short: self.look_short,
+            look_hold: self.look_hold,
+            look_every: self.look_every,
             localize_sigma: self.localize_sigma,
             search_turn_after: self.search_turn_after,
             settle_time: self.settle_time,
@@ -222,6 +242,9 @@ impl Section for RawControl {
             "sigmas (at least wall_sigmas)",
         )?;
         check::in_range("unsure_sigma", self.unsure_sigma, 0.001, 1.0, "m")?;
+        check::in_range("look_short", self.look_short, 0.0, 1.0, "m")?;
+        check::in_range("look_hold", self.look_hold, 0.0, 60.0, "s")?;
+        check::in_range("look_every", self.look_every, 0.0, 100.0, "m")?;
         check::in_range(
             "localize_sigma",
             self.localize_sigma,
@@ -281,6 +304,17 @@ mod tests {
         for bad in ["0.0", "nan", "2.0"] {
             let r: RawControl = toml::from_str(&format!("unsure_sigma = {bad}")).unwrap();
             assert_eq!(r.validate().unwrap_err().key, "unsure_sigma", "{bad}");
+        }
+        for (key, bad) in [
+            ("look_short", "-0.01"),
+            ("look_short", "nan"),
+            ("look_hold", "61.0"),
+            ("look_hold", "-1.0"),
+            ("look_every", "inf"),
+        ] {
+            let r: RawControl = toml::from_str(&format!("{key} = {bad}")).unwrap();
+            let e = r.validate().unwrap_err();
+            assert_eq!(e.key, key, "{bad}: {e}");
         }
     }
 }

@@ -82,6 +82,9 @@ pub enum StopReason {
     InvalidPose,
     /// Backing off a contact (the run's control stage drives the back-off).
     Contact,
+    /// Turned to look for a tag, holding for a fix (the run's control stage drives
+    /// the look).
+    Looking,
 }
 
 impl std::fmt::Display for StopReason {
@@ -93,6 +96,7 @@ impl std::fmt::Display for StopReason {
             ),
             StopReason::InvalidPose => write!(f, "pose estimate is not finite"),
             StopReason::Contact => write!(f, "backing off a contact"),
+            StopReason::Looking => write!(f, "looking for a tag"),
         }
     }
 }
@@ -307,6 +311,14 @@ impl Follower {
         } else {
             false
         }
+    }
+
+    /// Something else drives the base for now (a look): the follower starts again from
+    /// rest where it is, with its loops reset and no rotation in place half done.
+    pub fn pause(&mut self) {
+        self.spin = None;
+        self.reset_loops();
+        self.last = Twist::default();
     }
 
     /// One control step at `now` with the current pose estimate.

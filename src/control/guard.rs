@@ -17,6 +17,11 @@ pub struct Guarded {
     pub steer: PoseEstimate,
     /// How far it was moved towards the nearest wall, m.
     pub push: f64,
+    /// How much room the guard's sigmas still lack after the shift, m: the largest,
+    /// over the walls and obstacles within reach, of the sigmas across one less its
+    /// slack and less what the shift gained from it. Zero where they fit; positive in
+    /// a gap narrower than the sigmas (the pushes cancel) or past the largest shift.
+    pub short: f64,
 }
 
 /// Shifts the estimate the follower steers by towards the nearest wall or obstacle.
@@ -101,6 +106,7 @@ impl WallGuard {
         let none = Guarded {
             steer: *est,
             push: 0.0,
+            short: 0.0,
         };
         let p = est.pose.translation();
         let base = if turning {
@@ -131,12 +137,21 @@ impl WallGuard {
             let want = (k * sigma_along - (distance - self.radius)).clamp(0.0, self.max_push);
             shift -= away * want;
         });
+        // The shift moves the steered pose towards the walls: the robot, steered back,
+        // gains `-shift · away` of room from each.
+        let mut short = 0.0f64;
+        self.for_each_boundary(p, reach, |distance, away| {
+            let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
+            let k = self.sigmas_for(sigma_along, turning);
+            short = short.max(k * sigma_along - (distance - self.radius) + shift.dot(&away));
+        });
         let mut steer = *est;
         steer.pose.x += shift.x;
         steer.pose.y += shift.y;
         Guarded {
             steer,
             push: shift.norm(),
+            short,
         }
     }
 
@@ -241,6 +256,7 @@ mod tests {
         let none = |e: PoseEstimate| Guarded {
             steer: e,
             push: 0.0,
+            short: 0.0,
         };
         // Far from walls; by a wall with 2 sigma plus the room to spare.
         for e in [est(1.0, 1.0, 0.1), est(1.0, 0.195, 0.009)] {
@@ -283,6 +299,29 @@ mod tests {
             x += 0.2 * (0.15 - g.steer_by(&est(x, 1.0, 0.03), false).steer.pose.x);
         }
         assert!(x > 0.15 && x < 0.16, "{x}");
+    }
+
+    #[test]
+    fn what_the_shift_cannot_make_room_for_is_short() {
+        let g = WallGuard::new(&room(), 0.125, 2.0, 2.0, 0.05);
+        // 2 cm of slack, 2 x 2.5 cm asked: the 3 cm shift makes the room.
+        assert!(g.steer_by(&est(1.0, 0.145, 0.025), false).short.abs() < 1e-9);
+        // 2 x 10 cm asked: 18 cm, of which the largest shift makes 5.
+        let r = g.steer_by(&est(1.0, 0.145, 0.1), false);
+        assert!((r.short - 0.13).abs() < 1e-9, "{r:?}");
+        // At the middle of a 0.32 m corridor the pushes cancel: each side lacks
+        // 2 x 3 cm less its 3.5 cm of slack.
+        let mut w = room();
+        w.obstacles.push(crate::geometry::Rect::new(
+            Vector2::new(1.16, 1.0),
+            Vector2::new(1.68, 1.0),
+            0.0,
+        ));
+        let g = WallGuard::new(&w, 0.125, 2.0, 2.0, 0.05);
+        let r = g.steer_by(&est(0.16, 1.0, 0.03), false);
+        assert!(r.push < 1e-6 && (r.short - 0.025).abs() < 1e-6, "{r:?}");
+        // Sure enough there: nothing short.
+        assert_eq!(g.steer_by(&est(0.16, 1.0, 0.01), false).short, 0.0);
     }
 
     #[test]

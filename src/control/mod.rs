@@ -1,10 +1,11 @@
-//! PID, the waypoint follower, its wall guard, contact detection and the base model
-//! it is tuned and tested on (pure library).
+//! PID, the waypoint follower, its wall guard, looking for a tag, contact detection
+//! and the base model it is tuned and tested on (pure library).
 
 mod config;
 pub mod contact;
 pub mod follower;
 mod guard;
+pub mod look;
 pub mod pid;
 
 pub use config::{ControlParams, RawControl};
@@ -13,6 +14,7 @@ pub use follower::{
     expected_duration, FollowStatus, Follower, FollowerOutput, Progress, StopReason,
 };
 pub use guard::{Guarded, WallGuard};
+pub use look::{LookParams, LookStep, Looker, LOOK_EVENT};
 pub use pid::{Pid, PidGains};
 
 /// Errors of the control library.

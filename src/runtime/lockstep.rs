@@ -202,7 +202,8 @@ fn run_into(
         stop_after: setup.stop_after,
         ..RunLimits::from_config(cfg, &setup.plan)
     };
-    let mut control = ControlStage::new(cfg, &setup.calib, &setup.plan, limits)?;
+    let mut control =
+        ControlStage::new(cfg, &setup.calib, Some(&setup.camera), &setup.plan, limits)?;
     if let Some(r) = resume {
         control.resume(r, &setup.plan)?;
     }

@@ -11,6 +11,7 @@ use crate::msg::{PoseEstimate, TagDetections, Twist};
 use crate::planning::PlanFile;
 use crate::runlog::{Record, RunLog};
 use crate::time::{Stamped, Time};
+use crate::vision::CameraModel;
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::path::Path;
@@ -68,16 +69,24 @@ fn twist_bits(t: &Twist) -> [u64; 3] {
 
 /// Replay `log`.
 pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
-    let Some((config_toml, plan_csv, motors_toml, start, resumed)) =
+    let Some((config_toml, plan_csv, motors_toml, camera_toml, start, resumed)) =
         log.records.iter().find_map(|r| match r {
             Record::Meta {
                 config_toml,
                 plan_csv,
                 motors_toml,
+                camera_toml,
                 start,
                 resumed,
                 ..
-            } => Some((config_toml, plan_csv, motors_toml, *start, resumed)),
+            } => Some((
+                config_toml,
+                plan_csv,
+                motors_toml,
+                camera_toml,
+                *start,
+                resumed,
+            )),
             _ => None,
         })
     else {
@@ -115,7 +124,16 @@ pub fn replay(log: &RunLog) -> Result<ReplayReport, PipelineError> {
         Some(r) => EstimatorStage::resumed(&cfg, t0, r)?,
         None => EstimatorStage::new(&cfg, t0, Pose2::new(x, y, yaw))?,
     };
-    let mut control = ControlStage::new(&cfg, &calib, &plan.waypoints, limits)?;
+    // The camera the run predicted its looks for a tag with.
+    let camera = if camera_toml.trim().is_empty() {
+        None
+    } else {
+        Some(
+            CameraModel::parse(camera_toml, &log.path.join("meta:camera.toml"))
+                .map_err(|e| bad(log, &format!("stored camera calibration: {e}")))?,
+        )
+    };
+    let mut control = ControlStage::new(&cfg, &calib, camera.as_ref(), &plan.waypoints, limits)?;
     if let Some(r) = resumed {
         control.resume(r, &plan.waypoints)?;
     }

@@ -12,7 +12,7 @@ use crate::control::contact::{
 };
 use crate::control::{
     expected_duration, ContactWatch, ControlParams, FollowStatus, Follower, FollowerOutput,
-    StopReason, WallGuard,
+    Guarded, LookParams, LookStep, Looker, StopReason, WallGuard, LOOK_EVENT,
 };
 use crate::drive::{MotorCalib, MotorCommand, MotorModel, PidCalib};
 use crate::estimation::{Estimator, UpdateOutcome};
@@ -24,6 +24,7 @@ use crate::planning::grid::squared_edt;
 use crate::planning::{link, touch_up, PlannerParams, Waypoint};
 use crate::runlog::Resumed;
 use crate::time::{Stamped, Time};
+use crate::vision::{CameraModel, ViewPredictor};
 use crate::world::{Robot, World};
 use nalgebra::{Matrix3, Vector2, Vector3};
 
@@ -35,6 +36,11 @@ pub const RECOVERY_YAW_RATE: f64 = 0.5;
 /// (x m, y m, yaw rad): the base coasting after its last estimate (a turn at a row end
 /// goes on for a few degrees once the wheels are stopped), and a nudge.
 pub const RESUME_SIGMA: [f64; 3] = [0.02, 0.02, 0.1];
+
+/// Turn rate of a look for a tag, rad/s (at most `[control] max_yaw_rate`): the
+/// rate the search turn's camera is known to keep tags sharp at, doubled, since a
+/// look turns to a tag it knows of instead of sweeping for one.
+const LOOK_YAW_RATE: f64 = 1.0;
 
 /// Event text when the follower gave a waypoint up for lack of progress.
 pub const STUCK_EVENT: &str = "stuck";
@@ -376,6 +382,10 @@ pub struct ControlStage {
     detour: Option<Follower>,
     /// When the distance left last shrank by [`STUCK_PROGRESS`], and to what.
     progressed: Option<(Time, f64)>,
+    /// Where the map says the camera sees tags from, for a look.
+    views: Option<ViewPredictor>,
+    /// Looks for a tag when the guard lacks room.
+    look: Looker,
 }
 
 /// The parts of the config the stage plans and builds followers with after its start.
@@ -455,10 +465,13 @@ impl ControlStage {
         }
     }
 
-    /// The stage for `plan`, with the calibration's tuned gains when it has them.
+    /// The stage for `plan`, with the calibration's tuned gains when it has them and
+    /// `camera` (the calibrated one) to predict which tags a look would see (without
+    /// one, the robot never looks).
     pub fn new(
         cfg: &Config,
         calib: &MotorCalib,
+        camera: Option<&CameraModel>,
         plan: &[Waypoint],
         limits: RunLimits,
     ) -> Result<Self, PipelineError> {
@@ -524,7 +537,105 @@ impl ControlStage {
             contacts: (0, 0),
             detour: None,
             progressed: None,
+            views: camera.map(|c| {
+                ViewPredictor::new(
+                    c,
+                    &cfg.world,
+                    cfg.vision.max_distance,
+                    cfg.vision.max_view_angle,
+                )
+            }),
+            look: Looker::new(LookParams {
+                short: cfg.control.look_short,
+                hold: cfg.control.look_hold,
+                every: cfg.control.look_every,
+                yaw_rate: LOOK_YAW_RATE.min(cfg.control.max_yaw_rate),
+                kp: cfg.control.heading.kp,
+            }),
         })
+    }
+
+    /// The follower's (or the detour's) step on the guarded estimate `g`.
+    fn follow(&mut self, t: Time, g: &Guarded, events: &mut Vec<String>) -> FollowerOutput {
+        if let Some(d) = &mut self.detour {
+            let out = d.process(t, &g.steer);
+            if out.status == FollowStatus::Done {
+                self.detour = None;
+            } else {
+                // The detour ends at the plan's waypoint: the plan goes on from there.
+                self.progressed = None;
+                return FollowerOutput {
+                    status: match out.status {
+                        FollowStatus::Settling => FollowStatus::Following,
+                        s => s,
+                    },
+                    reached: None,
+                    ..out
+                };
+            }
+        }
+        let out = self.follower.process(t, &g.steer);
+        if let Some(k) = out.reached {
+            self.reached = self.reached.max(self.base + k + 1);
+        }
+        self.remaining = out.progress.distance_remaining;
+        self.eta = out.progress.eta;
+        self.watch_progress(t, &out.status, events);
+        out
+    }
+
+    /// The look for a tag, when one is under way or due: its twist (the follower and
+    /// any detour paused), or `None` to follow. Due where the guard lacks more room
+    /// than `[control] look_short` (not about a turn in place of the plan: its own
+    /// slack is larger and the turn itself may bring a tag into view), towards the
+    /// tag the map says is cheapest to see from here.
+    fn look_step(
+        &mut self,
+        t: Time,
+        estimate: &PoseEstimate,
+        g: &Guarded,
+        turning: bool,
+        events: &mut Vec<String>,
+    ) -> Option<Twist> {
+        if !self.look.active() {
+            let due = self.look.due(estimate.pose.translation(), g.short);
+            if turning || !due {
+                return None;
+            }
+            let Some(v) = self
+                .views
+                .as_ref()
+                .and_then(|v| v.best_look(&estimate.pose))
+            else {
+                self.look.skip();
+                return None;
+            };
+            let sigma = estimate.position_sigma();
+            self.look.begin(t, v.yaw, sigma);
+            events.push(format!(
+                "{LOOK_EVENT}: the wall guard lacks {:.1} cm of room at position sigma {:.1} cm; \
+                 turning {:.0} deg to tag {} at {:.2} m",
+                g.short * 100.0,
+                sigma * 100.0,
+                crate::geometry::wrap_angle(v.yaw - estimate.pose.yaw).to_degrees(),
+                v.tag,
+                v.range
+            ));
+        }
+        match self.look.step(t, estimate, g.short) {
+            LookStep::Drive(twist) => {
+                self.follower.pause();
+                if let Some(d) = &mut self.detour {
+                    d.pause();
+                }
+                Some(twist)
+            }
+            LookStep::Done(text) => {
+                events.push(text);
+                self.progressed = None;
+                None
+            }
+        }
     }
 
     /// Continue a run resumed `from` (see [`Resumed`]): drive from the plan's first
@@ -749,41 +860,19 @@ impl ControlStage {
                 None => self.follower.turning_near(here, reach),
             };
             let g = self.guard.steer_by(estimate, turning);
-            let detoured = match &mut self.detour {
-                Some(d) => {
-                    let out = d.process(t, &g.steer);
-                    if out.status == FollowStatus::Done {
-                        self.detour = None;
-                        None
-                    } else {
-                        Some(out)
-                    }
-                }
-                None => None,
-            };
-            let out = match detoured {
-                // The detour ends at the plan's waypoint: the plan goes on from there.
-                Some(out) => {
-                    self.progressed = None;
-                    FollowerOutput {
-                        status: match out.status {
-                            FollowStatus::Settling => FollowStatus::Following,
-                            s => s,
-                        },
-                        reached: None,
-                        ..out
-                    }
-                }
-                None => {
-                    let out = self.follower.process(t, &g.steer);
-                    if let Some(k) = out.reached {
-                        self.reached = self.reached.max(self.base + k + 1);
-                    }
-                    self.remaining = out.progress.distance_remaining;
-                    self.eta = out.progress.eta;
-                    self.watch_progress(t, &out.status, &mut events);
-                    out
-                }
+            let out = match self.look_step(t, estimate, &g, turning, &mut events) {
+                Some(twist) => FollowerOutput {
+                    twist,
+                    status: FollowStatus::Stopped(StopReason::Looking),
+                    progress: crate::control::Progress {
+                        index: self.follower.index(),
+                        total: self.total,
+                        distance_remaining: self.remaining,
+                        eta: self.eta,
+                    },
+                    reached: None,
+                },
+                None => self.follow(t, &g, &mut events),
             };
             // Lost: turn in place (always safe: the footprint stays inside the robot's
             // circle) until the camera finds a tag and the follower resumes.
@@ -932,10 +1021,19 @@ mod tests {
         ]
     }
 
+    fn camera() -> CameraModel {
+        CameraModel::load(Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/calib/camera.toml"
+        )))
+        .unwrap()
+    }
+
     fn stage(c: &Config) -> ControlStage {
         ControlStage::new(
             c,
             &MotorCalib::default(),
+            Some(&camera()),
             &plan(),
             RunLimits::from_config(c, &plan()),
         )
@@ -1102,11 +1200,85 @@ mod tests {
     }
 
     #[test]
+    fn an_unsure_robot_by_a_wall_turns_to_a_tag_holds_for_a_fix_and_drives_on() {
+        // Along the bottom wall at the plan's 5 cm margin, a tag on the right wall.
+        let c = Config::parse(
+            "[world]\nwidth = 2.0\nheight = 2.0\n[[world.tags]]\nid = 3\npose = [2.0, 1.0, 3.14159]\n\
+             [pipeline]\nfirst_fix_timeout = 5.0\n[planner]\ntouch_up = false\n",
+            Path::new("t.toml"),
+        )
+        .unwrap();
+        let plan = [(0.6, 0.175), (1.6, 0.175)].map(|(x, y)| Waypoint {
+            x,
+            y,
+            theta: Some(0.0),
+        });
+        let limits = RunLimits::from_config(&c, &plan);
+        let mut s =
+            ControlStage::new(&c, &MotorCalib::default(), Some(&camera()), &plan, limits).unwrap();
+        let at = |yaw: f64, sigma: f64| PoseEstimate {
+            pose: Pose2::new(0.6, 0.175, yaw),
+            cov: Matrix3::from_diagonal(&Vector3::new(sigma * sigma, sigma * sigma, 1e-4)),
+        };
+        // Sure: it follows, no look.
+        let step = s.step(0.0, &at(0.0, 0.005), true, true);
+        assert_eq!(step.status, FollowStatus::Following, "{:?}", step.events);
+        // 4 cm unsure, 3.5 sigmas of it where 5 cm of slack and a 5 cm shift make 10:
+        // it looks, turning in place towards the tag (up and to the right).
+        let step = s.step(0.05, &at(0.0, 0.04), true, true);
+        let look = step.events.iter().find(|e| e.starts_with(LOOK_EVENT));
+        assert!(
+            look.is_some_and(|e| e.contains("tag 3")),
+            "{:?}",
+            step.events
+        );
+        assert_eq!(step.status, FollowStatus::Stopped(StopReason::Looking));
+        let tw = step.cmd.expected;
+        assert!(
+            tw.vx.abs() < 1e-9 && tw.vy.abs() < 1e-9 && tw.wz > 0.0,
+            "{tw:?}"
+        );
+        // Turned (the tag centred about 30 deg up): holds still while unsure.
+        let yaw = ViewPredictor::new(&camera(), &c.world, 4.0, 1.3)
+            .best_look(&at(0.0, 0.04).pose)
+            .unwrap()
+            .yaw;
+        assert!(yaw > 0.3 && yaw < 0.8, "{yaw}");
+        for k in 0..10 {
+            let step = s.step(0.1 + 0.1 * f64::from(k), &at(yaw, 0.04), true, true);
+            assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP, "{k}");
+            assert_eq!(step.status, FollowStatus::Stopped(StopReason::Looking));
+        }
+        // The fix: the look ends and the follower drives on.
+        let step = s.step(1.2, &at(yaw, 0.005), true, true);
+        assert!(
+            step.events
+                .iter()
+                .any(|e| e.contains("done") && e.contains("4.0 cm -> 0.5 cm")),
+            "{:?}",
+            step.events
+        );
+        assert_ne!(step.status, FollowStatus::Stopped(StopReason::Looking));
+        let mut moved = false;
+        for k in 0..10 {
+            let step = s.step(1.25 + 0.05 * f64::from(k), &at(yaw, 0.005), true, true);
+            moved |= step.cmd.expected.vx.abs() > 1e-3;
+        }
+        assert!(moved);
+        // Without a camera to predict views with, it never looks.
+        let mut blind = ControlStage::new(&c, &MotorCalib::default(), None, &plan, limits).unwrap();
+        blind.step(0.0, &at(0.0, 0.005), true, true);
+        let step = blind.step(0.05, &at(0.0, 0.04), true, true);
+        assert!(step.events.iter().all(|e| !e.starts_with(LOOK_EVENT)));
+    }
+
+    #[test]
     fn stop_after_ends_the_run_as_interrupted() {
         let c = cfg();
         let mut s = ControlStage::new(
             &c,
             &MotorCalib::default(),
+            None,
             &plan(),
             RunLimits {
                 stop_after: Some(0.5),
@@ -1174,6 +1346,7 @@ mod tests {
         let mut s = ControlStage::new(
             &c,
             &MotorCalib::default(),
+            None,
             &line,
             RunLimits::from_config(&c, &line),
         )

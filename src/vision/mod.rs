@@ -9,6 +9,7 @@ pub mod pose;
 pub mod render;
 pub mod stage;
 pub mod tag;
+pub mod view;
 
 pub use apriltag::{Detection, Detector, DetectorParams, GrayImage, TagFamily};
 pub use camera::{CameraModel, Mount, RawCamera};
@@ -20,3 +21,4 @@ pub use pose::{Pixels, PnpScratch, PoseEstimator, TagPose};
 pub use render::{Renderer, SceneTag};
 pub use stage::{Observation, Rejection, TagSizes, VisionStage};
 pub use tag::{tag_corners, tag_frame_from_floor, TagBitmap};
+pub use view::{LookTarget, ViewPredictor};

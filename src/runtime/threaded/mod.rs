@@ -145,7 +145,8 @@ pub fn run_threaded<S: Sink + Send>(
         Some(r) => EstimatorStage::resumed(cfg, t0, r)?,
         None => EstimatorStage::new(cfg, t0, setup.start)?,
     };
-    let mut control = ControlStage::new(cfg, &setup.calib, &setup.plan, limits)?;
+    let mut control =
+        ControlStage::new(cfg, &setup.calib, Some(&setup.camera), &setup.plan, limits)?;
     if let Some(r) = &setup.resume {
         control.resume(r, &setup.plan)?;
     }
