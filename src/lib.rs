@@ -12,9 +12,10 @@
 //! world        room, obstacles, tag placements, robot body
 //! planning     grid + clearance, sweep, A*, RDP, touch-up, CSV  ┐ pure libraries:
 //! estimation   EKF SLAM, motion/measurement models, delay        │ no threads,
-//! control      PID, path follower, wall guard                    │ no channels,
+//! control      PID, path follower, wall guard, look for a tag    │ no channels,
 //! drive        mecanum kinematics, MegaPi protocol, motor model  │ no clock reads
-//! vision       apriltag wrapper, camera model, tag pose, stage   ┘
+//! vision       apriltag wrapper, camera model, tag pose, stage,  ┘
+//!              views predicted from the map
 //! hw           real devices: OpenCV camera, MegaPi serial driver
 //! sim          simulated robot, camera, room, virtual MegaPi
 //! config       the aggregate Config of config.toml

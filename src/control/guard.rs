@@ -155,6 +155,29 @@ impl WallGuard {
         }
     }
 
+    /// Whether `est` keeps `sigmas` sigmas of its position uncertainty across every wall
+    /// and obstacle as it stands, unshifted (before a turn that is not the plan's, which
+    /// no guard has moved off the walls).
+    pub fn fits(&self, est: &PoseEstimate, sigmas: f64) -> bool {
+        let p = est.pose.translation();
+        if !p.x.is_finite() || !p.y.is_finite() || self.world.clearance(p) <= self.radius {
+            return false;
+        }
+        let cov = est.cov.fixed_view::<2, 2>(0, 0);
+        let reach = self.radius + sigmas * est.position_sigma();
+        let mut fits = true;
+        self.for_each_boundary(p, reach, |distance, away| {
+            let sigma_along = away.dot(&(cov * away)).max(0.0).sqrt();
+            fits &= sigmas * sigma_along <= distance - self.radius;
+        });
+        fits
+    }
+
+    /// The sigmas kept from walls while driving and sure (`wall_sigmas`).
+    pub fn sigmas(&self) -> f64 {
+        self.sigmas
+    }
+
     /// Each wall and obstacle nearer `p` than `reach`: `f` of the distance to it and the
     /// unit direction away from it (an obstacle's from a central difference of its
     /// distance; none for one that `p` is inside or on). No allocation: this runs at
@@ -322,6 +345,18 @@ mod tests {
         assert!(r.push < 1e-6 && (r.short - 0.025).abs() < 1e-6, "{r:?}");
         // Sure enough there: nothing short.
         assert_eq!(g.steer_by(&est(0.16, 1.0, 0.01), false).short, 0.0);
+    }
+
+    #[test]
+    fn the_sigmas_fit_where_the_slack_holds_them_unshifted() {
+        let g = WallGuard::new(&room(), 0.125, 2.0, 3.0, 0.05);
+        // 2 cm of slack: 3 x 0.6 cm fits, 3 x 0.7 cm does not.
+        assert!(g.fits(&est(1.0, 0.145, 0.006), 3.0));
+        assert!(!g.fits(&est(1.0, 0.145, 0.007), 3.0));
+        // Far from walls anything fits; touching or not finite, nothing.
+        assert!(g.fits(&est(1.0, 1.0, 0.1), 3.0));
+        assert!(!g.fits(&est(1.0, 0.1, 0.001), 3.0));
+        assert!(!g.fits(&est(f64::NAN, 1.0, 0.001), 3.0));
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! Looking for a tag: a robot too unsure of its position for the room the wall guard
 //! needs stops, turns in place to a heading where the map says a tag is in view, holds
-//! there until the fixes have made the room fit (or its time is up), and drives on.
+//! there until the fixes have made the room fit (or its time is up), turns back and
+//! drives on.
 
 use crate::geometry::wrap_angle;
 use crate::msg::{PoseEstimate, Twist};
@@ -43,16 +44,20 @@ pub enum LookStep {
 }
 
 /// The look under way.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 struct Look {
     /// When it began.
     began: Time,
     /// The heading it turns to, rad.
     yaw: f64,
+    /// The heading it began at and turns back to, rad.
+    from: f64,
     /// The position sigma it began with, m.
     sigma: f64,
     /// Holding at the heading since (`None` while turning).
     holding: Option<Time>,
+    /// Once the hold is over: since when it turns back, and the event to report.
+    back: Option<(Time, String)>,
 }
 
 /// Decides when to look and drives the look.
@@ -106,54 +111,82 @@ impl Looker {
         self.driven = 0.0;
     }
 
-    /// Begin a look at `t` turning to `yaw`, from an estimate whose position sigma is
-    /// `sigma`.
-    pub fn begin(&mut self, t: Time, yaw: f64, sigma: f64) {
+    /// Begin a look at `t` turning from `from` to `yaw`, from an estimate whose
+    /// position sigma is `sigma`.
+    pub fn begin(&mut self, t: Time, from: f64, yaw: f64, sigma: f64) {
         self.look = Some(Look {
             began: t,
             yaw,
+            from,
             sigma,
             holding: None,
+            back: None,
         });
     }
 
+    /// A turn in place towards `to` (proportional, at most the look's rate), or `None`
+    /// once within [`TURN_TOLERANCE`] of it, after `since` + [`MAX_TURN_TIME`] (a base
+    /// that does not turn as asked), or without a finite heading.
+    fn turn(&self, t: Time, since: Time, yaw: f64, to: f64) -> Option<Twist> {
+        let err = wrap_angle(to - yaw);
+        (err.abs() > TURN_TOLERANCE && t - since < MAX_TURN_TIME && yaw.is_finite()).then(|| {
+            let wz = (self.params.kp * err).clamp(-self.params.yaw_rate, self.params.yaw_rate);
+            Twist::new(0.0, 0.0, wz)
+        })
+    }
+
     /// The look's step at `t` with the estimate and what the guard lacks there now.
-    /// Turns (rate-limited, proportional) to the heading, then holds still until the
-    /// room fits (`short` is zero) or the hold time is up. Returns `Drive(zero)` when
-    /// no look is under way.
+    /// Turns to the heading, holds still until the room fits (`short` is zero) or the
+    /// hold time is up, then turns back to where it began, in place: the follower
+    /// would turn back while translating, a motion the calibration knows less well.
+    /// Returns `Drive(zero)` when no look is under way.
     pub fn step(&mut self, t: Time, est: &PoseEstimate, short: f64) -> LookStep {
-        let Some(look) = &mut self.look else {
+        let Some(look) = self.look.clone() else {
             return LookStep::Drive(Twist::default());
         };
-        let sigma = est.position_sigma();
-        let err = wrap_angle(look.yaw - est.pose.yaw);
-        match look.holding {
-            None if err.abs() > TURN_TOLERANCE
-                && t - look.began < MAX_TURN_TIME
-                && est.pose.yaw.is_finite() =>
-            {
-                let wz = (self.params.kp * err).clamp(-self.params.yaw_rate, self.params.yaw_rate);
-                return LookStep::Drive(Twist::new(0.0, 0.0, wz));
+        let yaw = est.pose.yaw;
+        let (since, text) = match look.back {
+            Some(back) => back,
+            None => {
+                let holding = match look.holding {
+                    Some(h) => h,
+                    None => {
+                        if let Some(tw) = self.turn(t, look.began, yaw, look.yaw) {
+                            return LookStep::Drive(tw);
+                        }
+                        t
+                    }
+                };
+                let fits = short <= 0.0 && t - holding >= MIN_HOLD;
+                if !fits && t - holding < self.params.hold {
+                    self.look = Some(Look {
+                        holding: Some(holding),
+                        ..look
+                    });
+                    return LookStep::Drive(Twist::default());
+                }
+                let text = format!(
+                    "{LOOK_EVENT} done in {:.1} s: position sigma {:.1} cm -> {:.1} cm{}",
+                    t - look.began,
+                    look.sigma * 100.0,
+                    est.position_sigma() * 100.0,
+                    if fits {
+                        ""
+                    } else {
+                        ", still short of room (hold time up)"
+                    }
+                );
+                self.look = Some(Look {
+                    holding: Some(holding),
+                    back: Some((t, text.clone())),
+                    ..look
+                });
+                (t, text)
             }
-            None => look.holding = Some(t),
-            Some(_) => {}
+        };
+        if let Some(tw) = self.turn(t, since, yaw, look.from) {
+            return LookStep::Drive(tw);
         }
-        let since = look.holding.unwrap_or(t);
-        let fits = short <= 0.0 && t - since >= MIN_HOLD;
-        if !fits && t - since < self.params.hold {
-            return LookStep::Drive(Twist::default());
-        }
-        let text = format!(
-            "{LOOK_EVENT} done in {:.1} s: position sigma {:.1} cm -> {:.1} cm{}",
-            t - look.began,
-            look.sigma * 100.0,
-            sigma * 100.0,
-            if fits {
-                ""
-            } else {
-                ", still short of room (hold time up)"
-            }
-        );
         self.look = None;
         self.driven = 0.0;
         LookStep::Done(text)
@@ -209,9 +242,9 @@ mod tests {
     }
 
     #[test]
-    fn a_look_turns_to_its_heading_holds_until_the_room_fits_and_ends() {
+    fn a_look_turns_to_its_heading_holds_until_the_room_fits_turns_back_and_ends() {
         let mut l = Looker::new(params());
-        l.begin(0.0, 1.0, 0.04);
+        l.begin(0.0, 0.0, 1.0, 0.04);
         assert!(l.active());
         // Turning: proportional, capped at the look's rate, no translation.
         let LookStep::Drive(tw) = l.step(0.0, &est(0.0, 0.0, 0.04), 0.03) else {
@@ -230,8 +263,17 @@ mod tests {
                 LookStep::Drive(Twist::default())
             );
         }
-        // The fix made the room: done, with the sigmas in the event.
-        let LookStep::Done(text) = l.step(3.1, &est(0.0, 1.0, 0.009), 0.0) else {
+        // The fix made the room: it turns back in place to where it began...
+        let LookStep::Drive(tw) = l.step(3.1, &est(0.0, 1.0, 0.009), 0.0) else {
+            panic!("turning back");
+        };
+        assert_eq!((tw.vx, tw.vy, tw.wz), (0.0, 0.0, -1.0));
+        let LookStep::Drive(tw) = l.step(3.2, &est(0.0, 0.3, 0.012), 0.0) else {
+            panic!("turning back");
+        };
+        assert!((tw.wz + 0.6).abs() < 1e-9, "{tw:?}");
+        // ... and is done, with the sigmas of the end of the hold in the event.
+        let LookStep::Done(text) = l.step(3.3, &est(0.0, 0.02, 0.012), 0.0) else {
             panic!("done");
         };
         assert!(text.contains("4.0 cm -> 0.9 cm"), "{text}");
@@ -243,7 +285,7 @@ mod tests {
     #[test]
     fn a_look_that_gets_no_fix_ends_when_its_hold_is_up() {
         let mut l = Looker::new(params());
-        l.begin(0.0, 0.0, 0.04);
+        l.begin(0.0, 0.0, 0.0, 0.04);
         // Already at the heading: holds from the first step.
         assert_eq!(
             l.step(0.0, &est(0.0, 0.0, 0.04), 0.03),
@@ -257,9 +299,10 @@ mod tests {
             panic!("done");
         };
         assert!(text.contains("hold time up"), "{text}");
+        assert!(!l.active());
         // A base that does not turn gives its turn up after MAX_TURN_TIME and holds.
         let mut l = Looker::new(params());
-        l.begin(0.0, 2.0, 0.04);
+        l.begin(0.0, 0.0, 2.0, 0.04);
         assert!(
             matches!(l.step(5.9, &est(0.0, 0.0, 0.04), 0.03), LookStep::Drive(t) if t.wz > 0.0)
         );

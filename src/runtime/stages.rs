@@ -42,6 +42,11 @@ pub const RESUME_SIGMA: [f64; 3] = [0.02, 0.02, 0.1];
 /// look turns to a tag it knows of instead of sweeping for one.
 const LOOK_YAW_RATE: f64 = 1.0;
 
+/// Largest turn of a look where the robot does not keep the wall guard's sigmas as it
+/// stands, rad (45 deg): the footprint's corners sweep out to its circle only about
+/// them, and a short turn sweeps little of it.
+const TIGHT_LOOK_TURN: f64 = 0.785;
+
 /// Event text when the follower gave a waypoint up for lack of progress.
 pub const STUCK_EVENT: &str = "stuck";
 /// Time without progress after which a waypoint is given up, s (a row of the 6 m
@@ -586,32 +591,37 @@ impl ControlStage {
 
     /// The look for a tag, when one is under way or due: its twist (the follower and
     /// any detour paused), or `None` to follow. Due where the guard lacks more room
-    /// than `[control] look_short` (not about a turn in place of the plan: its own
-    /// slack is larger and the turn itself may bring a tag into view), towards the
-    /// tag the map says is cheapest to see from here.
+    /// than `[control] look_short` (about a turn in place of the plan too, with the
+    /// turn's sigmas: a blind turn by a wall is where an unsure robot touches it),
+    /// towards the tag the map says is cheapest to see from here.
     fn look_step(
         &mut self,
         t: Time,
         estimate: &PoseEstimate,
         g: &Guarded,
-        turning: bool,
         events: &mut Vec<String>,
     ) -> Option<Twist> {
         if !self.look.active() {
-            let due = self.look.due(estimate.pose.translation(), g.short);
-            if turning || !due {
+            if !self.look.due(estimate.pose.translation(), g.short) {
                 return None;
             }
+            // Where the robot does not keep the guard's sigmas as it stands, a turn
+            // sweeps its circle's edge by the wall: only a short one.
+            let max_turn = if self.guard.fits(estimate, self.guard.sigmas()) {
+                std::f64::consts::PI
+            } else {
+                TIGHT_LOOK_TURN
+            };
             let Some(v) = self
                 .views
                 .as_ref()
-                .and_then(|v| v.best_look(&estimate.pose))
+                .and_then(|v| v.best_look(&estimate.pose, max_turn))
             else {
                 self.look.skip();
                 return None;
             };
             let sigma = estimate.position_sigma();
-            self.look.begin(t, v.yaw, sigma);
+            self.look.begin(t, estimate.pose.yaw, v.yaw, sigma);
             events.push(format!(
                 "{LOOK_EVENT}: the wall guard lacks {:.1} cm of room at position sigma {:.1} cm; \
                  turning {:.0} deg to tag {} at {:.2} m",
@@ -860,7 +870,7 @@ impl ControlStage {
                 None => self.follower.turning_near(here, reach),
             };
             let g = self.guard.steer_by(estimate, turning);
-            let out = match self.look_step(t, estimate, &g, turning, &mut events) {
+            let out = match self.look_step(t, estimate, &g, &mut events) {
                 Some(twist) => FollowerOutput {
                     twist,
                     status: FollowStatus::Stopped(StopReason::Looking),
@@ -1240,7 +1250,7 @@ mod tests {
         );
         // Turned (the tag centred about 30 deg up): holds still while unsure.
         let yaw = ViewPredictor::new(&camera(), &c.world, 4.0, 1.3)
-            .best_look(&at(0.0, 0.04).pose)
+            .best_look(&at(0.0, 0.04).pose, TIGHT_LOOK_TURN)
             .unwrap()
             .yaw;
         assert!(yaw > 0.3 && yaw < 0.8, "{yaw}");
@@ -1249,19 +1259,21 @@ mod tests {
             assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP, "{k}");
             assert_eq!(step.status, FollowStatus::Stopped(StopReason::Looking));
         }
-        // The fix: the look ends and the follower drives on.
+        // The fix: it turns back in place, then the look ends and the follower drives on.
         let step = s.step(1.2, &at(yaw, 0.005), true, true);
+        assert_eq!(step.status, FollowStatus::Stopped(StopReason::Looking));
+        let tw = step.cmd.expected;
         assert!(
-            step.events
-                .iter()
-                .any(|e| e.contains("done") && e.contains("4.0 cm -> 0.5 cm")),
-            "{:?}",
-            step.events
+            tw.vx.abs() < 1e-9 && tw.vy.abs() < 1e-9 && tw.wz < 0.0,
+            "{tw:?}"
         );
+        let step = s.step(1.25, &at(0.0, 0.005), true, true);
+        let done = |e: &String| e.contains("done") && e.contains("4.0 cm -> 0.5 cm");
+        assert!(step.events.iter().any(done), "{:?}", step.events);
         assert_ne!(step.status, FollowStatus::Stopped(StopReason::Looking));
         let mut moved = false;
         for k in 0..10 {
-            let step = s.step(1.25 + 0.05 * f64::from(k), &at(yaw, 0.005), true, true);
+            let step = s.step(1.3 + 0.05 * f64::from(k), &at(0.0, 0.005), true, true);
             moved |= step.cmd.expected.vx.abs() > 1e-3;
         }
         assert!(moved);

@@ -107,9 +107,9 @@ impl ViewPredictor {
     /// position: for each tag, the heading that centres it (the camera's offset from the
     /// turn axis taken into account), kept when the tag is then seen whole. Cost: the
     /// turn (a half turn counts as much as the longest range) plus the range and the
-    /// view angle, each as a share of its limit. `None` when no tag can be seen from
-    /// here at any heading.
-    pub fn best_look(&self, robot: &Pose2) -> Option<LookTarget> {
+    /// view angle, each as a share of its limit. Only turns of at most `max_turn` rad.
+    /// `None` when no tag can be seen from here at such a heading.
+    pub fn best_look(&self, robot: &Pose2, max_turn: f64) -> Option<LookTarget> {
         let mount = self.camera.base_from_camera();
         let axis = mount.rotation * nalgebra::Vector3::z();
         let axis_yaw = axis.y.atan2(axis.x);
@@ -134,6 +134,9 @@ impl ViewPredictor {
                 continue;
             };
             let turn = wrap_angle(yaw - robot.yaw).abs();
+            if turn > max_turn {
+                continue;
+            }
             let cost = turn / std::f64::consts::PI
                 + range / self.max_range
                 + view_angle / self.max_view_angle;
@@ -297,7 +300,7 @@ mod tests {
         // From (2.0, 1.0) facing down: the right wall's tag (1.1 m) is the cheaper
         // turn and the nearer tag; the heading centres it in the image.
         let robot = Pose2::new(2.0, 1.0, -std::f64::consts::FRAC_PI_2);
-        let t = v.best_look(&robot).unwrap();
+        let t = v.best_look(&robot, std::f64::consts::PI).unwrap();
         assert_eq!(t.tag, 1);
         let seen = Pose2::new(robot.x, robot.y, t.yaw);
         let cam = camera().camera_in_map(&seen);
@@ -306,13 +309,21 @@ mod tests {
         assert!(v.sees(&seen, &room(vec![]).tags[0]).is_some());
         // Facing the top wall's tag already: no turn is cheaper.
         let t = v
-            .best_look(&Pose2::new(1.5, 1.2, std::f64::consts::FRAC_PI_2))
+            .best_look(
+                &Pose2::new(1.5, 1.2, std::f64::consts::FRAC_PI_2),
+                std::f64::consts::PI,
+            )
             .unwrap();
         assert_eq!(t.tag, 2);
+        // Turns limited to 10 deg: from facing down, no tag; from facing the top
+        // wall's tag, that one.
+        assert!(v.best_look(&robot, 0.17).is_none());
+        let up = Pose2::new(1.5, 1.2, std::f64::consts::FRAC_PI_2);
+        assert_eq!(v.best_look(&up, 0.17).map(|t| t.tag), Some(2));
         // A room without tags, or every tag hidden: nothing to look at.
         let mut bare = room(vec![]);
         bare.tags.clear();
         let v = ViewPredictor::new(&camera(), &bare, 4.0, 1.309);
-        assert!(v.best_look(&robot).is_none());
+        assert!(v.best_look(&robot, std::f64::consts::PI).is_none());
     }
 }
