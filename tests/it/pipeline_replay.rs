@@ -59,7 +59,8 @@ fn logged_run(cfg: &Config, waypoints: &[Waypoint], path: &Path) -> RunOutcome {
     let meta = Record::Meta {
         config_toml: ROOM.into(),
         plan_csv: csv,
-        camera_toml: String::new(),
+        // The camera the run predicts its looks for a tag with: replay needs it too.
+        camera_toml: std::fs::read_to_string(repo("calib/camera.toml")).unwrap(),
         mode: "lockstep".into(),
         seed: Some(cfg.sim.seed),
         started: "2026-12-13T00:00:00Z".into(),

@@ -92,7 +92,11 @@ fn meta(cfg_text: &str, plan: &[Waypoint]) -> Record {
     Record::Meta {
         config_toml: cfg_text.to_string(),
         plan_csv: csv,
-        camera_toml: String::new(),
+        // The camera the run predicts its looks for a tag with: replay needs it too.
+        camera_toml: std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/camera.toml"),
+        )
+        .unwrap(),
         mode: "test".into(),
         seed: Some(1),
         started: "2026-12-13T00:00:00Z".into(),
