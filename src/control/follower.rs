@@ -538,6 +538,24 @@ impl Follower {
         turns && (next.pos() - w.pos()).norm() <= MIN_SEGMENT && (w.pos() - p).norm() <= within
     }
 
+    /// The point `d` further along the path from `p`: towards the waypoint being driven
+    /// to, then along the plan (its last waypoint once the plan is shorter). `None`
+    /// once past the last.
+    pub fn point_ahead(&self, p: Vector2<f64>, d: f64) -> Option<Vector2<f64>> {
+        let mut from = p;
+        let mut left = d.max(0.0);
+        for w in self.waypoints.get(self.index..)? {
+            let to = w.pos();
+            let seg = (to - from).norm();
+            if seg >= left && seg > 0.0 {
+                return Some(from + (to - from) * (left / seg));
+            }
+            left -= seg;
+            from = to;
+        }
+        self.waypoints.get(self.index).map(|_| from)
+    }
+
     /// Close enough to a waypoint the path goes on through to steer for the next
     /// segment: within the arrival tolerance, or level with it less the distance the
     /// first half of the change of direction takes at the pass speed ([`Self::early`]),
@@ -888,6 +906,19 @@ mod tests {
         }
         assert_eq!(trapezoid(0.0, 1.0, 1.0, 1.0), (0.0, 0.0));
         assert_eq!(trapezoid(1.0, 1.0, 1.0, f64::NAN), (0.0, 0.0));
+    }
+
+    #[test]
+    fn the_point_ahead_follows_the_path_round_its_corners_to_its_end() {
+        let wps = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)].map(|(x, y)| Waypoint { x, y, theta: None });
+        let f = Follower::new(&ControlParams::default(), &wps).unwrap();
+        let p = Vector2::new(-0.5, 0.0);
+        // Towards the first waypoint, then along the plan, round its corner.
+        assert!((f.point_ahead(p, 0.3).unwrap() - Vector2::new(-0.2, 0.0)).norm() < 1e-12);
+        assert!((f.point_ahead(p, 2.0).unwrap() - Vector2::new(1.0, 0.5)).norm() < 1e-12);
+        // Past the plan's end: its last waypoint.
+        assert!((f.point_ahead(p, 9.0).unwrap() - Vector2::new(1.0, 1.0)).norm() < 1e-12);
+        assert_eq!(f.point_ahead(p, 0.0), Some(p));
     }
 
     #[test]

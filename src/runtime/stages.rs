@@ -42,6 +42,10 @@ pub const RESUME_SIGMA: [f64; 3] = [0.02, 0.02, 0.1];
 /// look turns to a tag it knows of instead of sweeping for one.
 const LOOK_YAW_RATE: f64 = 1.0;
 
+/// How far ahead along the path a look checks the room, m: the guard's lack there,
+/// at the sigma of now, starts a look too (before a squeeze rather than in it).
+const LOOK_AHEAD: f64 = 0.3;
+
 /// Largest turn of a look where the robot does not keep the wall guard's sigmas as it
 /// stands, rad (45 deg): the footprint's corners sweep out to its circle only about
 /// them, and a short turn sweeps little of it.
@@ -591,18 +595,19 @@ impl ControlStage {
 
     /// The look for a tag, when one is under way or due: its twist (the follower and
     /// any detour paused), or `None` to follow. Due where the guard lacks more room
-    /// than `[control] look_short` (about a turn in place of the plan too, with the
+    /// (`short`: here, or [`LOOK_AHEAD`] on at today's sigma) than `[control]
+    /// look_short` (about a turn in place of the plan too, with the
     /// turn's sigmas: a blind turn by a wall is where an unsure robot touches it),
     /// towards the tag the map says is cheapest to see from here.
     fn look_step(
         &mut self,
         t: Time,
         estimate: &PoseEstimate,
-        g: &Guarded,
+        short: f64,
         events: &mut Vec<String>,
     ) -> Option<Twist> {
         if !self.look.active() {
-            if !self.look.due(estimate.pose.translation(), g.short) {
+            if !self.look.due(estimate.pose.translation(), short) {
                 return None;
             }
             // Where the robot does not keep the guard's sigmas as it stands, a turn
@@ -623,16 +628,16 @@ impl ControlStage {
             let sigma = estimate.position_sigma();
             self.look.begin(t, estimate.pose.yaw, v.yaw, sigma);
             events.push(format!(
-                "{LOOK_EVENT}: the wall guard lacks {:.1} cm of room at position sigma {:.1} cm; \
+                "{LOOK_EVENT}: the wall guard lacks {:.1} cm of room (here or {LOOK_AHEAD} m on) at position sigma {:.1} cm; \
                  turning {:.0} deg to tag {} at {:.2} m",
-                g.short * 100.0,
+                short * 100.0,
                 sigma * 100.0,
                 crate::geometry::wrap_angle(v.yaw - estimate.pose.yaw).to_degrees(),
                 v.tag,
                 v.range
             ));
         }
-        match self.look.step(t, estimate, g.short) {
+        match self.look.step(t, estimate, short) {
             LookStep::Drive(twist) => {
                 self.follower.pause();
                 if let Some(d) = &mut self.detour {
@@ -870,7 +875,19 @@ impl ControlStage {
                 None => self.follower.turning_near(here, reach),
             };
             let g = self.guard.steer_by(estimate, turning);
-            let out = match self.look_step(t, estimate, &g, &mut events) {
+            // What the guard will lack a little further on at today's sigma: a look
+            // comes before a squeeze, where a turn may still be made, not in it.
+            let ahead = match &self.detour {
+                Some(d) => d.point_ahead(here, LOOK_AHEAD),
+                None => self.follower.point_ahead(here, LOOK_AHEAD),
+            }
+            .map_or(0.0, |q| {
+                let mut there = *estimate;
+                there.pose.x = q.x;
+                there.pose.y = q.y;
+                self.guard.steer_by(&there, false).short
+            });
+            let out = match self.look_step(t, estimate, g.short.max(ahead), &mut events) {
                 Some(twist) => FollowerOutput {
                     twist,
                     status: FollowStatus::Stopped(StopReason::Looking),
