@@ -293,16 +293,21 @@ mod tests {
         assert_eq!(r.push, 0.0);
     }
 
-    #[test]
-    fn between_two_walls_the_pushes_cancel_at_the_middle() {
-        // A corridor 0.32 m wide: x in [0, 0.32] beside an obstacle from x = 0.32.
+    /// The room with an obstacle from x = 0.32: a corridor 0.32 m wide along x = 0.
+    fn corridor() -> World {
         let mut w = room();
         w.obstacles.push(crate::geometry::Rect::new(
             Vector2::new(1.16, 1.0),
             Vector2::new(1.68, 1.0),
             0.0,
         ));
-        let g = WallGuard::new(&w, 0.125, 2.0, 2.0, 0.05);
+        w
+    }
+
+    #[test]
+    fn between_two_walls_the_pushes_cancel_at_the_middle() {
+        // A corridor 0.32 m wide: x in [0, 0.32] beside an obstacle from x = 0.32.
+        let g = WallGuard::new(&corridor(), 0.125, 2.0, 2.0, 0.05);
         // At x = 0.15 (the middle 1 cm away), sigma 3 cm: the wall asks 3.5 cm, the
         // obstacle 1.5 cm the other way.
         let r = g.steer_by(&est(0.15, 1.0, 0.03), false);
@@ -334,13 +339,7 @@ mod tests {
         assert!((r.short - 0.13).abs() < 1e-9, "{r:?}");
         // At the middle of a 0.32 m corridor the pushes cancel: each side lacks
         // 2 x 3 cm less its 3.5 cm of slack.
-        let mut w = room();
-        w.obstacles.push(crate::geometry::Rect::new(
-            Vector2::new(1.16, 1.0),
-            Vector2::new(1.68, 1.0),
-            0.0,
-        ));
-        let g = WallGuard::new(&w, 0.125, 2.0, 2.0, 0.05);
+        let g = WallGuard::new(&corridor(), 0.125, 2.0, 2.0, 0.05);
         let r = g.steer_by(&est(0.16, 1.0, 0.03), false);
         assert!(r.push < 1e-6 && (r.short - 0.025).abs() < 1e-6, "{r:?}");
         // Sure enough there: nothing short.
