@@ -604,10 +604,12 @@ impl ControlStage {
         t: Time,
         estimate: &PoseEstimate,
         short: f64,
+        camera_ok: bool,
         events: &mut Vec<String>,
     ) -> Option<Twist> {
         if !self.look.active() {
-            if !self.look.due(estimate.pose.translation(), short) {
+            // A stalled camera sees no tag, wherever it is turned.
+            if !self.look.due(estimate.pose.translation(), short) || !camera_ok {
                 return None;
             }
             // Where the robot does not keep the guard's sigmas as it stands, a turn
@@ -638,6 +640,11 @@ impl ControlStage {
             ));
         }
         match self.look.step(t, estimate, short) {
+            // The camera stalled mid-look: hold still (the look's own time limits run).
+            LookStep::Drive(_) if !camera_ok => {
+                self.follower.pause();
+                Some(Twist::default())
+            }
             LookStep::Drive(twist) => {
                 self.follower.pause();
                 if let Some(d) = &mut self.detour {
@@ -887,7 +894,8 @@ impl ControlStage {
                 there.pose.y = q.y;
                 self.guard.steer_by(&there, false).short
             });
-            let out = match self.look_step(t, estimate, g.short.max(ahead), &mut events) {
+            let out = match self.look_step(t, estimate, g.short.max(ahead), camera_ok, &mut events)
+            {
                 Some(twist) => FollowerOutput {
                     twist,
                     status: FollowStatus::Stopped(StopReason::Looking),
@@ -1265,6 +1273,10 @@ mod tests {
             tw.vx.abs() < 1e-9 && tw.vy.abs() < 1e-9 && tw.wz > 0.0,
             "{tw:?}"
         );
+        // The camera stalls mid-turn: it holds still, still looking.
+        let step = s.step(0.07, &at(0.0, 0.04), true, false);
+        assert_eq!(step.cmd.pwm, crate::msg::WheelPwm::STOP);
+        assert_eq!(step.status, FollowStatus::Stopped(StopReason::Looking));
         // Turned (the tag centred about 30 deg up): holds still while unsure.
         let yaw = ViewPredictor::new(&camera(), &c.world, 4.0, 1.3)
             .best_look(&at(0.0, 0.04).pose, TIGHT_LOOK_TURN)
@@ -1294,6 +1306,12 @@ mod tests {
             moved |= step.cmd.expected.vx.abs() > 1e-3;
         }
         assert!(moved);
+        // With the camera stalled, no look begins.
+        let mut stalled =
+            ControlStage::new(&c, &MotorCalib::default(), Some(&camera()), &plan, limits).unwrap();
+        stalled.step(0.0, &at(0.0, 0.005), true, true);
+        let step = stalled.step(0.05, &at(0.0, 0.04), true, false);
+        assert!(step.events.iter().all(|e| !e.starts_with(LOOK_EVENT)));
         // Without a camera to predict views with, it never looks.
         let mut blind = ControlStage::new(&c, &MotorCalib::default(), None, &plan, limits).unwrap();
         blind.step(0.0, &at(0.0, 0.005), true, true);
