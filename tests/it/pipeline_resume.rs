@@ -40,10 +40,12 @@ fn logged_run(
     let start = resume
         .as_ref()
         .map_or(plan_start(plan), |r| r.estimate.pose);
+    // The camera the run predicts its looks for a tag with: replay needs it too.
+    let camera = repo("calib/camera.toml");
     let meta = Record::meta_from_files(
         cfg_path,
         &plan_path,
-        None,
+        Some(&camera),
         "sim-lockstep-fast",
         Some(cfg.sim.seed),
         std::time::UNIX_EPOCH,
@@ -57,7 +59,7 @@ fn logged_run(
     let outcome = run_lockstep_into(
         &SimSetup {
             config: cfg,
-            camera: CameraModel::load(&repo("calib/camera.toml")).unwrap(),
+            camera: CameraModel::load(&camera).unwrap(),
             calib: *calib,
             plan: plan.to_vec(),
             resume,
