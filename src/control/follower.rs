@@ -292,6 +292,12 @@ impl Follower {
         self.pid_yaw.gains = heading;
     }
 
+    /// Progress along the plan from `est` (for steps where something else drives,
+    /// such as a look for a tag).
+    pub fn progress_at(&self, est: &PoseEstimate) -> Progress {
+        self.progress(est.pose.translation(), est.pose.yaw)
+    }
+
     /// Index of the waypoint being driven to.
     pub fn index(&self) -> usize {
         self.index

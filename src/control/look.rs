@@ -106,6 +106,19 @@ impl Looker {
             && self.driven >= self.params.every
     }
 
+    /// Whether a look could be due at `p` with some lack of room: none under way, the
+    /// robot far enough from the last. What the guard lacks need not be worked out
+    /// where this is false.
+    pub fn may_look(&self, p: Vector2<f64>) -> bool {
+        let step = self.last.map_or(0.0, |q| (p - q).norm());
+        let driven = if step.is_finite() {
+            self.driven + step
+        } else {
+            self.driven
+        };
+        self.params.hold > 0.0 && self.look.is_none() && driven >= self.params.every
+    }
+
     /// No tag to look at from here: try again once `every` further on.
     pub fn skip(&mut self) {
         self.driven = 0.0;
@@ -124,73 +137,63 @@ impl Looker {
         });
     }
 
-    /// A turn in place towards `to` (proportional, at most the look's rate), or `None`
-    /// once within [`TURN_TOLERANCE`] of it, after `since` + [`MAX_TURN_TIME`] (a base
-    /// that does not turn as asked), or without a finite heading.
-    fn turn(&self, t: Time, since: Time, yaw: f64, to: f64) -> Option<Twist> {
-        let err = wrap_angle(to - yaw);
-        (err.abs() > TURN_TOLERANCE && t - since < MAX_TURN_TIME && yaw.is_finite()).then(|| {
-            let wz = (self.params.kp * err).clamp(-self.params.yaw_rate, self.params.yaw_rate);
-            Twist::new(0.0, 0.0, wz)
-        })
-    }
-
     /// The look's step at `t` with the estimate and what the guard lacks there now.
     /// Turns to the heading, holds still until the room fits (`short` is zero) or the
     /// hold time is up, then turns back to where it began, in place: the follower
     /// would turn back while translating, a motion the calibration knows less well.
     /// Returns `Drive(zero)` when no look is under way.
     pub fn step(&mut self, t: Time, est: &PoseEstimate, short: f64) -> LookStep {
-        let Some(look) = self.look.clone() else {
+        let params = self.params;
+        let Some(look) = self.look.as_mut() else {
             return LookStep::Drive(Twist::default());
         };
         let yaw = est.pose.yaw;
-        let (since, text) = match look.back {
-            Some(back) => back,
-            None => {
-                let holding = match look.holding {
-                    Some(h) => h,
-                    None => {
-                        if let Some(tw) = self.turn(t, look.began, yaw, look.yaw) {
-                            return LookStep::Drive(tw);
-                        }
-                        t
+        if look.back.is_none() {
+            let holding = match look.holding {
+                Some(h) => h,
+                None => {
+                    if let Some(tw) = turn(&params, t, look.began, yaw, look.yaw) {
+                        return LookStep::Drive(tw);
                     }
-                };
-                let fits = short <= 0.0 && t - holding >= MIN_HOLD;
-                if !fits && t - holding < self.params.hold {
-                    self.look = Some(Look {
-                        holding: Some(holding),
-                        ..look
-                    });
-                    return LookStep::Drive(Twist::default());
+                    *look.holding.insert(t)
                 }
-                let text = format!(
-                    "{LOOK_EVENT} done in {:.1} s: position sigma {:.1} cm -> {:.1} cm{}",
-                    t - look.began,
-                    look.sigma * 100.0,
-                    est.position_sigma() * 100.0,
-                    if fits {
-                        ""
-                    } else {
-                        ", still short of room (hold time up)"
-                    }
-                );
-                self.look = Some(Look {
-                    holding: Some(holding),
-                    back: Some((t, text.clone())),
-                    ..look
-                });
-                (t, text)
+            };
+            let fits = short <= 0.0 && t - holding >= MIN_HOLD;
+            if !fits && t - holding < params.hold {
+                return LookStep::Drive(Twist::default());
             }
-        };
-        if let Some(tw) = self.turn(t, since, yaw, look.from) {
+            let text = format!(
+                "{LOOK_EVENT} done in {:.1} s: position sigma {:.1} cm -> {:.1} cm{}",
+                t - look.began,
+                look.sigma * 100.0,
+                est.position_sigma() * 100.0,
+                if fits {
+                    ""
+                } else {
+                    ", still short of room (hold time up)"
+                }
+            );
+            look.back = Some((t, text));
+        }
+        let since = look.back.as_ref().map_or(t, |(since, _)| *since);
+        if let Some(tw) = turn(&params, t, since, yaw, look.from) {
             return LookStep::Drive(tw);
         }
-        self.look = None;
         self.driven = 0.0;
-        LookStep::Done(text)
+        let text = self.look.take().and_then(|l| l.back).map(|(_, text)| text);
+        LookStep::Done(text.unwrap_or_default())
     }
+}
+
+/// A turn in place towards `to` (proportional, at most the look's rate), or `None`
+/// once within [`TURN_TOLERANCE`] of it, after `since` + [`MAX_TURN_TIME`] (a base that
+/// does not turn as asked), or without a finite heading.
+fn turn(params: &LookParams, t: Time, since: Time, yaw: f64, to: f64) -> Option<Twist> {
+    let err = wrap_angle(to - yaw);
+    (err.abs() > TURN_TOLERANCE && t - since < MAX_TURN_TIME && yaw.is_finite()).then(|| {
+        let wz = (params.kp * err).clamp(-params.yaw_rate, params.yaw_rate);
+        Twist::new(0.0, 0.0, wz)
+    })
 }
 
 /// Event text of a look (its start and its end).
@@ -239,6 +242,18 @@ mod tests {
             ..params()
         });
         assert!(!off.due(p(0.0), 1.0));
+        assert!(!off.may_look(p(0.0)));
+        // Whether one could be due, without counting the distance: as `due` says.
+        let mut l = Looker::new(params());
+        assert!(l.may_look(p(0.0)));
+        assert!(!l.due(p(0.0), 0.005));
+        l.skip();
+        assert!(!l.may_look(p(0.4)));
+        assert!(!l.due(p(0.4), 0.02));
+        assert!(l.may_look(p(0.6)) && l.may_look(p(0.6)));
+        assert!(l.due(p(0.6), 0.02));
+        l.begin(0.0, 0.0, 1.0, 0.04);
+        assert!(!l.may_look(p(2.0)));
     }
 
     #[test]

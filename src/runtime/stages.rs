@@ -884,7 +884,11 @@ impl ControlStage {
             let g = self.guard.steer_by(estimate, turning);
             // What the guard will lack a little further on at today's sigma: a look
             // comes before a squeeze, where a turn may still be made, not in it.
+            // Worked out only where it can matter: a look under way, or one that may
+            // begin (the camera running, far enough from the last).
+            let wanted = self.look.active() || (camera_ok && self.look.may_look(here));
             let ahead = match &self.detour {
+                _ if !wanted => None,
                 Some(d) => d.point_ahead(here, LOOK_AHEAD),
                 None => self.follower.point_ahead(here, LOOK_AHEAD),
             }
@@ -899,12 +903,7 @@ impl ControlStage {
                 Some(twist) => FollowerOutput {
                     twist,
                     status: FollowStatus::Stopped(StopReason::Looking),
-                    progress: crate::control::Progress {
-                        index: self.follower.index(),
-                        total: self.total,
-                        distance_remaining: self.remaining,
-                        eta: self.eta,
-                    },
+                    progress: self.follower.progress_at(estimate),
                     reached: None,
                 },
                 None => self.follow(t, &g, &mut events),
