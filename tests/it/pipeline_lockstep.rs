@@ -246,3 +246,120 @@ fn same_seed_same_run() {
     };
     assert!(truth(&a) > 100, "{} truth records", truth(&a));
 }
+
+#[test]
+fn an_unsure_robot_by_a_wall_looks_for_a_tag_and_drives_on_surer() {
+    // The 3 m room with one tag in the middle of each wall: from its corner the first
+    // fix (two tags 2.9 m away) leaves a sigma near the 5 cm start bound, more than
+    // the wall guard has room for by the walls. The closed loop (calibrated motors,
+    // synthesized detections, EKF, follower, driver, virtual MegaPi) turns to a tag,
+    // holds still for fixes, turns back and drives on; the first 40 s.
+    let mut cfg = Config::parse(
+        include_str!("../data/one_tag_per_wall.toml"),
+        Path::new("one_tag_per_wall.toml"),
+    )
+    .unwrap();
+    cfg.sim.camera = CameraMode::Fast;
+    let camera =
+        CameraModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/camera.toml"))
+            .unwrap();
+    // Calibrated where `roomba calibrate --sim` puts it down: 0.7 m from tag 3.
+    let calib = calibrated(&cfg, &camera, Pose2::new(0.7, 1.5, std::f64::consts::PI));
+    let p = plan(&cfg.world, &cfg.robot, &cfg.planner).unwrap();
+    let setup = SimSetup {
+        config: &cfg,
+        camera,
+        calib,
+        plan: p.waypoints.clone(),
+        resume: None,
+        stop_after: Some(40.0),
+    };
+    let run = run_lockstep(&setup).unwrap();
+    let events: Vec<(f64, &str)> = run
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Event { t, text, .. } => Some((*t, text.as_str())),
+            _ => None,
+        })
+        .collect();
+    let commands: Vec<(f64, roomba::msg::Twist)> = run
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Command { t, twist } => Some((*t, *twist)),
+            _ => None,
+        })
+        .collect();
+    let truth: Vec<(f64, Pose2)> = run
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Truth { t, pose } => Some((*t, *pose)),
+            _ => None,
+        })
+        .collect();
+    let at = |t: f64| {
+        truth
+            .iter()
+            .rev()
+            .find(|(s, _)| *s <= t)
+            .map(|(_, p)| *p)
+            .unwrap()
+    };
+    // Each look: its start, its end and the sigmas its end reports.
+    let sigmas = |text: &str| -> (f64, f64) {
+        let s = text.split("position sigma ").nth(1).unwrap();
+        let mut it = s.split(" cm");
+        let a: f64 = it.next().unwrap().trim().parse().unwrap();
+        let b: f64 = it
+            .next()
+            .unwrap()
+            .trim_start_matches(" ->")
+            .trim()
+            .parse()
+            .unwrap();
+        (a, b)
+    };
+    let mut looks = Vec::new();
+    for (k, (t, text)) in events.iter().enumerate() {
+        if text.starts_with("look: the wall guard lacks") {
+            let (t_end, done) = events[k..]
+                .iter()
+                .find(|(_, e)| e.starts_with("look done"))
+                .expect("every look ends within the run");
+            looks.push((*t, *t_end, sigmas(done)));
+        }
+    }
+    eprintln!("{looks:?}");
+    assert!(!looks.is_empty(), "no look in {events:?}");
+    for (t0, t1, _) in &looks {
+        // A look only turns in place or holds still (at its end's step the follower
+        // drives on).
+        for (t, tw) in commands.iter().filter(|(t, _)| t0 < t && t < t1) {
+            assert!(tw.vx.hypot(tw.vy) < 1e-9, "at {t} s a look drove {tw:?}");
+        }
+        // It turned, and turned back to where it began.
+        let turned = commands
+            .iter()
+            .filter(|(t, _)| t0 < t && t <= t1)
+            .any(|(_, tw)| tw.wz.abs() > 0.3);
+        assert!(turned, "the look at {t0} s did not turn");
+        let back = roomba::geometry::wrap_angle(at(*t1).yaw - at(*t0).yaw);
+        assert!(back.abs() < 0.1, "the look at {t0} s ended {back} rad off");
+    }
+    // The fixes it held for made the robot surer: a look halves the sigma.
+    assert!(looks.iter().any(|(_, _, (a, b))| *b < 0.6 * a), "{looks:?}");
+    // And the robot drove on between the looks, touching nothing.
+    let driven: f64 = truth
+        .windows(2)
+        .map(|w| (w[1].1.translation() - w[0].1.translation()).norm())
+        .sum();
+    assert!(driven > 2.0, "drove {driven} m");
+    assert!(
+        !run.records
+            .iter()
+            .any(|r| matches!(r, Record::Collision { .. })),
+        "a collision"
+    );
+}
