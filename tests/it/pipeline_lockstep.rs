@@ -275,27 +275,19 @@ fn an_unsure_robot_by_a_wall_looks_for_a_tag_and_drives_on_surer() {
         stop_after: Some(40.0),
     };
     let run = run_lockstep(&setup).unwrap();
-    let events: Vec<(f64, &str)> = run
-        .records
+    // The run's records as its figures gather them (the one home), and its commands.
+    let data = run.data(&setup);
+    let events: Vec<(f64, &str)> = data
+        .events
         .iter()
-        .filter_map(|r| match r {
-            Record::Event { t, text, .. } => Some((*t, text.as_str())),
-            _ => None,
-        })
+        .map(|(t, _, e)| (*t, e.as_str()))
         .collect();
+    let truth = &data.truth;
     let commands: Vec<(f64, roomba::msg::Twist)> = run
         .records
         .iter()
         .filter_map(|r| match r {
             Record::Command { t, twist } => Some((*t, *twist)),
-            _ => None,
-        })
-        .collect();
-    let truth: Vec<(f64, Pose2)> = run
-        .records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Truth { t, pose } => Some((*t, *pose)),
             _ => None,
         })
         .collect();
@@ -356,10 +348,5 @@ fn an_unsure_robot_by_a_wall_looks_for_a_tag_and_drives_on_surer() {
         .map(|w| (w[1].1.translation() - w[0].1.translation()).norm())
         .sum();
     assert!(driven > 2.0, "drove {driven} m");
-    assert!(
-        !run.records
-            .iter()
-            .any(|r| matches!(r, Record::Collision { .. })),
-        "a collision"
-    );
+    assert!(data.collisions.is_empty(), "{:?}", data.collisions);
 }
