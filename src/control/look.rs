@@ -93,30 +93,25 @@ impl Looker {
     /// the threshold and the robot has driven far enough since the last look. Also
     /// counts the distance driven: call it at every step the robot follows its path.
     pub fn due(&mut self, p: Vector2<f64>, short: f64) -> bool {
-        if let Some(q) = self.last {
-            let d = (p - q).norm();
-            if d.is_finite() {
-                self.driven += d;
-            }
-        }
+        let due = self.may_look(p) && short > self.params.short;
+        self.driven = self.driven_at(p);
         self.last = Some(p);
-        self.params.hold > 0.0
-            && self.look.is_none()
-            && short > self.params.short
-            && self.driven >= self.params.every
+        due
     }
 
     /// Whether a look could be due at `p` with some lack of room: none under way, the
     /// robot far enough from the last. What the guard lacks need not be worked out
     /// where this is false.
     pub fn may_look(&self, p: Vector2<f64>) -> bool {
-        let step = self.last.map_or(0.0, |q| (p - q).norm());
-        let driven = if step.is_finite() {
-            self.driven + step
-        } else {
-            self.driven
-        };
-        self.params.hold > 0.0 && self.look.is_none() && driven >= self.params.every
+        self.params.hold > 0.0 && self.look.is_none() && self.driven_at(p) >= self.params.every
+    }
+
+    /// The distance driven since the last look once at `p`.
+    fn driven_at(&self, p: Vector2<f64>) -> f64 {
+        match self.last.map(|q| (p - q).norm()) {
+            Some(d) if d.is_finite() => self.driven + d,
+            _ => self.driven,
+        }
     }
 
     /// No tag to look at from here: try again once `every` further on.

@@ -640,17 +640,14 @@ impl ControlStage {
             ));
         }
         match self.look.step(t, estimate, short) {
-            // The camera stalled mid-look: hold still (the look's own time limits run).
-            LookStep::Drive(_) if !camera_ok => {
-                self.follower.pause();
-                Some(Twist::default())
-            }
             LookStep::Drive(twist) => {
                 self.follower.pause();
                 if let Some(d) = &mut self.detour {
                     d.pause();
                 }
-                Some(twist)
+                // The camera stalled mid-look: hold still (the look's own time limits
+                // run).
+                Some(if camera_ok { twist } else { Twist::default() })
             }
             LookStep::Done(text) => {
                 events.push(text);
@@ -887,17 +884,18 @@ impl ControlStage {
             // Worked out only where it can matter: a look under way, or one that may
             // begin (the camera running, far enough from the last).
             let wanted = self.look.active() || (camera_ok && self.look.may_look(here));
-            let ahead = match &self.detour {
-                _ if !wanted => None,
-                Some(d) => d.point_ahead(here, LOOK_AHEAD),
-                None => self.follower.point_ahead(here, LOOK_AHEAD),
-            }
-            .map_or(0.0, |q| {
-                let mut there = *estimate;
-                there.pose.x = q.x;
-                there.pose.y = q.y;
-                self.guard.steer_by(&there, false).short
-            });
+            let ahead = wanted
+                .then(|| match &self.detour {
+                    Some(d) => d.point_ahead(here, LOOK_AHEAD),
+                    None => self.follower.point_ahead(here, LOOK_AHEAD),
+                })
+                .flatten()
+                .map_or(0.0, |q| {
+                    let mut there = *estimate;
+                    there.pose.x = q.x;
+                    there.pose.y = q.y;
+                    self.guard.steer_by(&there, false).short
+                });
             let out = match self.look_step(t, estimate, g.short.max(ahead), camera_ok, &mut events)
             {
                 Some(twist) => FollowerOutput {
