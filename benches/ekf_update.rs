@@ -118,6 +118,7 @@ fn measurement(robot: &Pose2, i: usize, n: usize) -> TagMeasurement {
         id: i as u32,
         rel: robot.between(&ring(i, n)),
         cov: Matrix3::from_diagonal_element(4e-4),
+        lens: nalgebra::Vector3::zeros(),
     }
 }
 

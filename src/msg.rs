@@ -2,7 +2,7 @@
 //! (for anything derived from a camera frame, the frame's capture time).
 
 use crate::geometry::Pose2;
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Vector3};
 
 /// Body-frame velocity of the mecanum base (`base_link`): the motion model's input.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -37,6 +37,23 @@ pub struct TagMeasurement {
     pub rel: Pose2,
     /// Covariance of (dx, dy, dyaw), m² and rad².
     pub cov: Matrix3<f64>,
+    /// How (dx, dy, dyaw) move per unit of error in the lens' radial distortion k1
+    /// (the true k1 less the calibrated one), m and rad: a k1 off its calibration
+    /// shifts each corner along its image radius, and the pose fit follows. Zero
+    /// where unknown (then the EKF's lens state learns nothing from this view).
+    pub lens: Vector3<f64>,
+}
+
+impl TagMeasurement {
+    /// A measurement without a lens sensitivity (zero).
+    pub fn new(id: u32, rel: Pose2, cov: Matrix3<f64>) -> Self {
+        Self {
+            id,
+            rel,
+            cov,
+            lens: Vector3::zeros(),
+        }
+    }
 }
 
 /// Everything detected in one frame (stamped with the frame's capture time).

@@ -1581,6 +1581,7 @@ mod tests {
             id,
             rel: Pose2::new(x, y, yaw),
             cov: Matrix3::from_diagonal_element(var),
+            lens: nalgebra::Vector3::zeros(),
         }
     }
 

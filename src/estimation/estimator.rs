@@ -900,6 +900,7 @@ mod tests {
             id,
             rel: Pose2::new(x, y, 0.0),
             cov: Matrix3::from_diagonal_element(1e-4),
+            lens: nalgebra::Vector3::zeros(),
         }
     }
 
@@ -969,6 +970,7 @@ mod tests {
                     id: *id,
                     rel: Pose2::new(h[0], h[1], h[2]),
                     cov: Matrix3::from_diagonal_element(1e-4),
+                    lens: nalgebra::Vector3::zeros(),
                 }
             })
             .collect();

@@ -1116,6 +1116,7 @@ mod tests {
             id: 3,
             rel: Pose2::new(1.0, 0.0, 3.1),
             cov: Matrix3::identity() * 1e-4,
+            lens: nalgebra::Vector3::zeros(),
         };
         let frame = |t: f64, tags: Vec<TagMeasurement>| Record::Detections {
             t_capture: t,

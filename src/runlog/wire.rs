@@ -188,6 +188,9 @@ pub struct WTag {
     id: u32,
     rel: WPose,
     cov: WMat,
+    /// The lens sensitivity (absent in logs from before it: zero).
+    #[serde(default)]
+    lens: [f64; 3],
 }
 
 /// Tag measurements on the wire.
@@ -202,6 +205,7 @@ impl From<&Vec<TagMeasurement>> for WTags {
                     id: m.id,
                     rel: (&m.rel).into(),
                     cov: (&m.cov).into(),
+                    lens: m.lens.into(),
                 })
                 .collect(),
         )
@@ -215,6 +219,7 @@ impl From<WTags> for Vec<TagMeasurement> {
                 id: t.id,
                 rel: t.rel.into(),
                 cov: t.cov.into(),
+                lens: t.lens.into(),
             })
             .collect()
     }

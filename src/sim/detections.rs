@@ -191,6 +191,7 @@ mod tests {
             id,
             rel: Pose2::new(x, 0.0, yaw),
             cov: nalgebra::Matrix3::identity() * 1e-4,
+            lens: nalgebra::Vector3::zeros(),
         }
     }
 

@@ -504,7 +504,12 @@ fn straddle(
     for (i, half) in [0.5 * d.x, 0.5 * d.y, 0.5 * dyaw].into_iter().enumerate() {
         cov[(i, i)] += half * half;
     }
-    Some(TagMeasurement { id, rel, cov })
+    Some(TagMeasurement {
+        id,
+        rel,
+        cov,
+        lens: 0.5 * (a.lens + b.lens),
+    })
 }
 
 /// The distance and view-angle checks, then the measurement with its covariance.
@@ -528,7 +533,7 @@ fn accept(
         });
     }
     match estimator.measurement(tp, size, &p.covariance) {
-        Some((rel, cov)) => Ok(TagMeasurement { id, rel, cov }),
+        Some((rel, cov, lens)) => Ok(TagMeasurement { id, rel, cov, lens }),
         None => Err(Rejection::Degenerate),
     }
 }

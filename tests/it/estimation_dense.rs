@@ -89,7 +89,7 @@ fn random_measurement(rng: &mut ChaCha8Rng, dense: &DenseEkf, id: u32) -> TagMea
             uniform(rng, -3.1, 3.1),
         ),
     };
-    TagMeasurement { id, rel, cov }
+    TagMeasurement::new(id, rel, cov)
 }
 
 fn run_sequence(seed: u64, max_tags: u32, steps: usize, params: &EkfParams) {
@@ -309,6 +309,7 @@ fn fixed_measurement(
             r.yaw + sd * gauss(rng),
         ),
         cov: Matrix3::from_diagonal(&Vector3::new(sd * sd, sd * sd, 2.0 * sd * sd)),
+        lens: nalgebra::Vector3::zeros(),
     }
 }
 

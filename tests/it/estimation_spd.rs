@@ -158,7 +158,7 @@ proptest! {
                         _ => Pose2::new(noise[0], noise[1], noise[2]),
                     };
                     let rel = if nan_pose { Pose2 { x: f64::NAN, ..rel } } else { rel };
-                    let m = TagMeasurement { id, rel, cov: covariance(cov, sd) };
+                    let m = TagMeasurement::new(id, rel, covariance(cov, sd));
                     let o = ekf.update(&m);
                     if !o.changed_state() {
                         prop_assert_eq!(&(ekf.mean().to_vec(), ekf.covariance().clone()), &before);

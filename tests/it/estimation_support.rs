@@ -458,6 +458,7 @@ pub fn measure(
         id,
         rel: noisy,
         cov: meas_cov(range, told_scale),
+        lens: nalgebra::Vector3::zeros(),
     }
 }
 

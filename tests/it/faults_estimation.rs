@@ -65,6 +65,7 @@ fn meas(id: u32, rel: Pose2) -> TagMeasurement {
         id,
         rel,
         cov: Matrix3::from_diagonal(&nalgebra::Vector3::new(4e-4, 4e-4, 2.7e-3)),
+        lens: nalgebra::Vector3::zeros(),
     }
 }
 
@@ -325,6 +326,7 @@ proptest! {
                         id,
                         rel: Pose2::new(rel[0], rel[1], rel[2]),
                         cov: Matrix3::from_diagonal_element(var),
+                        lens: nalgebra::Vector3::zeros(),
                     };
                     let _ = e.add_measurement(Stamped::new(e.now() - stamp_back, m));
                 }

@@ -108,6 +108,7 @@ fn synthetic(with_truth: bool) -> Synthetic {
                     id: 1,
                     rel: Pose2::new(1.0, 0.0, 3.1),
                     cov: Matrix3::identity() * 1e-4,
+                    lens: nalgebra::Vector3::zeros(),
                 }],
             });
         }

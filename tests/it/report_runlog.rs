@@ -59,6 +59,7 @@ fn every_kind(rng: &mut ChaCha8Rng, t: f64) -> Vec<Record> {
                     id: i,
                     rel: pose(rng),
                     cov: mat(rng),
+                    lens: nalgebra::Vector3::zeros(),
                 })
                 .collect(),
         },

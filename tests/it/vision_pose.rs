@@ -383,7 +383,7 @@ fn covariance_matches_monte_carlo_corner_noise() {
             .map(|x| cam.project_ideal(&(t * Point3::from(*x)).coords).unwrap())
             .collect();
         let clean = TagPose::exact(t);
-        let (truth, predicted) = est.measurement(&clean, SIZE, &model).unwrap();
+        let (truth, predicted, _) = est.measurement(&clean, SIZE, &model).unwrap();
         let mut errs = Vec::new();
         let mut rejected = 0;
         for _ in 0..400 {
@@ -396,7 +396,7 @@ fn covariance_matches_monte_carlo_corner_noise() {
                 rejected += 1;
                 continue;
             }
-            let (m, _) = est.measurement(&p, SIZE, &model).unwrap();
+            let (m, _, _) = est.measurement(&p, SIZE, &model).unwrap();
             errs.push(Vector3::new(
                 m.x - truth.x,
                 m.y - truth.y,

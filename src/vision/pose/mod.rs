@@ -59,7 +59,7 @@ use linalg::{
 use nalgebra::{Isometry3, Matrix3, Matrix6, RowVector3, SMatrix, Vector2, Vector3, Vector6};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2d, Point3d, Vec3d, Vector};
-use polish::{normal_equations, refine, Solution};
+use polish::{k1_gradient, normal_equations, refine, Solution};
 pub use polish::{DEFAULT_POLISH_ITERATIONS, MAX_POLISH_ITERATIONS};
 
 /// A tag pose from IPPE with the evidence about its reliability.
@@ -482,15 +482,16 @@ impl PoseEstimator {
     }
 
     /// The floor measurement of a tag pose: centre and outward-normal yaw in
-    /// `base_link`, with the covariance of the module comment. `None` if the
-    /// geometry is degenerate (singular `J^T J`, a normal without a horizontal
-    /// direction, non-finite values).
+    /// `base_link`, with the covariance of the module comment, and how it moves per
+    /// unit of error in the lens' k1 (`G (JᵀJ)⁻¹ Jᵀd`, [`k1_gradient`]; zero where the
+    /// corners cannot be projected). `None` if the geometry is degenerate (singular
+    /// `J^T J`, a normal without a horizontal direction, non-finite values).
     pub fn measurement(
         &self,
         pose: &TagPose,
         size: f64,
         model: &CovarianceModel,
-    ) -> Option<(Pose2, Matrix3<f64>)> {
+    ) -> Option<(Pose2, Matrix3<f64>, Vector3<f64>)> {
         let base = self.camera.base_from_camera();
         let (rel, _, _) = floor_from_tag_frame(&(base * pose.camera_from_tag));
         if !rel.is_finite() {
@@ -517,7 +518,14 @@ impl PoseEstimator {
         cov[(0, 0)] += fxy;
         cov[(1, 1)] += fxy;
         cov[(2, 2)] += fyaw;
-        cov.iter().all(|v| v.is_finite()).then_some((rel, cov))
+        let t = &pose.camera_from_tag;
+        let rot = t.rotation.to_rotation_matrix().into_inner();
+        let lens = (!self.camera.is_undistorted()).then_some(&self.camera.distortion);
+        let k1 = k1_gradient(&self.camera, lens, &rot, &t.translation.vector, size / 2.0)
+            .map(|jtd| g * info.solve(&Vector6::from(jtd)))
+            .filter(|s| s.iter().all(|v| v.is_finite()))
+            .unwrap_or_else(Vector3::zeros);
+        cov.iter().all(|v| v.is_finite()).then_some((rel, cov, k1))
     }
 }
 
@@ -1023,11 +1031,75 @@ mod tests {
                 information: None,
                 ..tp
             };
-            let (a, ca) = est.measurement(&tp, 0.162, &model).unwrap();
-            let (b, cb) = est.measurement(&fresh, 0.162, &model).unwrap();
+            let (a, ca, _) = est.measurement(&tp, 0.162, &model).unwrap();
+            let (b, cb, _) = est.measurement(&fresh, 0.162, &model).unwrap();
             assert_eq!(a, b);
             assert!((ca - cb).norm() <= 1e-9 * cb.norm(), "{ca} vs {cb}");
         }
+    }
+
+    #[test]
+    fn the_lens_sensitivity_is_how_the_measurement_moves_with_a_k1_error() {
+        // Tags across the image, out to its edges, through a lens the calibration
+        // knows. The measurement from the corners of a lens whose k1 is `eps` higher,
+        // less the one of a lens `eps` lower, over `2 eps`, is the sensitivity the
+        // calibrated measurement reports.
+        use crate::settings::Section;
+        let mut raw = camera_raw();
+        raw.distortion = vec![-0.1, 0.02, 0.0, 0.0, 0.0];
+        let cam = CameraModel::new(&raw).unwrap();
+        let est = PoseEstimator::new(&cam).unwrap().with_polish(20);
+        let model = crate::vision::RawVision::default()
+            .validate()
+            .unwrap()
+            .covariance;
+        let measure = |c: &CameraModel, t: &Isometry3<f64>| {
+            let px = tag_corners(0.162)
+                .map(|k| c.project(&(t * nalgebra::Point3::from(k)).coords).unwrap());
+            let tp = est
+                .solve_distorted(&px, 0.162, model.pixel_noise)
+                .unwrap()
+                .unwrap();
+            est.measurement(&tp, 0.162, &model).unwrap()
+        };
+        // Large enough that the corners move well past the polish's stopping step.
+        let eps = 0.005;
+        let lens_at = |k1: f64| {
+            let mut r = raw.clone();
+            r.distortion[0] += k1;
+            CameraModel::new(&r).unwrap()
+        };
+        let (high, low) = (lens_at(eps), lens_at(-eps));
+        let mut largest = 0.0f64;
+        for (x, z, yaw) in [
+            (0.0, 1.0, 0.3),
+            (0.45, 1.0, -0.4),
+            (-0.5, 1.2, 0.5),
+            (0.9, 2.0, 0.2),
+            (-1.0, 1.8, 0.2),
+        ] {
+            let t = Isometry3::from_parts(
+                Translation3::new(x, 0.03, z),
+                UnitQuaternion::from_euler_angles(0.0, yaw, 0.0),
+            );
+            let (_, _, lens) = measure(&cam, &t);
+            let (a, b) = (measure(&high, &t).0, measure(&low, &t).0);
+            let moved = Vector3::new(a.x - b.x, a.y - b.y, wrap_angle(a.yaw - b.yaw)) / (2.0 * eps);
+            // The position closely; the tag's yaw, which four corners pin down least,
+            // within the fit's curvature.
+            let (m, l) = (moved.xy(), lens.xy());
+            assert!(
+                (m - l).norm() <= 0.05 * l.norm() + 1e-3,
+                "{x}, {z}: {moved} vs {lens}"
+            );
+            assert!(
+                (moved.z - lens.z).abs() <= 0.1 * lens.z.abs() + 1e-3,
+                "{x}, {z}: {moved} vs {lens}"
+            );
+            largest = largest.max(l.norm());
+        }
+        // Near the image's edge a k1 error of 0.02 moves a tag by centimetres.
+        assert!(largest * 0.02 > 0.008, "{largest}");
     }
 
     #[test]

@@ -244,6 +244,44 @@ pub(super) fn normal_equations(
     true
 }
 
+/// Jᵀd at rotation `rot`, translation `trans` for a tag of half-edge `half`, with J
+/// the corner Jacobian of [`normal_equations`] and d the corners' pixel shift per unit
+/// of radial distortion k1 (the lens' `x r²`, `y r²` of each normalized corner,
+/// through fx and fy): the Gauss-Newton step `(JᵀJ)⁻¹ Jᵀd` is how far the fitted pose
+/// moves when the true k1 is one unit above the one the fit undistorts with. `None`
+/// where [`normal_equations`] has none.
+pub(super) fn k1_gradient(
+    cam: &CameraModel,
+    lens: Option<&[f64; 5]>,
+    rot: &Matrix3<f64>,
+    trans: &Vector3<f64>,
+    half: f64,
+) -> Option<[f64; 6]> {
+    let mut observed = [Vector2::zeros(); 4];
+    for (o, (sx, sy)) in observed.iter_mut().zip(CORNER_SIGNS) {
+        let p = rot.column(0) * (half * sx) + rot.column(1) * (half * sy) + trans;
+        if p.z.is_nan() || p.z < camera::MIN_DEPTH {
+            return None;
+        }
+        let (xn, yn) = (p.x / p.z, p.y / p.z);
+        let (xd, yd) = match lens {
+            None => (xn, yn),
+            Some(k) => {
+                let (xd, yd, _) = distort_with_jacobian(k, xn, yn)?;
+                (xd, yd)
+            }
+        };
+        let r2 = xn * xn + yn * yn;
+        // Observed = projected - d, so the residuals (projected - observed) are d.
+        *o = Vector2::new(
+            cam.fx * (xd - xn * r2) + cam.cx,
+            cam.fy * (yd - yn * r2) + cam.cy,
+        );
+    }
+    let mut ne = Solution::UNSET.ne;
+    normal_equations(cam, lens, rot, trans, half, &observed, &mut ne).then_some(ne.jtr)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
