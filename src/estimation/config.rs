@@ -103,6 +103,10 @@ pub struct RawEkf {
     /// one, as when fx and fy are off their calibration by different fractions. 0
     /// turns it off.
     pub lateral_scale_sigma: f64,
+    /// Prior 1-sigma of the lens' k1 error μ (docs/ekf.md, "Range scale"): the true
+    /// radial distortion k1 less the calibrated one, which moves tags seen towards
+    /// the image's edge along its radius, frame after frame. 0 turns it off.
+    pub lens_k1_sigma: f64,
 }
 
 /// Default extra position variance per metre driven sideways, m²/m.
@@ -150,6 +154,11 @@ const DEFAULT_RANGE_SCALE_SIGMA: f64 = 0.01;
 /// Default prior 1-sigma of the lateral scale: a chessboard calibration leaves fx and
 /// fy each within a percent or so, and λ is about their difference.
 const DEFAULT_LATERAL_SCALE_SIGMA: f64 = 0.01;
+/// Default prior 1-sigma of the lens' k1 error: what a chessboard calibration of a
+/// webcam's wide lens leaves of k1 (a few hundredths).
+const DEFAULT_LENS_K1_SIGMA: f64 = 0.02;
+/// Largest k1-error sigma accepted: a lens 0.2 off in k1 is not calibrated.
+const MAX_LENS_K1_SIGMA: f64 = 0.2;
 /// Largest range-scale sigma accepted: a camera 20 % off in range is not calibrated.
 const MAX_RANGE_SCALE_SIGMA: f64 = 0.2;
 
@@ -170,6 +179,7 @@ impl Default for RawEkf {
             relocalize_after: 5,
             range_scale_sigma: DEFAULT_RANGE_SCALE_SIGMA,
             lateral_scale_sigma: DEFAULT_LATERAL_SCALE_SIGMA,
+            lens_k1_sigma: DEFAULT_LENS_K1_SIGMA,
             landmarks: LandmarkMode::Slam,
             landmark_prior: LandmarkPrior::Covariance,
             landmark_sigma: DEFAULT_LANDMARK_SIGMA.to_vec(),
@@ -256,6 +266,8 @@ pub struct EkfParams {
     pub range_scale: Option<f64>,
     /// Prior 1-sigma of the lateral scale λ, when estimated (`lateral_scale_sigma` > 0).
     pub lateral_scale: Option<f64>,
+    /// Prior 1-sigma of the lens' k1 error μ, when estimated (`lens_k1_sigma` > 0).
+    pub lens_k1: Option<f64>,
 }
 
 impl Default for EkfParams {
@@ -288,6 +300,7 @@ impl Default for EkfParams {
             }),
             range_scale: (raw.range_scale_sigma > 0.0).then_some(raw.range_scale_sigma),
             lateral_scale: (raw.lateral_scale_sigma > 0.0).then_some(raw.lateral_scale_sigma),
+            lens_k1: (raw.lens_k1_sigma > 0.0).then_some(raw.lens_k1_sigma),
         }
     }
 }
@@ -420,6 +433,13 @@ impl Section for RawEkf {
             MAX_RANGE_SCALE_SIGMA,
             "a fraction; 0 turns the lateral-scale state off",
         )?;
+        let lens_k1_sigma = check::in_range(
+            "lens_k1_sigma",
+            self.lens_k1_sigma,
+            0.0,
+            MAX_LENS_K1_SIGMA,
+            "the k1 coefficient's error; 0 turns the lens state off",
+        )?;
         Ok(EkfParams {
             delay_mode: self.delay_mode,
             lag,
@@ -439,6 +459,7 @@ impl Section for RawEkf {
             }),
             range_scale: (range_scale_sigma > 0.0).then_some(range_scale_sigma),
             lateral_scale: (lateral_scale_sigma > 0.0).then_some(lateral_scale_sigma),
+            lens_k1: (lens_k1_sigma > 0.0).then_some(lens_k1_sigma),
         })
     }
 }
@@ -469,7 +490,9 @@ mod tests {
             (v.range_scale, v.lateral_scale),
             (Some(DEFAULT_RANGE_SCALE_SIGMA), None)
         );
-        for key in ["range_scale_sigma", "lateral_scale_sigma"] {
+        let r: RawEkf = toml::from_str("lens_k1_sigma = 0.0").unwrap();
+        assert_eq!(r.validate().unwrap().lens_k1, None);
+        for key in ["range_scale_sigma", "lateral_scale_sigma", "lens_k1_sigma"] {
             for bad in ["0.5", "-0.01", "nan"] {
                 let r: RawEkf = toml::from_str(&format!("{key} = {bad}")).unwrap();
                 let e = r.validate().unwrap_err();

@@ -306,9 +306,10 @@ pub struct Ekf {
     noise: ProcessNoise,
     /// The twist-error model, when estimated (β sits at x[3..3 + BIAS_DIM]).
     bias: Option<TwistBiasParams>,
-    /// Indices of the camera's scales, when estimated, by the measurement row each
-    /// scales: [κ (x, along the axis), λ (y, across it)], after β in the robot block.
-    scales: [Option<usize>; 2],
+    /// Indices of the camera's states, when estimated, after β in the robot block:
+    /// [κ (scales x, along the axis), λ (scales y, across it), μ (the lens' k1 error,
+    /// each measurement moving by μ times its own lens sensitivity)].
+    scales: [Option<usize>; 3],
     /// Scratch: B = P Hᵀ L⁻ᵀ (n x 3, column-major) where S = L Lᵀ, reused across
     /// updates (no allocation per update once it has grown).
     b: Vec<f64>,
@@ -361,7 +362,7 @@ impl Ekf {
         } else {
             Vec::new()
         };
-        let scale_priors = [params.range_scale, params.lateral_scale];
+        let scale_priors = [params.range_scale, params.lateral_scale, params.lens_k1];
         let mut rdim = POSE_DIM + params.twist_bias.map_or(0, |_| BIAS_DIM);
         let scales = scale_priors.map(|prior| {
             prior.map(|_| {
@@ -385,7 +386,7 @@ impl Ekf {
         }
         for (k, sigma) in scales.iter().zip(scale_priors) {
             if let (Some(k), Some(sigma)) = (k, sigma) {
-                // κ and λ start at zero (the camera calibration is trusted) with
+                // κ, λ and μ start at zero (the camera calibration is trusted) with
                 // their priors.
                 x.push(0.0);
                 p[(*k, *k)] = sigma * sigma;
@@ -425,8 +426,8 @@ impl Ekf {
         self.state.x.len()
     }
 
-    /// R, the robot block's size: 3 (x, y, yaw), 6 more with the twist error β, one
-    /// more with each of the range scale κ and the lateral scale λ.
+    /// R, the robot block's size: 3 (x, y, yaw), 7 more with the twist error β, one
+    /// more with each of the range scale κ, the lateral scale λ and the lens' μ.
     pub fn robot_dim(&self) -> usize {
         self.state.rdim
     }
@@ -472,24 +473,42 @@ impl Ekf {
         self.entry_with_sigma(self.scales[1])
     }
 
-    /// (1 + κ, 1 + λ): each 1 without its state.
-    fn scale_factors(&self) -> (f64, f64) {
-        let [f, g] = self
-            .scales
-            .map(|i| i.map_or(1.0, |k| 1.0 + self.state.x[k]));
-        (f, g)
+    /// The lens' estimated k1 error μ (the true radial distortion k1 less the
+    /// calibrated one) and its 1-sigma, if estimated (`[ekf] lens_k1_sigma`): each
+    /// measurement is off by μ times its own lens sensitivity
+    /// ([`TagMeasurement::lens`]), which is largest for tags near the image's edge.
+    pub fn lens_k1(&self) -> Option<(f64, f64)> {
+        self.entry_with_sigma(self.scales[2])
     }
 
-    /// A measurement and its covariance in true distances, (rel_x / (1 + κ),
-    /// rel_y / (1 + λ)), for the places that invert it (initialisation,
-    /// relocalization) and so take κ and λ as known.
-    fn descaled(&self, rel: &Pose2, r: &Matrix3<f64>) -> (Pose2, Matrix3<f64>) {
+    /// (1 + κ, 1 + λ): each 1 without its state.
+    fn scale_factors(&self) -> (f64, f64) {
+        let at = |i: Option<usize>| i.map_or(1.0, |k| 1.0 + self.state.x[k]);
+        (at(self.scales[0]), at(self.scales[1]))
+    }
+
+    /// μ, 0 without its state.
+    fn lens_error(&self) -> f64 {
+        self.scales[2].map_or(0.0, |k| self.state.x[k])
+    }
+
+    /// A measurement and its covariance in true distances, ((rel - μ lens)_x / (1 + κ),
+    /// (rel - μ lens)_y / (1 + λ)), for the places that invert it (initialisation,
+    /// relocalization) and so take κ, λ and μ as known.
+    fn descaled(
+        &self,
+        rel: &Pose2,
+        r: &Matrix3<f64>,
+        lens: &Vector3<f64>,
+    ) -> (Pose2, Matrix3<f64>) {
         let (f, g) = self.scale_factors();
-        if f == 1.0 && g == 1.0 {
+        let mu = self.lens_error();
+        if f == 1.0 && g == 1.0 && mu == 0.0 {
             return (*rel, *r);
         }
         let d = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0 / g, 1.0));
-        (Pose2::new(rel.x / f, rel.y / g, rel.yaw), d * r * d)
+        let z = Vector3::new(rel.x, rel.y, rel.yaw) - lens * mu;
+        (Pose2::new(z.x / f, z.y / g, wrap_angle(z.z)), d * r * d)
     }
 
     /// The mean `[robot x, y, yaw, (β,) (κ,) tag x, y, yaw, …]`.
@@ -829,15 +848,15 @@ impl Ekf {
                 y: self.state.x[o + 1],
                 yaw: self.state.x[o + 2],
             };
-            self.correct(&rel, &r, &tag, Some(o))
+            self.correct(&rel, &r, &m.lens, &tag, Some(o))
         } else if let Some(tag) = self.fixed_pose(m.id) {
-            self.correct(&rel, &r, &tag, None)
+            self.correct(&rel, &r, &m.lens, &tag, None)
         } else if let Some((tag, cov)) = self.survey_prior(m.id) {
-            self.first_sight_of_surveyed(m.id, &tag, &cov, &rel, &r)
+            self.first_sight_of_surveyed(m.id, &tag, &cov, &rel, &r, &m.lens)
         } else if self.localization {
             rejected(RejectReason::UnknownTag { id: m.id })
         } else {
-            self.initialize(m.id, &rel, &r)
+            self.initialize(m.id, &rel, &r, &m.lens)
         }
     }
 
@@ -891,7 +910,7 @@ impl Ekf {
         } else {
             return rejected(RejectReason::UnknownTag { id: m.id });
         };
-        let (rel, r) = self.descaled(&m.rel, &r);
+        let (rel, r) = self.descaled(&m.rel, &r, &m.lens);
         let (robot, g_tag, g_meas) = robot_from_tag_jacobians(&tag, &rel);
         let n = self.dim();
         let data = self.state.p.as_mut_slice();
@@ -937,6 +956,7 @@ impl Ekf {
         &mut self,
         z: &Pose2,
         r: &Matrix3<f64>,
+        lens: &Vector3<f64>,
         tag: &Pose2,
         lm: Option<usize>,
     ) -> UpdateOutcome {
@@ -949,16 +969,28 @@ impl Ekf {
         let pred = measurement::predict(&robot, tag);
         // With the range and lateral scales, h_x = (1 + κ) h_x(robot, tag) and
         // h_y = (1 + λ) h_y(robot, tag): the pose and tag blocks' x and y rows scale
-        // by 1 + κ and 1 + λ, κ's column is (h_x, 0, 0) and λ's (0, h_y, 0).
+        // by 1 + κ and 1 + λ, κ's column is (h_x, 0, 0) and λ's (0, h_y, 0). The lens
+        // adds μ times the measurement's own sensitivity, μ's column.
         let (f, g) = self.scale_factors();
         let fd = Matrix3::from_diagonal(&Vector3::new(f, g, 1.0));
-        let hz = Vector3::new(f * pred.h[0], g * pred.h[1], pred.h[2]);
+        let hz = Vector3::new(f * pred.h[0], g * pred.h[1], pred.h[2]) + lens * self.lens_error();
         let y = measurement::innovation(z, &hz);
+        let column = |k: usize| -> [f64; 3] {
+            match (k, self.scales[k]) {
+                (_, None) => [0.0; 3],
+                (2, Some(_)) => [lens.x, lens.y, lens.z],
+                (row, Some(_)) => {
+                    let mut c = [0.0; 3];
+                    c[row] = pred.h[row];
+                    c
+                }
+            }
+        };
         let h = Blocks {
             hr: fd * pred.h_robot,
             hl: fd * pred.h_tag,
             lm,
-            hs: [0, 1].map(|row| self.scales[row].map_or(0.0, |_| pred.h[row])),
+            hs: [column(0), column(1), column(2)],
             ks: self.scales,
         };
         let p = self.state.p.as_slice();
@@ -976,11 +1008,13 @@ impl Ekf {
                 }
             }
         }
-        for (row, (k, hs)) in h.ks.iter().zip(h.hs).enumerate() {
+        for (k, hs) in h.ks.iter().zip(h.hs) {
             if let Some(k) = *k {
                 let t = h.row_at(p, n, k);
-                for (a, ta) in t.iter().enumerate() {
-                    s[(row, a)] += hs * ta;
+                for (c, hc) in hs.iter().enumerate() {
+                    for (a, ta) in t.iter().enumerate() {
+                        s[(c, a)] += hc * ta;
+                    }
                 }
             }
         }
@@ -1068,6 +1102,7 @@ impl Ekf {
         cov: &Matrix3<f64>,
         rel: &Pose2,
         r: &Matrix3<f64>,
+        lens: &Vector3<f64>,
     ) -> UpdateOutcome {
         let n = self.dim();
         let m = n + POSE_DIM;
@@ -1083,7 +1118,7 @@ impl Ekf {
         }
         self.state.x.extend_from_slice(&[tag.x, tag.y, tag.yaw]);
         self.state.ids.push(id);
-        let out = self.correct(rel, r, tag, Some(n));
+        let out = self.correct(rel, r, lens, tag, Some(n));
         if !out.changed_state() {
             self.state.p.resize_mut(n, n, 0.0);
             self.state.x.truncate(n);
@@ -1095,8 +1130,14 @@ impl Ekf {
 
     /// Add a tag at robot ⊕ rel with P_ll = G_r P_rr G_rᵀ + G_z R G_zᵀ and the
     /// cross-covariances P_l· = G_r P_r· (with the robot and every other tag).
-    fn initialize(&mut self, id: u32, rel: &Pose2, r: &Matrix3<f64>) -> UpdateOutcome {
-        let (rel, r) = self.descaled(rel, r);
+    fn initialize(
+        &mut self,
+        id: u32,
+        rel: &Pose2,
+        r: &Matrix3<f64>,
+        lens: &Vector3<f64>,
+    ) -> UpdateOutcome {
+        let (rel, r) = self.descaled(rel, r, lens);
         let (rel, r) = (&rel, &r); // the rest reads them by reference, as passed in
         let robot = Pose2 {
             x: self.state.x[0],
@@ -1202,8 +1243,8 @@ pub fn robot_from_tag_jacobians(tag: &Pose2, rel: &Pose2) -> (Pose2, Matrix3<f64
     (robot, g_tag, g_meas)
 }
 
-/// H's non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`, and ∂h/∂κ and
-/// ∂h/∂λ (one column each, the x row and the y row only) at `ks`.
+/// H's non-zero blocks: ∂h/∂robot at the robot pose, ∂h/∂tag at `lm`, and ∂h/∂κ,
+/// ∂h/∂λ (the x row and the y row only) and ∂h/∂μ (one column each) at `ks`.
 struct Blocks {
     /// ∂h/∂robot (columns 0..3).
     hr: Matrix3<f64>,
@@ -1211,11 +1252,11 @@ struct Blocks {
     hl: Matrix3<f64>,
     /// Offset of the tag's block; `None` for a fixed tag (not in the state).
     lm: Option<usize>,
-    /// [∂h_x/∂κ, ∂h_y/∂λ], each zero without its state (κ scales the x row alone, λ
-    /// the y row alone; h_yaw depends on neither).
-    hs: [f64; 2],
-    /// Indices of [κ, λ], when estimated.
-    ks: [Option<usize>; 2],
+    /// The columns ∂h/∂κ = (h_x, 0, 0), ∂h/∂λ = (0, h_y, 0) and ∂h/∂μ (the
+    /// measurement's lens sensitivity), each zero without its state.
+    hs: [[f64; 3]; 3],
+    /// Indices of [κ, λ, μ], when estimated.
+    ks: [Option<usize>; 3],
 }
 
 impl Blocks {
@@ -1224,17 +1265,19 @@ impl Blocks {
     /// of the tag measurement's Jacobians (tested in `measurement`): H_l = Rᵀ ⊕ 1 and
     /// H_r = [−Rᵀ ⊕ −1 | (dy, −dx) in column 2], so
     /// t = (Rᵀ (pl − pr)_xy + pr_yaw (dy, −dx), pl_yaw − pr_yaw): 13 flops, not 33.
-    /// `pk` = (P[i, κ], P[i, λ]) adds κ's and λ's columns (zero without them). The
-    /// scales multiply both blocks' x and y rows alike, so the structure holds.
+    /// `pk` = (P[i, κ], P[i, λ], P[i, μ]) adds the camera states' columns (zero
+    /// without them). The scales multiply both blocks' x and y rows alike, so the
+    /// structure holds.
     #[inline(always)]
-    fn row(&self, pr: [f64; 3], pl: [f64; 3], pk: [f64; 2]) -> [f64; 3] {
-        let (hr, hl) = (&self.hr, &self.hl);
+    fn row(&self, pr: [f64; 3], pl: [f64; 3], pk: [f64; 3]) -> [f64; 3] {
+        let (hr, hl, hs) = (&self.hr, &self.hl, &self.hs);
         let e0 = pl[0] - pr[0];
         let e1 = pl[1] - pr[1];
+        let cam = |row: usize| hs[0][row] * pk[0] + hs[1][row] * pk[1] + hs[2][row] * pk[2];
         [
-            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + self.hs[0] * pk[0],
-            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2] + self.hs[1] * pk[1],
-            pl[2] - pr[2],
+            hl[(0, 0)] * e0 + hl[(0, 1)] * e1 + hr[(0, 2)] * pr[2] + cam(0),
+            hl[(1, 0)] * e0 + hl[(1, 1)] * e1 + hr[(1, 2)] * pr[2] + cam(1),
+            pl[2] - pr[2] + cam(2),
         ]
     }
 
@@ -1289,7 +1332,7 @@ fn fill_b(p: &[f64], n: usize, rdim: usize, h: &Blocks, mut out: BRows) -> bool 
     let (r0, rest) = p.split_at(n);
     let (r1, rest) = rest.split_at(n);
     let r2 = &rest[..n];
-    // P[i, κ] and P[i, λ] below the robot block lie down their columns; without
+    // P[i, κ], P[i, λ] and P[i, μ] below the robot block lie down their columns; without
     // one any column does (its factor is zero).
     let column = |i: Option<usize>| i.map_or(r0, |k| &p[k * n..(k + 1) * n]);
     let kc = h.ks.map(column);
@@ -1302,7 +1345,11 @@ fn fill_b(p: &[f64], n: usize, rdim: usize, h: &Blocks, mut out: BRows) -> bool 
             for i in rdim..n {
                 out.put(
                     i,
-                    h.row([r0[i], r1[i], r2[i]], [0.0; 3], [kc[0][i], kc[1][i]]),
+                    h.row(
+                        [r0[i], r1[i], r2[i]],
+                        [0.0; 3],
+                        [kc[0][i], kc[1][i], kc[2][i]],
+                    ),
                 );
             }
         }
@@ -1373,7 +1420,7 @@ impl BRows<'_> {
         rows: std::ops::Range<usize>,
         r: [&[f64]; 3],
         l: [&[f64]; 3],
-        k: [&[f64]; 2],
+        k: [&[f64]; 3],
     ) {
         let n = self.next.len();
         let rg = rows.clone();
@@ -1406,7 +1453,7 @@ impl BRows<'_> {
 fn b_run(
     r: [&[f64]; 3],
     l: [&[f64]; 3],
-    k: [&[f64]; 2],
+    k: [&[f64]; 3],
     b0: &mut [f64],
     b1: &mut [f64],
     b2: &mut [f64],
@@ -1419,10 +1466,14 @@ fn b_run(
     let (b0, b1, b2, diag) = (&mut b0[..len], &mut b1[..len], &mut b2[..len], &diag[..len]);
     let (r0, r1, r2) = (&r[0][..len], &r[1][..len], &r[2][..len]);
     let (l0, l1, l2) = (&l[0][..len], &l[1][..len], &l[2][..len]);
-    let (k0, k1) = (&k[0][..len], &k[1][..len]);
+    let (k0, k1, k2) = (&k[0][..len], &k[1][..len], &k[2][..len]);
     let mut bad = 0;
     for i in 0..len {
-        let t = h.row([r0[i], r1[i], r2[i]], [l0[i], l1[i], l2[i]], [k0[i], k1[i]]);
+        let t = h.row(
+            [r0[i], r1[i], r2[i]],
+            [l0[i], l1[i], l2[i]],
+            [k0[i], k1[i], k2[i]],
+        );
         let [v0, v1, v2] = solve.solve(t);
         b0[i] = v0;
         b1[i] = v1;
@@ -1592,6 +1643,7 @@ mod tests {
             twist_bias: None,
             range_scale: None,
             lateral_scale: None,
+            lens_k1: None,
             ..EkfParams::default()
         }
     }
@@ -1984,6 +2036,64 @@ mod tests {
         let off = ekf.pose().pose.distance(&truth) + (ekf.pose().pose.yaw - truth.yaw).abs();
         assert!(off > 0.005, "{:?}", ekf.pose());
         assert!(refused > 0);
+    }
+
+    #[test]
+    fn a_lens_off_its_k1_is_estimated_from_tags_at_the_image_edge() {
+        // Three exact tags: one ahead (no lens sensitivity), two at the image's edges
+        // (each moved sideways and turned by its own sensitivity, as a lens with k1
+        // 0.02 below the calibrated one moves them). No robot pose explains the
+        // three, and the filter refuses views; μ does, and the robot stays where it is.
+        let params = EkfParams {
+            landmark_prior: LandmarkPrior::Fixed,
+            ..base_params()
+        };
+        let with = EkfParams {
+            lens_k1: Some(0.05),
+            ..params.clone()
+        };
+        let tag = |id, x, y| TagPlacement {
+            id,
+            pose: Pose2::new(x, y, std::f64::consts::PI),
+            size: 0.16,
+            height: 0.1,
+        };
+        let w = World {
+            tags: vec![tag(1, 2.5, 1.0), tag(2, 2.0, 1.9), tag(3, 2.0, 0.1)],
+            ..world()
+        };
+        let truth = Pose2::new(1.0, 1.0, 0.0);
+        let mu = -0.02;
+        let lens = |t: &TagPlacement| match t.id {
+            1 => Vector3::zeros(),
+            2 => Vector3::new(-0.2, 0.45, 2.0),
+            _ => Vector3::new(-0.2, -0.45, -2.0),
+        };
+        let run = |p: &EkfParams| {
+            let mut ekf = Ekf::new(p, &w, truth).unwrap();
+            let mut refused = 0;
+            for _ in 0..200 {
+                for t in &w.tags {
+                    let rel = measurement::predict(&truth, &t.pose).h + lens(t) * mu;
+                    let m = TagMeasurement {
+                        lens: lens(t),
+                        ..meas(t.id, rel[0], rel[1], rel[2], 1e-5)
+                    };
+                    refused += usize::from(!ekf.update(&m).changed_state());
+                }
+            }
+            (ekf, refused)
+        };
+        let (ekf, refused) = run(&with);
+        assert_eq!(refused, 0);
+        let (m, sigma) = ekf.lens_k1().unwrap();
+        assert!((m - mu).abs() < 0.001, "mu {m} sigma {sigma}");
+        assert!(sigma < 0.005, "{sigma}");
+        assert!(ekf.pose().pose.distance(&truth) < 0.002, "{:?}", ekf.pose());
+        // Without the state, the views at the edges are refused.
+        let (ekf, refused) = run(&params);
+        assert!(ekf.lens_k1().is_none());
+        assert!(refused > 100, "{refused}");
     }
 
     #[test]

@@ -266,6 +266,7 @@ impl Estimator {
         Learnt {
             range_scale: self.ekf.range_scale(),
             lateral_scale: self.ekf.lateral_scale(),
+            lens_k1: self.ekf.lens_k1(),
             twist_bias: self.twist_bias().map(|b| (b.scale, b.yaw_per_m, b.crab)),
             shear: self.twist_bias().map(|b| b.shear),
         }
@@ -813,6 +814,10 @@ pub struct Learnt {
     /// the logs of runs from before it was).
     #[serde(default)]
     pub lateral_scale: Option<(f64, f64)>,
+    /// The lens' k1 error μ and its sigma (absent when not estimated, and in the logs
+    /// of runs from before it was).
+    #[serde(default)]
+    pub lens_k1: Option<(f64, f64)>,
     /// The twist error: speed scales (vx, vy, wz), yaw per metre (forward, left) and
     /// the crab, rad (absent when not estimated).
     pub twist_bias: Option<([f64; 3], [f64; 2], f64)>,
@@ -834,6 +839,9 @@ impl Learnt {
             v.map(|(k, s)| format!("{name} {:+.2} % (sigma {:.2} %)", 100.0 * k, 100.0 * s))
         })
         .collect();
+        if let Some((k, s)) = self.lens_k1 {
+            parts.push(format!("lens k1 {k:+.4} (sigma {s:.4})"));
+        }
         if let Some((scale, yaw, crab)) = self.twist_bias {
             let mut speed = format!(
                 "speed errors vx {:+.1} % vy {:+.1} % wz {:+.1} %, yaw {:+.3}/{:+.3} rad/m, crab {:+.2} deg",
@@ -864,6 +872,7 @@ mod tests {
         let none = Learnt {
             range_scale: None,
             lateral_scale: None,
+            lens_k1: None,
             twist_bias: None,
             shear: None,
         };
@@ -871,13 +880,14 @@ mod tests {
         let some = Learnt {
             range_scale: Some((-0.0073, 0.0036)),
             lateral_scale: Some((0.0052, 0.0037)),
+            lens_k1: Some((-0.0183, 0.0021)),
             twist_bias: Some(([-0.02, -0.025, 0.025], [0.0, -0.002], 0.0162)),
             shear: Some(-0.183),
         };
         assert_eq!(
             some.line().unwrap(),
-            "camera range -0.73 % (sigma 0.36 %); lateral +0.52 % (sigma 0.37 %); speed errors \
-             vx -2.0 % vy -2.5 % wz +2.5 %, yaw +0.000/-0.002 rad/m, crab +0.93 deg, shear -18.3 %"
+            "camera range -0.73 % (sigma 0.36 %); lateral +0.52 % (sigma 0.37 %); lens k1 -0.0183 \
+             (sigma 0.0021); speed errors vx -2.0 % vy -2.5 % wz +2.5 %, yaw +0.000/-0.002 rad/m, crab +0.93 deg, shear -18.3 %"
         );
         let lateral = Learnt {
             lateral_scale: Some((0.01, 0.001)),

@@ -89,7 +89,16 @@ fn random_measurement(rng: &mut ChaCha8Rng, dense: &DenseEkf, id: u32) -> TagMea
             uniform(rng, -3.1, 3.1),
         ),
     };
-    TagMeasurement::new(id, rel, cov)
+    // A lens sensitivity of the size a tag near the image's edge has.
+    let lens = Vector3::new(
+        uniform(rng, -0.5, 0.5),
+        uniform(rng, -0.2, 0.2),
+        uniform(rng, -3.0, 3.0),
+    );
+    TagMeasurement {
+        lens,
+        ..TagMeasurement::new(id, rel, cov)
+    }
 }
 
 fn run_sequence(seed: u64, max_tags: u32, steps: usize, params: &EkfParams) {
@@ -121,6 +130,9 @@ fn run_sequence_with(
     }
     if let Some(sigma) = params.lateral_scale {
         dense.add_lateral_scale(sigma);
+    }
+    if let Some(sigma) = params.lens_k1 {
+        dense.add_lens_k1(sigma);
     }
     let (mut applied, mut gated) = (0, 0);
     for step in 0..steps {
@@ -202,6 +214,19 @@ fn sparse_equals_dense_with_the_lateral_scale_alone() {
 }
 
 #[test]
+fn sparse_equals_dense_with_the_lens_alone() {
+    let params = EkfParams {
+        range_scale: None,
+        lateral_scale: None,
+        lens_k1: Some(0.05),
+        ..EkfParams::default()
+    };
+    for seed in 0..3 {
+        run_sequence(400 + seed, 12, 400, &params);
+    }
+}
+
+#[test]
 fn sparse_equals_dense_with_many_landmarks() {
     run_sequence(99, 40, 500, &EkfParams::default());
 }
@@ -240,7 +265,7 @@ fn localization_with_twist_bias_equals_dense() {
     };
     let start = Pose2::new(1.0, 0.5, 0.3);
     let mut ekf = Ekf::new(&params, &world, start).unwrap();
-    assert_eq!(ekf.robot_dim(), 12, "pose, β, κ, λ");
+    assert_eq!(ekf.robot_dim(), 13, "pose, β, κ, λ, μ");
     let p0 = Matrix3::from_diagonal(&Vector3::from(params.initial_sigma.map(|s| s * s)));
     let mut dense = DenseEkf::new(start, p0, params.noise, params.gate_chi2);
     let tb = params.twist_bias.unwrap();
@@ -250,6 +275,9 @@ fn localization_with_twist_bias_equals_dense() {
     }
     if let Some(sigma) = params.lateral_scale {
         dense.add_lateral_scale(sigma);
+    }
+    if let Some(sigma) = params.lens_k1 {
+        dense.add_lens_k1(sigma);
     }
     for t in &tags {
         dense.add_prior(t.id, t.pose, survey_prior(&t.pose, params.landmark_sigma));
@@ -339,6 +367,9 @@ fn localization_fixed_equals_dense() {
     if let Some(sigma) = params.lateral_scale {
         dense.add_lateral_scale(sigma);
     }
+    if let Some(sigma) = params.lens_k1 {
+        dense.add_lens_k1(sigma);
+    }
     dense.fixed = tags.iter().map(|t| (t.id, t.pose)).collect();
     let mut applied = 0;
     for step in 0..300 {
@@ -392,6 +423,9 @@ fn localization_prior_equals_dense() {
     }
     if let Some(sigma) = params.lateral_scale {
         dense.add_lateral_scale(sigma);
+    }
+    if let Some(sigma) = params.lens_k1 {
+        dense.add_lens_k1(sigma);
     }
     for t in &tags {
         dense.add_prior(t.id, t.pose, survey_prior(&t.pose, params.landmark_sigma));

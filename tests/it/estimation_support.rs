@@ -74,8 +74,10 @@ pub struct DenseEkf {
     pub cov_update: DenseCovUpdate,
     /// The camera's range scale κ is in the state, after β.
     pub range_scale: bool,
-    /// The camera's lateral scale λ is in the state, last in the robot block.
+    /// The camera's lateral scale λ is in the state, after κ.
     pub lateral_scale: bool,
+    /// The lens' k1 error μ is in the state, last in the robot block.
+    pub lens_k1: bool,
 }
 
 fn rot(yaw: f64) -> Matrix3<f64> {
@@ -99,6 +101,7 @@ impl DenseEkf {
             cov_update: DenseCovUpdate::Joseph,
             range_scale: false,
             lateral_scale: false,
+            lens_k1: false,
         }
     }
 
@@ -120,7 +123,7 @@ impl DenseEkf {
     /// prior sigma `sigma`, constant. A measurement's x (along the camera's axis) is
     /// (1 + κ) times the true one.
     pub fn add_range_scale(&mut self, sigma: f64) {
-        assert!(!self.lateral_scale, "add κ before λ");
+        assert!(!self.lateral_scale && !self.lens_k1, "add κ before λ and μ");
         self.push_constant(sigma, "κ");
         self.range_scale = true;
     }
@@ -140,8 +143,17 @@ impl DenseEkf {
     /// mean, prior sigma `sigma`, constant. A measurement's y (across the camera's
     /// axis) is (1 + λ) times the true one.
     pub fn add_lateral_scale(&mut self, sigma: f64) {
+        assert!(!self.lens_k1, "add λ before μ");
         self.push_constant(sigma, "λ");
         self.lateral_scale = true;
+    }
+
+    /// Put the lens' k1 error μ in the state (after λ, before any landmark): zero mean,
+    /// prior sigma `sigma`, constant. A measurement is off by μ times its lens
+    /// sensitivity.
+    pub fn add_lens_k1(&mut self, sigma: f64) {
+        self.push_constant(sigma, "μ");
+        self.lens_k1 = true;
     }
 
     /// Entries of the robot block: 3, 3 + BIAS_DIM with β, one more with κ, one more with λ.
@@ -151,18 +163,31 @@ impl DenseEkf {
         } else {
             3
         };
-        b + usize::from(self.range_scale) + usize::from(self.lateral_scale)
+        b + usize::from(self.range_scale)
+            + usize::from(self.lateral_scale)
+            + usize::from(self.lens_k1)
     }
 
     /// Index of κ in the state, when there.
     fn kappa_index(&self) -> Option<usize> {
         self.range_scale
-            .then(|| self.rdim() - 1 - usize::from(self.lateral_scale))
+            .then(|| self.rdim() - 1 - usize::from(self.lateral_scale) - usize::from(self.lens_k1))
     }
 
     /// Index of λ in the state, when there.
     fn lambda_index(&self) -> Option<usize> {
-        self.lateral_scale.then(|| self.rdim() - 1)
+        self.lateral_scale
+            .then(|| self.rdim() - 1 - usize::from(self.lens_k1))
+    }
+
+    /// Index of μ in the state, when there.
+    fn mu_index(&self) -> Option<usize> {
+        self.lens_k1.then(|| self.rdim() - 1)
+    }
+
+    /// μ times the measurement's lens sensitivity (zero without μ).
+    fn lens_offset(&self, m: &TagMeasurement) -> Vector3<f64> {
+        m.lens * self.mu_index().map_or(0.0, |k| self.x[k])
     }
 
     /// (1 + κ, 1 + λ), each 1 without its state.
@@ -299,9 +324,11 @@ impl DenseEkf {
         let (f, g) = self.scale_factors();
         if slot.is_none() && fixed.is_none() {
             // Initialise: x' = [x; robot ⊕ z], P' = J P Jᵀ + Jz R Jzᵀ, with z's x and y
-            // in true distance (divided by 1 + κ and 1 + λ, both taken as known).
+            // in true distance (less μ's offset, divided by 1 + κ and 1 + λ, all taken
+            // as known).
             let r = rot(ryaw);
-            let t = r * Vector3::new(m.rel.x / f, m.rel.y / g, m.rel.yaw);
+            let z = Vector3::new(m.rel.x, m.rel.y, m.rel.yaw) - self.lens_offset(m);
+            let t = r * Vector3::new(z.x / f, z.y / g, z.z);
             let dz = Matrix3::from_diagonal(&Vector3::new(1.0 / f, 1.0 / g, 1.0));
             let rm = dz * rm * dz;
             let mut j = DMatrix::<f64>::zeros(n + 3, n);
@@ -317,7 +344,7 @@ impl DenseEkf {
             self.x = self.x.clone().insert_rows(n, 3, 0.0);
             self.x[n] = rx + t[0];
             self.x[n + 1] = ry + t[1];
-            self.x[n + 2] = wrap_angle(ryaw + m.rel.yaw);
+            self.x[n + 2] = wrap_angle(ryaw + z.z);
             self.ids.push(m.id);
             return DenseOutcome::Initialized;
         }
@@ -333,7 +360,7 @@ impl DenseEkf {
         let e = rt * Vector3::new(lx - rx, ly - ry, 0.0);
         // h_x = (1 + κ) e_x, h_y = (1 + λ) e_y: the x and y rows scale, ∂h_x/∂κ = e_x
         // and ∂h_y/∂λ = e_y.
-        let h = Vector3::new(f * e[0], g * e[1], wrap_angle(lyaw - ryaw));
+        let h = Vector3::new(f * e[0], g * e[1], wrap_angle(lyaw - ryaw)) + self.lens_offset(m);
         let mut hm = DMatrix::<f64>::zeros(3, n);
         let (s, c) = ryaw.sin_cos();
         hm.view_mut((0, 0), (3, 3))
@@ -351,6 +378,11 @@ impl DenseEkf {
         }
         if let Some(k) = self.lambda_index() {
             hm[(1, k)] = e[1];
+        }
+        if let Some(k) = self.mu_index() {
+            for row in 0..3 {
+                hm[(row, k)] = m.lens[row];
+            }
         }
         let y = Vector3::new(m.rel.x - h[0], m.rel.y - h[1], wrap_angle(m.rel.yaw - h[2]));
         let mut rd = DMatrix::zeros(3, 3);
