@@ -155,25 +155,12 @@ pub struct RawSim {
     pub faults: RawFaults,
 }
 
-/// The keys whose realistic mismatch [`RawSim::realistic`] has but the shipped default
-/// leaves at 0 (off): with them on, the default world misses a `make demo` target
-/// (docs/config.md says what each costs).
-pub const OFF_UNTIL_THE_RUNTIME_COPES: &[&str] = &["distortion_error", "rug"];
-
 impl Default for RawSim {
-    /// The shipped truth: [`RawSim::realistic`] with the keys of
-    /// [`OFF_UNTIL_THE_RUNTIME_COPES`] at their nominal (no mismatch) values.
+    /// The shipped truth: [`RawSim::realistic`], every mismatch on (the lens' and the
+    /// rug's too, since the filter estimates the lens' k1 error: docs/benchmarks.md,
+    /// "The lens' k1 error").
     fn default() -> Self {
-        Self {
-            // A lens distortion off its calibration places the tags at the image edge
-            // sideways the same way frame after frame; the wall guard then keeps the
-            // robot further off the walls (docs/benchmarks.md, "Realistic defaults").
-            distortion_error: vec![0.0; 5],
-            // The rug's extra yaw slip leaves the estimate centimetres off after turns
-            // on it, which the blind corners then turn into contacts (docs/benchmarks.md).
-            rug: vec![],
-            ..Self::realistic()
-        }
+        Self::realistic()
     }
 }
 
@@ -884,7 +871,7 @@ mod tests {
     }
 
     #[test]
-    fn every_realistic_mismatch_is_not_zero_and_the_default_differs_only_where_off() {
+    fn every_realistic_mismatch_is_not_zero_and_ships_on() {
         let p = RawSim::realistic().validate().unwrap();
         let nominal = crate::drive::RawDrive::default().validate().unwrap();
         for (truth, nom) in [
@@ -909,16 +896,10 @@ mod tests {
         assert!(d.miss_rate > 0.0 && d.false_rate > 0.0 && d.wrong_id_rate > 0.0);
         let pl = &p.placement;
         assert!(pl.start_xy > 0.0 && pl.start_yaw > 0.0 && pl.tag_xy > 0.0 && pl.tag_yaw > 0.0);
-        // The shipped default: the realistic truth but for the keys left off.
-        let table = |r: &RawSim| match serde_json::to_value(r).unwrap() {
-            serde_json::Value::Object(m) => m,
-            other => panic!("{other}"),
-        };
-        let (real, shipped) = (table(&RawSim::realistic()), table(&RawSim::default()));
-        for (k, v) in &real {
-            let off = OFF_UNTIL_THE_RUNTIME_COPES.contains(&k.as_str());
-            assert_eq!(shipped[k] != *v, off, "{k}: {v} vs shipped {}", shipped[k]);
-        }
+        // The shipped default is the realistic truth, every mismatch on.
+        let table = |r: &RawSim| serde_json::to_value(r).unwrap();
+        assert_eq!(table(&RawSim::default()), table(&RawSim::realistic()));
+        assert!(c.distortion_error[0] != 0.0);
     }
 
     #[test]
