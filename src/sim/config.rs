@@ -155,12 +155,24 @@ pub struct RawSim {
     pub faults: RawFaults,
 }
 
+/// The keys whose realistic mismatch [`RawSim::realistic`] has but the shipped default
+/// leaves at 0 (off): with them on, the default world misses a `make demo` target
+/// (docs/config.md says what each costs).
+pub const OFF_UNTIL_THE_RUNTIME_COPES: &[&str] = &["distortion_error"];
+
 impl Default for RawSim {
-    /// The shipped truth: [`RawSim::realistic`], every mismatch on (the lens' and the
-    /// rug's too, since the filter estimates the lens' k1 error: docs/benchmarks.md,
-    /// "The lens' k1 error").
+    /// The shipped truth: [`RawSim::realistic`] with the keys of
+    /// [`OFF_UNTIL_THE_RUNTIME_COPES`] at their nominal (no mismatch) values.
     fn default() -> Self {
-        Self::realistic()
+        Self {
+            // The filter estimates the lens' k1 error, but the motor calibration reads
+            // the robot's yaw from one tag's orientation, which a k1 error turns by
+            // degrees towards the image's edge: calibrated through such a lens, the
+            // default world misses the demo's free floor (docs/benchmarks.md, "The
+            // lens' k1 error").
+            distortion_error: vec![0.0; 5],
+            ..Self::realistic()
+        }
     }
 }
 
@@ -871,7 +883,7 @@ mod tests {
     }
 
     #[test]
-    fn every_realistic_mismatch_is_not_zero_and_ships_on() {
+    fn every_realistic_mismatch_is_not_zero_and_the_default_differs_only_where_off() {
         let p = RawSim::realistic().validate().unwrap();
         let nominal = crate::drive::RawDrive::default().validate().unwrap();
         for (truth, nom) in [
@@ -896,10 +908,16 @@ mod tests {
         assert!(d.miss_rate > 0.0 && d.false_rate > 0.0 && d.wrong_id_rate > 0.0);
         let pl = &p.placement;
         assert!(pl.start_xy > 0.0 && pl.start_yaw > 0.0 && pl.tag_xy > 0.0 && pl.tag_yaw > 0.0);
-        // The shipped default is the realistic truth, every mismatch on.
-        let table = |r: &RawSim| serde_json::to_value(r).unwrap();
-        assert_eq!(table(&RawSim::default()), table(&RawSim::realistic()));
-        assert!(c.distortion_error[0] != 0.0);
+        // The shipped default: the realistic truth but for the keys left off.
+        let table = |r: &RawSim| match serde_json::to_value(r).unwrap() {
+            serde_json::Value::Object(m) => m,
+            other => panic!("{other}"),
+        };
+        let (real, shipped) = (table(&RawSim::realistic()), table(&RawSim::default()));
+        for (k, v) in &real {
+            let off = OFF_UNTIL_THE_RUNTIME_COPES.contains(&k.as_str());
+            assert_eq!(shipped[k] != *v, off, "{k}: {v} vs shipped {}", shipped[k]);
+        }
     }
 
     #[test]

@@ -26,7 +26,7 @@ pub mod timing;
 
 pub use config::{
     CameraMode, CameraTruth, DetectionTruth, FaultParams, PlacementTruth, RawFaults, RawSim, Rug,
-    SimParams, WheelTruth,
+    SimParams, WheelTruth, OFF_UNTIL_THE_RUNTIME_COPES,
 };
 pub use noise::{NoiseSource, OuNoise};
 pub use physics::{
