@@ -1927,100 +1927,99 @@ mod tests {
         ));
     }
 
+    /// The robot at rest at (1, 1), heading +x, sees exact fixed tags facing it (at the
+    /// places `at`, by id) 200 times each, as `seen` makes each view of a tag from its
+    /// true measurement: the filter with `p` and how many views it refused.
+    fn at_rest_before_fixed_tags(
+        p: &EkfParams,
+        at: &[(u32, f64, f64)],
+        seen: impl Fn(u32, Vector3<f64>) -> TagMeasurement,
+    ) -> (Ekf, usize) {
+        let w = World {
+            tags: at
+                .iter()
+                .map(|&(id, x, y)| TagPlacement {
+                    id,
+                    pose: Pose2::new(x, y, std::f64::consts::PI),
+                    size: 0.16,
+                    height: 0.1,
+                })
+                .collect(),
+            ..world()
+        };
+        let p = EkfParams {
+            landmark_prior: LandmarkPrior::Fixed,
+            ..p.clone()
+        };
+        let mut ekf = Ekf::new(&p, &w, AT_REST).unwrap();
+        let mut refused = 0;
+        for _ in 0..200 {
+            for t in &w.tags {
+                let m = seen(t.id, measurement::predict(&AT_REST, &t.pose).h);
+                refused += usize::from(!ekf.update(&m).changed_state());
+            }
+        }
+        (ekf, refused)
+    }
+
+    /// Where [`at_rest_before_fixed_tags`] puts the robot.
+    const AT_REST: Pose2 = Pose2 {
+        x: 1.0,
+        y: 1.0,
+        yaw: 0.0,
+    };
+
     #[test]
     fn a_camera_long_in_range_is_estimated_not_taken_as_the_robot_off() {
-        // Two exact tags ahead at 1 m and 2 m; the camera measures every distance along
-        // its axis 1.5 % long. Moving the robot back would explain one tag, not both:
-        // κ explains both, and the robot stays where it is.
-        let params = EkfParams {
-            landmark_prior: LandmarkPrior::Fixed,
-            ..base_params()
+        // Two tags ahead at 1 m and 2 m; the camera measures every distance along its
+        // axis 1.5 % long. Moving the robot back would explain one tag, not both: κ
+        // explains both, and the robot stays where it is.
+        let kappa = 0.015;
+        let run = |p: &EkfParams| {
+            at_rest_before_fixed_tags(p, &[(1, 2.0, 1.0), (2, 3.0, 1.5)], |id, h| {
+                meas(id, (1.0 + kappa) * h[0], h[1], h[2], 1e-5)
+            })
         };
         let with = EkfParams {
             range_scale: Some(0.02),
-            ..params.clone()
+            ..base_params()
         };
-        let w = World {
-            tags: vec![
-                TagPlacement {
-                    id: 1,
-                    pose: Pose2::new(2.0, 1.0, std::f64::consts::PI),
-                    size: 0.16,
-                    height: 0.1,
-                },
-                TagPlacement {
-                    id: 2,
-                    pose: Pose2::new(3.0, 1.5, std::f64::consts::PI),
-                    size: 0.16,
-                    height: 0.1,
-                },
-            ],
-            ..world()
-        };
-        let truth = Pose2::new(1.0, 1.0, 0.0);
-        let kappa = 0.015;
-        let run = |p: &EkfParams| {
-            let mut ekf = Ekf::new(p, &w, truth).unwrap();
-            for _ in 0..200 {
-                for t in &w.tags {
-                    let rel = measurement::predict(&truth, &t.pose).h;
-                    let m = meas(t.id, (1.0 + kappa) * rel[0], rel[1], rel[2], 1e-5);
-                    assert!(ekf.update(&m).changed_state());
-                }
-            }
-            ekf
-        };
-        let ekf = run(&with);
+        let (ekf, refused) = run(&with);
+        assert_eq!(refused, 0);
         let (k, sigma) = ekf.range_scale().unwrap();
         assert!((k - kappa).abs() < 0.001, "kappa {k} sigma {sigma}");
         assert!(sigma < 0.005, "{sigma}");
-        assert!(ekf.pose().pose.distance(&truth) < 0.002, "{:?}", ekf.pose());
+        assert!(
+            ekf.pose().pose.distance(&AT_REST) < 0.002,
+            "{:?}",
+            ekf.pose()
+        );
         // Without the state, the robot is placed wrong by about the error at 1-2 m.
-        let ekf = run(&params);
+        let (ekf, _) = run(&base_params());
         assert!(ekf.range_scale().is_none());
-        assert!(ekf.pose().pose.distance(&truth) > 0.01, "{:?}", ekf.pose());
+        assert!(
+            ekf.pose().pose.distance(&AT_REST) > 0.01,
+            "{:?}",
+            ekf.pose()
+        );
     }
 
     #[test]
     fn a_camera_wide_across_its_axis_is_estimated_and_kept_apart_from_the_range() {
-        // Two exact tags ahead, one to the left and one to the right; the camera
-        // measures every offset across its axis 1.5 % wide (fx and fy off their
-        // calibration by different fractions), every distance along it true. No pose
-        // explains both offsets: λ does, and κ stays at zero.
-        let params = EkfParams {
-            landmark_prior: LandmarkPrior::Fixed,
-            range_scale: None,
-            lateral_scale: None,
-            ..base_params()
+        // Two tags ahead, one to the left and one to the right; the camera measures
+        // every offset across its axis 1.5 % wide (fx and fy off their calibration by
+        // different fractions), every distance along it true. No pose explains both
+        // offsets: λ does, and κ stays at zero.
+        let lambda = 0.015;
+        let run = |p: &EkfParams| {
+            at_rest_before_fixed_tags(p, &[(1, 2.0, 1.6), (2, 3.0, 0.2)], |id, h| {
+                meas(id, h[0], (1.0 + lambda) * h[1], h[2], 1e-5)
+            })
         };
         let with = EkfParams {
             range_scale: Some(0.02),
             lateral_scale: Some(0.02),
-            ..params.clone()
-        };
-        let tag = |id, x, y| TagPlacement {
-            id,
-            pose: Pose2::new(x, y, std::f64::consts::PI),
-            size: 0.16,
-            height: 0.1,
-        };
-        let w = World {
-            tags: vec![tag(1, 2.0, 1.6), tag(2, 3.0, 0.2)],
-            ..world()
-        };
-        let truth = Pose2::new(1.0, 1.0, 0.0);
-        let lambda = 0.015;
-        let run = |p: &EkfParams| {
-            let mut ekf = Ekf::new(p, &w, truth).unwrap();
-            let mut refused = 0;
-            for _ in 0..200 {
-                for t in &w.tags {
-                    let rel = measurement::predict(&truth, &t.pose).h;
-                    let m = meas(t.id, rel[0], (1.0 + lambda) * rel[1], rel[2], 1e-5);
-                    refused += usize::from(!ekf.update(&m).changed_state());
-                }
-            }
-            (ekf, refused)
+            ..base_params()
         };
         let (ekf, refused) = run(&with);
         assert_eq!(refused, 0);
@@ -2029,69 +2028,60 @@ mod tests {
         assert!(sigma < 0.005, "{sigma}");
         let (k, _) = ekf.range_scale().unwrap();
         assert!(k.abs() < 0.001, "kappa {k}");
-        assert!(ekf.pose().pose.distance(&truth) < 0.002, "{:?}", ekf.pose());
+        assert!(
+            ekf.pose().pose.distance(&AT_REST) < 0.002,
+            "{:?}",
+            ekf.pose()
+        );
         // Without the state, the robot is placed wrong and views are refused.
-        let (ekf, refused) = run(&params);
+        let (ekf, refused) = run(&base_params());
         assert!(ekf.lateral_scale().is_none());
-        let off = ekf.pose().pose.distance(&truth) + (ekf.pose().pose.yaw - truth.yaw).abs();
+        let off = ekf.pose().pose.distance(&AT_REST) + ekf.pose().pose.yaw.abs();
         assert!(off > 0.005, "{:?}", ekf.pose());
         assert!(refused > 0);
     }
 
     #[test]
     fn a_lens_off_its_k1_is_estimated_from_tags_at_the_image_edge() {
-        // Three exact tags: one ahead (no lens sensitivity), two at the image's edges
-        // (each moved sideways and turned by its own sensitivity, as a lens with k1
-        // 0.02 below the calibrated one moves them). No robot pose explains the
-        // three, and the filter refuses views; μ does, and the robot stays where it is.
-        let params = EkfParams {
-            landmark_prior: LandmarkPrior::Fixed,
-            ..base_params()
-        };
-        let with = EkfParams {
-            lens_k1: Some(0.05),
-            ..params.clone()
-        };
-        let tag = |id, x, y| TagPlacement {
-            id,
-            pose: Pose2::new(x, y, std::f64::consts::PI),
-            size: 0.16,
-            height: 0.1,
-        };
-        let w = World {
-            tags: vec![tag(1, 2.5, 1.0), tag(2, 2.0, 1.9), tag(3, 2.0, 0.1)],
-            ..world()
-        };
-        let truth = Pose2::new(1.0, 1.0, 0.0);
+        // Three tags: one ahead (no lens sensitivity), two at the image's edges (each
+        // moved sideways and turned by its own sensitivity, as a lens with k1 0.02
+        // below the calibrated one moves them). No robot pose explains the three, and
+        // the filter refuses views; μ does, and the robot stays where it is.
         let mu = -0.02;
-        let lens = |t: &TagPlacement| match t.id {
+        let lens = |id| match id {
             1 => Vector3::zeros(),
             2 => Vector3::new(-0.2, 0.45, 2.0),
             _ => Vector3::new(-0.2, -0.45, -2.0),
         };
         let run = |p: &EkfParams| {
-            let mut ekf = Ekf::new(p, &w, truth).unwrap();
-            let mut refused = 0;
-            for _ in 0..200 {
-                for t in &w.tags {
-                    let rel = measurement::predict(&truth, &t.pose).h + lens(t) * mu;
-                    let m = TagMeasurement {
-                        lens: lens(t),
-                        ..meas(t.id, rel[0], rel[1], rel[2], 1e-5)
-                    };
-                    refused += usize::from(!ekf.update(&m).changed_state());
-                }
-            }
-            (ekf, refused)
+            at_rest_before_fixed_tags(
+                p,
+                &[(1, 2.5, 1.0), (2, 2.0, 1.9), (3, 2.0, 0.1)],
+                |id, h| {
+                    let z = h + lens(id) * mu;
+                    TagMeasurement {
+                        lens: lens(id),
+                        ..meas(id, z[0], z[1], z[2], 1e-5)
+                    }
+                },
+            )
+        };
+        let with = EkfParams {
+            lens_k1: Some(0.05),
+            ..base_params()
         };
         let (ekf, refused) = run(&with);
         assert_eq!(refused, 0);
         let (m, sigma) = ekf.lens_k1().unwrap();
         assert!((m - mu).abs() < 0.001, "mu {m} sigma {sigma}");
         assert!(sigma < 0.005, "{sigma}");
-        assert!(ekf.pose().pose.distance(&truth) < 0.002, "{:?}", ekf.pose());
+        assert!(
+            ekf.pose().pose.distance(&AT_REST) < 0.002,
+            "{:?}",
+            ekf.pose()
+        );
         // Without the state, the views at the edges are refused.
-        let (ekf, refused) = run(&params);
+        let (ekf, refused) = run(&base_params());
         assert!(ekf.lens_k1().is_none());
         assert!(refused > 100, "{refused}");
     }
