@@ -167,6 +167,7 @@ fn dense_copy(ekf: &Ekf) -> DenseEkf {
         cov_update: DenseCovUpdate::Joseph,
         range_scale: ekf.range_scale().is_some(),
         lateral_scale: ekf.lateral_scale().is_some(),
+        lens_k1: ekf.lens_k1().is_some(),
     }
 }
 
