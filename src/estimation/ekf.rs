@@ -975,22 +975,16 @@ impl Ekf {
         let fd = Matrix3::from_diagonal(&Vector3::new(f, g, 1.0));
         let hz = Vector3::new(f * pred.h[0], g * pred.h[1], pred.h[2]) + lens * self.lens_error();
         let y = measurement::innovation(z, &hz);
-        let column = |k: usize| -> [f64; 3] {
-            match (k, self.scales[k]) {
-                (_, None) => [0.0; 3],
-                (2, Some(_)) => [lens.x, lens.y, lens.z],
-                (row, Some(_)) => {
-                    let mut c = [0.0; 3];
-                    c[row] = pred.h[row];
-                    c
-                }
-            }
-        };
+        let [kappa, lambda, mu] = self.scales;
         let h = Blocks {
             hr: fd * pred.h_robot,
             hl: fd * pred.h_tag,
             lm,
-            hs: [column(0), column(1), column(2)],
+            hs: [
+                kappa.map_or([0.0; 3], |_| [pred.h[0], 0.0, 0.0]),
+                lambda.map_or([0.0; 3], |_| [0.0, pred.h[1], 0.0]),
+                mu.map_or([0.0; 3], |_| [lens.x, lens.y, lens.z]),
+            ],
             ks: self.scales,
         };
         let p = self.state.p.as_slice();
