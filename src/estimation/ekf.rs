@@ -511,7 +511,7 @@ impl Ekf {
         (Pose2::new(z.x / f, z.y / g, wrap_angle(z.z)), d * r * d)
     }
 
-    /// The mean `[robot x, y, yaw, (β,) (κ,) tag x, y, yaw, …]`.
+    /// The mean `[robot x, y, yaw, (β,) (κ,) (λ,) (μ,) tag x, y, yaw, …]`.
     pub fn mean(&self) -> &[f64] {
         &self.state.x
     }
