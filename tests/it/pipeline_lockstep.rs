@@ -59,6 +59,34 @@ fn a_calibrated_robot_covers_the_small_room() {
 }
 
 #[test]
+fn a_lens_off_its_calibration_is_learnt_in_the_run() {
+    // The small room through a lens whose k1 is 0.03 below `calib/camera.toml`'s (the
+    // robot calibrated before the lens was changed): the vision stage's lens
+    // sensitivities reach the filter, which learns the error, and the robot is placed
+    // better than by the same filter without the state.
+    let (mut cfg, camera) = setup();
+    let calib = calibrated(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0));
+    cfg.sim.camera_truth.distortion_error = [-0.03, 0.0, 0.0, 0.0, 0.0];
+    let (run, s, _) = run_plan(&cfg, camera.clone(), calib.clone());
+    assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
+    let learnt = s
+        .pipeline_stats
+        .as_ref()
+        .and_then(|v| v.pointer("/learnt/lens_k1"))
+        .and_then(|v| serde_json::from_value::<(f64, f64)>(v.clone()).ok());
+    let (mu, sigma) = learnt.expect("the lens state's estimate in the run's statistics");
+    assert!(
+        (mu + 0.03).abs() < 0.01 && sigma < 0.005,
+        "mu {mu} sigma {sigma}"
+    );
+    cfg.ekf.lens_k1 = None;
+    let (_, without, _) = run_plan(&cfg, camera, calib);
+    let (with, off) = (s.pose_rmse_m.unwrap(), without.pose_rmse_m.unwrap());
+    eprintln!("mu {mu} sigma {sigma}; pose RMSE {with} with the state, {off} without");
+    assert!(with < off, "pose RMSE {with} with the state, {off} without");
+}
+
+#[test]
 fn rendered_frames_and_the_real_detector_cover_the_small_room() {
     // The camera the demo uses: frames rendered from the true pose through the true
     // camera, the AprilTag C library on each, the vision stage's measurements.
