@@ -67,7 +67,7 @@ fn a_lens_off_its_calibration_is_learnt_in_the_run() {
     let (mut cfg, camera) = setup();
     let calib = calibrated(&cfg, &camera, Pose2::new(0.75, 0.75, 0.0));
     cfg.sim.camera_truth.distortion_error = [-0.03, 0.0, 0.0, 0.0, 0.0];
-    let (run, s, _) = run_plan(&cfg, camera.clone(), calib.clone());
+    let (run, s, _) = run_plan(&cfg, camera.clone(), calib);
     assert_eq!(run.outcome, RunOutcome::Done, "{:?}", s.outcome);
     let learnt = s
         .pipeline_stats
