@@ -1193,6 +1193,11 @@ fn usable_covariance(m: &TagMeasurement) -> Result<Matrix3<f64>, UpdateOutcome> 
     if r.diagonal().amax() > MAX_MEASUREMENT_VARIANCE {
         return Err(rejected(RejectReason::CovarianceTooLarge));
     }
+    // The lens sensitivity enters the prediction and the inversions: a NaN there
+    // would reach the state through a new tag's placement.
+    if !m.lens.iter().all(|v| v.is_finite()) {
+        return Err(rejected(RejectReason::NonFinite));
+    }
     Ok(r)
 }
 
@@ -2078,6 +2083,27 @@ mod tests {
         let (ekf, refused) = run(&base_params());
         assert!(ekf.lens_k1().is_none());
         assert!(refused > 100, "{refused}");
+    }
+
+    #[test]
+    fn a_measurement_with_a_non_finite_lens_sensitivity_is_refused_and_changes_nothing() {
+        let p = EkfParams {
+            lens_k1: Some(0.02),
+            ..base_params()
+        };
+        let mut ekf = Ekf::new(&p, &world(), Pose2::new(1.0, 1.0, 0.0)).unwrap();
+        let before = (ekf.mean().to_vec(), ekf.covariance());
+        for bad in [f64::NAN, f64::INFINITY] {
+            for id in [4, 77] {
+                let m = TagMeasurement {
+                    lens: Vector3::new(0.1, bad, 0.0),
+                    ..meas(id, 1.0, 0.0, 3.0, 1e-4)
+                };
+                assert!(!ekf.update(&m).changed_state(), "{id} {bad}");
+                assert!(!ekf.relocalize(&m).changed_state(), "{id} {bad}");
+            }
+        }
+        assert_eq!((ekf.mean().to_vec(), ekf.covariance()), before);
     }
 
     #[test]
